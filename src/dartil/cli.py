@@ -1,0 +1,236 @@
+"""The ``dartil`` command line.
+
+dartil compare   a short comparison of the methods on random Grid Worlds (make demo)
+dartil train     one method on one env, printing its history
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import sys
+import time
+from collections.abc import Sequence
+
+from rich.console import Console
+from rich.table import Table
+
+from dartil.learners import LEARNERS, named_learner
+from dartil.methods import DART, BehaviorCloning, DAgger, FixedNoise, Method, Mixture
+
+METHODS = ("bc", "dagger", "mixture", "fixed", "dart")
+
+
+def _method(args: argparse.Namespace) -> Method:
+    if args.method == "bc":
+        return BehaviorCloning()
+    if args.method == "dagger":
+        return DAgger() if args.beta is None else DAgger(beta=args.beta)
+    if args.method == "mixture":
+        return Mixture(0.5 if args.beta is None else args.beta)
+    epsilon = 0.5 if args.epsilon is None else args.epsilon
+    if args.method == "fixed":
+        return FixedNoise(epsilon)
+    return DART(epsilon0=epsilon, estimation_rollouts=args.estimation_rollouts)
+
+
+def _env_arg(text: str) -> tuple[str, object]:
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"--env-arg must be KEY=VALUE, got {text!r}")
+    try:
+        return key, ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+        return key, value
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _add_budget(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--iterations", type=_positive, default=6, help="N (default 6)")
+    parser.add_argument("--batch-size", type=_positive, default=20, help="M (default 20)")
+    parser.add_argument(
+        "--eval-rollouts", type=_positive, default=20, help="learner rollouts per evaluation"
+    )
+    parser.add_argument("--learner", choices=sorted(LEARNERS), default="linear-svc")
+    parser.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="dartil", description="Imitation learning with noise injection (DART)."
+    )
+    parser.add_argument("--version", action="store_true", help="print the version and exit")
+    commands = parser.add_subparsers(dest="command")
+
+    compare = commands.add_parser(
+        "compare", help="compare BC, DAgger, 50/50, fixed noise and DART on Grid Worlds"
+    )
+    compare.add_argument("--layouts", type=_positive, default=10, help="random Grid Worlds")
+    compare.add_argument("--first-layout", type=int, default=0, help="first layout_seed")
+    _add_budget(compare)
+    compare.add_argument("--out", help="also write the per-iteration table to this CSV file")
+
+    run = commands.add_parser("train", help="train one method on one env and print its history")
+    run.add_argument("--env", default="dartil/GridWorld-v0", help="Gymnasium id")
+    run.add_argument(
+        "--env-arg",
+        type=_env_arg,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="keyword argument for the env (repeatable), e.g. layout_seed=3",
+    )
+    run.add_argument("--method", choices=METHODS, default="dart")
+    run.add_argument("--epsilon", type=float, help="eps (fixed) or eps_0 (dart); default 0.5")
+    run.add_argument("--beta", type=float, help="DAgger's base b of b**n, or the mixture's beta")
+    run.add_argument("--estimation-rollouts", type=_positive, default=5, help="DART's C")
+    _add_budget(run)
+    run.add_argument("--out", help="also write the history to this CSV file")
+    return parser
+
+
+#: Short headers for the printed tables (the CSV files keep the full names).
+_HEADERS = {
+    "demonstrations": "demos",
+    "extra_rollouts": "extra",
+    "normalized_reward": "norm. reward",
+    "sem": "± s.e.",
+    "surrogate_loss_rate": "J / T",
+    "epsilon": "eps",
+}
+
+
+def _print_frame(console: Console, frame, title: str, columns: Sequence[str]) -> None:
+    """Print the index and ``columns`` of a DataFrame as a rich table."""
+    table = Table(title=title)
+    table.add_column(str(frame.index.name), justify="left")
+    for column in columns:
+        table.add_column(_HEADERS.get(column, column), justify="right")
+    formatted = {
+        c: [f"{v:.3f}" if frame[c].dtype.kind == "f" else str(v) for v in frame[c]] for c in columns
+    }
+    for i, index in enumerate(frame.index):
+        table.add_row(str(index), *(formatted[c][i] for c in columns))
+    console.print(table)
+
+
+def _compare(args: argparse.Namespace, console: Console) -> int:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    from dartil.experiments.compare import DEFAULT_METHODS, gridworld_comparison, summarise
+
+    layouts = range(args.first_layout, args.first_layout + args.layouts)
+    start = time.perf_counter()
+    columns = ("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn())
+    with Progress(*columns, TimeRemainingColumn(), console=console, transient=True) as bar:
+        task = bar.add_task("runs", total=len(layouts) * len(DEFAULT_METHODS))
+        frame = gridworld_comparison(
+            layouts,
+            learner=args.learner,
+            iterations=args.iterations,
+            batch_size=args.batch_size,
+            eval_rollouts=args.eval_rollouts,
+            seed=args.seed,
+            on_cell=lambda: bar.advance(task),
+        )
+    summary = summarise(frame)
+    title = (
+        f"Grid World, {args.layouts} layouts, M = {args.batch_size}, N = {args.iterations}, "
+        f"{args.learner}: the final iteration (normalised reward 1.0 = the supervisor)"
+    )
+    _print_frame(
+        console,
+        summary,
+        title,
+        (
+            "demonstrations",
+            "extra_rollouts",
+            "normalized_reward",
+            "sem",
+            "surrogate_loss_rate",
+            "epsilon",
+        ),
+    )
+    console.print(f"{len(frame)} rows in {time.perf_counter() - start:.1f} s")
+    if args.out:
+        frame.to_csv(args.out, index=False)
+        console.print(f"table written to {args.out}")
+    return 0
+
+
+def _train(args: argparse.Namespace, console: Console) -> int:
+    from functools import partial
+
+    import gymnasium as gym
+
+    from dartil.supervisors import TabularSupervisor
+    from dartil.train import train
+
+    env_kwargs = dict(args.env_arg)
+    make_env = partial(gym.make, args.env, **env_kwargs)
+    supervisor = TabularSupervisor.from_env(make_env())
+    method = _method(args)
+    run = train(
+        make_env,
+        supervisor,
+        named_learner(args.learner),
+        method,
+        iterations=args.iterations,
+        batch_size=args.batch_size,
+        eval_rollouts=args.eval_rollouts,
+        seed=args.seed,
+        progress=console.is_terminal,
+    )
+    _print_frame(
+        console,
+        run.history_frame().set_index("iteration"),
+        f"{method.name} on {args.env} {env_kwargs or ''}".strip(),
+        (
+            "demonstrations",
+            "extra_rollouts",
+            "beta",
+            "epsilon",
+            "reward",
+            "normalized_reward",
+            "surrogate_loss_rate",
+        ),
+    )
+    console.print(f"supervisor's expected return: {run.supervisor_return:.3f}")
+    if args.out:
+        run.history_frame().to_csv(args.out, index=False)
+        console.print(f"history written to {args.out}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    console = Console()
+    if args.version:
+        from dartil import __version__
+
+        console.print(f"dartil {__version__}")
+        return 0
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        if args.command == "compare":
+            return _compare(args, console)
+        return _train(args, console)
+    except (ValueError, TypeError) as error:
+        console.print(f"[red]error:[/red] {error}")
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,233 @@
+"""The paper's Grid World (Sec. 6.1 and the appendix).
+
+A ``size x size`` grid (30 x 30 in the paper). The agent observes its ``(x, y)`` cell and
+chooses one of five actions, ``Left`` (x - 1), ``Right`` (x + 1), ``Forward`` (y + 1),
+``Backward`` (y - 1) and ``Stay``.
+
+Dynamics. With probability ``1 - slip_probability`` (0.84) the intended action is
+executed; with probability ``slip_probability`` (0.16) one of the *other four* actions is
+executed instead, uniformly at random (0.04 each). Moves are clipped by the walls: a move
+into a wall leaves the agent where it is. So "the adjacent states" of a cell are the
+results of the five actions from it: its four neighbours and itself; at a border a
+clipped move lands on the cell itself, which can then coincide with the intended outcome
+(e.g. in a corner, an intended ``Stay`` slips to a wall-clipped move that also stays).
+
+Rewards. Entering (or staying on) the goal pays +10, a penalty state -10, any other cell
+-0.02, for every step, so the goal keeps paying while the agent stays on it. Nothing is
+terminal: every episode lasts exactly ``horizon`` (T = 70) steps and ends truncated.
+
+Layout. Drawn from ``layout_seed`` alone: the start cell uniformly at random; the goal
+uniformly among the cells at Manhattan distance between ``size // 2`` and ``horizon // 2``
+from the start (15 to 35 in the paper's setting: far enough to be a task, near enough that
+the supervisor reaches it well within T with the slips); then every other cell is a
+penalty state with probability ``penalty_probability`` (0.08), never the start or goal.
+
+Initial state. Every episode starts on the layout's start cell: the initial-state
+variance is zero ("low initial-state variance", as in the paper). ``reset(seed=...)``
+seeds only the slips.
+
+The exact transition model is :meth:`GridWorld.tabular_model` (vectorised arrays) and
+:attr:`GridWorld.P` (the Gymnasium toy-text table), so value iteration and the theory
+module compute on the same MDP that ``step`` samples from.
+"""
+
+from __future__ import annotations
+
+from functools import cached_property
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from dartil.mdp import TabularModel
+
+__all__ = ["ACTIONS", "GridWorld"]
+
+#: Action names, by index.
+ACTIONS = ("Left", "Right", "Forward", "Backward", "Stay")
+# (dx, dy) of each action.
+_MOVES = np.array([(-1, 0), (1, 0), (0, 1), (0, -1), (0, 0)], dtype=np.int64)
+
+BLANK, PENALTY, GOAL = 0, 1, 2
+
+
+class GridWorld(gym.Env):
+    """The paper's 30 x 30 Grid World as a Gymnasium environment (see the module docs).
+
+    Args:
+        size: the side of the square grid.
+        layout_seed: seed of the layout (start, goal and penalty states).
+        penalty_probability: probability that a cell is a penalty state.
+        slip_probability: probability that one of the other four actions is executed.
+        horizon: T, the number of steps of every episode.
+        goal_reward, penalty_reward, blank_reward: reward for each step spent on such a cell.
+        render_mode: ``"ansi"`` (text) or ``"rgb_array"`` (an image), or None.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["ansi", "rgb_array"], "render_fps": 8}
+
+    def __init__(
+        self,
+        size: int = 30,
+        layout_seed: int = 0,
+        penalty_probability: float = 0.08,
+        slip_probability: float = 0.16,
+        horizon: int = 70,
+        goal_reward: float = 10.0,
+        penalty_reward: float = -10.0,
+        blank_reward: float = -0.02,
+        render_mode: str | None = None,
+    ) -> None:
+        if not isinstance(size, int | np.integer) or size < 2:
+            raise ValueError(f"size must be an integer >= 2, got {size!r}")
+        if not isinstance(horizon, int | np.integer) or horizon < 1:
+            raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
+        for name, p in (
+            ("penalty_probability", penalty_probability),
+            ("slip_probability", slip_probability),
+        ):
+            if not 0.0 <= p <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {p!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}"
+            )
+        self.size = int(size)
+        self.layout_seed = layout_seed
+        self.penalty_probability = float(penalty_probability)
+        self.slip_probability = float(slip_probability)
+        self.horizon = int(horizon)
+        self.render_mode = render_mode
+        self._cell_rewards = np.array([blank_reward, penalty_reward, goal_reward], dtype=float)
+
+        self.cells, self.start, self.goal = self._draw_layout(np.random.default_rng(layout_seed))
+        self.observation_space = spaces.MultiDiscrete([self.size, self.size])
+        self.action_space = spaces.Discrete(len(ACTIONS))
+        #: The current state index (``y * size + x``), as in Gymnasium's toy-text envs.
+        self.s = self.state_index(*self.start)
+        self.t = 0
+
+    # -- layout and model -------------------------------------------------------------------
+    def _draw_layout(self, rng: np.random.Generator) -> tuple[np.ndarray, tuple, tuple]:
+        n = self.size
+        start = (int(rng.integers(n)), int(rng.integers(n)))
+        xs, ys = np.meshgrid(np.arange(n), np.arange(n), indexing="xy")
+        distance = np.abs(xs - start[0]) + np.abs(ys - start[1])
+        low = max(1, min(n // 2, self.horizon // 2))
+        high = max(low, self.horizon // 2)
+        candidates = np.argwhere((distance >= low) & (distance <= high))  # rows of (y, x)
+        gy, gx = candidates[rng.integers(len(candidates))]
+        goal = (int(gx), int(gy))
+        cells = np.where(rng.random((n, n)) < self.penalty_probability, PENALTY, BLANK)
+        cells[start[1], start[0]] = BLANK
+        cells[goal[1], goal[0]] = GOAL
+        return cells.astype(np.int8), start, goal
+
+    def state_index(self, x: int, y: int) -> int:
+        """The state index of cell ``(x, y)``."""
+        return int(y) * self.size + int(x)
+
+    def state_coordinates(self, s: int | np.ndarray) -> np.ndarray:
+        """The ``(x, y)`` cell(s) of state index(es) ``s``, shape ``(..., 2)``."""
+        s = np.asarray(s)
+        return np.stack([s % self.size, s // self.size], axis=-1)
+
+    @property
+    def n_states(self) -> int:
+        return self.size * self.size
+
+    @cached_property
+    def _outcomes(self) -> np.ndarray:
+        """``(S, 5)``: the state each executed action leads to, walls clipped."""
+        xy = self.state_coordinates(np.arange(self.n_states))
+        moved = np.clip(xy[:, None, :] + _MOVES[None, :, :], 0, self.size - 1)
+        return moved[..., 1] * self.size + moved[..., 0]
+
+    @cached_property
+    def state_rewards(self) -> np.ndarray:
+        """``(S,)``: the reward of entering each state."""
+        return self._cell_rewards[self.cells.ravel()]
+
+    def tabular_model(self) -> TabularModel:
+        """The exact model; outcome ``b`` is "action ``b`` was executed"."""
+        n_states, n_actions = self.n_states, len(ACTIONS)
+        next_states = np.broadcast_to(
+            self._outcomes[:, None, :], (n_states, n_actions, n_actions)
+        ).copy()
+        slip = self.slip_probability / (n_actions - 1)
+        per_action = np.full((n_actions, n_actions), slip)
+        np.fill_diagonal(per_action, 1.0 - self.slip_probability)
+        probabilities = np.broadcast_to(per_action, (n_states, n_actions, n_actions)).copy()
+        initial = np.zeros(n_states)
+        initial[self.state_index(*self.start)] = 1.0
+        return TabularModel(
+            next_states=next_states,
+            probabilities=probabilities,
+            rewards=self.state_rewards[next_states],
+            terminal=np.zeros_like(next_states, dtype=bool),
+            initial_distribution=initial,
+        )
+
+    @cached_property
+    def P(self) -> dict[int, dict[int, list[tuple[float, int, float, bool]]]]:
+        """The Gymnasium toy-text table ``P[s][a] = [(probability, next state, reward, done)]``.
+
+        Outcomes that land on the same state are merged.
+        """
+        model = self.tabular_model()
+        table: dict[int, dict[int, list[tuple[float, int, float, bool]]]] = {}
+        for s in range(self.n_states):
+            table[s] = {}
+            for a in range(len(ACTIONS)):
+                merged: dict[int, float] = {}
+                for s_next, p in zip(
+                    model.next_states[s, a], model.probabilities[s, a], strict=True
+                ):
+                    merged[int(s_next)] = merged.get(int(s_next), 0.0) + float(p)
+                table[s][a] = [
+                    (p, s_next, float(self.state_rewards[s_next]), False)
+                    for s_next, p in merged.items()
+                ]
+        return table
+
+    # -- Gymnasium API ----------------------------------------------------------------------
+    def _observation(self) -> np.ndarray:
+        return np.array([self.s % self.size, self.s // self.size], dtype=np.int64)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        self.s = self.state_index(*self.start)
+        self.t = 0
+        return self._observation(), {"state": self.s}
+
+    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if not self.action_space.contains(action):
+            raise ValueError(f"action must be an integer in [0, {len(ACTIONS)}), got {action!r}")
+        executed = int(action)
+        if self.np_random.random() < self.slip_probability:
+            executed = (executed + int(self.np_random.integers(1, len(ACTIONS)))) % len(ACTIONS)
+        self.s = int(self._outcomes[self.s, executed])
+        self.t += 1
+        reward = float(self.state_rewards[self.s])
+        truncated = self.t >= self.horizon
+        return self._observation(), reward, False, truncated, {"state": self.s, "slip": executed}
+
+    def render(self) -> str | np.ndarray | None:
+        if self.render_mode == "ansi":
+            glyphs = np.array([".", "x", "G"])[self.cells]
+            glyphs[self.start[1], self.start[0]] = "S"
+            x, y = self._observation()
+            glyphs[y, x] = "A"
+            # Row y = size - 1 on top, so "Forward" (y + 1) points up.
+            return "\n".join("".join(row) for row in glyphs[::-1]) + "\n"
+        if self.render_mode == "rgb_array":
+            palette = np.array([[235, 235, 235], [200, 40, 40], [40, 170, 60]], dtype=np.uint8)
+            image = palette[self.cells]
+            x, y = self._observation()
+            image[y, x] = (30, 60, 200)
+            cell = 8
+            return np.kron(image[::-1], np.ones((cell, cell, 1), dtype=np.uint8))
+        return None

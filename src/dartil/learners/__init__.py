@@ -1,0 +1,92 @@
+"""Learners: any scikit-learn style classifier, cloned and refit on the aggregate.
+
+A learner is an object with ``fit(X, y)`` and ``predict(X)``. Each iteration the training
+loop fits a fresh clone (``sklearn.base.clone``, or a deep copy for estimators without
+``get_params``) on all the data aggregated so far, so hyperparameters set in ``__init__``
+carry over and learned state never leaks between iterations.
+
+Observations reach the learner as the simulator makes them, stacked on a first batch axis;
+scalar observations (a toy-text state index) become one feature column. Image
+observations stay images (uint8): wrap a flat scikit-learn classifier in a ``Pipeline``
+with a reshaping ``FunctionTransformer``, or use an image learner.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import numpy as np
+from sklearn.base import clone
+from sklearn.dummy import DummyClassifier
+
+__all__ = ["LEARNERS", "as_features", "check_learner", "fit_learner", "named_learner"]
+
+
+def check_learner(learner: Any) -> None:
+    """Raise a TypeError naming the learner unless it has fit(X, y) and predict(X)."""
+    missing = [m for m in ("fit", "predict") if not callable(getattr(learner, m, None))]
+    if missing:
+        raise TypeError(
+            "learner must be a scikit-learn style estimator with fit(X, y) and predict(X); "
+            f"{learner!r} has no {' or '.join(missing)}"
+        )
+
+
+def as_features(observations: np.ndarray) -> np.ndarray:
+    """The learner's input for a batch of observations: scalars become one column."""
+    observations = np.asarray(observations)
+    return observations[:, None] if observations.ndim == 1 else observations
+
+
+def fit_learner(learner: Any, observations: np.ndarray, labels: np.ndarray, random_state: int):
+    """Fit a fresh copy of ``learner`` on the aggregate and return it.
+
+    A learner whose ``random_state`` is None gets ``random_state`` so that the same root
+    seed gives the same fit. When every label is the same action (a short first
+    demonstration can do that) a constant classifier stands in, since most scikit-learn
+    classifiers refuse a single class.
+    """
+    labels = np.asarray(labels)
+    features = as_features(observations)
+    classes = np.unique(labels)
+    if len(classes) == 1:
+        return DummyClassifier(strategy="constant", constant=classes[0]).fit(features, labels)
+    if hasattr(learner, "get_params"):
+        fresh = clone(learner)
+        if "random_state" in fresh.get_params() and fresh.get_params()["random_state"] is None:
+            fresh.set_params(random_state=random_state)
+    else:
+        fresh = copy.deepcopy(learner)
+    return fresh.fit(features, labels)
+
+
+def _linear_svc():
+    from sklearn.svm import LinearSVC
+
+    return LinearSVC()
+
+
+def _decision_tree():
+    from sklearn.tree import DecisionTreeClassifier
+
+    return DecisionTreeClassifier(max_depth=4)
+
+
+def _logistic():
+    from sklearn.linear_model import LogisticRegression
+
+    return LogisticRegression(max_iter=1000)
+
+
+#: The learners the command line and the experiment specs name: the paper's LinearSVC and
+#: depth-4 decision tree (Fig. 5), and a logistic regression.
+LEARNERS = {"linear-svc": _linear_svc, "tree": _decision_tree, "logistic": _logistic}
+
+
+def named_learner(name: str):
+    """A fresh learner by its name in :data:`LEARNERS`."""
+    try:
+        return LEARNERS[name]()
+    except KeyError:
+        raise ValueError(f"learner must be one of {sorted(LEARNERS)}, got {name!r}") from None

@@ -1,0 +1,225 @@
+"""Rollouts collected in lockstep batches.
+
+All the episodes of a batch advance one time step together: the supervisor and the
+learner are each asked once per step for the actions of every active episode, which is
+what keeps a rollout cheap when the learner is a scikit-learn model or a CNN. Episodes
+end when their env terminates or truncates, or after ``horizon`` steps.
+
+Seeds. Every episode owns a :class:`numpy.random.SeedSequence` derived from (root seed,
+iteration, purpose, episode index) by :func:`episode_seeds`. It seeds the env's reset and
+the episode's own noise stream (the beta coin and the eps-greedy draws, pre-drawn at
+reset), so an episode's trajectory does not depend on which other episodes share its
+batch, nor, later, on which worker runs it.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from dartil.learners import as_features
+from dartil.methods import Behaviour
+from dartil.noise import choose_supervisor, perturb
+from dartil.supervisors import Supervisor
+
+__all__ = ["Actor", "Purpose", "RolloutBatch", "collect", "episode_seeds"]
+
+
+class Actor(enum.IntEnum):
+    """Who chose the executed action at a step."""
+
+    SUPERVISOR = 0
+    LEARNER = 1
+
+
+class Purpose(enum.IntEnum):
+    """Why rollouts are collected; part of every episode's seed."""
+
+    TRAIN = 0  # supervisor-labelled data for the aggregate
+    ESTIMATE = 1  # DART's C learner rollouts for J_hat
+    EVALUATE = 2  # the reported reward and surrogate loss
+    REFERENCE = 3  # the deterministic supervisor's return, when it has no exact one
+
+
+def episode_seeds(
+    root: int, iteration: int, purpose: Purpose, count: int, start: int = 0
+) -> list[np.random.SeedSequence]:
+    """SeedSequences for episodes ``start .. start + count - 1`` of one (iteration, purpose)."""
+    return [
+        np.random.SeedSequence(root, spawn_key=(iteration, int(purpose), episode))
+        for episode in range(start, start + count)
+    ]
+
+
+@dataclass
+class RolloutBatch:
+    """The steps of a batch of episodes, flattened in time-major order.
+
+    Per step: ``observations`` (only when recorded), ``labels`` (the supervisor's intended
+    action), ``actions`` (the executed action), ``actors`` (:class:`Actor`), ``episodes``
+    (index within the batch) and ``steps`` (t). Per episode: ``returns``, ``lengths`` and
+    ``losses`` (J, the steps where the learner's action differs from the supervisor's;
+    NaN where the learner was not queried).
+    """
+
+    observations: np.ndarray | None
+    labels: np.ndarray
+    actions: np.ndarray
+    actors: np.ndarray
+    episodes: np.ndarray
+    steps: np.ndarray
+    returns: np.ndarray
+    lengths: np.ndarray
+    losses: np.ndarray
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.returns)
+
+
+def _check_actions(actions: Any, n_active: int, n_actions: int, who: str, episodes) -> np.ndarray:
+    array = np.asarray(actions)
+    if array.shape != (n_active,):
+        array = array.reshape(-1) if array.size == n_active else array
+    if array.shape != (n_active,):
+        raise ValueError(
+            f"{who} returned actions of shape {np.shape(actions)} for {n_active} active "
+            f"episodes; expected ({n_active},)"
+        )
+    if not np.issubdtype(array.dtype, np.integer):
+        if not (np.issubdtype(array.dtype, np.number) and np.all(np.mod(array, 1) == 0)):
+            bad = array[0]
+            raise ValueError(
+                f"{who} returned action {bad!r} for episode {episodes[0]}, outside the "
+                f"action space Discrete({n_actions})"
+            )
+        array = array.astype(np.int64)
+    outside = (array < 0) | (array >= n_actions)
+    if outside.any():
+        i = int(np.argmax(outside))
+        raise ValueError(
+            f"{who} returned action {array[i]!r} for episode {episodes[i]}, outside the "
+            f"action space Discrete({n_actions})"
+        )
+    return array.astype(np.int64, copy=False)
+
+
+def collect(
+    envs: Sequence[gym.Env],
+    seeds: Sequence[np.random.SeedSequence],
+    supervisor: Supervisor,
+    learner: Any | None,
+    behaviour: Behaviour,
+    *,
+    horizon: int,
+    n_actions: int,
+    record: bool = True,
+    episode_offset: int = 0,
+) -> RolloutBatch:
+    """Roll out ``len(seeds)`` episodes in lockstep under ``behaviour``.
+
+    Args:
+        envs: at least ``len(seeds)`` environments; episode i runs in ``envs[i]``.
+        seeds: one SeedSequence per episode (:func:`episode_seeds`).
+        supervisor: labels every visited state (and acts where the behaviour says so).
+        learner: the fitted learner, or None when ``behaviour.beta == 1`` and no surrogate
+            loss is wanted.
+        behaviour: who acts, and the eps-greedy noise on the supervisor's actions.
+        horizon: T, the step cap.
+        n_actions: K, the size of the discrete action space.
+        record: keep the observations (training data); False for evaluation.
+        episode_offset: added to the episode indices in error messages.
+    """
+    n_episodes = len(seeds)
+    if len(envs) < n_episodes:
+        raise ValueError(f"collect needs {n_episodes} envs, got {len(envs)}")
+    query_learner = learner is not None
+    if behaviour.needs_learner and not query_learner:
+        raise ValueError(f"behaviour {behaviour} lets the learner act, but learner is None")
+
+    observations = []
+    for env, seed in zip(envs, seeds, strict=False):
+        env_seed = int(seed.generate_state(1)[0])
+        obs, _ = env.reset(seed=env_seed)
+        observations.append(obs)
+    # Each episode's noise stream, drawn up front from its own generator.
+    streams = [
+        np.random.default_rng(np.random.SeedSequence(seed.entropy, spawn_key=(*seed.spawn_key, 1)))
+        for seed in seeds
+    ]
+    coins = np.stack([rng.random(horizon) for rng in streams])
+    uniforms = np.stack([rng.random(horizon) for rng in streams])
+    offsets = np.stack([rng.integers(1, n_actions, horizon) for rng in streams])
+
+    current = np.stack([np.asarray(o) for o in observations])
+    active = np.arange(n_episodes)
+    returns = np.zeros(n_episodes)
+    lengths = np.zeros(n_episodes, dtype=np.int64)
+    losses = np.zeros(n_episodes) if query_learner else np.full(n_episodes, np.nan)
+    log: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("observations", "labels", "actions", "actors", "episodes", "steps")
+    }
+
+    for t in range(horizon):
+        active_envs = [envs[i] for i in active]
+        labels = _check_actions(
+            supervisor.act(current, active_envs),
+            len(active),
+            n_actions,
+            "supervisor",
+            active + episode_offset,
+        )
+        supervisor_acts = choose_supervisor(behaviour.beta, coins[active, t])
+        executed = perturb(
+            labels, behaviour.epsilon, n_actions, uniforms[active, t], offsets[active, t]
+        )
+        if query_learner:
+            predicted = _check_actions(
+                learner.predict(as_features(current)),
+                len(active),
+                n_actions,
+                "learner",
+                active + episode_offset,
+            )
+            losses[active] += predicted != labels
+            executed = np.where(supervisor_acts, executed, predicted)
+        if record:
+            log["observations"].append(current)
+        log["labels"].append(labels)
+        log["actions"].append(executed)
+        log["actors"].append(np.where(supervisor_acts, Actor.SUPERVISOR, Actor.LEARNER))
+        log["episodes"].append(active)
+        log["steps"].append(np.full(len(active), t))
+
+        next_observations, still_active = [], []
+        for env, i, action in zip(active_envs, active, executed, strict=True):
+            obs, reward, terminated, truncated, _ = env.step(int(action))
+            returns[i] += reward
+            lengths[i] += 1
+            if not (terminated or truncated):
+                next_observations.append(obs)
+                still_active.append(i)
+        if not still_active:
+            break
+        active = np.asarray(still_active)
+        current = np.stack([np.asarray(o) for o in next_observations])
+
+    def joined(name: str, dtype=None) -> np.ndarray:
+        return np.concatenate(log[name]).astype(dtype, copy=False)
+
+    return RolloutBatch(
+        observations=joined("observations") if record else None,
+        labels=joined("labels", np.int64),
+        actions=joined("actions", np.int64),
+        actors=joined("actors", np.int8),
+        episodes=joined("episodes", np.int64),
+        steps=joined("steps", np.int64),
+        returns=returns,
+        lengths=lengths,
+        losses=losses,
+    )

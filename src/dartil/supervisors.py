@@ -1,0 +1,115 @@
+"""Supervisors: who labels the data, and the protocol they follow.
+
+A supervisor is any object with an ``act(observations, envs)`` method (or a plain callable
+with that signature) returning one intended action per active episode:
+
+* ``observations`` is the stacked batch of the active episodes' observations, for experts
+  that act from what the learner sees (a trained policy, a human at a screen);
+* ``envs`` is the list of the corresponding environments, for experts that use the
+  simulator's privileged state (the tabular supervisor reads ``env.unwrapped.s``; the
+  driving planner reads the cars' true poses).
+
+The rollout collector calls it once per time step for all active episodes together.
+Supervisors may also offer ``expected_return(horizon)``, their exact expected return; the
+training loop then normalises rewards by it instead of by a sampled estimate.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Protocol, runtime_checkable
+
+import gymnasium as gym
+import numpy as np
+
+from dartil.mdp import TabularModel, evaluate_policy, greedy_policy, value_iteration
+
+__all__ = ["Supervisor", "TabularSupervisor", "as_supervisor", "tabular_model_of"]
+
+
+@runtime_checkable
+class Supervisor(Protocol):
+    """The supervisor protocol: intended actions for a batch of active episodes."""
+
+    def act(self, observations: np.ndarray, envs: Sequence[gym.Env]) -> np.ndarray: ...
+
+
+class _CallableSupervisor:
+    """Adapts a plain function ``f(observations, envs) -> actions`` to the protocol."""
+
+    def __init__(self, function: Any) -> None:
+        self.function = function
+
+    def act(self, observations: np.ndarray, envs: Sequence[gym.Env]) -> np.ndarray:
+        return self.function(observations, envs)
+
+    def __repr__(self) -> str:
+        return f"CallableSupervisor({self.function!r})"
+
+
+def as_supervisor(supervisor: Any) -> Supervisor:
+    """Return ``supervisor`` as an object with ``act``, wrapping a plain callable."""
+    if hasattr(supervisor, "act") and callable(supervisor.act):
+        return supervisor
+    if callable(supervisor):
+        return _CallableSupervisor(supervisor)
+    raise TypeError(
+        "supervisor must have an act(observations, envs) method or be a callable "
+        f"f(observations, envs), got {supervisor!r}"
+    )
+
+
+def tabular_model_of(env: gym.Env) -> TabularModel:
+    """The exact model of ``env``: its own ``tabular_model()``, or its toy-text ``P`` table."""
+    inner = env.unwrapped
+    if hasattr(inner, "tabular_model"):
+        return inner.tabular_model()
+    if hasattr(inner, "P"):
+        initial = getattr(inner, "initial_state_distrib", None)
+        return TabularModel.from_toy_text(inner.P, initial)
+    raise TypeError(
+        f"env {inner!r} exposes no exact model: it needs a tabular_model() method or a "
+        "toy-text P table (env.unwrapped.P)"
+    )
+
+
+class TabularSupervisor:
+    """The optimal policy of a finite MDP, by value iteration on its exact model.
+
+    Value iteration is discounted with ``gamma`` (0.99 by default, as the paper's authors
+    used) and run to convergence, giving a stationary policy over state indices; ties
+    between actions are broken towards the lowest action index, so the policy is
+    deterministic. The supervisor reads the current state index from the simulator
+    (``env.unwrapped.s``, as Gymnasium's toy-text envs and :class:`dartil.GridWorld` keep
+    it), i.e. it uses privileged state, not the observation.
+
+    Attributes:
+        policy: ``(S,)`` the supervisor's action for each state index.
+        values: ``(S,)`` the optimal discounted values.
+        q_values: ``(S, A)`` the optimal discounted action values.
+        model: the exact model it was computed on.
+    """
+
+    def __init__(self, model: TabularModel, gamma: float = 0.99, tolerance: float = 1e-10):
+        self.model = model
+        self.gamma = gamma
+        self.values, self.q_values = value_iteration(model, gamma=gamma, tolerance=tolerance)
+        self.policy = greedy_policy(self.q_values)
+
+    @classmethod
+    def from_env(cls, env: gym.Env | str, gamma: float = 0.99, **env_kwargs: Any):
+        """Value iteration on ``env``'s exact model (an env, or a Gymnasium id to make)."""
+        if isinstance(env, str):
+            env = gym.make(env, **env_kwargs)
+        return cls(tabular_model_of(env), gamma=gamma)
+
+    def act(self, observations: np.ndarray, envs: Sequence[gym.Env]) -> np.ndarray:
+        states = np.fromiter((env.unwrapped.s for env in envs), dtype=np.int64, count=len(envs))
+        return self.policy[states]
+
+    def expected_return(self, horizon: int) -> float:
+        """The exact expected undiscounted return of this policy over ``horizon`` steps."""
+        return evaluate_policy(self.model, self.policy, horizon)
+
+    def __repr__(self) -> str:
+        return f"TabularSupervisor(n_states={self.model.n_states}, gamma={self.gamma})"

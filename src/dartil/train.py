@@ -1,0 +1,328 @@
+"""The one learning loop behind every method (Algs. 1 and 2 of the paper).
+
+For n = 0, 1, ..., N:
+
+1. collect rollouts with the method's behaviour for iteration n: the initial
+   demonstration(s) at n = 0, a batch of M rollouts at n >= 1;
+2. label every visited state with the supervisor's intended action and aggregate;
+3. fit a fresh learner theta_{n+1} on the aggregate;
+4. evaluate it on ``eval_rollouts`` learner rollouts (reward, surrogate loss J);
+5. if the method asks (DART), roll the learner out C more times for J_hat, which sets the
+   next iteration's behaviour.
+
+Each iteration leaves one :class:`IterationRecord` in ``run.history``.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from dartil.data import Dataset
+from dartil.learners import check_learner, fit_learner
+from dartil.methods import Behaviour, Method, SurrogateEstimate
+from dartil.rollout import Purpose, RolloutBatch, collect, episode_seeds
+from dartil.supervisors import Supervisor, as_supervisor
+
+__all__ = ["IterationRecord", "Run", "horizon_of", "make_env_factory", "train"]
+
+
+@dataclass(frozen=True)
+class IterationRecord:
+    """What iteration n collected, and how the learner fitted after it performs.
+
+    Attributes:
+        iteration: n (0 = the initial demonstration).
+        demonstrations: supervisor-labelled training rollouts aggregated so far.
+        extra_rollouts: further supervisor-queried rollouts so far (DART's C per update).
+        samples: labelled steps aggregated so far.
+        beta: probability the supervisor acted at each step of this iteration's rollouts.
+        epsilon: eps-greedy noise on the supervisor's actions in this iteration.
+        reward: mean return of the fitted learner over the evaluation rollouts.
+        reward_std: standard deviation of those returns.
+        normalized_reward: ``reward`` over the deterministic supervisor's expected return.
+        surrogate_loss: mean J, steps where learner and supervisor disagree, per rollout.
+        surrogate_loss_rate: mean J_c / T_c, the per-step disagreement rate.
+        estimated_loss: DART's J_hat from its C rollouts after this fit (NaN if none).
+    """
+
+    iteration: int
+    demonstrations: int
+    extra_rollouts: int
+    samples: int
+    beta: float
+    epsilon: float
+    reward: float
+    reward_std: float
+    normalized_reward: float
+    surrogate_loss: float
+    surrogate_loss_rate: float
+    estimated_loss: float = math.nan
+
+
+@dataclass
+class Run:
+    """The outcome of :func:`train`."""
+
+    history: list[IterationRecord]
+    learner: Any
+    data: Dataset
+    supervisor_return: float
+    method: Method
+    seed: int
+
+    def history_frame(self):
+        """The history as a pandas DataFrame, one row per iteration."""
+        import pandas as pd
+
+        return pd.DataFrame([asdict(record) for record in self.history])
+
+
+def make_env_factory(env: str | Callable[[], gym.Env], **env_kwargs: Any) -> Callable[[], gym.Env]:
+    """A zero-argument env maker from a Gymnasium id (with kwargs) or a callable."""
+    if isinstance(env, str):
+        gym.spec(env)  # fails early, naming the id, if it is not registered
+
+        def factory() -> gym.Env:
+            return gym.make(env, **env_kwargs)
+
+        return factory
+    if callable(env):
+        if env_kwargs:
+            raise TypeError("env_kwargs apply to a Gymnasium id, not to a callable env")
+        return env
+    raise TypeError(f"env must be a Gymnasium id or a zero-argument callable, got {env!r}")
+
+
+def horizon_of(env: gym.Env) -> int:
+    """T: the env's own ``horizon``, else its registered ``max_episode_steps``."""
+    horizon = getattr(env.unwrapped, "horizon", None)
+    if horizon is None and env.spec is not None:
+        horizon = env.spec.max_episode_steps
+    if horizon is None:
+        raise ValueError(
+            f"env {env.unwrapped!r} has no horizon: give it a `horizon` attribute or make it "
+            "with max_episode_steps (T is needed for the rollouts and for DART's eps = J/T)"
+        )
+    return int(horizon)
+
+
+def _check_count(name: str, value: Any, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
+        kind = "positive" if minimum == 1 else f">= {minimum}"
+        raise ValueError(f"{name} must be a {kind} integer, got {value!r}")
+    return int(value)
+
+
+class _EnvPool:
+    """Environments made once and reused by every batch of a run."""
+
+    def __init__(self, factory: Callable[[], gym.Env], first: gym.Env) -> None:
+        self.factory = factory
+        self.envs = [first]
+
+    def take(self, count: int) -> list[gym.Env]:
+        while len(self.envs) < count:
+            self.envs.append(self.factory())
+        return self.envs[:count]
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def train(
+    env: str | Callable[[], gym.Env],
+    supervisor: Supervisor | Callable,
+    learner: Any,
+    method: Method,
+    *,
+    iterations: int,
+    batch_size: int,
+    eval_rollouts: int = 20,
+    seed: int = 0,
+    initial_demonstrations: int = 1,
+    progress: bool = False,
+) -> Run:
+    """Train ``learner`` to imitate ``supervisor`` with ``method``.
+
+    Args:
+        env: a Gymnasium id (e.g. ``"dartil/GridWorld-v0"``) or a zero-argument callable
+            making the env (``functools.partial(gym.make, id, **kwargs)`` pickles well).
+        supervisor: an object with ``act(observations, envs)`` or such a callable (see
+            :mod:`dartil.supervisors`); it must be the supervisor *of this env*.
+        learner: a scikit-learn style classifier; a fresh clone is fit each iteration.
+        method: a :class:`dartil.methods.Method` (``BehaviorCloning()``, ``DAgger()``, ...).
+        iterations: N, the number of batches after the initial demonstration.
+        batch_size: M, the rollouts per batch.
+        eval_rollouts: learner rollouts per iteration for the reported reward and J.
+        seed: the root seed; every episode's seed derives from it (:mod:`dartil.rollout`).
+        initial_demonstrations: the rollouts of iteration 0 (the paper uses 1).
+        progress: show a progress bar over the iterations.
+
+    Returns:
+        A :class:`Run` with ``history`` (N + 1 records), the final ``learner`` and ``data``.
+    """
+    iterations = _check_count("iterations", iterations)
+    batch_size = _check_count("batch_size", batch_size)
+    eval_rollouts = _check_count("eval_rollouts", eval_rollouts)
+    initial_demonstrations = _check_count("initial_demonstrations", initial_demonstrations)
+    seed = _check_count("seed", seed, minimum=0)
+    if not isinstance(method, Method):
+        raise TypeError(
+            f"method must be a dartil method (BehaviorCloning(), DAgger(), Mixture(), "
+            f"FixedNoise(eps), DART()), got {method!r}"
+        )
+    check_learner(learner)
+    supervisor = as_supervisor(supervisor)
+    factory = make_env_factory(env)
+    probe = factory()
+    if not isinstance(probe.action_space, gym.spaces.Discrete):
+        if method.uses_noise:
+            raise ValueError(
+                f"{method.name} injects epsilon-greedy noise, which needs a discrete action "
+                f"space; the env's action space is {probe.action_space}"
+            )
+        raise ValueError(
+            f"dartil.train needs a discrete action space (a classification learner); the "
+            f"env's action space is {probe.action_space}"
+        )
+    if probe.action_space.start != 0:
+        raise ValueError(
+            f"the env's Discrete action space must start at 0, got {probe.action_space}"
+        )
+    n_actions = int(probe.action_space.n)
+    horizon = horizon_of(probe)
+    pool = _EnvPool(factory, probe)
+
+    def rollouts(
+        iteration: int, purpose: Purpose, count: int, behaviour: Behaviour, policy, record: bool
+    ) -> RolloutBatch:
+        return collect(
+            pool.take(count),
+            episode_seeds(seed, iteration, purpose, count),
+            supervisor,
+            policy,
+            behaviour,
+            horizon=horizon,
+            n_actions=n_actions,
+            record=record,
+        )
+
+    try:
+        supervisor_return = _supervisor_return(supervisor, horizon, eval_rollouts, rollouts)
+        dataset = Dataset()
+        history: list[IterationRecord] = []
+        fitted = None
+        previous: Behaviour | None = None
+        estimate: SurrogateEstimate | None = None
+        demonstrations = extra_rollouts = 0
+        with _progress(progress, iterations + 1, method.name) as advance:
+            for n in range(iterations + 1):
+                behaviour = method.behaviour(n, previous, estimate)
+                if n == 0 and behaviour.needs_learner:
+                    raise ValueError(
+                        f"{method.name} lets the learner act at iteration 0, before any fit"
+                    )
+                count = initial_demonstrations if n == 0 else batch_size
+                batch = rollouts(
+                    n,
+                    Purpose.TRAIN,
+                    count,
+                    behaviour,
+                    fitted if behaviour.needs_learner else None,
+                    True,
+                )
+                dataset.add(batch, n)
+                demonstrations += count
+                # The learner's random_state derives from the root seed and n.
+                learner_seed = int(
+                    np.random.SeedSequence(seed, spawn_key=(n, 9)).generate_state(1)[0]
+                )
+                fitted = fit_learner(learner, dataset.observations, dataset.labels, learner_seed)
+
+                evaluation = rollouts(
+                    n, Purpose.EVALUATE, eval_rollouts, Behaviour(beta=0.0), fitted, False
+                )
+                estimate = None
+                if n < iterations and method.estimates_after(n):
+                    c = method.estimation_rollouts
+                    estimation = rollouts(
+                        n, Purpose.ESTIMATE, c, Behaviour(beta=0.0), fitted, False
+                    )
+                    extra_rollouts += c
+                    estimate = SurrogateEstimate(
+                        estimation.losses, estimation.lengths, horizon, n_actions
+                    )
+                reward = float(evaluation.returns.mean())
+                history.append(
+                    IterationRecord(
+                        iteration=n,
+                        demonstrations=demonstrations,
+                        extra_rollouts=extra_rollouts,
+                        samples=len(dataset),
+                        beta=behaviour.beta,
+                        epsilon=behaviour.epsilon,
+                        reward=reward,
+                        reward_std=float(evaluation.returns.std()),
+                        normalized_reward=_normalise(reward, supervisor_return),
+                        surrogate_loss=float(evaluation.losses.mean()),
+                        surrogate_loss_rate=float(
+                            (evaluation.losses / np.maximum(evaluation.lengths, 1)).mean()
+                        ),
+                        estimated_loss=estimate.j_hat if estimate is not None else math.nan,
+                    )
+                )
+                previous = behaviour
+                advance()
+    finally:
+        pool.close()
+    return Run(history, fitted, dataset, supervisor_return, method, seed)
+
+
+def _supervisor_return(supervisor, horizon: int, rollouts_count: int, rollouts) -> float:
+    """The deterministic supervisor's expected return: exact if it can say, else sampled."""
+    exact = getattr(supervisor, "expected_return", None)
+    if callable(exact):
+        return float(exact(horizon))
+    batch = rollouts(0, Purpose.REFERENCE, rollouts_count, Behaviour(), None, False)
+    return float(batch.returns.mean())
+
+
+def _normalise(reward: float, supervisor_return: float) -> float:
+    if supervisor_return <= 0:
+        warnings.warn(
+            f"the supervisor's expected return is {supervisor_return:.4g} <= 0, so the "
+            "normalised reward (reward / supervisor return) is undefined; it is NaN",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return math.nan
+    return reward / supervisor_return
+
+
+class _progress:
+    """A rich progress bar over iterations, or nothing."""
+
+    def __init__(self, enabled: bool, total: int, label: str) -> None:
+        self.enabled, self.total, self.label = enabled, total, label
+
+    def __enter__(self) -> Callable[[], None]:
+        if not self.enabled:
+            return lambda: None
+        from rich.progress import Progress
+
+        self._bar = Progress(transient=True)
+        self._bar.__enter__()
+        task = self._bar.add_task(f"{self.label}: iterations", total=self.total)
+        return lambda: self._bar.advance(task)
+
+    def __exit__(self, *exc) -> None:
+        if self.enabled:
+            self._bar.__exit__(*exc)
