@@ -93,9 +93,8 @@ def _check_actions(actions: Any, n_active: int, n_actions: int, who: str, episod
         )
     if not np.issubdtype(array.dtype, np.integer):
         if not (np.issubdtype(array.dtype, np.number) and np.all(np.mod(array, 1) == 0)):
-            bad = array[0]
             raise ValueError(
-                f"{who} returned action {bad!r} for episode {episodes[0]}, outside the "
+                f"{who} returned action {array[0].item()!r} for episode {episodes[0]}, outside the "
                 f"action space Discrete({n_actions})"
             )
         array = array.astype(np.int64)
@@ -103,7 +102,7 @@ def _check_actions(actions: Any, n_active: int, n_actions: int, who: str, episod
     if outside.any():
         i = int(np.argmax(outside))
         raise ValueError(
-            f"{who} returned action {array[i]!r} for episode {episodes[i]}, outside the "
+            f"{who} returned action {array[i].item()!r} for episode {episodes[i]}, outside the "
             f"action space Discrete({n_actions})"
         )
     return array.astype(np.int64, copy=False)

@@ -124,9 +124,10 @@ class GridWorld(gym.Env):
         cells[goal[1], goal[0]] = GOAL
         return cells.astype(np.int8), start, goal
 
-    def state_index(self, x: int, y: int) -> int:
-        """The state index of cell ``(x, y)``."""
-        return int(y) * self.size + int(x)
+    def state_index(self, x: int | np.ndarray, y: int | np.ndarray) -> int | np.ndarray:
+        """The state index of cell ``(x, y)`` (or of arrays of cells)."""
+        index = np.asarray(y, dtype=np.int64) * self.size + np.asarray(x, dtype=np.int64)
+        return int(index) if index.ndim == 0 else index
 
     def state_coordinates(self, s: int | np.ndarray) -> np.ndarray:
         """The ``(x, y)`` cell(s) of state index(es) ``s``, shape ``(..., 2)``."""

@@ -1,0 +1,68 @@
+"""End-to-end runs of the real ``dartil`` console script with tiny budgets."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+DARTIL = str(Path(sys.executable).with_name("dartil"))
+TINY = ["--iterations", "1", "--batch-size", "2", "--eval-rollouts", "2"]
+
+
+def _dartil(*args, cwd=None):
+    return subprocess.run([DARTIL, *args], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+def test_train_prints_its_history(tmp_path):
+    out = tmp_path / "history.csv"
+    result = _dartil("train", "--method", "dart", "--env-arg", "layout_seed=2", *TINY, "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    assert "DART(eps0=0.5)" in result.stdout and "supervisor's expected return" in result.stdout
+    history = pd.read_csv(out)
+    assert list(history["iteration"]) == [0, 1]
+    assert list(history["demonstrations"]) == [1, 3]
+
+
+def test_compare_prints_a_table_and_writes_csv(tmp_path):
+    out = tmp_path / "compare.csv"
+    result = _dartil("compare", "--layouts", "1", *TINY, "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    for name in ("BC", "DAgger", "50/50", "Fixed(eps=0.5)", "DART(eps0=0.5)"):
+        assert name in result.stdout
+    table = pd.read_csv(out)
+    assert len(table) == 5 * 2  # five methods, iterations 0 and 1
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["train", "--method", "fixed", "--epsilon", "2"], r"epsilon must be in [0, 1], got 2.0"),
+        (["train", "--batch-size", "0"], "expected a positive integer, got '0'"),
+        (["train", "--env-arg", "layout_seed"], "--env-arg must be KEY=VALUE"),
+        (["train", "--learner", "nope"], "invalid choice: 'nope'"),
+    ],
+)
+def test_bad_arguments_get_a_clear_error(args, message):
+    result = _dartil(*args, *TINY)
+    assert result.returncode == 2
+    assert message in result.stdout + result.stderr
+
+
+def test_version_and_help():
+    assert _dartil("--version").stdout.startswith("dartil ")
+    assert _dartil().returncode == 2
+
+
+@pytest.mark.slow
+def test_demo_comparison_separates_the_methods(tmp_path):
+    """`make demo`'s default comparison: DAgger and the noise methods beat plain BC."""
+    out = tmp_path / "compare.csv"
+    result = _dartil("compare", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    table = pd.read_csv(out)
+    last = table[table["iteration"] == table["iteration"].max()]
+    means = last.groupby("method")["normalized_reward"].mean()
+    assert means["DAgger"] > means["BC"] + 0.2
+    assert means["Fixed(eps=0.5)"] > means["BC"]

@@ -1,0 +1,62 @@
+import numpy as np
+import pytest
+
+from dartil import DART, BehaviorCloning, DAgger, Exponential, FixedNoise, Indicator, Mixture
+from dartil.methods import Behaviour, SurrogateEstimate
+
+
+def test_dagger_indicator_schedule_is_the_default():
+    dagger = DAgger()
+    assert dagger.behaviour(0, None, None) == Behaviour(beta=1.0)
+    assert [dagger.behaviour(n, None, None).beta for n in range(1, 5)] == [0.0] * 4
+    assert dagger.name == "DAgger"
+
+
+def test_dagger_exponential_schedule():
+    dagger = DAgger(beta=0.5)
+    assert [dagger.behaviour(n, None, None).beta for n in range(4)] == [1.0, 0.5, 0.25, 0.125]
+    assert [Exponential(0.0)(n) for n in range(4)] == [Indicator()(n) for n in range(4)]
+    custom = DAgger(beta=lambda n: 0.3)
+    assert custom.behaviour(2, None, None).beta == 0.3
+
+
+def test_mixture_and_bc_and_fixed_noise():
+    assert Mixture().behaviour(0, None, None).beta == 1.0
+    assert Mixture().behaviour(3, None, None).beta == 0.5
+    assert Mixture().name == "50/50"
+    assert BehaviorCloning().behaviour(4, None, None) == Behaviour(1.0, 0.0)
+    assert FixedNoise(0.3).behaviour(7, None, None) == Behaviour(1.0, 0.3)
+
+
+def test_dart_update_by_hand_with_early_terminating_rollouts():
+    # T = 70: rollout 1 ran the full 70 steps with J = 7; rollout 2 crashed after 35 steps
+    # with J = 14, re-weighted to 70 * 14 / 35 = 28. J_hat = (7 + 28) / 2 = 17.5.
+    estimate = SurrogateEstimate(np.array([7, 14]), np.array([70, 35]), horizon=70, n_actions=5)
+    assert estimate.j_hat == pytest.approx(17.5)
+    dart = DART(epsilon0=0.4)
+    assert dart.behaviour(2, Behaviour(1.0, 0.4), estimate).epsilon == pytest.approx(0.25)
+
+
+def test_dart_starts_from_epsilon0_and_clips_at_k_minus_one_over_k():
+    dart = DART(epsilon0=0.4)
+    assert dart.behaviour(0, None, None).epsilon == 0.4
+    assert dart.behaviour(1, None, None).epsilon == 0.4
+    assert not dart.estimates_after(0) and dart.estimates_after(1)
+    worst = SurrogateEstimate(np.array([70, 70]), np.array([70, 70]), horizon=70, n_actions=5)
+    assert dart.behaviour(2, None, worst).epsilon == pytest.approx(0.8)
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (lambda: FixedNoise(1.5), r"epsilon must be in \[0, 1\], got 1.5"),
+        (lambda: DART(epsilon0=-0.1), r"epsilon0 must be in \[0, 1\], got -0.1"),
+        (lambda: DART(estimation_rollouts=0), "estimation_rollouts must be a positive integer"),
+        (lambda: Mixture(2.0), r"beta must be in \[0, 1\], got 2.0"),
+        (lambda: DAgger(beta=1.5), r"beta must be in \[0, 1\], got 1.5"),
+        (lambda: DAgger(beta=lambda n: 2.0).behaviour(1, None, None), "beta .*n=1.* got 2.0"),
+    ],
+)
+def test_bad_parameters(make, message):
+    with pytest.raises(ValueError, match=message):
+        make()

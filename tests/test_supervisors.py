@@ -1,0 +1,127 @@
+import itertools
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import dartil
+from dartil.mdp import TabularModel, evaluate_policy, value_iteration
+
+
+def _random_mdp(rng, n_states=3, n_actions=2, n_outcomes=2) -> TabularModel:
+    shape = (n_states, n_actions, n_outcomes)
+    probabilities = rng.dirichlet(np.ones(n_outcomes), size=(n_states, n_actions))
+    return TabularModel(
+        next_states=rng.integers(0, n_states, shape),
+        probabilities=probabilities,
+        rewards=rng.normal(size=shape),
+        terminal=np.zeros(shape, dtype=bool),
+        initial_distribution=np.full(n_states, 1 / n_states),
+    )
+
+
+def _discounted_values(model: TabularModel, policy, gamma: float) -> np.ndarray:
+    """V of a deterministic policy by solving (I - gamma P_pi) V = r_pi exactly."""
+    n = model.n_states
+    transition = np.zeros((n, n))
+    reward = np.zeros(n)
+    for s in range(n):
+        a = policy[s]
+        for s_next, p, r in zip(
+            model.next_states[s, a], model.probabilities[s, a], model.rewards[s, a], strict=True
+        ):
+            transition[s, s_next] += p
+            reward[s] += p * r
+    return np.linalg.solve(np.eye(n) - gamma * transition, reward)
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_value_iteration_is_optimal_by_brute_force(seed):
+    model = _random_mdp(np.random.default_rng(seed))
+    gamma = 0.9
+    supervisor = dartil.TabularSupervisor(model, gamma=gamma)
+    best = _discounted_values(model, supervisor.policy, gamma)
+    np.testing.assert_allclose(best, supervisor.values, atol=1e-8)
+    for policy in itertools.product(range(model.n_actions), repeat=model.n_states):
+        assert np.all(_discounted_values(model, policy, gamma) <= best + 1e-8)
+
+
+def test_ties_go_to_the_lowest_action():
+    # Actions 0 and 2 are identical and best; action 1 is worse.
+    next_states = np.zeros((1, 3, 1), dtype=int)
+    model = TabularModel(
+        next_states=next_states,
+        probabilities=np.ones((1, 3, 1)),
+        rewards=np.array([[[1.0], [0.5], [1.0]]]),
+        terminal=np.zeros((1, 3, 1), dtype=bool),
+        initial_distribution=np.ones(1),
+    )
+    assert dartil.TabularSupervisor(model).policy.tolist() == [0]
+
+
+def test_expected_return_matches_sampled_supervisor_rollouts(grid_supervisor, make_grid):
+    env = make_grid()
+    returns = []
+    for episode in range(300):
+        env.reset(seed=episode)
+        total, done = 0.0, False
+        while not done:
+            action = grid_supervisor.act(None, [env])[0]
+            _, reward, terminated, truncated, _ = env.step(int(action))
+            total += reward
+            done = terminated or truncated
+        returns.append(total)
+    exact = grid_supervisor.expected_return(70)
+    assert abs(np.mean(returns) - exact) < 5 * np.std(returns) / np.sqrt(len(returns))
+    assert exact > 0
+
+
+def test_supervisor_reaches_the_goal_and_stays(grid_supervisor, make_grid):
+    env = make_grid().unwrapped
+    goal = env.state_index(*env.goal)
+    assert env.state_rewards[env._outcomes[goal, grid_supervisor.policy[goal]]] == 10.0
+
+
+def test_toy_text_p_table():
+    env = gym.make("FrozenLake-v1")
+    supervisor = dartil.TabularSupervisor.from_env(env)
+    assert supervisor.policy.shape == (16,)
+    env.reset(seed=0)
+    assert supervisor.act(None, [env]).tolist() == [supervisor.policy[0]]
+    # The known optimum of slippery FrozenLake 4x4 reaches the goal ~74% of the time.
+    assert 0.6 < supervisor.expected_return(100) < 0.85
+
+
+def test_env_without_a_model_is_refused():
+    with pytest.raises(TypeError, match="exposes no exact model"):
+        dartil.TabularSupervisor.from_env(gym.make("CartPole-v1"))
+
+
+def test_value_iteration_gamma_check():
+    with pytest.raises(ValueError, match=r"gamma must be in \[0, 1\)"):
+        value_iteration(_random_mdp(np.random.default_rng(0)), gamma=1.0)
+
+
+def test_model_checks_its_probabilities():
+    model = _random_mdp(np.random.default_rng(0))
+    with pytest.raises(ValueError, match="sum to"):
+        TabularModel(
+            model.next_states,
+            model.probabilities * 0.5,
+            model.rewards,
+            model.terminal,
+            model.initial_distribution,
+        )
+
+
+def test_evaluate_policy_on_a_hand_example():
+    # One state, reward 1 per step, terminates with probability 0.5 each step.
+    model = TabularModel(
+        next_states=np.zeros((1, 1, 2), dtype=int),
+        probabilities=np.array([[[0.5, 0.5]]]),
+        rewards=np.ones((1, 1, 2)),
+        terminal=np.array([[[True, False]]]),
+        initial_distribution=np.ones(1),
+    )
+    # E[return over 3 steps] = 1 + 0.5 + 0.25
+    assert evaluate_policy(model, np.zeros(1, dtype=int), 3) == pytest.approx(1.75)

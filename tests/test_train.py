@@ -1,0 +1,192 @@
+import math
+from functools import partial
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from sklearn.linear_model import LogisticRegression
+from sklearn.svm import LinearSVC
+
+import dartil
+from dartil import DART, BehaviorCloning, DAgger, FixedNoise, Mixture
+from dartil.rollout import Actor
+
+METHODS = [BehaviorCloning(), DAgger(), DAgger(beta=0.5), Mixture(0.5), FixedNoise(0.3), DART(0.5)]
+
+
+def _train(make_grid, supervisor, method, **kwargs):
+    options = {"iterations": 3, "batch_size": 4, "eval_rollouts": 4, "seed": 0} | kwargs
+    return dartil.train(make_grid, supervisor, LinearSVC(), method, **options)
+
+
+def test_history_records_and_counts(make_grid, grid_supervisor):
+    run = _train(make_grid, grid_supervisor, DART(0.5, estimation_rollouts=3))
+    assert [r.iteration for r in run.history] == [0, 1, 2, 3]
+    assert [r.demonstrations for r in run.history] == [1, 5, 9, 13]
+    # C rollouts after the fits of iterations 1 and 2; none after the last.
+    assert [r.extra_rollouts for r in run.history] == [0, 3, 6, 6]
+    assert [r.samples for r in run.history] == [70, 350, 630, 910]
+    assert len(run.data) == 910
+    assert run.supervisor_return == pytest.approx(grid_supervisor.expected_return(70))
+    for record in run.history:
+        assert record.normalized_reward == pytest.approx(record.reward / run.supervisor_return)
+        assert 0 <= record.surrogate_loss_rate <= 1
+        assert record.surrogate_loss == pytest.approx(record.surrogate_loss_rate * 70)
+    frame = run.history_frame()
+    assert list(frame["iteration"]) == [0, 1, 2, 3]
+    assert {"demonstrations", "extra_rollouts", "epsilon", "beta", "reward"} <= set(frame)
+
+
+def test_dart_sets_epsilon_from_the_previous_estimate(make_grid, grid_supervisor):
+    run = _train(make_grid, grid_supervisor, DART(0.5), iterations=4)
+    eps = [r.epsilon for r in run.history]
+    assert eps[0] == eps[1] == 0.5
+    for previous, record in zip(run.history[1:], run.history[2:], strict=False):
+        assert record.epsilon == pytest.approx(min(previous.estimated_loss / 70, 0.8))
+    assert math.isnan(run.history[0].estimated_loss) and math.isnan(run.history[-1].estimated_loss)
+
+
+def test_labels_are_the_supervisors_intended_actions(make_grid, grid_supervisor):
+    run = _train(make_grid, grid_supervisor, FixedNoise(0.5))
+    env = make_grid().unwrapped
+    states = env.state_index(run.data.observations[:, 0], run.data.observations[:, 1])
+    np.testing.assert_array_equal(run.data.labels, grid_supervisor.policy[states])
+    differ = np.mean(run.data.actions != run.data.labels)
+    n = len(run.data)
+    assert abs(differ - 0.5) < 5 * np.sqrt(0.25 / n)
+    assert np.all(run.data.actors == Actor.SUPERVISOR)
+
+
+def test_dagger_indicator_supervisor_first_then_learner_only(make_grid, grid_supervisor):
+    run = _train(make_grid, grid_supervisor, DAgger())
+    first = run.data.iterations == 0
+    assert np.all(run.data.actors[first] == Actor.SUPERVISOR)
+    assert np.all(run.data.actors[~first] == Actor.LEARNER)
+    assert [r.beta for r in run.history] == [1.0, 0.0, 0.0, 0.0]
+    # Where the learner acted, the executed action is its prediction, the label pi*(s).
+    learner_steps = run.data.actors == Actor.LEARNER
+    assert np.any(run.data.actions[learner_steps] != run.data.labels[learner_steps])
+
+
+def test_mixture_alternates_at_about_half_the_steps(make_grid, grid_supervisor):
+    run = _train(make_grid, grid_supervisor, Mixture(0.5), batch_size=10)
+    later = run.data.iterations > 0
+    share = np.mean(run.data.actors[later] == Actor.SUPERVISOR)
+    n = later.sum()
+    assert abs(share - 0.5) < 5 * np.sqrt(0.25 / n)
+
+
+@pytest.mark.parametrize("method", METHODS, ids=lambda m: m.name)
+def test_same_seed_same_history(make_grid, grid_supervisor, method):
+    a = _train(make_grid, grid_supervisor, method)
+    b = _train(make_grid, grid_supervisor, method)
+    assert a.history == b.history
+    np.testing.assert_array_equal(a.data.observations, b.data.observations)
+    np.testing.assert_array_equal(a.data.actions, b.data.actions)
+    c = _train(make_grid, grid_supervisor, method, seed=1)
+    assert not np.array_equal(a.data.observations, c.data.observations)
+
+
+class CountingLogistic(LogisticRegression):
+    """Logistic regression that logs the batch size of every predict call."""
+
+    calls: list[int] = []  # noqa: RUF012 (shared across sklearn clones on purpose)
+
+    def predict(self, X):
+        CountingLogistic.calls.append(len(X))
+        return super().predict(X)
+
+
+def test_learner_is_asked_once_per_step_for_all_active_episodes(make_grid, grid_supervisor):
+    CountingLogistic.calls.clear()
+    dartil.train(
+        make_grid,
+        grid_supervisor,
+        CountingLogistic(max_iter=1000),
+        DAgger(),
+        iterations=1,
+        batch_size=6,
+        eval_rollouts=5,
+    )
+    # Iteration 0: 5 evaluation rollouts; iteration 1: 6 DAgger rollouts, 5 evaluations.
+    assert CountingLogistic.calls == [5] * 70 + [6] * 70 + [5] * 70
+
+
+def test_toy_text_env_that_terminates_early():
+    make = partial(gym.make, "FrozenLake-v1")
+    supervisor = dartil.TabularSupervisor.from_env(make())
+    run = dartil.train(
+        make,
+        supervisor,
+        LogisticRegression(max_iter=1000),
+        DART(0.3, estimation_rollouts=4),
+        iterations=2,
+        batch_size=5,
+        eval_rollouts=5,
+    )
+    assert run.data.observations.ndim == 1  # scalar state indices, one feature to the learner
+    assert run.history[-1].samples < 3 * 5 * 100
+    assert all(0 <= r.surrogate_loss_rate <= 1 for r in run.history)
+
+
+def test_dataset_round_trips(tmp_path, make_grid, grid_supervisor):
+    run = _train(make_grid, grid_supervisor, Mixture())
+    path = run.data.save(tmp_path / "data.npz")
+    loaded = dartil.Dataset.load(path)
+    for name in ("observations", "labels", "actions", "actors", "iterations", "episodes"):
+        original, back = getattr(run.data, name), getattr(loaded, name)
+        assert original.dtype == back.dtype
+        np.testing.assert_array_equal(original, back)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "message"),
+    [
+        ({"iterations": 0}, ValueError, "iterations must be a positive integer, got 0"),
+        ({"batch_size": -2}, ValueError, "batch_size must be a positive integer, got -2"),
+        ({"eval_rollouts": 0}, ValueError, "eval_rollouts must be a positive integer, got 0"),
+        ({"method": "dart"}, TypeError, "method must be a dartil method"),
+        ({"learner": object()}, TypeError, "learner must be a scikit-learn style estimator"),
+        ({"env": 42}, TypeError, "env must be a Gymnasium id or a zero-argument callable"),
+        ({"env": "NoSuchEnv-v0"}, gym.error.Error, "NoSuchEnv"),
+    ],
+)
+def test_bad_input(make_grid, grid_supervisor, kwargs, error, message):
+    options = {
+        "env": make_grid,
+        "supervisor": grid_supervisor,
+        "learner": LinearSVC(),
+        "method": BehaviorCloning(),
+        "iterations": 1,
+        "batch_size": 1,
+    } | kwargs
+    with pytest.raises(error, match=message):
+        dartil.train(**options)
+
+
+def test_noise_needs_a_discrete_action_space():
+    with pytest.raises(ValueError, match="epsilon-greedy noise, which needs a discrete action"):
+        dartil.train(
+            "Pendulum-v1", lambda o, e: np.zeros(len(o)), LinearSVC(), FixedNoise(0.2),
+            iterations=1, batch_size=1,
+        )
+
+
+def test_supervisor_action_outside_the_space(make_grid):
+    def bad(observations, envs):
+        return np.full(len(observations), 7)
+
+    with pytest.raises(ValueError, match=r"supervisor returned action 7 for episode 0, outside"):
+        dartil.train(make_grid, bad, LinearSVC(), BehaviorCloning(), iterations=1, batch_size=1)
+
+
+def test_callable_supervisor_from_observations(make_grid, grid_supervisor):
+    """A supervisor that only sees observations (no privileged state) plugs in as a function."""
+    env = make_grid().unwrapped
+
+    def from_observations(observations, envs):
+        return grid_supervisor.policy[env.state_index(observations[:, 0], observations[:, 1])]
+
+    a = _train(make_grid, from_observations, BehaviorCloning())
+    b = _train(make_grid, grid_supervisor, BehaviorCloning())
+    np.testing.assert_array_equal(a.data.labels, b.data.labels)
