@@ -17,7 +17,9 @@ def _dartil(*args, cwd=None):
 
 def test_train_prints_its_history(tmp_path):
     out = tmp_path / "history.csv"
-    result = _dartil("train", "--method", "dart", "--env-arg", "layout_seed=2", *TINY, "--out", str(out))
+    result = _dartil(
+        "train", "--method", "dart", "--env-arg", "layout_seed=2", *TINY, "--out", str(out)
+    )
     assert result.returncode == 0, result.stderr
     assert "DART(eps0=0.5)" in result.stdout and "supervisor's expected return" in result.stdout
     history = pd.read_csv(out)

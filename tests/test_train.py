@@ -167,8 +167,12 @@ def test_bad_input(make_grid, grid_supervisor, kwargs, error, message):
 def test_noise_needs_a_discrete_action_space():
     with pytest.raises(ValueError, match="epsilon-greedy noise, which needs a discrete action"):
         dartil.train(
-            "Pendulum-v1", lambda o, e: np.zeros(len(o)), LinearSVC(), FixedNoise(0.2),
-            iterations=1, batch_size=1,
+            "Pendulum-v1",
+            lambda o, e: np.zeros(len(o)),
+            LinearSVC(),
+            FixedNoise(0.2),
+            iterations=1,
+            batch_size=1,
         )
 
 
