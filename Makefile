@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/dartil compare
+	$(BIN)/dartil reproduce fig1 --scale quick --jobs 2 --out runs --resume
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks

@@ -74,19 +74,41 @@ def test_transition_model_by_hand():
             s: 0.04,
         }
     )
-    # The corner (0, 0), action Left: walls clip Left, Backward (and Stay) onto the corner.
+    # The corner (0, 0), action Left: the wall clips Left, so the intended cell is the
+    # corner itself (0.84); the other adjacent states, (1, 0) and (0, 1), get 0.16 / 2.
     corner = env.state_index(0, 0)
     table = {s_next: p for p, s_next, _, _ in env.P[corner][ACTIONS.index("Left")]}
     assert table == pytest.approx(
-        {corner: 0.84 + 0.04 + 0.04, env.state_index(1, 0): 0.04, env.state_index(0, 1): 0.04}
+        {corner: 0.84, env.state_index(1, 0): 0.08, env.state_index(0, 1): 0.08}
     )
+    # An edge cell (5, 0), action Stay: itself 0.84, its three neighbours 0.16 / 3 each.
+    edge = env.state_index(5, 0)
+    table = {s_next: p for p, s_next, _, _ in env.P[edge][ACTIONS.index("Stay")]}
+    assert table == pytest.approx(
+        {
+            edge: 0.84,
+            env.state_index(4, 0): 0.16 / 3,
+            env.state_index(6, 0): 0.16 / 3,
+            env.state_index(5, 1): 0.16 / 3,
+        }
+    )
+
+
+@pytest.mark.parametrize("size", [2, 3, 30])
+def test_the_intended_cell_has_probability_084_everywhere(size):
+    model = dartil.GridWorld(size=size).tabular_model()
+    np.testing.assert_allclose(model.probabilities.sum(axis=2), 1.0)
+    np.testing.assert_allclose(model.probabilities[:, :, 0], 0.84)
+    slips = model.probabilities[:, :, 1:] > 0
+    # Slips never land on the intended cell.
+    assert not np.any((model.next_states[:, :, 1:] == model.next_states[:, :, :1]) & slips)
 
 
 def test_sampled_steps_match_the_model():
     env = dartil.GridWorld(layout_seed=0)
     model = env.tabular_model()
     env.reset(seed=0)
-    s, a, n = env.state_index(4, 7), ACTIONS.index("Forward"), 40_000
+    s, a, n = env.state_index(0, 7), ACTIONS.index("Left"), 40_000  # an edge, into the wall
     counts: dict[int, int] = {}
     for _ in range(n):
         env.s = s

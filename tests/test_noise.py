@@ -73,7 +73,7 @@ def test_bad_actions_and_action_counts_are_refused():
         epsilon_greedy(np.array([0.5]), 0.1, 5, rng)
 
 
-def test_beta_mixture():
+def test_beta_mixture_at_the_extremes_and_half():
     u = np.random.default_rng(7).random(100_000)
     assert choose_supervisor(1.0, u).all()
     assert not choose_supervisor(0.0, u).any()

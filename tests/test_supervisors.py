@@ -76,10 +76,20 @@ def test_expected_return_matches_sampled_supervisor_rollouts(grid_supervisor, ma
     assert exact > 0
 
 
-def test_supervisor_reaches_the_goal_and_stays(grid_supervisor, make_grid):
-    env = make_grid().unwrapped
+@pytest.mark.parametrize("layout", range(5))
+def test_supervisor_reaches_the_goal_and_stays_there(layout):
+    """Without slips the optimal policy walks to the goal well within T and stays."""
+    env = dartil.GridWorld(layout_seed=layout, slip_probability=0.0)
+    supervisor = dartil.TabularSupervisor.from_env(env)
+    env.reset(seed=0)
     goal = env.state_index(*env.goal)
-    assert env.state_rewards[env._outcomes[goal, grid_supervisor.policy[goal]]] == 10.0
+    visited = []
+    for _ in range(env.horizon):
+        env.step(int(supervisor.act(None, [env])[0]))
+        visited.append(env.s)
+    arrival = visited.index(goal)
+    assert arrival < 50
+    assert all(s == goal for s in visited[arrival:])
 
 
 def test_toy_text_p_table():

@@ -1,10 +1,17 @@
 import math
+import os
+import subprocess
+import sys
 from functools import partial
 
 import gymnasium as gym
 import numpy as np
 import pytest
+from sklearn.base import BaseEstimator, ClassifierMixin
+from sklearn.ensemble import RandomForestClassifier
 from sklearn.linear_model import LogisticRegression
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
 from sklearn.svm import LinearSVC
 
 import dartil
@@ -12,6 +19,25 @@ from dartil import DART, BehaviorCloning, DAgger, FixedNoise, Mixture
 from dartil.rollout import Actor
 
 METHODS = [BehaviorCloning(), DAgger(), DAgger(beta=0.5), Mixture(0.5), FixedNoise(0.3), DART(0.5)]
+
+
+class ConstantAction(ClassifierMixin, BaseEstimator):
+    """A stub learner that always predicts ``action``, whatever it was fit on."""
+
+    def __init__(self, action=0):
+        self.action = action
+
+    def fit(self, X, y):
+        self.classes_ = np.unique(y)
+        return self
+
+    def predict(self, X):
+        return np.full(len(X), self.action)
+
+
+def _states(run, make_grid):
+    env = make_grid().unwrapped
+    return env.state_index(run.data.observations[:, 0], run.data.observations[:, 1])
 
 
 def _train(make_grid, supervisor, method, **kwargs):
@@ -31,7 +57,6 @@ def test_history_records_and_counts(make_grid, grid_supervisor):
     for record in run.history:
         assert record.normalized_reward == pytest.approx(record.reward / run.supervisor_return)
         assert 0 <= record.surrogate_loss_rate <= 1
-        assert record.surrogate_loss == pytest.approx(record.surrogate_loss_rate * 70)
     frame = run.history_frame()
     assert list(frame["iteration"]) == [0, 1, 2, 3]
     assert {"demonstrations", "extra_rollouts", "epsilon", "beta", "reward"} <= set(frame)
@@ -44,6 +69,30 @@ def test_dart_sets_epsilon_from_the_previous_estimate(make_grid, grid_supervisor
     for previous, record in zip(run.history[1:], run.history[2:], strict=False):
         assert record.epsilon == pytest.approx(min(previous.estimated_loss / 70, 0.8))
     assert math.isnan(run.history[0].estimated_loss) and math.isnan(run.history[-1].estimated_loss)
+
+
+def test_dart_update_by_hand_through_the_loop_with_early_termination():
+    """Non-slippery FrozenLake and a learner that always goes Down: 0 -> 4 -> 8 -> 12, a
+    hole, so every estimation rollout lasts T_c = 3 of T = 100 steps. With J_c the
+    supervisor's disagreements on states 0, 4, 8, J_hat = 100 J_c / 3 and eps_2 = J_c / 3."""
+    make = partial(gym.make, "FrozenLake-v1", is_slippery=False)
+    supervisor = dartil.TabularSupervisor.from_env(make())
+    down = 1
+    j_c = int(np.sum(supervisor.policy[[0, 4, 8]] != down))
+    assert j_c >= 1  # the supervisor steers around the hole at 12
+    run = dartil.train(
+        make,
+        supervisor,
+        ConstantAction(down),
+        DART(0.5, estimation_rollouts=3),
+        iterations=2,
+        batch_size=5,
+        eval_rollouts=2,
+    )
+    assert run.history[1].estimated_loss == pytest.approx(100 * j_c / 3)
+    assert run.history[2].epsilon == pytest.approx(min(j_c / 3, 0.75))
+    assert run.history[1].surrogate_loss == j_c
+    assert run.history[1].surrogate_loss_rate == pytest.approx(j_c / 3)
 
 
 def test_labels_are_the_supervisors_intended_actions(make_grid, grid_supervisor):
@@ -63,9 +112,17 @@ def test_dagger_indicator_supervisor_first_then_learner_only(make_grid, grid_sup
     assert np.all(run.data.actors[first] == Actor.SUPERVISOR)
     assert np.all(run.data.actors[~first] == Actor.LEARNER)
     assert [r.beta for r in run.history] == [1.0, 0.0, 0.0, 0.0]
-    # Where the learner acted, the executed action is its prediction, the label pi*(s).
+    np.testing.assert_array_equal(run.data.labels, grid_supervisor.policy[_states(run, make_grid)])
+
+
+def test_learner_steps_execute_the_learners_action(make_grid, grid_supervisor):
+    run = dartil.train(
+        make_grid, grid_supervisor, ConstantAction(4), DAgger(), iterations=2, batch_size=3
+    )
     learner_steps = run.data.actors == Actor.LEARNER
-    assert np.any(run.data.actions[learner_steps] != run.data.labels[learner_steps])
+    assert learner_steps.sum() == 2 * 3 * 70
+    assert np.all(run.data.actions[learner_steps] == 4)
+    np.testing.assert_array_equal(run.data.labels, grid_supervisor.policy[_states(run, make_grid)])
 
 
 def test_mixture_alternates_at_about_half_the_steps(make_grid, grid_supervisor):
@@ -74,6 +131,11 @@ def test_mixture_alternates_at_about_half_the_steps(make_grid, grid_supervisor):
     share = np.mean(run.data.actors[later] == Actor.SUPERVISOR)
     n = later.sum()
     assert abs(share - 0.5) < 5 * np.sqrt(0.25 / n)
+    supervisor_steps = run.data.actors == Actor.SUPERVISOR
+    np.testing.assert_array_equal(
+        run.data.actions[supervisor_steps], run.data.labels[supervisor_steps]
+    )
+    np.testing.assert_array_equal(run.data.labels, grid_supervisor.policy[_states(run, make_grid)])
 
 
 @pytest.mark.parametrize("method", METHODS, ids=lambda m: m.name)
@@ -85,6 +147,42 @@ def test_same_seed_same_history(make_grid, grid_supervisor, method):
     np.testing.assert_array_equal(a.data.actions, b.data.actions)
     c = _train(make_grid, grid_supervisor, method, seed=1)
     assert not np.array_equal(a.data.observations, c.data.observations)
+
+
+def test_nested_estimators_are_seeded(make_grid, grid_supervisor):
+    def run():
+        learner = make_pipeline(StandardScaler(), RandomForestClassifier(n_estimators=5))
+        return dartil.train(
+            make_grid, grid_supervisor, learner, DAgger(), iterations=2, batch_size=3
+        ).history
+
+    assert run() == run()
+
+
+_SCRIPT = """
+from functools import partial
+import gymnasium as gym
+from sklearn.svm import LinearSVC
+import dartil
+make = partial(gym.make, "dartil/GridWorld-v0", layout_seed=4)
+run = dartil.train(make, dartil.TabularSupervisor.from_env(make()), LinearSVC(),
+                   dartil.DART(0.5), iterations=2, batch_size=3, eval_rollouts=3, seed=7)
+print([(r.reward, r.epsilon, r.surrogate_loss) for r in run.history])
+"""
+
+
+def test_same_seed_same_history_across_processes():
+    outputs = {
+        subprocess.run(
+            [sys.executable, "-c", _SCRIPT],
+            capture_output=True,
+            text=True,
+            check=True,
+            env={**os.environ, "PYTHONHASHSEED": str(hash_seed)},
+        ).stdout
+        for hash_seed in (1, 2)
+    }
+    assert len(outputs) == 1
 
 
 class CountingLogistic(LogisticRegression):
@@ -110,6 +208,28 @@ def test_learner_is_asked_once_per_step_for_all_active_episodes(make_grid, grid_
     )
     # Iteration 0: 5 evaluation rollouts; iteration 1: 6 DAgger rollouts, 5 evaluations.
     assert CountingLogistic.calls == [5] * 70 + [6] * 70 + [5] * 70
+
+
+def test_supervisor_is_asked_once_per_step_for_all_active_episodes(make_grid, grid_supervisor):
+    calls = []
+
+    def counting(observations, envs):
+        assert len(observations) == len(envs)
+        calls.append(len(envs))
+        return grid_supervisor.act(observations, envs)
+
+    dartil.train(
+        make_grid,
+        counting,
+        LinearSVC(),
+        BehaviorCloning(),
+        iterations=1,
+        batch_size=6,
+        eval_rollouts=5,
+    )
+    # A function has no exact expected return: 5 reference rollouts estimate it first.
+    # Then per iteration: its training rollouts (1, then 6), then 5 evaluation rollouts.
+    assert calls == [5] * 70 + [1] * 70 + [5] * 70 + [6] * 70 + [5] * 70
 
 
 def test_toy_text_env_that_terminates_early():

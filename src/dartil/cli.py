@@ -11,6 +11,8 @@ import ast
 import sys
 import time
 from collections.abc import Sequence
+from functools import partial
+from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
@@ -79,6 +81,24 @@ def build_parser() -> argparse.ArgumentParser:
     _add_budget(compare)
     compare.add_argument("--out", help="also write the per-iteration table to this CSV file")
 
+    reproduce = commands.add_parser(
+        "reproduce", help="reproduce a figure of the paper (fig1, fig2, fig5, or all)"
+    )
+    reproduce.add_argument("figure", help="fig1, fig2, fig5, all, or a spec file (JSON)")
+    reproduce.add_argument(
+        "--scale",
+        choices=("quick", "paper"),
+        help="quick (a few environments, the default for a named figure) or paper (50)",
+    )
+    reproduce.add_argument("--out", default="runs", help="output root (default ./runs)")
+    reproduce.add_argument("--jobs", type=_positive, default=1, help="local worker processes")
+    reproduce.add_argument("--resume", action="store_true", help="finish an interrupted run")
+    reproduce.add_argument(
+        "--dagger-beta-grid",
+        action="store_true",
+        help="fig1: add DAgger with beta^n for beta in 0.1..0.9 (the paper's grid search)",
+    )
+
     run = commands.add_parser("train", help="train one method on one env and print its history")
     run.add_argument("--env", default="dartil/GridWorld-v0", help="Gymnasium id")
     run.add_argument(
@@ -106,6 +126,8 @@ _HEADERS = {
     "sem": "± s.e.",
     "surrogate_loss_rate": "J / T",
     "epsilon": "eps",
+    "x": "demos",
+    "mean": "norm. reward",
 }
 
 
@@ -167,9 +189,73 @@ def _compare(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
-def _train(args: argparse.Namespace, console: Console) -> int:
-    from functools import partial
+def _figure_specs(args: argparse.Namespace) -> list:
+    """The specs ``dartil reproduce`` runs: named figures at a scale, or a spec file."""
+    import json
 
+    from dartil.experiments.specs import FIGURES, FigureSpec, figure_spec
+
+    if args.figure.endswith(".json"):
+        path = Path(args.figure)
+        if not path.is_file():
+            raise ValueError(f"spec file {args.figure!r} does not exist")
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as error:
+            raise ValueError(f"spec file {args.figure!r} is not valid JSON: {error}") from None
+        spec = FigureSpec.from_dict(data)
+        return [spec.at_scale(args.scale) if args.scale else spec]
+    scale = args.scale or "quick"
+    names = sorted(FIGURES) if args.figure == "all" else [args.figure]
+    specs = []
+    for name in names:
+        options = {"dagger_beta_grid": True} if name == "fig1" and args.dagger_beta_grid else {}
+        specs.append(figure_spec(name, scale, **options))
+    return specs
+
+
+def _update_bar(bar, task, done: int, total: int) -> None:
+    bar.update(task, completed=done, total=total)
+
+
+def _reproduce(args: argparse.Namespace, console: Console) -> int:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    from dartil.experiments.plots import final_summary, plot_figure
+    from dartil.experiments.runner import run_figure
+    from dartil.experiments.specs import FIGURES
+
+    for spec in _figure_specs(args):
+        name = spec.name
+        start = time.perf_counter()
+        columns = ("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn())
+        with Progress(*columns, TimeRemainingColumn(), console=console, transient=True) as bar:
+            task = bar.add_task(f"{name} cells", total=None)
+            frame = run_figure(
+                spec,
+                args.out,
+                jobs=args.jobs,
+                resume=args.resume,
+                scale=args.scale or ("quick" if spec.name in FIGURES else "custom"),
+                on_progress=partial(_update_bar, bar, task),
+            )
+        summary = final_summary(frame).set_index("method")
+        for panel in spec.panels:
+            _print_frame(
+                console,
+                summary[summary["panel"] == panel.name],
+                f"{spec.title}: {panel.name}, last iteration, {spec.environments} environments",
+                ("x", "mean", "sem", "surrogate_loss_rate", "epsilon"),
+            )
+        paths = plot_figure(frame, spec, Path(args.out) / name / name)
+        console.print(
+            f"{name}: {len(frame)} rows in {time.perf_counter() - start:.1f} s; "
+            f"table {Path(args.out) / name / 'results.csv'}; plot {paths[0]}"
+        )
+    return 0
+
+
+def _train(args: argparse.Namespace, console: Console) -> int:
     import gymnasium as gym
 
     from dartil.supervisors import TabularSupervisor
@@ -226,9 +312,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "compare":
             return _compare(args, console)
+        if args.command == "reproduce":
+            return _reproduce(args, console)
         return _train(args, console)
-    except (ValueError, TypeError) as error:
-        console.print(f"[red]error:[/red] {error}")
+    except (ValueError, TypeError, FileExistsError) as error:
+        print(f"dartil: error: {error}", file=sys.stderr)
         return 2
 
 

@@ -180,6 +180,9 @@ class DAgger(Method):
             object.__setattr__(self, "beta", Exponential(validate_epsilon(self.beta, "beta")))
 
     def behaviour(self, iteration, previous, estimate) -> Behaviour:
+        if iteration == 0:
+            # Every schedule starts from the deterministic supervisor's demonstration.
+            return Behaviour(beta=1.0)
         beta = self.beta(iteration)
         return Behaviour(beta=validate_epsilon(beta, f"beta (schedule value at n={iteration})"))
 

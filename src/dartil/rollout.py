@@ -92,10 +92,14 @@ def _check_actions(actions: Any, n_active: int, n_actions: int, who: str, episod
             f"episodes; expected ({n_active},)"
         )
     if not np.issubdtype(array.dtype, np.integer):
-        if not (np.issubdtype(array.dtype, np.number) and np.all(np.mod(array, 1) == 0)):
+        if not np.issubdtype(array.dtype, np.number):
+            raise ValueError(f"{who} returned non-numeric actions {array[:3]!r}...")
+        fractional = np.mod(array, 1) != 0
+        if fractional.any():
+            i = int(np.argmax(fractional))
             raise ValueError(
-                f"{who} returned action {array[0].item()!r} for episode {episodes[0]}, outside the "
-                f"action space Discrete({n_actions})"
+                f"{who} returned action {array[i].item()!r} for episode {episodes[i]}, outside "
+                f"the action space Discrete({n_actions})"
             )
         array = array.astype(np.int64)
     outside = (array < 0) | (array >= n_actions)

@@ -101,10 +101,12 @@ def make_env_factory(env: str | Callable[[], gym.Env], **env_kwargs: Any) -> Cal
 
 
 def horizon_of(env: gym.Env) -> int:
-    """T: the env's own ``horizon``, else its registered ``max_episode_steps``."""
-    horizon = getattr(env.unwrapped, "horizon", None)
-    if horizon is None and env.spec is not None:
-        horizon = env.spec.max_episode_steps
+    """T: the smaller of the env's own ``horizon`` and its ``max_episode_steps``."""
+    limits = [getattr(env.unwrapped, "horizon", None)]
+    if env.spec is not None:
+        limits.append(env.spec.max_episode_steps)
+    limits = [int(limit) for limit in limits if limit is not None]
+    horizon = min(limits) if limits else None
     if horizon is None:
         raise ValueError(
             f"env {env.unwrapped!r} has no horizon: give it a `horizon` attribute or make it "

@@ -4,13 +4,14 @@ A ``size x size`` grid (30 x 30 in the paper). The agent observes its ``(x, y)``
 chooses one of five actions, ``Left`` (x - 1), ``Right`` (x + 1), ``Forward`` (y + 1),
 ``Backward`` (y - 1) and ``Stay``.
 
-Dynamics. With probability ``1 - slip_probability`` (0.84) the intended action is
-executed; with probability ``slip_probability`` (0.16) one of the *other four* actions is
-executed instead, uniformly at random (0.04 each). Moves are clipped by the walls: a move
-into a wall leaves the agent where it is. So "the adjacent states" of a cell are the
-results of the five actions from it: its four neighbours and itself; at a border a
-clipped move lands on the cell itself, which can then coincide with the intended outcome
-(e.g. in a corner, an intended ``Stay`` slips to a wall-clipped move that also stays).
+Dynamics. Moves are clipped by the walls: a move into a wall leaves the agent where it is.
+The "adjacent states" of a cell are the distinct cells its five actions lead to: itself
+and its in-grid neighbours (five in the interior, four on an edge, three in a corner).
+With probability ``1 - slip_probability`` (0.84) the agent lands on the intended cell
+(the intended action's outcome); with probability ``slip_probability`` (0.16) it lands on
+one of the *other* adjacent states, uniformly at random: 0.04 each in the interior, 0.16/3
+on an edge, 0.08 in a corner. So the agent always lands on the intended cell with
+probability exactly 0.84, borders included.
 
 Rewards. Entering (or staying on) the goal pays +10, a penalty state -10, any other cell
 -0.02, for every step, so the goal keeps paying while the agent stays on it. Nothing is
@@ -150,17 +151,34 @@ class GridWorld(gym.Env):
         """``(S,)``: the reward of entering each state."""
         return self._cell_rewards[self.cells.ravel()]
 
+    @cached_property
+    def _slip_targets(self) -> tuple[np.ndarray, np.ndarray]:
+        """The adjacent states other than the intended one, per (state, action).
+
+        Returns ``targets`` ``(S, 5, 4)`` (padded with the intended state) and ``counts``
+        ``(S, 5)``, the number of real targets.
+        """
+        n_actions = len(ACTIONS)
+        targets = np.repeat(self._outcomes[:, :, None], n_actions - 1, axis=2)
+        counts = np.zeros((self.n_states, n_actions), dtype=np.int64)
+        for s in range(self.n_states):
+            adjacent = np.unique(self._outcomes[s])
+            for a in range(n_actions):
+                others = adjacent[adjacent != self._outcomes[s, a]]
+                targets[s, a, : len(others)] = others
+                counts[s, a] = len(others)
+        return targets, counts
+
     def tabular_model(self) -> TabularModel:
-        """The exact model; outcome ``b`` is "action ``b`` was executed"."""
-        n_states, n_actions = self.n_states, len(ACTIONS)
-        next_states = np.broadcast_to(
-            self._outcomes[:, None, :], (n_states, n_actions, n_actions)
-        ).copy()
-        slip = self.slip_probability / (n_actions - 1)
-        per_action = np.full((n_actions, n_actions), slip)
-        np.fill_diagonal(per_action, 1.0 - self.slip_probability)
-        probabilities = np.broadcast_to(per_action, (n_states, n_actions, n_actions)).copy()
-        initial = np.zeros(n_states)
+        """The exact model; outcome 0 is the intended cell, outcomes 1.. the slips."""
+        targets, counts = self._slip_targets
+        next_states = np.concatenate([self._outcomes[:, :, None], targets], axis=2)
+        slots = np.arange(targets.shape[2])[None, None, :]
+        slip = np.where(slots < counts[:, :, None], self.slip_probability / counts[:, :, None], 0.0)
+        probabilities = np.concatenate(
+            [np.full((*counts.shape, 1), 1.0 - self.slip_probability), slip], axis=2
+        )
+        initial = np.zeros(self.n_states)
         initial[self.state_index(*self.start)] = 1.0
         return TabularModel(
             next_states=next_states,
@@ -207,14 +225,18 @@ class GridWorld(gym.Env):
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if not self.action_space.contains(action):
             raise ValueError(f"action must be an integer in [0, {len(ACTIONS)}), got {action!r}")
-        executed = int(action)
-        if self.np_random.random() < self.slip_probability:
-            executed = (executed + int(self.np_random.integers(1, len(ACTIONS)))) % len(ACTIONS)
-        self.s = int(self._outcomes[self.s, executed])
+        action = int(action)
+        slipped = bool(self.np_random.random() < self.slip_probability)
+        if slipped:
+            targets, counts = self._slip_targets
+            choice = int(self.np_random.integers(counts[self.s, action]))
+            self.s = int(targets[self.s, action, choice])
+        else:
+            self.s = int(self._outcomes[self.s, action])
         self.t += 1
         reward = float(self.state_rewards[self.s])
         truncated = self.t >= self.horizon
-        return self._observation(), reward, False, truncated, {"state": self.s, "slip": executed}
+        return self._observation(), reward, False, truncated, {"state": self.s, "slipped": slipped}
 
     def render(self) -> str | np.ndarray | None:
         if self.render_mode == "ansi":

@@ -42,7 +42,8 @@ def as_features(observations: np.ndarray) -> np.ndarray:
 def fit_learner(learner: Any, observations: np.ndarray, labels: np.ndarray, random_state: int):
     """Fit a fresh copy of ``learner`` on the aggregate and return it.
 
-    A learner whose ``random_state`` is None gets ``random_state`` so that the same root
+    A learner whose ``random_state`` is None (its own, or a nested estimator's) gets
+    ``random_state`` so that the same root
     seed gives the same fit. When every label is the same action (a short first
     demonstration can do that) a constant classifier stands in, since most scikit-learn
     classifiers refuse a single class.
@@ -54,8 +55,13 @@ def fit_learner(learner: Any, observations: np.ndarray, labels: np.ndarray, rand
         return DummyClassifier(strategy="constant", constant=classes[0]).fit(features, labels)
     if hasattr(learner, "get_params"):
         fresh = clone(learner)
-        if "random_state" in fresh.get_params() and fresh.get_params()["random_state"] is None:
-            fresh.set_params(random_state=random_state)
+        # Nested estimators (a Pipeline's step__random_state) are seeded too.
+        unseeded = {
+            key: random_state
+            for key, value in fresh.get_params(deep=True).items()
+            if (key == "random_state" or key.endswith("__random_state")) and value is None
+        }
+        fresh.set_params(**unseeded)
     else:
         fresh = copy.deepcopy(learner)
     return fresh.fit(features, labels)

@@ -1,0 +1,85 @@
+"""Plots mirroring the paper's panels, and the numbers printed beside them.
+
+Each panel: normalised performance against demonstrations, the mean over environments
+with a band of one standard error, one line per method, labelled as in the paper.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from dartil.experiments.specs import FigureSpec
+
+__all__ = ["curves", "final_summary", "plot_figure"]
+
+
+def curves(frame):
+    """Mean and standard error over environments of each (panel, method, iteration)."""
+    grouped = frame.groupby(["panel", "method", "iteration"], sort=False)
+    table = grouped.agg(
+        x=("x", "mean"),
+        mean=("normalized_reward", "mean"),
+        std=("normalized_reward", "std"),
+        n=("normalized_reward", "size"),
+        surrogate_loss_rate=("surrogate_loss_rate", "mean"),
+        epsilon=("epsilon", "mean"),
+    ).reset_index()
+    table["sem"] = (table["std"] / np.sqrt(table["n"])).fillna(0.0)
+    return table
+
+
+def final_summary(frame):
+    """The last iteration of each (panel, method): mean, s.e., J/T and eps."""
+    table = curves(frame)
+    last = table.groupby(["panel", "method"], sort=False)["iteration"].transform("max")
+    return table[table["iteration"] == last].drop(columns=["std"]).reset_index(drop=True)
+
+
+def plot_figure(frame, spec: FigureSpec, path: str | Path) -> list[Path]:
+    """Draw the figure; writes ``path`` as PNG and SVG and returns both paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    table = curves(frame)
+    figure, axes = plt.subplots(
+        1, len(spec.panels), figsize=(5.2 * len(spec.panels), 4.0), squeeze=False, sharey=True
+    )
+    for axis, panel in zip(axes[0], spec.panels, strict=True):
+        for method in panel.methods:
+            line = table[(table["panel"] == panel.name) & (table["method"] == method.label)]
+            if line.empty:
+                continue
+            (drawn,) = axis.plot(line["x"], line["mean"], marker="o", ms=3, label=method.label)
+            axis.fill_between(
+                line["x"],
+                line["mean"] - line["sem"],
+                line["mean"] + line["sem"],
+                color=drawn.get_color(),
+                alpha=0.2,
+            )
+        axis.axhline(1.0, color="black", lw=0.8, ls="--", label="Supervisor")
+        axis.set_title(panel.name)
+        axis.set_xlabel(
+            "Demonstrations" + (" (with extra rollouts)" if spec.count_extra_rollouts else "")
+        )
+        axis.grid(alpha=0.3)
+        axis.legend(fontsize=7, loc="lower right")
+    axes[0][0].set_ylabel("Normalized performance")
+    figure.suptitle(f"{spec.title}, {spec.environments} environments")
+    figure.tight_layout()
+    stem = Path(path).with_suffix("")
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    written = []
+    for suffix in (".png", ".svg"):
+        target = stem.with_suffix(suffix)
+        partial = target.with_name(f".{target.name}.tmp")
+        figure.savefig(partial, dpi=120, format=suffix[1:])
+        os.replace(partial, target)  # never a half-written plot
+        written.append(target)
+    plt.close(figure)
+    return written

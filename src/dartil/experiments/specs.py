@@ -1,0 +1,213 @@
+"""Declarative specs of the paper's Grid-World figures: each reads as the figure's protocol.
+
+A :class:`FigureSpec` has panels (:class:`Panel`, one per sub-figure), each a batch size,
+a learner, a number of iterations and the methods it compares. The runner
+(:mod:`dartil.experiments.runner`) runs every (panel, method, environment) cell as one
+:func:`dartil.train` run on the Grid World of that ``layout_seed``.
+
+Iterations. The x-axis of the paper's Figs. 1, 2 and 5 spans about ten batches; the
+specs use N = 10 batches after the initial demonstration for M = 20 (up to 201
+demonstrations) and N = 15 for M = 10 (up to 151), so both panels of Fig. 1 and the
+curves of Figs. 2 and 5 reach the plateau the paper shows.
+
+Scales. ``paper``: 50 random environments (layout seeds 0..49) and 20 evaluation
+rollouts per iteration, as in Sec. 6.1. ``quick``: 4 environments and 10 evaluation
+rollouts, with the paper's methods and budgets otherwise unchanged (about a minute).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from dartil.learners import LEARNERS
+from dartil.methods import DART, BehaviorCloning, DAgger, FixedNoise, Method, Mixture
+
+__all__ = ["FIGURES", "SCALES", "FigureSpec", "MethodSpec", "Panel", "Scale", "figure_spec"]
+
+_KINDS = ("bc", "dagger", "mixture", "fixed", "dart")
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """One line of a panel: a method with its parameters and the paper's label for it."""
+
+    label: str
+    kind: str
+    epsilon: float | None = None
+    beta: float | None = None
+    estimation_rollouts: int = 5
+
+    def __post_init__(self) -> None:
+        if self.kind not in _KINDS:
+            raise ValueError(f"method kind must be one of {_KINDS}, got {self.kind!r}")
+        if self.kind in ("fixed", "dart") and self.epsilon is None:
+            raise ValueError(f"method {self.label!r} ({self.kind}) needs an epsilon")
+
+    def build(self) -> Method:
+        """The :class:`dartil.methods.Method` this line runs."""
+        if self.kind == "bc":
+            return BehaviorCloning()
+        if self.kind == "dagger":
+            return DAgger() if self.beta is None else DAgger(beta=self.beta)
+        if self.kind == "mixture":
+            return Mixture(0.5 if self.beta is None else self.beta)
+        if self.kind == "fixed":
+            return FixedNoise(self.epsilon)
+        return DART(epsilon0=self.epsilon, estimation_rollouts=self.estimation_rollouts)
+
+
+@dataclass(frozen=True)
+class Panel:
+    """A sub-figure: methods compared at one batch size with one learner."""
+
+    name: str
+    batch_size: int
+    iterations: int
+    learner: str
+    methods: tuple[MethodSpec, ...]
+
+    def __post_init__(self) -> None:
+        if self.learner not in LEARNERS:
+            raise ValueError(
+                f"panel {self.name!r}: learner must be one of {sorted(LEARNERS)}, "
+                f"got {self.learner!r}"
+            )
+        for name in ("batch_size", "iterations"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(
+                    f"panel {self.name!r}: {name} must be a positive integer, got {value!r}"
+                )
+        labels = [m.label for m in self.methods]
+        if len(set(labels)) != len(labels):
+            raise ValueError(f"panel {self.name!r}: method labels must be unique, got {labels}")
+
+
+@dataclass(frozen=True)
+class Scale:
+    """How many environments and evaluation rollouts a run uses."""
+
+    environments: int
+    eval_rollouts: int
+
+
+SCALES = {"quick": Scale(environments=4, eval_rollouts=10), "paper": Scale(50, 20)}
+
+
+@dataclass(frozen=True)
+class FigureSpec:
+    """A figure of the paper: its panels, and the protocol they share."""
+
+    name: str
+    title: str
+    panels: tuple[Panel, ...]
+    environments: int = 50
+    eval_rollouts: int = 20
+    seed: int = 0
+    #: Whether DART's C estimation rollouts count on the x-axis (Fig. 1 leaves them out).
+    count_extra_rollouts: bool = False
+    notes: str = ""
+    extra: dict = field(default_factory=dict)
+
+    def at_scale(self, scale: str) -> FigureSpec:
+        if scale not in SCALES:
+            raise ValueError(f"scale must be one of {sorted(SCALES)}, got {scale!r}")
+        chosen = SCALES[scale]
+        return dataclasses.replace(
+            self, environments=chosen.environments, eval_rollouts=chosen.eval_rollouts
+        )
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> FigureSpec:
+        try:
+            panels = tuple(
+                Panel(**{**p, "methods": tuple(MethodSpec(**m) for m in p["methods"])})
+                for p in data["panels"]
+            )
+            return cls(**{**data, "panels": panels})
+        except (KeyError, TypeError) as error:
+            raise ValueError(f"malformed figure spec: {error}") from None
+
+
+def _dart(eps: float) -> MethodSpec:
+    return MethodSpec(f"DART eps0={eps:g}", "dart", epsilon=eps)
+
+
+def _fig1(dagger_beta_grid: bool = False) -> FigureSpec:
+    methods = [
+        MethodSpec("Supervised", "bc"),
+        MethodSpec("DAgger", "dagger"),
+        MethodSpec("50/50", "mixture", beta=0.5),
+        _dart(0.4),
+        _dart(0.5),
+    ]
+    if dagger_beta_grid:
+        methods += [
+            MethodSpec(f"DAgger beta={b / 10:g}", "dagger", beta=b / 10) for b in range(1, 10)
+        ]
+    return FigureSpec(
+        name="fig1",
+        title="Fig. 1: small and large batch sizes (LinearSVC)",
+        panels=tuple(
+            Panel(
+                f"M = {m}", batch_size=m, iterations=n, learner="linear-svc", methods=tuple(methods)
+            )
+            for m, n in ((10, 15), (20, 10))
+        ),
+        notes="DART's 5 estimation rollouts per iteration are off the x-axis, as in the paper.",
+        extra={"dagger_beta_grid": dagger_beta_grid},
+    )
+
+
+def _fig2(full_grid: bool = True) -> FigureSpec:
+    grid = [e / 10 for e in range(1, 10)] if full_grid else [0.2, 0.5, 0.8]
+    return FigureSpec(
+        name="fig2",
+        title="Fig. 2: fixed against adaptive noise (M = 10, LinearSVC)",
+        panels=(
+            Panel(
+                "A: fixed eps",
+                10,
+                15,
+                "linear-svc",
+                tuple(MethodSpec(f"eps={e:g}", "fixed", epsilon=e) for e in grid),
+            ),
+            Panel(
+                "B: DART from eps0",
+                10,
+                15,
+                "linear-svc",
+                tuple(MethodSpec(f"eps0={e:g}", "dart", epsilon=e) for e in grid),
+            ),
+        ),
+    )
+
+
+def _fig5() -> FigureSpec:
+    grid = [e / 10 for e in range(11)]
+    methods = tuple(MethodSpec(f"eps={e:g}", "fixed", epsilon=e) for e in grid)
+    return FigureSpec(
+        name="fig5",
+        title="Fig. 5: sweeping a fixed eps for two learners (M = 10)",
+        panels=(
+            Panel("A: LinearSVC", 10, 15, "linear-svc", methods),
+            Panel("B: decision tree, depth 4", 10, 15, "tree", methods),
+        ),
+    )
+
+
+#: The figures ``dartil reproduce`` knows, by name.
+FIGURES = {"fig1": _fig1, "fig2": _fig2, "fig5": _fig5}
+
+
+def figure_spec(name: str, scale: str = "paper", **options) -> FigureSpec:
+    """The spec of figure ``name`` at ``scale`` (``quick`` or ``paper``)."""
+    if name not in FIGURES:
+        raise ValueError(f"figure must be one of {sorted(FIGURES)} or 'all', got {name!r}")
+    if name == "fig2" and scale == "quick":
+        options.setdefault("full_grid", False)
+    return FIGURES[name](**options).at_scale(scale)

@@ -1,0 +1,192 @@
+"""The figure runner: specs, resume after a crash, parallel jobs, plots, and bad input."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from dartil.experiments.plots import final_summary, plot_figure
+from dartil.experiments.runner import run_figure
+from dartil.experiments.specs import FIGURES, FigureSpec, MethodSpec, Panel, figure_spec
+
+DARTIL = str(Path(sys.executable).with_name("dartil"))
+
+
+def tiny_spec(environments: int = 3) -> FigureSpec:
+    methods = (
+        MethodSpec("Supervised", "bc"),
+        MethodSpec("DAgger", "dagger"),
+        MethodSpec("DART eps0=0.5", "dart", epsilon=0.5, estimation_rollouts=2),
+    )
+    return FigureSpec(
+        name="tiny",
+        title="tiny",
+        panels=(
+            Panel("M = 2", batch_size=2, iterations=2, learner="linear-svc", methods=methods),
+            Panel("tree", batch_size=2, iterations=1, learner="tree", methods=methods[:1]),
+        ),
+        environments=environments,
+        eval_rollouts=2,
+    )
+
+
+def test_runner_end_to_end(tmp_path):
+    spec = tiny_spec()
+    frame = run_figure(spec, tmp_path)
+    # 3 environments x (3 methods x 3 records + 1 method x 2 records)
+    assert len(frame) == 3 * (3 * 3 + 2)
+    assert set(frame["method"]) == {"Supervised", "DAgger", "DART eps0=0.5"}
+    for column in (
+        "figure",
+        "panel",
+        "environment",
+        "iteration",
+        "demonstrations",
+        "extra_rollouts",
+        "epsilon",
+        "beta",
+        "reward",
+        "normalized_reward",
+        "surrogate_loss",
+    ):
+        assert column in frame
+    directory = tmp_path / "tiny"
+    assert FigureSpec.from_dict(json.loads((directory / "spec.json").read_text())) == spec
+    meta = json.loads((directory / "meta.json").read_text())
+    assert meta["seed"] == 0 and meta["dartil_version"]
+    pd.testing.assert_frame_equal(pd.read_csv(directory / "results.csv"), frame)
+    summary = final_summary(frame)
+    assert len(summary) == 4
+    paths = plot_figure(frame, spec, directory / "tiny")
+    assert [p.suffix for p in paths] == [".png", ".svg"]
+    assert all(p.stat().st_size > 1000 for p in paths)
+    assert paths[0].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_jobs_do_not_change_the_table(tmp_path):
+    spec = tiny_spec()
+    one = run_figure(spec, tmp_path / "one", jobs=1)
+    two = run_figure(spec, tmp_path / "two", jobs=2)
+    pd.testing.assert_frame_equal(one, two)
+
+
+def test_resume_recomputes_only_missing_cells(tmp_path):
+    spec = tiny_spec()
+    full = run_figure(spec, tmp_path / "full")
+    partial = tmp_path / "partial"
+    run_figure(spec, partial)
+    cells = sorted((partial / "tiny" / "cells").glob("*.csv"))
+    kept = cells[0].stat().st_mtime_ns
+    for cell in cells[3:]:
+        cell.unlink()
+    (partial / "tiny" / "results.csv").unlink()
+    (partial / "tiny" / "cells" / ".p0-m00-e002.csv.abc.tmp").write_text("half a fi")
+    with pytest.raises(FileExistsError, match="pass --resume"):
+        run_figure(spec, partial)
+    resumed = run_figure(spec, partial, resume=True)
+    pd.testing.assert_frame_equal(resumed, full)
+    assert cells[0].stat().st_mtime_ns == kept  # a finished cell is not recomputed
+
+
+def test_resume_refuses_a_different_spec(tmp_path):
+    run_figure(tiny_spec(2), tmp_path)
+    with pytest.raises(ValueError, match="different spec"):
+        run_figure(tiny_spec(3), tmp_path, resume=True)
+
+
+def test_sigkill_then_resume_gives_the_uninterrupted_table(tmp_path):
+    spec = tiny_spec(environments=8)
+    spec_file = tmp_path / "tiny.json"
+    spec_file.write_text(json.dumps(spec.to_dict()))
+    reference = run_figure(spec, tmp_path / "reference")
+
+    out = tmp_path / "killed"
+    process = subprocess.Popen(
+        [DARTIL, "reproduce", str(spec_file), "--out", str(out)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    cells = out / "tiny" / "cells"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and len(list(cells.glob("*.csv"))) < 3:
+        time.sleep(0.05)
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    finished = len(list(cells.glob("*.csv")))
+    assert 3 <= finished < 8 * 4, "the kill should land mid-run"
+    assert not (out / "tiny" / "results.csv").exists()
+
+    result = subprocess.run(
+        [DARTIL, "reproduce", str(spec_file), "--out", str(out), "--resume"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    pd.testing.assert_frame_equal(pd.read_csv(out / "tiny" / "results.csv"), reference)
+    assert (out / "tiny" / "tiny.png").stat().st_size > 1000
+
+
+def test_figure_specs_follow_the_paper():
+    fig1 = figure_spec("fig1", "paper")
+    assert fig1.environments == 50 and fig1.eval_rollouts == 20
+    assert [p.batch_size for p in fig1.panels] == [10, 20]
+    labels = [m.label for m in fig1.panels[0].methods]
+    assert labels == ["Supervised", "DAgger", "50/50", "DART eps0=0.4", "DART eps0=0.5"]
+    grid = figure_spec("fig1", "paper", dagger_beta_grid=True)
+    assert len(grid.panels[0].methods) == 5 + 9
+    fig2 = figure_spec("fig2", "paper")
+    assert [m.epsilon for m in fig2.panels[0].methods] == [e / 10 for e in range(1, 10)]
+    assert {m.kind for m in fig2.panels[1].methods} == {"dart"}
+    assert [m.epsilon for m in figure_spec("fig2", "quick").panels[0].methods] == [0.2, 0.5, 0.8]
+    fig5 = figure_spec("fig5", "quick")
+    assert [p.learner for p in fig5.panels] == ["linear-svc", "tree"]
+    assert len(fig5.panels[0].methods) == 11 and fig5.environments == 4
+    assert set(FIGURES) == {"fig1", "fig2", "fig5"}
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (lambda: figure_spec("fig9"), "figure must be one of"),
+        (lambda: figure_spec("fig1", "huge"), "scale must be one of"),
+        (lambda: FigureSpec.from_dict({"name": "x"}), "malformed figure spec"),
+        (lambda: MethodSpec("a", "magic"), "method kind must be one of"),
+        (lambda: MethodSpec("a", "dart"), "needs an epsilon"),
+        (lambda: Panel("p", 0, 1, "linear-svc", ()), "batch_size must be a positive integer"),
+        (lambda: Panel("p", 1, 1, "forest", ()), "learner must be one of"),
+    ],
+)
+def test_malformed_specs_get_clear_errors(make, message):
+    with pytest.raises(ValueError, match=message):
+        make()
+
+
+def test_cli_reports_bad_spec_files(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    result = subprocess.run([DARTIL, "reproduce", str(bad)], capture_output=True, text=True)
+    assert result.returncode == 2 and "not valid JSON" in result.stderr
+    result = subprocess.run([DARTIL, "reproduce", "fig7"], capture_output=True, text=True)
+    assert result.returncode == 2 and "figure must be one of" in result.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("figure", ["fig1", "fig2", "fig5"])
+def test_quick_reproductions_run(tmp_path, figure):
+    result = subprocess.run(
+        [DARTIL, "reproduce", figure, "--scale", "quick", "--jobs", "2", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert (tmp_path / figure / f"{figure}.png").stat().st_size > 1000
+    table = pd.read_csv(tmp_path / figure / "results.csv")
+    assert table["environment"].nunique() == 4
