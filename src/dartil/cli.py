@@ -221,6 +221,7 @@ def _update_bar(bar, task, done: int, total: int) -> None:
 def _reproduce(args: argparse.Namespace, console: Console) -> int:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
+    from dartil.experiments.claims import claims
     from dartil.experiments.plots import final_summary, plot_figure
     from dartil.experiments.runner import run_figure
     from dartil.experiments.specs import FIGURES
@@ -247,6 +248,14 @@ def _reproduce(args: argparse.Namespace, console: Console) -> int:
                 f"{spec.title}: {panel.name}, last iteration, {spec.environments} environments",
                 ("x", "mean", "sem", "surrogate_loss_rate", "epsilon"),
             )
+        found = claims(frame, name)
+        if found:
+            table = Table(title=f"{name}: the paper's claims against this run")
+            for column in ("claim", "paper", "measured"):
+                table.add_column(column)
+            for claim in found:
+                table.add_row(claim.claim, claim.paper, claim.measured)
+            console.print(table)
         paths = plot_figure(frame, spec, Path(args.out) / name / name)
         console.print(
             f"{name}: {len(frame)} rows in {time.perf_counter() - start:.1f} s; "

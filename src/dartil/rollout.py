@@ -21,6 +21,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import sklearn
 
 from dartil.learners import as_features
 from dartil.methods import Behaviour
@@ -182,8 +183,11 @@ def collect(
             labels, behaviour.epsilon, n_actions, uniforms[active, t], offsets[active, t]
         )
         if query_learner:
+            # Simulator observations need no finiteness scan (a third of a small predict).
+            with sklearn.config_context(assume_finite=True):
+                raw = learner.predict(as_features(current))
             predicted = _check_actions(
-                learner.predict(as_features(current)),
+                raw,
                 len(active),
                 n_actions,
                 "learner",

@@ -158,15 +158,20 @@ class GridWorld(gym.Env):
         Returns ``targets`` ``(S, 5, 4)`` (padded with the intended state) and ``counts``
         ``(S, 5)``, the number of real targets.
         """
-        n_actions = len(ACTIONS)
-        targets = np.repeat(self._outcomes[:, :, None], n_actions - 1, axis=2)
-        counts = np.zeros((self.n_states, n_actions), dtype=np.int64)
-        for s in range(self.n_states):
-            adjacent = np.unique(self._outcomes[s])
-            for a in range(n_actions):
-                others = adjacent[adjacent != self._outcomes[s, a]]
-                targets[s, a, : len(others)] = others
-                counts[s, a] = len(others)
+        outcomes = self._outcomes  # (S, 5)
+        n_actions = outcomes.shape[1]
+        # Outcome k is a distinct adjacent state if no earlier action leads to the same cell.
+        earlier = np.tril(np.ones((n_actions, n_actions), dtype=bool), k=-1)
+        same = outcomes[:, :, None] == outcomes[:, None, :]  # (S, k, j)
+        distinct = ~np.any(same & earlier[None], axis=2)  # (S, k)
+        # For intended action a: the distinct outcomes other than a's own cell.
+        valid = distinct[:, None, :] & (outcomes[:, None, :] != outcomes[:, :, None])
+        order = np.argsort(~valid, axis=2, kind="stable")[:, :, : n_actions - 1]
+        targets = np.take_along_axis(np.broadcast_to(outcomes[:, None, :], valid.shape), order, 2)
+        counts = valid.sum(axis=2)
+        # Pad unused slots with the intended cell (they carry probability 0).
+        slots = np.arange(n_actions - 1)[None, None, :]
+        targets = np.where(slots < counts[:, :, None], targets, outcomes[:, :, None])
         return targets, counts
 
     def tabular_model(self) -> TabularModel:
