@@ -10,7 +10,12 @@ __all__ = ["GridWorld", "register_envs"]
 
 
 def register_envs() -> None:
-    """Register ``dartil/GridWorld-v0`` (idempotent)."""
+    """Register ``dartil/GridWorld-v0`` and ``dartil/Driving-v0`` (idempotent).
+
+    Both envs truncate themselves at their horizon (T = 70 and T = 100), so no TimeLimit
+    wrapper is added.
+    """
     if "dartil/GridWorld-v0" not in gym.registry:
-        # The env truncates itself at its horizon (T = 70), so no TimeLimit is added.
         gym.register(id="dartil/GridWorld-v0", entry_point="dartil.envs.gridworld:GridWorld")
+    if "dartil/Driving-v0" not in gym.registry:
+        gym.register(id="dartil/Driving-v0", entry_point="dartil.envs.driving.env:DrivingEnv")

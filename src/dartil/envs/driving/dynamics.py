@@ -1,0 +1,44 @@
+"""The kinematic bicycle model of every car, with a fixed time step.
+
+State per car: ``x``, ``y`` (m, centre of the car), heading ``rho`` (rad, 0 = along the
+road), velocity ``v`` (m/s) and acceleration ``a`` (m/s^2). With steering angle
+``delta``, wheelbase ``L`` and time step ``dt`` (forward Euler, the heading updated last):
+
+    x'   = x + v cos(rho) dt
+    y'   = y + v sin(rho) dt
+    rho' = rho + (v / L) tan(delta) dt
+    v'   = v + a dt
+    a'   = a
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["DT", "WHEELBASE", "bicycle_step"]
+
+#: The time step, seconds: 10 simulator steps per second.
+DT = 0.1
+#: Distance between the axles, metres.
+WHEELBASE = 2.5
+
+# Columns of a car-state array.
+X, Y, RHO, V, A = range(5)
+
+
+def bicycle_step(
+    state: np.ndarray, steering: np.ndarray | float, dt: float = DT, wheelbase: float = WHEELBASE
+) -> np.ndarray:
+    """One Euler step of the bicycle model for states ``(..., 5)`` and steering (rad)."""
+    state = np.asarray(state, dtype=float)
+    x, y, rho, v, a = (state[..., i] for i in range(5))
+    return np.stack(
+        [
+            x + v * np.cos(rho) * dt,
+            y + v * np.sin(rho) * dt,
+            rho + v / wheelbase * np.tan(steering) * dt,
+            v + a * dt,
+            a,
+        ],
+        axis=-1,
+    )

@@ -1,0 +1,138 @@
+"""The driving supervisor: a cost-based search planner with the simulator's own dynamics.
+
+At every step it searches all ``5 ** depth`` sequences of steering actions, each action
+held for ``hold`` simulator steps (a lookahead of ``depth * hold`` steps), predicting the
+other cars with the same bicycle model, and takes the first action of the cheapest
+sequence (receding horizon). The cost of a sequence is
+
+    collision_cost * (S - s_crash)          crashing (off road or into a car), earlier is worse
+  + centre_weight  * sum_s (y_s / (W/2))^2   distance from the road centre, while alive
+  + heading_weight * sum_s rho_s^2           pointing along the road, while alive
+  + steering_weight * sum_s |delta_s|        a gentle preference for going straight
+
+All sequences are evaluated at once: their trajectories relative to the car are computed
+once per speed (a rotation by the current heading places them, exactly, since the Euler
+bicycle step is rotation-equivariant), and the crash tests are vectorised over
+(sequence, step, car). It is deterministic given the state: ties go to the first
+sequence in lexicographic order of action indices.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from functools import lru_cache
+
+import gymnasium as gym
+import numpy as np
+
+from dartil.envs.driving.dynamics import DT, RHO, WHEELBASE, V, X, Y, bicycle_step
+from dartil.envs.driving.geometry import rectangle_corners, rectangles_overlap
+from dartil.envs.driving.scene import (
+    CAR_LENGTH,
+    CAR_WIDTH,
+    ROAD_WIDTH,
+    STEERING,
+    car_corners,
+    off_road,
+)
+
+__all__ = ["PlannerSupervisor"]
+
+_REACH = float(np.hypot(CAR_LENGTH, CAR_WIDTH))  # centres further apart cannot touch
+
+
+@lru_cache(maxsize=32)
+def _relative_trajectories(depth: int, hold: int, speed: float):
+    """Per sequence: first action, steering, and poses relative to a car at the origin."""
+    sequences = np.array(list(itertools.product(range(len(STEERING)), repeat=depth)))
+    steering = STEERING[np.repeat(sequences, hold, axis=1)]  # (N, S)
+    yaw = speed / WHEELBASE * np.tan(steering) * DT
+    heading_after = np.cumsum(yaw, axis=1)
+    heading_before = heading_after - yaw  # the Euler step moves along the old heading
+    x = np.cumsum(speed * DT * np.cos(heading_before), axis=1)
+    y = np.cumsum(speed * DT * np.sin(heading_before), axis=1)
+    return sequences[:, 0], steering, x, y, heading_after
+
+
+class PlannerSupervisor:
+    """Search-based supervisor for :class:`dartil.envs.driving.DrivingEnv` (Sec. 6.2).
+
+    It reads the simulator's true car states (``env.unwrapped.cars``): privileged
+    information the learner, which sees only images, does not have.
+
+    Args:
+        depth: actions per searched sequence.
+        hold: simulator steps each action is held.
+        collision_cost, centre_weight, heading_weight, steering_weight: the cost terms.
+    """
+
+    def __init__(
+        self,
+        depth: int = 3,
+        hold: int = 5,
+        collision_cost: float = 1000.0,
+        centre_weight: float = 0.5,
+        heading_weight: float = 2.0,
+        steering_weight: float = 0.01,
+    ) -> None:
+        if depth < 1 or hold < 1:
+            raise ValueError(f"depth and hold must be positive, got {depth}, {hold}")
+        self.depth, self.hold = int(depth), int(hold)
+        self.collision_cost = collision_cost
+        self.centre_weight = centre_weight
+        self.heading_weight = heading_weight
+        self.steering_weight = steering_weight
+
+    def act(self, observations: np.ndarray, envs: Sequence[gym.Env]) -> np.ndarray:
+        return np.array([self.plan(env.unwrapped.cars) for env in envs], dtype=np.int64)
+
+    def costs(self, cars: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(first action, cost) of every searched sequence from car states ``cars``."""
+        ego, others = cars[0], cars[1:]
+        first, steering, rel_x, rel_y, rel_heading = _relative_trajectories(
+            self.depth, self.hold, float(ego[V])
+        )
+        steps = steering.shape[1]
+        cos, sin = np.cos(ego[RHO]), np.sin(ego[RHO])
+        x = ego[X] + cos * rel_x - sin * rel_y
+        y = ego[Y] + sin * rel_x + cos * rel_y
+        heading = ego[RHO] + rel_heading
+        corners = rectangle_corners(x, y, heading, CAR_LENGTH, CAR_WIDTH)  # (N, S, 4, 2)
+        bad = off_road(corners)
+        if len(others):
+            future, predicted = others, []
+            for _ in range(steps):
+                future = bicycle_step(future, 0.0)
+                predicted.append(future)
+            predicted = np.stack(predicted)  # (S, C, 5)
+            near = (
+                np.hypot(
+                    x[:, :, None] - predicted[None, :, :, X],
+                    y[:, :, None] - predicted[None, :, :, Y],
+                )
+                <= _REACH
+            )  # (N, S, C)
+            if near.any():
+                n, s, c = np.nonzero(near)
+                hits = rectangles_overlap(corners[n, s], car_corners(predicted[s, c]))
+                collision = np.zeros_like(bad)
+                collision[n[hits], s[hits]] = True
+                bad |= collision
+        crash_step = np.where(bad.any(axis=1), bad.argmax(axis=1), steps)
+        alive = np.arange(steps)[None, :] < crash_step[:, None]
+        cost = (
+            self.collision_cost * (steps - crash_step)
+            + self.centre_weight * np.sum(alive * (y / (ROAD_WIDTH / 2)) ** 2, axis=1)
+            + self.heading_weight * np.sum(alive * heading**2, axis=1)
+            + self.steering_weight * np.abs(steering).sum(axis=1)
+        )
+        return first, cost
+
+    def plan(self, cars: np.ndarray) -> int:
+        """The action to take now: the first of the cheapest sequence."""
+        first, cost = self.costs(np.asarray(cars, dtype=float))
+        return int(first[np.argmin(cost)])
+
+    def __repr__(self) -> str:
+        return f"PlannerSupervisor(depth={self.depth}, hold={self.hold})"
