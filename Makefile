@@ -10,6 +10,8 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
+	# The local CPU build of PyTorch where this machine has it (seconds, not gigabytes).
+	$(BIN)/python -m pip install --quiet torch==2.13.0 || echo "no local torch 2.13.0; pip will resolve torch>=2.2"
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 

@@ -251,6 +251,7 @@ def test_toy_text_env_that_terminates_early():
 
 def test_dataset_round_trips(tmp_path, make_grid, grid_supervisor):
     run = _train(make_grid, grid_supervisor, Mixture())
+    assert run.data.observations.dtype == np.int64  # the env's own dtype, never widened
     path = run.data.save(tmp_path / "data.npz")
     loaded = dartil.Dataset.load(path)
     for name in ("observations", "labels", "actions", "actors", "iterations", "episodes"):

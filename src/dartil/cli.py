@@ -99,6 +99,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="fig1: add DAgger with beta^n for beta in 0.1..0.9 (the paper's grid search)",
     )
 
+    render = commands.add_parser("render", help="write a GIF of a supervisor rollout")
+    render.add_argument("env", choices=("driving", "gridworld"), help="which simulator")
+    render.add_argument("--out", default="rollout.gif", help="GIF path (default rollout.gif)")
+    render.add_argument("--seed", type=int, default=0, help="episode seed")
+    render.add_argument("--steps", type=_positive, default=100, help="at most this many steps")
+
     run = commands.add_parser("train", help="train one method on one env and print its history")
     run.add_argument("--env", default="dartil/GridWorld-v0", help="Gymnasium id")
     run.add_argument(
@@ -306,6 +312,46 @@ def _train(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
+def _render(args: argparse.Namespace, console: Console) -> int:
+    import gymnasium as gym
+    from PIL import Image
+
+    if args.env == "driving":
+        from dartil.envs.driving import PlannerSupervisor
+
+        env = gym.make("dartil/Driving-v0", render_mode="rgb_array", observation="state")
+        supervisor = PlannerSupervisor()
+    else:
+        from dartil.supervisors import TabularSupervisor
+
+        env = gym.make("dartil/GridWorld-v0", render_mode="rgb_array")
+        supervisor = TabularSupervisor.from_env(env)
+    observation, info = env.reset(seed=args.seed)
+    frames, total, done = [env.render()], 0.0, False
+    while not done and len(frames) <= args.steps:
+        action = int(supervisor.act(observation[None], [env])[0])
+        observation, reward, terminated, truncated, info = env.step(action)
+        frames.append(env.render())
+        total += reward
+        done = terminated or truncated
+    images = [Image.fromarray(frame) for frame in frames]
+    fps = env.metadata.get("render_fps", 10)
+    out = Path(args.out)
+    partial_path = out.with_name(f".{out.name}.tmp")
+    images[0].save(
+        partial_path,
+        format="GIF",
+        save_all=True,
+        append_images=images[1:],
+        duration=int(1000 / fps),
+        loop=0,
+    )
+    partial_path.replace(out)
+    distance = f", {info['distance']:.1f} m" if "distance" in info else ""
+    console.print(f"{len(frames) - 1} steps, return {total:g}{distance}: wrote {out}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -323,6 +369,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _compare(args, console)
         if args.command == "reproduce":
             return _reproduce(args, console)
+        if args.command == "render":
+            return _render(args, console)
         return _train(args, console)
     except (ValueError, TypeError, FileExistsError) as error:
         print(f"dartil: error: {error}", file=sys.stderr)

@@ -217,7 +217,8 @@ def collect(
         current = np.stack([np.asarray(o) for o in next_observations])
 
     def joined(name: str, dtype=None) -> np.ndarray:
-        return np.concatenate(log[name]).astype(dtype, copy=False)
+        values = np.concatenate(log[name])
+        return values if dtype is None else values.astype(dtype, copy=False)
 
     return RolloutBatch(
         observations=joined("observations") if record else None,

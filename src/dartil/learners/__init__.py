@@ -20,7 +20,14 @@ import numpy as np
 from sklearn.base import clone
 from sklearn.dummy import DummyClassifier
 
-__all__ = ["LEARNERS", "as_features", "check_learner", "fit_learner", "named_learner"]
+__all__ = [
+    "LEARNERS",
+    "CNNClassifier",
+    "as_features",
+    "check_learner",
+    "fit_learner",
+    "named_learner",
+]
 
 
 def check_learner(learner: Any) -> None:
@@ -88,6 +95,15 @@ def _logistic():
 #: The learners the command line and the experiment specs name: the paper's LinearSVC and
 #: depth-4 decision tree (Fig. 5), and a logistic regression.
 LEARNERS = {"linear-svc": _linear_svc, "tree": _decision_tree, "logistic": _logistic}
+
+
+def __getattr__(name: str):
+    # CNNClassifier imports torch lazily: Grid-World users need not install it.
+    if name == "CNNClassifier":
+        from dartil.learners.cnn import CNNClassifier
+
+        return CNNClassifier
+    raise AttributeError(f"module 'dartil.learners' has no attribute {name!r}")
 
 
 def named_learner(name: str):

@@ -75,7 +75,8 @@ class DrivingEnv(gym.Env):
             self.observation_space = spaces.Box(0, 255, shape, dtype=np.uint8)
         else:
             shape = (5 * (1 + self.n_cars),)
-            self.observation_space = spaces.Box(-np.inf, np.inf, shape, dtype=np.float32)
+            # Generous finite bounds: an episode covers at most T x 1 m along the road.
+            self.observation_space = spaces.Box(-1e4, 1e4, shape, dtype=np.float32)
         #: The true state of every car, ``(1 + n_cars, 5)``: the ego car first.
         self.cars = place_cars(np.random.default_rng(0), self.n_cars, 0.0)
         self.t = 0

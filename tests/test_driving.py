@@ -1,0 +1,222 @@
+"""The driving simulator: dynamics, collisions, rendering, placement, planner, env."""
+
+import math
+import subprocess
+import sys
+from functools import partial
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import dartil
+from dartil.envs.driving import DrivingEnv, PlannerSupervisor
+from dartil.envs.driving.dynamics import bicycle_step
+from dartil.envs.driving.geometry import rectangle_corners, rectangles_overlap
+from dartil.envs.driving.render import EGO, Renderer
+from dartil.envs.driving.scene import ROAD_WIDTH, car_corners, crashed, place_cars
+
+
+def test_bicycle_steps_by_hand():
+    state = np.array([0.0, 0.0, 0.0, 10.0, 0.0])
+    once = bicycle_step(state, math.radians(30))
+    yaw = 10 / 2.5 * math.tan(math.radians(30)) * 0.1  # 0.23094
+    np.testing.assert_allclose(once, [1.0, 0.0, yaw, 10.0, 0.0], atol=1e-12)
+    twice = bicycle_step(once, math.radians(30))
+    np.testing.assert_allclose(
+        twice, [1 + math.cos(yaw), math.sin(yaw), 2 * yaw, 10.0, 0.0], atol=1e-12
+    )
+    accelerating = bicycle_step(np.array([1.0, 2.0, math.pi / 2, 4.0, 2.0]), 0.0)
+    np.testing.assert_allclose(accelerating, [1.0, 2.4, math.pi / 2, 4.2, 2.0], atol=1e-12)
+
+
+def _box(x, y, heading_degrees, length, width):
+    return rectangle_corners(x, y, np.radians(heading_degrees), length, width)
+
+
+def test_collision_detection_at_angles():
+    a = _box(0, 0, 0, 4, 2)  # x in [-2, 2], y in [-1, 1]
+    assert rectangles_overlap(a, _box(4, 0, 0, 4, 2))  # sharing an edge: touching
+    assert not rectangles_overlap(a, _box(4 + 1e-6, 0, 0, 4, 2))
+    assert rectangles_overlap(a, _box(1, 1, 30, 4, 2))  # overlapping, rotated
+    # A 45-degree square whose corner just touches a's right edge, then just misses it.
+    side = math.sqrt(2)
+    assert rectangles_overlap(a, _box(3, 0, 45, side, side))
+    assert not rectangles_overlap(a, _box(3 + 1e-6, 0, 45, side, side))
+    # Two parallel thin bars at 45 degrees: their bounding boxes overlap, they do not.
+    bar = _box(0, 0, 45, 4, 1)
+    assert not rectangles_overlap(bar, _box(1.5, -1.5, 45, 4, 1))
+    assert rectangles_overlap(bar, _box(0.3, -0.3, 45, 4, 1))
+    # Broadcasting: one against many.
+    many = _box(np.array([0.0, 10.0]), np.array([0.0, 0.0]), np.array([0.3, 0.0]), 4, 2)
+    assert rectangles_overlap(a, many).tolist() == [True, False]
+
+
+def test_crash_rules():
+    cars = np.array([[0.0, 0.0, 0.0, 10.0, 0.0], [20.0, 0.0, 0.0, 5.0, 0.0]])
+    assert crashed(cars) == (False, None)
+    cars[0, 1] = ROAD_WIDTH / 2 - 0.5  # the car's side pokes 0.5 m past the edge
+    assert crashed(cars) == (True, "off road")
+    cars[0, 1], cars[1, 0] = 0.0, 3.9
+    assert crashed(cars) == (True, "collision")
+
+
+def test_initial_placement_never_overlaps():
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        heading = rng.uniform(-math.pi / 6, math.pi / 6)
+        cars = place_cars(rng, 5, heading)
+        corners = car_corners(cars)
+        for i in range(6):
+            for j in range(i + 1, 6):
+                assert not rectangles_overlap(corners[i], corners[j])
+        assert np.all(np.abs(corners[1:, :, 1]) <= ROAD_WIDTH / 2)
+        np.testing.assert_array_equal(cars[1:, 2], 0.0)  # heading forward
+        np.testing.assert_array_equal(cars[1:, 3], cars[0, 3] / 2)  # half the ego speed
+        assert np.all(cars[1:, 0] > cars[0, 0])  # ahead
+
+
+@pytest.mark.parametrize("heading", [0.0, 0.4, -0.5])
+def test_images_are_centred_on_the_ego_car(heading):
+    renderer = Renderer(size=300, pixels_per_meter=10.0)
+    cars = np.array([[37.0, -2.5, heading, 10.0, 0.0]])
+    rows, columns = np.nonzero(renderer.labels(cars) == EGO)
+    assert abs(rows.mean() - 149.5) < 0.5 and abs(columns.mean() - 149.5) < 0.5
+    # 4 m x 2 m at 10 px/m: about 800 pixels whatever the heading.
+    assert abs(len(rows) - 800) < 40
+
+
+def test_other_cars_appear_where_they_are():
+    renderer = Renderer(size=100, pixels_per_meter=5.0)  # a 20 m view
+    cars = np.array([[0.0, 0.0, 0.0, 10.0, 0.0], [6.0, 3.0, 0.0, 5.0, 0.0]])
+    labels = renderer.labels(cars)
+    rows, columns = np.nonzero((labels != EGO) & (labels >= 4))
+    # 6 m right and 3 m up of the centre: column 49.5 + 30, row 49.5 - 15.
+    assert abs(columns.mean() - 79.5) < 0.5 and abs(rows.mean() - 34.5) < 0.5
+
+
+@pytest.mark.parametrize("mode", ["image", "state"])
+def test_env_passes_check_env(mode):
+    env = gym.make("dartil/Driving-v0", observation=mode, image_size=64, render_mode="rgb_array")
+    check_env(env.unwrapped, skip_render_check=False)
+    observation, _ = env.reset(seed=0)
+    if mode == "image":
+        assert observation.shape == (64, 64) and observation.dtype == np.uint8
+    else:
+        assert observation.shape == (30,) and observation.dtype == np.float32
+    assert env.render().shape == (64, 64, 3)
+
+
+def test_episode_rewards_termination_and_distance():
+    env = DrivingEnv(image_size=32, n_cars=0)
+    env.reset(seed=0)
+    env.cars[0] = [0.0, 0.0, 0.0, 10.0, 0.0]
+    for t in range(100):
+        _, reward, terminated, truncated, info = env.step(2)  # straight
+        assert reward == 1.0 and not terminated
+        assert truncated == (t == 99)
+    assert info["distance"] == pytest.approx(100.0)
+    env.reset(seed=0)
+    env.cars[0] = [0.0, 0.0, math.radians(30), 10.0, 0.0]
+    steps = 0
+    while True:
+        _, reward, terminated, _, info = env.step(4)  # hard left, off the road
+        steps += 1
+        if terminated:
+            break
+    assert reward == 0.0 and info["crash"] == "off road" and steps < 20
+
+
+def test_initial_heading_is_uniform_in_plus_minus_30_degrees():
+    env = DrivingEnv(image_size=16, observation="state")
+    headings = []
+    for seed in range(400):
+        env.reset(seed=seed)
+        headings.append(env.cars[0, 2])
+    headings = np.degrees(headings)
+    assert headings.min() >= -30 and headings.max() <= 30
+    # Uniform on [-30, 30]: mean 0, standard deviation 60 / sqrt(12).
+    assert abs(headings.mean()) < 5 * 17.32 / np.sqrt(400)
+    assert abs(headings.std() - 17.32) < 2.0
+
+
+def test_planner_avoids_a_car_straight_ahead():
+    env = DrivingEnv(image_size=16, n_cars=1, observation="state")
+    planner = PlannerSupervisor()
+
+    def drive(choose) -> bool:
+        env.reset(seed=0)
+        env.cars[:] = [[0.0, 0.0, 0.0, 10.0, 0.0], [8.0, 0.0, 0.0, 5.0, 0.0]]
+        for _ in range(40):
+            _, _, terminated, _, info = env.step(choose())
+            if terminated:
+                return info["crash"] == "collision"
+        return False
+
+    assert drive(lambda: 2)  # going straight hits it
+    assert not drive(lambda: planner.plan(env.cars))
+
+
+def test_planner_is_deterministic_and_uses_privileged_state():
+    env = DrivingEnv(image_size=16)
+    env.reset(seed=5)
+    planner = PlannerSupervisor()
+    first = planner.act(None, [env, env])
+    assert first.tolist() == planner.act(None, [env, env]).tolist()
+    assert first[0] == first[1] and 0 <= first[0] < 5
+
+
+def test_driving_plugs_into_train_with_the_cnn():
+    pytest.importorskip("torch")
+    from dartil.learners import CNNClassifier
+
+    make = partial(gym.make, "dartil/Driving-v0", image_size=24, pixels_per_meter=1.0)
+    run = dartil.train(
+        make,
+        PlannerSupervisor(depth=2, hold=4),
+        CNNClassifier(epochs=2),
+        dartil.DART(0.5, estimation_rollouts=2),
+        iterations=1,
+        batch_size=2,
+        eval_rollouts=2,
+    )
+    assert run.data.observations.dtype == np.uint8
+    assert run.data.observations.shape[1:] == (24, 24)
+    assert run.history[-1].demonstrations == 3
+    assert 0 <= run.history[-1].surrogate_loss_rate <= 1
+
+
+def test_render_cli_writes_a_gif(tmp_path):
+    out = tmp_path / "rollout.gif"
+    dartil_script = str(Path(sys.executable).with_name("dartil"))
+    result = subprocess.run(
+        [dartil_script, "render", "driving", "--out", str(out), "--steps", "5"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 0, result.stderr
+    assert out.read_bytes()[:6] in (b"GIF89a", b"GIF87a")
+    from PIL import Image
+
+    with Image.open(out) as gif:
+        assert gif.n_frames == 6 and gif.size == (300, 300)
+
+
+@pytest.mark.slow
+def test_planner_drives_at_least_as_far_as_the_papers_supervisor():
+    env = DrivingEnv(observation="state")
+    planner = PlannerSupervisor()
+    steps = []
+    for seed in range(30):
+        env.reset(seed=seed)
+        survived = 0
+        while True:
+            _, reward, terminated, truncated, _ = env.step(planner.plan(env.cars))
+            survived += reward
+            if terminated or truncated:
+                break
+        steps.append(survived)
+    assert np.mean(steps) >= 70
