@@ -220,3 +220,13 @@ def test_planner_drives_at_least_as_far_as_the_papers_supervisor():
                 break
         steps.append(survived)
     assert np.mean(steps) >= 70
+
+
+def test_planner_prediction_of_other_cars_matches_the_dynamics():
+    from dartil.envs.driving.planner import _straight_ahead
+
+    cars = np.array([[3.0, 1.0, 0.2, 5.0, 1.5], [10.0, -2.0, 0.0, 5.0, 0.0]])
+    predicted, state = _straight_ahead(cars, 12), cars
+    for s in range(12):
+        state = bicycle_step(state, 0.0)
+        np.testing.assert_allclose(predicted[s], state, atol=1e-9)

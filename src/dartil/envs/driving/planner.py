@@ -26,7 +26,7 @@ from functools import lru_cache
 import gymnasium as gym
 import numpy as np
 
-from dartil.envs.driving.dynamics import DT, RHO, WHEELBASE, V, X, Y, bicycle_step
+from dartil.envs.driving.dynamics import DT, RHO, WHEELBASE, A, V, X, Y
 from dartil.envs.driving.geometry import rectangle_corners, rectangles_overlap
 from dartil.envs.driving.scene import (
     CAR_LENGTH,
@@ -53,6 +53,22 @@ def _relative_trajectories(depth: int, hold: int, speed: float):
     x = np.cumsum(speed * DT * np.cos(heading_before), axis=1)
     y = np.cumsum(speed * DT * np.sin(heading_before), axis=1)
     return sequences[:, 0], steering, x, y, heading_after
+
+
+def _straight_ahead(cars: np.ndarray, steps: int) -> np.ndarray:
+    """States ``(steps, C, 5)`` after 1..steps bicycle steps with zero steering.
+
+    The closed form of the Euler recursion: the heading stays, the speed grows by a dt per
+    step, so after s steps the car has moved dt (s v + a dt s (s - 1) / 2) along it.
+    """
+    s = np.arange(1, steps + 1, dtype=float)[:, None]
+    v, a = cars[None, :, V], cars[None, :, A]
+    travelled = DT * (s * v + a * DT * s * (s - 1) / 2)
+    predicted = np.broadcast_to(cars, (steps, *cars.shape)).copy()
+    predicted[..., X] += travelled * np.cos(cars[:, RHO])
+    predicted[..., Y] += travelled * np.sin(cars[:, RHO])
+    predicted[..., V] = v + a * DT * s
+    return predicted
 
 
 class PlannerSupervisor:
@@ -101,11 +117,7 @@ class PlannerSupervisor:
         corners = rectangle_corners(x, y, heading, CAR_LENGTH, CAR_WIDTH)  # (N, S, 4, 2)
         bad = off_road(corners)
         if len(others):
-            future, predicted = others, []
-            for _ in range(steps):
-                future = bicycle_step(future, 0.0)
-                predicted.append(future)
-            predicted = np.stack(predicted)  # (S, C, 5)
+            predicted = _straight_ahead(others, steps)  # (S, C, 5)
             near = (
                 np.hypot(
                     x[:, :, None] - predicted[None, :, :, X],
