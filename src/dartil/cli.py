@@ -18,22 +18,22 @@ from rich.console import Console
 from rich.table import Table
 
 from dartil.learners import LEARNERS, named_learner
-from dartil.methods import DART, BehaviorCloning, DAgger, FixedNoise, Method, Mixture
+from dartil.methods import Method
 
 METHODS = ("bc", "dagger", "mixture", "fixed", "dart")
 
 
 def _method(args: argparse.Namespace) -> Method:
-    if args.method == "bc":
-        return BehaviorCloning()
-    if args.method == "dagger":
-        return DAgger() if args.beta is None else DAgger(beta=args.beta)
-    if args.method == "mixture":
-        return Mixture(0.5 if args.beta is None else args.beta)
-    epsilon = 0.5 if args.epsilon is None else args.epsilon
-    if args.method == "fixed":
-        return FixedNoise(epsilon)
-    return DART(epsilon0=epsilon, estimation_rollouts=args.estimation_rollouts)
+    from dartil.experiments.specs import MethodSpec
+
+    noisy = args.method in ("fixed", "dart")
+    return MethodSpec(
+        label=args.method,
+        kind=args.method,
+        epsilon=(0.5 if args.epsilon is None else args.epsilon) if noisy else None,
+        beta=args.beta,
+        estimation_rollouts=args.estimation_rollouts,
+    ).build()
 
 
 def _env_arg(text: str) -> tuple[str, object]:
