@@ -230,3 +230,29 @@ def test_planner_prediction_of_other_cars_matches_the_dynamics():
     for s in range(12):
         state = bicycle_step(state, 0.0)
         np.testing.assert_allclose(predicted[s], state, atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", [0, 3, 11])
+def test_planner_crash_steps_match_a_brute_force_simulation(seed):
+    """Every searched sequence, simulated step by step with the env's own crash rule."""
+    import itertools
+
+    from dartil.envs.driving.scene import STEERING
+
+    env = DrivingEnv(image_size=16, observation="state")
+    env.reset(seed=seed)
+    planner = PlannerSupervisor(depth=3, hold=5)
+    for _ in range(25):  # drive into traffic first
+        env.step(planner.plan(env.cars))
+    start = env.cars.copy()
+    _, crash_steps, _ = planner.costs(start)
+    for index, sequence in enumerate(itertools.product(range(5), repeat=3)):
+        cars, expected = start.copy(), 15
+        for step, action in enumerate(np.repeat(sequence, 5)):
+            steering = np.zeros(len(cars))
+            steering[0] = STEERING[action]
+            cars = bicycle_step(cars, steering)
+            if crashed(cars)[0]:
+                expected = step
+                break
+        assert crash_steps[index] == expected, sequence

@@ -17,8 +17,10 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from dartil.backends import CollectionError
 from dartil.learners import LEARNERS, named_learner
 from dartil.methods import Method
+from dartil.rollout import RolloutError
 
 METHODS = ("bc", "dagger", "mixture", "fixed", "dart")
 
@@ -56,6 +58,25 @@ def _positive(text: str) -> int:
     return value
 
 
+def _add_collection(parser: argparse.ArgumentParser) -> None:
+    """The flags of every command that collects rollouts."""
+    group = parser.add_argument_group("collection (never changes the results)")
+    group.add_argument(
+        "--backend",
+        choices=("serial", "processes", "ray"),
+        default="serial",
+        help="where rollouts run (default serial)",
+    )
+    group.add_argument("--workers", type=_positive, help="worker processes or Ray actors")
+    group.add_argument(
+        "--address", help="with --backend ray: 'auto' or ray://host:port (default: a local Ray)"
+    )
+
+
+def _collection(args: argparse.Namespace) -> dict:
+    return {"backend": args.backend, "workers": args.workers, "address": args.address}
+
+
 def _add_budget(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--iterations", type=_positive, default=6, help="N (default 6)")
     parser.add_argument("--batch-size", type=_positive, default=20, help="M (default 20)")
@@ -64,6 +85,7 @@ def _add_budget(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--learner", choices=sorted(LEARNERS), default="linear-svc")
     parser.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
+    _add_collection(parser)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -98,6 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="fig1: add DAgger with beta^n for beta in 0.1..0.9 (the paper's grid search)",
     )
+    _add_collection(reproduce)
 
     render = commands.add_parser("render", help="write a GIF of a supervisor rollout")
     render.add_argument("env", choices=("driving", "gridworld"), help="which simulator")
@@ -169,6 +192,7 @@ def _compare(args: argparse.Namespace, console: Console) -> int:
             eval_rollouts=args.eval_rollouts,
             seed=args.seed,
             on_cell=lambda: bar.advance(task),
+            **_collection(args),
         )
     summary = summarise(frame)
     title = (
@@ -245,6 +269,7 @@ def _reproduce(args: argparse.Namespace, console: Console) -> int:
                 resume=args.resume,
                 scale=args.scale or ("quick" if spec.name in FIGURES else "custom"),
                 on_progress=partial(_update_bar, bar, task),
+                **_collection(args),
             )
         summary = final_summary(frame).set_index("method")
         for panel in spec.panels:
@@ -290,6 +315,7 @@ def _train(args: argparse.Namespace, console: Console) -> int:
         eval_rollouts=args.eval_rollouts,
         seed=args.seed,
         progress=console.is_terminal,
+        **_collection(args),
     )
     _print_frame(
         console,
@@ -372,7 +398,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "render":
             return _render(args, console)
         return _train(args, console)
-    except (ValueError, TypeError, FileExistsError) as error:
+    except (
+        ValueError,
+        TypeError,
+        FileExistsError,
+        ConnectionError,
+        CollectionError,
+        RolloutError,
+    ) as error:
         print(f"dartil: error: {error}", file=sys.stderr)
         return 2
 

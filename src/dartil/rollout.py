@@ -28,7 +28,7 @@ from dartil.methods import Behaviour
 from dartil.noise import choose_supervisor, perturb
 from dartil.supervisors import Supervisor
 
-__all__ = ["Actor", "Purpose", "RolloutBatch", "collect", "episode_seeds"]
+__all__ = ["Actor", "Purpose", "RolloutBatch", "RolloutError", "collect", "episode_seeds", "merge"]
 
 
 class Actor(enum.IntEnum):
@@ -81,6 +81,39 @@ class RolloutBatch:
     @property
     def n_episodes(self) -> int:
         return len(self.returns)
+
+
+class RolloutError(RuntimeError):
+    """A supervisor, learner or env raised while collecting; names the episode.
+
+    It carries only a message (the original exception's type, text and traceback), so it
+    crosses process and Ray boundaries intact.
+    """
+
+
+def _culprit(call, observations: np.ndarray, envs: Sequence[gym.Env], episodes) -> int | None:
+    """The first episode on which ``call`` raises alone (None if none does)."""
+    for i, env in enumerate(envs):
+        try:
+            call(observations[i : i + 1], [env])
+        except Exception:
+            return int(episodes[i])
+    return None
+
+
+def _ask(who: str, call, observations, envs, episodes, t: int):
+    """``call(observations, envs)``, turning an exception into a RolloutError naming its episode."""
+    try:
+        return call(observations, envs)
+    except Exception as error:
+        import traceback
+
+        culprit = _culprit(call, observations, envs, episodes)
+        where = f"episode {culprit}" if culprit is not None else f"episodes {list(episodes)}"
+        raise RolloutError(
+            f"the {who} raised {type(error).__name__}: {error} at step {t} of {where}\n"
+            + "".join(traceback.format_exception(error))
+        ) from error
 
 
 def _check_actions(actions: Any, n_active: int, n_actions: int, who: str, episodes) -> np.ndarray:
@@ -172,7 +205,7 @@ def collect(
     for t in range(horizon):
         active_envs = [envs[i] for i in active]
         labels = _check_actions(
-            supervisor.act(current, active_envs),
+            _ask("supervisor", supervisor.act, current, active_envs, active + episode_offset, t),
             len(active),
             n_actions,
             "supervisor",
@@ -185,7 +218,14 @@ def collect(
         if query_learner:
             # Simulator observations need no finiteness scan (a third of a small predict).
             with sklearn.config_context(assume_finite=True):
-                raw = learner.predict(as_features(current))
+                raw = _ask(
+                    "learner",
+                    lambda obs, _envs: learner.predict(as_features(obs)),
+                    current,
+                    active_envs,
+                    active + episode_offset,
+                    t,
+                )
             predicted = _check_actions(
                 raw,
                 len(active),
@@ -205,7 +245,13 @@ def collect(
 
         next_observations, still_active = [], []
         for env, i, action in zip(active_envs, active, executed, strict=True):
-            obs, reward, terminated, truncated, _ = env.step(int(action))
+            try:
+                obs, reward, terminated, truncated, _ = env.step(int(action))
+            except Exception as error:
+                raise RolloutError(
+                    f"the env raised {type(error).__name__}: {error} at step {t} of episode "
+                    f"{i + episode_offset}"
+                ) from error
             returns[i] += reward
             lengths[i] += 1
             if not (terminated or truncated):
@@ -230,4 +276,36 @@ def collect(
         returns=returns,
         lengths=lengths,
         losses=losses,
+    )
+
+
+def merge(batches: Sequence[RolloutBatch]) -> RolloutBatch:
+    """One batch from consecutive chunks of a batch, in the order one :func:`collect` gives.
+
+    The chunks hold consecutive episodes (their indices counted from 0 in each chunk);
+    the steps are re-ordered time-major, episodes ascending within a step, which is
+    exactly the order of a single lockstep batch. So how episodes were split across
+    workers never shows in the data.
+    """
+    if len(batches) == 1:
+        return batches[0]
+    offsets = np.cumsum([0] + [b.n_episodes for b in batches[:-1]])
+    episodes = np.concatenate([b.episodes + o for b, o in zip(batches, offsets, strict=True)])
+    steps = np.concatenate([b.steps for b in batches])
+    order = np.lexsort((episodes, steps))
+
+    def steps_of(name: str) -> np.ndarray:
+        return np.concatenate([getattr(b, name) for b in batches])[order]
+
+    recorded = batches[0].observations is not None
+    return RolloutBatch(
+        observations=steps_of("observations") if recorded else None,
+        labels=steps_of("labels"),
+        actions=steps_of("actions"),
+        actors=steps_of("actors"),
+        episodes=episodes[order],
+        steps=steps[order],
+        returns=np.concatenate([b.returns for b in batches]),
+        lengths=np.concatenate([b.lengths for b in batches]),
+        losses=np.concatenate([b.losses for b in batches]),
     )

@@ -24,10 +24,11 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from dartil.backends import Backend, make_backend
 from dartil.data import Dataset
 from dartil.learners import check_learner, fit_learner
 from dartil.methods import Behaviour, Method, SurrogateEstimate
-from dartil.rollout import Purpose, RolloutBatch, collect, episode_seeds
+from dartil.rollout import Purpose, RolloutBatch, episode_seeds
 from dartil.supervisors import Supervisor, as_supervisor
 
 __all__ = ["IterationRecord", "Run", "horizon_of", "make_env_factory", "train"]
@@ -122,23 +123,6 @@ def _check_count(name: str, value: Any, minimum: int = 1) -> int:
     return int(value)
 
 
-class _EnvPool:
-    """Environments made once and reused by every batch of a run."""
-
-    def __init__(self, factory: Callable[[], gym.Env], first: gym.Env) -> None:
-        self.factory = factory
-        self.envs = [first]
-
-    def take(self, count: int) -> list[gym.Env]:
-        while len(self.envs) < count:
-            self.envs.append(self.factory())
-        return self.envs[:count]
-
-    def close(self) -> None:
-        for env in self.envs:
-            env.close()
-
-
 def train(
     env: str | Callable[[], gym.Env],
     supervisor: Supervisor | Callable,
@@ -151,6 +135,9 @@ def train(
     seed: int = 0,
     initial_demonstrations: int = 1,
     progress: bool = False,
+    backend: str | Backend = "serial",
+    workers: int | None = None,
+    address: str | None = None,
 ) -> Run:
     """Train ``learner`` to imitate ``supervisor`` with ``method``.
 
@@ -167,6 +154,11 @@ def train(
         seed: the root seed; every episode's seed derives from it (:mod:`dartil.rollout`).
         initial_demonstrations: the rollouts of iteration 0 (the paper uses 1).
         progress: show a progress bar over the iterations.
+        backend: where rollouts run: ``"serial"``, ``"processes"`` or ``"ray"`` (or a
+            :class:`dartil.backends.Backend`); the results are the same for each.
+        workers: worker processes or Ray actors (default: the CPU count).
+        address: with ``backend="ray"``: None starts a local Ray, ``"auto"`` or
+            ``"ray://host:port"`` joins a cluster.
 
     Returns:
         A :class:`Run` with ``history`` (N + 1 records), the final ``learner`` and ``data``.
@@ -201,20 +193,20 @@ def train(
         )
     n_actions = int(probe.action_space.n)
     horizon = horizon_of(probe)
-    pool = _EnvPool(factory, probe)
+    probe.close()
+    collector = make_backend(backend, workers, address)
+    collector.start(factory, supervisor)
 
     def rollouts(
         iteration: int, purpose: Purpose, count: int, behaviour: Behaviour, policy, record: bool
     ) -> RolloutBatch:
-        return collect(
-            pool.take(count),
+        return collector.rollouts(
             episode_seeds(seed, iteration, purpose, count),
-            supervisor,
-            policy,
             behaviour,
+            policy,
+            record=record,
             horizon=horizon,
             n_actions=n_actions,
-            record=record,
         )
 
     try:
@@ -284,7 +276,7 @@ def train(
                 previous = behaviour
                 advance()
     finally:
-        pool.close()
+        collector.close()
     return Run(history, fitted, dataset, supervisor_return, method, seed)
 
 

@@ -41,8 +41,12 @@ def gridworld_comparison(
     eval_rollouts: int = 20,
     seed: int = 0,
     on_cell: Callable[[], None] | None = None,
+    **collection,
 ):
-    """Run every method on every layout; a pandas DataFrame, one row per iteration."""
+    """Run every method on every layout; a pandas DataFrame, one row per iteration.
+
+    ``collection`` (``backend``, ``workers``, ``address``) goes to :func:`dartil.train`.
+    """
     import pandas as pd
 
     rows = []
@@ -59,6 +63,7 @@ def gridworld_comparison(
                 batch_size=batch_size,
                 eval_rollouts=eval_rollouts,
                 seed=seed,
+                **collection,
             )
             rows += [
                 {"layout": int(layout), "method": method.name, **asdict(record)}

@@ -54,7 +54,11 @@ def cell_name(panel: int, method: int, environment: int) -> str:
 
 
 def _run_environment(
-    spec: FigureSpec, environment: int, cells: list[tuple[int, int]], cell_dir: Path
+    spec: FigureSpec,
+    environment: int,
+    cells: list[tuple[int, int]],
+    cell_dir: Path,
+    collection: dict | None = None,
 ) -> int:
     """Run the given cells of one environment (value iteration once), writing each."""
     import pandas as pd
@@ -73,6 +77,7 @@ def _run_environment(
             batch_size=panel.batch_size,
             eval_rollouts=spec.eval_rollouts,
             seed=spec.seed + environment,
+            **(collection or {}),
         )
         rows = []
         for record in run.history:
@@ -125,6 +130,9 @@ def run_figure(
     resume: bool = False,
     scale: str = "custom",
     on_progress: Callable[[int, int], None] | None = None,
+    backend: str = "serial",
+    workers: int | None = None,
+    address: str | None = None,
 ):
     """Run every cell of ``spec`` under ``out/<figure>/``; the tidy results DataFrame.
 
@@ -135,6 +143,8 @@ def run_figure(
         resume: finish a run already started in that directory.
         scale: recorded in ``meta.json``.
         on_progress: called as ``on_progress(done, total)`` in cells.
+        backend, workers, address: where each cell's rollouts run (see
+            :mod:`dartil.backends`); they never change the results.
     """
     import pandas as pd
 
@@ -158,15 +168,16 @@ def run_figure(
     done = len(all_cells) - sum(len(c) for c in todo.values())
     if on_progress:
         on_progress(done, len(all_cells))
+    collection = {"backend": backend, "workers": workers, "address": address}
     if jobs == 1:
         for environment, cells in todo.items():
-            done += _run_environment(spec, environment, cells, cell_dir)
+            done += _run_environment(spec, environment, cells, cell_dir, collection)
             if on_progress:
                 on_progress(done, len(all_cells))
     elif todo:
         with ProcessPoolExecutor(max_workers=jobs) as pool:
             futures = [
-                pool.submit(_run_environment, spec, environment, cells, cell_dir)
+                pool.submit(_run_environment, spec, environment, cells, cell_dir, collection)
                 for environment, cells in todo.items()
             ]
             for future in as_completed(futures):

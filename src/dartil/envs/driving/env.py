@@ -88,7 +88,7 @@ class DrivingEnv(gym.Env):
 
     def _observation(self) -> np.ndarray:
         if self.observation_mode == "image":
-            return GRAY[self.renderer.labels(self.cars)]
+            return self.renderer.draw(self.cars, GRAY)
         state = self.cars.copy()
         state[1:, X] -= state[0, X]
         return state.ravel().astype(np.float32)
@@ -118,5 +118,5 @@ class DrivingEnv(gym.Env):
 
     def render(self) -> np.ndarray | None:
         if self.render_mode == "rgb_array":
-            return RGB[self.renderer.labels(self.cars)]
+            return self.renderer.draw(self.cars, RGB)
         return None

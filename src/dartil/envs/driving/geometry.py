@@ -42,7 +42,9 @@ def rectangles_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """
     a, b = np.broadcast_arrays(np.asarray(a, float), np.asarray(b, float))
     axes = np.concatenate([_edge_normals(a), _edge_normals(b)], axis=-2)  # (..., 4, 2)
-    project_a = np.einsum("...kd,...cd->...kc", axes, a)  # (..., 4 axes, 4 corners)
-    project_b = np.einsum("...kd,...cd->...kc", axes, b)
+    # Projections (..., 4 axes, 4 corners); written out, faster than einsum at this size.
+    ax, ay = axes[..., :, 0, None], axes[..., :, 1, None]
+    project_a = ax * a[..., None, :, 0] + ay * a[..., None, :, 1]
+    project_b = ax * b[..., None, :, 0] + ay * b[..., None, :, 1]
     separated = (project_a.max(-1) < project_b.min(-1)) | (project_b.max(-1) < project_a.min(-1))
     return ~separated.any(axis=-1)

@@ -44,15 +44,28 @@ _REACH = float(np.hypot(CAR_LENGTH, CAR_WIDTH))  # centres further apart cannot 
 
 @lru_cache(maxsize=32)
 def _relative_trajectories(depth: int, hold: int, speed: float):
-    """Per sequence: first action, steering, and poses relative to a car at the origin."""
-    sequences = np.array(list(itertools.product(range(len(STEERING)), repeat=depth)))
+    """Per sequence: first action, steering, and poses relative to a car at the origin.
+
+    Also the poses that are distinct: sequences sharing their first k actions share
+    their first k * hold poses, so of the N x S poses only ``representatives`` (flat
+    indices) need crash tests; ``gather`` maps every (sequence, step) to its position
+    among them.
+    """
+    n_actions = len(STEERING)
+    sequences = np.array(list(itertools.product(range(n_actions), repeat=depth)))
     steering = STEERING[np.repeat(sequences, hold, axis=1)]  # (N, S)
     yaw = speed / WHEELBASE * np.tan(steering) * DT
     heading_after = np.cumsum(yaw, axis=1)
     heading_before = heading_after - yaw  # the Euler step moves along the old heading
     x = np.cumsum(speed * DT * np.cos(heading_before), axis=1)
     y = np.cumsum(speed * DT * np.sin(heading_before), axis=1)
-    return sequences[:, 0], steering, x, y, heading_after
+    n, steps = steering.shape
+    # Sequence n's pose at step s equals that of the first sequence with its prefix.
+    group = n_actions ** (depth - 1 - np.arange(steps) // hold)  # (S,)
+    owner = np.arange(n)[:, None] // group[None, :] * group[None, :]  # (N, S)
+    flat_owner = owner * steps + np.arange(steps)[None, :]
+    representatives, gather = np.unique(flat_owner, return_inverse=True)
+    return sequences[:, 0], steering, x, y, heading_after, representatives, gather.reshape(n, steps)
 
 
 def _straight_ahead(cars: np.ndarray, steps: int) -> np.ndarray:
@@ -103,34 +116,39 @@ class PlannerSupervisor:
     def act(self, observations: np.ndarray, envs: Sequence[gym.Env]) -> np.ndarray:
         return np.array([self.plan(env.unwrapped.cars) for env in envs], dtype=np.int64)
 
-    def costs(self, cars: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(first action, cost) of every searched sequence from car states ``cars``."""
+    def costs(self, cars: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(first action, crash step, cost) of every searched sequence from ``cars``.
+
+        The crash step is the index of the first simulated step that ends in a crash
+        (``depth * hold`` for none).
+        """
         ego, others = cars[0], cars[1:]
-        first, steering, rel_x, rel_y, rel_heading = _relative_trajectories(
-            self.depth, self.hold, float(ego[V])
+        first, steering, rel_x, rel_y, rel_heading, representatives, gather = (
+            _relative_trajectories(self.depth, self.hold, float(ego[V]))
         )
         steps = steering.shape[1]
         cos, sin = np.cos(ego[RHO]), np.sin(ego[RHO])
         x = ego[X] + cos * rel_x - sin * rel_y
         y = ego[Y] + sin * rel_x + cos * rel_y
         heading = ego[RHO] + rel_heading
-        corners = rectangle_corners(x, y, heading, CAR_LENGTH, CAR_WIDTH)  # (N, S, 4, 2)
+        # Crash tests on the distinct poses only.
+        px, py = x.ravel()[representatives], y.ravel()[representatives]
+        corners = rectangle_corners(px, py, heading.ravel()[representatives], CAR_LENGTH, CAR_WIDTH)
         bad = off_road(corners)
         if len(others):
             predicted = _straight_ahead(others, steps)  # (S, C, 5)
-            near = (
-                np.hypot(
-                    x[:, :, None] - predicted[None, :, :, X],
-                    y[:, :, None] - predicted[None, :, :, Y],
-                )
-                <= _REACH
-            )  # (N, S, C)
-            if near.any():
-                n, s, c = np.nonzero(near)
-                hits = rectangles_overlap(corners[n, s], car_corners(predicted[s, c]))
-                collision = np.zeros_like(bad)
-                collision[n[hits], s[hits]] = True
-                bad |= collision
+            step = representatives % steps
+            distance = np.hypot(
+                px[:, None] - predicted[step, :, X], py[:, None] - predicted[step, :, Y]
+            )  # (U, C)
+            # Closer than the inscribed discs' radii (W/2 each): certainly touching.
+            bad |= (distance <= CAR_WIDTH).any(axis=1)
+            unsure = (distance > CAR_WIDTH) & (distance <= _REACH)
+            if unsure.any():
+                u, c = np.nonzero(unsure)
+                hits = rectangles_overlap(corners[u], car_corners(predicted[step[u], c]))
+                bad[u[hits]] = True
+        bad = bad[gather]  # (N, S)
         crash_step = np.where(bad.any(axis=1), bad.argmax(axis=1), steps)
         alive = np.arange(steps)[None, :] < crash_step[:, None]
         cost = (
@@ -139,11 +157,11 @@ class PlannerSupervisor:
             + self.heading_weight * np.sum(alive * heading**2, axis=1)
             + self.steering_weight * np.abs(steering).sum(axis=1)
         )
-        return first, cost
+        return first, crash_step, cost
 
     def plan(self, cars: np.ndarray) -> int:
         """The action to take now: the first of the cheapest sequence."""
-        first, cost = self.costs(np.asarray(cars, dtype=float))
+        first, _, cost = self.costs(np.asarray(cars, dtype=float))
         return int(first[np.argmin(cost)])
 
     def __repr__(self) -> str:

@@ -18,7 +18,7 @@ import math
 import numpy as np
 
 from dartil.envs.driving.dynamics import RHO, X, Y
-from dartil.envs.driving.scene import CAR_LENGTH, CAR_WIDTH, ROAD_WIDTH, car_corners
+from dartil.envs.driving.scene import CAR_LENGTH, CAR_WIDTH, ROAD_WIDTH
 
 __all__ = ["GRAY", "RGB", "Renderer"]
 
@@ -49,32 +49,42 @@ class Renderer:
 
     def labels(self, cars: np.ndarray) -> np.ndarray:
         """The label image ``(size, size)`` uint8 of car states ``(1 + n, 5)`` (ego first)."""
+        return self.draw(cars, np.arange(len(GRAY), dtype=np.uint8))
+
+    def draw(self, cars: np.ndarray, palette: np.ndarray) -> np.ndarray:
+        """The image of car states ``(1 + n, 5)`` (ego first), each label coloured by
+        ``palette`` (:data:`GRAY` gives ``(size, size)``, :data:`RGB` ``(size, size, 3)``).
+        """
         ego_x, ego_y = cars[0, X], cars[0, Y]
         distance = np.abs(ego_y + self._dy)
         half = ROAD_WIDTH / 2
         row = np.where(
             distance <= half - EDGE_WIDTH, ROAD, np.where(distance <= half, EDGE, OFF_ROAD)
         )
-        image = np.repeat(row.astype(np.uint8)[:, None], self.size, axis=1)
+        colours = palette[row]  # one colour per row: the road depends on y alone
+        image = np.repeat(colours[:, None], self.size, axis=1)
         # The others first, so that the ego car is drawn on top.
         for index in [*range(1, len(cars)), 0]:
             label = EGO if index == 0 else (OTHER if index % 2 else OTHER_ALT)
-            self._draw_car(image, cars[index], ego_x, ego_y, label)
+            self._draw_car(image, cars[index], ego_x, ego_y, palette[label])
         return image
 
-    def _draw_car(self, image: np.ndarray, car: np.ndarray, ego_x, ego_y, label: int) -> None:
+    def _draw_car(self, image: np.ndarray, car: np.ndarray, ego_x, ego_y, colour) -> None:
         ppm, centre = self.pixels_per_meter, self.size / 2 - 0.5
-        corners = car_corners(car)
-        columns = (corners[:, 0] - ego_x) * ppm + centre
-        rows = -(corners[:, 1] - ego_y) * ppm + centre
-        c0, c1 = max(0, math.floor(columns.min())), min(self.size, math.ceil(columns.max()) + 1)
-        r0, r1 = max(0, math.floor(rows.min())), min(self.size, math.ceil(rows.max()) + 1)
+        cos, sin = math.cos(car[RHO]), math.sin(car[RHO])
+        # Half extents of the rotated rectangle's axis-aligned bounding box, metres.
+        reach_x = abs(cos) * CAR_LENGTH / 2 + abs(sin) * CAR_WIDTH / 2
+        reach_y = abs(sin) * CAR_LENGTH / 2 + abs(cos) * CAR_WIDTH / 2
+        column, row = (car[X] - ego_x) * ppm + centre, -(car[Y] - ego_y) * ppm + centre
+        c0 = max(0, math.floor(column - reach_x * ppm))
+        c1 = min(self.size, math.ceil(column + reach_x * ppm) + 1)
+        r0 = max(0, math.floor(row - reach_y * ppm))
+        r1 = min(self.size, math.ceil(row + reach_y * ppm) + 1)
         if c0 >= c1 or r0 >= r1:
             return  # entirely outside the view
         dx = (ego_x + self._dx[c0:c1])[None, :] - car[X]
         dy = (ego_y + self._dy[r0:r1])[:, None] - car[Y]
-        cos, sin = math.cos(car[RHO]), math.sin(car[RHO])
         along = dx * cos + dy * sin
-        across = -dx * sin + dy * cos
+        across = dy * cos - dx * sin
         inside = (np.abs(along) <= CAR_LENGTH / 2) & (np.abs(across) <= CAR_WIDTH / 2)
-        image[r0:r1, c0:c1][inside] = label
+        image[r0:r1, c0:c1][inside] = colour

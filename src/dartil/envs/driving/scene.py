@@ -52,10 +52,12 @@ def off_road(corners: np.ndarray, road_width: float = ROAD_WIDTH) -> np.ndarray:
 
 def crashed(cars: np.ndarray) -> tuple[bool, str | None]:
     """Whether the ego car (row 0 of ``cars``) has crashed, and how."""
-    corners = car_corners(cars)
-    if off_road(corners[0]):
+    ego = car_corners(cars[0])
+    if off_road(ego):
         return True, "off road"
-    if len(cars) > 1 and rectangles_overlap(corners[0], corners[1:]).any():
+    # Only cars whose centres are within a car's diagonal can touch the ego car.
+    near = cars[1:][np.hypot(*(cars[1:, :2] - cars[0, :2]).T) <= np.hypot(CAR_LENGTH, CAR_WIDTH)]
+    if len(near) and rectangles_overlap(ego, car_corners(near)).any():
         return True, "collision"
     return False, None
 

@@ -1,0 +1,352 @@
+"""Where rollouts run: in this process, in local worker processes, or on a Ray cluster.
+
+One interface, three backends, identical results. :func:`dartil.train` asks its backend
+for a batch of episodes, given their seeds (:func:`dartil.rollout.episode_seeds`), the
+behaviour and the current learner. A backend splits the episodes into a few contiguous
+chunks (one per worker), each worker rolls its chunk out in lockstep with the env pool
+and supervisor it built once at start-up, and the chunks are merged back into the order
+one lockstep batch gives (:func:`dartil.rollout.merge`). Since every episode depends only
+on its own seed, the backend and the number of workers never change a result.
+
+* ``serial``: no extra services; the default.
+* ``processes``: a local pool of ``workers`` processes. The learner is pickled once per
+  call and sent with each worker's chunk. A worker that dies (killed, out of memory) is
+  replaced and its chunk re-run; results are unchanged.
+* ``ray``: Ray actors (``pip install 'dartil[ray]'``). ``address=None`` starts a local Ray
+  with ``workers`` CPUs; ``"auto"`` or ``"ray://host:port"`` joins a running cluster. The
+  learner goes into the object store once per call (``ray.put``); all chunks are fetched
+  with one ``ray.get``. Actors that die are restarted by Ray and their tasks retried; if
+  the cluster itself is gone, a :class:`CollectionError` says so and the experiment can
+  be resumed with ``dartil reproduce ... --resume``.
+
+What scales is collection: rollouts are independent. Fitting the learner stays in the
+driver process, once per iteration.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from dartil.methods import Behaviour
+from dartil.rollout import RolloutBatch, collect, merge
+
+__all__ = [
+    "BACKENDS",
+    "Backend",
+    "CollectionError",
+    "ProcessBackend",
+    "RayBackend",
+    "SerialBackend",
+    "make_backend",
+]
+
+
+class CollectionError(RuntimeError):
+    """Rollouts could not be collected (the workers or the cluster are gone)."""
+
+
+class _Worker:
+    """What each worker keeps between calls: its envs and its supervisor."""
+
+    def __init__(self, factory: Callable[[], gym.Env], supervisor: Any) -> None:
+        self.factory = factory
+        self.supervisor = supervisor
+        self.envs: list[gym.Env] = []
+
+    def collect(
+        self,
+        seeds: Sequence[np.random.SeedSequence],
+        behaviour: Behaviour,
+        learner: Any | None,
+        record: bool,
+        horizon: int,
+        n_actions: int,
+        episode_offset: int,
+    ) -> RolloutBatch:
+        while len(self.envs) < len(seeds):
+            self.envs.append(self.factory())
+        return collect(
+            self.envs,
+            seeds,
+            self.supervisor,
+            learner,
+            behaviour,
+            horizon=horizon,
+            n_actions=n_actions,
+            record=record,
+            episode_offset=episode_offset,
+        )
+
+    def pid(self) -> int:
+        return os.getpid()
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def _chunks(count: int, parts: int) -> list[tuple[int, int]]:
+    """Split ``range(count)`` into at most ``parts`` contiguous (start, stop) chunks."""
+    parts = max(1, min(parts, count))
+    bounds = np.linspace(0, count, parts + 1).round().astype(int)
+    return [(int(a), int(b)) for a, b in itertools.pairwise(bounds) if b > a]
+
+
+def _check_workers(workers: int | None) -> int | None:
+    if workers is not None and (
+        isinstance(workers, bool) or not isinstance(workers, int) or workers < 1
+    ):
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    return workers
+
+
+class Backend(ABC):
+    """Runs batches of episodes; start it with the env factory and supervisor first."""
+
+    name = "backend"
+
+    def __init__(self, workers: int | None = None) -> None:
+        self.workers = _check_workers(workers) or 1
+
+    @abstractmethod
+    def start(self, factory: Callable[[], gym.Env], supervisor: Any) -> None:
+        """Build the workers (each makes its envs and keeps the supervisor)."""
+
+    @abstractmethod
+    def _run(self, learner, behaviour, record, horizon, n_actions, chunks) -> list[RolloutBatch]:
+        """Roll out ``chunks`` = [(seeds, episode offset)], one result per chunk."""
+
+    def rollouts(
+        self,
+        seeds: Sequence[np.random.SeedSequence],
+        behaviour: Behaviour,
+        learner: Any | None,
+        *,
+        record: bool,
+        horizon: int,
+        n_actions: int,
+    ) -> RolloutBatch:
+        """The episodes of ``seeds``, merged in lockstep order whatever the split."""
+        chunks = [(list(seeds[a:b]), a) for a, b in _chunks(len(seeds), self.workers)]
+        return merge(self._run(learner, behaviour, record, horizon, n_actions, chunks))
+
+    def close(self) -> None:  # noqa: B027 - a no-op for backends without resources
+        """Release the workers."""
+
+    def __enter__(self) -> Backend:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class SerialBackend(Backend):
+    """Everything in this process (one chunk, so one lockstep batch)."""
+
+    name = "serial"
+
+    def __init__(self, workers: int | None = None) -> None:
+        super().__init__(1)
+
+    def start(self, factory, supervisor) -> None:
+        self._worker = _Worker(factory, supervisor)
+
+    def _run(self, learner, behaviour, record, horizon, n_actions, chunks):
+        return [
+            self._worker.collect(seeds, behaviour, learner, record, horizon, n_actions, offset)
+            for seeds, offset in chunks
+        ]
+
+    def close(self) -> None:
+        if hasattr(self, "_worker"):
+            self._worker.close()
+
+
+# -- local processes ------------------------------------------------------------------------
+_PROCESS_WORKER: _Worker | None = None
+
+
+def _process_init(factory, supervisor) -> None:
+    global _PROCESS_WORKER
+    _PROCESS_WORKER = _Worker(factory, supervisor)
+
+
+def _process_collect(*args) -> RolloutBatch:
+    return _PROCESS_WORKER.collect(*args)
+
+
+def _process_pid(_: object = None) -> int:
+    return os.getpid()
+
+
+class ProcessBackend(Backend):
+    """A local pool of ``workers`` processes, each with its own envs and supervisor.
+
+    Args:
+        workers: processes (default: the machine's CPU count).
+        max_restarts: how many times a pool whose worker died is rebuilt per call.
+    """
+
+    name = "processes"
+
+    def __init__(self, workers: int | None = None, max_restarts: int = 3) -> None:
+        super().__init__(_check_workers(workers) or os.cpu_count() or 1)
+        self.max_restarts = max_restarts
+        self._pool: ProcessPoolExecutor | None = None
+
+    def start(self, factory, supervisor) -> None:
+        self._factory, self._supervisor = factory, supervisor
+        self._open()
+
+    def _open(self) -> None:
+        self._pool = ProcessPoolExecutor(
+            max_workers=self.workers,
+            initializer=_process_init,
+            initargs=(self._factory, self._supervisor),
+        )
+
+    def worker_pids(self) -> list[int]:
+        """The pids of the pool's live worker processes (started on first use)."""
+        if not self._pool._processes:
+            list(self._pool.map(_process_pid, range(self.workers)))
+        return sorted(self._pool._processes)
+
+    def _run(self, learner, behaviour, record, horizon, n_actions, chunks):
+        results: dict[int, RolloutBatch] = {}
+        for _ in range(self.max_restarts + 1):
+            futures = {
+                i: self._pool.submit(
+                    _process_collect, seeds, behaviour, learner, record, horizon, n_actions, offset
+                )
+                for i, (seeds, offset) in enumerate(chunks)
+                if i not in results
+            }
+            broken = False
+            for i, future in futures.items():
+                try:
+                    results[i] = future.result()
+                except BrokenProcessPool:
+                    broken = True  # a worker died: keep what finished, re-run the rest
+            if not broken:
+                return [results[i] for i in range(len(chunks))]
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._open()
+        raise CollectionError(
+            f"worker processes kept dying: {self.max_restarts} pools were rebuilt and "
+            f"{len(chunks) - len(results)} chunk(s) still did not finish"
+        )
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+
+# -- Ray ------------------------------------------------------------------------------------
+def _ray():
+    try:
+        import ray
+    except ImportError:
+        raise ImportError("backend='ray' needs Ray: pip install 'dartil[ray]'") from None
+    return ray
+
+
+class RayBackend(Backend):
+    """Ray actors, one per worker, each with its own envs and supervisor.
+
+    Args:
+        workers: actors (default: the cluster's CPU count).
+        address: None starts a local Ray; ``"auto"`` or ``"ray://host:port"`` joins one.
+        max_restarts: how often Ray restarts a dead actor (its tasks are retried).
+    """
+
+    name = "ray"
+
+    def __init__(
+        self, workers: int | None = None, address: str | None = None, max_restarts: int = 3
+    ) -> None:
+        super().__init__(workers)
+        self._requested_workers = workers
+        self.address = address
+        self.max_restarts = max_restarts
+        self._actors: list[Any] = []
+
+    def start(self, factory, supervisor) -> None:
+        ray = _ray()
+        if not ray.is_initialized():
+            options = {"include_dashboard": False, "log_to_driver": False}
+            if self.address is None and self._requested_workers:
+                options["num_cpus"] = self._requested_workers
+            try:
+                ray.init(address=self.address, **options)
+            except Exception as error:
+                raise ConnectionError(
+                    f"could not reach a Ray cluster at address={self.address!r} "
+                    f"({type(error).__name__}: {error}); start one with `ray start --head`, "
+                    "or pass address=None for a local Ray"
+                ) from error
+        if self._requested_workers is None:
+            self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        actor = ray.remote(num_cpus=1, max_restarts=self.max_restarts, max_task_retries=-1)(_Worker)
+        self._actors = [actor.remote(factory, supervisor) for _ in range(self.workers)]
+
+    def worker_pids(self) -> list[int]:
+        ray = _ray()
+        return ray.get([a.pid.remote() for a in self._actors])
+
+    def _run(self, learner, behaviour, record, horizon, n_actions, chunks):
+        ray = _ray()
+        lost = (
+            "the Ray cluster lost the rollout workers ({}); finished work is kept: resume the "
+            "experiment (dartil reproduce ... --resume) once the cluster is back"
+        )
+        if not ray.is_initialized():
+            raise CollectionError(lost.format("Ray is no longer running in this process"))
+        try:
+            learner_ref = ray.put(learner)  # once per call, shared by every chunk
+            refs = [
+                actor.collect.remote(
+                    seeds, behaviour, learner_ref, record, horizon, n_actions, offset
+                )
+                for actor, (seeds, offset) in zip(self._actors, chunks, strict=False)
+            ]
+            return ray.get(refs)  # one get for all chunks
+        except ray.exceptions.RayTaskError as error:
+            raise error.as_instanceof_cause() from None  # e.g. a RolloutError from a worker
+        except Exception as error:  # dead actors, a lost head node, a failed submission
+            raise CollectionError(lost.format(f"{type(error).__name__}: {error}")) from error
+
+    def close(self) -> None:
+        ray = _ray()
+        if ray.is_initialized():  # (a lost cluster has nothing left to release)
+            for actor in self._actors:
+                ray.kill(actor)
+        self._actors = []
+
+
+#: The backends, by the name ``dartil.train(backend=...)`` and ``--backend`` take.
+BACKENDS = {"serial": SerialBackend, "processes": ProcessBackend, "ray": RayBackend}
+
+
+def make_backend(
+    backend: str | Backend = "serial", workers: int | None = None, address: str | None = None
+) -> Backend:
+    """A backend from its name (or the instance itself)."""
+    if isinstance(backend, Backend):
+        return backend
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {sorted(BACKENDS)}, got {backend!r}")
+    if address is not None and backend != "ray":
+        raise ValueError(f"address applies to backend='ray' only, got backend={backend!r}")
+    if backend == "ray":
+        return RayBackend(workers, address)
+    return BACKENDS[backend](workers)

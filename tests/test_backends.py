@@ -1,0 +1,255 @@
+"""Collection backends: identical results, worker faults, errors that name the episode."""
+
+import os
+import re
+import signal
+import threading
+import time
+from functools import partial
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from sklearn.svm import LinearSVC
+
+import dartil
+from dartil.backends import CollectionError, ProcessBackend, make_backend
+from dartil.rollout import RolloutError
+
+
+def _run(make_grid, supervisor, **kwargs):
+    return dartil.train(
+        make_grid,
+        supervisor,
+        LinearSVC(),
+        dartil.DART(0.5, estimation_rollouts=3),
+        iterations=2,
+        batch_size=5,
+        eval_rollouts=4,
+        **kwargs,
+    )
+
+
+def _same(a, b):
+    assert a.history == b.history
+    for name in ("observations", "labels", "actions", "actors", "episodes", "steps"):
+        np.testing.assert_array_equal(getattr(a.data, name), getattr(b.data, name))
+
+
+@pytest.fixture(scope="module")
+def serial_run(make_grid, grid_supervisor):
+    return _run(make_grid, grid_supervisor)
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3])
+def test_processes_give_the_serial_result(make_grid, grid_supervisor, serial_run, workers):
+    _same(serial_run, _run(make_grid, grid_supervisor, backend="processes", workers=workers))
+
+
+def test_driving_is_identical_across_backends():
+    from dartil.envs.driving import PlannerSupervisor
+
+    make = partial(gym.make, "dartil/Driving-v0", observation="state")
+
+    def run(**kwargs):
+        return dartil.train(
+            make,
+            PlannerSupervisor(depth=2, hold=4),
+            LinearSVC(),
+            dartil.DAgger(),
+            iterations=1,
+            batch_size=4,
+            eval_rollouts=3,
+            **kwargs,
+        )
+
+    _same(run(), run(backend="processes", workers=2))
+
+
+class SlowSupervisor:
+    """The grid supervisor, slowed down so that a test can kill a worker mid-iteration."""
+
+    def __init__(self, inner, delay):
+        self.inner, self.delay = inner, delay
+
+    def act(self, observations, envs):
+        time.sleep(self.delay)
+        return self.inner.act(observations, envs)
+
+    def expected_return(self, horizon):
+        return self.inner.expected_return(horizon)
+
+
+def test_a_killed_worker_changes_nothing(make_grid, grid_supervisor, serial_run):
+    backend = ProcessBackend(workers=2)
+    killed = []
+
+    def kill_one_worker():
+        time.sleep(1.0)  # inside the first iterations' collection
+        pid = backend.worker_pids()[0]
+        os.kill(pid, signal.SIGKILL)
+        killed.append(pid)
+
+    supervisor = SlowSupervisor(grid_supervisor, delay=0.002)
+    backend.start(make_grid, supervisor)
+    backend.worker_pids()  # the workers exist before the killer looks for them
+    killer = threading.Thread(target=kill_one_worker)
+    killer.start()
+    try:
+        run = _run(make_grid, supervisor, backend=backend)
+    finally:
+        killer.join()
+        backend.close()
+    assert killed, "the test did not kill a worker"
+    _same(serial_run, run)
+
+
+def _raise_on_start_plus_one(observations, envs):
+    """Raises for the episode whose agent first reaches the cell right of the start."""
+    for env in envs:
+        inner = env.unwrapped
+        if inner.s == inner.state_index(inner.start[0] + 1, inner.start[1]):
+            raise KeyError("no label for this state")
+    return np.full(len(envs), 1)  # always Right
+
+
+@pytest.mark.parametrize("backend", ["serial", "processes"])
+def test_exception_in_a_worker_surfaces_with_its_episode(make_grid, backend):
+    with pytest.raises(RolloutError) as raised:
+        dartil.train(
+            make_grid,
+            _raise_on_start_plus_one,
+            LinearSVC(),
+            dartil.BehaviorCloning(),
+            iterations=1,
+            batch_size=3,
+            initial_demonstrations=3,
+            backend=backend,
+            workers=2,
+        )
+    message = str(raised.value)
+    assert "supervisor raised KeyError: 'no label for this state'" in message
+    assert re.search(r"at step 1 of episode \d+\n", message), message
+    assert "Traceback" in message
+
+
+def test_bad_backend_arguments():
+    with pytest.raises(ValueError, match="backend must be one of"):
+        make_backend("threads")
+    with pytest.raises(ValueError, match="workers must be a positive integer, got 0"):
+        make_backend("processes", workers=0)
+    with pytest.raises(ValueError, match="address applies to backend='ray' only"):
+        make_backend("processes", address="auto")
+
+
+def test_processes_that_keep_dying_give_a_clear_error(make_grid, grid_supervisor):
+    def suicidal(observations, envs):
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    with pytest.raises(CollectionError, match="worker processes kept dying"):
+        dartil.train(
+            make_grid,
+            suicidal,
+            LinearSVC(),
+            dartil.BehaviorCloning(),
+            iterations=1,
+            batch_size=2,
+            backend="processes",
+            workers=2,
+        )
+
+
+# -- Ray ------------------------------------------------------------------------------------
+ray = pytest.importorskip("ray")
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    import sys
+
+    # Ray workers cannot import this test module: ship its supervisors by value.
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def test_ray_gives_the_serial_result(local_ray, make_grid, grid_supervisor, serial_run):
+    _same(serial_run, _run(make_grid, grid_supervisor, backend="ray", workers=2))
+
+
+def test_ray_surfaces_worker_exceptions(local_ray, make_grid):
+    with pytest.raises(RolloutError, match="supervisor raised KeyError"):
+        dartil.train(
+            make_grid,
+            _raise_on_start_plus_one,
+            LinearSVC(),
+            dartil.BehaviorCloning(),
+            iterations=1,
+            batch_size=3,
+            initial_demonstrations=3,
+            backend="ray",
+            workers=2,
+        )
+
+
+def test_a_killed_ray_actor_changes_nothing(local_ray, make_grid, grid_supervisor, serial_run):
+    from dartil.backends import RayBackend
+
+    backend = RayBackend(workers=2)
+    supervisor = SlowSupervisor(grid_supervisor, delay=0.002)
+    backend.start(make_grid, supervisor)
+    pids = backend.worker_pids()
+    killed = []
+
+    def kill_one_actor():
+        time.sleep(1.0)
+        os.kill(pids[0], signal.SIGKILL)
+        killed.append(pids[0])
+
+    killer = threading.Thread(target=kill_one_actor)
+    killer.start()
+    try:
+        run = _run(make_grid, supervisor, backend=backend)
+    finally:
+        killer.join()
+        backend.close()
+    assert killed
+    _same(serial_run, run)
+
+
+def test_a_lost_ray_cluster_gives_a_clear_error(local_ray, make_grid, grid_supervisor):
+    from dartil.backends import RayBackend
+    from dartil.methods import Behaviour
+    from dartil.rollout import Purpose, episode_seeds
+
+    backend = RayBackend(workers=2)
+    backend.start(make_grid, grid_supervisor)
+    ray.shutdown()  # the cluster goes away between two iterations
+    with pytest.raises(CollectionError, match=r"lost the rollout workers.*--resume"):
+        backend.rollouts(
+            episode_seeds(0, 0, Purpose.TRAIN, 4),
+            Behaviour(),
+            None,
+            record=True,
+            horizon=70,
+            n_actions=5,
+        )
+
+
+def test_bad_ray_address_gets_a_clear_error(make_grid, grid_supervisor):
+    if ray.is_initialized():
+        ray.shutdown()
+    with pytest.raises(
+        ConnectionError, match=r"could not reach a Ray cluster at address='ray://127\.0\.0\.1:1'"
+    ):
+        dartil.train(
+            make_grid,
+            grid_supervisor,
+            LinearSVC(),
+            dartil.BehaviorCloning(),
+            iterations=1,
+            batch_size=1,
+            backend="ray",
+            address="ray://127.0.0.1:1",
+        )
