@@ -13,6 +13,7 @@ import pytest
 from sklearn.svm import LinearSVC
 
 import dartil
+import dartil.learners
 from dartil.backends import CollectionError, ProcessBackend, make_backend
 from dartil.rollout import RolloutError
 
@@ -46,24 +47,34 @@ def test_processes_give_the_serial_result(make_grid, grid_supervisor, serial_run
     _same(serial_run, _run(make_grid, grid_supervisor, backend="processes", workers=workers))
 
 
-def test_driving_is_identical_across_backends():
+@pytest.mark.parametrize("observation", ["state", "image"])
+def test_driving_is_identical_across_backends(observation):
+    """Images (over 1 MiB a chunk) travel back through shared memory; nothing leaks."""
     from dartil.envs.driving import PlannerSupervisor
 
-    make = partial(gym.make, "dartil/Driving-v0", observation="state")
+    make = partial(gym.make, "dartil/Driving-v0", observation=observation, image_size=64)
+    learner = LinearSVC() if observation == "state" else dartil.learners.CNNClassifier(epochs=1)
 
     def run(**kwargs):
         return dartil.train(
             make,
             PlannerSupervisor(depth=2, hold=4),
-            LinearSVC(),
-            dartil.DAgger(),
+            learner,
+            dartil.BehaviorCloning(),
             iterations=1,
-            batch_size=4,
-            eval_rollouts=3,
+            batch_size=8,
+            eval_rollouts=2,
             **kwargs,
         )
 
-    _same(run(), run(backend="processes", workers=2))
+    before = set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
+    serial, parallel = run(), run(backend="processes", workers=2)
+    _same(serial, parallel)
+    if observation == "image":
+        assert parallel.data.observations.nbytes > 2 << 20
+        assert parallel.data.observations.dtype == np.uint8
+    if os.path.isdir("/dev/shm"):
+        assert set(os.listdir("/dev/shm")) <= before
 
 
 class SlowSupervisor:
@@ -133,6 +144,20 @@ def test_exception_in_a_worker_surfaces_with_its_episode(make_grid, backend):
     assert "Traceback" in message
 
 
+def test_unpicklable_supervisor_is_refused_clearly(make_grid):
+    with pytest.raises(TypeError, match="picklable"):
+        dartil.train(
+            make_grid,
+            lambda o, e: np.zeros(len(e), int),
+            LinearSVC(),
+            dartil.BehaviorCloning(),
+            iterations=1,
+            batch_size=1,
+            backend="processes",
+            workers=2,
+        )
+
+
 def test_bad_backend_arguments():
     with pytest.raises(ValueError, match="backend must be one of"):
         make_backend("threads")
@@ -142,10 +167,12 @@ def test_bad_backend_arguments():
         make_backend("processes", address="auto")
 
 
-def test_processes_that_keep_dying_give_a_clear_error(make_grid, grid_supervisor):
-    def suicidal(observations, envs):
-        os.kill(os.getpid(), signal.SIGKILL)
+def _suicidal(observations, envs):
+    os.kill(os.getpid(), signal.SIGKILL)
 
+
+def test_processes_that_keep_dying_give_a_clear_error(make_grid, grid_supervisor):
+    suicidal = _suicidal
     with pytest.raises(CollectionError, match="worker processes kept dying"):
         dartil.train(
             make_grid,
@@ -237,6 +264,7 @@ def test_a_lost_ray_cluster_gives_a_clear_error(local_ray, make_grid, grid_super
         )
 
 
+@pytest.mark.slow  # the Ray client waits about 30 s before it gives up
 def test_bad_ray_address_gets_a_clear_error(make_grid, grid_supervisor):
     if ray.is_initialized():
         ray.shutdown()

@@ -26,11 +26,15 @@ driver process, once per iteration.
 from __future__ import annotations
 
 import itertools
+import multiprocessing
 import os
+import pickle
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from multiprocessing import resource_tracker, shared_memory
 from typing import Any
 
 import gymnasium as gym
@@ -180,8 +184,48 @@ def _process_init(factory, supervisor) -> None:
     _PROCESS_WORKER = _Worker(factory, supervisor)
 
 
+_SHARED_MINIMUM = 1 << 20  # observation arrays from 1 MiB up travel through shared memory
+
+
+@dataclass(frozen=True)
+class _SharedArray:
+    """A numpy array left by a worker in a named shared-memory block."""
+
+    name: str
+    shape: tuple[int, ...]
+    dtype: str
+
+    @classmethod
+    def put(cls, array: np.ndarray) -> _SharedArray:
+        block = shared_memory.SharedMemory(create=True, size=max(array.nbytes, 1))
+        np.ndarray(array.shape, array.dtype, buffer=block.buf)[...] = array
+        # The driver unlinks the block; keep this worker's tracker from doing it too.
+        resource_tracker.unregister(block._name, "shared_memory")
+        block.close()
+        return cls(block.name, array.shape, array.dtype.str)
+
+    def take(self) -> np.ndarray:
+        block = shared_memory.SharedMemory(name=self.name)
+        try:
+            return np.ndarray(self.shape, np.dtype(self.dtype), buffer=block.buf).copy()
+        finally:
+            block.close()
+            block.unlink()
+
+
 def _process_collect(*args) -> RolloutBatch:
-    return _PROCESS_WORKER.collect(*args)
+    batch = _PROCESS_WORKER.collect(*args)
+    # Frames are most of a batch: one memcpy through shared memory instead of a pickle
+    # through the pipe.
+    if batch.observations is not None and batch.observations.nbytes >= _SHARED_MINIMUM:
+        batch.observations = _SharedArray.put(batch.observations)
+    return batch
+
+
+def _received(batch: RolloutBatch) -> RolloutBatch:
+    if isinstance(batch.observations, _SharedArray):
+        batch.observations = batch.observations.take()
+    return batch
 
 
 def _process_pid(_: object = None) -> int:
@@ -204,12 +248,23 @@ class ProcessBackend(Backend):
         self._pool: ProcessPoolExecutor | None = None
 
     def start(self, factory, supervisor) -> None:
+        try:
+            pickle.dumps((factory, supervisor))
+        except Exception as error:
+            raise TypeError(
+                "backend='processes' sends the env factory and the supervisor to its workers, "
+                f"so both must be picklable ({type(error).__name__}: {error}); use a "
+                "module-level function or functools.partial instead of a lambda or closure"
+            ) from None
         self._factory, self._supervisor = factory, supervisor
         self._open()
 
     def _open(self) -> None:
         self._pool = ProcessPoolExecutor(
             max_workers=self.workers,
+            # Not fork: a forked child of a process whose PyTorch (OpenMP) threads are
+            # running can deadlock. The forkserver forks from a clean interpreter.
+            mp_context=multiprocessing.get_context("forkserver"),
             initializer=_process_init,
             initargs=(self._factory, self._supervisor),
         )
@@ -233,7 +288,7 @@ class ProcessBackend(Backend):
             broken = False
             for i, future in futures.items():
                 try:
-                    results[i] = future.result()
+                    results[i] = _received(future.result())
                 except BrokenProcessPool:
                     broken = True  # a worker died: keep what finished, re-run the rest
             if not broken:
@@ -294,9 +349,14 @@ class RayBackend(Backend):
                     f"({type(error).__name__}: {error}); start one with `ray start --head`, "
                     "or pass address=None for a local Ray"
                 ) from error
+        cpus = float(ray.cluster_resources().get("CPU", 1))
         if self._requested_workers is None:
-            self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
-        actor = ray.remote(num_cpus=1, max_restarts=self.max_restarts, max_task_retries=-1)(_Worker)
+            self.workers = max(1, int(cpus))
+        # More actors than the cluster's CPUs would wait forever for a CPU each: share them.
+        per_actor = min(1.0, cpus / self.workers)
+        actor = ray.remote(num_cpus=per_actor, max_restarts=self.max_restarts, max_task_retries=-1)(
+            _Worker
+        )
         self._actors = [actor.remote(factory, supervisor) for _ in range(self.workers)]
 
     def worker_pids(self) -> list[int]:
