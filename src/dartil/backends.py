@@ -25,7 +25,6 @@ driver process, once per iteration.
 
 from __future__ import annotations
 
-import itertools
 import multiprocessing
 import os
 import pickle
@@ -74,7 +73,7 @@ class _Worker:
         record: bool,
         horizon: int,
         n_actions: int,
-        episode_offset: int,
+        episode_ids: np.ndarray,
     ) -> RolloutBatch:
         while len(self.envs) < len(seeds):
             self.envs.append(self.factory())
@@ -87,7 +86,7 @@ class _Worker:
             horizon=horizon,
             n_actions=n_actions,
             record=record,
-            episode_offset=episode_offset,
+            episode_ids=episode_ids,
         )
 
     def pid(self) -> int:
@@ -98,11 +97,14 @@ class _Worker:
             env.close()
 
 
-def _chunks(count: int, parts: int) -> list[tuple[int, int]]:
-    """Split ``range(count)`` into at most ``parts`` contiguous (start, stop) chunks."""
+def _chunks(count: int, parts: int) -> list[np.ndarray]:
+    """Deal episodes ``0 .. count - 1`` round-robin into at most ``parts`` chunks.
+
+    Dealing (not cutting into contiguous runs) spreads long and short episodes evenly, so
+    the workers finish together.
+    """
     parts = max(1, min(parts, count))
-    bounds = np.linspace(0, count, parts + 1).round().astype(int)
-    return [(int(a), int(b)) for a, b in itertools.pairwise(bounds) if b > a]
+    return [np.arange(k, count, parts) for k in range(parts)]
 
 
 def _check_workers(workers: int | None) -> int | None:
@@ -127,7 +129,7 @@ class Backend(ABC):
 
     @abstractmethod
     def _run(self, learner, behaviour, record, horizon, n_actions, chunks) -> list[RolloutBatch]:
-        """Roll out ``chunks`` = [(seeds, episode offset)], one result per chunk."""
+        """Roll out ``chunks`` = [(seeds, episode ids)], one result per chunk."""
 
     def rollouts(
         self,
@@ -140,8 +142,26 @@ class Backend(ABC):
         n_actions: int,
     ) -> RolloutBatch:
         """The episodes of ``seeds``, merged in lockstep order whatever the split."""
-        chunks = [(list(seeds[a:b]), a) for a, b in _chunks(len(seeds), self.workers)]
-        return merge(self._run(learner, behaviour, record, horizon, n_actions, chunks))
+        chunks = [([seeds[i] for i in ids], ids) for ids in _chunks(len(seeds), self.workers)]
+        results = self._run(learner, behaviour, record, horizon, n_actions, chunks)
+        merged = None
+        try:
+            merged = merge(results, [ids for _, ids in chunks])
+            if any(batch is merged for batch in results) and self._borrows():
+                merged.observations = np.array(merged.observations)  # own what it keeps
+            return merged
+        finally:
+            for batch in results:
+                if batch is not merged:
+                    batch.observations = None  # drop views into shared memory first
+            self._release()
+
+    def _borrows(self) -> bool:
+        """Whether the last call's results point into memory that :meth:`_release` frees."""
+        return False
+
+    def _release(self) -> None:  # noqa: B027 - only the processes backend holds blocks
+        """Free what the last call's results borrowed."""
 
     def close(self) -> None:  # noqa: B027 - a no-op for backends without resources
         """Release the workers."""
@@ -166,8 +186,8 @@ class SerialBackend(Backend):
 
     def _run(self, learner, behaviour, record, horizon, n_actions, chunks):
         return [
-            self._worker.collect(seeds, behaviour, learner, record, horizon, n_actions, offset)
-            for seeds, offset in chunks
+            self._worker.collect(seeds, behaviour, learner, record, horizon, n_actions, ids)
+            for seeds, ids in chunks
         ]
 
     def close(self) -> None:
@@ -204,13 +224,10 @@ class _SharedArray:
         block.close()
         return cls(block.name, array.shape, array.dtype.str)
 
-    def take(self) -> np.ndarray:
+    def open(self) -> tuple[np.ndarray, shared_memory.SharedMemory]:
+        """A view of the array, and its block: close and unlink it once the view is gone."""
         block = shared_memory.SharedMemory(name=self.name)
-        try:
-            return np.ndarray(self.shape, np.dtype(self.dtype), buffer=block.buf).copy()
-        finally:
-            block.close()
-            block.unlink()
+        return np.ndarray(self.shape, np.dtype(self.dtype), buffer=block.buf), block
 
 
 def _process_collect(*args) -> RolloutBatch:
@@ -222,9 +239,10 @@ def _process_collect(*args) -> RolloutBatch:
     return batch
 
 
-def _received(batch: RolloutBatch) -> RolloutBatch:
+def _received(batch: RolloutBatch, blocks: list) -> RolloutBatch:
     if isinstance(batch.observations, _SharedArray):
-        batch.observations = batch.observations.take()
+        batch.observations, block = batch.observations.open()
+        blocks.append(block)  # freed once the chunks are merged
     return batch
 
 
@@ -246,6 +264,16 @@ class ProcessBackend(Backend):
         super().__init__(_check_workers(workers) or os.cpu_count() or 1)
         self.max_restarts = max_restarts
         self._pool: ProcessPoolExecutor | None = None
+        self._blocks: list[shared_memory.SharedMemory] = []
+
+    def _borrows(self) -> bool:
+        return bool(self._blocks)
+
+    def _release(self) -> None:
+        for block in self._blocks:
+            block.close()
+            block.unlink()
+        self._blocks = []
 
     def start(self, factory, supervisor) -> None:
         try:
@@ -280,15 +308,15 @@ class ProcessBackend(Backend):
         for _ in range(self.max_restarts + 1):
             futures = {
                 i: self._pool.submit(
-                    _process_collect, seeds, behaviour, learner, record, horizon, n_actions, offset
+                    _process_collect, seeds, behaviour, learner, record, horizon, n_actions, ids
                 )
-                for i, (seeds, offset) in enumerate(chunks)
+                for i, (seeds, ids) in enumerate(chunks)
                 if i not in results
             }
             broken = False
             for i, future in futures.items():
                 try:
-                    results[i] = _received(future.result())
+                    results[i] = _received(future.result(), self._blocks)
                 except BrokenProcessPool:
                     broken = True  # a worker died: keep what finished, re-run the rest
             if not broken:
@@ -374,10 +402,8 @@ class RayBackend(Backend):
         try:
             learner_ref = ray.put(learner)  # once per call, shared by every chunk
             refs = [
-                actor.collect.remote(
-                    seeds, behaviour, learner_ref, record, horizon, n_actions, offset
-                )
-                for actor, (seeds, offset) in zip(self._actors, chunks, strict=False)
+                actor.collect.remote(seeds, behaviour, learner_ref, record, horizon, n_actions, ids)
+                for actor, (seeds, ids) in zip(self._actors, chunks, strict=False)
             ]
             return ray.get(refs)  # one get for all chunks
         except ray.exceptions.RayTaskError as error:

@@ -156,7 +156,7 @@ def collect(
     horizon: int,
     n_actions: int,
     record: bool = True,
-    episode_offset: int = 0,
+    episode_ids: Sequence[int] | None = None,
 ) -> RolloutBatch:
     """Roll out ``len(seeds)`` episodes in lockstep under ``behaviour``.
 
@@ -170,11 +170,13 @@ def collect(
         horizon: T, the step cap.
         n_actions: K, the size of the discrete action space.
         record: keep the observations (training data); False for evaluation.
-        episode_offset: added to the episode indices in error messages.
+        episode_ids: the episodes' indices in their whole batch, for error messages
+            (default 0, 1, ...).
     """
     n_episodes = len(seeds)
     if len(envs) < n_episodes:
         raise ValueError(f"collect needs {n_episodes} envs, got {len(envs)}")
+    names = np.arange(n_episodes) if episode_ids is None else np.asarray(episode_ids)
     query_learner = learner is not None
     if behaviour.needs_learner and not query_learner:
         raise ValueError(f"behaviour {behaviour} lets the learner act, but learner is None")
@@ -205,11 +207,11 @@ def collect(
     for t in range(horizon):
         active_envs = [envs[i] for i in active]
         labels = _check_actions(
-            _ask("supervisor", supervisor.act, current, active_envs, active + episode_offset, t),
+            _ask("supervisor", supervisor.act, current, active_envs, names[active], t),
             len(active),
             n_actions,
             "supervisor",
-            active + episode_offset,
+            names[active],
         )
         supervisor_acts = choose_supervisor(behaviour.beta, coins[active, t])
         executed = perturb(
@@ -223,7 +225,7 @@ def collect(
                     lambda obs, _envs: learner.predict(as_features(obs)),
                     current,
                     active_envs,
-                    active + episode_offset,
+                    names[active],
                     t,
                 )
             predicted = _check_actions(
@@ -231,7 +233,7 @@ def collect(
                 len(active),
                 n_actions,
                 "learner",
-                active + episode_offset,
+                names[active],
             )
             losses[active] += predicted != labels
             executed = np.where(supervisor_acts, executed, predicted)
@@ -250,7 +252,7 @@ def collect(
             except Exception as error:
                 raise RolloutError(
                     f"the env raised {type(error).__name__}: {error} at step {t} of episode "
-                    f"{i + episode_offset}"
+                    f"{names[i]}"
                 ) from error
             returns[i] += reward
             lengths[i] += 1
@@ -279,33 +281,52 @@ def collect(
     )
 
 
-def merge(batches: Sequence[RolloutBatch]) -> RolloutBatch:
-    """One batch from consecutive chunks of a batch, in the order one :func:`collect` gives.
+def merge(batches: Sequence[RolloutBatch], episode_ids: Sequence[np.ndarray]) -> RolloutBatch:
+    """One batch from parts of a batch, in exactly the order one :func:`collect` gives.
 
-    The chunks hold consecutive episodes (their indices counted from 0 in each chunk);
-    the steps are re-ordered time-major, episodes ascending within a step, which is
-    exactly the order of a single lockstep batch. So how episodes were split across
-    workers never shows in the data.
+    Part k rolled out the episodes ``episode_ids[k]`` of the whole batch (its own episode
+    indices count from 0). The steps are re-ordered time-major, episodes ascending within
+    a step, the order of a single lockstep batch; so how episodes were split across
+    workers never shows in the data. Each part's observations are copied once, straight
+    to their place.
     """
-    if len(batches) == 1:
+    if len(batches) == 1 and np.array_equal(episode_ids[0], np.arange(batches[0].n_episodes)):
         return batches[0]
-    offsets = np.cumsum([0] + [b.n_episodes for b in batches[:-1]])
-    episodes = np.concatenate([b.episodes + o for b, o in zip(batches, offsets, strict=True)])
+    episodes = np.concatenate(
+        [np.asarray(ids)[b.episodes] for b, ids in zip(batches, episode_ids, strict=True)]
+    )
     steps = np.concatenate([b.steps for b in batches])
     order = np.lexsort((episodes, steps))
+    destination = np.empty_like(order)
+    destination[order] = np.arange(len(order))
+    bounds = np.cumsum([0] + [len(b.steps) for b in batches])
 
-    def steps_of(name: str) -> np.ndarray:
-        return np.concatenate([getattr(b, name) for b in batches])[order]
+    def steps_of(name: str) -> np.ndarray | None:
+        parts = [getattr(b, name) for b in batches]
+        if parts[0] is None:
+            return None
+        out = np.empty((len(order), *parts[0].shape[1:]), dtype=parts[0].dtype)
+        for part, start, stop in zip(parts, bounds[:-1], bounds[1:], strict=True):
+            out[destination[start:stop]] = part
+        return out
 
-    recorded = batches[0].observations is not None
+    n_episodes = sum(b.n_episodes for b in batches)
+
+    def episodes_of(name: str) -> np.ndarray:
+        first = getattr(batches[0], name)
+        out = np.empty(n_episodes, dtype=first.dtype)
+        for b, ids in zip(batches, episode_ids, strict=True):
+            out[np.asarray(ids)] = getattr(b, name)
+        return out
+
     return RolloutBatch(
-        observations=steps_of("observations") if recorded else None,
+        observations=steps_of("observations"),
         labels=steps_of("labels"),
         actions=steps_of("actions"),
         actors=steps_of("actors"),
         episodes=episodes[order],
         steps=steps[order],
-        returns=np.concatenate([b.returns for b in batches]),
-        lengths=np.concatenate([b.lengths for b in batches]),
-        losses=np.concatenate([b.losses for b in batches]),
+        returns=episodes_of("returns"),
+        lengths=episodes_of("lengths"),
+        losses=episodes_of("losses"),
     )
