@@ -1,13 +1,14 @@
 """Collection backends: one DART iteration's collection step on the driving simulator.
 
-    python benchmarks/bench_backends.py [--episodes 20] [--repeats 3]
+    python benchmarks/bench_backends.py [--episodes 20] [--repeats 7]
 
 Collects ``--episodes`` (M = 20) planner-supervised rollouts with 300 x 300 images
-recorded (the data a DART iteration aggregates), with each backend at 1 and 2 workers,
-and prints the median wall time, the speedup against serial, and the overhead: the part
-of the wall time not explained by the serial work divided among the workers,
-``1 - (serial / workers) / wall`` (transfers, start of tasks, and load imbalance
-together). Each backend's workers are started (and warmed up) before timing.
+recorded (the data a DART iteration aggregates, eps = 0.5) with each backend at 1 and
+2 workers. All backends are started and warmed up first, then timed in turns (every
+repeat runs each once), so that a change in the shared machine's speed hits them alike.
+Prints the median wall time, the speedup against serial, and the overhead: the share of
+the wall time not explained by the serial work divided among the workers,
+``1 - (serial / workers) / wall`` (transfers, task start-up and load imbalance together).
 """
 
 from __future__ import annotations
@@ -24,57 +25,60 @@ from dartil.envs.driving import PlannerSupervisor
 from dartil.methods import Behaviour
 from dartil.rollout import Purpose, episode_seeds
 
+CONFIGURATIONS = (("serial", 1), ("processes", 1), ("processes", 2), ("ray", 1), ("ray", 2))
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=20)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=7)
     args = parser.parse_args()
 
+    import ray
+
+    # Room for the 1- and the 2-actor backend at once; only one of them runs at a time.
+    ray.init(num_cpus=3, include_dashboard=False, log_to_driver=False)
     make_env = partial(gym.make, "dartil/Driving-v0")
     behaviour = Behaviour(beta=1.0, epsilon=0.5)  # DART's noisy supervisor
-    results = {}
-    for name, workers in (
-        ("serial", 1),
-        ("processes", 1),
-        ("processes", 2),
-        ("ray", 1),
-        ("ray", 2),
-    ):
+    backends = {}
+    for name, workers in CONFIGURATIONS:
         backend = make_backend(name, workers)
         backend.start(make_env, PlannerSupervisor())
+        backends[name, workers] = backend
 
-        def step(backend=backend, iteration=0):
-            return backend.rollouts(
-                episode_seeds(0, iteration, Purpose.TRAIN, args.episodes),
-                behaviour,
-                None,
-                record=True,
-                horizon=100,
-                n_actions=5,
-            )
+    def step(backend, iteration):
+        return backend.rollouts(
+            episode_seeds(0, iteration, Purpose.TRAIN, args.episodes),
+            behaviour,
+            None,
+            record=True,
+            horizon=100,
+            n_actions=5,
+        )
 
-        step()  # warm-up: workers started, envs built
-        times = []
-        for repeat in range(args.repeats):
+    for backend in backends.values():
+        step(backend, 0)  # warm-up: workers started, envs built
+    times = {key: [] for key in backends}
+    for repeat in range(args.repeats):
+        for key, backend in backends.items():
             start = time.perf_counter()
-            batch = step(iteration=repeat + 1)
-            times.append(time.perf_counter() - start)
+            batch = step(backend, 1 + repeat)
+            times[key].append(time.perf_counter() - start)
+    for backend in backends.values():
         backend.close()
-        if name == "ray":
-            import ray
+    ray.shutdown()
 
-            ray.shutdown()  # the next Ray starts with its own number of CPUs
-        results[name, workers] = statistics.median(times)
-        frames = len(batch.labels)
-        megabytes = batch.observations.nbytes / 1e6
-        serial = results["serial", 1]
-        overhead = 1 - (serial / workers) / results[name, workers]
+    serial = statistics.median(times["serial", 1])
+    print(
+        f"{args.episodes} episodes, the last of {len(batch.labels)} frames "
+        f"({batch.observations.nbytes / 1e6:.0f} MB); medians of {args.repeats}"
+    )
+    for (name, workers), measured in times.items():
+        wall = statistics.median(measured)
+        overhead = max(0.0, 1 - (serial / workers) / wall)
         print(
-            f"{name:9s} workers={workers}: {results[name, workers]:.2f} s for {frames} frames "
-            f"({megabytes:.0f} MB), speedup {serial / results[name, workers]:.2f}x, "
-            f"overhead {max(overhead, 0):.1%}",
-            flush=True,
+            f"{name:9s} workers={workers}: {wall:.3f} s, speedup {serial / wall:.2f}x, "
+            f"overhead {overhead:.1%}"
         )
 
 
