@@ -61,7 +61,7 @@ def test_driving_is_identical_across_backends(observation):
             PlannerSupervisor(depth=2, hold=4),
             learner,
             dartil.BehaviorCloning(),
-            iterations=1,
+            iterations=3,
             batch_size=8,
             eval_rollouts=2,
             **kwargs,

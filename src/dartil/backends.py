@@ -205,44 +205,57 @@ def _process_init(factory, supervisor) -> None:
 
 
 _SHARED_MINIMUM = 1 << 20  # observation arrays from 1 MiB up travel through shared memory
+_ATTACHED: dict[str, shared_memory.SharedMemory] = {}  # a worker's view of the driver's slots
+
+
+def _attach(name: str) -> shared_memory.SharedMemory:
+    """Attach to a block the driver owns (and will unlink), once per process.
+
+    The forkserver's workers share the driver's resource tracker, which already holds
+    the block: attaching adds nothing there, and the driver's unlink removes it.
+    """
+    if name not in _ATTACHED:
+        while len(_ATTACHED) >= 4:  # slots the driver has since replaced: let them go
+            _ATTACHED.pop(next(iter(_ATTACHED))).close()
+        _ATTACHED[name] = shared_memory.SharedMemory(name=name)
+    return _ATTACHED[name]
 
 
 @dataclass(frozen=True)
 class _SharedArray:
-    """A numpy array left by a worker in a named shared-memory block."""
+    """A numpy array a worker left in shared memory: in the driver's slot, or a new block."""
 
     name: str
     shape: tuple[int, ...]
     dtype: str
+    in_slot: bool
 
-    @classmethod
-    def put(cls, array: np.ndarray) -> _SharedArray:
+    @property
+    def nbytes(self) -> int:
+        return int(np.prod(self.shape)) * np.dtype(self.dtype).itemsize
+
+
+def _share(array: np.ndarray, slot: tuple[str, int] | None) -> _SharedArray:
+    """Copy ``array`` into the driver's slot if it fits, else into a new block."""
+    if slot is not None and array.nbytes <= slot[1]:
+        block, in_slot = _attach(slot[0]), True
+    else:
         block = shared_memory.SharedMemory(create=True, size=max(array.nbytes, 1))
-        np.ndarray(array.shape, array.dtype, buffer=block.buf)[...] = array
-        # The driver unlinks the block; keep this worker's tracker from doing it too.
-        resource_tracker.unregister(block._name, "shared_memory")
+        resource_tracker.unregister(block._name, "shared_memory")  # the driver unlinks it
+        in_slot = False
+    np.ndarray(array.shape, array.dtype, buffer=block.buf)[...] = array
+    shared = _SharedArray(block.name, array.shape, array.dtype.str, in_slot)
+    if not in_slot:
         block.close()
-        return cls(block.name, array.shape, array.dtype.str)
-
-    def open(self) -> tuple[np.ndarray, shared_memory.SharedMemory]:
-        """A view of the array, and its block: close and unlink it once the view is gone."""
-        block = shared_memory.SharedMemory(name=self.name)
-        return np.ndarray(self.shape, np.dtype(self.dtype), buffer=block.buf), block
+    return shared
 
 
-def _process_collect(*args) -> RolloutBatch:
+def _process_collect(*args, slot: tuple[str, int] | None = None) -> RolloutBatch:
     batch = _PROCESS_WORKER.collect(*args)
-    # Frames are most of a batch: one memcpy through shared memory instead of a pickle
-    # through the pipe.
+    # Frames are most of a batch: one memcpy into shared memory (the driver's slot, its
+    # pages already mapped after the first call) instead of a pickle through the pipe.
     if batch.observations is not None and batch.observations.nbytes >= _SHARED_MINIMUM:
-        batch.observations = _SharedArray.put(batch.observations)
-    return batch
-
-
-def _received(batch: RolloutBatch, blocks: list) -> RolloutBatch:
-    if isinstance(batch.observations, _SharedArray):
-        batch.observations, block = batch.observations.open()
-        blocks.append(block)  # freed once the chunks are merged
+        batch.observations = _share(batch.observations, slot)
     return batch
 
 
@@ -264,16 +277,40 @@ class ProcessBackend(Backend):
         super().__init__(_check_workers(workers) or os.cpu_count() or 1)
         self.max_restarts = max_restarts
         self._pool: ProcessPoolExecutor | None = None
-        self._blocks: list[shared_memory.SharedMemory] = []
+        # Per chunk, a block the workers write frames into, reused across calls.
+        self._slots: dict[int, shared_memory.SharedMemory] = {}
+        self._blocks: list[shared_memory.SharedMemory] = []  # one call's overflow blocks
+        self._borrowed = False
+
+    def _receive(self, chunk: int, batch: RolloutBatch) -> RolloutBatch:
+        shared = batch.observations
+        if isinstance(shared, _SharedArray):
+            if shared.in_slot:
+                block = self._slots[chunk]
+            else:
+                block = shared_memory.SharedMemory(name=shared.name)
+                self._blocks.append(block)  # freed after the merge
+            batch.observations = np.ndarray(shared.shape, np.dtype(shared.dtype), block.buf)
+            self._borrowed = True
+            if not shared.in_slot:  # grow the slot for the next call, with headroom
+                self._grow(chunk, shared.nbytes * 5 // 4)
+        return batch
+
+    def _grow(self, chunk: int, size: int) -> None:
+        old = self._slots.pop(chunk, None)
+        if old is not None:
+            self._blocks.append(old)  # a view may still point into it: freed after merge
+        self._slots[chunk] = shared_memory.SharedMemory(create=True, size=size)
 
     def _borrows(self) -> bool:
-        return bool(self._blocks)
+        return self._borrowed
 
     def _release(self) -> None:
         for block in self._blocks:
             block.close()
             block.unlink()
         self._blocks = []
+        self._borrowed = False
 
     def start(self, factory, supervisor) -> None:
         try:
@@ -308,7 +345,15 @@ class ProcessBackend(Backend):
         for _ in range(self.max_restarts + 1):
             futures = {
                 i: self._pool.submit(
-                    _process_collect, seeds, behaviour, learner, record, horizon, n_actions, ids
+                    _process_collect,
+                    seeds,
+                    behaviour,
+                    learner,
+                    record,
+                    horizon,
+                    n_actions,
+                    ids,
+                    slot=(self._slots[i].name, self._slots[i].size) if i in self._slots else None,
                 )
                 for i, (seeds, ids) in enumerate(chunks)
                 if i not in results
@@ -316,7 +361,7 @@ class ProcessBackend(Backend):
             broken = False
             for i, future in futures.items():
                 try:
-                    results[i] = _received(future.result(), self._blocks)
+                    results[i] = self._receive(i, future.result())
                 except BrokenProcessPool:
                     broken = True  # a worker died: keep what finished, re-run the rest
             if not broken:
@@ -332,6 +377,9 @@ class ProcessBackend(Backend):
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+        self._blocks += self._slots.values()
+        self._slots = {}
+        self._release()
 
 
 # -- Ray ------------------------------------------------------------------------------------
