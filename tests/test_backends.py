@@ -101,7 +101,9 @@ def test_a_killed_worker_changes_nothing(make_grid, grid_supervisor, serial_run)
         os.kill(pid, signal.SIGKILL)
         killed.append(pid)
 
-    supervisor = SlowSupervisor(grid_supervisor, delay=0.002)
+    supervisor = SlowSupervisor(
+        grid_supervisor, delay=0.01
+    )  # about 5 s of collection: the kill lands mid-run
     backend.start(make_grid, supervisor)
     backend.worker_pids()  # the workers exist before the killer looks for them
     killer = threading.Thread(target=kill_one_worker)
@@ -224,7 +226,9 @@ def test_a_killed_ray_actor_changes_nothing(local_ray, make_grid, grid_superviso
     from dartil.backends import RayBackend
 
     backend = RayBackend(workers=2)
-    supervisor = SlowSupervisor(grid_supervisor, delay=0.002)
+    supervisor = SlowSupervisor(
+        grid_supervisor, delay=0.01
+    )  # about 5 s of collection: the kill lands mid-run
     backend.start(make_grid, supervisor)
     pids = backend.worker_pids()
     killed = []

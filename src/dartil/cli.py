@@ -128,6 +128,20 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--seed", type=int, default=0, help="episode seed")
     render.add_argument("--steps", type=_positive, default=100, help="at most this many steps")
 
+    theory = commands.add_parser(
+        "theory", help="plot Theorem 5.1's bound against the gap it bounds, over eps"
+    )
+    theory.add_argument("domain", choices=("gridworld",), help="the tabular domain")
+    theory.add_argument("--layout-seed", type=int, default=0, help="which Grid World")
+    theory.add_argument("--learner", choices=sorted(LEARNERS), default="linear-svc")
+    theory.add_argument(
+        "--demonstrations", type=_positive, default=20, help="BC demonstrations it is fit on"
+    )
+    theory.add_argument(
+        "--rollouts", type=_positive, default=100, help="rollouts per eps for the sampled gap"
+    )
+    theory.add_argument("--out", help="plot path (default theory-gridworld-<seed>.png)")
+
     run = commands.add_parser("train", help="train one method on one env and print its history")
     run.add_argument("--env", default="dartil/GridWorld-v0", help="Gymnasium id")
     run.add_argument(
@@ -378,6 +392,35 @@ def _render(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
+def _theory(args: argparse.Namespace, console: Console) -> int:
+    from dartil.experiments.theory_plot import gridworld_theory, plot_theory
+
+    frame, choices = gridworld_theory(
+        args.layout_seed,
+        learner=args.learner,
+        demonstrations=args.demonstrations,
+        rollouts=args.rollouts,
+    )
+    table = Table(title=f"Theorem 5.1 on Grid World {args.layout_seed} ({args.learner})")
+    for column in ("eps", "E d_eps", "bound", "exact gap", "sampled gap"):
+        table.add_column(column, justify="right")
+    for row in frame.iloc[::5].itertuples():
+        table.add_row(
+            f"{row.epsilon:.2f}",
+            f"{row.expected_d_epsilon:.3g}",
+            f"{row.bound:.2f}",
+            f"{row.exact_gap:.2f}",
+            f"{row.sampled_gap:.2f}",
+        )
+    console.print(table)
+    for name, value in choices.items():
+        console.print(f"DART's eps, {name}: {value:.3f}")
+    out = args.out or f"theory-gridworld-{args.layout_seed}.png"
+    paths = plot_theory(frame, choices, out, f"Grid World {args.layout_seed}, {args.learner}")
+    console.print(f"plot {paths[0]}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -397,6 +440,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _reproduce(args, console)
         if args.command == "render":
             return _render(args, console)
+        if args.command == "theory":
+            return _theory(args, console)
         return _train(args, console)
     except (
         ValueError,
