@@ -13,7 +13,7 @@ import numpy as np
 
 from dartil.experiments.specs import FigureSpec
 
-__all__ = ["curves", "final_summary", "plot_figure"]
+__all__ = ["curves", "final_summary", "plot_figure", "save_figure"]
 
 
 def curves(frame):
@@ -72,6 +72,13 @@ def plot_figure(frame, spec: FigureSpec, path: str | Path) -> list[Path]:
     axes[0][0].set_ylabel("Normalized performance")
     figure.suptitle(f"{spec.title}, {spec.environments} environments")
     figure.tight_layout()
+    return save_figure(figure, path)
+
+
+def save_figure(figure, path: str | Path) -> list[Path]:
+    """Write ``figure`` as PNG and SVG beside ``path``, each atomically; close it."""
+    import matplotlib.pyplot as plt
+
     stem = Path(path).with_suffix("")
     stem.parent.mkdir(parents=True, exist_ok=True)
     written = []

@@ -17,6 +17,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
+from dartil.experiments.plots import save_figure
 from dartil.learners import named_learner
 from dartil.methods import BehaviorCloning, Behaviour
 from dartil.rollout import Purpose, collect, episode_seeds
@@ -120,13 +121,4 @@ def plot_theory(frame, choices: dict, path: str | os.PathLike, title: str) -> li
     axis.grid(alpha=0.3)
     axis.legend(fontsize=7)
     figure.tight_layout()
-    stem = Path(path).with_suffix("")
-    written = []
-    for suffix in (".png", ".svg"):
-        target = stem.with_suffix(suffix)
-        partial_path = target.with_name(f".{target.name}.tmp")
-        figure.savefig(partial_path, dpi=120, format=suffix[1:])
-        os.replace(partial_path, target)
-        written.append(target)
-    plt.close(figure)
-    return written
+    return save_figure(figure, path)
