@@ -285,3 +285,21 @@ def test_bad_ray_address_gets_a_clear_error(make_grid, grid_supervisor):
             backend="ray",
             address="ray://127.0.0.1:1",
         )
+
+
+def test_a_started_backend_serves_several_runs_and_refuses_other_supervisors(
+    make_grid, grid_supervisor, serial_run
+):
+    backend = ProcessBackend(workers=2)
+    backend.start(make_grid, grid_supervisor)
+    try:
+        first = _run(make_grid, grid_supervisor, backend=backend)
+        pids = backend.worker_pids()
+        second = _run(make_grid, grid_supervisor, backend=backend)
+        assert backend.worker_pids() == pids  # the same workers, not a new pool
+        _same(serial_run, first)
+        _same(serial_run, second)
+        with pytest.raises(ValueError, match="started with another env factory or supervisor"):
+            _run(make_grid, _raise_on_start_plus_one, backend=backend)
+    finally:
+        backend.close()

@@ -107,6 +107,15 @@ def _chunks(count: int, parts: int) -> list[np.ndarray]:
     return [np.arange(k, count, parts) for k in range(parts)]
 
 
+def _same(first: tuple, second: tuple) -> bool:
+    """Whether two (env factory, supervisor) pairs are the same, seeing through wrappers."""
+
+    def key(item):
+        return getattr(item, "function", item)  # a plain function wrapped as a supervisor
+
+    return all(key(a) is key(b) or key(a) == key(b) for a, b in zip(first, second, strict=True))
+
+
 def _check_workers(workers: int | None) -> int | None:
     if workers is not None and (
         isinstance(workers, bool) or not isinstance(workers, int) or workers < 1
@@ -122,10 +131,27 @@ class Backend(ABC):
 
     def __init__(self, workers: int | None = None) -> None:
         self.workers = _check_workers(workers) or 1
+        self.started_with: tuple[Callable[[], gym.Env], Any] | None = None
+
+    def start(self, factory: Callable[[], gym.Env], supervisor: Any) -> None:
+        """Build the workers (each makes its envs and keeps the supervisor).
+
+        A started backend serves further :func:`dartil.train` calls with the same env
+        factory and supervisor; it refuses others (start a new backend for those).
+        """
+        if self.started_with is not None:
+            if _same(self.started_with, (factory, supervisor)):
+                return
+            raise ValueError(
+                f"this {self.name} backend was started with another env factory or "
+                "supervisor; start a new backend for this one"
+            )
+        self._start(factory, supervisor)
+        self.started_with = (factory, supervisor)
 
     @abstractmethod
-    def start(self, factory: Callable[[], gym.Env], supervisor: Any) -> None:
-        """Build the workers (each makes its envs and keeps the supervisor)."""
+    def _start(self, factory: Callable[[], gym.Env], supervisor: Any) -> None:
+        """Build the workers."""
 
     @abstractmethod
     def _run(self, learner, behaviour, record, horizon, n_actions, chunks) -> list[RolloutBatch]:
@@ -181,7 +207,7 @@ class SerialBackend(Backend):
     def __init__(self, workers: int | None = None) -> None:
         super().__init__(1)
 
-    def start(self, factory, supervisor) -> None:
+    def _start(self, factory, supervisor) -> None:
         self._worker = _Worker(factory, supervisor)
 
     def _run(self, learner, behaviour, record, horizon, n_actions, chunks):
@@ -312,7 +338,7 @@ class ProcessBackend(Backend):
         self._blocks = []
         self._borrowed = False
 
-    def start(self, factory, supervisor) -> None:
+    def _start(self, factory, supervisor) -> None:
         try:
             pickle.dumps((factory, supervisor))
         except Exception as error:
@@ -410,8 +436,9 @@ class RayBackend(Backend):
         self.address = address
         self.max_restarts = max_restarts
         self._actors: list[Any] = []
+        self._init_refs: tuple = ()
 
-    def start(self, factory, supervisor) -> None:
+    def _start(self, factory, supervisor) -> None:
         ray = _ray()
         if not ray.is_initialized():
             options = {"include_dashboard": False, "log_to_driver": False}
@@ -433,7 +460,10 @@ class RayBackend(Backend):
         actor = ray.remote(num_cpus=per_actor, max_restarts=self.max_restarts, max_task_retries=-1)(
             _Worker
         )
-        self._actors = [actor.remote(factory, supervisor) for _ in range(self.workers)]
+        # Held for the backend's life: a restarted actor is built again from them (Ray
+        # cannot restart an actor whose constructor arguments have left the object store).
+        self._init_refs = (ray.put(factory), ray.put(supervisor))
+        self._actors = [actor.remote(*self._init_refs) for _ in range(self.workers)]
 
     def worker_pids(self) -> list[int]:
         ray = _ray()
@@ -464,7 +494,7 @@ class RayBackend(Backend):
         if ray.is_initialized():  # (a lost cluster has nothing left to release)
             for actor in self._actors:
                 ray.kill(actor)
-        self._actors = []
+        self._actors, self._init_refs = [], ()
 
 
 #: The backends, by the name ``dartil.train(backend=...)`` and ``--backend`` take.

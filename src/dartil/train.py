@@ -154,8 +154,9 @@ def train(
         seed: the root seed; every episode's seed derives from it (:mod:`dartil.rollout`).
         initial_demonstrations: the rollouts of iteration 0 (the paper uses 1).
         progress: show a progress bar over the iterations.
-        backend: where rollouts run: ``"serial"``, ``"processes"`` or ``"ray"`` (or a
-            :class:`dartil.backends.Backend`); the results are the same for each.
+        backend: where rollouts run: ``"serial"``, ``"processes"`` or ``"ray"``, or a
+            :class:`dartil.backends.Backend` instance (kept open for further runs: the
+            caller closes it); the results are the same for each.
         workers: worker processes or Ray actors (default: the CPU count).
         address: with ``backend="ray"``: None starts a local Ray, ``"auto"`` or
             ``"ray://host:port"`` joins a cluster.
@@ -194,6 +195,8 @@ def train(
     n_actions = int(probe.action_space.n)
     horizon = horizon_of(probe)
     probe.close()
+    # A backend passed in ready-made is the caller's to reuse and to close.
+    owned = not isinstance(backend, Backend)
     collector = make_backend(backend, workers, address)
     collector.start(factory, supervisor)
 
@@ -276,7 +279,8 @@ def train(
                 previous = behaviour
                 advance()
     finally:
-        collector.close()
+        if owned:
+            collector.close()
     return Run(history, fitted, dataset, supervisor_return, method, seed)
 
 
