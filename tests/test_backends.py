@@ -160,6 +160,34 @@ def test_unpicklable_supervisor_is_refused_clearly(make_grid):
         )
 
 
+def _refuse_to_load():
+    raise ImportError("this supervisor cannot be loaded here")
+
+
+class Unloadable:
+    """Pickles fine, fails to unpickle: a supervisor whose worker cannot start."""
+
+    def act(self, observations, envs):
+        return np.zeros(len(envs), dtype=int)
+
+    def __reduce__(self):
+        return (_refuse_to_load, ())
+
+
+def test_a_worker_that_cannot_start_says_why(make_grid):
+    with pytest.raises(CollectionError, match="could not start: ImportError: this supervisor"):
+        dartil.train(
+            make_grid,
+            Unloadable(),
+            LinearSVC(),
+            dartil.BehaviorCloning(),
+            iterations=1,
+            batch_size=2,
+            backend="processes",
+            workers=2,
+        )
+
+
 def test_bad_backend_arguments():
     with pytest.raises(ValueError, match="backend must be one of"):
         make_backend("threads")
@@ -247,6 +275,13 @@ def test_a_killed_ray_actor_changes_nothing(local_ray, make_grid, grid_superviso
         backend.close()
     assert killed
     _same(serial_run, run)
+
+
+def test_an_address_is_refused_while_ray_runs(local_ray, make_grid, grid_supervisor):
+    from dartil.backends import RayBackend
+
+    with pytest.raises(ValueError, match="Ray is already running in this process"):
+        RayBackend(workers=1, address="auto").start(make_grid, grid_supervisor)
 
 
 def test_a_lost_ray_cluster_gives_a_clear_error(local_ray, make_grid, grid_supervisor):

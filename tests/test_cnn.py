@@ -71,3 +71,20 @@ def test_minibatches_are_converted_one_at_a_time(monkeypatch):
     monkeypatch.setattr(model, "_batch", spy)
     model.fit(X, y)
     assert max(sizes) == 8 and sum(sizes) == 50
+
+
+def test_predictions_do_not_depend_on_the_batch():
+    X, y = _tiny(n=40)
+    model = CNNClassifier(epochs=2, batch_size=4, random_state=0).fit(X, y)
+    whole = model._logits(X).numpy()
+    one_by_one = np.concatenate([model._logits(X[i : i + 1]).numpy() for i in range(len(X))])
+    np.testing.assert_array_equal(whole, one_by_one)
+
+
+def test_pickles_with_its_weights():
+    import pickle
+
+    X, y = _tiny()
+    model = CNNClassifier(epochs=2, random_state=0).fit(X, y)
+    copy = pickle.loads(pickle.dumps(model))
+    np.testing.assert_array_equal(copy.predict(X), model.predict(X))

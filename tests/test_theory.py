@@ -75,6 +75,8 @@ def test_best_epsilon_of_the_sample_estimate():
     # It differs from the closed form J_hat / T of the approximation (Jensen).
     assert best_epsilon(losses, T, k) != pytest.approx(losses.mean() / T, abs=1e-3)
     assert best_epsilon([0, 0], T, k) == 0.0
+    # A sample estimate with two peaks (K = 2, T = 8): the global one is at eps = 0.5.
+    assert best_epsilon([7, 1, 6, 7, 6], 8, 2) == pytest.approx(0.5, abs=1e-6)
 
 
 def test_tv_by_enumeration_on_a_two_state_example_by_hand():

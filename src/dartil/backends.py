@@ -225,9 +225,16 @@ class SerialBackend(Backend):
 _PROCESS_WORKER: _Worker | None = None
 
 
-def _process_init(factory, supervisor) -> None:
-    global _PROCESS_WORKER
-    _PROCESS_WORKER = _Worker(factory, supervisor)
+_PROCESS_START_ERROR: BaseException | None = None
+
+
+def _process_init(payload: bytes) -> None:
+    global _PROCESS_WORKER, _PROCESS_START_ERROR
+    try:
+        # Unpickled here, not by the pool, so that a failure is reported, not fatal.
+        _PROCESS_WORKER = _Worker(*pickle.loads(payload))
+    except BaseException as error:  # reported by the first task, not as a dying pool
+        _PROCESS_START_ERROR = error
 
 
 _SHARED_MINIMUM = 1 << 20  # observation arrays from 1 MiB up travel through shared memory
@@ -277,6 +284,11 @@ def _share(array: np.ndarray, slot: tuple[str, int] | None) -> _SharedArray:
 
 
 def _process_collect(*args, slot: tuple[str, int] | None = None) -> RolloutBatch:
+    if _PROCESS_START_ERROR is not None:
+        raise CollectionError(
+            f"a worker process could not start: {type(_PROCESS_START_ERROR).__name__}: "
+            f"{_PROCESS_START_ERROR}"
+        ) from _PROCESS_START_ERROR
     batch = _PROCESS_WORKER.collect(*args)
     # Frames are most of a batch: one memcpy into shared memory (the driver's slot, its
     # pages already mapped after the first call) instead of a pickle through the pipe.
@@ -340,14 +352,13 @@ class ProcessBackend(Backend):
 
     def _start(self, factory, supervisor) -> None:
         try:
-            pickle.dumps((factory, supervisor))
+            self._payload = pickle.dumps((factory, supervisor))
         except Exception as error:
             raise TypeError(
                 "backend='processes' sends the env factory and the supervisor to its workers, "
                 f"so both must be picklable ({type(error).__name__}: {error}); use a "
                 "module-level function or functools.partial instead of a lambda or closure"
             ) from None
-        self._factory, self._supervisor = factory, supervisor
         self._open()
 
     def _open(self) -> None:
@@ -357,7 +368,7 @@ class ProcessBackend(Backend):
             # running can deadlock. The forkserver forks from a clean interpreter.
             mp_context=multiprocessing.get_context("forkserver"),
             initializer=_process_init,
-            initargs=(self._factory, self._supervisor),
+            initargs=(self._payload,),
         )
 
     def worker_pids(self) -> list[int]:
@@ -384,12 +395,17 @@ class ProcessBackend(Backend):
                 for i, (seeds, ids) in enumerate(chunks)
                 if i not in results
             }
-            broken = False
-            for i, future in futures.items():
+            broken, error = False, None
+            for i, future in futures.items():  # every future, so that no block is left
                 try:
                     results[i] = self._receive(i, future.result())
                 except BrokenProcessPool:
                     broken = True  # a worker died: keep what finished, re-run the rest
+                except Exception as raised:  # e.g. a RolloutError: raised after the others
+                    error = error or raised
+            if error is not None:
+                self._release()
+                raise error
             if not broken:
                 return [results[i] for i in range(len(chunks))]
             self._pool.shutdown(wait=False, cancel_futures=True)
@@ -440,7 +456,13 @@ class RayBackend(Backend):
 
     def _start(self, factory, supervisor) -> None:
         ray = _ray()
-        if not ray.is_initialized():
+        if ray.is_initialized() and self.address is not None:
+            raise ValueError(
+                f"Ray is already running in this process, so address={self.address!r} cannot "
+                "be joined; call ray.shutdown() first, or pass address=None to use it"
+            )
+        self._started_ray = not ray.is_initialized()
+        if self._started_ray:
             options = {"include_dashboard": False, "log_to_driver": False}
             if self.address is None and self._requested_workers:
                 options["num_cpus"] = self._requested_workers
@@ -495,6 +517,9 @@ class RayBackend(Backend):
             for actor in self._actors:
                 ray.kill(actor)
         self._actors, self._init_refs = [], ()
+        if getattr(self, "_started_ray", False) and ray.is_initialized():
+            ray.shutdown()  # the local Ray this backend started
+        self._started_ray = False
 
 
 #: The backends, by the name ``dartil.train(backend=...)`` and ``--backend`` take.

@@ -182,9 +182,13 @@ def collect(
         raise ValueError(f"behaviour {behaviour} lets the learner act, but learner is None")
 
     observations = []
-    for env, seed in zip(envs, seeds, strict=False):
-        env_seed = int(seed.generate_state(1)[0])
-        obs, _ = env.reset(seed=env_seed)
+    for index, (env, seed) in enumerate(zip(envs, seeds, strict=False)):
+        try:
+            obs, _ = env.reset(seed=int(seed.generate_state(1)[0]))
+        except Exception as error:
+            raise RolloutError(
+                f"the env raised {type(error).__name__}: {error} on reset of episode {names[index]}"
+            ) from error
         observations.append(obs)
     # Each episode's noise stream, drawn up front from its own generator.
     streams = [

@@ -113,13 +113,16 @@ def best_epsilon(losses, T: int, n_actions: int) -> float:
         ) * np.log1p(-epsilon)
         return -float(logsumexp(log_terms) - np.log(len(losses)))
 
+    # The mean of d_eps over rollouts can have several peaks: search a grid (both ends
+    # included), then refine around the best point.
+    grid = np.linspace(1e-12, ceiling, 401)
+    values = np.array([negative_log_objective(e) for e in grid])
+    best = int(np.argmin(values))
+    low, high = grid[max(best - 1, 0)], grid[min(best + 1, len(grid) - 1)]
     result = minimize_scalar(
-        negative_log_objective,
-        bounds=(1e-12, ceiling),
-        method="bounded",
-        options={"xatol": 1e-10},
+        negative_log_objective, bounds=(low, high), method="bounded", options={"xatol": 1e-10}
     )
-    return float(result.x)
+    return float(result.x if result.fun <= values[best] else grid[best])
 
 
 def epsilon_greedy_policy(policy: np.ndarray, epsilon: float, n_actions: int) -> np.ndarray:

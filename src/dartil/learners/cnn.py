@@ -153,14 +153,35 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
         return self
 
     def _logits(self, X):
+        """Logits in fixed-size minibatches, the last one padded.
+
+        Floating-point results can depend on the batch size, so a fixed size keeps an
+        image's prediction independent of which other images it is predicted with (of how
+        episodes are split across workers, or of how many are still running).
+        """
         torch = _torch()
         images = _as_images(X)
-        outputs = []
+        size, outputs = 4 * self.batch_size, []
         with torch.no_grad():
-            for start in range(0, len(images), 4 * self.batch_size):
-                index = np.arange(start, min(start + 4 * self.batch_size, len(images)))
-                outputs.append(self.network_(self._batch(images, index)))
+            for start in range(0, len(images), size):
+                index = np.arange(start, min(start + size, len(images)))
+                padded = np.concatenate([index, np.full(size - len(index), index[-1])])
+                outputs.append(self.network_(self._batch(images, padded))[: len(index)])
         return torch.cat(outputs) if outputs else torch.empty((0, len(self.classes_)))
+
+    def __getstate__(self):
+        # Pickle the weights on the CPU, so that workers without a GPU can load them.
+        state = self.__dict__.copy()
+        if "network_" in state:
+            state["network_"] = state["network_"].to("cpu")
+            state["device_"] = None
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        if "network_" in state:
+            self.device_ = self._device()
+            self.network_ = self.network_.to(self.device_)
 
     def predict_proba(self, X) -> np.ndarray:
         return _torch().softmax(self._logits(X), dim=1).cpu().numpy()
