@@ -425,6 +425,11 @@ class ProcessBackend(Backend):
 
 
 # -- Ray ------------------------------------------------------------------------------------
+#: Whether the Ray this process runs is a local one that dartil started (it is kept for
+#: the next run, which saves seconds per run, and replaced if a later run names a cluster).
+_LOCAL_RAY = False
+
+
 def _ray():
     try:
         import ray
@@ -456,13 +461,16 @@ class RayBackend(Backend):
 
     def _start(self, factory, supervisor) -> None:
         ray = _ray()
+        global _LOCAL_RAY
         if ray.is_initialized() and self.address is not None:
-            raise ValueError(
-                f"Ray is already running in this process, so address={self.address!r} cannot "
-                "be joined; call ray.shutdown() first, or pass address=None to use it"
-            )
-        self._started_ray = not ray.is_initialized()
-        if self._started_ray:
+            if not _LOCAL_RAY:
+                raise ValueError(
+                    f"Ray is already running in this process, so address={self.address!r} "
+                    "cannot be joined; call ray.shutdown() first, or pass address=None to use it"
+                )
+            ray.shutdown()  # a local Ray an earlier dartil run started: join the cluster
+        if not ray.is_initialized():
+            _LOCAL_RAY = self.address is None
             options = {"include_dashboard": False, "log_to_driver": False}
             if self.address is None and self._requested_workers:
                 options["num_cpus"] = self._requested_workers
@@ -517,9 +525,6 @@ class RayBackend(Backend):
             for actor in self._actors:
                 ray.kill(actor)
         self._actors, self._init_refs = [], ()
-        if getattr(self, "_started_ray", False) and ray.is_initialized():
-            ray.shutdown()  # the local Ray this backend started
-        self._started_ray = False
 
 
 #: The backends, by the name ``dartil.train(backend=...)`` and ``--backend`` take.

@@ -9,7 +9,11 @@ learning rate of 0.003, the default here.
 Images stay uint8 until a minibatch is taken: each minibatch is copied to the device
 and scaled to [0, 1] there, so a dataset of many 300 x 300 frames is never held as
 float. It trains on CUDA when available (``device="auto"``) and on the CPU otherwise;
-on the CPU the same ``random_state`` gives the same fit.
+on the CPU the same ``random_state`` gives the same fit at the same number of PyTorch
+threads (different thread counts can change the last bits of a sum, about 1e-10).
+Predictions are made in fixed-size minibatches, so an image's prediction does not depend
+on the images it is predicted with. Pickling moves the weights to the CPU, so a model
+fitted on a GPU loads on a worker without one.
 """
 
 from __future__ import annotations
