@@ -3,6 +3,11 @@
 Observations keep the dtype the simulator made them in (uint8 images stay uint8). The
 dataset is append-only; its arrays are concatenated once on first access after an
 append, not at every append.
+
+With ``directory`` set, each batch's observations go to a ``.npy`` file there (written
+atomically) and are read back memory-mapped: ``observations`` is then a
+:class:`FrameStore`, a read-only view over the files that gathers the rows a minibatch
+asks for, so the frames of all iterations need not fit in memory at once.
 """
 
 from __future__ import annotations
@@ -14,9 +19,57 @@ import numpy as np
 
 from dartil.rollout import RolloutBatch
 
-__all__ = ["Dataset"]
+__all__ = ["Dataset", "FrameStore"]
 
 _FIELDS = ("observations", "labels", "actions", "actors", "iterations", "episodes", "steps")
+
+
+class FrameStore:
+    """Rows of several memory-mapped arrays, seen as one array (read-only).
+
+    Supports ``len``, ``shape``, ``dtype``, ``ndim``, indexing by an integer, a slice or
+    an integer array (rows gathered file by file, in the order asked), and
+    ``np.asarray`` (which loads everything: for learners that need it).
+    """
+
+    def __init__(self, parts: list[np.ndarray]) -> None:
+        self.parts = parts
+        self.bounds = np.cumsum([0] + [len(part) for part in parts])
+
+    def __len__(self) -> int:
+        return int(self.bounds[-1])
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return (len(self), *self.parts[0].shape[1:])
+
+    @property
+    def dtype(self) -> np.dtype:
+        return self.parts[0].dtype
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    def __getitem__(self, index) -> np.ndarray:
+        if isinstance(index, int | np.integer):
+            return self[np.array([index])][0]
+        if isinstance(index, slice):
+            index = np.arange(len(self))[index]
+        index = np.asarray(index)
+        if index.size and (index.min() < -len(self) or index.max() >= len(self)):
+            raise IndexError(f"row index out of range for {len(self)} rows")
+        index = np.where(index < 0, index + len(self), index)
+        out = np.empty((len(index), *self.shape[1:]), dtype=self.dtype)
+        part = np.searchsorted(self.bounds, index, side="right") - 1
+        for k in np.unique(part):
+            where = part == k
+            out[where] = self.parts[k][index[where] - self.bounds[k]]
+        return out
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        whole = np.concatenate(self.parts)
+        return whole if dtype is None else whole.astype(dtype)
 
 
 class Dataset:
@@ -32,17 +85,23 @@ class Dataset:
         steps: the time step t within the episode.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, directory: str | os.PathLike | None = None) -> None:
         self._parts: dict[str, list[np.ndarray]] = {name: [] for name in _FIELDS}
         self._cache: dict[str, np.ndarray] = {}
+        self.directory = None if directory is None else Path(directory)
+        if self.directory is not None:
+            self.directory.mkdir(parents=True, exist_ok=True)
 
     def add(self, batch: RolloutBatch, iteration: int) -> None:
         """Append a recorded batch collected at ``iteration``."""
         if batch.observations is None:
             raise ValueError("only recorded rollouts (record=True) can join the dataset")
         n = len(batch.labels)
+        observations = batch.observations
+        if self.directory is not None:
+            observations = self._store(observations)
         for name, values in (
-            ("observations", batch.observations),
+            ("observations", observations),
             ("labels", batch.labels),
             ("actions", batch.actions),
             ("actors", batch.actors),
@@ -53,7 +112,18 @@ class Dataset:
             self._parts[name].append(values)
         self._cache.clear()
 
+    def _store(self, observations: np.ndarray) -> np.ndarray:
+        """Write a batch's observations to the directory; their memory-mapped copy."""
+        path = self.directory / f"observations-{len(self._parts['observations']):05d}.npy"
+        partial = path.with_name(f".{path.name}.tmp")
+        with open(partial, "wb") as handle:
+            np.save(handle, observations)
+        os.replace(partial, path)
+        return np.load(path, mmap_mode="r")
+
     def _get(self, name: str) -> np.ndarray:
+        if name == "observations" and self.directory is not None:
+            return FrameStore(self._parts[name])
         if name not in self._cache:
             parts = self._parts[name]
             self._cache[name] = np.concatenate(parts) if parts else np.empty(0)

@@ -16,6 +16,7 @@ Each iteration leaves one :class:`IterationRecord` in ``run.history``.
 from __future__ import annotations
 
 import math
+import os
 import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -138,6 +139,7 @@ def train(
     backend: str | Backend = "serial",
     workers: int | None = None,
     address: str | None = None,
+    data_dir: str | os.PathLike | None = None,
 ) -> Run:
     """Train ``learner`` to imitate ``supervisor`` with ``method``.
 
@@ -160,6 +162,8 @@ def train(
         workers: worker processes or Ray actors (default: the CPU count).
         address: with ``backend="ray"``: None starts a local Ray, ``"auto"`` or
             ``"ray://host:port"`` joins a cluster.
+        data_dir: keep the aggregate's observations in files there, memory-mapped, rather
+            than in memory (see :class:`dartil.data.Dataset`); the results are the same.
 
     Returns:
         A :class:`Run` with ``history`` (N + 1 records), the final ``learner`` and ``data``.
@@ -214,7 +218,7 @@ def train(
 
     try:
         supervisor_return = _supervisor_return(supervisor, horizon, eval_rollouts, rollouts)
-        dataset = Dataset()
+        dataset = Dataset(data_dir)
         history: list[IterationRecord] = []
         fitted = None
         previous: Behaviour | None = None

@@ -35,14 +35,23 @@ def _torch():
     return torch
 
 
-def _as_images(X) -> np.ndarray:
-    """``(n, H, W)`` or channels-last ``(n, H, W, C)`` images, without copying."""
-    X = X if isinstance(X, np.ndarray) else np.asarray(X)
-    if X.ndim == 3:
-        return X[..., None]
-    if X.ndim == 4:
-        return X
-    raise ValueError(f"X must be images of shape (n, H, W) or (n, H, W, C), got {X.shape}")
+def _as_images(X):
+    """``(n, H, W)`` or channels-last ``(n, H, W, C)`` images, never copied or loaded.
+
+    Anything with ``shape`` and row indexing passes as it is (a memory-mapped array, or a
+    :class:`dartil.data.FrameStore`): minibatches are gathered from it one at a time.
+    """
+    if not (hasattr(X, "shape") and hasattr(X, "__getitem__")):
+        X = np.asarray(X)
+    if len(X.shape) not in (3, 4):
+        raise ValueError(f"X must be images of shape (n, H, W) or (n, H, W, C), got {X.shape}")
+    return X
+
+
+def _image_shape(images) -> tuple[int, int, int]:
+    """(height, width, channels)."""
+    shape = images.shape
+    return (shape[1], shape[2], shape[3] if len(shape) == 4 else 1)
 
 
 class CNNClassifier(ClassifierMixin, BaseEstimator):
@@ -112,8 +121,10 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
     def _batch(self, images: np.ndarray, index):
         """One minibatch on the device, NCHW float in [0, 1]: converted here, not before."""
         torch = _torch()
-        chunk = torch.from_numpy(np.ascontiguousarray(images[index]))
-        chunk = chunk.to(self.device_, non_blocking=True).permute(0, 3, 1, 2)
+        rows = np.ascontiguousarray(images[index])
+        if rows.ndim == 3:
+            rows = rows[..., None]
+        chunk = torch.from_numpy(rows).to(self.device_, non_blocking=True).permute(0, 3, 1, 2)
         return chunk.float().div_(255.0) if images.dtype == np.uint8 else chunk.float()
 
     def fit(self, X, y) -> CNNClassifier:
@@ -132,7 +143,7 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
         devices = [self.device_.index or 0] if self.device_.type == "cuda" else []
         with torch.random.fork_rng(devices=devices):
             torch.manual_seed(seed)
-            network = self._network(*images.shape[1:], len(self.classes_)).to(self.device_)
+            network = self._network(*_image_shape(images), len(self.classes_)).to(self.device_)
         optimizer = torch.optim.SGD(
             network.parameters(), lr=self.learning_rate, momentum=self.momentum
         )

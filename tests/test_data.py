@@ -1,0 +1,83 @@
+"""The aggregate on disk: memory-mapped frames, bit-exact, streamed a minibatch at a time."""
+
+from functools import partial
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from sklearn.svm import LinearSVC
+
+import dartil
+from dartil.data import FrameStore
+
+
+def test_frame_store_indexes_like_one_array():
+    rng = np.random.default_rng(0)
+    parts = [rng.integers(0, 256, (n, 4, 3), dtype=np.uint8) for n in (5, 1, 7)]
+    whole = np.concatenate(parts)
+    store = FrameStore(parts)
+    assert len(store) == 13 and store.shape == (13, 4, 3) and store.dtype == np.uint8
+    index = np.array([12, 0, 5, 6, 5, -1])
+    np.testing.assert_array_equal(store[index], whole[index])
+    np.testing.assert_array_equal(store[3:9], whole[3:9])
+    np.testing.assert_array_equal(store[7], whole[7])
+    np.testing.assert_array_equal(np.asarray(store), whole)
+    with pytest.raises(IndexError):
+        store[np.array([13])]
+
+
+def test_on_disk_dataset_round_trips_bit_exactly(tmp_path, make_grid, grid_supervisor):
+    def run(**kwargs):
+        return dartil.train(
+            make_grid,
+            grid_supervisor,
+            LinearSVC(),
+            dartil.DART(0.5),
+            iterations=2,
+            batch_size=3,
+            eval_rollouts=3,
+            **kwargs,
+        )
+
+    memory, disk = run(), run(data_dir=tmp_path / "frames")
+    assert memory.history == disk.history
+    assert isinstance(disk.data.observations, FrameStore)
+    np.testing.assert_array_equal(np.asarray(disk.data.observations), memory.data.observations)
+    assert disk.data.observations.dtype == memory.data.observations.dtype
+    assert len(list((tmp_path / "frames").glob("observations-*.npy"))) == 3  # one per batch
+    assert not list((tmp_path / "frames").glob(".*.tmp"))
+
+
+def test_driving_frames_stream_to_the_cnn_once_per_epoch(tmp_path):
+    pytest.importorskip("torch")
+    from dartil.envs.driving import PlannerSupervisor
+    from dartil.learners import CNNClassifier
+
+    make = partial(gym.make, "dartil/Driving-v0", image_size=24, pixels_per_meter=1.0)
+    run = dartil.train(
+        make,
+        PlannerSupervisor(depth=2, hold=4),
+        CNNClassifier(epochs=1),
+        dartil.BehaviorCloning(),
+        iterations=1,
+        batch_size=3,
+        eval_rollouts=2,
+        data_dir=tmp_path,
+    )
+    frames = run.data.observations
+    assert isinstance(frames, FrameStore) and frames.dtype == np.uint8
+
+    model = CNNClassifier(epochs=3, batch_size=16, random_state=0)
+    seen = []
+    original = model._batch
+
+    def spy(images, index):
+        assert images is frames  # never loaded whole, never converted to float
+        seen.append(np.asarray(index).copy())
+        return original(images, index)
+
+    model._batch = spy
+    model.fit(frames, run.data.labels)
+    per_epoch = np.concatenate(seen).reshape(3, -1)
+    for epoch in per_epoch:
+        np.testing.assert_array_equal(np.sort(epoch), np.arange(len(frames)))
