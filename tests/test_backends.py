@@ -31,6 +31,13 @@ def _run(make_grid, supervisor, **kwargs):
     )
 
 
+def _bc_once(make_grid, supervisor, **kwargs):
+    """One iteration of behaviour cloning with a LinearSVC: the runs the fault tests need."""
+    return dartil.train(
+        make_grid, supervisor, LinearSVC(), dartil.BehaviorCloning(), iterations=1, **kwargs
+    )
+
+
 def _same(a, b):
     assert a.history == b.history
     for name in ("observations", "labels", "actions", "actors", "episodes", "steps"):
@@ -129,12 +136,9 @@ def _raise_on_start_plus_one(observations, envs):
 @pytest.mark.parametrize("backend", ["serial", "processes"])
 def test_exception_in_a_worker_surfaces_with_its_episode(make_grid, backend):
     with pytest.raises(RolloutError) as raised:
-        dartil.train(
+        _bc_once(
             make_grid,
             _raise_on_start_plus_one,
-            LinearSVC(),
-            dartil.BehaviorCloning(),
-            iterations=1,
             batch_size=3,
             initial_demonstrations=3,
             backend=backend,
@@ -148,12 +152,9 @@ def test_exception_in_a_worker_surfaces_with_its_episode(make_grid, backend):
 
 def test_unpicklable_supervisor_is_refused_clearly(make_grid):
     with pytest.raises(TypeError, match="picklable"):
-        dartil.train(
+        _bc_once(
             make_grid,
             lambda o, e: np.zeros(len(e), int),
-            LinearSVC(),
-            dartil.BehaviorCloning(),
-            iterations=1,
             batch_size=1,
             backend="processes",
             workers=2,
@@ -176,16 +177,7 @@ class Unloadable:
 
 def test_a_worker_that_cannot_start_says_why(make_grid):
     with pytest.raises(CollectionError, match="could not start: ImportError: this supervisor"):
-        dartil.train(
-            make_grid,
-            Unloadable(),
-            LinearSVC(),
-            dartil.BehaviorCloning(),
-            iterations=1,
-            batch_size=2,
-            backend="processes",
-            workers=2,
-        )
+        _bc_once(make_grid, Unloadable(), batch_size=2, backend="processes", workers=2)
 
 
 def test_bad_backend_arguments():
@@ -202,18 +194,8 @@ def _suicidal(observations, envs):
 
 
 def test_processes_that_keep_dying_give_a_clear_error(make_grid, grid_supervisor):
-    suicidal = _suicidal
     with pytest.raises(CollectionError, match="worker processes kept dying"):
-        dartil.train(
-            make_grid,
-            suicidal,
-            LinearSVC(),
-            dartil.BehaviorCloning(),
-            iterations=1,
-            batch_size=2,
-            backend="processes",
-            workers=2,
-        )
+        _bc_once(make_grid, _suicidal, batch_size=2, backend="processes", workers=2)
 
 
 # -- Ray ------------------------------------------------------------------------------------
@@ -237,12 +219,9 @@ def test_ray_gives_the_serial_result(local_ray, make_grid, grid_supervisor, seri
 
 def test_ray_surfaces_worker_exceptions(local_ray, make_grid):
     with pytest.raises(RolloutError, match="supervisor raised KeyError"):
-        dartil.train(
+        _bc_once(
             make_grid,
             _raise_on_start_plus_one,
-            LinearSVC(),
-            dartil.BehaviorCloning(),
-            iterations=1,
             batch_size=3,
             initial_demonstrations=3,
             backend="ray",
@@ -310,15 +289,8 @@ def test_bad_ray_address_gets_a_clear_error(make_grid, grid_supervisor):
     with pytest.raises(
         ConnectionError, match=r"could not reach a Ray cluster at address='ray://127\.0\.0\.1:1'"
     ):
-        dartil.train(
-            make_grid,
-            grid_supervisor,
-            LinearSVC(),
-            dartil.BehaviorCloning(),
-            iterations=1,
-            batch_size=1,
-            backend="ray",
-            address="ray://127.0.0.1:1",
+        _bc_once(
+            make_grid, grid_supervisor, batch_size=1, backend="ray", address="ray://127.0.0.1:1"
         )
 
 
