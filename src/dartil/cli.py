@@ -104,13 +104,13 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--out", help="also write the per-iteration table to this CSV file")
 
     reproduce = commands.add_parser(
-        "reproduce", help="reproduce a figure of the paper (fig1, fig2, fig5, or all)"
+        "reproduce", help="reproduce a figure of the paper (fig1, fig2, fig4, fig5, or all)"
     )
-    reproduce.add_argument("figure", help="fig1, fig2, fig5, all, or a spec file (JSON)")
+    reproduce.add_argument("figure", help="fig1, fig2, fig4, fig5, all, or a spec file (JSON)")
     reproduce.add_argument(
         "--scale",
         choices=("quick", "paper"),
-        help="quick (a few environments, the default for a named figure) or paper (50)",
+        help="quick (a small version, the default for a named figure) or paper (the paper's)",
     )
     reproduce.add_argument("--out", default="runs", help="output root (default ./runs)")
     reproduce.add_argument("--jobs", type=_positive, default=1, help="local worker processes")
@@ -285,12 +285,13 @@ def _reproduce(args: argparse.Namespace, console: Console) -> int:
                 on_progress=partial(_update_bar, bar, task),
                 **_collection(args),
             )
-        summary = final_summary(frame).set_index("method")
+        summary = final_summary(frame, spec.metric).set_index("method")
+        units = "environments" if spec.domain == "gridworld" else "trials"
         for panel in spec.panels:
             _print_frame(
                 console,
                 summary[summary["panel"] == panel.name],
-                f"{spec.title}: {panel.name}, last iteration, {spec.environments} environments",
+                f"{spec.title}: {panel.name}, last iteration, {spec.environments} {units}",
                 ("x", "mean", "sem", "surrogate_loss_rate", "epsilon"),
             )
         found = claims(frame, name)

@@ -1,4 +1,4 @@
-"""The paper's claims about each Grid-World figure, set against a run's results.
+"""The paper's claims about each figure, set against a run's results.
 
 Each claim is computed from the tidy results table of :mod:`dartil.experiments.runner`
 at the *last iteration* of each line (mean over environments), the value the paper's
@@ -9,9 +9,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from dartil.experiments.plots import final_summary
+from dartil.experiments.plots import curves, final_summary
 
-__all__ = ["Claim", "best_fixed_epsilon", "claims"]
+__all__ = ["Claim", "best_fixed_epsilon", "claims", "demonstrations_to_match"]
 
 
 @dataclass(frozen=True)
@@ -94,7 +94,55 @@ def _fig5(frame) -> list[Claim]:
     ]
 
 
-_CLAIMS = {"fig1": _fig1, "fig2": _fig2, "fig5": _fig5}
+def demonstrations_to_match(frame, method: str, target: str, metric: str = "reward"):
+    """(x where ``method``'s mean first reaches ``target``'s final mean, ``target``'s final x).
+
+    The first x is None when ``method`` never reaches it. Used for the paper's "DART
+    matches DAgger's final performance with 75% fewer demonstrations" (x includes DART's
+    extra rollouts in Fig. 4).
+    """
+    table = curves(frame, metric)
+    line = table[table["method"] == method].sort_values("iteration")
+    goal = table[table["method"] == target].sort_values("iteration").iloc[-1]
+    reached = line[line["mean"] >= goal["mean"]]
+    first = float(reached["x"].iloc[0]) if not reached.empty else None
+    return first, float(goal["x"])
+
+
+def _fig4(frame) -> list[Claim]:
+    s = final_summary(frame, "reward")
+    panel = s["panel"].iloc[0]
+    half = next(m for m in s["method"] if m.startswith("DAgger-"))
+    first, dagger_x = demonstrations_to_match(frame, "DART", "DAgger")
+    if first is None:
+        matched = f"not reached (DAgger's final at {dagger_x:.0f})"
+    else:
+        share = first / dagger_x
+        matched = f"{first:.0f} of DAgger's {dagger_x:.0f}: {share:.0%} ({1 - share:.0%} fewer)"
+    supervisor = frame.groupby(["method", "environment"])["supervisor_return"].first().mean()
+    return [
+        Claim(
+            "DART reaches DAgger's final distance with a fraction of its demonstrations",
+            "25% (75% fewer)",
+            matched,
+        ),
+        Claim(
+            "Final steps before a crash: DART, DAgger, 50/50, Supervised",
+            "DART >= DAgger > 50/50, Supervised",
+            ", ".join(
+                f"{m} {_final(s, panel, m):.1f}" for m in ("DART", "DAgger", "50/50", "Supervised")
+            ),
+        ),
+        Claim(
+            f"Smaller batches help DAgger: {half} against DAgger",
+            "DAgger-50 above DAgger",
+            f"{half} {_final(s, panel, half):.1f}, DAgger {_final(s, panel, 'DAgger'):.1f}",
+        ),
+        Claim("The supervisor's steps before a crash", "about 70", f"{supervisor:.1f}"),
+    ]
+
+
+_CLAIMS = {"fig1": _fig1, "fig2": _fig2, "fig4": _fig4, "fig5": _fig5}
 
 
 def claims(frame, figure: str) -> list[Claim]:

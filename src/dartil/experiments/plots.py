@@ -1,7 +1,9 @@
 """Plots mirroring the paper's panels, and the numbers printed beside them.
 
-Each panel: normalised performance against demonstrations, the mean over environments
-with a band of one standard error, one line per method, labelled as in the paper.
+Each panel: the figure's metric (normalised performance for the Grid World, time steps
+before a crash for driving) against demonstrations, the mean over environments (trials)
+with a band of one standard error, one line per method, labelled as in the paper, and the
+supervisor's level as a dashed line.
 """
 
 from __future__ import annotations
@@ -11,19 +13,19 @@ from pathlib import Path
 
 import numpy as np
 
-from dartil.experiments.specs import FigureSpec
+from dartil.experiments.specs import METRICS, FigureSpec
 
 __all__ = ["curves", "final_summary", "plot_figure", "save_figure"]
 
 
-def curves(frame):
-    """Mean and standard error over environments of each (panel, method, iteration)."""
+def curves(frame, metric: str = "normalized_reward"):
+    """Mean and standard error over environments of ``metric`` per (panel, method, iteration)."""
     grouped = frame.groupby(["panel", "method", "iteration"], sort=False)
     table = grouped.agg(
         x=("x", "mean"),
-        mean=("normalized_reward", "mean"),
-        std=("normalized_reward", "std"),
-        n=("normalized_reward", "size"),
+        mean=(metric, "mean"),
+        std=(metric, "std"),
+        n=(metric, "size"),
         surrogate_loss_rate=("surrogate_loss_rate", "mean"),
         epsilon=("epsilon", "mean"),
     ).reset_index()
@@ -31,9 +33,9 @@ def curves(frame):
     return table
 
 
-def final_summary(frame):
+def final_summary(frame, metric: str = "normalized_reward"):
     """The last iteration of each (panel, method): mean, s.e., J/T and eps."""
-    table = curves(frame)
+    table = curves(frame, metric)
     last = table.groupby(["panel", "method"], sort=False)["iteration"].transform("max")
     return table[table["iteration"] == last].drop(columns=["std"]).reset_index(drop=True)
 
@@ -45,7 +47,7 @@ def plot_figure(frame, spec: FigureSpec, path: str | Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    table = curves(frame)
+    table = curves(frame, spec.metric)
     figure, axes = plt.subplots(
         1, len(spec.panels), figsize=(5.2 * len(spec.panels), 4.0), squeeze=False, sharey=True
     )
@@ -62,17 +64,27 @@ def plot_figure(frame, spec: FigureSpec, path: str | Path) -> list[Path]:
                 color=drawn.get_color(),
                 alpha=0.2,
             )
-        axis.axhline(1.0, color="black", lw=0.8, ls="--", label="Supervisor")
+        level = 1.0 if spec.metric == "normalized_reward" else _supervisor_level(frame, panel)
+        axis.axhline(level, color="black", lw=0.8, ls="--", label="Supervisor")
         axis.set_title(panel.name)
         axis.set_xlabel(
             "Demonstrations" + (" (with extra rollouts)" if spec.count_extra_rollouts else "")
         )
         axis.grid(alpha=0.3)
         axis.legend(fontsize=7, loc="lower right")
-    axes[0][0].set_ylabel("Normalized performance")
-    figure.suptitle(f"{spec.title}, {spec.environments} environments")
+    axes[0][0].set_ylabel(METRICS[spec.metric])
+    units = "environments" if spec.domain == "gridworld" else "trials"
+    figure.suptitle(f"{spec.title}, {spec.environments} {units}")
     figure.tight_layout()
     return save_figure(figure, path)
+
+
+def _supervisor_level(frame, panel) -> float:
+    """The supervisor's mean return over the panel's runs (each run samples its own)."""
+    rows = frame[frame["panel"] == panel.name]
+    if "supervisor_return" not in rows:
+        return float("nan")
+    return float(rows.groupby(["method", "environment"])["supervisor_return"].first().mean())
 
 
 def save_figure(figure, path: str | Path) -> list[Path]:

@@ -6,17 +6,28 @@ Layout of a run directory ``OUT/<figure>/``:
     meta.json       dartil's version, the root seed, the scale
     cells/*.csv     one finished cell each, written atomically (temporary file + rename)
     results.csv     the tidy table of all cells, written last, atomically
+    frames/<cell>/  driving only: the frames a running cell has aggregated, on disk and
+                    memory-mapped (:class:`dartil.data.Dataset`); removed when the cell
+                    ends, and on ``resume`` before the cell runs again
 
 A cell's result depends only on the spec and its (panel, method, environment), never on
 the number of jobs or on which cells ran before, so a run killed at any moment (SIGKILL
 included) and restarted with ``resume=True`` recomputes only the missing cells and ends
 with exactly the table an uninterrupted run gives.
+
+Grid-World cells of one environment run in one task (value iteration once); every
+driving cell is a task of its own. A task that fits the CNN uses ``cpus // jobs`` PyTorch
+threads, so ``--jobs`` never oversubscribes the cores. On the CPU a CNN fit is bit-exact
+for a given thread count only (the order of a sum's terms changes with it), so a driving
+run repeats exactly, resumed or not, at the same ``--jobs`` on the same machine.
 """
 
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
+import shutil
 import tempfile
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -53,32 +64,59 @@ def cell_name(panel: int, method: int, environment: int) -> str:
     return f"p{panel}-m{method:02d}-e{environment:03d}"
 
 
+def _setting(spec: FigureSpec, environment: int):
+    """(env maker, supervisor) of one environment (Grid World) or trial (driving)."""
+    if spec.domain == "gridworld":
+        make_env = partial(
+            gym.make, "dartil/GridWorld-v0", layout_seed=environment, **spec.env_options
+        )
+        return make_env, TabularSupervisor.from_env(make_env())
+    from dartil.envs.driving import PlannerSupervisor
+
+    return partial(gym.make, "dartil/Driving-v0", **spec.env_options), PlannerSupervisor()
+
+
 def _run_environment(
     spec: FigureSpec,
     environment: int,
     cells: list[tuple[int, int]],
     cell_dir: Path,
     collection: dict | None = None,
+    threads: int | None = None,
 ) -> int:
-    """Run the given cells of one environment (value iteration once), writing each."""
+    """Run the given cells of one environment (its supervisor built once), writing each."""
     import pandas as pd
 
-    make_env = partial(gym.make, "dartil/GridWorld-v0", layout_seed=environment)
-    supervisor = TabularSupervisor.from_env(make_env())
+    if threads is not None and any(p.learner == "cnn" for p in spec.panels):
+        import torch
+
+        torch.set_num_threads(threads)
+    make_env, supervisor = _setting(spec, environment)
     for panel_index, method_index in cells:
         panel = spec.panels[panel_index]
         method = panel.methods[method_index]
-        run = train(
-            make_env,
-            supervisor,
-            named_learner(panel.learner),
-            method.build(),
-            iterations=panel.iterations,
-            batch_size=panel.batch_size,
-            eval_rollouts=spec.eval_rollouts,
-            seed=spec.seed + environment,
-            **(collection or {}),
-        )
+        batch_size = method.batch_size or panel.batch_size
+        name = cell_name(panel_index, method_index, environment)
+        # Driving frames go to disk, one directory per cell, gone once the cell is done.
+        frames = cell_dir.parent / "frames" / name if spec.domain == "driving" else None
+        if frames is not None:
+            shutil.rmtree(frames, ignore_errors=True)  # left by a killed run
+        try:
+            run = train(
+                make_env,
+                supervisor,
+                named_learner(panel.learner, **panel.learner_options),
+                method.build(),
+                iterations=panel.iterations,
+                batch_size=batch_size,
+                eval_rollouts=spec.eval_rollouts,
+                seed=spec.seed + environment,
+                data_dir=frames,
+                **(collection or {}),
+            )
+        finally:
+            if frames is not None:
+                shutil.rmtree(frames, ignore_errors=True)
         rows = []
         for record in run.history:
             row = asdict(record)
@@ -89,17 +127,14 @@ def _run_environment(
                     "panel": panel.name,
                     "method": method.label,
                     "learner": panel.learner,
-                    "batch_size": panel.batch_size,
+                    "batch_size": batch_size,
                     "environment": environment,
                     "x": x,
+                    "supervisor_return": run.supervisor_return,
                     **row,
                 }
             )
-        frame = pd.DataFrame(rows)
-        atomic_write_text(
-            cell_dir / f"{cell_name(panel_index, method_index, environment)}.csv",
-            frame.to_csv(index=False),
-        )
+        atomic_write_text(cell_dir / f"{name}.csv", pd.DataFrame(rows).to_csv(index=False))
     return len(cells)
 
 
@@ -161,24 +196,31 @@ def run_figure(
         for p, panel in enumerate(spec.panels)
         for m in range(len(panel.methods))
     ]
-    todo: dict[int, list[tuple[int, int]]] = {}
+    # A task: (environment, its cells). Grid-World cells of one environment share a task.
+    todo: dict[tuple, tuple[int, list[tuple[int, int]]]] = {}
     for p, m, e in all_cells:
         if not (cell_dir / f"{cell_name(p, m, e)}.csv").exists():
-            todo.setdefault(e, []).append((p, m))
-    done = len(all_cells) - sum(len(c) for c in todo.values())
+            key = (e,) if spec.domain == "gridworld" else (e, p, m)
+            todo.setdefault(key, (e, []))[1].append((p, m))
+    done = len(all_cells) - sum(len(cells) for _, cells in todo.values())
     if on_progress:
         on_progress(done, len(all_cells))
     collection = {"backend": backend, "workers": workers, "address": address}
+    threads = max(1, (os.cpu_count() or 1) // jobs)
     if jobs == 1:
-        for environment, cells in todo.items():
-            done += _run_environment(spec, environment, cells, cell_dir, collection)
+        for environment, cells in todo.values():
+            done += _run_environment(spec, environment, cells, cell_dir, collection, threads)
             if on_progress:
                 on_progress(done, len(all_cells))
     elif todo:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
+        # forkserver: a fork of a process that has run PyTorch can deadlock in the child.
+        context = multiprocessing.get_context("forkserver")
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
             futures = [
-                pool.submit(_run_environment, spec, environment, cells, cell_dir, collection)
-                for environment, cells in todo.items()
+                pool.submit(
+                    _run_environment, spec, environment, cells, cell_dir, collection, threads
+                )
+                for environment, cells in todo.values()
             ]
             for future in as_completed(futures):
                 done += future.result()

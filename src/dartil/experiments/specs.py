@@ -1,9 +1,11 @@
-"""Declarative specs of the paper's Grid-World figures: each reads as the figure's protocol.
+"""Declarative specs of the paper's figures: each reads as the figure's protocol.
 
 A :class:`FigureSpec` has panels (:class:`Panel`, one per sub-figure), each a batch size,
-a learner, a number of iterations and the methods it compares. The runner
+a learner, a number of iterations and the methods it compares, and a ``domain``: the
+Grid World (Figs. 1, 2, 5) or the driving simulator (Fig. 4). The runner
 (:mod:`dartil.experiments.runner`) runs every (panel, method, environment) cell as one
-:func:`dartil.train` run on the Grid World of that ``layout_seed``.
+:func:`dartil.train` run: on the Grid World of that ``layout_seed``, or, for driving, one
+trial of the algorithm with its own root seed (``environments`` then counts trials).
 
 Iterations. The x-axis of the paper's Figs. 1, 2 and 5 spans about ten batches; the
 specs use N = 10 batches after the initial demonstration for M = 20 (up to 201
@@ -13,6 +15,10 @@ curves of Figs. 2 and 5 reach the plateau the paper shows.
 Scales. ``paper``: 50 random environments (layout seeds 0..49) and 20 evaluation
 rollouts per iteration, as in Sec. 6.1. ``quick``: 4 environments and 10 evaluation
 rollouts, with the paper's methods and budgets otherwise unchanged (about a minute).
+
+Fig. 4 (driving, :func:`_fig4`): ``paper`` is Sec. 6.2's protocol, 20 trials of M = 100
+and N = 4 on 300 x 300 images. ``quick`` is a smaller version that runs in about 15
+minutes on 2 CPU cores; its changes are listed in the spec's ``notes``.
 """
 
 from __future__ import annotations
@@ -23,9 +29,28 @@ from dataclasses import dataclass, field
 from dartil.learners import LEARNERS
 from dartil.methods import DART, BehaviorCloning, DAgger, FixedNoise, Method, Mixture
 
-__all__ = ["FIGURES", "SCALES", "FigureSpec", "MethodSpec", "Panel", "Scale", "figure_spec"]
+__all__ = [
+    "DOMAINS",
+    "FIGURES",
+    "METRICS",
+    "SCALES",
+    "FigureSpec",
+    "MethodSpec",
+    "Panel",
+    "Scale",
+    "figure_spec",
+]
 
 _KINDS = ("bc", "dagger", "mixture", "fixed", "dart")
+
+#: The simulators a spec can run on.
+DOMAINS = ("gridworld", "driving")
+
+#: What a figure plots on its y-axis, and the axis label.
+METRICS = {
+    "normalized_reward": "Normalized performance",
+    "reward": "Time steps before a crash",
+}
 
 
 @dataclass(frozen=True)
@@ -37,12 +62,21 @@ class MethodSpec:
     epsilon: float | None = None
     beta: float | None = None
     estimation_rollouts: int = 5
+    #: M for this line only (Fig. 4's DAgger-50); None: the panel's batch size.
+    batch_size: int | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in _KINDS:
             raise ValueError(f"method kind must be one of {_KINDS}, got {self.kind!r}")
         if self.kind in ("fixed", "dart") and self.epsilon is None:
             raise ValueError(f"method {self.label!r} ({self.kind}) needs an epsilon")
+        if self.batch_size is not None and (
+            not isinstance(self.batch_size, int) or self.batch_size < 1
+        ):
+            raise ValueError(
+                f"method {self.label!r}: batch_size must be a positive integer or None, "
+                f"got {self.batch_size!r}"
+            )
 
     def build(self) -> Method:
         """The :class:`dartil.methods.Method` this line runs."""
@@ -66,6 +100,8 @@ class Panel:
     iterations: int
     learner: str
     methods: tuple[MethodSpec, ...]
+    #: Hyperparameters set on the named learner (``set_params``), e.g. the CNN's epochs.
+    learner_options: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.learner not in LEARNERS:
@@ -92,7 +128,11 @@ class Scale:
     eval_rollouts: int
 
 
-SCALES = {"quick": Scale(environments=4, eval_rollouts=10), "paper": Scale(50, 20)}
+#: Per domain: environments (Grid World) or trials (driving), and evaluation rollouts.
+SCALES = {
+    "gridworld": {"quick": Scale(environments=4, eval_rollouts=10), "paper": Scale(50, 20)},
+    "driving": {"quick": Scale(environments=5, eval_rollouts=10), "paper": Scale(20, 20)},
+}
 
 
 @dataclass(frozen=True)
@@ -109,11 +149,24 @@ class FigureSpec:
     count_extra_rollouts: bool = False
     notes: str = ""
     extra: dict = field(default_factory=dict)
+    domain: str = "gridworld"
+    #: Keyword arguments of the domain's env (``gym.make``), e.g. the image size.
+    env_options: dict = field(default_factory=dict)
+    #: The y-axis: a key of :data:`METRICS`.
+    metric: str = "normalized_reward"
+
+    def __post_init__(self) -> None:
+        if self.domain not in DOMAINS:
+            raise ValueError(f"domain must be one of {DOMAINS}, got {self.domain!r}")
+        if self.metric not in METRICS:
+            raise ValueError(f"metric must be one of {sorted(METRICS)}, got {self.metric!r}")
 
     def at_scale(self, scale: str) -> FigureSpec:
-        if scale not in SCALES:
-            raise ValueError(f"scale must be one of {sorted(SCALES)}, got {scale!r}")
-        chosen = SCALES[scale]
+        """The spec with the domain's number of environments (trials) and evaluations."""
+        scales = SCALES[self.domain]
+        if scale not in scales:
+            raise ValueError(f"scale must be one of {sorted(scales)}, got {scale!r}")
+        chosen = scales[scale]
         return dataclasses.replace(
             self, environments=chosen.environments, eval_rollouts=chosen.eval_rollouts
         )
@@ -137,7 +190,7 @@ def _dart(eps: float) -> MethodSpec:
     return MethodSpec(f"DART eps0={eps:g}", "dart", epsilon=eps)
 
 
-def _fig1(dagger_beta_grid: bool = False) -> FigureSpec:
+def _fig1(scale: str, dagger_beta_grid: bool = False) -> FigureSpec:
     methods = [
         MethodSpec("Supervised", "bc"),
         MethodSpec("DAgger", "dagger"),
@@ -160,10 +213,12 @@ def _fig1(dagger_beta_grid: bool = False) -> FigureSpec:
         ),
         notes="DART's 5 estimation rollouts per iteration are off the x-axis, as in the paper.",
         extra={"dagger_beta_grid": dagger_beta_grid},
-    )
+    ).at_scale(scale)
 
 
-def _fig2(full_grid: bool = True) -> FigureSpec:
+def _fig2(scale: str, full_grid: bool | None = None) -> FigureSpec:
+    if full_grid is None:  # the quick scale runs eps in {0.2, 0.5, 0.8} only
+        full_grid = scale != "quick"
     grid = [e / 10 for e in range(1, 10)] if full_grid else [0.2, 0.5, 0.8]
     return FigureSpec(
         name="fig2",
@@ -184,10 +239,10 @@ def _fig2(full_grid: bool = True) -> FigureSpec:
                 tuple(MethodSpec(f"eps0={e:g}", "dart", epsilon=e) for e in grid),
             ),
         ),
-    )
+    ).at_scale(scale)
 
 
-def _fig5() -> FigureSpec:
+def _fig5(scale: str) -> FigureSpec:
     grid = [e / 10 for e in range(11)]
     methods = tuple(MethodSpec(f"eps={e:g}", "fixed", epsilon=e) for e in grid)
     return FigureSpec(
@@ -197,17 +252,60 @@ def _fig5() -> FigureSpec:
             Panel("A: LinearSVC", 10, 15, "linear-svc", methods),
             Panel("B: decision tree, depth 4", 10, 15, "tree", methods),
         ),
+    ).at_scale(scale)
+
+
+#: Fig. 4 at each scale: (image side in pixels, M, CNN epochs).
+_FIG4 = {"paper": (300, 100, 10), "quick": (64, 20, 5)}
+
+
+def _fig4(scale: str) -> FigureSpec:
+    """Sec. 6.2: DART against DAgger with large batches on the driving simulator."""
+    if scale not in _FIG4:
+        raise ValueError(f"scale must be one of {sorted(_FIG4)}, got {scale!r}")
+    size, m, epochs = _FIG4[scale]
+    half = m // 2
+    methods = (
+        MethodSpec("Supervised", "bc"),
+        MethodSpec("DAgger", "dagger"),
+        MethodSpec(f"DAgger-{half}", "dagger", batch_size=half),
+        MethodSpec("50/50", "mixture", beta=0.5),
+        MethodSpec("DART", "dart", epsilon=0.5, estimation_rollouts=10),
     )
+    notes = "DART's 10 estimation rollouts per iteration count on the x-axis, as in the paper."
+    if scale == "quick":
+        notes += (
+            f" Quick scale: {size} x {size} images of the same 30 m view (not 300 x 300), "
+            f"M = {m} (not 100) and DAgger-{half} (not DAgger-50), {epochs} CNN epochs per "
+            "fit (not 10), fewer trials; N = 4, C = 10, eps0 = 0.5 as in the paper."
+        )
+    return FigureSpec(
+        name="fig4",
+        title="Fig. 4: driving simulator (CNN on images)",
+        panels=(
+            Panel(
+                f"M = {m}",
+                batch_size=m,
+                iterations=4,
+                learner="cnn",
+                methods=methods,
+                learner_options={"epochs": epochs},
+            ),
+        ),
+        count_extra_rollouts=True,
+        notes=notes,
+        domain="driving",
+        env_options={"image_size": size, "pixels_per_meter": size / 30.0},
+        metric="reward",
+    ).at_scale(scale)
 
 
 #: The figures ``dartil reproduce`` knows, by name.
-FIGURES = {"fig1": _fig1, "fig2": _fig2, "fig5": _fig5}
+FIGURES = {"fig1": _fig1, "fig2": _fig2, "fig4": _fig4, "fig5": _fig5}
 
 
 def figure_spec(name: str, scale: str = "paper", **options) -> FigureSpec:
     """The spec of figure ``name`` at ``scale`` (``quick`` or ``paper``)."""
     if name not in FIGURES:
         raise ValueError(f"figure must be one of {sorted(FIGURES)} or 'all', got {name!r}")
-    if name == "fig2" and scale == "quick":
-        options.setdefault("full_grid", False)
-    return FIGURES[name](**options).at_scale(scale)
+    return FIGURES[name](scale, **options)

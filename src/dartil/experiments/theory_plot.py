@@ -69,7 +69,7 @@ def gridworld_theory(
             run.learner,
             behaviour,
             horizon=T,
-            n_actions=k,
+            action_space=k,
             record=False,
         )
         return batch.losses
