@@ -53,7 +53,7 @@ def main() -> None:
             None,
             record=True,
             horizon=100,
-            n_actions=5,
+            action_space=5,
         )
 
     for backend in backends.values():

@@ -53,7 +53,7 @@ def main() -> None:
             learner,
             behaviour,
             horizon=70,
-            n_actions=5,
+            action_space=5,
         )
 
     steps = 20 * 70

@@ -278,7 +278,7 @@ def test_a_lost_ray_cluster_gives_a_clear_error(local_ray, make_grid, grid_super
             None,
             record=True,
             horizon=70,
-            n_actions=5,
+            action_space=5,
         )
 
 

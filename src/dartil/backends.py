@@ -72,7 +72,7 @@ class _Worker:
         learner: Any | None,
         record: bool,
         horizon: int,
-        n_actions: int,
+        action_space: gym.Space | int,
         episode_ids: np.ndarray,
     ) -> RolloutBatch:
         while len(self.envs) < len(seeds):
@@ -84,7 +84,7 @@ class _Worker:
             learner,
             behaviour,
             horizon=horizon,
-            n_actions=n_actions,
+            action_space=action_space,
             record=record,
             episode_ids=episode_ids,
         )
@@ -154,7 +154,7 @@ class Backend(ABC):
         """Build the workers."""
 
     @abstractmethod
-    def _run(self, learner, behaviour, record, horizon, n_actions, chunks) -> list[RolloutBatch]:
+    def _run(self, learner, behaviour, record, horizon, action_space, chunks) -> list[RolloutBatch]:
         """Roll out ``chunks`` = [(seeds, episode ids)], one result per chunk."""
 
     def rollouts(
@@ -165,11 +165,11 @@ class Backend(ABC):
         *,
         record: bool,
         horizon: int,
-        n_actions: int,
+        action_space: gym.Space | int,
     ) -> RolloutBatch:
         """The episodes of ``seeds``, merged in lockstep order whatever the split."""
         chunks = [([seeds[i] for i in ids], ids) for ids in _chunks(len(seeds), self.workers)]
-        results = self._run(learner, behaviour, record, horizon, n_actions, chunks)
+        results = self._run(learner, behaviour, record, horizon, action_space, chunks)
         merged = None
         try:
             merged = merge(results, [ids for _, ids in chunks])
@@ -210,9 +210,9 @@ class SerialBackend(Backend):
     def _start(self, factory, supervisor) -> None:
         self._worker = _Worker(factory, supervisor)
 
-    def _run(self, learner, behaviour, record, horizon, n_actions, chunks):
+    def _run(self, learner, behaviour, record, horizon, action_space, chunks):
         return [
-            self._worker.collect(seeds, behaviour, learner, record, horizon, n_actions, ids)
+            self._worker.collect(seeds, behaviour, learner, record, horizon, action_space, ids)
             for seeds, ids in chunks
         ]
 
@@ -377,7 +377,7 @@ class ProcessBackend(Backend):
             list(self._pool.map(_process_pid, range(self.workers)))
         return sorted(self._pool._processes)
 
-    def _run(self, learner, behaviour, record, horizon, n_actions, chunks):
+    def _run(self, learner, behaviour, record, horizon, action_space, chunks):
         results: dict[int, RolloutBatch] = {}
         for _ in range(self.max_restarts + 1):
             futures = {
@@ -388,7 +388,7 @@ class ProcessBackend(Backend):
                     learner,
                     record,
                     horizon,
-                    n_actions,
+                    action_space,
                     ids,
                     slot=(self._slots[i].name, self._slots[i].size) if i in self._slots else None,
                 )
@@ -499,7 +499,7 @@ class RayBackend(Backend):
         ray = _ray()
         return ray.get([a.pid.remote() for a in self._actors])
 
-    def _run(self, learner, behaviour, record, horizon, n_actions, chunks):
+    def _run(self, learner, behaviour, record, horizon, action_space, chunks):
         ray = _ray()
         lost = (
             "the Ray cluster lost the rollout workers ({}); finished work is kept: resume the "
@@ -510,7 +510,9 @@ class RayBackend(Backend):
         try:
             learner_ref = ray.put(learner)  # once per call, shared by every chunk
             refs = [
-                actor.collect.remote(seeds, behaviour, learner_ref, record, horizon, n_actions, ids)
+                actor.collect.remote(
+                    seeds, behaviour, learner_ref, record, horizon, action_space, ids
+                )
                 for actor, (seeds, ids) in zip(self._actors, chunks, strict=False)
             ]
             return ray.get(refs)  # one get for all chunks

@@ -5,6 +5,10 @@ probability ``1 - epsilon`` and each of the ``K - 1`` other actions with probabi
 ``epsilon / (K - 1)``. (Not "a uniformly random action among all K", which is what the
 authors' grid-world code did: its true disagreement rate was ``epsilon (K - 1) / K``.)
 
+For continuous actions (the CoRL 2017 version of DART) the supervisor's intended action
+is perturbed with Gaussian noise, ``a ~ N(pi*(x), Sigma)``, clipped to the action space's
+bounds: the clipped action is the one executed, while the label stays pi*(x).
+
 The beta mixture of DAgger (Alg. 1) lets the supervisor act with probability ``beta`` at
 each step and the current learner otherwise.
 """
@@ -13,7 +17,16 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["choose_supervisor", "epsilon_greedy", "perturb", "validate_epsilon"]
+__all__ = [
+    "choose_supervisor",
+    "covariance_factor",
+    "epsilon_greedy",
+    "gaussian",
+    "gaussian_perturb",
+    "perturb",
+    "validate_covariance",
+    "validate_epsilon",
+]
 
 
 def validate_epsilon(epsilon: float, name: str = "epsilon") -> float:
@@ -96,3 +109,100 @@ def choose_supervisor(beta: float, uniforms: np.ndarray) -> np.ndarray:
     and ``beta = 0`` the learner alone, whatever the draws.
     """
     return np.asarray(uniforms) < beta
+
+
+def validate_covariance(covariance, dimension: int | None = None, name: str = "covariance"):
+    """``covariance`` as a read-only symmetric positive semi-definite ``(d, d)`` array.
+
+    Accepts a number (isotropic variance, ``v I``; needs ``dimension``), a length-d vector
+    (a diagonal) or a ``(d, d)`` matrix. Raises naming ``name`` and the bad value.
+    """
+    try:
+        array = np.array(covariance, dtype=float)
+    except (TypeError, ValueError):
+        raise TypeError(
+            f"{name} must be a number, a vector or a matrix, got {covariance!r}"
+        ) from None
+    if array.ndim == 0:
+        if dimension is None:
+            raise ValueError(f"{name} is a number; the action dimension is needed to expand it")
+        array = np.eye(dimension) * float(array)
+    elif array.ndim == 1:
+        array = np.diag(array)
+    if array.ndim != 2 or array.shape[0] != array.shape[1]:
+        raise ValueError(f"{name} must be square, got shape {array.shape}")
+    if dimension is not None and array.shape[0] != dimension:
+        raise ValueError(
+            f"{name} is {array.shape[0]} x {array.shape[0]}, but the actions have "
+            f"{dimension} dimensions"
+        )
+    if not np.isfinite(array).all():
+        raise ValueError(f"{name} must be finite, got {covariance!r}")
+    if not np.allclose(array, array.T, rtol=1e-9, atol=1e-12):
+        raise ValueError(f"{name} must be symmetric, got {covariance!r}")
+    smallest = float(np.linalg.eigvalsh(array).min()) if array.size else 0.0
+    if smallest < -1e-10 * max(1.0, float(np.abs(array).max())):
+        raise ValueError(
+            f"{name} must be positive semi-definite; its smallest eigenvalue is {smallest:.3g}"
+        )
+    array = (array + array.T) / 2
+    array.setflags(write=False)
+    return array
+
+
+def covariance_factor(covariance: np.ndarray) -> np.ndarray:
+    """A matrix ``L`` with ``L @ L.T == covariance``; works for singular ones (eigh)."""
+    values, vectors = np.linalg.eigh(np.asarray(covariance, dtype=float))
+    return vectors * np.sqrt(np.clip(values, 0.0, None))
+
+
+def gaussian_perturb(
+    intended: np.ndarray,
+    factor: np.ndarray,
+    normals: np.ndarray,
+    low: np.ndarray | None = None,
+    high: np.ndarray | None = None,
+) -> np.ndarray:
+    """Gaussian-noisy actions from pre-drawn standard normals, clipped to [low, high].
+
+    ``intended`` and ``normals`` are ``(n, d)``; ``factor`` is :func:`covariance_factor`
+    of Sigma, so ``intended + normals @ factor.T`` is distributed N(intended, Sigma).
+    """
+    noisy = np.asarray(intended, dtype=float) + np.asarray(normals) @ np.asarray(factor).T
+    if low is not None or high is not None:
+        noisy = np.clip(noisy, low, high)
+    return noisy
+
+
+def gaussian(
+    intended: np.ndarray,
+    covariance,
+    rng: np.random.Generator,
+    low=None,
+    high=None,
+) -> np.ndarray:
+    """Sample the Gaussian-noisy supervisor's executed actions N(pi*(x), Sigma), clipped.
+
+    Args:
+        intended: the supervisor's intended actions, ``(n, d)`` (or one ``(d,)`` action).
+        covariance: Sigma: a ``(d, d)`` matrix, a length-d diagonal, or a number (v I).
+        rng: the random generator to draw from.
+        low, high: the action space's bounds (scalars or length-d); None leaves a side open.
+
+    Returns:
+        The executed actions, shaped like ``intended`` (float). The label for training
+        stays ``intended``; only the executed action is noisy.
+    """
+    actions = np.asarray(intended, dtype=float)
+    if actions.ndim not in (1, 2) or actions.shape[-1] == 0:
+        raise ValueError(f"intended must be (d,) or (n, d) actions, got shape {actions.shape}")
+    if not np.isfinite(actions).all():
+        raise ValueError("intended actions must be finite")
+    dimension = actions.shape[-1]
+    sigma = validate_covariance(covariance, dimension)
+    if low is not None and high is not None and np.any(np.asarray(low) > np.asarray(high)):
+        raise ValueError(f"low must not exceed high, got low={low!r}, high={high!r}")
+    batch = actions.reshape(-1, dimension)
+    normals = rng.standard_normal(batch.shape)
+    executed = gaussian_perturb(batch, covariance_factor(sigma), normals, low, high)
+    return executed.reshape(actions.shape)

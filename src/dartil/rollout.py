@@ -7,8 +7,8 @@ end when their env terminates or truncates, or after ``horizon`` steps.
 
 Seeds. Every episode owns a :class:`numpy.random.SeedSequence` derived from (root seed,
 iteration, purpose, episode index) by :func:`episode_seeds`. It seeds the env's reset and
-the episode's own noise stream (the beta coin and the eps-greedy draws, pre-drawn at
-reset), so an episode's trajectory does not depend on which other episodes share its
+the episode's own noise stream (the beta coin and the eps-greedy or Gaussian draws,
+pre-drawn at reset), so an episode's trajectory does not depend on which other episodes share its
 batch, nor, later, on which worker runs it.
 """
 
@@ -25,10 +25,19 @@ import sklearn
 
 from dartil.learners import as_features
 from dartil.methods import Behaviour
-from dartil.noise import choose_supervisor, perturb
+from dartil.noise import choose_supervisor, covariance_factor, perturb
 from dartil.supervisors import Supervisor
 
-__all__ = ["Actor", "Purpose", "RolloutBatch", "RolloutError", "collect", "episode_seeds", "merge"]
+__all__ = [
+    "Actor",
+    "Purpose",
+    "RolloutBatch",
+    "RolloutError",
+    "action_space_of",
+    "collect",
+    "episode_seeds",
+    "merge",
+]
 
 
 class Actor(enum.IntEnum):
@@ -65,7 +74,10 @@ class RolloutBatch:
     action), ``actions`` (the executed action), ``actors`` (:class:`Actor`), ``episodes``
     (index within the batch) and ``steps`` (t). Per episode: ``returns``, ``lengths`` and
     ``losses`` (J, the steps where the learner's action differs from the supervisor's;
-    NaN where the learner was not queried).
+    NaN where the learner was not queried). For continuous actions labels and actions are
+    ``(steps, d)`` floats, J is the sum of squared errors ``|pi_theta(x) - pi*(x)|^2``, and
+    ``error_outer`` holds per episode the sum of ``e e^T`` over its steps (``(E, d, d)``;
+    None for discrete actions or when the learner was not queried).
     """
 
     observations: np.ndarray | None
@@ -77,6 +89,7 @@ class RolloutBatch:
     returns: np.ndarray
     lengths: np.ndarray
     losses: np.ndarray
+    error_outer: np.ndarray | None = None
 
     @property
     def n_episodes(self) -> int:
@@ -146,6 +159,43 @@ def _check_actions(actions: Any, n_active: int, n_actions: int, who: str, episod
     return array.astype(np.int64, copy=False)
 
 
+def _check_continuous(
+    actions: Any, n_active: int, dimension: int, who: str, episodes
+) -> np.ndarray:
+    array = np.asarray(actions, dtype=float)
+    if array.shape != (n_active, dimension) and array.size == n_active * dimension:
+        array = array.reshape(n_active, dimension)
+    if array.shape != (n_active, dimension):
+        raise ValueError(
+            f"{who} returned actions of shape {np.shape(actions)} for {n_active} active "
+            f"episodes; expected ({n_active}, {dimension})"
+        )
+    bad = ~np.isfinite(array).all(axis=1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(f"{who} returned a non-finite action {array[i]} for episode {episodes[i]}")
+    return array
+
+
+def action_space_of(action_space: gym.Space | int) -> gym.Space:
+    """The action space a collector works in: a Discrete, a 1-d Box, or an int K."""
+    if isinstance(action_space, bool):
+        raise TypeError(f"action_space must be a Discrete or a Box, got {action_space!r}")
+    if isinstance(action_space, int | np.integer):
+        if action_space < 1:
+            raise ValueError(f"action_space (K) must be a positive integer, got {action_space}")
+        return gym.spaces.Discrete(int(action_space))
+    if isinstance(action_space, gym.spaces.Discrete):
+        if action_space.start != 0:
+            raise ValueError(f"a Discrete action space must start at 0, got {action_space}")
+        return action_space
+    if isinstance(action_space, gym.spaces.Box) and len(action_space.shape) == 1:
+        return action_space
+    raise ValueError(
+        f"dartil collects with a Discrete or a 1-d Box action space, got {action_space}"
+    )
+
+
 def collect(
     envs: Sequence[gym.Env],
     seeds: Sequence[np.random.SeedSequence],
@@ -154,7 +204,7 @@ def collect(
     behaviour: Behaviour,
     *,
     horizon: int,
-    n_actions: int,
+    action_space: gym.Space | int,
     record: bool = True,
     episode_ids: Sequence[int] | None = None,
 ) -> RolloutBatch:
@@ -166,9 +216,11 @@ def collect(
         supervisor: labels every visited state (and acts where the behaviour says so).
         learner: the fitted learner, or None when ``behaviour.beta == 1`` and no surrogate
             loss is wanted.
-        behaviour: who acts, and the eps-greedy noise on the supervisor's actions.
+        behaviour: who acts, and the noise on the supervisor's actions (eps-greedy for a
+            discrete action space, Gaussian for a continuous one).
         horizon: T, the step cap.
-        n_actions: K, the size of the discrete action space.
+        action_space: the env's action space: ``Discrete(K)`` (or just K) or a 1-d
+            ``Box``, whose bounds clip noisy and learner actions before they execute.
         record: keep the observations (training data); False for evaluation.
         episode_ids: the episodes' indices in their whole batch, for error messages
             (default 0, 1, ...).
@@ -180,6 +232,31 @@ def collect(
     query_learner = learner is not None
     if behaviour.needs_learner and not query_learner:
         raise ValueError(f"behaviour {behaviour} lets the learner act, but learner is None")
+    space = action_space_of(action_space)
+    continuous = isinstance(space, gym.spaces.Box)
+    if continuous and behaviour.epsilon > 0:
+        raise ValueError(
+            f"epsilon-greedy noise (epsilon={behaviour.epsilon:g}) needs a discrete action "
+            f"space; the env's action space is {space}"
+        )
+    if not continuous and behaviour.covariance is not None:
+        raise ValueError(
+            f"Gaussian noise needs a continuous (Box) action space; the env's action space "
+            f"is {space}"
+        )
+    if continuous:
+        dimension = int(space.shape[0])
+        low = np.where(np.isfinite(space.low), space.low, -np.inf).astype(float)
+        high = np.where(np.isfinite(space.high), space.high, np.inf).astype(float)
+        sigma = behaviour.covariance
+        if sigma is not None and sigma.shape != (dimension, dimension):
+            raise ValueError(
+                f"the behaviour's covariance is {sigma.shape}, but the actions have "
+                f"{dimension} dimensions"
+            )
+        factor = None if sigma is None else covariance_factor(sigma)
+    else:
+        n_actions = int(space.n)
 
     observations = []
     for index, (env, seed) in enumerate(zip(envs, seeds, strict=False)):
@@ -196,31 +273,35 @@ def collect(
         for seed in seeds
     ]
     coins = np.stack([rng.random(horizon) for rng in streams])
-    uniforms = np.stack([rng.random(horizon) for rng in streams])
-    offsets = np.stack([rng.integers(1, n_actions, horizon) for rng in streams])
+    if continuous:
+        normals = np.stack([rng.standard_normal((horizon, dimension)) for rng in streams])
+    else:
+        uniforms = np.stack([rng.random(horizon) for rng in streams])
+        offsets = np.stack([rng.integers(1, max(n_actions, 2), horizon) for rng in streams])
 
     current = np.stack([np.asarray(o) for o in observations])
     active = np.arange(n_episodes)
     returns = np.zeros(n_episodes)
     lengths = np.zeros(n_episodes, dtype=np.int64)
     losses = np.zeros(n_episodes) if query_learner else np.full(n_episodes, np.nan)
+    error_outer = np.zeros((n_episodes, dimension, dimension)) if continuous else None
     log: dict[str, list[np.ndarray]] = {
         k: [] for k in ("observations", "labels", "actions", "actors", "episodes", "steps")
     }
 
     for t in range(horizon):
         active_envs = [envs[i] for i in active]
-        labels = _check_actions(
-            _ask("supervisor", supervisor.act, current, active_envs, names[active], t),
-            len(active),
-            n_actions,
-            "supervisor",
-            names[active],
-        )
+        asked = _ask("supervisor", supervisor.act, current, active_envs, names[active], t)
         supervisor_acts = choose_supervisor(behaviour.beta, coins[active, t])
-        executed = perturb(
-            labels, behaviour.epsilon, n_actions, uniforms[active, t], offsets[active, t]
-        )
+        if continuous:
+            labels = _check_continuous(asked, len(active), dimension, "supervisor", names[active])
+            executed = labels if factor is None else labels + normals[active, t] @ factor.T
+            executed = np.clip(executed, low, high)
+        else:
+            labels = _check_actions(asked, len(active), n_actions, "supervisor", names[active])
+            executed = perturb(
+                labels, behaviour.epsilon, n_actions, uniforms[active, t], offsets[active, t]
+            )
         if query_learner:
             # Simulator observations need no finiteness scan (a third of a small predict).
             with sklearn.config_context(assume_finite=True):
@@ -232,15 +313,17 @@ def collect(
                     names[active],
                     t,
                 )
-            predicted = _check_actions(
-                raw,
-                len(active),
-                n_actions,
-                "learner",
-                names[active],
-            )
-            losses[active] += predicted != labels
-            executed = np.where(supervisor_acts, executed, predicted)
+            if continuous:
+                predicted = _check_continuous(raw, len(active), dimension, "learner", names[active])
+                errors = predicted - labels
+                losses[active] += np.einsum("ij,ij->i", errors, errors)
+                error_outer[active] += errors[:, :, None] * errors[:, None, :]
+                predicted = np.clip(predicted, low, high)
+                executed = np.where(supervisor_acts[:, None], executed, predicted)
+            else:
+                predicted = _check_actions(raw, len(active), n_actions, "learner", names[active])
+                losses[active] += predicted != labels
+                executed = np.where(supervisor_acts, executed, predicted)
         if record:
             log["observations"].append(current)
         log["labels"].append(labels)
@@ -252,7 +335,8 @@ def collect(
         next_observations, still_active = [], []
         for env, i, action in zip(active_envs, active, executed, strict=True):
             try:
-                obs, reward, terminated, truncated, _ = env.step(int(action))
+                step_action = action.astype(space.dtype) if continuous else int(action)
+                obs, reward, terminated, truncated, _ = env.step(step_action)
             except Exception as error:
                 raise RolloutError(
                     f"the env raised {type(error).__name__}: {error} at step {t} of episode "
@@ -272,16 +356,18 @@ def collect(
         values = np.concatenate(log[name])
         return values if dtype is None else values.astype(dtype, copy=False)
 
+    action_dtype = np.float32 if continuous else np.int64
     return RolloutBatch(
         observations=joined("observations") if record else None,
-        labels=joined("labels", np.int64),
-        actions=joined("actions", np.int64),
+        labels=joined("labels", action_dtype),
+        actions=joined("actions", action_dtype),
         actors=joined("actors", np.int8),
         episodes=joined("episodes", np.int64),
         steps=joined("steps", np.int64),
         returns=returns,
         lengths=lengths,
         losses=losses,
+        error_outer=error_outer if continuous and query_learner else None,
     )
 
 
@@ -316,9 +402,11 @@ def merge(batches: Sequence[RolloutBatch], episode_ids: Sequence[np.ndarray]) ->
 
     n_episodes = sum(b.n_episodes for b in batches)
 
-    def episodes_of(name: str) -> np.ndarray:
+    def episodes_of(name: str) -> np.ndarray | None:
         first = getattr(batches[0], name)
-        out = np.empty(n_episodes, dtype=first.dtype)
+        if first is None:
+            return None
+        out = np.empty((n_episodes, *first.shape[1:]), dtype=first.dtype)
         for b, ids in zip(batches, episode_ids, strict=True):
             out[np.asarray(ids)] = getattr(b, name)
         return out
@@ -333,4 +421,5 @@ def merge(batches: Sequence[RolloutBatch], episode_ids: Sequence[np.ndarray]) ->
         returns=episodes_of("returns"),
         lengths=episodes_of("lengths"),
         losses=episodes_of("losses"),
+        error_outer=episodes_of("error_outer"),
     )

@@ -29,10 +29,18 @@ from dartil.backends import Backend, make_backend
 from dartil.data import Dataset
 from dartil.learners import check_learner, fit_learner
 from dartil.methods import Behaviour, Method, SurrogateEstimate
-from dartil.rollout import Purpose, RolloutBatch, episode_seeds
+from dartil.rollout import Purpose, RolloutBatch, action_space_of, episode_seeds
 from dartil.supervisors import Supervisor, as_supervisor
 
-__all__ = ["IterationRecord", "Run", "horizon_of", "make_env_factory", "train"]
+__all__ = [
+    "SUCCESS_RETURNS",
+    "IterationRecord",
+    "Run",
+    "horizon_of",
+    "make_env_factory",
+    "success_rule",
+    "train",
+]
 
 
 @dataclass(frozen=True)
@@ -46,12 +54,19 @@ class IterationRecord:
         samples: labelled steps aggregated so far.
         beta: probability the supervisor acted at each step of this iteration's rollouts.
         epsilon: eps-greedy noise on the supervisor's actions in this iteration.
+        noise_trace: tr(Sigma) of the Gaussian noise in this iteration (continuous
+            actions; 0 otherwise).
         reward: mean return of the fitted learner over the evaluation rollouts.
         reward_std: standard deviation of those returns.
         normalized_reward: ``reward`` over the deterministic supervisor's expected return.
-        surrogate_loss: mean J, steps where learner and supervisor disagree, per rollout.
-        surrogate_loss_rate: mean J_c / T_c, the per-step disagreement rate.
+        surrogate_loss: mean J, steps where learner and supervisor disagree, per rollout
+            (continuous actions: the sum of squared action errors).
+        surrogate_loss_rate: mean J_c / T_c, the per-step disagreement rate (continuous
+            actions: the mean squared action error).
         estimated_loss: DART's J_hat from its C rollouts after this fit (NaN if none).
+        success_rate: the share of evaluation rollouts that count as a success by their
+            return (:func:`success_rule`: for LunarLander, 200 or more); NaN where the env
+            defines no success.
     """
 
     iteration: int
@@ -66,6 +81,8 @@ class IterationRecord:
     surrogate_loss: float
     surrogate_loss_rate: float
     estimated_loss: float = math.nan
+    noise_trace: float = 0.0
+    success_rate: float = math.nan
 
 
 @dataclass
@@ -117,6 +134,24 @@ def horizon_of(env: gym.Env) -> int:
     return int(horizon)
 
 
+#: Returns at or above which an episode of these envs counts as a success (their docs').
+SUCCESS_RETURNS = {"LunarLander": 200.0}
+
+
+def success_rule(env: gym.Env) -> Callable[[np.ndarray], float]:
+    """The evaluation rollouts' success rate from their returns, for envs that define one.
+
+    An env can name its own threshold with a ``success_return`` attribute; Gymnasium's
+    LunarLander counts as solved at a return of 200. Others give NaN.
+    """
+    threshold = getattr(env.unwrapped, "success_return", None)
+    if threshold is None:
+        threshold = SUCCESS_RETURNS.get(type(env.unwrapped).__name__)
+    if threshold is None:
+        return lambda returns: math.nan
+    return lambda returns: float(np.mean(np.asarray(returns) >= threshold))
+
+
 def _check_count(name: str, value: Any, minimum: int = 1) -> int:
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
         kind = "positive" if minimum == 1 else f">= {minimum}"
@@ -148,8 +183,10 @@ def train(
             making the env (``functools.partial(gym.make, id, **kwargs)`` pickles well).
         supervisor: an object with ``act(observations, envs)`` or such a callable (see
             :mod:`dartil.supervisors`); it must be the supervisor *of this env*.
-        learner: a scikit-learn style classifier; a fresh clone is fit each iteration.
-        method: a :class:`dartil.methods.Method` (``BehaviorCloning()``, ``DAgger()``, ...).
+        learner: a scikit-learn style classifier (a regressor for a continuous action
+            space); a fresh clone is fit each iteration.
+        method: a :class:`dartil.methods.Method` (``BehaviorCloning()``, ``DAgger()``, ...);
+            its discrete or continuous form is picked from the env's action space.
         iterations: N, the number of batches after the initial demonstration.
         batch_size: M, the rollouts per batch.
         eval_rollouts: learner rollouts per iteration for the reported reward and J.
@@ -182,22 +219,11 @@ def train(
     supervisor = as_supervisor(supervisor)
     factory = make_env_factory(env)
     probe = factory()
-    if not isinstance(probe.action_space, gym.spaces.Discrete):
-        if method.uses_noise:
-            raise ValueError(
-                f"{method.name} injects epsilon-greedy noise, which needs a discrete action "
-                f"space; the env's action space is {probe.action_space}"
-            )
-        raise ValueError(
-            f"dartil.train needs a discrete action space (a classification learner); the "
-            f"env's action space is {probe.action_space}"
-        )
-    if probe.action_space.start != 0:
-        raise ValueError(
-            f"the env's Discrete action space must start at 0, got {probe.action_space}"
-        )
-    n_actions = int(probe.action_space.n)
+    action_space = action_space_of(probe.action_space)
+    method = method.for_action_space(action_space)
+    n_actions = int(action_space.n) if isinstance(action_space, gym.spaces.Discrete) else None
     horizon = horizon_of(probe)
+    success = success_rule(probe)
     probe.close()
     # A backend passed in ready-made is the caller's to reuse and to close.
     owned = not isinstance(backend, Backend)
@@ -213,7 +239,7 @@ def train(
             policy,
             record=record,
             horizon=horizon,
-            n_actions=n_actions,
+            action_space=action_space,
         )
 
     try:
@@ -255,11 +281,20 @@ def train(
                 if n < iterations and method.estimates_after(n):
                     c = method.estimation_rollouts
                     estimation = rollouts(
-                        n, Purpose.ESTIMATE, c, Behaviour(beta=0.0), fitted, False
+                        n,
+                        Purpose.ESTIMATE,
+                        c,
+                        method.estimation_behaviour(behaviour),
+                        fitted,
+                        False,
                     )
                     extra_rollouts += c
                     estimate = SurrogateEstimate(
-                        estimation.losses, estimation.lengths, horizon, n_actions
+                        estimation.losses,
+                        estimation.lengths,
+                        horizon,
+                        n_actions,
+                        error_outer=estimation.error_outer,
                     )
                 reward = float(evaluation.returns.mean())
                 history.append(
@@ -278,6 +313,8 @@ def train(
                             (evaluation.losses / np.maximum(evaluation.lengths, 1)).mean()
                         ),
                         estimated_loss=estimate.j_hat if estimate is not None else math.nan,
+                        noise_trace=behaviour.noise_trace,
+                        success_rate=success(evaluation.returns),
                     )
                 )
                 previous = behaviour

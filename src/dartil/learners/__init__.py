@@ -57,7 +57,8 @@ def fit_learner(learner: Any, observations: np.ndarray, labels: np.ndarray, rand
     """
     labels = np.asarray(labels)
     features = as_features(observations)
-    classes = np.unique(labels)
+    discrete = np.issubdtype(labels.dtype, np.integer)
+    classes = np.unique(labels) if discrete else ()
     if len(classes) == 1:
         return DummyClassifier(strategy="constant", constant=classes[0]).fit(features, labels)
     if hasattr(learner, "get_params"):
@@ -92,9 +93,20 @@ def _logistic():
     return LogisticRegression(max_iter=1000)
 
 
+def _cnn():
+    from dartil.learners.cnn import CNNClassifier
+
+    return CNNClassifier()
+
+
 #: The learners the command line and the experiment specs name: the paper's LinearSVC and
-#: depth-4 decision tree (Fig. 5), and a logistic regression.
-LEARNERS = {"linear-svc": _linear_svc, "tree": _decision_tree, "logistic": _logistic}
+#: depth-4 decision tree (Fig. 5), a logistic regression, and the paper's CNN (Fig. 4).
+LEARNERS = {
+    "linear-svc": _linear_svc,
+    "tree": _decision_tree,
+    "logistic": _logistic,
+    "cnn": _cnn,
+}
 
 
 def __getattr__(name: str):
@@ -106,9 +118,13 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'dartil.learners' has no attribute {name!r}")
 
 
-def named_learner(name: str):
-    """A fresh learner by its name in :data:`LEARNERS`."""
+def named_learner(name: str, **options):
+    """A fresh learner by its name in :data:`LEARNERS`, with ``options`` set on it."""
     try:
-        return LEARNERS[name]()
+        learner = LEARNERS[name]()
     except KeyError:
         raise ValueError(f"learner must be one of {sorted(LEARNERS)}, got {name!r}") from None
+    try:
+        return learner.set_params(**options) if options else learner
+    except ValueError as error:
+        raise ValueError(f"learner {name!r}: bad option in {options}: {error}") from None
