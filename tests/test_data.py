@@ -1,5 +1,6 @@
-"""The aggregate on disk: memory-mapped frames, bit-exact, streamed a minibatch at a time."""
+"""The aggregate on disk: frames read by row, bit-exact, streamed a minibatch at a time."""
 
+import pickle
 from functools import partial
 
 import gymnasium as gym
@@ -8,7 +9,7 @@ import pytest
 from sklearn.svm import LinearSVC
 
 import dartil
-from dartil.data import FrameStore
+from dartil.data import FrameFile, FrameStore
 
 
 def test_frame_store_indexes_like_one_array():
@@ -24,6 +25,25 @@ def test_frame_store_indexes_like_one_array():
     np.testing.assert_array_equal(np.asarray(store), whole)
     with pytest.raises(IndexError):
         store[np.array([13])]
+
+
+def test_frame_file_reads_rows_without_loading_the_file(tmp_path):
+    rng = np.random.default_rng(1)
+    whole = rng.integers(0, 256, (9, 5, 4), dtype=np.uint8)
+    np.save(tmp_path / "rows.npy", whole)
+    rows = FrameFile(tmp_path / "rows.npy")
+    assert len(rows) == 9 and rows.shape == whole.shape and rows.dtype == np.uint8
+    np.testing.assert_array_equal(rows[[8, 0, 3, 3]], whole[[8, 0, 3, 3]])
+    np.testing.assert_array_equal(np.asarray(rows), whole)
+    # It pickles without its descriptor, and reads again after.
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(rows))[[2]], whole[[2]])
+    with pytest.raises(IndexError, match="row 9 out of range"):
+        rows[[9]]
+    mixed = FrameStore([rows, whole[:2]])  # files and in-memory parts together
+    np.testing.assert_array_equal(mixed[[10, 0]], np.concatenate([whole, whole[:2]])[[10, 0]])
+    floats = rng.random((3, 2))
+    np.save(tmp_path / "floats.npy", floats)
+    np.testing.assert_array_equal(FrameFile(tmp_path / "floats.npy")[[2, 1]], floats[[2, 1]])
 
 
 def test_on_disk_dataset_round_trips_bit_exactly(tmp_path, make_grid, grid_supervisor):

@@ -10,7 +10,6 @@ import pandas as pd
 import pytest
 
 from dartil.experiments.claims import demonstrations_to_match
-from dartil.experiments.runner import run_figure
 from dartil.experiments.specs import FigureSpec, MethodSpec, figure_spec
 
 DARTIL = str(Path(sys.executable).with_name("dartil"))

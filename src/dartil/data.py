@@ -5,9 +5,10 @@ dataset is append-only; its arrays are concatenated once on first access after a
 append, not at every append.
 
 With ``directory`` set, each batch's observations go to a ``.npy`` file there (written
-atomically) and are read back memory-mapped: ``observations`` is then a
-:class:`FrameStore`, a read-only view over the files that gathers the rows a minibatch
-asks for, so the frames of all iterations need not fit in memory at once.
+atomically) and leave memory: ``observations`` is then a :class:`FrameStore`, a read-only
+view over the files that reads just the rows a minibatch asks for (positioned reads,
+``os.preadv``, rather than a memory map, so the pages read never count in the process's
+resident memory), and the frames of all iterations need not fit in memory at once.
 """
 
 from __future__ import annotations
@@ -19,13 +20,64 @@ import numpy as np
 
 from dartil.rollout import RolloutBatch
 
-__all__ = ["Dataset", "FrameStore"]
+__all__ = ["Dataset", "FrameFile", "FrameStore"]
 
 _FIELDS = ("observations", "labels", "actions", "actors", "iterations", "episodes", "steps")
 
 
+class FrameFile:
+    """The rows of one ``.npy`` file, read on demand with positioned reads (read-only).
+
+    Supports ``len``, ``shape``, ``dtype`` and indexing by an integer array (or anything
+    :func:`numpy.asarray` makes one of); ``np.asarray`` loads the whole file.
+    """
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        with open(self.path, "rb") as handle:
+            version = np.lib.format.read_magic(handle)
+            if version == (1, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_1_0(handle)
+            else:
+                shape, fortran, dtype = np.lib.format.read_array_header_2_0(handle)
+            self.offset = handle.tell()
+        if fortran or dtype.hasobject or not shape:
+            raise ValueError(f"{self.path} is not a C-ordered array of rows")
+        self.shape, self.dtype = tuple(shape), np.dtype(dtype)
+        self.row_bytes = int(np.prod(self.shape[1:], dtype=np.int64)) * self.dtype.itemsize
+        self._fd: int | None = None
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, rows) -> np.ndarray:
+        rows = np.atleast_1d(np.asarray(rows, dtype=np.int64))
+        out = np.empty((len(rows), *self.shape[1:]), dtype=self.dtype)
+        if self._fd is None:
+            self._fd = os.open(self.path, os.O_RDONLY)
+        flat = out.reshape(len(rows), -1).view(np.uint8)
+        for i, row in enumerate(rows):
+            if not 0 <= row < len(self):
+                raise IndexError(f"row {row} out of range for {len(self)} rows")
+            read = os.preadv(self._fd, [flat[i]], self.offset + int(row) * self.row_bytes)
+            if read != self.row_bytes:
+                raise OSError(f"{self.path}: short read of row {row}")
+        return out
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        whole = np.load(self.path)
+        return whole if dtype is None else whole.astype(dtype)
+
+    def __getstate__(self):
+        return {**self.__dict__, "_fd": None}  # a descriptor does not travel
+
+    def __del__(self) -> None:
+        if getattr(self, "_fd", None) is not None:
+            os.close(self._fd)
+
+
 class FrameStore:
-    """Rows of several memory-mapped arrays, seen as one array (read-only).
+    """Rows of several arrays (:class:`FrameFile` or in-memory), seen as one (read-only).
 
     Supports ``len``, ``shape``, ``dtype``, ``ndim``, indexing by an integer, a slice or
     an integer array (rows gathered file by file, in the order asked), and
@@ -68,7 +120,7 @@ class FrameStore:
         return out
 
     def __array__(self, dtype=None, copy=None) -> np.ndarray:
-        whole = np.concatenate(self.parts)
+        whole = np.concatenate([np.asarray(part) for part in self.parts])
         return whole if dtype is None else whole.astype(dtype)
 
 
@@ -112,14 +164,14 @@ class Dataset:
             self._parts[name].append(values)
         self._cache.clear()
 
-    def _store(self, observations: np.ndarray) -> np.ndarray:
-        """Write a batch's observations to the directory; their memory-mapped copy."""
+    def _store(self, observations: np.ndarray) -> FrameFile:
+        """Write a batch's observations to the directory; a reader of the file."""
         path = self.directory / f"observations-{len(self._parts['observations']):05d}.npy"
         partial = path.with_name(f".{path.name}.tmp")
         with open(partial, "wb") as handle:
-            np.save(handle, observations)
+            np.save(handle, np.ascontiguousarray(observations))
         os.replace(partial, path)
-        return np.load(path, mmap_mode="r")
+        return FrameFile(path)
 
     def _get(self, name: str) -> np.ndarray:
         if name == "observations" and self.directory is not None:

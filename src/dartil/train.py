@@ -199,7 +199,7 @@ def train(
         workers: worker processes or Ray actors (default: the CPU count).
         address: with ``backend="ray"``: None starts a local Ray, ``"auto"`` or
             ``"ray://host:port"`` joins a cluster.
-        data_dir: keep the aggregate's observations in files there, memory-mapped, rather
+        data_dir: keep the aggregate's observations in files there, read back row by row, rather
             than in memory (see :class:`dartil.data.Dataset`); the results are the same.
 
     Returns:

@@ -7,7 +7,7 @@ Layout of a run directory ``OUT/<figure>/``:
     cells/*.csv     one finished cell each, written atomically (temporary file + rename)
     results.csv     the tidy table of all cells, written last, atomically
     frames/<cell>/  driving only: the frames a running cell has aggregated, on disk and
-                    memory-mapped (:class:`dartil.data.Dataset`); removed when the cell
+                    read back by row (:class:`dartil.data.Dataset`); removed when the cell
                     ends, and on ``resume`` before the cell runs again
 
 A cell's result depends only on the spec and its (panel, method, environment), never on
