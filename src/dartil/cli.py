@@ -104,9 +104,13 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--out", help="also write the per-iteration table to this CSV file")
 
     reproduce = commands.add_parser(
-        "reproduce", help="reproduce a figure of the paper (fig1, fig2, fig4, fig5, or all)"
+        "reproduce",
+        help="reproduce a figure of the paper (fig1, fig2, fig4, fig5), the continuous-action "
+        "experiment (lunar), or all",
     )
-    reproduce.add_argument("figure", help="fig1, fig2, fig4, fig5, all, or a spec file (JSON)")
+    reproduce.add_argument(
+        "figure", help="fig1, fig2, fig4, fig5, lunar, all, or a spec file (JSON)"
+    )
     reproduce.add_argument(
         "--scale",
         choices=("quick", "paper"),
@@ -285,15 +289,18 @@ def _reproduce(args: argparse.Namespace, console: Console) -> int:
                 on_progress=partial(_update_bar, bar, task),
                 **_collection(args),
             )
-        summary = final_summary(frame, spec.metric).set_index("method")
         units = "environments" if spec.domain == "gridworld" else "trials"
-        for panel in spec.panels:
-            _print_frame(
-                console,
-                summary[summary["panel"] == panel.name],
-                f"{spec.title}: {panel.name}, last iteration, {spec.environments} {units}",
-                ("x", "mean", "sem", "surrogate_loss_rate", "epsilon"),
-            )
+        noise = "noise_trace" if spec.domain == "lunar" else "epsilon"
+        for metric in spec.metrics:
+            summary = final_summary(frame, metric).set_index("method")
+            for panel in spec.panels:
+                _print_frame(
+                    console,
+                    summary[summary["panel"] == panel.name],
+                    f"{spec.title}: {panel.name}, {spec.label_of(metric).lower()} at the last "
+                    f"iteration, {spec.environments} {units}",
+                    ("x", "mean", "sem", "surrogate_loss_rate", noise),
+                )
         found = claims(frame, name)
         if found:
             table = Table(title=f"{name}: the paper's claims against this run")

@@ -447,6 +447,8 @@ class DART(Method):
 
     @property
     def name(self) -> str:
-        if self.continuous or (self.covariance0 is not None):
+        if self.continuous:
             return "DART(Gaussian" + (", isotropic" if self.isotropic else "") + ")"
-        return f"DART(eps0={0.5 if self.epsilon0 is None else self.epsilon0:g})"
+        if self.epsilon0 is None:
+            return "DART"  # its form is picked from the env's action space
+        return f"DART(eps0={self.epsilon0:g})"

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dartil.experiments.specs import METRICS, FigureSpec
+from dartil.experiments.specs import FigureSpec
 
 __all__ = ["curves", "final_summary", "plot_figure", "save_figure"]
 
@@ -21,6 +21,7 @@ __all__ = ["curves", "final_summary", "plot_figure", "save_figure"]
 def curves(frame, metric: str = "normalized_reward"):
     """Mean and standard error over environments of ``metric`` per (panel, method, iteration)."""
     grouped = frame.groupby(["panel", "method", "iteration"], sort=False)
+    noise = {"noise_trace": ("noise_trace", "mean")} if "noise_trace" in frame else {}
     table = grouped.agg(
         x=("x", "mean"),
         mean=(metric, "mean"),
@@ -28,6 +29,7 @@ def curves(frame, metric: str = "normalized_reward"):
         n=(metric, "size"),
         surrogate_loss_rate=("surrogate_loss_rate", "mean"),
         epsilon=("epsilon", "mean"),
+        **noise,
     ).reset_index()
     table["sem"] = (table["std"] / np.sqrt(table["n"])).fillna(0.0)
     return table
@@ -41,48 +43,59 @@ def final_summary(frame, metric: str = "normalized_reward"):
 
 
 def plot_figure(frame, spec: FigureSpec, path: str | Path) -> list[Path]:
-    """Draw the figure; writes ``path`` as PNG and SVG and returns both paths."""
+    """Draw the figure, a row per metric; writes ``path`` as PNG and SVG, returns both."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    table = curves(frame, spec.metric)
+    metrics = spec.metrics
     figure, axes = plt.subplots(
-        1, len(spec.panels), figsize=(5.2 * len(spec.panels), 4.0), squeeze=False, sharey=True
+        len(metrics),
+        len(spec.panels),
+        figsize=(5.2 * len(spec.panels), 4.0 * len(metrics)),
+        squeeze=False,
+        sharey="row",
     )
-    for axis, panel in zip(axes[0], spec.panels, strict=True):
-        for method in panel.methods:
-            line = table[(table["panel"] == panel.name) & (table["method"] == method.label)]
-            if line.empty:
-                continue
-            (drawn,) = axis.plot(line["x"], line["mean"], marker="o", ms=3, label=method.label)
-            axis.fill_between(
-                line["x"],
-                line["mean"] - line["sem"],
-                line["mean"] + line["sem"],
-                color=drawn.get_color(),
-                alpha=0.2,
+    for row, metric in enumerate(metrics):
+        table = curves(frame, metric)
+        for axis, panel in zip(axes[row], spec.panels, strict=True):
+            for method in panel.methods:
+                line = table[(table["panel"] == panel.name) & (table["method"] == method.label)]
+                if line.empty:
+                    continue
+                (drawn,) = axis.plot(line["x"], line["mean"], marker="o", ms=3, label=method.label)
+                axis.fill_between(
+                    line["x"],
+                    line["mean"] - line["sem"],
+                    line["mean"] + line["sem"],
+                    color=drawn.get_color(),
+                    alpha=0.2,
+                )
+            level = _supervisor_level(frame, panel, metric)
+            if np.isfinite(level):
+                axis.axhline(level, color="black", lw=0.8, ls="--", label="Supervisor")
+            if row == 0:
+                axis.set_title(panel.name)
+            axis.set_xlabel(
+                "Demonstrations" + (" (with extra rollouts)" if spec.count_extra_rollouts else "")
             )
-        level = 1.0 if spec.metric == "normalized_reward" else _supervisor_level(frame, panel)
-        axis.axhline(level, color="black", lw=0.8, ls="--", label="Supervisor")
-        axis.set_title(panel.name)
-        axis.set_xlabel(
-            "Demonstrations" + (" (with extra rollouts)" if spec.count_extra_rollouts else "")
-        )
-        axis.grid(alpha=0.3)
-        axis.legend(fontsize=7, loc="lower right")
-    axes[0][0].set_ylabel(METRICS[spec.metric])
+            axis.grid(alpha=0.3)
+            axis.legend(fontsize=7, loc="lower right")
+        axes[row][0].set_ylabel(spec.label_of(metric))
     units = "environments" if spec.domain == "gridworld" else "trials"
     figure.suptitle(f"{spec.title}, {spec.environments} {units}")
     figure.tight_layout()
     return save_figure(figure, path)
 
 
-def _supervisor_level(frame, panel) -> float:
-    """The supervisor's mean return over the panel's runs (each run samples its own)."""
+def _supervisor_level(frame, panel, metric: str) -> float:
+    """The supervisor's level of ``metric``: 1 normalised, else its mean return over the
+    panel's runs (each run samples its own); NaN where unknown (success rates)."""
+    if metric == "normalized_reward":
+        return 1.0
     rows = frame[frame["panel"] == panel.name]
-    if "supervisor_return" not in rows:
+    if metric != "reward" or "supervisor_return" not in rows:
         return float("nan")
     return float(rows.groupby(["method", "environment"])["supervisor_return"].first().mean())
 

@@ -65,12 +65,16 @@ def cell_name(panel: int, method: int, environment: int) -> str:
 
 
 def _setting(spec: FigureSpec, environment: int):
-    """(env maker, supervisor) of one environment (Grid World) or trial (driving)."""
+    """(env maker, supervisor) of one environment (Grid World) or trial (the others)."""
     if spec.domain == "gridworld":
         make_env = partial(
             gym.make, "dartil/GridWorld-v0", layout_seed=environment, **spec.env_options
         )
         return make_env, TabularSupervisor.from_env(make_env())
+    if spec.domain == "lunar":
+        from dartil.envs.lunar import HeuristicSupervisor, make_lunar
+
+        return partial(make_lunar, **spec.env_options), HeuristicSupervisor()
     from dartil.envs.driving import PlannerSupervisor
 
     return partial(gym.make, "dartil/Driving-v0", **spec.env_options), PlannerSupervisor()
@@ -87,7 +91,7 @@ def _run_environment(
     """Run the given cells of one environment (its supervisor built once), writing each."""
     import pandas as pd
 
-    if threads is not None and any(p.learner == "cnn" for p in spec.panels):
+    if threads is not None and any(p.learner in ("cnn", "torch-mlp") for p in spec.panels):
         import torch
 
         torch.set_num_threads(threads)

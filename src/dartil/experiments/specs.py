@@ -43,14 +43,18 @@ __all__ = [
 
 _KINDS = ("bc", "dagger", "mixture", "fixed", "dart")
 
-#: The simulators a spec can run on.
-DOMAINS = ("gridworld", "driving")
+#: The simulators a spec can run on: the paper's two, and Gymnasium's continuous
+#: LunarLander with its heuristic supervisor (:mod:`dartil.envs.lunar`).
+DOMAINS = ("gridworld", "driving", "lunar")
 
-#: What a figure plots on its y-axis, and the axis label.
+#: What a figure can plot on its y-axes (columns of the results), and the axis labels.
 METRICS = {
     "normalized_reward": "Normalized performance",
-    "reward": "Time steps before a crash",
+    "reward": "Return",
+    "success_rate": "Success rate",
 }
+
+_NOISES = ("epsilon-greedy", "gaussian")
 
 
 @dataclass(frozen=True)
@@ -64,12 +68,27 @@ class MethodSpec:
     estimation_rollouts: int = 5
     #: M for this line only (Fig. 4's DAgger-50); None: the panel's batch size.
     batch_size: int | None = None
+    #: The noise of ``fixed`` and ``dart``: eps-greedy (discrete actions) or Gaussian.
+    noise: str = "epsilon-greedy"
+    #: Gaussian noise: ``fixed``'s Sigma, or ``dart``'s Sigma_0 (default 0), as an
+    #: isotropic variance (Sigma = v I).
+    covariance: float | None = None
+    #: Gaussian ``dart``: the trace budget alpha, and whether Sigma is isotropic.
+    trace_budget: float | None = None
+    isotropic: bool = False
 
     def __post_init__(self) -> None:
         if self.kind not in _KINDS:
             raise ValueError(f"method kind must be one of {_KINDS}, got {self.kind!r}")
-        if self.kind in ("fixed", "dart") and self.epsilon is None:
+        if self.noise not in _NOISES:
+            raise ValueError(
+                f"method {self.label!r}: noise must be one of {_NOISES}, got {self.noise!r}"
+            )
+        gaussian = self.noise == "gaussian"
+        if self.kind in ("fixed", "dart") and not gaussian and self.epsilon is None:
             raise ValueError(f"method {self.label!r} ({self.kind}) needs an epsilon")
+        if self.kind == "fixed" and gaussian and self.covariance is None:
+            raise ValueError(f"method {self.label!r} (fixed, gaussian) needs a covariance")
         if self.batch_size is not None and (
             not isinstance(self.batch_size, int) or self.batch_size < 1
         ):
@@ -86,8 +105,16 @@ class MethodSpec:
             return DAgger() if self.beta is None else DAgger(beta=self.beta)
         if self.kind == "mixture":
             return Mixture(0.5 if self.beta is None else self.beta)
+        gaussian = self.noise == "gaussian"
         if self.kind == "fixed":
-            return FixedNoise(self.epsilon)
+            return FixedNoise(covariance=self.covariance) if gaussian else FixedNoise(self.epsilon)
+        if gaussian:
+            return DART(
+                estimation_rollouts=self.estimation_rollouts,
+                covariance0=0.0 if self.covariance is None else self.covariance,
+                trace_budget=self.trace_budget,
+                isotropic=self.isotropic,
+            )
         return DART(epsilon0=self.epsilon, estimation_rollouts=self.estimation_rollouts)
 
 
@@ -132,6 +159,7 @@ class Scale:
 SCALES = {
     "gridworld": {"quick": Scale(environments=4, eval_rollouts=10), "paper": Scale(50, 20)},
     "driving": {"quick": Scale(environments=5, eval_rollouts=10), "paper": Scale(20, 20)},
+    "lunar": {"quick": Scale(environments=4, eval_rollouts=10), "paper": Scale(20, 20)},
 }
 
 
@@ -152,14 +180,28 @@ class FigureSpec:
     domain: str = "gridworld"
     #: Keyword arguments of the domain's env (``gym.make``), e.g. the image size.
     env_options: dict = field(default_factory=dict)
-    #: The y-axis: a key of :data:`METRICS`.
+    #: The y-axis: a key of :data:`METRICS` (the summaries and claims use it).
     metric: str = "normalized_reward"
+    #: Further metrics, each plotted in a row of its own below the first.
+    secondary_metrics: tuple[str, ...] = ()
+    #: Axis labels that replace :data:`METRICS`' for this figure.
+    labels: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.domain not in DOMAINS:
             raise ValueError(f"domain must be one of {DOMAINS}, got {self.domain!r}")
-        if self.metric not in METRICS:
-            raise ValueError(f"metric must be one of {sorted(METRICS)}, got {self.metric!r}")
+        object.__setattr__(self, "secondary_metrics", tuple(self.secondary_metrics))
+        for metric in (self.metric, *self.secondary_metrics):
+            if metric not in METRICS:
+                raise ValueError(f"metric must be one of {sorted(METRICS)}, got {metric!r}")
+
+    @property
+    def metrics(self) -> tuple[str, ...]:
+        """Every plotted metric, the main one first."""
+        return (self.metric, *self.secondary_metrics)
+
+    def label_of(self, metric: str) -> str:
+        return self.labels.get(metric, METRICS[metric])
 
     def at_scale(self, scale: str) -> FigureSpec:
         """The spec with the domain's number of environments (trials) and evaluations."""
@@ -297,11 +339,44 @@ def _fig4(scale: str) -> FigureSpec:
         domain="driving",
         env_options={"image_size": size, "pixels_per_meter": size / 30.0},
         metric="reward",
+        labels={"reward": "Time steps before a crash"},
+    ).at_scale(scale)
+
+
+def _lunar(scale: str) -> FigureSpec:
+    """Continuous actions: Gymnasium's LunarLander, its heuristic as the supervisor."""
+    methods = (
+        MethodSpec("Supervised", "bc"),
+        MethodSpec("DAgger", "dagger"),
+        MethodSpec("Fixed Sigma=0.1 I", "fixed", noise="gaussian", covariance=0.1),
+        MethodSpec("DART (Gaussian)", "dart", noise="gaussian", estimation_rollouts=2),
+    )
+    return FigureSpec(
+        name="lunar",
+        title="LunarLander, continuous actions (torch MLP)",
+        panels=(
+            Panel(
+                "M = 2",
+                batch_size=2,
+                iterations=6,
+                learner="torch-mlp",
+                methods=methods,
+                learner_options={"epochs": 20},
+            ),
+        ),
+        count_extra_rollouts=True,
+        notes=(
+            "DART's 2 noisy-supervisor rollouts per estimate count on the x-axis. DART "
+            "starts noise-free (Sigma_0 = 0) and sets Sigma from the learner's errors."
+        ),
+        domain="lunar",
+        metric="reward",
+        secondary_metrics=("success_rate",),
     ).at_scale(scale)
 
 
 #: The figures ``dartil reproduce`` knows, by name.
-FIGURES = {"fig1": _fig1, "fig2": _fig2, "fig4": _fig4, "fig5": _fig5}
+FIGURES = {"fig1": _fig1, "fig2": _fig2, "fig4": _fig4, "fig5": _fig5, "lunar": _lunar}
 
 
 def figure_spec(name: str, scale: str = "paper", **options) -> FigureSpec:

@@ -1,4 +1,5 @@
-"""Learners: any scikit-learn style classifier, cloned and refit on the aggregate.
+"""Learners: any scikit-learn style classifier (or regressor, for continuous actions),
+cloned and refit on the aggregate.
 
 A learner is an object with ``fit(X, y)`` and ``predict(X)``. Each iteration the training
 loop fits a fresh clone (``sklearn.base.clone``, or a deep copy for estimators without
@@ -23,6 +24,7 @@ from sklearn.dummy import DummyClassifier
 __all__ = [
     "LEARNERS",
     "CNNClassifier",
+    "TorchMLPRegressor",
     "as_features",
     "check_learner",
     "fit_learner",
@@ -99,22 +101,48 @@ def _cnn():
     return CNNClassifier()
 
 
+def _torch_mlp():
+    from dartil.learners.mlp import TorchMLPRegressor
+
+    return TorchMLPRegressor()
+
+
+def _ridge():
+    from sklearn.linear_model import Ridge
+
+    return Ridge()
+
+
+def _mlp():
+    from sklearn.neural_network import MLPRegressor
+
+    return MLPRegressor(hidden_layer_sizes=(64, 64), max_iter=300)
+
+
 #: The learners the command line and the experiment specs name: the paper's LinearSVC and
-#: depth-4 decision tree (Fig. 5), a logistic regression, and the paper's CNN (Fig. 4).
+#: depth-4 decision tree (Fig. 5), a logistic regression, the paper's CNN (Fig. 4); and
+#: for continuous actions dartil's torch MLP, scikit-learn's MLP and a ridge regression.
 LEARNERS = {
     "linear-svc": _linear_svc,
     "tree": _decision_tree,
     "logistic": _logistic,
     "cnn": _cnn,
+    "torch-mlp": _torch_mlp,
+    "mlp": _mlp,
+    "ridge": _ridge,
 }
 
 
 def __getattr__(name: str):
-    # CNNClassifier imports torch lazily: Grid-World users need not install it.
+    # The torch learners import torch lazily: Grid-World users need not install it.
     if name == "CNNClassifier":
         from dartil.learners.cnn import CNNClassifier
 
         return CNNClassifier
+    if name == "TorchMLPRegressor":
+        from dartil.learners.mlp import TorchMLPRegressor
+
+        return TorchMLPRegressor
     raise AttributeError(f"module 'dartil.learners' has no attribute {name!r}")
 
 

@@ -1,0 +1,130 @@
+"""The torch MLP regressor, and LunarLander with Gymnasium's heuristic as the supervisor."""
+
+import dataclasses
+import json
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from sklearn.base import clone
+
+import dartil
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("Box2D")
+
+from gymnasium.envs.box2d.lunar_lander import heuristic  # noqa: E402
+
+from dartil.envs.lunar import HeuristicSupervisor, make_lunar  # noqa: E402
+from dartil.experiments.specs import figure_spec  # noqa: E402
+from dartil.learners import TorchMLPRegressor  # noqa: E402
+
+DARTIL = str(Path(sys.executable).with_name("dartil"))
+
+
+def test_torch_mlp_fits_a_smooth_map_and_repeats():
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, (2000, 3)).astype(np.float32)
+    y = np.stack([X[:, 0] - 2 * X[:, 1], np.sin(2 * X[:, 2])], axis=1)
+    model = TorchMLPRegressor(epochs=40, random_state=0, device="cpu").fit(X, y)
+    assert model.predict(X).shape == (2000, 2)
+    assert np.mean((model.predict(X) - y) ** 2) < 0.01
+    same = TorchMLPRegressor(epochs=40, random_state=0, device="cpu").fit(X, y)
+    np.testing.assert_array_equal(model.predict(X), same.predict(X))
+    # One output in, one out; predictions do not depend on the batch; clone and pickle.
+    flat = TorchMLPRegressor(epochs=2, random_state=1).fit(X, y[:, 0])
+    assert flat.predict(X).shape == (2000,)
+    np.testing.assert_array_equal(flat.predict(X[:7]), flat.predict(X)[:7])
+    assert clone(model).get_params() == model.get_params()
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(model)).predict(X), model.predict(X))
+    with pytest.raises(ValueError, match="hidden_layer_sizes must be positive integers"):
+        TorchMLPRegressor(hidden_layer_sizes=(0,)).fit(X, y)
+    with pytest.raises(ValueError, match="epochs must be a positive integer"):
+        TorchMLPRegressor(epochs=0).fit(X, y)
+    with pytest.raises(ValueError, match="X has 2 features, the fit had 3"):
+        model.predict(X[:, :2])
+
+
+def test_the_supervisor_is_gymnasiums_heuristic():
+    envs = [make_lunar() for _ in range(3)]
+    observations = np.stack([env.reset(seed=s)[0] for s, env in enumerate(envs)])
+    actions = HeuristicSupervisor().act(observations, envs)
+    expected = np.stack(
+        [heuristic(e.unwrapped, o) for e, o in zip(envs, observations, strict=True)]
+    )
+    np.testing.assert_allclose(actions, expected, rtol=1e-6)
+    assert actions.shape == (3, 2)
+    assert pickle.loads(pickle.dumps(HeuristicSupervisor())).act(observations, envs).shape == (
+        3,
+        2,
+    )
+
+
+def _tiny_lunar(run=2):
+    spec = figure_spec("lunar", "quick")
+    panel = dataclasses.replace(
+        spec.panels[0], batch_size=1, iterations=2, learner_options={"epochs": 2}
+    )
+    return dataclasses.replace(spec, panels=(panel,), environments=run, eval_rollouts=2)
+
+
+def test_dart_on_lunar_is_the_same_on_every_backend():
+    def run(**kwargs):
+        return dartil.train(
+            make_lunar,
+            HeuristicSupervisor(),
+            TorchMLPRegressor(epochs=2),
+            dartil.DART(estimation_rollouts=2),
+            iterations=2,
+            batch_size=2,
+            eval_rollouts=2,
+            **kwargs,
+        )
+
+    serial = run()
+    assert serial.history == run(backend="processes", workers=2).history
+    assert serial.supervisor_return > 200  # the heuristic lands
+    assert serial.history[-1].noise_trace > 0
+
+
+def test_lunar_experiment_cli_end_to_end(tmp_path):
+    path = tmp_path / "lunar.json"
+    path.write_text(json.dumps(_tiny_lunar().to_dict()))
+    result = subprocess.run(
+        [DARTIL, "reproduce", str(path), "--out", str(tmp_path), "--jobs", "2"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "success rate at the last iteration" in " ".join(result.stdout.split())
+    table = pd.read_csv(tmp_path / "lunar" / "results.csv")
+    assert set(table["method"]) == {
+        "Supervised",
+        "DAgger",
+        "Fixed Sigma=0.1 I",
+        "DART (Gaussian)",
+    }
+    assert table["success_rate"].between(0, 1).all()
+    fixed = table[table["method"] == "Fixed Sigma=0.1 I"]
+    assert np.allclose(fixed["noise_trace"], 0.2)  # 0.1 I in two dimensions
+    dart = table[(table["method"] == "DART (Gaussian)") & (table["environment"] == 0)]
+    assert list(dart["x"]) == [1, 2 + 2, 3 + 2]  # its 2 estimation rollouts count
+    assert (tmp_path / "lunar" / "lunar.png").stat().st_size > 1000
+
+
+def test_lunar_spec():
+    spec = figure_spec("lunar", "paper")
+    assert spec.domain == "lunar" and spec.metrics == ("reward", "success_rate")
+    assert spec.environments == 20 and spec.panels[0].learner == "torch-mlp"
+    kinds = [(m.kind, m.noise) for m in spec.panels[0].methods]
+    assert kinds == [
+        ("bc", "epsilon-greedy"),
+        ("dagger", "epsilon-greedy"),
+        ("fixed", "gaussian"),
+        ("dart", "gaussian"),
+    ]
