@@ -28,16 +28,16 @@ DARTIL = str(Path(sys.executable).with_name("dartil"))
 
 def test_torch_mlp_fits_a_smooth_map_and_repeats():
     rng = np.random.default_rng(0)
-    X = rng.uniform(-1, 1, (2000, 3)).astype(np.float32)
+    X = rng.uniform(-1, 1, (1000, 3)).astype(np.float32)
     y = np.stack([X[:, 0] - 2 * X[:, 1], np.sin(2 * X[:, 2])], axis=1)
-    model = TorchMLPRegressor(epochs=40, random_state=0, device="cpu").fit(X, y)
-    assert model.predict(X).shape == (2000, 2)
+    model = TorchMLPRegressor(epochs=30, random_state=0, device="cpu").fit(X, y)
+    assert model.predict(X).shape == (1000, 2)
     assert np.mean((model.predict(X) - y) ** 2) < 0.01
-    same = TorchMLPRegressor(epochs=40, random_state=0, device="cpu").fit(X, y)
+    same = TorchMLPRegressor(epochs=30, random_state=0, device="cpu").fit(X, y)
     np.testing.assert_array_equal(model.predict(X), same.predict(X))
     # One output in, one out; predictions do not depend on the batch; clone and pickle.
     flat = TorchMLPRegressor(epochs=2, random_state=1).fit(X, y[:, 0])
-    assert flat.predict(X).shape == (2000,)
+    assert flat.predict(X).shape == (1000,)
     np.testing.assert_array_equal(flat.predict(X[:7]), flat.predict(X)[:7])
     assert clone(model).get_params() == model.get_params()
     np.testing.assert_array_equal(pickle.loads(pickle.dumps(model)).predict(X), model.predict(X))

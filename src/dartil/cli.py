@@ -175,6 +175,9 @@ _HEADERS = {
     "epsilon": "eps",
     "x": "demos",
     "mean": "norm. reward",
+    "reward": "return",
+    "success_rate": "success",
+    "noise_trace": "tr Sigma",
 }
 
 
@@ -293,13 +296,14 @@ def _reproduce(args: argparse.Namespace, console: Console) -> int:
         noise = "noise_trace" if spec.domain == "lunar" else "epsilon"
         for metric in spec.metrics:
             summary = final_summary(frame, metric).set_index("method")
+            summary = summary.rename(columns={"mean": metric})
             for panel in spec.panels:
                 _print_frame(
                     console,
                     summary[summary["panel"] == panel.name],
                     f"{spec.title}: {panel.name}, {spec.label_of(metric).lower()} at the last "
                     f"iteration, {spec.environments} {units}",
-                    ("x", "mean", "sem", "surrogate_loss_rate", noise),
+                    ("x", metric, "sem", "surrogate_loss_rate", noise),
                 )
         found = claims(frame, name)
         if found:

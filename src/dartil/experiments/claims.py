@@ -118,7 +118,8 @@ def _fig4(frame) -> list[Claim]:
         matched = f"not reached (DAgger's final at {dagger_x:.0f})"
     else:
         share = first / dagger_x
-        matched = f"{first:.0f} of DAgger's {dagger_x:.0f}: {share:.0%} ({1 - share:.0%} fewer)"
+        change = f"{1 - share:.0%} fewer" if share <= 1 else f"{share - 1:.0%} more"
+        matched = f"{first:.0f} of DAgger's {dagger_x:.0f}: {share:.0%} ({change})"
     supervisor = frame.groupby(["method", "environment"])["supervisor_return"].first().mean()
     return [
         Claim(
