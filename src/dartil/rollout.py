@@ -353,7 +353,19 @@ def collect(
         current = np.stack([np.asarray(o) for o in next_observations])
 
     def joined(name: str, dtype=None) -> np.ndarray:
-        values = np.concatenate(log[name])
+        parts = log[name]
+        if name == "observations":
+            # Copied step by step into one array, each step's frames freed once copied:
+            # a batch of images is never held twice (its frames can be most of memory).
+            values = np.empty((sum(map(len, parts)), *parts[0].shape[1:]), parts[0].dtype)
+            start = 0
+            for k in range(len(parts)):
+                part, parts[k] = parts[k], None
+                values[start : start + len(part)] = part
+                start += len(part)
+                del part
+            return values
+        values = np.concatenate(parts)
         return values if dtype is None else values.astype(dtype, copy=False)
 
     action_dtype = np.float32 if continuous else np.int64

@@ -267,6 +267,7 @@ def train(
                     True,
                 )
                 dataset.add(batch, n)
+                del batch  # on disk with data_dir: its frames need not stay in memory
                 demonstrations += count
                 # The learner's random_state derives from the root seed and n.
                 learner_seed = int(

@@ -26,18 +26,22 @@ def torch_module():
 
 
 class TorchEstimator(BaseEstimator):
-    """Base class of :class:`CNNClassifier` and :class:`MLPRegressor` (not for direct use).
+    """Base class of :class:`CNNClassifier` and :class:`TorchMLPRegressor` (not for direct use).
 
     On the CPU the same ``random_state`` gives the same fit at the same number of PyTorch
     threads (different thread counts can change the last bits of a sum). Predictions are
-    made in fixed-size minibatches, the last one padded, so a row's prediction does not
-    depend on the rows it is predicted with (on how episodes are split across workers, or
-    on how many are still running). Pickling moves the weights to the CPU, so a model
-    fitted on a GPU loads on a worker without one.
+    made in fixed-size chunks of :attr:`predict_chunk` rows, the last one padded, so a
+    row's prediction does not depend on the rows it is predicted with (on how episodes
+    are split across workers, or on how many are still running). The chunk is small since
+    a lockstep rollout asks for one row per running episode, and padding costs compute.
+    Pickling moves the weights to the CPU, so a model fitted on a GPU loads on a worker
+    without one.
     """
 
     #: Hyperparameters that must be positive integers.
     _positive_integers: tuple[str, ...] = ("epochs", "batch_size")
+    #: Rows per prediction chunk.
+    predict_chunk: int = 32
 
     def _device(self):
         torch = torch_module()
@@ -87,7 +91,7 @@ class TorchEstimator(BaseEstimator):
     def _outputs(self, X, width: int):
         """The network's outputs for every row of X, in fixed-size padded minibatches."""
         torch = torch_module()
-        size, outputs = 4 * self.batch_size, []
+        size, outputs = self.predict_chunk, []
         with torch.no_grad():
             for start in range(0, len(X), size):
                 index = np.arange(start, min(start + size, len(X)))
