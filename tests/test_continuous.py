@@ -262,3 +262,13 @@ def test_validate_covariance_expands_numbers_and_vectors():
     with pytest.raises(ValueError, match="dimension is needed"):
         validate_covariance(0.5)
     assert not validate_covariance(0.5, 2).flags.writeable
+
+
+def test_scikit_learn_mlp_regressor_learns_the_supervisor():
+    from sklearn.neural_network import MLPRegressor
+
+    run = _train(
+        dartil.DAgger(), MLPRegressor(hidden_layer_sizes=(16,), max_iter=300, random_state=0)
+    )
+    assert run.history[-1].surrogate_loss_rate < run.history[0].surrogate_loss_rate
+    assert run.learner.predict(np.zeros((1, 2))).shape == (1, 2)
