@@ -264,6 +264,7 @@ def test_validate_covariance_expands_numbers_and_vectors():
     assert not validate_covariance(0.5, 2).flags.writeable
 
 
+@pytest.mark.filterwarnings("ignore::sklearn.exceptions.ConvergenceWarning")
 def test_scikit_learn_mlp_regressor_learns_the_supervisor():
     from sklearn.neural_network import MLPRegressor
 
