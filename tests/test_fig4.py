@@ -10,6 +10,7 @@ import pandas as pd
 import pytest
 
 from dartil.experiments.claims import demonstrations_to_match
+from dartil.experiments.runner import run_figure
 from dartil.experiments.specs import FigureSpec, MethodSpec, figure_spec
 
 DARTIL = str(Path(sys.executable).with_name("dartil"))
@@ -115,3 +116,16 @@ def test_driving_spec_errors_are_clear():
         MethodSpec("x", "dagger", batch_size=0)
     with pytest.raises(ValueError, match="scale must be one of"):
         figure_spec("fig4", "huge")
+
+
+def test_fig4_table_is_the_same_with_the_processes_backend(tmp_path):
+    spec = tiny_fig4()
+    (panel,) = spec.panels
+    small = dataclasses.replace(
+        spec,
+        environments=1,
+        panels=(dataclasses.replace(panel, iterations=1, methods=panel.methods[::4]),),
+    )  # Supervised and DART, one trial
+    serial = run_figure(small, tmp_path / "serial")
+    parallel = run_figure(small, tmp_path / "processes", backend="processes", workers=2)
+    pd.testing.assert_frame_equal(serial, parallel)
