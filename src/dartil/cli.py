@@ -292,7 +292,6 @@ def _reproduce(args: argparse.Namespace, console: Console) -> int:
                 on_progress=partial(_update_bar, bar, task),
                 **_collection(args),
             )
-        units = "environments" if spec.domain == "gridworld" else "trials"
         noise = "noise_trace" if spec.domain == "lunar" else "epsilon"
         for metric in spec.metrics:
             summary = final_summary(frame, metric).set_index("method")
@@ -302,7 +301,7 @@ def _reproduce(args: argparse.Namespace, console: Console) -> int:
                     console,
                     summary[summary["panel"] == panel.name],
                     f"{spec.title}: {panel.name}, {spec.label_of(metric).lower()} at the last "
-                    f"iteration, {spec.environments} {units}",
+                    f"iteration, {spec.environments} {spec.units}",
                     ("x", metric, "sem", "surrogate_loss_rate", noise),
                 )
         found = claims(frame, name)

@@ -303,16 +303,12 @@ class FixedNoise(Method):
             raise ValueError("FixedNoise takes an epsilon or a covariance, not both")
         if self.epsilon is not None:
             validate_epsilon(self.epsilon)
-        elif self.covariance is not None:
-            dimension = None if np.ndim(self.covariance) == 0 else len(self.covariance)
-            if dimension is not None:
-                object.__setattr__(
-                    self, "covariance", validate_covariance(self.covariance, dimension)
-                )
-            else:
-                validate_covariance(self.covariance, 1)
-        else:
+        elif self.covariance is None:
             object.__setattr__(self, "epsilon", 0.0)
+        elif np.ndim(self.covariance) == 0:
+            validate_covariance(self.covariance, 1)  # a number: expanded to v I once bound
+        else:
+            object.__setattr__(self, "covariance", validate_covariance(self.covariance))
 
     def for_action_space(self, space: gym.Space) -> Method:
         if self.covariance is None:
@@ -324,17 +320,15 @@ class FixedNoise(Method):
 
     def behaviour(self, iteration, previous, estimate) -> Behaviour:
         if self.covariance is not None:
-            return Behaviour(beta=1.0, covariance=validate_covariance(self.covariance))
+            return Behaviour(beta=1.0, covariance=self.covariance)
         return Behaviour(beta=1.0, epsilon=self.epsilon)
 
     @property
     def name(self) -> str:
         if self.covariance is not None:
-            sigma = np.asarray(self.covariance)
-            if sigma.ndim == 0:
-                return f"Fixed(Sigma={float(sigma):g} I)"
-            trace = float(np.trace(sigma)) if sigma.ndim == 2 else float(np.sum(sigma))
-            return f"Fixed(tr Sigma={trace:.3g})"
+            if np.ndim(self.covariance) == 0:
+                return f"Fixed(Sigma={float(self.covariance):g} I)"
+            return f"Fixed(tr Sigma={np.trace(self.covariance):.3g})"  # a (d, d) array
         return f"Fixed(eps={self.epsilon:g})"
 
 

@@ -25,7 +25,7 @@ import sklearn
 
 from dartil.learners import as_features
 from dartil.methods import Behaviour
-from dartil.noise import choose_supervisor, covariance_factor, perturb
+from dartil.noise import choose_supervisor, covariance_factor, gaussian_perturb, perturb
 from dartil.supervisors import Supervisor
 
 __all__ = [
@@ -246,8 +246,7 @@ def collect(
         )
     if continuous:
         dimension = int(space.shape[0])
-        low = np.where(np.isfinite(space.low), space.low, -np.inf).astype(float)
-        high = np.where(np.isfinite(space.high), space.high, np.inf).astype(float)
+        low, high = space.low.astype(float), space.high.astype(float)
         sigma = behaviour.covariance
         if sigma is not None and sigma.shape != (dimension, dimension):
             raise ValueError(
@@ -295,8 +294,11 @@ def collect(
         supervisor_acts = choose_supervisor(behaviour.beta, coins[active, t])
         if continuous:
             labels = _check_continuous(asked, len(active), dimension, "supervisor", names[active])
-            executed = labels if factor is None else labels + normals[active, t] @ factor.T
-            executed = np.clip(executed, low, high)
+            executed = (
+                np.clip(labels, low, high)
+                if factor is None
+                else gaussian_perturb(labels, factor, normals[active, t], low, high)
+            )
         else:
             labels = _check_actions(asked, len(active), n_actions, "supervisor", names[active])
             executed = perturb(

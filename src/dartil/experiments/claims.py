@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from dartil.experiments.plots import curves, final_summary
+from dartil.experiments.plots import curves, final_summary, supervisor_level
 
 __all__ = ["Claim", "best_fixed_epsilon", "claims", "demonstrations_to_match"]
 
@@ -120,7 +120,7 @@ def _fig4(frame) -> list[Claim]:
         share = first / dagger_x
         change = f"{1 - share:.0%} fewer" if share <= 1 else f"{share - 1:.0%} more"
         matched = f"{first:.0f} of DAgger's {dagger_x:.0f}: {share:.0%} ({change})"
-    supervisor = frame.groupby(["method", "environment"])["supervisor_return"].first().mean()
+    supervisor = supervisor_level(frame, panel)
     return [
         Claim(
             "DART reaches DAgger's final distance with a fraction of its demonstrations",

@@ -15,7 +15,7 @@ import numpy as np
 
 from dartil.experiments.specs import FigureSpec
 
-__all__ = ["curves", "final_summary", "plot_figure", "save_figure"]
+__all__ = ["curves", "final_summary", "plot_figure", "save_figure", "supervisor_level"]
 
 
 def curves(frame, metric: str = "normalized_reward"):
@@ -72,7 +72,7 @@ def plot_figure(frame, spec: FigureSpec, path: str | Path) -> list[Path]:
                     color=drawn.get_color(),
                     alpha=0.2,
                 )
-            level = _supervisor_level(frame, panel, metric)
+            level = supervisor_level(frame, panel.name, metric)
             if np.isfinite(level):
                 axis.axhline(level, color="black", lw=0.8, ls="--", label="Supervisor")
             if row == 0:
@@ -83,18 +83,18 @@ def plot_figure(frame, spec: FigureSpec, path: str | Path) -> list[Path]:
             axis.grid(alpha=0.3)
             axis.legend(fontsize=7, loc="lower right")
         axes[row][0].set_ylabel(spec.label_of(metric))
-    units = "environments" if spec.domain == "gridworld" else "trials"
-    figure.suptitle(f"{spec.title}, {spec.environments} {units}")
+    figure.suptitle(f"{spec.title}, {spec.environments} {spec.units}")
     figure.tight_layout()
     return save_figure(figure, path)
 
 
-def _supervisor_level(frame, panel, metric: str) -> float:
-    """The supervisor's level of ``metric``: 1 normalised, else its mean return over the
-    panel's runs (each run samples its own); NaN where unknown (success rates)."""
+def supervisor_level(frame, panel: str, metric: str = "reward") -> float:
+    """The supervisor's level of ``metric`` in ``panel``: 1 normalised, else its mean
+    return over the panel's runs (each run samples its own); NaN where unknown (success
+    rates)."""
     if metric == "normalized_reward":
         return 1.0
-    rows = frame[frame["panel"] == panel.name]
+    rows = frame[frame["panel"] == panel]
     if metric != "reward" or "supervisor_return" not in rows:
         return float("nan")
     return float(rows.groupby(["method", "environment"])["supervisor_return"].first().mean())

@@ -203,6 +203,11 @@ class FigureSpec:
     def label_of(self, metric: str) -> str:
         return self.labels.get(metric, METRICS[metric])
 
+    @property
+    def units(self) -> str:
+        """What ``environments`` counts: Grid-World layouts, or trials of the algorithm."""
+        return "environments" if self.domain == "gridworld" else "trials"
+
     def at_scale(self, scale: str) -> FigureSpec:
         """The spec with the domain's number of environments (trials) and evaluations."""
         scales = SCALES[self.domain]
