@@ -23,7 +23,8 @@ import gymnasium as gym
 from dartil.backends import make_backend
 from dartil.envs.driving import PlannerSupervisor
 from dartil.methods import Behaviour
-from dartil.rollout import Purpose, episode_seeds
+from dartil.noise import EpsilonGreedy
+from dartil.rollout import Purpose, RolloutRequest, episode_seeds
 
 CONFIGURATIONS = (("serial", 1), ("processes", 1), ("processes", 2), ("ray", 1), ("ray", 2))
 
@@ -39,7 +40,7 @@ def main() -> None:
     # Room for the 1- and the 2-actor backend at once; only one of them runs at a time.
     ray.init(num_cpus=3, include_dashboard=False, log_to_driver=False)
     make_env = partial(gym.make, "dartil/Driving-v0")
-    behaviour = Behaviour(beta=1.0, epsilon=0.5)  # DART's noisy supervisor
+    behaviour = Behaviour(beta=1.0, noise=EpsilonGreedy(0.5))  # DART's noisy supervisor
     backends = {}
     for name, workers in CONFIGURATIONS:
         backend = make_backend(name, workers)
@@ -47,14 +48,8 @@ def main() -> None:
         backends[name, workers] = backend
 
     def step(backend, iteration):
-        return backend.rollouts(
-            episode_seeds(0, iteration, Purpose.TRAIN, args.episodes),
-            behaviour,
-            None,
-            record=True,
-            horizon=100,
-            action_space=5,
-        )
+        seeds = episode_seeds(0, iteration, Purpose.TRAIN, args.episodes)
+        return backend.rollouts(RolloutRequest(seeds, behaviour, 100, 5, record=True))
 
     for backend in backends.values():
         step(backend, 0)  # warm-up: workers started, envs built

@@ -14,14 +14,14 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
-from functools import partial
 
-import gymnasium as gym
 from sklearn.svm import LinearSVC
 
 import dartil
+from dartil.experiments.domains import DOMAINS
 from dartil.methods import Behaviour
-from dartil.rollout import Purpose, collect, episode_seeds
+from dartil.noise import EpsilonGreedy
+from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
 
 
 def _median_seconds(function, repeats: int) -> float:
@@ -38,27 +38,20 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
 
-    make_env = partial(gym.make, "dartil/GridWorld-v0", layout_seed=0)
+    setting = DOMAINS["gridworld"].setting(0)
+    make_env, supervisor = setting.make_env, setting.supervisor
     envs = [make_env() for _ in range(20)]
-    supervisor = dartil.TabularSupervisor.from_env(envs[0])
     warm = dartil.train(
         make_env, supervisor, LinearSVC(), dartil.BehaviorCloning(), iterations=1, batch_size=5
     )
 
     def rollouts(learner, behaviour):
-        return collect(
-            envs,
-            episode_seeds(0, 0, Purpose.TRAIN, 20),
-            supervisor,
-            learner,
-            behaviour,
-            horizon=70,
-            action_space=5,
-        )
+        seeds = episode_seeds(0, 0, Purpose.TRAIN, 20)
+        return collect(envs, supervisor, RolloutRequest(seeds, behaviour, 70, 5, learner=learner))
 
     steps = 20 * 70
     for label, learner, behaviour in (
-        ("supervisor acting", None, Behaviour(1.0, 0.5)),
+        ("supervisor acting", None, Behaviour(1.0, EpsilonGreedy(0.5))),
         ("LinearSVC acting", warm.learner, Behaviour(0.0)),
     ):
         seconds = _median_seconds(lambda: rollouts(learner, behaviour), args.repeats)  # noqa: B023

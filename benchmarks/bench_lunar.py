@@ -21,7 +21,8 @@ from gymnasium.envs.box2d.lunar_lander import heuristic
 
 from dartil.envs.lunar import HeuristicSupervisor, make_lunar
 from dartil.methods import Behaviour
-from dartil.rollout import Purpose, collect, episode_seeds
+from dartil.noise import Gaussian
+from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
 
 
 def raw(envs, seeds) -> tuple[int, float]:
@@ -38,15 +39,8 @@ def raw(envs, seeds) -> tuple[int, float]:
 
 def library(envs, seeds, behaviour) -> tuple[int, float]:
     start = time.perf_counter()
-    batch = collect(
-        envs,
-        seeds,
-        HeuristicSupervisor(),
-        None,
-        behaviour,
-        horizon=1000,
-        action_space=envs[0].action_space,
-    )
+    request = RolloutRequest(seeds, behaviour, 1000, envs[0].action_space)
+    batch = collect(envs, HeuristicSupervisor(), request)
     return int(batch.lengths.sum()), time.perf_counter() - start
 
 
@@ -62,7 +56,7 @@ def main() -> None:
         ("dartil collect", lambda: library(envs, seeds, Behaviour())),
         (
             "dartil collect, Gaussian noise",
-            lambda: library(envs, seeds, Behaviour(covariance=np.eye(2) * 0.1)),
+            lambda: library(envs, seeds, Behaviour(noise=Gaussian(np.eye(2) * 0.1))),
         ),
     ):
         best = min((run() for _ in range(3)), key=lambda r: r[1])

@@ -14,13 +14,17 @@ behaviour cloning sees after two batches of 20) and reports
 from __future__ import annotations
 
 import argparse
-from functools import partial
 
-import gymnasium as gym
 import numpy as np
 
 import dartil
+from dartil.experiments.domains import DOMAINS
 from dartil.learners import named_learner
+
+
+def gridworld_setting(layout: int):
+    setting = DOMAINS["gridworld"].setting(layout)
+    return setting.make_env, setting.supervisor
 
 
 def main() -> None:
@@ -30,8 +34,7 @@ def main() -> None:
     for learner in ("linear-svc", "tree"):
         error, at_goal, own_loss, reward = [], [], [], []
         for layout in range(args.layouts):
-            make_env = partial(gym.make, "dartil/GridWorld-v0", layout_seed=layout)
-            supervisor = dartil.TabularSupervisor.from_env(make_env())
+            make_env, supervisor = gridworld_setting(layout)
             run = dartil.train(
                 make_env,
                 supervisor,

@@ -14,7 +14,7 @@ from sklearn.svm import LinearSVC
 
 import dartil
 import dartil.learners
-from dartil.backends import CollectionError, ProcessBackend, make_backend
+from dartil.backends import BackendConfig, CollectionError, ProcessBackend, make_backend
 from dartil.rollout import RolloutError
 
 
@@ -51,7 +51,7 @@ def serial_run(make_grid, grid_supervisor):
 
 @pytest.mark.parametrize("workers", [1, 2, 3])
 def test_processes_give_the_serial_result(make_grid, grid_supervisor, serial_run, workers):
-    _same(serial_run, _run(make_grid, grid_supervisor, backend="processes", workers=workers))
+    _same(serial_run, _run(make_grid, grid_supervisor, backend=BackendConfig("processes", workers)))
 
 
 @pytest.mark.parametrize("observation", ["state", "image"])
@@ -75,7 +75,7 @@ def test_driving_is_identical_across_backends(observation):
         )
 
     before = set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
-    serial, parallel = run(), run(backend="processes", workers=2)
+    serial, parallel = run(), run(backend=BackendConfig("processes", 2))
     _same(serial, parallel)
     if observation == "image":
         assert parallel.data.observations.nbytes > 2 << 20
@@ -141,8 +141,7 @@ def test_exception_in_a_worker_surfaces_with_its_episode(make_grid, backend):
             _raise_on_start_plus_one,
             batch_size=3,
             initial_demonstrations=3,
-            backend=backend,
-            workers=2,
+            backend=BackendConfig(backend, 2),
         )
     message = str(raised.value)
     assert "supervisor raised KeyError: 'no label for this state'" in message
@@ -156,8 +155,7 @@ def test_unpicklable_supervisor_is_refused_clearly(make_grid):
             make_grid,
             lambda o, e: np.zeros(len(e), int),
             batch_size=1,
-            backend="processes",
-            workers=2,
+            backend=BackendConfig("processes", 2),
         )
 
 
@@ -177,12 +175,17 @@ class Unloadable:
 
 def test_a_worker_that_cannot_start_says_why(make_grid):
     with pytest.raises(CollectionError, match="could not start: ImportError: this supervisor"):
-        _bc_once(make_grid, Unloadable(), batch_size=2, backend="processes", workers=2)
+        _bc_once(make_grid, Unloadable(), batch_size=2, backend=BackendConfig("processes", 2))
 
 
 def test_bad_backend_arguments():
     with pytest.raises(ValueError, match="backend must be one of"):
         make_backend("threads")
+    with pytest.raises(ValueError, match="backend must be one of"):
+        BackendConfig("thread")
+    with pytest.raises(ValueError, match="workers must be a positive integer, got -1"):
+        BackendConfig("ray", workers=-1)
+    assert isinstance(make_backend(BackendConfig("processes", 2)), ProcessBackend)
     with pytest.raises(ValueError, match="workers must be a positive integer, got 0"):
         make_backend("processes", workers=0)
     with pytest.raises(ValueError, match="address applies to backend='ray' only"):
@@ -195,7 +198,7 @@ def _suicidal(observations, envs):
 
 def test_processes_that_keep_dying_give_a_clear_error(make_grid, grid_supervisor):
     with pytest.raises(CollectionError, match="worker processes kept dying"):
-        _bc_once(make_grid, _suicidal, batch_size=2, backend="processes", workers=2)
+        _bc_once(make_grid, _suicidal, batch_size=2, backend=BackendConfig("processes", 2))
 
 
 # -- Ray ------------------------------------------------------------------------------------
@@ -214,7 +217,7 @@ def local_ray():
 
 
 def test_ray_gives_the_serial_result(local_ray, make_grid, grid_supervisor, serial_run):
-    _same(serial_run, _run(make_grid, grid_supervisor, backend="ray", workers=2))
+    _same(serial_run, _run(make_grid, grid_supervisor, backend=BackendConfig("ray", 2)))
 
 
 def test_ray_surfaces_worker_exceptions(local_ray, make_grid):
@@ -224,8 +227,7 @@ def test_ray_surfaces_worker_exceptions(local_ray, make_grid):
             _raise_on_start_plus_one,
             batch_size=3,
             initial_demonstrations=3,
-            backend="ray",
-            workers=2,
+            backend=BackendConfig("ray", 2),
         )
 
 
@@ -266,19 +268,14 @@ def test_an_address_is_refused_while_ray_runs(local_ray, make_grid, grid_supervi
 def test_a_lost_ray_cluster_gives_a_clear_error(local_ray, make_grid, grid_supervisor):
     from dartil.backends import RayBackend
     from dartil.methods import Behaviour
-    from dartil.rollout import Purpose, episode_seeds
+    from dartil.rollout import Purpose, RolloutRequest, episode_seeds
 
     backend = RayBackend(workers=2)
     backend.start(make_grid, grid_supervisor)
     ray.shutdown()  # the cluster goes away between two iterations
     with pytest.raises(CollectionError, match=r"lost the rollout workers.*--resume"):
         backend.rollouts(
-            episode_seeds(0, 0, Purpose.TRAIN, 4),
-            Behaviour(),
-            None,
-            record=True,
-            horizon=70,
-            action_space=5,
+            RolloutRequest(episode_seeds(0, 0, Purpose.TRAIN, 4), Behaviour(), 70, 5, record=True)
         )
 
 
@@ -290,7 +287,10 @@ def test_bad_ray_address_gets_a_clear_error(make_grid, grid_supervisor):
         ConnectionError, match=r"could not reach a Ray cluster at address='ray://127\.0\.0\.1:1'"
     ):
         _bc_once(
-            make_grid, grid_supervisor, batch_size=1, backend="ray", address="ray://127.0.0.1:1"
+            make_grid,
+            grid_supervisor,
+            batch_size=1,
+            backend=BackendConfig("ray", address="ray://127.0.0.1:1"),
         )
 
 

@@ -9,8 +9,8 @@ from sklearn.linear_model import Ridge
 
 import dartil
 from dartil.methods import Behaviour, SurrogateEstimate
-from dartil.noise import gaussian, validate_covariance
-from dartil.rollout import Purpose, collect, episode_seeds
+from dartil.noise import EpsilonGreedy, Gaussian, gaussian, validate_covariance
+from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
 from dartil.supervisors import as_supervisor
 
 
@@ -57,15 +57,14 @@ class Offset:
 
 def _collect(behaviour, learner=None, count=4, seed=0):
     envs = [PointMass() for _ in range(count)]
-    return collect(
-        envs,
+    request = RolloutRequest(
         episode_seeds(seed, 1, Purpose.TRAIN, count),
-        as_supervisor(homing),
-        learner,
         behaviour,
-        horizon=20,
-        action_space=envs[0].action_space,
+        20,
+        envs[0].action_space,
+        learner=learner,
     )
+    return collect(envs, as_supervisor(homing), request)
 
 
 def test_gaussian_noise_has_the_asked_mean_and_covariance():
@@ -110,7 +109,7 @@ def test_bad_covariances_are_named(covariance, message):
 
 
 def test_the_label_stays_the_noise_free_action():
-    batch = _collect(Behaviour(covariance=np.eye(2) * 0.25))
+    batch = _collect(Behaviour(noise=Gaussian(np.eye(2) * 0.25)))
     np.testing.assert_array_equal(
         batch.labels, np.clip(-2.0 * batch.observations, -1, 1).astype(np.float32)
     )
@@ -131,7 +130,6 @@ def test_sigma_estimate_on_hand_made_rollouts():
         losses=np.array([1 + 5, 9.0]),
         lengths=np.array([2, 1]),
         horizon=4,
-        n_actions=None,
         error_outer=outer,
     )
     # mean over rollouts of (1 / T_c) sum_t e e^T: [[0.5, 0.5], [0.5, 5.5]], trace 6
@@ -139,12 +137,12 @@ def test_sigma_estimate_on_hand_made_rollouts():
     np.testing.assert_allclose(estimate.covariance, expected)
     assert estimate.j_hat == pytest.approx((4 * 6 / 2 + 4 * 9 / 1) / 2)
     dart = dartil.DART(covariance0=0.0).for_action_space(PointMass().action_space)
-    step = dart.behaviour(2, None, estimate)
-    np.testing.assert_allclose(step.covariance, expected)
+    step = dart.behaviour(2, estimate)
+    np.testing.assert_allclose(step.noise.covariance, expected)
     iso = dartil.DART(isotropic=True).for_action_space(PointMass().action_space)
-    np.testing.assert_allclose(iso.behaviour(2, None, estimate).covariance, np.eye(2) * 6.0 / 2)
+    np.testing.assert_allclose(iso.behaviour(2, estimate).noise.covariance, np.eye(2) * 6.0 / 2)
     budget = dartil.DART(trace_budget=2.0).for_action_space(PointMass().action_space)
-    scaled = budget.behaviour(2, None, estimate).covariance
+    scaled = budget.behaviour(2, estimate).noise.covariance
     np.testing.assert_allclose(scaled, 2.0 * expected / (4 * 6.0))
     assert np.trace(scaled) * 4 == pytest.approx(2.0)  # T tr(Sigma_alpha) = alpha
 
@@ -153,13 +151,11 @@ def test_sigma_estimate_from_rollouts():
     # A learner off by a constant e has Sigma = e e^T exactly; one equal to the supervisor 0.
     offset = np.array([0.1, -0.2])
     batch = _collect(Behaviour(), Offset(offset))
-    estimate = SurrogateEstimate(
-        batch.losses, batch.lengths, 20, None, error_outer=batch.error_outer
-    )
+    estimate = SurrogateEstimate.of(batch, 20)
     np.testing.assert_allclose(estimate.covariance, np.outer(offset, offset), atol=1e-6)
     np.testing.assert_allclose(batch.losses, 20 * 0.05, rtol=1e-5)  # J = sum |e|^2
     exact = _collect(Behaviour(), Offset([0.0, 0.0]))
-    exact_estimate = SurrogateEstimate(exact.losses, exact.lengths, 20, None, exact.error_outer)
+    exact_estimate = SurrogateEstimate.of(exact, 20)
     np.testing.assert_array_equal(exact_estimate.covariance, np.zeros((2, 2)))
 
 
@@ -232,7 +228,7 @@ def test_wrong_action_spaces_get_clear_errors(make_grid, grid_supervisor):
             batch_size=1,
         )
     with pytest.raises(ValueError, match="needs a discrete action space"):
-        _collect(Behaviour(epsilon=0.2))
+        _collect(Behaviour(noise=EpsilonGreedy(0.2)))
     with pytest.raises(ValueError, match="not both"):
         dartil.FixedNoise(0.1, covariance=0.1)
     with pytest.raises(ValueError, match="not both"):
@@ -247,12 +243,10 @@ def test_a_supervisor_with_the_wrong_action_shape_is_named():
     with pytest.raises(ValueError, match=r"supervisor returned actions of shape \(4, 3\)"):
         collect(
             [PointMass() for _ in range(4)],
-            episode_seeds(0, 1, Purpose.TRAIN, 4),
             as_supervisor(lambda obs, envs: np.zeros((len(obs), 3))),
-            None,
-            Behaviour(),
-            horizon=5,
-            action_space=PointMass().action_space,
+            RolloutRequest(
+                episode_seeds(0, 1, Purpose.TRAIN, 4), Behaviour(), 5, PointMass().action_space
+            ),
         )
 
 

@@ -201,8 +201,15 @@ def test_render_cli_writes_a_gif(tmp_path):
     assert out.read_bytes()[:6] in (b"GIF89a", b"GIF87a")
     from PIL import Image
 
+    assert result.stdout.startswith("5 steps")
     with Image.open(out) as gif:
-        assert gif.n_frames == 6 and gif.size == (300, 300)
+        # Six frames (reset and five steps); the GIF writer merges identical neighbours
+        # into one longer frame, so the total duration counts them all.
+        durations = []
+        for index in range(gif.n_frames):
+            gif.seek(index)
+            durations.append(gif.info["duration"])
+        assert sum(durations) == 6 * 100 and gif.size == (300, 300)
 
 
 @pytest.mark.slow

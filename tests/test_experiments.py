@@ -22,7 +22,7 @@ def tiny_spec(environments: int = 3) -> FigureSpec:
     methods = (
         MethodSpec("Supervised", "bc"),
         MethodSpec("DAgger", "dagger"),
-        MethodSpec("DART eps0=0.5", "dart", epsilon=0.5, estimation_rollouts=2),
+        MethodSpec("DART eps0=0.5", "dart", {"epsilon0": 0.5, "estimation_rollouts": 2}),
     )
     return FigureSpec(
         name="tiny",
@@ -142,9 +142,10 @@ def test_figure_specs_follow_the_paper():
     grid = figure_spec("fig1", "paper", dagger_beta_grid=True)
     assert len(grid.panels[0].methods) == 5 + 9
     fig2 = figure_spec("fig2", "paper")
-    assert [m.epsilon for m in fig2.panels[0].methods] == [e / 10 for e in range(1, 10)]
-    assert {m.kind for m in fig2.panels[1].methods} == {"dart"}
-    assert [m.epsilon for m in figure_spec("fig2", "quick").panels[0].methods] == [0.2, 0.5, 0.8]
+    assert [m.params["epsilon"] for m in fig2.panels[0].methods] == [e / 10 for e in range(1, 10)]
+    assert {m.method for m in fig2.panels[1].methods} == {"dart"}
+    quick = figure_spec("fig2", "quick").panels[0].methods
+    assert [m.params["epsilon"] for m in quick] == [0.2, 0.5, 0.8]
     fig5 = figure_spec("fig5", "quick")
     assert [p.learner for p in fig5.panels] == ["linear-svc", "tree"]
     assert len(fig5.panels[0].methods) == 11 and fig5.environments == 4
@@ -157,8 +158,23 @@ def test_figure_specs_follow_the_paper():
         (lambda: figure_spec("fig9"), "figure must be one of"),
         (lambda: figure_spec("fig1", "huge"), "scale must be one of"),
         (lambda: FigureSpec.from_dict({"name": "x"}), "malformed figure spec"),
-        (lambda: MethodSpec("a", "magic"), "method kind must be one of"),
-        (lambda: MethodSpec("a", "dart"), "needs an epsilon"),
+        (lambda: MethodSpec("a", "magic"), "method 'a': method must be one of"),
+        (lambda: MethodSpec("a", "dart", {"epsilon": 0.5}), "method 'a': .*bad parameters"),
+        (lambda: MethodSpec("a", "fixed", {"epsilon": 2.0}), r"epsilon must be in \[0, 1\]"),
+        (
+            lambda: FigureSpec.from_dict(
+                {
+                    **tiny_spec().to_dict(),
+                    "panels": [
+                        {
+                            **tiny_spec().to_dict()["panels"][0],
+                            "methods": [{"label": "a", "kind": "bc"}],
+                        }
+                    ],
+                }
+            ),
+            "format of dartil 0.1",
+        ),
         (lambda: Panel("p", 0, 1, "linear-svc", ()), "batch_size must be a positive integer"),
         (lambda: Panel("p", 1, 1, "forest", ()), "learner must be one of"),
     ],
@@ -190,3 +206,20 @@ def test_quick_reproductions_run(tmp_path, figure):
     assert (tmp_path / figure / f"{figure}.png").stat().st_size > 1000
     table = pd.read_csv(tmp_path / figure / "results.csv")
     assert table["environment"].nunique() == 4
+
+
+def test_lines_are_found_by_method_and_parameters():
+    fig1 = figure_spec("fig1", "quick", dagger_beta_grid=True)
+    small = fig1.panel(batch_size=10)
+    assert small.line("dagger").label == "DAgger"  # the fewest parameters: the indicator
+    assert small.line("dagger", beta=0.3).label == "DAgger beta=0.3"
+    assert small.line("dart", epsilon0=0.4).label == "DART eps0=0.4"
+    with pytest.raises(KeyError):
+        small.line("dart", epsilon0=0.9)
+    with pytest.raises(KeyError):
+        fig1.panel(learner="linear-svc")  # both panels
+    fig2 = figure_spec("fig2", "quick")
+    panel, line = fig2.line("fixed", epsilon=0.8)
+    assert panel.name == "A: fixed eps" and line.label == "eps=0.8"
+    fig4 = figure_spec("fig4", "quick")
+    assert fig4.panels[0].line("dagger", batch_size=10).label == "DAgger-10"

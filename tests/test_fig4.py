@@ -9,6 +9,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+from dartil.backends import BackendConfig
 from dartil.experiments.claims import demonstrations_to_match
 from dartil.experiments.runner import run_figure
 from dartil.experiments.specs import FigureSpec, MethodSpec, figure_spec
@@ -22,7 +23,9 @@ def tiny_fig4() -> FigureSpec:
     panel = spec.panels[0]
     methods = tuple(
         dataclasses.replace(
-            m, batch_size=None if m.batch_size is None else 1, estimation_rollouts=2
+            m,
+            batch_size=None if m.batch_size is None else 1,
+            params={**m.params, "estimation_rollouts": 2} if m.method == "dart" else m.params,
         )
         for m in panel.methods
     )
@@ -54,7 +57,7 @@ def test_fig4_spec_follows_the_paper():
     assert list(by_label) == ["Supervised", "DAgger", "DAgger-50", "50/50", "DART"]
     assert by_label["DAgger-50"].batch_size == 50
     dart = by_label["DART"]
-    assert (dart.kind, dart.epsilon, dart.estimation_rollouts) == ("dart", 0.5, 10)
+    assert (dart.method, dart.params) == ("dart", {"epsilon0": 0.5, "estimation_rollouts": 10})
     quick = figure_spec("fig4", "quick")
     assert quick.environments < paper.environments
     assert "Quick scale" in quick.notes and "64 x 64" in quick.notes
@@ -127,5 +130,5 @@ def test_fig4_table_is_the_same_with_the_processes_backend(tmp_path):
         panels=(dataclasses.replace(panel, iterations=1, methods=panel.methods[::4]),),
     )  # Supervised and DART, one trial
     serial = run_figure(small, tmp_path / "serial")
-    parallel = run_figure(small, tmp_path / "processes", backend="processes", workers=2)
+    parallel = run_figure(small, tmp_path / "processes", backend=BackendConfig("processes", 2))
     pd.testing.assert_frame_equal(serial, parallel)

@@ -7,12 +7,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pandas as pd
 import pytest
 from sklearn.base import clone
 
 import dartil
+from dartil.backends import BackendConfig
 
 torch = pytest.importorskip("torch")
 pytest.importorskip("Box2D")
@@ -86,7 +88,7 @@ def test_dart_on_lunar_is_the_same_on_every_backend():
         )
 
     serial = run()
-    assert serial.history == run(backend="processes", workers=2).history
+    assert serial.history == run(backend=BackendConfig("processes", 2)).history
     assert serial.supervisor_return > 200  # the heuristic lands
     assert serial.history[-1].noise_trace > 0
 
@@ -121,10 +123,7 @@ def test_lunar_spec():
     spec = figure_spec("lunar", "paper")
     assert spec.domain == "lunar" and spec.metrics == ("reward", "success_rate")
     assert spec.environments == 20 and spec.panels[0].learner == "torch-mlp"
-    kinds = [(m.kind, m.noise) for m in spec.panels[0].methods]
-    assert kinds == [
-        ("bc", "epsilon-greedy"),
-        ("dagger", "epsilon-greedy"),
-        ("fixed", "gaussian"),
-        ("dart", "gaussian"),
-    ]
+    box = gym.spaces.Box(-1.0, 1.0, (2,))
+    methods = [m.build().for_action_space(box) for m in spec.panels[0].methods]
+    assert [m.name for m in methods] == ["BC", "DAgger", "Fixed(tr Sigma=0.2)", "DART(Gaussian)"]
+    assert [m.behaviour(1, None).noise_trace for m in methods] == [0.0, 0.0, 0.2, 0.0]

@@ -4,6 +4,7 @@ Laskey et al., "Iterative Noise Injection for Scalable Imitation Learning" (2017
 """
 
 from dartil import noise
+from dartil.backends import BackendConfig
 from dartil.data import Dataset
 from dartil.envs import GridWorld, register_envs
 from dartil.methods import (
@@ -16,7 +17,9 @@ from dartil.methods import (
     Indicator,
     Method,
     Mixture,
+    make_method,
 )
+from dartil.noise import EpsilonGreedy, Gaussian
 from dartil.supervisors import Supervisor, TabularSupervisor
 from dartil.train import IterationRecord, Run, train
 
@@ -26,12 +29,15 @@ register_envs()
 
 __all__ = [
     "DART",
+    "BackendConfig",
     "BehaviorCloning",
     "Behaviour",
     "DAgger",
     "Dataset",
+    "EpsilonGreedy",
     "Exponential",
     "FixedNoise",
+    "Gaussian",
     "GridWorld",
     "Indicator",
     "IterationRecord",
@@ -41,6 +47,7 @@ __all__ = [
     "Supervisor",
     "TabularSupervisor",
     "__version__",
+    "make_method",
     "noise",
     "train",
 ]

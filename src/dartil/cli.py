@@ -8,34 +8,37 @@ from __future__ import annotations
 
 import argparse
 import ast
+import dataclasses
 import sys
 import time
 from collections.abc import Sequence
 from functools import partial
 from pathlib import Path
 
+import gymnasium as gym
 from rich.console import Console
 from rich.table import Table
 
-from dartil.backends import CollectionError
+from dartil.backends import BACKENDS, BackendConfig, CollectionError
+from dartil.experiments.domains import GRIDWORLD_ID
 from dartil.learners import LEARNERS, named_learner
-from dartil.methods import Method
+from dartil.methods import METHODS, Method, make_method
 from dartil.rollout import RolloutError
-
-METHODS = ("bc", "dagger", "mixture", "fixed", "dart")
 
 
 def _method(args: argparse.Namespace) -> Method:
-    from dartil.experiments.specs import MethodSpec
-
-    noisy = args.method in ("fixed", "dart")
-    return MethodSpec(
-        label=args.method,
-        kind=args.method,
-        epsilon=(0.5 if args.epsilon is None else args.epsilon) if noisy else None,
-        beta=args.beta,
-        estimation_rollouts=args.estimation_rollouts,
-    ).build()
+    """``--method`` with those of ``--epsilon``, ``--beta``, ``--estimation-rollouts``
+    that the method takes (``--epsilon`` is FixedNoise's eps and DART's eps_0)."""
+    epsilon = 0.5 if args.epsilon is None else args.epsilon
+    offered = {
+        "epsilon": epsilon,
+        "epsilon0": epsilon,
+        "beta": args.beta,
+        "estimation_rollouts": args.estimation_rollouts,
+    }
+    takes = {f.name for f in dataclasses.fields(METHODS[args.method]) if f.init}
+    params = {k: v for k, v in offered.items() if k in takes and v is not None}
+    return make_method(args.method, **params)
 
 
 def _env_arg(text: str) -> tuple[str, object]:
@@ -63,7 +66,7 @@ def _add_collection(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("collection (never changes the results)")
     group.add_argument(
         "--backend",
-        choices=("serial", "processes", "ray"),
+        choices=tuple(BACKENDS),
         default="serial",
         help="where rollouts run (default serial)",
     )
@@ -73,8 +76,8 @@ def _add_collection(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _collection(args: argparse.Namespace) -> dict:
-    return {"backend": args.backend, "workers": args.workers, "address": args.address}
+def _backend(args: argparse.Namespace) -> BackendConfig:
+    return BackendConfig(args.backend, args.workers, args.address)
 
 
 def _add_budget(parser: argparse.ArgumentParser) -> None:
@@ -94,7 +97,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="store_true", help="print the version and exit")
     commands = parser.add_subparsers(dest="command")
+    for add in (_add_compare, _add_reproduce, _add_render, _add_theory, _add_train):
+        add(commands)
+    return parser
 
+
+def _add_compare(commands) -> None:
     compare = commands.add_parser(
         "compare", help="compare BC, DAgger, 50/50, fixed noise and DART on Grid Worlds"
     )
@@ -103,6 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_budget(compare)
     compare.add_argument("--out", help="also write the per-iteration table to this CSV file")
 
+
+def _add_reproduce(commands) -> None:
     reproduce = commands.add_parser(
         "reproduce",
         help="reproduce a figure of the paper (fig1, fig2, fig4, fig5), the continuous-action "
@@ -126,12 +136,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_collection(reproduce)
 
+
+def _add_render(commands) -> None:
     render = commands.add_parser("render", help="write a GIF of a supervisor rollout")
     render.add_argument("env", choices=("driving", "gridworld"), help="which simulator")
     render.add_argument("--out", default="rollout.gif", help="GIF path (default rollout.gif)")
-    render.add_argument("--seed", type=int, default=0, help="episode seed")
+    render.add_argument(
+        "--seed", type=int, default=0, help="root seed of the rollout (as dartil train's)"
+    )
     render.add_argument("--steps", type=_positive, default=100, help="at most this many steps")
 
+
+def _add_theory(commands) -> None:
     theory = commands.add_parser(
         "theory", help="plot Theorem 5.1's bound against the gap it bounds, over eps"
     )
@@ -146,8 +162,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     theory.add_argument("--out", help="plot path (default theory-gridworld-<seed>.png)")
 
+
+def _add_train(commands) -> None:
     run = commands.add_parser("train", help="train one method on one env and print its history")
-    run.add_argument("--env", default="dartil/GridWorld-v0", help="Gymnasium id")
+    run.add_argument(
+        "--env", default=GRIDWORLD_ID, help="Gymnasium id (an env with an exact model)"
+    )
     run.add_argument(
         "--env-arg",
         type=_env_arg,
@@ -156,13 +176,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="keyword argument for the env (repeatable), e.g. layout_seed=3",
     )
-    run.add_argument("--method", choices=METHODS, default="dart")
+    run.add_argument("--method", choices=tuple(METHODS), default="dart")
     run.add_argument("--epsilon", type=float, help="eps (fixed) or eps_0 (dart); default 0.5")
     run.add_argument("--beta", type=float, help="DAgger's base b of b**n, or the mixture's beta")
     run.add_argument("--estimation-rollouts", type=_positive, default=5, help="DART's C")
     _add_budget(run)
     run.add_argument("--out", help="also write the history to this CSV file")
-    return parser
 
 
 #: Short headers for the printed tables (the CSV files keep the full names).
@@ -213,7 +232,7 @@ def _compare(args: argparse.Namespace, console: Console) -> int:
             eval_rollouts=args.eval_rollouts,
             seed=args.seed,
             on_cell=lambda: bar.advance(task),
-            **_collection(args),
+            backend=_backend(args),
         )
     summary = summarise(frame)
     title = (
@@ -273,6 +292,7 @@ def _reproduce(args: argparse.Namespace, console: Console) -> int:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
     from dartil.experiments.claims import claims
+    from dartil.experiments.domains import DOMAINS
     from dartil.experiments.plots import final_summary, plot_figure
     from dartil.experiments.runner import run_figure
     from dartil.experiments.specs import FIGURES
@@ -290,9 +310,9 @@ def _reproduce(args: argparse.Namespace, console: Console) -> int:
                 resume=args.resume,
                 scale=args.scale or ("quick" if spec.name in FIGURES else "custom"),
                 on_progress=partial(_update_bar, bar, task),
-                **_collection(args),
+                backend=_backend(args),
             )
-        noise = "noise_trace" if spec.domain == "lunar" else "epsilon"
+        noise = DOMAINS[spec.domain].noise_column
         for metric in spec.metrics:
             summary = final_summary(frame, metric).set_index("method")
             summary = summary.rename(columns={"mean": metric})
@@ -304,7 +324,7 @@ def _reproduce(args: argparse.Namespace, console: Console) -> int:
                     f"iteration, {spec.environments} {spec.units}",
                     ("x", metric, "sem", "surrogate_loss_rate", noise),
                 )
-        found = claims(frame, name)
+        found = claims(frame, spec)
         if found:
             table = Table(title=f"{name}: the paper's claims against this run")
             for column in ("claim", "paper", "measured"):
@@ -340,7 +360,7 @@ def _train(args: argparse.Namespace, console: Console) -> int:
         eval_rollouts=args.eval_rollouts,
         seed=args.seed,
         progress=console.is_terminal,
-        **_collection(args),
+        backend=_backend(args),
     )
     _print_frame(
         console,
@@ -364,28 +384,21 @@ def _train(args: argparse.Namespace, console: Console) -> int:
 
 
 def _render(args: argparse.Namespace, console: Console) -> int:
-    import gymnasium as gym
     from PIL import Image
 
+    from dartil.experiments.domains import DOMAINS
+    from dartil.methods import Behaviour
+    from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
+
+    options = {"render_mode": "rgb_array"}
     if args.env == "driving":
-        from dartil.envs.driving import PlannerSupervisor
-
-        env = gym.make("dartil/Driving-v0", render_mode="rgb_array", observation="state")
-        supervisor = PlannerSupervisor()
-    else:
-        from dartil.supervisors import TabularSupervisor
-
-        env = gym.make("dartil/GridWorld-v0", render_mode="rgb_array")
-        supervisor = TabularSupervisor.from_env(env)
-    observation, info = env.reset(seed=args.seed)
-    frames, total, done = [env.render()], 0.0, False
-    while not done and len(frames) <= args.steps:
-        action = int(supervisor.act(observation[None], [env])[0])
-        observation, reward, terminated, truncated, info = env.step(action)
-        frames.append(env.render())
-        total += reward
-        done = terminated or truncated
-    images = [Image.fromarray(frame) for frame in frames]
+        options["observation"] = "state"  # the picture is the render; skip the CNN's view
+    setting = DOMAINS[args.env].setting(0, **options)
+    env = _Filmed(setting.make_env())
+    seeds = episode_seeds(args.seed, 0, Purpose.EVALUATE, 1)
+    request = RolloutRequest(seeds, Behaviour(), args.steps, env.action_space, record=False)
+    batch = collect([env], setting.supervisor, request)
+    images = [Image.fromarray(frame) for frame in env.frames]
     fps = env.metadata.get("render_fps", 10)
     out = Path(args.out)
     partial_path = out.with_name(f".{out.name}.tmp")
@@ -398,9 +411,24 @@ def _render(args: argparse.Namespace, console: Console) -> int:
         loop=0,
     )
     partial_path.replace(out)
-    distance = f", {info['distance']:.1f} m" if "distance" in info else ""
-    console.print(f"{len(frames) - 1} steps, return {total:g}{distance}: wrote {out}")
+    distance = f", {env.info['distance']:.1f} m" if "distance" in env.info else ""
+    steps, total = int(batch.lengths[0]), float(batch.returns[0])
+    console.print(f"{steps} steps, return {total:g}{distance}: wrote {out}")
     return 0
+
+
+class _Filmed(gym.Wrapper):
+    """Keeps every rendered frame of the episode it runs, and the last step's info."""
+
+    def reset(self, **kwargs):
+        observation, self.info = self.env.reset(**kwargs)
+        self.frames = [self.env.render()]
+        return observation, self.info
+
+    def step(self, action):
+        observation, reward, terminated, truncated, self.info = self.env.step(action)
+        self.frames.append(self.env.render())
+        return observation, reward, terminated, truncated, self.info
 
 
 def _theory(args: argparse.Namespace, console: Console) -> int:

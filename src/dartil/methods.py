@@ -16,10 +16,16 @@ DART(eps0, C)      the eps-greedy supervisor                        eps <- J_hat
 Continuous actions (a ``Box`` action space; the CoRL 2017 version of DART). BC, DAgger and
 50/50 work unchanged with a regressor. ``FixedNoise(covariance=Sigma)`` executes
 ``N(pi*(x), Sigma)`` clipped to the bounds, and ``DART`` with a Box space sets Sigma from
-the learner's errors after each fit (see :class:`DART`). :func:`dartil.train` calls
-:meth:`Method.for_action_space`, which picks the discrete or the continuous form from the
-env's action space, or refuses clearly (eps-greedy noise on a Box, Gaussian noise on a
-Discrete).
+the learner's errors after each fit (see :class:`DART`). The noise itself is a
+:class:`dartil.noise.Noise` object (eps-greedy or Gaussian) that owns its update; the
+methods never branch on the kind of action space. :func:`dartil.train` calls
+:meth:`Method.for_action_space`, which binds the method's noise to the env's action space
+(a DART given no parameters picks the family of that space), or refuses clearly
+(eps-greedy noise on a Box, Gaussian noise on a Discrete).
+
+The methods are registered by name in :data:`METHODS` (``"bc"``, ``"dagger"``,
+``"mixture"``, ``"fixed"``, ``"dart"``); :func:`make_method` builds one from its name and
+keyword arguments, which is how the command line and the experiment specs name them.
 
 Iteration 0 is the initialisation (Sec. 6.1): one demonstration (``initial_demonstrations``
 in :func:`dartil.train`) of the deterministic supervisor for BC, DAgger and 50/50, and of
@@ -33,18 +39,20 @@ The label is always the supervisor's intended action; methods never change it.
 
 from __future__ import annotations
 
-import dataclasses
+import copy
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import gymnasium as gym
-import numpy as np
 
-from dartil.noise import validate_covariance, validate_epsilon
+from dartil.noise import EpsilonGreedy, Gaussian, Noise, SurrogateEstimate, noise_free
+from dartil.validation import positive_int, probability
 
 __all__ = [
     "DART",
+    "METHODS",
     "BehaviorCloning",
     "Behaviour",
     "DAgger",
@@ -54,100 +62,68 @@ __all__ = [
     "Method",
     "Mixture",
     "SurrogateEstimate",
+    "make_method",
 ]
 
 
 @dataclass(frozen=True)
 class Behaviour:
-    """The behaviour policy of one iteration's rollouts.
+    """The behaviour policy of one iteration's rollouts: beta and one noise.
 
     At each step the supervisor acts with probability ``beta`` (else the learner acts), and
-    when it acts its intended action is replaced with probability ``epsilon`` by one of the
-    other actions (eps-greedy, Sec. 5.1), or, for continuous actions, perturbed by Gaussian
-    noise of ``covariance`` Sigma (a ``(d, d)`` array; None for none).
+    when it acts its intended action goes through ``noise`` (a :class:`dartil.noise.Noise`:
+    eps-greedy for a discrete action space, Gaussian for a continuous one; None for none).
     """
 
     beta: float = 1.0
-    epsilon: float = 0.0
-    covariance: np.ndarray | None = field(default=None, compare=False)
+    noise: Noise | None = None
 
     def __post_init__(self) -> None:
-        validate_epsilon(self.beta, "beta")
-        validate_epsilon(self.epsilon, "epsilon")
-        if self.covariance is not None:
-            if self.epsilon > 0:
-                raise ValueError("a behaviour has eps-greedy or Gaussian noise, not both")
-            object.__setattr__(self, "covariance", validate_covariance(self.covariance))
+        probability("beta", self.beta)
+        if self.noise is not None and not isinstance(self.noise, Noise):
+            raise TypeError(
+                "noise must be a dartil.noise.Noise (EpsilonGreedy(eps), Gaussian(Sigma)) "
+                f"or None, got {self.noise!r}"
+            )
 
     @property
     def needs_learner(self) -> bool:
         return self.beta < 1.0
 
+    def noise_in(self, space: gym.Space) -> Noise:
+        """The behaviour's noise bound to ``space`` (the family's noise-free one if None)."""
+        return noise_free(space) if self.noise is None else self.noise.bind(space)
+
+    @property
+    def levels(self) -> dict[str, float]:
+        """The noise levels a record shows: ``epsilon`` and ``noise_trace`` (0 without)."""
+        return {"epsilon": 0.0, "noise_trace": 0.0, **(self.noise.levels if self.noise else {})}
+
+    @property
+    def epsilon(self) -> float:
+        return self.levels["epsilon"]
+
     @property
     def noise_trace(self) -> float:
         """tr(Sigma) of the Gaussian noise (0 without)."""
-        return 0.0 if self.covariance is None else float(np.trace(self.covariance))
-
-
-@dataclass(frozen=True)
-class SurrogateEstimate:
-    """The surrogate loss J of C learner rollouts, the input of DART's update.
-
-    Attributes:
-        losses: ``(C,)`` J_c, the number of steps where learner and supervisor disagree
-            (for continuous actions, the sum over steps of ``|pi_theta(x) - pi*(x)|^2``).
-        lengths: ``(C,)`` T_c, the number of steps of each rollout.
-        horizon: T, the full horizon.
-        n_actions: K (None for continuous actions).
-        error_outer: continuous actions only, ``(C, d, d)``: per rollout the sum over its
-            steps of ``e e^T`` with ``e = pi_theta(x) - pi*(x)``.
-    """
-
-    losses: np.ndarray
-    lengths: np.ndarray
-    horizon: int
-    n_actions: int | None
-    error_outer: np.ndarray | None = field(default=None, compare=False)
-
-    @property
-    def j_hat(self) -> float:
-        """J_hat = mean_c T J_c / T_c (Sec. 6.2): rollouts that end early are re-weighted.
-
-        The paper prints a sum over c; with the 1/C of Alg. 2 it is this mean.
-        """
-        lengths = np.maximum(np.asarray(self.lengths, dtype=float), 1.0)
-        return float(np.mean(self.horizon * np.asarray(self.losses) / lengths))
-
-    @property
-    def covariance(self) -> np.ndarray:
-        """Sigma_hat = (1/T) E[sum_t e_t e_t^T], each rollout re-weighted to the horizon.
-
-        A rollout of T_c steps counts as ``(T / T_c) sum_t e_t e_t^T``, as J_hat does, so
-        Sigma_hat = mean_c (1/T_c) sum_t e_t e_t^T: the learner's mean per-step error
-        covariance (about its zero mean: the second moment, as in the CoRL version).
-        """
-        if self.error_outer is None:
-            raise ValueError("this estimate has no error covariances (discrete actions)")
-        lengths = np.maximum(np.asarray(self.lengths, dtype=float), 1.0)
-        return np.mean(np.asarray(self.error_outer) / lengths[:, None, None], axis=0)
+        return self.levels["noise_trace"]
 
 
 class Method(ABC):
     """Base class: a method maps an iteration to its :class:`Behaviour`.
 
     Attributes:
-        estimation_rollouts: C, the learner rollouts the method needs after each fit to
-            choose the next behaviour (DART's policy evaluation); 0 for the others.
+        estimation_rollouts: C, the rollouts the method needs after each fit to choose
+            the next behaviour (DART's policy evaluation); 0 for the others.
+        uses_noise: whether the method injects noise into the supervisor's actions.
     """
 
     estimation_rollouts: int = 0
-    #: Whether the method injects noise (eps-greedy, or Gaussian for continuous actions).
     uses_noise: bool = False
 
     def for_action_space(self, space: gym.Space) -> Method:
         """This method in the form for ``space`` (Discrete or Box), or a clear ValueError."""
-        if not isinstance(space, gym.spaces.Discrete | gym.spaces.Box):
-            raise ValueError(f"{self.name} needs a Discrete or a Box action space, got {space}")
+        noise_free(space)  # refuses spaces no noise family acts on
         return self
 
     def estimation_behaviour(self, behaviour: Behaviour) -> Behaviour:
@@ -158,14 +134,11 @@ class Method(ABC):
         return Behaviour(beta=0.0)
 
     @abstractmethod
-    def behaviour(
-        self, iteration: int, previous: Behaviour | None, estimate: SurrogateEstimate | None
-    ) -> Behaviour:
+    def behaviour(self, iteration: int, estimate: SurrogateEstimate | None) -> Behaviour:
         """The behaviour of ``iteration``.
 
         Args:
             iteration: n, 0 for the initial demonstration.
-            previous: the behaviour of iteration n - 1 (None at n = 0).
             estimate: the surrogate loss of the learner fitted after iteration n - 1, when
                 :meth:`estimates_after` asked for one (else None).
         """
@@ -195,7 +168,7 @@ class Exponential:
     base: float
 
     def __post_init__(self) -> None:
-        validate_epsilon(self.base, "beta")
+        probability("beta", self.base)
 
     def __call__(self, iteration: int) -> float:
         return 1.0 if iteration == 0 else float(self.base) ** iteration
@@ -206,8 +179,8 @@ class Exponential:
 class BehaviorCloning(Method):
     """Supervised learning on demonstrations of the deterministic supervisor (Sec. 3.1)."""
 
-    def behaviour(self, iteration, previous, estimate) -> Behaviour:
-        return Behaviour(beta=1.0, epsilon=0.0)
+    def behaviour(self, iteration, estimate) -> Behaviour:
+        return Behaviour(beta=1.0)
 
     @property
     def name(self) -> str:
@@ -228,14 +201,14 @@ class DAgger(Method):
 
     def __post_init__(self) -> None:
         if not callable(self.beta):
-            object.__setattr__(self, "beta", Exponential(validate_epsilon(self.beta, "beta")))
+            object.__setattr__(self, "beta", Exponential(probability("beta", self.beta)))
 
-    def behaviour(self, iteration, previous, estimate) -> Behaviour:
+    def behaviour(self, iteration, estimate) -> Behaviour:
         if iteration == 0:
             # Every schedule starts from the deterministic supervisor's demonstration.
             return Behaviour(beta=1.0)
         beta = self.beta(iteration)
-        return Behaviour(beta=validate_epsilon(beta, f"beta (schedule value at n={iteration})"))
+        return Behaviour(beta=probability(f"beta (schedule value at n={iteration})", beta))
 
     @property
     def name(self) -> str:
@@ -256,9 +229,9 @@ class Mixture(Method):
     beta: float = 0.5
 
     def __post_init__(self) -> None:
-        validate_epsilon(self.beta, "beta")
+        probability("beta", self.beta)
 
-    def behaviour(self, iteration, previous, estimate) -> Behaviour:
+    def behaviour(self, iteration, estimate) -> Behaviour:
         return Behaviour(beta=1.0 if iteration == 0 else self.beta)
 
     @property
@@ -266,25 +239,42 @@ class Mixture(Method):
         return "50/50" if self.beta == 0.5 else f"Mixture({self.beta:g})"
 
 
-def _check_discrete(method: Method, space: gym.Space) -> None:
-    if not isinstance(space, gym.spaces.Discrete):
-        raise ValueError(
-            f"{method.name} injects epsilon-greedy noise, which needs a discrete action "
-            f"space; the env's action space is {space} (give a covariance for Gaussian noise)"
-        )
+class _NoisyMethod(Method):
+    """A method whose supervisor acts through a noise object (``self.noise``).
+
+    Binding to an action space binds the noise, with an error naming the method when the
+    noise's family does not fit the space.
+    """
+
+    uses_noise = True
+    noise: Noise
+
+    def for_action_space(self, space: gym.Space) -> Method:
+        noise = self.noise
+        if not noise.fits(space):
+            raise ValueError(
+                f"{self.name} injects {noise.family} noise, which {noise.mismatch(space)}"
+            )
+        bound = copy.copy(self)
+        object.__setattr__(bound, "noise", noise.bind(space))
+        return bound
 
 
-def _box_dimension(method: Method, space: gym.Space) -> int:
-    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+def _one_family(method: str, discrete: dict[str, Any], continuous: dict[str, Any]) -> None:
+    given = [
+        name
+        for name, value in {**discrete, **continuous}.items()
+        if value is not None and value is not False
+    ]
+    if any(name in discrete for name in given) and any(name in continuous for name in given):
         raise ValueError(
-            f"{method.name} injects Gaussian noise, which needs a continuous action space "
-            f"(a 1-d Box); the env's action space is {space}"
+            f"{method} takes {' / '.join(discrete)} (discrete actions) or "
+            f"{' / '.join(continuous)} (continuous actions), not both"
         )
-    return int(space.shape[0])
 
 
 @dataclass(frozen=True)
-class FixedNoise(Method):
+class FixedNoise(_NoisyMethod):
     """The noisy supervisor with fixed noise in every iteration (Figs. 2A, 5).
 
     Args:
@@ -296,48 +286,32 @@ class FixedNoise(Method):
 
     epsilon: float | None = None
     covariance: object = field(default=None, compare=False)
-    uses_noise = True
+    noise: Noise = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        if self.epsilon is not None and self.covariance is not None:
-            raise ValueError("FixedNoise takes an epsilon or a covariance, not both")
-        if self.epsilon is not None:
-            validate_epsilon(self.epsilon)
-        elif self.covariance is None:
-            object.__setattr__(self, "epsilon", 0.0)
-        elif np.ndim(self.covariance) == 0:
-            validate_covariance(self.covariance, 1)  # a number: expanded to v I once bound
-        else:
-            object.__setattr__(self, "covariance", validate_covariance(self.covariance))
-
-    def for_action_space(self, space: gym.Space) -> Method:
+        _one_family("FixedNoise", {"epsilon": self.epsilon}, {"covariance": self.covariance})
         if self.covariance is None:
-            _check_discrete(self, space)
-            return self
-        dimension = _box_dimension(self, space)
-        sigma = validate_covariance(self.covariance, dimension)
-        return dataclasses.replace(self, covariance=sigma)
+            noise = EpsilonGreedy(0.0 if self.epsilon is None else self.epsilon)
+            object.__setattr__(self, "epsilon", noise.epsilon)
+        else:
+            noise = Gaussian(self.covariance)
+        object.__setattr__(self, "noise", noise)
 
-    def behaviour(self, iteration, previous, estimate) -> Behaviour:
-        if self.covariance is not None:
-            return Behaviour(beta=1.0, covariance=self.covariance)
-        return Behaviour(beta=1.0, epsilon=self.epsilon)
+    def behaviour(self, iteration, estimate) -> Behaviour:
+        return Behaviour(beta=1.0, noise=self.noise)
 
     @property
     def name(self) -> str:
-        if self.covariance is not None:
-            if np.ndim(self.covariance) == 0:
-                return f"Fixed(Sigma={float(self.covariance):g} I)"
-            return f"Fixed(tr Sigma={np.trace(self.covariance):.3g})"  # a (d, d) array
-        return f"Fixed(eps={self.epsilon:g})"
+        return f"Fixed({self.noise.label})"
 
 
 @dataclass(frozen=True)
-class DART(Method):
-    """DART (Alg. 2): the eps-greedy supervisor, eps set from the learner's surrogate loss.
+class DART(_NoisyMethod):
+    """DART (Alg. 2): the noisy supervisor, its noise set from the learner's surrogate loss.
 
-    After the fit of every iteration n >= 1, C learner rollouts estimate J_hat (re-weighted
-    to the full horizon for rollouts that end early) and
+    Discrete actions (eps-greedy, :class:`dartil.noise.EpsilonGreedy`): after the fit of
+    every iteration n >= 1, C learner rollouts estimate J_hat (re-weighted to the full
+    horizon for rollouts that end early) and
 
         eps_{n+1} = min(J_hat / T, (K - 1) / K)        # Alg. 2, last line; Eq. 4
 
@@ -346,18 +320,21 @@ class DART(Method):
     demonstration (n = 0) and the first batch (n = 1) use ``epsilon0``, as Alg. 2 starts
     its loop with eps_0.
 
-    Continuous actions (a Box space; the CoRL 2017 version): the supervisor's action is
-    perturbed as N(pi*(x), Sigma), clipped to the bounds. Iterations 0 and 1 use
-    ``covariance0`` (default zero: noise-free demonstrations). After the fit of every
-    iteration n >= 1, C rollouts *of the noisy supervisor* (Sigma_n, the learner queried
-    but not acting, and the rollouts kept out of the training data, so the estimate is not
-    biased by the fit) give
+    Continuous actions (a Box space; the CoRL 2017 version, :class:`dartil.noise.Gaussian`):
+    the supervisor's action is perturbed as N(pi*(x), Sigma), clipped to the bounds.
+    Iterations 0 and 1 use ``covariance0`` (default zero: noise-free demonstrations). After
+    the fit of every iteration n >= 1, C rollouts *of the noisy supervisor* (Sigma_n, the
+    learner queried but not acting, and the rollouts kept out of the training data, so the
+    estimate is not biased by the fit) give
 
         Sigma_{n+1} = (1/T) E[sum_t (pi_theta(x_t) - pi*(x_t)) (pi_theta(x_t) - pi*(x_t))^T]
 
     (:attr:`SurrogateEstimate.covariance`), then, with ``isotropic``, ``(tr Sigma / d) I``,
     and with a ``trace_budget`` alpha, ``alpha Sigma / (T tr Sigma)`` (the total variance
     over the horizon, ``T tr Sigma``, is then alpha).
+
+    With none of the parameters of either form, the form is picked from the env's action
+    space (eps_0 = 0.5 for a discrete one, Sigma_0 = 0 for a continuous one).
 
     Args:
         epsilon0: eps_0, in [0, 1] (discrete actions; default 0.5).
@@ -373,71 +350,66 @@ class DART(Method):
     covariance0: object = field(default=None, compare=False)
     trace_budget: float | None = None
     isotropic: bool = False
-    uses_noise = True
+    noise: Noise | None = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.epsilon0 is not None:
-            validate_epsilon(self.epsilon0, "epsilon0")
-        c = self.estimation_rollouts
-        if isinstance(c, bool) or not isinstance(c, int | np.integer) or c < 1:
-            raise ValueError(f"estimation_rollouts must be a positive integer, got {c!r}")
-        if self.trace_budget is not None and not (
-            np.isfinite(self.trace_budget) and self.trace_budget > 0
-        ):
-            raise ValueError(
-                f"trace_budget must be a positive number or None, got {self.trace_budget!r}"
+            probability("epsilon0", self.epsilon0)
+        positive_int("estimation_rollouts", self.estimation_rollouts)
+        _one_family(
+            "DART",
+            {"epsilon0": self.epsilon0},
+            {
+                "covariance0": self.covariance0,
+                "trace_budget": self.trace_budget,
+                "isotropic": self.isotropic,
+            },
+        )
+        object.__setattr__(self, "noise", self._start(None))
+
+    def _start(self, space: gym.Space | None) -> Noise | None:
+        """eps_0 or Sigma_0 as a noise object; None while the family is open (no space)."""
+        open_on_a_box = space is not None and self.epsilon0 is None and Gaussian().fits(space)
+        if self._gaussian_asked or open_on_a_box:
+            return Gaussian(
+                0.0 if self.covariance0 is None else self.covariance0,
+                trace_budget=self.trace_budget,
+                isotropic=self.isotropic,
             )
-        if self.continuous and self.epsilon0 is not None:
-            raise ValueError(
-                "DART takes epsilon0 (discrete actions) or covariance0 / trace_budget / "
-                "isotropic (continuous actions), not both"
-            )
+        if self.epsilon0 is None and space is None:
+            return None
+        return EpsilonGreedy(0.5 if self.epsilon0 is None else self.epsilon0)
+
+    @property
+    def _gaussian_asked(self) -> bool:
+        return self.covariance0 is not None or self.trace_budget is not None or self.isotropic
 
     @property
     def continuous(self) -> bool:
-        """Whether the Gaussian form was asked for (its parameters were given)."""
-        return self.covariance0 is not None or self.trace_budget is not None or self.isotropic
+        """Whether this is the Gaussian form (asked for, or picked for a Box space)."""
+        return self._gaussian_asked or isinstance(self.noise, Gaussian)
 
     def for_action_space(self, space: gym.Space) -> Method:
-        if isinstance(space, gym.spaces.Box) and self.epsilon0 is None:
-            dimension = _box_dimension(self, space)
-            sigma0 = 0.0 if self.covariance0 is None else self.covariance0
-            return dataclasses.replace(
-                self, covariance0=validate_covariance(sigma0, dimension, "covariance0")
-            )
-        if self.continuous:
-            _box_dimension(self, space)
-        _check_discrete(self, space)
-        return self
+        if self.noise is None:
+            opened = copy.copy(self)
+            object.__setattr__(opened, "noise", self._start(space))
+            return _NoisyMethod.for_action_space(opened, space)
+        return super().for_action_space(space)
 
     def estimates_after(self, iteration: int) -> bool:
         # eps_0 covers iterations 0 and 1; the first update follows the first batch's fit.
         return iteration >= 1
 
     def estimation_behaviour(self, behaviour: Behaviour) -> Behaviour:
-        if self.covariance0 is not None:
+        if behaviour.noise is not None and behaviour.noise.estimates_under_noise:
             return behaviour  # the noisy supervisor itself (the CoRL version)
         return Behaviour(beta=0.0)
 
-    def behaviour(self, iteration, previous, estimate) -> Behaviour:
-        if self.covariance0 is not None:
-            if iteration <= 1 or estimate is None:
-                return Behaviour(beta=1.0, covariance=self.covariance0)
-            return Behaviour(beta=1.0, covariance=self._next_covariance(estimate))
-        epsilon0 = 0.5 if self.epsilon0 is None else self.epsilon0
+    def behaviour(self, iteration, estimate) -> Behaviour:
+        noise = self.noise if self.noise is not None else EpsilonGreedy(0.5)
         if iteration <= 1 or estimate is None:
-            return Behaviour(beta=1.0, epsilon=epsilon0)
-        ceiling = (estimate.n_actions - 1) / estimate.n_actions
-        return Behaviour(beta=1.0, epsilon=min(estimate.j_hat / estimate.horizon, ceiling))
-
-    def _next_covariance(self, estimate: SurrogateEstimate) -> np.ndarray:
-        sigma = estimate.covariance
-        trace = float(np.trace(sigma))
-        if self.isotropic:
-            sigma = np.eye(len(sigma)) * trace / len(sigma)
-        if self.trace_budget is not None and trace > 0:
-            sigma = self.trace_budget * sigma / (estimate.horizon * trace)
-        return sigma
+            return Behaviour(beta=1.0, noise=noise)
+        return Behaviour(beta=1.0, noise=noise.updated(estimate))
 
     @property
     def name(self) -> str:
@@ -446,3 +418,26 @@ class DART(Method):
         if self.epsilon0 is None:
             return "DART"  # its form is picked from the env's action space
         return f"DART(eps0={self.epsilon0:g})"
+
+
+#: The methods by the names the command line and the experiment specs use.
+METHODS: dict[str, type[Method]] = {
+    "bc": BehaviorCloning,
+    "dagger": DAgger,
+    "mixture": Mixture,
+    "fixed": FixedNoise,
+    "dart": DART,
+}
+
+
+def make_method(name: str, **params: Any) -> Method:
+    """The method registered as ``name`` in :data:`METHODS`, built with ``params``.
+
+    Raises a ValueError naming the unknown method or the parameters it does not take.
+    """
+    if name not in METHODS:
+        raise ValueError(f"method must be one of {sorted(METHODS)}, got {name!r}")
+    try:
+        return METHODS[name](**params)
+    except TypeError as error:
+        raise ValueError(f"method {name!r}: bad parameters {params}: {error}") from None

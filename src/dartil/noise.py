@@ -11,18 +11,37 @@ bounds: the clipped action is the one executed, while the label stays pi*(x).
 
 The beta mixture of DAgger (Alg. 1) lets the supervisor act with probability ``beta`` at
 each step and the current learner otherwise.
+
+Each family is a :class:`Noise` type, :class:`EpsilonGreedy` for ``Discrete`` action
+spaces and :class:`Gaussian` for ``Box`` ones, owning everything that differs between the
+two: checking actions, perturbing them, the surrogate loss J, and DART's update. The
+functions :func:`epsilon_greedy` and :func:`gaussian` sample the same laws directly.
 """
 
 from __future__ import annotations
 
+import dataclasses
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import gymnasium as gym
 import numpy as np
 
+from dartil.validation import probability
+
 __all__ = [
+    "FAMILIES",
+    "EpsilonGreedy",
+    "Gaussian",
+    "Noise",
+    "SurrogateEstimate",
     "choose_supervisor",
     "covariance_factor",
     "epsilon_greedy",
     "gaussian",
     "gaussian_perturb",
+    "noise_free",
     "perturb",
     "validate_covariance",
     "validate_epsilon",
@@ -31,13 +50,7 @@ __all__ = [
 
 def validate_epsilon(epsilon: float, name: str = "epsilon") -> float:
     """Return ``epsilon`` as a float, or raise naming the parameter if it is not in [0, 1]."""
-    try:
-        value = float(epsilon)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a number in [0, 1], got {epsilon!r}") from None
-    if not 0.0 <= value <= 1.0:
-        raise ValueError(f"{name} must be in [0, 1], got {epsilon!r}")
-    return value
+    return probability(name, epsilon)
 
 
 def _validate_n_actions(n_actions: int) -> int:
@@ -206,3 +219,376 @@ def gaussian(
     normals = rng.standard_normal(batch.shape)
     executed = gaussian_perturb(batch, covariance_factor(sigma), normals, low, high)
     return executed.reshape(actions.shape)
+
+
+# -- the surrogate loss and its estimate ----------------------------------------------------
+@dataclass(frozen=True)
+class SurrogateEstimate:
+    """The surrogate loss J of C rollouts, the input of DART's update.
+
+    Attributes:
+        losses: ``(C,)`` J_c, the number of steps where learner and supervisor disagree
+            (for continuous actions, the sum over steps of ``|pi_theta(x) - pi*(x)|^2``).
+        lengths: ``(C,)`` T_c, the number of steps of each rollout.
+        horizon: T, the full horizon.
+        error_outer: continuous actions only, ``(C, d, d)``: per rollout the sum over its
+            steps of ``e e^T`` with ``e = pi_theta(x) - pi*(x)``.
+    """
+
+    losses: np.ndarray
+    lengths: np.ndarray
+    horizon: int
+    error_outer: np.ndarray | None = field(default=None, compare=False)
+
+    @classmethod
+    def of(cls, batch, horizon: int) -> SurrogateEstimate:
+        """The estimate from a collected batch (a :class:`dartil.rollout.RolloutBatch`)."""
+        return cls(batch.losses, batch.lengths, horizon, error_outer=batch.error_outer)
+
+    @property
+    def j_hat(self) -> float:
+        """J_hat = mean_c T J_c / T_c (Sec. 6.2): rollouts that end early are re-weighted.
+
+        The paper prints a sum over c; with the 1/C of Alg. 2 it is this mean.
+        """
+        lengths = np.maximum(np.asarray(self.lengths, dtype=float), 1.0)
+        return float(np.mean(self.horizon * np.asarray(self.losses) / lengths))
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """Sigma_hat = (1/T) E[sum_t e_t e_t^T], each rollout re-weighted to the horizon.
+
+        A rollout of T_c steps counts as ``(T / T_c) sum_t e_t e_t^T``, as J_hat does, so
+        Sigma_hat = mean_c (1/T_c) sum_t e_t e_t^T: the learner's mean per-step error
+        covariance (about its zero mean: the second moment, as in the CoRL version).
+        """
+        if self.error_outer is None:
+            raise ValueError("this estimate has no error covariances (discrete actions)")
+        lengths = np.maximum(np.asarray(self.lengths, dtype=float), 1.0)
+        return np.mean(np.asarray(self.error_outer) / lengths[:, None, None], axis=0)
+
+
+class _Disagreements:
+    """Per episode J: the steps where the learner's action differs from the label."""
+
+    def __init__(self, n_episodes: int) -> None:
+        self.losses = np.zeros(n_episodes)
+
+    def add(self, active: np.ndarray, predicted: np.ndarray, labels: np.ndarray) -> None:
+        self.losses[active] += predicted != labels
+
+    def fields(self) -> dict[str, np.ndarray | None]:
+        return {"losses": self.losses, "error_outer": None}
+
+
+class _SquaredErrors:
+    """Per episode J = sum_t |e_t|^2 and sum_t e_t e_t^T, with e = learner - label."""
+
+    def __init__(self, n_episodes: int, dimension: int) -> None:
+        self.losses = np.zeros(n_episodes)
+        self.error_outer = np.zeros((n_episodes, dimension, dimension))
+
+    def add(self, active: np.ndarray, predicted: np.ndarray, labels: np.ndarray) -> None:
+        errors = predicted - labels
+        self.losses[active] += np.einsum("ij,ij->i", errors, errors)
+        self.error_outer[active] += errors[:, :, None] * errors[:, None, :]
+
+    def fields(self) -> dict[str, np.ndarray | None]:
+        return {"losses": self.losses, "error_outer": self.error_outer}
+
+
+# -- the noise families ---------------------------------------------------------------------
+class Noise(ABC):
+    """A family of noise on the supervisor's executed actions, for one kind of action space.
+
+    A noise object knows its action space once bound (:meth:`bind`): how to check the
+    actions a supervisor or learner returns, how to perturb the intended ones from
+    pre-drawn randomness (:meth:`draw`, then :meth:`apply`), what the surrogate loss J is
+    (:meth:`tally`), and how DART updates it from an estimate of J (:meth:`updated`). The
+    rollout collector and the methods use only this interface; a new noise law is one
+    subclass. The label for training is always the intended action: noise only changes
+    what is executed.
+    """
+
+    #: The Gymnasium space type this family acts on.
+    space_type: ClassVar[type[gym.Space]]
+    #: Whether DART estimates the next noise from rollouts of the noisy supervisor itself
+    #: (the CoRL version's Gaussian DART) rather than of the learner alone (Alg. 2).
+    estimates_under_noise: ClassVar[bool] = False
+    #: What the family is called in error messages.
+    family: ClassVar[str]
+    #: The space this noise is bound to (None until :meth:`bind`).
+    space: gym.Space | None
+
+    @classmethod
+    def none(cls, space: gym.Space) -> Noise:
+        """The noise-free member of this family, bound to ``space``."""
+        return cls().bind(space)
+
+    def bind(self, space: gym.Space) -> Noise:
+        """This noise checked against ``space`` and ready to collect in it."""
+        if not self.fits(space):
+            raise ValueError(f"{self.family} noise {self.mismatch(space)}")
+        return self._bind(space)
+
+    def fits(self, space: gym.Space) -> bool:
+        """Whether this family can act on ``space``."""
+        return isinstance(space, self.space_type)
+
+    def mismatch(self, space: gym.Space) -> str:
+        """Why this family cannot act on ``space``, as the end of a sentence."""
+        return f"needs {self.space_kind}; the env's action space is {space}"
+
+    @abstractmethod
+    def _bind(self, space: gym.Space) -> Noise: ...
+
+    @abstractmethod
+    def draw(self, rng: np.random.Generator, horizon: int) -> tuple[np.ndarray, ...]:
+        """One episode's randomness for ``horizon`` steps, each array led by the step axis."""
+
+    @abstractmethod
+    def apply(self, intended: np.ndarray, *draws: np.ndarray) -> np.ndarray:
+        """The executed actions for ``intended`` (checked, one per episode) at one step."""
+
+    @abstractmethod
+    def check(self, actions: Any, n_active: int, who: str, episodes) -> np.ndarray:
+        """``actions`` as an array of ``n_active`` valid actions, or a ValueError."""
+
+    def executable(self, actions: np.ndarray) -> np.ndarray:
+        """The learner's checked actions as the env executes them."""
+        return actions
+
+    @abstractmethod
+    def to_env(self, action: np.ndarray) -> Any:
+        """One executed action in the form ``env.step`` takes."""
+
+    @abstractmethod
+    def tally(self, n_episodes: int):
+        """A fresh per-episode surrogate-loss accumulator (``add``, ``fields``)."""
+
+    @abstractmethod
+    def updated(self, estimate: SurrogateEstimate) -> Noise:
+        """DART's next noise from the surrogate loss of the current learner."""
+
+    @property
+    @abstractmethod
+    def action_dtype(self) -> np.dtype:
+        """The dtype of stored labels and actions."""
+
+    @property
+    @abstractmethod
+    def levels(self) -> dict[str, float]:
+        """The :class:`dartil.train.IterationRecord` fields this noise sets."""
+
+    @property
+    @abstractmethod
+    def label(self) -> str:
+        """A short description for method names, e.g. ``eps=0.5``."""
+
+    #: What the family's action space is called in error messages.
+    space_kind: ClassVar[str]
+
+
+@dataclass(frozen=True)
+class EpsilonGreedy(Noise):
+    """Sec. 5.1's eps-greedy supervisor on a ``Discrete(K)`` action space.
+
+    The intended action is kept w.p. ``1 - epsilon``, else replaced by one of the K - 1
+    others, uniformly (:func:`perturb`). DART's update is ``eps <- min(J_hat / T,
+    (K - 1) / K)`` (Alg. 2; Eq. 4): noise never needs to exceed uniform randomness.
+    """
+
+    epsilon: float = 0.0
+    n_actions: int | None = field(default=None, compare=False)
+    space: gym.Space | None = field(default=None, compare=False, repr=False)
+
+    space_type: ClassVar[type[gym.Space]] = gym.spaces.Discrete
+    family: ClassVar[str] = "epsilon-greedy"
+    space_kind: ClassVar[str] = "a discrete action space"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "epsilon", validate_epsilon(self.epsilon))
+
+    def _bind(self, space: gym.spaces.Discrete) -> EpsilonGreedy:
+        if space.start != 0:
+            raise ValueError(f"a Discrete action space must start at 0, got {space}")
+        return EpsilonGreedy(self.epsilon, int(space.n), space)
+
+    def draw(self, rng, horizon):
+        uniforms = rng.random(horizon)
+        return uniforms, rng.integers(1, max(self.n_actions, 2), horizon)
+
+    def apply(self, intended, uniforms, offsets):
+        return perturb(intended, self.epsilon, self.n_actions, uniforms, offsets)
+
+    def check(self, actions, n_active, who, episodes):
+        array = np.asarray(actions)
+        if array.shape != (n_active,) and array.size == n_active:
+            array = array.reshape(-1)
+        if array.shape != (n_active,):
+            raise ValueError(
+                f"{who} returned actions of shape {np.shape(actions)} for {n_active} active "
+                f"episodes; expected ({n_active},)"
+            )
+        if not np.issubdtype(array.dtype, np.integer):
+            if not np.issubdtype(array.dtype, np.number):
+                raise ValueError(f"{who} returned non-numeric actions {array[:3]!r}...")
+            self._refuse(who, array, np.mod(array, 1) != 0, episodes)
+            array = array.astype(np.int64)
+        self._refuse(who, array, (array < 0) | (array >= self.n_actions), episodes)
+        return array.astype(np.int64, copy=False)
+
+    def _refuse(self, who: str, array: np.ndarray, outside: np.ndarray, episodes) -> None:
+        if outside.any():
+            i = int(np.argmax(outside))
+            raise ValueError(
+                f"{who} returned action {array[i].item()!r} for episode {episodes[i]}, outside "
+                f"the action space Discrete({self.n_actions})"
+            )
+
+    def to_env(self, action):
+        return int(action)
+
+    def tally(self, n_episodes):
+        return _Disagreements(n_episodes)
+
+    def updated(self, estimate):
+        ceiling = (self.n_actions - 1) / self.n_actions
+        return EpsilonGreedy(min(estimate.j_hat / estimate.horizon, ceiling), *self._bound)
+
+    @property
+    def _bound(self) -> tuple:
+        return self.n_actions, self.space
+
+    action_dtype = property(lambda self: np.dtype(np.int64))
+    levels = property(lambda self: {"epsilon": self.epsilon})
+    label = property(lambda self: f"eps={self.epsilon:g}")
+
+
+@dataclass(frozen=True)
+class Gaussian(Noise):
+    """Gaussian noise ``N(pi*(x), Sigma)`` on a 1-d ``Box``, clipped to its bounds.
+
+    Args:
+        covariance: Sigma: a ``(d, d)`` matrix, a length-d diagonal, a number (isotropic,
+            ``v I``, expanded once bound), or None for no noise (the intended action,
+            clipped).
+        trace_budget: DART's alpha: after an update Sigma is scaled to ``T tr Sigma =
+            alpha``; None keeps the estimate's scale.
+        isotropic: DART's update keeps only the estimate's trace, ``(tr Sigma / d) I``.
+
+    DART's update (the CoRL 2017 version) sets Sigma to the learner's mean per-step error
+    second moment (:attr:`SurrogateEstimate.covariance`), measured on rollouts of the noisy
+    supervisor itself (:attr:`estimates_under_noise`).
+    """
+
+    covariance: Any = field(default=None, compare=False)
+    trace_budget: float | None = None
+    isotropic: bool = False
+    space: gym.Space | None = field(default=None, compare=False, repr=False)
+    factor: np.ndarray | None = field(default=None, compare=False, repr=False)
+
+    space_type: ClassVar[type[gym.Space]] = gym.spaces.Box
+    estimates_under_noise: ClassVar[bool] = True
+    family: ClassVar[str] = "Gaussian"
+    space_kind: ClassVar[str] = "a continuous action space (a 1-d Box)"
+
+    def __post_init__(self) -> None:
+        if self.trace_budget is not None and not (
+            np.isfinite(self.trace_budget) and self.trace_budget > 0
+        ):
+            raise ValueError(
+                f"trace_budget must be a positive number or None, got {self.trace_budget!r}"
+            )
+        if self.covariance is None:
+            return
+        if np.ndim(self.covariance) == 0:
+            validate_covariance(self.covariance, 1)  # a number: expanded to v I once bound
+        else:
+            object.__setattr__(self, "covariance", validate_covariance(self.covariance))
+
+    def fits(self, space: gym.Space) -> bool:
+        return isinstance(space, gym.spaces.Box) and len(space.shape) == 1
+
+    def _bind(self, space: gym.spaces.Box) -> Gaussian:
+        sigma = self.covariance
+        if sigma is not None:
+            sigma = validate_covariance(sigma, int(space.shape[0]))
+        factor = None if sigma is None else covariance_factor(sigma)
+        return dataclasses.replace(self, covariance=sigma, space=space, factor=factor)
+
+    @property
+    def dimension(self) -> int:
+        return int(self.space.shape[0])
+
+    def draw(self, rng, horizon):
+        return (rng.standard_normal((horizon, self.dimension)),)
+
+    def apply(self, intended, normals):
+        low, high = self.space.low.astype(float), self.space.high.astype(float)
+        if self.factor is None:
+            return np.clip(intended, low, high)
+        return gaussian_perturb(intended, self.factor, normals, low, high)
+
+    def check(self, actions, n_active, who, episodes):
+        d = self.dimension
+        array = np.asarray(actions, dtype=float)
+        if array.shape != (n_active, d) and array.size == n_active * d:
+            array = array.reshape(n_active, d)
+        if array.shape != (n_active, d):
+            raise ValueError(
+                f"{who} returned actions of shape {np.shape(actions)} for {n_active} active "
+                f"episodes; expected ({n_active}, {d})"
+            )
+        bad = ~np.isfinite(array).all(axis=1)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ValueError(
+                f"{who} returned a non-finite action {array[i]} for episode {episodes[i]}"
+            )
+        return array
+
+    def executable(self, actions):
+        return np.clip(actions, self.space.low.astype(float), self.space.high.astype(float))
+
+    def to_env(self, action):
+        return action.astype(self.space.dtype)
+
+    def tally(self, n_episodes):
+        return _SquaredErrors(n_episodes, self.dimension)
+
+    def updated(self, estimate):
+        sigma = estimate.covariance
+        trace = float(np.trace(sigma))
+        if self.isotropic:
+            sigma = np.eye(len(sigma)) * trace / len(sigma)
+        if self.trace_budget is not None and trace > 0:
+            sigma = self.trace_budget * sigma / (estimate.horizon * trace)
+        return dataclasses.replace(self, covariance=sigma).bind(self.space)
+
+    action_dtype = property(lambda self: np.dtype(np.float32))
+
+    @property
+    def levels(self) -> dict[str, float]:
+        """tr(Sigma), recorded as ``noise_trace`` (0 without noise)."""
+        if self.covariance is None:
+            return {"noise_trace": 0.0}
+        return {"noise_trace": float(np.trace(np.atleast_2d(self.covariance)))}
+
+    @property
+    def label(self) -> str:
+        if np.ndim(self.covariance) == 0:
+            return f"Sigma={float(self.covariance or 0.0):g} I"
+        return f"tr Sigma={np.trace(self.covariance):.3g}"
+
+
+#: The noise family of each kind of action space, the order in which they are tried.
+FAMILIES: tuple[type[Noise], ...] = (EpsilonGreedy, Gaussian)
+
+
+def noise_free(space: gym.Space) -> Noise:
+    """The noise-free member of ``space``'s family: what collects without noise there."""
+    for family in FAMILIES:
+        if family().fits(space):
+            return family.none(space)
+    raise ValueError(f"dartil collects with a Discrete or a 1-d Box action space, got {space}")

@@ -14,6 +14,7 @@ batch, nor, later, on which worker runs it.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -25,7 +26,7 @@ import sklearn
 
 from dartil.learners import as_features
 from dartil.methods import Behaviour
-from dartil.noise import choose_supervisor, covariance_factor, gaussian_perturb, perturb
+from dartil.noise import Noise, choose_supervisor, noise_free
 from dartil.supervisors import Supervisor
 
 __all__ = [
@@ -33,6 +34,7 @@ __all__ = [
     "Purpose",
     "RolloutBatch",
     "RolloutError",
+    "RolloutRequest",
     "action_space_of",
     "collect",
     "episode_seeds",
@@ -129,54 +131,6 @@ def _ask(who: str, call, observations, envs, episodes, t: int):
         ) from error
 
 
-def _check_actions(actions: Any, n_active: int, n_actions: int, who: str, episodes) -> np.ndarray:
-    array = np.asarray(actions)
-    if array.shape != (n_active,):
-        array = array.reshape(-1) if array.size == n_active else array
-    if array.shape != (n_active,):
-        raise ValueError(
-            f"{who} returned actions of shape {np.shape(actions)} for {n_active} active "
-            f"episodes; expected ({n_active},)"
-        )
-    if not np.issubdtype(array.dtype, np.integer):
-        if not np.issubdtype(array.dtype, np.number):
-            raise ValueError(f"{who} returned non-numeric actions {array[:3]!r}...")
-        fractional = np.mod(array, 1) != 0
-        if fractional.any():
-            i = int(np.argmax(fractional))
-            raise ValueError(
-                f"{who} returned action {array[i].item()!r} for episode {episodes[i]}, outside "
-                f"the action space Discrete({n_actions})"
-            )
-        array = array.astype(np.int64)
-    outside = (array < 0) | (array >= n_actions)
-    if outside.any():
-        i = int(np.argmax(outside))
-        raise ValueError(
-            f"{who} returned action {array[i].item()!r} for episode {episodes[i]}, outside the "
-            f"action space Discrete({n_actions})"
-        )
-    return array.astype(np.int64, copy=False)
-
-
-def _check_continuous(
-    actions: Any, n_active: int, dimension: int, who: str, episodes
-) -> np.ndarray:
-    array = np.asarray(actions, dtype=float)
-    if array.shape != (n_active, dimension) and array.size == n_active * dimension:
-        array = array.reshape(n_active, dimension)
-    if array.shape != (n_active, dimension):
-        raise ValueError(
-            f"{who} returned actions of shape {np.shape(actions)} for {n_active} active "
-            f"episodes; expected ({n_active}, {dimension})"
-        )
-    bad = ~np.isfinite(array).all(axis=1)
-    if bad.any():
-        i = int(np.argmax(bad))
-        raise ValueError(f"{who} returned a non-finite action {array[i]} for episode {episodes[i]}")
-    return array
-
-
 def action_space_of(action_space: gym.Space | int) -> gym.Space:
     """The action space a collector works in: a Discrete, a 1-d Box, or an int K."""
     if isinstance(action_space, bool):
@@ -185,78 +139,91 @@ def action_space_of(action_space: gym.Space | int) -> gym.Space:
         if action_space < 1:
             raise ValueError(f"action_space (K) must be a positive integer, got {action_space}")
         return gym.spaces.Discrete(int(action_space))
-    if isinstance(action_space, gym.spaces.Discrete):
-        if action_space.start != 0:
-            raise ValueError(f"a Discrete action space must start at 0, got {action_space}")
-        return action_space
-    if isinstance(action_space, gym.spaces.Box) and len(action_space.shape) == 1:
-        return action_space
-    raise ValueError(
-        f"dartil collects with a Discrete or a 1-d Box action space, got {action_space}"
-    )
+    noise_free(action_space)  # refuses what no noise family acts on, naming the space
+    return action_space
 
 
-def collect(
-    envs: Sequence[gym.Env],
-    seeds: Sequence[np.random.SeedSequence],
-    supervisor: Supervisor,
-    learner: Any | None,
-    behaviour: Behaviour,
-    *,
-    horizon: int,
-    action_space: gym.Space | int,
-    record: bool = True,
-    episode_ids: Sequence[int] | None = None,
-) -> RolloutBatch:
-    """Roll out ``len(seeds)`` episodes in lockstep under ``behaviour``.
+@dataclass(frozen=True, eq=False)
+class RolloutRequest:
+    """One collection call, passed whole from the training loop through a backend to
+    :func:`collect`.
 
-    Args:
-        envs: at least ``len(seeds)`` environments; episode i runs in ``envs[i]``.
+    Attributes:
         seeds: one SeedSequence per episode (:func:`episode_seeds`).
-        supervisor: labels every visited state (and acts where the behaviour says so).
-        learner: the fitted learner, or None when ``behaviour.beta == 1`` and no surrogate
-            loss is wanted.
-        behaviour: who acts, and the noise on the supervisor's actions (eps-greedy for a
-            discrete action space, Gaussian for a continuous one).
+        behaviour: who acts, and the noise on the supervisor's actions.
         horizon: T, the step cap.
         action_space: the env's action space: ``Discrete(K)`` (or just K) or a 1-d
             ``Box``, whose bounds clip noisy and learner actions before they execute.
+        learner: the fitted learner, or None when ``behaviour.beta == 1`` and no surrogate
+            loss is wanted.
         record: keep the observations (training data); False for evaluation.
-        episode_ids: the episodes' indices in their whole batch, for error messages
-            (default 0, 1, ...).
+        episode_ids: the episodes' indices in their whole batch, for error messages and
+            for :func:`merge` (default 0, 1, ...).
     """
-    n_episodes = len(seeds)
+
+    seeds: tuple[np.random.SeedSequence, ...]
+    behaviour: Behaviour
+    horizon: int
+    action_space: gym.Space
+    learner: Any | None = None
+    record: bool = True
+    episode_ids: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "seeds", tuple(self.seeds))
+        object.__setattr__(self, "action_space", action_space_of(self.action_space))
+        ids = np.arange(len(self.seeds)) if self.episode_ids is None else self.episode_ids
+        object.__setattr__(self, "episode_ids", np.asarray(ids))
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.seeds)
+
+    def split(self, parts: int) -> list[RolloutRequest]:
+        """The episodes dealt round-robin into at most ``parts`` requests.
+
+        Dealing (not cutting into contiguous runs) spreads long and short episodes evenly,
+        so the workers finish together.
+        """
+        parts = max(1, min(parts, self.n_episodes))
+        return [
+            dataclasses.replace(
+                self,
+                seeds=[self.seeds[i] for i in chunk],
+                episode_ids=self.episode_ids[chunk],
+            )
+            for chunk in (np.arange(k, self.n_episodes, parts) for k in range(parts))
+        ]
+
+    def with_learner(self, learner: Any | None) -> RolloutRequest:
+        return dataclasses.replace(self, learner=learner)
+
+
+def collect(
+    envs: Sequence[gym.Env], supervisor: Supervisor, request: RolloutRequest
+) -> RolloutBatch:
+    """Roll out the episodes of ``request`` in lockstep, episode i in ``envs[i]``.
+
+    The supervisor labels every visited state (and acts where the behaviour says so); the
+    learner, when the request has one, is queried at every step for the surrogate loss.
+    """
+    n_episodes = request.n_episodes
     if len(envs) < n_episodes:
         raise ValueError(f"collect needs {n_episodes} envs, got {len(envs)}")
-    names = np.arange(n_episodes) if episode_ids is None else np.asarray(episode_ids)
-    query_learner = learner is not None
-    if behaviour.needs_learner and not query_learner:
-        raise ValueError(f"behaviour {behaviour} lets the learner act, but learner is None")
-    space = action_space_of(action_space)
-    continuous = isinstance(space, gym.spaces.Box)
-    if continuous and behaviour.epsilon > 0:
-        raise ValueError(
-            f"epsilon-greedy noise (epsilon={behaviour.epsilon:g}) needs a discrete action "
-            f"space; the env's action space is {space}"
-        )
-    if not continuous and behaviour.covariance is not None:
-        raise ValueError(
-            f"Gaussian noise needs a continuous (Box) action space; the env's action space "
-            f"is {space}"
-        )
-    if continuous:
-        dimension = int(space.shape[0])
-        low, high = space.low.astype(float), space.high.astype(float)
-        sigma = behaviour.covariance
-        if sigma is not None and sigma.shape != (dimension, dimension):
-            raise ValueError(
-                f"the behaviour's covariance is {sigma.shape}, but the actions have "
-                f"{dimension} dimensions"
-            )
-        factor = None if sigma is None else covariance_factor(sigma)
-    else:
-        n_actions = int(space.n)
+    if request.behaviour.needs_learner and request.learner is None:
+        raise ValueError(f"behaviour {request.behaviour} lets the learner act, but learner is None")
+    noise = request.behaviour.noise_in(request.action_space)
+    first = _reset(envs, request.seeds, request.episode_ids)
+    coins, draws = _randomness(request.seeds, request.horizon, noise)
+    tally = noise.tally(n_episodes) if request.learner is not None else None
+    run = _Lockstep(envs, supervisor, request, noise, tally)
+    run.roll(first, coins, draws)
+    losses = {"losses": np.full(n_episodes, np.nan), "error_outer": None}
+    return run.batch(**(tally.fields() if tally is not None else losses))
 
+
+def _reset(envs: Sequence[gym.Env], seeds, names: np.ndarray) -> np.ndarray:
+    """Every episode's first observation, stacked; its env reset from its own seed."""
     observations = []
     for index, (env, seed) in enumerate(zip(envs, seeds, strict=False)):
         try:
@@ -266,123 +233,132 @@ def collect(
                 f"the env raised {type(error).__name__}: {error} on reset of episode {names[index]}"
             ) from error
         observations.append(obs)
-    # Each episode's noise stream, drawn up front from its own generator.
+    return np.stack([np.asarray(o) for o in observations])
+
+
+def _randomness(seeds, horizon: int, noise: Noise) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Each episode's noise stream, drawn up front from its own generator.
+
+    The beta coins first, then the noise's own draws: ``(episodes, horizon, ...)`` arrays.
+    """
     streams = [
         np.random.default_rng(np.random.SeedSequence(seed.entropy, spawn_key=(*seed.spawn_key, 1)))
         for seed in seeds
     ]
     coins = np.stack([rng.random(horizon) for rng in streams])
-    if continuous:
-        normals = np.stack([rng.standard_normal((horizon, dimension)) for rng in streams])
-    else:
-        uniforms = np.stack([rng.random(horizon) for rng in streams])
-        offsets = np.stack([rng.integers(1, max(n_actions, 2), horizon) for rng in streams])
+    per_episode = [noise.draw(rng, horizon) for rng in streams]
+    return coins, [np.stack(parts) for parts in zip(*per_episode, strict=True)]
 
-    current = np.stack([np.asarray(o) for o in observations])
-    active = np.arange(n_episodes)
-    returns = np.zeros(n_episodes)
-    lengths = np.zeros(n_episodes, dtype=np.int64)
-    losses = np.zeros(n_episodes) if query_learner else np.full(n_episodes, np.nan)
-    error_outer = np.zeros((n_episodes, dimension, dimension)) if continuous else None
-    log: dict[str, list[np.ndarray]] = {
-        k: [] for k in ("observations", "labels", "actions", "actors", "episodes", "steps")
-    }
 
-    for t in range(horizon):
-        active_envs = [envs[i] for i in active]
-        asked = _ask("supervisor", supervisor.act, current, active_envs, names[active], t)
-        supervisor_acts = choose_supervisor(behaviour.beta, coins[active, t])
-        if continuous:
-            labels = _check_continuous(asked, len(active), dimension, "supervisor", names[active])
-            executed = (
-                np.clip(labels, low, high)
-                if factor is None
-                else gaussian_perturb(labels, factor, normals[active, t], low, high)
+class _Lockstep:
+    """The step loop of one :func:`collect` call, and the log it keeps."""
+
+    def __init__(self, envs, supervisor, request: RolloutRequest, noise: Noise, tally) -> None:
+        self.envs, self.supervisor, self.request = envs, supervisor, request
+        self.noise, self.tally = noise, tally
+        self.names = request.episode_ids
+        n = request.n_episodes
+        self.returns = np.zeros(n)
+        self.lengths = np.zeros(n, dtype=np.int64)
+        self.log: dict[str, list[np.ndarray]] = {name: [] for name in _STEP_FIELDS}
+
+    def roll(self, current: np.ndarray, coins: np.ndarray, draws: list[np.ndarray]) -> None:
+        active = np.arange(self.request.n_episodes)
+        for t in range(self.request.horizon):
+            envs = [self.envs[i] for i in active]
+            supervisor_acts = choose_supervisor(self.request.behaviour.beta, coins[active, t])
+            labels, executed = self._act(t, current, envs, active, supervisor_acts, draws)
+            if self.request.record:
+                self.log["observations"].append(current)
+            for name, values in (
+                ("labels", labels),
+                ("actions", executed),
+                ("actors", np.where(supervisor_acts, Actor.SUPERVISOR, Actor.LEARNER)),
+                ("episodes", active),
+                ("steps", np.full(len(active), t)),
+            ):
+                self.log[name].append(values)
+            active, current = self._step(t, envs, active, executed)
+            if not len(active):
+                break
+
+    def _act(self, t, current, envs, active, supervisor_acts, draws):
+        """(labels, executed actions) of the active episodes at step t."""
+        names, noise = self.names[active], self.noise
+        asked = _ask("supervisor", self.supervisor.act, current, envs, names, t)
+        labels = noise.check(asked, len(active), "supervisor", names)
+        executed = noise.apply(labels, *(d[active, t] for d in draws))
+        if self.request.learner is None:
+            return labels, executed
+        learner = self.request.learner
+        # Simulator observations need no finiteness scan (a third of a small predict).
+        with sklearn.config_context(assume_finite=True):
+            raw = _ask(
+                "learner",
+                lambda obs, _envs: learner.predict(as_features(obs)),
+                current,
+                envs,
+                names,
+                t,
             )
-        else:
-            labels = _check_actions(asked, len(active), n_actions, "supervisor", names[active])
-            executed = perturb(
-                labels, behaviour.epsilon, n_actions, uniforms[active, t], offsets[active, t]
-            )
-        if query_learner:
-            # Simulator observations need no finiteness scan (a third of a small predict).
-            with sklearn.config_context(assume_finite=True):
-                raw = _ask(
-                    "learner",
-                    lambda obs, _envs: learner.predict(as_features(obs)),
-                    current,
-                    active_envs,
-                    names[active],
-                    t,
-                )
-            if continuous:
-                predicted = _check_continuous(raw, len(active), dimension, "learner", names[active])
-                errors = predicted - labels
-                losses[active] += np.einsum("ij,ij->i", errors, errors)
-                error_outer[active] += errors[:, :, None] * errors[:, None, :]
-                predicted = np.clip(predicted, low, high)
-                executed = np.where(supervisor_acts[:, None], executed, predicted)
-            else:
-                predicted = _check_actions(raw, len(active), n_actions, "learner", names[active])
-                losses[active] += predicted != labels
-                executed = np.where(supervisor_acts, executed, predicted)
-        if record:
-            log["observations"].append(current)
-        log["labels"].append(labels)
-        log["actions"].append(executed)
-        log["actors"].append(np.where(supervisor_acts, Actor.SUPERVISOR, Actor.LEARNER))
-        log["episodes"].append(active)
-        log["steps"].append(np.full(len(active), t))
+        predicted = noise.check(raw, len(active), "learner", names)
+        self.tally.add(active, predicted, labels)
+        predicted = noise.executable(predicted)
+        mask = supervisor_acts.reshape((-1,) + (1,) * (executed.ndim - 1))
+        return labels, np.where(mask, executed, predicted)
 
+    def _step(self, t, envs, active, executed):
+        """Step every active env; the episodes still running and their observations."""
         next_observations, still_active = [], []
-        for env, i, action in zip(active_envs, active, executed, strict=True):
+        for env, i, action in zip(envs, active, executed, strict=True):
             try:
-                step_action = action.astype(space.dtype) if continuous else int(action)
-                obs, reward, terminated, truncated, _ = env.step(step_action)
+                obs, reward, terminated, truncated, _ = env.step(self.noise.to_env(action))
             except Exception as error:
                 raise RolloutError(
                     f"the env raised {type(error).__name__}: {error} at step {t} of episode "
-                    f"{names[i]}"
+                    f"{self.names[i]}"
                 ) from error
-            returns[i] += reward
-            lengths[i] += 1
+            self.returns[i] += reward
+            self.lengths[i] += 1
             if not (terminated or truncated):
                 next_observations.append(obs)
                 still_active.append(i)
         if not still_active:
-            break
-        active = np.asarray(still_active)
-        current = np.stack([np.asarray(o) for o in next_observations])
+            return np.asarray(still_active, dtype=np.int64), None
+        return np.asarray(still_active), np.stack([np.asarray(o) for o in next_observations])
 
-    def joined(name: str, dtype=None) -> np.ndarray:
-        parts = log[name]
-        if name == "observations":
-            # Copied step by step into one array, each step's frames freed once copied:
-            # a batch of images is never held twice (its frames can be most of memory).
-            values = np.empty((sum(map(len, parts)), *parts[0].shape[1:]), parts[0].dtype)
-            start = 0
-            for k in range(len(parts)):
-                part, parts[k] = parts[k], None
-                values[start : start + len(part)] = part
-                start += len(part)
-                del part
-            return values
-        values = np.concatenate(parts)
-        return values if dtype is None else values.astype(dtype, copy=False)
+    def batch(self, losses: np.ndarray, error_outer: np.ndarray | None) -> RolloutBatch:
+        dtype = self.noise.action_dtype
+        return RolloutBatch(
+            observations=_join_frames(self.log["observations"]) if self.request.record else None,
+            labels=np.concatenate(self.log["labels"]).astype(dtype, copy=False),
+            actions=np.concatenate(self.log["actions"]).astype(dtype, copy=False),
+            actors=np.concatenate(self.log["actors"]).astype(np.int8, copy=False),
+            episodes=np.concatenate(self.log["episodes"]).astype(np.int64, copy=False),
+            steps=np.concatenate(self.log["steps"]).astype(np.int64, copy=False),
+            returns=self.returns,
+            lengths=self.lengths,
+            losses=losses,
+            error_outer=error_outer,
+        )
 
-    action_dtype = np.float32 if continuous else np.int64
-    return RolloutBatch(
-        observations=joined("observations") if record else None,
-        labels=joined("labels", action_dtype),
-        actions=joined("actions", action_dtype),
-        actors=joined("actors", np.int8),
-        episodes=joined("episodes", np.int64),
-        steps=joined("steps", np.int64),
-        returns=returns,
-        lengths=lengths,
-        losses=losses,
-        error_outer=error_outer if continuous and query_learner else None,
-    )
+
+_STEP_FIELDS = ("observations", "labels", "actions", "actors", "episodes", "steps")
+
+
+def _join_frames(parts: list[np.ndarray]) -> np.ndarray:
+    """The steps' observations in one array, each step's frames freed once copied.
+
+    A batch of images is never held twice (its frames can be most of memory).
+    """
+    values = np.empty((sum(map(len, parts)), *parts[0].shape[1:]), parts[0].dtype)
+    start = 0
+    for k in range(len(parts)):
+        part, parts[k] = parts[k], None
+        values[start : start + len(part)] = part
+        start += len(part)
+        del part
+    return values
 
 
 def merge(batches: Sequence[RolloutBatch], episode_ids: Sequence[np.ndarray]) -> RolloutBatch:

@@ -25,15 +25,17 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from dartil.backends import Backend, make_backend
+from dartil.backends import Backend, BackendConfig, make_backend
 from dartil.data import Dataset
 from dartil.learners import check_learner, fit_learner
-from dartil.methods import Behaviour, Method, SurrogateEstimate
-from dartil.rollout import Purpose, RolloutBatch, action_space_of, episode_seeds
+from dartil.methods import Behaviour, Method
+from dartil.noise import SurrogateEstimate
+from dartil.rollout import Purpose, RolloutBatch, RolloutRequest, action_space_of, episode_seeds
 from dartil.supervisors import Supervisor, as_supervisor
+from dartil.validation import count, positive_int
 
 __all__ = [
-    "SUCCESS_RETURNS",
+    "Budget",
     "IterationRecord",
     "Run",
     "horizon_of",
@@ -65,8 +67,8 @@ class IterationRecord:
             actions: the mean squared action error).
         estimated_loss: DART's J_hat from its C rollouts after this fit (NaN if none).
         success_rate: the share of evaluation rollouts that count as a success by their
-            return (:func:`success_rule`: for LunarLander, 200 or more); NaN where the env
-            defines no success.
+            return (:func:`success_rule`: an env's ``success_return``, 200 for dartil's
+            LunarLander); NaN where the env defines no success.
     """
 
     iteration: int
@@ -134,29 +136,57 @@ def horizon_of(env: gym.Env) -> int:
     return int(horizon)
 
 
-#: Returns at or above which an episode of these envs counts as a success (their docs').
-SUCCESS_RETURNS = {"LunarLander": 200.0}
-
-
 def success_rule(env: gym.Env) -> Callable[[np.ndarray], float]:
     """The evaluation rollouts' success rate from their returns, for envs that define one.
 
-    An env can name its own threshold with a ``success_return`` attribute; Gymnasium's
-    LunarLander counts as solved at a return of 200. Others give NaN.
+    An env defines success with a ``success_return`` attribute (on the env or the env it
+    wraps): an episode whose return reaches it is a success. dartil's LunarLander
+    (:func:`dartil.envs.lunar.make_lunar`) sets 200, the return at which Gymnasium counts
+    it solved. Others give NaN.
     """
     threshold = getattr(env.unwrapped, "success_return", None)
-    if threshold is None:
-        threshold = SUCCESS_RETURNS.get(type(env.unwrapped).__name__)
     if threshold is None:
         return lambda returns: math.nan
     return lambda returns: float(np.mean(np.asarray(returns) >= threshold))
 
 
-def _check_count(name: str, value: Any, minimum: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
-        kind = "positive" if minimum == 1 else f">= {minimum}"
-        raise ValueError(f"{name} must be a {kind} integer, got {value!r}")
-    return int(value)
+@dataclass(frozen=True)
+class Budget:
+    """How much a run collects: N, M, the evaluations, and iteration 0's demonstrations."""
+
+    iterations: int
+    batch_size: int
+    eval_rollouts: int = 20
+    initial_demonstrations: int = 1
+
+    def __post_init__(self) -> None:
+        for name in ("iterations", "batch_size", "eval_rollouts", "initial_demonstrations"):
+            positive_int(name, getattr(self, name))
+
+    def rollouts(self, iteration: int) -> int:
+        """The training rollouts of ``iteration``: the demonstrations at 0, else M."""
+        return self.initial_demonstrations if iteration == 0 else self.batch_size
+
+
+@dataclass(frozen=True)
+class _Task:
+    """What the env says about itself, probed once: its maker, actions, T and success."""
+
+    factory: Callable[[], gym.Env]
+    action_space: gym.Space
+    horizon: int
+    success: Callable[[np.ndarray], float]
+
+    @classmethod
+    def probe(cls, env: str | Callable[[], gym.Env]) -> _Task:
+        factory = make_env_factory(env)
+        probe = factory()
+        try:
+            return cls(
+                factory, action_space_of(probe.action_space), horizon_of(probe), success_rule(probe)
+            )
+        finally:
+            probe.close()
 
 
 def train(
@@ -171,9 +201,7 @@ def train(
     seed: int = 0,
     initial_demonstrations: int = 1,
     progress: bool = False,
-    backend: str | Backend = "serial",
-    workers: int | None = None,
-    address: str | None = None,
+    backend: str | BackendConfig | Backend = "serial",
     data_dir: str | os.PathLike | None = None,
 ) -> Run:
     """Train ``learner`` to imitate ``supervisor`` with ``method``.
@@ -186,30 +214,26 @@ def train(
         learner: a scikit-learn style classifier (a regressor for a continuous action
             space); a fresh clone is fit each iteration.
         method: a :class:`dartil.methods.Method` (``BehaviorCloning()``, ``DAgger()``, ...);
-            its discrete or continuous form is picked from the env's action space.
+            its noise is bound to the env's action space.
         iterations: N, the number of batches after the initial demonstration.
         batch_size: M, the rollouts per batch.
         eval_rollouts: learner rollouts per iteration for the reported reward and J.
         seed: the root seed; every episode's seed derives from it (:mod:`dartil.rollout`).
         initial_demonstrations: the rollouts of iteration 0 (the paper uses 1).
         progress: show a progress bar over the iterations.
-        backend: where rollouts run: ``"serial"``, ``"processes"`` or ``"ray"``, or a
-            :class:`dartil.backends.Backend` instance (kept open for further runs: the
-            caller closes it); the results are the same for each.
-        workers: worker processes or Ray actors (default: the CPU count).
-        address: with ``backend="ray"``: None starts a local Ray, ``"auto"`` or
-            ``"ray://host:port"`` joins a cluster.
-        data_dir: keep the aggregate's observations in files there, read back row by row, rather
-            than in memory (see :class:`dartil.data.Dataset`); the results are the same.
+        backend: where rollouts run: a name (``"serial"``, ``"processes"``, ``"ray"``), a
+            :class:`dartil.backends.BackendConfig` (name, workers, address), or a started
+            or unstarted :class:`dartil.backends.Backend` instance (kept open for further
+            runs: the caller closes it); the results are the same for each.
+        data_dir: keep the aggregate's observations in files there, read back row by row,
+            rather than in memory (see :class:`dartil.data.Dataset`); the results are the
+            same.
 
     Returns:
         A :class:`Run` with ``history`` (N + 1 records), the final ``learner`` and ``data``.
     """
-    iterations = _check_count("iterations", iterations)
-    batch_size = _check_count("batch_size", batch_size)
-    eval_rollouts = _check_count("eval_rollouts", eval_rollouts)
-    initial_demonstrations = _check_count("initial_demonstrations", initial_demonstrations)
-    seed = _check_count("seed", seed, minimum=0)
+    budget = Budget(iterations, batch_size, eval_rollouts, initial_demonstrations)
+    seed = count("seed", seed, minimum=0)
     if not isinstance(method, Method):
         raise TypeError(
             f"method must be a dartil method (BehaviorCloning(), DAgger(), Mixture(), "
@@ -217,121 +241,118 @@ def train(
         )
     check_learner(learner)
     supervisor = as_supervisor(supervisor)
-    factory = make_env_factory(env)
-    probe = factory()
-    action_space = action_space_of(probe.action_space)
-    method = method.for_action_space(action_space)
-    n_actions = int(action_space.n) if isinstance(action_space, gym.spaces.Discrete) else None
-    horizon = horizon_of(probe)
-    success = success_rule(probe)
-    probe.close()
+    task = _Task.probe(env)
+    method = method.for_action_space(task.action_space)
     # A backend passed in ready-made is the caller's to reuse and to close.
     owned = not isinstance(backend, Backend)
-    collector = make_backend(backend, workers, address)
-    collector.start(factory, supervisor)
-
-    def rollouts(
-        iteration: int, purpose: Purpose, count: int, behaviour: Behaviour, policy, record: bool
-    ) -> RolloutBatch:
-        return collector.rollouts(
-            episode_seeds(seed, iteration, purpose, count),
-            behaviour,
-            policy,
-            record=record,
-            horizon=horizon,
-            action_space=action_space,
-        )
-
+    collector = make_backend(backend)
     try:
-        supervisor_return = _supervisor_return(supervisor, horizon, eval_rollouts, rollouts)
-        dataset = Dataset(data_dir)
-        history: list[IterationRecord] = []
-        fitted = None
-        previous: Behaviour | None = None
-        estimate: SurrogateEstimate | None = None
-        demonstrations = extra_rollouts = 0
-        with _progress(progress, iterations + 1, method.name) as advance:
-            for n in range(iterations + 1):
-                behaviour = method.behaviour(n, previous, estimate)
-                if n == 0 and behaviour.needs_learner:
-                    raise ValueError(
-                        f"{method.name} lets the learner act at iteration 0, before any fit"
-                    )
-                count = initial_demonstrations if n == 0 else batch_size
-                batch = rollouts(
-                    n,
-                    Purpose.TRAIN,
-                    count,
-                    behaviour,
-                    fitted if behaviour.needs_learner else None,
-                    True,
-                )
-                dataset.add(batch, n)
-                del batch  # on disk with data_dir: its frames need not stay in memory
-                demonstrations += count
-                # The learner's random_state derives from the root seed and n.
-                learner_seed = int(
-                    np.random.SeedSequence(seed, spawn_key=(n, 9)).generate_state(1)[0]
-                )
-                fitted = fit_learner(learner, dataset.observations, dataset.labels, learner_seed)
-
-                evaluation = rollouts(
-                    n, Purpose.EVALUATE, eval_rollouts, Behaviour(beta=0.0), fitted, False
-                )
-                estimate = None
-                if n < iterations and method.estimates_after(n):
-                    c = method.estimation_rollouts
-                    estimation = rollouts(
-                        n,
-                        Purpose.ESTIMATE,
-                        c,
-                        method.estimation_behaviour(behaviour),
-                        fitted,
-                        False,
-                    )
-                    extra_rollouts += c
-                    estimate = SurrogateEstimate(
-                        estimation.losses,
-                        estimation.lengths,
-                        horizon,
-                        n_actions,
-                        error_outer=estimation.error_outer,
-                    )
-                reward = float(evaluation.returns.mean())
-                history.append(
-                    IterationRecord(
-                        iteration=n,
-                        demonstrations=demonstrations,
-                        extra_rollouts=extra_rollouts,
-                        samples=len(dataset),
-                        beta=behaviour.beta,
-                        epsilon=behaviour.epsilon,
-                        reward=reward,
-                        reward_std=float(evaluation.returns.std()),
-                        normalized_reward=_normalise(reward, supervisor_return),
-                        surrogate_loss=float(evaluation.losses.mean()),
-                        surrogate_loss_rate=float(
-                            (evaluation.losses / np.maximum(evaluation.lengths, 1)).mean()
-                        ),
-                        estimated_loss=estimate.j_hat if estimate is not None else math.nan,
-                        noise_trace=behaviour.noise_trace,
-                        success_rate=success(evaluation.returns),
-                    )
-                )
-                previous = behaviour
-                advance()
+        collector.start(task.factory, supervisor)
+        loop = _Loop(task, supervisor, learner, method, budget, seed, collector)
+        history = loop.run(Dataset(data_dir), progress)
     finally:
         if owned:
             collector.close()
-    return Run(history, fitted, dataset, supervisor_return, method, seed)
+    return Run(history, loop.fitted, loop.dataset, loop.supervisor_return, method, seed)
 
 
-def _supervisor_return(supervisor, horizon: int, rollouts_count: int, rollouts) -> float:
+class _Loop:
+    """The iterations of one :func:`train` call, and the state they carry."""
+
+    def __init__(self, task, supervisor, learner, method, budget, seed, collector) -> None:
+        self.task, self.supervisor, self.learner = task, supervisor, learner
+        self.method, self.budget, self.seed, self.collector = method, budget, seed, collector
+        self.fitted = None
+        self.estimate: SurrogateEstimate | None = None
+        self.demonstrations = self.extra_rollouts = 0
+
+    def rollouts(
+        self,
+        iteration: int,
+        purpose: Purpose,
+        count: int,
+        behaviour: Behaviour,
+        learner,
+        record: bool = False,
+    ) -> RolloutBatch:
+        request = RolloutRequest(
+            episode_seeds(self.seed, iteration, purpose, count),
+            behaviour,
+            self.task.horizon,
+            self.task.action_space,
+            learner=learner,
+            record=record,
+        )
+        return self.collector.rollouts(request)
+
+    def run(self, dataset: Dataset, progress: bool) -> list[IterationRecord]:
+        self.dataset = dataset
+        self.supervisor_return = _supervisor_return(self)
+        history = []
+        with _progress(progress, self.budget.iterations + 1, self.method.name) as advance:
+            for n in range(self.budget.iterations + 1):
+                history.append(self.iteration(n))
+                advance()
+        return history
+
+    def iteration(self, n: int) -> IterationRecord:
+        """Collect, aggregate, fit, evaluate and (DART) estimate: iteration n's record."""
+        behaviour = self.method.behaviour(n, self.estimate)
+        if n == 0 and behaviour.needs_learner:
+            raise ValueError(
+                f"{self.method.name} lets the learner act at iteration 0, before any fit"
+            )
+        count = self.budget.rollouts(n)
+        learner = self.fitted if behaviour.needs_learner else None
+        self.dataset.add(self.rollouts(n, Purpose.TRAIN, count, behaviour, learner, True), n)
+        # (on disk with data_dir: the batch's frames need not stay in memory)
+        self.demonstrations += count
+        # The learner's random_state derives from the root seed and n.
+        learner_seed = int(np.random.SeedSequence(self.seed, spawn_key=(n, 9)).generate_state(1)[0])
+        self.fitted = fit_learner(
+            self.learner, self.dataset.observations, self.dataset.labels, learner_seed
+        )
+        evaluation = self.rollouts(
+            n, Purpose.EVALUATE, self.budget.eval_rollouts, Behaviour(beta=0.0), self.fitted
+        )
+        self.estimate = None
+        if n < self.budget.iterations and self.method.estimates_after(n):
+            c = self.method.estimation_rollouts
+            estimation_behaviour = self.method.estimation_behaviour(behaviour)
+            estimation = self.rollouts(n, Purpose.ESTIMATE, c, estimation_behaviour, self.fitted)
+            self.extra_rollouts += c
+            self.estimate = SurrogateEstimate.of(estimation, self.task.horizon)
+        return self.record(n, behaviour, evaluation)
+
+    def record(self, n: int, behaviour: Behaviour, evaluation: RolloutBatch) -> IterationRecord:
+        reward = float(evaluation.returns.mean())
+        levels = behaviour.levels
+        return IterationRecord(
+            iteration=n,
+            demonstrations=self.demonstrations,
+            extra_rollouts=self.extra_rollouts,
+            samples=len(self.dataset),
+            beta=behaviour.beta,
+            epsilon=levels["epsilon"],
+            reward=reward,
+            reward_std=float(evaluation.returns.std()),
+            normalized_reward=_normalise(reward, self.supervisor_return),
+            surrogate_loss=float(evaluation.losses.mean()),
+            surrogate_loss_rate=float(
+                (evaluation.losses / np.maximum(evaluation.lengths, 1)).mean()
+            ),
+            estimated_loss=self.estimate.j_hat if self.estimate is not None else math.nan,
+            noise_trace=levels["noise_trace"],
+            success_rate=self.task.success(evaluation.returns),
+        )
+
+
+def _supervisor_return(loop: _Loop) -> float:
     """The deterministic supervisor's expected return: exact if it can say, else sampled."""
-    exact = getattr(supervisor, "expected_return", None)
+    exact = getattr(loop.supervisor, "expected_return", None)
     if callable(exact):
-        return float(exact(horizon))
-    batch = rollouts(0, Purpose.REFERENCE, rollouts_count, Behaviour(), None, False)
+        return float(exact(loop.task.horizon))
+    batch = loop.rollouts(0, Purpose.REFERENCE, loop.budget.eval_rollouts, Behaviour(), None)
     return float(batch.returns.mean())
 
 

@@ -42,6 +42,7 @@ import numpy as np
 from gymnasium import spaces
 
 from dartil.mdp import TabularModel
+from dartil.validation import count, positive_int, probability
 
 __all__ = ["ACTIONS", "GridWorld"]
 
@@ -80,16 +81,10 @@ class GridWorld(gym.Env):
         blank_reward: float = -0.02,
         render_mode: str | None = None,
     ) -> None:
-        if not isinstance(size, int | np.integer) or size < 2:
-            raise ValueError(f"size must be an integer >= 2, got {size!r}")
-        if not isinstance(horizon, int | np.integer) or horizon < 1:
-            raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
-        for name, p in (
-            ("penalty_probability", penalty_probability),
-            ("slip_probability", slip_probability),
-        ):
-            if not 0.0 <= p <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {p!r}")
+        count("size", size, minimum=2)
+        positive_int("horizon", horizon)
+        probability("penalty_probability", penalty_probability)
+        probability("slip_probability", slip_probability)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}"

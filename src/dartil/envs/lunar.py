@@ -3,7 +3,8 @@
 ``LunarLander-v3`` with ``continuous=True``: an 8-dimensional state (position, velocity,
 angle, angular velocity, leg contacts) and a 2-dimensional action in [-1, 1]^2 (main and
 lateral engines); an episode ends on landing, crashing or flying off, or after 1000
-steps. A return of 200 or more counts as solving it (:data:`dartil.train.SUCCESS_RETURNS`).
+steps. A return of 200 or more counts as solving it (:data:`SUCCESS_RETURN`, which
+:func:`make_lunar` sets as the env's ``success_return``, read by :func:`dartil.train`).
 
 The supervisor is ``gymnasium.envs.box2d.lunar_lander.heuristic``, the PID-style
 controller Gymnasium ships with the env, called as it is (not copied): it is a supervisor
@@ -18,10 +19,13 @@ from collections.abc import Sequence
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["LUNAR_ID", "HeuristicSupervisor", "make_lunar"]
+__all__ = ["LUNAR_ID", "SUCCESS_RETURN", "HeuristicSupervisor", "make_lunar"]
 
 #: The Gymnasium id of the env.
 LUNAR_ID = "LunarLander-v3"
+
+#: The return from which an episode counts as a success: Gymnasium's "solved" threshold.
+SUCCESS_RETURN = 200.0
 
 
 def _heuristic():
@@ -36,9 +40,11 @@ def _heuristic():
 
 def make_lunar(**options) -> gym.Env:
     """``gym.make("LunarLander-v3", continuous=True, **options)``, with a clear error
-    when Box2D is missing."""
+    when Box2D is missing, and its ``success_return`` (200) set."""
     _heuristic()
-    return gym.make(LUNAR_ID, **{"continuous": True, **options})
+    env = gym.make(LUNAR_ID, **{"continuous": True, **options})
+    env.unwrapped.success_return = SUCCESS_RETURN
+    return env
 
 
 class HeuristicSupervisor:

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from dartil.experiments.plots import curves, final_summary, supervisor_level
+from dartil.experiments.specs import FigureSpec, MethodSpec, Panel
 
 __all__ = ["Claim", "best_fixed_epsilon", "claims", "demonstrations_to_match"]
 
@@ -23,10 +24,11 @@ class Claim:
     measured: str
 
 
-def _final(summary, panel: str, method: str) -> float:
-    rows = summary[(summary["panel"] == panel) & (summary["method"] == method)]
+def _final(summary, panel: Panel, line: MethodSpec) -> float:
+    """The final mean of ``line`` in ``panel`` (the table names lines by their labels)."""
+    rows = summary[(summary["panel"] == panel.name) & (summary["method"] == line.label)]
     if rows.empty:
-        raise KeyError(f"no line {method!r} in panel {panel!r}")
+        raise KeyError(f"no line {line.label!r} in panel {panel.name!r}")
     return float(rows["mean"].iloc[0])
 
 
@@ -38,11 +40,15 @@ def best_fixed_epsilon(frame, panel: str) -> tuple[float, float, float]:
     return float(best["epsilon"]), float(best["mean"]), float(best["surrogate_loss_rate"])
 
 
-def _fig1(frame) -> list[Claim]:
+def _fig1(frame, spec: FigureSpec) -> list[Claim]:
     s = final_summary(frame)
-    small, large = "M = 10", "M = 20"
-    dagger_drop = _final(s, small, "DAgger") - _final(s, large, "DAgger")
-    dart_drop = _final(s, small, "DART eps0=0.5") - _final(s, large, "DART eps0=0.5")
+    small, large = spec.panel(batch_size=10), spec.panel(batch_size=20)
+
+    def final(panel: Panel, method: str, **params) -> float:
+        return _final(s, panel, panel.line(method, **params))
+
+    dagger_drop = final(small, "dagger") - final(large, "dagger")
+    dart_drop = final(small, "dart", epsilon0=0.5) - final(large, "dart", epsilon0=0.5)
     return [
         Claim(
             "From M = 10 to M = 20, DAgger degrades and DART does not",
@@ -50,42 +56,41 @@ def _fig1(frame) -> list[Claim]:
             f"DAgger {dagger_drop:+.2f} lower at M = 20, DART (eps0 0.5) {dart_drop:+.2f} lower",
         ),
         Claim(
-            "Supervised learning does poorly (M = 20)",
-            "lowest line",
-            f"{_final(s, large, 'Supervised'):.2f}",
+            "Supervised learning does poorly (M = 20)", "lowest line", f"{final(large, 'bc'):.2f}"
         ),
         Claim(
             "50/50 is worse than DAgger and DART (M = 20)",
             "50/50 below both",
-            f"50/50 {_final(s, large, '50/50'):.2f}, DAgger {_final(s, large, 'DAgger'):.2f}, "
-            f"DART {_final(s, large, 'DART eps0=0.5'):.2f}",
+            f"50/50 {final(large, 'mixture', beta=0.5):.2f}, DAgger {final(large, 'dagger'):.2f}, "
+            f"DART {final(large, 'dart', epsilon0=0.5):.2f}",
         ),
     ]
 
 
-def _fig2(frame) -> list[Claim]:
+def _fig2(frame, spec: FigureSpec) -> list[Claim]:
     s = final_summary(frame)
-    fixed, adaptive = "A: fixed eps", "B: DART from eps0"
-    best_eps, best_value, _ = best_fixed_epsilon(frame, fixed)
-    dart_05 = _final(s, adaptive, "eps0=0.5")
+
+    def final(method: str, **params) -> float:
+        return _final(s, *spec.line(method, **params))
+
+    fixed, _ = spec.line("fixed", epsilon=0.8)
+    best_eps, best_value, _ = best_fixed_epsilon(frame, fixed.name)
     return [
-        Claim("Fixed eps = 0.8", "0.25", f"{_final(s, fixed, 'eps=0.8'):.2f}"),
+        Claim("Fixed eps = 0.8", "0.25", f"{final('fixed', epsilon=0.8):.2f}"),
         Claim(
-            "DART started at eps0 = 0.8 converges to",
-            "0.61",
-            f"{_final(s, adaptive, 'eps0=0.8'):.2f}",
+            "DART started at eps0 = 0.8 converges to", "0.61", f"{final('dart', epsilon0=0.8):.2f}"
         ),
         Claim(
             "The best fixed eps, and how far it ends above DART (eps0 = 0.5)",
             "eps = 0.5, about 0.1 above",
-            f"eps = {best_eps:g}, {best_value - dart_05:+.2f}",
+            f"eps = {best_eps:g}, {best_value - final('dart', epsilon0=0.5):+.2f}",
         ),
     ]
 
 
-def _fig5(frame) -> list[Claim]:
-    svm_eps, _, svm_j = best_fixed_epsilon(frame, "A: LinearSVC")
-    tree_eps, _, tree_j = best_fixed_epsilon(frame, "B: decision tree, depth 4")
+def _fig5(frame, spec: FigureSpec) -> list[Claim]:
+    svm_eps, _, svm_j = best_fixed_epsilon(frame, spec.panel(learner="linear-svc").name)
+    tree_eps, _, tree_j = best_fixed_epsilon(frame, spec.panel(learner="tree").name)
     return [
         Claim("LinearSVC: best fixed eps", "0.5-0.6", f"{svm_eps:g}"),
         Claim("LinearSVC: surrogate loss J/T at it", "about 0.2", f"{svm_j:.2f}"),
@@ -97,9 +102,9 @@ def _fig5(frame) -> list[Claim]:
 def demonstrations_to_match(frame, method: str, target: str, metric: str = "reward"):
     """(x where ``method``'s mean first reaches ``target``'s final mean, ``target``'s final x).
 
-    The first x is None when ``method`` never reaches it. Used for the paper's "DART
-    matches DAgger's final performance with 75% fewer demonstrations" (x includes DART's
-    extra rollouts in Fig. 4).
+    ``method`` and ``target`` are line labels. The first x is None when ``method`` never
+    reaches it. Used for the paper's "DART matches DAgger's final performance with 75%
+    fewer demonstrations" (x includes DART's extra rollouts in Fig. 4).
     """
     table = curves(frame, metric)
     line = table[table["method"] == method].sort_values("iteration")
@@ -109,18 +114,23 @@ def demonstrations_to_match(frame, method: str, target: str, metric: str = "rewa
     return first, float(goal["x"])
 
 
-def _fig4(frame) -> list[Claim]:
+def _fig4(frame, spec: FigureSpec) -> list[Claim]:
     s = final_summary(frame, "reward")
-    panel = s["panel"].iloc[0]
-    half = next(m for m in s["method"] if m.startswith("DAgger-"))
-    first, dagger_x = demonstrations_to_match(frame, "DART", "DAgger")
+    panel = spec.panels[0]
+    dart, dagger = panel.line("dart"), panel.line("dagger")
+    half = next(m for m in panel.methods if m.method == "dagger" and m.batch_size is not None)
+    first, dagger_x = demonstrations_to_match(frame, dart.label, dagger.label)
     if first is None:
         matched = f"not reached (DAgger's final at {dagger_x:.0f})"
     else:
         share = first / dagger_x
         change = f"{1 - share:.0%} fewer" if share <= 1 else f"{share - 1:.0%} more"
         matched = f"{first:.0f} of DAgger's {dagger_x:.0f}: {share:.0%} ({change})"
-    supervisor = supervisor_level(frame, panel)
+    supervisor = supervisor_level(frame, panel.name)
+    finals = [
+        (m.label, _final(s, panel, m))
+        for m in (dart, dagger, panel.line("mixture"), panel.line("bc"))
+    ]
     return [
         Claim(
             "DART reaches DAgger's final distance with a fraction of its demonstrations",
@@ -130,14 +140,12 @@ def _fig4(frame) -> list[Claim]:
         Claim(
             "Final steps before a crash: DART, DAgger, 50/50, Supervised",
             "DART >= DAgger > 50/50, Supervised",
-            ", ".join(
-                f"{m} {_final(s, panel, m):.1f}" for m in ("DART", "DAgger", "50/50", "Supervised")
-            ),
+            ", ".join(f"{label} {value:.1f}" for label, value in finals),
         ),
         Claim(
-            f"Smaller batches help DAgger: {half} against DAgger",
+            f"Smaller batches help DAgger: {half.label} against DAgger",
             "DAgger-50 above DAgger",
-            f"{half} {_final(s, panel, half):.1f}, DAgger {_final(s, panel, 'DAgger'):.1f}",
+            f"{half.label} {_final(s, panel, half):.1f}, DAgger {_final(s, panel, dagger):.1f}",
         ),
         Claim("The supervisor's steps before a crash", "about 70", f"{supervisor:.1f}"),
     ]
@@ -146,9 +154,10 @@ def _fig4(frame) -> list[Claim]:
 _CLAIMS = {"fig1": _fig1, "fig2": _fig2, "fig4": _fig4, "fig5": _fig5}
 
 
-def claims(frame, figure: str) -> list[Claim]:
-    """The paper's claims about ``figure`` with this run's numbers (empty if none apply)."""
+def claims(frame, spec: FigureSpec) -> list[Claim]:
+    """The paper's claims about ``spec``'s figure with this run's numbers (empty if none
+    apply). Lines are found by their method and parameters in the spec."""
     try:
-        return _CLAIMS[figure](frame) if figure in _CLAIMS else []
+        return _CLAIMS[spec.name](frame, spec) if spec.name in _CLAIMS else []
     except KeyError:
         return []  # a trimmed spec (say, a quick fig2 without eps 0.8) lacks a line

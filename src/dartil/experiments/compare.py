@@ -9,14 +9,13 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import asdict
-from functools import partial
 
-import gymnasium as gym
 import numpy as np
 
+from dartil.backends import BackendConfig
+from dartil.experiments.domains import DOMAINS
 from dartil.learners import named_learner
 from dartil.methods import DART, BehaviorCloning, DAgger, FixedNoise, Method, Mixture
-from dartil.supervisors import TabularSupervisor
 from dartil.train import train
 
 __all__ = ["DEFAULT_METHODS", "gridworld_comparison", "summarise"]
@@ -41,29 +40,28 @@ def gridworld_comparison(
     eval_rollouts: int = 20,
     seed: int = 0,
     on_cell: Callable[[], None] | None = None,
-    **collection,
+    backend: BackendConfig | None = None,
 ):
     """Run every method on every layout; a pandas DataFrame, one row per iteration.
 
-    ``collection`` (``backend``, ``workers``, ``address``) goes to :func:`dartil.train`.
+    ``backend`` (where rollouts run) goes to :func:`dartil.train`.
     """
     import pandas as pd
 
     rows = []
     for layout in layouts:
-        make_env = partial(gym.make, "dartil/GridWorld-v0", layout_seed=int(layout))
-        supervisor = TabularSupervisor.from_env(make_env())
+        setting = DOMAINS["gridworld"].setting(int(layout))
         for method in methods:
             run = train(
-                make_env,
-                supervisor,
+                setting.make_env,
+                setting.supervisor,
                 named_learner(learner),
                 method,
                 iterations=iterations,
                 batch_size=batch_size,
                 eval_rollouts=eval_rollouts,
                 seed=seed,
-                **collection,
+                backend=BackendConfig() if backend is None else backend,
             )
             rows += [
                 {"layout": int(layout), "method": method.name, **asdict(record)}

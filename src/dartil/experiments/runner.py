@@ -16,7 +16,8 @@ included) and restarted with ``resume=True`` recomputes only the missing cells a
 with exactly the table an uninterrupted run gives.
 
 Grid-World cells of one environment run in one task (value iteration once); every
-driving cell is a task of its own. A task that fits the CNN uses ``cpus // jobs`` PyTorch
+driving and LunarLander cell is a task of its own (:attr:`Domain.shares_setting
+<dartil.experiments.domains.Domain>`). A task that fits the CNN uses ``cpus // jobs`` PyTorch
 threads, so ``--jobs`` never oversubscribes the cores. On the CPU a CNN fit is bit-exact
 for a given thread count only (the order of a sum's terms changes with it), so a driving
 run repeats exactly, resumed or not, at the same ``--jobs`` on the same machine.
@@ -32,15 +33,14 @@ import tempfile
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict
-from functools import partial
 from pathlib import Path
 
-import gymnasium as gym
-
-from dartil.experiments.specs import FigureSpec
+from dartil.backends import BackendConfig
+from dartil.experiments.domains import DOMAINS
+from dartil.experiments.specs import FigureSpec, MethodSpec, Panel
 from dartil.learners import named_learner
-from dartil.supervisors import TabularSupervisor
-from dartil.train import train
+from dartil.train import Run, train
+from dartil.validation import positive_int
 
 __all__ = ["atomic_write_text", "cell_name", "run_figure"]
 
@@ -64,28 +64,12 @@ def cell_name(panel: int, method: int, environment: int) -> str:
     return f"p{panel}-m{method:02d}-e{environment:03d}"
 
 
-def _setting(spec: FigureSpec, environment: int):
-    """(env maker, supervisor) of one environment (Grid World) or trial (the others)."""
-    if spec.domain == "gridworld":
-        make_env = partial(
-            gym.make, "dartil/GridWorld-v0", layout_seed=environment, **spec.env_options
-        )
-        return make_env, TabularSupervisor.from_env(make_env())
-    if spec.domain == "lunar":
-        from dartil.envs.lunar import HeuristicSupervisor, make_lunar
-
-        return partial(make_lunar, **spec.env_options), HeuristicSupervisor()
-    from dartil.envs.driving import PlannerSupervisor
-
-    return partial(gym.make, "dartil/Driving-v0", **spec.env_options), PlannerSupervisor()
-
-
 def _run_environment(
     spec: FigureSpec,
     environment: int,
     cells: list[tuple[int, int]],
     cell_dir: Path,
-    collection: dict | None = None,
+    backend: BackendConfig,
     threads: int | None = None,
 ) -> int:
     """Run the given cells of one environment (its supervisor built once), writing each."""
@@ -95,51 +79,57 @@ def _run_environment(
         import torch
 
         torch.set_num_threads(threads)
-    make_env, supervisor = _setting(spec, environment)
+    domain = DOMAINS[spec.domain]
+    setting = domain.setting(environment, **spec.env_options)
     for panel_index, method_index in cells:
         panel = spec.panels[panel_index]
-        method = panel.methods[method_index]
-        batch_size = method.batch_size or panel.batch_size
+        line = panel.methods[method_index]
         name = cell_name(panel_index, method_index, environment)
-        # Driving frames go to disk, one directory per cell, gone once the cell is done.
-        frames = cell_dir.parent / "frames" / name if spec.domain == "driving" else None
+        # Frames on disk (driving): one directory per cell, gone once the cell is done.
+        frames = cell_dir.parent / "frames" / name if domain.frames_on_disk else None
         if frames is not None:
             shutil.rmtree(frames, ignore_errors=True)  # left by a killed run
         try:
             run = train(
-                make_env,
-                supervisor,
+                setting.make_env,
+                setting.supervisor,
                 named_learner(panel.learner, **panel.learner_options),
-                method.build(),
+                line.build(),
                 iterations=panel.iterations,
-                batch_size=batch_size,
+                batch_size=line.batch_size or panel.batch_size,
                 eval_rollouts=spec.eval_rollouts,
                 seed=spec.seed + environment,
                 data_dir=frames,
-                **(collection or {}),
+                backend=backend,
             )
         finally:
             if frames is not None:
                 shutil.rmtree(frames, ignore_errors=True)
-        rows = []
-        for record in run.history:
-            row = asdict(record)
-            x = row["demonstrations"] + (row["extra_rollouts"] if spec.count_extra_rollouts else 0)
-            rows.append(
-                {
-                    "figure": spec.name,
-                    "panel": panel.name,
-                    "method": method.label,
-                    "learner": panel.learner,
-                    "batch_size": batch_size,
-                    "environment": environment,
-                    "x": x,
-                    "supervisor_return": run.supervisor_return,
-                    **row,
-                }
-            )
+        rows = _rows(spec, panel, line, environment, run)
         atomic_write_text(cell_dir / f"{name}.csv", pd.DataFrame(rows).to_csv(index=False))
     return len(cells)
+
+
+def _rows(spec: FigureSpec, panel: Panel, line: MethodSpec, environment: int, run: Run):
+    """A cell's rows of the tidy table, one per iteration."""
+    rows = []
+    for record in run.history:
+        row = asdict(record)
+        x = row["demonstrations"] + (row["extra_rollouts"] if spec.count_extra_rollouts else 0)
+        rows.append(
+            {
+                "figure": spec.name,
+                "panel": panel.name,
+                "method": line.label,
+                "learner": panel.learner,
+                "batch_size": line.batch_size or panel.batch_size,
+                "environment": environment,
+                "x": x,
+                "supervisor_return": run.supervisor_return,
+                **row,
+            }
+        )
+    return rows
 
 
 def _prepare(spec: FigureSpec, directory: Path, resume: bool, scale: str) -> None:
@@ -161,6 +151,20 @@ def _prepare(spec: FigureSpec, directory: Path, resume: bool, scale: str) -> Non
     atomic_write_text(directory / "meta.json", json.dumps(meta, indent=2))
 
 
+def _tasks(spec: FigureSpec, cell_dir: Path, all_cells) -> dict:
+    """The unfinished cells as tasks: {key: (environment, [(panel, method), ...])}.
+
+    Cells of one environment share a task where the domain builds its setting once for
+    them (the Grid World's value iteration); elsewhere every cell is a task.
+    """
+    todo: dict[tuple, tuple[int, list[tuple[int, int]]]] = {}
+    for p, m, e in all_cells:
+        if not (cell_dir / f"{cell_name(p, m, e)}.csv").exists():
+            key = (e,) if DOMAINS[spec.domain].shares_setting else (e, p, m)
+            todo.setdefault(key, (e, []))[1].append((p, m))
+    return todo
+
+
 def run_figure(
     spec: FigureSpec,
     out: str | os.PathLike,
@@ -169,9 +173,7 @@ def run_figure(
     resume: bool = False,
     scale: str = "custom",
     on_progress: Callable[[int, int], None] | None = None,
-    backend: str = "serial",
-    workers: int | None = None,
-    address: str | None = None,
+    backend: BackendConfig | None = None,
 ):
     """Run every cell of ``spec`` under ``out/<figure>/``; the tidy results DataFrame.
 
@@ -182,13 +184,13 @@ def run_figure(
         resume: finish a run already started in that directory.
         scale: recorded in ``meta.json``.
         on_progress: called as ``on_progress(done, total)`` in cells.
-        backend, workers, address: where each cell's rollouts run (see
-            :mod:`dartil.backends`); they never change the results.
+        backend: where each cell's rollouts run (a :class:`dartil.backends.BackendConfig`;
+            default serial); it never changes the results.
     """
     import pandas as pd
 
-    if not isinstance(jobs, int) or jobs < 1:
-        raise ValueError(f"jobs must be a positive integer, got {jobs!r}")
+    positive_int("jobs", jobs)
+    backend = BackendConfig() if backend is None else backend
     directory = Path(out) / spec.name
     cell_dir = directory / "cells"
     _prepare(spec, directory, resume, scale)
@@ -200,20 +202,14 @@ def run_figure(
         for p, panel in enumerate(spec.panels)
         for m in range(len(panel.methods))
     ]
-    # A task: (environment, its cells). Grid-World cells of one environment share a task.
-    todo: dict[tuple, tuple[int, list[tuple[int, int]]]] = {}
-    for p, m, e in all_cells:
-        if not (cell_dir / f"{cell_name(p, m, e)}.csv").exists():
-            key = (e,) if spec.domain == "gridworld" else (e, p, m)
-            todo.setdefault(key, (e, []))[1].append((p, m))
+    todo = _tasks(spec, cell_dir, all_cells)
     done = len(all_cells) - sum(len(cells) for _, cells in todo.values())
     if on_progress:
         on_progress(done, len(all_cells))
-    collection = {"backend": backend, "workers": workers, "address": address}
     threads = max(1, (os.cpu_count() or 1) // jobs)
     if jobs == 1:
         for environment, cells in todo.values():
-            done += _run_environment(spec, environment, cells, cell_dir, collection, threads)
+            done += _run_environment(spec, environment, cells, cell_dir, backend, threads)
             if on_progress:
                 on_progress(done, len(all_cells))
     elif todo:
@@ -221,9 +217,7 @@ def run_figure(
         context = multiprocessing.get_context("forkserver")
         with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
             futures = [
-                pool.submit(
-                    _run_environment, spec, environment, cells, cell_dir, collection, threads
-                )
+                pool.submit(_run_environment, spec, environment, cells, cell_dir, backend, threads)
                 for environment, cells in todo.values()
             ]
             for future in as_completed(futures):

@@ -25,27 +25,23 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import Any
 
+from dartil.experiments.domains import DOMAINS, Scale, domain
 from dartil.learners import LEARNERS
-from dartil.methods import DART, BehaviorCloning, DAgger, FixedNoise, Method, Mixture
+from dartil.methods import Method, make_method
+from dartil.validation import optional_count, positive_int
 
 __all__ = [
     "DOMAINS",
     "FIGURES",
     "METRICS",
-    "SCALES",
     "FigureSpec",
     "MethodSpec",
     "Panel",
     "Scale",
     "figure_spec",
 ]
-
-_KINDS = ("bc", "dagger", "mixture", "fixed", "dart")
-
-#: The simulators a spec can run on: the paper's two, and Gymnasium's continuous
-#: LunarLander with its heuristic supervisor (:mod:`dartil.envs.lunar`).
-DOMAINS = ("gridworld", "driving", "lunar")
 
 #: What a figure can plot on its y-axes (columns of the results), and the axis labels.
 METRICS = {
@@ -54,68 +50,41 @@ METRICS = {
     "success_rate": "Success rate",
 }
 
-_NOISES = ("epsilon-greedy", "gaussian")
-
 
 @dataclass(frozen=True)
 class MethodSpec:
-    """One line of a panel: a method with its parameters and the paper's label for it."""
+    """One line of a panel: a method by its registered name, with its keyword arguments,
+    and the paper's label for it.
+
+    Attributes:
+        label: the line's name in tables and plots (the paper's).
+        method: a key of :data:`dartil.methods.METHODS` (``"bc"``, ``"dagger"``,
+            ``"mixture"``, ``"fixed"``, ``"dart"``).
+        params: the method's keyword arguments, e.g. ``{"epsilon0": 0.5}``.
+        batch_size: M for this line only (Fig. 4's DAgger-50); None: the panel's.
+    """
 
     label: str
-    kind: str
-    epsilon: float | None = None
-    beta: float | None = None
-    estimation_rollouts: int = 5
-    #: M for this line only (Fig. 4's DAgger-50); None: the panel's batch size.
+    method: str
+    params: dict[str, Any] = field(default_factory=dict)
     batch_size: int | None = None
-    #: The noise of ``fixed`` and ``dart``: eps-greedy (discrete actions) or Gaussian.
-    noise: str = "epsilon-greedy"
-    #: Gaussian noise: ``fixed``'s Sigma, or ``dart``'s Sigma_0 (default 0), as an
-    #: isotropic variance (Sigma = v I).
-    covariance: float | None = None
-    #: Gaussian ``dart``: the trace budget alpha, and whether Sigma is isotropic.
-    trace_budget: float | None = None
-    isotropic: bool = False
 
     def __post_init__(self) -> None:
-        if self.kind not in _KINDS:
-            raise ValueError(f"method kind must be one of {_KINDS}, got {self.kind!r}")
-        if self.noise not in _NOISES:
-            raise ValueError(
-                f"method {self.label!r}: noise must be one of {_NOISES}, got {self.noise!r}"
-            )
-        gaussian = self.noise == "gaussian"
-        if self.kind in ("fixed", "dart") and not gaussian and self.epsilon is None:
-            raise ValueError(f"method {self.label!r} ({self.kind}) needs an epsilon")
-        if self.kind == "fixed" and gaussian and self.covariance is None:
-            raise ValueError(f"method {self.label!r} (fixed, gaussian) needs a covariance")
-        if self.batch_size is not None and (
-            not isinstance(self.batch_size, int) or self.batch_size < 1
-        ):
-            raise ValueError(
-                f"method {self.label!r}: batch_size must be a positive integer or None, "
-                f"got {self.batch_size!r}"
-            )
+        object.__setattr__(self, "params", dict(self.params))
+        try:
+            self.build()
+            optional_count("batch_size", self.batch_size)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"method {self.label!r}: {error}") from None
 
     def build(self) -> Method:
         """The :class:`dartil.methods.Method` this line runs."""
-        if self.kind == "bc":
-            return BehaviorCloning()
-        if self.kind == "dagger":
-            return DAgger() if self.beta is None else DAgger(beta=self.beta)
-        if self.kind == "mixture":
-            return Mixture(0.5 if self.beta is None else self.beta)
-        gaussian = self.noise == "gaussian"
-        if self.kind == "fixed":
-            return FixedNoise(covariance=self.covariance) if gaussian else FixedNoise(self.epsilon)
-        if gaussian:
-            return DART(
-                estimation_rollouts=self.estimation_rollouts,
-                covariance0=0.0 if self.covariance is None else self.covariance,
-                trace_budget=self.trace_budget,
-                isotropic=self.isotropic,
-            )
-        return DART(epsilon0=self.epsilon, estimation_rollouts=self.estimation_rollouts)
+        return make_method(self.method, **self.params)
+
+    def matches(self, method: str, batch_size: int | None = None, **params: Any) -> bool:
+        """Whether this line runs ``method`` with (at least) ``params`` at ``batch_size``."""
+        given = all(self.params.get(name) == value for name, value in params.items())
+        return self.method == method and self.batch_size == batch_size and given
 
 
 @dataclass(frozen=True)
@@ -136,31 +105,25 @@ class Panel:
                 f"panel {self.name!r}: learner must be one of {sorted(LEARNERS)}, "
                 f"got {self.learner!r}"
             )
-        for name in ("batch_size", "iterations"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(
-                    f"panel {self.name!r}: {name} must be a positive integer, got {value!r}"
-                )
+        try:
+            for name in ("batch_size", "iterations"):
+                positive_int(name, getattr(self, name))
+        except ValueError as error:
+            raise ValueError(f"panel {self.name!r}: {error}") from None
         labels = [m.label for m in self.methods]
         if len(set(labels)) != len(labels):
             raise ValueError(f"panel {self.name!r}: method labels must be unique, got {labels}")
 
+    def line(self, method: str, batch_size: int | None = None, **params: Any) -> MethodSpec:
+        """The line running ``method`` with ``params`` (and its own ``batch_size``, if any).
 
-@dataclass(frozen=True)
-class Scale:
-    """How many environments and evaluation rollouts a run uses."""
-
-    environments: int
-    eval_rollouts: int
-
-
-#: Per domain: environments (Grid World) or trials (driving), and evaluation rollouts.
-SCALES = {
-    "gridworld": {"quick": Scale(environments=4, eval_rollouts=10), "paper": Scale(50, 20)},
-    "driving": {"quick": Scale(environments=5, eval_rollouts=10), "paper": Scale(20, 20)},
-    "lunar": {"quick": Scale(environments=4, eval_rollouts=10), "paper": Scale(20, 20)},
-}
+        Of several that match, the one with the fewest other parameters: ``line("dagger")``
+        is the indicator-schedule DAgger beside the ``beta`` grid. A KeyError if none does.
+        """
+        found = [m for m in self.methods if m.matches(method, batch_size, **params)]
+        if not found:
+            raise KeyError(f"panel {self.name!r} has no line {method} {params or ''}".strip())
+        return min(found, key=lambda m: len(m.params))
 
 
 @dataclass(frozen=True)
@@ -188,8 +151,7 @@ class FigureSpec:
     labels: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if self.domain not in DOMAINS:
-            raise ValueError(f"domain must be one of {DOMAINS}, got {self.domain!r}")
+        domain(self.domain)
         object.__setattr__(self, "secondary_metrics", tuple(self.secondary_metrics))
         for metric in (self.metric, *self.secondary_metrics):
             if metric not in METRICS:
@@ -206,11 +168,30 @@ class FigureSpec:
     @property
     def units(self) -> str:
         """What ``environments`` counts: Grid-World layouts, or trials of the algorithm."""
-        return "environments" if self.domain == "gridworld" else "trials"
+        return DOMAINS[self.domain].units
+
+    def panel(self, **attributes: Any) -> Panel:
+        """The one panel whose attributes have these values, e.g. ``panel(batch_size=10)``."""
+        found = [p for p in self.panels if all(getattr(p, k) == v for k, v in attributes.items())]
+        if len(found) != 1:
+            raise KeyError(f"{self.name}: {len(found)} panels have {attributes}, not one")
+        return found[0]
+
+    def line(self, method: str, batch_size: int | None = None, **params: Any):
+        """(panel, line) of the one panel holding a line of ``method`` with ``params``."""
+        found = []
+        for panel in self.panels:
+            try:
+                found.append((panel, panel.line(method, batch_size, **params)))
+            except KeyError:
+                continue
+        if len(found) != 1:
+            raise KeyError(f"{self.name}: {len(found)} panels have a line {method} {params}")
+        return found[0]
 
     def at_scale(self, scale: str) -> FigureSpec:
         """The spec with the domain's number of environments (trials) and evaluations."""
-        scales = SCALES[self.domain]
+        scales = DOMAINS[self.domain].scales
         if scale not in scales:
             raise ValueError(f"scale must be one of {sorted(scales)}, got {scale!r}")
         chosen = scales[scale]
@@ -225,7 +206,7 @@ class FigureSpec:
     def from_dict(cls, data: dict) -> FigureSpec:
         try:
             panels = tuple(
-                Panel(**{**p, "methods": tuple(MethodSpec(**m) for m in p["methods"])})
+                Panel(**{**p, "methods": tuple(_method_spec(m) for m in p["methods"])})
                 for p in data["panels"]
             )
             return cls(**{**data, "panels": panels})
@@ -233,21 +214,31 @@ class FigureSpec:
             raise ValueError(f"malformed figure spec: {error}") from None
 
 
+def _method_spec(line: dict) -> MethodSpec:
+    if "kind" in line and "method" not in line:
+        raise ValueError(
+            f"method line {line.get('label')!r} is in the format of dartil 0.1 ('kind', "
+            "'epsilon', ...); lines now name a method and its parameters: "
+            '{"label": ..., "method": "dart", "params": {"epsilon0": 0.5}}'
+        )
+    return MethodSpec(**line)
+
+
 def _dart(eps: float) -> MethodSpec:
-    return MethodSpec(f"DART eps0={eps:g}", "dart", epsilon=eps)
+    return MethodSpec(f"DART eps0={eps:g}", "dart", {"epsilon0": eps})
 
 
 def _fig1(scale: str, dagger_beta_grid: bool = False) -> FigureSpec:
     methods = [
         MethodSpec("Supervised", "bc"),
         MethodSpec("DAgger", "dagger"),
-        MethodSpec("50/50", "mixture", beta=0.5),
+        MethodSpec("50/50", "mixture", {"beta": 0.5}),
         _dart(0.4),
         _dart(0.5),
     ]
     if dagger_beta_grid:
         methods += [
-            MethodSpec(f"DAgger beta={b / 10:g}", "dagger", beta=b / 10) for b in range(1, 10)
+            MethodSpec(f"DAgger beta={b / 10:g}", "dagger", {"beta": b / 10}) for b in range(1, 10)
         ]
     return FigureSpec(
         name="fig1",
@@ -276,14 +267,14 @@ def _fig2(scale: str, full_grid: bool | None = None) -> FigureSpec:
                 10,
                 15,
                 "linear-svc",
-                tuple(MethodSpec(f"eps={e:g}", "fixed", epsilon=e) for e in grid),
+                tuple(MethodSpec(f"eps={e:g}", "fixed", {"epsilon": e}) for e in grid),
             ),
             Panel(
                 "B: DART from eps0",
                 10,
                 15,
                 "linear-svc",
-                tuple(MethodSpec(f"eps0={e:g}", "dart", epsilon=e) for e in grid),
+                tuple(MethodSpec(f"eps0={e:g}", "dart", {"epsilon0": e}) for e in grid),
             ),
         ),
     ).at_scale(scale)
@@ -291,7 +282,7 @@ def _fig2(scale: str, full_grid: bool | None = None) -> FigureSpec:
 
 def _fig5(scale: str) -> FigureSpec:
     grid = [e / 10 for e in range(11)]
-    methods = tuple(MethodSpec(f"eps={e:g}", "fixed", epsilon=e) for e in grid)
+    methods = tuple(MethodSpec(f"eps={e:g}", "fixed", {"epsilon": e}) for e in grid)
     return FigureSpec(
         name="fig5",
         title="Fig. 5: sweeping a fixed eps for two learners (M = 10)",
@@ -316,8 +307,8 @@ def _fig4(scale: str) -> FigureSpec:
         MethodSpec("Supervised", "bc"),
         MethodSpec("DAgger", "dagger"),
         MethodSpec(f"DAgger-{half}", "dagger", batch_size=half),
-        MethodSpec("50/50", "mixture", beta=0.5),
-        MethodSpec("DART", "dart", epsilon=0.5, estimation_rollouts=10),
+        MethodSpec("50/50", "mixture", {"beta": 0.5}),
+        MethodSpec("DART", "dart", {"epsilon0": 0.5, "estimation_rollouts": 10}),
     )
     notes = "DART's 10 estimation rollouts per iteration count on the x-axis, as in the paper."
     if scale == "quick":
@@ -353,8 +344,8 @@ def _lunar(scale: str) -> FigureSpec:
     methods = (
         MethodSpec("Supervised", "bc"),
         MethodSpec("DAgger", "dagger"),
-        MethodSpec("Fixed Sigma=0.1 I", "fixed", noise="gaussian", covariance=0.1),
-        MethodSpec("DART (Gaussian)", "dart", noise="gaussian", estimation_rollouts=2),
+        MethodSpec("Fixed Sigma=0.1 I", "fixed", {"covariance": 0.1}),
+        MethodSpec("DART (Gaussian)", "dart", {"covariance0": 0.0, "estimation_rollouts": 2}),
     )
     return FigureSpec(
         name="lunar",

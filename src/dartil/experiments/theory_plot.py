@@ -11,17 +11,16 @@ maximiser of the sample estimate of Eq. 3 from DART's C learner rollouts.
 from __future__ import annotations
 
 import os
-from functools import partial
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 
+from dartil.experiments.domains import DOMAINS
 from dartil.experiments.plots import save_figure
 from dartil.learners import named_learner
 from dartil.methods import BehaviorCloning, Behaviour
-from dartil.rollout import Purpose, collect, episode_seeds
-from dartil.supervisors import TabularSupervisor
+from dartil.noise import EpsilonGreedy
+from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
 from dartil.theory import best_epsilon, closed_form_epsilon, exact_quantities, noise_bound
 from dartil.train import train
 
@@ -41,10 +40,9 @@ def gridworld_theory(
     """The sweep as a DataFrame (one row per eps) and DART's two choices of eps."""
     import pandas as pd
 
-    make_env = partial(gym.make, "dartil/GridWorld-v0", layout_seed=layout_seed)
-    env = make_env()
-    grid = env.unwrapped
-    supervisor = TabularSupervisor.from_env(env)
+    setting = DOMAINS["gridworld"].setting(layout_seed)
+    make_env, supervisor = setting.make_env, setting.supervisor
+    grid = make_env().unwrapped
     run = train(
         make_env,
         supervisor,
@@ -62,23 +60,17 @@ def gridworld_theory(
     envs = [make_env() for _ in range(rollouts)]
 
     def sampled_loss(behaviour: Behaviour, purpose: Purpose, count: int, iteration: int):
-        batch = collect(
-            envs[:count],
-            episode_seeds(seed, iteration, purpose, count),
-            supervisor,
-            run.learner,
-            behaviour,
-            horizon=T,
-            action_space=k,
-            record=False,
-        )
-        return batch.losses
+        seeds = episode_seeds(seed, iteration, purpose, count)
+        request = RolloutRequest(seeds, behaviour, T, k, learner=run.learner, record=False)
+        return collect(envs[:count], supervisor, request).losses
 
     learner_losses = sampled_loss(Behaviour(beta=0.0), Purpose.EVALUATE, rollouts, 0)
     rows = []
     for index, epsilon in enumerate(epsilons):
         exact = exact_quantities(model, policy, supervisor.policy, float(epsilon), T)
-        noisy = sampled_loss(Behaviour(1.0, float(epsilon)), Purpose.TRAIN, rollouts, 1 + index)
+        noisy = sampled_loss(
+            Behaviour(1.0, EpsilonGreedy(float(epsilon))), Purpose.TRAIN, rollouts, 1 + index
+        )
         rows.append(
             {
                 "epsilon": float(epsilon),

@@ -11,6 +11,8 @@ import numpy as np
 from sklearn.base import BaseEstimator
 from sklearn.utils import check_random_state
 
+from dartil.validation import positive_int
+
 __all__ = ["TorchEstimator", "torch_module"]
 
 
@@ -53,9 +55,7 @@ class TorchEstimator(BaseEstimator):
 
     def _check_hyperparameters(self) -> None:
         for name in self._positive_integers:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+            positive_int(name, getattr(self, name))
 
     def _fit_network(self, X, targets, make_network, loss_function, optimizer_factory):
         """Build the network under the fit's seed and train it for ``epochs`` epochs.

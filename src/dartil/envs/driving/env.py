@@ -25,6 +25,7 @@ from gymnasium import spaces
 from dartil.envs.driving.dynamics import DT, V, X, bicycle_step
 from dartil.envs.driving.render import GRAY, RGB, Renderer
 from dartil.envs.driving.scene import STEERING, STEERING_DEGREES, crashed, place_cars
+from dartil.validation import positive_int
 
 __all__ = ["DrivingEnv"]
 
@@ -58,8 +59,7 @@ class DrivingEnv(gym.Env):
             raise ValueError(f"observation must be 'image' or 'state', got {observation!r}")
         if not isinstance(n_cars, int | np.integer) or not 0 <= n_cars <= 12:
             raise ValueError(f"n_cars must be an integer in [0, 12], got {n_cars!r}")
-        if not isinstance(horizon, int | np.integer) or horizon < 1:
-            raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
+        positive_int("horizon", horizon)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}"

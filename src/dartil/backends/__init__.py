@@ -1,0 +1,100 @@
+"""Where rollouts run: in this process, in local worker processes, or on a Ray cluster.
+
+One interface, three backends, identical results. :func:`dartil.train` hands its backend
+one :class:`dartil.rollout.RolloutRequest` per batch of episodes (their seeds, the
+behaviour, the current learner, the horizon and the action space). A backend splits the
+request into a few chunks (one per worker, episodes dealt round-robin), each worker rolls
+its chunk out in lockstep with the env pool and supervisor it built once at start-up, and
+the chunks are merged back into the order one lockstep batch gives
+(:func:`dartil.rollout.merge`). Since every episode depends only on its own seed, the
+backend and the number of workers never change a result.
+
+* ``serial`` (:class:`SerialBackend`): no extra services; the default.
+* ``processes`` (:class:`ProcessBackend`): a local pool of ``workers`` processes; frames
+  come back through shared memory (:mod:`dartil.backends.shared`). A worker that dies
+  (killed, out of memory) is replaced and its chunk re-run; results are unchanged.
+* ``ray`` (:class:`RayBackend`): Ray actors (``pip install 'dartil[ray]'``).
+  ``address=None`` starts a local Ray with ``workers`` CPUs; ``"auto"`` or
+  ``"ray://host:port"`` joins a running cluster. The learner goes into the object store
+  once per call (``ray.put``); all chunks are fetched with one ``ray.get``. Actors that
+  die are restarted by Ray and their tasks retried; if the cluster itself is gone, a
+  :class:`CollectionError` says so and the experiment can be resumed with
+  ``dartil reproduce ... --resume``.
+
+Where collection runs is one settings object, :class:`BackendConfig` (backend name,
+workers, address), passed whole from the command line to :func:`make_backend`.
+
+What scales is collection: rollouts are independent. Fitting the learner stays in the
+driver process, once per iteration.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from dartil.backends.base import Backend, CollectionError, SerialBackend
+from dartil.backends.processes import ProcessBackend
+from dartil.backends.ray import RayBackend
+from dartil.validation import optional_count
+
+__all__ = [
+    "BACKENDS",
+    "Backend",
+    "BackendConfig",
+    "CollectionError",
+    "ProcessBackend",
+    "RayBackend",
+    "SerialBackend",
+    "make_backend",
+]
+
+#: The backends, by the name ``BackendConfig``, ``dartil.train(backend=...)`` and
+#: ``--backend`` take.
+BACKENDS: dict[str, type[Backend]] = {
+    "serial": SerialBackend,
+    "processes": ProcessBackend,
+    "ray": RayBackend,
+}
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """Where collection runs: a backend's name, its workers, and (Ray) the cluster.
+
+    Attributes:
+        backend: a key of :data:`BACKENDS`.
+        workers: worker processes or Ray actors (None: the CPU count).
+        address: ``backend="ray"`` only: None starts a local Ray, ``"auto"`` or
+            ``"ray://host:port"`` joins a cluster.
+    """
+
+    backend: str = "serial"
+    workers: int | None = None
+    address: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {sorted(BACKENDS)}, got {self.backend!r}")
+        optional_count("workers", self.workers)
+        if self.address is not None and self.backend != "ray":
+            raise ValueError(f"address applies to backend='ray' only, got backend={self.backend!r}")
+
+    def make(self) -> Backend:
+        """A new, unstarted backend of these settings."""
+        if self.backend == "ray":
+            return RayBackend(self.workers, self.address)
+        return BACKENDS[self.backend](self.workers)
+
+
+def make_backend(
+    backend: str | BackendConfig | Backend = "serial",
+    workers: int | None = None,
+    address: str | None = None,
+) -> Backend:
+    """A backend from its settings, its name (with ``workers`` and ``address``), or the
+    instance itself."""
+    if isinstance(backend, Backend):
+        return backend
+    if isinstance(backend, BackendConfig):
+        return backend.make()
+    return BackendConfig(backend, workers, address).make()

@@ -1,0 +1,120 @@
+"""The backend interface, what every worker keeps, and the serial backend."""
+
+from __future__ import annotations
+
+import os
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+
+from dartil.rollout import RolloutBatch, RolloutRequest, collect, merge
+from dartil.validation import optional_count
+
+__all__ = ["Backend", "CollectionError", "SerialBackend"]
+
+
+class CollectionError(RuntimeError):
+    """Rollouts could not be collected (the workers or the cluster are gone)."""
+
+
+class Worker:
+    """What each worker keeps between calls: its envs and its supervisor."""
+
+    def __init__(self, factory: Callable[[], gym.Env], supervisor: Any) -> None:
+        self.factory = factory
+        self.supervisor = supervisor
+        self.envs: list[gym.Env] = []
+
+    def collect(self, request: RolloutRequest, learner: Any = None) -> RolloutBatch:
+        """Roll ``request`` out; ``learner``, when given, replaces the request's (Ray sends
+        it separately, through the object store)."""
+        if learner is not None:
+            request = request.with_learner(learner)
+        while len(self.envs) < request.n_episodes:
+            self.envs.append(self.factory())
+        return collect(self.envs, self.supervisor, request)
+
+    def pid(self) -> int:
+        return os.getpid()
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def _same(first: tuple, second: tuple) -> bool:
+    """Whether two (env factory, supervisor) pairs are the same, seeing through wrappers."""
+
+    def key(item):
+        return getattr(item, "function", item)  # a plain function wrapped as a supervisor
+
+    return all(key(a) is key(b) or key(a) == key(b) for a, b in zip(first, second, strict=True))
+
+
+class Backend(ABC):
+    """Runs batches of episodes; start it with the env factory and supervisor first."""
+
+    name = "backend"
+
+    def __init__(self, workers: int | None = None) -> None:
+        self.workers = optional_count("workers", workers) or 1
+        self.started_with: tuple[Callable[[], gym.Env], Any] | None = None
+
+    def start(self, factory: Callable[[], gym.Env], supervisor: Any) -> None:
+        """Build the workers (each makes its envs and keeps the supervisor).
+
+        A started backend serves further :func:`dartil.train` calls with the same env
+        factory and supervisor; it refuses others (start a new backend for those).
+        """
+        if self.started_with is not None:
+            if _same(self.started_with, (factory, supervisor)):
+                return
+            raise ValueError(
+                f"this {self.name} backend was started with another env factory or "
+                "supervisor; start a new backend for this one"
+            )
+        self._start(factory, supervisor)
+        self.started_with = (factory, supervisor)
+
+    @abstractmethod
+    def _start(self, factory: Callable[[], gym.Env], supervisor: Any) -> None:
+        """Build the workers."""
+
+    @abstractmethod
+    def _run(self, chunks: list[RolloutRequest]) -> list[RolloutBatch]:
+        """Roll out each chunk of a request, one result per chunk."""
+
+    def rollouts(self, request: RolloutRequest) -> RolloutBatch:
+        """The episodes of ``request``, merged in lockstep order whatever the split."""
+        chunks = request.split(self.workers)
+        return merge(self._run(chunks), [chunk.episode_ids for chunk in chunks])
+
+    def close(self) -> None:  # noqa: B027 - a no-op for backends without resources
+        """Release the workers."""
+
+    def __enter__(self) -> Backend:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class SerialBackend(Backend):
+    """Everything in this process (one chunk, so one lockstep batch)."""
+
+    name = "serial"
+
+    def __init__(self, workers: int | None = None) -> None:
+        super().__init__(1)
+
+    def _start(self, factory, supervisor) -> None:
+        self._worker = Worker(factory, supervisor)
+
+    def _run(self, chunks):
+        return [self._worker.collect(chunk) for chunk in chunks]
+
+    def close(self) -> None:
+        if hasattr(self, "_worker"):
+            self._worker.close()

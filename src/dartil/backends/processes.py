@@ -1,0 +1,142 @@
+"""The ``processes`` backend: a local pool of worker processes (forkserver)."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import pickle
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+
+import numpy as np
+
+from dartil.backends.base import Backend, CollectionError, Worker
+from dartil.backends.shared import Transport, send
+from dartil.rollout import RolloutBatch, RolloutRequest, merge
+from dartil.validation import optional_count
+
+__all__ = ["ProcessBackend"]
+
+# -- in each worker process ------------------------------------------------------------------
+_PROCESS_WORKER: Worker | None = None
+_PROCESS_START_ERROR: BaseException | None = None
+
+
+def _process_init(payload: bytes) -> None:
+    global _PROCESS_WORKER, _PROCESS_START_ERROR
+    try:
+        # Unpickled here, not by the pool, so that a failure is reported, not fatal.
+        _PROCESS_WORKER = Worker(*pickle.loads(payload))
+    except BaseException as error:  # reported by the first task, not as a dying pool
+        _PROCESS_START_ERROR = error
+
+
+def _process_collect(request: RolloutRequest, slot: tuple[str, int] | None) -> RolloutBatch:
+    if _PROCESS_START_ERROR is not None:
+        raise CollectionError(
+            f"a worker process could not start: {type(_PROCESS_START_ERROR).__name__}: "
+            f"{_PROCESS_START_ERROR}"
+        ) from _PROCESS_START_ERROR
+    # One memcpy into shared memory (the driver's slot, its pages already mapped after
+    # the first call) instead of a pickle of the frames through the pipe.
+    return send(_PROCESS_WORKER.collect(request), slot)
+
+
+def _process_pid(_: object = None) -> int:
+    return os.getpid()
+
+
+# -- in the driver ----------------------------------------------------------------------------
+class ProcessBackend(Backend):
+    """A local pool of ``workers`` processes, each with its own envs and supervisor.
+
+    The learner is pickled with each worker's chunk of the request. A worker that dies
+    (killed, out of memory) is replaced and its chunk re-run; results are unchanged.
+
+    Args:
+        workers: processes (default: the machine's CPU count).
+        max_restarts: how many times a pool whose worker died is rebuilt per call.
+    """
+
+    name = "processes"
+
+    def __init__(self, workers: int | None = None, max_restarts: int = 3) -> None:
+        super().__init__(optional_count("workers", workers) or os.cpu_count() or 1)
+        self.max_restarts = max_restarts
+        self._pool: ProcessPoolExecutor | None = None
+        self._transport = Transport()
+
+    def _start(self, factory, supervisor) -> None:
+        try:
+            self._payload = pickle.dumps((factory, supervisor))
+        except Exception as error:
+            raise TypeError(
+                "backend='processes' sends the env factory and the supervisor to its workers, "
+                f"so both must be picklable ({type(error).__name__}: {error}); use a "
+                "module-level function or functools.partial instead of a lambda or closure"
+            ) from None
+        self._open()
+
+    def _open(self) -> None:
+        self._pool = ProcessPoolExecutor(
+            max_workers=self.workers,
+            # Not fork: a forked child of a process whose PyTorch (OpenMP) threads are
+            # running can deadlock. The forkserver forks from a clean interpreter.
+            mp_context=multiprocessing.get_context("forkserver"),
+            initializer=_process_init,
+            initargs=(self._payload,),
+        )
+
+    def worker_pids(self) -> list[int]:
+        """The pids of the pool's live worker processes (started on first use)."""
+        if not self._pool._processes:
+            list(self._pool.map(_process_pid, range(self.workers)))
+        return sorted(self._pool._processes)
+
+    def rollouts(self, request: RolloutRequest) -> RolloutBatch:
+        """As :meth:`Backend.rollouts`; the merged batch owns its frames, and the shared
+        memory the chunks were read from is freed before it returns."""
+        chunks = request.split(self.workers)
+        results = self._run(chunks)
+        merged = None
+        try:
+            merged = merge(results, [chunk.episode_ids for chunk in chunks])
+            if self._transport.lent(merged.observations):
+                merged.observations = np.array(merged.observations)  # own what it keeps
+            return merged
+        finally:
+            self._transport.release([batch for batch in results if batch is not merged])
+
+    def _run(self, chunks):
+        results: dict[int, RolloutBatch] = {}
+        for _ in range(self.max_restarts + 1):
+            futures = {
+                i: self._pool.submit(_process_collect, chunk, self._transport.slot(i))
+                for i, chunk in enumerate(chunks)
+                if i not in results
+            }
+            broken, error = False, None
+            for i, future in futures.items():  # every future, so that no block is left
+                try:
+                    results[i] = self._transport.receive(i, future.result())
+                except BrokenProcessPool:
+                    broken = True  # a worker died: keep what finished, re-run the rest
+                except Exception as raised:  # e.g. a RolloutError: raised after the others
+                    error = error or raised
+            if error is not None:
+                self._transport.release(list(results.values()))
+                raise error
+            if not broken:
+                return [results[i] for i in range(len(chunks))]
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._open()
+        raise CollectionError(
+            f"worker processes kept dying: {self.max_restarts} pools were rebuilt and "
+            f"{len(chunks) - len(results)} chunk(s) still did not finish"
+        )
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        self._transport.close()

@@ -1,0 +1,112 @@
+"""The ``ray`` backend: Ray actors, on this machine or a cluster (``dartil[ray]``)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from dartil.backends.base import Backend, CollectionError, Worker
+
+__all__ = ["RayBackend"]
+
+#: Whether the Ray this process runs is a local one that dartil started (it is kept for
+#: the next run, which saves seconds per run, and replaced if a later run names a cluster).
+_LOCAL_RAY = False
+
+
+def _ray():
+    try:
+        import ray
+    except ImportError:
+        raise ImportError("backend='ray' needs Ray: pip install 'dartil[ray]'") from None
+    return ray
+
+
+class RayBackend(Backend):
+    """Ray actors, one per worker, each with its own envs and supervisor.
+
+    Args:
+        workers: actors (default: the cluster's CPU count).
+        address: None starts a local Ray; ``"auto"`` or ``"ray://host:port"`` joins one.
+        max_restarts: how often Ray restarts a dead actor (its tasks are retried).
+    """
+
+    name = "ray"
+
+    def __init__(
+        self, workers: int | None = None, address: str | None = None, max_restarts: int = 3
+    ) -> None:
+        super().__init__(workers)
+        self._requested_workers = workers
+        self.address = address
+        self.max_restarts = max_restarts
+        self._actors: list[Any] = []
+        self._init_refs: tuple = ()
+
+    def _start(self, factory, supervisor) -> None:
+        ray = _ray()
+        global _LOCAL_RAY
+        if ray.is_initialized() and self.address is not None:
+            if not _LOCAL_RAY:
+                raise ValueError(
+                    f"Ray is already running in this process, so address={self.address!r} "
+                    "cannot be joined; call ray.shutdown() first, or pass address=None to use it"
+                )
+            ray.shutdown()  # a local Ray an earlier dartil run started: join the cluster
+        if not ray.is_initialized():
+            _LOCAL_RAY = self.address is None
+            options = {"include_dashboard": False, "log_to_driver": False}
+            if self.address is None and self._requested_workers:
+                options["num_cpus"] = self._requested_workers
+            try:
+                ray.init(address=self.address, **options)
+            except Exception as error:
+                raise ConnectionError(
+                    f"could not reach a Ray cluster at address={self.address!r} "
+                    f"({type(error).__name__}: {error}); start one with `ray start --head`, "
+                    "or pass address=None for a local Ray"
+                ) from error
+        cpus = float(ray.cluster_resources().get("CPU", 1))
+        if self._requested_workers is None:
+            self.workers = max(1, int(cpus))
+        # More actors than the cluster's CPUs would wait forever for a CPU each: share them.
+        per_actor = min(1.0, cpus / self.workers)
+        actor = ray.remote(num_cpus=per_actor, max_restarts=self.max_restarts, max_task_retries=-1)(
+            Worker
+        )
+        # Held for the backend's life: a restarted actor is built again from them (Ray
+        # cannot restart an actor whose constructor arguments have left the object store).
+        self._init_refs = (ray.put(factory), ray.put(supervisor))
+        self._actors = [actor.remote(*self._init_refs) for _ in range(self.workers)]
+
+    def worker_pids(self) -> list[int]:
+        ray = _ray()
+        return ray.get([a.pid.remote() for a in self._actors])
+
+    def _run(self, chunks):
+        ray = _ray()
+        lost = (
+            "the Ray cluster lost the rollout workers ({}); finished work is kept: resume the "
+            "experiment (dartil reproduce ... --resume) once the cluster is back"
+        )
+        if not ray.is_initialized():
+            raise CollectionError(lost.format("Ray is no longer running in this process"))
+        try:
+            # The learner goes into the object store once per call, shared by every chunk.
+            learner = chunks[0].learner
+            learner_ref = None if learner is None else ray.put(learner)
+            refs = [
+                actor.collect.remote(chunk.with_learner(None), learner_ref)
+                for actor, chunk in zip(self._actors, chunks, strict=False)
+            ]
+            return ray.get(refs)  # one get for all chunks
+        except ray.exceptions.RayTaskError as error:
+            raise error.as_instanceof_cause() from None  # e.g. a RolloutError from a worker
+        except Exception as error:  # dead actors, a lost head node, a failed submission
+            raise CollectionError(lost.format(f"{type(error).__name__}: {error}")) from error
+
+    def close(self) -> None:
+        ray = _ray()
+        if ray.is_initialized():  # (a lost cluster has nothing left to release)
+            for actor in self._actors:
+                ray.kill(actor)
+        self._actors, self._init_refs = [], ()

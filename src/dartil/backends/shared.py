@@ -1,0 +1,129 @@
+"""Frames from worker processes to the driver through shared memory, not a pipe.
+
+Frames are most of a batch. A worker copies its batch's observations (from 1 MiB up) into
+shared memory with one memcpy: into the slot the driver keeps for its chunk, reused across
+calls and so already mapped, or into a new block when the slot is too small (the driver
+then grows the slot for the next call). The driver reads them in place
+(:meth:`Transport.receive`), and frees what it borrowed once the batch is merged
+(:meth:`Transport.release`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from multiprocessing import resource_tracker, shared_memory
+
+import numpy as np
+
+from dartil.rollout import RolloutBatch
+
+__all__ = ["SHARED_MINIMUM", "SharedArray", "Transport", "share"]
+
+#: Observation arrays from this many bytes up travel through shared memory.
+SHARED_MINIMUM = 1 << 20
+
+_ATTACHED: dict[str, shared_memory.SharedMemory] = {}  # a worker's view of the driver's slots
+
+
+def _attach(name: str) -> shared_memory.SharedMemory:
+    """Attach to a block the driver owns (and will unlink), once per process.
+
+    The forkserver's workers share the driver's resource tracker, which already holds
+    the block: attaching adds nothing there, and the driver's unlink removes it.
+    """
+    if name not in _ATTACHED:
+        while len(_ATTACHED) >= 4:  # slots the driver has since replaced: let them go
+            _ATTACHED.pop(next(iter(_ATTACHED))).close()
+        _ATTACHED[name] = shared_memory.SharedMemory(name=name)
+    return _ATTACHED[name]
+
+
+@dataclass(frozen=True)
+class SharedArray:
+    """A numpy array a worker left in shared memory: in the driver's slot, or a new block."""
+
+    name: str
+    shape: tuple[int, ...]
+    dtype: str
+    in_slot: bool
+
+    @property
+    def nbytes(self) -> int:
+        return int(np.prod(self.shape)) * np.dtype(self.dtype).itemsize
+
+
+def share(array: np.ndarray, slot: tuple[str, int] | None) -> SharedArray:
+    """Copy ``array`` into the driver's slot if it fits, else into a new block."""
+    if slot is not None and array.nbytes <= slot[1]:
+        block, in_slot = _attach(slot[0]), True
+    else:
+        block = shared_memory.SharedMemory(create=True, size=max(array.nbytes, 1))
+        resource_tracker.unregister(block._name, "shared_memory")  # the driver unlinks it
+        in_slot = False
+    np.ndarray(array.shape, array.dtype, buffer=block.buf)[...] = array
+    shared = SharedArray(block.name, array.shape, array.dtype.str, in_slot)
+    if not in_slot:
+        block.close()
+    return shared
+
+
+def send(batch: RolloutBatch, slot: tuple[str, int] | None) -> RolloutBatch:
+    """A worker's batch ready to return: large frames moved into shared memory."""
+    if batch.observations is not None and batch.observations.nbytes >= SHARED_MINIMUM:
+        batch.observations = share(batch.observations, slot)
+    return batch
+
+
+class Transport:
+    """The driver's side: a slot per chunk, and the blocks one call borrowed."""
+
+    def __init__(self) -> None:
+        self._slots: dict[int, shared_memory.SharedMemory] = {}
+        self._blocks: list[shared_memory.SharedMemory] = []  # one call's overflow blocks
+        self._lent: list[np.ndarray] = []
+
+    def slot(self, chunk: int) -> tuple[str, int] | None:
+        """(name, size) of chunk's slot, for the worker (None before its first frames)."""
+        block = self._slots.get(chunk)
+        return None if block is None else (block.name, block.size)
+
+    def receive(self, chunk: int, batch: RolloutBatch) -> RolloutBatch:
+        """``batch`` with its observations read in place from shared memory."""
+        shared = batch.observations
+        if isinstance(shared, SharedArray):
+            if shared.in_slot:
+                block = self._slots[chunk]
+            else:
+                block = shared_memory.SharedMemory(name=shared.name)
+                self._blocks.append(block)  # freed after the merge
+            batch.observations = np.ndarray(shared.shape, np.dtype(shared.dtype), block.buf)
+            self._lent.append(batch.observations)
+            if not shared.in_slot:  # grow the slot for the next call, with headroom
+                self._grow(chunk, shared.nbytes * 5 // 4)
+        return batch
+
+    def _grow(self, chunk: int, size: int) -> None:
+        old = self._slots.pop(chunk, None)
+        if old is not None:
+            self._blocks.append(old)  # a view may still point into it: freed after merge
+        self._slots[chunk] = shared_memory.SharedMemory(create=True, size=size)
+
+    def lent(self, array: np.ndarray | None) -> bool:
+        """Whether ``array`` is one of this call's views into shared memory."""
+        return any(array is view for view in self._lent)
+
+    def release(self, batches: list[RolloutBatch]) -> None:
+        """Free what this call borrowed; ``batches`` drop their views first."""
+        for batch in batches:
+            if self.lent(batch.observations):
+                batch.observations = None
+        self._lent = []
+        for block in self._blocks:
+            block.close()
+            block.unlink()
+        self._blocks = []
+
+    def close(self) -> None:
+        self._blocks += self._slots.values()
+        self._slots = {}
+        self.release([])

@@ -1,0 +1,127 @@
+"""The domains experiments run on, each with everything the runner, ``compare``, the
+theory plot and the command line need to know about it.
+
+A :class:`Domain` says how to make one environment's setting (the env maker and its
+supervisor) from an environment index and the spec's env options, how many environments
+(or trials) and evaluation rollouts each scale uses, what an environment is called
+(Grid-World layouts, or trials of the algorithm), whether a run's frames go to disk, and
+which noise level its tables show. The success rule lives with the env: an env with a
+``success_return`` attribute (dartil's LunarLander sets 200) gets a success rate.
+
+=========  ======================================  ===================  ==============
+domain     one environment                         supervisor           noise column
+=========  ======================================  ===================  ==============
+gridworld  the Grid World of ``layout_seed = e``   value iteration      epsilon
+driving    trial e (its own root seed)             the planner          epsilon
+lunar      trial e (its own root seed)             Gymnasium heuristic  noise_trace
+=========  ======================================  ===================  ==============
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import partial
+from typing import Any
+
+import gymnasium as gym
+
+__all__ = ["DOMAINS", "GRIDWORLD_ID", "Domain", "Scale", "Setting", "domain"]
+
+#: The Gymnasium id of the paper's Grid World.
+GRIDWORLD_ID = "dartil/GridWorld-v0"
+
+
+@dataclass(frozen=True)
+class Scale:
+    """How many environments and evaluation rollouts a run uses."""
+
+    environments: int
+    eval_rollouts: int
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One environment of a domain: a picklable env maker and the supervisor of that env."""
+
+    make_env: Callable[[], gym.Env]
+    supervisor: Any
+
+
+@dataclass(frozen=True)
+class Domain:
+    """A simulator and its supervisor, as experiments use it.
+
+    Attributes:
+        name: the key in :data:`DOMAINS` (a spec's ``domain``).
+        build: ``build(environment, **env_options) -> Setting``.
+        scales: per scale name, its :class:`Scale`.
+        units: what ``environments`` counts: ``"environments"`` or ``"trials"``.
+        frames_on_disk: whether a running cell keeps its aggregate's observations in files.
+        shares_setting: whether the cells of one environment run in one task, the
+            supervisor built once (the Grid World's value iteration).
+        noise_column: the noise level the printed tables show.
+    """
+
+    name: str
+    build: Callable[..., Setting]
+    scales: dict[str, Scale]
+    units: str = "trials"
+    frames_on_disk: bool = False
+    shares_setting: bool = False
+    noise_column: str = "epsilon"
+
+    def setting(self, environment: int, **env_options: Any) -> Setting:
+        """The env maker and supervisor of ``environment`` (a layout or a trial)."""
+        return self.build(environment, **env_options)
+
+
+def _gridworld(environment: int, **env_options) -> Setting:
+    from dartil.supervisors import TabularSupervisor
+
+    make_env = partial(gym.make, GRIDWORLD_ID, layout_seed=int(environment), **env_options)
+    return Setting(make_env, TabularSupervisor.from_env(make_env()))
+
+
+def _driving(environment: int, **env_options) -> Setting:
+    from dartil.envs.driving import PlannerSupervisor
+
+    return Setting(partial(gym.make, "dartil/Driving-v0", **env_options), PlannerSupervisor())
+
+
+def _lunar(environment: int, **env_options) -> Setting:
+    from dartil.envs.lunar import HeuristicSupervisor, make_lunar
+
+    return Setting(partial(make_lunar, **env_options), HeuristicSupervisor())
+
+
+#: The simulators a spec can run on: the paper's two, and Gymnasium's continuous
+#: LunarLander with its heuristic supervisor (:mod:`dartil.envs.lunar`).
+DOMAINS: dict[str, Domain] = {
+    "gridworld": Domain(
+        "gridworld",
+        _gridworld,
+        {"quick": Scale(environments=4, eval_rollouts=10), "paper": Scale(50, 20)},
+        units="environments",
+        shares_setting=True,
+    ),
+    "driving": Domain(
+        "driving",
+        _driving,
+        {"quick": Scale(environments=5, eval_rollouts=10), "paper": Scale(20, 20)},
+        frames_on_disk=True,
+    ),
+    "lunar": Domain(
+        "lunar",
+        _lunar,
+        {"quick": Scale(environments=4, eval_rollouts=10), "paper": Scale(20, 20)},
+        noise_column="noise_trace",
+    ),
+}
+
+
+def domain(name: str) -> Domain:
+    """The domain called ``name``, or a ValueError listing the known ones."""
+    if name not in DOMAINS:
+        raise ValueError(f"domain must be one of {sorted(DOMAINS)}, got {name!r}")
+    return DOMAINS[name]

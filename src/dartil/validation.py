@@ -1,0 +1,61 @@
+"""The one home of dartil's argument checks: each names the parameter and the bad value.
+
+Every public entry point (``train``, the methods, the envs, the specs, the backends, the
+learners) checks its arguments with these, so a bad value fails at once with the same
+kind of message wherever it is given: ``"batch_size must be a positive integer, got 0"``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+__all__ = ["count", "optional_count", "positive_int", "probability"]
+
+
+def count(name: str, value: Any, minimum: int = 1) -> int:
+    """``value`` as an int >= ``minimum``, or a ValueError naming ``name`` and the value.
+
+    Booleans and floats are refused even when they equal an integer (``True``, ``3.0``).
+    """
+    if not _is_count(value, minimum):
+        raise ValueError(f"{name} must be {_kind(minimum)}, got {value!r}")
+    return int(value)
+
+
+def _is_count(value: Any, minimum: int) -> bool:
+    return not isinstance(value, bool) and isinstance(value, int | np.integer) and value >= minimum
+
+
+def _kind(minimum: int) -> str:
+    return {1: "a positive integer", 0: "a non-negative integer"}.get(
+        minimum, f"an integer >= {minimum}"
+    )
+
+
+def positive_int(name: str, value: Any) -> int:
+    """``value`` as a positive int, or a ValueError naming ``name``."""
+    return count(name, value, 1)
+
+
+def optional_count(name: str, value: Any, minimum: int = 1) -> int | None:
+    """Like :func:`count`, with None passing through (a default chosen later)."""
+    if value is None:
+        return None
+    if not _is_count(value, minimum):
+        raise ValueError(
+            f"{name} must be {_kind(minimum)}, got {value!r} (or None for the default)"
+        )
+    return int(value)
+
+
+def probability(name: str, value: Any) -> float:
+    """``value`` as a float in [0, 1], or an error naming ``name`` and the value."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a number in [0, 1], got {value!r}") from None
+    if not 0.0 <= number <= 1.0:
+        raise ValueError(f"{name} must be in [0, 1], got {value!r}")
+    return number
