@@ -88,3 +88,59 @@ def test_pickles_with_its_weights():
     model = CNNClassifier(epochs=2, random_state=0).fit(X, y)
     copy = pickle.loads(pickle.dumps(model))
     np.testing.assert_array_equal(copy.predict(X), model.predict(X))
+
+
+def test_bf16_computes_the_same_network_within_its_precision():
+    X, y = _tiny(n=60)
+    model = CNNClassifier(epochs=3, random_state=0, device="cpu").fit(X, y)
+    exact = model._logits(X)
+    model.precision = "bf16"
+    fast = model._logits(X)
+    # bf16 keeps 8 bits of mantissa: errors of about 2^-8 of the values summed.
+    scale = float(exact.abs().max())
+    assert float((fast - exact).abs().max()) < 0.05 * scale + 1e-3
+    assert np.mean(model.predict(X) == CNNClassifier.predict(model, X)) == 1.0
+    # Still independent of which rows are predicted together.
+    np.testing.assert_array_equal(model._logits(X[:7]).numpy(), fast[:7].numpy())
+
+
+def test_bf16_fits_deterministically_and_learns():
+    X, y = _tiny()
+    a = CNNClassifier(epochs=60, learning_rate=0.01, random_state=0, precision="bf16").fit(X, y)
+    b = CNNClassifier(epochs=60, learning_rate=0.01, random_state=0, precision="bf16").fit(X, y)
+    for p, q in zip(a.network_.parameters(), b.network_.parameters(), strict=True):
+        assert p.dtype == torch.float32 and torch.equal(p, q)  # master weights stay fp32
+    assert np.mean(a.predict(X) == y) > 0.9
+    with pytest.raises(ValueError, match="precision must be one of"):
+        CNNClassifier(precision="fp8").fit(X, y)
+
+
+def test_warm_start_continues_from_the_previous_fit():
+    from dartil.learners import fit_learner
+
+    X, y = _tiny()
+    frozen = CNNClassifier(epochs=1, learning_rate=0.0, momentum=0.0, warm_start=True)
+    first = fit_learner(frozen, X, y, random_state=1)
+    second = fit_learner(frozen, X, y, random_state=2, previous=first)
+    # With a zero learning rate a warm fit keeps the previous weights exactly...
+    for p, q in zip(first.network_.parameters(), second.network_.parameters(), strict=True):
+        assert torch.equal(p, q)
+    assert second is not first  # (a copy: the previous learner is left as it was)
+    # ...where a cold one starts from fresh random weights.
+    cold = fit_learner(frozen.set_params(warm_start=False), X, y, 2, previous=first)
+    assert not torch.equal(cold.network_[0].weight, first.network_[0].weight)
+    # New classes cannot continue: the output layer is rebuilt.
+    other = fit_learner(frozen.set_params(warm_start=True), X, (y == 2).astype(int), 3, first)
+    assert other.network_[-1].out_features == 2
+
+
+def test_early_stopping_stops_and_keeps_the_best_epoch():
+    X, y = _tiny(n=80)
+    model = CNNClassifier(
+        epochs=50, learning_rate=0.05, random_state=0, early_stopping=True, n_iter_no_change=2
+    ).fit(X, y)  # random labels: the held-out loss soon stops falling
+    assert 2 < model.n_epochs_ < 50
+    full = CNNClassifier(epochs=5, random_state=0).fit(X, y)
+    assert full.n_epochs_ == 5
+    with pytest.raises(ValueError, match="validation_fraction must be in"):
+        CNNClassifier(early_stopping=True, validation_fraction=1.5).fit(X, y)

@@ -116,10 +116,10 @@ def _add_reproduce(commands) -> None:
     reproduce = commands.add_parser(
         "reproduce",
         help="reproduce a figure of the paper (fig1, fig2, fig4, fig5), the continuous-action "
-        "experiment (lunar), or all",
+        "experiment (lunar), the ablation of the authors' settings, or all",
     )
     reproduce.add_argument(
-        "figure", help="fig1, fig2, fig4, fig5, lunar, all, or a spec file (JSON)"
+        "figure", help="fig1, fig2, fig4, fig5, lunar, ablation, all, or a spec file (JSON)"
     )
     reproduce.add_argument(
         "--scale",
@@ -129,6 +129,12 @@ def _add_reproduce(commands) -> None:
     reproduce.add_argument("--out", default="runs", help="output root (default ./runs)")
     reproduce.add_argument("--jobs", type=_positive, default=1, help="local worker processes")
     reproduce.add_argument("--resume", action="store_true", help="finish an interrupted run")
+    reproduce.add_argument(
+        "--protocol",
+        choices=("paper", "authors"),
+        default="paper",
+        help="Grid-World figures: the paper's text (default) or the authors' code's settings",
+    )
     reproduce.add_argument(
         "--dagger-beta-grid",
         action="store_true",
@@ -277,10 +283,12 @@ def _figure_specs(args: argparse.Namespace) -> list:
         return [spec.at_scale(args.scale) if args.scale else spec]
     scale = args.scale or "quick"
     names = sorted(FIGURES) if args.figure == "all" else [args.figure]
+    if args.figure == "all" and args.protocol != "paper":
+        names = ["fig1", "fig2", "fig5"]  # the figures the authors' protocol applies to
     specs = []
     for name in names:
         options = {"dagger_beta_grid": True} if name == "fig1" and args.dagger_beta_grid else {}
-        specs.append(figure_spec(name, scale, **options))
+        specs.append(figure_spec(name, scale, protocol=args.protocol, **options))
     return specs
 
 
@@ -289,55 +297,96 @@ def _update_bar(bar, task, done: int, total: int) -> None:
 
 
 def _reproduce(args: argparse.Namespace, console: Console) -> int:
+    for spec in _figure_specs(args):
+        _reproduce_one(spec, args, console)
+    return 0
+
+
+def _reproduce_one(spec, args: argparse.Namespace, console: Console) -> None:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
-    from dartil.experiments.claims import claims
-    from dartil.experiments.domains import DOMAINS
-    from dartil.experiments.plots import final_summary, plot_figure
+    from dartil.experiments.plots import plot_figure
     from dartil.experiments.runner import run_figure
     from dartil.experiments.specs import FIGURES
 
-    for spec in _figure_specs(args):
-        name = spec.name
-        start = time.perf_counter()
-        columns = ("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn())
-        with Progress(*columns, TimeRemainingColumn(), console=console, transient=True) as bar:
-            task = bar.add_task(f"{name} cells", total=None)
-            frame = run_figure(
-                spec,
-                args.out,
-                jobs=args.jobs,
-                resume=args.resume,
-                scale=args.scale or ("quick" if spec.name in FIGURES else "custom"),
-                on_progress=partial(_update_bar, bar, task),
-                backend=_backend(args),
-            )
-        noise = DOMAINS[spec.domain].noise_column
-        for metric in spec.metrics:
-            summary = final_summary(frame, metric).set_index("method")
-            summary = summary.rename(columns={"mean": metric})
-            for panel in spec.panels:
-                _print_frame(
-                    console,
-                    summary[summary["panel"] == panel.name],
-                    f"{spec.title}: {panel.name}, {spec.label_of(metric).lower()} at the last "
-                    f"iteration, {spec.environments} {spec.units}",
-                    ("x", metric, "sem", "surrogate_loss_rate", noise),
-                )
-        found = claims(frame, spec)
-        if found:
-            table = Table(title=f"{name}: the paper's claims against this run")
-            for column in ("claim", "paper", "measured"):
-                table.add_column(column)
-            for claim in found:
-                table.add_row(claim.claim, claim.paper, claim.measured)
-            console.print(table)
-        paths = plot_figure(frame, spec, Path(args.out) / name / name)
-        console.print(
-            f"{name}: {len(frame)} rows in {time.perf_counter() - start:.1f} s; "
-            f"table {Path(args.out) / name / 'results.csv'}; plot {paths[0]}"
+    start = time.perf_counter()
+    columns = ("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn())
+    with Progress(*columns, TimeRemainingColumn(), console=console, transient=True) as bar:
+        task = bar.add_task(f"{spec.run_name} cells", total=None)
+        frame = run_figure(
+            spec,
+            args.out,
+            jobs=args.jobs,
+            resume=args.resume,
+            scale=args.scale or ("quick" if spec.name in FIGURES else "custom"),
+            on_progress=partial(_update_bar, bar, task),
+            backend=_backend(args),
         )
-    return 0
+    if spec.name == "ablation":
+        _print_ablation(console, frame, spec)
+    else:
+        _print_summaries(console, frame, spec)
+    _print_claims(console, frame, spec)
+    directory = Path(args.out) / spec.run_name
+    paths = plot_figure(frame, spec, directory / spec.name)
+    console.print(
+        f"{spec.run_name}: {len(frame)} rows in {time.perf_counter() - start:.1f} s; "
+        f"table {directory / 'results.csv'}; plot {paths[0]}"
+    )
+
+
+def _print_summaries(console: Console, frame, spec) -> None:
+    """Per metric and panel, every line's last iteration."""
+    from dartil.experiments.domains import DOMAINS
+    from dartil.experiments.plots import final_summary
+
+    noise = DOMAINS[spec.domain].noise_column
+    for metric in spec.metrics:
+        summary = final_summary(frame, metric).set_index("method")
+        summary = summary.rename(columns={"mean": metric})
+        for panel in spec.panels:
+            _print_frame(
+                console,
+                summary[summary["panel"] == panel.name],
+                f"{spec.title}: {panel.name}, {spec.label_of(metric).lower()} at the last "
+                f"iteration, {spec.environments} {spec.units}",
+                ("x", metric, "sem", "surrogate_loss_rate", noise),
+            )
+
+
+def _print_ablation(console: Console, frame, spec) -> None:
+    from dartil.experiments.ablation import ablation_table
+
+    table = ablation_table(frame, spec)
+    grid = Table(title=f"{spec.title}: normalised reward at the last iteration (change)")
+    grid.add_column("variant")
+    lines = list(dict.fromkeys(table["line"]))
+    for line in lines:
+        grid.add_column(line, justify="right")
+    for variant, rows in table.groupby("variant", sort=False):
+        cells = rows.set_index("line")
+        grid.add_row(
+            variant,
+            *(
+                f"{cells.loc[line, 'normalized_reward']:.2f} +- {cells.loc[line, 'sem']:.2f} "
+                f"({cells.loc[line, 'change']:+.2f})"
+                for line in lines
+            ),
+        )
+    console.print(grid)
+
+
+def _print_claims(console: Console, frame, spec) -> None:
+    from dartil.experiments.claims import claims
+
+    found = claims(frame, spec)
+    if found:
+        table = Table(title=f"{spec.run_name}: the paper's claims against this run")
+        for column in ("claim", "paper", "measured"):
+            table.add_column(column)
+        for claim in found:
+            table.add_row(claim.claim, claim.paper, claim.measured)
+        console.print(table)
 
 
 def _train(args: argparse.Namespace, console: Console) -> int:

@@ -142,11 +142,13 @@ def value_iteration(
     gamma: float = 0.99,
     tolerance: float = 1e-10,
     max_iterations: int = 100_000,
+    floor: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Discounted value iteration on the exact model.
 
     Iterates the Bellman optimality backup ``V <- max_a Q(V)`` until the largest change is
     below ``tolerance`` (then the greedy policy is optimal for the discounted problem).
+    With ``floor``, ``V <- max(floor, max_a Q(V))`` (the authors' code floored at 0).
 
     Returns:
         ``(values, q_values)``: ``V*`` of shape ``(S,)`` and ``Q*`` of shape ``(S, A)``.
@@ -157,6 +159,8 @@ def value_iteration(
     for _ in range(max_iterations):
         q_values = model.backup(values, gamma)
         new_values = q_values.max(axis=1)
+        if floor is not None:
+            new_values = np.maximum(new_values, floor)
         delta = np.abs(new_values - values).max()
         values = new_values
         if delta < tolerance:

@@ -97,7 +97,8 @@ class Behaviour:
     @property
     def levels(self) -> dict[str, float]:
         """The noise levels a record shows: ``epsilon`` and ``noise_trace`` (0 without)."""
-        return {"epsilon": 0.0, "noise_trace": 0.0, **(self.noise.levels if self.noise else {})}
+        levels = {"epsilon": 0.0, "noise_trace": 0.0, "deviation_rate": 0.0}
+        return {**levels, **(self.noise.levels if self.noise else {})}
 
     @property
     def epsilon(self) -> float:
@@ -282,16 +283,23 @@ class FixedNoise(_NoisyMethod):
         covariance: Gaussian noise N(pi*(x), Sigma) for a continuous one: a ``(d, d)``
             matrix, a length-d diagonal, or a number (isotropic, ``v I``). Give one of the
             two; with neither, ``epsilon = 0`` (no noise).
+        law: the eps-greedy law, ``"others"`` (the paper's) or ``"uniform"`` (the
+            authors' code's; see :class:`dartil.noise.EpsilonGreedy`).
     """
 
     epsilon: float | None = None
     covariance: object = field(default=None, compare=False)
+    law: str = "others"
     noise: Noise = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        _one_family("FixedNoise", {"epsilon": self.epsilon}, {"covariance": self.covariance})
+        _one_family(
+            "FixedNoise",
+            {"epsilon": self.epsilon, "law": None if self.law == "others" else self.law},
+            {"covariance": self.covariance},
+        )
         if self.covariance is None:
-            noise = EpsilonGreedy(0.0 if self.epsilon is None else self.epsilon)
+            noise = EpsilonGreedy(0.0 if self.epsilon is None else self.epsilon, law=self.law)
             object.__setattr__(self, "epsilon", noise.epsilon)
         else:
             noise = Gaussian(self.covariance)
@@ -339,7 +347,15 @@ class DART(_NoisyMethod):
     Args:
         epsilon0: eps_0, in [0, 1] (discrete actions; default 0.5).
         estimation_rollouts: C, the rollouts per estimate (5 in Sec. 6.1, 10 in
-            Sec. 6.2); they are extra supervisor queries, counted in ``extra_rollouts``.
+            Sec. 6.2; the authors' code used 50); they are extra supervisor queries,
+            counted in ``extra_rollouts``.
+        law: the eps-greedy law, ``"others"`` (the paper's) or ``"uniform"`` (the
+            authors' code's).
+        update: ``"closed-form"`` (eps = J_hat / T, the paper's) or ``"grid"`` (the grid
+            point maximising the sample estimate of the bound, the authors' code's).
+        grid, grid_statistic: the grid search's points (a number n for
+            ``linspace(0, 1, n)``, the authors' 10, or the points) and ``"mean"`` or
+            ``"worst"`` (see :class:`dartil.noise.EpsilonGreedy`).
         covariance0: Sigma_0 (continuous actions): a matrix, diagonal, or number.
         trace_budget: alpha (continuous actions), or None to use the estimate as it is.
         isotropic: use a multiple of the identity with the estimate's trace.
@@ -350,15 +366,24 @@ class DART(_NoisyMethod):
     covariance0: object = field(default=None, compare=False)
     trace_budget: float | None = None
     isotropic: bool = False
+    law: str = "others"
+    update: str = "closed-form"
+    grid: Any = 10
+    grid_statistic: str = "mean"
     noise: Noise | None = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.epsilon0 is not None:
             probability("epsilon0", self.epsilon0)
         positive_int("estimation_rollouts", self.estimation_rollouts)
+        object.__setattr__(self, "grid", self._eps_noise(0.0).grid)  # validated, as points
         _one_family(
             "DART",
-            {"epsilon0": self.epsilon0},
+            {
+                "epsilon0": self.epsilon0,
+                "law": None if self.law == "others" else self.law,
+                "update": None if self.update == "closed-form" else self.update,
+            },
             {
                 "covariance0": self.covariance0,
                 "trace_budget": self.trace_budget,
@@ -378,7 +403,10 @@ class DART(_NoisyMethod):
             )
         if self.epsilon0 is None and space is None:
             return None
-        return EpsilonGreedy(0.5 if self.epsilon0 is None else self.epsilon0)
+        return self._eps_noise(0.5 if self.epsilon0 is None else self.epsilon0)
+
+    def _eps_noise(self, epsilon: float) -> EpsilonGreedy:
+        return EpsilonGreedy(epsilon, self.law, self.update, self.grid, self.grid_statistic)
 
     @property
     def _gaussian_asked(self) -> bool:
@@ -406,7 +434,7 @@ class DART(_NoisyMethod):
         return Behaviour(beta=0.0)
 
     def behaviour(self, iteration, estimate) -> Behaviour:
-        noise = self.noise if self.noise is not None else EpsilonGreedy(0.5)
+        noise = self.noise if self.noise is not None else self._eps_noise(0.5)
         if iteration <= 1 or estimate is None:
             return Behaviour(beta=1.0, noise=noise)
         return Behaviour(beta=1.0, noise=noise.updated(estimate))
@@ -415,9 +443,18 @@ class DART(_NoisyMethod):
     def name(self) -> str:
         if self.continuous:
             return "DART(Gaussian" + (", isotropic" if self.isotropic else "") + ")"
-        if self.epsilon0 is None:
+        options = "".join(
+            f", {text}"
+            for text, on in (
+                ("uniform law", self.law == "uniform"),
+                (f"grid of {len(self.grid)}, {self.grid_statistic} J", self.update == "grid"),
+            )
+            if on
+        )
+        if self.epsilon0 is None and not options:
             return "DART"  # its form is picked from the env's action space
-        return f"DART(eps0={self.epsilon0:g})"
+        eps0 = "" if self.epsilon0 is None else f"eps0={self.epsilon0:g}"
+        return f"DART({eps0}{options})".replace("(, ", "(")
 
 
 #: The methods by the names the command line and the experiment specs use.

@@ -32,6 +32,9 @@ from dartil.validation import probability
 
 __all__ = [
     "FAMILIES",
+    "GRID_STATISTICS",
+    "LAWS",
+    "UPDATES",
     "EpsilonGreedy",
     "Gaussian",
     "Noise",
@@ -41,8 +44,10 @@ __all__ = [
     "epsilon_greedy",
     "gaussian",
     "gaussian_perturb",
+    "grid_epsilon",
     "noise_free",
     "perturb",
+    "perturb_uniform",
     "validate_covariance",
     "validate_epsilon",
 ]
@@ -84,24 +89,52 @@ def perturb(
     )
 
 
+def perturb_uniform(
+    intended: np.ndarray, epsilon: float | np.ndarray, uniforms: np.ndarray, choices: np.ndarray
+) -> np.ndarray:
+    """The authors' eps-greedy law from pre-drawn randomness: where ``uniform < epsilon``
+    the action becomes ``choice``, uniform over all K actions (the intended one included),
+    so the action actually changes with probability ``epsilon (K - 1) / K``."""
+    intended = np.asarray(intended)
+    return np.where(np.asarray(uniforms) < epsilon, choices, intended).astype(
+        intended.dtype, copy=False
+    )
+
+
+#: The eps-greedy laws: "others" (the paper's text, Sec. 5.1: each of the K - 1 other
+#: actions w.p. eps / (K - 1)) and "uniform" (the authors' code: w.p. eps an action drawn
+#: uniformly from all K, the intended one included).
+LAWS = ("others", "uniform")
+
+
+def _validate_law(law: str) -> str:
+    if law not in LAWS:
+        raise ValueError(f"law must be one of {LAWS}, got {law!r}")
+    return law
+
+
 def epsilon_greedy(
     intended: int | np.ndarray,
     epsilon: float,
     n_actions: int,
     rng: np.random.Generator,
+    law: str = "others",
 ) -> int | np.ndarray:
     """Sample the epsilon-greedy supervisor's executed action(s) (Sec. 5.1).
 
     Args:
         intended: the supervisor's intended action, a scalar or an array of them.
-        epsilon: probability of executing some other action, in [0, 1].
+        epsilon: the noise level, in [0, 1].
         n_actions: K, the number of discrete actions.
         rng: the random generator to draw from.
+        law: ``"others"`` (the paper: w.p. eps one of the K - 1 other actions, uniformly)
+            or ``"uniform"`` (the authors' code: w.p. eps a uniform draw from all K).
 
     Returns:
         The executed action(s), the same shape as ``intended`` (a Python int for a scalar).
     """
     epsilon = validate_epsilon(epsilon)
+    law = _validate_law(law)
     n_actions = _validate_n_actions(n_actions)
     actions = np.asarray(intended)
     if not np.issubdtype(actions.dtype, np.integer):
@@ -110,8 +143,13 @@ def epsilon_greedy(
         bad = actions[(actions < 0) | (actions >= n_actions)].ravel()[0]
         raise ValueError(f"intended actions must be in [0, {n_actions}), got {bad}")
     uniforms = rng.random(actions.shape)
-    offsets = rng.integers(1, n_actions, size=actions.shape)
-    executed = perturb(actions, epsilon, n_actions, uniforms, offsets)
+    if law == "uniform":
+        executed = perturb_uniform(
+            actions, epsilon, uniforms, rng.integers(0, n_actions, actions.shape)
+        )
+    else:
+        offsets = rng.integers(1, n_actions, size=actions.shape)
+        executed = perturb(actions, epsilon, n_actions, uniforms, offsets)
     return int(executed) if executed.ndim == 0 else executed
 
 
@@ -389,16 +427,44 @@ class Noise(ABC):
     space_kind: ClassVar[str]
 
 
+#: DART's eps updates: the closed form eps = J_hat / T (Alg. 2, Eq. 4), or a search of a
+#: grid of eps for the largest sample estimate of the bound (Eq. 3; the authors' code).
+UPDATES = ("closed-form", "grid")
+#: What the grid search puts in the bound: each rollout's J (the mean of d_eps over them,
+#: the sample estimate of Eq. 3) or the worst rollout's J alone (the authors'
+#: Optimize_Eps.py).
+GRID_STATISTICS = ("mean", "worst")
+
+
 @dataclass(frozen=True)
 class EpsilonGreedy(Noise):
     """Sec. 5.1's eps-greedy supervisor on a ``Discrete(K)`` action space.
 
-    The intended action is kept w.p. ``1 - epsilon``, else replaced by one of the K - 1
-    others, uniformly (:func:`perturb`). DART's update is ``eps <- min(J_hat / T,
-    (K - 1) / K)`` (Alg. 2; Eq. 4): noise never needs to exceed uniform randomness.
+    Args:
+        epsilon: the noise level in [0, 1].
+        law: ``"others"`` (the paper; the default): the intended action is kept w.p.
+            ``1 - epsilon``, else replaced by one of the K - 1 others, uniformly
+            (:func:`perturb`). ``"uniform"`` (the authors' code): w.p. ``epsilon`` an
+            action drawn uniformly from all K, so it deviates w.p. ``epsilon (K - 1) / K``
+            (:attr:`deviation_rate`).
+        update: DART's update. ``"closed-form"``: ``eps <- min(J_hat / T, ceiling)``
+            (Alg. 2; Eq. 4), with ceiling (K - 1) / K for the paper's law (uniform
+            randomness) and 1 for the uniform law. ``"grid"``: the point of ``grid`` that
+            maximises the sample estimate of the bound's d_eps (Eq. 3, the paper's
+            per-step probabilities eps / (K - 1) and 1 - eps, as the authors' code
+            computes it whatever its law), over each rollout's J (``grid_statistic=
+            "mean"``) or the worst rollout's (``"worst"``, the authors'); ties go to the
+            smallest eps.
+        grid: the grid's points: a number n for ``linspace(0, 1, n)`` (the authors': 10),
+            or the points themselves.
+        grid_statistic: ``"mean"`` or ``"worst"``.
     """
 
     epsilon: float = 0.0
+    law: str = "others"
+    update: str = "closed-form"
+    grid: Any = 10
+    grid_statistic: str = "mean"
     n_actions: int | None = field(default=None, compare=False)
     space: gym.Space | None = field(default=None, compare=False, repr=False)
 
@@ -408,18 +474,37 @@ class EpsilonGreedy(Noise):
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "epsilon", validate_epsilon(self.epsilon))
+        _validate_law(self.law)
+        if self.update not in UPDATES:
+            raise ValueError(f"update must be one of {UPDATES}, got {self.update!r}")
+        if self.grid_statistic not in GRID_STATISTICS:
+            raise ValueError(
+                f"grid_statistic must be one of {GRID_STATISTICS}, got {self.grid_statistic!r}"
+            )
+        object.__setattr__(self, "grid", _grid_points(self.grid))
 
     def _bind(self, space: gym.spaces.Discrete) -> EpsilonGreedy:
         if space.start != 0:
             raise ValueError(f"a Discrete action space must start at 0, got {space}")
-        return EpsilonGreedy(self.epsilon, int(space.n), space)
+        return dataclasses.replace(self, n_actions=int(space.n), space=space)
 
     def draw(self, rng, horizon):
         uniforms = rng.random(horizon)
+        if self.law == "uniform":
+            return uniforms, rng.integers(0, self.n_actions, horizon)
         return uniforms, rng.integers(1, max(self.n_actions, 2), horizon)
 
     def apply(self, intended, uniforms, offsets):
+        if self.law == "uniform":
+            return perturb_uniform(intended, self.epsilon, uniforms, offsets)
         return perturb(intended, self.epsilon, self.n_actions, uniforms, offsets)
+
+    @property
+    def deviation_rate(self) -> float:
+        """The probability that the executed action differs from the intended one."""
+        if self.law == "uniform":
+            return self.epsilon * (self.n_actions - 1) / self.n_actions
+        return self.epsilon
 
     def check(self, actions, n_active, who, episodes):
         array = np.asarray(actions)
@@ -453,16 +538,65 @@ class EpsilonGreedy(Noise):
         return _Disagreements(n_episodes)
 
     def updated(self, estimate):
-        ceiling = (self.n_actions - 1) / self.n_actions
-        return EpsilonGreedy(min(estimate.j_hat / estimate.horizon, ceiling), *self._bound)
-
-    @property
-    def _bound(self) -> tuple:
-        return self.n_actions, self.space
+        if self.update == "grid":
+            epsilon = grid_epsilon(estimate, self.n_actions, self.grid, self.grid_statistic)
+        else:
+            ceiling = 1.0 if self.law == "uniform" else (self.n_actions - 1) / self.n_actions
+            epsilon = min(estimate.j_hat / estimate.horizon, ceiling)
+        return dataclasses.replace(self, epsilon=epsilon)
 
     action_dtype = property(lambda self: np.dtype(np.int64))
-    levels = property(lambda self: {"epsilon": self.epsilon})
-    label = property(lambda self: f"eps={self.epsilon:g}")
+
+    @property
+    def levels(self) -> dict[str, float]:
+        deviation = self.deviation_rate if self.n_actions else self.epsilon
+        return {"epsilon": self.epsilon, "deviation_rate": deviation}
+
+    @property
+    def label(self) -> str:
+        return f"eps={self.epsilon:g}" + (", uniform law" if self.law == "uniform" else "")
+
+
+def _grid_points(grid: Any) -> tuple[float, ...]:
+    """``grid`` as a tuple of points in [0, 1]: n points of linspace(0, 1, n), or as given."""
+    if isinstance(grid, int | np.integer) and not isinstance(grid, bool):
+        if grid < 2:
+            raise ValueError(f"grid must have at least 2 points, got {grid!r}")
+        return tuple(float(e) for e in np.linspace(0.0, 1.0, int(grid)))
+    try:
+        points = tuple(validate_epsilon(e, "grid point") for e in grid)
+    except TypeError:
+        raise TypeError(f"grid must be a number of points or a list of eps, got {grid!r}") from None
+    if not points:
+        raise ValueError("grid must not be empty")
+    return points
+
+
+def grid_epsilon(
+    estimate: SurrogateEstimate, n_actions: int, grid, statistic: str = "mean"
+) -> float:
+    """The point of ``grid`` maximising the sample estimate of d_eps (Eq. 3).
+
+    d_eps(J) = sqrt((eps / (K - 1))^J (1 - eps)^(T - J)): the Bhattacharyya coefficient of
+    a learner rollout with J disagreements under the eps-noisy supervisor. ``"mean"``
+    averages it over the rollouts (each J re-weighted to the horizon, as J_hat is);
+    ``"worst"`` uses the largest J alone. Ties go to the first (smallest) point.
+    """
+    from scipy.special import logsumexp, xlogy
+
+    horizon = float(estimate.horizon)
+    lengths = np.maximum(np.asarray(estimate.lengths, dtype=float), 1.0)
+    losses = horizon * np.asarray(estimate.losses, dtype=float) / lengths
+    if statistic == "worst":
+        losses = losses.max(keepdims=True)
+    points = np.asarray(_grid_points(grid))
+    # log d_eps per (point, rollout); xlogy keeps 0 log 0 = 0 at eps = 0 and eps = 1.
+    log_d = 0.5 * (
+        xlogy(losses[None, :], points[:, None] / (n_actions - 1))
+        + xlogy(horizon - losses[None, :], 1.0 - points[:, None])
+    )
+    objective = logsumexp(log_d, axis=1) - np.log(len(losses))
+    return float(points[int(np.argmax(objective))])
 
 
 @dataclass(frozen=True)
@@ -573,7 +707,9 @@ class Gaussian(Noise):
         """tr(Sigma), recorded as ``noise_trace`` (0 without noise)."""
         if self.covariance is None:
             return {"noise_trace": 0.0}
-        return {"noise_trace": float(np.trace(np.atleast_2d(self.covariance)))}
+        trace = float(np.trace(np.atleast_2d(self.covariance)))
+        # Continuous noise changes the action almost surely (clipping aside).
+        return {"noise_trace": trace, "deviation_rate": 1.0 if trace > 0 else 0.0}
 
     @property
     def label(self) -> str:

@@ -83,6 +83,12 @@ class TabularSupervisor:
     (``env.unwrapped.s``, as Gymnasium's toy-text envs and :class:`dartil.GridWorld` keep
     it), i.e. it uses privileged state, not the observation.
 
+    ``value_iteration="authors"`` is the authors' code's solver instead: values floored at
+    0, a tolerance of 1e-2, and the Stay action wherever no action's value is above 0
+    (their policy keeps Stay unless an action strictly beats 0). It needs an env whose
+    actions include ``"Stay"`` (the Grid World). dartil sweeps synchronously where their
+    code updated in place; both converge to the same fixed point within the tolerance.
+
     Attributes:
         policy: ``(S,)`` the supervisor's action for each state index.
         values: ``(S,)`` the optimal discounted values.
@@ -90,18 +96,53 @@ class TabularSupervisor:
         model: the exact model it was computed on.
     """
 
-    def __init__(self, model: TabularModel, gamma: float = 0.99, tolerance: float = 1e-10):
+    def __init__(
+        self,
+        model: TabularModel,
+        gamma: float = 0.99,
+        tolerance: float = 1e-10,
+        floor: float | None = None,
+        fallback_action: int | None = None,
+    ):
         self.model = model
         self.gamma = gamma
-        self.values, self.q_values = value_iteration(model, gamma=gamma, tolerance=tolerance)
+        self.values, self.q_values = value_iteration(
+            model, gamma=gamma, tolerance=tolerance, floor=floor
+        )
         self.policy = greedy_policy(self.q_values)
+        if fallback_action is not None:
+            # The action where no action's value beats the floor (the authors': Stay).
+            beaten = self.q_values.max(axis=1) > (0.0 if floor is None else floor)
+            self.policy = np.where(beaten, self.policy, fallback_action)
 
     @classmethod
-    def from_env(cls, env: gym.Env | str, gamma: float = 0.99, **env_kwargs: Any):
-        """Value iteration on ``env``'s exact model (an env, or a Gymnasium id to make)."""
+    def from_env(
+        cls,
+        env: gym.Env | str,
+        gamma: float = 0.99,
+        value_iteration: str = "paper",
+        **env_kwargs: Any,
+    ):
+        """Value iteration on ``env``'s exact model (an env, or a Gymnasium id to make).
+
+        ``value_iteration``: ``"paper"`` (to convergence, ties to the lowest action) or
+        ``"authors"`` (see the class docs).
+        """
         if isinstance(env, str):
             env = gym.make(env, **env_kwargs)
-        return cls(tabular_model_of(env), gamma=gamma)
+        if value_iteration == "paper":
+            return cls(tabular_model_of(env), gamma=gamma)
+        if value_iteration != "authors":
+            raise ValueError(
+                f"value_iteration must be 'paper' or 'authors', got {value_iteration!r}"
+            )
+        actions = getattr(env.unwrapped, "action_names", None)
+        if actions is None or "Stay" not in actions:
+            raise ValueError(
+                f"value_iteration='authors' needs an env with a 'Stay' action, not {env!r}"
+            )
+        stay = list(actions).index("Stay")
+        return cls(tabular_model_of(env), gamma, tolerance=1e-2, floor=0.0, fallback_action=stay)
 
     def act(self, observations: np.ndarray, envs: Sequence[gym.Env]) -> np.ndarray:
         states = np.fromiter((env.unwrapped.s for env in envs), dtype=np.int64, count=len(envs))

@@ -69,6 +69,10 @@ class IterationRecord:
         success_rate: the share of evaluation rollouts that count as a success by their
             return (:func:`success_rule`: an env's ``success_return``, 200 for dartil's
             LunarLander); NaN where the env defines no success.
+        deviation_rate: the probability that the supervisor's executed action differs
+            from its intended one when it acts in this iteration: eps for the paper's
+            eps-greedy law, eps (K - 1) / K for the authors' uniform law, 1 for Gaussian
+            noise, 0 without noise.
     """
 
     iteration: int
@@ -85,6 +89,7 @@ class IterationRecord:
     estimated_loss: float = math.nan
     noise_trace: float = 0.0
     success_rate: float = math.nan
+    deviation_rate: float = 0.0
 
 
 @dataclass
@@ -310,7 +315,7 @@ class _Loop:
         # The learner's random_state derives from the root seed and n.
         learner_seed = int(np.random.SeedSequence(self.seed, spawn_key=(n, 9)).generate_state(1)[0])
         self.fitted = fit_learner(
-            self.learner, self.dataset.observations, self.dataset.labels, learner_seed
+            self.learner, self.dataset.observations, self.dataset.labels, learner_seed, self.fitted
         )
         evaluation = self.rollouts(
             n, Purpose.EVALUATE, self.budget.eval_rollouts, Behaviour(beta=0.0), self.fitted
@@ -344,6 +349,7 @@ class _Loop:
             estimated_loss=self.estimate.j_hat if self.estimate is not None else math.nan,
             noise_trace=levels["noise_trace"],
             success_rate=self.task.success(evaluation.returns),
+            deviation_rate=levels["deviation_rate"],
         )
 
 

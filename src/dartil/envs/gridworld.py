@@ -23,6 +23,14 @@ from the start (15 to 35 in the paper's setting: far enough to be a task, near e
 the supervisor reaches it well within T with the slips); then every other cell is a
 penalty state with probability ``penalty_probability`` (0.08), never the start or goal.
 
+The authors' variants (their code, ``jon--lee/grid``; ``dartil reproduce ... --protocol
+authors``). ``layout="authors"``: the start is always (0, 0) and the goal a uniformly
+random other cell; penalties as above. ``slip="authors"``: the executed action's outcome is
+the intended one w.p. ``1 - slip_probability`` (0.8), each of the other four actions'
+outcomes w.p. ``slip_probability / 5`` (0.04; into a wall: stay), and the remaining
+``slip_probability / 5`` stays put: their ``transition_prob`` gives 0.2 / 5 to each
+non-intended adjacent cell and leaves the rest on the current cell.
+
 Initial state. Every episode starts on the layout's start cell: the initial-state
 variance is zero ("low initial-state variance", as in the paper). ``reset(seed=...)``
 seeds only the slips.
@@ -53,6 +61,10 @@ _MOVES = np.array([(-1, 0), (1, 0), (0, 1), (0, -1), (0, 0)], dtype=np.int64)
 
 BLANK, PENALTY, GOAL = 0, 1, 2
 
+#: The variants of the layout rule and of the slip model: the paper's text, the authors' code.
+VARIANTS = ("paper", "authors")
+STAY = ACTIONS.index("Stay")
+
 
 class GridWorld(gym.Env):
     """The paper's 30 x 30 Grid World as a Gymnasium environment (see the module docs).
@@ -61,26 +73,39 @@ class GridWorld(gym.Env):
         size: the side of the square grid.
         layout_seed: seed of the layout (start, goal and penalty states).
         penalty_probability: probability that a cell is a penalty state.
-        slip_probability: probability that one of the other four actions is executed.
+        slip_probability: probability of not landing on the intended outcome (default
+            0.16 for ``slip="paper"``, 0.2 for ``slip="authors"``).
+        layout: ``"paper"`` (the rule above) or ``"authors"`` (start (0, 0), uniform goal).
+        slip: ``"paper"`` (the other adjacent states, uniformly) or ``"authors"``.
         horizon: T, the number of steps of every episode.
         goal_reward, penalty_reward, blank_reward: reward for each step spent on such a cell.
         render_mode: ``"ansi"`` (text) or ``"rgb_array"`` (an image), or None.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["ansi", "rgb_array"], "render_fps": 8}
+    #: The actions' names, by index.
+    action_names: ClassVar[tuple[str, ...]] = ACTIONS
 
     def __init__(
         self,
         size: int = 30,
         layout_seed: int = 0,
         penalty_probability: float = 0.08,
-        slip_probability: float = 0.16,
+        slip_probability: float | None = None,
         horizon: int = 70,
         goal_reward: float = 10.0,
         penalty_reward: float = -10.0,
         blank_reward: float = -0.02,
         render_mode: str | None = None,
+        layout: str = "paper",
+        slip: str = "paper",
     ) -> None:
+        for name, value in (("layout", layout), ("slip", slip)):
+            if value not in VARIANTS:
+                raise ValueError(f"{name} must be one of {VARIANTS}, got {value!r}")
+        self.layout, self.slip = layout, slip
+        if slip_probability is None:
+            slip_probability = 0.2 if slip == "authors" else 0.16
         count("size", size, minimum=2)
         positive_int("horizon", horizon)
         probability("penalty_probability", penalty_probability)
@@ -107,6 +132,11 @@ class GridWorld(gym.Env):
     # -- layout and model -------------------------------------------------------------------
     def _draw_layout(self, rng: np.random.Generator) -> tuple[np.ndarray, tuple, tuple]:
         n = self.size
+        if self.layout == "authors":
+            start = (0, 0)
+            other = int(rng.integers(n * n - 1)) + 1  # any cell but the start, uniformly
+            goal = (other % n, other // n)
+            return self._with_penalties(rng, start, goal)
         start = (int(rng.integers(n)), int(rng.integers(n)))
         xs, ys = np.meshgrid(np.arange(n), np.arange(n), indexing="xy")
         distance = np.abs(xs - start[0]) + np.abs(ys - start[1])
@@ -114,7 +144,10 @@ class GridWorld(gym.Env):
         high = max(low, self.horizon // 2)
         candidates = np.argwhere((distance >= low) & (distance <= high))  # rows of (y, x)
         gy, gx = candidates[rng.integers(len(candidates))]
-        goal = (int(gx), int(gy))
+        return self._with_penalties(rng, start, (int(gx), int(gy)))
+
+    def _with_penalties(self, rng: np.random.Generator, start: tuple, goal: tuple):
+        n = self.size
         cells = np.where(rng.random((n, n)) < self.penalty_probability, PENALTY, BLANK)
         cells[start[1], start[0]] = BLANK
         cells[goal[1], goal[0]] = GOAL
@@ -171,12 +204,8 @@ class GridWorld(gym.Env):
 
     def tabular_model(self) -> TabularModel:
         """The exact model; outcome 0 is the intended cell, outcomes 1.. the slips."""
-        targets, counts = self._slip_targets
-        next_states = np.concatenate([self._outcomes[:, :, None], targets], axis=2)
-        slots = np.arange(targets.shape[2])[None, None, :]
-        slip = np.where(slots < counts[:, :, None], self.slip_probability / counts[:, :, None], 0.0)
-        probabilities = np.concatenate(
-            [np.full((*counts.shape, 1), 1.0 - self.slip_probability), slip], axis=2
+        next_states, probabilities = (
+            self._authors_slips() if self.slip == "authors" else self._paper_slips()
         )
         initial = np.zeros(self.n_states)
         initial[self.state_index(*self.start)] = 1.0
@@ -187,6 +216,32 @@ class GridWorld(gym.Env):
             terminal=np.zeros_like(next_states, dtype=bool),
             initial_distribution=initial,
         )
+
+    def _authors_slips(self) -> tuple[np.ndarray, np.ndarray]:
+        """Outcomes ``(S, 5, 6)``: the intended action's, each other action's, and Stay's."""
+        outcomes = self._outcomes  # (S, 5)
+        n_actions = outcomes.shape[1]
+        others = np.array([[b for b in range(n_actions) if b != a] for a in range(n_actions)])
+        stay = np.broadcast_to(outcomes[:, STAY, None, None], (*outcomes.shape, 1))
+        next_states = np.concatenate([outcomes[:, :, None], outcomes[:, others], stay], axis=2)
+        share = self.slip_probability / n_actions
+        probabilities = np.full(next_states.shape, share)
+        probabilities[:, :, 0] = 1.0 - self.slip_probability
+        return next_states, probabilities
+
+    def _paper_slips(self) -> tuple[np.ndarray, np.ndarray]:
+        targets, counts = self._slip_targets
+        next_states = np.concatenate([self._outcomes[:, :, None], targets], axis=2)
+        slots = np.arange(targets.shape[2])[None, None, :]
+        slip = np.where(slots < counts[:, :, None], self.slip_probability / counts[:, :, None], 0.0)
+        probabilities = np.concatenate(
+            [np.full((*counts.shape, 1), 1.0 - self.slip_probability), slip], axis=2
+        )
+        return next_states, probabilities
+
+    @cached_property
+    def _authors_model(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._authors_slips()
 
     @cached_property
     def P(self) -> dict[int, dict[int, list[tuple[float, int, float, bool]]]]:
@@ -227,7 +282,11 @@ class GridWorld(gym.Env):
             raise ValueError(f"action must be an integer in [0, {len(ACTIONS)}), got {action!r}")
         action = int(action)
         slipped = bool(self.np_random.random() < self.slip_probability)
-        if slipped:
+        if slipped and self.slip == "authors":
+            # One of the five other outcomes (the other actions' and Stay's), uniformly.
+            next_states, _ = self._authors_model
+            self.s = int(next_states[self.s, action, 1 + self.np_random.integers(5)])
+        elif slipped:
             targets, counts = self._slip_targets
             choice = int(self.np_random.integers(counts[self.s, action]))
             self.s = int(targets[self.s, action, choice])

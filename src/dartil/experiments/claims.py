@@ -64,7 +64,29 @@ def _fig1(frame, spec: FigureSpec) -> list[Claim]:
             f"50/50 {final(large, 'mixture', beta=0.5):.2f}, DAgger {final(large, 'dagger'):.2f}, "
             f"DART {final(large, 'dart', epsilon0=0.5):.2f}",
         ),
+        *(_at_equal_demonstrations(frame, small, large, x) for x in (61, 121)),
     ]
+
+
+def _at_equal_demonstrations(frame, small: Panel, large: Panel, x: int) -> Claim:
+    """DAgger and DART (eps0 = 0.5) at M = 10 and M = 20 after the same x demonstrations."""
+    table = curves(frame)
+
+    def at(panel: Panel, method: str, **params) -> str:
+        line = panel.line(method, **params)
+        rows = table[
+            (table["panel"] == panel.name) & (table["method"] == line.label) & (table["x"] == x)
+        ]
+        if rows.empty:
+            return "n/a"
+        return f"{rows['mean'].iloc[0]:.2f} +- {rows['sem'].iloc[0]:.2f}"
+
+    return Claim(
+        f"At {x} demonstrations: DAgger degrades from M = 10 to M = 20, DART does not",
+        "DAgger drops, DART about level",
+        f"DAgger {at(small, 'dagger')} -> {at(large, 'dagger')}; DART "
+        f"{at(small, 'dart', epsilon0=0.5)} -> {at(large, 'dart', epsilon0=0.5)}",
+    )
 
 
 def _fig2(frame, spec: FigureSpec) -> list[Claim]:

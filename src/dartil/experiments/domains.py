@@ -71,16 +71,23 @@ class Domain:
     shares_setting: bool = False
     noise_column: str = "epsilon"
 
-    def setting(self, environment: int, **env_options: Any) -> Setting:
-        """The env maker and supervisor of ``environment`` (a layout or a trial)."""
-        return self.build(environment, **env_options)
+    def setting(
+        self, environment: int, supervisor_options: dict | None = None, **env_options: Any
+    ) -> Setting:
+        """The env maker and supervisor of ``environment`` (a layout or a trial).
+
+        ``supervisor_options`` go to the domain's supervisor (the Grid World's
+        ``value_iteration="authors"``), ``env_options`` to its env.
+        """
+        return self.build(environment, **(supervisor_options or {}), **env_options)
 
 
-def _gridworld(environment: int, **env_options) -> Setting:
+def _gridworld(environment: int, value_iteration: str = "paper", **env_options) -> Setting:
     from dartil.supervisors import TabularSupervisor
 
     make_env = partial(gym.make, GRIDWORLD_ID, layout_seed=int(environment), **env_options)
-    return Setting(make_env, TabularSupervisor.from_env(make_env()))
+    supervisor = TabularSupervisor.from_env(make_env(), value_iteration=value_iteration)
+    return Setting(make_env, supervisor)
 
 
 def _driving(environment: int, **env_options) -> Setting:

@@ -36,7 +36,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from dartil.backends import BackendConfig
-from dartil.experiments.domains import DOMAINS
+from dartil.experiments.domains import DOMAINS, Setting
 from dartil.experiments.specs import FigureSpec, MethodSpec, Panel
 from dartil.learners import named_learner
 from dartil.train import Run, train
@@ -80,10 +80,15 @@ def _run_environment(
 
         torch.set_num_threads(threads)
     domain = DOMAINS[spec.domain]
-    setting = domain.setting(environment, **spec.env_options)
+    settings: dict[str, Setting] = {}  # one per distinct panel options (the ablation's)
     for panel_index, method_index in cells:
         panel = spec.panels[panel_index]
         line = panel.methods[method_index]
+        env_options, supervisor_options = spec.options_of(panel)
+        key = json.dumps([env_options, supervisor_options], sort_keys=True)
+        if key not in settings:
+            settings[key] = domain.setting(environment, supervisor_options, **env_options)
+        setting = settings[key]
         name = cell_name(panel_index, method_index, environment)
         # Frames on disk (driving): one directory per cell, gone once the cell is done.
         frames = cell_dir.parent / "frames" / name if domain.frames_on_disk else None
@@ -175,7 +180,8 @@ def run_figure(
     on_progress: Callable[[int, int], None] | None = None,
     backend: BackendConfig | None = None,
 ):
-    """Run every cell of ``spec`` under ``out/<figure>/``; the tidy results DataFrame.
+    """Run every cell of ``spec`` under ``out/<figure>/`` (``<figure>-authors`` for the
+    authors' protocol); the tidy results DataFrame.
 
     Args:
         spec: the figure spec (see :func:`dartil.experiments.specs.figure_spec`).
@@ -191,7 +197,7 @@ def run_figure(
 
     positive_int("jobs", jobs)
     backend = BackendConfig() if backend is None else backend
-    directory = Path(out) / spec.name
+    directory = Path(out) / spec.run_name
     cell_dir = directory / "cells"
     _prepare(spec, directory, resume, scale)
     cell_dir.mkdir(parents=True, exist_ok=True)

@@ -98,6 +98,9 @@ class Panel:
     methods: tuple[MethodSpec, ...]
     #: Hyperparameters set on the named learner (``set_params``), e.g. the CNN's epochs.
     learner_options: dict = field(default_factory=dict)
+    #: Env and supervisor options for this panel, over the spec's (the ablation's variants).
+    env_options: dict = field(default_factory=dict)
+    supervisor_options: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.learner not in LEARNERS:
@@ -149,9 +152,15 @@ class FigureSpec:
     secondary_metrics: tuple[str, ...] = ()
     #: Axis labels that replace :data:`METRICS`' for this figure.
     labels: dict = field(default_factory=dict)
+    #: Options of the domain's supervisor, e.g. the Grid World's value_iteration="authors".
+    supervisor_options: dict = field(default_factory=dict)
+    #: Which protocol the settings follow: "paper" (the text) or "authors" (their code).
+    protocol: str = "paper"
 
     def __post_init__(self) -> None:
         domain(self.domain)
+        if self.protocol not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {sorted(PROTOCOLS)}, got {self.protocol!r}")
         object.__setattr__(self, "secondary_metrics", tuple(self.secondary_metrics))
         for metric in (self.metric, *self.secondary_metrics):
             if metric not in METRICS:
@@ -188,6 +197,18 @@ class FigureSpec:
         if len(found) != 1:
             raise KeyError(f"{self.name}: {len(found)} panels have a line {method} {params}")
         return found[0]
+
+    @property
+    def run_name(self) -> str:
+        """The run's directory name: the figure's, with the protocol unless the paper's."""
+        return self.name if self.protocol == "paper" else f"{self.name}-{self.protocol}"
+
+    def options_of(self, panel: Panel) -> tuple[dict, dict]:
+        """(env options, supervisor options) of ``panel``: the spec's, then the panel's."""
+        return (
+            {**self.env_options, **panel.env_options},
+            {**self.supervisor_options, **panel.supervisor_options},
+        )
 
     def at_scale(self, scale: str) -> FigureSpec:
         """The spec with the domain's number of environments (trials) and evaluations."""
@@ -310,7 +331,12 @@ def _fig4(scale: str) -> FigureSpec:
         MethodSpec("50/50", "mixture", {"beta": 0.5}),
         MethodSpec("DART", "dart", {"epsilon0": 0.5, "estimation_rollouts": 10}),
     )
-    notes = "DART's 10 estimation rollouts per iteration count on the x-axis, as in the paper."
+    notes = (
+        "DART's 10 estimation rollouts per iteration count on the x-axis, as in the paper. "
+        f"Every fit trains the CNN from scratch for {epochs} epochs in fp32, as the paper's "
+        "protocol does (the learner is refit on the aggregate each iteration); "
+        "CNNClassifier's warm_start, early_stopping and precision='bf16' would change it."
+    )
     if scale == "quick":
         notes += (
             f" Quick scale: {size} x {size} images of the same 30 m view (not 300 x 300), "
@@ -371,12 +397,112 @@ def _lunar(scale: str) -> FigureSpec:
     ).at_scale(scale)
 
 
+# -- the authors' protocol: each difference from the text, one function of a panel ----------
+def _with_env(panel: Panel, **options) -> Panel:
+    return dataclasses.replace(panel, env_options={**panel.env_options, **options})
+
+
+def _with_params(panel: Panel, method: str, **params) -> Panel:
+    lines = tuple(
+        dataclasses.replace(m, params={**m.params, **params}) if m.method == method else m
+        for m in panel.methods
+    )
+    return dataclasses.replace(panel, methods=lines)
+
+
+#: What the authors' grid-world code (jon--lee/grid, df25091) does differently from the
+#: paper's text, one difference at a time (``dartil reproduce ablation`` switches each on).
+AUTHORS_DIFFERENCES = {
+    "15 x 15 grid": lambda p: _with_env(p, size=15),
+    "start (0, 0), uniform goal": lambda p: _with_env(p, layout="authors"),
+    "their slip model": lambda p: _with_env(p, slip="authors"),
+    "their value iteration": lambda p: dataclasses.replace(
+        p, supervisor_options={**p.supervisor_options, "value_iteration": "authors"}
+    ),
+    "eps-greedy uniform over K": lambda p: _with_params(
+        _with_params(p, "fixed", law="uniform"), "dart", law="uniform"
+    ),
+    "grid-searched eps, C = 50": lambda p: _with_params(
+        p, "dart", update="grid", grid=10, grid_statistic="worst", estimation_rollouts=50
+    ),
+    "6 iterations": lambda p: dataclasses.replace(p, iterations=6),
+}
+
+
+def _authors(spec: FigureSpec) -> FigureSpec:
+    """The spec as the authors' code ran it: every difference of AUTHORS_DIFFERENCES."""
+    if spec.domain != "gridworld" or spec.name == "ablation":
+        raise ValueError(
+            f"protocol='authors' applies to fig1, fig2 and fig5, not {spec.name} (the "
+            "ablation runs both protocols itself)"
+        )
+    panels = []
+    for panel in spec.panels:
+        for change in AUTHORS_DIFFERENCES.values():
+            panel = change(panel)
+        panels.append(panel)
+    note = (
+        "The authors' protocol (their code): "
+        + "; ".join(AUTHORS_DIFFERENCES)
+        + ". The figure's methods, batch sizes and learners are the paper's."
+    )
+    return dataclasses.replace(
+        spec,
+        title=spec.title + " [the authors' protocol]",
+        panels=tuple(panels),
+        notes=(spec.notes + " " + note).strip(),
+        protocol="authors",
+    )
+
+
+#: The protocols a Grid-World figure can follow: the paper's text, or the authors' code.
+PROTOCOLS = {"paper": lambda spec: spec, "authors": _authors}
+
+
+def _ablation(scale: str) -> FigureSpec:
+    """Each of the authors' differences alone, then all, on the headline cells."""
+    lines = (
+        MethodSpec("Fixed eps=0.8", "fixed", {"epsilon": 0.8}),
+        MethodSpec("DART eps0=0.8", "dart", {"epsilon0": 0.8}),
+        MethodSpec("Fixed eps=0.5", "fixed", {"epsilon": 0.5}),
+        MethodSpec("DAgger M=10", "dagger"),
+        MethodSpec("DAgger M=20", "dagger", batch_size=20),
+    )
+    text = Panel("the paper's text", 10, 15, "linear-svc", lines)
+    panels = [text]
+    for name, change in AUTHORS_DIFFERENCES.items():
+        panels.append(dataclasses.replace(change(text), name=f"+ {name}"))
+    every = text
+    for change in AUTHORS_DIFFERENCES.values():
+        every = change(every)
+    panels.append(dataclasses.replace(every, name="all: the authors' protocol"))
+    return FigureSpec(
+        name="ablation",
+        title="From the paper's text to the authors' code, one difference at a time",
+        panels=tuple(panels),
+        notes=(
+            "Fig. 2's headline cells (fixed eps 0.8 and 0.5, DART from 0.8; M = 10) and "
+            "Fig. 1's DAgger at M = 10 and M = 20, LinearSVC; the last iteration of each."
+        ),
+    ).at_scale(scale)
+
+
 #: The figures ``dartil reproduce`` knows, by name.
-FIGURES = {"fig1": _fig1, "fig2": _fig2, "fig4": _fig4, "fig5": _fig5, "lunar": _lunar}
+FIGURES = {
+    "fig1": _fig1,
+    "fig2": _fig2,
+    "fig4": _fig4,
+    "fig5": _fig5,
+    "lunar": _lunar,
+    "ablation": _ablation,
+}
 
 
-def figure_spec(name: str, scale: str = "paper", **options) -> FigureSpec:
-    """The spec of figure ``name`` at ``scale`` (``quick`` or ``paper``)."""
+def figure_spec(name: str, scale: str = "paper", protocol: str = "paper", **options) -> FigureSpec:
+    """The spec of figure ``name`` at ``scale`` (``quick`` or ``paper``), following
+    ``protocol`` (``"paper"``, the text; ``"authors"``, their code: Grid-World figures)."""
     if name not in FIGURES:
         raise ValueError(f"figure must be one of {sorted(FIGURES)} or 'all', got {name!r}")
-    return FIGURES[name](scale, **options)
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol must be one of {sorted(PROTOCOLS)}, got {protocol!r}")
+    return PROTOCOLS[protocol](FIGURES[name](scale, **options))

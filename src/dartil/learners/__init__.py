@@ -48,8 +48,18 @@ def as_features(observations: np.ndarray) -> np.ndarray:
     return observations[:, None] if observations.ndim == 1 else observations
 
 
-def fit_learner(learner: Any, observations: np.ndarray, labels: np.ndarray, random_state: int):
+def fit_learner(
+    learner: Any,
+    observations: np.ndarray,
+    labels: np.ndarray,
+    random_state: int,
+    previous: Any = None,
+):
     """Fit a fresh copy of ``learner`` on the aggregate and return it.
+
+    A learner with ``warm_start=True`` (dartil's torch learners, or a scikit-learn
+    estimator that has the option) continues from ``previous``, the learner fitted at the
+    iteration before, when there is one of the same type: a copy of it is fit again.
 
     A learner whose ``random_state`` is None (its own, or a nested estimator's) gets
     ``random_state`` so that the same root
@@ -63,8 +73,14 @@ def fit_learner(learner: Any, observations: np.ndarray, labels: np.ndarray, rand
     classes = np.unique(labels) if discrete else ()
     if len(classes) == 1:
         return DummyClassifier(strategy="constant", constant=classes[0]).fit(features, labels)
-    if hasattr(learner, "get_params"):
+    if getattr(learner, "warm_start", False) and type(previous) is type(learner):
+        fresh = copy.deepcopy(previous)
+        fresh.set_params(**learner.get_params(deep=False))
+    elif hasattr(learner, "get_params"):
         fresh = clone(learner)
+    else:
+        fresh = copy.deepcopy(learner)
+    if hasattr(fresh, "get_params"):
         # Nested estimators (a Pipeline's step__random_state) are seeded too.
         unseeded = {
             key: random_state
@@ -72,8 +88,6 @@ def fit_learner(learner: Any, observations: np.ndarray, labels: np.ndarray, rand
             if (key == "random_state" or key.endswith("__random_state")) and value is None
         }
         fresh.set_params(**unseeded)
-    else:
-        fresh = copy.deepcopy(learner)
     return fresh.fit(features, labels)
 
 

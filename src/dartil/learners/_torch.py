@@ -13,7 +13,11 @@ from sklearn.utils import check_random_state
 
 from dartil.validation import positive_int
 
-__all__ = ["TorchEstimator", "torch_module"]
+__all__ = ["PRECISIONS", "TorchEstimator", "torch_module"]
+
+#: The arithmetic a torch learner computes in: fp32, or bf16 with fp32 accumulation
+#: (``torch.autocast``; on these CPUs AMX bf16 tiles), master weights kept in fp32.
+PRECISIONS = ("fp32", "bf16")
 
 
 def torch_module():
@@ -57,36 +61,87 @@ class TorchEstimator(BaseEstimator):
         for name in self._positive_integers:
             positive_int(name, getattr(self, name))
 
-    def _fit_network(self, X, targets, make_network, loss_function, optimizer_factory):
-        """Build the network under the fit's seed and train it for ``epochs`` epochs.
+    def _check_options(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if self.early_stopping and not 0.0 < self.validation_fraction < 1.0:
+            raise ValueError(
+                f"validation_fraction must be in (0, 1), got {self.validation_fraction!r}"
+            )
+        positive_int("n_iter_no_change", self.n_iter_no_change)
+
+    def _autocast(self):
+        """bf16 with fp32 accumulation (AMX tiles where the CPU has them), or a no-op."""
+        torch = torch_module()
+        enabled = self.precision == "bf16"
+        return torch.autocast(self.device_.type, dtype=torch.bfloat16, enabled=enabled)
+
+    def _fit_network(self, X, targets, make_network, loss_function, optimizer_factory, warm):
+        """Build the network under the fit's seed (or, with ``warm``, continue from the
+        previous fit's) and train it for ``epochs`` epochs, or until the held-out loss
+        stops falling (``early_stopping``).
 
         ``targets`` is a tensor on the device, one row per row of ``X``; minibatches of X
         are gathered with :meth:`_batch`, in a seeded random order each epoch.
         """
         torch = torch_module()
+        self._check_options()
         rng = check_random_state(self.random_state)
         seed = int(rng.integers(2**31)) if hasattr(rng, "integers") else int(rng.randint(2**31))
-        devices = [self.device_.index or 0] if self.device_.type == "cuda" else []
-        with torch.random.fork_rng(devices=devices):
-            torch.manual_seed(seed)
-            network = make_network().to(self.device_)
+        if warm:
+            network = self.network_
+        else:
+            devices = [self.device_.index or 0] if self.device_.type == "cuda" else []
+            with torch.random.fork_rng(devices=devices):
+                torch.manual_seed(seed)
+                network = make_network().to(self.device_)
         optimizer = optimizer_factory(network.parameters())
         order = np.random.default_rng(seed)
+        rows, held_out = self._split(len(X), seed)
+        stopper = _EarlyStopping(self.n_iter_no_change) if held_out is not None else None
         network.train()
         for epoch in range(self.epochs):
             total = 0.0
-            permutation = order.permutation(len(X))
-            for start in range(0, len(X), self.batch_size):
+            permutation = order.permutation(len(X)) if rows is None else order.permutation(rows)
+            for start in range(0, len(permutation), self.batch_size):
                 index = permutation[start : start + self.batch_size]
                 optimizer.zero_grad()
-                loss = loss_function(network(self._batch(X, index)), targets[index])
+                with self._autocast():
+                    loss = loss_function(network(self._batch(X, index)), targets[index])
                 loss.backward()
                 optimizer.step()
                 total += float(loss.detach()) * len(index)
             if self.verbose:
-                print(f"epoch {epoch + 1}/{self.epochs}: loss {total / len(X):.4f}")
+                print(f"epoch {epoch + 1}/{self.epochs}: loss {total / len(permutation):.4f}")
+            if stopper is not None:
+                network.eval()
+                loss = self._held_out_loss(network, X, targets, held_out, loss_function)
+                network.train()
+                if stopper.stop(loss, network):
+                    break
+        if stopper is not None:
+            network.load_state_dict(stopper.best_state)
+        self.n_epochs_ = epoch + 1 if self.epochs else 0
         network.eval()
         self.network_ = network
+
+    def _split(self, n: int, seed: int):
+        """(training rows, held-out rows) for early stopping; (None, None) without it."""
+        if not self.early_stopping or n < 2:
+            return None, None
+        shuffled = np.random.default_rng([seed, 1]).permutation(n)
+        cut = min(n - 1, max(1, round(n * self.validation_fraction)))
+        return np.sort(shuffled[cut:]), np.sort(shuffled[:cut])
+
+    def _held_out_loss(self, network, X, targets, rows, loss_function) -> float:
+        torch = torch_module()
+        total = 0.0
+        with torch.no_grad(), self._autocast():
+            for start in range(0, len(rows), self.batch_size):
+                index = rows[start : start + self.batch_size]
+                loss = loss_function(network(self._batch(X, index)), targets[index])
+                total += float(loss) * len(index)
+        return total / len(rows)
 
     def _outputs(self, X, width: int):
         """The network's outputs for every row of X, in fixed-size padded minibatches."""
@@ -96,7 +151,9 @@ class TorchEstimator(BaseEstimator):
             for start in range(0, len(X), size):
                 index = np.arange(start, min(start + size, len(X)))
                 padded = np.concatenate([index, np.full(size - len(index), index[-1])])
-                outputs.append(self.network_(self._batch(X, padded))[: len(index)])
+                with self._autocast():
+                    logits = self.network_(self._batch(X, padded))
+                outputs.append(logits.float()[: len(index)])
         return torch.cat(outputs) if outputs else torch.empty((0, width))
 
     def __getstate__(self):
@@ -112,3 +169,18 @@ class TorchEstimator(BaseEstimator):
         if "network_" in state:
             self.device_ = self._device()
             self.network_ = self.network_.to(self.device_)
+
+
+class _EarlyStopping:
+    """Stops after ``patience`` epochs without a lower held-out loss; keeps the best weights."""
+
+    def __init__(self, patience: int) -> None:
+        self.patience, self.best, self.waited, self.best_state = patience, np.inf, 0, None
+
+    def stop(self, loss: float, network) -> bool:
+        if loss < self.best:
+            self.best, self.waited = loss, 0
+            self.best_state = {k: v.detach().clone() for k, v in network.state_dict().items()}
+            return False
+        self.waited += 1
+        return self.waited >= self.patience

@@ -57,6 +57,15 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
         device: ``"auto"`` (CUDA if available), ``"cpu"`` or ``"cuda"``.
         random_state: seed of the initial weights and of the minibatch order.
         verbose: print the mean loss of every epoch.
+        precision: ``"fp32"`` (bit-exact for a given thread count) or ``"bf16"``
+            (autocast: bf16 products, fp32 accumulation and master weights; on AMX CPUs
+            about 2.3x faster at 300 x 300, see ``benchmarks/bench_cnn.py``).
+        warm_start: continue from the previous fit's weights (when the classes are the
+            same; :func:`dartil.learners.fit_learner` carries them between iterations)
+            rather than from fresh random ones.
+        early_stopping: hold out ``validation_fraction`` of the rows and stop once their
+            loss has not fallen for ``n_iter_no_change`` epochs, keeping the best epoch's
+            weights (``epochs`` stays the cap).
     """
 
     def __init__(
@@ -71,7 +80,17 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
         device: str = "auto",
         random_state: int | None = None,
         verbose: bool = False,
+        precision: str = "fp32",
+        warm_start: bool = False,
+        early_stopping: bool = False,
+        validation_fraction: float = 0.1,
+        n_iter_no_change: int = 2,
     ) -> None:
+        self.precision = precision
+        self.warm_start = warm_start
+        self.early_stopping = early_stopping
+        self.validation_fraction = validation_fraction
+        self.n_iter_no_change = n_iter_no_change
         self.filters = filters
         self.kernel_size = kernel_size
         self.hidden_units = hidden_units
@@ -114,7 +133,14 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
         torch = _torch()
         self._check_hyperparameters()
         images = _as_images(X)
+        previous = getattr(self, "classes_", None)
         self.classes_, targets = np.unique(np.asarray(y), return_inverse=True)
+        warm = (
+            self.warm_start
+            and hasattr(self, "network_")
+            and previous is not None
+            and np.array_equal(previous, self.classes_)
+        )
         if len(images) != len(targets):
             raise ValueError(f"X has {len(images)} images but y has {len(targets)} labels")
         self.device_ = self._device()
@@ -126,6 +152,7 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
             lambda parameters: torch.optim.SGD(
                 parameters, lr=self.learning_rate, momentum=self.momentum
             ),
+            warm,
         )
         return self
 

@@ -30,6 +30,9 @@ class TorchMLPRegressor(RegressorMixin, TorchEstimator):
         device: ``"auto"`` (CUDA if available), ``"cpu"`` or ``"cuda"``.
         random_state: seed of the initial weights and of the minibatch order.
         verbose: print the mean loss of every epoch.
+        precision, warm_start, early_stopping, validation_fraction, n_iter_no_change: as
+            :class:`dartil.learners.CNNClassifier`'s (a warm start keeps the weights when
+            the input and output widths are the same; the standardisation is recomputed).
     """
 
     def __init__(
@@ -42,7 +45,17 @@ class TorchMLPRegressor(RegressorMixin, TorchEstimator):
         device: str = "auto",
         random_state: int | None = None,
         verbose: bool = False,
+        precision: str = "fp32",
+        warm_start: bool = False,
+        early_stopping: bool = False,
+        validation_fraction: float = 0.1,
+        n_iter_no_change: int = 2,
     ) -> None:
+        self.precision = precision
+        self.warm_start = warm_start
+        self.early_stopping = early_stopping
+        self.validation_fraction = validation_fraction
+        self.n_iter_no_change = n_iter_no_change
         self.hidden_layer_sizes = hidden_layer_sizes
         self.learning_rate = learning_rate
         self.weight_decay = weight_decay
@@ -79,6 +92,12 @@ class TorchMLPRegressor(RegressorMixin, TorchEstimator):
             raise ValueError(f"X has {len(X)} rows but y has {len(y)}")
         if len(X) == 0:
             raise ValueError("cannot fit on zero rows")
+        warm = (
+            self.warm_start
+            and hasattr(self, "network_")
+            and getattr(self, "n_features_in_", None) == X.shape[1]
+            and getattr(self, "n_outputs_", None) == (1 if y.ndim == 1 else y.shape[1])
+        )
         self.n_outputs_ = 1 if y.ndim == 1 else y.shape[1]
         targets = y.reshape(len(y), self.n_outputs_)
         self.n_features_in_ = X.shape[1]
@@ -94,6 +113,7 @@ class TorchMLPRegressor(RegressorMixin, TorchEstimator):
             lambda parameters: torch.optim.Adam(
                 parameters, lr=self.learning_rate, weight_decay=self.weight_decay
             ),
+            warm,
         )
         self._flat = y.ndim == 1
         return self

@@ -1,0 +1,123 @@
+"""Training throughput of the paper's CNN at 300 x 300: dartil's paths beside plain PyTorch.
+
+    python benchmarks/bench_cnn.py [--frames 256] [--threads 2]
+
+Prints frames/s of one training epoch (batch 64, momentum SGD) for: the plain PyTorch
+network (nn.Conv2d 1 -> 5, 7 x 7, ReLU, nn.Linear 432,180 -> 60, ReLU, 60 -> 5, with a
+hand-written loop); dartil's CNNClassifier in fp32 and in bf16 (``precision="bf16"``,
+autocast: bf16 products with fp32 accumulation, AMX tiles where the CPU has them); the
+plain network in channels-last memory format; and where one step's time goes (the
+convolution forward and weight gradient, the fully connected layer, the SGD update).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+from torch import nn
+
+from dartil.learners import CNNClassifier
+
+SIDE, FEATURES = 300, 5 * 294 * 294
+
+
+def _best(function, repeats: int = 3) -> float:
+    function()  # warm-up: allocations, oneDNN kernels chosen
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def _network():
+    torch.manual_seed(0)
+    return nn.Sequential(
+        nn.Conv2d(1, 5, 7),
+        nn.ReLU(),
+        nn.Flatten(),
+        nn.Linear(FEATURES, 60),
+        nn.ReLU(),
+        nn.Linear(60, 5),
+    )
+
+
+def plain(
+    images: torch.Tensor, labels: torch.Tensor, channels_last: bool = False, bf16: bool = False
+) -> float:
+    network = _network()
+    if channels_last:
+        network = network.to(memory_format=torch.channels_last)
+        images = images.contiguous(memory_format=torch.channels_last)
+    optimizer = torch.optim.SGD(network.parameters(), lr=0.003, momentum=0.9)
+    loss = nn.CrossEntropyLoss()
+
+    def epoch():
+        for start in range(0, len(images), 64):
+            optimizer.zero_grad()
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                value = loss(network(images[start : start + 64]), labels[start : start + 64])
+            value.backward()
+            optimizer.step()
+
+    return len(images) / _best(epoch)
+
+
+def dartil_cnn(frames: np.ndarray, labels: np.ndarray, precision: str) -> float:
+    model = CNNClassifier(epochs=1, random_state=0, device="cpu", precision=precision)
+    return len(frames) / _best(lambda: model.fit(frames, labels))
+
+
+def breakdown() -> dict[str, float]:
+    """Frames/s of each part of one step on a batch of 64."""
+    x = torch.rand(64, 1, SIDE, SIDE)
+    conv = nn.Conv2d(1, 5, 7)
+    with torch.no_grad():
+        parts = {"conv forward": 64 / _best(lambda: conv(x))}
+    parts["conv forward + weight gradient"] = 64 / _best(lambda: conv(x).sum().backward())
+    hidden = torch.rand(64, FEATURES, requires_grad=True)
+    linear = nn.Linear(FEATURES, 60)
+    parts["FC 432,180 -> 60 forward + backward"] = 64 / _best(
+        lambda: linear(hidden).sum().backward()
+    )
+    network = _network()
+    for parameter in network.parameters():
+        parameter.grad = torch.zeros_like(parameter)
+    optimizer = torch.optim.SGD(network.parameters(), lr=0.003, momentum=0.9)
+    parts["SGD update (momentum)"] = 64 / _best(optimizer.step)
+    return parts
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=256)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (args.frames, SIDE, SIDE), dtype=np.uint8)
+    labels = rng.integers(0, 5, args.frames)
+    images = torch.from_numpy(frames[:, None]).float() / 255
+    targets = torch.from_numpy(labels)
+    print(f"{args.frames} frames of {SIDE} x {SIDE}, batch 64, {args.threads} threads")
+    results = {
+        "plain PyTorch, fp32": plain(images, targets),
+        "plain PyTorch, channels-last": plain(images, targets, channels_last=True),
+        "plain PyTorch, bf16 autocast": plain(images, targets, bf16=True),
+        "dartil CNNClassifier, fp32": dartil_cnn(frames, labels, "fp32"),
+        'dartil CNNClassifier, precision="bf16"': dartil_cnn(frames, labels, "bf16"),
+    }
+    base = results["plain PyTorch, fp32"]
+    for name, rate in results.items():
+        print(f"{name:42s} {rate:7.0f} frames/s  ({rate / base:.2f}x)")
+    print("where a step's time goes (frames/s of each part alone):")
+    for name, rate in breakdown().items():
+        print(f"  {name:40s} {rate:7.0f} frames/s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,76 @@
+"""``dartil reproduce ablation``: which of the authors' differences moves which number.
+
+The ablation spec (:func:`dartil.experiments.specs.figure_spec` ``("ablation")``) has one
+panel per variant: the paper's text, the text with one of the authors' differences
+switched on (:data:`dartil.experiments.specs.AUTHORS_DIFFERENCES`), and all of them
+together (the authors' protocol). Every panel has the same five lines. This module turns
+its results into one table (variants by lines: the final normalised reward, its standard
+error over layouts, and its change from the text) and one plot.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from dartil.experiments.plots import final_summary, save_figure
+from dartil.experiments.specs import FigureSpec
+
+__all__ = ["ablation_table", "plot_ablation"]
+
+
+def ablation_table(frame, spec: FigureSpec):
+    """One row per (variant, line): mean, s.e. and the change from the paper's text."""
+    summary = final_summary(frame)
+    baseline = summary[summary["panel"] == spec.panels[0].name].set_index("method")["mean"]
+    rows = []
+    for panel in spec.panels:
+        for line in panel.methods:
+            found = summary[(summary["panel"] == panel.name) & (summary["method"] == line.label)]
+            if found.empty:
+                continue
+            mean = float(found["mean"].iloc[0])
+            rows.append(
+                {
+                    "variant": panel.name,
+                    "line": line.label,
+                    "normalized_reward": mean,
+                    "sem": float(found["sem"].iloc[0]),
+                    "change": mean - float(baseline.get(line.label, np.nan)),
+                    "epsilon": float(found["epsilon"].iloc[0]),
+                    "surrogate_loss_rate": float(found["surrogate_loss_rate"].iloc[0]),
+                }
+            )
+    import pandas as pd
+
+    return pd.DataFrame(rows)
+
+
+def plot_ablation(frame, spec: FigureSpec, path: str | Path) -> list[Path]:
+    """A dot per variant and line (final normalised reward, one s.e. bars), a column per
+    line; the paper's text is the dashed reference. PNG and SVG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    table = ablation_table(frame, spec)
+    lines = list(dict.fromkeys(table["line"]))
+    variants = [panel.name for panel in spec.panels]
+    figure, axes = plt.subplots(
+        1, len(lines), figsize=(3.0 * len(lines), 0.45 * len(variants) + 1.6), sharey=True
+    )
+    axes = np.atleast_1d(axes)
+    positions = np.arange(len(variants))[::-1]
+    for axis, line in zip(axes, lines, strict=True):
+        rows = table[table["line"] == line].set_index("variant").reindex(variants)
+        axis.errorbar(rows["normalized_reward"], positions, xerr=rows["sem"], fmt="o", ms=4)
+        axis.axvline(rows["normalized_reward"].iloc[0], color="black", lw=0.8, ls="--")
+        axis.set_title(line, fontsize=9)
+        axis.set_xlabel("Normalized performance")
+        axis.grid(alpha=0.3)
+    axes[0].set_yticks(positions, variants, fontsize=8)
+    figure.suptitle(f"{spec.title}, {spec.environments} {spec.units}", fontsize=10)
+    figure.tight_layout()
+    return save_figure(figure, path)

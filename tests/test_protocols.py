@@ -1,0 +1,198 @@
+"""The authors' protocol beside the paper's text: each difference as an option, tested
+against its definition, and the protocol and the ablation end to end."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+import pytest
+
+import dartil
+from dartil.envs.gridworld import ACTIONS, GridWorld
+from dartil.experiments.specs import AUTHORS_DIFFERENCES, FigureSpec, figure_spec
+from dartil.noise import EpsilonGreedy, SurrogateEstimate, epsilon_greedy, grid_epsilon
+from dartil.supervisors import TabularSupervisor
+
+DARTIL = str(Path(sys.executable).with_name("dartil"))
+STAY = ACTIONS.index("Stay")
+
+
+def _five_sigma(p: float, n: int) -> float:
+    return 5 * np.sqrt(p * (1 - p) / n)
+
+
+@pytest.mark.parametrize("epsilon", [0.2, 0.8, 1.0])
+def test_the_uniform_law_keeps_the_intended_action_with_one_minus_eps_plus_eps_over_k(epsilon):
+    n, k, intended = 200_000, 5, 3
+    actions = epsilon_greedy(np.full(n, intended), epsilon, k, np.random.default_rng(0), "uniform")
+    frequencies = np.bincount(actions, minlength=k) / n
+    keep = 1 - epsilon + epsilon / k
+    assert abs(frequencies[intended] - keep) < _five_sigma(keep, n)
+    for a in set(range(k)) - {intended}:
+        assert abs(frequencies[a] - epsilon / k) < _five_sigma(epsilon / k, n)
+
+
+def test_the_deviation_rate_is_recorded_for_both_laws(make_grid, grid_supervisor):
+    from sklearn.svm import LinearSVC
+
+    def run(law):
+        return dartil.train(
+            make_grid,
+            grid_supervisor,
+            LinearSVC(),
+            dartil.FixedNoise(0.5, law=law),
+            iterations=1,
+            batch_size=2,
+            eval_rollouts=2,
+        )
+
+    assert run("others").history[-1].deviation_rate == 0.5
+    assert run("uniform").history[-1].deviation_rate == pytest.approx(0.4)
+    uniform = run("uniform").data
+    noisy = uniform.actors == 0
+    observed = np.mean(uniform.actions[noisy] != uniform.labels[noisy])
+    assert abs(observed - 0.4) < _five_sigma(0.4, int(noisy.sum()))
+    with pytest.raises(ValueError, match="law must be one of"):
+        dartil.FixedNoise(0.5, law="gaussian")
+
+
+def test_the_grid_update_picks_the_argmax_of_a_hand_computed_example():
+    # T = 10, K = 5, two rollouts with J = 2 and 4. The mean of
+    # d_eps(J) = sqrt((eps / 4)^J (1 - eps)^(10 - J)) over the grid {0, 0.25, 0.5, 0.75, 1}:
+    grid = [0.0, 0.25, 0.5, 0.75, 1.0]
+    by_hand = [np.mean([np.sqrt((e / 4) ** j * (1 - e) ** (10 - j)) for j in (2, 4)]) for e in grid]
+    assert int(np.argmax(by_hand)) == 1  # eps = 0.25
+    estimate = SurrogateEstimate(np.array([2, 4]), np.array([10, 10]), horizon=10)
+    assert grid_epsilon(estimate, 5, grid, "mean") == 0.25
+    # The worst rollout (J = 4) alone: (e/4)^4 (1-e)^6 peaks at 0.4; of the grid, 0.5.
+    worst = [np.sqrt((e / 4) ** 4 * (1 - e) ** 6) for e in grid]
+    assert grid[int(np.argmax(worst))] == grid_epsilon(estimate, 5, grid, "worst") == 0.5
+    # Ten points of linspace(0, 1, 10), as the authors' Optimize_Eps.py; J = 0 gives eps 0.
+    zero = SurrogateEstimate(np.array([0, 0]), np.array([10, 10]), horizon=10)
+    assert grid_epsilon(zero, 5, 10) == 0.0
+    noise = EpsilonGreedy(0.5, update="grid", grid=grid).bind(gym.spaces.Discrete(5))
+    assert noise.updated(estimate).epsilon == 0.25
+    with pytest.raises(ValueError, match="update must be one of"):
+        dartil.DART(0.5, update="newton")
+
+
+def test_the_authors_layout_rule():
+    goals = set()
+    for seed in range(40):
+        grid = GridWorld(size=15, layout_seed=seed, layout="authors")
+        assert grid.start == (0, 0) and grid.goal != (0, 0)
+        assert grid.cells[grid.goal[1], grid.goal[0]] == 2
+        goals.add(grid.goal)
+    assert len(goals) > 30  # spread over the grid, not near the start only
+    far = [GridWorld(size=15, layout_seed=s, layout="authors").goal for s in range(200)]
+    assert max(x + y for x, y in far) > 20  # the paper's rule would cap it at T // 2 = 35
+
+
+def test_the_authors_slip_model_against_their_definition():
+    grid = GridWorld(size=15, layout_seed=0, layout="authors", slip="authors")
+    model = grid.tabular_model()
+    np.testing.assert_allclose(model.probabilities.sum(axis=2), 1.0)
+
+    def distribution(s, a):
+        out = np.zeros(grid.n_states)
+        np.add.at(out, model.next_states[s, a], model.probabilities[s, a])
+        return out
+
+    interior = grid.state_index(7, 7)
+    right = distribution(interior, ACTIONS.index("Right"))
+    assert right[grid.state_index(8, 7)] == pytest.approx(0.8)
+    for cell in ((6, 7), (7, 8), (7, 6)):
+        assert right[grid.state_index(*cell)] == pytest.approx(0.04)
+    assert right[interior] == pytest.approx(0.08)  # Stay's 0.04 and the rest 0.04
+    # In the corner (0, 0), Left and Backward are walls: they stay.
+    corner = distribution(grid.state_index(0, 0), ACTIONS.index("Right"))
+    assert corner[grid.state_index(1, 0)] == pytest.approx(0.8)
+    assert corner[grid.state_index(0, 1)] == pytest.approx(0.04)
+    assert corner[grid.state_index(0, 0)] == pytest.approx(0.16)
+    # step() samples the same law.
+    env = GridWorld(size=15, layout_seed=0, layout="authors", slip="authors")
+    landed = []
+    env.reset(seed=1)
+    for _ in range(20_000):
+        env.s = interior
+        env.step(ACTIONS.index("Right"))
+        landed.append(env.s)
+    share = np.mean(np.asarray(landed) == grid.state_index(8, 7))
+    assert abs(share - 0.8) < _five_sigma(0.8, 20_000)
+
+
+def test_the_authors_value_iteration_floors_and_stays():
+    env = GridWorld(size=15, layout_seed=3, layout="authors", slip="authors")
+    text = TabularSupervisor.from_env(env)
+    authors = TabularSupervisor.from_env(env, value_iteration="authors")
+    assert authors.values.min() >= 0.0
+    unbeaten = authors.q_values.max(axis=1) <= 0.0
+    assert np.all(authors.policy[unbeaten] == STAY)
+    # Where some action is worth more than 0, both solvers agree almost everywhere.
+    agree = np.mean(authors.policy[~unbeaten] == text.policy[~unbeaten])
+    assert agree > 0.95
+    with pytest.raises(ValueError, match="value_iteration must be"):
+        TabularSupervisor.from_env(env, value_iteration="fast")
+
+
+def test_the_authors_protocol_spec_and_its_json_round_trip():
+    spec = figure_spec("fig2", "quick", protocol="authors")
+    assert spec.protocol == "authors" and spec.run_name == "fig2-authors"
+    panel = spec.panels[0]
+    assert panel.iterations == 6 and panel.env_options == {
+        "size": 15,
+        "layout": "authors",
+        "slip": "authors",
+    }
+    assert panel.supervisor_options == {"value_iteration": "authors"}
+    dart = spec.panels[1].methods[0].build()
+    assert (dart.law, dart.update, dart.estimation_rollouts, len(dart.grid)) == (
+        "uniform",
+        "grid",
+        50,
+        10,
+    )
+    assert FigureSpec.from_dict(json.loads(json.dumps(spec.to_dict()))) == spec
+    assert figure_spec("fig2", "quick") == figure_spec("fig2", "quick", protocol="paper")
+    with pytest.raises(ValueError, match="applies to fig1, fig2 and fig5"):
+        figure_spec("fig4", "quick", protocol="authors")
+    ablation = figure_spec("ablation", "quick")
+    assert len(ablation.panels) == len(AUTHORS_DIFFERENCES) + 2
+
+
+@pytest.mark.slow
+def test_the_authors_protocol_and_the_ablation_from_the_cli(tmp_path):
+    small = figure_spec("fig2", "quick", protocol="authors")
+    assert small.environments == 4
+    result = subprocess.run(
+        [DARTIL, "reproduce", "ablation", "--out", str(tmp_path), "--jobs", "2"],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "one difference at a time" in " ".join(result.stdout.split())
+    frame = pd.read_csv(tmp_path / "ablation" / "results.csv")
+    assert frame["panel"].nunique() == len(AUTHORS_DIFFERENCES) + 2
+    assert set(frame["method"]) == {
+        "Fixed eps=0.8",
+        "DART eps0=0.8",
+        "Fixed eps=0.5",
+        "DAgger M=10",
+        "DAgger M=20",
+    }
+    assert (tmp_path / "ablation" / "ablation.png").exists()
+    result = subprocess.run(
+        [DARTIL, "reproduce", "fig1", "--protocol", "authors", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "At 61 demonstrations" in " ".join(result.stdout.split())
+    fig1 = pd.read_csv(tmp_path / "fig1-authors" / "results.csv")
+    assert fig1["iteration"].max() == 6
