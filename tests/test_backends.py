@@ -74,14 +74,21 @@ def test_driving_is_identical_across_backends(observation):
             **kwargs,
         )
 
-    before = set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
+    before = _shared_blocks()
     serial, parallel = run(), run(backend=BackendConfig("processes", 2))
     _same(serial, parallel)
     if observation == "image":
         assert parallel.data.observations.nbytes > 2 << 20
         assert parallel.data.observations.dtype == np.uint8
-    if os.path.isdir("/dev/shm"):
-        assert set(os.listdir("/dev/shm")) <= before
+    assert _shared_blocks() <= before
+
+
+def _shared_blocks() -> set[str]:
+    """The shared-memory blocks Python's SharedMemory made (``psm_*``); not the semaphores
+    other libraries leave there (scikit-learn's ``sem.loky-*``)."""
+    if not os.path.isdir("/dev/shm"):
+        return set()
+    return {name for name in os.listdir("/dev/shm") if name.startswith("psm_")}
 
 
 class SlowSupervisor:

@@ -148,12 +148,21 @@ def test_sigma_estimate_on_hand_made_rollouts():
 
 
 def test_sigma_estimate_from_rollouts():
-    # A learner off by a constant e has Sigma = e e^T exactly; one equal to the supervisor 0.
+    # A learner off by a constant e errs by e, except where its action is clipped at the
+    # bounds: J and Sigma compare the actions as executed. Sigma = mean over rollouts of
+    # (1/T) sum_t e_t e_t^T, computed here by hand from the batch.
     offset = np.array([0.1, -0.2])
     batch = _collect(Behaviour(), Offset(offset))
+    errors = np.clip(batch.labels + offset, -1, 1) - batch.labels
+    assert np.any(errors != offset.astype(np.float32))  # some steps are clipped
+    outer = np.einsum("ni,nj->nij", errors, errors)
+    by_episode = [outer[batch.episodes == e].sum(axis=0) / 20 for e in range(4)]
     estimate = SurrogateEstimate.of(batch, 20)
-    np.testing.assert_allclose(estimate.covariance, np.outer(offset, offset), atol=1e-6)
-    np.testing.assert_allclose(batch.losses, 20 * 0.05, rtol=1e-5)  # J = sum |e|^2
+    np.testing.assert_allclose(estimate.covariance, np.mean(by_episode, axis=0), atol=1e-6)
+    squared = (errors**2).sum(axis=1)
+    np.testing.assert_allclose(
+        batch.losses, [squared[batch.episodes == e].sum() for e in range(4)], rtol=1e-5
+    )  # J = sum |e|^2 of the executed actions
     exact = _collect(Behaviour(), Offset([0.0, 0.0]))
     exact_estimate = SurrogateEstimate.of(exact, 20)
     np.testing.assert_array_equal(exact_estimate.covariance, np.zeros((2, 2)))

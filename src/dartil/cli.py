@@ -61,6 +61,16 @@ def _positive(text: str) -> int:
     return value
 
 
+def _non_negative(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
+    return value
+
+
 def _add_collection(parser: argparse.ArgumentParser) -> None:
     """The flags of every command that collects rollouts."""
     group = parser.add_argument_group("collection (never changes the results)")
@@ -87,7 +97,7 @@ def _add_budget(parser: argparse.ArgumentParser) -> None:
         "--eval-rollouts", type=_positive, default=20, help="learner rollouts per evaluation"
     )
     parser.add_argument("--learner", choices=sorted(LEARNERS), default="linear-svc")
-    parser.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
+    parser.add_argument("--seed", type=_non_negative, default=0, help="root seed (default 0)")
     _add_collection(parser)
 
 
@@ -96,6 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="dartil", description="Imitation learning with noise injection (DART)."
     )
     parser.add_argument("--version", action="store_true", help="print the version and exit")
+    parser.add_argument(
+        "--debug", action="store_true", help="show the traceback of an error (default: one line)"
+    )
     commands = parser.add_subparsers(dest="command")
     for add in (_add_compare, _add_reproduce, _add_render, _add_theory, _add_train):
         add(commands)
@@ -107,7 +120,7 @@ def _add_compare(commands) -> None:
         "compare", help="compare BC, DAgger, 50/50, fixed noise and DART on Grid Worlds"
     )
     compare.add_argument("--layouts", type=_positive, default=10, help="random Grid Worlds")
-    compare.add_argument("--first-layout", type=int, default=0, help="first layout_seed")
+    compare.add_argument("--first-layout", type=_non_negative, default=0, help="first layout_seed")
     _add_budget(compare)
     compare.add_argument("--out", help="also write the per-iteration table to this CSV file")
 
@@ -148,7 +161,7 @@ def _add_render(commands) -> None:
     render.add_argument("env", choices=("driving", "gridworld"), help="which simulator")
     render.add_argument("--out", default="rollout.gif", help="GIF path (default rollout.gif)")
     render.add_argument(
-        "--seed", type=int, default=0, help="root seed of the rollout (as dartil train's)"
+        "--seed", type=_non_negative, default=0, help="root seed of the rollout (as train's)"
     )
     render.add_argument("--steps", type=_positive, default=100, help="at most this many steps")
 
@@ -158,7 +171,7 @@ def _add_theory(commands) -> None:
         "theory", help="plot Theorem 5.1's bound against the gap it bounds, over eps"
     )
     theory.add_argument("domain", choices=("gridworld",), help="the tabular domain")
-    theory.add_argument("--layout-seed", type=int, default=0, help="which Grid World")
+    theory.add_argument("--layout-seed", type=_non_negative, default=0, help="which Grid World")
     theory.add_argument("--learner", choices=sorted(LEARNERS), default="linear-svc")
     theory.add_argument(
         "--demonstrations", type=_positive, default=20, help="BC demonstrations it is fit on"
@@ -321,6 +334,7 @@ def _reproduce_one(spec, args: argparse.Namespace, console: Console) -> None:
             scale=args.scale or ("quick" if spec.name in FIGURES else "custom"),
             on_progress=partial(_update_bar, bar, task),
             backend=_backend(args),
+            warn=lambda message: console.print(f"dartil: warning: {message}"),
         )
     if spec.name == "ablation":
         _print_ablation(console, frame, spec)
@@ -345,11 +359,12 @@ def _print_summaries(console: Console, frame, spec) -> None:
         summary = final_summary(frame, metric).set_index("method")
         summary = summary.rename(columns={"mean": metric})
         for panel in spec.panels:
+            held = frame.loc[frame["panel"] == panel.name, "environment"].nunique()
             _print_frame(
                 console,
                 summary[summary["panel"] == panel.name],
                 f"{spec.title}: {panel.name}, {spec.label_of(metric).lower()} at the last "
-                f"iteration, {spec.environments} {spec.units}",
+                f"iteration, {held} {spec.units}",
                 ("x", metric, "sem", "surrogate_loss_rate", noise),
             )
 
@@ -396,6 +411,10 @@ def _train(args: argparse.Namespace, console: Console) -> int:
     from dartil.train import train
 
     env_kwargs = dict(args.env_arg)
+    try:
+        gym.spec(args.env)
+    except gym.error.Error as error:
+        raise ValueError(f"--env {args.env!r}: {error}") from None
     make_env = partial(gym.make, args.env, **env_kwargs)
     supervisor = TabularSupervisor.from_env(make_env())
     method = _method(args)
@@ -439,6 +458,9 @@ def _render(args: argparse.Namespace, console: Console) -> int:
     from dartil.methods import Behaviour
     from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
 
+    out = Path(args.out)
+    if not out.parent.is_dir():
+        raise ValueError(f"--out {args.out!r}: the directory {str(out.parent)!r} does not exist")
     options = {"render_mode": "rgb_array"}
     if args.env == "driving":
         options["observation"] = "state"  # the picture is the render; skip the CNN's view
@@ -449,7 +471,6 @@ def _render(args: argparse.Namespace, console: Console) -> int:
     batch = collect([env], setting.supervisor, request)
     images = [Image.fromarray(frame) for frame in env.frames]
     fps = env.metadata.get("render_fps", 10)
-    out = Path(args.out)
     partial_path = out.with_name(f".{out.name}.tmp")
     images[0].save(
         partial_path,
@@ -509,7 +530,33 @@ def _theory(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
+#: The errors a user's input causes: one line, exit code 2.
+_USER_ERRORS = (
+    ValueError,
+    TypeError,
+    KeyError,
+    FileExistsError,
+    FileNotFoundError,
+    PermissionError,
+    ConnectionError,
+    CollectionError,
+    RolloutError,
+    ImportError,
+    gym.error.Error,
+)
+
+_COMMANDS = {
+    "compare": lambda args, console: _compare(args, console),
+    "reproduce": lambda args, console: _reproduce(args, console),
+    "render": lambda args, console: _render(args, console),
+    "theory": lambda args, console: _theory(args, console),
+    "train": lambda args, console: _train(args, console),
+}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    from dartil.interrupts import Interrupted, exit_now, stop_on_signals
+
     parser = build_parser()
     args = parser.parse_args(argv)
     console = Console()
@@ -522,25 +569,35 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        if args.command == "compare":
-            return _compare(args, console)
-        if args.command == "reproduce":
-            return _reproduce(args, console)
-        if args.command == "render":
-            return _render(args, console)
-        if args.command == "theory":
-            return _theory(args, console)
-        return _train(args, console)
-    except (
-        ValueError,
-        TypeError,
-        FileExistsError,
-        ConnectionError,
-        CollectionError,
-        RolloutError,
-    ) as error:
-        print(f"dartil: error: {error}", file=sys.stderr)
+        with stop_on_signals():
+            return _COMMANDS[args.command](args, console)
+    except Interrupted as stop:
+        resume = " (the finished cells are kept: run it again with --resume)"
+        hint = resume if args.command == "reproduce" else ""
+        print(f"dartil: interrupted by {stop}{hint}", file=sys.stderr)
+        exit_now(stop.exit_code)
+    except _USER_ERRORS as error:
+        if args.debug:
+            raise
+        print(f"dartil: error: {_one_line(error)}", file=sys.stderr)
         return 2
+    except Exception as error:
+        if args.debug:
+            raise
+        print(
+            f"dartil: error: {type(error).__name__}: {_one_line(error)} (run with --debug for "
+            "the traceback)",
+            file=sys.stderr,
+        )
+        return 1
+
+
+def _one_line(error: BaseException) -> str:
+    """The error's message; a RolloutError's traceback is left for --debug."""
+    text = str(error) or type(error).__name__
+    if isinstance(error, KeyError) and error.args:
+        text = str(error.args[0])
+    return text.split("\nTraceback", 1)[0].strip()
 
 
 if __name__ == "__main__":

@@ -396,6 +396,12 @@ class Noise(ABC):
         """The learner's checked actions as the env executes them."""
         return actions
 
+    def bounded(self, actions: np.ndarray, who: str, episodes, clip: bool) -> np.ndarray:
+        """Checked actions inside the space's bounds: clipped with ``clip``, else an
+        out-of-bounds one is refused naming the bound and the episode. (A discrete
+        action's range is already checked by :meth:`check`.)"""
+        return actions
+
     @abstractmethod
     def to_env(self, action: np.ndarray) -> Any:
         """One executed action in the form ``env.step`` takes."""
@@ -515,6 +521,8 @@ class EpsilonGreedy(Noise):
                 f"{who} returned actions of shape {np.shape(actions)} for {n_active} active "
                 f"episodes; expected ({n_active},)"
             )
+        if array.dtype == np.bool_:
+            array = array.astype(np.int64)  # e.g. `expr > 0` for Discrete(2)
         if not np.issubdtype(array.dtype, np.integer):
             if not np.issubdtype(array.dtype, np.number):
                 raise ValueError(f"{who} returned non-numeric actions {array[:3]!r}...")
@@ -684,6 +692,20 @@ class Gaussian(Noise):
 
     def executable(self, actions):
         return np.clip(actions, self.space.low.astype(float), self.space.high.astype(float))
+
+    def bounded(self, actions, who, episodes, clip):
+        low, high = self.space.low.astype(float), self.space.high.astype(float)
+        if clip:
+            return np.clip(actions, low, high)
+        outside = (actions < low) | (actions > high)
+        if outside.any():
+            i, k = (int(v) for v in np.argwhere(outside)[0])
+            raise ValueError(
+                f"{who} returned action {actions[i].tolist()} for episode {episodes[i]}, "
+                f"outside the action space's bounds (component {k} must be in "
+                f"[{low[k]:g}, {high[k]:g}]); clip it, or train with clip_supervisor=True"
+            )
+        return actions
 
     def to_env(self, action):
         return action.astype(self.space.dtype)

@@ -159,6 +159,8 @@ class RolloutRequest:
         record: keep the observations (training data); False for evaluation.
         episode_ids: the episodes' indices in their whole batch, for error messages and
             for :func:`merge` (default 0, 1, ...).
+        clip_supervisor: clip a continuous supervisor's out-of-bounds actions to the
+            bounds (the clipped action is then the label), rather than refuse them.
     """
 
     seeds: tuple[np.random.SeedSequence, ...]
@@ -168,6 +170,7 @@ class RolloutRequest:
     learner: Any | None = None
     record: bool = True
     episode_ids: np.ndarray | None = None
+    clip_supervisor: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "seeds", tuple(self.seeds))
@@ -287,6 +290,7 @@ class _Lockstep:
         names, noise = self.names[active], self.noise
         asked = _ask("supervisor", self.supervisor.act, current, envs, names, t)
         labels = noise.check(asked, len(active), "supervisor", names)
+        labels = noise.bounded(labels, "supervisor", names, self.request.clip_supervisor)
         executed = noise.apply(labels, *(d[active, t] for d in draws))
         if self.request.learner is None:
             return labels, executed
@@ -301,9 +305,9 @@ class _Lockstep:
                 names,
                 t,
             )
-        predicted = noise.check(raw, len(active), "learner", names)
+        # J compares the actions as executed: the learner's clipped to the bounds too.
+        predicted = noise.executable(noise.check(raw, len(active), "learner", names))
         self.tally.add(active, predicted, labels)
-        predicted = noise.executable(predicted)
         mask = supervisor_acts.reshape((-1,) + (1,) * (executed.ndim - 1))
         return labels, np.where(mask, executed, predicted)
 

@@ -102,6 +102,8 @@ class Run:
     supervisor_return: float
     method: Method
     seed: int
+    #: Whether out-of-bounds supervisor actions were clipped (see :func:`train`).
+    clip_supervisor: bool = False
 
     def history_frame(self):
         """The history as a pandas DataFrame, one row per iteration."""
@@ -186,6 +188,8 @@ class _Task:
     def probe(cls, env: str | Callable[[], gym.Env]) -> _Task:
         factory = make_env_factory(env)
         probe = factory()
+        if not isinstance(probe, gym.Env):
+            raise TypeError(f"the env factory {factory!r} returned {probe!r}, not a gymnasium.Env")
         try:
             return cls(
                 factory, action_space_of(probe.action_space), horizon_of(probe), success_rule(probe)
@@ -208,6 +212,7 @@ def train(
     progress: bool = False,
     backend: str | BackendConfig | Backend = "serial",
     data_dir: str | os.PathLike | None = None,
+    clip_supervisor: bool = False,
 ) -> Run:
     """Train ``learner`` to imitate ``supervisor`` with ``method``.
 
@@ -233,6 +238,9 @@ def train(
         data_dir: keep the aggregate's observations in files there, read back row by row,
             rather than in memory (see :class:`dartil.data.Dataset`); the results are the
             same.
+        clip_supervisor: a continuous supervisor's actions outside the action space's
+            bounds are clipped (and the clipped action is the label), where by default they
+            are refused with an error naming the bound and the episode.
 
     Returns:
         A :class:`Run` with ``history`` (N + 1 records), the final ``learner`` and ``data``.
@@ -254,11 +262,17 @@ def train(
     try:
         collector.start(task.factory, supervisor)
         loop = _Loop(task, supervisor, learner, method, budget, seed, collector)
+        loop.clip_supervisor = bool(clip_supervisor)
         history = loop.run(Dataset(data_dir), progress)
-    finally:
+    except BaseException:
         if owned:
-            collector.close()
-    return Run(history, loop.fitted, loop.dataset, loop.supervisor_return, method, seed)
+            collector.abort()  # an error or an interrupt: stop the workers now
+        raise
+    if owned:
+        collector.close()
+    return Run(
+        history, loop.fitted, loop.dataset, loop.supervisor_return, method, seed, clip_supervisor
+    )
 
 
 class _Loop:
@@ -270,6 +284,7 @@ class _Loop:
         self.fitted = None
         self.estimate: SurrogateEstimate | None = None
         self.demonstrations = self.extra_rollouts = 0
+        self.clip_supervisor = False
 
     def rollouts(
         self,
@@ -287,6 +302,7 @@ class _Loop:
             self.task.action_space,
             learner=learner,
             record=record,
+            clip_supervisor=self.clip_supervisor,
         )
         return self.collector.rollouts(request)
 

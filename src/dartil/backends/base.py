@@ -94,6 +94,10 @@ class Backend(ABC):
     def close(self) -> None:  # noqa: B027 - a no-op for backends without resources
         """Release the workers."""
 
+    def abort(self) -> None:
+        """Release the workers at once, after an error or an interrupt (default: close)."""
+        self.close()
+
     def __enter__(self) -> Backend:
         return self
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import pickle
+import sys
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
@@ -12,6 +13,7 @@ import numpy as np
 
 from dartil.backends.base import Backend, CollectionError, Worker
 from dartil.backends.shared import Transport, send
+from dartil.interrupts import terminate_pool, worker_signals
 from dartil.rollout import RolloutBatch, RolloutRequest, merge
 from dartil.validation import optional_count
 
@@ -24,6 +26,7 @@ _PROCESS_START_ERROR: BaseException | None = None
 
 def _process_init(payload: bytes) -> None:
     global _PROCESS_WORKER, _PROCESS_START_ERROR
+    worker_signals()
     try:
         # Unpickled here, not by the pool, so that a failure is reported, not fatal.
         _PROCESS_WORKER = Worker(*pickle.loads(payload))
@@ -65,6 +68,7 @@ class ProcessBackend(Backend):
         self.max_restarts = max_restarts
         self._pool: ProcessPoolExecutor | None = None
         self._transport = Transport()
+        self._served = 0  # chunks the workers have returned, over the backend's life
 
     def _start(self, factory, supervisor) -> None:
         try:
@@ -110,19 +114,7 @@ class ProcessBackend(Backend):
     def _run(self, chunks):
         results: dict[int, RolloutBatch] = {}
         for _ in range(self.max_restarts + 1):
-            futures = {
-                i: self._pool.submit(_process_collect, chunk, self._transport.slot(i))
-                for i, chunk in enumerate(chunks)
-                if i not in results
-            }
-            broken, error = False, None
-            for i, future in futures.items():  # every future, so that no block is left
-                try:
-                    results[i] = self._transport.receive(i, future.result())
-                except BrokenProcessPool:
-                    broken = True  # a worker died: keep what finished, re-run the rest
-                except Exception as raised:  # e.g. a RolloutError: raised after the others
-                    error = error or raised
+            broken, error = self._round(chunks, results)
             if error is not None:
                 self._transport.release(list(results.values()))
                 raise error
@@ -132,11 +124,49 @@ class ProcessBackend(Backend):
             self._open()
         raise CollectionError(
             f"worker processes kept dying: {self.max_restarts} pools were rebuilt and "
-            f"{len(chunks) - len(results)} chunk(s) still did not finish"
+            f"{len(chunks) - len(results)} chunk(s) still did not finish{self._main_hint()}"
+        )
+
+    def _round(self, chunks, results: dict) -> tuple[bool, BaseException | None]:
+        """Submit the chunks not in ``results`` and collect them: (pool broken, error)."""
+        broken, error, futures = False, None, {}
+        try:
+            for i, chunk in enumerate(chunks):
+                if i not in results:
+                    futures[i] = self._pool.submit(_process_collect, chunk, self._transport.slot(i))
+        except (BrokenProcessPool, OSError):
+            broken = True  # the pool could not even start its workers
+        for i, future in futures.items():  # every future, so that no block is left
+            try:
+                results[i] = self._transport.receive(i, future.result())
+                self._served += 1
+            except BrokenProcessPool:
+                broken = True  # a worker died: keep what finished, re-run the rest
+            except Exception as raised:  # e.g. a RolloutError: raised after the others
+                error = error or raised
+        return broken, error
+
+    def _main_hint(self) -> str:
+        """Why workers may die before doing anything: a script without a main guard."""
+        main = sys.modules.get("__main__")
+        script = getattr(main, "__file__", None)
+        if self._served or script is None or getattr(main, "__spec__", None) is not None:
+            return ""
+        return (
+            f". No worker has finished a chunk yet: if {script} calls dartil at its top "
+            'level, put that code under `if __name__ == "__main__":` (each worker '
+            "process imports the main module, and would run it again)"
         )
 
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        self._transport.close()
+
+    def abort(self) -> None:
+        """Stop now: terminate and reap the workers, free the shared memory."""
+        if self._pool is not None:
+            terminate_pool(self._pool)
             self._pool = None
         self._transport.close()

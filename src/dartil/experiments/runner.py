@@ -4,7 +4,10 @@ Layout of a run directory ``OUT/<figure>/``:
 
     spec.json       the spec as run (scale applied)
     meta.json       dartil's version, the root seed, the scale
-    cells/*.csv     one finished cell each, written atomically (temporary file + rename)
+    cells/*.csv     one finished cell each, written atomically (temporary file + rename),
+                    with a header naming its spec and a checksum of its rows
+                    (:mod:`dartil.experiments.cells`): ``resume`` recomputes, with a
+                    warning, any cell file that is not sound
     results.csv     the tidy table of all cells, written last, atomically
     frames/<cell>/  driving only: the frames a running cell has aggregated, on disk and
                     read back by row (:class:`dartil.data.Dataset`); removed when the cell
@@ -29,35 +32,23 @@ import json
 import multiprocessing
 import os
 import shutil
-import tempfile
+import warnings
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict
 from pathlib import Path
 
 from dartil.backends import BackendConfig
+from dartil.experiments.cells import CellError, read_cell, spec_digest, write_cell
 from dartil.experiments.domains import DOMAINS, Setting
 from dartil.experiments.specs import FigureSpec, MethodSpec, Panel
+from dartil.files import atomic_write_text
+from dartil.interrupts import terminate_pool, worker_signals
 from dartil.learners import named_learner
 from dartil.train import Run, train
 from dartil.validation import positive_int
 
 __all__ = ["atomic_write_text", "cell_name", "run_figure"]
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` so that no reader ever sees a half-written file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "w") as file:
-            file.write(text)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
 
 
 def cell_name(panel: int, method: int, environment: int) -> str:
@@ -111,7 +102,7 @@ def _run_environment(
             if frames is not None:
                 shutil.rmtree(frames, ignore_errors=True)
         rows = _rows(spec, panel, line, environment, run)
-        atomic_write_text(cell_dir / f"{name}.csv", pd.DataFrame(rows).to_csv(index=False))
+        write_cell(cell_dir / f"{name}.csv", pd.DataFrame(rows), spec_digest(spec))
     return len(cells)
 
 
@@ -137,16 +128,34 @@ def _rows(spec: FigureSpec, panel: Panel, line: MethodSpec, environment: int, ru
     return rows
 
 
+def _read_json(path: Path):
+    """A run file's JSON, or None if there is none; a ValueError naming a bad one."""
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ValueError(
+            f"{path} is not a readable JSON file ({error}); remove it to start this run "
+            "over, or choose another --out"
+        ) from None
+
+
 def _prepare(spec: FigureSpec, directory: Path, resume: bool, scale: str) -> None:
     from dartil import __version__
 
     spec_path = directory / "spec.json"
-    stored = json.loads(spec_path.read_text()) if spec_path.exists() else None
+    stored = _read_json(spec_path)
+    _read_json(directory / "meta.json")
     if stored is not None and not resume:
         raise FileExistsError(
             f"{directory} already holds a run; pass --resume to finish it, or choose another --out"
         )
-    if stored is not None and FigureSpec.from_dict(stored) != spec:
+    try:
+        same = stored is None or FigureSpec.from_dict(stored) == spec
+    except ValueError as error:
+        raise ValueError(f"{spec_path}: {error}") from None
+    if not same:
         raise ValueError(
             f"{directory} holds a run of a different spec; --resume needs the same figure, "
             "scale and options (or choose another --out)"
@@ -156,15 +165,34 @@ def _prepare(spec: FigureSpec, directory: Path, resume: bool, scale: str) -> Non
     atomic_write_text(directory / "meta.json", json.dumps(meta, indent=2))
 
 
-def _tasks(spec: FigureSpec, cell_dir: Path, all_cells) -> dict:
+def _rows_of(spec: FigureSpec, panel: int) -> int:
+    return spec.panels[panel].iterations + 1
+
+
+def _sound(spec: FigureSpec, cell_dir: Path, cell: tuple[int, int, int], warn) -> bool:
+    """Whether a finished cell's file can be trusted; a bad one is named and removed."""
+    path = cell_dir / f"{cell_name(*cell)}.csv"
+    if not path.exists():
+        return False
+    try:
+        read_cell(path, spec_digest(spec), _rows_of(spec, cell[0]))
+    except CellError as why:
+        warn(f"{path} is not sound ({why}): it is recomputed")
+        path.unlink(missing_ok=True)
+        return False
+    return True
+
+
+def _tasks(spec: FigureSpec, cell_dir: Path, all_cells, warn) -> dict:
     """The unfinished cells as tasks: {key: (environment, [(panel, method), ...])}.
 
-    Cells of one environment share a task where the domain builds its setting once for
-    them (the Grid World's value iteration); elsewhere every cell is a task.
+    A cell counts as finished only if its file is sound (:func:`_sound`). Cells of one
+    environment share a task where the domain builds its setting once for them (the Grid
+    World's value iteration); elsewhere every cell is a task.
     """
     todo: dict[tuple, tuple[int, list[tuple[int, int]]]] = {}
     for p, m, e in all_cells:
-        if not (cell_dir / f"{cell_name(p, m, e)}.csv").exists():
+        if not _sound(spec, cell_dir, (p, m, e), warn):
             key = (e,) if DOMAINS[spec.domain].shares_setting else (e, p, m)
             todo.setdefault(key, (e, []))[1].append((p, m))
     return todo
@@ -179,6 +207,7 @@ def run_figure(
     scale: str = "custom",
     on_progress: Callable[[int, int], None] | None = None,
     backend: BackendConfig | None = None,
+    warn: Callable[[str], None] | None = None,
 ):
     """Run every cell of ``spec`` under ``out/<figure>/`` (``<figure>-authors`` for the
     authors' protocol); the tidy results DataFrame.
@@ -192,6 +221,8 @@ def run_figure(
         on_progress: called as ``on_progress(done, total)`` in cells.
         backend: where each cell's rollouts run (a :class:`dartil.backends.BackendConfig`;
             default serial); it never changes the results.
+        warn: called with a message for each unsound cell file found on resume (default:
+            :func:`warnings.warn`).
     """
     import pandas as pd
 
@@ -208,7 +239,8 @@ def run_figure(
         for p, panel in enumerate(spec.panels)
         for m in range(len(panel.methods))
     ]
-    todo = _tasks(spec, cell_dir, all_cells)
+    warn = warn or (lambda message: warnings.warn(message, RuntimeWarning, stacklevel=3))
+    todo = _tasks(spec, cell_dir, all_cells, warn)
     done = len(all_cells) - sum(len(cells) for _, cells in todo.values())
     if on_progress:
         on_progress(done, len(all_cells))
@@ -221,7 +253,8 @@ def run_figure(
     elif todo:
         # forkserver: a fork of a process that has run PyTorch can deadlock in the child.
         context = multiprocessing.get_context("forkserver")
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
+        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=worker_signals)
+        try:
             futures = [
                 pool.submit(_run_environment, spec, environment, cells, cell_dir, backend, threads)
                 for environment, cells in todo.values()
@@ -230,9 +263,17 @@ def run_figure(
                 done += future.result()
                 if on_progress:
                     on_progress(done, len(all_cells))
+        except BaseException:
+            terminate_pool(pool)  # an error or an interrupt: finished cells stay on disk
+            raise
+        pool.shutdown()
 
+    digest = spec_digest(spec)
     frame = pd.concat(
-        [pd.read_csv(cell_dir / f"{cell_name(p, m, e)}.csv") for p, m, e in sorted(all_cells)],
+        [
+            read_cell(cell_dir / f"{cell_name(p, m, e)}.csv", digest, _rows_of(spec, p))
+            for p, m, e in sorted(all_cells)
+        ],
         ignore_index=True,
     )
     atomic_write_text(directory / "results.csv", frame.to_csv(index=False))

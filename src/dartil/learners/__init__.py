@@ -68,6 +68,8 @@ def fit_learner(
     classifiers refuse a single class.
     """
     labels = np.asarray(labels)
+    if labels.ndim == 2 and labels.shape[1] == 1:
+        labels = labels[:, 0]  # a 1-d Box: scikit-learn regressors want (n,) targets
     features = as_features(observations)
     discrete = np.issubdtype(labels.dtype, np.integer)
     classes = np.unique(labels) if discrete else ()

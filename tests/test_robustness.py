@@ -1,0 +1,273 @@
+"""Stopping cleanly, resuming only what is sound, files others can read, and actions
+refused or accepted as a user would expect."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+import pytest
+from gymnasium import spaces
+
+import dartil
+from dartil.experiments.cells import CellError, read_cell, spec_digest
+from dartil.experiments.runner import run_figure
+from dartil.experiments.specs import FigureSpec, MethodSpec, Panel
+from dartil.files import atomic_write_text
+
+DARTIL = str(Path(sys.executable).with_name("dartil"))
+
+
+def tiny_spec(environments: int = 2) -> FigureSpec:
+    methods = (MethodSpec("Supervised", "bc"), MethodSpec("DAgger", "dagger"))
+    return FigureSpec(
+        name="tiny",
+        title="tiny",
+        panels=(Panel("M = 2", batch_size=2, iterations=2, learner="linear-svc", methods=methods),),
+        environments=environments,
+        eval_rollouts=2,
+    )
+
+
+# -- resume trusts only sound cells ---------------------------------------------------------
+@pytest.mark.parametrize(
+    ("damage", "reason"),
+    [
+        (lambda text: text.replace("-0.", "9.99", 1), "checksum"),
+        (lambda text: text[:700], "checksum|rows"),
+        (lambda text: "hello,world\n", "no dartil-cell header"),
+        (lambda text: text.split("\n", 1)[1], "no dartil-cell header"),  # dartil 0.1's format
+    ],
+)
+def test_resume_recomputes_a_damaged_cell_and_names_it(tmp_path, damage, reason):
+    spec = tiny_spec()
+    full = run_figure(spec, tmp_path / "full")
+    cell = tmp_path / "full" / "tiny" / "cells" / "p0-m01-e001.csv"
+    cell.write_text(damage(cell.read_text()))
+    with pytest.raises(CellError, match=reason):
+        read_cell(cell, spec_digest(spec), 3)
+    messages = []
+    resumed = run_figure(spec, tmp_path / "full", resume=True, warn=messages.append)
+    assert len(messages) == 1 and "p0-m01-e001.csv is not sound" in messages[0]
+    pd.testing.assert_frame_equal(resumed, full)
+
+
+def test_a_cell_of_another_spec_is_not_used(tmp_path):
+    spec = tiny_spec()
+    run_figure(spec, tmp_path)
+    other = tiny_spec(3)
+    cell = tmp_path / "tiny" / "cells" / "p0-m00-e000.csv"
+    with pytest.raises(CellError, match="another spec"):
+        read_cell(cell, spec_digest(other), 3)
+
+
+def test_bad_run_files_are_named(tmp_path):
+    spec = tiny_spec(1)
+    run_figure(spec, tmp_path)
+    spec_file = tmp_path / "tiny" / "spec.json"
+    spec_file.write_text('{"name": ')
+    with pytest.raises(ValueError, match=r"spec\.json is not a readable JSON file"):
+        run_figure(spec, tmp_path, resume=True)
+    spec_file.write_text(json.dumps(spec.to_dict()))
+    (tmp_path / "tiny" / "meta.json").write_text("{bad")
+    with pytest.raises(ValueError, match=r"meta\.json is not a readable JSON file"):
+        run_figure(spec, tmp_path, resume=True)
+
+
+def test_files_get_the_umask_permissions(tmp_path):
+    old = os.umask(0o022)
+    try:
+        run_figure(tiny_spec(1), tmp_path)
+        atomic_write_text(tmp_path / "x.txt", "x")
+    finally:
+        os.umask(old)
+    written = [tmp_path / "x.txt", *(tmp_path / "tiny").glob("*.*")]
+    written += list((tmp_path / "tiny" / "cells").glob("*.csv"))
+    assert len(written) >= 5
+    for path in written:
+        assert path.stat().st_mode & 0o777 == 0o644, path
+
+
+# -- signals ---------------------------------------------------------------------------------
+def _descendants(pid: int) -> set[int]:
+    """Every live process below ``pid`` (from /proc)."""
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            children.setdefault(int(fields[1]), []).append(int(entry.name))
+    found, todo = set(), [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            found.add(child)
+            todo.append(child)
+    return found
+
+
+def _alive(pids: set[int]) -> set[int]:
+    alive = set()
+    for pid in pids:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if state != "Z":
+            alive.add(pid)
+    return alive
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("signum", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_signal_stops_reproduce_cleanly_and_resume_finishes_it(tmp_path, signum, code):
+    spec = tiny_spec(6)
+    spec_file = tmp_path / "spec.json"
+    spec_file.write_text(json.dumps(spec.to_dict()))
+    command = [DARTIL, "reproduce", str(spec_file), "--out", str(tmp_path / "run"), "--jobs"]
+    command += ["2", "--backend", "processes", "--workers", "2"]
+    log = tmp_path / "stderr.txt"
+    with open(log, "w") as stderr_file:
+        process = subprocess.Popen(
+            command, stdout=subprocess.DEVNULL, stderr=stderr_file, start_new_session=True
+        )
+    cells = tmp_path / "run" / "tiny" / "cells"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not list(cells.glob("*.csv")):
+        time.sleep(0.2)
+    workers = _descendants(process.pid)
+    assert workers, "no worker processes started"
+    if signum == signal.SIGINT:
+        os.killpg(process.pid, signum)  # Ctrl-C: the whole process group
+    else:
+        os.kill(process.pid, signum)  # SIGTERM to dartil alone
+    start = time.monotonic()
+    process.wait(timeout=60)
+    stderr = log.read_text()
+    assert process.returncode == code, stderr
+    assert time.monotonic() - start < 20
+    # dartil's own last word is one line; a worker caught mid-start may print its own.
+    lines = stderr.strip().splitlines()
+    assert any(line.startswith("dartil: interrupted by") for line in lines), stderr
+    assert "--resume" in stderr and "dartil/cli.py" not in stderr
+    deadline = time.monotonic() + 15  # workers whose parent died get SIGTERM (Linux)
+    while time.monotonic() < deadline and _alive(workers):
+        time.sleep(0.2)
+    assert not _alive(workers), "worker processes outlived dartil"
+    done = len(list(cells.glob("*.csv")))
+    assert 0 < done < 12
+    resumed = subprocess.run([*command, "--resume"], capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    table = pd.read_csv(tmp_path / "run" / "tiny" / "results.csv")
+    expected = run_figure(spec, tmp_path / "uninterrupted")
+    pd.testing.assert_frame_equal(table, expected)
+
+
+# -- actions -----------------------------------------------------------------------------------
+class Line(gym.Env):
+    """x' = x + a, a in [-2, 2]; T = 10. A stand-in for Pendulum's torque bounds."""
+
+    horizon = 10
+
+    def __init__(self) -> None:
+        self.action_space = spaces.Box(-2.0, 2.0, (1,), dtype=np.float32)
+        self.observation_space = spaces.Box(-np.inf, np.inf, (1,), dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = self.np_random.uniform(-1, 1, 1)
+        return self.x.astype(np.float32), {}
+
+    def step(self, action):
+        self.x = self.x + np.asarray(action, dtype=float)
+        return self.x.astype(np.float32), -float(abs(self.x[0])), False, False, {}
+
+
+def _too_strong(observations, envs):
+    return np.full((len(envs), 1), 5.0)  # outside [-2, 2]
+
+
+def _train_line(supervisor, learner=None, **kwargs):
+    from sklearn.linear_model import Ridge
+
+    return dartil.train(
+        Line,
+        supervisor,
+        Ridge() if learner is None else learner,
+        dartil.BehaviorCloning(),
+        iterations=1,
+        batch_size=2,
+        eval_rollouts=2,
+        **kwargs,
+    )
+
+
+def test_out_of_bounds_continuous_actions_are_refused_or_clipped_on_request():
+    with pytest.raises(ValueError, match=r"action \[5\.0\] for episode 0, outside .*\[-2, 2\]"):
+        _train_line(_too_strong)
+    run = _train_line(_too_strong, clip_supervisor=True)
+    assert run.clip_supervisor and np.all(run.data.labels == 2.0)
+
+
+def test_one_dimensional_box_labels_reach_regressors_as_vectors():
+    from sklearn.exceptions import DataConversionWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DataConversionWarning)
+        run = _train_line(lambda obs, envs: np.clip(-np.asarray(obs, float), -2, 2))
+    assert run.history[-1].surrogate_loss_rate < 1e-6
+
+
+class Overshoot:
+    """A 'learner' predicting 100: clipped to 2 before it executes, and before J."""
+
+    def fit(self, X, y):
+        return self
+
+    def predict(self, X):
+        return np.full(len(X), 100.0)
+
+
+def test_continuous_j_uses_the_executed_clipped_actions():
+    run = _train_line(lambda obs, envs: np.zeros((len(envs), 1)), Overshoot())
+    # |clip(100) - 0|^2 = 4 per step, not 100^2.
+    assert run.history[-1].surrogate_loss_rate == pytest.approx(4.0)
+
+
+def test_boolean_actions_are_accepted_for_two_actions():
+    from dartil.methods import Behaviour
+    from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
+
+    envs = [gym.make("CartPole-v1") for _ in range(3)]
+    request = RolloutRequest(episode_seeds(0, 0, Purpose.TRAIN, 3), Behaviour(), 20, 2)
+    batch = collect(envs, dartil.supervisors.as_supervisor(lambda o, e: o[:, 2] > 0), request)
+    assert batch.labels.dtype == np.int64 and set(np.unique(batch.labels)) <= {0, 1}
+    assert batch.lengths.min() > 5  # the pole-angle rule balances a while
+
+
+@pytest.mark.slow
+def test_a_script_without_a_main_guard_is_told_what_to_add(tmp_path):
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        "from functools import partial\n"
+        "import gymnasium as gym\n"
+        "from sklearn.svm import LinearSVC\n"
+        "import dartil\n"
+        "make = partial(gym.make, 'dartil/GridWorld-v0', layout_seed=1)\n"
+        "sup = dartil.TabularSupervisor.from_env(make())\n"
+        "dartil.train(make, sup, LinearSVC(), dartil.BehaviorCloning(), iterations=1,\n"
+        "             batch_size=2, backend=dartil.BackendConfig('processes', 2))\n"
+    )
+    result = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, timeout=300, cwd=tmp_path
+    )
+    assert result.returncode != 0
+    assert 'if __name__ == "__main__":' in result.stderr.splitlines()[-1]
