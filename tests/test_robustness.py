@@ -188,7 +188,7 @@ class Line(gym.Env):
 
     def step(self, action):
         self.x = self.x + np.asarray(action, dtype=float)
-        return self.x.astype(np.float32), -float(abs(self.x[0])), False, False, {}
+        return self.x.astype(np.float32), 1.0 - float(abs(self.x[0])), False, False, {}
 
 
 def _too_strong(observations, envs):
@@ -210,6 +210,7 @@ def _train_line(supervisor, learner=None, **kwargs):
     )
 
 
+@pytest.mark.filterwarnings("ignore:the supervisor's expected return")
 def test_out_of_bounds_continuous_actions_are_refused_or_clipped_on_request():
     with pytest.raises(ValueError, match=r"action \[5\.0\] for episode 0, outside .*\[-2, 2\]"):
         _train_line(_too_strong)
@@ -219,10 +220,13 @@ def test_out_of_bounds_continuous_actions_are_refused_or_clipped_on_request():
 
 def test_one_dimensional_box_labels_reach_regressors_as_vectors():
     from sklearn.exceptions import DataConversionWarning
+    from sklearn.linear_model import LinearRegression
 
     with warnings.catch_warnings():
         warnings.simplefilter("error", DataConversionWarning)
-        run = _train_line(lambda obs, envs: np.clip(-np.asarray(obs, float), -2, 2))
+        run = _train_line(
+            lambda obs, envs: np.clip(-np.asarray(obs, float), -2, 2), LinearRegression()
+        )
     assert run.history[-1].surrogate_loss_rate < 1e-6
 
 

@@ -198,6 +198,48 @@ def _tasks(spec: FigureSpec, cell_dir: Path, all_cells, warn) -> dict:
     return todo
 
 
+class _Progress:
+    """Cells done out of the total, reported to ``on_progress(done, total)``."""
+
+    def __init__(self, done: int, total: int, on_progress) -> None:
+        self.done, self.total, self.on_progress = done, total, on_progress
+        self.advance(0)
+
+    def advance(self, count: int) -> None:
+        self.done += count
+        if self.on_progress:
+            self.on_progress(self.done, self.total)
+
+
+def _execute(spec, todo, cell_dir, backend, jobs: int, progress: _Progress) -> None:
+    """Run the tasks in this process (``jobs == 1``) or a forkserver pool of ``jobs``.
+
+    A task that fits a torch learner uses ``cpus // jobs`` threads.
+    """
+    threads = max(1, (os.cpu_count() or 1) // jobs)
+    finished = progress.advance
+    if jobs == 1:
+        for environment, cells in todo.values():
+            finished(_run_environment(spec, environment, cells, cell_dir, backend, threads))
+        return
+    if not todo:
+        return
+    # forkserver: a fork of a process that has run PyTorch can deadlock in the child.
+    context = multiprocessing.get_context("forkserver")
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=worker_signals)
+    try:
+        futures = [
+            pool.submit(_run_environment, spec, environment, cells, cell_dir, backend, threads)
+            for environment, cells in todo.values()
+        ]
+        for future in as_completed(futures):
+            finished(future.result())
+    except BaseException:
+        terminate_pool(pool)  # an error or an interrupt: finished cells stay on disk
+        raise
+    pool.shutdown()
+
+
 def run_figure(
     spec: FigureSpec,
     out: str | os.PathLike,
@@ -242,31 +284,7 @@ def run_figure(
     warn = warn or (lambda message: warnings.warn(message, RuntimeWarning, stacklevel=3))
     todo = _tasks(spec, cell_dir, all_cells, warn)
     done = len(all_cells) - sum(len(cells) for _, cells in todo.values())
-    if on_progress:
-        on_progress(done, len(all_cells))
-    threads = max(1, (os.cpu_count() or 1) // jobs)
-    if jobs == 1:
-        for environment, cells in todo.values():
-            done += _run_environment(spec, environment, cells, cell_dir, backend, threads)
-            if on_progress:
-                on_progress(done, len(all_cells))
-    elif todo:
-        # forkserver: a fork of a process that has run PyTorch can deadlock in the child.
-        context = multiprocessing.get_context("forkserver")
-        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=worker_signals)
-        try:
-            futures = [
-                pool.submit(_run_environment, spec, environment, cells, cell_dir, backend, threads)
-                for environment, cells in todo.values()
-            ]
-            for future in as_completed(futures):
-                done += future.result()
-                if on_progress:
-                    on_progress(done, len(all_cells))
-        except BaseException:
-            terminate_pool(pool)  # an error or an interrupt: finished cells stay on disk
-            raise
-        pool.shutdown()
+    _execute(spec, todo, cell_dir, backend, jobs, _Progress(done, len(all_cells), on_progress))
 
     digest = spec_digest(spec)
     frame = pd.concat(

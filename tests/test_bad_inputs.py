@@ -1,0 +1,142 @@
+"""Bad input, one row each: what is given, the error expected, and the words its message
+must contain (the parameter or file it names, and the bad value)."""
+
+import subprocess
+import sys
+from functools import partial
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from sklearn.svm import LinearSVC
+
+import dartil
+from dartil.experiments.specs import MethodSpec, figure_spec
+
+DARTIL = str(Path(sys.executable).with_name("dartil"))
+GRID = partial(gym.make, "dartil/GridWorld-v0", layout_seed=1)
+
+
+def _train(**changes):
+    arguments = {
+        "env": GRID,
+        "supervisor": lambda observations, envs: np.zeros(len(envs), dtype=int),
+        "learner": LinearSVC(),
+        "method": dartil.BehaviorCloning(),
+        "iterations": 1,
+        "batch_size": 1,
+        "eval_rollouts": 1,
+        **changes,
+    }
+    return dartil.train(**arguments)
+
+
+class _Box(gym.Env):
+    horizon = 3
+    action_space = gym.spaces.Box(-2.0, 2.0, (1,), dtype=np.float32)
+    observation_space = gym.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        return np.zeros(1, np.float32), 0.0, False, False, {}
+
+
+PYTHON_CASES = [
+    (lambda: _train(iterations=0), ValueError, "iterations must be a positive integer, got 0"),
+    (lambda: _train(batch_size=True), ValueError, "batch_size must be a positive integer"),
+    (lambda: _train(seed=-1), ValueError, "seed must be a non-negative integer, got -1"),
+    (lambda: _train(method="dart"), TypeError, "method must be a dartil method"),
+    (lambda: _train(learner=object()), TypeError, "learner must be a scikit-learn style"),
+    (lambda: _train(env=42), TypeError, "env must be a Gymnasium id or a zero-argument"),
+    (lambda: _train(env=lambda: "env"), TypeError, "returned 'env', not a gymnasium.Env"),
+    (lambda: _train(supervisor=42), TypeError, "supervisor must have an act"),
+    (
+        lambda: _train(supervisor=lambda o, e: np.full(len(e), 7)),
+        ValueError,
+        "supervisor returned action 7 for episode 0, outside the action space Discrete(5)",
+    ),
+    (
+        lambda: _train(supervisor=lambda o, e: np.full(len(e), 0.5)),
+        ValueError,
+        "supervisor returned action 0.5",
+    ),
+    (
+        lambda: dartil.train(
+            _Box,
+            lambda o, e: np.full((len(e), 1), 3.0),
+            __import__("sklearn.linear_model", fromlist=["Ridge"]).Ridge(),
+            dartil.BehaviorCloning(),
+            iterations=1,
+            batch_size=1,
+        ),
+        ValueError,
+        r"outside the action space's bounds (component 0 must be in [-2, 2])",
+    ),
+    (
+        lambda: _train(method=dartil.FixedNoise(covariance=0.1)),
+        ValueError,
+        "Fixed(Sigma=0.1 I) injects Gaussian noise, which needs a continuous action space",
+    ),
+    (lambda: dartil.FixedNoise(1.5), ValueError, "epsilon must be in [0, 1], got 1.5"),
+    (lambda: dartil.FixedNoise(0.5, law="all"), ValueError, "law must be one of"),
+    (lambda: dartil.DART(0.5, update="newton"), ValueError, "update must be one of"),
+    (lambda: dartil.DART(0.5, grid=1), ValueError, "grid must have at least 2 points"),
+    (lambda: dartil.DART(estimation_rollouts=0), ValueError, "estimation_rollouts must be"),
+    (lambda: dartil.DART(0.5, isotropic=True), ValueError, "not both"),
+    (lambda: dartil.Mixture(2.0), ValueError, "beta must be in [0, 1], got 2.0"),
+    (lambda: dartil.make_method("dagger2"), ValueError, "method must be one of"),
+    (lambda: dartil.BackendConfig("threads"), ValueError, "backend must be one of"),
+    (lambda: dartil.BackendConfig("processes", 0), ValueError, "workers must be a positive"),
+    (lambda: dartil.BackendConfig("serial", address="auto"), ValueError, "address applies to"),
+    (lambda: MethodSpec("x", "fixed", {"eps": 0.1}), ValueError, "method 'x': method 'fixed'"),
+    (lambda: figure_spec("fig4", protocol="authors"), ValueError, "applies to fig1, fig2"),
+    (lambda: figure_spec("fig1", protocol="theirs"), ValueError, "protocol must be one of"),
+    (lambda: dartil.GridWorld(size=1), ValueError, "size must be an integer >= 2, got 1"),
+    (lambda: dartil.GridWorld(slip="x"), ValueError, "slip must be one of"),
+    (lambda: dartil.GridWorld(slip_probability=1.5), ValueError, "slip_probability must be"),
+]
+
+
+@pytest.mark.parametrize(("make", "error", "words"), PYTHON_CASES)
+def test_bad_python_input(make, error, words):
+    with pytest.raises(error) as raised:
+        make()
+    assert words in str(raised.value)
+
+
+CLI_CASES = [
+    (["train", "--env", "Nope-v0"], "dartil: error: --env 'Nope-v0'"),
+    (["train", "--batch-size", "0"], "argument --batch-size: expected a positive integer"),
+    (["train", "--seed", "-3"], "argument --seed: expected a non-negative integer, got '-3'"),
+    (["train", "--method", "fixed", "--epsilon", "2"], "epsilon must be in [0, 1], got 2.0"),
+    (["render", "driving", "--out", "/nonexistent/dir/x.gif"], "the directory '/nonexistent"),
+    (["theory", "gridworld", "--layout-seed", "-1"], "argument --layout-seed: expected a non"),
+    (["reproduce", "fig4", "--protocol", "authors"], "applies to fig1, fig2 and fig5"),
+    (["reproduce", "nofile.json"], "spec file 'nofile.json' does not exist"),
+    (["reproduce", "fig9"], "figure must be one of"),
+    (["reproduce", "fig1", "--backend", "serial", "--address", "auto"], "address applies to"),
+]
+
+
+@pytest.mark.parametrize(("args", "words"), CLI_CASES)
+def test_bad_command_line_input_gets_one_line(tmp_path, args, words):
+    result = subprocess.run(
+        [DARTIL, *args], capture_output=True, text=True, timeout=120, cwd=tmp_path
+    )
+    assert result.returncode == 2, result.stderr
+    assert words in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_debug_shows_the_traceback(tmp_path):
+    result = subprocess.run(
+        [DARTIL, "--debug", "train", "--env", "Nope-v0"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert result.returncode != 0 and "Traceback" in result.stderr
