@@ -19,6 +19,7 @@ from sklearn.svm import LinearSVC
 
 import dartil
 from dartil.experiments.domains import DOMAINS
+from dartil.learners.tabulated import tabulate
 from dartil.methods import Behaviour
 from dartil.noise import EpsilonGreedy
 from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
@@ -53,6 +54,11 @@ def main() -> None:
     for label, learner, behaviour in (
         ("supervisor acting", None, Behaviour(1.0, EpsilonGreedy(0.5))),
         ("LinearSVC acting", warm.learner, Behaviour(0.0)),
+        (
+            "LinearSVC acting, tabulated",
+            tabulate(warm.learner, envs[0].observation_space),
+            Behaviour(0.0),
+        ),
     ):
         seconds = _median_seconds(lambda: rollouts(learner, behaviour), args.repeats)  # noqa: B023
         print(f"lockstep batch of 20 episodes, {label}: {steps / seconds:,.0f} env steps/s")

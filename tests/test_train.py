@@ -315,3 +315,64 @@ def test_callable_supervisor_from_observations(make_grid, grid_supervisor):
     a = _train(make_grid, from_observations, BehaviorCloning())
     b = _train(make_grid, grid_supervisor, BehaviorCloning())
     np.testing.assert_array_equal(a.data.labels, b.data.labels)
+
+
+# -- policy tabulation -------------------------------------------------------------------------
+def test_tabulation_changes_nothing_but_the_speed(make_grid, grid_supervisor):
+    from sklearn.svm import LinearSVC
+
+    def run(tabulate):
+        return dartil.train(
+            make_grid,
+            grid_supervisor,
+            LinearSVC(),
+            dartil.DART(0.5, estimation_rollouts=3),
+            iterations=3,
+            batch_size=4,
+            eval_rollouts=4,
+            tabulate=tabulate,
+        )
+
+    fast, slow = run(True), run(False)
+    assert fast.history == slow.history
+    for name in ("observations", "labels", "actions", "actors"):
+        np.testing.assert_array_equal(getattr(fast.data, name), getattr(slow.data, name))
+
+
+@pytest.mark.parametrize(
+    "space",
+    [
+        gym.spaces.Discrete(7, start=2),
+        gym.spaces.MultiDiscrete([4, 3]),
+        gym.spaces.Box(-2, 3, (2,), dtype=np.int64),
+    ],
+)
+def test_a_table_answers_as_its_learner(space):
+    from dartil.learners.tabulated import Tabulated, tabulate
+
+    class Parity:
+        def predict(self, X):
+            return np.asarray(X).reshape(len(X), -1).sum(axis=1) % 3
+
+    table = tabulate(Parity(), space)
+    assert isinstance(table, Tabulated)
+    samples = np.stack([np.asarray(space.sample()) for _ in range(200)])
+    rows = samples.reshape(200, -1) if samples.ndim > 1 else samples[:, None]
+    np.testing.assert_array_equal(table.predict(rows), Parity().predict(rows))
+
+
+def test_random_learners_and_large_or_continuous_spaces_are_not_tabulated():
+    from dartil.learners.tabulated import tabulate
+
+    class Coin:
+        def __init__(self):
+            self.rng = np.random.default_rng(0)
+
+        def predict(self, X):
+            return self.rng.integers(0, 2, len(X))
+
+    coin = Coin()
+    assert tabulate(coin, gym.spaces.MultiDiscrete([30, 30])) is coin
+    learner = object()
+    assert tabulate(learner, gym.spaces.Box(-1.0, 1.0, (2,))) is learner
+    assert tabulate(learner, gym.spaces.MultiDiscrete([1000, 1000])) is learner

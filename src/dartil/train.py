@@ -28,6 +28,7 @@ import numpy as np
 from dartil.backends import Backend, BackendConfig, make_backend
 from dartil.data import Dataset
 from dartil.learners import check_learner, fit_learner
+from dartil.learners.tabulated import tabulate as tabulated
 from dartil.methods import Behaviour, Method
 from dartil.noise import SurrogateEstimate
 from dartil.rollout import Purpose, RolloutBatch, RolloutRequest, action_space_of, episode_seeds
@@ -183,6 +184,7 @@ class _Task:
     action_space: gym.Space
     horizon: int
     success: Callable[[np.ndarray], float]
+    observation_space: gym.Space | None = None
 
     @classmethod
     def probe(cls, env: str | Callable[[], gym.Env]) -> _Task:
@@ -192,7 +194,11 @@ class _Task:
             raise TypeError(f"the env factory {factory!r} returned {probe!r}, not a gymnasium.Env")
         try:
             return cls(
-                factory, action_space_of(probe.action_space), horizon_of(probe), success_rule(probe)
+                factory,
+                action_space_of(probe.action_space),
+                horizon_of(probe),
+                success_rule(probe),
+                probe.observation_space,
             )
         finally:
             probe.close()
@@ -213,6 +219,7 @@ def train(
     backend: str | BackendConfig | Backend = "serial",
     data_dir: str | os.PathLike | None = None,
     clip_supervisor: bool = False,
+    tabulate: bool = True,
 ) -> Run:
     """Train ``learner`` to imitate ``supervisor`` with ``method``.
 
@@ -241,6 +248,9 @@ def train(
         clip_supervisor: a continuous supervisor's actions outside the action space's
             bounds are clipped (and the clipped action is the label), where by default they
             are refused with an error naming the bound and the episode.
+        tabulate: where the observation space is finite and small (the Grid World's),
+            ask each fitted learner once for every observation and let the rollouts look
+            its actions up (:mod:`dartil.learners.tabulated`): the same results, faster.
 
     Returns:
         A :class:`Run` with ``history`` (N + 1 records), the final ``learner`` and ``data``.
@@ -263,6 +273,7 @@ def train(
         collector.start(task.factory, supervisor)
         loop = _Loop(task, supervisor, learner, method, budget, seed, collector)
         loop.clip_supervisor = bool(clip_supervisor)
+        loop.tabulate = bool(tabulate)
         history = loop.run(Dataset(data_dir), progress)
     except BaseException:
         if owned:
@@ -285,6 +296,8 @@ class _Loop:
         self.estimate: SurrogateEstimate | None = None
         self.demonstrations = self.extra_rollouts = 0
         self.clip_supervisor = False
+        self.tabulate = True
+        self.policy = None  # what the rollouts ask: the fitted learner, or its table
 
     def rollouts(
         self,
@@ -324,7 +337,7 @@ class _Loop:
                 f"{self.method.name} lets the learner act at iteration 0, before any fit"
             )
         count = self.budget.rollouts(n)
-        learner = self.fitted if behaviour.needs_learner else None
+        learner = self.policy if behaviour.needs_learner else None
         self.dataset.add(self.rollouts(n, Purpose.TRAIN, count, behaviour, learner, True), n)
         # (on disk with data_dir: the batch's frames need not stay in memory)
         self.demonstrations += count
@@ -333,14 +346,17 @@ class _Loop:
         self.fitted = fit_learner(
             self.learner, self.dataset.observations, self.dataset.labels, learner_seed, self.fitted
         )
+        self.policy = self.fitted
+        if self.tabulate and self.task.observation_space is not None:
+            self.policy = tabulated(self.fitted, self.task.observation_space)
         evaluation = self.rollouts(
-            n, Purpose.EVALUATE, self.budget.eval_rollouts, Behaviour(beta=0.0), self.fitted
+            n, Purpose.EVALUATE, self.budget.eval_rollouts, Behaviour(beta=0.0), self.policy
         )
         self.estimate = None
         if n < self.budget.iterations and self.method.estimates_after(n):
             c = self.method.estimation_rollouts
             estimation_behaviour = self.method.estimation_behaviour(behaviour)
-            estimation = self.rollouts(n, Purpose.ESTIMATE, c, estimation_behaviour, self.fitted)
+            estimation = self.rollouts(n, Purpose.ESTIMATE, c, estimation_behaviour, self.policy)
             self.extra_rollouts += c
             self.estimate = SurrogateEstimate.of(estimation, self.task.horizon)
         return self.record(n, behaviour, evaluation)

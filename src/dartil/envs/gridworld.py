@@ -42,6 +42,7 @@ module compute on the same MDP that ``step`` samples from.
 
 from __future__ import annotations
 
+import operator
 from functools import cached_property
 from typing import Any, ClassVar
 
@@ -278,9 +279,15 @@ class GridWorld(gym.Env):
         return self._observation(), {"state": self.s}
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        if not self.action_space.contains(action):
+        # operator.index accepts Python and numpy integers (what Discrete.contains does)
+        # at a fraction of its cost per step.
+        try:
+            checked = operator.index(action)
+        except TypeError:
+            checked = -1
+        if not 0 <= checked < len(ACTIONS):
             raise ValueError(f"action must be an integer in [0, {len(ACTIONS)}), got {action!r}")
-        action = int(action)
+        action = checked
         slipped = bool(self.np_random.random() < self.slip_probability)
         if slipped and self.slip == "authors":
             # One of the five other outcomes (the other actions' and Stay's), uniformly.
