@@ -6,6 +6,7 @@ import signal
 import threading
 import time
 from functools import partial
+from typing import ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -317,3 +318,42 @@ def test_a_started_backend_serves_several_runs_and_refuses_other_supervisors(
             _run(make_grid, _raise_on_start_plus_one, backend=backend)
     finally:
         backend.close()
+
+
+class CountedSVC(LinearSVC):
+    """A LinearSVC that counts how often this process pickles it."""
+
+    pickled: ClassVar[list[int]] = []
+
+    def __getstate__(self):
+        CountedSVC.pickled.append(1)
+        return super().__getstate__()
+
+
+def test_the_learner_goes_to_the_workers_once_per_fit(make_grid, grid_supervisor):
+    CountedSVC.pickled.clear()
+    run = dartil.train(
+        make_grid,
+        grid_supervisor,
+        CountedSVC(),
+        dartil.DART(0.5, estimation_rollouts=3),
+        iterations=2,
+        batch_size=5,
+        eval_rollouts=4,
+        backend=BackendConfig("processes", 2),
+        tabulate=False,  # (a table would travel instead of the learner)
+    )
+    # Three fits; each learner is asked up to three times (evaluation, estimate, next
+    # batch) on two workers, but pickled once: three times in all (clone() pickles not).
+    assert len(CountedSVC.pickled) == len(run.history) == 3
+    serial = dartil.train(
+        make_grid,
+        grid_supervisor,
+        CountedSVC(),
+        dartil.DART(0.5, estimation_rollouts=3),
+        iterations=2,
+        batch_size=5,
+        eval_rollouts=4,
+        tabulate=False,
+    )
+    assert serial.history == run.history

@@ -5,7 +5,9 @@ from __future__ import annotations
 import multiprocessing
 import os
 import pickle
+import shutil
 import sys
+import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
@@ -34,7 +36,24 @@ def _process_init(payload: bytes) -> None:
         _PROCESS_START_ERROR = error
 
 
-def _process_collect(request: RolloutRequest, slot: tuple[str, int] | None) -> RolloutBatch:
+_LEARNER: tuple[int, object] | None = None  # (token, learner): the last one loaded
+
+
+def _load_learner(shared: tuple[int, str] | None):
+    """The learner the driver left in file ``shared`` = (token, path), loaded once a token."""
+    global _LEARNER
+    if shared is None:
+        return None
+    token, path = shared
+    if _LEARNER is None or _LEARNER[0] != token:
+        with open(path, "rb") as file:
+            _LEARNER = (token, pickle.load(file))
+    return _LEARNER[1]
+
+
+def _process_collect(
+    request: RolloutRequest, slot: tuple[str, int] | None, learner: tuple[int, str] | None
+) -> RolloutBatch:
     if _PROCESS_START_ERROR is not None:
         raise CollectionError(
             f"a worker process could not start: {type(_PROCESS_START_ERROR).__name__}: "
@@ -42,7 +61,7 @@ def _process_collect(request: RolloutRequest, slot: tuple[str, int] | None) -> R
         ) from _PROCESS_START_ERROR
     # One memcpy into shared memory (the driver's slot, its pages already mapped after
     # the first call) instead of a pickle of the frames through the pipe.
-    return send(_PROCESS_WORKER.collect(request), slot)
+    return send(_PROCESS_WORKER.collect(request, _load_learner(learner)), slot)
 
 
 def _process_pid(_: object = None) -> int:
@@ -53,7 +72,10 @@ def _process_pid(_: object = None) -> int:
 class ProcessBackend(Backend):
     """A local pool of ``workers`` processes, each with its own envs and supervisor.
 
-    The learner is pickled with each worker's chunk of the request. A worker that dies
+    The learner is pickled once per fitted learner (a new learner object), to a file each
+    worker loads once, rather than with every chunk of every call: a DART iteration asks
+    the same learner for its evaluation, its estimate and the next batch. (So a learner
+    changed in place between calls must be passed as a new object.) A worker that dies
     (killed, out of memory) is replaced and its chunk re-run; results are unchanged.
 
     Args:
@@ -69,6 +91,8 @@ class ProcessBackend(Backend):
         self._pool: ProcessPoolExecutor | None = None
         self._transport = Transport()
         self._served = 0  # chunks the workers have returned, over the backend's life
+        self._learner: tuple[object, tuple[int, str]] | None = None  # (learner, its file)
+        self._learner_dir: str | None = None
 
     def _start(self, factory, supervisor) -> None:
         try:
@@ -127,13 +151,32 @@ class ProcessBackend(Backend):
             f"{len(chunks) - len(results)} chunk(s) still did not finish{self._main_hint()}"
         )
 
+    def _shared_learner(self, learner) -> tuple[int, str] | None:
+        """(token, file) of ``learner``, pickled once per learner object."""
+        if learner is None:
+            return None
+        if self._learner is None or self._learner[0] is not learner:
+            if self._learner_dir is None:
+                self._learner_dir = tempfile.mkdtemp(prefix="dartil-learner-")
+            token = 0 if self._learner is None else self._learner[1][0] + 1
+            path = os.path.join(self._learner_dir, f"learner-{token}.pkl")
+            with open(path, "wb") as file:
+                pickle.dump(learner, file, protocol=pickle.HIGHEST_PROTOCOL)
+            if self._learner is not None:
+                os.unlink(self._learner[1][1])  # workers that loaded it keep it in memory
+            self._learner = (learner, (token, path))
+        return self._learner[1]
+
     def _round(self, chunks, results: dict) -> tuple[bool, BaseException | None]:
         """Submit the chunks not in ``results`` and collect them: (pool broken, error)."""
         broken, error, futures = False, None, {}
+        shared = self._shared_learner(chunks[0].learner)
         try:
             for i, chunk in enumerate(chunks):
                 if i not in results:
-                    futures[i] = self._pool.submit(_process_collect, chunk, self._transport.slot(i))
+                    futures[i] = self._pool.submit(
+                        _process_collect, chunk.with_learner(None), self._transport.slot(i), shared
+                    )
         except (BrokenProcessPool, OSError):
             broken = True  # the pool could not even start its workers
         for i, future in futures.items():  # every future, so that no block is left
@@ -162,11 +205,17 @@ class ProcessBackend(Backend):
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
-        self._transport.close()
+        self._release_all()
 
     def abort(self) -> None:
         """Stop now: terminate and reap the workers, free the shared memory."""
         if self._pool is not None:
             terminate_pool(self._pool)
             self._pool = None
+        self._release_all()
+
+    def _release_all(self) -> None:
         self._transport.close()
+        if self._learner_dir is not None:
+            shutil.rmtree(self._learner_dir, ignore_errors=True)
+        self._learner_dir, self._learner = None, None

@@ -8,6 +8,24 @@ from dartil.backends.base import Backend, CollectionError, Worker
 
 __all__ = ["RayBackend"]
 
+
+class _RayWorker(Worker):
+    """A worker that fetches each learner from the object store once, not once a call."""
+
+    def __init__(self, factory, supervisor) -> None:
+        super().__init__(factory, supervisor)
+        self._learner: tuple[str, Any] | None = None  # (object id, learner)
+
+    def collect_shared(self, request, boxed):
+        learner = None
+        if boxed is not None:
+            (ref,) = boxed
+            if self._learner is None or self._learner[0] != ref.hex():
+                self._learner = (ref.hex(), _ray().get(ref))
+            learner = self._learner[1]
+        return self.collect(request, learner)
+
+
 #: Whether the Ray this process runs is a local one that dartil started (it is kept for
 #: the next run, which saves seconds per run, and replaced if a later run names a cluster).
 _LOCAL_RAY = False
@@ -41,6 +59,7 @@ class RayBackend(Backend):
         self.max_restarts = max_restarts
         self._actors: list[Any] = []
         self._init_refs: tuple = ()
+        self._put: tuple[Any, Any] | None = None  # (learner, its object ref)
 
     def _start(self, factory, supervisor) -> None:
         ray = _ray()
@@ -71,7 +90,7 @@ class RayBackend(Backend):
         # More actors than the cluster's CPUs would wait forever for a CPU each: share them.
         per_actor = min(1.0, cpus / self.workers)
         actor = ray.remote(num_cpus=per_actor, max_restarts=self.max_restarts, max_task_retries=-1)(
-            Worker
+            _RayWorker
         )
         # Held for the backend's life: a restarted actor is built again from them (Ray
         # cannot restart an actor whose constructor arguments have left the object store).
@@ -93,9 +112,11 @@ class RayBackend(Backend):
         try:
             # The learner goes into the object store once per call, shared by every chunk.
             learner = chunks[0].learner
-            learner_ref = None if learner is None else ray.put(learner)
+            if learner is not None and (self._put is None or self._put[0] is not learner):
+                self._put = (learner, ray.put(learner))  # once per learner object
+            boxed = None if learner is None else [self._put[1]]  # not resolved by Ray
             refs = [
-                actor.collect.remote(chunk.with_learner(None), learner_ref)
+                actor.collect_shared.remote(chunk.with_learner(None), boxed)
                 for actor, chunk in zip(self._actors, chunks, strict=False)
             ]
             return ray.get(refs)  # one get for all chunks
@@ -109,4 +130,4 @@ class RayBackend(Backend):
         if ray.is_initialized():  # (a lost cluster has nothing left to release)
             for actor in self._actors:
                 ray.kill(actor)
-        self._actors, self._init_refs = [], ()
+        self._actors, self._init_refs, self._put = [], (), None
