@@ -19,11 +19,11 @@ from dartil.backends import BackendConfig, CollectionError, ProcessBackend, make
 from dartil.rollout import RolloutError
 
 
-def _run(make_grid, supervisor, **kwargs):
+def _run(make_grid, supervisor, learner=None, **kwargs):
     return dartil.train(
         make_grid,
         supervisor,
-        LinearSVC(),
+        LinearSVC() if learner is None else learner,
         dartil.DART(0.5, estimation_rollouts=3),
         iterations=2,
         batch_size=5,
@@ -332,28 +332,16 @@ class CountedSVC(LinearSVC):
 
 def test_the_learner_goes_to_the_workers_once_per_fit(make_grid, grid_supervisor):
     CountedSVC.pickled.clear()
-    run = dartil.train(
+    # (tabulate=False: a table would travel instead of the learner)
+    run = _run(
         make_grid,
         grid_supervisor,
         CountedSVC(),
-        dartil.DART(0.5, estimation_rollouts=3),
-        iterations=2,
-        batch_size=5,
-        eval_rollouts=4,
         backend=BackendConfig("processes", 2),
-        tabulate=False,  # (a table would travel instead of the learner)
+        tabulate=False,
     )
     # Three fits; each learner is asked up to three times (evaluation, estimate, next
     # batch) on two workers, but pickled once: three times in all (clone() pickles not).
     assert len(CountedSVC.pickled) == len(run.history) == 3
-    serial = dartil.train(
-        make_grid,
-        grid_supervisor,
-        CountedSVC(),
-        dartil.DART(0.5, estimation_rollouts=3),
-        iterations=2,
-        batch_size=5,
-        eval_rollouts=4,
-        tabulate=False,
-    )
+    serial = _run(make_grid, grid_supervisor, CountedSVC(), tabulate=False)
     assert serial.history == run.history

@@ -164,18 +164,21 @@ def test_the_authors_protocol_spec_and_its_json_round_trip():
     assert len(ablation.panels) == len(AUTHORS_DIFFERENCES) + 2
 
 
+def _reproduce(*args: str) -> str:
+    """``dartil reproduce ARGS``' standard output, after checking that it succeeded."""
+    result = subprocess.run(
+        [DARTIL, "reproduce", *args], capture_output=True, text=True, timeout=900
+    )
+    assert result.returncode == 0, result.stderr
+    return " ".join(result.stdout.split())
+
+
 @pytest.mark.slow
 def test_the_authors_protocol_and_the_ablation_from_the_cli(tmp_path):
     small = figure_spec("fig2", "quick", protocol="authors")
     assert small.environments == 4
-    result = subprocess.run(
-        [DARTIL, "reproduce", "ablation", "--out", str(tmp_path), "--jobs", "2"],
-        capture_output=True,
-        text=True,
-        timeout=900,
-    )
-    assert result.returncode == 0, result.stderr
-    assert "one difference at a time" in " ".join(result.stdout.split())
+    stdout = _reproduce("ablation", "--out", str(tmp_path), "--jobs", "2")
+    assert "one difference at a time" in stdout
     frame = pd.read_csv(tmp_path / "ablation" / "results.csv")
     assert frame["panel"].nunique() == len(AUTHORS_DIFFERENCES) + 2
     assert set(frame["method"]) == {
@@ -186,13 +189,8 @@ def test_the_authors_protocol_and_the_ablation_from_the_cli(tmp_path):
         "DAgger M=20",
     }
     assert (tmp_path / "ablation" / "ablation.png").exists()
-    result = subprocess.run(
-        [DARTIL, "reproduce", "fig1", "--protocol", "authors", "--out", str(tmp_path)],
-        capture_output=True,
-        text=True,
-        timeout=900,
+    assert "At 61 demonstrations" in _reproduce(
+        "fig1", "--protocol", "authors", "--out", str(tmp_path)
     )
-    assert result.returncode == 0, result.stderr
-    assert "At 61 demonstrations" in " ".join(result.stdout.split())
     fig1 = pd.read_csv(tmp_path / "fig1-authors" / "results.csv")
     assert fig1["iteration"].max() == 6

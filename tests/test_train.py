@@ -196,31 +196,24 @@ class CountingLogistic(LogisticRegression):
 
 
 def test_learner_is_asked_once_per_step_for_all_active_episodes(make_grid, grid_supervisor):
-    CountingLogistic.calls.clear()
-    dartil.train(
-        make_grid,
-        grid_supervisor,
-        CountingLogistic(max_iter=1000),
-        DAgger(),
-        iterations=1,
-        batch_size=6,
-        eval_rollouts=5,
-        tabulate=False,
-    )
+    def calls(tabulate):
+        CountingLogistic.calls.clear()
+        dartil.train(
+            make_grid,
+            grid_supervisor,
+            CountingLogistic(max_iter=1000),
+            DAgger(),
+            iterations=1,
+            batch_size=6,
+            eval_rollouts=5,
+            tabulate=tabulate,
+        )
+        return CountingLogistic.calls
+
     # Iteration 0: 5 evaluation rollouts; iteration 1: 6 DAgger rollouts, 5 evaluations.
-    assert CountingLogistic.calls == [5] * 70 + [6] * 70 + [5] * 70
+    assert calls(tabulate=False) == [5] * 70 + [6] * 70 + [5] * 70
     # Tabulated (the default on the Grid World): twice per fit for all 900 cells, no more.
-    CountingLogistic.calls.clear()
-    dartil.train(
-        make_grid,
-        grid_supervisor,
-        CountingLogistic(max_iter=1000),
-        DAgger(),
-        iterations=1,
-        batch_size=6,
-        eval_rollouts=5,
-    )
-    assert CountingLogistic.calls == [900, 900] * 2
+    assert calls(tabulate=True) == [900, 900] * 2
 
 
 def test_supervisor_is_asked_once_per_step_for_all_active_episodes(make_grid, grid_supervisor):

@@ -545,11 +545,11 @@ _USER_ERRORS = (
 )
 
 _COMMANDS = {
-    "compare": lambda args, console: _compare(args, console),
-    "reproduce": lambda args, console: _reproduce(args, console),
-    "render": lambda args, console: _render(args, console),
-    "theory": lambda args, console: _theory(args, console),
-    "train": lambda args, console: _train(args, console),
+    "compare": _compare,
+    "reproduce": _reproduce,
+    "render": _render,
+    "theory": _theory,
+    "train": _train,
 }
 
 

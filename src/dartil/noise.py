@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -284,13 +285,18 @@ class SurrogateEstimate:
         return cls(batch.losses, batch.lengths, horizon, error_outer=batch.error_outer)
 
     @property
+    def reweighted_losses(self) -> np.ndarray:
+        """``(C,)`` T J_c / T_c: each rollout's J re-weighted to the full horizon."""
+        lengths = np.maximum(np.asarray(self.lengths, dtype=float), 1.0)
+        return self.horizon * np.asarray(self.losses, dtype=float) / lengths
+
+    @property
     def j_hat(self) -> float:
         """J_hat = mean_c T J_c / T_c (Sec. 6.2): rollouts that end early are re-weighted.
 
         The paper prints a sum over c; with the 1/C of Alg. 2 it is this mean.
         """
-        lengths = np.maximum(np.asarray(self.lengths, dtype=float), 1.0)
-        return float(np.mean(self.horizon * np.asarray(self.losses) / lengths))
+        return float(np.mean(self.reweighted_losses))
 
     @property
     def covariance(self) -> np.ndarray:
@@ -593,8 +599,7 @@ def grid_epsilon(
     from scipy.special import logsumexp, xlogy
 
     horizon = float(estimate.horizon)
-    lengths = np.maximum(np.asarray(estimate.lengths, dtype=float), 1.0)
-    losses = horizon * np.asarray(estimate.losses, dtype=float) / lengths
+    losses = estimate.reweighted_losses
     if statistic == "worst":
         losses = losses.max(keepdims=True)
     points = np.asarray(_grid_points(grid))
@@ -663,11 +668,16 @@ class Gaussian(Noise):
     def dimension(self) -> int:
         return int(self.space.shape[0])
 
+    @cached_property
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The bound space's (low, high) as floats, made once, not at every step."""
+        return self.space.low.astype(float), self.space.high.astype(float)
+
     def draw(self, rng, horizon):
         return (rng.standard_normal((horizon, self.dimension)),)
 
     def apply(self, intended, normals):
-        low, high = self.space.low.astype(float), self.space.high.astype(float)
+        low, high = self._bounds
         if self.factor is None:
             return np.clip(intended, low, high)
         return gaussian_perturb(intended, self.factor, normals, low, high)
@@ -691,10 +701,10 @@ class Gaussian(Noise):
         return array
 
     def executable(self, actions):
-        return np.clip(actions, self.space.low.astype(float), self.space.high.astype(float))
+        return np.clip(actions, *self._bounds)
 
     def bounded(self, actions, who, episodes, clip):
-        low, high = self.space.low.astype(float), self.space.high.astype(float)
+        low, high = self._bounds
         if clip:
             return np.clip(actions, low, high)
         outside = (actions < low) | (actions > high)

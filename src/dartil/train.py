@@ -19,7 +19,7 @@ import math
 import os
 import warnings
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import gymnasium as gym
@@ -184,7 +184,7 @@ class _Task:
     action_space: gym.Space
     horizon: int
     success: Callable[[np.ndarray], float]
-    observation_space: gym.Space | None = None
+    observation_space: gym.Space
 
     @classmethod
     def probe(cls, env: str | Callable[[], gym.Env]) -> _Task:
@@ -271,9 +271,17 @@ def train(
     collector = make_backend(backend)
     try:
         collector.start(task.factory, supervisor)
-        loop = _Loop(task, supervisor, learner, method, budget, seed, collector)
-        loop.clip_supervisor = bool(clip_supervisor)
-        loop.tabulate = bool(tabulate)
+        loop = _Loop(
+            task,
+            supervisor,
+            learner,
+            method,
+            budget,
+            seed,
+            collector,
+            bool(clip_supervisor),
+            bool(tabulate),
+        )
         history = loop.run(Dataset(data_dir), progress)
     except BaseException:
         if owned:
@@ -286,18 +294,27 @@ def train(
     )
 
 
+@dataclass
 class _Loop:
     """The iterations of one :func:`train` call, and the state they carry."""
 
-    def __init__(self, task, supervisor, learner, method, budget, seed, collector) -> None:
-        self.task, self.supervisor, self.learner = task, supervisor, learner
-        self.method, self.budget, self.seed, self.collector = method, budget, seed, collector
-        self.fitted = None
-        self.estimate: SurrogateEstimate | None = None
-        self.demonstrations = self.extra_rollouts = 0
-        self.clip_supervisor = False
-        self.tabulate = True
-        self.policy = None  # what the rollouts ask: the fitted learner, or its table
+    task: _Task
+    supervisor: Supervisor
+    learner: Any
+    method: Method
+    budget: Budget
+    seed: int
+    collector: Backend
+    clip_supervisor: bool
+    tabulate: bool
+    fitted: Any = field(default=None, init=False)
+    #: What the rollouts ask: the fitted learner, or its table.
+    policy: Any = field(default=None, init=False)
+    estimate: SurrogateEstimate | None = field(default=None, init=False)
+    demonstrations: int = field(default=0, init=False)
+    extra_rollouts: int = field(default=0, init=False)
+    dataset: Dataset | None = field(default=None, init=False)
+    supervisor_return: float = field(default=math.nan, init=False)
 
     def rollouts(
         self,
@@ -347,7 +364,7 @@ class _Loop:
             self.learner, self.dataset.observations, self.dataset.labels, learner_seed, self.fitted
         )
         self.policy = self.fitted
-        if self.tabulate and self.task.observation_space is not None:
+        if self.tabulate:
             self.policy = tabulated(self.fitted, self.task.observation_space)
         evaluation = self.rollouts(
             n, Purpose.EVALUATE, self.budget.eval_rollouts, Behaviour(beta=0.0), self.policy

@@ -28,8 +28,8 @@ class Worker:
         self.envs: list[gym.Env] = []
 
     def collect(self, request: RolloutRequest, learner: Any = None) -> RolloutBatch:
-        """Roll ``request`` out; ``learner``, when given, replaces the request's (Ray sends
-        it separately, through the object store)."""
+        """Roll ``request`` out; ``learner``, when given, replaces the request's (the
+        processes and Ray backends send each learner once, apart from the requests)."""
         if learner is not None:
             request = request.with_learner(learner)
         while len(self.envs) < request.n_episodes:

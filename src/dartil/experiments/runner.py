@@ -70,7 +70,7 @@ def _run_environment(
         import torch
 
         torch.set_num_threads(threads)
-    domain = DOMAINS[spec.domain]
+    domain, digest = DOMAINS[spec.domain], spec_digest(spec)
     settings: dict[str, Setting] = {}  # one per distinct panel options (the ablation's)
     for panel_index, method_index in cells:
         panel = spec.panels[panel_index]
@@ -102,7 +102,7 @@ def _run_environment(
             if frames is not None:
                 shutil.rmtree(frames, ignore_errors=True)
         rows = _rows(spec, panel, line, environment, run)
-        write_cell(cell_dir / f"{name}.csv", pd.DataFrame(rows), spec_digest(spec))
+        write_cell(cell_dir / f"{name}.csv", pd.DataFrame(rows), digest)
     return len(cells)
 
 
@@ -169,33 +169,38 @@ def _rows_of(spec: FigureSpec, panel: int) -> int:
     return spec.panels[panel].iterations + 1
 
 
-def _sound(spec: FigureSpec, cell_dir: Path, cell: tuple[int, int, int], warn) -> bool:
-    """Whether a finished cell's file can be trusted; a bad one is named and removed."""
+def _sound(spec: FigureSpec, cell_dir: Path, cell: tuple[int, int, int], digest: str, warn):
+    """A finished cell's rows if its file can be trusted, else None (a bad file is named
+    in a warning and removed)."""
     path = cell_dir / f"{cell_name(*cell)}.csv"
     if not path.exists():
-        return False
+        return None
     try:
-        read_cell(path, spec_digest(spec), _rows_of(spec, cell[0]))
+        return read_cell(path, digest, _rows_of(spec, cell[0]))
     except CellError as why:
         warn(f"{path} is not sound ({why}): it is recomputed")
         path.unlink(missing_ok=True)
-        return False
-    return True
+        return None
 
 
-def _tasks(spec: FigureSpec, cell_dir: Path, all_cells, warn) -> dict:
-    """The unfinished cells as tasks: {key: (environment, [(panel, method), ...])}.
+def _tasks(spec: FigureSpec, cell_dir: Path, all_cells, digest: str, warn):
+    """(the unfinished cells as tasks, {cell: rows} of the sound finished ones).
 
-    A cell counts as finished only if its file is sound (:func:`_sound`). Cells of one
-    environment share a task where the domain builds its setting once for them (the Grid
-    World's value iteration); elsewhere every cell is a task.
+    A task is {key: (environment, [(panel, method), ...])}. A cell counts as finished
+    only if its file is sound (:func:`_sound`). Cells of one environment share a task
+    where the domain builds its setting once for them (the Grid World's value
+    iteration); elsewhere every cell is a task.
     """
     todo: dict[tuple, tuple[int, list[tuple[int, int]]]] = {}
+    kept = {}
     for p, m, e in all_cells:
-        if not _sound(spec, cell_dir, (p, m, e), warn):
-            key = (e,) if DOMAINS[spec.domain].shares_setting else (e, p, m)
-            todo.setdefault(key, (e, []))[1].append((p, m))
-    return todo
+        rows = _sound(spec, cell_dir, (p, m, e), digest, warn)
+        if rows is not None:
+            kept[p, m, e] = rows
+            continue
+        key = (e,) if DOMAINS[spec.domain].shares_setting else (e, p, m)
+        todo.setdefault(key, (e, []))[1].append((p, m))
+    return todo, kept
 
 
 class _Progress:
@@ -282,17 +287,15 @@ def run_figure(
         for m in range(len(panel.methods))
     ]
     warn = warn or (lambda message: warnings.warn(message, RuntimeWarning, stacklevel=3))
-    todo = _tasks(spec, cell_dir, all_cells, warn)
-    done = len(all_cells) - sum(len(cells) for _, cells in todo.values())
-    _execute(spec, todo, cell_dir, backend, jobs, _Progress(done, len(all_cells), on_progress))
-
     digest = spec_digest(spec)
-    frame = pd.concat(
-        [
-            read_cell(cell_dir / f"{cell_name(p, m, e)}.csv", digest, _rows_of(spec, p))
-            for p, m, e in sorted(all_cells)
-        ],
-        ignore_index=True,
-    )
+    todo, kept = _tasks(spec, cell_dir, all_cells, digest, warn)
+    _execute(spec, todo, cell_dir, backend, jobs, _Progress(len(kept), len(all_cells), on_progress))
+
+    def rows(cell):  # a kept cell as read on resume; a new one from the file just written
+        if cell in kept:
+            return kept[cell]
+        return read_cell(cell_dir / f"{cell_name(*cell)}.csv", digest, _rows_of(spec, cell[0]))
+
+    frame = pd.concat([rows(cell) for cell in sorted(all_cells)], ignore_index=True)
     atomic_write_text(directory / "results.csv", frame.to_csv(index=False))
     return frame
