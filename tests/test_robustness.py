@@ -210,7 +210,7 @@ def _train_line(supervisor, learner=None, **kwargs):
     )
 
 
-@pytest.mark.filterwarnings("ignore:the supervisor's expected return")
+@pytest.mark.filterwarnings("ignore:the supervisor.s (expected )?return")
 def test_out_of_bounds_continuous_actions_are_refused_or_clipped_on_request():
     with pytest.raises(ValueError, match=r"action \[5\.0\] for episode 0, outside .*\[-2, 2\]"):
         _train_line(_too_strong)

@@ -24,6 +24,7 @@ from dartil.experiments.domains import GRIDWORLD_ID
 from dartil.learners import LEARNERS, named_learner
 from dartil.methods import METHODS, Method, make_method
 from dartil.rollout import RolloutError
+from dartil.tracking import TrackingConfig
 
 
 def _method(args: argparse.Namespace) -> Method:
@@ -89,6 +90,24 @@ def _backend(args: argparse.Namespace) -> BackendConfig:
     return BackendConfig(args.backend, args.workers, args.address)
 
 
+def _add_tracking(parser: argparse.ArgumentParser) -> None:
+    """The flags of every command that trains: where to watch the runs."""
+    group = parser.add_argument_group("tracking (never changes the results)")
+    group.add_argument(
+        "--tensorboard", metavar="DIR", help="write TensorBoard scalars of each run under DIR"
+    )
+    group.add_argument(
+        "--wandb", action="store_true", help="log each run to Weights & Biases, offline"
+    )
+    group.add_argument(
+        "--wandb-dir", metavar="DIR", help="where offline W&B runs go (default ./wandb)"
+    )
+
+
+def _tracking(args: argparse.Namespace) -> TrackingConfig:
+    return TrackingConfig(tensorboard=args.tensorboard, wandb=args.wandb, wandb_dir=args.wandb_dir)
+
+
 def _add_budget(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--iterations", type=_positive, default=6, help="N (default 6)")
     parser.add_argument("--batch-size", type=_positive, default=20, help="M (default 20)")
@@ -98,6 +117,7 @@ def _add_budget(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--learner", choices=sorted(LEARNERS), default="linear-svc")
     parser.add_argument("--seed", type=_non_negative, default=0, help="root seed (default 0)")
     _add_collection(parser)
+    _add_tracking(parser)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -153,6 +173,7 @@ def _add_reproduce(commands) -> None:
         help="fig1: add DAgger with beta^n for beta in 0.1..0.9 (the paper's grid search)",
     )
     _add_collection(reproduce)
+    _add_tracking(reproduce)
 
 
 def _add_render(commands) -> None:
@@ -200,6 +221,21 @@ def _add_train(commands) -> None:
     run.add_argument("--estimation-rollouts", type=_positive, default=5, help="DART's C")
     _add_budget(run)
     run.add_argument("--out", help="also write the history to this CSV file")
+    run.add_argument(
+        "--save-data", metavar="PATH", help="save the aggregate dataset to this file at the end"
+    )
+    run.add_argument(
+        "--initial-data",
+        metavar="PATH",
+        help="start the aggregate from a dataset file (written by --save-data)",
+    )
+    run.add_argument(
+        "--normalization",
+        choices=("auto", "supervisor", "random"),
+        default="auto",
+        help="normalised reward: R/R_sup, (R-R_rand)/(R_sup-R_rand), or auto (the first "
+        "where R_sup > 0)",
+    )
 
 
 #: Short headers for the printed tables (the CSV files keep the full names).
@@ -251,6 +287,7 @@ def _compare(args: argparse.Namespace, console: Console) -> int:
             seed=args.seed,
             on_cell=lambda: bar.advance(task),
             backend=_backend(args),
+            tracking=_tracking(args),
         )
     summary = summarise(frame)
     title = (
@@ -334,6 +371,7 @@ def _reproduce_one(spec, args: argparse.Namespace, console: Console) -> None:
             on_progress=partial(_update_bar, bar, task),
             backend=_backend(args),
             warn=lambda message: console.print(f"dartil: warning: {message}"),
+            tracking=_tracking(args),
         )
     if spec.name == "ablation":
         _print_ablation(console, frame, spec)
@@ -406,6 +444,7 @@ def _print_claims(console: Console, frame, spec) -> None:
 def _train(args: argparse.Namespace, console: Console) -> int:
     import gymnasium as gym
 
+    from dartil.data import Dataset
     from dartil.supervisors import TabularSupervisor
     from dartil.train import train
 
@@ -414,21 +453,33 @@ def _train(args: argparse.Namespace, console: Console) -> int:
         gym.spec(args.env)
     except gym.error.Error as error:
         raise ValueError(f"--env {args.env!r}: {error}") from None
+    if args.save_data and Path(args.save_data).is_dir():
+        raise ValueError(f"--save-data {args.save_data!r} is a directory; give a file name")
+    initial = Dataset.load(args.initial_data) if args.initial_data else None
     make_env = partial(gym.make, args.env, **env_kwargs)
     supervisor = TabularSupervisor.from_env(make_env())
     method = _method(args)
-    run = train(
-        make_env,
-        supervisor,
-        named_learner(args.learner),
-        method,
-        iterations=args.iterations,
-        batch_size=args.batch_size,
-        eval_rollouts=args.eval_rollouts,
-        seed=args.seed,
-        progress=console.is_terminal,
-        backend=_backend(args),
-    )
+    name = f"train/{args.env.replace('/', '-')}/{method.name}"
+    trackers = _tracking(args).open(name, {"env": args.env, **env_kwargs, "seed": args.seed})
+    try:
+        run = train(
+            make_env,
+            supervisor,
+            named_learner(args.learner),
+            method,
+            iterations=args.iterations,
+            batch_size=args.batch_size,
+            eval_rollouts=args.eval_rollouts,
+            seed=args.seed,
+            progress=console.is_terminal,
+            backend=_backend(args),
+            initial_data=initial,
+            callbacks=trackers,
+            normalization=args.normalization,
+        )
+    finally:
+        for tracker in trackers:
+            tracker.close()
     _print_frame(
         console,
         run.history_frame().set_index("iteration"),
@@ -447,6 +498,9 @@ def _train(args: argparse.Namespace, console: Console) -> int:
     if args.out:
         run.history_frame().to_csv(args.out, index=False)
         console.print(f"history written to {args.out}")
+    if args.save_data:
+        path = run.data.save(args.save_data)
+        console.print(f"dataset ({len(run.data)} steps) written to {path}")
     return 0
 
 

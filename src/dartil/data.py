@@ -18,11 +18,36 @@ from pathlib import Path
 
 import numpy as np
 
-from dartil.rollout import RolloutBatch
+from dartil.rollout import Purpose, RolloutBatch
 
-__all__ = ["Dataset", "FrameFile", "FrameStore"]
+__all__ = ["EPISODE_FIELDS", "STEP_FIELDS", "Dataset", "FrameFile", "FrameStore"]
 
-_FIELDS = ("observations", "labels", "actions", "actors", "iterations", "episodes", "steps")
+#: The per-step arrays, one row per labelled step.
+STEP_FIELDS = (
+    "observations",
+    "labels",
+    "actions",
+    "actors",
+    "iterations",
+    "episodes",
+    "steps",
+    "rewards",
+    "terminated",
+    "truncated",
+)
+#: The per-episode arrays (``episode_`` + name on a :class:`Dataset`), one row per episode.
+EPISODE_FIELDS = (
+    "final_observations",
+    "iteration",
+    "index",
+    "purpose",
+    "seed",
+    "length",
+    "return",
+    "beta",
+    "epsilon",
+    "noise_trace",
+)
 
 
 class FrameFile:
@@ -32,9 +57,10 @@ class FrameFile:
     :func:`numpy.asarray` makes one of); ``np.asarray`` loads the whole file.
     """
 
-    def __init__(self, path: str | os.PathLike) -> None:
+    def __init__(self, path: str | os.PathLike, start: int = 0) -> None:
         self.path = Path(path)
         with open(self.path, "rb") as handle:
+            handle.seek(start)  # an array inside another file (an uncompressed zip member)
             version = np.lib.format.read_magic(handle)
             if version == (1, 0):
                 shape, fortran, dtype = np.lib.format.read_array_header_1_0(handle)
@@ -49,6 +75,21 @@ class FrameFile:
 
     def __len__(self) -> int:
         return self.shape[0]
+
+    def block(self, start: int, stop: int) -> np.ndarray:
+        """Rows ``start .. stop - 1`` in one positioned read."""
+        start, stop = max(0, start), min(len(self), stop)
+        out = np.empty((max(stop - start, 0), *self.shape[1:]), dtype=self.dtype)
+        flat = out.reshape(-1).view(np.uint8)
+        if self._fd is None:
+            self._fd = os.open(self.path, os.O_RDONLY)
+        done, position = 0, self.offset + start * self.row_bytes
+        while done < flat.size:  # one call reads at most about 2 GiB
+            read = os.preadv(self._fd, [flat[done:]], position + done)
+            if read <= 0:
+                raise OSError(f"{self.path}: the file ends before row {stop} (truncated?)")
+            done += read
+        return out
 
     def __getitem__(self, rows) -> np.ndarray:
         rows = np.atleast_1d(np.asarray(rows, dtype=np.int64))
@@ -65,7 +106,7 @@ class FrameFile:
         return out
 
     def __array__(self, dtype=None, copy=None) -> np.ndarray:
-        whole = np.load(self.path)
+        whole = self.block(0, len(self))
         return whole if dtype is None else whole.astype(dtype)
 
     def __getstate__(self):
@@ -127,46 +168,125 @@ class FrameStore:
 class Dataset:
     """Aggregated training data (DAgger's and DART's D = union over iterations of D_n).
 
-    Attributes (arrays with one row per step):
-        observations: what the learner sees.
+    Step attributes (arrays with one row per step, in :data:`STEP_FIELDS`):
+        observations: what the learner sees (a :class:`FrameStore` when on disk).
         labels: the supervisor's intended action pi*(s), the training target.
-        actions: the executed action (after noise, or the learner's, or the slip-free choice).
+        actions: the executed action (after noise, or the learner's).
         actors: :class:`dartil.rollout.Actor` of the executed action.
         iterations: the iteration n that collected the step.
         episodes: the episode index within that iteration.
         steps: the time step t within the episode.
+        rewards: the env's reward for the step.
+        terminated, truncated: the env's flags after the step (``truncated`` is also True
+            where dartil's horizon T ended the episode).
+        infos: a dict of arrays, the env's ``info`` entries that were a number or a
+            boolean at every step (other entries are not kept).
+
+    Episode attributes (one row per episode, in the order they were added): the
+    ``episode_`` + name of each of :data:`EPISODE_FIELDS`: ``episode_final_observations``
+    (the observation after its last action), ``episode_iteration``, ``episode_index``
+    (within its iteration), ``episode_purpose`` (:class:`dartil.rollout.Purpose`),
+    ``episode_seed`` (the env's reset seed), ``episode_length``, ``episode_return``, and
+    the behaviour that collected it: ``episode_beta``, ``episode_epsilon``,
+    ``episode_noise_trace``.
     """
 
     def __init__(self, directory: str | os.PathLike | None = None) -> None:
-        self._parts: dict[str, list[np.ndarray]] = {name: [] for name in _FIELDS}
+        self._parts: dict[str, list[np.ndarray]] = {name: [] for name in STEP_FIELDS}
+        self._episode_parts: dict[str, list[np.ndarray]] = {name: [] for name in EPISODE_FIELDS}
+        self._info_parts: list[dict[str, np.ndarray]] = []
         self._cache: dict[str, np.ndarray] = {}
         self.directory = None if directory is None else Path(directory)
         if self.directory is not None:
             self.directory.mkdir(parents=True, exist_ok=True)
 
-    def add(self, batch: RolloutBatch, iteration: int) -> None:
-        """Append a recorded batch collected at ``iteration``."""
+    def add(self, batch: RolloutBatch, iteration: int, levels: dict[str, float] | None = None):
+        """Append a recorded batch collected at ``iteration``.
+
+        ``levels`` is the collecting behaviour's ``beta``, ``epsilon`` and ``noise_trace``
+        (:attr:`dartil.methods.Behaviour.levels`; NaN where not given).
+        """
         if batch.observations is None:
             raise ValueError("only recorded rollouts (record=True) can join the dataset")
-        n = len(batch.labels)
-        observations = batch.observations
+        n, e = len(batch.labels), batch.n_episodes
+        levels = levels or {}
+        steps = {
+            "observations": batch.observations,
+            "labels": batch.labels,
+            "actions": batch.actions,
+            "actors": batch.actors,
+            "iterations": np.full(n, iteration, dtype=np.int64),
+            "episodes": batch.episodes,
+            "steps": batch.steps,
+            "rewards": batch.rewards,
+            "terminated": batch.terminated,
+            "truncated": batch.truncated,
+        }
+        episodes = {
+            "final_observations": batch.final_observations,
+            "iteration": np.full(e, iteration, dtype=np.int64),
+            "index": np.arange(e, dtype=np.int64),
+            "purpose": np.full(e, int(Purpose.TRAIN), dtype=np.int8),
+            "seed": batch.reset_seeds,
+            "length": batch.lengths,
+            "return": batch.returns,
+            **{k: np.full(e, levels.get(k, np.nan)) for k in ("beta", "epsilon", "noise_trace")},
+        }
+        self.extend(steps, episodes, batch.infos)
+
+    def extend(
+        self,
+        steps: dict[str, np.ndarray],
+        episodes: dict[str, np.ndarray],
+        infos: dict[str, np.ndarray] | None = None,
+    ) -> None:
+        """Append steps and the episodes they belong to, field by field (all fields needed).
+
+        The loaders (:meth:`load`, :func:`dartil.interop.from_minari`) build datasets
+        with it; :meth:`add` is the training loop's way in.
+        """
+        missing = [f for f in STEP_FIELDS if f not in steps] + [
+            f"episode {f}" for f in EPISODE_FIELDS if f not in episodes
+        ]
+        if missing:
+            raise ValueError(f"Dataset.extend needs every field; missing: {', '.join(missing)}")
+        steps = dict(steps)
+        episodes = dict(episodes)
         if self.directory is not None:
-            observations = self._store(observations)
-        for name, values in (
-            ("observations", observations),
-            ("labels", batch.labels),
-            ("actions", batch.actions),
-            ("actors", batch.actors),
-            ("iterations", np.full(n, iteration, dtype=np.int64)),
-            ("episodes", batch.episodes),
-            ("steps", batch.steps),
-        ):
-            self._parts[name].append(values)
+            steps["observations"] = self._store("observations", steps["observations"])
+            episodes["final_observations"] = self._store(
+                "final-observations", episodes["final_observations"]
+            )
+        for name in STEP_FIELDS:
+            self._parts[name].append(steps[name])
+        for name in EPISODE_FIELDS:
+            self._episode_parts[name].append(episodes[name])
+        self._info_parts.append(dict(infos or {}))
         self._cache.clear()
 
-    def _store(self, observations: np.ndarray) -> FrameFile:
+    def append_episodes(self, other: Dataset, iteration: int) -> None:
+        """Append all of ``other``'s episodes as one ``iteration``, numbered 0, 1, ...
+
+        Frames are not copied (a view over files stays one). :func:`dartil.train` starts
+        from given data this way, as iteration -1.
+        """
+        rows = other.episode_rows()
+        number = np.empty(len(other), dtype=np.int64)
+        for k, episode_rows in enumerate(rows):
+            number[episode_rows] = k
+        steps = {name: getattr(other, name) for name in STEP_FIELDS}
+        steps["iterations"] = np.full(len(other), iteration, dtype=np.int64)
+        steps["episodes"] = number
+        episodes = {name: getattr(other, "episode_" + name) for name in EPISODE_FIELDS}
+        episodes["iteration"] = np.full(other.n_episodes, iteration, dtype=np.int64)
+        episodes["index"] = np.arange(other.n_episodes, dtype=np.int64)
+        self.extend(steps, episodes, other.infos)
+
+    def _store(self, kind: str, observations: np.ndarray) -> FrameFile:
         """Write a batch's observations to the directory; a reader of the file."""
-        path = self.directory / f"observations-{len(self._parts['observations']):05d}.npy"
+        if isinstance(observations, FrameFile | FrameStore):
+            return observations  # already on disk
+        path = self.directory / f"{kind}-{len(self._parts['labels']):05d}.npy"
         partial = path.with_name(f".{path.name}.tmp")
         with open(partial, "wb") as handle:
             np.save(handle, np.ascontiguousarray(observations))
@@ -174,12 +294,21 @@ class Dataset:
         return FrameFile(path)
 
     def _get(self, name: str) -> np.ndarray:
-        if name == "observations" and self.directory is not None:
+        if name == "observations" and _on_disk(self._parts[name]):
             return FrameStore(self._parts[name])
         if name not in self._cache:
             parts = self._parts[name]
             self._cache[name] = np.concatenate(parts) if parts else np.empty(0)
         return self._cache[name]
+
+    def _episode(self, name: str) -> np.ndarray:
+        parts = self._episode_parts[name]
+        if name == "final_observations" and _on_disk(parts):
+            return FrameStore(parts)
+        key = "episode_" + name
+        if key not in self._cache:
+            self._cache[key] = np.concatenate(parts) if parts else np.empty(0)
+        return self._cache[key]
 
     observations = property(lambda self: self._get("observations"))
     labels = property(lambda self: self._get("labels"))
@@ -188,26 +317,106 @@ class Dataset:
     iterations = property(lambda self: self._get("iterations"))
     episodes = property(lambda self: self._get("episodes"))
     steps = property(lambda self: self._get("steps"))
+    rewards = property(lambda self: self._get("rewards"))
+    terminated = property(lambda self: self._get("terminated"))
+    truncated = property(lambda self: self._get("truncated"))
+    episode_final_observations = property(lambda self: self._episode("final_observations"))
+    episode_iteration = property(lambda self: self._episode("iteration"))
+    episode_index = property(lambda self: self._episode("index"))
+    episode_purpose = property(lambda self: self._episode("purpose"))
+    episode_seed = property(lambda self: self._episode("seed"))
+    episode_length = property(lambda self: self._episode("length"))
+    episode_return = property(lambda self: self._episode("return"))
+    episode_beta = property(lambda self: self._episode("beta"))
+    episode_epsilon = property(lambda self: self._episode("epsilon"))
+    episode_noise_trace = property(lambda self: self._episode("noise_trace"))
+
+    @property
+    def infos(self) -> dict[str, np.ndarray]:
+        """The env's numeric ``info`` entries kept at every step, one array per key."""
+        if "infos" not in self._cache:
+            keys = set.intersection(*(set(p) for p in self._info_parts)) if self._info_parts else ()
+            self._cache["infos"] = {
+                key: np.concatenate([part[key] for part in self._info_parts])
+                for key in sorted(keys)
+            }
+        return self._cache["infos"]
+
+    @property
+    def n_episodes(self) -> int:
+        return sum(len(part) for part in self._episode_parts["length"])
 
     def __len__(self) -> int:
         return sum(len(part) for part in self._parts["labels"])
 
+    def __repr__(self) -> str:
+        if not len(self):
+            return "Dataset(empty)"
+        observations = self.observations
+        where = ", on disk" if isinstance(observations, FrameStore) else ""
+        iterations = np.unique(self.iterations)
+        return (
+            f"Dataset({len(self)} steps, {self.n_episodes} episodes, iterations "
+            f"{iterations.min()} to {iterations.max()}, observations "
+            f"{observations.shape[1:]} {observations.dtype}{where})"
+        )
+
+    def episode_rows(self) -> list[np.ndarray]:
+        """Per episode (in episode order), the rows of its steps in time order."""
+        iterations, episodes, steps = self.iterations, self.episodes, self.steps
+        order = np.lexsort((steps, episodes, iterations))
+        lengths = self.episode_length
+        keys = np.stack([self.episode_iteration, self.episode_index], axis=1)
+        # The steps sorted by (iteration, episode) come in the same order as the episodes
+        # sorted so; map back to the order the episodes were added in.
+        by_key = np.lexsort((keys[:, 1], keys[:, 0]))
+        bounds = np.cumsum([0, *lengths[by_key]])
+        rows: list[np.ndarray] = [np.empty(0, dtype=np.int64)] * len(lengths)
+        for k, episode in enumerate(by_key):
+            rows[episode] = order[bounds[k] : bounds[k + 1]]
+        return rows
+
     def save(self, path: str | os.PathLike) -> Path:
-        """Write the dataset to one ``.npz`` file, atomically (a temporary file, renamed)."""
-        path = Path(path)
-        if path.suffix != ".npz":
-            path = path.with_suffix(".npz")
-        partial = path.with_name(path.name + ".partial")
-        with open(partial, "wb") as handle:
-            np.savez(handle, **{name: self._get(name) for name in _FIELDS})
-        os.replace(partial, path)
-        return path
+        """Write every field to ``path``, atomically (:mod:`dartil.dataset_file`).
+
+        The file is an uncompressed zip of ``.npy`` arrays with a version record; frames
+        on disk are copied a block at a time, never loaded whole. Returns the path.
+        """
+        from dartil.dataset_file import write_dataset
+
+        return write_dataset(self, path)
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> Dataset:
-        """Read a dataset written by :meth:`save`."""
-        dataset = cls()
-        with np.load(path, allow_pickle=False) as stored:
-            for name in _FIELDS:
-                dataset._parts[name].append(stored[name])
-        return dataset
+    def load(cls, path: str | os.PathLike, observations: str = "auto") -> Dataset:
+        """Read a dataset written by :meth:`save`.
+
+        ``observations``: ``"memory"`` reads the frames into memory, ``"disk"`` reads
+        them row by row from the file when asked (as a :class:`FrameStore`), ``"auto"``
+        (default) chooses the disk from 64 MiB of frames up.
+        """
+        from dartil.dataset_file import read_dataset
+
+        return read_dataset(cls, path, observations)
+
+    def to_minari(self, dataset_id: str, **kwargs):
+        """This dataset as a Minari dataset (:func:`dartil.interop.to_minari`)."""
+        from dartil.interop import to_minari
+
+        return to_minari(self, dataset_id, **kwargs)
+
+    @classmethod
+    def from_minari(cls, dataset_id: str, **kwargs) -> Dataset:
+        """A Minari dataset's episodes as a dartil dataset (:func:`dartil.interop.from_minari`)."""
+        from dartil.interop import from_minari
+
+        return from_minari(dataset_id, **kwargs)
+
+    def to_imitation(self, path: str | os.PathLike, **kwargs) -> Path:
+        """This dataset in ``imitation``'s layout (:func:`dartil.interop.to_imitation`)."""
+        from dartil.interop import to_imitation
+
+        return to_imitation(self, path, **kwargs)
+
+
+def _on_disk(parts: list) -> bool:
+    return any(isinstance(part, FrameFile | FrameStore) for part in parts)

@@ -21,6 +21,7 @@ functions :func:`epsilon_greedy` and :func:`gaussian` sample the same laws direc
 from __future__ import annotations
 
 import dataclasses
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -40,6 +41,7 @@ __all__ = [
     "Gaussian",
     "Noise",
     "SurrogateEstimate",
+    "UniformBox",
     "choose_supervisor",
     "covariance_factor",
     "epsilon_greedy",
@@ -49,6 +51,7 @@ __all__ = [
     "noise_free",
     "perturb",
     "perturb_uniform",
+    "uniform_noise",
     "validate_covariance",
     "validate_epsilon",
 ]
@@ -748,6 +751,49 @@ class Gaussian(Noise):
         if np.ndim(self.covariance) == 0:
             return f"Sigma={float(self.covariance or 0.0):g} I"
         return f"tr Sigma={np.trace(self.covariance):.3g}"
+
+
+@dataclass(frozen=True)
+class UniformBox(Gaussian):
+    """Every executed action drawn uniformly within a bounded ``Box``'s bounds.
+
+    Not a noise DART injects: it makes the supervisor's rollouts those of a uniformly
+    random policy, the baseline of the ``"random"`` normalisation (:func:`uniform_noise`).
+    """
+
+    family: ClassVar[str] = "uniform"
+
+    def _bind(self, space: gym.spaces.Box) -> UniformBox:
+        if not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
+            raise ValueError(
+                f"a uniformly random policy needs finite action bounds; the env's action "
+                f"space is {space}"
+            )
+        return dataclasses.replace(self, covariance=None, space=space, factor=None)
+
+    def draw(self, rng, horizon):
+        return (rng.random((horizon, self.dimension)),)
+
+    def apply(self, intended, uniforms):
+        low, high = self._bounds
+        return low + uniforms * (high - low)
+
+    @property
+    def levels(self) -> dict[str, float]:
+        return {"noise_trace": math.nan, "deviation_rate": 1.0}
+
+    @property
+    def label(self) -> str:
+        return "uniform"
+
+
+def uniform_noise(space: gym.Space) -> Noise:
+    """The noise that turns the supervisor into a uniformly random policy on ``space``:
+    eps-greedy with eps = 1 over all K actions for a ``Discrete``, :class:`UniformBox`
+    for a bounded ``Box``."""
+    if isinstance(space, gym.spaces.Discrete):
+        return EpsilonGreedy(1.0, law="uniform").bind(space)
+    return UniformBox().bind(space)
 
 
 #: The noise family of each kind of action space, the order in which they are tried.

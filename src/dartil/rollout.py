@@ -56,6 +56,7 @@ class Purpose(enum.IntEnum):
     ESTIMATE = 1  # DART's C learner rollouts for J_hat
     EVALUATE = 2  # the reported reward and surrogate loss
     REFERENCE = 3  # the deterministic supervisor's return, when it has no exact one
+    BASELINE = 4  # a uniformly random policy's return, for the "random" normalisation
 
 
 def episode_seeds(
@@ -74,12 +75,18 @@ class RolloutBatch:
 
     Per step: ``observations`` (only when recorded), ``labels`` (the supervisor's intended
     action), ``actions`` (the executed action), ``actors`` (:class:`Actor`), ``episodes``
-    (index within the batch) and ``steps`` (t). Per episode: ``returns``, ``lengths`` and
+    (index within the batch), ``steps`` (t), ``rewards``, ``terminated`` and ``truncated``
+    (True also where dartil's horizon T, not the env, cut the episode) and ``infos`` (the
+    env's per-step ``info`` entries that are numbers or booleans at every step of the
+    batch, one array per key; only when recorded). Per episode: ``returns``, ``lengths``,
     ``losses`` (J, the steps where the learner's action differs from the supervisor's;
-    NaN where the learner was not queried). For continuous actions labels and actions are
-    ``(steps, d)`` floats, J is the sum of squared errors ``|pi_theta(x) - pi*(x)|^2``, and
-    ``error_outer`` holds per episode the sum of ``e e^T`` over its steps (``(E, d, d)``;
-    None for discrete actions or when the learner was not queried).
+    NaN where the learner was not queried), ``reset_seeds`` (the seed each env was reset
+    with) and ``final_observations`` (the observation after the last step, so an episode
+    of T actions has T + 1 observations; only when recorded). For continuous actions
+    labels and actions are ``(steps, d)`` floats, J is the sum of squared errors
+    ``|pi_theta(x) - pi*(x)|^2``, and ``error_outer`` holds per episode the sum of
+    ``e e^T`` over its steps (``(E, d, d)``; None for discrete actions or when the learner
+    was not queried).
     """
 
     observations: np.ndarray | None
@@ -92,6 +99,12 @@ class RolloutBatch:
     lengths: np.ndarray
     losses: np.ndarray
     error_outer: np.ndarray | None = None
+    rewards: np.ndarray | None = None
+    terminated: np.ndarray | None = None
+    truncated: np.ndarray | None = None
+    infos: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    reset_seeds: np.ndarray | None = None
+    final_observations: np.ndarray | None = None
 
     @property
     def n_episodes(self) -> int:
@@ -216,21 +229,28 @@ def collect(
     if request.behaviour.needs_learner and request.learner is None:
         raise ValueError(f"behaviour {request.behaviour} lets the learner act, but learner is None")
     noise = request.behaviour.noise_in(request.action_space)
-    first = _reset(envs, request.seeds, request.episode_ids)
+    reset_seeds = np.array([_reset_seed(seed) for seed in request.seeds], dtype=np.int64)
+    first = _reset(envs, reset_seeds, request.episode_ids)
     coins, draws = _randomness(request.seeds, request.horizon, noise)
     tally = noise.tally(n_episodes) if request.learner is not None else None
     run = _Lockstep(envs, supervisor, request, noise, tally)
+    run.reset_seeds = reset_seeds
     run.roll(first, coins, draws)
     losses = {"losses": np.full(n_episodes, np.nan), "error_outer": None}
     return run.batch(**(tally.fields() if tally is not None else losses))
 
 
-def _reset(envs: Sequence[gym.Env], seeds, names: np.ndarray) -> np.ndarray:
+def _reset_seed(seed: np.random.SeedSequence) -> int:
+    """The integer an episode's env is reset with."""
+    return int(seed.generate_state(1)[0])
+
+
+def _reset(envs: Sequence[gym.Env], seeds: np.ndarray, names: np.ndarray) -> np.ndarray:
     """Every episode's first observation, stacked; its env reset from its own seed."""
     observations = []
     for index, (env, seed) in enumerate(zip(envs, seeds, strict=False)):
         try:
-            obs, _ = env.reset(seed=int(seed.generate_state(1)[0]))
+            obs, _ = env.reset(seed=int(seed))
         except Exception as error:
             raise RolloutError(
                 f"the env raised {type(error).__name__}: {error} on reset of episode {names[index]}"
@@ -263,7 +283,10 @@ class _Lockstep:
         n = request.n_episodes
         self.returns = np.zeros(n)
         self.lengths = np.zeros(n, dtype=np.int64)
+        self.reset_seeds: np.ndarray | None = None
         self.log: dict[str, list[np.ndarray]] = {name: [] for name in _STEP_FIELDS}
+        self.infos: list[dict] = []  # the recorded steps' infos, in log order
+        self.finals: list[Any] = [None] * n  # each episode's last observation, when recorded
 
     def roll(self, current: np.ndarray, coins: np.ndarray, draws: list[np.ndarray]) -> None:
         active = np.arange(self.request.n_episodes)
@@ -284,6 +307,9 @@ class _Lockstep:
             active, current = self._step(t, envs, active, executed)
             if not len(active):
                 break
+        for i, obs in zip(active, [] if current is None else current, strict=False):
+            if self.request.record:  # cut by the horizon: this is its final observation
+                self.finals[i] = obs
 
     def _act(self, t, current, envs, active, supervisor_acts, draws):
         """(labels, executed actions) of the active episodes at step t."""
@@ -314,19 +340,33 @@ class _Lockstep:
     def _step(self, t, envs, active, executed):
         """Step every active env; the episodes still running and their observations."""
         next_observations, still_active = [], []
-        for env, i, action in zip(envs, active, executed, strict=True):
+        rewards = np.empty(len(active))
+        flags = np.zeros((2, len(active)), dtype=bool)  # terminated, truncated
+        record = self.request.record
+        for k, (env, i, action) in enumerate(zip(envs, active, executed, strict=True)):
             try:
-                obs, reward, terminated, truncated, _ = env.step(self.noise.to_env(action))
+                obs, reward, terminated, truncated, info = env.step(self.noise.to_env(action))
             except Exception as error:
                 raise RolloutError(
                     f"the env raised {type(error).__name__}: {error} at step {t} of episode "
                     f"{self.names[i]}"
                 ) from error
-            self.returns[i] += reward
-            self.lengths[i] += 1
+            rewards[k] = reward
+            flags[0, k], flags[1, k] = terminated, truncated
+            if record:
+                self.infos.append(info)
             if not (terminated or truncated):
                 next_observations.append(obs)
                 still_active.append(i)
+            elif record:
+                self.finals[i] = obs
+        self.returns[active] += rewards
+        self.lengths[active] += 1
+        if t == self.request.horizon - 1:  # dartil's horizon cuts what is still running
+            flags[1] |= ~flags[0]
+        self.log["rewards"].append(rewards)
+        self.log["terminated"].append(flags[0])
+        self.log["truncated"].append(flags[1])
         if not still_active:
             return np.asarray(still_active, dtype=np.int64), None
         return np.asarray(still_active), np.stack([np.asarray(o) for o in next_observations])
@@ -344,10 +384,48 @@ class _Lockstep:
             lengths=self.lengths,
             losses=losses,
             error_outer=error_outer,
+            rewards=np.concatenate(self.log["rewards"]),
+            terminated=np.concatenate(self.log["terminated"]),
+            truncated=np.concatenate(self.log["truncated"]),
+            infos=_info_arrays(self.infos) if self.request.record else {},
+            reset_seeds=self.reset_seeds,
+            final_observations=np.stack(self.finals) if self.request.record else None,
         )
 
 
-_STEP_FIELDS = ("observations", "labels", "actions", "actors", "episodes", "steps")
+_STEP_FIELDS = (
+    "observations",
+    "labels",
+    "actions",
+    "actors",
+    "episodes",
+    "steps",
+    "rewards",
+    "terminated",
+    "truncated",
+)
+
+
+def _info_arrays(infos: list[dict]) -> dict[str, np.ndarray]:
+    """The ``info`` keys whose values are numbers or booleans at every step, as arrays.
+
+    Other entries (strings, arrays, missing at some steps) are left out: the dataset keeps
+    what is small and has one type.
+    """
+    if not infos or not infos[0]:
+        return {}
+    kept = {}
+    for key, first in infos[0].items():
+        if not isinstance(first, bool | int | float | np.bool_ | np.number):
+            continue
+        try:
+            values = [info[key] for info in infos]
+        except KeyError:
+            continue
+        array = np.asarray(values)
+        if array.ndim == 1 and array.dtype.kind in "biuf":
+            kept[key] = array
+    return kept
 
 
 def _join_frames(parts: list[np.ndarray]) -> np.ndarray:
@@ -405,15 +483,27 @@ def merge(batches: Sequence[RolloutBatch], episode_ids: Sequence[np.ndarray]) ->
             out[np.asarray(ids)] = getattr(b, name)
         return out
 
+    shared_keys = set.intersection(*(set(b.infos) for b in batches))
+    infos = {}
+    for key in sorted(shared_keys):
+        parts = [b.infos[key] for b in batches]
+        infos[key] = np.empty(len(order), dtype=np.result_type(*parts))
+        for part, start, stop in zip(parts, bounds[:-1], bounds[1:], strict=True):
+            infos[key][destination[start:stop]] = part
     return RolloutBatch(
-        observations=steps_of("observations"),
-        labels=steps_of("labels"),
-        actions=steps_of("actions"),
-        actors=steps_of("actors"),
+        **{name: steps_of(name) for name in _STEP_FIELDS if name not in ("episodes", "steps")},
         episodes=episodes[order],
         steps=steps[order],
-        returns=episodes_of("returns"),
-        lengths=episodes_of("lengths"),
-        losses=episodes_of("losses"),
-        error_outer=episodes_of("error_outer"),
+        **{name: episodes_of(name) for name in _EPISODE_FIELDS},
+        infos=infos,
     )
+
+
+_EPISODE_FIELDS = (
+    "returns",
+    "lengths",
+    "losses",
+    "error_outer",
+    "reset_seeds",
+    "final_observations",
+)

@@ -17,8 +17,9 @@ from __future__ import annotations
 
 import math
 import os
+import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -30,12 +31,14 @@ from dartil.data import Dataset
 from dartil.learners import check_learner, fit_learner
 from dartil.learners.tabulated import tabulate as tabulated
 from dartil.methods import Behaviour, Method
-from dartil.noise import SurrogateEstimate
+from dartil.noise import SurrogateEstimate, uniform_noise
 from dartil.rollout import Purpose, RolloutBatch, RolloutRequest, action_space_of, episode_seeds
 from dartil.supervisors import Supervisor, as_supervisor
+from dartil.tracking import Callback, IterationTimes
 from dartil.validation import count, positive_int
 
 __all__ = [
+    "NORMALIZATIONS",
     "Budget",
     "IterationRecord",
     "Run",
@@ -61,7 +64,9 @@ class IterationRecord:
             actions; 0 otherwise).
         reward: mean return of the fitted learner over the evaluation rollouts.
         reward_std: standard deviation of those returns.
-        normalized_reward: ``reward`` over the deterministic supervisor's expected return.
+        normalized_reward: ``reward`` over the deterministic supervisor's expected return
+            (the paper's), or ``(reward - R_random) / (R_supervisor - R_random)`` under the
+            ``"random"`` normalisation (see :func:`train`'s ``normalization``).
         surrogate_loss: mean J, steps where learner and supervisor disagree, per rollout
             (continuous actions: the sum of squared action errors).
         surrogate_loss_rate: mean J_c / T_c, the per-step disagreement rate (continuous
@@ -105,12 +110,31 @@ class Run:
     seed: int
     #: Whether out-of-bounds supervisor actions were clipped (see :func:`train`).
     clip_supervisor: bool = False
+    #: How ``normalized_reward`` was computed: ``"supervisor"`` or ``"random"``.
+    normalization: str = "supervisor"
+    #: A uniformly random policy's estimated return (NaN unless normalised by it).
+    random_return: float = math.nan
 
     def history_frame(self):
         """The history as a pandas DataFrame, one row per iteration."""
         import pandas as pd
 
         return pd.DataFrame([asdict(record) for record in self.history])
+
+    def __repr__(self) -> str:
+        last = self.history[-1]
+        return (
+            f"Run({self.method.name}, {len(self.history)} iterations, seed {self.seed}: "
+            f"last reward {last.reward:.4g} (normalised {last.normalized_reward:.3f}), "
+            f"J/T {last.surrogate_loss_rate:.3f}, {last.demonstrations} demonstrations, "
+            f"{last.samples} samples)"
+        )
+
+
+#: How the normalised reward is computed: ``"supervisor"`` R / R_sup (the paper's),
+#: ``"random"`` (R - R_random) / (R_sup - R_random), ``"auto"`` the first where
+#: R_sup > 0, else the second.
+NORMALIZATIONS = ("auto", "supervisor", "random")
 
 
 def make_env_factory(env: str | Callable[[], gym.Env], **env_kwargs: Any) -> Callable[[], gym.Env]:
@@ -166,10 +190,16 @@ class Budget:
     batch_size: int
     eval_rollouts: int = 20
     initial_demonstrations: int = 1
+    #: Whether iteration 0 may collect nothing (it starts from given data).
+    has_initial_data: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("iterations", "batch_size", "eval_rollouts", "initial_demonstrations"):
+        for name in ("iterations", "batch_size", "eval_rollouts"):
             positive_int(name, getattr(self, name))
+        if self.has_initial_data:
+            count("initial_demonstrations", self.initial_demonstrations, minimum=0)
+        else:
+            positive_int("initial_demonstrations", self.initial_demonstrations)
 
     def rollouts(self, iteration: int) -> int:
         """The training rollouts of ``iteration``: the demonstrations at 0, else M."""
@@ -220,6 +250,9 @@ def train(
     data_dir: str | os.PathLike | None = None,
     clip_supervisor: bool = False,
     tabulate: bool = True,
+    initial_data: Dataset | None = None,
+    callbacks: Sequence[Callback] = (),
+    normalization: str = "auto",
 ) -> Run:
     """Train ``learner`` to imitate ``supervisor`` with ``method``.
 
@@ -251,12 +284,32 @@ def train(
         tabulate: where the observation space is finite and small (the Grid World's),
             ask each fitted learner once for every observation and let the rollouts look
             its actions up (:mod:`dartil.learners.tabulated`): the same results, faster.
+        initial_data: a :class:`dartil.data.Dataset` (yours, loaded with
+            :meth:`~dartil.data.Dataset.load` or :meth:`~dartil.data.Dataset.from_minari`)
+            the aggregate starts with, as iteration -1, beside iteration 0's
+            ``initial_demonstrations`` (which may then be 0). Its episodes count as
+            demonstrations; its labels are used as they are.
+        callbacks: callables ``f(record, times)`` called after every iteration with its
+            :class:`IterationRecord` and :class:`dartil.tracking.IterationTimes`, e.g. a
+            :class:`dartil.tracking.TensorBoardTracker` (the caller closes trackers).
+        normalization: ``"auto"`` (default): the paper's R / R_sup where the
+            supervisor's return R_sup is > 0, else ``"random"``: (R - R_random) /
+            (R_sup - R_random), with R_random a uniformly random policy's return estimated
+            like R_sup (``eval_rollouts`` rollouts); ``"supervisor"``: R / R_sup always
+            (NaN, with a warning, where R_sup <= 0).
 
     Returns:
         A :class:`Run` with ``history`` (N + 1 records), the final ``learner`` and ``data``.
     """
-    budget = Budget(iterations, batch_size, eval_rollouts, initial_demonstrations)
+    budget = Budget(
+        iterations, batch_size, eval_rollouts, initial_demonstrations, initial_data is not None
+    )
     seed = count("seed", seed, minimum=0)
+    if normalization not in NORMALIZATIONS:
+        raise ValueError(f"normalization must be one of {NORMALIZATIONS}, got {normalization!r}")
+    if initial_data is not None and not isinstance(initial_data, Dataset):
+        raise TypeError(f"initial_data must be a dartil.Dataset, got {type(initial_data)!r}")
+    callbacks = _callbacks(callbacks)
     if not isinstance(method, Method):
         raise TypeError(
             f"method must be a dartil method (BehaviorCloning(), DAgger(), Mixture(), "
@@ -281,8 +334,10 @@ def train(
             collector,
             bool(clip_supervisor),
             bool(tabulate),
+            callbacks,
+            normalization,
         )
-        history = loop.run(Dataset(data_dir), progress)
+        history = loop.run(_aggregate(data_dir, initial_data, task), progress)
     except BaseException:
         if owned:
             collector.abort()  # an error or an interrupt: stop the workers now
@@ -290,8 +345,43 @@ def train(
     if owned:
         collector.close()
     return Run(
-        history, loop.fitted, loop.dataset, loop.supervisor_return, method, seed, clip_supervisor
+        history,
+        loop.fitted,
+        loop.dataset,
+        loop.supervisor_return,
+        method,
+        seed,
+        clip_supervisor,
+        loop.normalization,
+        loop.random_return,
     )
+
+
+def _callbacks(callbacks) -> tuple:
+    callbacks = (callbacks,) if callable(callbacks) else tuple(callbacks)
+    for callback in callbacks:
+        if not callable(callback):
+            raise TypeError(
+                f"callbacks must be callables f(record, times), got {callback!r} in callbacks"
+            )
+    return callbacks
+
+
+def _aggregate(data_dir, initial_data: Dataset | None, task: _Task) -> Dataset:
+    """The run's aggregate: empty, or the given data as iteration -1."""
+    dataset = Dataset(data_dir)
+    if initial_data is None:
+        return dataset
+    if not len(initial_data):
+        raise ValueError("initial_data is empty")
+    shape = getattr(task.observation_space, "shape", None)
+    if shape is not None and tuple(initial_data.observations.shape[1:]) != tuple(shape):
+        raise ValueError(
+            f"initial_data's observations are {tuple(initial_data.observations.shape[1:])}, "
+            f"the env's observation space is {task.observation_space}"
+        )
+    dataset.append_episodes(initial_data, iteration=-1)
+    return dataset
 
 
 @dataclass
@@ -307,6 +397,8 @@ class _Loop:
     collector: Backend
     clip_supervisor: bool
     tabulate: bool
+    callbacks: tuple = ()
+    normalization: str = "auto"
     fitted: Any = field(default=None, init=False)
     #: What the rollouts ask: the fitted learner, or its table.
     policy: Any = field(default=None, init=False)
@@ -315,6 +407,7 @@ class _Loop:
     extra_rollouts: int = field(default=0, init=False)
     dataset: Dataset | None = field(default=None, init=False)
     supervisor_return: float = field(default=math.nan, init=False)
+    random_return: float = field(default=math.nan, init=False)
 
     def rollouts(
         self,
@@ -338,16 +431,33 @@ class _Loop:
 
     def run(self, dataset: Dataset, progress: bool) -> list[IterationRecord]:
         self.dataset = dataset
+        self.demonstrations = dataset.n_episodes  # the given data's episodes count
         self.supervisor_return = _supervisor_return(self)
+        self.normalization = self.normalization_rule()
+        if self.normalization == "random":
+            self.random_return = _random_return(self)
         history = []
         with _progress(progress, self.budget.iterations + 1, self.method.name) as advance:
             for n in range(self.budget.iterations + 1):
-                history.append(self.iteration(n))
+                started = time.perf_counter()
+                record, times = self.iteration(n)
+                times = IterationTimes(*times, time.perf_counter() - started)
+                history.append(record)
+                for callback in self.callbacks:
+                    callback(record, times)
                 advance()
         return history
 
-    def iteration(self, n: int) -> IterationRecord:
-        """Collect, aggregate, fit, evaluate and (DART) estimate: iteration n's record."""
+    def normalization_rule(self) -> str:
+        """``"supervisor"`` or ``"random"``: the rule ``"auto"`` resolves to here."""
+        if self.normalization == "auto":
+            return "supervisor" if self.supervisor_return > 0 else "random"
+        return self.normalization
+
+    def iteration(self, n: int) -> tuple[IterationRecord, tuple[float, float, float]]:
+        """Collect, aggregate, fit, evaluate and (DART) estimate: iteration n's record,
+        and the seconds spent collecting, fitting and evaluating."""
+        started = time.perf_counter()
         behaviour = self.method.behaviour(n, self.estimate)
         if n == 0 and behaviour.needs_learner:
             raise ValueError(
@@ -355,9 +465,13 @@ class _Loop:
             )
         count = self.budget.rollouts(n)
         learner = self.policy if behaviour.needs_learner else None
-        self.dataset.add(self.rollouts(n, Purpose.TRAIN, count, behaviour, learner, True), n)
+        if count:
+            batch = self.rollouts(n, Purpose.TRAIN, count, behaviour, learner, True)
+            levels = {"beta": behaviour.beta, **behaviour.levels}
+            self.dataset.add(batch, n, levels)
         # (on disk with data_dir: the batch's frames need not stay in memory)
         self.demonstrations += count
+        collected = time.perf_counter()
         # The learner's random_state derives from the root seed and n.
         learner_seed = int(np.random.SeedSequence(self.seed, spawn_key=(n, 9)).generate_state(1)[0])
         self.fitted = fit_learner(
@@ -366,6 +480,7 @@ class _Loop:
         self.policy = self.fitted
         if self.tabulate:
             self.policy = tabulated(self.fitted, self.task.observation_space)
+        fitted = time.perf_counter()
         evaluation = self.rollouts(
             n, Purpose.EVALUATE, self.budget.eval_rollouts, Behaviour(beta=0.0), self.policy
         )
@@ -376,7 +491,8 @@ class _Loop:
             estimation = self.rollouts(n, Purpose.ESTIMATE, c, estimation_behaviour, self.policy)
             self.extra_rollouts += c
             self.estimate = SurrogateEstimate.of(estimation, self.task.horizon)
-        return self.record(n, behaviour, evaluation)
+        times = (collected - started, fitted - collected, time.perf_counter() - fitted)
+        return self.record(n, behaviour, evaluation), times
 
     def record(self, n: int, behaviour: Behaviour, evaluation: RolloutBatch) -> IterationRecord:
         reward = float(evaluation.returns.mean())
@@ -390,7 +506,7 @@ class _Loop:
             epsilon=levels["epsilon"],
             reward=reward,
             reward_std=float(evaluation.returns.std()),
-            normalized_reward=_normalise(reward, self.supervisor_return),
+            normalized_reward=_normalise(reward, self.supervisor_return, self.random_return),
             surrogate_loss=float(evaluation.losses.mean()),
             surrogate_loss_rate=float(
                 (evaluation.losses / np.maximum(evaluation.lengths, 1)).mean()
@@ -411,7 +527,25 @@ def _supervisor_return(loop: _Loop) -> float:
     return float(batch.returns.mean())
 
 
-def _normalise(reward: float, supervisor_return: float) -> float:
+def _random_return(loop: _Loop) -> float:
+    """A uniformly random policy's expected return, sampled like the supervisor's."""
+    behaviour = Behaviour(beta=1.0, noise=uniform_noise(loop.task.action_space))
+    batch = loop.rollouts(0, Purpose.BASELINE, loop.budget.eval_rollouts, behaviour, None)
+    return float(batch.returns.mean())
+
+
+def _normalise(reward: float, supervisor_return: float, random_return: float) -> float:
+    if not math.isnan(random_return):
+        span = supervisor_return - random_return
+        if span <= 0:
+            warnings.warn(
+                f"the supervisor's return {supervisor_return:.4g} does not exceed a random "
+                f"policy's {random_return:.4g}, so the normalised reward is undefined; it is NaN",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+            return math.nan
+        return (reward - random_return) / span
     if supervisor_return <= 0:
         warnings.warn(
             f"the supervisor's expected return is {supervisor_return:.4g} <= 0, so the "

@@ -16,6 +16,7 @@ from dartil.backends import BackendConfig
 from dartil.experiments.domains import DOMAINS
 from dartil.learners import named_learner
 from dartil.methods import DART, BehaviorCloning, DAgger, FixedNoise, Method, Mixture
+from dartil.tracking import TrackingConfig
 from dartil.train import train
 
 __all__ = ["DEFAULT_METHODS", "gridworld_comparison", "summarise"]
@@ -41,10 +42,12 @@ def gridworld_comparison(
     seed: int = 0,
     on_cell: Callable[[], None] | None = None,
     backend: BackendConfig | None = None,
+    tracking: TrackingConfig | None = None,
 ):
     """Run every method on every layout; a pandas DataFrame, one row per iteration.
 
-    ``backend`` (where rollouts run) goes to :func:`dartil.train`.
+    ``backend`` (where rollouts run) goes to :func:`dartil.train`; with ``tracking``
+    each run has trackers named ``compare/layout-<seed>/<method>``.
     """
     import pandas as pd
 
@@ -52,17 +55,24 @@ def gridworld_comparison(
     for layout in layouts:
         setting = DOMAINS["gridworld"].setting(int(layout))
         for method in methods:
-            run = train(
-                setting.make_env,
-                setting.supervisor,
-                named_learner(learner),
-                method,
-                iterations=iterations,
-                batch_size=batch_size,
-                eval_rollouts=eval_rollouts,
-                seed=seed,
-                backend=BackendConfig() if backend is None else backend,
-            )
+            name = f"compare/layout-{int(layout)}/{method.name}"
+            trackers = tracking.open(name, {"layout": int(layout)}) if tracking else []
+            try:
+                run = train(
+                    setting.make_env,
+                    setting.supervisor,
+                    named_learner(learner),
+                    method,
+                    iterations=iterations,
+                    batch_size=batch_size,
+                    eval_rollouts=eval_rollouts,
+                    seed=seed,
+                    backend=BackendConfig() if backend is None else backend,
+                    callbacks=trackers,
+                )
+            finally:
+                for tracker in trackers:
+                    tracker.close()
             rows += [
                 {"layout": int(layout), "method": method.name, **asdict(record)}
                 for record in run.history

@@ -45,6 +45,7 @@ from dartil.experiments.specs import FigureSpec, MethodSpec, Panel
 from dartil.files import atomic_write_text
 from dartil.interrupts import terminate_pool, worker_signals
 from dartil.learners import named_learner
+from dartil.tracking import TrackingConfig
 from dartil.train import Run, train
 from dartil.validation import positive_int
 
@@ -62,8 +63,11 @@ def _run_environment(
     cell_dir: Path,
     backend: BackendConfig,
     threads: int | None = None,
+    tracking: TrackingConfig | None = None,
 ) -> int:
-    """Run the given cells of one environment (its supervisor built once), writing each."""
+    """Run the given cells of one environment (its supervisor built once), writing each.
+
+    With ``tracking``, each cell's run has its own trackers, named ``<run>/<cell>``."""
     import pandas as pd
 
     if threads is not None and any(p.learner in ("cnn", "torch-mlp") for p in spec.panels):
@@ -85,6 +89,7 @@ def _run_environment(
         frames = cell_dir.parent / "frames" / name if domain.frames_on_disk else None
         if frames is not None:
             shutil.rmtree(frames, ignore_errors=True)  # left by a killed run
+        trackers = _trackers(tracking, spec, panel, line, environment, name)
         try:
             run = train(
                 setting.make_env,
@@ -97,13 +102,29 @@ def _run_environment(
                 seed=spec.seed + environment,
                 data_dir=frames,
                 backend=backend,
+                callbacks=trackers,
             )
         finally:
+            for tracker in trackers:
+                tracker.close()
             if frames is not None:
                 shutil.rmtree(frames, ignore_errors=True)
         rows = _rows(spec, panel, line, environment, run)
         write_cell(cell_dir / f"{name}.csv", pd.DataFrame(rows), digest)
     return len(cells)
+
+
+def _trackers(tracking, spec: FigureSpec, panel: Panel, line: MethodSpec, environment: int, name):
+    """The trackers of one cell's run (none without ``tracking``)."""
+    if tracking is None or not tracking.enabled:
+        return []
+    config = {
+        "figure": spec.run_name,
+        "panel": panel.name,
+        "method": line.label,
+        "environment": environment,
+    }
+    return tracking.open(f"{spec.run_name}/{name}", config)
 
 
 def _rows(spec: FigureSpec, panel: Panel, line: MethodSpec, environment: int, run: Run):
@@ -216,7 +237,7 @@ class _Progress:
             self.on_progress(self.done, self.total)
 
 
-def _execute(spec, todo, cell_dir, backend, jobs: int, progress: _Progress) -> None:
+def _execute(spec, todo, cell_dir, backend, jobs: int, progress: _Progress, tracking=None):
     """Run the tasks in this process (``jobs == 1``) or a forkserver pool of ``jobs``.
 
     A task that fits a torch learner uses ``cpus // jobs`` threads.
@@ -225,7 +246,9 @@ def _execute(spec, todo, cell_dir, backend, jobs: int, progress: _Progress) -> N
     finished = progress.advance
     if jobs == 1:
         for environment, cells in todo.values():
-            finished(_run_environment(spec, environment, cells, cell_dir, backend, threads))
+            finished(
+                _run_environment(spec, environment, cells, cell_dir, backend, threads, tracking)
+            )
         return
     if not todo:
         return
@@ -234,7 +257,9 @@ def _execute(spec, todo, cell_dir, backend, jobs: int, progress: _Progress) -> N
     pool = ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=worker_signals)
     try:
         futures = [
-            pool.submit(_run_environment, spec, environment, cells, cell_dir, backend, threads)
+            pool.submit(
+                _run_environment, spec, environment, cells, cell_dir, backend, threads, tracking
+            )
             for environment, cells in todo.values()
         ]
         for future in as_completed(futures):
@@ -255,6 +280,7 @@ def run_figure(
     on_progress: Callable[[int, int], None] | None = None,
     backend: BackendConfig | None = None,
     warn: Callable[[str], None] | None = None,
+    tracking: TrackingConfig | None = None,
 ):
     """Run every cell of ``spec`` under ``out/<figure>/`` (``<figure>-authors`` for the
     authors' protocol); the tidy results DataFrame.
@@ -270,6 +296,8 @@ def run_figure(
             default serial); it never changes the results.
         warn: called with a message for each unsound cell file found on resume (default:
             :func:`warnings.warn`).
+        tracking: trackers for each cell's run (:class:`dartil.tracking.TrackingConfig`);
+            they watch, and never change the results.
     """
     import pandas as pd
 
@@ -289,7 +317,8 @@ def run_figure(
     warn = warn or (lambda message: warnings.warn(message, RuntimeWarning, stacklevel=3))
     digest = spec_digest(spec)
     todo, kept = _tasks(spec, cell_dir, all_cells, digest, warn)
-    _execute(spec, todo, cell_dir, backend, jobs, _Progress(len(kept), len(all_cells), on_progress))
+    progress = _Progress(len(kept), len(all_cells), on_progress)
+    _execute(spec, todo, cell_dir, backend, jobs, progress, tracking)
 
     def rows(cell):  # a kept cell as read on resume; a new one from the file just written
         if cell in kept:

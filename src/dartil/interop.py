@@ -1,0 +1,280 @@
+"""dartil datasets in the formats other libraries read: Minari and ``imitation``.
+
+- :func:`to_minari` writes a :class:`dartil.data.Dataset` as a Minari dataset (``minari``
+  0.5, the ``dartil[minari]`` extra) through ``minari.create_dataset_from_buffers`` and
+  ``EpisodeBuffer`` s, in Minari's Arrow format, without JPEG (lossless). Each episode
+  has T + 1 observations (its final one included) and T actions: the *executed* actions,
+  as Minari expects. ``infos`` carry dartil's own columns, T + 1 entries like Minari's
+  (the last one padding: -1, or NaN for continuous labels): ``label`` (the supervisor's
+  intended action, the training target), ``actor`` (0 supervisor, 1 learner),
+  ``iteration``, ``beta``, ``epsilon`` and ``noise_trace`` (the behaviour that collected
+  it), and as ``env_<key>`` the env's own kept ``info`` entries.
+- :func:`from_minari` reads a local Minari dataset back (anyone's: labels are dartil's
+  ``label`` info where present, else the actions taken), to start a run from it with
+  ``train(..., initial_data=dataset)``.
+- :func:`to_imitation` writes the layout of ``imitation``'s ``TrajectoryWithRew``: a
+  Hugging Face ``datasets`` dataset saved to a directory, one row per trajectory with
+  ``obs`` (T + 1), ``acts`` (T), ``infos`` (T JSON strings), ``terminal`` and ``rews``,
+  which ``imitation.data.serialize.load`` reads. It needs ``datasets`` (the
+  ``dartil[imitation]`` extra), not ``imitation`` itself.
+
+Minari keeps its datasets under ``~/.minari/datasets`` or ``$MINARI_DATASETS_PATH``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dartil.data import EPISODE_FIELDS, STEP_FIELDS, Dataset
+from dartil.rollout import Actor, Purpose
+
+__all__ = ["from_minari", "to_imitation", "to_minari"]
+
+#: dartil's per-step columns in Minari's ``infos``.
+MINARI_INFOS = ("label", "actor", "iteration", "beta", "epsilon", "noise_trace")
+
+
+def _require(module: str, extra: str):
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as error:
+        raise ImportError(f"this needs {module}: pip install 'dartil[{extra}]'") from error
+
+
+def _padded(values: np.ndarray):
+    """``values`` with one more row: -1 for integers, NaN for floats (Minari's T + 1).
+
+    One value per step goes as a list: minari 0.5.4's Arrow storage writes a 1-d array's
+    empty shape in a way it cannot read back.
+    """
+    values = np.asarray(values)
+    fill = np.nan if values.dtype.kind == "f" else -1
+    pad = np.full((1, *values.shape[1:]), fill, dtype=values.dtype)
+    padded = np.concatenate([values, pad])
+    return padded.tolist() if padded.ndim == 1 else padded
+
+
+def _episode_steps(dataset: Dataset, rows: np.ndarray, k: int) -> dict[str, Any]:
+    """One episode's arrays: T + 1 observations, T of the rest."""
+    final = dataset.episode_final_observations[np.array([k])]
+    return {
+        "observations": np.concatenate([dataset.observations[rows], final]),
+        **{name: getattr(dataset, name)[rows] for name in STEP_FIELDS if name != "observations"},
+        "infos": {key: values[rows] for key, values in dataset.infos.items()},
+    }
+
+
+def to_minari(
+    dataset: Dataset,
+    dataset_id: str,
+    *,
+    env: Any = None,
+    observation_space=None,
+    action_space=None,
+    algorithm_name: str = "dartil",
+    author: str | None = None,
+    description: str | None = None,
+    **minari_options,
+):
+    """Write ``dataset`` as the local Minari dataset ``dataset_id``; the ``MinariDataset``.
+
+    ``env`` (a Gymnasium id, ``EnvSpec`` or env) is what Minari records to recover the
+    environment; without it give ``observation_space`` and ``action_space``. Other
+    keywords go to ``minari.create_dataset_from_buffers``.
+    """
+    minari = _require("minari", "minari")
+    from minari.data_collector import EpisodeBuffer
+
+    if not dataset.n_episodes:
+        raise ValueError("the dataset has no episodes to export")
+    buffers = []
+    for k, rows in enumerate(dataset.episode_rows()):
+        steps = _episode_steps(dataset, rows, k)
+        per_episode = {
+            "iteration": np.full(len(rows), dataset.episode_iteration[k]),
+            **{
+                name: np.full(len(rows), getattr(dataset, "episode_" + name)[k])
+                for name in ("beta", "epsilon", "noise_trace")
+            },
+        }
+        infos = {
+            "label": _padded(steps["labels"]),
+            "actor": _padded(steps["actors"].astype(np.int8)),
+            **{name: _padded(values) for name, values in per_episode.items()},
+        }
+        # (flat keys: minari 0.5.4 reads a nested info dict back as one array)
+        infos |= {f"env_{key}": _padded(values) for key, values in steps["infos"].items()}
+        seed = int(dataset.episode_seed[k])
+        buffers.append(
+            EpisodeBuffer(
+                id=k,
+                seed=seed if seed >= 0 else None,
+                observations=steps["observations"],
+                actions=steps["actions"],
+                rewards=list(steps["rewards"]),
+                terminations=list(steps["terminated"]),
+                truncations=list(steps["truncated"]),
+                infos=infos,
+            )
+        )
+    minari_options.setdefault("data_format", "arrow")
+    minari_options.setdefault("jpeg_encoding", False)
+    with warnings.catch_warnings():  # its advice on optional metadata left unset
+        warnings.filterwarnings("ignore", message=".* is set to None", category=UserWarning)
+        return minari.create_dataset_from_buffers(
+            dataset_id,
+            buffers,
+            env=env,
+            observation_space=observation_space,
+            action_space=action_space,
+            algorithm_name=algorithm_name,
+            author=author,
+            description=description
+            or "collected with dartil (supervisor labels in infos['label'])",
+            **minari_options,
+        )
+
+
+def from_minari(dataset_id: str, directory: str | os.PathLike | None = None) -> Dataset:
+    """The local Minari dataset ``dataset_id`` as a :class:`Dataset` (all of it in memory,
+    or its observations in files under ``directory``).
+
+    Labels are the ``label`` info a dartil export wrote, else the actions taken (someone
+    else's demonstrations: what the demonstrator did is what it meant). Episodes come in
+    as iteration 0, purpose TRAIN; the noise levels are NaN where unknown.
+    """
+    minari = _require("minari", "minari")
+    source = minari.load_dataset(dataset_id)
+    dataset = Dataset(directory)
+    for episode in source.iterate_episodes():
+        dataset.extend(*_from_episode(episode, dataset_id))
+    if not len(dataset):
+        raise ValueError(f"the Minari dataset {dataset_id!r} has no steps")
+    return dataset
+
+
+def _from_episode(episode, dataset_id: str):
+    observations = episode.observations
+    if not isinstance(observations, np.ndarray):
+        raise ValueError(
+            f"the Minari dataset {dataset_id!r} has structured observations "
+            f"({type(observations).__name__}); dartil's Dataset holds arrays"
+        )
+    actions = np.asarray(episode.actions)
+    n = len(actions)
+    infos = episode.infos or {}
+
+    def info(name: str, default):
+        values = infos.get(name)
+        return np.asarray(values)[:n] if values is not None else default
+
+    steps = {
+        "observations": observations[:n],
+        "labels": info("label", actions).astype(actions.dtype, copy=False),
+        "actions": actions,
+        "actors": info("actor", np.full(n, Actor.SUPERVISOR)).astype(np.int8),
+        "iterations": np.zeros(n, dtype=np.int64),
+        "episodes": np.zeros(n, dtype=np.int64),  # renumbered when joined
+        "steps": np.arange(n, dtype=np.int64),
+        "rewards": np.asarray(episode.rewards, dtype=float),
+        "terminated": np.asarray(episode.terminations, dtype=bool),
+        "truncated": np.asarray(episode.truncations, dtype=bool),
+    }
+
+    def level(name: str) -> np.ndarray:
+        return np.array([float(info(name, np.full(1, np.nan))[0]) if n else np.nan])
+
+    episodes = {
+        "final_observations": observations[n : n + 1],
+        "iteration": np.zeros(1, dtype=np.int64),
+        "index": np.array([int(episode.id)], dtype=np.int64),
+        "purpose": np.array([int(Purpose.TRAIN)], dtype=np.int8),
+        "seed": np.array([-1], dtype=np.int64),
+        "length": np.array([n], dtype=np.int64),
+        "return": np.array([float(np.sum(steps["rewards"]))]),
+        **{name: level(name) for name in ("beta", "epsilon", "noise_trace")},
+    }
+    steps["episodes"][:] = int(episode.id)
+    kept = {
+        key.removeprefix("env_"): np.asarray(values)[:n]
+        for key, values in infos.items()
+        if key.startswith("env_") and np.asarray(values).ndim == 1
+    }
+    assert set(episodes) == set(EPISODE_FIELDS)
+    return steps, episodes, kept
+
+
+def to_imitation(dataset: Dataset, path: str | os.PathLike, acts: str = "labels") -> Path:
+    """Write ``dataset`` in ``imitation``'s trajectory layout to the directory ``path``.
+
+    ``acts``: ``"labels"`` (default) stores the supervisor's intended actions as the
+    trajectories' actions, so that ``imitation``'s behaviour cloning learns what DART
+    learns; ``"actions"`` stores the executed ones. Each step's ``infos`` entry holds the
+    other one (``label`` / ``action``), the ``actor``, and the env's kept ``info``
+    entries. ``terminal`` is whether the episode's last step terminated (not truncated).
+    The directory is written beside its target and renamed into place.
+    """
+    if acts not in ("labels", "actions"):
+        raise ValueError(f"acts must be 'labels' or 'actions', got {acts!r}")
+    datasets = _require("datasets", "imitation")
+    if not dataset.n_episodes:
+        raise ValueError("the dataset has no episodes to export")
+    columns: dict[str, list] = {"obs": [], "acts": [], "infos": [], "terminal": [], "rews": []}
+    for k, rows in enumerate(dataset.episode_rows()):
+        steps = _episode_steps(dataset, rows, k)
+        columns["obs"].append(steps["observations"])
+        columns["acts"].append(steps[acts])
+        other = "actions" if acts == "labels" else "labels"
+        columns["infos"].append(
+            [
+                json.dumps(
+                    {
+                        other[:-1]: _plain(steps[other][t]),
+                        "actor": int(steps["actors"][t]),
+                        **{key: _plain(v[t]) for key, v in steps["infos"].items()},
+                    }
+                )
+                for t in range(len(rows))
+            ]
+        )
+        columns["terminal"].append(bool(len(rows) and steps["terminated"][-1]))
+        columns["rews"].append(steps["rewards"].astype(np.float64))
+    quiet = not datasets.utils.are_progress_bars_disabled()
+    if quiet:
+        datasets.disable_progress_bars()  # no bars from a library call
+    try:
+        _save_directory(datasets.Dataset.from_dict(columns), Path(path))
+    finally:
+        if quiet:
+            datasets.enable_progress_bars()
+    return Path(path)
+
+
+def _save_directory(table, path: Path) -> None:
+    """``table.save_to_disk`` beside ``path``, then renamed into place."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}."))
+    try:
+        table.save_to_disk(str(partial))
+        if path.exists():
+            shutil.rmtree(path)
+        os.replace(partial, path)
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+
+
+def _plain(value):
+    """A numpy scalar or array as JSON-ready Python values."""
+    value = np.asarray(value)
+    return value.tolist() if value.ndim else value.item()

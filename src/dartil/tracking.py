@@ -1,0 +1,239 @@
+"""Watching a run as it goes: a callback per iteration, and writers for the usual tools.
+
+:func:`dartil.train` calls each of its ``callbacks`` after every iteration with the
+iteration's :class:`dartil.train.IterationRecord` and its :class:`IterationTimes` (wall
+times, kept out of the record so that records stay the same from run to run). Any callable
+``f(record, times)`` will do; the trackers here write the scalars of :func:`scalars`:
+
+- :class:`CSVTracker`: one row per iteration, flushed as it goes;
+- :class:`TensorBoardTracker`: an event file (``torch.utils.tensorboard``; the
+  ``dartil[tensorboard]`` extra);
+- :class:`WandbTracker`: a Weights & Biases run, offline by default (``dartil[wandb]``;
+  ``wandb sync`` uploads it later).
+
+Each is a context manager that closes its file. :class:`TrackingConfig` names trackers
+from the command line (``--tensorboard DIR``, ``--wandb``) and opens one set per run, also
+inside the figure runner's worker processes.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+__all__ = [
+    "SCALARS",
+    "CSVTracker",
+    "Callback",
+    "IterationTimes",
+    "TensorBoardTracker",
+    "Tracker",
+    "TrackingConfig",
+    "WandbTracker",
+    "scalars",
+]
+
+
+@dataclass(frozen=True)
+class IterationTimes:
+    """Wall-clock seconds of one iteration's parts.
+
+    Attributes:
+        collect: collecting (and labelling) the training rollouts.
+        fit: fitting the learner on the aggregate (and tabulating it).
+        evaluate: the evaluation rollouts and DART's estimation rollouts.
+        total: the whole iteration.
+    """
+
+    collect: float
+    fit: float
+    evaluate: float
+    total: float
+
+
+class Callback(Protocol):
+    def __call__(self, record: Any, times: IterationTimes) -> None: ...
+
+
+#: The record fields every tracker writes, beside the times.
+SCALARS = (
+    "reward",
+    "normalized_reward",
+    "surrogate_loss",
+    "surrogate_loss_rate",
+    "estimated_loss",
+    "epsilon",
+    "noise_trace",
+    "beta",
+    "samples",
+    "demonstrations",
+    "success_rate",
+)
+
+
+def scalars(record: Any, times: IterationTimes) -> dict[str, float]:
+    """What a tracker logs for one iteration: :data:`SCALARS` that are defined (not NaN),
+    and the times as ``collect_seconds``, ``fit_seconds``, ``evaluate_seconds``,
+    ``iteration_seconds``."""
+    values = {name: float(getattr(record, name)) for name in SCALARS}
+    values = {name: value for name, value in values.items() if not math.isnan(value)}
+    values |= {
+        "collect_seconds": times.collect,
+        "fit_seconds": times.fit,
+        "evaluate_seconds": times.evaluate,
+        "iteration_seconds": times.total,
+    }
+    return values
+
+
+class Tracker:
+    """A callback that writes somewhere and must be closed (also a context manager)."""
+
+    def __call__(self, record: Any, times: IterationTimes) -> None:
+        self.log(int(record.iteration), scalars(record, times))
+
+    def log(self, step: int, values: dict[str, float]) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Flush and release the file or run."""
+
+    def __enter__(self) -> Tracker:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class CSVTracker(Tracker):
+    """One CSV row per iteration (``iteration`` and every scalar), flushed at each row."""
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "w", newline="")  # noqa: SIM115 (closed by close())
+        self._writer: csv.DictWriter | None = None
+
+    def log(self, step: int, values: dict[str, float]) -> None:
+        row = {"iteration": step, **values}
+        if self._writer is None:
+            fields = ["iteration", *SCALARS, *(k for k in values if k not in SCALARS)]
+            self._writer = csv.DictWriter(self._file, fieldnames=fields, restval="")
+            self._writer.writeheader()
+        self._writer.writerow(row)
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+class TensorBoardTracker(Tracker):
+    """Scalars in a TensorBoard event file under ``logdir``, step = the iteration n.
+
+    Tags are ``dartil/<scalar>``; ``tensorboard --logdir DIR`` shows them.
+    """
+
+    def __init__(self, logdir: str | os.PathLike) -> None:
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError as error:
+            raise ImportError(
+                "TensorBoard tracking needs torch and tensorboard: "
+                "pip install 'dartil[tensorboard]'"
+            ) from error
+        self.logdir = Path(logdir)
+        self._writer = SummaryWriter(log_dir=str(self.logdir))
+
+    def log(self, step: int, values: dict[str, float]) -> None:
+        for name, value in values.items():
+            self._writer.add_scalar(f"dartil/{name}", value, step)
+        self._writer.flush()
+
+    def close(self) -> None:
+        self._writer.close()
+
+
+class WandbTracker(Tracker):
+    """A Weights & Biases run; offline unless ``mode="online"`` (which needs a network).
+
+    Args:
+        project: the W&B project name.
+        name: the run's name.
+        config: the run's configuration (method, budget, seed), shown beside it.
+        mode: ``"offline"`` (default: files under ``dir``, ``wandb sync`` uploads them),
+            ``"online"`` or ``"disabled"``.
+        dir: where the run's files go (default: W&B's own, ``./wandb``).
+    """
+
+    def __init__(
+        self,
+        project: str = "dartil",
+        name: str | None = None,
+        config: dict | None = None,
+        mode: str = "offline",
+        dir: str | os.PathLike | None = None,
+    ) -> None:
+        if mode not in ("offline", "online", "disabled"):
+            raise ValueError(f"mode must be 'offline', 'online' or 'disabled', got {mode!r}")
+        try:
+            import wandb
+        except ImportError as error:
+            raise ImportError("W&B tracking needs wandb: pip install 'dartil[wandb]'") from error
+        if dir is not None:
+            Path(dir).mkdir(parents=True, exist_ok=True)
+        self._run = wandb.init(
+            project=project,
+            name=name,
+            config=config or {},
+            mode=mode,
+            dir=None if dir is None else str(dir),
+            reinit="create_new",
+            settings=wandb.Settings(silent=True),  # no banner in dartil's tables
+        )
+
+    @property
+    def run_dir(self) -> Path | None:
+        """The run's local directory."""
+        return Path(self._run.dir) if getattr(self._run, "dir", None) else None
+
+    def log(self, step: int, values: dict[str, float]) -> None:
+        self._run.log(values, step=step)
+
+    def close(self) -> None:
+        self._run.finish()
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """Which trackers each run opens: picklable, so worker processes open their own.
+
+    Attributes:
+        tensorboard: a root directory; each run writes to ``tensorboard/<run name>``.
+        wandb: open a W&B run per run (offline unless ``wandb_mode`` says otherwise).
+        wandb_project, wandb_mode, wandb_dir: passed to :class:`WandbTracker`.
+    """
+
+    tensorboard: str | None = None
+    wandb: bool = False
+    wandb_project: str = "dartil"
+    wandb_mode: str = "offline"
+    wandb_dir: str | None = None
+
+    @property
+    def enabled(self) -> bool:
+        return self.tensorboard is not None or self.wandb
+
+    def open(self, name: str, config: dict | None = None) -> list[Tracker]:
+        """The trackers of one run called ``name`` (a relative path, e.g. ``fig1/p0-m00-e003``)."""
+        trackers: list[Tracker] = []
+        if self.tensorboard is not None:
+            trackers.append(TensorBoardTracker(Path(self.tensorboard) / name))
+        if self.wandb:
+            trackers.append(
+                WandbTracker(self.wandb_project, name, config, self.wandb_mode, self.wandb_dir)
+            )
+        return trackers

@@ -1,0 +1,329 @@
+"""Full transitions in the aggregate, its file, and the formats others read (issue 17)."""
+
+import json
+import zipfile
+from functools import partial
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from sklearn.svm import LinearSVC
+
+import dartil
+from dartil.data import EPISODE_FIELDS, STEP_FIELDS, FrameStore
+from dartil.dataset_file import DatasetFileError
+
+
+def _grid_run(make_grid, grid_supervisor, method=None, **kwargs):
+    return dartil.train(
+        make_grid,
+        grid_supervisor,
+        LinearSVC(),
+        method or dartil.DART(0.5, estimation_rollouts=3),
+        iterations=2,
+        batch_size=3,
+        eval_rollouts=3,
+        **kwargs,
+    )
+
+
+@pytest.fixture(scope="module")
+def grid_run(make_grid, grid_supervisor):
+    return _grid_run(make_grid, grid_supervisor)
+
+
+def _assert_same(a, b):
+    for name in STEP_FIELDS:
+        x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+        assert x.dtype == y.dtype and x.shape == y.shape, name
+        np.testing.assert_array_equal(x, y, err_msg=name)
+    for name in EPISODE_FIELDS:
+        x, y = np.asarray(getattr(a, "episode_" + name)), np.asarray(getattr(b, "episode_" + name))
+        assert x.dtype == y.dtype and x.shape == y.shape, name
+        np.testing.assert_array_equal(x, y, err_msg=name)
+    assert a.infos.keys() == b.infos.keys()
+    for key in a.infos:
+        np.testing.assert_array_equal(a.infos[key], b.infos[key])
+
+
+def test_each_episode_replays_exactly_from_its_seed_and_actions(grid_run, make_grid):
+    """The stored transitions are the env's: reset with the episode's seed and step its
+    executed actions, and the observations (T + 1 of them), rewards, flags and infos
+    come back."""
+    data = grid_run.data
+    assert data.n_episodes == 1 + 3 + 3 and set(data.infos) == {"slipped", "state"}
+    for k, rows in enumerate(data.episode_rows()):
+        env = make_grid()
+        obs, _ = env.reset(seed=int(data.episode_seed[k]))
+        np.testing.assert_array_equal(obs, data.observations[rows[0]])
+        for i, row in enumerate(rows):
+            obs, reward, terminated, truncated, info = env.step(int(data.actions[row]))
+            assert reward == data.rewards[row] and terminated == data.terminated[row]
+            assert info["state"] == data.infos["state"][row]
+            after = data.observations[rows[i + 1]] if i + 1 < len(rows) else None
+            np.testing.assert_array_equal(
+                obs, after if after is not None else data.episode_final_observations[k]
+            )
+        # The Grid World never ends itself: T = 70 ends every episode, as truncation.
+        assert len(rows) == data.episode_length[k] == 70
+        assert data.truncated[rows].tolist() == [False] * 69 + [True]
+        assert data.episode_return[k] == pytest.approx(data.rewards[rows].sum())
+    assert data.episode_iteration.tolist() == [0, 1, 1, 1, 2, 2, 2]
+    assert data.episode_beta.tolist() == [1.0] * 7
+    assert data.episode_epsilon[0] == 0.5  # DART's eps_0 at every iteration before the update
+    assert np.all(data.labels[data.actors == 0] >= 0)
+
+
+def test_save_and_load_are_lossless_in_memory_and_in_place(tmp_path, grid_run):
+    path = grid_run.data.save(tmp_path / "grid.data")  # the path given, no suffix added
+    assert path == tmp_path / "grid.data" and path.is_file()
+    assert not list(tmp_path.glob(".*tmp"))
+    for mode in ("memory", "disk", "auto"):
+        back = dartil.Dataset.load(path, observations=mode)
+        _assert_same(grid_run.data, back)
+        assert isinstance(back.observations, FrameStore) == (mode == "disk")
+    again = dartil.Dataset.load(path, observations="disk").save(tmp_path / "again.data")
+    _assert_same(grid_run.data, dartil.Dataset.load(again))  # frames copied from the file
+    with zipfile.ZipFile(path) as archive:
+        index = json.loads(archive.read("dartil-dataset.json"))
+    assert index["format"] == "dartil.Dataset" and index["version"] == 2
+    assert index["steps"] == len(grid_run.data) == 7 * 70
+
+
+def test_a_damaged_or_foreign_file_is_refused_by_name(tmp_path, grid_run):
+    path = grid_run.data.save(tmp_path / "grid.data")
+    whole = path.read_bytes()
+    cut = tmp_path / "cut.data"
+    cut.write_bytes(whole[: len(whole) // 2])
+    with pytest.raises(DatasetFileError, match=r"cut.data is not a complete dartil dataset"):
+        dartil.Dataset.load(cut)
+    flipped = bytearray(whole)
+    flipped[len(whole) // 3] ^= 0xFF  # inside a member: its CRC no longer matches
+    bad = tmp_path / "flipped.data"
+    bad.write_bytes(bytes(flipped))
+    with pytest.raises(DatasetFileError, match="flipped.data"):
+        dartil.Dataset.load(bad, observations="memory")
+    old = tmp_path / "old.npz"
+    np.savez(old, observations=np.zeros(3), labels=np.zeros(3))  # dartil 0.1's layout
+    with pytest.raises(DatasetFileError, match=r"no dartil-dataset.json.*dartil 0.1"):
+        dartil.Dataset.load(old)
+    newer = tmp_path / "newer.data"
+    with zipfile.ZipFile(path) as source, zipfile.ZipFile(newer, "w") as target:
+        for name in source.namelist():
+            data = source.read(name)
+            if name == "dartil-dataset.json":
+                data = json.dumps({**json.loads(data), "version": 3}).encode()
+            target.writestr(name, data)
+    with pytest.raises(DatasetFileError, match="version 3; this dartil reads"):
+        dartil.Dataset.load(newer)
+    with pytest.raises(IsADirectoryError, match="is a directory"):
+        grid_run.data.save(tmp_path)
+    with pytest.raises(ValueError, match="observations must be 'auto', 'memory' or 'disk'"):
+        dartil.Dataset.load(path, observations="mmap")
+
+
+def test_a_failed_save_leaves_the_old_file(tmp_path, grid_run, monkeypatch):
+    path = grid_run.data.save(tmp_path / "grid.data")
+    before = path.read_bytes()
+    import dartil.dataset_file as dataset_file
+
+    def broken(handle, values):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(dataset_file, "_write_array", broken)
+    with pytest.raises(KeyboardInterrupt):
+        grid_run.data.save(path)
+    assert path.read_bytes() == before and sorted(tmp_path.iterdir()) == [path]
+
+
+def test_driving_frames_on_disk_round_trip_without_loading(tmp_path):
+    pytest.importorskip("torch")
+    from dartil.envs.driving import PlannerSupervisor
+    from dartil.learners import CNNClassifier
+
+    make = partial(gym.make, "dartil/Driving-v0", image_size=24, pixels_per_meter=1.0)
+    run = dartil.train(
+        make,
+        PlannerSupervisor(depth=2, hold=4),
+        CNNClassifier(epochs=1),
+        dartil.FixedNoise(0.3),
+        iterations=1,
+        batch_size=2,
+        eval_rollouts=1,
+        data_dir=tmp_path / "frames",
+    )
+    data = run.data
+    assert isinstance(data.observations, FrameStore)
+    assert isinstance(data.episode_final_observations, FrameStore)
+    assert data.episode_final_observations.shape == (3, 24, 24)
+    assert {"distance", "crashed"} <= set(data.infos)
+    path = data.save(tmp_path / "driving.data")
+    back = dartil.Dataset.load(path, observations="disk")
+    assert back.observations.dtype == np.uint8
+    _assert_same(data, back)
+    # A crash terminates; otherwise T (or the env's own limit) truncates.
+    for k, rows in enumerate(data.episode_rows()):
+        last = rows[-1]
+        assert data.terminated[last] or data.truncated[last]
+        assert not (data.terminated[rows[:-1]] | data.truncated[rows[:-1]]).any()
+        assert data.terminated[last] == bool(data.infos["crashed"][last])
+
+
+def test_lunar_continuous_transitions_round_trip(tmp_path):
+    pytest.importorskip("torch")
+    pytest.importorskip("Box2D")
+    from dartil.envs.lunar import HeuristicSupervisor, make_lunar
+    from dartil.learners import TorchMLPRegressor
+
+    run = dartil.train(
+        make_lunar,
+        HeuristicSupervisor(),
+        TorchMLPRegressor(epochs=1),
+        dartil.DART(estimation_rollouts=2),
+        iterations=2,
+        batch_size=2,
+        eval_rollouts=1,
+    )
+    data = run.data
+    assert data.labels.dtype == np.float32 and data.labels.shape[1] == 2
+    traces = [run.history[n].noise_trace for n in data.episode_iteration]
+    np.testing.assert_array_equal(data.episode_noise_trace, traces)  # each episode's Sigma
+    assert traces[-1] > 0 and data.episode_epsilon[-1] == 0
+    _assert_same(data, dartil.Dataset.load(data.save(tmp_path / "lunar.data")))
+
+
+def test_minari_export_reads_back_and_trains(tmp_path, monkeypatch, grid_run, make_grid):
+    minari = pytest.importorskip("minari")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    data = grid_run.data
+    data.to_minari("dartil/grid-dart-v0", env=make_grid().spec)
+    episodes = list(minari.load_dataset("dartil/grid-dart-v0").iterate_episodes())
+    assert len(episodes) == data.n_episodes
+    for k, (episode, rows) in enumerate(zip(episodes, data.episode_rows(), strict=True)):
+        assert len(episode.actions) == len(rows) and len(episode.observations) == len(rows) + 1
+        np.testing.assert_array_equal(episode.actions, data.actions[rows])
+        np.testing.assert_array_equal(episode.infos["label"][:-1], data.labels[rows])
+        np.testing.assert_array_equal(episode.infos["actor"][:-1], data.actors[rows])
+        np.testing.assert_array_equal(episode.observations[-1], data.episode_final_observations[k])
+        np.testing.assert_array_equal(episode.rewards, data.rewards[rows])
+        assert episode.infos["epsilon"][0] == data.episode_epsilon[k]
+    back = dartil.Dataset.from_minari("dartil/grid-dart-v0")
+    order = np.concatenate(data.episode_rows())
+    for name in ("observations", "labels", "actions", "actors", "rewards", "truncated"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(data, name)[order])
+    np.testing.assert_array_equal(back.infos["state"], data.infos["state"][order])
+    # Someone else's demonstrations start a DAgger run, in place of iteration 0's.
+    run = dartil.train(
+        make_grid,
+        dartil.TabularSupervisor.from_env(make_grid()),
+        LinearSVC(),
+        dartil.DAgger(),
+        iterations=1,
+        batch_size=2,
+        eval_rollouts=2,
+        initial_data=back,
+        initial_demonstrations=0,
+    )
+    assert [r.demonstrations for r in run.history] == [7, 9]
+    assert run.history[0].samples == len(back)
+    assert run.data.episode_iteration.tolist() == [-1] * 7 + [1, 1]
+
+
+def test_initial_data_is_checked(make_grid, grid_supervisor, grid_run):
+    with pytest.raises(ValueError, match="initial_demonstrations must be a positive integer"):
+        _grid_run(make_grid, grid_supervisor, initial_demonstrations=0)
+    lunar_like = dartil.Dataset()
+    steps = {name: getattr(grid_run.data, name) for name in STEP_FIELDS}
+    steps["observations"] = np.zeros((len(grid_run.data), 8))
+    episodes = {name: getattr(grid_run.data, "episode_" + name) for name in EPISODE_FIELDS}
+    lunar_like.extend(steps, episodes)
+    with pytest.raises(ValueError, match=r"initial_data's observations are \(8,\)"):
+        _grid_run(make_grid, grid_supervisor, initial_data=lunar_like)
+    with pytest.raises(TypeError, match="initial_data must be a dartil.Dataset"):
+        _grid_run(make_grid, grid_supervisor, initial_data=[1, 2])
+    with pytest.raises(ValueError, match="missing: rewards"):
+        dartil.Dataset().extend({k: v for k, v in steps.items() if k != "rewards"}, episodes)
+
+
+def test_imitation_layout_column_by_column(tmp_path, grid_run):
+    datasets = pytest.importorskip("datasets")
+    data = grid_run.data
+    path = data.to_imitation(tmp_path / "imitation")
+    table = datasets.load_from_disk(str(path))
+    # imitation's TrajectoryWithRew as its huggingface_utils writes it.
+    assert set(table.column_names) == {"obs", "acts", "infos", "terminal", "rews"}
+    assert len(table) == data.n_episodes
+    for k, rows in enumerate(data.episode_rows()):
+        row = table[k]
+        obs = np.asarray(row["obs"])
+        assert obs.shape == (len(rows) + 1, 2)
+        np.testing.assert_array_equal(obs[:-1], data.observations[rows])
+        np.testing.assert_array_equal(obs[-1], data.episode_final_observations[k])
+        np.testing.assert_array_equal(row["acts"], data.labels[rows])  # the labels, by default
+        np.testing.assert_array_equal(row["rews"], data.rewards[rows])
+        assert row["terminal"] is False  # T truncates the Grid World
+        infos = [json.loads(text) for text in row["infos"]]
+        assert len(infos) == len(rows)
+        assert [i["action"] for i in infos] == data.actions[rows].tolist()
+        assert [i["state"] for i in infos] == data.infos["state"][rows].tolist()
+    executed = datasets.load_from_disk(str(data.to_imitation(tmp_path / "x", acts="actions")))
+    np.testing.assert_array_equal(executed[0]["acts"], data.actions[data.episode_rows()[0]])
+    with pytest.raises(ValueError, match="acts must be 'labels' or 'actions'"):
+        data.to_imitation(tmp_path / "y", acts="both")
+
+
+def test_normalising_by_a_random_policy(grid_supervisor, make_grid):
+    make = partial(gym.make, "CliffWalking-v1", max_episode_steps=50)
+    supervisor = dartil.TabularSupervisor.from_env(make())
+    run = dartil.train(
+        make,
+        supervisor,
+        LinearSVC(),
+        dartil.BehaviorCloning(),
+        iterations=1,
+        batch_size=2,
+        eval_rollouts=4,
+    )
+    assert run.supervisor_return < 0 and run.normalization == "random"
+    assert run.random_return < run.supervisor_return
+    for record in run.history:
+        expected = (record.reward - run.random_return) / (run.supervisor_return - run.random_return)
+        assert record.normalized_reward == pytest.approx(expected)
+    with pytest.warns(RuntimeWarning, match="normalised reward .* is undefined"):
+        paper = dartil.train(
+            make,
+            supervisor,
+            LinearSVC(),
+            dartil.BehaviorCloning(),
+            iterations=1,
+            batch_size=2,
+            eval_rollouts=4,
+            normalization="supervisor",
+        )
+    assert np.isnan(paper.history[-1].normalized_reward)
+    grid = _grid_run(make_grid, grid_supervisor, dartil.BehaviorCloning())
+    assert grid.normalization == "supervisor" and np.isnan(grid.random_return)
+    with pytest.raises(ValueError, match="normalization must be one of"):
+        _grid_run(make_grid, grid_supervisor, normalization="minmax")
+
+
+def test_uniform_noise_is_uniform():
+    from dartil.noise import uniform_noise
+
+    box = gym.spaces.Box(np.array([-1.0, 0.0]), np.array([1.0, 4.0]), dtype=np.float64)
+    noise = uniform_noise(box)
+    n = 20_000
+    (draws,) = noise.draw(np.random.default_rng(0), n)
+    actions = noise.apply(np.zeros((n, 2)), draws)
+    assert actions.min(axis=0).tolist() >= [-1, 0] and actions.max(axis=0).tolist() <= [1, 4]
+    # Mean (low + high) / 2, standard error width / sqrt(12 n): within 5 of them.
+    np.testing.assert_allclose(actions.mean(axis=0), [0, 2], atol=5 * 4 / np.sqrt(12 * n))
+    discrete = uniform_noise(gym.spaces.Discrete(5))
+    uniforms, offsets = discrete.draw(np.random.default_rng(1), n)
+    counts = np.bincount(
+        discrete.apply(np.zeros(n, dtype=np.int64), uniforms, offsets), minlength=5
+    )
+    p = 1 / 5
+    assert np.all(np.abs(counts / n - p) < 5 * np.sqrt(p * (1 - p) / n))
+    with pytest.raises(ValueError, match="needs finite action bounds"):
+        uniform_noise(gym.spaces.Box(-np.inf, np.inf, (2,)))

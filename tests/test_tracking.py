@@ -1,0 +1,139 @@
+"""Runs people can watch: the per-iteration callback and the trackers (issue 17)."""
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sklearn.svm import LinearSVC
+
+import dartil
+from dartil.tracking import SCALARS, CSVTracker, IterationTimes, TrackingConfig, scalars
+
+DARTIL = str(Path(sys.executable).with_name("dartil"))
+
+
+def _train(make_grid, grid_supervisor, **kwargs):
+    return dartil.train(
+        make_grid,
+        grid_supervisor,
+        LinearSVC(),
+        dartil.DART(0.5, estimation_rollouts=3),
+        iterations=2,
+        batch_size=2,
+        eval_rollouts=2,
+        **kwargs,
+    )
+
+
+def _event_scalars(directory: Path) -> dict[str, list[tuple[int, float]]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    (events,) = directory.rglob("events.out.tfevents.*")
+    accumulator = EventAccumulator(str(events.parent))
+    accumulator.Reload()
+    return {
+        tag: [(e.step, e.value) for e in accumulator.Scalars(tag)]
+        for tag in accumulator.Tags()["scalars"]
+    }
+
+
+def test_callbacks_see_every_record_and_its_times(make_grid, grid_supervisor):
+    seen = []
+    run = _train(make_grid, grid_supervisor, callbacks=[lambda r, t: seen.append((r, t))])
+    assert [record for record, _ in seen] == run.history
+    for _, times in seen:
+        assert isinstance(times, IterationTimes)
+        assert 0 <= times.collect and 0 <= times.fit and 0 <= times.evaluate
+        assert times.collect + times.fit + times.evaluate <= times.total + 1e-6
+    assert _train(make_grid, grid_supervisor).history == run.history  # watching changes nothing
+    with pytest.raises(TypeError, match="callbacks must be callables"):
+        _train(make_grid, grid_supervisor, callbacks=[42])
+
+
+def test_scalars_hold_what_the_issue_lists(make_grid, grid_supervisor):
+    record = _train(make_grid, grid_supervisor).history[1]
+    values = scalars(record, IterationTimes(1.0, 2.0, 3.0, 6.5))
+    for name in ("reward", "normalized_reward", "surrogate_loss", "surrogate_loss_rate"):
+        assert values[name] == getattr(record, name)
+    for name in ("epsilon", "beta", "samples", "demonstrations", "noise_trace"):
+        assert values[name] == getattr(record, name)
+    assert values["collect_seconds"] == 1.0 and values["fit_seconds"] == 2.0
+    assert "success_rate" not in values  # NaN: the Grid World defines no success
+
+
+def test_tensorboard_and_csv_trackers_write_every_iteration(tmp_path, make_grid, grid_supervisor):
+    pytest.importorskip("tensorboard")
+    from dartil.tracking import TensorBoardTracker
+
+    with TensorBoardTracker(tmp_path / "tb") as board, CSVTracker(tmp_path / "log.csv") as table:
+        run = _train(make_grid, grid_supervisor, callbacks=[board, table])
+    found = _event_scalars(tmp_path / "tb")
+    expected = {f"dartil/{name}" for name in SCALARS if name != "success_rate"}
+    expected |= {"dartil/collect_seconds", "dartil/fit_seconds"}
+    assert expected <= set(found)
+    for name in ("reward", "surrogate_loss_rate", "epsilon", "samples"):
+        steps, values = zip(*found[f"dartil/{name}"], strict=True)
+        assert steps == (0, 1, 2)
+        want = [getattr(r, name) for r in run.history]
+        np.testing.assert_allclose(values, want, rtol=1e-6)  # stored as float32
+    with open(tmp_path / "log.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert [int(r["iteration"]) for r in rows] == [0, 1, 2]
+    assert [float(r["reward"]) for r in rows] == [r.reward for r in run.history]
+
+
+@pytest.mark.slow
+def test_wandb_tracker_writes_an_offline_run(tmp_path, make_grid, grid_supervisor):
+    pytest.importorskip("wandb")
+    config = TrackingConfig(wandb=True, wandb_dir=str(tmp_path))
+    (tracker,) = config.open("grid/dart", {"seed": 0})
+    with tracker:
+        _train(make_grid, grid_supervisor, callbacks=[tracker])
+    (log,) = tmp_path.rglob("offline-run-*/run-*.wandb")
+    content = log.read_bytes()
+    assert b"surrogate_loss_rate" in content and b"collect_seconds" in content
+
+
+def test_cli_train_tracks_saves_and_restarts_from_its_data(tmp_path):
+    pytest.importorskip("tensorboard")
+    tiny = ["--iterations", "1", "--batch-size", "2", "--eval-rollouts", "2"]
+    data = tmp_path / "grid.data"
+    result = subprocess.run(
+        [DARTIL, "train", *tiny, "--tensorboard", str(tmp_path / "tb"), "--save-data", str(data)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    assert f"dataset (210 steps) written to {data}" in result.stdout.replace("\n", "")
+    assert "dartil/reward" in _event_scalars(tmp_path / "tb")
+    again = subprocess.run(
+        [DARTIL, "train", *tiny, "--initial-data", str(data), "--method", "dagger"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert again.returncode == 0, again.stderr
+    assert dartil.Dataset.load(data).n_episodes == 3
+    broken = tmp_path / "broken.data"
+    broken.write_bytes(data.read_bytes()[:100])
+    bad = subprocess.run(
+        [DARTIL, "train", *tiny, "--initial-data", str(broken)], capture_output=True, text=True
+    )
+    assert bad.returncode == 2 and "broken.data is not a complete dartil dataset" in bad.stderr
+
+
+def test_figure_runs_track_each_cell(tmp_path):
+    pytest.importorskip("tensorboard")
+    from dartil.experiments.runner import run_figure
+    from tests.test_experiments import tiny_spec
+
+    spec = tiny_spec(environments=1)
+    tracking = TrackingConfig(tensorboard=str(tmp_path / "tb"))
+    frame = run_figure(spec, tmp_path / "runs", tracking=tracking)
+    cells = sorted(p.name for p in (tmp_path / "tb" / spec.run_name).iterdir())
+    assert len(cells) == frame.groupby(["panel", "method"]).ngroups
+    assert cells[0].startswith("p0-m00-e000")
