@@ -57,7 +57,7 @@ def test_each_episode_replays_exactly_from_its_seed_and_actions(grid_run, make_g
         obs, _ = env.reset(seed=int(data.episode_seed[k]))
         np.testing.assert_array_equal(obs, data.observations[rows[0]])
         for i, row in enumerate(rows):
-            obs, reward, terminated, truncated, info = env.step(int(data.actions[row]))
+            obs, reward, terminated, _, info = env.step(int(data.actions[row]))
             assert reward == data.rewards[row] and terminated == data.terminated[row]
             assert info["state"] == data.infos["state"][row]
             after = data.observations[rows[i + 1]] if i + 1 < len(rows) else None
@@ -101,7 +101,7 @@ def test_a_damaged_or_foreign_file_is_refused_by_name(tmp_path, grid_run):
     flipped[len(whole) // 3] ^= 0xFF  # inside a member: its CRC no longer matches
     bad = tmp_path / "flipped.data"
     bad.write_bytes(bytes(flipped))
-    with pytest.raises(DatasetFileError, match="flipped.data"):
+    with pytest.raises(DatasetFileError, match=r"flipped\.data"):
         dartil.Dataset.load(bad, observations="memory")
     old = tmp_path / "old.npz"
     np.savez(old, observations=np.zeros(3), labels=np.zeros(3))  # dartil 0.1's layout
@@ -162,7 +162,7 @@ def test_driving_frames_on_disk_round_trip_without_loading(tmp_path):
     assert back.observations.dtype == np.uint8
     _assert_same(data, back)
     # A crash terminates; otherwise T (or the env's own limit) truncates.
-    for k, rows in enumerate(data.episode_rows()):
+    for rows in data.episode_rows():
         last = rows[-1]
         assert data.terminated[last] or data.truncated[last]
         assert not (data.terminated[rows[:-1]] | data.truncated[rows[:-1]]).any()
@@ -239,7 +239,7 @@ def test_initial_data_is_checked(make_grid, grid_supervisor, grid_run):
     lunar_like.extend(steps, episodes)
     with pytest.raises(ValueError, match=r"initial_data's observations are \(8,\)"):
         _grid_run(make_grid, grid_supervisor, initial_data=lunar_like)
-    with pytest.raises(TypeError, match="initial_data must be a dartil.Dataset"):
+    with pytest.raises(TypeError, match=r"initial_data must be a dartil\.Dataset"):
         _grid_run(make_grid, grid_supervisor, initial_data=[1, 2])
     with pytest.raises(ValueError, match="missing: rewards"):
         dartil.Dataset().extend({k: v for k, v in steps.items() if k != "rewards"}, episodes)

@@ -46,7 +46,7 @@ def test_callbacks_see_every_record_and_its_times(make_grid, grid_supervisor):
     assert [record for record, _ in seen] == run.history
     for _, times in seen:
         assert isinstance(times, IterationTimes)
-        assert 0 <= times.collect and 0 <= times.fit and 0 <= times.evaluate
+        assert min(times.collect, times.fit, times.evaluate) >= 0
         assert times.collect + times.fit + times.evaluate <= times.total + 1e-6
     assert _train(make_grid, grid_supervisor).history == run.history  # watching changes nothing
     with pytest.raises(TypeError, match="callbacks must be callables"):
@@ -128,8 +128,9 @@ def test_cli_train_tracks_saves_and_restarts_from_its_data(tmp_path):
 
 def test_figure_runs_track_each_cell(tmp_path):
     pytest.importorskip("tensorboard")
-    from dartil.experiments.runner import run_figure
     from tests.test_experiments import tiny_spec
+
+    from dartil.experiments.runner import run_figure
 
     spec = tiny_spec(environments=1)
     tracking = TrackingConfig(tensorboard=str(tmp_path / "tb"))
