@@ -158,13 +158,30 @@ def test_exception_in_a_worker_surfaces_with_its_episode(make_grid, backend):
 
 
 def test_unpicklable_supervisor_is_refused_clearly(make_grid):
-    with pytest.raises(TypeError, match="picklable"):
-        _bc_once(
-            make_grid,
-            lambda o, e: np.zeros(len(e), int),
-            batch_size=1,
-            backend=BackendConfig("processes", 2),
+    import threading
+
+    lock = threading.Lock()  # no pickler sends a lock
+
+    def holds_a_lock(observations, envs):
+        with lock:
+            return np.zeros(len(envs), int)
+
+    with pytest.raises(TypeError, match="picklable by cloudpickle"):
+        _bc_once(make_grid, holds_a_lock, batch_size=1, backend=BackendConfig("processes", 2))
+
+
+def test_lambdas_and_closures_travel_to_worker_processes(make_grid, grid_supervisor):
+    offset = 0  # a closure over a local
+
+    def closure(observations, envs):
+        return grid_supervisor.act(observations, envs) + offset
+
+    def run(backend):
+        return _bc_once(
+            lambda: make_grid(), closure, batch_size=3, backend=BackendConfig(backend, 2)
         )
+
+    assert run("processes").history == run("serial").history
 
 
 def _refuse_to_load():
@@ -345,3 +362,38 @@ def test_the_learner_goes_to_the_workers_once_per_fit(make_grid, grid_supervisor
     assert len(CountedSVC.pickled) == len(run.history) == 3
     serial = _run(make_grid, grid_supervisor, CountedSVC(), tabulate=False)
     assert serial.history == run.history
+
+
+class _FirstStepMarker:
+    """A supervisor with per-episode state: at each episode's first step it answers
+    ``episode % 5`` (set by the reset hook), then the optimal action."""
+
+    def __init__(self, supervisor):
+        self.supervisor = supervisor
+        self.first: dict[int, int] = {}
+
+    def reset(self, episode, env):
+        self.first[id(env)] = episode % 5
+
+    def act(self, observations, envs):
+        actions = self.supervisor.act(observations, envs)
+        for i, env in enumerate(envs):
+            marked = self.first.pop(id(env), None)
+            if marked is not None:
+                actions[i] = marked
+        return actions
+
+
+@pytest.mark.parametrize("backend", ["serial", "processes", "ray"])
+def test_stateful_supervisors_are_told_each_episode_start(
+    local_ray, make_grid, grid_supervisor, backend
+):
+    def run(name):
+        return _run(make_grid, _FirstStepMarker(grid_supervisor), backend=BackendConfig(name, 2))
+
+    result = run(backend)
+    data = result.data
+    first = data.steps == 0
+    np.testing.assert_array_equal(data.labels[first], data.episodes[first] % 5)
+    if backend != "serial":
+        assert result.history == run("serial").history

@@ -43,7 +43,7 @@ def test_compare_prints_a_table_and_writes_csv(tmp_path):
         (["train", "--method", "fixed", "--epsilon", "2"], r"epsilon must be in [0, 1], got 2.0"),
         (["train", "--batch-size", "0"], "expected a positive integer, got '0'"),
         (["train", "--env-arg", "layout_seed"], "--env-arg must be KEY=VALUE"),
-        (["train", "--learner", "nope"], "invalid choice: 'nope'"),
+        (["train", "--learner", "nope"], "learner 'nope' is neither a built-in name"),
     ],
 )
 def test_bad_arguments_get_a_clear_error(args, message):

@@ -257,21 +257,32 @@ def test_boolean_actions_are_accepted_for_two_actions():
     assert batch.lengths.min() > 5  # the pole-angle rule balances a while
 
 
-@pytest.mark.slow
-def test_a_script_without_a_main_guard_is_told_what_to_add(tmp_path):
+_UNGUARDED = """
+import gymnasium as gym
+from sklearn.svm import LinearSVC
+import dartil
+
+def expert(observations, envs):  # defined in __main__
+    return supervisor.act(observations, envs)
+
+supervisor = dartil.TabularSupervisor.from_env(gym.make("dartil/GridWorld-v0", layout_seed=1))
+histories = [
+    dartil.train(lambda: gym.make("dartil/GridWorld-v0", layout_seed=1), expert, LinearSVC(),
+                 dartil.DART(0.5, estimation_rollouts=2), iterations=1, batch_size=3,
+                 eval_rollouts=2, backend=dartil.BackendConfig(name, 2)).history
+    for name in ("processes", "serial")
+]
+assert histories[0] == histories[1], histories
+print("same on processes and serial")
+"""
+
+
+def test_a_plain_script_and_python_c_run_on_processes(tmp_path):
+    """No main guard, a lambda env factory, a supervisor defined in __main__: the workers
+    neither re-run the script nor need to import it."""
     script = tmp_path / "unguarded.py"
-    script.write_text(
-        "from functools import partial\n"
-        "import gymnasium as gym\n"
-        "from sklearn.svm import LinearSVC\n"
-        "import dartil\n"
-        "make = partial(gym.make, 'dartil/GridWorld-v0', layout_seed=1)\n"
-        "sup = dartil.TabularSupervisor.from_env(make())\n"
-        "dartil.train(make, sup, LinearSVC(), dartil.BehaviorCloning(), iterations=1,\n"
-        "             batch_size=2, backend=dartil.BackendConfig('processes', 2))\n"
-    )
-    result = subprocess.run(
-        [sys.executable, str(script)], capture_output=True, text=True, timeout=300, cwd=tmp_path
-    )
-    assert result.returncode != 0
-    assert 'if __name__ == "__main__":' in result.stderr.splitlines()[-1]
+    script.write_text(_UNGUARDED)
+    for command in ([sys.executable, str(script)], [sys.executable, "-c", _UNGUARDED]):
+        result = subprocess.run(command, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+        assert result.returncode == 0, result.stderr
+        assert result.stdout.count("same on processes and serial") == 1  # ran once, not per worker

@@ -20,7 +20,13 @@ from dartil.methods import (
     make_method,
 )
 from dartil.noise import EpsilonGreedy, Gaussian
-from dartil.supervisors import Supervisor, TabularSupervisor
+from dartil.supervisors import (
+    SB3Supervisor,
+    Supervisor,
+    TabularSupervisor,
+    make_supervisor,
+    register_supervisor,
+)
 from dartil.train import IterationRecord, Run, train
 
 __version__ = "0.1.0"
@@ -44,10 +50,13 @@ __all__ = [
     "Method",
     "Mixture",
     "Run",
+    "SB3Supervisor",
     "Supervisor",
     "TabularSupervisor",
     "__version__",
     "make_method",
+    "make_supervisor",
     "noise",
+    "register_supervisor",
     "train",
 ]

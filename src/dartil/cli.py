@@ -21,15 +21,17 @@ from rich.table import Table
 
 from dartil.backends import BACKENDS, BackendConfig, CollectionError
 from dartil.experiments.domains import GRIDWORLD_ID
-from dartil.learners import LEARNERS, named_learner
+from dartil.learners import LEARNERS, make_learner
 from dartil.methods import METHODS, Method, make_method
 from dartil.rollout import RolloutError
 from dartil.tracking import TrackingConfig
 
 
-def _method(args: argparse.Namespace) -> Method:
-    """``--method`` with those of ``--epsilon``, ``--beta``, ``--estimation-rollouts``
-    that the method takes (``--epsilon`` is FixedNoise's eps and DART's eps_0)."""
+def _method(args: argparse.Namespace, name: str | None = None) -> Method:
+    """``--method`` (or ``name``) with those of ``--epsilon``, ``--beta``,
+    ``--estimation-rollouts`` that the method takes (``--epsilon`` is FixedNoise's eps and
+    DART's eps_0), and every ``--method-arg``."""
+    name = name or args.method
     epsilon = 0.5 if args.epsilon is None else args.epsilon
     offered = {
         "epsilon": epsilon,
@@ -37,9 +39,56 @@ def _method(args: argparse.Namespace) -> Method:
         "beta": args.beta,
         "estimation_rollouts": args.estimation_rollouts,
     }
-    takes = {f.name for f in dataclasses.fields(METHODS[args.method]) if f.init}
+    takes = {f.name for f in dataclasses.fields(METHODS[name]) if f.init}
     params = {k: v for k, v in offered.items() if k in takes and v is not None}
-    return make_method(args.method, **params)
+    given = dict(args.method_arg)
+    unknown = sorted(set(given) - takes)
+    if unknown and name == getattr(args, "method", name):
+        raise ValueError(
+            f"--method-arg {unknown[0]!r}: method {name!r} takes {', '.join(sorted(takes))}"
+        )
+    return make_method(name, **params, **{k: v for k, v in given.items() if k in takes})
+
+
+def _method_names(text: str) -> tuple[str, ...]:
+    names = tuple(name.strip() for name in text.split(",") if name.strip())
+    unknown = [name for name in names if name not in METHODS]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(
+            f"--methods must name methods of {', '.join(METHODS)}; got {text!r}"
+        )
+    return names
+
+
+@dataclasses.dataclass(frozen=True)
+class _Task:
+    """What ``--env``, ``--supervisor`` and ``--learner`` name, made once."""
+
+    env: str
+    env_kwargs: dict
+    make_env: object
+    supervisor: object
+    learner_options: tuple
+
+    @classmethod
+    def of(cls, args: argparse.Namespace) -> _Task:
+        from dartil.plugins import load_plugins
+        from dartil.supervisors import make_supervisor
+
+        load_plugins(args.plugin)
+        env_kwargs = dict(args.env_arg)
+        try:
+            gym.spec(args.env)
+        except gym.error.Error as error:
+            raise ValueError(f"--env {args.env!r}: {error}") from None
+        make_env = partial(gym.make, args.env, **env_kwargs)
+        supervisor = make_supervisor(args.supervisor, make_env, **dict(args.supervisor_arg))
+        learner_options = tuple(args.learner_arg)
+        make_learner(args.learner, **dict(learner_options))  # a bad one fails now, by name
+        return cls(args.env, env_kwargs, make_env, supervisor, learner_options)
+
+    def learner(self, args: argparse.Namespace):
+        return make_learner(args.learner, **dict(self.learner_options))
 
 
 def _env_arg(text: str) -> tuple[str, object]:
@@ -114,10 +163,58 @@ def _add_budget(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--eval-rollouts", type=_positive, default=20, help="learner rollouts per evaluation"
     )
-    parser.add_argument("--learner", choices=sorted(LEARNERS), default="linear-svc")
+    parser.add_argument(
+        "--learner",
+        default="linear-svc",
+        help=f"a built-in name ({', '.join(sorted(LEARNERS))}) or an import string "
+        "package.module:Estimator (default linear-svc)",
+    )
+    _add_options(parser, "--learner-arg", "a keyword argument of the learner")
     parser.add_argument("--seed", type=_non_negative, default=0, help="root seed (default 0)")
+    _add_task(parser)
     _add_collection(parser)
     _add_tracking(parser)
+
+
+def _add_options(parser: argparse.ArgumentParser, flag: str, help: str) -> None:
+    parser.add_argument(
+        flag,
+        type=_env_arg,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help=f"{help} (repeatable)",
+    )
+
+
+def _add_task(parser: argparse.ArgumentParser) -> None:
+    """The env, its supervisor, the method and the plugins (train and compare)."""
+    parser.add_argument(
+        "--env", default=GRIDWORLD_ID, help=f"a Gymnasium id (default {GRIDWORLD_ID})"
+    )
+    _add_options(parser, "--env-arg", "a keyword argument of the env, e.g. layout_seed=3")
+    parser.add_argument(
+        "--supervisor",
+        default="tabular",
+        help="a built-in name (tabular: value iteration on an exact model; planner: the "
+        "driving planner; heuristic: LunarLander's; keyboard: you) or an import string "
+        "package.module:object (a supervisor, a class, or a function f(observations, envs)); "
+        "default tabular",
+    )
+    _add_options(parser, "--supervisor-arg", "a keyword argument of the supervisor's class")
+    parser.add_argument(
+        "--plugin",
+        action="append",
+        default=[],
+        metavar="MODULE",
+        help="import this module first (it may register envs and supervisors; repeatable)",
+    )
+    parser.add_argument("--epsilon", type=float, help="eps (fixed) or eps_0 (dart); default 0.5")
+    parser.add_argument("--beta", type=float, help="DAgger's base b of b**n, or the mixture's beta")
+    parser.add_argument(
+        "--estimation-rollouts", type=_positive, default=5, help="DART's C (default 5)"
+    )
+    _add_options(parser, "--method-arg", "a parameter of the method, e.g. law=uniform")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -136,12 +233,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _add_compare(commands) -> None:
     compare = commands.add_parser(
-        "compare", help="compare BC, DAgger, 50/50, fixed noise and DART on Grid Worlds"
+        "compare",
+        help="compare BC, DAgger, 50/50, fixed noise and DART on Grid Worlds or any env",
     )
-    compare.add_argument("--layouts", type=_positive, default=10, help="random Grid Worlds")
+    compare.add_argument(
+        "--layouts", type=_positive, default=10, help="random Grid Worlds (the Grid World)"
+    )
     compare.add_argument("--first-layout", type=_non_negative, default=0, help="first layout_seed")
+    compare.add_argument(
+        "--trials", type=_positive, default=5, help="root seeds on another env (default 5)"
+    )
+    compare.add_argument(
+        "--methods",
+        type=_method_names,
+        default=tuple(METHODS),
+        help=f"comma-separated methods of {', '.join(METHODS)} (default all)",
+    )
     _add_budget(compare)
     compare.add_argument("--out", help="also write the per-iteration table to this CSV file")
+    compare.add_argument("--plot", help="also draw normalised reward against demonstrations here")
 
 
 def _add_reproduce(commands) -> None:
@@ -204,21 +314,7 @@ def _add_theory(commands) -> None:
 
 def _add_train(commands) -> None:
     run = commands.add_parser("train", help="train one method on one env and print its history")
-    run.add_argument(
-        "--env", default=GRIDWORLD_ID, help="Gymnasium id (an env with an exact model)"
-    )
-    run.add_argument(
-        "--env-arg",
-        type=_env_arg,
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="keyword argument for the env (repeatable), e.g. layout_seed=3",
-    )
     run.add_argument("--method", choices=tuple(METHODS), default="dart")
-    run.add_argument("--epsilon", type=float, help="eps (fixed) or eps_0 (dart); default 0.5")
-    run.add_argument("--beta", type=float, help="DAgger's base b of b**n, or the mixture's beta")
-    run.add_argument("--estimation-rollouts", type=_positive, default=5, help="DART's C")
     _add_budget(run)
     run.add_argument("--out", help="also write the history to this CSV file")
     run.add_argument(
@@ -271,16 +367,25 @@ def _print_frame(console: Console, frame, title: str, columns: Sequence[str]) ->
 def _compare(args: argparse.Namespace, console: Console) -> int:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
-    from dartil.experiments.compare import DEFAULT_METHODS, gridworld_comparison, summarise
+    from dartil.experiments.compare import (
+        CompareOptions,
+        comparison,
+        gridworld_comparison,
+        plot_comparison,
+        summarise,
+    )
+    from dartil.experiments.domains import Setting
 
-    layouts = range(args.first_layout, args.first_layout + args.layouts)
+    methods = [_method(args, name) for name in args.methods]
+    on_grid = args.env == GRIDWORLD_ID and args.supervisor == "tabular" and not args.env_arg
+    units = args.layouts if on_grid else args.trials
     start = time.perf_counter()
     columns = ("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn())
     with Progress(*columns, TimeRemainingColumn(), console=console, transient=True) as bar:
-        task = bar.add_task("runs", total=len(layouts) * len(DEFAULT_METHODS))
-        frame = gridworld_comparison(
-            layouts,
+        task = bar.add_task("runs", total=units * len(methods))
+        options = CompareOptions(
             learner=args.learner,
+            learner_options=tuple(args.learner_arg),
             iterations=args.iterations,
             batch_size=args.batch_size,
             eval_rollouts=args.eval_rollouts,
@@ -289,28 +394,30 @@ def _compare(args: argparse.Namespace, console: Console) -> int:
             backend=_backend(args),
             tracking=_tracking(args),
         )
+        if on_grid:  # the paper's comparison: a new random Grid World per layout
+            layouts = range(args.first_layout, args.first_layout + args.layouts)
+            frame = gridworld_comparison(layouts, methods, options=options)
+            where = f"Grid World, {args.layouts} layouts"
+        else:
+            found = _Task.of(args)
+            setting = Setting(found.make_env, found.supervisor)
+            name = args.env.replace("/", "-")
+            frame = comparison(setting, args.trials, methods, name=name, options=options)
+            where = f"{args.env}, {args.trials} trials"
     summary = summarise(frame)
     title = (
-        f"Grid World, {args.layouts} layouts, M = {args.batch_size}, N = {args.iterations}, "
-        f"{args.learner}: the final iteration (normalised reward 1.0 = the supervisor)"
+        f"{where}, M = {args.batch_size}, N = {args.iterations}, {args.learner}: the final "
+        "iteration (normalised reward 1.0 = the supervisor)"
     )
-    _print_frame(
-        console,
-        summary,
-        title,
-        (
-            "demonstrations",
-            "extra_rollouts",
-            "normalized_reward",
-            "sem",
-            "surrogate_loss_rate",
-            "epsilon",
-        ),
-    )
+    shown = ("demonstrations", "extra_rollouts", "normalized_reward", "sem")
+    _print_frame(console, summary, title, (*shown, "surrogate_loss_rate", "epsilon"))
     console.print(f"{len(frame)} rows in {time.perf_counter() - start:.1f} s")
     if args.out:
         frame.to_csv(args.out, index=False)
         console.print(f"table written to {args.out}")
+    if args.plot:
+        paths = plot_comparison(frame, args.plot, title=where)
+        console.print(f"plot written to {paths[0]}")
     return 0
 
 
@@ -442,30 +549,22 @@ def _print_claims(console: Console, frame, spec) -> None:
 
 
 def _train(args: argparse.Namespace, console: Console) -> int:
-    import gymnasium as gym
-
     from dartil.data import Dataset
-    from dartil.supervisors import TabularSupervisor
     from dartil.train import train
 
-    env_kwargs = dict(args.env_arg)
-    try:
-        gym.spec(args.env)
-    except gym.error.Error as error:
-        raise ValueError(f"--env {args.env!r}: {error}") from None
     if args.save_data and Path(args.save_data).is_dir():
         raise ValueError(f"--save-data {args.save_data!r} is a directory; give a file name")
     initial = Dataset.load(args.initial_data) if args.initial_data else None
-    make_env = partial(gym.make, args.env, **env_kwargs)
-    supervisor = TabularSupervisor.from_env(make_env())
+    task = _Task.of(args)
     method = _method(args)
     name = f"train/{args.env.replace('/', '-')}/{method.name}"
-    trackers = _tracking(args).open(name, {"env": args.env, **env_kwargs, "seed": args.seed})
+    config = {"env": args.env, **task.env_kwargs, "seed": args.seed}
+    trackers = _tracking(args).open(name, config)
     try:
         run = train(
-            make_env,
-            supervisor,
-            named_learner(args.learner),
+            task.make_env,
+            task.supervisor,
+            task.learner(args),
             method,
             iterations=args.iterations,
             batch_size=args.batch_size,
@@ -483,7 +582,7 @@ def _train(args: argparse.Namespace, console: Console) -> int:
     _print_frame(
         console,
         run.history_frame().set_index("iteration"),
-        f"{method.name} on {args.env} {env_kwargs or ''}".strip(),
+        f"{method.name} on {args.env} {task.env_kwargs or ''}".strip(),
         (
             "demonstrations",
             "extra_rollouts",

@@ -119,11 +119,20 @@ class RolloutError(RuntimeError):
     """
 
 
+def _rows(observations, i: int):
+    """Row ``i`` (kept as a batch of one) of an array, or of a dict or tuple of arrays."""
+    if isinstance(observations, dict):
+        return {key: _rows(value, i) for key, value in observations.items()}
+    if isinstance(observations, tuple):
+        return tuple(_rows(value, i) for value in observations)
+    return observations[i : i + 1]
+
+
 def _culprit(call, observations: np.ndarray, envs: Sequence[gym.Env], episodes) -> int | None:
     """The first episode on which ``call`` raises alone (None if none does)."""
     for i, env in enumerate(envs):
         try:
-            call(observations[i : i + 1], [env])
+            call(_rows(observations, i), [env])
         except Exception:
             return int(episodes[i])
     return None
@@ -231,9 +240,10 @@ def collect(
     noise = request.behaviour.noise_in(request.action_space)
     reset_seeds = np.array([_reset_seed(seed) for seed in request.seeds], dtype=np.int64)
     first = _reset(envs, reset_seeds, request.episode_ids)
+    _announce(supervisor, envs, request.episode_ids)
     coins, draws = _randomness(request.seeds, request.horizon, noise)
     tally = noise.tally(n_episodes) if request.learner is not None else None
-    run = _Lockstep(envs, supervisor, request, noise, tally)
+    run = _Lockstep(envs, supervisor, request, noise, tally, _Observer(envs[0]))
     run.reset_seeds = reset_seeds
     run.roll(first, coins, draws)
     losses = {"losses": np.full(n_episodes, np.nan), "error_outer": None}
@@ -245,8 +255,47 @@ def _reset_seed(seed: np.random.SeedSequence) -> int:
     return int(seed.generate_state(1)[0])
 
 
-def _reset(envs: Sequence[gym.Env], seeds: np.ndarray, names: np.ndarray) -> np.ndarray:
-    """Every episode's first observation, stacked; its env reset from its own seed."""
+def _announce(supervisor, envs: Sequence[gym.Env], names: np.ndarray) -> None:
+    """Tell a supervisor with a ``reset(episode, env)`` hook that each episode starts."""
+    reset = getattr(supervisor, "reset", None)
+    if not callable(reset):
+        return
+    for env, name in zip(envs, names, strict=False):
+        try:
+            reset(int(name), env)
+        except Exception as error:
+            raise RolloutError(
+                f"the supervisor's reset raised {type(error).__name__}: {error} at the start "
+                f"of episode {name}"
+            ) from error
+
+
+class _Observer:
+    """The active episodes' observations stacked: for the learner, and for the supervisor.
+
+    For an array observation space both are the same stacked array. For a ``Dict`` or
+    ``Tuple`` space the learner (and the dataset) get each observation flattened
+    (``gymnasium.spaces.flatten``) and the supervisor the structure batched.
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        space = env.observation_space
+        structured = isinstance(space, gym.spaces.Dict | gym.spaces.Tuple)
+        self.space = space if structured else None
+
+    def stack(self, observations: list) -> tuple[np.ndarray, Any]:
+        if self.space is None:
+            stacked = np.stack([np.asarray(o) for o in observations])
+            return stacked, stacked
+        from gymnasium.vector.utils import concatenate, create_empty_array
+
+        flat = np.stack([gym.spaces.flatten(self.space, o) for o in observations])
+        empty = create_empty_array(self.space, n=len(observations))
+        return flat, concatenate(self.space, observations, empty)
+
+
+def _reset(envs: Sequence[gym.Env], seeds: np.ndarray, names: np.ndarray) -> list:
+    """Every episode's first observation; its env reset from its own seed."""
     observations = []
     for index, (env, seed) in enumerate(zip(envs, seeds, strict=False)):
         try:
@@ -256,7 +305,7 @@ def _reset(envs: Sequence[gym.Env], seeds: np.ndarray, names: np.ndarray) -> np.
                 f"the env raised {type(error).__name__}: {error} on reset of episode {names[index]}"
             ) from error
         observations.append(obs)
-    return np.stack([np.asarray(o) for o in observations])
+    return observations
 
 
 def _randomness(seeds, horizon: int, noise: Noise) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -276,9 +325,11 @@ def _randomness(seeds, horizon: int, noise: Noise) -> tuple[np.ndarray, list[np.
 class _Lockstep:
     """The step loop of one :func:`collect` call, and the log it keeps."""
 
-    def __init__(self, envs, supervisor, request: RolloutRequest, noise: Noise, tally) -> None:
+    def __init__(
+        self, envs, supervisor, request: RolloutRequest, noise: Noise, tally, observer: _Observer
+    ) -> None:
         self.envs, self.supervisor, self.request = envs, supervisor, request
-        self.noise, self.tally = noise, tally
+        self.noise, self.tally, self.observer = noise, tally, observer
         self.names = request.episode_ids
         n = request.n_episodes
         self.returns = np.zeros(n)
@@ -288,12 +339,13 @@ class _Lockstep:
         self.infos: list[dict] = []  # the recorded steps' infos, in log order
         self.finals: list[Any] = [None] * n  # each episode's last observation, when recorded
 
-    def roll(self, current: np.ndarray, coins: np.ndarray, draws: list[np.ndarray]) -> None:
+    def roll(self, first: list, coins: np.ndarray, draws: list[np.ndarray]) -> None:
         active = np.arange(self.request.n_episodes)
+        current, seen = self.observer.stack(first)  # the learner's, the supervisor's
         for t in range(self.request.horizon):
             envs = [self.envs[i] for i in active]
             supervisor_acts = choose_supervisor(self.request.behaviour.beta, coins[active, t])
-            labels, executed = self._act(t, current, envs, active, supervisor_acts, draws)
+            labels, executed = self._act(t, (current, seen), envs, active, supervisor_acts, draws)
             if self.request.record:
                 self.log["observations"].append(current)
             for name, values in (
@@ -304,17 +356,19 @@ class _Lockstep:
                 ("steps", np.full(len(active), t)),
             ):
                 self.log[name].append(values)
-            active, current = self._step(t, envs, active, executed)
+            active, following = self._step(t, envs, active, executed)
             if not len(active):
                 break
+            current, seen = self.observer.stack(following)
         for i, obs in zip(active, [] if current is None else current, strict=False):
             if self.request.record:  # cut by the horizon: this is its final observation
                 self.finals[i] = obs
 
-    def _act(self, t, current, envs, active, supervisor_acts, draws):
+    def _act(self, t, observations, envs, active, supervisor_acts, draws):
         """(labels, executed actions) of the active episodes at step t."""
         names, noise = self.names[active], self.noise
-        asked = _ask("supervisor", self.supervisor.act, current, envs, names, t)
+        current, seen = observations
+        asked = _ask("supervisor", self.supervisor.act, seen, envs, names, t)
         labels = noise.check(asked, len(active), "supervisor", names)
         labels = noise.bounded(labels, "supervisor", names, self.request.clip_supervisor)
         executed = noise.apply(labels, *(d[active, t] for d in draws))
@@ -359,7 +413,7 @@ class _Lockstep:
                 next_observations.append(obs)
                 still_active.append(i)
             elif record:
-                self.finals[i] = obs
+                self.finals[i] = self.observer.stack([obs])[0][0]
         self.returns[active] += rewards
         self.lengths[active] += 1
         if t == self.request.horizon - 1:  # dartil's horizon cuts what is still running
@@ -367,9 +421,7 @@ class _Lockstep:
         self.log["rewards"].append(rewards)
         self.log["terminated"].append(flags[0])
         self.log["truncated"].append(flags[1])
-        if not still_active:
-            return np.asarray(still_active, dtype=np.int64), None
-        return np.asarray(still_active), np.stack([np.asarray(o) for o in next_observations])
+        return np.asarray(still_active, dtype=np.int64), next_observations
 
     def batch(self, losses: np.ndarray, error_outer: np.ndarray | None) -> RolloutBatch:
         dtype = self.noise.action_dtype

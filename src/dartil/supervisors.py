@@ -10,13 +10,31 @@ with that signature) returning one intended action per active episode:
   driving planner reads the cars' true poses).
 
 The rollout collector calls it once per time step for all active episodes together.
-Supervisors may also offer ``expected_return(horizon)``, their exact expected return; the
-training loop then normalises rewards by it instead of by a sampled estimate.
+Supervisors may also offer:
+
+* ``expected_return(horizon)``, their exact expected return; the training loop then
+  normalises rewards by it instead of by a sampled estimate;
+* ``reset(episode, env)``, called as each episode starts (after its env's reset, before
+  its first ``act``), with the episode's index in its batch and its env. A controller with
+  per-episode state (a filter, an integrator, a plan, a human's session) resets it there.
+  Each active episode of a lockstep batch has its own env, so such a supervisor keys its
+  state by the env (``self.state[id(env)]``) and finds it again in ``act``'s ``envs``. The
+  hook runs wherever the episode runs (serial, each worker process, each Ray actor).
+
+For a structured observation space (a Gymnasium ``Dict`` or ``Tuple``), the learner sees
+each observation flattened (``gymnasium.spaces.flatten``) while the supervisor's
+``observations`` keep the structure, batched: a dict (or tuple) of stacked arrays, the
+form stable-baselines3's ``predict`` takes.
+
+Supervisors by name (:data:`SUPERVISORS`, :func:`make_supervisor`): ``tabular`` (value
+iteration on an exact model), ``planner`` (the driving planner), ``heuristic``
+(LunarLander's), ``keyboard`` (a human, :mod:`dartil.teleop`), and whatever a plugin adds
+with :func:`register_supervisor`; or an import string ``package.module:object``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import gymnasium as gym
@@ -24,7 +42,16 @@ import numpy as np
 
 from dartil.mdp import TabularModel, evaluate_policy, greedy_policy, value_iteration
 
-__all__ = ["Supervisor", "TabularSupervisor", "as_supervisor", "tabular_model_of"]
+__all__ = [
+    "SUPERVISORS",
+    "SB3Supervisor",
+    "Supervisor",
+    "TabularSupervisor",
+    "as_supervisor",
+    "make_supervisor",
+    "register_supervisor",
+    "tabular_model_of",
+]
 
 
 @runtime_checkable
@@ -154,3 +181,123 @@ class TabularSupervisor:
 
     def __repr__(self) -> str:
         return f"TabularSupervisor(n_states={self.model.n_states}, gamma={self.gamma})"
+
+
+class SB3Supervisor:
+    """A stable-baselines3 policy as the supervisor: ``model.predict(obs, deterministic=True)``.
+
+    ``SB3Supervisor(model)`` wraps a loaded model (or any object with SB3's ``predict``);
+    :meth:`load` reads one from a local ``.zip`` file (``dartil[sb3]``; nothing is
+    downloaded). The model sees the observations as the env makes them (structured ones
+    batched as a dict of arrays, as SB3 expects).
+    """
+
+    def __init__(self, model: Any) -> None:
+        if not callable(getattr(model, "predict", None)):
+            raise TypeError(f"SB3Supervisor needs a model with predict(obs), got {model!r}")
+        self.model = model
+
+    @classmethod
+    def load(cls, path: str, algorithm: str | type = "PPO", device: str = "cpu") -> SB3Supervisor:
+        """The model saved at ``path`` by ``algorithm`` (a stable-baselines3 class or its
+        name: ``"PPO"``, ``"DQN"``, ``"SAC"``, ...) as a supervisor."""
+        from pathlib import Path
+
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"no stable-baselines3 model file at {path!r}")
+        if isinstance(algorithm, str):
+            try:
+                import stable_baselines3
+            except ImportError as error:
+                raise ImportError(
+                    "SB3Supervisor.load needs stable-baselines3: pip install 'dartil[sb3]'"
+                ) from error
+            if not hasattr(stable_baselines3, algorithm):
+                raise ValueError(f"stable-baselines3 has no algorithm {algorithm!r}")
+            algorithm = getattr(stable_baselines3, algorithm)
+        return cls(algorithm.load(path, device=device))
+
+    def act(self, observations, envs: Sequence[gym.Env]) -> np.ndarray:
+        actions, _ = self.model.predict(observations, deterministic=True)
+        return np.asarray(actions)
+
+    def __repr__(self) -> str:
+        return f"SB3Supervisor({type(self.model).__name__})"
+
+
+#: A supervisor maker: ``factory(make_env, **options) -> supervisor``.
+SupervisorFactory = Callable[..., Any]
+
+
+def _tabular(make_env, **options):
+    env = make_env()
+    try:
+        tabular_model_of(env)
+    except TypeError as error:
+        raise ValueError(
+            f"--supervisor tabular needs an env with an exact model: {error}; give another "
+            "supervisor (a built-in name or an import string package.module:object)"
+        ) from None
+    return TabularSupervisor.from_env(env, **options)
+
+
+def _import_factory(text: str) -> SupervisorFactory:
+    def factory(make_env, **options):
+        from dartil.plugins import import_object
+
+        return import_object(text, "supervisor")(**options)
+
+    return factory
+
+
+#: Supervisors by name, each a :data:`SupervisorFactory` (``--supervisor NAME``).
+SUPERVISORS: dict[str, SupervisorFactory] = {
+    "tabular": _tabular,
+    "planner": _import_factory("dartil.envs.driving:PlannerSupervisor"),
+    "heuristic": _import_factory("dartil.envs.lunar:HeuristicSupervisor"),
+    "keyboard": _import_factory("dartil.teleop:KeyboardSupervisor"),
+}
+
+
+def register_supervisor(name: str, factory: SupervisorFactory) -> None:
+    """Make ``--supervisor name`` build ``factory(make_env, **options)`` (for plugins)."""
+    if not isinstance(name, str) or not name or ":" in name:
+        raise ValueError(f"a supervisor name must be a non-empty string without ':', got {name!r}")
+    if not callable(factory):
+        raise TypeError(f"the factory of supervisor {name!r} must be callable, got {factory!r}")
+    SUPERVISORS[name] = factory
+
+
+def make_supervisor(spec: Any, make_env: Callable[[], gym.Env], **options) -> Supervisor:
+    """A supervisor from a name in :data:`SUPERVISORS`, an import string, or an object.
+
+    An import string may name a supervisor object, a class (made with ``options``), or a
+    function ``f(observations, envs)``. Errors name the string and what was expected.
+    """
+    text = spec if isinstance(spec, str) else None
+    try:
+        return _made(spec, make_env, options)
+    except TypeError as error:  # a class or factory given options it does not take
+        if text is None or not options:
+            raise
+        raise ValueError(f"supervisor {text!r}: bad option in {options}: {error}") from None
+
+
+def _made(spec: Any, make_env, options: dict) -> Supervisor:
+    from dartil.plugins import import_object, is_import_string
+
+    if isinstance(spec, str):
+        if spec in SUPERVISORS:
+            return as_supervisor(SUPERVISORS[spec](make_env, **options))
+        if not is_import_string(spec):
+            names = ", ".join(sorted(SUPERVISORS))
+            raise ValueError(
+                f"supervisor {spec!r} is neither a built-in name ({names}) nor an import "
+                "string 'package.module:object'"
+            )
+        spec = import_object(spec, "supervisor")
+    if isinstance(spec, type):
+        spec = spec(**options)
+    elif options:
+        raise ValueError(f"supervisor options {options} need a class to make, not {spec!r}")
+    return as_supervisor(spec)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import pickle
@@ -11,6 +12,7 @@ import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
+import cloudpickle
 import numpy as np
 
 from dartil.backends.base import Backend, CollectionError, Worker
@@ -69,6 +71,32 @@ def _process_pid(_: object = None) -> int:
 
 
 # -- in the driver ----------------------------------------------------------------------------
+@contextlib.contextmanager
+def _main_not_imported():
+    """Start worker processes without them importing the driver's ``__main__``.
+
+    multiprocessing's forkserver (and spawn) re-imports the main script or module in each
+    new process, so that pickles by reference find its functions; a script without an
+    ``if __name__ == "__main__":`` guard would then run again in every worker. The
+    payload travels by value (cloudpickle), so the workers need nothing from it: while
+    they start, ``__main__`` shows neither a file nor a module spec (as an interactive
+    session's does), and is restored at once after.
+    """
+    main = sys.modules.get("__main__")
+    hidden = {
+        name: main.__dict__.pop(name) for name in ("__file__",) if main and name in main.__dict__
+    }
+    spec = getattr(main, "__spec__", None)
+    if main is not None:
+        main.__spec__ = None
+    try:
+        yield
+    finally:
+        if main is not None:
+            main.__dict__.update(hidden)
+            main.__spec__ = spec
+
+
 class ProcessBackend(Backend):
     """A local pool of ``workers`` processes, each with its own envs and supervisor.
 
@@ -96,12 +124,13 @@ class ProcessBackend(Backend):
 
     def _start(self, factory, supervisor) -> None:
         try:
-            self._payload = pickle.dumps((factory, supervisor))
+            # cloudpickle: lambdas, closures and what a script, a notebook or `python -c`
+            # defines in __main__ travel by value (the workers never import __main__).
+            self._payload = cloudpickle.dumps((factory, supervisor))
         except Exception as error:
             raise TypeError(
                 "backend='processes' sends the env factory and the supervisor to its workers, "
-                f"so both must be picklable ({type(error).__name__}: {error}); use a "
-                "module-level function or functools.partial instead of a lambda or closure"
+                f"so both must be picklable by cloudpickle ({type(error).__name__}: {error})"
             ) from None
         self._open()
 
@@ -118,7 +147,8 @@ class ProcessBackend(Backend):
     def worker_pids(self) -> list[int]:
         """The pids of the pool's live worker processes (started on first use)."""
         if not self._pool._processes:
-            list(self._pool.map(_process_pid, range(self.workers)))
+            with _main_not_imported():
+                list(self._pool.map(_process_pid, range(self.workers)))
         return sorted(self._pool._processes)
 
     def rollouts(self, request: RolloutRequest) -> RolloutBatch:
@@ -148,7 +178,7 @@ class ProcessBackend(Backend):
             self._open()
         raise CollectionError(
             f"worker processes kept dying: {self.max_restarts} pools were rebuilt and "
-            f"{len(chunks) - len(results)} chunk(s) still did not finish{self._main_hint()}"
+            f"{len(chunks) - len(results)} chunk(s) still did not finish"
         )
 
     def _shared_learner(self, learner) -> tuple[int, str] | None:
@@ -161,7 +191,7 @@ class ProcessBackend(Backend):
             token = 0 if self._learner is None else self._learner[1][0] + 1
             path = os.path.join(self._learner_dir, f"learner-{token}.pkl")
             with open(path, "wb") as file:
-                pickle.dump(learner, file, protocol=pickle.HIGHEST_PROTOCOL)
+                cloudpickle.dump(learner, file, protocol=pickle.HIGHEST_PROTOCOL)
             if self._learner is not None:
                 os.unlink(self._learner[1][1])  # workers that loaded it keep it in memory
             self._learner = (learner, (token, path))
@@ -171,14 +201,18 @@ class ProcessBackend(Backend):
         """Submit the chunks not in ``results`` and collect them: (pool broken, error)."""
         broken, error, futures = False, None, {}
         shared = self._shared_learner(chunks[0].learner)
-        try:
-            for i, chunk in enumerate(chunks):
-                if i not in results:
-                    futures[i] = self._pool.submit(
-                        _process_collect, chunk.with_learner(None), self._transport.slot(i), shared
-                    )
-        except (BrokenProcessPool, OSError):
-            broken = True  # the pool could not even start its workers
+        with _main_not_imported():  # workers start here, on the first submit
+            try:
+                for i, chunk in enumerate(chunks):
+                    if i not in results:
+                        futures[i] = self._pool.submit(
+                            _process_collect,
+                            chunk.with_learner(None),
+                            self._transport.slot(i),
+                            shared,
+                        )
+            except (BrokenProcessPool, OSError):
+                broken = True  # the pool could not even start its workers
         for i, future in futures.items():  # every future, so that no block is left
             try:
                 results[i] = self._transport.receive(i, future.result())
@@ -188,18 +222,6 @@ class ProcessBackend(Backend):
             except Exception as raised:  # e.g. a RolloutError: raised after the others
                 error = error or raised
         return broken, error
-
-    def _main_hint(self) -> str:
-        """Why workers may die before doing anything: a script without a main guard."""
-        main = sys.modules.get("__main__")
-        script = getattr(main, "__file__", None)
-        if self._served or script is None or getattr(main, "__spec__", None) is not None:
-            return ""
-        return (
-            f". No worker has finished a chunk yet: if {script} calls dartil at its top "
-            'level, put that code under `if __name__ == "__main__":` (each worker '
-            "process imports the main module, and would run it again)"
-        )
 
     def close(self) -> None:
         if self._pool is not None:

@@ -1,25 +1,36 @@
-"""A short comparison of the methods on random Grid Worlds (``dartil compare``).
+"""Comparisons of the methods (``dartil compare``): on random Grid Worlds, or on any env.
 
-Each (layout, method) cell is one :func:`dartil.train` run on the Grid World drawn from
-that ``layout_seed``, with the value-iteration supervisor of that layout; the result is a
-tidy table with one row per (layout, method, iteration).
+:func:`gridworld_comparison` runs each method on the Grid World of each ``layout_seed``,
+with the value-iteration supervisor of that layout; :func:`comparison` runs each method
+on one env and supervisor over several trials (root seeds ``seed + trial``). Both give a
+tidy table, one row per (layout or trial, method, iteration); :func:`summarise` gives the
+last iteration's mean and standard error, and :func:`plot_comparison` the curves.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from dataclasses import asdict
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from dartil.backends import BackendConfig
-from dartil.experiments.domains import DOMAINS
-from dartil.learners import named_learner
+from dartil.experiments.domains import DOMAINS, Setting
+from dartil.learners import make_learner
 from dartil.methods import DART, BehaviorCloning, DAgger, FixedNoise, Method, Mixture
 from dartil.tracking import TrackingConfig
 from dartil.train import train
 
-__all__ = ["DEFAULT_METHODS", "gridworld_comparison", "summarise"]
+__all__ = [
+    "DEFAULT_METHODS",
+    "CompareOptions",
+    "comparison",
+    "gridworld_comparison",
+    "plot_comparison",
+    "summarise",
+]
 
 #: The paper's methods, as ``dartil compare`` runs them.
 DEFAULT_METHODS: tuple[Method, ...] = (
@@ -31,59 +42,103 @@ DEFAULT_METHODS: tuple[Method, ...] = (
 )
 
 
+@dataclass(frozen=True)
+class CompareOptions:
+    """What every run of a comparison shares: the learner, the budget, where it runs.
+
+    ``learner`` is a name in :data:`dartil.learners.LEARNERS`, an import string or an
+    estimator (a fresh one per run, with ``learner_options``); ``on_cell`` is called
+    after each run.
+    """
+
+    learner: Any = "linear-svc"
+    learner_options: tuple[tuple[str, Any], ...] = ()
+    iterations: int = 6
+    batch_size: int = 20
+    eval_rollouts: int = 20
+    seed: int = 0
+    on_cell: Callable[[], None] | None = None
+    backend: BackendConfig | None = None
+    tracking: TrackingConfig | None = None
+    normalization: str = "auto"
+
+
 def gridworld_comparison(
     layouts: Sequence[int],
     methods: Sequence[Method] = DEFAULT_METHODS,
     *,
-    learner: str = "linear-svc",
-    iterations: int = 6,
-    batch_size: int = 20,
-    eval_rollouts: int = 20,
-    seed: int = 0,
-    on_cell: Callable[[], None] | None = None,
-    backend: BackendConfig | None = None,
-    tracking: TrackingConfig | None = None,
+    options: CompareOptions | None = None,
+    **option_values,
 ):
-    """Run every method on every layout; a pandas DataFrame, one row per iteration.
+    """Every method on every layout; a pandas DataFrame, one row per iteration.
 
-    ``backend`` (where rollouts run) goes to :func:`dartil.train`; with ``tracking``
-    each run has trackers named ``compare/layout-<seed>/<method>``.
+    Options as :class:`CompareOptions` (or its fields as keywords); runs are tracked as
+    ``compare/layout-<seed>/<method>``.
     """
+    options = options or CompareOptions(**option_values)
+    cells = (
+        ({"layout": int(layout)}, DOMAINS["gridworld"].setting(int(layout)), options.seed)
+        for layout in layouts
+    )
+    return _run(cells, methods, options, lambda c: f"layout-{c['layout']}")
+
+
+def comparison(
+    setting: Setting,
+    trials: int,
+    methods: Sequence[Method] = DEFAULT_METHODS,
+    *,
+    name: str = "env",
+    options: CompareOptions | None = None,
+    **option_values,
+):
+    """Every method on one env and supervisor, ``trials`` times (root seed ``seed + trial``).
+
+    Runs are tracked as ``compare/<name>/trial-<k>/<method>``.
+    """
+    options = options or CompareOptions(**option_values)
+    cells = (({"trial": k}, setting, options.seed + k) for k in range(trials))
+    return _run(cells, methods, options, lambda c: f"{name}/trial-{c['trial']}")
+
+
+def _run(cells: Iterable[tuple[dict, Setting, int]], methods, options: CompareOptions, where):
     import pandas as pd
 
     rows = []
-    for layout in layouts:
-        setting = DOMAINS["gridworld"].setting(int(layout))
+    for columns, setting, seed in cells:
         for method in methods:
-            name = f"compare/layout-{int(layout)}/{method.name}"
-            trackers = tracking.open(name, {"layout": int(layout)}) if tracking else []
+            tracking = options.tracking
+            name = f"compare/{where(columns)}/{method.name}"
+            trackers = tracking.open(name, {**columns, "seed": seed}) if tracking else []
             try:
                 run = train(
                     setting.make_env,
                     setting.supervisor,
-                    named_learner(learner),
+                    make_learner(options.learner, **dict(options.learner_options)),
                     method,
-                    iterations=iterations,
-                    batch_size=batch_size,
-                    eval_rollouts=eval_rollouts,
+                    iterations=options.iterations,
+                    batch_size=options.batch_size,
+                    eval_rollouts=options.eval_rollouts,
                     seed=seed,
-                    backend=BackendConfig() if backend is None else backend,
+                    backend=options.backend or BackendConfig(),
                     callbacks=trackers,
+                    normalization=options.normalization,
                 )
             finally:
                 for tracker in trackers:
                     tracker.close()
-            rows += [
-                {"layout": int(layout), "method": method.name, **asdict(record)}
-                for record in run.history
-            ]
-            if on_cell is not None:
-                on_cell()
+            rows += [{**columns, "method": method.name, **asdict(r)} for r in run.history]
+            if options.on_cell is not None:
+                options.on_cell()
     return pd.DataFrame(rows)
 
 
+def _sem(values) -> float:
+    return float(np.std(values, ddof=1) / np.sqrt(len(values))) if len(values) > 1 else np.nan
+
+
 def summarise(frame):
-    """The last iteration of each method: mean and standard error over layouts."""
+    """The last iteration of each method: mean and standard error over layouts (trials)."""
     last = frame[frame["iteration"] == frame["iteration"].max()]
     order = list(dict.fromkeys(frame["method"]))
     grouped = last.groupby("method", sort=False)
@@ -91,11 +146,35 @@ def summarise(frame):
         demonstrations=("demonstrations", "first"),
         extra_rollouts=("extra_rollouts", "first"),
         normalized_reward=("normalized_reward", "mean"),
-        sem=(
-            "normalized_reward",
-            lambda x: float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan"),
-        ),
+        sem=("normalized_reward", _sem),
         surrogate_loss_rate=("surrogate_loss_rate", "mean"),
         epsilon=("epsilon", "mean"),
     )
     return summary.loc[order]
+
+
+def plot_comparison(frame, path: str | Path, title: str = "") -> list[Path]:
+    """Normalised reward against demonstrations, mean and one standard error per method;
+    written as PNG and SVG beside ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from dartil.experiments.plots import save_figure
+
+    figure, axes = plt.subplots(figsize=(6, 4))
+    for method, rows in frame.groupby("method", sort=False):
+        by = rows.groupby("iteration")
+        x = by["demonstrations"].mean()
+        mean = by["normalized_reward"].mean()
+        sem = by["normalized_reward"].agg(_sem).fillna(0.0)
+        axes.plot(x, mean, marker="o", label=method)
+        axes.fill_between(x, mean - sem, mean + sem, alpha=0.2)
+    axes.axhline(1.0, color="black", linestyle="--", linewidth=1, label="supervisor")
+    axes.set_xlabel("demonstrations")
+    axes.set_ylabel("normalised reward")
+    axes.set_title(title)
+    axes.legend(fontsize=8)
+    figure.tight_layout()
+    return save_figure(figure, path)

@@ -28,6 +28,7 @@ __all__ = [
     "as_features",
     "check_learner",
     "fit_learner",
+    "make_learner",
     "named_learner",
 ]
 
@@ -160,6 +161,33 @@ def __getattr__(name: str):
 
         return TorchMLPRegressor
     raise AttributeError(f"module 'dartil.learners' has no attribute {name!r}")
+
+
+def make_learner(spec: Any, **options):
+    """A fresh learner from a name in :data:`LEARNERS`, an import string of an estimator
+    class or object (``sklearn.tree:DecisionTreeClassifier``), or an estimator; with
+    ``options`` set on it (``--learner``, ``--learner-arg``)."""
+    from dartil.plugins import import_object, is_import_string
+
+    if isinstance(spec, str):
+        if spec in LEARNERS:
+            return named_learner(spec, **options)
+        if not is_import_string(spec):
+            raise ValueError(
+                f"learner {spec!r} is neither a built-in name ({', '.join(sorted(LEARNERS))}) "
+                "nor an import string 'package.module:Estimator'"
+            )
+        found = import_object(spec, "learner")
+        try:
+            learner = found(**options) if isinstance(found, type) else found
+        except TypeError as error:
+            raise ValueError(f"learner {spec!r}: bad option in {options}: {error}") from None
+        if not isinstance(found, type) and options:
+            learner = clone(learner).set_params(**options)
+        check_learner(learner)
+        return learner
+    check_learner(spec)
+    return clone(spec).set_params(**options) if options else spec
 
 
 def named_learner(name: str, **options):

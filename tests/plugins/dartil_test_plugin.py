@@ -1,0 +1,63 @@
+"""A plugin as a user would write one: a CartPole controller, a stateful supervisor, and
+an env with Dict observations registered together with its supervisor."""
+
+import gymnasium as gym
+import numpy as np
+
+import dartil
+
+
+def balance(observations, envs):
+    """Push the cart towards the side the pole falls to (angle plus angular velocity)."""
+    observations = np.asarray(observations)
+    return (observations[:, 2] + observations[:, 3] > 0).astype(np.int64)
+
+
+class Hysteresis:
+    """A stateful controller: it keeps its last push per episode (its env), changing it
+    only when the pole leans past a margin; the state starts afresh at every reset."""
+
+    def __init__(self, margin: float = 0.02):
+        self.margin = margin
+        self.last = {}
+        self.resets = 0
+
+    def reset(self, episode, env):
+        self.last[id(env)] = int(episode) % 2  # depends on the episode: a wrong reset shows
+        self.resets += 1
+
+    def act(self, observations, envs):
+        lean = observations[:, 2] + observations[:, 3]
+        actions = []
+        for env, value in zip(envs, lean, strict=True):
+            if abs(value) > self.margin:
+                self.last[id(env)] = int(value > 0)
+            actions.append(self.last[id(env)])
+        return np.array(actions)
+
+
+class DictCartPole(gym.ObservationWrapper):
+    """CartPole with its state split into a Dict: the cart and the pole."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        box = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
+        self.observation_space = gym.spaces.Dict({"cart": box, "pole": box})
+
+    def observation(self, observation):
+        return {"cart": observation[:2], "pole": observation[2:]}
+
+
+def dict_balance(observations, envs):
+    """The balance rule reading the Dict observation (batched: a dict of arrays)."""
+    pole = np.asarray(observations["pole"])
+    return (pole[:, 0] + pole[:, 1] > 0).astype(np.int64)
+
+
+def _make_dict_cartpole(**kwargs):
+    return DictCartPole(gym.make("CartPole-v1", **kwargs))
+
+
+if "dartil-test/DictCartPole-v0" not in gym.registry:
+    gym.register("dartil-test/DictCartPole-v0", entry_point=_make_dict_cartpole)
+dartil.register_supervisor("dict-balance", lambda make_env, **options: dict_balance)

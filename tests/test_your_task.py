@@ -1,0 +1,166 @@
+"""Bring your own env, expert and learner: import strings, plugins, adapters (issue 18)."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from sklearn.linear_model import LogisticRegression
+
+import dartil
+from dartil.cli import main
+
+PLUGINS = str(Path(__file__).parent / "plugins")
+DARTIL = str(Path(sys.executable).with_name("dartil"))
+TINY = ["--iterations", "1", "--batch-size", "2", "--eval-rollouts", "2"]
+
+
+@pytest.fixture
+def plugins_importable(monkeypatch):
+    monkeypatch.syspath_prepend(PLUGINS)
+
+
+def _dartil(*args, tmp_path):
+    env = {**os.environ, "PYTHONPATH": PLUGINS}
+    return subprocess.run(
+        [DARTIL, *args], capture_output=True, text=True, timeout=300, cwd=tmp_path, env=env
+    )
+
+
+def test_cli_trains_dart_on_cartpole_with_a_controller_by_import_string(tmp_path):
+    out = tmp_path / "history.csv"
+    result = _dartil(
+        "train", "--env", "CartPole-v1", "--supervisor", "dartil_test_plugin:balance",
+        "--learner", "sklearn.linear_model:LogisticRegression", "--learner-arg", "max_iter=500",
+        "--method", "dart", "--iterations", "2", "--batch-size", "3", "--eval-rollouts", "3",
+        "--out", str(out), tmp_path=tmp_path,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "DART(eps0=0.5) on CartPole-v1" in result.stdout
+    import pandas as pd
+
+    history = pd.read_csv(out)
+    assert list(history["demonstrations"]) == [1, 4, 7]
+    assert history["epsilon"].iloc[-1] < 0.5  # DART's update moved eps
+
+
+def test_cli_trains_on_driving_with_the_planner(tmp_path):
+    pytest.importorskip("torch")
+    result = _dartil(
+        "train", "--env", "dartil/Driving-v0", "--env-arg", "image_size=24",
+        "--env-arg", "pixels_per_meter=1.0", "--supervisor", "planner",
+        "--supervisor-arg", "depth=2", "--supervisor-arg", "hold=4",
+        "--learner", "cnn", "--learner-arg", "epochs=1", "--method", "dart", *TINY,
+        tmp_path=tmp_path,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "on dartil/Driving-v0" in result.stdout
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--supervisor", "nobody"], "supervisor 'nobody' is neither a built-in name"),
+        (["--supervisor", "no_such_module:x"], "cannot import module 'no_such_module'"),
+        (["--supervisor", "dartil:nothing"], "'dartil' has no attribute 'nothing'"),
+        (["--env", "CartPole-v1"], "--supervisor tabular needs an env with an exact model"),
+        (["--learner", "sklearn.tree:Nope"], "'sklearn.tree' has no attribute 'Nope'"),
+        (["--learner", "svm"], "learner 'svm' is neither a built-in name"),
+        (["--learner", "sklearn.tree:DecisionTreeClassifier", "--learner-arg", "max_dpth=2"],
+         "bad option in {'max_dpth': 2}"),
+        (["--method-arg", "foo=1"], "--method-arg 'foo': method 'dart' takes"),
+        (["--plugin", "no_such_plugin"], "--plugin 'no_such_plugin': cannot import it"),
+        (["--supervisor", "planner", "--supervisor-arg", "depht=2"], "bad option in {'depht'"),
+    ],
+)  # fmt: skip
+def test_bad_strings_get_clear_errors(args, message, capsys):
+    assert main(["train", *TINY, *args]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_a_plugin_registers_its_env_and_supervisor_together(plugins_importable, capsys):
+    """The plugin's env has Dict observations: the learner sees them flattened."""
+    code = main(
+        ["train", "--plugin", "dartil_test_plugin", "--env", "dartil-test/DictCartPole-v0",
+         "--supervisor", "dict-balance", "--learner", "logistic", *TINY]
+    )  # fmt: skip
+    assert code == 0, capsys.readouterr().err
+    assert "on dartil-test/DictCartPole-v0" in capsys.readouterr().out
+
+
+def test_dict_observations_are_flattened_for_the_learner_only(plugins_importable):
+    import dartil_test_plugin as plugin
+
+    seen = []
+
+    def expert(observations, envs):
+        seen.append(observations)
+        return plugin.dict_balance(observations, envs)
+
+    def run(make, supervisor):
+        return dartil.train(
+            make,
+            supervisor,
+            LogisticRegression(),
+            dartil.DART(0.3, estimation_rollouts=2),
+            iterations=1,
+            batch_size=3,
+            eval_rollouts=3,
+        )
+
+    structured = run(lambda: plugin.DictCartPole(gym.make("CartPole-v1")), expert)
+    flat = run(lambda: gym.make("CartPole-v1"), plugin.balance)
+    assert isinstance(seen[0], dict) and set(seen[0]) == {"cart", "pole"}
+    assert seen[0]["pole"].ndim == 2 and seen[0]["pole"].shape[1] == 2  # batched
+    assert structured.data.observations.shape[1:] == (4,)  # flattened, cart then pole
+    np.testing.assert_array_equal(structured.data.observations, flat.data.observations)
+    assert structured.history == flat.history
+
+
+def test_stable_baselines3_policy_as_the_supervisor(tmp_path):
+    sb3 = pytest.importorskip("stable_baselines3")
+    model = sb3.PPO("MlpPolicy", "CartPole-v1", n_steps=64, batch_size=32, seed=0, device="cpu")
+    model.learn(total_timesteps=128)
+    model.save(tmp_path / "ppo-cartpole.zip")
+    supervisor = dartil.SB3Supervisor.load(str(tmp_path / "ppo-cartpole.zip"), "PPO")
+    observations = np.random.default_rng(0).normal(size=(6, 4)).astype(np.float32)
+    expected, _ = model.predict(observations, deterministic=True)
+    np.testing.assert_array_equal(supervisor.act(observations, [None] * 6), expected)
+    run = dartil.train(
+        lambda: gym.make("CartPole-v1"),
+        supervisor,
+        LogisticRegression(),
+        dartil.DAgger(),
+        iterations=1,
+        batch_size=2,
+        eval_rollouts=2,
+    )
+    data = run.data
+    again, _ = model.predict(np.asarray(data.observations), deterministic=True)
+    np.testing.assert_array_equal(data.labels, again)  # every label is the policy's
+    with pytest.raises(FileNotFoundError, match="no stable-baselines3 model file"):
+        dartil.SB3Supervisor.load(str(tmp_path / "missing.zip"))
+    with pytest.raises(ValueError, match="has no algorithm 'PPX'"):
+        dartil.SB3Supervisor.load(str(tmp_path / "ppo-cartpole.zip"), "PPX")
+
+
+def test_learners_and_supervisors_by_name_or_import_string(make_grid):
+    from dartil.learners import make_learner
+
+    tree = make_learner("sklearn.tree:DecisionTreeClassifier", max_depth=3)
+    assert type(tree).__name__ == "DecisionTreeClassifier" and tree.max_depth == 3
+    assert make_learner("tree").max_depth == 4
+    supervisor = dartil.make_supervisor("tabular", make_grid)
+    assert isinstance(supervisor, dartil.TabularSupervisor)
+    with pytest.raises(ValueError, match="need a class to make"):
+        dartil.make_supervisor(supervisor, make_grid, gamma=0.5)
+    dartil.register_supervisor("grid-test", lambda make_env: supervisor)
+    try:
+        assert dartil.make_supervisor("grid-test", make_grid) is supervisor
+    finally:
+        dartil.supervisors.SUPERVISORS.pop("grid-test")
+    with pytest.raises(ValueError, match="without ':'"):
+        dartil.register_supervisor("a:b", lambda make_env: supervisor)
