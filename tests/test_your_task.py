@@ -164,3 +164,20 @@ def test_learners_and_supervisors_by_name_or_import_string(make_grid):
         dartil.supervisors.SUPERVISORS.pop("grid-test")
     with pytest.raises(ValueError, match="without ':'"):
         dartil.register_supervisor("a:b", lambda make_env: supervisor)
+
+
+def test_cli_compares_methods_on_any_env_and_plots(tmp_path):
+    result = _dartil(
+        "compare", "--env", "CartPole-v1", "--supervisor", "dartil_test_plugin:balance",
+        "--learner", "logistic", "--methods", "dagger,dart", "--trials", "2", *TINY,
+        "--out", str(tmp_path / "compare.csv"), "--plot", str(tmp_path / "compare.png"),
+        tmp_path=tmp_path,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "CartPole-v1, 2 trials" in result.stdout
+    import pandas as pd
+
+    table = pd.read_csv(tmp_path / "compare.csv")
+    assert sorted(table["trial"].unique()) == [0, 1]
+    assert list(dict.fromkeys(table["method"])) == ["DAgger", "DART(eps0=0.5)"]
+    assert (tmp_path / "compare.png").stat().st_size > 1000

@@ -226,7 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--debug", action="store_true", help="show the traceback of an error (default: one line)"
     )
     commands = parser.add_subparsers(dest="command")
-    for add in (_add_compare, _add_reproduce, _add_render, _add_theory, _add_train):
+    for add in (_add_compare, _add_reproduce, _add_render, _add_teleop, _add_theory, _add_train):
         add(commands)
     return parser
 
@@ -310,6 +310,42 @@ def _add_theory(commands) -> None:
         "--rollouts", type=_positive, default=100, help="rollouts per eps for the sampled gap"
     )
     theory.add_argument("--out", help="plot path (default theory-gridworld-<seed>.png)")
+
+
+#: What ``dartil teleop driving|lunar`` means: the env id, its options and the key map.
+_TELEOP_ENVS = {
+    "driving": ("dartil/Driving-v0", {"render_mode": "rgb_array"}, "driving"),
+    "lunar": ("LunarLander-v3", {"continuous": True, "render_mode": "rgb_array"}, "lunar"),
+}
+
+
+def _add_teleop(commands) -> None:
+    teleop = commands.add_parser(
+        "teleop",
+        help="demonstrate by keyboard with noise injected (DART), then train and show the learner",
+    )
+    teleop.add_argument("env", help="driving, lunar, or a Gymnasium id (with --keys)")
+    _add_options(teleop, "--env-arg", "a keyword argument of the env")
+    teleop.add_argument("--keys", choices=("driving", "lunar"), help="the key map (for an id)")
+    teleop.add_argument("--episodes", type=_positive, default=5, help="demonstrations (5)")
+    teleop.add_argument(
+        "--epsilon", type=float, default=0.2, help="eps-greedy noise, discrete actions (0.2)"
+    )
+    teleop.add_argument(
+        "--covariance", type=float, default=0.05, help="Gaussian noise v I, continuous (0.05)"
+    )
+    teleop.add_argument(
+        "--out", default="demonstrations.data", help="dataset file, saved as it goes"
+    )
+    teleop.add_argument("--learner", help="learner to fit (default: cnn for driving, else an MLP)")
+    _add_options(teleop, "--learner-arg", "a keyword argument of the learner")
+    teleop.add_argument("--fps", type=float, default=10.0, help="steps per second (10)")
+    teleop.add_argument("--scale", type=_positive, default=2, help="window pixels per pixel (2)")
+    teleop.add_argument("--seed", type=_non_negative, default=0, help="root seed (default 0)")
+    teleop.add_argument("--no-rollout", action="store_true", help="do not show the learner")
+    teleop.add_argument(
+        "--script", help="a JSON list of the keys held at each step (headless runs, tests)"
+    )
 
 
 def _add_train(commands) -> None:
@@ -603,6 +639,53 @@ def _train(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
+def _teleop(args: argparse.Namespace, console: Console) -> int:
+    import json
+
+    from dartil.noise import EpsilonGreedy, Gaussian
+    from dartil.teleop import KeyboardSupervisor, teleop
+
+    env_id, options, keys = _TELEOP_ENVS.get(args.env, (args.env, {}, args.keys))
+    if keys is None:
+        raise ValueError(f"--keys driving|lunar is needed to teleoperate {args.env!r}")
+    options = {**options, **dict(args.env_arg)}
+    try:
+        gym.spec(env_id)
+    except gym.error.Error as error:
+        raise ValueError(f"env {env_id!r}: {error}") from None
+    make_env = partial(gym.make, env_id, **options)
+    space = make_env().action_space
+    discrete = isinstance(space, gym.spaces.Discrete)
+    noise = EpsilonGreedy(args.epsilon) if discrete else Gaussian(args.covariance)
+    script = None
+    if args.script:
+        script = json.loads(Path(args.script).read_text())
+        if not isinstance(script, list) or not all(isinstance(s, list) for s in script):
+            raise ValueError(f"--script {args.script!r} must hold a JSON list of key lists")
+    learner_name = args.learner or ("cnn" if keys == "driving" else "torch-mlp")
+    learner = make_learner(learner_name, **dict(args.learner_arg))
+    keyboard = KeyboardSupervisor(keys, fps=args.fps, scale=args.scale, script=script)
+    console.print(f"dartil teleop {args.env}: {keyboard.key_map.help}; close the window to stop")
+    result = teleop(
+        make_env,
+        keyboard,
+        noise,
+        episodes=args.episodes,
+        out=args.out,
+        learner=learner,
+        seed=args.seed,
+        show_rollout=not args.no_rollout,
+    )
+    data = result.data
+    console.print(
+        f"{data.n_episodes} demonstrations ({len(data)} steps, {noise.label}) saved to "
+        f"{result.path}" + (" (the window was closed)" if result.closed else "")
+    )
+    if result.rollout_return is not None:
+        console.print(f"the learner's rollout: return {result.rollout_return:.2f}")
+    return 0
+
+
 def _render(args: argparse.Namespace, console: Console) -> int:
     from PIL import Image
 
@@ -701,6 +784,7 @@ _COMMANDS = {
     "compare": _compare,
     "reproduce": _reproduce,
     "render": _render,
+    "teleop": _teleop,
     "theory": _theory,
     "train": _train,
 }

@@ -200,11 +200,19 @@ class Dataset:
         if self.directory is not None:
             self.directory.mkdir(parents=True, exist_ok=True)
 
-    def add(self, batch: RolloutBatch, iteration: int, levels: dict[str, float] | None = None):
+    def add(
+        self,
+        batch: RolloutBatch,
+        iteration: int,
+        levels: dict[str, float] | None = None,
+        first_episode: int = 0,
+    ) -> None:
         """Append a recorded batch collected at ``iteration``.
 
         ``levels`` is the collecting behaviour's ``beta``, ``epsilon`` and ``noise_trace``
-        (:attr:`dartil.methods.Behaviour.levels`; NaN where not given).
+        (:attr:`dartil.methods.Behaviour.levels`; NaN where not given). The batch's
+        episodes are numbered from ``first_episode`` within the iteration (for an
+        iteration collected in several batches, as teleoperation does, one at a time).
         """
         if batch.observations is None:
             raise ValueError("only recorded rollouts (record=True) can join the dataset")
@@ -216,7 +224,7 @@ class Dataset:
             "actions": batch.actions,
             "actors": batch.actors,
             "iterations": np.full(n, iteration, dtype=np.int64),
-            "episodes": batch.episodes,
+            "episodes": batch.episodes + first_episode,
             "steps": batch.steps,
             "rewards": batch.rewards,
             "terminated": batch.terminated,
@@ -225,7 +233,7 @@ class Dataset:
         episodes = {
             "final_observations": batch.final_observations,
             "iteration": np.full(e, iteration, dtype=np.int64),
-            "index": np.arange(e, dtype=np.int64),
+            "index": np.arange(first_episode, first_episode + e, dtype=np.int64),
             "purpose": np.full(e, int(Purpose.TRAIN), dtype=np.int8),
             "seed": batch.reset_seeds,
             "length": batch.lengths,

@@ -1,0 +1,71 @@
+"""Keyboard teleoperation with noise injection, headless (issue 18)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import dartil
+
+pytest.importorskip("pygame")
+DARTIL = str(Path(sys.executable).with_name("dartil"))
+
+
+def test_driving_key_map():
+    from dartil.teleop import KEY_MAPS
+
+    command = KEY_MAPS["driving"].command
+    degrees = (-30, -15, 0, 15, 30)
+    assert degrees[command(frozenset())] == 0
+    assert degrees[command(frozenset({"left"}))] == degrees[command(frozenset({"up"}))] == 15
+    assert degrees[command(frozenset({"right", "left shift"}))] == -30
+    assert degrees[command(frozenset({"left", "right"}))] == 0
+    lunar = KEY_MAPS["lunar"].command
+    np.testing.assert_array_equal(lunar(frozenset({"up", "left"})), [1.0, -1.0])
+    np.testing.assert_array_equal(lunar(frozenset()), [-1.0, 0.0])
+
+
+def test_teleop_end_to_end_with_scripted_keys_and_a_closed_window(tmp_path):
+    """Scripted key events through pygame's queue (SDL's dummy video driver): the labels
+    are the keys' commands, eps-greedy noise changes what executes, and the data is on
+    disk after the window closes mid-episode."""
+    pytest.importorskip("torch")
+    from dartil.teleop import KEY_MAPS
+
+    script = [["up"]] * 25 + [[]] * 15 + [["down", "left shift"]] * 25 + [["right"]] * 55
+    (tmp_path / "keys.json").write_text(json.dumps(script))
+    out = tmp_path / "demos.data"
+    result = subprocess.run(
+        [DARTIL, "teleop", "driving", "--env-arg", "image_size=24",
+         "--env-arg", "pixels_per_meter=1.0", "--episodes", "100", "--epsilon", "0.5",
+         "--script", str(tmp_path / "keys.json"), "--out", str(out),
+         "--learner-arg", "epochs=1"],
+        capture_output=True, text=True, timeout=300, cwd=tmp_path,
+        env={**os.environ, "SDL_VIDEODRIVER": "dummy"},
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "(the window was closed)" in " ".join(result.stdout.split())
+    data = dartil.Dataset.load(out)
+    # One step per scripted entry, then the step on which the window closed (no key held).
+    assert len(data) == len(script) + 1
+    commands = [KEY_MAPS["driving"].command(frozenset(keys)) for keys in script] + [2]
+    order = np.concatenate(data.episode_rows())
+    np.testing.assert_array_equal(data.labels[order], commands)
+    deviated = data.actions != data.labels
+    assert 0.3 < deviated.mean() < 0.7  # eps = 0.5 over 121 steps
+    last = data.episode_rows()[-1][-1]
+    assert data.truncated[last]  # ended by the close (if not by a crash at that step too)
+    assert data.n_episodes >= 2 and np.all(data.episode_epsilon == 0.5)
+
+
+def test_keyboard_refuses_a_batch():
+    from dartil.teleop import KeyboardSupervisor
+
+    with pytest.raises(ValueError, match="one episode at a time"):
+        KeyboardSupervisor(script=[]).act(np.zeros((2, 3)), [None, None])
+    with pytest.raises(ValueError, match="key_map must be one of"):
+        KeyboardSupervisor("piano")
