@@ -245,6 +245,41 @@ def test_ray_gives_the_serial_result(local_ray, make_grid, grid_supervisor, seri
     _same(serial_run, _run(make_grid, grid_supervisor, backend=BackendConfig("ray", 2)))
 
 
+class _FirstStepMarker:
+    """A supervisor with per-episode state: at each episode's first step it answers
+    ``episode % 5`` (set by the reset hook), then the optimal action."""
+
+    def __init__(self, supervisor):
+        self.supervisor = supervisor
+        self.first: dict[int, int] = {}
+
+    def reset(self, episode, env):
+        self.first[id(env)] = episode % 5
+
+    def act(self, observations, envs):
+        actions = self.supervisor.act(observations, envs)
+        for i, env in enumerate(envs):
+            marked = self.first.pop(id(env), None)
+            if marked is not None:
+                actions[i] = marked
+        return actions
+
+
+@pytest.mark.parametrize("backend", ["serial", "processes", "ray"])
+def test_stateful_supervisors_are_told_each_episode_start(
+    local_ray, make_grid, grid_supervisor, backend
+):
+    def run(name):
+        return _run(make_grid, _FirstStepMarker(grid_supervisor), backend=BackendConfig(name, 2))
+
+    result = run(backend)
+    data = result.data
+    first = data.steps == 0
+    np.testing.assert_array_equal(data.labels[first], data.episodes[first] % 5)
+    if backend != "serial":
+        assert result.history == run("serial").history
+
+
 def test_ray_surfaces_worker_exceptions(local_ray, make_grid):
     with pytest.raises(RolloutError, match="supervisor raised KeyError"):
         _bc_once(
@@ -362,38 +397,3 @@ def test_the_learner_goes_to_the_workers_once_per_fit(make_grid, grid_supervisor
     assert len(CountedSVC.pickled) == len(run.history) == 3
     serial = _run(make_grid, grid_supervisor, CountedSVC(), tabulate=False)
     assert serial.history == run.history
-
-
-class _FirstStepMarker:
-    """A supervisor with per-episode state: at each episode's first step it answers
-    ``episode % 5`` (set by the reset hook), then the optimal action."""
-
-    def __init__(self, supervisor):
-        self.supervisor = supervisor
-        self.first: dict[int, int] = {}
-
-    def reset(self, episode, env):
-        self.first[id(env)] = episode % 5
-
-    def act(self, observations, envs):
-        actions = self.supervisor.act(observations, envs)
-        for i, env in enumerate(envs):
-            marked = self.first.pop(id(env), None)
-            if marked is not None:
-                actions[i] = marked
-        return actions
-
-
-@pytest.mark.parametrize("backend", ["serial", "processes", "ray"])
-def test_stateful_supervisors_are_told_each_episode_start(
-    local_ray, make_grid, grid_supervisor, backend
-):
-    def run(name):
-        return _run(make_grid, _FirstStepMarker(grid_supervisor), backend=BackendConfig(name, 2))
-
-    result = run(backend)
-    data = result.data
-    first = data.steps == 0
-    np.testing.assert_array_equal(data.labels[first], data.episodes[first] % 5)
-    if backend != "serial":
-        assert result.history == run("serial").history

@@ -1,7 +1,11 @@
 """The ``dartil`` command line.
 
-dartil compare   a short comparison of the methods on random Grid Worlds (make demo)
-dartil train     one method on one env, printing its history
+dartil compare    a comparison of the methods on random Grid Worlds, or on any env
+dartil reproduce  a figure of the paper (make demo: fig1 at quick scale)
+dartil train      one method on one env (any Gymnasium id and supervisor), its history
+dartil teleop     demonstrations by keyboard with noise injected, then the learner
+dartil render     a GIF of a supervisor rollout
+dartil theory     the paper's bounds against the exact quantities on a Grid World
 """
 
 from __future__ import annotations

@@ -264,7 +264,7 @@ def teleop(
     positive_int("episodes", episodes)
     env = _EndOnClose(make_env(), keyboard)
     horizon, space = horizon_of(env), env.action_space
-    behaviour = Behaviour(1.0, noise)
+    behaviour = Behaviour(1.0, None if noise is None else noise.bind(space))
     levels = {"beta": 1.0, **behaviour.levels}
     data, out = Dataset(), Path(out)
     with _ctrl_c_closes(keyboard):
