@@ -90,10 +90,15 @@ def _gridworld(environment: int, value_iteration: str = "paper", **env_options) 
     return Setting(make_env, supervisor)
 
 
-def _driving(environment: int, **env_options) -> Setting:
+def _driving(environment: int, planner: str = "paper", **env_options) -> Setting:
+    """The driving simulator and its planner: the text's (``planner="paper"``) or the
+    authors' cost and search (``"authors"``, :meth:`PlannerSupervisor.authors`)."""
     from dartil.envs.driving import PlannerSupervisor
 
-    return Setting(partial(gym.make, "dartil/Driving-v0", **env_options), PlannerSupervisor())
+    if planner not in ("paper", "authors"):
+        raise ValueError(f"planner must be 'paper' or 'authors', got {planner!r}")
+    supervisor = PlannerSupervisor() if planner == "paper" else PlannerSupervisor.authors()
+    return Setting(partial(gym.make, "dartil/Driving-v0", **env_options), supervisor)
 
 
 def _lunar(environment: int, **env_options) -> Setting:

@@ -10,6 +10,12 @@ sequence (receding horizon). The cost of a sequence is
   + heading_weight * sum_s rho_s^2           pointing along the road, while alive
   + steering_weight * sum_s |delta_s|        a gentle preference for going straight
 
+``cost="authors"`` is the cost of the authors' planner (GitHub ``WesleyHsieh/gym-driving``,
+``gym_driving/envs/agents/driving_agent.py`` at acfff33, lines 86-97): 1e10 for a crash,
+else the forward progress along the road after the last step (their A*'s heuristic),
+nothing for the road centre, the heading or the steering; :meth:`PlannerSupervisor.authors`
+also searches as they did, one-step actions to depth 5 (line 15).
+
 All sequences are evaluated at once: their trajectories relative to the car are computed
 once per speed (a rotation by the current heading places them, exactly, since the Euler
 bicycle step is rotation-equivariant), and the crash tests are vectorised over
@@ -94,6 +100,8 @@ class PlannerSupervisor:
         depth: actions per searched sequence.
         hold: simulator steps each action is held.
         collision_cost, centre_weight, heading_weight, steering_weight: the cost terms.
+        cost: ``"paper"`` (the terms above: collision-free, near the road centre, as
+            Sec. 6.2 says) or ``"authors"`` (their code's: a crash, else forward progress).
     """
 
     def __init__(
@@ -104,9 +112,13 @@ class PlannerSupervisor:
         centre_weight: float = 0.5,
         heading_weight: float = 2.0,
         steering_weight: float = 0.01,
+        cost: str = "paper",
     ) -> None:
         if depth < 1 or hold < 1:
             raise ValueError(f"depth and hold must be positive, got {depth}, {hold}")
+        if cost not in ("paper", "authors"):
+            raise ValueError(f"cost must be 'paper' or 'authors', got {cost!r}")
+        self.cost = cost
         self.depth, self.hold = int(depth), int(hold)
         self.collision_cost = collision_cost
         self.centre_weight = centre_weight
@@ -150,6 +162,10 @@ class PlannerSupervisor:
                 bad[u[hits]] = True
         bad = bad[gather]  # (N, S)
         crash_step = np.where(bad.any(axis=1), bad.argmax(axis=1), steps)
+        if self.cost == "authors":  # a crash, else the progress along the road
+            last = np.minimum(crash_step, steps - 1)
+            progress = x[np.arange(len(x)), last] - ego[X]
+            return first, crash_step, 1e10 * (crash_step < steps) - progress
         alive = np.arange(steps)[None, :] < crash_step[:, None]
         cost = (
             self.collision_cost * (steps - crash_step)
@@ -159,10 +175,16 @@ class PlannerSupervisor:
         )
         return first, crash_step, cost
 
+    @classmethod
+    def authors(cls) -> PlannerSupervisor:
+        """The authors' planner: their cost, one-step actions searched to depth 5."""
+        return cls(depth=5, hold=1, cost="authors")
+
     def plan(self, cars: np.ndarray) -> int:
         """The action to take now: the first of the cheapest sequence."""
         first, _, cost = self.costs(np.asarray(cars, dtype=float))
         return int(first[np.argmin(cost)])
 
     def __repr__(self) -> str:
-        return f"PlannerSupervisor(depth={self.depth}, hold={self.hold})"
+        cost = "" if self.cost == "paper" else f", cost={self.cost!r}"
+        return f"PlannerSupervisor(depth={self.depth}, hold={self.hold}{cost})"
