@@ -159,6 +159,35 @@ def test_planner_avoids_a_car_straight_ahead():
     assert not drive(lambda: planner.plan(env.cars))
 
 
+def test_the_authors_planner_maximises_progress_and_avoids_crashes():
+    """Their cost: 1e10 for a crash, else the forward progress after 5 one-step actions."""
+    env = DrivingEnv(image_size=16, n_cars=1, observation="state")
+    planner = PlannerSupervisor.authors()
+    env.reset(seed=0)
+    cars = np.array([[0.0, 0.0, 0.0, 10.0, 0.0], [200.0, 5.0, 0.0, 5.0, 0.0]])  # far away
+    first, crash_step, cost = planner.costs(cars)
+    assert (crash_step == 5).all()
+    assert planner.plan(cars) == 2  # straight ahead goes furthest
+    # Each sequence's cost is minus its progress: straight on is exactly 5 dt v.
+    assert cost.min() == pytest.approx(-5 * 0.1 * 10.0)
+    tilted = cars.copy()
+    tilted[0, 2] = np.deg2rad(25)  # pointing 25 degrees off the road's axis
+    assert planner.plan(tilted) in (0, 1)  # steers back: more progress along x
+    blocked = cars.copy()
+    blocked[1] = [6.0, 0.0, 0.0, 5.0, 0.0]  # a car just ahead
+    first, crash_step, cost = planner.costs(blocked)
+    assert (cost[crash_step < 5] >= 1e10 - 10).all() and (cost[crash_step == 5] < 0).all()
+    assert crash_step[np.argmin(cost)] == 5
+    with pytest.raises(ValueError, match="cost must be 'paper' or 'authors'"):
+        PlannerSupervisor(cost="cheapest")
+    from dartil.experiments.domains import DOMAINS
+
+    setting = DOMAINS["driving"].setting(0, {"planner": "authors"})
+    assert setting.supervisor.cost == "authors" and setting.supervisor.depth == 5
+    with pytest.raises(ValueError, match="planner must be 'paper' or 'authors'"):
+        DOMAINS["driving"].setting(0, {"planner": "theirs"})
+
+
 def test_planner_is_deterministic_and_uses_privileged_state():
     env = DrivingEnv(image_size=16)
     env.reset(seed=5)
