@@ -339,7 +339,6 @@ def test_a_lost_ray_cluster_gives_a_clear_error(local_ray, make_grid, grid_super
         )
 
 
-@pytest.mark.slow  # the Ray client waits about 30 s before it gives up
 def test_bad_ray_address_gets_a_clear_error(make_grid, grid_supervisor):
     if ray.is_initialized():
         ray.shutdown()

@@ -39,6 +39,20 @@ def _ray():
     return ray
 
 
+def _reachable(address: str | None, timeout: float = 5.0) -> None:
+    """For a Ray Client address (``ray://host:port``), whether anything listens there:
+    an OSError at once, rather than after the client's 30 s of retries."""
+    if not address or not address.startswith("ray://"):
+        return
+    import socket
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(address)
+    port = parts.port if parts.port is not None else 10001  # Ray Client's default
+    with socket.create_connection((parts.hostname or "localhost", port), timeout=timeout):
+        pass
+
+
 class RayBackend(Backend):
     """Ray actors, one per worker, each with its own envs and supervisor.
 
@@ -77,6 +91,7 @@ class RayBackend(Backend):
             if self.address is None and self._requested_workers:
                 options["num_cpus"] = self._requested_workers
             try:
+                _reachable(self.address)
                 ray.init(address=self.address, **options)
             except Exception as error:
                 raise ConnectionError(
