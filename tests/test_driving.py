@@ -165,7 +165,7 @@ def test_the_authors_planner_maximises_progress_and_avoids_crashes():
     planner = PlannerSupervisor.authors()
     env.reset(seed=0)
     cars = np.array([[0.0, 0.0, 0.0, 10.0, 0.0], [200.0, 5.0, 0.0, 5.0, 0.0]])  # far away
-    first, crash_step, cost = planner.costs(cars)
+    _, crash_step, cost = planner.costs(cars)
     assert (crash_step == 5).all()
     assert planner.plan(cars) == 2  # straight ahead goes furthest
     # Each sequence's cost is minus its progress: straight on is exactly 5 dt v.
@@ -175,7 +175,7 @@ def test_the_authors_planner_maximises_progress_and_avoids_crashes():
     assert planner.plan(tilted) in (0, 1)  # steers back: more progress along x
     blocked = cars.copy()
     blocked[1] = [6.0, 0.0, 0.0, 5.0, 0.0]  # a car just ahead
-    first, crash_step, cost = planner.costs(blocked)
+    _, crash_step, cost = planner.costs(blocked)
     assert (cost[crash_step < 5] >= 1e10 - 10).all() and (cost[crash_step == 5] < 0).all()
     assert crash_step[np.argmin(cost)] == 5
     with pytest.raises(ValueError, match="cost must be 'paper' or 'authors'"):
@@ -186,6 +186,24 @@ def test_the_authors_planner_maximises_progress_and_avoids_crashes():
     assert setting.supervisor.cost == "authors" and setting.supervisor.depth == 5
     with pytest.raises(ValueError, match="planner must be 'paper' or 'authors'"):
         DOMAINS["driving"].setting(0, {"planner": "theirs"})
+
+
+def test_a_wider_road_moves_the_edges_for_the_env_the_image_and_the_planner():
+    wide, usual = DrivingEnv(image_size=64, road_width=16.0), DrivingEnv(image_size=64)
+    for env in (wide, usual):
+        env.reset(seed=1)
+        env.cars[0] = [0.0, 6.5, 0.0, 10.0, 0.0]  # 6.5 m from the centre line
+    from dartil.envs.driving.scene import crashed
+
+    assert crashed(wide.cars, wide.road_width) == (False, None)
+    assert crashed(usual.cars, usual.road_width) == (True, "off road")
+    road = lambda env: (env.renderer.labels(env.cars)[:, 0] != 0).sum()  # noqa: E731
+    assert road(wide) > road(usual)  # more rows of road in the image
+    assert np.abs(wide.cars[1:, 1]).max() <= 8.0  # the others are placed on the wide road
+    planner = PlannerSupervisor()
+    assert planner.act(None, [wide])[0] == planner.plan(wide.cars, 16.0)
+    with pytest.raises(ValueError, match="road_width must be at least two car widths"):
+        DrivingEnv(road_width=3.0)
 
 
 def test_planner_is_deterministic_and_uses_privileged_state():

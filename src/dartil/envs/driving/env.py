@@ -24,7 +24,14 @@ from gymnasium import spaces
 
 from dartil.envs.driving.dynamics import DT, V, X, bicycle_step
 from dartil.envs.driving.render import GRAY, RGB, Renderer
-from dartil.envs.driving.scene import STEERING, STEERING_DEGREES, crashed, place_cars
+from dartil.envs.driving.scene import (
+    CAR_WIDTH,
+    ROAD_WIDTH,
+    STEERING,
+    STEERING_DEGREES,
+    crashed,
+    place_cars,
+)
 from dartil.validation import positive_int
 
 __all__ = ["DrivingEnv"]
@@ -42,6 +49,9 @@ class DrivingEnv(gym.Env):
         n_cars: other cars on the road.
         horizon: T.
         render_mode: ``"rgb_array"`` or None.
+        road_width: metres (12: three 4 m lanes, six car widths). The authors' simulator's
+            road was eight car widths wide (16 m here; README, "The authors' driving
+            simulator against the text").
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -54,6 +64,7 @@ class DrivingEnv(gym.Env):
         n_cars: int = 5,
         horizon: int = 100,
         render_mode: str | None = None,
+        road_width: float = ROAD_WIDTH,
     ) -> None:
         if observation not in ("image", "state"):
             raise ValueError(f"observation must be 'image' or 'state', got {observation!r}")
@@ -64,7 +75,13 @@ class DrivingEnv(gym.Env):
             raise ValueError(
                 f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}"
             )
-        self.renderer = Renderer(image_size, pixels_per_meter)
+        if not (np.isfinite(road_width) and road_width >= 2 * CAR_WIDTH):
+            raise ValueError(
+                f"road_width must be at least two car widths ({2 * CAR_WIDTH} m), "
+                f"got {road_width!r}"
+            )
+        self.road_width = float(road_width)
+        self.renderer = Renderer(image_size, pixels_per_meter, self.road_width)
         self.observation_mode = observation
         self.n_cars = int(n_cars)
         self.horizon = int(horizon)
@@ -78,7 +95,9 @@ class DrivingEnv(gym.Env):
             # Generous finite bounds: an episode covers at most T x 1 m along the road.
             self.observation_space = spaces.Box(-1e4, 1e4, shape, dtype=np.float32)
         #: The true state of every car, ``(1 + n_cars, 5)``: the ego car first.
-        self.cars = place_cars(np.random.default_rng(0), self.n_cars, 0.0)
+        self.cars = place_cars(
+            np.random.default_rng(0), self.n_cars, 0.0, road_width=self.road_width
+        )
         self.t = 0
         self.distance = 0.0
 
@@ -98,7 +117,7 @@ class DrivingEnv(gym.Env):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         heading = self.np_random.uniform(-_MAX_HEADING, _MAX_HEADING)
-        self.cars = place_cars(self.np_random, self.n_cars, heading)
+        self.cars = place_cars(self.np_random, self.n_cars, heading, road_width=self.road_width)
         self.t = 0
         self.distance = 0.0
         return self._observation(), {"distance": 0.0}
@@ -111,7 +130,7 @@ class DrivingEnv(gym.Env):
         self.cars = bicycle_step(self.cars, steering)
         self.distance += float(self.cars[0, V]) * DT
         self.t += 1
-        crash, reason = crashed(self.cars)
+        crash, reason = crashed(self.cars, self.road_width)
         truncated = not crash and self.t >= self.horizon
         info = {"distance": self.distance, "crashed": crash, "crash": reason}
         return self._observation(), 0.0 if crash else 1.0, crash, truncated, info

@@ -90,6 +90,10 @@ def _straight_ahead(cars: np.ndarray, steps: int) -> np.ndarray:
     return predicted
 
 
+def _road_width(env: gym.Env) -> float:
+    return float(getattr(env.unwrapped, "road_width", ROAD_WIDTH))
+
+
 class PlannerSupervisor:
     """Search-based supervisor for :class:`dartil.envs.driving.DrivingEnv` (Sec. 6.2).
 
@@ -126,9 +130,14 @@ class PlannerSupervisor:
         self.steering_weight = steering_weight
 
     def act(self, observations: np.ndarray, envs: Sequence[gym.Env]) -> np.ndarray:
-        return np.array([self.plan(env.unwrapped.cars) for env in envs], dtype=np.int64)
+        return np.array(
+            [self.plan(env.unwrapped.cars, _road_width(env)) for env in envs],
+            dtype=np.int64,
+        )
 
-    def costs(self, cars: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def costs(
+        self, cars: np.ndarray, road_width: float = ROAD_WIDTH
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(first action, crash step, cost) of every searched sequence from ``cars``.
 
         The crash step is the index of the first simulated step that ends in a crash
@@ -146,7 +155,7 @@ class PlannerSupervisor:
         # Crash tests on the distinct poses only.
         px, py = x.ravel()[representatives], y.ravel()[representatives]
         corners = rectangle_corners(px, py, heading.ravel()[representatives], CAR_LENGTH, CAR_WIDTH)
-        bad = off_road(corners)
+        bad = off_road(corners, road_width)
         if len(others):
             predicted = _straight_ahead(others, steps)  # (S, C, 5)
             step = representatives % steps
@@ -169,7 +178,7 @@ class PlannerSupervisor:
         alive = np.arange(steps)[None, :] < crash_step[:, None]
         cost = (
             self.collision_cost * (steps - crash_step)
-            + self.centre_weight * np.sum(alive * (y / (ROAD_WIDTH / 2)) ** 2, axis=1)
+            + self.centre_weight * np.sum(alive * (y / (road_width / 2)) ** 2, axis=1)
             + self.heading_weight * np.sum(alive * heading**2, axis=1)
             + self.steering_weight * np.abs(steering).sum(axis=1)
         )
@@ -180,9 +189,9 @@ class PlannerSupervisor:
         """The authors' planner: their cost, one-step actions searched to depth 5."""
         return cls(depth=5, hold=1, cost="authors")
 
-    def plan(self, cars: np.ndarray) -> int:
+    def plan(self, cars: np.ndarray, road_width: float = ROAD_WIDTH) -> int:
         """The action to take now: the first of the cheapest sequence."""
-        first, _, cost = self.costs(np.asarray(cars, dtype=float))
+        first, _, cost = self.costs(np.asarray(cars, dtype=float), road_width)
         return int(first[np.argmin(cost)])
 
     def __repr__(self) -> str:

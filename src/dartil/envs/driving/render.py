@@ -36,13 +36,16 @@ EDGE_WIDTH = 0.3  # metres of white line inside each road edge
 class Renderer:
     """Draws label images of ``size x size`` pixels at ``pixels_per_meter``."""
 
-    def __init__(self, size: int = 300, pixels_per_meter: float = 10.0) -> None:
+    def __init__(
+        self, size: int = 300, pixels_per_meter: float = 10.0, road_width: float = ROAD_WIDTH
+    ) -> None:
         if not isinstance(size, int | np.integer) or size < 8:
             raise ValueError(f"image_size must be an integer >= 8, got {size!r}")
         if not pixels_per_meter > 0:
             raise ValueError(f"pixels_per_meter must be positive, got {pixels_per_meter!r}")
         self.size = int(size)
         self.pixels_per_meter = float(pixels_per_meter)
+        self.road_width = float(road_width)
         offsets = (np.arange(self.size) - self.size / 2 + 0.5) / self.pixels_per_meter
         self._dx = offsets  # world x offset of each column's centre
         self._dy = -offsets  # world y offset of each row's centre (row 0 on top)
@@ -57,7 +60,7 @@ class Renderer:
         """
         ego_x, ego_y = cars[0, X], cars[0, Y]
         distance = np.abs(ego_y + self._dy)
-        half = ROAD_WIDTH / 2
+        half = self.road_width / 2
         row = np.where(
             distance <= half - EDGE_WIDTH, ROAD, np.where(distance <= half, EDGE, OFF_ROAD)
         )

@@ -50,10 +50,10 @@ def off_road(corners: np.ndarray, road_width: float = ROAD_WIDTH) -> np.ndarray:
     return np.any(np.abs(corners[..., 1]) > road_width / 2, axis=-1)
 
 
-def crashed(cars: np.ndarray) -> tuple[bool, str | None]:
+def crashed(cars: np.ndarray, road_width: float = ROAD_WIDTH) -> tuple[bool, str | None]:
     """Whether the ego car (row 0 of ``cars``) has crashed, and how."""
     ego = car_corners(cars[0])
-    if off_road(ego):
+    if off_road(ego, road_width):
         return True, "off road"
     # Only cars whose centres are within a car's diagonal can touch the ego car.
     near = cars[1:][np.hypot(*(cars[1:, :2] - cars[0, :2]).T) <= np.hypot(CAR_LENGTH, CAR_WIDTH)]
@@ -63,13 +63,17 @@ def crashed(cars: np.ndarray) -> tuple[bool, str | None]:
 
 
 def place_cars(
-    rng: np.random.Generator, n_cars: int, ego_heading: float, max_tries: int = 10_000
+    rng: np.random.Generator,
+    n_cars: int,
+    ego_heading: float,
+    max_tries: int = 10_000,
+    road_width: float = ROAD_WIDTH,
 ) -> np.ndarray:
     """The initial states ``(1 + n_cars, 5)``: the ego car first, then the others."""
     ego = np.array([0.0, 0.0, ego_heading, EGO_SPEED, 0.0])
     cars = [ego]
     padded = (CAR_LENGTH + 2 * _MARGIN, CAR_WIDTH + 2 * _MARGIN)
-    lateral = ROAD_WIDTH / 2 - CAR_WIDTH / 2
+    lateral = road_width / 2 - CAR_WIDTH / 2
     for _ in range(max_tries):
         if len(cars) == n_cars + 1:
             return np.stack(cars)
