@@ -247,14 +247,14 @@ def test_ray_gives_the_serial_result(local_ray, make_grid, grid_supervisor, seri
 
 class _FirstStepMarker:
     """A supervisor with per-episode state: at each episode's first step it answers
-    ``episode % 5`` (set by the reset hook), then the optimal action."""
+    ``(episode + seed) % 5`` (set by the episode_start hook), then the optimal action."""
 
     def __init__(self, supervisor):
         self.supervisor = supervisor
         self.first: dict[int, int] = {}
 
-    def reset(self, episode, env):
-        self.first[id(env)] = episode % 5
+    def episode_start(self, episode, env, seed):
+        self.first[id(env)] = (episode + seed) % 5
 
     def act(self, observations, envs):
         actions = self.supervisor.act(observations, envs)
@@ -275,7 +275,17 @@ def test_stateful_supervisors_are_told_each_episode_start(
     result = run(backend)
     data = result.data
     first = data.steps == 0
-    np.testing.assert_array_equal(data.labels[first], data.episodes[first] % 5)
+    starts = {
+        (i, e): s
+        for i, e, s in zip(
+            data.episode_iteration, data.episode_index, data.episode_seed, strict=True
+        )
+    }
+    expected = [
+        (e + starts[i, e]) % 5
+        for i, e in zip(data.iterations[first], data.episodes[first], strict=True)
+    ]
+    np.testing.assert_array_equal(data.labels[first], expected)
     if backend != "serial":
         assert result.history == run("serial").history
 

@@ -42,7 +42,8 @@ def test_compare_prints_a_table_and_writes_csv(tmp_path):
     [
         (["train", "--method", "fixed", "--epsilon", "2"], r"epsilon must be in [0, 1], got 2.0"),
         (["train", "--batch-size", "0"], "expected a positive integer, got '0'"),
-        (["train", "--env-arg", "layout_seed"], "--env-arg must be KEY=VALUE"),
+        (["train", "--env-arg", "layout_seed"], "argument --env-arg: expected KEY=VALUE"),
+        (["train", "--learner-arg", "C"], "argument --learner-arg: expected KEY=VALUE"),
         (["train", "--learner", "nope"], "learner 'nope' is neither a built-in name"),
     ],
 )

@@ -212,6 +212,7 @@ def test_minari_export_reads_back_and_trains(tmp_path, monkeypatch, grid_run, ma
     for name in ("observations", "labels", "actions", "actors", "rewards", "truncated"):
         np.testing.assert_array_equal(getattr(back, name), getattr(data, name)[order])
     np.testing.assert_array_equal(back.infos["state"], data.infos["state"][order])
+    np.testing.assert_array_equal(back.episode_iteration, data.episode_iteration)
     # Someone else's demonstrations start a DAgger run, in place of iteration 0's.
     run = dartil.train(
         make_grid,
@@ -270,6 +271,15 @@ def test_imitation_layout_column_by_column(tmp_path, grid_run):
     np.testing.assert_array_equal(executed[0]["acts"], data.actions[data.episode_rows()[0]])
     with pytest.raises(ValueError, match="acts must be 'labels' or 'actions'"):
         data.to_imitation(tmp_path / "y", acts="both")
+    data.to_imitation(tmp_path / "imitation")  # an earlier export is replaced
+    assert len(datasets.load_from_disk(str(tmp_path / "imitation"))) == data.n_episodes
+    precious = tmp_path / "thesis"
+    precious.mkdir()
+    (precious / "thesis.tex").write_text("years of work")
+    with pytest.raises(FileExistsError, match="is not an earlier dataset export"):
+        data.to_imitation(precious)
+    assert (precious / "thesis.tex").read_text() == "years of work"
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
 
 
 def test_normalising_by_a_random_policy(grid_supervisor, make_grid):
@@ -327,3 +337,41 @@ def test_uniform_noise_is_uniform():
     assert np.all(np.abs(counts / n - p) < 5 * np.sqrt(p * (1 - p) / n))
     with pytest.raises(ValueError, match="needs finite action bounds"):
         uniform_noise(gym.spaces.Box(-np.inf, np.inf, (2,)))
+    # The random policy's rollouts ask no supervisor (a planner or a person need not act).
+    from dartil.methods import Behaviour
+    from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
+
+    def never(observations, envs):
+        raise AssertionError("the supervisor was asked")
+
+    envs = [gym.make("CartPole-v1") for _ in range(3)]
+    behaviour = Behaviour(1.0, uniform_noise(envs[0].action_space))
+    request = RolloutRequest(
+        episode_seeds(0, 0, Purpose.BASELINE, 3), behaviour, 50, 2, record=False
+    )
+    assert collect(envs, dartil.supervisors.as_supervisor(never), request).lengths.min() >= 1
+
+
+def test_frames_on_disk_are_a_dataset_s_own_and_views_are_snapshots(
+    tmp_path, make_grid, grid_supervisor, grid_run, monkeypatch
+):
+    """Two runs sharing a data_dir keep their own frames; a view taken before more data
+    comes keeps its rows; a loaded dataset read in place survives a chdir and a save
+    over its own file."""
+    frames = tmp_path / "frames"
+    first = _grid_run(make_grid, grid_supervisor, data_dir=frames)
+    _grid_run(make_grid, grid_supervisor, dartil.BehaviorCloning(), data_dir=frames)
+    np.testing.assert_array_equal(np.asarray(first.data.observations), grid_run.data.observations)
+    view = first.data.observations
+    joined = dartil.Dataset(frames)
+    joined.append_episodes(first.data, iteration=-1)
+    before = joined.observations
+    joined.append_episodes(grid_run.data, iteration=-2)
+    assert np.asarray(before).shape[0] == len(before) == len(first.data) == len(view)
+    path = grid_run.data.save(tmp_path / "grid.data")
+    loaded = dartil.Dataset.load(path, observations="disk")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    first.data.save(path)  # another dataset now has that name
+    np.testing.assert_array_equal(np.asarray(loaded.observations), grid_run.data.observations)

@@ -50,9 +50,12 @@ def test_teleop_end_to_end_with_scripted_keys_and_a_closed_window(tmp_path):
     assert result.returncode == 0, result.stderr
     assert "(the window was closed)" in " ".join(result.stdout.split())
     data = dartil.Dataset.load(out)
-    # One step per scripted entry, then the step on which the window closed (no key held).
+    # One step per scripted entry, then the step on which the window closed, with the
+    # keys still held then ("right": -15 degrees, index 1).
     assert len(data) == len(script) + 1
-    commands = [KEY_MAPS["driving"].command(frozenset(keys)) for keys in script] + [2]
+    commands = [KEY_MAPS["driving"].command(frozenset(keys)) for keys in script]
+    commands.append(commands[-1])
+    assert commands[-1] == 1
     order = np.concatenate(data.episode_rows())
     np.testing.assert_array_equal(data.labels[order], commands)
     deviated = data.actions != data.labels

@@ -71,7 +71,8 @@ def test_cli_trains_on_driving_with_the_planner(tmp_path):
         (["--learner", "svm"], "learner 'svm' is neither a built-in name"),
         (["--learner", "sklearn.tree:DecisionTreeClassifier", "--learner-arg", "max_dpth=2"],
          "bad option in {'max_dpth': 2}"),
-        (["--method-arg", "foo=1"], "--method-arg 'foo': method 'dart' takes"),
+        (["--method-arg", "foo=1"], "--method-arg 'foo': method 'dart' take"),
+        (["--method", "bc", "--method-arg", "law=uniform"], "'bc' take no parameters"),
         (["--plugin", "no_such_plugin"], "--plugin 'no_such_plugin': cannot import it"),
         (["--supervisor", "planner", "--supervisor-arg", "depht=2"], "bad option in {'depht'"),
     ],
@@ -181,3 +182,17 @@ def test_cli_compares_methods_on_any_env_and_plots(tmp_path):
     assert sorted(table["trial"].unique()) == [0, 1]
     assert list(dict.fromkeys(table["method"])) == ["DAgger", "DART(eps0=0.5)"]
     assert (tmp_path / "compare.png").stat().st_size > 1000
+
+
+def test_method_args_win_over_the_flags_and_reach_every_method_that_takes_them(tmp_path):
+    out = tmp_path / "history.csv"
+    assert main(["train", *TINY, "--method-arg", "epsilon0=0.3", "--out", str(out)]) == 0
+    import pandas as pd
+
+    assert pd.read_csv(out)["epsilon"].iloc[0] == 0.3
+    table = tmp_path / "compare.csv"
+    args = ["compare", "--layouts", "1", *TINY, "--methods", "bc,fixed,dart"]
+    assert main([*args, "--method-arg", "law=uniform", "--out", str(table)]) == 0
+    frame = pd.read_csv(table)
+    uniform = frame[frame["method"] != "BC"]
+    np.testing.assert_allclose(uniform["deviation_rate"], uniform["epsilon"] * 4 / 5)

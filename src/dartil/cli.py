@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import contextlib
 import dataclasses
 import sys
 import time
@@ -34,7 +35,7 @@ from dartil.tracking import TrackingConfig
 def _method(args: argparse.Namespace, name: str | None = None) -> Method:
     """``--method`` (or ``name``) with those of ``--epsilon``, ``--beta``,
     ``--estimation-rollouts`` that the method takes (``--epsilon`` is FixedNoise's eps and
-    DART's eps_0), and every ``--method-arg``."""
+    DART's eps_0), then the ``--method-arg`` s it takes (they win over those flags)."""
     name = name or args.method
     epsilon = 0.5 if args.epsilon is None else args.epsilon
     offered = {
@@ -43,15 +44,23 @@ def _method(args: argparse.Namespace, name: str | None = None) -> Method:
         "beta": args.beta,
         "estimation_rollouts": args.estimation_rollouts,
     }
-    takes = {f.name for f in dataclasses.fields(METHODS[name]) if f.init}
+    takes = _parameters(name)
     params = {k: v for k, v in offered.items() if k in takes and v is not None}
-    given = dict(args.method_arg)
-    unknown = sorted(set(given) - takes)
-    if unknown and name == getattr(args, "method", name):
-        raise ValueError(
-            f"--method-arg {unknown[0]!r}: method {name!r} takes {', '.join(sorted(takes))}"
-        )
-    return make_method(name, **params, **{k: v for k, v in given.items() if k in takes})
+    return make_method(name, **{**params, **{k: v for k, v in args.method_arg if k in takes}})
+
+
+def _parameters(name: str) -> set[str]:
+    return {f.name for f in dataclasses.fields(METHODS[name]) if f.init}
+
+
+def _check_method_args(args: argparse.Namespace, names: Sequence[str]) -> None:
+    """Every ``--method-arg`` must be a parameter of at least one of the methods run."""
+    for key, _ in args.method_arg:
+        if not any(key in _parameters(name) for name in names):
+            offered = sorted(set().union(*(_parameters(name) for name in names)))
+            which = f"method {names[0]!r}" if len(names) == 1 else f"methods {', '.join(names)}"
+            takes = f"take {', '.join(offered)}" if offered else "take no parameters"
+            raise ValueError(f"--method-arg {key!r}: {which} {takes}")
 
 
 def _method_names(text: str) -> tuple[str, ...]:
@@ -95,10 +104,12 @@ class _Task:
         return make_learner(args.learner, **dict(self.learner_options))
 
 
-def _env_arg(text: str) -> tuple[str, object]:
+def _key_value(text: str) -> tuple[str, object]:
+    """``KEY=VALUE``, the value read as a Python literal where it is one (argparse names
+    the flag in its error)."""
     key, sep, value = text.partition("=")
     if not sep or not key:
-        raise argparse.ArgumentTypeError(f"--env-arg must be KEY=VALUE, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
     try:
         return key, ast.literal_eval(value)
     except (ValueError, SyntaxError):
@@ -183,7 +194,7 @@ def _add_budget(parser: argparse.ArgumentParser) -> None:
 def _add_options(parser: argparse.ArgumentParser, flag: str, help: str) -> None:
     parser.add_argument(
         flag,
-        type=_env_arg,
+        type=_key_value,
         action="append",
         default=[],
         metavar="KEY=VALUE",
@@ -416,6 +427,7 @@ def _compare(args: argparse.Namespace, console: Console) -> int:
     )
     from dartil.experiments.domains import Setting
 
+    _check_method_args(args, args.methods)
     methods = [_method(args, name) for name in args.methods]
     on_grid = args.env == GRIDWORLD_ID and args.supervisor == "tabular" and not args.env_arg
     units = args.layouts if on_grid else args.trials
@@ -596,11 +608,11 @@ def _train(args: argparse.Namespace, console: Console) -> int:
         raise ValueError(f"--save-data {args.save_data!r} is a directory; give a file name")
     initial = Dataset.load(args.initial_data) if args.initial_data else None
     task = _Task.of(args)
+    _check_method_args(args, [args.method])
     method = _method(args)
     name = f"train/{args.env.replace('/', '-')}/{method.name}"
     config = {"env": args.env, **task.env_kwargs, "seed": args.seed}
-    trackers = _tracking(args).open(name, config)
-    try:
+    with _tracking(args).session(name, config) as callbacks:
         run = train(
             task.make_env,
             task.supervisor,
@@ -613,12 +625,9 @@ def _train(args: argparse.Namespace, console: Console) -> int:
             progress=console.is_terminal,
             backend=_backend(args),
             initial_data=initial,
-            callbacks=trackers,
+            callbacks=callbacks,
             normalization=args.normalization,
         )
-    finally:
-        for tracker in trackers:
-            tracker.close()
     _print_frame(
         console,
         run.history_frame().set_index("iteration"),
@@ -652,13 +661,16 @@ def _teleop(args: argparse.Namespace, console: Console) -> int:
     env_id, options, keys = _TELEOP_ENVS.get(args.env, (args.env, {}, args.keys))
     if keys is None:
         raise ValueError(f"--keys driving|lunar is needed to teleoperate {args.env!r}")
+    if args.keys is not None and args.keys != keys:
+        raise ValueError(f"--keys {args.keys}: {args.env} uses the {keys!r} key map")
     options = {**options, **dict(args.env_arg)}
     try:
         gym.spec(env_id)
     except gym.error.Error as error:
         raise ValueError(f"env {env_id!r}: {error}") from None
     make_env = partial(gym.make, env_id, **options)
-    space = make_env().action_space
+    with contextlib.closing(make_env()) as probe:
+        space = probe.action_space
     discrete = isinstance(space, gym.spaces.Discrete)
     noise = EpsilonGreedy(args.epsilon) if discrete else Gaussian(args.covariance)
     script = None

@@ -14,6 +14,7 @@ resident memory), and the frames of all iterations need not fit in memory at onc
 from __future__ import annotations
 
 import os
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -58,7 +59,7 @@ class FrameFile:
     """
 
     def __init__(self, path: str | os.PathLike, start: int = 0) -> None:
-        self.path = Path(path)
+        self.path = Path(path).resolve()  # a later chdir changes nothing
         with open(self.path, "rb") as handle:
             handle.seek(start)  # an array inside another file (an uncompressed zip member)
             version = np.lib.format.read_magic(handle)
@@ -71,7 +72,9 @@ class FrameFile:
             raise ValueError(f"{self.path} is not a C-ordered array of rows")
         self.shape, self.dtype = tuple(shape), np.dtype(dtype)
         self.row_bytes = int(np.prod(self.shape[1:], dtype=np.int64)) * self.dtype.itemsize
-        self._fd: int | None = None
+        # Opened now, so that the rows read later are this file's even if its name is
+        # given to another file meanwhile (a dataset saved over the one loaded).
+        self._fd: int | None = os.open(self.path, os.O_RDONLY)
 
     def __len__(self) -> int:
         return self.shape[0]
@@ -81,8 +84,6 @@ class FrameFile:
         start, stop = max(0, start), min(len(self), stop)
         out = np.empty((max(stop - start, 0), *self.shape[1:]), dtype=self.dtype)
         flat = out.reshape(-1).view(np.uint8)
-        if self._fd is None:
-            self._fd = os.open(self.path, os.O_RDONLY)
         done, position = 0, self.offset + start * self.row_bytes
         while done < flat.size:  # one call reads at most about 2 GiB
             read = os.preadv(self._fd, [flat[done:]], position + done)
@@ -94,8 +95,6 @@ class FrameFile:
     def __getitem__(self, rows) -> np.ndarray:
         rows = np.atleast_1d(np.asarray(rows, dtype=np.int64))
         out = np.empty((len(rows), *self.shape[1:]), dtype=self.dtype)
-        if self._fd is None:
-            self._fd = os.open(self.path, os.O_RDONLY)
         flat = out.reshape(len(rows), -1).view(np.uint8)
         for i, row in enumerate(rows):
             if not 0 <= row < len(self):
@@ -112,6 +111,10 @@ class FrameFile:
     def __getstate__(self):
         return {**self.__dict__, "_fd": None}  # a descriptor does not travel
 
+    def __setstate__(self, state) -> None:
+        self.__dict__.update(state)
+        self._fd = os.open(self.path, os.O_RDONLY)  # by its absolute path
+
     def __del__(self) -> None:
         if getattr(self, "_fd", None) is not None:
             os.close(self._fd)
@@ -126,7 +129,7 @@ class FrameStore:
     """
 
     def __init__(self, parts: list[np.ndarray]) -> None:
-        self.parts = parts
+        self.parts = list(parts)  # a snapshot: the dataset's later parts are not its
         self.bounds = np.cumsum([0] + [len(part) for part in parts])
 
     def __len__(self) -> int:
@@ -196,6 +199,9 @@ class Dataset:
         self._episode_parts: dict[str, list[np.ndarray]] = {name: [] for name in EPISODE_FIELDS}
         self._info_parts: list[dict[str, np.ndarray]] = []
         self._cache: dict[str, np.ndarray] = {}
+        # Frame files carry this dataset's own token, so that two datasets sharing a
+        # directory (given data and a run's, or two runs) never write over each other.
+        self._token = uuid.uuid4().hex[:12]
         self.directory = None if directory is None else Path(directory)
         if self.directory is not None:
             self.directory.mkdir(parents=True, exist_ok=True)
@@ -294,7 +300,7 @@ class Dataset:
         """Write a batch's observations to the directory; a reader of the file."""
         if isinstance(observations, FrameFile | FrameStore):
             return observations  # already on disk
-        path = self.directory / f"{kind}-{len(self._parts['labels']):05d}.npy"
+        path = self.directory / f"{kind}-{self._token}-{len(self._parts['labels']):05d}.npy"
         partial = path.with_name(f".{path.name}.tmp")
         with open(partial, "wb") as handle:
             np.save(handle, np.ascontiguousarray(observations))
@@ -338,6 +344,14 @@ class Dataset:
     episode_beta = property(lambda self: self._episode("beta"))
     episode_epsilon = property(lambda self: self._episode("epsilon"))
     episode_noise_trace = property(lambda self: self._episode("noise_trace"))
+
+    def frames(self, name: str = "observations") -> FrameStore:
+        """The observations (or ``"final_observations"``) as a :class:`FrameStore` over
+        the parts as added: no concatenated copy (what :meth:`save` streams)."""
+        parts = self._episode_parts[name] if name == "final_observations" else self._parts[name]
+        if not parts:
+            return np.empty(0)
+        return FrameStore(parts)
 
     @property
     def infos(self) -> dict[str, np.ndarray]:

@@ -42,10 +42,17 @@ class DatasetFileError(ValueError):
 
 
 def _members(dataset: Dataset) -> dict[str, object]:
-    members = {f"steps/{name}.npy": getattr(dataset, name) for name in STEP_FIELDS}
+    """Each member's array; the frames as their parts, never joined into a copy."""
+    members = {
+        f"steps/{name}.npy": dataset.frames() if name == "observations" else getattr(dataset, name)
+        for name in STEP_FIELDS
+    }
     members |= {f"infos/{key}.npy": values for key, values in dataset.infos.items()}
     members |= {
-        f"episodes/{name}.npy": getattr(dataset, "episode_" + name) for name in EPISODE_FIELDS
+        f"episodes/{name}.npy": dataset.frames(name)
+        if name == "final_observations"
+        else getattr(dataset, "episode_" + name)
+        for name in EPISODE_FIELDS
     }
     return members
 
@@ -85,20 +92,21 @@ def _write_array(handle, values) -> None:
     }
     np.lib.format.write_array_header_2_0(handle, header)
     for part in values.parts if isinstance(values, FrameStore) else [values]:
-        _copy_rows(handle, part)
+        _copy_rows(handle, part, values.dtype)
 
 
-def _copy_rows(handle, part) -> None:
+def _copy_rows(handle, part, dtype: np.dtype) -> None:
+    """A part's rows in ``dtype`` (the header's), a block at a time from a file."""
     if isinstance(part, FrameStore):
         for inner in part.parts:
-            _copy_rows(handle, inner)
+            _copy_rows(handle, inner, dtype)
         return
     if not isinstance(part, FrameFile):
-        handle.write(np.ascontiguousarray(part).tobytes())
+        handle.write(np.ascontiguousarray(part, dtype=dtype).tobytes())
         return
     rows = max(1, _BLOCK // max(part.row_bytes, 1))
     for start in range(0, len(part), rows):
-        handle.write(part.block(start, start + rows).tobytes())
+        handle.write(part.block(start, start + rows).astype(dtype, copy=False).tobytes())
 
 
 def read_dataset(cls, path: str | os.PathLike, observations: str = "auto") -> Dataset:
@@ -113,8 +121,8 @@ def read_dataset(cls, path: str | os.PathLike, observations: str = "auto") -> Da
                 name: _read_member(archive, path, name, observations)
                 for name in _expected(index, path, archive)
             }
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as error:
-        if isinstance(error, DatasetFileError | FileNotFoundError):
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as error:
+        if isinstance(error, DatasetFileError) or _not_content(error):
             raise
         raise DatasetFileError(
             f"{path} is not a complete dartil dataset file (truncated or damaged?): {error}"
@@ -128,6 +136,12 @@ def read_dataset(cls, path: str | os.PathLike, observations: str = "auto") -> Da
     if len(dataset) != index["steps"] or dataset.n_episodes != index["episodes"]:
         raise DatasetFileError(f"{path}: its arrays do not hold the steps its index counts")
     return dataset
+
+
+def _not_content(error: BaseException) -> bool:
+    """An OSError about reaching the file (missing, a directory, no permission), not
+    about what it holds: it is raised as it is."""
+    return isinstance(error, FileNotFoundError | IsADirectoryError | PermissionError)
 
 
 def _index(archive: zipfile.ZipFile, path: Path) -> dict:

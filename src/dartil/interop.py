@@ -150,8 +150,9 @@ def from_minari(dataset_id: str, directory: str | os.PathLike | None = None) -> 
     or its observations in files under ``directory``).
 
     Labels are the ``label`` info a dartil export wrote, else the actions taken (someone
-    else's demonstrations: what the demonstrator did is what it meant). Episodes come in
-    as iteration 0, purpose TRAIN; the noise levels are NaN where unknown.
+    else's demonstrations: what the demonstrator did is what it meant). Episodes keep the
+    iteration a dartil export recorded (else 0), purpose TRAIN; the noise levels are NaN
+    where unknown.
     """
     minari = _require("minari", "minari")
     source = minari.load_dataset(dataset_id)
@@ -178,12 +179,13 @@ def _from_episode(episode, dataset_id: str):
         values = infos.get(name)
         return np.asarray(values)[:n] if values is not None else default
 
+    iteration = int(info("iteration", np.zeros(1))[0]) if n else 0  # a dartil export's
     steps = {
         "observations": observations[:n],
         "labels": info("label", actions).astype(actions.dtype, copy=False),
         "actions": actions,
         "actors": info("actor", np.full(n, Actor.SUPERVISOR)).astype(np.int8),
-        "iterations": np.zeros(n, dtype=np.int64),
+        "iterations": np.full(n, iteration, dtype=np.int64),
         "episodes": np.zeros(n, dtype=np.int64),  # renumbered when joined
         "steps": np.arange(n, dtype=np.int64),
         "rewards": np.asarray(episode.rewards, dtype=float),
@@ -196,7 +198,7 @@ def _from_episode(episode, dataset_id: str):
 
     episodes = {
         "final_observations": observations[n : n + 1],
-        "iteration": np.zeros(1, dtype=np.int64),
+        "iteration": np.array([iteration], dtype=np.int64),
         "index": np.array([int(episode.id)], dtype=np.int64),
         "purpose": np.array([int(Purpose.TRAIN)], dtype=np.int8),
         "seed": np.array([-1], dtype=np.int64),
@@ -222,7 +224,8 @@ def to_imitation(dataset: Dataset, path: str | os.PathLike, acts: str = "labels"
     learns; ``"actions"`` stores the executed ones. Each step's ``infos`` entry holds the
     other one (``label`` / ``action``), the ``actor``, and the env's kept ``info``
     entries. ``terminal`` is whether the episode's last step terminated (not truncated).
-    The directory is written beside its target and renamed into place.
+    The directory is written beside its target and renamed into place; an existing
+    ``path`` is replaced only if it is an earlier export (else FileExistsError).
     """
     if acts not in ("labels", "actions"):
         raise ValueError(f"acts must be 'labels' or 'actions', got {acts!r}")
@@ -261,17 +264,44 @@ def to_imitation(dataset: Dataset, path: str | os.PathLike, acts: str = "labels"
 
 
 def _save_directory(table, path: Path) -> None:
-    """``table.save_to_disk`` beside ``path``, then renamed into place."""
+    """``table.save_to_disk`` beside ``path``, then renamed into place.
+
+    An existing ``path`` is replaced only if it is an earlier export (a ``datasets``
+    directory and nothing else); anything else is refused, naming it.
+    """
+    if path.exists() and not _is_export(path):
+        raise FileExistsError(
+            f"{path} exists and is not an earlier dataset export; give a new path "
+            "(to_imitation replaces only a directory it wrote)"
+        )
     path.parent.mkdir(parents=True, exist_ok=True)
     partial = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}."))
+    old = None
     try:
         table.save_to_disk(str(partial))
-        if path.exists():
-            shutil.rmtree(path)
+        if path.exists():  # moved aside, not deleted, until the new one is in place
+            old = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.old."))
+            os.replace(path, old / path.name)
         os.replace(partial, path)
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
+        if old is not None and not path.exists():
+            os.replace(old / path.name, path)  # put the earlier export back
         raise
+    finally:
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def _is_export(path: Path) -> bool:
+    """Whether ``path`` is a directory holding a ``datasets`` save and nothing else."""
+    if not path.is_dir():
+        return False
+    names = {entry.name for entry in path.iterdir()}
+    own = {"dataset_info.json", "state.json"}
+    return "state.json" in names and all(
+        name in own or (name.startswith("data-") and name.endswith(".arrow")) for name in names
+    )
 
 
 def _plain(value):

@@ -441,6 +441,17 @@ class Noise(ABC):
     #: What the family's action space is called in error messages.
     space_kind: ClassVar[str]
 
+    @property
+    def ignores_intended(self) -> bool:
+        """Whether every executed action is drawn without regard to the intended one (a
+        uniformly random policy): then a rollout that records nothing and asks no learner
+        need not ask the supervisor either (:func:`dartil.rollout.collect`)."""
+        return False
+
+    def placeholder(self, n: int) -> np.ndarray:
+        """``n`` valid actions standing in for labels nobody asked for."""
+        raise NotImplementedError
+
 
 #: DART's eps updates: the closed form eps = J_hat / T (Alg. 2, Eq. 4), or a search of a
 #: grid of eps for the largest sample estimate of the bound (Eq. 3; the authors' code).
@@ -563,6 +574,13 @@ class EpsilonGreedy(Noise):
         return dataclasses.replace(self, epsilon=epsilon)
 
     action_dtype = property(lambda self: np.dtype(np.int64))
+
+    @property
+    def ignores_intended(self) -> bool:
+        return self.epsilon == 1.0 and self.law == "uniform"
+
+    def placeholder(self, n: int) -> np.ndarray:
+        return np.zeros(n, dtype=np.int64)
 
     @property
     def levels(self) -> dict[str, float]:
@@ -737,6 +755,9 @@ class Gaussian(Noise):
 
     action_dtype = property(lambda self: np.dtype(np.float32))
 
+    def placeholder(self, n: int) -> np.ndarray:
+        return np.tile(self._bounds[0], (n, 1))
+
     @property
     def levels(self) -> dict[str, float]:
         """tr(Sigma), recorded as ``noise_trace`` (0 without noise)."""
@@ -785,6 +806,8 @@ class UniformBox(Gaussian):
     @property
     def label(self) -> str:
         return "uniform"
+
+    ignores_intended = property(lambda self: True)
 
 
 def uniform_noise(space: gym.Space) -> Noise:

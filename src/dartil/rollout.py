@@ -240,7 +240,7 @@ def collect(
     noise = request.behaviour.noise_in(request.action_space)
     reset_seeds = np.array([_reset_seed(seed) for seed in request.seeds], dtype=np.int64)
     first = _reset(envs, reset_seeds, request.episode_ids)
-    _announce(supervisor, envs, request.episode_ids)
+    _announce(supervisor, envs, request.episode_ids, reset_seeds)
     coins, draws = _randomness(request.seeds, request.horizon, noise)
     tally = noise.tally(n_episodes) if request.learner is not None else None
     run = _Lockstep(envs, supervisor, request, noise, tally, _Observer(envs[0]))
@@ -255,18 +255,19 @@ def _reset_seed(seed: np.random.SeedSequence) -> int:
     return int(seed.generate_state(1)[0])
 
 
-def _announce(supervisor, envs: Sequence[gym.Env], names: np.ndarray) -> None:
-    """Tell a supervisor with a ``reset(episode, env)`` hook that each episode starts."""
-    reset = getattr(supervisor, "reset", None)
-    if not callable(reset):
+def _announce(supervisor, envs: Sequence[gym.Env], names: np.ndarray, seeds: np.ndarray):
+    """Tell a supervisor with an ``episode_start(episode, env, seed)`` hook that each
+    episode starts (``seed``: the int its env was reset with)."""
+    hook = getattr(supervisor, "episode_start", None)
+    if not callable(hook):
         return
-    for env, name in zip(envs, names, strict=False):
+    for env, name, seed in zip(envs, names, seeds, strict=False):
         try:
-            reset(int(name), env)
+            hook(int(name), env, int(seed))
         except Exception as error:
             raise RolloutError(
-                f"the supervisor's reset raised {type(error).__name__}: {error} at the start "
-                f"of episode {name}"
+                f"the supervisor's episode_start raised {type(error).__name__}: {error} at "
+                f"the start of episode {name}"
             ) from error
 
 
@@ -368,7 +369,11 @@ class _Lockstep:
         """(labels, executed actions) of the active episodes at step t."""
         names, noise = self.names[active], self.noise
         current, seen = observations
-        asked = _ask("supervisor", self.supervisor.act, seen, envs, names, t)
+        request = self.request
+        if noise.ignores_intended and request.learner is None and not request.record:
+            asked = noise.placeholder(len(active))  # a random policy: nobody's labels needed
+        else:
+            asked = _ask("supervisor", self.supervisor.act, seen, envs, names, t)
         labels = noise.check(asked, len(active), "supervisor", names)
         labels = noise.bounded(labels, "supervisor", names, self.request.clip_supervisor)
         executed = noise.apply(labels, *(d[active, t] for d in draws))
@@ -466,17 +471,14 @@ def _info_arrays(infos: list[dict]) -> dict[str, np.ndarray]:
     """
     if not infos or not infos[0]:
         return {}
+    scalar = bool | int | float | np.bool_ | np.number
     kept = {}
-    for key, first in infos[0].items():
-        if not isinstance(first, bool | int | float | np.bool_ | np.number):
-            continue
-        try:
-            values = [info[key] for info in infos]
-        except KeyError:
-            continue
-        array = np.asarray(values)
-        if array.ndim == 1 and array.dtype.kind in "biuf":
-            kept[key] = array
+    for key in infos[0]:
+        values = [info.get(key) for info in infos]
+        if all(isinstance(value, scalar) for value in values):
+            array = np.asarray(values)
+            if array.dtype.kind in "biuf":  # (a mix of bools and floats becomes floats)
+                kept[key] = array
     return kept
 
 

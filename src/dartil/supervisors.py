@@ -14,12 +14,15 @@ Supervisors may also offer:
 
 * ``expected_return(horizon)``, their exact expected return; the training loop then
   normalises rewards by it instead of by a sampled estimate;
-* ``reset(episode, env)``, called as each episode starts (after its env's reset, before
-  its first ``act``), with the episode's index in its batch and its env. A controller with
-  per-episode state (a filter, an integrator, a plan, a human's session) resets it there.
-  Each active episode of a lockstep batch has its own env, so such a supervisor keys its
-  state by the env (``self.state[id(env)]``) and finds it again in ``act``'s ``envs``. The
-  hook runs wherever the episode runs (serial, each worker process, each Ray actor).
+* ``episode_start(episode, env, seed)``, called as each episode starts (after its env's
+  reset, before its first ``act``), with the episode's index in its batch, its env, and
+  the int the env was reset with. A controller with per-episode state (a filter, an
+  integrator, a plan, a human's session) resets it there, and one with randomness of its
+  own seeds it from ``seed``, so that its history is the same on every backend. Each
+  active episode of a lockstep batch has its own env, so such a supervisor keys its state
+  by the env (``self.state[id(env)]``) and finds it again in ``act``'s ``envs``. The hook
+  runs wherever the episode runs (serial, each worker process, each Ray actor). (Not
+  ``reset``: supervisors often have a ``reset()`` of their own.)
 
 For a structured observation space (a Gymnasium ``Dict`` or ``Tuple``), the learner sees
 each observation flattened (``gymnasium.spaces.flatten``) while the supervisor's
@@ -232,13 +235,16 @@ SupervisorFactory = Callable[..., Any]
 def _tabular(make_env, **options):
     env = make_env()
     try:
-        tabular_model_of(env)
-    except TypeError as error:
-        raise ValueError(
-            f"--supervisor tabular needs an env with an exact model: {error}; give another "
-            "supervisor (a built-in name or an import string package.module:object)"
-        ) from None
-    return TabularSupervisor.from_env(env, **options)
+        try:
+            tabular_model_of(env)
+        except TypeError as error:
+            raise ValueError(
+                f"--supervisor tabular needs an env with an exact model: {error}; give "
+                "another supervisor (a built-in name or an import string package.module:object)"
+            ) from None
+        return TabularSupervisor.from_env(env, **options)
+    finally:
+        env.close()
 
 
 def _import_factory(text: str) -> SupervisorFactory:

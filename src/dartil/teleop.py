@@ -130,18 +130,24 @@ class KeyboardSupervisor:
         self._clock = None
 
     # -- the supervisor protocol ------------------------------------------------------
-    def reset(self, episode: int, env: gym.Env) -> None:
+    def episode_start(self, episode: int, env: gym.Env, seed: int) -> None:
         self.episode = episode
 
     def act(self, observations, envs: Sequence[gym.Env]) -> np.ndarray:
         if len(envs) != 1:
             raise ValueError(
-                f"a human demonstrates one episode at a time; got a batch of {len(envs)}"
+                f"a human demonstrates one episode at a time, got a batch of {len(envs)}: "
+                "use `dartil teleop` (or batches of one episode)"
             )
+        quit = False
         if not self.closed:
             self._show(observations[0], envs[0])
-            self._read_keys()
-        return np.asarray([self.key_map.command(frozenset(self.held))])
+            quit = self._read_keys()
+        # On the step the window closes, the keys still held are the human's last command.
+        command = np.asarray([self.key_map.command(frozenset(self.held))])
+        if quit:
+            self.close()
+        return command
 
     # -- the window -------------------------------------------------------------------
     def _pygame(self):
@@ -177,25 +183,26 @@ class KeyboardSupervisor:
         if self.fps > 0 and self.script is None:
             self._clock.tick(self.fps)
 
-    def _read_keys(self) -> None:
+    def _read_keys(self) -> bool:
+        """Update the held keys from the window's events; whether it was closed."""
         pygame = self._pygame()
         if self.script is not None and not self.watching:
             self._post_script_step(pygame)
         for event in pygame.event.get():
             if event.type == pygame.QUIT:
-                self.close()
-                return
+                return True
             if event.type in (pygame.KEYDOWN, pygame.KEYUP):
                 name = pygame.key.name(event.key)
                 if event.type == pygame.KEYDOWN:
                     self.held.add(name)
                 else:
                     self.held.discard(name)
+        return False
 
     def _post_script_step(self, pygame) -> None:
         """The scripted keys of this step, as key events in pygame's queue."""
-        if not self.script:
-            pygame.event.post(pygame.event.Event(pygame.QUIT))  # the script is over
+        if not self.script:  # the script is over: the window closes, keys still held
+            pygame.event.post(pygame.event.Event(pygame.QUIT))
             return
         wanted = set(self.script.pop(0))
         for name in sorted(self.held - wanted):
@@ -262,11 +269,33 @@ def teleop(
     from dartil.validation import positive_int
 
     positive_int("episodes", episodes)
+    out = Path(out)
+    if out.is_dir():
+        raise IsADirectoryError(f"out {str(out)!r} is a directory; give a file name")
     env = _EndOnClose(make_env(), keyboard)
+    try:
+        horizon, space = horizon_of(env), env.action_space
+        behaviour = Behaviour(1.0, None if noise is None else noise.bind(space))
+        data = _demonstrate(env, keyboard, behaviour, episodes, out, seed)
+        closed = keyboard.closed
+        fitted = rollout_return = None
+        if learner is not None and len(data):
+            fitted = fit_learner(learner, data.observations, data.labels, seed)
+            if show_rollout and not keyboard.closed:
+                rollout_return = _show_learner(env, keyboard, fitted, horizon, space, seed)
+    finally:  # the window and the env, whatever happened
+        keyboard.close()
+        env.close()
+    return TeleopResult(data, out, fitted, rollout_return, closed)
+
+
+def _demonstrate(env, keyboard, behaviour: Behaviour, episodes: int, out: Path, seed: int):
+    """The demonstrations, one episode at a time, each saved to ``out`` as it ends."""
+    from dartil.train import horizon_of
+
     horizon, space = horizon_of(env), env.action_space
-    behaviour = Behaviour(1.0, None if noise is None else noise.bind(space))
     levels = {"beta": 1.0, **behaviour.levels}
-    data, out = Dataset(), Path(out)
+    data = Dataset()
     with _ctrl_c_closes(keyboard):
         for k in range(episodes):
             if keyboard.closed:
@@ -275,15 +304,7 @@ def teleop(
             request = RolloutRequest(seeds, behaviour, horizon, space, episode_ids=np.array([k]))
             data.add(collect([env], keyboard, request), 0, levels, first_episode=k)
             data.save(out)  # after every episode: nothing demonstrated is lost
-    closed = keyboard.closed
-    fitted = rollout_return = None
-    if learner is not None and len(data):
-        fitted = fit_learner(learner, data.observations, data.labels, seed)
-        if show_rollout and not keyboard.closed:
-            rollout_return = _show_learner(env, keyboard, fitted, horizon, space, seed)
-    keyboard.close()
-    env.close()
-    return TeleopResult(data, out, fitted, rollout_return, closed)
+    return data
 
 
 def _show_learner(env, keyboard, fitted, horizon, space, seed) -> float:

@@ -18,9 +18,11 @@ inside the figure runner's worker processes.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -35,6 +37,7 @@ __all__ = [
     "TrackingConfig",
     "WandbTracker",
     "scalars",
+    "tracked",
 ]
 
 
@@ -228,12 +231,36 @@ class TrackingConfig:
         return self.tensorboard is not None or self.wandb
 
     def open(self, name: str, config: dict | None = None) -> list[Tracker]:
-        """The trackers of one run called ``name`` (a relative path, e.g. ``fig1/p0-m00-e003``)."""
+        """The trackers of one run called ``name`` (a relative path, e.g. ``fig1/p0-m00-e003``);
+        the caller closes them (or uses :meth:`session`). If one cannot open, those
+        already open are closed before the error propagates."""
         trackers: list[Tracker] = []
-        if self.tensorboard is not None:
-            trackers.append(TensorBoardTracker(Path(self.tensorboard) / name))
-        if self.wandb:
-            trackers.append(
-                WandbTracker(self.wandb_project, name, config, self.wandb_mode, self.wandb_dir)
-            )
+        try:
+            if self.tensorboard is not None:
+                trackers.append(TensorBoardTracker(Path(self.tensorboard) / name))
+            if self.wandb:
+                trackers.append(
+                    WandbTracker(self.wandb_project, name, config, self.wandb_mode, self.wandb_dir)
+                )
+        except BaseException:
+            for tracker in trackers:
+                tracker.close()
+            raise
         return trackers
+
+    @contextlib.contextmanager
+    def session(self, name: str, config: dict | None = None) -> Iterator[list[Tracker]]:
+        """``with config.session(name) as callbacks: train(..., callbacks=callbacks)``:
+        the run's trackers, all closed when the block ends, however it ends."""
+        with contextlib.ExitStack() as stack:
+            trackers = self.open(name, config)
+            for tracker in trackers:
+                stack.callback(tracker.close)
+            yield trackers
+
+
+def tracked(tracking: TrackingConfig | None, name: str, config: dict | None = None):
+    """:meth:`TrackingConfig.session` of ``tracking``, or no trackers when it is None."""
+    if tracking is None or not tracking.enabled:
+        return contextlib.nullcontext([])
+    return tracking.session(name, config)

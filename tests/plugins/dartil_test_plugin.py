@@ -22,7 +22,7 @@ class Hysteresis:
         self.last = {}
         self.resets = 0
 
-    def reset(self, episode, env):
+    def episode_start(self, episode, env, seed):
         self.last[id(env)] = int(episode) % 2  # depends on the episode: a wrong reset shows
         self.resets += 1
 

@@ -20,7 +20,7 @@ from dartil.backends import BackendConfig
 from dartil.experiments.domains import DOMAINS, Setting
 from dartil.learners import make_learner
 from dartil.methods import DART, BehaviorCloning, DAgger, FixedNoise, Method, Mixture
-from dartil.tracking import TrackingConfig
+from dartil.tracking import TrackingConfig, tracked
 from dartil.train import train
 
 __all__ = [
@@ -75,7 +75,7 @@ def gridworld_comparison(
     Options as :class:`CompareOptions` (or its fields as keywords); runs are tracked as
     ``compare/layout-<seed>/<method>``.
     """
-    options = options or CompareOptions(**option_values)
+    options = _options(options, option_values)
     cells = (
         ({"layout": int(layout)}, DOMAINS["gridworld"].setting(int(layout)), options.seed)
         for layout in layouts
@@ -96,9 +96,15 @@ def comparison(
 
     Runs are tracked as ``compare/<name>/trial-<k>/<method>``.
     """
-    options = options or CompareOptions(**option_values)
+    options = _options(options, option_values)
     cells = (({"trial": k}, setting, options.seed + k) for k in range(trials))
     return _run(cells, methods, options, lambda c: f"{name}/trial-{c['trial']}")
+
+
+def _options(options: CompareOptions | None, values: dict) -> CompareOptions:
+    if options is not None and values:
+        raise TypeError(f"give options= or its fields as keywords, not both: {sorted(values)}")
+    return options or CompareOptions(**values)
 
 
 def _run(cells: Iterable[tuple[dict, Setting, int]], methods, options: CompareOptions, where):
@@ -107,10 +113,8 @@ def _run(cells: Iterable[tuple[dict, Setting, int]], methods, options: CompareOp
     rows = []
     for columns, setting, seed in cells:
         for method in methods:
-            tracking = options.tracking
             name = f"compare/{where(columns)}/{method.name}"
-            trackers = tracking.open(name, {**columns, "seed": seed}) if tracking else []
-            try:
+            with tracked(options.tracking, name, {**columns, "seed": seed}) as callbacks:
                 run = train(
                     setting.make_env,
                     setting.supervisor,
@@ -121,13 +125,11 @@ def _run(cells: Iterable[tuple[dict, Setting, int]], methods, options: CompareOp
                     eval_rollouts=options.eval_rollouts,
                     seed=seed,
                     backend=options.backend or BackendConfig(),
-                    callbacks=trackers,
+                    callbacks=callbacks,
                     normalization=options.normalization,
                 )
-            finally:
-                for tracker in trackers:
-                    tracker.close()
-            rows += [{**columns, "method": method.name, **asdict(r)} for r in run.history]
+            rule = {"normalization": run.normalization}
+            rows += [{**columns, "method": method.name, **rule, **asdict(r)} for r in run.history]
             if options.on_cell is not None:
                 options.on_cell()
     return pd.DataFrame(rows)
@@ -138,7 +140,22 @@ def _sem(values) -> float:
 
 
 def summarise(frame):
-    """The last iteration of each method: mean and standard error over layouts (trials)."""
+    """The last iteration of each method: mean and standard error over layouts (trials).
+
+    A table whose runs normalised their rewards by different rules (``"auto"`` chose the
+    random baseline where a supervisor's return was <= 0) gets a warning: its means mix
+    two scales.
+    """
+    if "normalization" in frame and frame["normalization"].nunique() > 1:
+        import warnings
+
+        counts = frame.groupby("normalization")["method"].size().to_dict()
+        warnings.warn(
+            f"the runs normalised rewards by different rules ({counts} rows): pass "
+            "normalization='supervisor' or 'random' to compare like with like",
+            RuntimeWarning,
+            stacklevel=2,
+        )
     last = frame[frame["iteration"] == frame["iteration"].max()]
     order = list(dict.fromkeys(frame["method"]))
     grouped = last.groupby("method", sort=False)

@@ -45,7 +45,7 @@ from dartil.experiments.specs import FigureSpec, MethodSpec, Panel
 from dartil.files import atomic_write_text
 from dartil.interrupts import terminate_pool, worker_signals
 from dartil.learners import named_learner
-from dartil.tracking import TrackingConfig
+from dartil.tracking import TrackingConfig, tracked
 from dartil.train import Run, train
 from dartil.validation import positive_int
 
@@ -89,42 +89,28 @@ def _run_environment(
         frames = cell_dir.parent / "frames" / name if domain.frames_on_disk else None
         if frames is not None:
             shutil.rmtree(frames, ignore_errors=True)  # left by a killed run
-        trackers = _trackers(tracking, spec, panel, line, environment, name)
+        watched = {"panel": panel.name, "method": line.label, "environment": environment}
         try:
-            run = train(
-                setting.make_env,
-                setting.supervisor,
-                named_learner(panel.learner, **panel.learner_options),
-                line.build(),
-                iterations=panel.iterations,
-                batch_size=line.batch_size or panel.batch_size,
-                eval_rollouts=spec.eval_rollouts,
-                seed=spec.seed + environment,
-                data_dir=frames,
-                backend=backend,
-                callbacks=trackers,
-            )
+            with tracked(tracking, f"{spec.run_name}/{name}", watched) as callbacks:
+                run = train(
+                    setting.make_env,
+                    setting.supervisor,
+                    named_learner(panel.learner, **panel.learner_options),
+                    line.build(),
+                    iterations=panel.iterations,
+                    batch_size=line.batch_size or panel.batch_size,
+                    eval_rollouts=spec.eval_rollouts,
+                    seed=spec.seed + environment,
+                    data_dir=frames,
+                    backend=backend,
+                    callbacks=callbacks,
+                )
         finally:
-            for tracker in trackers:
-                tracker.close()
             if frames is not None:
                 shutil.rmtree(frames, ignore_errors=True)
         rows = _rows(spec, panel, line, environment, run)
         write_cell(cell_dir / f"{name}.csv", pd.DataFrame(rows), digest)
     return len(cells)
-
-
-def _trackers(tracking, spec: FigureSpec, panel: Panel, line: MethodSpec, environment: int, name):
-    """The trackers of one cell's run (none without ``tracking``)."""
-    if tracking is None or not tracking.enabled:
-        return []
-    config = {
-        "figure": spec.run_name,
-        "panel": panel.name,
-        "method": line.label,
-        "environment": environment,
-    }
-    return tracking.open(f"{spec.run_name}/{name}", config)
 
 
 def _rows(spec: FigureSpec, panel: Panel, line: MethodSpec, environment: int, run: Run):
