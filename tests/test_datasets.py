@@ -285,22 +285,9 @@ def test_imitation_layout_column_by_column(tmp_path, grid_run):
 def test_normalising_by_a_random_policy(grid_supervisor, make_grid):
     make = partial(gym.make, "CliffWalking-v1", max_episode_steps=50)
     supervisor = dartil.TabularSupervisor.from_env(make())
-    run = dartil.train(
-        make,
-        supervisor,
-        LinearSVC(),
-        dartil.BehaviorCloning(),
-        iterations=1,
-        batch_size=2,
-        eval_rollouts=4,
-    )
-    assert run.supervisor_return < 0 and run.normalization == "random"
-    assert run.random_return < run.supervisor_return
-    for record in run.history:
-        expected = (record.reward - run.random_return) / (run.supervisor_return - run.random_return)
-        assert record.normalized_reward == pytest.approx(expected)
-    with pytest.warns(RuntimeWarning, match="normalised reward .* is undefined"):
-        paper = dartil.train(
+
+    def cliff(**kwargs):
+        return dartil.train(
             make,
             supervisor,
             LinearSVC(),
@@ -308,8 +295,17 @@ def test_normalising_by_a_random_policy(grid_supervisor, make_grid):
             iterations=1,
             batch_size=2,
             eval_rollouts=4,
-            normalization="supervisor",
+            **kwargs,
         )
+
+    run = cliff()
+    assert run.supervisor_return < 0 and run.normalization == "random"
+    assert run.random_return < run.supervisor_return
+    for record in run.history:
+        expected = (record.reward - run.random_return) / (run.supervisor_return - run.random_return)
+        assert record.normalized_reward == pytest.approx(expected)
+    with pytest.warns(RuntimeWarning, match="normalised reward .* is undefined"):
+        paper = cliff(normalization="supervisor")
     assert np.isnan(paper.history[-1].normalized_reward)
     grid = _grid_run(make_grid, grid_supervisor, dartil.BehaviorCloning())
     assert grid.normalization == "supervisor" and np.isnan(grid.random_return)
