@@ -206,6 +206,39 @@ def test_a_wider_road_moves_the_edges_for_the_env_the_image_and_the_planner():
         DrivingEnv(road_width=3.0)
 
 
+def test_the_authors_point_mass_car_and_steering_noise():
+    env = DrivingEnv(image_size=16, n_cars=0, observation="state", dynamics="point")
+    headings = set()
+    for seed in range(40):
+        env.reset(seed=seed)
+        headings.add(round(float(np.rad2deg(env.cars[0, 2]))))
+    assert headings == {-30, -15, 0, 15, 30}  # their five initial headings
+    env.cars[0] = [0.0, 0.0, 0.0, 10.0, 0.0]
+    env.step(4)  # +30 degrees of steering: the heading turns 15, then the car moves
+    heading = np.deg2rad(15.0)
+    np.testing.assert_allclose(env.cars[0, :3], [np.cos(heading), np.sin(heading), heading])
+    noisy = DrivingEnv(image_size=16, n_cars=0, observation="state", steering_noise=3.0)
+    turns = []
+    for seed in range(200):
+        noisy.reset(seed=seed)
+        noisy.cars[0] = [0.0, 0.0, 0.0, 10.0, 0.0]
+        noisy.step(2)  # straight: no noise
+        assert noisy.cars[0, 2] == 0.0
+        noisy.step(3)
+        turns.append(noisy.cars[0, 2])
+    # The wheel angle is 15 + N(0, 3) degrees: the turn's spread is 3 degrees through
+    # the bicycle's tan; within 5 standard errors of it for 200 draws.
+    from dartil.envs.driving.dynamics import DT, WHEELBASE
+
+    wheel = np.rad2deg(np.arctan(np.array(turns) * WHEELBASE / (10.0 * DT)))
+    assert abs(np.std(wheel) - 3.0) < 5 * 3.0 / np.sqrt(2 * 200)
+    assert abs(np.mean(wheel) - 15.0) < 5 * 3.0 / np.sqrt(200)
+    with pytest.raises(ValueError, match="dynamics must be one of"):
+        DrivingEnv(dynamics="hovercraft")
+    with pytest.raises(ValueError, match="steering_noise must be >= 0"):
+        DrivingEnv(steering_noise=-1.0)
+
+
 def test_planner_is_deterministic_and_uses_privileged_state():
     env = DrivingEnv(image_size=16)
     env.reset(seed=5)
@@ -286,26 +319,30 @@ def test_planner_prediction_of_other_cars_matches_the_dynamics():
         np.testing.assert_allclose(predicted[s], state, atol=1e-9)
 
 
-@pytest.mark.parametrize("seed", [0, 3, 11])
-def test_planner_crash_steps_match_a_brute_force_simulation(seed):
-    """Every searched sequence, simulated step by step with the env's own crash rule."""
+@pytest.mark.parametrize(
+    ("seed", "dynamics"), [(0, "bicycle"), (3, "bicycle"), (11, "bicycle"), (3, "point")]
+)
+def test_planner_crash_steps_match_a_brute_force_simulation(seed, dynamics):
+    """Every searched sequence, simulated step by step with the env's own dynamics and
+    crash rule (the text's bicycle, or the authors' point mass)."""
     import itertools
 
+    from dartil.envs.driving.dynamics import DYNAMICS
     from dartil.envs.driving.scene import STEERING
 
-    env = DrivingEnv(image_size=16, observation="state")
+    env = DrivingEnv(image_size=16, observation="state", dynamics=dynamics)
     env.reset(seed=seed)
     planner = PlannerSupervisor(depth=3, hold=5)
     for _ in range(25):  # drive into traffic first
-        env.step(planner.plan(env.cars))
+        env.step(planner.act(None, [env])[0])
     start = env.cars.copy()
-    _, crash_steps, _ = planner.costs(start)
+    _, crash_steps, _ = planner.costs(start, dynamics=dynamics)
     for index, sequence in enumerate(itertools.product(range(5), repeat=3)):
         cars, expected = start.copy(), 15
         for step, action in enumerate(np.repeat(sequence, 5)):
             steering = np.zeros(len(cars))
             steering[0] = STEERING[action]
-            cars = bicycle_step(cars, steering)
+            cars = DYNAMICS[dynamics](cars, steering)
             if crashed(cars)[0]:
                 expected = step
                 break

@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from dartil.envs.driving.dynamics import DT, V, X, bicycle_step
+from dartil.envs.driving.dynamics import DT, DYNAMICS, V, X
 from dartil.envs.driving.render import GRAY, RGB, Renderer
 from dartil.envs.driving.scene import (
     CAR_WIDTH,
@@ -52,6 +52,13 @@ class DrivingEnv(gym.Env):
         road_width: metres (12: three 4 m lanes, six car widths). The authors' simulator's
             road was eight car widths wide (16 m here; README, "The authors' driving
             simulator against the text").
+        dynamics: ``"bicycle"`` (the text) or ``"point"`` (the authors' point-mass car:
+            the heading turns by half the steering angle a step, and the initial heading
+            is one of -30, -15, 0, 15, 30 degrees; :mod:`dartil.envs.driving.dynamics`).
+        steering_noise: the standard deviation, in degrees, of Gaussian noise added to
+            the ego car's steering angle whenever it is not 0, from the env's own
+            generator; the planner does not plan for it. The authors' simulator: 1.5
+            degrees on the heading's turn, ``steering_noise=3.0`` with ``"point"``.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -65,6 +72,8 @@ class DrivingEnv(gym.Env):
         horizon: int = 100,
         render_mode: str | None = None,
         road_width: float = ROAD_WIDTH,
+        dynamics: str = "bicycle",
+        steering_noise: float = 0.0,
     ) -> None:
         if observation not in ("image", "state"):
             raise ValueError(f"observation must be 'image' or 'state', got {observation!r}")
@@ -81,6 +90,11 @@ class DrivingEnv(gym.Env):
                 f"got {road_width!r}"
             )
         self.road_width = float(road_width)
+        if dynamics not in DYNAMICS:
+            raise ValueError(f"dynamics must be one of {sorted(DYNAMICS)}, got {dynamics!r}")
+        if not (np.isfinite(steering_noise) and steering_noise >= 0):
+            raise ValueError(f"steering_noise must be >= 0 degrees, got {steering_noise!r}")
+        self.dynamics, self.steering_noise = dynamics, float(steering_noise)
         self.renderer = Renderer(image_size, pixels_per_meter, self.road_width)
         self.observation_mode = observation
         self.n_cars = int(n_cars)
@@ -116,7 +130,10 @@ class DrivingEnv(gym.Env):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
-        heading = self.np_random.uniform(-_MAX_HEADING, _MAX_HEADING)
+        if self.dynamics == "point":  # the authors': one of five headings
+            heading = float(np.deg2rad(self.np_random.choice([-30.0, -15.0, 0.0, 15.0, 30.0])))
+        else:
+            heading = self.np_random.uniform(-_MAX_HEADING, _MAX_HEADING)
         self.cars = place_cars(self.np_random, self.n_cars, heading, road_width=self.road_width)
         self.t = 0
         self.distance = 0.0
@@ -127,7 +144,9 @@ class DrivingEnv(gym.Env):
             raise ValueError(f"action must be an integer in [0, {len(STEERING)}), got {action!r}")
         steering = np.zeros(len(self.cars))
         steering[0] = STEERING[int(action)]
-        self.cars = bicycle_step(self.cars, steering)
+        if self.steering_noise and steering[0] != 0:
+            steering[0] += np.deg2rad(self.steering_noise) * self.np_random.standard_normal()
+        self.cars = DYNAMICS[self.dynamics](self.cars, steering)
         self.distance += float(self.cars[0, V]) * DT
         self.t += 1
         crash, reason = crashed(self.cars, self.road_width)

@@ -32,7 +32,7 @@ from functools import lru_cache
 import gymnasium as gym
 import numpy as np
 
-from dartil.envs.driving.dynamics import DT, RHO, WHEELBASE, A, V, X, Y
+from dartil.envs.driving.dynamics import DT, RHO, A, V, X, Y, yaw
 from dartil.envs.driving.geometry import rectangle_corners, rectangles_overlap
 from dartil.envs.driving.scene import (
     CAR_LENGTH,
@@ -49,7 +49,7 @@ _REACH = float(np.hypot(CAR_LENGTH, CAR_WIDTH))  # centres further apart cannot 
 
 
 @lru_cache(maxsize=32)
-def _relative_trajectories(depth: int, hold: int, speed: float):
+def _relative_trajectories(depth: int, hold: int, speed: float, dynamics: str = "bicycle"):
     """Per sequence: first action, steering, and poses relative to a car at the origin.
 
     Also the poses that are distinct: sequences sharing their first k actions share
@@ -60,11 +60,12 @@ def _relative_trajectories(depth: int, hold: int, speed: float):
     n_actions = len(STEERING)
     sequences = np.array(list(itertools.product(range(n_actions), repeat=depth)))
     steering = STEERING[np.repeat(sequences, hold, axis=1)]  # (N, S)
-    yaw = speed / WHEELBASE * np.tan(steering) * DT
-    heading_after = np.cumsum(yaw, axis=1)
-    heading_before = heading_after - yaw  # the Euler step moves along the old heading
-    x = np.cumsum(speed * DT * np.cos(heading_before), axis=1)
-    y = np.cumsum(speed * DT * np.sin(heading_before), axis=1)
+    turn = yaw(dynamics, speed, steering)
+    heading_after = np.cumsum(turn, axis=1)
+    # The bicycle's Euler step moves along the old heading, the point mass the new one.
+    moving = heading_after if dynamics == "point" else heading_after - turn
+    x = np.cumsum(speed * DT * np.cos(moving), axis=1)
+    y = np.cumsum(speed * DT * np.sin(moving), axis=1)
     n, steps = steering.shape
     # Sequence n's pose at step s equals that of the first sequence with its prefix.
     group = n_actions ** (depth - 1 - np.arange(steps) // hold)  # (S,)
@@ -90,8 +91,10 @@ def _straight_ahead(cars: np.ndarray, steps: int) -> np.ndarray:
     return predicted
 
 
-def _road_width(env: gym.Env) -> float:
-    return float(getattr(env.unwrapped, "road_width", ROAD_WIDTH))
+def _road(env: gym.Env) -> tuple[float, str]:
+    """The env's road width and car model (the text's for an env without them)."""
+    inner = env.unwrapped
+    return float(getattr(inner, "road_width", ROAD_WIDTH)), getattr(inner, "dynamics", "bicycle")
 
 
 class PlannerSupervisor:
@@ -131,12 +134,12 @@ class PlannerSupervisor:
 
     def act(self, observations: np.ndarray, envs: Sequence[gym.Env]) -> np.ndarray:
         return np.array(
-            [self.plan(env.unwrapped.cars, _road_width(env)) for env in envs],
+            [self.plan(env.unwrapped.cars, *_road(env)) for env in envs],
             dtype=np.int64,
         )
 
     def costs(
-        self, cars: np.ndarray, road_width: float = ROAD_WIDTH
+        self, cars: np.ndarray, road_width: float = ROAD_WIDTH, dynamics: str = "bicycle"
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(first action, crash step, cost) of every searched sequence from ``cars``.
 
@@ -145,7 +148,7 @@ class PlannerSupervisor:
         """
         ego, others = cars[0], cars[1:]
         first, steering, rel_x, rel_y, rel_heading, representatives, gather = (
-            _relative_trajectories(self.depth, self.hold, float(ego[V]))
+            _relative_trajectories(self.depth, self.hold, float(ego[V]), dynamics)
         )
         steps = steering.shape[1]
         cos, sin = np.cos(ego[RHO]), np.sin(ego[RHO])
@@ -189,9 +192,9 @@ class PlannerSupervisor:
         """The authors' planner: their cost, one-step actions searched to depth 5."""
         return cls(depth=5, hold=1, cost="authors")
 
-    def plan(self, cars: np.ndarray, road_width: float = ROAD_WIDTH) -> int:
+    def plan(self, cars: np.ndarray, road_width: float = ROAD_WIDTH, dynamics="bicycle") -> int:
         """The action to take now: the first of the cheapest sequence."""
-        first, _, cost = self.costs(np.asarray(cars, dtype=float), road_width)
+        first, _, cost = self.costs(np.asarray(cars, dtype=float), road_width, dynamics)
         return int(first[np.argmin(cost)])
 
     def __repr__(self) -> str:
