@@ -24,9 +24,10 @@ lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/ruff format --check src tests benchmarks
 
-# The whole suite, slow tests included.
+# The whole suite, slow tests included, in two processes (pytest-xdist; a file's tests
+# stay together in one, so its module fixtures and order hold).
 test: lint
-	$(BIN)/python -m pytest -m "slow or not slow" -q
+	$(BIN)/python -m pytest -m "slow or not slow" -q -n 2 --dist loadfile
 
 # The default, fast selection (slow tests excluded).
 test-fast: $(STAMP)
