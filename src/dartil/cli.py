@@ -426,7 +426,9 @@ def _compare(args: argparse.Namespace, console: Console) -> int:
         summarise,
     )
     from dartil.experiments.domains import Setting
+    from dartil.plugins import load_plugins
 
+    load_plugins(args.plugin)  # (again in _Task.of off the Grid World: imports are once)
     _check_method_args(args, args.methods)
     methods = [_method(args, name) for name in args.methods]
     on_grid = args.env == GRIDWORLD_ID and args.supervisor == "tabular" and not args.env_arg
