@@ -81,6 +81,11 @@ def test_tensorboard_and_csv_trackers_write_every_iteration(tmp_path, make_grid,
         np.testing.assert_allclose(values, want, rtol=1e-6)  # stored as float32
     with open(tmp_path / "log.csv") as handle:
         rows = list(csv.DictReader(handle))
+    earlier = tmp_path / "earlier.csv"
+    earlier.write_text("kept\n")
+    with CSVTracker(earlier):  # nothing logged: the earlier file stays
+        pass
+    assert earlier.read_text() == "kept\n"
     assert [int(r["iteration"]) for r in rows] == [0, 1, 2]
     assert [float(r["reward"]) for r in rows] == [r.reward for r in run.history]
 

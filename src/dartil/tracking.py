@@ -113,17 +113,22 @@ class Tracker:
 
 
 class CSVTracker(Tracker):
-    """One CSV row per iteration (``iteration`` and every scalar), flushed at each row."""
+    """One CSV row per iteration (``iteration`` and every scalar), flushed at each row.
+
+    The file is made (or replaced) at the first row, not before: a run that fails before
+    its first iteration leaves an earlier file as it was.
+    """
 
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "w", newline="")  # noqa: SIM115 (closed by close())
+        self._file = None
         self._writer: csv.DictWriter | None = None
 
     def log(self, step: int, values: dict[str, float]) -> None:
         row = {"iteration": step, **values}
         if self._writer is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = open(self.path, "w", newline="")  # noqa: SIM115 (closed by close())
             fields = ["iteration", *SCALARS, *(k for k in values if k not in SCALARS)]
             self._writer = csv.DictWriter(self._file, fieldnames=fields, restval="")
             self._writer.writeheader()
@@ -131,7 +136,8 @@ class CSVTracker(Tracker):
         self._file.flush()
 
     def close(self) -> None:
-        self._file.close()
+        if self._file is not None:
+            self._file.close()
 
 
 class TensorBoardTracker(Tracker):
