@@ -286,3 +286,19 @@ def test_a_plain_script_and_python_c_run_on_processes(tmp_path):
         result = subprocess.run(command, capture_output=True, text=True, timeout=300, cwd=tmp_path)
         assert result.returncode == 0, result.stderr
         assert result.stdout.count("same on processes and serial") == 1  # ran once, not per worker
+
+
+def test_a_worker_ends_when_its_driver_is_gone():
+    """The watchdog of worker_signals(driver): a forkserver's worker, whose parent is not
+    the driver, still ends once the driver has died (a zombie counts as dead)."""
+    driver = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(1)"])
+    code = (
+        "import time\nfrom dartil.interrupts import worker_signals\n"
+        f"worker_signals({driver.pid})\ntime.sleep(60)\n"
+    )
+    worker = subprocess.Popen([sys.executable, "-c", code])
+    try:
+        assert worker.wait(timeout=30) == 128 + signal.SIGTERM
+    finally:
+        worker.kill()
+        driver.wait()

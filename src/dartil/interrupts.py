@@ -17,6 +17,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 
@@ -58,10 +59,19 @@ def stop_on_signals() -> Iterator[None]:
             signal.signal(signum, old)
 
 
-def worker_signals() -> None:
+def worker_signals(driver: int | None = None) -> None:
     """In a worker process: ignore SIGINT; SIGTERM raises :class:`Interrupted`; and, on
     Linux, a SIGTERM when the parent dies (``PR_SET_PDEATHSIG``), so that no worker
-    outlives the run that started it, whatever killed that run."""
+    outlives the run that started it, whatever killed that run.
+
+    A forkserver's worker has the forkserver as its parent, not the ``driver`` process
+    that made the pool; and a worker the driver's death caught mid-start would wait for
+    tasks forever (it holds the write end of its own task pipe), keeping the forkserver
+    alive too. So, given the ``driver``'s pid, a watchdog thread ends the worker within
+    half a second of the driver's death.
+    """
+    if driver is not None:
+        threading.Thread(target=_watch, args=(driver,), daemon=True, name="dartil-watchdog").start()
 
     def handler(signum, frame):
         signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a second one ends it outright
@@ -80,6 +90,27 @@ def worker_signals() -> None:
 
 
 _PR_SET_PDEATHSIG = 1
+
+
+def _running(pid: int) -> bool:
+    """Whether ``pid`` is a live process (a zombie is not)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            return stat.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return True  # no /proc: kill(0) said it exists
+
+
+def _watch(driver: int, period: float = 0.5) -> None:
+    while _running(driver):
+        time.sleep(period)
+    os._exit(128 + signal.SIGTERM)  # the driver is gone: so is its work
 
 
 def terminate_pool(pool, timeout: float = 5.0) -> None:

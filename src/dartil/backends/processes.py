@@ -28,9 +28,9 @@ _PROCESS_WORKER: Worker | None = None
 _PROCESS_START_ERROR: BaseException | None = None
 
 
-def _process_init(payload: bytes) -> None:
+def _process_init(payload: bytes, driver: int | None = None) -> None:
     global _PROCESS_WORKER, _PROCESS_START_ERROR
-    worker_signals()
+    worker_signals(driver)
     try:
         # Unpickled here, not by the pool, so that a failure is reported, not fatal.
         _PROCESS_WORKER = Worker(*pickle.loads(payload))
@@ -141,7 +141,7 @@ class ProcessBackend(Backend):
             # running can deadlock. The forkserver forks from a clean interpreter.
             mp_context=multiprocessing.get_context("forkserver"),
             initializer=_process_init,
-            initargs=(self._payload,),
+            initargs=(self._payload, os.getpid()),
         )
 
     def worker_pids(self) -> list[int]:

@@ -240,7 +240,12 @@ def _execute(spec, todo, cell_dir, backend, jobs: int, progress: _Progress, trac
         return
     # forkserver: a fork of a process that has run PyTorch can deadlock in the child.
     context = multiprocessing.get_context("forkserver")
-    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=worker_signals)
+    pool = ProcessPoolExecutor(
+        max_workers=jobs,
+        mp_context=context,
+        initializer=worker_signals,
+        initargs=(os.getpid(),),  # each job's watchdog ends it if this process dies
+    )
     try:
         futures = [
             pool.submit(
