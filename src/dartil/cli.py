@@ -73,6 +73,15 @@ def _method_names(text: str) -> tuple[str, ...]:
     return names
 
 
+def _env_maker(env_id: str, env_kwargs: dict, flag: str = "--env"):
+    """A picklable maker of the Gymnasium env ``env_id``, or a ValueError naming it."""
+    try:
+        gym.spec(env_id)
+    except gym.error.Error as error:
+        raise ValueError(f"{flag} {env_id!r}: {error}") from None
+    return partial(gym.make, env_id, **env_kwargs)
+
+
 @dataclasses.dataclass(frozen=True)
 class _Task:
     """What ``--env``, ``--supervisor`` and ``--learner`` name, made once."""
@@ -90,11 +99,7 @@ class _Task:
 
         load_plugins(args.plugin)
         env_kwargs = dict(args.env_arg)
-        try:
-            gym.spec(args.env)
-        except gym.error.Error as error:
-            raise ValueError(f"--env {args.env!r}: {error}") from None
-        make_env = partial(gym.make, args.env, **env_kwargs)
+        make_env = _env_maker(args.env, env_kwargs)
         supervisor = make_supervisor(args.supervisor, make_env, **dict(args.supervisor_arg))
         learner_options = tuple(args.learner_arg)
         make_learner(args.learner, **dict(learner_options))  # a bad one fails now, by name
@@ -665,12 +670,7 @@ def _teleop(args: argparse.Namespace, console: Console) -> int:
         raise ValueError(f"--keys driving|lunar is needed to teleoperate {args.env!r}")
     if args.keys is not None and args.keys != keys:
         raise ValueError(f"--keys {args.keys}: {args.env} uses the {keys!r} key map")
-    options = {**options, **dict(args.env_arg)}
-    try:
-        gym.spec(env_id)
-    except gym.error.Error as error:
-        raise ValueError(f"env {env_id!r}: {error}") from None
-    make_env = partial(gym.make, env_id, **options)
+    make_env = _env_maker(env_id, {**options, **dict(args.env_arg)}, "env")
     with contextlib.closing(make_env()) as probe:
         space = probe.action_space
     discrete = isinstance(space, gym.spaces.Discrete)

@@ -448,9 +448,9 @@ class Noise(ABC):
         need not ask the supervisor either (:func:`dartil.rollout.collect`)."""
         return False
 
+    @abstractmethod
     def placeholder(self, n: int) -> np.ndarray:
         """``n`` valid actions standing in for labels nobody asked for."""
-        raise NotImplementedError
 
 
 #: DART's eps updates: the closed form eps = J_hat / T (Alg. 2, Eq. 4), or a search of a

@@ -284,13 +284,18 @@ class _Observer:
         structured = isinstance(space, gym.spaces.Dict | gym.spaces.Tuple)
         self.space = space if structured else None
 
-    def stack(self, observations: list) -> tuple[np.ndarray, Any]:
+    def flat(self, observation) -> np.ndarray:
+        """One observation as the learner sees it."""
         if self.space is None:
-            stacked = np.stack([np.asarray(o) for o in observations])
-            return stacked, stacked
+            return np.asarray(observation)
+        return gym.spaces.flatten(self.space, observation)
+
+    def stack(self, observations: list) -> tuple[np.ndarray, Any]:
+        flat = np.stack([self.flat(o) for o in observations])
+        if self.space is None:
+            return flat, flat
         from gymnasium.vector.utils import concatenate, create_empty_array
 
-        flat = np.stack([gym.spaces.flatten(self.space, o) for o in observations])
         empty = create_empty_array(self.space, n=len(observations))
         return flat, concatenate(self.space, observations, empty)
 
@@ -418,7 +423,7 @@ class _Lockstep:
                 next_observations.append(obs)
                 still_active.append(i)
             elif record:
-                self.finals[i] = self.observer.stack([obs])[0][0]
+                self.finals[i] = self.observer.flat(obs)
         self.returns[active] += rewards
         self.lengths[active] += 1
         if t == self.request.horizon - 1:  # dartil's horizon cuts what is still running

@@ -276,7 +276,7 @@ def teleop(
     try:
         horizon, space = horizon_of(env), env.action_space
         behaviour = Behaviour(1.0, None if noise is None else noise.bind(space))
-        data = _demonstrate(env, keyboard, behaviour, episodes, out, seed)
+        data = _demonstrate(env, keyboard, behaviour, horizon, episodes, out, seed)
         closed = keyboard.closed
         fitted = rollout_return = None
         if learner is not None and len(data):
@@ -289,11 +289,9 @@ def teleop(
     return TeleopResult(data, out, fitted, rollout_return, closed)
 
 
-def _demonstrate(env, keyboard, behaviour: Behaviour, episodes: int, out: Path, seed: int):
+def _demonstrate(env, keyboard, behaviour: Behaviour, horizon: int, episodes, out, seed):
     """The demonstrations, one episode at a time, each saved to ``out`` as it ends."""
-    from dartil.train import horizon_of
-
-    horizon, space = horizon_of(env), env.action_space
+    space = env.action_space
     levels = {"beta": 1.0, **behaviour.levels}
     data = Dataset()
     with _ctrl_c_closes(keyboard):

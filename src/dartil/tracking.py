@@ -22,6 +22,7 @@ import contextlib
 import csv
 import math
 import os
+from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -93,15 +94,17 @@ def scalars(record: Any, times: IterationTimes) -> dict[str, float]:
     return values
 
 
-class Tracker:
+class Tracker(ABC):
     """A callback that writes somewhere and must be closed (also a context manager)."""
 
     def __call__(self, record: Any, times: IterationTimes) -> None:
         self.log(int(record.iteration), scalars(record, times))
 
+    @abstractmethod
     def log(self, step: int, values: dict[str, float]) -> None:
-        raise NotImplementedError
+        """Write one iteration's ``values`` at ``step`` (the iteration n)."""
 
+    @abstractmethod
     def close(self) -> None:
         """Flush and release the file or run."""
 
