@@ -135,3 +135,32 @@ def test_evaluate_policy_on_a_hand_example():
     )
     # E[return over 3 steps] = 1 + 0.5 + 0.25
     assert evaluate_policy(model, np.zeros(1, dtype=int), 3) == pytest.approx(1.75)
+
+
+@pytest.mark.parametrize(
+    ("grid", "layouts"),
+    [({"size": 30}, 10), ({"size": 15, "layout": "authors", "slip": "authors"}, 40)],
+    ids=["paper-30x30", "authors-15x15"],
+)
+def test_policy_iteration_gives_value_iterations_policy_on_50_layouts(grid, layouts):
+    from dartil.mdp import greedy_policy, policy_iteration
+
+    for layout in range(layouts):
+        model = dartil.GridWorld(layout_seed=layout, **grid).tabular_model()
+        values, q_values = value_iteration(model, gamma=0.99, tolerance=1e-10)
+        exact_values, exact_q = policy_iteration(model, gamma=0.99)
+        np.testing.assert_allclose(exact_values, values, atol=1e-7)
+        np.testing.assert_array_equal(greedy_policy(exact_q), greedy_policy(q_values))
+    # The supervisor solves exactly unless it is given a tolerance.
+    supervisor = dartil.TabularSupervisor(model)
+    np.testing.assert_array_equal(supervisor.values, exact_values)
+    iterated = dartil.TabularSupervisor(model, tolerance=1e-10)
+    np.testing.assert_array_equal(iterated.values, values)
+
+
+def test_policy_iteration_refuses_an_undiscounted_problem():
+    from dartil.mdp import policy_iteration
+
+    model = dartil.GridWorld(size=3).tabular_model()
+    with pytest.raises(ValueError, match="gamma must be in"):
+        policy_iteration(model, gamma=1.0)

@@ -13,6 +13,7 @@ release what they hold.
 from __future__ import annotations
 
 import ctypes
+import multiprocessing
 import os
 import signal
 import sys
@@ -21,7 +22,33 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 
-__all__ = ["Interrupted", "exit_now", "stop_on_signals", "terminate_pool", "worker_signals"]
+__all__ = [
+    "FORKSERVER_PRELOAD",
+    "Interrupted",
+    "exit_now",
+    "forkserver",
+    "stop_on_signals",
+    "terminate_pool",
+    "worker_signals",
+]
+
+#: What the forkserver imports once, before it forks any worker: every worker of the
+#: figure runner's job pool and of the processes backend then starts with dartil and
+#: scikit-learn loaded (milliseconds), not with its own import (about 1.5 s each here).
+#: The driver's ``__main__`` is not among them (see ``processes._main_not_imported``).
+FORKSERVER_PRELOAD = ("dartil.experiments.runner", "dartil.backends.processes", "sklearn.svm")
+
+
+def forkserver():
+    """multiprocessing's forkserver context, preloading :data:`FORKSERVER_PRELOAD`.
+
+    dartil's pools use the forkserver, not fork: a forked child of a process whose
+    PyTorch (OpenMP) threads are running can deadlock. The forkserver is one clean
+    process per driver, started at the first pool; its preload applies from then on.
+    """
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(list(FORKSERVER_PRELOAD))
+    return context
 
 
 class Interrupted(BaseException):

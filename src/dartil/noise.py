@@ -534,6 +534,13 @@ class EpsilonGreedy(Noise):
 
     def check(self, actions, n_active, who, episodes):
         array = np.asarray(actions)
+        # The common case in one comparison (negatives wrap to large unsigned values).
+        if (
+            array.dtype == np.int64
+            and array.shape == (n_active,)
+            and not (array.view(np.uint64) >= self.n_actions).any()
+        ):
+            return array
         if array.shape != (n_active,) and array.size == n_active:
             array = array.reshape(-1)
         if array.shape != (n_active,):

@@ -22,8 +22,8 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import sklearn
 
+from dartil.envs.lockstep import StepError, batch_stepper
 from dartil.learners import as_features
 from dartil.methods import Behaviour
 from dartil.noise import Noise, choose_supervisor, noise_free
@@ -47,6 +47,9 @@ class Actor(enum.IntEnum):
 
     SUPERVISOR = 0
     LEARNER = 1
+
+
+_SUPERVISOR, _LEARNER = int(Actor.SUPERVISOR), int(Actor.LEARNER)  # plain ints: fast in np.where
 
 
 class Purpose(enum.IntEnum):
@@ -245,7 +248,15 @@ def collect(
     tally = noise.tally(n_episodes) if request.learner is not None else None
     run = _Lockstep(envs, supervisor, request, noise, tally, _Observer(envs[0]))
     run.reset_seeds = reset_seeds
-    run.roll(first, coins, draws)
+    try:
+        # Simulator observations need no finiteness scan (a third of a small predict).
+        import sklearn  # (here: `import dartil` stays quick without it)
+
+        with sklearn.config_context(assume_finite=True):
+            run.roll(first, coins, draws)
+    finally:
+        if run.stepper is not None:
+            run.stepper.close()
     losses = {"losses": np.full(n_episodes, np.nan), "error_outer": None}
     return run.batch(**(tally.fields() if tally is not None else losses))
 
@@ -290,7 +301,9 @@ class _Observer:
             return np.asarray(observation)
         return gym.spaces.flatten(self.space, observation)
 
-    def stack(self, observations: list) -> tuple[np.ndarray, Any]:
+    def stack(self, observations: list | np.ndarray) -> tuple[np.ndarray, Any]:
+        if isinstance(observations, np.ndarray):  # a batch step's, already stacked
+            return observations, observations
         flat = np.stack([self.flat(o) for o in observations])
         if self.space is None:
             return flat, flat
@@ -343,13 +356,18 @@ class _Lockstep:
         self.reset_seeds: np.ndarray | None = None
         self.log: dict[str, list[np.ndarray]] = {name: [] for name in _STEP_FIELDS}
         self.infos: list[dict] = []  # the recorded steps' infos, in log order
+        self.info_blocks: list[dict[str, np.ndarray]] = []  # or, from a batch step, arrays
+        # The env's own batch step where it has one (dartil.envs.lockstep), else None.
+        self.stepper = batch_stepper(envs[:n]) if observer.space is None else None
         self.finals: list[Any] = [None] * n  # each episode's last observation, when recorded
 
     def roll(self, first: list, coins: np.ndarray, draws: list[np.ndarray]) -> None:
         active = np.arange(self.request.n_episodes)
         current, seen = self.observer.stack(first)  # the learner's, the supervisor's
+        envs, envs_of = [], None
         for t in range(self.request.horizon):
-            envs = [self.envs[i] for i in active]
+            if active is not envs_of:  # the same episodes run on: the same envs
+                envs, envs_of = [self.envs[i] for i in active], active
             supervisor_acts = choose_supervisor(self.request.behaviour.beta, coins[active, t])
             labels, executed = self._act(t, (current, seen), envs, active, supervisor_acts, draws)
             if self.request.record:
@@ -357,7 +375,7 @@ class _Lockstep:
             for name, values in (
                 ("labels", labels),
                 ("actions", executed),
-                ("actors", np.where(supervisor_acts, Actor.SUPERVISOR, Actor.LEARNER)),
+                ("actors", np.where(supervisor_acts, _SUPERVISOR, _LEARNER)),
                 ("episodes", active),
                 ("steps", np.full(len(active), t)),
             ):
@@ -385,16 +403,9 @@ class _Lockstep:
         if self.request.learner is None:
             return labels, executed
         learner = self.request.learner
-        # Simulator observations need no finiteness scan (a third of a small predict).
-        with sklearn.config_context(assume_finite=True):
-            raw = _ask(
-                "learner",
-                lambda obs, _envs: learner.predict(as_features(obs)),
-                current,
-                envs,
-                names,
-                t,
-            )
+        raw = _ask(
+            "learner", lambda obs, _envs: learner.predict(as_features(obs)), current, envs, names, t
+        )
         # J compares the actions as executed: the learner's clipped to the bounds too.
         predicted = noise.executable(noise.check(raw, len(active), "learner", names))
         self.tally.add(active, predicted, labels)
@@ -403,6 +414,43 @@ class _Lockstep:
 
     def _step(self, t, envs, active, executed):
         """Step every active env; the episodes still running and their observations."""
+        if self.stepper is not None:
+            done = self._batch_step(t, active, executed)
+        else:
+            done = self._step_each(t, envs, active, executed)
+        rewards, flags, following, still_active = done
+        self.returns[active] += rewards
+        self.lengths[active] += 1
+        if t == self.request.horizon - 1:  # dartil's horizon cuts what is still running
+            flags[1] |= ~flags[0]
+        self.log["rewards"].append(rewards)
+        self.log["terminated"].append(flags[0])
+        self.log["truncated"].append(flags[1])
+        return still_active, following
+
+    def _batch_step(self, t, active, executed):
+        try:
+            result = self.stepper.step(active, executed)
+        except StepError as error:
+            cause = error.error
+            raise RolloutError(
+                f"the env raised {type(cause).__name__}: {cause} at step {t} of episode "
+                f"{self.names[active[error.row]]}"
+            ) from cause
+        flags = np.empty((2, len(active)), dtype=bool)
+        flags[0], flags[1] = result.terminated, result.truncated
+        if self.request.record:
+            self.info_blocks.append(result.infos)
+        ended = flags[0] | flags[1]
+        if not ended.any():
+            return result.rewards, flags, result.observations, active
+        if self.request.record:
+            for i, obs in zip(active[ended], result.observations[ended], strict=True):
+                self.finals[i] = obs
+        running = ~ended
+        return result.rewards, flags, result.observations[running], active[running]
+
+    def _step_each(self, t, envs, active, executed):
         next_observations, still_active = [], []
         rewards = np.empty(len(active))
         flags = np.zeros((2, len(active)), dtype=bool)  # terminated, truncated
@@ -424,14 +472,7 @@ class _Lockstep:
                 still_active.append(i)
             elif record:
                 self.finals[i] = self.observer.flat(obs)
-        self.returns[active] += rewards
-        self.lengths[active] += 1
-        if t == self.request.horizon - 1:  # dartil's horizon cuts what is still running
-            flags[1] |= ~flags[0]
-        self.log["rewards"].append(rewards)
-        self.log["terminated"].append(flags[0])
-        self.log["truncated"].append(flags[1])
-        return np.asarray(still_active, dtype=np.int64), next_observations
+        return rewards, flags, next_observations, np.asarray(still_active, dtype=np.int64)
 
     def batch(self, losses: np.ndarray, error_outer: np.ndarray | None) -> RolloutBatch:
         dtype = self.noise.action_dtype
@@ -449,10 +490,18 @@ class _Lockstep:
             rewards=np.concatenate(self.log["rewards"]),
             terminated=np.concatenate(self.log["terminated"]),
             truncated=np.concatenate(self.log["truncated"]),
-            infos=_info_arrays(self.infos) if self.request.record else {},
+            infos=self._infos() if self.request.record else {},
             reset_seeds=self.reset_seeds,
             final_observations=np.stack(self.finals) if self.request.record else None,
         )
+
+    def _infos(self) -> dict[str, np.ndarray]:
+        if self.stepper is None:
+            return _info_arrays(self.infos)
+        if not self.info_blocks:
+            return {}
+        keys = self.info_blocks[0]
+        return {key: np.concatenate([block[key] for block in self.info_blocks]) for key in keys}
 
 
 _STEP_FIELDS = (

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import multiprocessing
 import os
 import pickle
 import shutil
@@ -17,7 +16,7 @@ import numpy as np
 
 from dartil.backends.base import Backend, CollectionError, Worker
 from dartil.backends.shared import Transport, send
-from dartil.interrupts import terminate_pool, worker_signals
+from dartil.interrupts import forkserver, terminate_pool, worker_signals
 from dartil.rollout import RolloutBatch, RolloutRequest, merge
 from dartil.validation import optional_count
 
@@ -137,9 +136,7 @@ class ProcessBackend(Backend):
     def _open(self) -> None:
         self._pool = ProcessPoolExecutor(
             max_workers=self.workers,
-            # Not fork: a forked child of a process whose PyTorch (OpenMP) threads are
-            # running can deadlock. The forkserver forks from a clean interpreter.
-            mp_context=multiprocessing.get_context("forkserver"),
+            mp_context=forkserver(),  # not fork: see interrupts.forkserver
             initializer=_process_init,
             initargs=(self._payload, os.getpid()),
         )

@@ -43,6 +43,7 @@ module compute on the same MDP that ``step`` samples from.
 from __future__ import annotations
 
 import operator
+from dataclasses import dataclass
 from functools import cached_property
 from typing import Any, ClassVar
 
@@ -50,6 +51,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from dartil.batch_random import CoinPlan, supports
+from dartil.envs.lockstep import BatchStep, StepError
 from dartil.mdp import TabularModel
 from dartil.validation import count, positive_int, probability
 
@@ -286,7 +289,7 @@ class GridWorld(gym.Env):
         except TypeError:
             checked = -1
         if not 0 <= checked < len(ACTIONS):
-            raise ValueError(f"action must be an integer in [0, {len(ACTIONS)}), got {action!r}")
+            raise ValueError(_bad_action(action))
         action = checked
         slipped = bool(self.np_random.random() < self.slip_probability)
         if slipped and self.slip == "authors":
@@ -304,6 +307,49 @@ class GridWorld(gym.Env):
         truncated = self.t >= self.horizon
         return self._observation(), reward, False, truncated, {"state": self.s, "slipped": slipped}
 
+    @classmethod
+    def batch_stepper(cls, envs: list[GridWorld]) -> _Lockstep | None:
+        """Step ``envs`` together (:mod:`dartil.envs.lockstep`): same histories, bit for bit.
+
+        None unless they share one grid (size, cells, slips, horizon and rewards) and
+        PCG64 generators (:mod:`dartil.batch_random` reproduces their draws).
+        """
+        first = envs[0]
+        if not supports([env.np_random for env in envs]):
+            return None
+        if any(env._batch_key() != first._batch_key() for env in envs):
+            return None
+        if any(not np.array_equal(env.cells, first.cells) for env in envs):
+            return None
+        return _Lockstep.of(envs)
+
+    @cached_property
+    def _lockstep_tables(self) -> _Tables:
+        """The step's tables flattened over (state, action), for :class:`_Lockstep`."""
+        if self.slip == "authors":
+            slips, choices = self._authors_model[0][:, :, 1:], None
+            ks = [len(ACTIONS)]
+        else:
+            slips, counts = self._slip_targets
+            choices, ks = counts.ravel().astype(np.uint64), np.unique(counts).tolist()
+        return _Tables(
+            outcomes=self._outcomes.ravel(),
+            slips=slips.reshape(-1, slips.shape[2]),
+            choices=choices,
+            ks=ks,
+            coordinates=self.state_coordinates(np.arange(self.n_states)),
+        )
+
+    def _batch_key(self) -> tuple:
+        return (
+            self.size,
+            self.start,
+            self.slip,
+            self.slip_probability,
+            self.horizon,
+            tuple(self._cell_rewards),
+        )
+
     def render(self) -> str | np.ndarray | None:
         if self.render_mode == "ansi":
             glyphs = np.array([".", "x", "G"])[self.cells]
@@ -320,3 +366,91 @@ class GridWorld(gym.Env):
             cell = 8
             return np.kron(image[::-1], np.ones((cell, cell, 1), dtype=np.uint8))
         return None
+
+
+@dataclass(frozen=True)
+class _Tables:
+    outcomes: np.ndarray  # (S * A,) the intended outcome
+    slips: np.ndarray  # (S * A, B) the slip targets
+    choices: np.ndarray | None  # (S * A,) how many targets (None: always 5)
+    ks: list[int]  # every number of targets that occurs
+    coordinates: np.ndarray  # (S, 2) each state's observation
+
+
+class _Lockstep:
+    """Grid Worlds of one grid stepped together (:meth:`GridWorld.batch_stepper`).
+
+    Each step is :meth:`GridWorld.step` for all rows at once: the slip coin
+    ``np_random.random()``, then for the rows that slip ``np_random.integers(...)``, both
+    worked out ahead from each env's own generator (:class:`dartil.batch_random.CoinPlan`).
+    The envs' ``s`` and ``t`` are written back after every step (supervisors read them).
+    """
+
+    def __init__(self, envs: list[GridWorld], plan: CoinPlan) -> None:
+        self.envs, self.grid, self.plan = envs, envs[0], plan
+        self.tables = envs[0]._lockstep_tables
+        self.states = np.array([env.s for env in envs], dtype=np.int64)
+        self.times = np.array([env.t for env in envs], dtype=np.int64)
+        self.taken = np.zeros(len(envs), dtype=np.int64)  # steps since the plan began
+
+    @classmethod
+    def of(cls, envs: list[GridWorld]) -> _Lockstep | None:
+        grid = envs[0]
+        steps = max(0, grid.horizon - min(env.t for env in envs))
+        plan = CoinPlan([env.np_random for env in envs], steps, grid.slip_probability)
+        if plan.rejects(grid._lockstep_tables.ks):  # numpy would redraw (p < 1e-9)
+            plan.leave([0] * len(envs))
+            return None  # so these envs step one at a time
+        return cls(envs, plan)
+
+    def _checked(self, rows: np.ndarray, actions) -> np.ndarray:
+        """The actions as integers, or a StepError naming the first row with a bad one."""
+        actions = np.asarray(actions)
+        if actions.shape != rows.shape:
+            raise StepError(0, ValueError(f"{len(rows)} actions expected, got {actions!r}"))
+        if actions.dtype.kind not in "iub":
+            raise StepError(0, ValueError(_bad_action(actions[0])))
+        actions = actions.astype(np.int64, copy=False)
+        # Negative actions wrap around to large unsigned ones: one comparison checks both.
+        outside = actions.view(np.uint64) >= len(ACTIONS)
+        if outside.any():
+            row = int(np.argmax(outside))
+            raise StepError(row, ValueError(_bad_action(actions[row])))
+        return actions
+
+    def step(self, rows: np.ndarray, actions) -> BatchStep:
+        grid, plan, tables = self.grid, self.plan, self.tables
+        pairs = self.states[rows] * len(ACTIONS) + self._checked(rows, actions)
+        taken = self.taken[rows]
+        if taken.max(initial=0) >= plan.heads.shape[1]:
+            raise StepError(int(np.argmax(taken >= plan.heads.shape[1])), _PAST_HORIZON)
+        slipped = plan.heads[rows, taken]
+        # Every row's slip target is worked out (tails have half 0: any valid slot).
+        k = 5 if tables.choices is None else tables.choices.take(pairs)
+        choice = CoinPlan.choices(plan.halves[rows, taken], k)
+        slip_to = tables.slips[pairs, choice]
+        next_states = np.where(slipped, slip_to, tables.outcomes.take(pairs))
+        self.states[rows] = next_states
+        self.taken[rows] = taken + 1
+        times = self.times[rows] + 1
+        self.times[rows] = times
+        for i, state, t in zip(rows.tolist(), next_states.tolist(), times.tolist(), strict=True):
+            env = self.envs[i]
+            env.s, env.t = state, t
+        return BatchStep(
+            tables.coordinates[next_states],
+            grid.state_rewards.take(next_states),
+            np.zeros(len(rows), dtype=bool),
+            times >= grid.horizon,
+            {"state": next_states, "slipped": slipped},
+        )
+
+    def close(self) -> None:
+        self.plan.leave(self.taken)
+
+
+_PAST_HORIZON = RuntimeError("stepped past its horizon without a reset")
+
+
+def _bad_action(action) -> str:
+    return f"action must be an integer in [0, {len(ACTIONS)}), got {action!r}"

@@ -29,7 +29,6 @@ run repeats exactly, resumed or not, at the same ``--jobs`` on the same machine.
 from __future__ import annotations
 
 import json
-import multiprocessing
 import os
 import shutil
 import warnings
@@ -43,7 +42,7 @@ from dartil.experiments.cells import CellError, read_cell, spec_digest, write_ce
 from dartil.experiments.domains import DOMAINS, Setting
 from dartil.experiments.specs import FigureSpec, MethodSpec, Panel
 from dartil.files import atomic_write_text
-from dartil.interrupts import terminate_pool, worker_signals
+from dartil.interrupts import forkserver, terminate_pool, worker_signals
 from dartil.learners import named_learner
 from dartil.tracking import TrackingConfig, tracked
 from dartil.train import Run, train
@@ -238,11 +237,9 @@ def _execute(spec, todo, cell_dir, backend, jobs: int, progress: _Progress, trac
         return
     if not todo:
         return
-    # forkserver: a fork of a process that has run PyTorch can deadlock in the child.
-    context = multiprocessing.get_context("forkserver")
     pool = ProcessPoolExecutor(
         max_workers=jobs,
-        mp_context=context,
+        mp_context=forkserver(),  # not fork: see interrupts.forkserver
         initializer=worker_signals,
         initargs=(os.getpid(),),  # each job's watchdog ends it if this process dies
     )

@@ -18,8 +18,6 @@ import copy
 from typing import Any
 
 import numpy as np
-from sklearn.base import clone
-from sklearn.dummy import DummyClassifier
 
 __all__ = [
     "LEARNERS",
@@ -75,12 +73,14 @@ def fit_learner(
     discrete = np.issubdtype(labels.dtype, np.integer)
     classes = np.unique(labels) if discrete else ()
     if len(classes) == 1:
+        from sklearn.dummy import DummyClassifier
+
         return DummyClassifier(strategy="constant", constant=classes[0]).fit(features, labels)
     if getattr(learner, "warm_start", False) and type(previous) is type(learner):
         fresh = copy.deepcopy(previous)
         fresh.set_params(**learner.get_params(deep=False))
     elif hasattr(learner, "get_params"):
-        fresh = clone(learner)
+        fresh = _clone(learner)
     else:
         fresh = copy.deepcopy(learner)
     if hasattr(fresh, "get_params"):
@@ -183,11 +183,19 @@ def make_learner(spec: Any, **options):
         except TypeError as error:
             raise ValueError(f"learner {spec!r}: bad option in {options}: {error}") from None
         if not isinstance(found, type) and options:
-            learner = clone(learner).set_params(**options)
+            learner = _clone(learner).set_params(**options)
         check_learner(learner)
         return learner
     check_learner(spec)
-    return clone(spec).set_params(**options) if options else spec
+    return _clone(spec).set_params(**options) if options else spec
+
+
+def _clone(estimator):
+    """``sklearn.base.clone`` (scikit-learn imported when first needed: ``import dartil``
+    and the command line's help and errors stay quick)."""
+    from sklearn.base import clone
+
+    return clone(estimator)
 
 
 def named_learner(name: str, **options):

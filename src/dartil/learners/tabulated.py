@@ -29,10 +29,15 @@ class Tabulated:
 
     def __init__(self, learner: Any, low: np.ndarray, sizes: np.ndarray, table: np.ndarray):
         self.learner, self.low, self.sizes, self.table = learner, low, sizes, table
+        # Row-major strides: a cell's index in the table is its offsets dotted with them.
+        self.strides = np.cumprod([1, *sizes[:0:-1]])[::-1].astype(np.int64)
+        self._unsigned_sizes = np.asarray(sizes).astype(np.uint64)
 
     def predict(self, X) -> np.ndarray:
         rows = np.asarray(X).reshape(len(X), -1).astype(np.int64) - self.low
-        return self.table[np.ravel_multi_index(rows.T, self.sizes)]
+        if (rows.view(np.uint64) >= self._unsigned_sizes).any():
+            np.ravel_multi_index(rows.T, self.sizes)  # raises, naming the bad observation
+        return self.table[rows @ self.strides]
 
     def __repr__(self) -> str:
         return f"Tabulated({self.learner!r}, {len(self.table)} observations)"

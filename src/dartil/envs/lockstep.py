@@ -1,0 +1,74 @@
+"""The batch step an env can offer :func:`dartil.rollout.collect` for its lockstep batches.
+
+``collect`` steps every running episode of a batch at each time step. By default it calls
+each env's ``step`` in turn. An env class that can step many of its instances in one
+numpy operation offers a classmethod ``batch_stepper(envs) -> BatchStepper | None``
+(None where these instances cannot be stepped together, e.g. different layouts);
+``collect`` uses it when every env of the batch is that class behind no wrapper other
+than Gymnasium's ``OrderEnforcing`` (which only checks that ``reset`` came first).
+
+A :class:`BatchStepper` must give exactly what the envs' own ``step`` calls would have
+given, in the same order, and keep each env's state (what a supervisor reads, such as
+the Grid World's ``s``) current after every step. Its :meth:`BatchStepper.close` leaves
+each env as its own steps would have (the generators included). The Grid World's
+(:meth:`dartil.GridWorld.batch_stepper`) is tested to give the same histories, bit for
+bit, as stepping one env at a time.
+
+This is not a Gymnasium ``VectorEnv``: a lockstep batch steps only the episodes still
+running (episodes end at different times) and never resets one by itself.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple, Protocol
+
+import gymnasium as gym
+import numpy as np
+
+__all__ = ["BatchStep", "BatchStepper", "StepError", "batch_stepper"]
+
+
+class BatchStep(NamedTuple):
+    """One step of the given rows: ``(n, ...)`` observations and ``(n,)`` arrays; ``infos``
+    maps each info key to its ``(n,)`` array (numbers or booleans)."""
+
+    observations: np.ndarray
+    rewards: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    infos: dict[str, np.ndarray]
+
+
+class StepError(Exception):
+    """An env's step failed for row ``row`` of a batch step (``error`` says why)."""
+
+    def __init__(self, row: int, error: Exception) -> None:
+        super().__init__(str(error))
+        self.row, self.error = row, error
+
+
+class BatchStepper(Protocol):
+    def step(self, rows: np.ndarray, actions: np.ndarray) -> BatchStep:
+        """Step the envs ``rows`` (distinct indices into the batch) with ``actions``."""
+
+    def close(self) -> None:
+        """Leave every env as its own ``step`` calls would have."""
+
+
+def batch_stepper(envs: Sequence[gym.Env]) -> BatchStepper | None:
+    """The batch stepper of ``envs``, or None where they are stepped one at a time."""
+    if not envs:
+        return None
+    inner = []
+    for env in envs:
+        while isinstance(env, gym.wrappers.OrderEnforcing):
+            env = env.env
+        if isinstance(env, gym.Wrapper):
+            return None  # a wrapper that may act on steps: each env steps through it
+        inner.append(env)
+    kind = type(inner[0])
+    make = getattr(kind, "batch_stepper", None)
+    if make is None or any(type(env) is not kind for env in inner):
+        return None
+    return make(inner)

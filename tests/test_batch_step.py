@@ -1,0 +1,181 @@
+"""The Grid World's batch step (dartil.envs.lockstep) and the generators it draws ahead
+(dartil.batch_random): the same histories, bit for bit, as stepping one env at a time."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from sklearn.tree import DecisionTreeClassifier
+
+import dartil
+from dartil import rollout
+from dartil.batch_random import CoinPlan, supports
+from dartil.envs.lockstep import batch_stepper
+from dartil.methods import Behaviour
+from dartil.noise import EpsilonGreedy
+from dartil.rollout import Purpose, RolloutError, RolloutRequest, collect, episode_seeds
+
+
+def _twins(n, seed):
+    seeds = np.random.default_rng(seed).integers(1 << 62, size=n)
+    return [np.random.default_rng(int(s)) for s in seeds], [
+        np.random.default_rng(int(s)) for s in seeds
+    ]
+
+
+@pytest.mark.parametrize("buffered", [False, True])
+def test_a_coin_plan_gives_what_each_generator_would(buffered):
+    # Each step: u = random(); on u < p, integers(k): the Grid World's slip.
+    generators, references = _twins(6, seed=int(buffered))
+    if buffered:  # a 32-bit half already kept by PCG64 changes where the next one comes from
+        for g, r in zip(generators, references, strict=True):
+            g.integers(3), r.integers(3)
+    steps, p = 80, 0.4
+    plan = CoinPlan(generators, steps, p)
+    ks = np.random.default_rng(9).integers(2, 6, size=(6, steps))
+    for row, reference in enumerate(references):
+        for t in range(steps):
+            heads = reference.random() < p
+            assert plan.heads[row, t] == heads
+            if heads:
+                assert CoinPlan.choices(plan.halves[row, t], ks[row, t]) == reference.integers(
+                    ks[row, t]
+                )
+    assert 0.3 < plan.heads.mean() < 0.5 and not plan.rejects([2, 3, 4, 5])
+    # Left where their own calls would have left them, at any step of each row.
+    taken = [0, 1, 17, 40, 79, 80]
+    generators, references = _twins(6, seed=int(buffered))
+    plan = CoinPlan(generators, steps, p)
+    for reference, n in zip(references, taken, strict=True):
+        for _ in range(n):
+            if reference.random() < p:
+                reference.integers(4)
+    plan.leave(taken)
+    for g, r in zip(generators, references, strict=True):
+        assert g.bit_generator.state == r.bit_generator.state
+        assert g.integers(7) == r.integers(7) and g.random() == r.random()
+
+
+def test_a_half_numpy_would_redraw_for_is_reported():
+    generators, _ = _twins(2, seed=3)
+    plan = CoinPlan(generators, 30, 0.5)
+    assert not plan.rejects([2, 3, 4, 5])
+    row, t = np.argwhere(plan.heads)[0]
+    plan.halves[row, t] = 0  # 0 * k leaves 0 < (2**32 - k) % k for odd k: numpy redraws
+    assert plan.rejects([3]) and plan.rejects([2, 5]) and not plan.rejects([2, 4])
+    assert plan.rejects([1])  # integers(1) draws nothing: the plan does not fit
+    assert not supports([np.random.Generator(np.random.MT19937(0))])
+    with pytest.raises(TypeError, match="PCG64"):
+        CoinPlan([np.random.Generator(np.random.MT19937(0))], 3, 0.5)
+
+
+def _collect(batched, monkeypatch, behaviour, learner=None, **grid):
+    envs = [gym.make("dartil/GridWorld-v0", **grid) for _ in range(12)]
+    supervisor = dartil.TabularSupervisor.from_env(envs[0])
+    used = []
+
+    def spy(envs):
+        stepper = batch_stepper(envs) if batched else None
+        used.append(stepper is not None)
+        return stepper
+
+    with monkeypatch.context() as patch:
+        patch.setattr(rollout, "batch_stepper", spy)
+        request = RolloutRequest(
+            episode_seeds(4, 2, Purpose.TRAIN, 12), behaviour, 70, 5, learner=learner
+        )
+        batch = collect(envs, supervisor, request)
+    assert used == [batched]
+    grids = [env.unwrapped for env in envs]
+    after = [(grid.s, grid.t, grid.np_random.bit_generator.state) for grid in grids]
+    return batch, after
+
+
+def _fitted_tree():
+    rng = np.random.default_rng(0)
+    observations = rng.integers(0, 30, size=(300, 2))
+    return DecisionTreeClassifier(max_depth=3, random_state=0).fit(
+        observations, rng.integers(0, 5, 300)
+    )
+
+
+@pytest.mark.parametrize(
+    "grid",
+    [{"layout_seed": 1}, {"layout_seed": 2, "slip": "authors", "layout": "authors", "size": 15}],
+)
+@pytest.mark.parametrize("who", ["supervisor", "noisy supervisor", "learner"])
+def test_collect_with_the_batch_step_equals_stepping_one_env_at_a_time(monkeypatch, grid, who):
+    behaviour, learner = {
+        "supervisor": (Behaviour(1.0), None),
+        "noisy supervisor": (Behaviour(1.0, EpsilonGreedy(0.5)), _fitted_tree()),
+        "learner": (Behaviour(0.0), _fitted_tree()),
+    }[who]
+    batched, after_batched = _collect(True, monkeypatch, behaviour, learner, **grid)
+    single, after_single = _collect(False, monkeypatch, behaviour, learner, **grid)
+    for name in (*rollout._STEP_FIELDS, *rollout._EPISODE_FIELDS):
+        a, b = getattr(batched, name), getattr(single, name)
+        if b is None:
+            assert a is None, name
+            continue
+        assert a.dtype == b.dtype and a.shape == b.shape, name
+        np.testing.assert_array_equal(a, b, err_msg=name)
+    assert batched.infos.keys() == single.infos.keys() == {"state", "slipped"}
+    for key, values in single.infos.items():
+        assert batched.infos[key].dtype == values.dtype
+        np.testing.assert_array_equal(batched.infos[key], values)
+    assert single.infos["slipped"].any()
+    assert after_batched == after_single  # states, times and generators as if stepped alone
+
+
+def test_the_batch_step_is_used_only_where_it_is_exact():
+    grid = [gym.make("dartil/GridWorld-v0", layout_seed=1) for _ in range(3)]
+    for env in grid:
+        env.reset(seed=0)
+    assert batch_stepper(grid) is not None
+    other = gym.make("dartil/GridWorld-v0", layout_seed=2)
+    other.reset(seed=0)
+    assert batch_stepper([*grid, other]) is None  # another layout
+    limited = gym.make("dartil/GridWorld-v0", layout_seed=1, max_episode_steps=20)
+    limited.reset(seed=0)
+    assert batch_stepper([*grid, limited]) is None  # a TimeLimit: each env steps through it
+    mersenne = gym.make("dartil/GridWorld-v0", layout_seed=1)
+    mersenne.reset(seed=0)
+    mersenne.unwrapped._np_random = np.random.Generator(np.random.MT19937(0))
+    assert batch_stepper([*grid, mersenne]) is None
+    assert batch_stepper([gym.make("CartPole-v1")]) is None
+
+
+def test_a_bad_action_in_a_batch_step_names_its_episode(grid_supervisor, make_grid):
+    class Wrong:
+        def act(self, observations, envs):
+            actions = np.zeros(len(envs), dtype=np.int64)
+            actions[-1] = 7
+            return actions
+
+    envs = [make_grid() for _ in range(3)]
+    request = RolloutRequest(
+        episode_seeds(0, 0, Purpose.TRAIN, 3), Behaviour(1.0), 70, 8, episode_ids=[4, 5, 6]
+    )
+    with pytest.raises(RolloutError, match=r"ValueError: action must be .* step 0 of episode 6"):
+        collect(envs, Wrong(), request)
+
+
+def test_where_numpy_would_redraw_the_envs_step_one_at_a_time(monkeypatch):
+    behaviour = Behaviour(1.0, EpsilonGreedy(0.3))
+    single, after_single = _collect(False, monkeypatch, behaviour, layout_seed=1)
+    monkeypatch.setattr(CoinPlan, "rejects", lambda self, ks: True)
+    envs = [gym.make("dartil/GridWorld-v0", layout_seed=1) for _ in range(2)]
+    for env in envs:
+        env.reset(seed=0)
+    before = [env.unwrapped.np_random.bit_generator.state for env in envs]
+    assert batch_stepper(envs) is None
+    # The plan read ahead on the generators themselves: they are wound back.
+    assert [env.unwrapped.np_random.bit_generator.state for env in envs] == before
+    envs = [gym.make("dartil/GridWorld-v0", layout_seed=1) for _ in range(12)]
+    request = RolloutRequest(episode_seeds(4, 2, Purpose.TRAIN, 12), behaviour, 70, 5)
+    batch = collect(envs, dartil.TabularSupervisor.from_env(envs[0]), request)
+    np.testing.assert_array_equal(batch.observations, single.observations)
+    assert [(e.unwrapped.s, e.unwrapped.np_random.bit_generator.state) for e in envs] == [
+        (s, g) for s, _, g in after_single
+    ]
