@@ -1,6 +1,7 @@
 """The authors' protocol beside the paper's text: each difference as an option, tested
 against its definition, and the protocol and the ablation end to end."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -177,7 +178,12 @@ def _reproduce(*args: str) -> str:
 def test_the_authors_protocol_and_the_ablation_from_the_cli(tmp_path):
     small = figure_spec("fig2", "quick", protocol="authors")
     assert small.environments == 4
-    stdout = _reproduce("ablation", "--out", str(tmp_path), "--jobs", "2")
+    # The quick ablation on two layouts rather than four (the table and plot are the same
+    # code; figure_spec("ablation", "quick") itself is checked above).
+    ablation = dataclasses.replace(figure_spec("ablation", "quick"), environments=2)
+    spec_file = tmp_path / "ablation.json"
+    spec_file.write_text(json.dumps(ablation.to_dict()))
+    stdout = _reproduce(str(spec_file), "--out", str(tmp_path), "--jobs", "2")
     assert "one difference at a time" in stdout
     frame = pd.read_csv(tmp_path / "ablation" / "results.csv")
     assert frame["panel"].nunique() == len(AUTHORS_DIFFERENCES) + 2
@@ -190,7 +196,7 @@ def test_the_authors_protocol_and_the_ablation_from_the_cli(tmp_path):
     }
     assert (tmp_path / "ablation" / "ablation.png").exists()
     assert "At 61 demonstrations" in _reproduce(
-        "fig1", "--protocol", "authors", "--out", str(tmp_path)
+        "fig1", "--protocol", "authors", "--out", str(tmp_path), "--jobs", "2"
     )
     fig1 = pd.read_csv(tmp_path / "fig1-authors" / "results.csv")
     assert fig1["iteration"].max() == 6
