@@ -6,8 +6,10 @@ Prints frames/s of one training epoch (batch 64, momentum SGD) for: the plain Py
 network (nn.Conv2d 1 -> 5, 7 x 7, ReLU, nn.Linear 432,180 -> 60, ReLU, 60 -> 5, with a
 hand-written loop); dartil's CNNClassifier in fp32 and in bf16 (``precision="bf16"``,
 autocast: bf16 products with fp32 accumulation, AMX tiles where the CPU has them); the
-plain network in channels-last memory format; and where one step's time goes (the
-convolution forward and weight gradient, the fully connected layer, the SGD update).
+plain network in channels-last memory format; dartil's ``convolution="space-to-depth"``
+(the same network on 3 x 3 blocks, :mod:`dartil.learners.space_to_depth`) in fp32 and
+bf16; and where one step's time goes (the convolution forward and weight gradient, the
+fully connected layer, the SGD update).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import torch
 from torch import nn
 
 from dartil.learners import CNNClassifier
+from dartil.learners.space_to_depth import SpaceToDepthCNN
 
 SIDE, FEATURES = 300, 5 * 294 * 294
 
@@ -67,8 +70,12 @@ def plain(
     return len(images) / _best(epoch)
 
 
-def dartil_cnn(frames: np.ndarray, labels: np.ndarray, precision: str) -> float:
-    model = CNNClassifier(epochs=1, random_state=0, device="cpu", precision=precision)
+def dartil_cnn(
+    frames: np.ndarray, labels: np.ndarray, precision: str, convolution: str = "direct"
+) -> float:
+    model = CNNClassifier(
+        epochs=1, random_state=0, device="cpu", precision=precision, convolution=convolution
+    )
     return len(frames) / _best(lambda: model.fit(frames, labels))
 
 
@@ -79,6 +86,18 @@ def breakdown() -> dict[str, float]:
     with torch.no_grad():
         parts = {"conv forward": 64 / _best(lambda: conv(x))}
     parts["conv forward + weight gradient"] = 64 / _best(lambda: conv(x).sum().backward())
+    blocks = SpaceToDepthCNN(_network(), SIDE, SIDE, 3)
+    functional = torch.nn.functional
+
+    def block_conv():
+        pieces = functional.pixel_unshuffle(x, 3).contiguous(memory_format=torch.channels_last)
+        return functional.conv2d(pieces, blocks.block_kernel(), blocks.bias.repeat_interleave(9))
+
+    with torch.no_grad():
+        parts["space-to-depth conv forward"] = 64 / _best(block_conv)
+    parts["space-to-depth conv forward + weight gradient"] = 64 / _best(
+        lambda: block_conv().sum().backward()
+    )
     hidden = torch.rand(64, FEATURES, requires_grad=True)
     linear = nn.Linear(FEATURES, 60)
     parts["FC 432,180 -> 60 forward + backward"] = 64 / _best(
@@ -104,19 +123,27 @@ def main() -> None:
     images = torch.from_numpy(frames[:, None]).float() / 255
     targets = torch.from_numpy(labels)
     print(f"{args.frames} frames of {SIDE} x {SIDE}, batch 64, {args.threads} threads")
+    device = torch.cuda.get_device_name() if torch.cuda.is_available() else "no GPU"
+    print(f"PyTorch {torch.__version__}, {device} (every path here runs on the CPU)")
     results = {
         "plain PyTorch, fp32": plain(images, targets),
         "plain PyTorch, channels-last": plain(images, targets, channels_last=True),
         "plain PyTorch, bf16 autocast": plain(images, targets, bf16=True),
         "dartil CNNClassifier, fp32": dartil_cnn(frames, labels, "fp32"),
         'dartil CNNClassifier, precision="bf16"': dartil_cnn(frames, labels, "bf16"),
+        'dartil, convolution="space-to-depth", fp32': dartil_cnn(
+            frames, labels, "fp32", "space-to-depth"
+        ),
+        'dartil, convolution="space-to-depth", bf16': dartil_cnn(
+            frames, labels, "bf16", "space-to-depth"
+        ),
     }
     base = results["plain PyTorch, fp32"]
     for name, rate in results.items():
-        print(f"{name:42s} {rate:7.0f} frames/s  ({rate / base:.2f}x)")
+        print(f"{name:46s} {rate:7.0f} frames/s  ({rate / base:.2f}x)")
     print("where a step's time goes (frames/s of each part alone):")
     for name, rate in breakdown().items():
-        print(f"  {name:40s} {rate:7.0f} frames/s")
+        print(f"  {name:46s} {rate:7.0f} frames/s")
 
 
 if __name__ == "__main__":

@@ -3,21 +3,25 @@
     python benchmarks/bench_core.py [--repeats 5]
 
 Prints, each as the median over repeats on this machine:
-  * Grid-World env steps per second in lockstep batches of 20 episodes (supervisor acting,
-    and a fitted LinearSVC acting, which adds one predict call per time step);
-  * value iteration time on the 30 x 30 grid (gamma = 0.99, to tolerance 1e-10);
+  * Grid-World env steps per second in lockstep batches of 20 (and 100) episodes:
+    supervisor acting, a fitted LinearSVC acting (one predict call per time step) and
+    the LinearSVC tabulated (what train does); and without the Grid World's batch step;
+  * the tabular supervisor's solve on the 30 x 30 grid (policy iteration), and value
+    iteration to tolerance 1e-10 (gamma = 0.99);
   * wall time of one dartil.train run with DART, N = 6, M = 20, LinearSVC.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import statistics
 import time
 
 from sklearn.svm import LinearSVC
 
 import dartil
+from dartil import rollout
 from dartil.experiments.domains import DOMAINS
 from dartil.learners.tabulated import tabulate
 from dartil.methods import Behaviour
@@ -34,6 +38,17 @@ def _median_seconds(function, repeats: int) -> float:
     return statistics.median(times)
 
 
+@contextlib.contextmanager
+def _one_env_at_a_time():
+    """collect without the Grid World's batch step (each env's own step, in turn)."""
+    original = rollout.batch_stepper
+    rollout.batch_stepper = lambda envs: None
+    try:
+        yield
+    finally:
+        rollout.batch_stepper = original
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
@@ -41,31 +56,47 @@ def main() -> None:
 
     setting = DOMAINS["gridworld"].setting(0)
     make_env, supervisor = setting.make_env, setting.supervisor
-    envs = [make_env() for _ in range(20)]
+    envs = [make_env() for _ in range(100)]
     warm = dartil.train(
         make_env, supervisor, LinearSVC(), dartil.BehaviorCloning(), iterations=1, batch_size=5
     )
 
-    def rollouts(learner, behaviour):
-        seeds = episode_seeds(0, 0, Purpose.TRAIN, 20)
-        return collect(envs, supervisor, RolloutRequest(seeds, behaviour, 70, 5, learner=learner))
+    def rollouts(learner, behaviour, episodes=20):
+        seeds = episode_seeds(0, 0, Purpose.TRAIN, episodes)
+        request = RolloutRequest(seeds, behaviour, 70, 5, learner=learner)
+        return collect(envs[:episodes], supervisor, request)
 
-    steps = 20 * 70
-    for label, learner, behaviour in (
-        ("supervisor acting", None, Behaviour(1.0, EpsilonGreedy(0.5))),
-        ("LinearSVC acting", warm.learner, Behaviour(0.0)),
-        (
-            "LinearSVC acting, tabulated",
-            tabulate(warm.learner, envs[0].observation_space),
-            Behaviour(0.0),
-        ),
+    noisy = Behaviour(1.0, EpsilonGreedy(0.5))
+    tabulated = tabulate(warm.learner, envs[0].observation_space)
+    for label, learner, behaviour, episodes in (
+        ("supervisor acting", None, noisy, 20),
+        ("LinearSVC acting", warm.learner, Behaviour(0.0), 20),
+        ("LinearSVC acting, tabulated", tabulated, Behaviour(0.0), 20),
+        ("supervisor acting", None, noisy, 100),
+        ("LinearSVC acting, tabulated", tabulated, Behaviour(0.0), 100),
     ):
-        seconds = _median_seconds(lambda: rollouts(learner, behaviour), args.repeats)  # noqa: B023
-        print(f"lockstep batch of 20 episodes, {label}: {steps / seconds:,.0f} env steps/s")
+        seconds = _median_seconds(
+            lambda: rollouts(learner, behaviour, episodes),  # noqa: B023
+            args.repeats,
+        )
+        print(
+            f"lockstep batch of {episodes} episodes, {label}: "
+            f"{episodes * 70 / seconds:,.0f} env steps/s"
+        )
+    with _one_env_at_a_time():
+        seconds = _median_seconds(lambda: rollouts(None, noisy), args.repeats)
+    print(
+        "lockstep batch of 20 episodes, supervisor acting, each env stepped alone: "
+        f"{20 * 70 / seconds:,.0f} env steps/s"
+    )
 
     model = envs[0].unwrapped.tabular_model()
     seconds = _median_seconds(lambda: dartil.TabularSupervisor(model), args.repeats)
-    print(f"value iteration, 30 x 30 grid: {seconds * 1000:.0f} ms")
+    print(f"tabular supervisor (policy iteration), 30 x 30 grid: {seconds * 1000:.0f} ms")
+    seconds = _median_seconds(
+        lambda: dartil.TabularSupervisor(model, tolerance=1e-10), args.repeats
+    )
+    print(f"value iteration to 1e-10, 30 x 30 grid: {seconds * 1000:.0f} ms")
 
     seconds = _median_seconds(
         lambda: dartil.train(

@@ -144,3 +144,71 @@ def test_early_stopping_stops_and_keeps_the_best_epoch():
     assert full.n_epochs_ == 5
     with pytest.raises(ValueError, match="validation_fraction must be in"):
         CNNClassifier(early_stopping=True, validation_fraction=1.5).fit(X, y)
+
+
+# -- the space-to-depth convolution ------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("height", "width", "channels", "factor"), [(30, 24, 1, 3), (20, 26, 3, 2), (300, 300, 1, 3)]
+)
+def test_space_to_depth_computes_the_reference_network(height, width, channels, factor):
+    from dartil.learners.space_to_depth import SpaceToDepthCNN, space_to_depth_factor
+
+    assert space_to_depth_factor(height, width, 7) == factor
+    torch.manual_seed(0)
+    reference = CNNClassifier()._network(height, width, channels, 4)
+    fast = SpaceToDepthCNN(reference, height, width, factor)
+    x = torch.rand(3, channels, height, width)
+    labels = torch.tensor([0, 3, 1])
+    loss = torch.nn.CrossEntropyLoss()
+    # Same logits, to float rounding; same gradients, mapped to the reference's layout.
+    expected, got = reference(x), fast(x)
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+    loss(expected, labels).backward()
+    loss(got, labels).backward()
+    torch.testing.assert_close(fast.weight.grad, reference[0].weight.grad, rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(fast.bias.grad, reference[0].bias.grad, rtol=1e-4, atol=1e-6)
+    back = fast.reference()
+    for mine, theirs in zip(back.parameters(), reference.parameters(), strict=True):
+        torch.testing.assert_close(mine, theirs, rtol=0, atol=0)
+    order = torch.argsort(_order(fast))
+    torch.testing.assert_close(
+        fast.hidden_weight.grad[:, order], reference[3].weight.grad, rtol=1e-4, atol=1e-7
+    )
+
+
+def _order(fast):
+    from dartil.learners.space_to_depth import _feature_order
+
+    return _feature_order(fast.filters, *fast.out_size, fast.factor)
+
+
+def test_space_to_depth_trains_like_the_reference_and_predicts_alike():
+    X, y = _tiny(n=48, size=24)  # 24 x 24: blocks of 3 (the output is 18 x 18)
+    options = {"epochs": 3, "batch_size": 8, "random_state": 1, "device": "cpu"}
+    reference = CNNClassifier(**options).fit(X, y)
+    fast = CNNClassifier(convolution="space-to-depth", **options).fit(X, y)
+    assert type(fast.network_).__name__ == "SpaceToDepthCNN"
+    for mine, theirs in zip(
+        fast.network_.reference().parameters(), reference.network_.parameters(), strict=True
+    ):
+        torch.testing.assert_close(mine, theirs, rtol=1e-3, atol=1e-5)
+    np.testing.assert_array_equal(fast.predict(X), reference.predict(X))
+    whole = fast._logits(X).numpy()
+    one_by_one = np.concatenate([fast._logits(X[i : i + 1]).numpy() for i in range(len(X))])
+    np.testing.assert_array_equal(whole, one_by_one)
+    again = CNNClassifier(convolution="space-to-depth", **options).fit(X, y)
+    np.testing.assert_array_equal(again._logits(X).numpy(), whole)  # same seed, same fit
+    import pickle
+
+    copy = pickle.loads(pickle.dumps(fast))
+    np.testing.assert_array_equal(copy._logits(X).numpy(), whole)
+    bf16 = CNNClassifier(convolution="space-to-depth", precision="bf16", **options).fit(X, y)
+    assert np.mean(bf16.predict(X) == y) >= np.mean(reference.predict(X) == y) - 0.1
+
+
+def test_space_to_depth_falls_back_where_no_block_fits_and_refuses_a_bad_name():
+    X, y = _tiny(n=10, size=20)  # 20 = 2 x 10 and 7 - 1 = 2 x 3: blocks of 2 fit
+    model = CNNClassifier(convolution="space-to-depth", kernel_size=4, epochs=1).fit(X, y)
+    assert isinstance(model.network_, torch.nn.Sequential)  # 4 - 1 = 3 does not divide 20
+    with pytest.raises(ValueError, match="convolution must be one of"):
+        CNNClassifier(convolution="fft").fit(X, y)

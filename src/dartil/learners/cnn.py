@@ -21,7 +21,11 @@ from sklearn.base import ClassifierMixin
 from dartil.learners._torch import TorchEstimator
 from dartil.learners._torch import torch_module as _torch
 
-__all__ = ["CNNClassifier"]
+__all__ = ["CONVOLUTIONS", "CNNClassifier"]
+
+#: How the convolution is computed: PyTorch's ``Conv2d`` as it is, or the same function
+#: on r x r blocks of the image (:mod:`dartil.learners.space_to_depth`; faster on a CPU).
+CONVOLUTIONS = ("direct", "space-to-depth")
 
 
 def _as_images(X):
@@ -66,6 +70,12 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
         early_stopping: hold out ``validation_fraction`` of the rows and stop once their
             loss has not fallen for ``n_iter_no_change`` epochs, keeping the best epoch's
             weights (``epochs`` stays the cap).
+        convolution: ``"direct"`` (``nn.Conv2d``, the default: the numbers published
+            with dartil) or ``"space-to-depth"``: the same network computed on 3 x 3 (or
+            2 x 2) blocks of the image, from the same initial weights, equal to float
+            rounding; about 1.9x the training throughput at 300 x 300 on these CPUs
+            (:mod:`dartil.learners.space_to_depth`). Where no block side fits the image
+            and kernel sizes, it is the direct network.
     """
 
     def __init__(
@@ -85,7 +95,9 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
         early_stopping: bool = False,
         validation_fraction: float = 0.1,
         n_iter_no_change: int = 2,
+        convolution: str = "direct",
     ) -> None:
+        self.convolution = convolution
         self.precision = precision
         self.warm_start = warm_start
         self.early_stopping = early_stopping
@@ -109,7 +121,7 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
                 f"images of {height} x {width} are smaller than kernel_size={self.kernel_size}"
             )
         features = self.filters * (height - self.kernel_size + 1) * (width - self.kernel_size + 1)
-        return nn.Sequential(
+        network = nn.Sequential(
             nn.Conv2d(channels, self.filters, self.kernel_size),
             nn.ReLU(),
             nn.Flatten(),
@@ -117,6 +129,13 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
             nn.ReLU(),
             nn.Linear(self.hidden_units, n_classes),
         )
+        if self.convolution == "space-to-depth":
+            from dartil.learners.space_to_depth import SpaceToDepthCNN, space_to_depth_factor
+
+            factor = space_to_depth_factor(height, width, self.kernel_size)
+            if factor > 1:  # the same initial weights, computed on blocks
+                return SpaceToDepthCNN(network, height, width, factor)
+        return network
 
     def _batch(self, images: np.ndarray, index):
         """One minibatch on the device, NCHW float in [0, 1]: converted here, not before."""
@@ -132,6 +151,8 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
     def fit(self, X, y) -> CNNClassifier:
         torch = _torch()
         self._check_hyperparameters()
+        if self.convolution not in CONVOLUTIONS:
+            raise ValueError(f"convolution must be one of {CONVOLUTIONS}, got {self.convolution!r}")
         images = _as_images(X)
         previous = getattr(self, "classes_", None)
         self.classes_, targets = np.unique(np.asarray(y), return_inverse=True)

@@ -1,0 +1,154 @@
+"""The paper's CNN computed faster on a CPU: the same function, a convolution that suits it.
+
+The paper's convolution has one input channel and five 7 x 7 kernels. oneDNN runs that
+shape at a few GMAC/s: an im2col GEMM with N = 5 and K = 49 keeps the vector units
+idle. Cutting each image into r x r blocks (``pixel_unshuffle``: r*r channels of
+H/r x W/r) turns it into a convolution with r*r input channels, r*r*5 output channels
+(one per filter and output phase) and ceil((7 + r - 1) / r)-wide kernels whose taps are
+the original 49 weights, placed by a fixed index (the rest zero). Its output, read in
+channels-last memory order, is the original feature map in another order; the first
+fully connected layer keeps its weight columns in that order, so no activation is ever
+shuffled back. The products and sums are those of the direct convolution (plus zero
+taps), in another order: the logits agree to float rounding (tested), and so do the
+gradients, so training follows the reference up to rounding.
+
+:class:`SpaceToDepthCNN` is built from the reference ``nn.Sequential`` (conv, ReLU,
+flatten, linear, ReLU, linear), with its weights, so a fit starts from the very network
+the reference would have; :meth:`SpaceToDepthCNN.reference` gives that network back.
+Measured in ``benchmarks/bench_cnn.py``.
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+
+from dartil.learners._torch import torch_module
+
+__all__ = ["SpaceToDepthCNN", "space_to_depth_factor"]
+
+
+def space_to_depth_factor(height: int, width: int, kernel_size: int) -> int:
+    """The block side r (3 or 2) for which the reformulation is exact, or 1 (none).
+
+    r must divide the image's sides and ``kernel_size - 1``, so that the output's sides
+    (H - k + 1) are whole numbers of blocks too. 3 is preferred: measured faster at
+    300 x 300 (a 45-channel output, 3 x 3 kernels).
+    """
+    for r in (3, 2):
+        if height % r == 0 and width % r == 0 and (kernel_size - 1) % r == 0:
+            return r
+    return 1
+
+
+def _taps(filters: int, channels: int, kernel_size: int, r: int):
+    """``(filters*r*r, channels*r*r, m, m)`` indices into the flat kernel (plus a zero).
+
+    Output channel (f, a, b) is filter f at output phase (a, b); input channel (c, p, q) is
+    image channel c at block offset (p, q); tap (i, j) of the block kernel reads pixel
+    (r*i + p - a, r*j + q - b) of the original kernel, or the zero slot outside it.
+    """
+    torch = torch_module()
+    k, m = kernel_size, (kernel_size - 1) // r + 1
+    zero = filters * channels * k * k
+    taps = torch.full((filters, r, r, channels, r, r, m, m), zero, dtype=torch.long)
+    for f, a, b, c, p, q, i, j in itertools.product(
+        range(filters), range(r), range(r), range(channels), range(r), range(r), range(m), range(m)
+    ):
+        u, v = r * i + p - a, r * j + q - b
+        if 0 <= u < k and 0 <= v < k:
+            taps[f, a, b, c, p, q, i, j] = ((f * channels + c) * k + u) * k + v
+    return taps.reshape(filters * r * r, channels * r * r, m, m)
+
+
+def _feature_order(filters: int, out_height: int, out_width: int, r: int):
+    """For each feature in the fast network's order (block row, block column, filter,
+    phase row, phase column), its index in the reference's flattened (filter, y, x)."""
+    torch = torch_module()
+    index = torch.arange(filters * out_height * out_width)
+    index = index.reshape(filters, out_height // r, r, out_width // r, r)
+    return index.permute(1, 3, 0, 2, 4).reshape(-1)
+
+
+def _module_base():
+    return torch_module().nn.Module
+
+
+class SpaceToDepthCNN(_module_base()):
+    """The reference CNN ``reference`` (see the module docs), computed on r x r blocks.
+
+    Args:
+        reference: ``nn.Sequential(Conv2d, ReLU, Flatten, Linear, ReLU, Linear)``.
+        height, width: the images' size.
+        factor: the block side r (:func:`space_to_depth_factor`; > 1).
+    """
+
+    def __init__(self, reference, height: int, width: int, factor: int) -> None:
+        torch = torch_module()
+        super().__init__()
+        conv, hidden, out = reference[0], reference[3], reference[5]
+        filters, channels, k, _ = conv.weight.shape
+        r = factor
+        if factor < 2 or height % r or width % r or (k - 1) % r:
+            raise ValueError(
+                f"factor {factor} does not fit {height} x {width} images and {k} x {k} kernels"
+            )
+        self.factor, self.filters, self.channels, self.kernel_size = r, filters, channels, k
+        self.out_size = (height - k + 1, width - k + 1)
+        self.weight = torch.nn.Parameter(conv.weight.detach().clone())
+        self.bias = torch.nn.Parameter(conv.bias.detach().clone())
+        self.register_buffer("taps", _taps(filters, channels, k, r), persistent=False)
+        with torch.no_grad():  # the reference's weights, the hidden layer's in block order
+            self.hidden_weight = torch.nn.Parameter(self._to_block_order(hidden.weight))
+            self.hidden_bias = torch.nn.Parameter(hidden.bias.detach().clone())
+        self.out = copy.deepcopy(out)
+
+    def _to_block_order(self, weight):
+        """A (units, filter * y * x) weight's columns in block order (see _feature_order)."""
+        r, (height, width) = self.factor, self.out_size
+        blocks = weight.reshape(len(weight), self.filters, height // r, r, width // r, r)
+        return blocks.permute(0, 2, 4, 1, 3, 5).reshape(len(weight), -1)
+
+    def _to_reference_order(self, weight):
+        r, (height, width) = self.factor, self.out_size
+        blocks = weight.reshape(len(weight), height // r, width // r, self.filters, r, r)
+        return blocks.permute(0, 3, 1, 4, 2, 5).reshape(len(weight), -1)
+
+    def block_kernel(self):
+        """The block convolution's kernel, from the 7 x 7 weights (differentiably)."""
+        torch = torch_module()
+        flat = torch.cat([self.weight.reshape(-1), self.weight.new_zeros(1)])
+        return flat[self.taps].contiguous(memory_format=torch.channels_last)
+
+    def forward(self, x):
+        torch, r = torch_module(), self.factor
+        functional = torch.nn.functional
+        blocks = functional.pixel_unshuffle(x, r).contiguous(memory_format=torch.channels_last)
+        maps = functional.conv2d(blocks, self.block_kernel(), self.bias.repeat_interleave(r * r))
+        # In place: the convolution's backward needs its input and weights, not its output.
+        maps = functional.relu(maps, inplace=True)
+        features = maps.permute(0, 2, 3, 1).reshape(len(x), -1)  # a view in channels-last
+        hidden = functional.linear(features, self.hidden_weight, self.hidden_bias)
+        return self.out(functional.relu(hidden))
+
+    def reference(self):
+        """The reference ``nn.Sequential`` computing this network's function."""
+        torch = torch_module()
+        nn = torch.nn
+        features = self.filters * self.out_size[0] * self.out_size[1]
+        network = nn.Sequential(
+            nn.Conv2d(self.channels, self.filters, self.kernel_size),
+            nn.ReLU(),
+            nn.Flatten(),
+            nn.Linear(features, len(self.hidden_weight)),
+            nn.ReLU(),
+            nn.Linear(self.out.in_features, self.out.out_features),
+        ).to(self.weight.device)
+        with torch.no_grad():
+            network[0].weight.copy_(self.weight)
+            network[0].bias.copy_(self.bias)
+            network[3].weight.copy_(self._to_reference_order(self.hidden_weight))
+            network[3].bias.copy_(self.hidden_bias)
+            network[5].weight.copy_(self.out.weight)
+            network[5].bias.copy_(self.out.bias)
+        return network
