@@ -51,14 +51,17 @@ def test_a_local_ray_cluster_gives_the_serial_history(tmp_path):
         started = subprocess.run(start, capture_output=True, text=True, timeout=180)
         assert started.returncode == 0, started.stderr
         for address in ("auto", f"ray://127.0.0.1:{client_port}"):
-            joined = subprocess.run(
-                [sys.executable, str(script), address],
-                capture_output=True,
-                text=True,
-                timeout=300,
-                env=environment,
-                cwd=tmp_path,
-            )
+            for _ in range(2):  # Ray's client server sometimes fails its own start once
+                joined = subprocess.run(
+                    [sys.executable, str(script), address],
+                    capture_output=True,
+                    text=True,
+                    timeout=300,
+                    env=environment,
+                    cwd=tmp_path,
+                )
+                if "Starting Ray client server failed" not in joined.stderr:
+                    break
             assert joined.returncode == 0, joined.stderr[-3000:]
             assert joined.stdout.strip().splitlines()[-1] == "same", address
     finally:

@@ -3,6 +3,7 @@
 import csv
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -98,7 +99,14 @@ def test_wandb_tracker_writes_an_offline_run(tmp_path, make_grid, grid_superviso
     with tracker:
         _train(make_grid, grid_supervisor, callbacks=[tracker])
     (log,) = tmp_path.rglob("offline-run-*/run-*.wandb")
-    content = log.read_bytes()
+    # W&B's own service process writes the file; under load its last records can land a
+    # moment after finish() returns.
+    deadline, content = time.monotonic() + 20, b""
+    while time.monotonic() < deadline:
+        content = log.read_bytes()
+        if b"surrogate_loss_rate" in content and b"collect_seconds" in content:
+            break
+        time.sleep(0.2)
     assert b"surrogate_loss_rate" in content and b"collect_seconds" in content
 
 
