@@ -24,10 +24,10 @@ lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/ruff format --check src tests benchmarks
 
-# The whole suite, slow tests included, in one process: under pytest-xdist (-n 2) the
-# Ray-cluster and signal tests clash with the other process's Ray and load.
+# The whole suite, slow tests included, in two processes (pytest-xdist); the tests that
+# start Ray share one of them, in turn (tests/conftest.py), so two Rays never meet.
 test: lint
-	$(BIN)/python -m pytest -m "slow or not slow" -q
+	$(BIN)/python -m pytest -m "slow or not slow" -q -n 2 --dist loadgroup
 
 # The default, fast selection (slow tests excluded).
 test-fast: $(STAMP)

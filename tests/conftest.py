@@ -19,3 +19,12 @@ def make_grid():
 @pytest.fixture(scope="session")
 def grid_supervisor(make_grid):
     return dartil.TabularSupervisor.from_env(make_grid())
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist (``make test``: ``-n 2 --dist loadgroup``) the tests that start
+    Ray run in one worker, one after another: two Rays at once on one machine contend for
+    the client server's ports."""
+    for item in items:
+        if item.path.name in ("test_backends.py", "test_ray_cluster.py"):
+            item.add_marker(pytest.mark.xdist_group("ray"))
