@@ -42,7 +42,7 @@ def _median_seconds(function, repeats: int) -> float:
 def _one_env_at_a_time():
     """collect without the Grid World's batch step (each env's own step, in turn)."""
     original = rollout.batch_stepper
-    rollout.batch_stepper = lambda envs: None
+    rollout.batch_stepper = lambda envs, steps: None
     try:
         yield
     finally:

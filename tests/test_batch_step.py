@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -75,8 +77,8 @@ def _collect(batched, monkeypatch, behaviour, learner=None, **grid):
     supervisor = dartil.TabularSupervisor.from_env(envs[0])
     used = []
 
-    def spy(envs):
-        stepper = batch_stepper(envs) if batched else None
+    def spy(envs, steps):
+        stepper = batch_stepper(envs, steps) if batched else None
         used.append(stepper is not None)
         return stepper
 
@@ -132,18 +134,87 @@ def test_the_batch_step_is_used_only_where_it_is_exact():
     grid = [gym.make("dartil/GridWorld-v0", layout_seed=1) for _ in range(3)]
     for env in grid:
         env.reset(seed=0)
-    assert batch_stepper(grid) is not None
+    assert batch_stepper(grid, 70) is not None
     other = gym.make("dartil/GridWorld-v0", layout_seed=2)
     other.reset(seed=0)
-    assert batch_stepper([*grid, other]) is None  # another layout
+    assert batch_stepper([*grid, other], 70) is None  # another layout
     limited = gym.make("dartil/GridWorld-v0", layout_seed=1, max_episode_steps=20)
     limited.reset(seed=0)
-    assert batch_stepper([*grid, limited]) is None  # a TimeLimit: each env steps through it
+    assert batch_stepper([*grid, limited], 70) is None  # a TimeLimit: each env steps through it
     mersenne = gym.make("dartil/GridWorld-v0", layout_seed=1)
     mersenne.reset(seed=0)
     mersenne.unwrapped._np_random = np.random.Generator(np.random.MT19937(0))
-    assert batch_stepper([*grid, mersenne]) is None
-    assert batch_stepper([gym.make("CartPole-v1")]) is None
+    assert batch_stepper([*grid, mersenne], 70) is None
+    assert batch_stepper([gym.make("CartPole-v1")], 70) is None
+
+    class Shaped(dartil.GridWorld):  # a subclass with its own step: stepped by its code
+        def step(self, action):
+            obs, reward, terminated, truncated, info = super().step(action)
+            return obs, reward + 1.0, terminated, truncated, info
+
+    shaped = [Shaped(layout_seed=1) for _ in range(2)]
+    for env in shaped:
+        env.reset(seed=0)
+    assert batch_stepper(shaped, 70) is None
+    assert batch_stepper([grid[0], grid[0]], 70) is None  # one generator twice
+
+
+def test_a_stepper_on_envs_at_different_times_matches_their_own_steps():
+    # Episodes partway through (they end at different steps), one env never seeded.
+    def grids():
+        envs = [dartil.GridWorld(layout_seed=3, size=6, horizon=9) for _ in range(4)]
+        for k, env in enumerate(envs):
+            env.reset(seed=None if k == 3 else k)
+            for _ in range(3 * k if k < 3 else 2):
+                env.step(k % 5)
+        return envs
+
+    alone = grids()
+    together = copy.deepcopy(alone)  # the same states, times and generators
+    actions = np.array([0, 1, 2, 3])
+    stepper = batch_stepper(together, 100)
+    expected = [
+        [env.step(int(action))[:4] for env, action in zip(alone, actions, strict=True)]
+        for _ in range(3)
+    ]
+    rows = np.arange(4)
+    for step in expected:
+        result = stepper.step(rows, actions)
+        for row, (obs, reward, _, truncated) in enumerate(step):
+            np.testing.assert_array_equal(result.observations[row], obs)
+            assert result.rewards[row] == reward and result.truncated[row] == truncated
+    assert result.truncated.tolist() == [False, False, True, False]  # row 2 ended first
+    # Rows 0 and 3 step on alone.
+    more = np.array([0, 3])
+    for env in (alone[0], alone[3]):
+        env.step(1)
+    stepper.step(more, np.array([1, 1]))
+    stepper.close()
+    for a, b in zip(alone, together, strict=True):
+        assert (a.s, a.t, a.np_random.bit_generator.state) == (
+            b.s,
+            b.t,
+            b.np_random.bit_generator.state,
+        )
+
+
+def test_the_plan_covers_the_requested_steps_not_a_long_horizon():
+    envs = [dartil.GridWorld(size=10, horizon=10**6) for _ in range(2)]
+    for env in envs:
+        env.reset(seed=0)
+    stepper = batch_stepper(envs, 70)
+    assert stepper.plan.heads.shape == (2, 70)
+    stepper.close()
+
+
+def test_drawing_from_an_env_generator_during_a_batch_warns():
+    envs = [gym.make("dartil/GridWorld-v0", layout_seed=1) for _ in range(2)]
+    for env in envs:
+        env.reset(seed=0)
+    stepper = batch_stepper(envs, 70)
+    envs[0].unwrapped.np_random.random()  # e.g. a supervisor's own randomness
+    with pytest.warns(RuntimeWarning, match="drawn from while"):
+        stepper.close()
 
 
 def test_a_bad_action_in_a_batch_step_names_its_episode(grid_supervisor, make_grid):
@@ -157,8 +228,14 @@ def test_a_bad_action_in_a_batch_step_names_its_episode(grid_supervisor, make_gr
     request = RolloutRequest(
         episode_seeds(0, 0, Purpose.TRAIN, 3), Behaviour(1.0), 70, 8, episode_ids=[4, 5, 6]
     )
-    with pytest.raises(RolloutError, match=r"ValueError: action must be .* step 0 of episode 6"):
+    with pytest.raises(RolloutError, match=r"ValueError: action must be .* got 7 at step 0 of "):
         collect(envs, Wrong(), request)
+    assert batch_stepper(envs, 70) is not None  # the batch path raised it
+    grids = [env.unwrapped for env in envs]
+    before = [(g.s, g.t) for g in grids]
+    with pytest.raises(RolloutError, match="episode 6"):
+        collect(envs, Wrong(), request)
+    assert [(g.s, g.t) for g in grids] == before  # nothing moved
 
 
 def test_where_numpy_would_redraw_the_envs_step_one_at_a_time(monkeypatch):
@@ -169,7 +246,7 @@ def test_where_numpy_would_redraw_the_envs_step_one_at_a_time(monkeypatch):
     for env in envs:
         env.reset(seed=0)
     before = [env.unwrapped.np_random.bit_generator.state for env in envs]
-    assert batch_stepper(envs) is None
+    assert batch_stepper(envs, 70) is None
     # The plan read ahead on the generators themselves: they are wound back.
     assert [env.unwrapped.np_random.bit_generator.state for env in envs] == before
     envs = [gym.make("dartil/GridWorld-v0", layout_seed=1) for _ in range(12)]

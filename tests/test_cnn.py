@@ -212,3 +212,13 @@ def test_space_to_depth_falls_back_where_no_block_fits_and_refuses_a_bad_name():
     assert isinstance(model.network_, torch.nn.Sequential)  # 4 - 1 = 3 does not divide 20
     with pytest.raises(ValueError, match="convolution must be one of"):
         CNNClassifier(convolution="fft").fit(X, y)
+
+
+def test_warm_start_keeps_to_its_convolution():
+    X, y = _tiny(n=12, size=24)
+    model = CNNClassifier(epochs=1, warm_start=True, random_state=0).fit(X, y)
+    model.set_params(convolution="space-to-depth").fit(X, y)
+    assert type(model.network_).__name__ == "SpaceToDepthCNN"  # a new network, not the old
+    old = model.network_
+    model.fit(X, y)
+    assert model.network_ is old  # the same kind: continued

@@ -23,6 +23,7 @@ It follows numpy's ``Generator`` (checked by the tests against the installed num
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
@@ -58,9 +59,17 @@ class CoinPlan:
         n = len(self.generators)
         # Each step takes one word, and at most one more for a 32-bit half.
         words = np.empty((n, 2 * steps + 1), dtype=np.uint64)
-        for row, generator in enumerate(self.generators):
-            # Read ahead on the generator itself: leave() winds it back to the words used.
-            words[row] = generator.bit_generator.random_raw(words.shape[1])
+        try:
+            for row, generator in enumerate(self.generators):
+                # Read ahead on the generator itself: leave() winds it back to the words used.
+                words[row] = generator.bit_generator.random_raw(words.shape[1])
+        except BaseException:  # (an interrupt, say) the generators are left as they were
+            for generator, state in zip(self.generators, self._start, strict=True):
+                generator.bit_generator.state = state
+            raise
+        # Where each generator stands once read: anything else that draws from it before
+        # leave() shows as a change.
+        self._read = [g.bit_generator.state for g in self.generators]
         # Which word would come up heads as a coin, all at once; the loop only follows
         # where each row's coins and halves fall.
         is_heads = (words >> np.uint64(11)).astype(np.float64) * _TO_DOUBLE < probability
@@ -112,7 +121,22 @@ class CoinPlan:
         return False
 
     def leave(self, steps_taken: Sequence[int]) -> None:
-        """Put each generator where its own calls over ``steps_taken[row]`` steps would."""
+        """Put each generator where its own calls over ``steps_taken[row]`` steps would.
+
+        Warns if something else drew from a generator meanwhile: those draws were not
+        the ones it would have had, and are overwritten.
+        """
+        drawn = [
+            g.bit_generator.state != read
+            for g, read in zip(self.generators, self._read, strict=True)
+        ]
+        if any(drawn):
+            warnings.warn(
+                f"{sum(drawn)} env generator(s) were drawn from while their episodes were "
+                "stepped as a batch; those draws differ from stepping each env alone",
+                RuntimeWarning,
+                stacklevel=2,
+            )
         for row, (generator, taken) in enumerate(zip(self.generators, steps_taken, strict=True)):
             bit_generator = generator.bit_generator
             bit_generator.state = self._start[row]

@@ -249,7 +249,8 @@ def collect(
     run = _Lockstep(envs, supervisor, request, noise, tally, _Observer(envs[0]))
     run.reset_seeds = reset_seeds
     try:
-        # Simulator observations need no finiteness scan (a third of a small predict).
+        # Simulator observations need no finiteness scan (a third of a small predict);
+        # this covers a scikit-learn supervisor's inputs too, which are the same ones.
         import sklearn  # (here: `import dartil` stays quick without it)
 
         with sklearn.config_context(assume_finite=True):
@@ -358,7 +359,9 @@ class _Lockstep:
         self.infos: list[dict] = []  # the recorded steps' infos, in log order
         self.info_blocks: list[dict[str, np.ndarray]] = []  # or, from a batch step, arrays
         # The env's own batch step where it has one (dartil.envs.lockstep), else None.
-        self.stepper = batch_stepper(envs[:n]) if observer.space is None else None
+        self.stepper = None
+        if observer.space is None:
+            self.stepper = batch_stepper(envs[:n], request.horizon)
         self.finals: list[Any] = [None] * n  # each episode's last observation, when recorded
 
     def roll(self, first: list, coins: np.ndarray, draws: list[np.ndarray]) -> None:

@@ -308,20 +308,27 @@ class GridWorld(gym.Env):
         return self._observation(), reward, False, truncated, {"state": self.s, "slipped": slipped}
 
     @classmethod
-    def batch_stepper(cls, envs: list[GridWorld]) -> _Lockstep | None:
-        """Step ``envs`` together (:mod:`dartil.envs.lockstep`): same histories, bit for bit.
+    def batch_stepper(cls, envs: list[GridWorld], steps: int) -> _Lockstep | None:
+        """Step ``envs`` together for up to ``steps`` steps (:mod:`dartil.envs.lockstep`):
+        the same histories, bit for bit.
 
-        None unless they share one grid (size, cells, slips, horizon and rewards) and
-        PCG64 generators (:mod:`dartil.batch_random` reproduces their draws).
+        None unless they are plain ``GridWorld`` steps (a subclass that overrides
+        ``step``, ``reset`` or ``_observation`` steps by its own code), share one grid
+        (size, cells, slips, horizon and rewards), and each has its own PCG64 generator
+        (:mod:`dartil.batch_random` reproduces their draws).
         """
         first = envs[0]
-        if not supports([env.np_random for env in envs]):
+        for method in ("step", "reset", "_observation", "state_rewards"):
+            if any(getattr(type(env), method) is not getattr(GridWorld, method) for env in envs):
+                return None
+        generators = [env.np_random for env in envs]
+        if not supports(generators) or len({id(g) for g in generators}) < len(envs):
             return None
         if any(env._batch_key() != first._batch_key() for env in envs):
             return None
         if any(not np.array_equal(env.cells, first.cells) for env in envs):
             return None
-        return _Lockstep.of(envs)
+        return _Lockstep.of(envs, steps)
 
     @cached_property
     def _lockstep_tables(self) -> _Tables:
@@ -394,9 +401,10 @@ class _Lockstep:
         self.taken = np.zeros(len(envs), dtype=np.int64)  # steps since the plan began
 
     @classmethod
-    def of(cls, envs: list[GridWorld]) -> _Lockstep | None:
+    def of(cls, envs: list[GridWorld], steps: int) -> _Lockstep | None:
         grid = envs[0]
-        steps = max(0, grid.horizon - min(env.t for env in envs))
+        # Past its horizon an episode is over: no env needs more draws than that.
+        steps = max(0, min(steps, grid.horizon - min(env.t for env in envs)))
         plan = CoinPlan([env.np_random for env in envs], steps, grid.slip_probability)
         if plan.rejects(grid._lockstep_tables.ks):  # numpy would redraw (p < 1e-9)
             plan.leave([0] * len(envs))
@@ -409,13 +417,13 @@ class _Lockstep:
         if actions.shape != rows.shape:
             raise StepError(0, ValueError(f"{len(rows)} actions expected, got {actions!r}"))
         if actions.dtype.kind not in "iub":
-            raise StepError(0, ValueError(_bad_action(actions[0])))
+            raise StepError(0, ValueError(_bad_action(actions[0].item())))
         actions = actions.astype(np.int64, copy=False)
         # Negative actions wrap around to large unsigned ones: one comparison checks both.
         outside = actions.view(np.uint64) >= len(ACTIONS)
         if outside.any():
             row = int(np.argmax(outside))
-            raise StepError(row, ValueError(_bad_action(actions[row])))
+            raise StepError(row, ValueError(_bad_action(actions[row].item())))
         return actions
 
     def step(self, rows: np.ndarray, actions) -> BatchStep:

@@ -2,15 +2,23 @@
 
 ``collect`` steps every running episode of a batch at each time step. By default it calls
 each env's ``step`` in turn. An env class that can step many of its instances in one
-numpy operation offers a classmethod ``batch_stepper(envs) -> BatchStepper | None``
-(None where these instances cannot be stepped together, e.g. different layouts);
+numpy operation offers a classmethod ``batch_stepper(envs, steps) -> BatchStepper |
+None`` (``steps``: the most steps the caller will take; None where these instances cannot
+be stepped together, e.g. different layouts);
 ``collect`` uses it when every env of the batch is that class behind no wrapper other
 than Gymnasium's ``OrderEnforcing`` (which only checks that ``reset`` came first).
 
 A :class:`BatchStepper` must give exactly what the envs' own ``step`` calls would have
 given, in the same order, and keep each env's state (what a supervisor reads, such as
 the Grid World's ``s``) current after every step. Its :meth:`BatchStepper.close` leaves
-each env as its own steps would have (the generators included). The Grid World's
+each env as its own steps would have (the generators included). A step with a bad
+action raises :class:`StepError` before moving any env (stepping one by one would have
+moved the rows before it; the next episode's reset makes that moot).
+
+The Grid World's stepper reads each env's generator ahead, so nothing else may draw from
+``env.np_random`` while a batch runs (no dartil supervisor does; a supervisor that does
+gets a warning at the end of the batch, and its draws are not those of stepping one by
+one). The Grid World's
 (:meth:`dartil.GridWorld.batch_stepper`) is tested to give the same histories, bit for
 bit, as stepping one env at a time.
 
@@ -53,11 +61,12 @@ class BatchStepper(Protocol):
         """Step the envs ``rows`` (distinct indices into the batch) with ``actions``."""
 
     def close(self) -> None:
-        """Leave every env as its own ``step`` calls would have."""
+        """Leave every env as its own ``step`` calls would have (also after an error)."""
 
 
-def batch_stepper(envs: Sequence[gym.Env]) -> BatchStepper | None:
-    """The batch stepper of ``envs``, or None where they are stepped one at a time."""
+def batch_stepper(envs: Sequence[gym.Env], steps: int) -> BatchStepper | None:
+    """The batch stepper of ``envs`` for up to ``steps`` steps, or None where they are
+    stepped one at a time."""
     if not envs:
         return None
     inner = []
@@ -71,4 +80,4 @@ def batch_stepper(envs: Sequence[gym.Env]) -> BatchStepper | None:
     make = getattr(kind, "batch_stepper", None)
     if make is None or any(type(env) is not kind for env in inner):
         return None
-    return make(inner)
+    return make(inner, steps)

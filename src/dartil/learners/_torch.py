@@ -7,6 +7,8 @@ rows of X into a device tensor (:meth:`TorchEstimator._batch`), and the loss.
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 from sklearn.base import BaseEstimator
 from sklearn.utils import check_random_state
@@ -160,7 +162,10 @@ class TorchEstimator(BaseEstimator):
         # Pickle the weights on the CPU, so that workers without a GPU can load them.
         state = self.__dict__.copy()
         if "network_" in state:
-            state["network_"] = state["network_"].to("cpu")
+            network = state["network_"]
+            on_cpu = all(p.device.type == "cpu" for p in network.parameters())
+            # Module.to moves in place: a copy goes to the CPU, the model keeps its device.
+            state["network_"] = network if on_cpu else copy.deepcopy(network).to("cpu")
             state["device_"] = None
         return state
 

@@ -50,6 +50,8 @@ def _image_shape(images) -> tuple[int, int, int]:
 class CNNClassifier(ClassifierMixin, TorchEstimator):
     """A small convolutional image classifier with the paper's architecture.
 
+    (``warm_start`` continues only from a network of the same ``convolution``.)
+
     Args:
         filters: convolution kernels (5 in the paper).
         kernel_size: their side (7).
@@ -147,6 +149,8 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
         return chunk.float().div_(255.0) if images.dtype == np.uint8 else chunk.float()
 
     _positive_integers = ("epochs", "batch_size", "filters", "kernel_size", "hidden_units")
+    #: For models pickled before the option existed.
+    convolution = "direct"
 
     def fit(self, X, y) -> CNNClassifier:
         torch = _torch()
@@ -161,6 +165,7 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
             and hasattr(self, "network_")
             and previous is not None
             and np.array_equal(previous, self.classes_)
+            and getattr(self, "convolution_", "direct") == self.convolution
         )
         if len(images) != len(targets):
             raise ValueError(f"X has {len(images)} images but y has {len(targets)} labels")
@@ -175,6 +180,7 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
             ),
             warm,
         )
+        self.convolution_ = self.convolution  # what network_ was built for
         return self
 
     def _logits(self, X):
