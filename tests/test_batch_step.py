@@ -178,8 +178,10 @@ def test_a_stepper_on_envs_at_different_times_matches_their_own_steps():
         for _ in range(3)
     ]
     rows = np.arange(4)
+    returned = []  # what each step returned, checked again at the end
     for step in expected:
         result = stepper.step(rows, actions)
+        returned.append((result, result.infos["state"].copy(), result.observations.copy()))
         for row, (obs, reward, _, truncated) in enumerate(step):
             np.testing.assert_array_equal(result.observations[row], obs)
             assert result.rewards[row] == reward and result.truncated[row] == truncated
@@ -190,6 +192,9 @@ def test_a_stepper_on_envs_at_different_times_matches_their_own_steps():
         env.step(1)
     stepper.step(more, np.array([1, 1]))
     stepper.close()
+    for result, states, observations in returned:  # later steps changed none of them
+        np.testing.assert_array_equal(result.infos["state"], states)
+        np.testing.assert_array_equal(result.observations, observations)
     for a, b in zip(alone, together, strict=True):
         assert (a.s, a.t, a.np_random.bit_generator.state) == (
             b.s,

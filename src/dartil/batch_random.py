@@ -83,6 +83,9 @@ class CoinPlan:
             zip(self._start, is_heads.tolist(), words.tolist(), strict=True)
         ):
             self._follow(row, coins, row_words, state["has_uint32"] == 1, state["uinteger"])
+        # The same, step-major: one step's values for every row lie together.
+        self.heads_by_step = np.ascontiguousarray(self.heads.T)
+        self.halves_by_step = np.ascontiguousarray(self.halves.T)
 
     def _follow(self, row: int, coins: list, words: list, holding: bool, half: int) -> None:
         """Where one row's coins and halves fall (plain Python: a short sequential walk)."""

@@ -422,8 +422,12 @@ class _Lockstep:
         else:
             done = self._step_each(t, envs, active, executed)
         rewards, flags, following, still_active = done
-        self.returns[active] += rewards
-        self.lengths[active] += 1
+        if len(active) == len(self.returns):  # every episode still runs
+            self.returns += rewards
+            self.lengths += 1
+        else:
+            self.returns[active] += rewards
+            self.lengths[active] += 1
         if t == self.request.horizon - 1:  # dartil's horizon cuts what is still running
             flags[1] |= ~flags[0]
         self.log["rewards"].append(rewards)

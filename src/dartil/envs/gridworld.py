@@ -399,6 +399,8 @@ class _Lockstep:
         self.states = np.array([env.s for env in envs], dtype=np.int64)
         self.times = np.array([env.t for env in envs], dtype=np.int64)
         self.taken = np.zeros(len(envs), dtype=np.int64)  # steps since the plan began
+        # While every row has been stepped at every step: how many steps (else None).
+        self.together: int | None = 0
 
     @classmethod
     def of(cls, envs: list[GridWorld], steps: int) -> _Lockstep | None:
@@ -428,20 +430,40 @@ class _Lockstep:
 
     def step(self, rows: np.ndarray, actions) -> BatchStep:
         grid, plan, tables = self.grid, self.plan, self.tables
-        pairs = self.states[rows] * len(ACTIONS) + self._checked(rows, actions)
-        taken = self.taken[rows]
-        if taken.max(initial=0) >= plan.heads.shape[1]:
-            raise StepError(int(np.argmax(taken >= plan.heads.shape[1])), _PAST_HORIZON)
-        slipped = plan.heads[rows, taken]
+        actions = self._checked(rows, actions)
+        everyone = len(rows) == len(self.envs)  # (rows are distinct indices)
+        if everyone and self.together is not None:
+            # Every row, all at the same step so far: columns, not gathers.
+            t = self.together
+            if t >= plan.heads.shape[1]:
+                raise StepError(0, _PAST_HORIZON)
+            states, slipped, halves = self.states, plan.heads_by_step[t], plan.halves_by_step[t]
+        else:
+            self.together = None
+            taken = self.taken[rows]
+            if taken.max(initial=0) >= plan.heads.shape[1]:
+                raise StepError(int(np.argmax(taken >= plan.heads.shape[1])), _PAST_HORIZON)
+            states, slipped = self.states[rows], plan.heads[rows, taken]
+            halves = plan.halves[rows, taken]
+        pairs = states * len(ACTIONS) + actions
         # Every row's slip target is worked out (tails have half 0: any valid slot).
         k = 5 if tables.choices is None else tables.choices.take(pairs)
-        choice = CoinPlan.choices(plan.halves[rows, taken], k)
+        choice = CoinPlan.choices(halves, k)
         slip_to = tables.slips[pairs, choice]
         next_states = np.where(slipped, slip_to, tables.outcomes.take(pairs))
-        self.states[rows] = next_states
-        self.taken[rows] = taken + 1
-        times = self.times[rows] + 1
-        self.times[rows] = times
+        if everyone:
+            self.states, self.times = next_states, self.times + 1
+            self.taken += 1
+            times = self.times
+            if self.together is not None:
+                self.together += 1
+        else:
+            # A copy: an earlier step's returned states may be this very array.
+            self.states = self.states.copy()
+            self.states[rows] = next_states
+            self.taken[rows] += 1
+            times = self.times[rows] + 1
+            self.times[rows] = times
         for i, state, t in zip(rows.tolist(), next_states.tolist(), times.tolist(), strict=True):
             env = self.envs[i]
             env.s, env.t = state, t
