@@ -216,7 +216,7 @@ def _add_task(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--supervisor",
         default="tabular",
-        help="a built-in name (tabular: value iteration on an exact model; planner: the "
+        help="a built-in name (tabular: the optimal policy of an exact model; planner: the "
         "driving planner; heuristic: LunarLander's; keyboard: you) or an import string "
         "package.module:object (a supervisor, a class, or a function f(observations, envs)); "
         "default tabular",

@@ -36,7 +36,7 @@ variance is zero ("low initial-state variance", as in the paper). ``reset(seed=.
 seeds only the slips.
 
 The exact transition model is :meth:`GridWorld.tabular_model` (vectorised arrays) and
-:attr:`GridWorld.P` (the Gymnasium toy-text table), so value iteration and the theory
+:attr:`GridWorld.P` (the Gymnasium toy-text table), so the tabular supervisor and the theory
 module compute on the same MDP that ``step`` samples from.
 """
 

@@ -1,7 +1,7 @@
 """Comparisons of the methods (``dartil compare``): on random Grid Worlds, or on any env.
 
 :func:`gridworld_comparison` runs each method on the Grid World of each ``layout_seed``,
-with the value-iteration supervisor of that layout; :func:`comparison` runs each method
+with the tabular supervisor of that layout; :func:`comparison` runs each method
 on one env and supervisor over several trials (root seeds ``seed + trial``). Both give a
 tidy table, one row per (layout or trial, method, iteration); :func:`summarise` gives the
 last iteration's mean and standard error, and :func:`plot_comparison` the curves.

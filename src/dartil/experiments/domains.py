@@ -11,7 +11,7 @@ which noise level its tables show. The success rule lives with the env: an env w
 =========  ======================================  ===================  ==============
 domain     one environment                         supervisor           noise column
 =========  ======================================  ===================  ==============
-gridworld  the Grid World of ``layout_seed = e``   value iteration      epsilon
+gridworld  the Grid World of ``layout_seed = e``   the optimal policy   epsilon
 driving    trial e (its own root seed)             the planner          epsilon
 lunar      trial e (its own root seed)             Gymnasium heuristic  noise_trace
 =========  ======================================  ===================  ==============
@@ -59,7 +59,7 @@ class Domain:
         units: what ``environments`` counts: ``"environments"`` or ``"trials"``.
         frames_on_disk: whether a running cell keeps its aggregate's observations in files.
         shares_setting: whether the cells of one environment run in one task, the
-            supervisor built once (the Grid World's value iteration).
+            supervisor built once (the Grid World's exact solve).
         noise_column: the noise level the printed tables show.
     """
 

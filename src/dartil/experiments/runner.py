@@ -18,7 +18,7 @@ the number of jobs or on which cells ran before, so a run killed at any moment (
 included) and restarted with ``resume=True`` recomputes only the missing cells and ends
 with exactly the table an uninterrupted run gives.
 
-Grid-World cells of one environment run in one task (value iteration once); every
+Grid-World cells of one environment run in one task (its supervisor solved once); every
 driving and LunarLander cell is a task of its own (:attr:`Domain.shares_setting
 <dartil.experiments.domains.Domain>`). A task that fits the CNN uses ``cpus // jobs`` PyTorch
 threads, so ``--jobs`` never oversubscribes the cores. On the CPU a CNN fit is bit-exact
