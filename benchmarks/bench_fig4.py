@@ -1,6 +1,7 @@
 """Fig. 4 at paper scale: the cost of one iteration, and the peak memory of a trial.
 
     python benchmarks/bench_fig4.py [--frames 40000] [--skip-memory]
+                                    [--convolution direct|space-to-depth]
 
 Part 1, the costs of the paper's protocol (300 x 300 images, M = 100), measured:
   * collecting one batch of M = 100 planner rollouts, frames written to disk;
@@ -49,7 +50,7 @@ def _batch(count: int, iteration: int, learner=None, record: bool = True):
     return collect(envs, PlannerSupervisor(), request)
 
 
-def costs() -> dict:
+def costs(convolution: str = "direct") -> dict:
     with tempfile.TemporaryDirectory() as directory:
         start = time.perf_counter()
         data = Dataset(directory)
@@ -57,7 +58,8 @@ def costs() -> dict:
         collect_s = time.perf_counter() - start
         frames = len(data)
         start = time.perf_counter()
-        model = CNNClassifier(epochs=1, random_state=0).fit(data.observations, data.labels)
+        model = CNNClassifier(epochs=1, random_state=0, convolution=convolution)
+        model.fit(data.observations, data.labels)
         fit_s = time.perf_counter() - start
         start = time.perf_counter()
         evaluation = _batch(EVAL, 1, learner=model, record=False)
@@ -84,7 +86,7 @@ def costs() -> dict:
     }
 
 
-def memory(target_frames: int) -> dict:
+def memory(target_frames: int, convolution: str = "direct") -> dict:
     """Run in a fresh process: collect, grow the on-disk aggregate, fit one epoch."""
     with tempfile.TemporaryDirectory() as directory:
         start = time.perf_counter()
@@ -94,7 +96,7 @@ def memory(target_frames: int) -> dict:
         while len(data) < target_frames:
             data.add(batch, 1)
         del batch
-        model = CNNClassifier(epochs=1, random_state=0)
+        model = CNNClassifier(epochs=1, random_state=0, convolution=convolution)
         model.fit(data.observations, data.labels)
         on_disk = sum(p.stat().st_size for p in Path(directory).glob("*.npy")) / 2**30
         return {
@@ -110,12 +112,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=40_000)
     parser.add_argument("--skip-memory", action="store_true")
+    parser.add_argument(
+        "--convolution",
+        default="direct",
+        choices=("direct", "space-to-depth"),
+        help="the CNN's convolution (CNNClassifier(convolution=...)); default direct",
+    )
     parser.add_argument("--memory-only", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.memory_only:
-        print(json.dumps(memory(args.frames)))
+        print(json.dumps(memory(args.frames, args.convolution)))
         return
-    measured = costs()
+    measured = costs(args.convolution)
+    print(f"the CNN's convolution: {args.convolution}")
     print(
         f"one batch of M = {M} planner rollouts at 300 x 300, to disk: "
         f"{measured['collect_batch_s']:.1f} s ({measured['frames_per_batch']} frames)"
@@ -132,7 +141,10 @@ def main() -> None:
     if args.skip_memory:
         return
     out = subprocess.run(
-        [sys.executable, __file__, "--memory-only", "--frames", str(args.frames)],
+        [
+            *(sys.executable, __file__, "--memory-only", "--frames", str(args.frames)),
+            *("--convolution", args.convolution),
+        ],
         capture_output=True,
         text=True,
         check=True,
