@@ -18,7 +18,8 @@ moved the rows before it; the next episode's reset makes that moot).
 The Grid World's stepper reads each env's generator ahead, so nothing else may draw from
 ``env.np_random`` while a batch runs (no dartil supervisor does; a supervisor that does
 gets a warning at the end of the batch, and its draws are not those of stepping one by
-one). The Grid World's
+one). A copy of an env made mid-batch (a look-ahead planner's, say) carries its
+generator as read ahead, not as its own steps would have left it. The Grid World's
 (:meth:`dartil.GridWorld.batch_stepper`) is tested to give the same histories, bit for
 bit, as stepping one env at a time.
 
