@@ -368,19 +368,24 @@ class _Lockstep:
         active = np.arange(self.request.n_episodes)
         current, seen = self.observer.stack(first)  # the learner's, the supervisor's
         envs, envs_of = [], None
+        everyone = len(active)
         for t in range(self.request.horizon):
             if active is not envs_of:  # the same episodes run on: the same envs
                 envs, envs_of = [self.envs[i] for i in active], active
-            supervisor_acts = choose_supervisor(self.request.behaviour.beta, coins[active, t])
-            labels, executed = self._act(t, (current, seen), envs, active, supervisor_acts, draws)
+            # While every episode runs, a step's draws are columns (no gather).
+            at_t = slice(None) if len(active) == everyone else active
+            supervisor_acts = choose_supervisor(self.request.behaviour.beta, coins[at_t, t])
+            step_draws = [d[at_t, t] for d in draws]
+            labels, executed = self._act(
+                t, (current, seen), envs, active, supervisor_acts, step_draws
+            )
             if self.request.record:
                 self.log["observations"].append(current)
             for name, values in (
                 ("labels", labels),
                 ("actions", executed),
-                ("actors", np.where(supervisor_acts, _SUPERVISOR, _LEARNER)),
+                ("actors", supervisor_acts),  # made Actor codes once, in batch()
                 ("episodes", active),
-                ("steps", np.full(len(active), t)),
             ):
                 self.log[name].append(values)
             active, following = self._step(t, envs, active, executed)
@@ -392,8 +397,10 @@ class _Lockstep:
                 self.finals[i] = obs
 
     def _act(self, t, observations, envs, active, supervisor_acts, draws):
-        """(labels, executed actions) of the active episodes at step t."""
-        names, noise = self.names[active], self.noise
+        """(labels, executed actions) of the active episodes at step t (``draws``: this
+        step's noise draws of the active episodes)."""
+        names = self.names if len(active) == len(self.names) else self.names[active]
+        noise = self.noise
         current, seen = observations
         request = self.request
         if noise.ignores_intended and request.learner is None and not request.record:
@@ -402,7 +409,7 @@ class _Lockstep:
             asked = _ask("supervisor", self.supervisor.act, seen, envs, names, t)
         labels = noise.check(asked, len(active), "supervisor", names)
         labels = noise.bounded(labels, "supervisor", names, self.request.clip_supervisor)
-        executed = noise.apply(labels, *(d[active, t] for d in draws))
+        executed = noise.apply(labels, *draws)
         if self.request.learner is None:
             return labels, executed
         learner = self.request.learner
@@ -487,9 +494,15 @@ class _Lockstep:
             observations=_join_frames(self.log["observations"]) if self.request.record else None,
             labels=np.concatenate(self.log["labels"]).astype(dtype, copy=False),
             actions=np.concatenate(self.log["actions"]).astype(dtype, copy=False),
-            actors=np.concatenate(self.log["actors"]).astype(np.int8, copy=False),
+            actors=np.where(np.concatenate(self.log["actors"]), _SUPERVISOR, _LEARNER).astype(
+                np.int8
+            ),
             episodes=np.concatenate(self.log["episodes"]).astype(np.int64, copy=False),
-            steps=np.concatenate(self.log["steps"]).astype(np.int64, copy=False),
+            # Step t's rows are its active episodes: t repeated as many times.
+            steps=np.repeat(
+                np.arange(len(self.log["episodes"]), dtype=np.int64),
+                [len(part) for part in self.log["episodes"]],
+            ),
             returns=self.returns,
             lengths=self.lengths,
             losses=losses,
@@ -511,7 +524,7 @@ class _Lockstep:
         return {key: np.concatenate([block[key] for block in self.info_blocks]) for key in keys}
 
 
-_STEP_FIELDS = (
+_STEP_FIELDS = (  # what a batch holds per step (the log keeps steps implicitly)
     "observations",
     "labels",
     "actions",
