@@ -70,11 +70,12 @@ def _feature_order(filters: int, out_height: int, out_width: int, r: int):
     return index.permute(1, 3, 0, 2, 4).reshape(-1)
 
 
-def _module_base():
-    return torch_module().nn.Module
+# This module needs PyTorch to import (torch_module says how to install it when missing);
+# CNNClassifier imports it only for convolution="space-to-depth".
+_Module = torch_module().nn.Module
 
 
-class SpaceToDepthCNN(_module_base()):
+class SpaceToDepthCNN(_Module):
     """The reference CNN ``reference`` (see the module docs), computed on r x r blocks.
 
     Args:
