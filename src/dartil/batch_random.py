@@ -73,39 +73,23 @@ class CoinPlan:
         # Which word would come up heads as a coin, all at once; the loop only follows
         # where each row's coins and halves fall.
         is_heads = (words >> np.uint64(11)).astype(np.float64) * _TO_DOUBLE < probability
-        self.heads = np.zeros((n, steps), dtype=bool)
-        self.halves = np.zeros((n, steps), dtype=np.uint64)
+        walks = [
+            _follow(coins, row_words, steps, state["has_uint32"] == 1, state["uinteger"])
+            for state, coins, row_words in zip(
+                self._start, is_heads.tolist(), words.tolist(), strict=True
+            )
+        ]
+        # Each row's walk as arrays, converted once for all rows (not row by row).
+        heads, halves, used, kept, kept_half = (list(field) for field in zip(*walks, strict=True))
+        self.heads = np.array(heads, dtype=bool).reshape(n, steps)
+        self.halves = np.array(halves, dtype=np.uint64).reshape(n, steps)
         # Per row and step: words taken, whether PCG64 then keeps a half, and that half.
-        self._used = np.zeros((n, steps + 1), dtype=np.int64)
-        self._has_half = np.zeros((n, steps + 1), dtype=bool)
-        self._half = np.zeros((n, steps + 1), dtype=np.uint64)
-        for row, (state, coins, row_words) in enumerate(
-            zip(self._start, is_heads.tolist(), words.tolist(), strict=True)
-        ):
-            self._follow(row, coins, row_words, state["has_uint32"] == 1, state["uinteger"])
+        self._used = np.array(used, dtype=np.int64).reshape(n, steps + 1)
+        self._has_half = np.array(kept, dtype=bool).reshape(n, steps + 1)
+        self._half = np.array(kept_half, dtype=np.uint64).reshape(n, steps + 1)
         # The same, step-major: one step's values for every row lie together.
         self.heads_by_step = np.ascontiguousarray(self.heads.T)
         self.halves_by_step = np.ascontiguousarray(self.halves.T)
-
-    def _follow(self, row: int, coins: list, words: list, holding: bool, half: int) -> None:
-        """Where one row's coins and halves fall (plain Python: a short sequential walk)."""
-        steps = self.heads.shape[1]
-        heads, halves = [False] * steps, [0] * steps
-        used, kept, kept_half = [0] * (steps + 1), [holding] * (steps + 1), [half] * (steps + 1)
-        position = 0
-        for t in range(steps):
-            if coins[position]:
-                heads[t] = True
-                if holding:
-                    halves[t], holding = half, False
-                else:
-                    word = words[position + 1]
-                    halves[t], half, holding = word & 0xFFFFFFFF, word >> 32, True
-                    position += 1
-            position += 1
-            used[t + 1], kept[t + 1], kept_half[t + 1] = position, holding, half
-        self.heads[row], self.halves[row] = heads, halves
-        self._used[row], self._has_half[row], self._half[row] = used, kept, kept_half
 
     @staticmethod
     def choices(halves: np.ndarray, k: np.ndarray | int) -> np.ndarray:
@@ -148,3 +132,24 @@ class CoinPlan:
             state["has_uint32"] = int(self._has_half[row, taken])
             state["uinteger"] = int(self._half[row, taken])
             bit_generator.state = state
+
+
+def _follow(coins: list, words: list, steps: int, holding: bool, half: int) -> tuple:
+    """Where one row's coins and halves fall, as lists (plain Python: a short sequential
+    walk): per step its coin and half, and after each step the words taken, whether a
+    half is kept and which."""
+    heads, halves = [False] * steps, [0] * steps
+    used, kept, kept_half = [0] * (steps + 1), [holding] * (steps + 1), [half] * (steps + 1)
+    position = 0
+    for t in range(steps):
+        if coins[position]:
+            heads[t] = True
+            if holding:
+                halves[t], holding = half, False
+            else:
+                word = words[position + 1]
+                halves[t], half, holding = word & 0xFFFFFFFF, word >> 32, True
+                position += 1
+        position += 1
+        used[t + 1], kept[t + 1], kept_half[t + 1] = position, holding, half
+    return heads, halves, used, kept, kept_half
