@@ -177,9 +177,12 @@ def test_space_to_depth_computes_the_reference_network(height, width, channels, 
 
 
 def _order(fast):
-    from dartil.learners.space_to_depth import _feature_order
-
-    return _feature_order(fast.filters, *fast.out_size, fast.factor)
+    """For each feature in the fast network's order (block row, block column, filter,
+    phase row, phase column), its index in the reference's flattened (filter, y, x)."""
+    (height, width), r = fast.out_size, fast.factor
+    index = torch.arange(fast.filters * height * width)
+    index = index.reshape(fast.filters, height // r, r, width // r, r)
+    return index.permute(1, 3, 0, 2, 4).reshape(-1)
 
 
 def test_space_to_depth_trains_like_the_reference_and_predicts_alike():

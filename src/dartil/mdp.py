@@ -144,6 +144,11 @@ def greedy_policy(q_values: np.ndarray, atol: float = 1e-9) -> np.ndarray:
     return np.argmax(q_values >= best - atol * scale, axis=1)
 
 
+def _check_discount(gamma: float, solver: str) -> None:
+    if not 0.0 <= gamma < 1.0:
+        raise ValueError(f"gamma must be in [0, 1) for discounted {solver}, got {gamma}")
+
+
 def value_iteration(
     model: TabularModel,
     gamma: float = 0.99,
@@ -160,8 +165,7 @@ def value_iteration(
     Returns:
         ``(values, q_values)``: ``V*`` of shape ``(S,)`` and ``Q*`` of shape ``(S, A)``.
     """
-    if not 0.0 <= gamma < 1.0:
-        raise ValueError(f"gamma must be in [0, 1) for discounted value iteration, got {gamma}")
+    _check_discount(gamma, "value iteration")
     values = np.zeros(model.n_states)
     for _ in range(max_iterations):
         q_values = model.backup(values, gamma)
@@ -193,8 +197,7 @@ def policy_iteration(
     Returns:
         ``(values, q_values)``: ``V*`` of shape ``(S,)`` and ``Q*`` of shape ``(S, A)``.
     """
-    if not 0.0 <= gamma < 1.0:
-        raise ValueError(f"gamma must be in [0, 1) for discounted policy iteration, got {gamma}")
+    _check_discount(gamma, "policy iteration")
     states = np.arange(model.n_states)
     rewards = model.expected_rewards
     policy = np.argmax(rewards, axis=1)

@@ -30,7 +30,7 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 
-from dartil.validation import probability
+from dartil.validation import out_of_range, probability
 
 __all__ = [
     "FAMILIES",
@@ -534,11 +534,11 @@ class EpsilonGreedy(Noise):
 
     def check(self, actions, n_active, who, episodes):
         array = np.asarray(actions)
-        # The common case in one comparison (negatives wrap to large unsigned values).
+        # The common case: int64 actions of the right shape, checked in one comparison.
         if (
             array.dtype == np.int64
             and array.shape == (n_active,)
-            and not (array.view(np.uint64) >= self.n_actions).any()
+            and not out_of_range(array, self.n_actions).any()
         ):
             return array
         if array.shape != (n_active,) and array.size == n_active:

@@ -355,7 +355,8 @@ class _Lockstep:
         self.returns = np.zeros(n)
         self.lengths = np.zeros(n, dtype=np.int64)
         self.reset_seeds: np.ndarray | None = None
-        self.log: dict[str, list[np.ndarray]] = {name: [] for name in _STEP_FIELDS}
+        # Per step, what it logs (the step indices follow from the episodes' counts).
+        self.log: dict[str, list[np.ndarray]] = {n: [] for n in _STEP_FIELDS if n != "steps"}
         self.infos: list[dict] = []  # the recorded steps' infos, in log order
         self.info_blocks: list[dict[str, np.ndarray]] = []  # or, from a batch step, arrays
         # The env's own batch step where it has one (dartil.envs.lockstep), else None.
@@ -524,7 +525,7 @@ class _Lockstep:
         return {key: np.concatenate([block[key] for block in self.info_blocks]) for key in keys}
 
 
-_STEP_FIELDS = (  # what a batch holds per step (the log keeps steps implicitly)
+_STEP_FIELDS = (
     "observations",
     "labels",
     "actions",

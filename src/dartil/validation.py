@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["count", "optional_count", "positive_int", "probability"]
+__all__ = ["count", "optional_count", "out_of_range", "positive_int", "probability"]
 
 
 def count(name: str, value: Any, minimum: int = 1) -> int:
@@ -59,3 +59,9 @@ def probability(name: str, value: Any) -> float:
     if not 0.0 <= number <= 1.0:
         raise ValueError(f"{name} must be in [0, 1], got {value!r}")
     return number
+
+
+def out_of_range(values: np.ndarray, high) -> np.ndarray:
+    """Where int64 ``values`` fall outside ``[0, high)`` (``high`` broadcasts), in one
+    comparison: a negative value viewed as unsigned is larger than any bound."""
+    return values.view(np.uint64) >= np.asarray(high, dtype=np.uint64)

@@ -54,7 +54,7 @@ from gymnasium import spaces
 from dartil.batch_random import CoinPlan, supports
 from dartil.envs.lockstep import BatchStep, StepError
 from dartil.mdp import TabularModel
-from dartil.validation import count, positive_int, probability
+from dartil.validation import count, out_of_range, positive_int, probability
 
 __all__ = ["ACTIONS", "GridWorld"]
 
@@ -308,7 +308,7 @@ class GridWorld(gym.Env):
         return self._observation(), reward, False, truncated, {"state": self.s, "slipped": slipped}
 
     @classmethod
-    def batch_stepper(cls, envs: list[GridWorld], steps: int) -> _Lockstep | None:
+    def batch_stepper(cls, envs: list[GridWorld], steps: int) -> _GridBatch | None:
         """Step ``envs`` together for up to ``steps`` steps (:mod:`dartil.envs.lockstep`):
         the same histories, bit for bit.
 
@@ -328,11 +328,11 @@ class GridWorld(gym.Env):
             return None
         if any(not np.array_equal(env.cells, first.cells) for env in envs):
             return None
-        return _Lockstep.of(envs, steps)
+        return _GridBatch.of(envs, steps)
 
     @cached_property
     def _lockstep_tables(self) -> _Tables:
-        """The step's tables flattened over (state, action), for :class:`_Lockstep`."""
+        """The step's tables flattened over (state, action), for :class:`_GridBatch`."""
         if self.slip == "authors":
             slips, choices = self._authors_model[0][:, :, 1:], None
             ks = [len(ACTIONS)]
@@ -384,7 +384,7 @@ class _Tables:
     coordinates: np.ndarray  # (S, 2) each state's observation
 
 
-class _Lockstep:
+class _GridBatch:
     """Grid Worlds of one grid stepped together (:meth:`GridWorld.batch_stepper`).
 
     Each step is :meth:`GridWorld.step` for all rows at once: the slip coin
@@ -403,7 +403,7 @@ class _Lockstep:
         self.together: int | None = 0
 
     @classmethod
-    def of(cls, envs: list[GridWorld], steps: int) -> _Lockstep | None:
+    def of(cls, envs: list[GridWorld], steps: int) -> _GridBatch | None:
         grid = envs[0]
         # Past its horizon an episode is over: no env needs more draws than that.
         steps = max(0, min(steps, grid.horizon - min(env.t for env in envs)))
@@ -421,8 +421,7 @@ class _Lockstep:
         if actions.dtype.kind not in "iub":
             raise StepError(0, ValueError(_bad_action(actions[0].item())))
         actions = actions.astype(np.int64, copy=False)
-        # Negative actions wrap around to large unsigned ones: one comparison checks both.
-        outside = actions.view(np.uint64) >= len(ACTIONS)
+        outside = out_of_range(actions, len(ACTIONS))
         if outside.any():
             row = int(np.argmax(outside))
             raise StepError(row, ValueError(_bad_action(actions[row].item())))
@@ -436,13 +435,13 @@ class _Lockstep:
             # Every row, all at the same step so far: columns, not gathers.
             t = self.together
             if t >= plan.heads.shape[1]:
-                raise StepError(0, _PAST_HORIZON)
+                raise StepError(0, _past_horizon())
             states, slipped, halves = self.states, plan.heads_by_step[t], plan.halves_by_step[t]
         else:
             self.together = None
             taken = self.taken[rows]
             if taken.max(initial=0) >= plan.heads.shape[1]:
-                raise StepError(int(np.argmax(taken >= plan.heads.shape[1])), _PAST_HORIZON)
+                raise StepError(int(np.argmax(taken >= plan.heads.shape[1])), _past_horizon())
             states, slipped = self.states[rows], plan.heads[rows, taken]
             halves = plan.halves[rows, taken]
         pairs = states * len(ACTIONS) + actions
@@ -479,7 +478,8 @@ class _Lockstep:
         self.plan.leave(self.taken)
 
 
-_PAST_HORIZON = RuntimeError("stepped past its horizon without a reset")
+def _past_horizon() -> RuntimeError:
+    return RuntimeError("stepped past its horizon without a reset")
 
 
 def _bad_action(action) -> str:

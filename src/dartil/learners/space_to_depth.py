@@ -61,15 +61,6 @@ def _taps(filters: int, channels: int, kernel_size: int, r: int):
     return taps.reshape(filters * r * r, channels * r * r, m, m)
 
 
-def _feature_order(filters: int, out_height: int, out_width: int, r: int):
-    """For each feature in the fast network's order (block row, block column, filter,
-    phase row, phase column), its index in the reference's flattened (filter, y, x)."""
-    torch = torch_module()
-    index = torch.arange(filters * out_height * out_width)
-    index = index.reshape(filters, out_height // r, r, out_width // r, r)
-    return index.permute(1, 3, 0, 2, 4).reshape(-1)
-
-
 # This module needs PyTorch to import (torch_module says how to install it when missing);
 # CNNClassifier imports it only for convolution="space-to-depth".
 _Module = torch_module().nn.Module
@@ -105,7 +96,9 @@ class SpaceToDepthCNN(_Module):
         self.out = copy.deepcopy(out)
 
     def _to_block_order(self, weight):
-        """A (units, filter * y * x) weight's columns in block order (see _feature_order)."""
+        """A (units, filter * y * x) weight's columns in block order: block row, block
+        column, filter, phase row, phase column (how the block convolution's channels-last
+        output lies in memory)."""
         r, (height, width) = self.factor, self.out_size
         blocks = weight.reshape(len(weight), self.filters, height // r, r, width // r, r)
         return blocks.permute(0, 2, 4, 1, 3, 5).reshape(len(weight), -1)

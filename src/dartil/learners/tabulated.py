@@ -18,6 +18,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from dartil.validation import out_of_range
+
 __all__ = ["LIMIT", "Tabulated", "tabulate"]
 
 #: The most observations a table holds.
@@ -31,11 +33,10 @@ class Tabulated:
         self.learner, self.low, self.sizes, self.table = learner, low, sizes, table
         # Row-major strides: a cell's index in the table is its offsets dotted with them.
         self.strides = np.cumprod([1, *sizes[:0:-1]])[::-1].astype(np.int64)
-        self._unsigned_sizes = np.asarray(sizes).astype(np.uint64)
 
     def predict(self, X) -> np.ndarray:
         rows = np.asarray(X).reshape(len(X), -1).astype(np.int64) - self.low
-        if (rows.view(np.uint64) >= self._unsigned_sizes).any():
+        if out_of_range(rows, self.sizes).any():
             np.ravel_multi_index(rows.T, self.sizes)  # raises, naming the bad observation
         return self.table[rows @ self.strides]
 
