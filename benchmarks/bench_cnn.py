@@ -4,12 +4,14 @@
 
 Prints frames/s of one training epoch (batch 64, momentum SGD) for: the plain PyTorch
 network (nn.Conv2d 1 -> 5, 7 x 7, ReLU, nn.Linear 432,180 -> 60, ReLU, 60 -> 5, with a
-hand-written loop); dartil's CNNClassifier in fp32 and in bf16 (``precision="bf16"``,
-autocast: bf16 products with fp32 accumulation, AMX tiles where the CPU has them); the
-plain network in channels-last memory format; dartil's ``convolution="space-to-depth"``
-(the same network on 3 x 3 blocks, :mod:`dartil.learners.space_to_depth`) in fp32 and
-bf16; and where one step's time goes (the convolution forward and weight gradient, the
-fully connected layer, the SGD update).
+hand-written loop) under glibc's default malloc; then, after
+:func:`dartil.allocator.keep_freed_memory` (as dartil's learners call it), the same
+network, in channels-last memory format and in bf16 autocast; dartil's CNNClassifier in
+fp32 and in bf16 (``precision="bf16"``: bf16 products with fp32 accumulation, AMX tiles
+where the CPU has them); dartil's ``convolution="space-to-depth"`` (the same network on
+3 x 3 blocks, :mod:`dartil.learners.space_to_depth`) in fp32 and bf16; and where one
+step's time goes (the convolution forward and weight gradient, the fully connected
+layer, the SGD update).
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from dartil.allocator import keep_freed_memory
 from dartil.learners import CNNClassifier
 from dartil.learners.space_to_depth import SpaceToDepthCNN
 
@@ -125,7 +128,10 @@ def main() -> None:
     print(f"{args.frames} frames of {SIDE} x {SIDE}, batch 64, {args.threads} threads")
     device = torch.cuda.get_device_name() if torch.cuda.is_available() else "no GPU"
     print(f"PyTorch {torch.__version__}, {device} (every path here runs on the CPU)")
-    results = {
+    results = {"plain PyTorch, fp32, glibc's default malloc": plain(images, targets)}
+    kept = keep_freed_memory()
+    print("freed memory kept for reuse (dartil.allocator):", "yes" if kept else "no (not glibc)")
+    results |= {
         "plain PyTorch, fp32": plain(images, targets),
         "plain PyTorch, channels-last": plain(images, targets, channels_last=True),
         "plain PyTorch, bf16 autocast": plain(images, targets, bf16=True),
@@ -138,9 +144,9 @@ def main() -> None:
             frames, labels, "bf16", "space-to-depth"
         ),
     }
-    base = results["plain PyTorch, fp32"]
+    base = results["plain PyTorch, fp32, glibc's default malloc"]
     for name, rate in results.items():
-        print(f"{name:46s} {rate:7.0f} frames/s  ({rate / base:.2f}x)")
+        print(f"{name:48s} {rate:7.0f} frames/s  ({rate / base:.2f}x)")
     print("where a step's time goes (frames/s of each part alone):")
     for name, rate in breakdown().items():
         print(f"  {name:46s} {rate:7.0f} frames/s")

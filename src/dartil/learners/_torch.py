@@ -13,6 +13,7 @@ import numpy as np
 from sklearn.base import BaseEstimator
 from sklearn.utils import check_random_state
 
+from dartil.allocator import keep_freed_memory
 from dartil.validation import positive_int
 
 __all__ = ["PRECISIONS", "TorchEstimator", "torch_module"]
@@ -88,6 +89,7 @@ class TorchEstimator(BaseEstimator):
         """
         torch = torch_module()
         self._check_options()
+        keep_freed_memory()  # large tensors reused, not faulted in again each step
         rng = check_random_state(self.random_state)
         seed = int(rng.integers(2**31)) if hasattr(rng, "integers") else int(rng.randint(2**31))
         if warm:
@@ -148,6 +150,7 @@ class TorchEstimator(BaseEstimator):
     def _outputs(self, X, width: int):
         """The network's outputs for every row of X, in fixed-size padded minibatches."""
         torch = torch_module()
+        keep_freed_memory()
         size, outputs = self.predict_chunk, []
         with torch.no_grad():
             for start in range(0, len(X), size):
