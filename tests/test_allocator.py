@@ -54,6 +54,6 @@ def test_kept_memory_gives_the_same_fit_with_a_fraction_of_the_page_faults():
     assert (default["kept"], kept["kept"]) == (False, True)
     assert kept["sha"] == default["sha"]  # bit-identical weights and predictions
     # Under glibc's default every step faults its ~300 MB of fresh tensors in again
-    # (about 75,000 pages a step, two steps); kept, the third fit reuses the memory of the first two.
+    # (about 75,000 pages a step, two steps); kept, the third fit reuses the first two's.
     assert default["faults"] > 50_000
     assert kept["faults"] < default["faults"] / 10

@@ -27,6 +27,20 @@ def test_train_prints_its_history(tmp_path):
     assert list(history["demonstrations"]) == [1, 3]
 
 
+def test_train_checkpoint_goes_on_and_refuses_another_run(tmp_path):
+    base = ["train", "--env-arg", "layout_seed=2", *TINY, "--checkpoint", str(tmp_path / "ck")]
+    first = _dartil(*base, "--out", str(tmp_path / "a.csv"))
+    assert first.returncode == 0, first.stderr
+    record = (tmp_path / "ck" / "checkpoint.json").read_text()
+    assert '"iteration": 1' in record
+    again = _dartil(*base, "--out", str(tmp_path / "b.csv"))  # finished: read back, the same
+    assert again.returncode == 0, again.stderr
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "a.csv"), pd.read_csv(tmp_path / "b.csv"))
+    other = _dartil(*base, "--seed", "3")
+    assert other.returncode == 2
+    assert "holds the checkpoint of another run" in other.stdout + other.stderr
+
+
 def test_compare_prints_a_table_and_writes_csv(tmp_path):
     out = tmp_path / "compare.csv"
     result = _dartil("compare", "--layouts", "1", *TINY, "--out", str(out))

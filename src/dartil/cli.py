@@ -382,6 +382,12 @@ def _add_train(commands) -> None:
         help="start the aggregate from a dataset file (written by --save-data)",
     )
     run.add_argument(
+        "--checkpoint",
+        metavar="DIR",
+        help="write the run's state to DIR after every iteration; the same command run "
+        "again goes on from the last one written (an interrupted run loses one iteration)",
+    )
+    run.add_argument(
         "--normalization",
         choices=("auto", "supervisor", "random"),
         default="auto",
@@ -619,6 +625,25 @@ def _train(args: argparse.Namespace, console: Console) -> int:
     method = _method(args)
     name = f"train/{args.env.replace('/', '-')}/{method.name}"
     config = {"env": args.env, **task.env_kwargs, "seed": args.seed}
+    checkpoint = None
+    if args.checkpoint:
+        from dartil.checkpoint import Checkpoint, run_key
+
+        # The command's own key: the env, supervisor and learner as named on it.
+        what = ("env", "env_arg", "supervisor", "supervisor_arg", "learner", "learner_arg")
+        checkpoint = Checkpoint(
+            args.checkpoint,
+            run_key(
+                method=method,
+                iterations=args.iterations,
+                batch_size=args.batch_size,
+                eval_rollouts=args.eval_rollouts,
+                seed=args.seed,
+                normalization=args.normalization,
+                initial_data=args.initial_data,
+                **{k: getattr(args, k) for k in what},
+            ),
+        )
     with _tracking(args).session(name, config) as callbacks:
         run = train(
             task.make_env,
@@ -634,6 +659,7 @@ def _train(args: argparse.Namespace, console: Console) -> int:
             initial_data=initial,
             callbacks=callbacks,
             normalization=args.normalization,
+            checkpoint=checkpoint,
         )
     _print_frame(
         console,

@@ -353,6 +353,21 @@ class Dataset:
             return np.empty(0)
         return FrameStore(parts)
 
+    def frame_files(self) -> list[Path]:
+        """The files on disk the observations and final observations are read from."""
+        paths: list[Path] = []
+
+        def visit(part) -> None:
+            if isinstance(part, FrameFile):
+                paths.append(part.path)
+            elif isinstance(part, FrameStore):
+                for inner in part.parts:
+                    visit(inner)
+
+        for part in [*self._parts["observations"], *self._episode_parts["final_observations"]]:
+            visit(part)
+        return list(dict.fromkeys(paths))
+
     @property
     def infos(self) -> dict[str, np.ndarray]:
         """The env's numeric ``info`` entries kept at every step, one array per key."""

@@ -15,18 +15,21 @@ Each iteration leaves one :class:`IterationRecord` in ``run.history``.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import time
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
 from dartil.backends import Backend, BackendConfig, make_backend
+from dartil.checkpoint import Checkpoint, LoopState, run_key
 from dartil.data import Dataset
 from dartil.learners import check_learner, fit_learner
 from dartil.learners.tabulated import tabulate as tabulated
@@ -253,6 +256,7 @@ def train(
     initial_data: Dataset | None = None,
     callbacks: Sequence[Callback] = (),
     normalization: str = "auto",
+    checkpoint: str | os.PathLike | Checkpoint | None = None,
 ) -> Run:
     """Train ``learner`` to imitate ``supervisor`` with ``method``.
 
@@ -297,6 +301,11 @@ def train(
             (R_sup - R_random), with R_random a uniformly random policy's return estimated
             like R_sup (``eval_rollouts`` rollouts); ``"supervisor"``: R / R_sup always
             (NaN, with a warning, where R_sup <= 0).
+        checkpoint: a directory (or a :class:`dartil.checkpoint.Checkpoint`) where the
+            loop's state is written after every iteration; called again with it, the run
+            goes on from the iteration after the last one written and ends exactly as an
+            uninterrupted run would (:mod:`dartil.checkpoint`). It is refused where it
+            holds another run's checkpoint (another method, learner, budget or seed).
 
     Returns:
         A :class:`Run` with ``history`` (N + 1 records), the final ``learner`` and ``data``.
@@ -319,6 +328,22 @@ def train(
     supervisor = as_supervisor(supervisor)
     task = _Task.probe(env)
     method = method.for_action_space(task.action_space)
+    if checkpoint is not None and not isinstance(checkpoint, Checkpoint):
+        checkpoint = Checkpoint(
+            checkpoint,
+            run_key(
+                env=_describe(env),
+                supervisor=type(supervisor).__qualname__,
+                method=method,
+                learner=learner,
+                budget=budget,
+                seed=seed,
+                clip_supervisor=bool(clip_supervisor),
+                tabulate=bool(tabulate),
+                normalization=normalization,
+                initial_data=None if initial_data is None else len(initial_data),
+            ),
+        )
     # A backend passed in ready-made is the caller's to reuse and to close.
     owned = not isinstance(backend, Backend)
     collector = make_backend(backend)
@@ -336,8 +361,9 @@ def train(
             bool(tabulate),
             callbacks,
             normalization,
+            checkpoint,
         )
-        history = loop.run(_aggregate(data_dir, initial_data, task), progress)
+        history = loop.run(lambda: _aggregate(data_dir, initial_data, task), data_dir, progress)
     except BaseException:
         if owned:
             collector.abort()  # an error or an interrupt: stop the workers now
@@ -355,6 +381,18 @@ def train(
         loop.normalization,
         loop.random_return,
     )
+
+
+def _describe(maker) -> str:
+    """A stable name of an env (an id, a ``functools.partial`` or a callable), for a
+    checkpoint's key: no object addresses."""
+    if isinstance(maker, str):
+        return maker
+    if isinstance(maker, functools.partial):
+        keywords = sorted(maker.keywords.items())
+        return f"{_describe(maker.func)}{maker.args!r}{keywords!r}"
+    name = getattr(maker, "__qualname__", type(maker).__qualname__)
+    return f"{getattr(maker, '__module__', '')}.{name}"
 
 
 def _callbacks(callbacks) -> tuple:
@@ -399,6 +437,7 @@ class _Loop:
     tabulate: bool
     callbacks: tuple = ()
     normalization: str = "auto"
+    checkpoint: Checkpoint | None = None
     fitted: Any = field(default=None, init=False)
     #: What the rollouts ask: the fitted learner, or its table.
     policy: Any = field(default=None, init=False)
@@ -429,24 +468,71 @@ class _Loop:
         )
         return self.collector.rollouts(request)
 
-    def run(self, dataset: Dataset, progress: bool) -> list[IterationRecord]:
+    def run(
+        self, aggregate: Callable[[], Dataset], data_dir, progress: bool
+    ) -> list[IterationRecord]:
+        """Every iteration (those after a checkpoint's last one, when there is one)."""
+        data_dir = None if data_dir is None else str(Path(data_dir).resolve())
+        state = self.checkpoint.resume() if self.checkpoint is not None else None
+        if state is None:
+            self.start(aggregate())
+            history = []
+        else:
+            history = self.restore(state, data_dir)
+        with _progress(progress, self.budget.iterations + 1, self.method.name) as advance:
+            for _ in history:
+                advance()
+            for n in range(len(history), self.budget.iterations + 1):
+                started = time.perf_counter()
+                record, times = self.iteration(n)
+                times = IterationTimes(*times, time.perf_counter() - started)
+                history.append(record)
+                if self.checkpoint is not None:
+                    self.checkpoint.save(self.state(n, history, data_dir))
+                for callback in self.callbacks:
+                    callback(record, times)
+                advance()
+        return history
+
+    def start(self, dataset: Dataset) -> None:
         self.dataset = dataset
         self.demonstrations = dataset.n_episodes  # the given data's episodes count
         self.supervisor_return = _supervisor_return(self)
         self.normalization = self.normalization_rule()
         if self.normalization == "random":
             self.random_return = _random_return(self)
-        history = []
-        with _progress(progress, self.budget.iterations + 1, self.method.name) as advance:
-            for n in range(self.budget.iterations + 1):
-                started = time.perf_counter()
-                record, times = self.iteration(n)
-                times = IterationTimes(*times, time.perf_counter() - started)
-                history.append(record)
-                for callback in self.callbacks:
-                    callback(record, times)
-                advance()
-        return history
+
+    def state(self, n: int, history: list, data_dir: str | None) -> LoopState:
+        """What iteration n + 1 needs: the checkpoint's content."""
+        return LoopState(
+            n,
+            list(history),
+            self.dataset,
+            self.fitted,
+            self.estimate,
+            self.demonstrations,
+            self.extra_rollouts,
+            self.supervisor_return,
+            self.random_return,
+            self.normalization,
+            data_dir,
+        )
+
+    def restore(self, state: LoopState, data_dir: str | None) -> list[IterationRecord]:
+        """Go on from a checkpoint's state; its history."""
+        if state.data_dir != data_dir:
+            raise ValueError(
+                f"the checkpoint in {self.checkpoint.directory} keeps its aggregate in "
+                f"data_dir={state.data_dir!r}, not {data_dir!r}: pass the same data_dir"
+            )
+        self.dataset, self.fitted, self.estimate = state.dataset, state.fitted, state.estimate
+        self.demonstrations, self.extra_rollouts = state.demonstrations, state.extra_rollouts
+        self.supervisor_return, self.random_return = state.supervisor_return, state.random_return
+        self.normalization = state.normalization
+        self.policy = self.fitted
+        if self.tabulate:
+            self.policy = tabulated(self.fitted, self.task.observation_space)
+        return list(state.history)
 
     def normalization_rule(self) -> str:
         """``"supervisor"`` or ``"random"``: the rule ``"auto"`` resolves to here."""

@@ -58,6 +58,9 @@ class Domain:
         scales: per scale name, its :class:`Scale`.
         units: what ``environments`` counts: ``"environments"`` or ``"trials"``.
         frames_on_disk: whether a running cell keeps its aggregate's observations in files.
+        checkpoints: whether a running cell writes its state after every iteration
+            (:mod:`dartil.checkpoint`), so that a resumed run goes on inside the cell: the
+            domains whose cells take minutes to hours.
         shares_setting: whether the cells of one environment run in one task, the
             supervisor built once (the Grid World's exact solve).
         noise_column: the noise level the printed tables show.
@@ -68,6 +71,7 @@ class Domain:
     scales: dict[str, Scale]
     units: str = "trials"
     frames_on_disk: bool = False
+    checkpoints: bool = False
     shares_setting: bool = False
     noise_column: str = "epsilon"
 
@@ -122,12 +126,14 @@ DOMAINS: dict[str, Domain] = {
         _driving,
         {"quick": Scale(environments=5, eval_rollouts=10), "paper": Scale(20, 20)},
         frames_on_disk=True,
+        checkpoints=True,
     ),
     "lunar": Domain(
         "lunar",
         _lunar,
         {"quick": Scale(environments=4, eval_rollouts=10), "paper": Scale(20, 20)},
         noise_column="noise_trace",
+        checkpoints=True,
     ),
 }
 

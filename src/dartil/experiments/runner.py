@@ -11,12 +11,18 @@ Layout of a run directory ``OUT/<figure>/``:
     results.csv     the tidy table of all cells, written last, atomically
     frames/<cell>/  driving only: the frames a running cell has aggregated, on disk and
                     read back by row (:class:`dartil.data.Dataset`); removed when the cell
-                    ends, and on ``resume`` before the cell runs again
+                    ends, and on ``resume`` before the cell runs again unless it has a
+                    checkpoint
+    checkpoints/<cell>/  driving and LunarLander: a running cell's state after its last
+                    finished iteration (:mod:`dartil.checkpoint`), so that ``resume`` goes
+                    on inside a cell of hours rather than starting it over; checked before
+                    it is used, and removed when the cell ends
 
 A cell's result depends only on the spec and its (panel, method, environment), never on
 the number of jobs or on which cells ran before, so a run killed at any moment (SIGKILL
 included) and restarted with ``resume=True`` recomputes only the missing cells and ends
-with exactly the table an uninterrupted run gives.
+with exactly the table an uninterrupted run gives; a checkpointed cell loses only the
+iteration it was in.
 
 Grid-World cells of one environment run in one task (its supervisor solved once); every
 driving and LunarLander cell is a task of its own (:attr:`Domain.shares_setting
@@ -38,6 +44,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from dartil.backends import BackendConfig
+from dartil.checkpoint import Checkpoint
 from dartil.experiments.cells import CellError, read_cell, spec_digest, write_cell
 from dartil.experiments.domains import DOMAINS, Setting
 from dartil.experiments.specs import FigureSpec, MethodSpec, Panel
@@ -86,7 +93,10 @@ def _run_environment(
         name = cell_name(panel_index, method_index, environment)
         # Frames on disk (driving): one directory per cell, gone once the cell is done.
         frames = cell_dir.parent / "frames" / name if domain.frames_on_disk else None
-        if frames is not None:
+        checkpoint = None
+        if domain.checkpoints:
+            checkpoint = Checkpoint(cell_dir.parent / "checkpoints" / name, f"{digest}/{name}")
+        if frames is not None and not (checkpoint and checkpoint.exists()):
             shutil.rmtree(frames, ignore_errors=True)  # left by a killed run
         watched = {"panel": panel.name, "method": line.label, "environment": environment}
         try:
@@ -103,12 +113,18 @@ def _run_environment(
                     data_dir=frames,
                     backend=backend,
                     callbacks=callbacks,
+                    checkpoint=checkpoint,
                 )
-        finally:
-            if frames is not None:
-                shutil.rmtree(frames, ignore_errors=True)
+        except BaseException:
+            if checkpoint is None and frames is not None:
+                shutil.rmtree(frames, ignore_errors=True)  # kept with a checkpoint
+            raise
         rows = _rows(spec, panel, line, environment, run)
         write_cell(cell_dir / f"{name}.csv", pd.DataFrame(rows), digest)
+        if checkpoint is not None:
+            checkpoint.clear()
+        if frames is not None:
+            shutil.rmtree(frames, ignore_errors=True)
     return len(cells)
 
 

@@ -1,0 +1,210 @@
+"""A :func:`dartil.train` run that resumes between iterations: its state after each one.
+
+With ``train(..., checkpoint=DIR)``, the loop writes its whole state to ``DIR`` after
+every finished iteration, and a later call with the same ``DIR`` (after a crash, a
+SIGKILL or the end of a session) goes on from the iteration after the last one written.
+A resumed run ends with exactly the run an uninterrupted one gives: an iteration's
+episodes and fit are seeded by the root seed and its index alone
+(:func:`dartil.rollout.episode_seeds`), and everything else it reads (the aggregate, the
+fitted learner, DART's estimate, the counts) is in the state. Only the iteration that
+was running when the run stopped is lost. Layout of ``DIR``::
+
+    checkpoint.json   {"format": 1, "key": ..., "iteration": n, "state": "state-000n.pkl",
+                       "sha256": <of the state file>, "frames": {path: [bytes, sha256]}}
+    state-000n.pkl    the loop's state after iteration n (a pickle)
+
+Each file is written atomically (:mod:`dartil.files`), the state before the record that
+names it, so a run stopped while writing leaves the previous checkpoint whole. Nothing is
+used on trust: :meth:`Checkpoint.load` checks the record's format and key, the state's
+checksum, and the size and checksum of every frame file of an on-disk aggregate
+(``data_dir``, whose files the state refers to rather than copies) before it unpickles
+anything. An unsound checkpoint (truncated, edited, a frame file gone) is reported and
+the run starts over; a checkpoint of another run (another key) is an error. The state is
+a pickle: load only checkpoints you wrote.
+
+The key says which run a checkpoint belongs to: by default the method, the learner's
+parameters, the budget, the seed and the loop's options (:func:`run_key`); the env and
+the supervisor are the caller's to keep the same (the figure runner's key is its spec's
+digest and the cell's name).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import pickle
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dartil.files import atomic_write_text, atomic_writer
+
+__all__ = ["Checkpoint", "CheckpointError", "LoopState", "run_key"]
+
+_FORMAT = 1
+_RECORD = "checkpoint.json"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be trusted; the message says why."""
+
+
+@dataclass
+class LoopState:
+    """What :func:`dartil.train`'s loop carries from one iteration to the next."""
+
+    iteration: int  # the last finished iteration
+    history: list
+    dataset: Any
+    fitted: Any
+    estimate: Any
+    demonstrations: int
+    extra_rollouts: int
+    supervisor_return: float
+    random_return: float
+    normalization: str
+    data_dir: str | None = None
+
+
+def run_key(**parts: Any) -> str:
+    """A key naming a run by its parts' reprs (sorted by name)."""
+    text = json.dumps({name: repr(value) for name, value in sorted(parts.items())})
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as file:
+        while block := file.read(1 << 24):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+class _HashingWriter:
+    """A file that hashes what is written to it."""
+
+    def __init__(self, file) -> None:
+        self.file, self.digest = file, hashlib.sha256()
+
+    def write(self, data) -> int:
+        self.digest.update(data)
+        return self.file.write(data)
+
+
+@dataclass
+class Checkpoint:
+    """A run's checkpoint directory (see the module docs).
+
+    Args:
+        directory: where the checkpoint lives (created on the first save).
+        key: which run it belongs to; a checkpoint with another key is refused.
+    """
+
+    directory: Path
+    key: str = ""
+    #: Frame files already hashed: path -> (bytes, sha256), so each is hashed once.
+    _hashed: dict = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        self.directory = Path(self.directory)
+
+    @property
+    def record_path(self) -> Path:
+        return self.directory / _RECORD
+
+    def exists(self) -> bool:
+        return self.record_path.exists()
+
+    def save(self, state: LoopState) -> None:
+        """Write ``state``: the state file, then the record naming it; older states go."""
+        self.directory.mkdir(parents=True, exist_ok=True)
+        name = f"state-{state.iteration:04d}.pkl"
+        with atomic_writer(self.directory / name) as file:
+            hashing = _HashingWriter(file)
+            pickle.dump(state, hashing, protocol=pickle.HIGHEST_PROTOCOL)
+        record = {
+            "format": _FORMAT,
+            "key": self.key,
+            "iteration": state.iteration,
+            "state": name,
+            "sha256": hashing.digest.hexdigest(),
+            "frames": {str(p): self._frame_digest(p) for p in state.dataset.frame_files()},
+        }
+        atomic_write_text(self.record_path, json.dumps(record, indent=1))
+        for old in self.directory.glob("state-*.pkl"):
+            if old.name != name:
+                old.unlink(missing_ok=True)
+
+    def _frame_digest(self, path: Path) -> list:
+        size = path.stat().st_size
+        cached = self._hashed.get(path)
+        if cached is None or cached[0] != size:
+            cached = self._hashed[path] = [size, _sha256(path)]
+        return cached
+
+    def load(self) -> LoopState | None:
+        """The state written last; None where there is no checkpoint.
+
+        Raises:
+            CheckpointError: the checkpoint is unsound (the message says why).
+            ValueError: it belongs to another run (another key).
+        """
+        if not self.exists():
+            return None
+        try:
+            record = json.loads(self.record_path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+            raise CheckpointError(f"{self.record_path} is unreadable ({error})") from None
+        if not isinstance(record, dict) or record.get("format") != _FORMAT:
+            raise CheckpointError(f"{self.record_path} is not a format-{_FORMAT} record")
+        if record.get("key") != self.key:
+            raise ValueError(
+                f"{self.directory} holds the checkpoint of another run (another method, "
+                "learner, budget, seed or spec); choose another checkpoint directory, or "
+                "remove it to start this run over"
+            )
+        state_path = self.directory / str(record.get("state"))
+        try:
+            data = state_path.read_bytes()
+        except OSError as error:
+            raise CheckpointError(f"its state file is unreadable ({error})") from None
+        if hashlib.sha256(data).hexdigest() != record.get("sha256"):
+            raise CheckpointError(f"{state_path.name} does not match its checksum")
+        for path, (size, sha) in dict(record.get("frames", {})).items():
+            self._check_frames(Path(path), size, sha)
+        state = pickle.loads(data)
+        if not isinstance(state, LoopState) or state.iteration != record.get("iteration"):
+            raise CheckpointError(f"{state_path.name} is not the state of its record")
+        return state
+
+    def _check_frames(self, path: Path, size: int, sha: str) -> None:
+        try:
+            found = path.stat().st_size
+        except OSError:
+            raise CheckpointError(f"the aggregate's frame file {path} is gone") from None
+        if found != size or _sha256(path) != sha:
+            raise CheckpointError(f"the aggregate's frame file {path} has changed")
+        self._hashed[path] = [size, sha]
+
+    def resume(self) -> LoopState | None:
+        """:meth:`load`, or None with a warning (the checkpoint removed) where it is unsound."""
+        try:
+            return self.load()
+        except CheckpointError as error:
+            warnings.warn(
+                f"the checkpoint in {self.directory} is unsound ({error}): the run starts over",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+            self.clear()
+            return None
+
+    def clear(self) -> None:
+        """Remove the checkpoint's files (and the directory, if it is then empty)."""
+        self.record_path.unlink(missing_ok=True)
+        for old in self.directory.glob("state-*.pkl"):
+            old.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+            self.directory.rmdir()
