@@ -1,6 +1,6 @@
 """Training throughput of the paper's CNN at 300 x 300: dartil's paths beside plain PyTorch.
 
-    python benchmarks/bench_cnn.py [--frames 256] [--threads 2]
+    python benchmarks/bench_cnn.py [--frames 512] [--threads 2]
 
 Prints frames/s of one training epoch (batch 64, momentum SGD) for: the plain PyTorch
 network (nn.Conv2d 1 -> 5, 7 x 7, ReLU, nn.Linear 432,180 -> 60, ReLU, 60 -> 5, with a
@@ -11,7 +11,8 @@ fp32 and in bf16 (``precision="bf16"``: bf16 products with fp32 accumulation, AM
 where the CPU has them); dartil's ``convolution="space-to-depth"`` (the same network on
 3 x 3 blocks, :mod:`dartil.learners.space_to_depth`) in fp32 and bf16; and where one
 step's time goes (the convolution forward and weight gradient, the fully connected
-layer, the SGD update).
+layer as nn.Linear and as dartil's fused ReLU + FC layer, the SGD update, plain and
+fused).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from torch import nn
 
 from dartil.allocator import keep_freed_memory
 from dartil.learners import CNNClassifier
-from dartil.learners.space_to_depth import SpaceToDepthCNN
+from dartil.learners.space_to_depth import SpaceToDepthCNN, _HiddenLayer
 
 SIDE, FEATURES = 300, 5 * 294 * 294
 
@@ -106,17 +107,26 @@ def breakdown() -> dict[str, float]:
     parts["FC 432,180 -> 60 forward + backward"] = 64 / _best(
         lambda: linear(hidden).sum().backward()
     )
+    weight = torch.rand(FEATURES, 60, requires_grad=True)  # input-major, as dartil keeps it
+    bias = torch.rand(60, requires_grad=True)
+    for dtype, name in ((torch.float32, "fp32"), (torch.bfloat16, "bf16")):
+        maps = torch.rand(64, FEATURES).to(dtype).requires_grad_()
+        parts[f"dartil's ReLU + FC layer, forward + backward, {name}"] = 64 / _best(
+            lambda maps=maps: _HiddenLayer.apply(maps.clone(), weight, bias).sum().backward()
+        )
     network = _network()
     for parameter in network.parameters():
         parameter.grad = torch.zeros_like(parameter)
     optimizer = torch.optim.SGD(network.parameters(), lr=0.003, momentum=0.9)
     parts["SGD update (momentum)"] = 64 / _best(optimizer.step)
+    fused = torch.optim.SGD(network.parameters(), lr=0.003, momentum=0.9, fused=True)
+    parts["SGD update (momentum), fused (as dartil's)"] = 64 / _best(fused.step)
     return parts
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=256)
+    parser.add_argument("--frames", type=int, default=512)
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -149,7 +159,7 @@ def main() -> None:
         print(f"{name:48s} {rate:7.0f} frames/s  ({rate / base:.2f}x)")
     print("where a step's time goes (frames/s of each part alone):")
     for name, rate in breakdown().items():
-        print(f"  {name:46s} {rate:7.0f} frames/s")
+        print(f"  {name:52s} {rate:7.0f} frames/s")
 
 
 if __name__ == "__main__":

@@ -172,7 +172,7 @@ def test_space_to_depth_computes_the_reference_network(height, width, channels, 
         torch.testing.assert_close(mine, theirs, rtol=0, atol=0)
     order = torch.argsort(_order(fast))
     torch.testing.assert_close(
-        fast.hidden_weight.grad[:, order], reference[3].weight.grad, rtol=1e-4, atol=1e-7
+        fast.hidden_weight.grad.t()[:, order], reference[3].weight.grad, rtol=1e-4, atol=1e-7
     )
 
 

@@ -12,6 +12,14 @@ shuffled back. The products and sums are those of the direct convolution (plus z
 taps), in another order: the logits agree to float rounding (tested), and so do the
 gradients, so training follows the reference up to rounding.
 
+The ReLU and the first fully connected layer are one autograd function
+(:class:`_HiddenLayer`) whose weight is stored input-major, ``(features, units)``: the
+shapes oneDNN multiplies fastest here (in fp32 the backward's two products took 31 and
+32 ms a batch of 64 with the weight ``(units, features)``, 18 and 26 ms so; in bf16 the
+forward product 21 ms against 6), the ReLU's backward on contiguous rows, and in bf16
+one contiguous cast of the weight a step and the ReLU done on the bf16 bit patterns as
+int16 (a negative bf16 is a negative int16), 9x faster than ``relu_`` on bf16 here.
+
 :class:`SpaceToDepthCNN` is built from the reference ``nn.Sequential`` (conv, ReLU,
 flatten, linear, ReLU, linear), with its weights, so a fit starts from the very network
 the reference would have; :meth:`SpaceToDepthCNN.reference` gives that network back.
@@ -61,6 +69,36 @@ def _taps(filters: int, channels: int, kernel_size: int, r: int):
     return taps.reshape(filters * r * r, channels * r * r, m, m)
 
 
+class _HiddenLayer(torch_module().autograd.Function):
+    """``relu(maps) @ weight + bias`` for ``maps`` ``(n, features)`` (overwritten by the
+    ReLU: nothing else reads them), ``weight`` ``(features, units)``.
+
+    In fp32 the same products as ``nn.Linear`` (in another layout); where the maps are
+    bf16 (autocast), bf16 products with fp32 accumulation, the weight cast once, and the
+    weight's gradient returned in fp32 for the fp32 master weights.
+    """
+
+    @staticmethod
+    def forward(ctx, maps, weight, bias):
+        torch = torch_module()
+        if maps.dtype == torch.bfloat16:
+            maps.view(torch.int16).clamp_min_(0)  # ReLU on the bit patterns
+        else:
+            maps.relu_()
+        cast = weight.to(maps.dtype)
+        ctx.save_for_backward(maps, cast)
+        return torch.addmm(bias.to(maps.dtype), maps, cast)
+
+    @staticmethod
+    def backward(ctx, grad):
+        torch = torch_module()
+        active, weight = ctx.saved_tensors
+        grad = grad.to(active.dtype)
+        maps_grad = torch.ops.aten.threshold_backward(grad @ weight.t(), active, 0)
+        weight_grad = (active.t() @ grad).float()
+        return maps_grad, weight_grad, grad.sum(0).float()
+
+
 # This module needs PyTorch to import (torch_module says how to install it when missing);
 # CNNClassifier imports it only for convolution="space-to-depth".
 _Module = torch_module().nn.Module
@@ -90,8 +128,11 @@ class SpaceToDepthCNN(_Module):
         self.weight = torch.nn.Parameter(conv.weight.detach().clone())
         self.bias = torch.nn.Parameter(conv.bias.detach().clone())
         self.register_buffer("taps", _taps(filters, channels, k, r), persistent=False)
-        with torch.no_grad():  # the reference's weights, the hidden layer's in block order
-            self.hidden_weight = torch.nn.Parameter(self._to_block_order(hidden.weight))
+        with torch.no_grad():  # the reference's weights; the hidden layer's, input-major,
+            # in block order
+            self.hidden_weight = torch.nn.Parameter(
+                self._to_block_order(hidden.weight).t().contiguous()
+            )
             self.hidden_bias = torch.nn.Parameter(hidden.bias.detach().clone())
         self.out = copy.deepcopy(out)
 
@@ -119,10 +160,9 @@ class SpaceToDepthCNN(_Module):
         functional = torch.nn.functional
         blocks = functional.pixel_unshuffle(x, r).contiguous(memory_format=torch.channels_last)
         maps = functional.conv2d(blocks, self.block_kernel(), self.bias.repeat_interleave(r * r))
-        # In place: the convolution's backward needs its input and weights, not its output.
-        maps = functional.relu(maps, inplace=True)
         features = maps.permute(0, 2, 3, 1).reshape(len(x), -1)  # a view in channels-last
-        hidden = functional.linear(features, self.hidden_weight, self.hidden_bias)
+        # The ReLU in place: the convolution's backward needs its input, not its output.
+        hidden = _HiddenLayer.apply(features, self.hidden_weight, self.hidden_bias)
         return self.out(functional.relu(hidden))
 
     def reference(self):
@@ -134,14 +174,14 @@ class SpaceToDepthCNN(_Module):
             nn.Conv2d(self.channels, self.filters, self.kernel_size),
             nn.ReLU(),
             nn.Flatten(),
-            nn.Linear(features, len(self.hidden_weight)),
+            nn.Linear(features, self.hidden_weight.shape[1]),
             nn.ReLU(),
             nn.Linear(self.out.in_features, self.out.out_features),
         ).to(self.weight.device)
         with torch.no_grad():
             network[0].weight.copy_(self.weight)
             network[0].bias.copy_(self.bias)
-            network[3].weight.copy_(self._to_reference_order(self.hidden_weight))
+            network[3].weight.copy_(self._to_reference_order(self.hidden_weight.t()))
             network[3].bias.copy_(self.hidden_bias)
             network[5].weight.copy_(self.out.weight)
             network[5].bias.copy_(self.out.bias)
