@@ -131,6 +131,10 @@ def test_sigkill_then_resume_gives_the_uninterrupted_table(tmp_path):
     assert result.returncode == 0, result.stdout + result.stderr
     pd.testing.assert_frame_equal(pd.read_csv(out / "tiny" / "results.csv"), reference)
     assert (out / "tiny" / "tiny.png").stat().st_size > 1000
+    # Not on a terminal, progress is a line per finished task, from the kept cells on.
+    lines = [line for line in result.stdout.splitlines() if " cells: " in line]
+    assert lines[0].startswith(f"tiny cells: {finished}/32 done")
+    assert lines[-1].startswith("tiny cells: 32/32 done")
 
 
 def test_figure_specs_follow_the_paper():

@@ -515,6 +515,11 @@ def _figure_specs(args: argparse.Namespace) -> list:
 
 def _update_bar(bar, task, done: int, total: int) -> None:
     bar.update(task, completed=done, total=total)
+    if not bar.console.is_terminal:  # a log (nohup, a batch job): one line a cell
+        elapsed = bar.tasks[task].elapsed or 0.0
+        bar.console.print(
+            f"{bar.tasks[task].description}: {done}/{total} done, {elapsed / 60:.1f} min"
+        )
 
 
 def _reproduce(args: argparse.Namespace, console: Console) -> int:
