@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
+import math
+import shutil
+import warnings
 from functools import partial
 from pathlib import Path
 
@@ -17,7 +21,7 @@ import dartil  # noqa: F401  (registers the envs)
 from dartil.checkpoint import Checkpoint
 from dartil.data import STEP_FIELDS
 from dartil.experiments.runner import run_figure
-from dartil.methods import DART
+from dartil.methods import DART, DAgger
 from dartil.supervisors import TabularSupervisor
 from dartil.train import train
 
@@ -38,9 +42,9 @@ def _stop_after(iteration: int):
     return callback
 
 
-def _train(**options):
+def _train(method=None, supervisor=SUPERVISOR, **options):
     options = {"iterations": ITERATIONS, "batch_size": 4, "seed": 1, **options}
-    return train(MAKE, SUPERVISOR, LinearSVC(), DART(), **options)
+    return train(MAKE, supervisor, LinearSVC(), method or DART(), **options)
 
 
 def _same_run(a, b) -> None:
@@ -52,28 +56,51 @@ def _same_run(a, b) -> None:
 
 
 def _interrupted(tmp_path: Path, after: int, **options) -> Path:
-    directory = tmp_path / "checkpoint"
+    directory = options.pop("directory", tmp_path / "checkpoint")
     with pytest.raises(Stop):
         _train(checkpoint=directory, callbacks=[_stop_after(after)], **options)
     return directory
 
 
-@pytest.mark.parametrize("on_disk", [False, True])
-def test_a_resumed_run_is_the_uninterrupted_run(tmp_path, on_disk):
-    options = {"data_dir": tmp_path / "frames"} if on_disk else {}
-    whole = _train()
+@pytest.mark.parametrize(
+    "on_disk, method", [(False, DART()), (True, DART()), (False, DAgger())], ids=str
+)
+def test_a_resumed_run_is_the_uninterrupted_run(tmp_path, on_disk, method):
+    options = {"data_dir": tmp_path / "frames", "method": method} if on_disk else {}
+    options["method"] = method  # DAgger: the restored learner drives the next batch
+    whole = _train(**options)
     directory = _interrupted(tmp_path, 2, **options)
     assert json.loads((directory / "checkpoint.json").read_text())["iteration"] == 2
-    seen = []
-    note = [lambda r, t: seen.append(r.iteration)]
+    (directory / ".state-0003.pkl.left.tmp").write_bytes(b"a save stopped half way")
+    seen = []  # (iteration, whether it ran now) as trackers see them
+    note = [lambda r, t: seen.append((r.iteration, not math.isnan(t.total)))]
     resumed = _train(checkpoint=directory, callbacks=note, **options)
-    assert seen == [3, 4, 5]  # only the iterations after the checkpoint ran
+    # Trackers see every iteration; only those after the checkpoint ran again.
+    assert seen == [(0, False), (1, False), (2, False), (3, True), (4, True), (5, True)]
     _same_run(resumed, whole)
     # Called once more, the finished run comes back whole without running anything.
+    seen.clear()
     again = _train(checkpoint=directory, callbacks=note, **options)
-    assert seen == [3, 4, 5]
+    assert seen == [(n, False) for n in range(6)]
     _same_run(again, whole)
-    assert list(directory.glob("state-*.pkl")) == [directory / "state-0005.pkl"]
+    assert sorted(p.name for p in directory.iterdir()) == ["checkpoint.json", "state-0005.pkl"]
+
+
+def test_a_moved_run_directory_goes_on_from_its_checkpoint(tmp_path):
+    before, after = tmp_path / "before", tmp_path / "after"
+    _interrupted(tmp_path, 2, directory=before / "ck", data_dir=before / "frames")
+    shutil.move(before, after)
+    ran = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # sound where it is now: no start-over
+        resumed = _train(
+            checkpoint=after / "ck",
+            data_dir=after / "frames",
+            callbacks=[lambda r, t: ran.append(not math.isnan(t.total))],
+        )
+    assert ran == [False, False, False, True, True, True]
+    _same_run(resumed, _train())
+    assert all(after in path.parents for path in resumed.data.frame_files())
 
 
 @pytest.mark.parametrize(
@@ -83,19 +110,32 @@ def test_a_resumed_run_is_the_uninterrupted_run(tmp_path, on_disk):
         (lambda d: (d / "checkpoint.json").write_text("{"), "unreadable"),
         (lambda d: _truncate(_first_frame_file(d)), "has changed"),
         (lambda d: _first_frame_file(d).unlink(), "is gone"),
+        (lambda d: _flip_last_byte(_first_frame_file(d)), "has changed"),
+        (lambda d: _rewrite_record(d, frames=[1, 2]), "list of frame files is malformed"),
+        (lambda d: _unreadable_state(d), "cannot be read by this dartil"),
     ],
-    ids=["state truncated", "record broken", "frames edited", "frames gone"],
+    ids=[
+        "state truncated",
+        "record broken",
+        "frames truncated",
+        "frames gone",
+        "frames edited",
+        "frames listed wrongly",
+        "state unreadable",
+    ],
 )
 def test_an_unsound_checkpoint_is_reported_and_the_run_starts_over(tmp_path, damage, reason):
     frames = tmp_path / "frames"
     directory = _interrupted(tmp_path, 1, data_dir=frames)
     damage(directory)
-    seen = []
+    ran = []
     with pytest.warns(RuntimeWarning, match=reason):
         resumed = _train(
-            checkpoint=directory, data_dir=frames, callbacks=[lambda r, t: seen.append(1)]
+            checkpoint=directory,
+            data_dir=frames,
+            callbacks=[lambda r, t: ran.append(not math.isnan(t.total))],
         )
-    assert len(seen) == ITERATIONS + 1
+    assert ran == [True] * (ITERATIONS + 1)  # all of it again
     _same_run(resumed, _train())
 
 
@@ -104,9 +144,28 @@ def _truncate(path: Path) -> None:
     path.write_bytes(data[: len(data) // 2])
 
 
+def _flip_last_byte(path: Path) -> None:
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def _rewrite_record(directory: Path, **changes) -> None:
+    path = directory / "checkpoint.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), **changes}))
+
+
+def _unreadable_state(directory: Path) -> None:
+    """A state file whose checksum matches but which does not unpickle."""
+    record = json.loads((directory / "checkpoint.json").read_text())
+    garbage = b"not a pickle"
+    (directory / record["state"]).write_bytes(garbage)
+    _rewrite_record(directory, sha256=hashlib.sha256(garbage).hexdigest())
+
+
 def _first_frame_file(directory: Path) -> Path:
     record = json.loads((directory / "checkpoint.json").read_text())
-    return Path(next(iter(record["frames"])))
+    return Path(record["data_dir"]) / next(iter(record["frames"]))
 
 
 def test_another_runs_checkpoint_is_refused(tmp_path):
@@ -115,6 +174,8 @@ def test_another_runs_checkpoint_is_refused(tmp_path):
         _train(checkpoint=directory, seed=2)
     with pytest.raises(ValueError, match="checkpoint of another run"):
         _train(checkpoint=directory, batch_size=5)
+    with pytest.raises(ValueError, match="checkpoint of another run"):
+        _train(checkpoint=directory, supervisor=lambda obs, envs: SUPERVISOR.act(obs, envs))
     with pytest.raises(ValueError, match="checkpoint of another run"):
         other = partial(gym.make, "dartil/GridWorld-v0", layout_seed=4)
         train(

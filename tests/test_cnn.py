@@ -1,3 +1,5 @@
+import copy
+
 import numpy as np
 import pytest
 
@@ -225,3 +227,62 @@ def test_warm_start_keeps_to_its_convolution():
     old = model.network_
     model.fit(X, y)
     assert model.network_ is old  # the same kind: continued
+
+
+def test_fused_sgd_gives_the_same_fit(monkeypatch):
+    import dartil.learners.cnn as cnn
+
+    X, y = _tiny(n=24, size=24)
+    for convolution in ("direct", "space-to-depth"):
+        options = {"epochs": 2, "batch_size": 8, "random_state": 4, "device": "cpu"}
+        fused = CNNClassifier(convolution=convolution, **options).fit(X, y)
+        assert cnn._fused_sgd_runs(torch.device("cpu"))  # (this PyTorch has one)
+        with monkeypatch.context() as patch:
+            patch.setattr(cnn, "_fused_sgd_runs", lambda device: False)
+            plain = CNNClassifier(convolution=convolution, **options).fit(X, y)
+        for a, b in zip(
+            fused.network_.state_dict().values(), plain.network_.state_dict().values(), strict=True
+        ):
+            assert torch.equal(a, b)
+
+
+def test_the_hidden_layer_in_bf16_is_autocasts_relu_and_linear():
+    from dartil.learners.space_to_depth import _HiddenLayer
+
+    torch.manual_seed(0)
+    maps = torch.randn(6, 40)
+    weight = torch.randn(40, 7, requires_grad=True)
+    bias = torch.randn(7, requires_grad=True)
+    inputs = [maps.clone().requires_grad_() for _ in range(2)]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        mine = _HiddenLayer.apply(inputs[0].bfloat16(), weight, bias)
+        theirs = torch.nn.functional.linear(torch.relu(inputs[1].bfloat16()), weight.t(), bias)
+    assert mine.dtype == theirs.dtype == torch.bfloat16
+    torch.testing.assert_close(mine.float(), theirs.float(), rtol=1e-2, atol=1e-2)
+    grads = [
+        torch.autograd.grad(out.float().sum(), (x, weight, bias))
+        for out, x in ((mine, inputs[0]), (theirs, inputs[1]))
+    ]
+    for a, b in zip(*grads, strict=True):
+        assert a.dtype == torch.float32
+        torch.testing.assert_close(a, b, rtol=2e-2, atol=2e-2)
+
+
+def test_a_space_to_depth_network_of_the_old_layout_loads_turned():
+    import pickle
+
+    from dartil.learners.space_to_depth import SpaceToDepthCNN
+
+    torch.manual_seed(0)
+    reference = CNNClassifier()._network(24, 24, 1, 3)
+    fast = SpaceToDepthCNN(reference, 24, 24, 3)
+    x = torch.rand(2, 1, 24, 24)
+    expected = fast(x.clone())
+    old = copy.deepcopy(fast)  # as pickled before: the weight (units, features)
+    old._parameters["hidden_weight"] = torch.nn.Parameter(fast.hidden_weight.detach().t().clone())
+    loaded = pickle.loads(pickle.dumps(old))
+    assert loaded.hidden_weight.shape == fast.hidden_weight.shape
+    torch.testing.assert_close(loaded(x.clone()), expected, rtol=0, atol=0)
+    again = SpaceToDepthCNN(reference, 24, 24, 3)
+    again.load_state_dict({**fast.state_dict(), "hidden_weight": fast.hidden_weight.detach().t()})
+    torch.testing.assert_close(again(x.clone()), expected, rtol=0, atol=0)

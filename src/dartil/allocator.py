@@ -14,8 +14,10 @@ the fits are bit-identical (tested).
 The cost: memory a process has freed stays its own (reused by its next allocations, not
 returned to the system) until the process ends, so its resident size stays at its peak.
 dartil calls :func:`keep_freed_memory` where a torch learner fits or predicts, in the
-process that does it. ``DARTIL_MALLOPT=0`` in the environment turns it off; it does
-nothing where the C library is not glibc.
+process that does it, and where the processes or Ray backend starts, in the driver that
+merges the workers' frames (a 51 MB merge of 20 driving episodes took 15-70 ms,
+faulting its pages in, and 8-13 ms with them reused). ``DARTIL_MALLOPT=0`` in the
+environment turns it off; it does nothing where the C library is not glibc.
 """
 
 from __future__ import annotations

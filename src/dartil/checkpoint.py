@@ -34,16 +34,19 @@ import contextlib
 import hashlib
 import json
 import pickle
+import re
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from dartil.data import moved
 from dartil.files import atomic_write_text, atomic_writer
 
 __all__ = ["Checkpoint", "CheckpointError", "LoopState", "run_key"]
 
 _FORMAT = 1
+_ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
 _RECORD = "checkpoint.json"
 
 
@@ -69,8 +72,11 @@ class LoopState:
 
 
 def run_key(**parts: Any) -> str:
-    """A key naming a run by its parts' reprs (sorted by name)."""
-    text = json.dumps({name: repr(value) for name, value in sorted(parts.items())})
+    """A key naming a run by its parts' reprs (sorted by name), object addresses left
+    out (``<function f at 0x...>`` differs between processes)."""
+    text = json.dumps(
+        {name: _ADDRESS.sub("", repr(value)) for name, value in sorted(parts.items())}
+    )
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -130,11 +136,20 @@ class Checkpoint:
             "iteration": state.iteration,
             "state": name,
             "sha256": hashing.digest.hexdigest(),
-            "frames": {str(p): self._frame_digest(p) for p in state.dataset.frame_files()},
+            "data_dir": state.data_dir,
+            "frames": {
+                _relative(p, state.data_dir): self._frame_digest(p)
+                for p in state.dataset.frame_files()
+            },
+            "dartil": _version(),
         }
         atomic_write_text(self.record_path, json.dumps(record, indent=1))
-        for old in self.directory.glob("state-*.pkl"):
-            if old.name != name:
+        self._remove_other_states(keep=name)
+
+    def _remove_other_states(self, keep: str | None = None) -> None:
+        """Older states, and temporary files a stopped save left."""
+        for old in [*self.directory.glob("state-*.pkl"), *self.directory.glob(".state-*.tmp")]:
+            if old.name != keep:
                 old.unlink(missing_ok=True)
 
     def _frame_digest(self, path: Path) -> list:
@@ -144,8 +159,12 @@ class Checkpoint:
             cached = self._hashed[path] = [size, _sha256(path)]
         return cached
 
-    def load(self) -> LoopState | None:
+    def load(self, data_dir: str | None = None) -> LoopState | None:
         """The state written last; None where there is no checkpoint.
+
+        ``data_dir`` is where the run keeps its aggregate's frames now (absolute, or
+        None): where the checkpoint's frame directory has been moved or copied there,
+        the frames are checked and read there.
 
         Raises:
             CheckpointError: the checkpoint is unsound (the message says why).
@@ -172,11 +191,29 @@ class Checkpoint:
             raise CheckpointError(f"its state file is unreadable ({error})") from None
         if hashlib.sha256(data).hexdigest() != record.get("sha256"):
             raise CheckpointError(f"{state_path.name} does not match its checksum")
-        for path, (size, sha) in dict(record.get("frames", {})).items():
-            self._check_frames(Path(path), size, sha)
-        state = pickle.loads(data)
+        old = record.get("data_dir")
+        new = data_dir if old is not None and data_dir is not None else old
+        try:
+            for path, (size, sha) in dict(record.get("frames", {})).items():
+                self._check_frames(_located(path, old, new), int(size), str(sha))
+        except CheckpointError:
+            raise
+        except (TypeError, ValueError, AttributeError):
+            raise CheckpointError(
+                f"{self.record_path}'s list of frame files is malformed"
+            ) from None
+        relocation = moved(old, new) if old != new else contextlib.nullcontext()
+        try:
+            with relocation:
+                state = pickle.loads(data)
+        except Exception as error:  # e.g. a class that changed since it was written
+            raise CheckpointError(
+                f"{state_path.name} cannot be read by this dartil ({type(error).__name__}: "
+                f"{error}; written by dartil {record.get('dartil', 'unknown')})"
+            ) from None
         if not isinstance(state, LoopState) or state.iteration != record.get("iteration"):
             raise CheckpointError(f"{state_path.name} is not the state of its record")
+        state.data_dir = new
         return state
 
     def _check_frames(self, path: Path, size: int, sha: str) -> None:
@@ -188,23 +225,50 @@ class Checkpoint:
             raise CheckpointError(f"the aggregate's frame file {path} has changed")
         self._hashed[path] = [size, sha]
 
-    def resume(self) -> LoopState | None:
-        """:meth:`load`, or None with a warning (the checkpoint removed) where it is unsound."""
+    def resume(self, data_dir: str | None = None) -> LoopState | None:
+        """:meth:`load`, or None with a warning where the checkpoint is unsound (its
+        files are left until the first new save replaces them)."""
         try:
-            return self.load()
+            return self.load(data_dir)
         except CheckpointError as error:
             warnings.warn(
                 f"the checkpoint in {self.directory} is unsound ({error}): the run starts over",
                 RuntimeWarning,
                 stacklevel=3,
             )
-            self.clear()
             return None
 
     def clear(self) -> None:
         """Remove the checkpoint's files (and the directory, if it is then empty)."""
         self.record_path.unlink(missing_ok=True)
-        for old in self.directory.glob("state-*.pkl"):
-            old.unlink(missing_ok=True)
+        self._remove_other_states()
         with contextlib.suppress(OSError):
             self.directory.rmdir()
+
+
+def _version() -> str:
+    from dartil import __version__
+
+    return __version__
+
+
+def _relative(path: Path, data_dir: str | None) -> str:
+    """A frame file's name in a record: relative to the run's data_dir when inside it."""
+    if data_dir is not None:
+        try:
+            return str(Path(path).relative_to(data_dir))
+        except ValueError:
+            pass
+    return str(path)
+
+
+def _located(name: str, old: str | None, new: str | None) -> Path:
+    """Where a recorded frame file is now: relative names (and absolute ones under the
+    old data_dir) under the new data_dir."""
+    path = Path(name)
+    if not path.is_absolute():
+        return Path(new) / path
+    if old is not None and new is not None:
+        with contextlib.suppress(ValueError):
+            return Path(new) / path.relative_to(old)
+    return path

@@ -13,15 +13,46 @@ resident memory), and the frames of all iterations need not fit in memory at onc
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import os
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 from dartil.rollout import Purpose, RolloutBatch
 
-__all__ = ["EPISODE_FIELDS", "STEP_FIELDS", "Dataset", "FrameFile", "FrameStore"]
+__all__ = ["EPISODE_FIELDS", "STEP_FIELDS", "Dataset", "FrameFile", "FrameStore", "moved"]
+
+#: (old directory, new directory) while unpickling data whose files were moved.
+_MOVED: contextvars.ContextVar[tuple[Path, Path] | None] = contextvars.ContextVar(
+    "dartil_moved", default=None
+)
+
+
+@contextlib.contextmanager
+def moved(old: str | os.PathLike, new: str | os.PathLike) -> Iterator[None]:
+    """Unpickle frame files and datasets that lived under ``old`` as living under ``new``
+    (a run directory moved or copied since they were pickled)."""
+    token = _MOVED.set((Path(old), Path(new)))
+    try:
+        yield
+    finally:
+        _MOVED.reset(token)
+
+
+def _relocated(path: Path | None) -> Path | None:
+    where = _MOVED.get()
+    if path is None or where is None:
+        return path
+    old, new = where
+    try:
+        return new / Path(path).relative_to(old)
+    except ValueError:  # not under the old directory: where it was
+        return path
+
 
 #: The per-step arrays, one row per labelled step.
 STEP_FIELDS = (
@@ -113,6 +144,7 @@ class FrameFile:
 
     def __setstate__(self, state) -> None:
         self.__dict__.update(state)
+        self.path = _relocated(self.path)  # (see :func:`moved`)
         self._fd = os.open(self.path, os.O_RDONLY)  # by its absolute path
 
     def __del__(self) -> None:
@@ -352,6 +384,13 @@ class Dataset:
         if not parts:
             return np.empty(0)
         return FrameStore(parts)
+
+    def __getstate__(self):
+        return {**self.__dict__, "_cache": {}}  # concatenated copies: made again on demand
+
+    def __setstate__(self, state) -> None:
+        self.__dict__.update(state)
+        self.directory = _relocated(self.directory)  # (see :func:`moved`)
 
     def frame_files(self) -> list[Path]:
         """The files on disk the observations and final observations are read from."""

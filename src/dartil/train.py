@@ -333,15 +333,15 @@ def train(
             checkpoint,
             run_key(
                 env=_describe(env),
-                supervisor=type(supervisor).__qualname__,
+                supervisor=_describe(type(supervisor)),
                 method=method,
-                learner=learner,
+                learner=_parameters(learner),
                 budget=budget,
                 seed=seed,
                 clip_supervisor=bool(clip_supervisor),
                 tabulate=bool(tabulate),
                 normalization=normalization,
-                initial_data=None if initial_data is None else len(initial_data),
+                initial_data=None if initial_data is None else _fingerprint(initial_data),
             ),
         )
     # A backend passed in ready-made is the caller's to reuse and to close.
@@ -393,6 +393,23 @@ def _describe(maker) -> str:
         return f"{_describe(maker.func)}{maker.args!r}{keywords!r}"
     name = getattr(maker, "__qualname__", type(maker).__qualname__)
     return f"{getattr(maker, '__module__', '')}.{name}"
+
+
+def _parameters(learner) -> Any:
+    """A learner as its class and all its parameters (nested ones too), for a key."""
+    if hasattr(learner, "get_params"):
+        return (_describe(type(learner)), sorted(learner.get_params(deep=True).items()))
+    return learner
+
+
+def _fingerprint(data: Dataset) -> str:
+    """A digest of a dataset's labels, episode seeds and lengths (not its frames)."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for array in (data.labels, data.episode_seed, data.episode_length, data.iterations):
+        digest.update(np.ascontiguousarray(array).tobytes())
+    return f"{len(data)} steps, {digest.hexdigest()}"
 
 
 def _callbacks(callbacks) -> tuple:
@@ -473,14 +490,17 @@ class _Loop:
     ) -> list[IterationRecord]:
         """Every iteration (those after a checkpoint's last one, when there is one)."""
         data_dir = None if data_dir is None else str(Path(data_dir).resolve())
-        state = self.checkpoint.resume() if self.checkpoint is not None else None
+        state = self.checkpoint.resume(data_dir) if self.checkpoint is not None else None
         if state is None:
             self.start(aggregate())
             history = []
         else:
             history = self.restore(state, data_dir)
         with _progress(progress, self.budget.iterations + 1, self.method.name) as advance:
-            for _ in history:
+            unknown = IterationTimes(math.nan, math.nan, math.nan, math.nan)
+            for record in history:  # trackers see the whole run, resumed or not
+                for callback in self.callbacks:
+                    callback(record, unknown)
                 advance()
             for n in range(len(history), self.budget.iterations + 1):
                 started = time.perf_counter()

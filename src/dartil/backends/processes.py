@@ -14,6 +14,7 @@ from concurrent.futures.process import BrokenProcessPool
 import cloudpickle
 import numpy as np
 
+from dartil.allocator import keep_freed_memory
 from dartil.backends.base import Backend, CollectionError, Worker
 from dartil.backends.shared import Transport, send
 from dartil.interrupts import forkserver, terminate_pool, worker_signals
@@ -122,6 +123,8 @@ class ProcessBackend(Backend):
         self._learner_dir: str | None = None
 
     def _start(self, factory, supervisor) -> None:
+        # The merge of each call's frames reuses memory rather than faulting in 50 MB.
+        keep_freed_memory()
         try:
             # cloudpickle: lambdas, closures and what a script, a notebook or `python -c`
             # defines in __main__ travel by value (the workers never import __main__).

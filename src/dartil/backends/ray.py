@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from dartil.allocator import keep_freed_memory
 from dartil.backends.base import Backend, CollectionError, Worker
 
 __all__ = ["RayBackend"]
@@ -76,6 +77,8 @@ class RayBackend(Backend):
         self._put: tuple[Any, Any] | None = None  # (learner, its object ref)
 
     def _start(self, factory, supervisor) -> None:
+        # The merge of each call's frames reuses memory rather than faulting in 50 MB.
+        keep_freed_memory()
         ray = _ray()
         global _LOCAL_RAY
         if ray.is_initialized() and self.address is not None:

@@ -219,10 +219,17 @@ def _tasks(spec: FigureSpec, cell_dir: Path, all_cells, digest: str, warn):
         rows = _sound(spec, cell_dir, (p, m, e), digest, warn)
         if rows is not None:
             kept[p, m, e] = rows
+            _remove_leftovers(cell_dir.parent, cell_name(p, m, e))
             continue
         key = (e,) if DOMAINS[spec.domain].shares_setting else (e, p, m)
         todo.setdefault(key, (e, []))[1].append((p, m))
     return todo, kept
+
+
+def _remove_leftovers(directory: Path, name: str) -> None:
+    """A finished cell's checkpoint and frames, left by a run stopped just after it."""
+    Checkpoint(directory / "checkpoints" / name).clear()
+    shutil.rmtree(directory / "frames" / name, ignore_errors=True)
 
 
 class _Progress:

@@ -53,10 +53,26 @@ def _sgd(parameters, learning_rate: float, momentum: float):
     the 300 x 300 network here, the same numbers)."""
     torch = _torch()
     parameters = list(parameters)
-    try:
-        return torch.optim.SGD(parameters, lr=learning_rate, momentum=momentum, fused=True)
-    except (RuntimeError, TypeError, ValueError):  # no fused kernel for this device
-        return torch.optim.SGD(parameters, lr=learning_rate, momentum=momentum)
+    fused = bool(parameters) and _fused_sgd_runs(parameters[0].device)
+    return torch.optim.SGD(parameters, lr=learning_rate, momentum=momentum, fused=fused or None)
+
+
+_FUSED_SGD: dict[str, bool] = {}
+
+
+def _fused_sgd_runs(device) -> bool:
+    """Whether this PyTorch has a fused SGD kernel for ``device`` (tried once: PyTorch
+    checks the device only at the first step)."""
+    if device.type not in _FUSED_SGD:
+        torch = _torch()
+        try:
+            weight = torch.zeros(1, device=device, requires_grad=True)
+            weight.grad = torch.ones(1, device=device)
+            torch.optim.SGD([weight], lr=0.1, momentum=0.9, fused=True).step()
+            _FUSED_SGD[device.type] = True
+        except (RuntimeError, TypeError, ValueError):  # none for this device or version
+            _FUSED_SGD[device.type] = False
+    return _FUSED_SGD[device.type]
 
 
 class CNNClassifier(ClassifierMixin, TorchEstimator):

@@ -70,8 +70,13 @@ def _taps(filters: int, channels: int, kernel_size: int, r: int):
 
 
 class _HiddenLayer(torch_module().autograd.Function):
-    """``relu(maps) @ weight + bias`` for ``maps`` ``(n, features)`` (overwritten by the
-    ReLU: nothing else reads them), ``weight`` ``(features, units)``.
+    """``relu(maps) @ weight + bias`` for ``maps`` ``(n, features)``, ``weight``
+    ``(features, units)``.
+
+    ``maps`` are overwritten by the ReLU, unknown to autograd (``mark_dirty`` would need
+    them returned): only for a tensor nothing else reads, here the convolution's output,
+    which its backward does not need. In bf16 the ReLU on bit patterns maps a NaN with
+    the sign bit set to 0 (``relu_`` would keep it).
 
     In fp32 the same products as ``nn.Linear`` (in another layout); where the maps are
     bf16 (autocast), bf16 products with fp32 accumulation, the weight cast once, and the
@@ -135,6 +140,22 @@ class SpaceToDepthCNN(_Module):
             )
             self.hidden_bias = torch.nn.Parameter(hidden.bias.detach().clone())
         self.out = copy.deepcopy(out)
+
+    def __setstate__(self, state) -> None:
+        # Networks pickled before the hidden weight was stored input-major (dartil 0.1
+        # before 2026-12-15) held it (units, features): turn it.
+        super().__setstate__(state)
+        weight = self._parameters.get("hidden_weight")
+        if weight is not None and weight.shape[0] == self.out.in_features != weight.shape[1]:
+            self._parameters["hidden_weight"] = torch_module().nn.Parameter(
+                weight.detach().t().contiguous()
+            )
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        weight = state_dict.get(prefix + "hidden_weight")
+        if weight is not None and weight.shape[0] == self.out.in_features != weight.shape[1]:
+            state_dict[prefix + "hidden_weight"] = weight.t().contiguous()  # the old layout
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def _to_block_order(self, weight):
         """A (units, filter * y * x) weight's columns in block order: block row, block
