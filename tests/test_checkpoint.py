@@ -168,6 +168,26 @@ def _first_frame_file(directory: Path) -> Path:
     return Path(record["data_dir"]) / next(iter(record["frames"]))
 
 
+def test_a_record_with_absolute_frame_paths_still_goes_on(tmp_path):
+    """As checkpoints were written before frames were recorded relative to data_dir."""
+    frames = tmp_path / "frames"
+    directory = _interrupted(tmp_path, 2, data_dir=frames)
+    record = json.loads((directory / "checkpoint.json").read_text())
+    absolute = {str(frames.resolve() / name): value for name, value in record["frames"].items()}
+    del record["data_dir"]
+    (directory / "checkpoint.json").write_text(json.dumps({**record, "frames": absolute}))
+    ran = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        resumed = _train(
+            checkpoint=directory,
+            data_dir=frames,
+            callbacks=[lambda r, t: ran.append(not math.isnan(t.total))],
+        )
+    assert ran == [False, False, False, True, True, True]
+    _same_run(resumed, _train())
+
+
 def test_another_runs_checkpoint_is_refused(tmp_path):
     directory = _interrupted(tmp_path, 1)
     with pytest.raises(ValueError, match="checkpoint of another run"):

@@ -213,7 +213,8 @@ class Checkpoint:
             ) from None
         if not isinstance(state, LoopState) or state.iteration != record.get("iteration"):
             raise CheckpointError(f"{state_path.name} is not the state of its record")
-        state.data_dir = new
+        if old is not None:  # (records written before frames were relative say none)
+            state.data_dir = new
         return state
 
     def _check_frames(self, path: Path, size: int, sha: str) -> None:
