@@ -255,3 +255,33 @@ def test_a_driving_cell_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
     pd.testing.assert_frame_equal(resumed, whole)
     assert not (run / "checkpoints" / "p0-m00-e000").exists()
     assert not any((run / "frames").iterdir())
+
+
+@pytest.mark.slow
+def test_a_driving_run_killed_mid_cell_resumes_to_the_same_table(tmp_path):
+    """SIGKILL of the real CLI inside a cell, after a checkpoint; --resume finishes it."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    spec = dataclasses.replace(_tiny_driving_spec(), environments=2)
+    whole = run_figure(spec, tmp_path / "whole")
+    spec_file = tmp_path / "spec.json"
+    spec_file.write_text(json.dumps(spec.to_dict()))
+    dartil_cli = str(Path(sys.executable).with_name("dartil"))
+    command = [dartil_cli, "reproduce", str(spec_file), "--out", str(tmp_path / "parts")]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    record = tmp_path / "parts" / spec.run_name / "checkpoints" / "p0-m00-e001" / "checkpoint.json"
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and not record.exists() and process.poll() is None:
+        time.sleep(0.01)
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    assert record.exists(), "the kill should land inside the second trial's cell"
+    result = subprocess.run([*command, "--resume"], capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "unsound" not in result.stderr  # the killed cell went on from its checkpoint
+    table = pd.read_csv(tmp_path / "parts" / spec.run_name / "results.csv")
+    pd.testing.assert_frame_equal(table, whole)
