@@ -10,22 +10,26 @@ fitted learner, DART's estimate, the counts) is in the state. Only the iteration
 was running when the run stopped is lost. Layout of ``DIR``::
 
     checkpoint.json   {"format": 1, "key": ..., "iteration": n, "state": "state-000n.pkl",
-                       "sha256": <of the state file>, "frames": {path: [bytes, sha256]}}
+                       "sha256": <of the state file>, "data_dir": <the frames' directory>,
+                       "frames": {name: [bytes, sha256]}, "dartil": <version>}
     state-000n.pkl    the loop's state after iteration n (a pickle)
 
 Each file is written atomically (:mod:`dartil.files`), the state before the record that
 names it, so a run stopped while writing leaves the previous checkpoint whole. Nothing is
 used on trust: :meth:`Checkpoint.load` checks the record's format and key, the state's
 checksum, and the size and checksum of every frame file of an on-disk aggregate
-(``data_dir``, whose files the state refers to rather than copies) before it unpickles
-anything. An unsound checkpoint (truncated, edited, a frame file gone) is reported and
-the run starts over; a checkpoint of another run (another key) is an error. The state is
-a pickle: load only checkpoints you wrote.
+(``data_dir``, whose files the state refers to rather than copies, by their names
+relative to it, so a run directory may be moved) before it unpickles anything. An
+unsound checkpoint (truncated, edited, a frame file gone, a state this dartil cannot
+read) is reported and the run starts over; a checkpoint of another run (another key)
+is an error. The state is a pickle: load only checkpoints you wrote. Trackers are shown
+the iterations read back (their times NaN) before the new ones.
 
 The key says which run a checkpoint belongs to: by default the method, the learner's
-parameters, the budget, the seed and the loop's options (:func:`run_key`); the env and
-the supervisor are the caller's to keep the same (the figure runner's key is its spec's
-digest and the cell's name).
+class and parameters, the budget, the seed, the loop's options, a digest of the
+initial data, the env's id (or a ``functools.partial``'s function and arguments) and the
+supervisor's class (:func:`run_key`); an env's or supervisor's contents are the caller's
+to keep the same. The figure runner's key is its spec's digest and the cell's name.
 """
 
 from __future__ import annotations
