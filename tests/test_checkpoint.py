@@ -225,9 +225,10 @@ def _tiny_driving_spec():
 
     spec = tiny_fig4()
     panel = spec.panels[0]
-    dart = [m for m in panel.methods if m.method == "dart"]
+    # DAgger first (its learner drives the next batch: the restored CNN acts), then DART.
+    chosen = [m for m in panel.methods if m.label in ("DAgger", "DART")]
     return dataclasses.replace(
-        spec, panels=(dataclasses.replace(panel, methods=tuple(dart)),), environments=1
+        spec, panels=(dataclasses.replace(panel, methods=tuple(chosen)),), environments=1
     )
 
 
@@ -251,7 +252,8 @@ def test_a_driving_cell_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
     assert (run / "checkpoints" / "p0-m00-e000" / "checkpoint.json").exists()
     assert any((run / "frames" / "p0-m00-e000").iterdir()), "the checkpoint's frames are kept"
     resumed = run_figure(spec, out, resume=True)
-    assert saves == [0, 1, 2]  # the resumed run wrote only iteration 2's state
+    assert saves[:3] == [0, 1, 2]  # the resumed cell wrote only iteration 2's state
+    assert saves[3:] == [0, 1, 2]  # (then the second cell, whole)
     pd.testing.assert_frame_equal(resumed, whole)
     assert not (run / "checkpoints" / "p0-m00-e000").exists()
     assert not any((run / "frames").iterdir())

@@ -140,7 +140,9 @@ def _fig4(frame, spec: FigureSpec) -> list[Claim]:
     s = final_summary(frame, "reward")
     panel = spec.panels[0]
     dart, dagger = panel.line("dart"), panel.line("dagger")
-    half = next(m for m in panel.methods if m.method == "dagger" and m.batch_size is not None)
+    half = next((m for m in panel.methods if m.method == "dagger" and m.batch_size), None)
+    if half is None:
+        raise KeyError("a DAgger line with its own batch size")  # a trimmed spec
     first, dagger_x = demonstrations_to_match(frame, dart.label, dagger.label)
     if first is None:
         matched = f"not reached (DAgger's final at {dagger_x:.0f})"
