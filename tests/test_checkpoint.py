@@ -284,6 +284,9 @@ def test_a_driving_run_killed_mid_cell_resumes_to_the_same_table(tmp_path):
     assert record.exists(), "the kill should land inside the second trial's cell"
     result = subprocess.run([*command, "--resume"], capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stdout + result.stderr
-    assert "unsound" not in result.stderr  # the killed cell went on from its checkpoint
+    assert "unsound" not in result.stderr
+    # The log's lines: the killed cell went on from its checkpoint (iteration 0 read back).
+    assert f"{spec.run_name}/p0-m00-e001: iteration 0 done" in result.stdout
+    assert "(read back)" in result.stdout.split("p0-m00-e001: iteration 0 done")[1].split("\n")[0]
     table = pd.read_csv(tmp_path / "parts" / spec.run_name / "results.csv")
     pd.testing.assert_frame_equal(table, whole)

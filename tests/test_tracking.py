@@ -151,3 +151,22 @@ def test_figure_runs_track_each_cell(tmp_path):
     cells = sorted(p.name for p in (tmp_path / "tb" / spec.run_name).iterdir())
     assert len(cells) == frame.groupby(["panel", "method"]).ngroups
     assert cells[0].startswith("p0-m00-e000")
+
+
+def test_line_tracker_prints_a_line_per_iteration(capsys):
+    import math
+    from types import SimpleNamespace
+
+    from dartil.tracking import LineTracker
+
+    record = SimpleNamespace(**{**{name: 0.5 for name in SCALARS}, "reward": 12.25}, iteration=3)
+    tracker = LineTracker("fig4/p0-m01-e002")
+    tracker(record, IterationTimes(1.0, 2.0, 3.0, 90.0))
+    tracker(record, IterationTimes(*[math.nan] * 4))
+    lines = capsys.readouterr().out.splitlines()
+    assert lines == [
+        "fig4/p0-m01-e002: iteration 3 done, reward 12.25 (1.5 min)",
+        "fig4/p0-m01-e002: iteration 3 done, reward 12.25 (read back)",
+    ]
+    assert TrackingConfig(lines=True).enabled and not TrackingConfig().enabled
+    assert isinstance(TrackingConfig(lines=True).open("x")[0], LineTracker)

@@ -513,6 +513,14 @@ def _figure_specs(args: argparse.Namespace) -> list:
     return specs
 
 
+def _iteration_lines(spec, console: Console) -> bool:
+    """Whether a log should show each iteration: off a terminal, where cells are slow (the
+    domains that checkpoint them: driving, LunarLander)."""
+    from dartil.experiments.domains import DOMAINS
+
+    return not console.is_terminal and DOMAINS[spec.domain].checkpoints
+
+
 def _update_bar(bar, task, done: int, total: int) -> None:
     bar.update(task, completed=done, total=total)
     if not bar.console.is_terminal:  # a log (nohup, a batch job): one line a cell
@@ -548,7 +556,8 @@ def _reproduce_one(spec, args: argparse.Namespace, console: Console) -> None:
             on_progress=partial(_update_bar, bar, task),
             backend=_backend(args),
             warn=lambda message: console.print(f"dartil: warning: {message}"),
-            tracking=_tracking(args),
+            # Off a terminal (a log), a line per iteration of each hour-long cell as well.
+            tracking=dataclasses.replace(_tracking(args), lines=_iteration_lines(spec, console)),
         )
     if spec.name == "ablation":
         _print_ablation(console, frame, spec)

@@ -9,7 +9,9 @@ times, kept out of the record so that records stay the same from run to run). An
 - :class:`TensorBoardTracker`: an event file (``torch.utils.tensorboard``; the
   ``dartil[tensorboard]`` extra);
 - :class:`WandbTracker`: a Weights & Biases run, offline by default (``dartil[wandb]``;
-  ``wandb sync`` uploads it later).
+  ``wandb sync`` uploads it later);
+- :class:`LineTracker`: one line per iteration on standard output, for the log of a
+  long run (``dartil reproduce`` off a terminal).
 
 Each is a context manager that closes its file. :class:`TrackingConfig` names trackers
 from the command line (``--tensorboard DIR``, ``--wandb``) and opens one set per run, also
@@ -33,6 +35,7 @@ __all__ = [
     "CSVTracker",
     "Callback",
     "IterationTimes",
+    "LineTracker",
     "TensorBoardTracker",
     "Tracker",
     "TrackingConfig",
@@ -219,6 +222,23 @@ class WandbTracker(Tracker):
         self._run.finish()
 
 
+class LineTracker(Tracker):
+    """One line per iteration on standard output: the run's name, the iteration, its
+    reward and minutes (flushed, so that a log shows it at once)."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+
+    def log(self, step: int, values: dict[str, float]) -> None:
+        seconds = values.get("iteration_seconds", math.nan)
+        took = "read back" if math.isnan(seconds) else f"{seconds / 60:.1f} min"
+        reward = values.get("reward", math.nan)
+        print(f"{self.name}: iteration {step} done, reward {reward:.2f} ({took})", flush=True)
+
+    def close(self) -> None:
+        pass
+
+
 @dataclass(frozen=True)
 class TrackingConfig:
     """Which trackers each run opens: picklable, so worker processes open their own.
@@ -227,6 +247,7 @@ class TrackingConfig:
         tensorboard: a root directory; each run writes to ``tensorboard/<run name>``.
         wandb: open a W&B run per run (offline unless ``wandb_mode`` says otherwise).
         wandb_project, wandb_mode, wandb_dir: passed to :class:`WandbTracker`.
+        lines: print a line per iteration of each run (:class:`LineTracker`).
     """
 
     tensorboard: str | None = None
@@ -234,10 +255,11 @@ class TrackingConfig:
     wandb_project: str = "dartil"
     wandb_mode: str = "offline"
     wandb_dir: str | None = None
+    lines: bool = False
 
     @property
     def enabled(self) -> bool:
-        return self.tensorboard is not None or self.wandb
+        return self.tensorboard is not None or self.wandb or self.lines
 
     def open(self, name: str, config: dict | None = None) -> list[Tracker]:
         """The trackers of one run called ``name`` (a relative path, e.g. ``fig1/p0-m00-e003``);
@@ -245,6 +267,8 @@ class TrackingConfig:
         already open are closed before the error propagates."""
         trackers: list[Tracker] = []
         try:
+            if self.lines:
+                trackers.append(LineTracker(name))
             if self.tensorboard is not None:
                 trackers.append(TensorBoardTracker(Path(self.tensorboard) / name))
             if self.wandb:
