@@ -117,6 +117,7 @@ CLI_CASES = [
     (["reproduce", "fig4", "--protocol", "authors"], "applies to fig1, fig2 and fig5"),
     (["reproduce", "nofile.json"], "spec file 'nofile.json' does not exist"),
     (["reproduce", "fig9"], "figure must be one of"),
+    (["status", "nowhere"], "'nowhere' is not a figure run's directory (it has no spec.json)"),
     (["reproduce", "fig1", "--backend", "serial", "--address", "auto"], "address applies to"),
 ]
 

@@ -7,6 +7,8 @@ import hashlib
 import json
 import math
 import shutil
+import subprocess
+import sys
 import warnings
 from functools import partial
 from pathlib import Path
@@ -20,11 +22,12 @@ from sklearn.svm import LinearSVC
 import dartil  # noqa: F401  (registers the envs)
 from dartil.checkpoint import Checkpoint
 from dartil.data import STEP_FIELDS
-from dartil.experiments.runner import run_figure
+from dartil.experiments.runner import run_figure, run_status
 from dartil.methods import DART, DAgger
 from dartil.supervisors import TabularSupervisor
 from dartil.train import train
 
+DARTIL = str(Path(sys.executable).with_name("dartil"))
 MAKE = partial(gym.make, "dartil/GridWorld-v0", layout_seed=3)
 SUPERVISOR = TabularSupervisor.from_env(MAKE())
 ITERATIONS = 5
@@ -251,7 +254,13 @@ def test_a_driving_cell_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
     run = out / spec.run_name
     assert (run / "checkpoints" / "p0-m00-e000" / "checkpoint.json").exists()
     assert any((run / "frames" / "p0-m00-e000").iterdir()), "the checkpoint's frames are kept"
+    states = {s.cell: (s.state, s.iteration) for s in run_status(run)}
+    assert states == {"p0-m00-e000": ("running", 1), "p0-m01-e000": ("not started", None)}
+    shown = subprocess.run([DARTIL, "status", str(run)], capture_output=True, text=True)
+    assert "running: 2/3 done" in shown.stdout  # iterations 0 and 1 of 0, 1, 2
+    assert "2 cells: 1 running, 1 not started" in shown.stdout
     resumed = run_figure(spec, out, resume=True)
+    assert {s.state for s in run_status(run)} == {"done"}
     assert saves[:3] == [0, 1, 2]  # the resumed cell wrote only iteration 2's state
     assert saves[3:] == [0, 1, 2]  # (then the second cell, whole)
     pd.testing.assert_frame_equal(resumed, whole)

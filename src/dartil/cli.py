@@ -246,7 +246,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--debug", action="store_true", help="show the traceback of an error (default: one line)"
     )
     commands = parser.add_subparsers(dest="command")
-    for add in (_add_compare, _add_reproduce, _add_render, _add_teleop, _add_theory, _add_train):
+    adders = (_add_compare, _add_reproduce, _add_render, _add_status, _add_teleop, _add_theory)
+    for add in (*adders, _add_train):
         add(commands)
     return parser
 
@@ -304,6 +305,44 @@ def _add_reproduce(commands) -> None:
     )
     _add_collection(reproduce)
     _add_tracking(reproduce)
+
+
+def _add_status(commands) -> None:
+    status = commands.add_parser(
+        "status", help="where each cell of a figure run stands (done, running, not started)"
+    )
+    status.add_argument("run", help="the run's directory, e.g. runs/fig4 (OUT/<figure>)")
+
+
+def _status(args: argparse.Namespace, console: Console) -> int:
+    from collections import Counter
+
+    from dartil.experiments.runner import run_status
+
+    directory = Path(args.run)
+    if not (directory / "spec.json").exists() and (directory.parent / "spec.json").exists():
+        directory = directory.parent  # (given a file or folder inside the run)
+    if not (directory / "spec.json").exists():
+        raise ValueError(f"{args.run!r} is not a figure run's directory (it has no spec.json)")
+    cells = run_status(directory)
+    table = Table(title=f"{directory}")
+    for column in ("cell", "method", "trial", "state (iterations)", "last written"):
+        table.add_column(column)
+    for cell in cells:
+        state = cell.state
+        if state == "running":
+            state = f"running: {cell.iteration + 1}/{cell.iterations} done"
+        when = (
+            ""
+            if cell.modified is None
+            else time.strftime("%Y-%m-%d %H:%M", time.localtime(cell.modified))
+        )
+        table.add_row(cell.cell, cell.method, str(cell.environment), state, when)
+    console.print(table)
+    counts = Counter(cell.state for cell in cells)
+    parts = [f"{counts[state]} {state}" for state in ("done", "running", "unsound", "not started")]
+    console.print(f"{len(cells)} cells: " + ", ".join(p for p in parts if not p.startswith("0 ")))
+    return 0
 
 
 def _add_render(commands) -> None:
@@ -842,6 +881,7 @@ _COMMANDS = {
     "compare": _compare,
     "reproduce": _reproduce,
     "render": _render,
+    "status": _status,
     "teleop": _teleop,
     "theory": _theory,
     "train": _train,

@@ -40,7 +40,7 @@ import shutil
 import warnings
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from dartil.backends import BackendConfig
@@ -55,7 +55,7 @@ from dartil.tracking import TrackingConfig, tracked
 from dartil.train import Run, train
 from dartil.validation import positive_int
 
-__all__ = ["atomic_write_text", "cell_name", "run_figure"]
+__all__ = ["CellStatus", "atomic_write_text", "cell_name", "run_figure", "run_status"]
 
 
 def cell_name(panel: int, method: int, environment: int) -> str:
@@ -339,3 +339,76 @@ def run_figure(
     frame = pd.concat([rows(cell) for cell in sorted(all_cells)], ignore_index=True)
     atomic_write_text(directory / "results.csv", frame.to_csv(index=False))
     return frame
+
+
+@dataclass(frozen=True)
+class CellStatus:
+    """Where one cell of a run stands (:func:`run_status`).
+
+    Attributes:
+        cell: its name, ``p<panel>-m<method>-e<environment>``.
+        panel, method: the panel's name and the method's label.
+        environment: the environment (layout or trial).
+        state: ``"done"`` (a sound cell file), ``"unsound"`` (a cell file that a resume
+            would recompute), ``"running"`` (a checkpoint, no cell file yet) or
+            ``"not started"``.
+        iteration: for a running cell, the last iteration its checkpoint holds.
+        iterations: the cell's iterations, N + 1.
+        modified: when its cell file or checkpoint was last written (POSIX time).
+    """
+
+    cell: str
+    panel: str
+    method: str
+    environment: int
+    state: str
+    iteration: int | None
+    iterations: int
+    modified: float | None
+
+
+def run_status(directory: str | os.PathLike) -> list[CellStatus]:
+    """Every cell of the run in ``directory`` (``OUT/<figure>``), read without changing
+    anything: finished cells are checked as ``--resume`` checks them; a running cell's
+    checkpoint record is read, not verified (that reads all its frames)."""
+    directory = Path(directory)
+    stored = _read_json(directory / "spec.json")
+    if stored is None:
+        raise FileNotFoundError(f"{directory} holds no run (no spec.json)")
+    spec = FigureSpec.from_dict(stored)
+    digest = spec_digest(spec)
+    statuses = []
+    for e in range(spec.environments):
+        for p, panel in enumerate(spec.panels):
+            for m, line in enumerate(panel.methods):
+                name = cell_name(p, m, e)
+                state, iteration, modified = _cell_state(spec, directory, name, p, digest)
+                statuses.append(
+                    CellStatus(
+                        name,
+                        panel.name,
+                        line.label,
+                        e,
+                        state,
+                        iteration,
+                        _rows_of(spec, p),
+                        modified,
+                    )
+                )
+    return statuses
+
+
+def _cell_state(spec, directory: Path, name: str, panel: int, digest: str):
+    path = directory / "cells" / f"{name}.csv"
+    if path.exists():
+        try:
+            read_cell(path, digest, _rows_of(spec, panel))
+            return "done", None, path.stat().st_mtime
+        except CellError:
+            return "unsound", None, path.stat().st_mtime
+    record = Checkpoint(directory / "checkpoints" / name).record_path
+    try:
+        iteration = int(json.loads(record.read_text())["iteration"])
+        return "running", iteration, record.stat().st_mtime
+    except (OSError, ValueError, KeyError, TypeError):
+        return "not started", None, None
