@@ -47,6 +47,22 @@ def _image_shape(images) -> tuple[int, int, int]:
     return (shape[1], shape[2], shape[3] if len(shape) == 4 else 1)
 
 
+def paper_network(
+    channels: int, filters: int, kernel_size: int, features: int, hidden: int, classes: int
+):
+    """The paper's network as ``nn.Sequential``: conv, ReLU, flatten, linear to ``hidden``,
+    ReLU, linear to ``classes`` (its layers initialised in that order)."""
+    nn = _torch().nn
+    return nn.Sequential(
+        nn.Conv2d(channels, filters, kernel_size),
+        nn.ReLU(),
+        nn.Flatten(),
+        nn.Linear(features, hidden),
+        nn.ReLU(),
+        nn.Linear(hidden, classes),
+    )
+
+
 def _sgd(parameters, learning_rate: float, momentum: float):
     """Momentum SGD, in PyTorch's fused kernel where it has one for the device (one pass
     over each weight rather than three: 12 against 21 ms a step for the 26 M weights of
@@ -145,19 +161,13 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
         self.verbose = verbose
 
     def _network(self, height: int, width: int, channels: int, n_classes: int):
-        nn = _torch().nn
         if height < self.kernel_size or width < self.kernel_size:
             raise ValueError(
                 f"images of {height} x {width} are smaller than kernel_size={self.kernel_size}"
             )
         features = self.filters * (height - self.kernel_size + 1) * (width - self.kernel_size + 1)
-        network = nn.Sequential(
-            nn.Conv2d(channels, self.filters, self.kernel_size),
-            nn.ReLU(),
-            nn.Flatten(),
-            nn.Linear(features, self.hidden_units),
-            nn.ReLU(),
-            nn.Linear(self.hidden_units, n_classes),
+        network = paper_network(
+            channels, self.filters, self.kernel_size, features, self.hidden_units, n_classes
         )
         if self.convolution == "space-to-depth":
             from dartil.learners.space_to_depth import SpaceToDepthCNN, space_to_depth_factor

@@ -188,16 +188,17 @@ class SpaceToDepthCNN(_Module):
 
     def reference(self):
         """The reference ``nn.Sequential`` computing this network's function."""
+        from dartil.learners.cnn import paper_network
+
         torch = torch_module()
-        nn = torch.nn
         features = self.filters * self.out_size[0] * self.out_size[1]
-        network = nn.Sequential(
-            nn.Conv2d(self.channels, self.filters, self.kernel_size),
-            nn.ReLU(),
-            nn.Flatten(),
-            nn.Linear(features, self.hidden_weight.shape[1]),
-            nn.ReLU(),
-            nn.Linear(self.out.in_features, self.out.out_features),
+        network = paper_network(
+            self.channels,
+            self.filters,
+            self.kernel_size,
+            features,
+            self.out.in_features,
+            self.out.out_features,
         ).to(self.weight.device)
         with torch.no_grad():
             network[0].weight.copy_(self.weight)
