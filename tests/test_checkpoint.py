@@ -261,6 +261,8 @@ def test_a_driving_cell_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
     assert "2 cells: 1 running, 1 not started" in shown.stdout
     resumed = run_figure(spec, out, resume=True)
     assert {s.state for s in run_status(run)} == {"done"}
+    _flip_last_byte(run / "cells" / "p0-m01-e000.csv")  # what --resume would recompute
+    assert [s.state for s in run_status(run)] == ["done", "unsound"]
     assert saves[:3] == [0, 1, 2]  # the resumed cell wrote only iteration 2's state
     assert saves[3:] == [0, 1, 2]  # (then the second cell, whole)
     pd.testing.assert_frame_equal(resumed, whole)
