@@ -114,7 +114,8 @@ class Checkpoint:
 
     directory: Path
     key: str = ""
-    #: Frame files already hashed: path -> (bytes, sha256), so each is hashed once.
+    #: Frame files already hashed: path -> ((bytes, mtime, inode), sha256), so each file
+    #: is hashed once (and again only if it is replaced).
     _hashed: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
@@ -157,11 +158,11 @@ class Checkpoint:
                 old.unlink(missing_ok=True)
 
     def _frame_digest(self, path: Path) -> list:
-        size = path.stat().st_size
+        found = _identity(path)
         cached = self._hashed.get(path)
-        if cached is None or cached[0] != size:
-            cached = self._hashed[path] = [size, _sha256(path)]
-        return cached
+        if cached is None or cached[0] != found:
+            cached = self._hashed[path] = (found, _sha256(path))
+        return [found[0], cached[1]]
 
     def load(self, data_dir: str | None = None) -> LoopState | None:
         """The state written last; None where there is no checkpoint.
@@ -223,12 +224,12 @@ class Checkpoint:
 
     def _check_frames(self, path: Path, size: int, sha: str) -> None:
         try:
-            found = path.stat().st_size
+            found = _identity(path)
         except OSError:
             raise CheckpointError(f"the aggregate's frame file {path} is gone") from None
-        if found != size or _sha256(path) != sha:
+        if found[0] != size or _sha256(path) != sha:
             raise CheckpointError(f"the aggregate's frame file {path} has changed")
-        self._hashed[path] = [size, sha]
+        self._hashed[path] = (found, sha)
 
     def resume(self, data_dir: str | None = None) -> LoopState | None:
         """:meth:`load`, or None with a warning where the checkpoint is unsound (its
@@ -249,6 +250,12 @@ class Checkpoint:
         self._remove_other_states()
         with contextlib.suppress(OSError):
             self.directory.rmdir()
+
+
+def _identity(path: Path) -> tuple[int, int, int]:
+    """(bytes, modification time, inode): what tells a file replaced since it was hashed."""
+    stat = path.stat()
+    return stat.st_size, stat.st_mtime_ns, stat.st_ino
 
 
 def _version() -> str:
