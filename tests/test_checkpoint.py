@@ -6,6 +6,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 import shutil
 import subprocess
 import sys
@@ -28,6 +29,8 @@ from dartil.supervisors import TabularSupervisor
 from dartil.train import train
 
 DARTIL = str(Path(sys.executable).with_name("dartil"))
+#: The environment of a CLI whose output a test reads: no colour forced on a pipe.
+PLAIN_OUTPUT = {k: v for k, v in os.environ.items() if k not in ("FORCE_COLOR", "TTY_COMPATIBLE")}
 MAKE = partial(gym.make, "dartil/GridWorld-v0", layout_seed=3)
 SUPERVISOR = TabularSupervisor.from_env(MAKE())
 ITERATIONS = 5
@@ -89,8 +92,12 @@ def test_a_resumed_run_is_the_uninterrupted_run(tmp_path, on_disk, method):
     assert sorted(p.name for p in directory.iterdir()) == ["checkpoint.json", "state-0005.pkl"]
 
 
-def test_a_moved_run_directory_goes_on_from_its_checkpoint(tmp_path):
-    before, after = tmp_path / "before", tmp_path / "after"
+@pytest.mark.parametrize("relative", [False, True], ids=["absolute", "relative"])
+def test_a_moved_run_directory_goes_on_from_its_checkpoint(tmp_path, monkeypatch, relative):
+    monkeypatch.chdir(tmp_path)
+    before, after = Path("before"), Path("after")  # as --out runs/... names them
+    if not relative:
+        before, after = tmp_path / before, tmp_path / after
     _interrupted(tmp_path, 2, directory=before / "ck", data_dir=before / "frames")
     shutil.move(before, after)
     ran = []
@@ -103,7 +110,8 @@ def test_a_moved_run_directory_goes_on_from_its_checkpoint(tmp_path):
         )
     assert ran == [False, False, False, True, True, True]
     _same_run(resumed, _train())
-    assert all(after in path.parents for path in resumed.data.frame_files())
+    assert all(after.resolve() in path.parents for path in resumed.data.frame_files())
+    assert resumed.data.directory == (after / "frames").resolve()
 
 
 @pytest.mark.parametrize(
@@ -255,10 +263,13 @@ def test_a_driving_cell_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
     assert (run / "checkpoints" / "p0-m00-e000" / "checkpoint.json").exists()
     assert any((run / "frames" / "p0-m00-e000").iterdir()), "the checkpoint's frames are kept"
     states = {s.cell: (s.state, s.iteration) for s in run_status(run)}
-    assert states == {"p0-m00-e000": ("running", 1), "p0-m01-e000": ("not started", None)}
-    shown = subprocess.run([DARTIL, "status", str(run)], capture_output=True, text=True)
-    assert "running: 2/3 done" in shown.stdout  # iterations 0 and 1 of 0, 1, 2
-    assert "2 cells: 1 running, 1 not started" in shown.stdout
+    assert states == {"p0-m00-e000": ("checkpointed", 1), "p0-m01-e000": ("not started", None)}
+    shown = subprocess.run(
+        [DARTIL, "status", str(run)], capture_output=True, text=True, env=PLAIN_OUTPUT
+    )
+    assert "checkpointed: 2/3 done" in shown.stdout  # iterations 0 and 1 of 0, 1, 2
+    assert "2 cells: 1 done" not in shown.stdout
+    assert "2 cells: 1 checkpointed, 1 not started" in shown.stdout
     resumed = run_figure(spec, out, resume=True)
     assert {s.state for s in run_status(run)} == {"done"}
     _flip_last_byte(run / "cells" / "p0-m01-e000.csv")  # what --resume would recompute
@@ -270,34 +281,68 @@ def test_a_driving_cell_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
     assert not any((run / "frames").iterdir())
 
 
+#: The real CLI, killed (SIGKILL, by itself: at a known point) right after cell
+#: p0-m00-e001 has written its checkpoint of iteration 0.
+_KILLED_AFTER_A_CHECKPOINT = """
+import os, signal, sys
+from dartil.checkpoint import Checkpoint
+save = Checkpoint.save
+def save_then_die(self, state):
+    save(self, state)
+    if self.directory.name == "p0-m00-e001" and state.iteration == 0:
+        os.kill(os.getpid(), signal.SIGKILL)
+Checkpoint.save = save_then_die
+from dartil.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
 @pytest.mark.slow
 def test_a_driving_run_killed_mid_cell_resumes_to_the_same_table(tmp_path):
     """SIGKILL of the real CLI inside a cell, after a checkpoint; --resume finishes it."""
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
-
     spec = dataclasses.replace(_tiny_driving_spec(), environments=2)
     whole = run_figure(spec, tmp_path / "whole")
     spec_file = tmp_path / "spec.json"
     spec_file.write_text(json.dumps(spec.to_dict()))
-    dartil_cli = str(Path(sys.executable).with_name("dartil"))
-    command = [dartil_cli, "reproduce", str(spec_file), "--out", str(tmp_path / "parts")]
-    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    record = tmp_path / "parts" / spec.run_name / "checkpoints" / "p0-m00-e001" / "checkpoint.json"
-    deadline = time.monotonic() + 300
-    while time.monotonic() < deadline and not record.exists() and process.poll() is None:
-        time.sleep(0.01)
-    os.kill(process.pid, signal.SIGKILL)
-    process.wait()
-    assert record.exists(), "the kill should land inside the second trial's cell"
-    result = subprocess.run([*command, "--resume"], capture_output=True, text=True, timeout=600)
+    arguments = ["reproduce", str(spec_file), "--out", str(tmp_path / "parts")]
+    killed = subprocess.run(
+        [sys.executable, "-c", _KILLED_AFTER_A_CHECKPOINT, *arguments],
+        capture_output=True,
+        timeout=600,
+    )
+    assert killed.returncode == -9, killed.stderr
+    run = tmp_path / "parts" / spec.run_name
+    assert (run / "checkpoints" / "p0-m00-e001" / "checkpoint.json").exists()
+    assert sorted(p.name for p in (run / "cells").iterdir()) == [
+        "p0-m00-e000.csv",
+        "p0-m01-e000.csv",
+    ]
+    result = subprocess.run(
+        [DARTIL, *arguments, "--resume"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=PLAIN_OUTPUT,
+    )
     assert result.returncode == 0, result.stdout + result.stderr
     assert "unsound" not in result.stderr
     # The log's lines: the killed cell went on from its checkpoint (iteration 0 read back).
-    assert f"{spec.run_name}/p0-m00-e001: iteration 0 done" in result.stdout
-    assert "(read back)" in result.stdout.split("p0-m00-e001: iteration 0 done")[1].split("\n")[0]
-    table = pd.read_csv(tmp_path / "parts" / spec.run_name / "results.csv")
-    pd.testing.assert_frame_equal(table, whole)
+    lines = [line for line in result.stdout.splitlines() if "p0-m00-e001: iteration" in line]
+    assert lines[0].startswith(f"{spec.run_name}/p0-m00-e001: iteration 0 done")
+    assert lines[0].endswith("(read back)") and not lines[1].endswith("(read back)")
+    pd.testing.assert_frame_equal(pd.read_csv(run / "results.csv"), whole)
+
+
+def test_a_finished_cells_leftovers_are_removed_on_resume(tmp_path):
+    spec = _tiny_driving_spec()
+    run_figure(spec, tmp_path)
+    run = tmp_path / spec.run_name
+    # As a run stopped between a cell's file and the removal of its checkpoint leaves it.
+    (run / "checkpoints" / "p0-m00-e000").mkdir(parents=True)
+    (run / "checkpoints" / "p0-m00-e000" / "checkpoint.json").write_text("{}")
+    (run / "checkpoints" / "p0-m00-e000" / ".checkpoint.json.x.tmp").write_text("")
+    (run / "frames" / "p0-m00-e000").mkdir(parents=True)
+    (run / "frames" / "p0-m00-e000" / "observations-x-00000.npy").write_bytes(b"")
+    run_figure(spec, tmp_path, resume=True)
+    assert not (run / "checkpoints" / "p0-m00-e000").exists()
+    assert not (run / "frames" / "p0-m00-e000").exists()

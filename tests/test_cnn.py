@@ -235,8 +235,9 @@ def test_fused_sgd_gives_the_same_fit(monkeypatch):
     X, y = _tiny(n=24, size=24)
     for convolution in ("direct", "space-to-depth"):
         options = {"epochs": 2, "batch_size": 8, "random_state": 4, "device": "cpu"}
+        if not cnn._fused_sgd_runs(torch.device("cpu")):
+            pytest.skip("this PyTorch has no fused SGD kernel for the CPU")
         fused = CNNClassifier(convolution=convolution, **options).fit(X, y)
-        assert cnn._fused_sgd_runs(torch.device("cpu"))  # (this PyTorch has one)
         with monkeypatch.context() as patch:
             patch.setattr(cnn, "_fused_sgd_runs", lambda device: False)
             plain = CNNClassifier(convolution=convolution, **options).fit(X, y)

@@ -122,11 +122,13 @@ def test_sigkill_then_resume_gives_the_uninterrupted_table(tmp_path):
     assert 3 <= finished < 8 * 4, "the kill should land mid-run"
     assert not (out / "tiny" / "results.csv").exists()
 
+    plain = {k: v for k, v in os.environ.items() if k not in ("FORCE_COLOR", "TTY_COMPATIBLE")}
     result = subprocess.run(
         [DARTIL, "reproduce", str(spec_file), "--out", str(out), "--resume"],
         capture_output=True,
         text=True,
         timeout=300,
+        env=plain,  # (the progress lines are for a log, not a terminal)
     )
     assert result.returncode == 0, result.stdout + result.stderr
     pd.testing.assert_frame_equal(pd.read_csv(out / "tiny" / "results.csv"), reference)

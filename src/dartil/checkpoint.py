@@ -153,7 +153,7 @@ class Checkpoint:
 
     def _remove_other_states(self, keep: str | None = None) -> None:
         """Older states, and temporary files a stopped save left."""
-        for old in [*self.directory.glob("state-*.pkl"), *self.directory.glob(".state-*.tmp")]:
+        for old in [*self.directory.glob("state-*.pkl"), *self.directory.glob(".*.tmp")]:
             if old.name != keep:
                 old.unlink(missing_ok=True)
 

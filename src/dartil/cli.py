@@ -23,6 +23,7 @@ from pathlib import Path
 import gymnasium as gym
 from rich.console import Console
 from rich.table import Table
+from rich.text import Text
 
 from dartil.backends import BACKENDS, BackendConfig, CollectionError
 from dartil.experiments.domains import GRIDWORLD_ID
@@ -309,7 +310,7 @@ def _add_reproduce(commands) -> None:
 
 def _add_status(commands) -> None:
     status = commands.add_parser(
-        "status", help="where each cell of a figure run stands (done, running, not started)"
+        "status", help="where each cell of a figure run stands (done, checkpointed, ...)"
     )
     status.add_argument("run", help="the run's directory, e.g. runs/fig4 (OUT/<figure>)")
 
@@ -325,13 +326,13 @@ def _status(args: argparse.Namespace, console: Console) -> int:
     if not (directory / "spec.json").exists():
         raise ValueError(f"{args.run!r} is not a figure run's directory (it has no spec.json)")
     cells = run_status(directory)
-    table = Table(title=f"{directory}")
+    table = Table(title=Text(str(directory)))
     for column in ("cell", "method", "trial", "state (iterations)", "last written"):
         table.add_column(column)
     for cell in cells:
         state = cell.state
-        if state == "running":
-            state = f"running: {cell.iteration + 1}/{cell.iterations} done"
+        if state == "checkpointed":
+            state = f"checkpointed: {cell.iteration + 1}/{cell.iterations} done"
         when = (
             ""
             if cell.modified is None
@@ -340,7 +341,8 @@ def _status(args: argparse.Namespace, console: Console) -> int:
         table.add_row(cell.cell, cell.method, str(cell.environment), state, when)
     console.print(table)
     counts = Counter(cell.state for cell in cells)
-    parts = [f"{counts[state]} {state}" for state in ("done", "running", "unsound", "not started")]
+    order = ("done", "checkpointed", "started", "unsound", "not started")
+    parts = [f"{counts[state]} {state}" for state in order]
     console.print(f"{len(cells)} cells: " + ", ".join(p for p in parts if not p.startswith("0 ")))
     return 0
 
@@ -557,12 +559,12 @@ def _iteration_lines(spec, console: Console) -> bool:
     domains that checkpoint them: driving, LunarLander)."""
     from dartil.experiments.domains import DOMAINS
 
-    return not console.is_terminal and DOMAINS[spec.domain].checkpoints
+    return not sys.stdout.isatty() and DOMAINS[spec.domain].checkpoints
 
 
 def _update_bar(bar, task, done: int, total: int) -> None:
     bar.update(task, completed=done, total=total)
-    if not bar.console.is_terminal:  # a log (nohup, a batch job): one line a cell
+    if not sys.stdout.isatty():  # a log (nohup, a batch job): one line a task
         elapsed = bar.tasks[task].elapsed or 0.0
         bar.console.print(
             f"{bar.tasks[task].description}: {done}/{total} done, {elapsed / 60:.1f} min"

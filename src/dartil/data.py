@@ -48,8 +48,8 @@ def _relocated(path: Path | None) -> Path | None:
     if path is None or where is None:
         return path
     old, new = where
-    try:
-        return new / Path(path).relative_to(old)
+    try:  # (a relative path as from where this process runs)
+        return new / Path(path).resolve().relative_to(old.resolve())
     except ValueError:  # not under the old directory: where it was
         return path
 
@@ -234,7 +234,8 @@ class Dataset:
         # Frame files carry this dataset's own token, so that two datasets sharing a
         # directory (given data and a run's, or two runs) never write over each other.
         self._token = uuid.uuid4().hex[:12]
-        self.directory = None if directory is None else Path(directory)
+        # Absolute: a pickled dataset (a checkpoint) then names its files whatever the cwd.
+        self.directory = None if directory is None else Path(directory).resolve()
         if self.directory is not None:
             self.directory.mkdir(parents=True, exist_ok=True)
 
@@ -391,6 +392,8 @@ class Dataset:
     def __setstate__(self, state) -> None:
         self.__dict__.update(state)
         self.directory = _relocated(self.directory)  # (see :func:`moved`)
+        if self.directory is not None:  # (pickled before directories were made absolute)
+            self.directory = self.directory.resolve()
 
     def frame_files(self) -> list[Path]:
         """The files on disk the observations and final observations are read from."""

@@ -295,7 +295,9 @@ def train(
             demonstrations; its labels are used as they are.
         callbacks: callables ``f(record, times)`` called after every iteration with its
             :class:`IterationRecord` and :class:`dartil.tracking.IterationTimes`, e.g. a
-            :class:`dartil.tracking.TensorBoardTracker` (the caller closes trackers).
+            :class:`dartil.tracking.TensorBoardTracker` (the caller closes trackers). A
+            run resumed from a ``checkpoint`` first calls them with each iteration it
+            read back, its times NaN.
         normalization: ``"auto"`` (default): the paper's R / R_sup where the
             supervisor's return R_sup is > 0, else ``"random"``: (R - R_random) /
             (R_sup - R_random), with R_random a uniformly random policy's return estimated

@@ -350,9 +350,10 @@ class CellStatus:
         panel, method: the panel's name and the method's label.
         environment: the environment (layout or trial).
         state: ``"done"`` (a sound cell file), ``"unsound"`` (a cell file that a resume
-            would recompute), ``"running"`` (a checkpoint, no cell file yet) or
-            ``"not started"``.
-        iteration: for a running cell, the last iteration its checkpoint holds.
+            would recompute), ``"checkpointed"`` (a checkpoint, no cell file yet: running,
+            or stopped there), ``"started"`` (frames on disk, no checkpoint yet: in its
+            first iteration, or stopped there) or ``"not started"``.
+        iteration: for a checkpointed cell, the last iteration its checkpoint holds.
         iterations: the cell's iterations, N + 1.
         modified: when its cell file or checkpoint was last written (POSIX time).
     """
@@ -409,6 +410,10 @@ def _cell_state(spec, directory: Path, name: str, panel: int, digest: str):
     record = Checkpoint(directory / "checkpoints" / name).record_path
     try:
         iteration = int(json.loads(record.read_text())["iteration"])
-        return "running", iteration, record.stat().st_mtime
+        return "checkpointed", iteration, record.stat().st_mtime
     except (OSError, ValueError, KeyError, TypeError):
-        return "not started", None, None
+        pass
+    frames = directory / "frames" / name
+    if frames.is_dir():
+        return "started", None, frames.stat().st_mtime
+    return "not started", None, None

@@ -70,7 +70,8 @@ def _sgd(parameters, learning_rate: float, momentum: float):
     torch = _torch()
     parameters = list(parameters)
     fused = bool(parameters) and _fused_sgd_runs(parameters[0].device)
-    return torch.optim.SGD(parameters, lr=learning_rate, momentum=momentum, fused=fused or None)
+    options = {"fused": True} if fused else {}  # (older PyTorch has no such argument)
+    return torch.optim.SGD(parameters, lr=learning_rate, momentum=momentum, **options)
 
 
 _FUSED_SGD: dict[str, bool] = {}
