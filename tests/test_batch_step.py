@@ -261,3 +261,47 @@ def test_where_numpy_would_redraw_the_envs_step_one_at_a_time(monkeypatch):
     assert [(e.unwrapped.s, e.unwrapped.np_random.bit_generator.state) for e in envs] == [
         (s, g) for s, _, g in after_single
     ]
+
+
+def _follow_one_by_one(coins, words, steps, holding, half):
+    """The walk of one row, step by step: the definition :func:`_walk` must match."""
+    heads, halves = [False] * steps, [0] * steps
+    used, kept, kept_half = [0] * (steps + 1), [holding] * (steps + 1), [half] * (steps + 1)
+    position = 0
+    for t in range(steps):
+        if coins[position]:
+            heads[t] = True
+            if holding:
+                halves[t], holding = half, False
+            else:
+                word = words[position + 1]
+                halves[t], half, holding = word & 0xFFFFFFFF, word >> 32, True
+                position += 1
+        position += 1
+        used[t + 1], kept[t + 1], kept_half[t + 1] = position, holding, half
+    return heads, halves, used, kept, kept_half
+
+
+@pytest.mark.parametrize("steps", [0, 1, 2, 5, 64, 70, 129])
+def test_the_array_walk_is_the_step_by_step_walk(steps):
+    from dartil.batch_random import _walk
+
+    rng = np.random.default_rng(steps)
+    n = 40
+    words = rng.integers(0, 2**63, size=(n, 2 * steps + 1), dtype=np.uint64) * np.uint64(2)
+    words += rng.integers(0, 2, size=words.shape, dtype=np.uint64)  # all 64 bits vary
+    # Rows from no heads to all heads, each starting with or without a kept half.
+    density = np.linspace(0.0, 1.0, n)[:, None]
+    is_heads = rng.random(words.shape) < density
+    holding = np.arange(n) % 2 == 1
+    half = rng.integers(0, 2**32, size=n, dtype=np.uint64)
+    walk = _walk(is_heads, words, steps, holding, half)
+    for row in range(n):
+        expected = _follow_one_by_one(
+            is_heads[row].tolist(), words[row].tolist(), steps, bool(holding[row]), int(half[row])
+        )
+        got = (walk.heads, walk.halves, walk.used, walk.kept, walk.kept_half)
+        for name, want, array in zip(
+            ("heads", "halves", "used", "kept", "kept_half"), expected, got, strict=True
+        ):
+            assert array[row].tolist() == want, (name, row)

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -70,23 +71,15 @@ class CoinPlan:
         # Where each generator stands once read: anything else that draws from it before
         # leave() shows as a change.
         self._read = [g.bit_generator.state for g in self.generators]
-        # Which word would come up heads as a coin, all at once; the loop only follows
-        # where each row's coins and halves fall.
+        # Which word would come up heads as a coin, all at once; then where each row's
+        # coins and halves fall, for all rows together.
         is_heads = (words >> np.uint64(11)).astype(np.float64) * _TO_DOUBLE < probability
-        walks = [
-            _follow(coins, row_words, steps, state["has_uint32"] == 1, state["uinteger"])
-            for state, coins, row_words in zip(
-                self._start, is_heads.tolist(), words.tolist(), strict=True
-            )
-        ]
-        # Each row's walk as arrays, converted once for all rows (not row by row).
-        heads, halves, used, kept, kept_half = (list(field) for field in zip(*walks, strict=True))
-        self.heads = np.array(heads, dtype=bool).reshape(n, steps)
-        self.halves = np.array(halves, dtype=np.uint64).reshape(n, steps)
+        holding = np.array([state["has_uint32"] == 1 for state in self._start])
+        half = np.array([state["uinteger"] for state in self._start], dtype=np.uint64)
+        walk = _walk(is_heads, words, steps, holding, half)
+        self.heads, self.halves = walk.heads, walk.halves
         # Per row and step: words taken, whether PCG64 then keeps a half, and that half.
-        self._used = np.array(used, dtype=np.int64).reshape(n, steps + 1)
-        self._has_half = np.array(kept, dtype=bool).reshape(n, steps + 1)
-        self._half = np.array(kept_half, dtype=np.uint64).reshape(n, steps + 1)
+        self._used, self._has_half, self._half = walk.used, walk.kept, walk.kept_half
         # The same, step-major: one step's values for every row lie together.
         self.heads_by_step = np.ascontiguousarray(self.heads.T)
         self.halves_by_step = np.ascontiguousarray(self.halves.T)
@@ -134,22 +127,61 @@ class CoinPlan:
             bit_generator.state = state
 
 
-def _follow(coins: list, words: list, steps: int, holding: bool, half: int) -> tuple:
-    """Where one row's coins and halves fall, as lists (plain Python: a short sequential
-    walk): per step its coin and half, and after each step the words taken, whether a
-    half is kept and which."""
-    heads, halves = [False] * steps, [0] * steps
-    used, kept, kept_half = [0] * (steps + 1), [holding] * (steps + 1), [half] * (steps + 1)
-    position = 0
-    for t in range(steps):
-        if coins[position]:
-            heads[t] = True
-            if holding:
-                halves[t], holding = half, False
-            else:
-                word = words[position + 1]
-                halves[t], half, holding = word & 0xFFFFFFFF, word >> 32, True
-                position += 1
-        position += 1
-        used[t + 1], kept[t + 1], kept_half[t + 1] = position, holding, half
-    return heads, halves, used, kept, kept_half
+class _Walk(NamedTuple):
+    heads: np.ndarray  # (rows, steps) bool: each step's coin
+    halves: np.ndarray  # (rows, steps) uint64: the half a heads step maps; 0 on tails
+    used: np.ndarray  # (rows, steps + 1) int64: words taken before each step (and after all)
+    kept: np.ndarray  # (rows, steps + 1) bool: whether PCG64 then keeps a half
+    kept_half: np.ndarray  # (rows, steps + 1) uint64: the half it keeps (or kept last)
+
+
+def _walk(
+    is_heads: np.ndarray, words: np.ndarray, steps: int, holding: np.ndarray, half: np.ndarray
+) -> _Walk:
+    """Where every row's coins and halves fall, all rows and steps in a few array passes.
+
+    A row's walk is a chain over (word position p, holding a half h): a step reads its
+    coin from word p; on tails it goes to (p + 1, h), on heads with a half kept to
+    (p + 1, False), and on heads without one it splits word p + 1 (low half used, high
+    half kept) and goes to (p + 2, True). Rather than follow each chain step by step,
+    pointer doubling composes the one-step map with itself, so the positions at steps
+    ``0 .. steps`` come out in ``log2(steps)`` gathers. The half used on a heads step
+    with h set is the high half of the latest split before it (or the generator's own
+    kept half, if there was none).
+    """
+    n, width = words.shape
+    nodes = 2 * width  # node = 2 p + h, per row; a row's nodes follow the previous row's
+    p = np.arange(width)
+    coin = is_heads.astype(np.int64)
+    split_next = np.minimum(p + 2, width - 1)[None, :]
+    plus_one = np.minimum(p + 1, width - 1)[None, :]
+    # The one-step map from (p, 0) and from (p, 1), as global node indices.
+    from_free = np.where(is_heads, 2 * split_next + 1, 2 * plus_one)
+    from_held = 2 * plus_one + (1 - coin)
+    base = (np.arange(n) * nodes)[:, None]
+    jump = (np.stack([from_free, from_held], axis=2).reshape(n, nodes) + base).ravel()
+    sequence = (base + holding.astype(np.int64)[:, None]).reshape(n, 1)
+    while sequence.shape[1] < steps + 1:
+        ahead = jump[sequence[:, : steps + 1 - sequence.shape[1]]]
+        sequence = np.concatenate([sequence, ahead], axis=1)
+        jump = jump[jump]
+    local = sequence - base
+    position, held = local >> 1, (local & 1).astype(bool)
+    rows = np.arange(n)[:, None]
+    before, before_held = position[:, :steps], held[:, :steps]
+    heads = is_heads[rows, before]
+    splits = heads & ~before_held
+    split_word = words[rows, np.minimum(before + 1, width - 1)]
+    # The latest split up to each step (inclusive), -1 for none: its high half is kept.
+    latest = np.maximum.accumulate(np.where(splits, np.arange(steps), -1), axis=1)
+    high = split_word >> np.uint64(32)
+    after = np.where(latest >= 0, high[rows, np.maximum(latest, 0)], half[:, None])
+    kept_half = np.concatenate([half[:, None], after], axis=1)
+    halves = np.where(splits, split_word & _LOW32, np.where(heads, kept_half[:, :steps], 0))
+    return _Walk(
+        heads=heads,
+        halves=halves.astype(np.uint64),
+        used=position.astype(np.int64),
+        kept=held,
+        kept_half=kept_half.astype(np.uint64),
+    )

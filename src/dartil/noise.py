@@ -521,9 +521,11 @@ class EpsilonGreedy(Noise):
         return uniforms, rng.integers(1, max(self.n_actions, 2), horizon)
 
     def apply(self, intended, uniforms, offsets):
+        # intended: checked int64 actions; the draws: this step's arrays (as perturb and
+        # perturb_uniform compute, without their conversions of other inputs).
         if self.law == "uniform":
-            return perturb_uniform(intended, self.epsilon, uniforms, offsets)
-        return perturb(intended, self.epsilon, self.n_actions, uniforms, offsets)
+            return np.where(uniforms < self.epsilon, offsets, intended)
+        return np.where(uniforms < self.epsilon, (intended + offsets) % self.n_actions, intended)
 
     @property
     def deviation_rate(self) -> float:
@@ -538,7 +540,7 @@ class EpsilonGreedy(Noise):
         if (
             array.dtype == np.int64
             and array.shape == (n_active,)
-            and not out_of_range(array, self.n_actions).any()
+            and not out_of_range(array, self._bound).any()
         ):
             return array
         if array.shape != (n_active,) and array.size == n_active:
@@ -557,6 +559,10 @@ class EpsilonGreedy(Noise):
             array = array.astype(np.int64)
         self._refuse(who, array, (array < 0) | (array >= self.n_actions), episodes)
         return array.astype(np.int64, copy=False)
+
+    @cached_property
+    def _bound(self) -> np.uint64:
+        return np.uint64(self.n_actions)
 
     def _refuse(self, who: str, array: np.ndarray, outside: np.ndarray, episodes) -> None:
         if outside.any():

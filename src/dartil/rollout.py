@@ -364,6 +364,10 @@ class _Lockstep:
         if observer.space is None:
             self.stepper = batch_stepper(envs[:n], request.horizon)
         self.finals: list[Any] = [None] * n  # each episode's last observation, when recorded
+        # A random policy that records nothing and asks no learner: no labels are needed.
+        self.ask_supervisor = not (
+            noise.ignores_intended and request.learner is None and not request.record
+        )
 
     def roll(self, first: list, coins: np.ndarray, draws: list[np.ndarray]) -> None:
         active = np.arange(self.request.n_episodes)
@@ -372,7 +376,8 @@ class _Lockstep:
         everyone = len(active)
         for t in range(self.request.horizon):
             if active is not envs_of:  # the same episodes run on: the same envs
-                envs, envs_of = [self.envs[i] for i in active], active
+                # (a tuple: a supervisor may keep what it works out from it while it lasts)
+                envs, envs_of = tuple(self.envs[i] for i in active), active
             # While every episode runs, a step's draws are columns (no gather).
             at_t = slice(None) if len(active) == everyone else active
             supervisor_acts = choose_supervisor(self.request.behaviour.beta, coins[at_t, t])
@@ -403,11 +408,10 @@ class _Lockstep:
         names = self.names if len(active) == len(self.names) else self.names[active]
         noise = self.noise
         current, seen = observations
-        request = self.request
-        if noise.ignores_intended and request.learner is None and not request.record:
-            asked = noise.placeholder(len(active))  # a random policy: nobody's labels needed
-        else:
+        if self.ask_supervisor:
             asked = _ask("supervisor", self.supervisor.act, seen, envs, names, t)
+        else:
+            asked = noise.placeholder(len(active))
         labels = noise.check(asked, len(active), "supervisor", names)
         labels = noise.bounded(labels, "supervisor", names, self.request.clip_supervisor)
         executed = noise.apply(labels, *draws)
@@ -452,8 +456,7 @@ class _Lockstep:
                 f"the env raised {type(cause).__name__}: {cause} at step {t} of episode "
                 f"{self.names[active[error.row]]}"
             ) from cause
-        flags = np.empty((2, len(active)), dtype=bool)
-        flags[0], flags[1] = result.terminated, result.truncated
+        flags = np.array((result.terminated, result.truncated), dtype=bool)
         if self.request.record:
             self.info_blocks.append(result.infos)
         ended = flags[0] | flags[1]

@@ -187,8 +187,26 @@ class TabularSupervisor:
         return cls(tabular_model_of(env), gamma, tolerance=1e-2, floor=0.0, fallback_action=stay)
 
     def act(self, observations: np.ndarray, envs: Sequence[gym.Env]) -> np.ndarray:
-        states = np.fromiter((env.unwrapped.s for env in envs), dtype=np.int64, count=len(envs))
+        inner = self._unwrapped(envs)
+        states = np.fromiter((env.s for env in inner), dtype=np.int64, count=len(inner))
         return self.policy[states]
+
+    def _unwrapped(self, envs: Sequence[gym.Env]) -> list:
+        """The envs behind their wrappers; kept for the last tuple of envs asked about
+        (``collect`` asks with one tuple for as long as the same episodes run, and a tuple
+        held here cannot change), worked out afresh for anything else."""
+        kept = self.__dict__.get("_inner")
+        if kept is not None and kept[0] is envs:
+            return kept[1]
+        inner = [env.unwrapped for env in envs]
+        if isinstance(envs, tuple):
+            self.__dict__["_inner"] = (envs, inner)
+        return inner
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state.pop("_inner", None)  # envs are not part of the supervisor
+        return state
 
     def expected_return(self, horizon: int) -> float:
         """The exact expected undiscounted return of this policy over ``horizon`` steps."""

@@ -318,16 +318,17 @@ class GridWorld(gym.Env):
         (:mod:`dartil.batch_random` reproduces their draws).
         """
         first = envs[0]
-        for method in ("step", "reset", "_observation", "state_rewards"):
-            if any(getattr(type(env), method) is not getattr(GridWorld, method) for env in envs):
-                return None
+        for kind in {type(env) for env in envs}:
+            for method in ("step", "reset", "_observation", "state_rewards"):
+                if getattr(kind, method) is not getattr(GridWorld, method):
+                    return None
         generators = [env.np_random for env in envs]
         if not supports(generators) or len({id(g) for g in generators}) < len(envs):
             return None
-        if any(env._batch_key() != first._batch_key() for env in envs):
-            return None
-        if any(not np.array_equal(env.cells, first.cells) for env in envs):
-            return None
+        key, cells = first._batch_key(), first.cells.tobytes()
+        for env in envs:
+            if env._batch_key() != key or env.cells.tobytes() != cells:
+                return None
         return _GridBatch.of(envs, steps)
 
     @cached_property
@@ -383,6 +384,11 @@ class _Tables:
     ks: list[int]  # every number of targets that occurs
     coordinates: np.ndarray  # (S, 2) each state's observation
 
+    @cached_property
+    def flat_slips(self) -> np.ndarray:
+        """``slips`` as one row: the target of (pair, choice) at ``pair * B + choice``."""
+        return np.ascontiguousarray(self.slips).ravel()
+
 
 class _GridBatch:
     """Grid Worlds of one grid stepped together (:meth:`GridWorld.batch_stepper`).
@@ -415,6 +421,13 @@ class _GridBatch:
 
     def _checked(self, rows: np.ndarray, actions) -> np.ndarray:
         """The actions as integers, or a StepError naming the first row with a bad one."""
+        if (
+            type(actions) is np.ndarray
+            and actions.dtype == np.int64
+            and actions.shape == rows.shape
+            and not out_of_range(actions, _N_ACTIONS).any()
+        ):
+            return actions  # what collect passes: checked int64 actions
         actions = np.asarray(actions)
         if actions.shape != rows.shape:
             raise StepError(0, ValueError(f"{len(rows)} actions expected, got {actions!r}"))
@@ -448,7 +461,7 @@ class _GridBatch:
         # Every row's slip target is worked out (tails have half 0: any valid slot).
         k = 5 if tables.choices is None else tables.choices.take(pairs)
         choice = CoinPlan.choices(halves, k)
-        slip_to = tables.slips[pairs, choice]
+        slip_to = tables.flat_slips.take(pairs * tables.slips.shape[1] + choice)
         next_states = np.where(slipped, slip_to, tables.outcomes.take(pairs))
         if everyone:
             self.states, self.times = next_states, self.times + 1
@@ -463,11 +476,11 @@ class _GridBatch:
             self.taken[rows] += 1
             times = self.times[rows] + 1
             self.times[rows] = times
-        for i, state, t in zip(rows.tolist(), next_states.tolist(), times.tolist(), strict=True):
-            env = self.envs[i]
+        envs = self.envs if everyone else [self.envs[i] for i in rows.tolist()]
+        for env, state, t in zip(envs, next_states.tolist(), times.tolist(), strict=True):
             env.s, env.t = state, t
         return BatchStep(
-            tables.coordinates[next_states],
+            tables.coordinates.take(next_states, axis=0),
             grid.state_rewards.take(next_states),
             np.zeros(len(rows), dtype=bool),
             times >= grid.horizon,
@@ -480,6 +493,9 @@ class _GridBatch:
 
 def _past_horizon() -> RuntimeError:
     return RuntimeError("stepped past its horizon without a reset")
+
+
+_N_ACTIONS = np.uint64(len(ACTIONS))
 
 
 def _bad_action(action) -> str:
