@@ -164,3 +164,24 @@ def test_policy_iteration_refuses_an_undiscounted_problem():
     model = dartil.GridWorld(size=3).tabular_model()
     with pytest.raises(ValueError, match="gamma must be in"):
         policy_iteration(model, gamma=1.0)
+
+
+def test_the_supervisor_reads_each_envs_current_state_whatever_it_is_asked_with(make_grid):
+    import pickle
+
+    envs = [make_grid() for _ in range(3)]
+    supervisor = dartil.TabularSupervisor.from_env(envs[0])
+    for i, env in enumerate(envs):
+        env.reset(seed=i)
+    asked = tuple(envs)
+    first = supervisor.act(None, asked)
+    for env in envs:  # the envs move on: the same tuple must give the new states' actions
+        for _ in range(5):
+            env.step(1)
+    expected = supervisor.policy[[env.unwrapped.s for env in envs]]
+    assert np.array_equal(supervisor.act(None, asked), expected)
+    assert np.array_equal(supervisor.act(None, list(envs)), expected)
+    assert np.array_equal(supervisor.act(None, asked[1:]), expected[1:])
+    assert len(first) == 3
+    # The envs it was last asked about are not part of the supervisor when it travels.
+    assert "_inner" not in pickle.loads(pickle.dumps(supervisor)).__dict__
