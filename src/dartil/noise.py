@@ -540,7 +540,7 @@ class EpsilonGreedy(Noise):
         if (
             array.dtype == np.int64
             and array.shape == (n_active,)
-            and not out_of_range(array, self._bound).any()
+            and not np.count_nonzero(out_of_range(array, self._bound))
         ):
             return array
         if array.shape != (n_active,) and array.size == n_active:

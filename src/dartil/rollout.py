@@ -460,7 +460,7 @@ class _Lockstep:
         if self.request.record:
             self.info_blocks.append(result.infos)
         ended = flags[0] | flags[1]
-        if not ended.any():
+        if not np.count_nonzero(ended):  # (faster than .any() on a short array)
             return result.rewards, flags, result.observations, active
         if self.request.record:
             for i, obs in zip(active[ended], result.observations[ended], strict=True):

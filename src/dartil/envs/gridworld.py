@@ -425,7 +425,7 @@ class _GridBatch:
             type(actions) is np.ndarray
             and actions.dtype == np.int64
             and actions.shape == rows.shape
-            and not out_of_range(actions, _N_ACTIONS).any()
+            and not np.count_nonzero(out_of_range(actions, _N_ACTIONS))
         ):
             return actions  # what collect passes: checked int64 actions
         actions = np.asarray(actions)

@@ -31,14 +31,19 @@ class Tabulated:
 
     def __init__(self, learner: Any, low: np.ndarray, sizes: np.ndarray, table: np.ndarray):
         self.learner, self.low, self.sizes, self.table = learner, low, sizes, table
+        self._bounds = np.asarray(sizes, dtype=np.uint64)
         # Row-major strides: a cell's index in the table is its offsets dotted with them.
         self.strides = np.cumprod([1, *sizes[:0:-1]])[::-1].astype(np.int64)
 
     def predict(self, X) -> np.ndarray:
         rows = np.asarray(X).reshape(len(X), -1).astype(np.int64) - self.low
-        if out_of_range(rows, self.sizes).any():
+        if np.count_nonzero(out_of_range(rows, self._bounds)):
             np.ravel_multi_index(rows.T, self.sizes)  # raises, naming the bad observation
         return self.table[rows @ self.strides]
+
+    def __setstate__(self, state: dict) -> None:  # (tables pickled before _bounds existed)
+        self.__dict__.update(state)
+        self._bounds = np.asarray(self.sizes, dtype=np.uint64)
 
     def __repr__(self) -> str:
         return f"Tabulated({self.learner!r}, {len(self.table)} observations)"
