@@ -229,3 +229,38 @@ def test_lines_are_found_by_method_and_parameters():
     assert panel.name == "A: fixed eps" and line.label == "eps=0.8"
     fig4 = figure_spec("fig4", "quick")
     assert fig4.panels[0].line("dagger", batch_size=10).label == "DAgger-10"
+
+
+def test_status_shows_the_results_of_the_finished_cells_so_far(tmp_path):
+    from dartil.experiments.runner import finished_results
+
+    spec = tiny_spec(environments=3)
+    run_figure(spec, tmp_path)
+    run = tmp_path / spec.run_name
+    (run / "cells" / "p0-m01-e002.csv").unlink()  # DAgger's third trial: not finished
+    (run / "cells" / "p0-m00-e001.csv").write_text("torn")  # unsound: does not count
+    _, frame = finished_results(run)
+    counted = frame.groupby(["panel", "method"])["environment"].unique()
+    assert sorted(counted[("M = 2", "DAgger")]) == [0, 1]
+    assert sorted(counted[("M = 2", "Supervised")]) == [0, 2]
+    assert sorted(counted[("tree", "Supervised")]) == [0, 1, 2]
+    shown = subprocess.run(
+        [DARTIL, "status", str(run), "--results"],
+        capture_output=True,
+        text=True,
+        env={k: v for k, v in os.environ.items() if k not in ("FORCE_COLOR", "TTY_COMPATIBLE")},
+        check=True,
+    ).stdout
+    # DAgger's last iteration over its two finished trials, worked out here.
+    last = frame[(frame["method"] == "DAgger") & (frame["iteration"] == 2)][spec.metric]
+    expected = f"{last.mean():.4g} +- {last.std() / len(last) ** 0.5:.2g}"
+    assert "M = 2:" in shown and "tree:" in shown
+    dagger_rows = [line for line in shown.splitlines() if "DAgger" in line and " 2 " in line]
+    assert any(expected in line for line in dagger_rows), shown
+    empty = tmp_path / "empty" / spec.run_name
+    empty.mkdir(parents=True)
+    (empty / "spec.json").write_text((run / "spec.json").read_text())
+    none = subprocess.run(
+        [DARTIL, "status", str(empty), "--results"], capture_output=True, text=True
+    )
+    assert "no finished cells yet" in none.stdout

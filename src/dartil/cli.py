@@ -313,6 +313,12 @@ def _add_status(commands) -> None:
         "status", help="where each cell of a figure run stands (done, checkpointed, ...)"
     )
     status.add_argument("run", help="the run's directory, e.g. runs/fig4 (OUT/<figure>)")
+    status.add_argument(
+        "--results",
+        action="store_true",
+        help="also print the results so far: per method and iteration, the mean and "
+        "standard error over the finished cells, and J/T",
+    )
 
 
 def _status(args: argparse.Namespace, console: Console) -> int:
@@ -344,7 +350,40 @@ def _status(args: argparse.Namespace, console: Console) -> int:
     order = ("done", "checkpointed", "started", "unsound", "not started")
     parts = [f"{counts[state]} {state}" for state in order]
     console.print(f"{len(cells)} cells: " + ", ".join(p for p in parts if not p.startswith("0 ")))
+    if args.results:
+        _print_results_so_far(directory, console)
     return 0
+
+
+def _print_results_so_far(directory: Path, console: Console) -> None:
+    """Per panel, each method's curve over its finished cells (mean +- s.e. and J/T)."""
+    from dartil.experiments.plots import curves, supervisor_level
+    from dartil.experiments.runner import finished_results
+
+    spec, frame = finished_results(directory)
+    if frame is None:
+        console.print("no finished cells yet: no results")
+        return
+    label = spec.label_of(spec.metric)
+    for panel, rows in curves(frame, spec.metric).groupby("panel", sort=False):
+        level = supervisor_level(frame, panel, spec.metric)
+        title = f"{panel}: {label} so far" + (
+            f" (supervisor {level:.3g})" if level == level else ""  # (NaN: unknown)
+        )
+        table = Table(title=Text(title))
+        for column in ("method", "iteration", "x", "trials", "mean +- s.e.", "J/T", "eps"):
+            table.add_column(column)
+        for row in rows.itertuples():
+            table.add_row(
+                str(row.method),
+                str(row.iteration),
+                f"{row.x:g}",
+                str(row.n),
+                f"{row.mean:.4g} +- {row.sem:.2g}" if row.n > 1 else f"{row.mean:.4g}",
+                f"{row.surrogate_loss_rate:.2f}",
+                f"{row.epsilon:.2f}",
+            )
+        console.print(table)
 
 
 def _add_render(commands) -> None:

@@ -34,6 +34,7 @@ run repeats exactly, resumed or not, at the same ``--jobs`` on the same machine.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -55,7 +56,14 @@ from dartil.tracking import TrackingConfig, tracked
 from dartil.train import Run, train
 from dartil.validation import positive_int
 
-__all__ = ["CellStatus", "atomic_write_text", "cell_name", "run_figure", "run_status"]
+__all__ = [
+    "CellStatus",
+    "atomic_write_text",
+    "cell_name",
+    "finished_results",
+    "run_figure",
+    "run_status",
+]
 
 
 def cell_name(panel: int, method: int, environment: int) -> str:
@@ -368,15 +376,39 @@ class CellStatus:
     modified: float | None
 
 
+def _run_spec(directory: Path) -> FigureSpec:
+    stored = _read_json(directory / "spec.json")
+    if stored is None:
+        raise FileNotFoundError(f"{directory} holds no run (no spec.json)")
+    return FigureSpec.from_dict(stored)
+
+
+def finished_results(directory: str | os.PathLike):
+    """The rows of every finished cell of the run in ``directory`` (``OUT/<figure>``),
+    as one DataFrame (None where no cell is finished), and the run's spec: its results
+    so far. Only cells whose files are sound (as ``--resume`` checks them) count; nothing
+    is changed."""
+    import pandas as pd
+
+    directory = Path(directory)
+    spec = _run_spec(directory)
+    digest, frames = spec_digest(spec), []
+    for e in range(spec.environments):
+        for p in range(len(spec.panels)):
+            for m in range(len(spec.panels[p].methods)):
+                path = directory / "cells" / f"{cell_name(p, m, e)}.csv"
+                if path.exists():
+                    with contextlib.suppress(CellError):
+                        frames.append(read_cell(path, digest, _rows_of(spec, p)))
+    return spec, (pd.concat(frames, ignore_index=True) if frames else None)
+
+
 def run_status(directory: str | os.PathLike) -> list[CellStatus]:
     """Every cell of the run in ``directory`` (``OUT/<figure>``), read without changing
     anything: finished cells are checked as ``--resume`` checks them; a running cell's
     checkpoint record is read, not verified (that reads all its frames)."""
     directory = Path(directory)
-    stored = _read_json(directory / "spec.json")
-    if stored is None:
-        raise FileNotFoundError(f"{directory} holds no run (no spec.json)")
-    spec = FigureSpec.from_dict(stored)
+    spec = _run_spec(directory)
     digest = spec_digest(spec)
     statuses = []
     for e in range(spec.environments):
