@@ -322,7 +322,10 @@ class _Disagreements:
         self.losses = np.zeros(n_episodes)
 
     def add(self, active: np.ndarray, predicted: np.ndarray, labels: np.ndarray) -> None:
-        self.losses[active] += predicted != labels
+        if len(active) == len(self.losses):  # every episode (active is then 0, 1, ...)
+            self.losses += predicted != labels
+        else:
+            self.losses[active] += predicted != labels
 
     def fields(self) -> dict[str, np.ndarray | None]:
         return {"losses": self.losses, "error_outer": None}

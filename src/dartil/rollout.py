@@ -414,16 +414,20 @@ class _Lockstep:
             asked = noise.placeholder(len(active))
         labels = noise.check(asked, len(active), "supervisor", names)
         labels = noise.bounded(labels, "supervisor", names, self.request.clip_supervisor)
-        executed = noise.apply(labels, *draws)
-        if self.request.learner is None:
-            return labels, executed
-        learner = self.request.learner
+        learner, beta = self.request.learner, self.request.behaviour.beta
+        if learner is None:
+            return labels, noise.apply(labels, *draws)
         raw = _ask(
             "learner", lambda obs, _envs: learner.predict(as_features(obs)), current, envs, names, t
         )
         # J compares the actions as executed: the learner's clipped to the bounds too.
         predicted = noise.executable(noise.check(raw, len(active), "learner", names))
         self.tally.add(active, predicted, labels)
+        if beta == 0.0:  # the learner acts at every step (what np.where would pick)
+            return labels, predicted
+        executed = noise.apply(labels, *draws)
+        if beta == 1.0:  # the supervisor acts at every step
+            return labels, executed
         mask = supervisor_acts.reshape((-1,) + (1,) * (executed.ndim - 1))
         return labels, np.where(mask, executed, predicted)
 
