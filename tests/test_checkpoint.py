@@ -138,6 +138,7 @@ def test_a_moved_run_directory_goes_on_from_its_checkpoint(tmp_path, monkeypatch
 def test_an_unsound_checkpoint_is_reported_and_the_run_starts_over(tmp_path, damage, reason):
     frames = tmp_path / "frames"
     directory = _interrupted(tmp_path, 1, data_dir=frames)
+    before = set(frames.iterdir())
     damage(directory)
     ran = []
     with pytest.warns(RuntimeWarning, match=reason):
@@ -148,6 +149,14 @@ def test_an_unsound_checkpoint_is_reported_and_the_run_starts_over(tmp_path, dam
         )
     assert ran == [True] * (ITERATIONS + 1)  # all of it again
     _same_run(resumed, _train())
+    # The unsound run's frames are gone once the new run saved, where the record still
+    # named them; where it did not (a broken record or list), they are left.
+    used = {path.resolve() for path in resumed.data.frame_files()}
+    left = {path.resolve() for path in frames.iterdir()} - used
+    if reason in ("unreadable", "list of frame files is malformed"):
+        assert left == {p.resolve() for p in before if p.exists()} and left
+    else:
+        assert not left
 
 
 def _truncate(path: Path) -> None:

@@ -21,9 +21,11 @@ checksum, and the size and checksum of every frame file of an on-disk aggregate
 (``data_dir``, whose files the state refers to rather than copies, by their names
 relative to it, so a run directory may be moved) before it unpickles anything. An
 unsound checkpoint (truncated, edited, a frame file gone, a state this dartil cannot
-read) is reported and the run starts over; a checkpoint of another run (another key)
-is an error. The state is a pickle: load only checkpoints you wrote. Trackers are shown
-the iterations read back (their times NaN) before the new ones.
+read) is reported and the run starts over (at its first new save, the frame files the
+unsound record names inside ``data_dir`` and that the new run does not use are removed,
+so a start-over does not leave an aggregate's worth of frames behind); a checkpoint of
+another run (another key) is an error. The state is a pickle: load only checkpoints you
+wrote. Trackers are shown the iterations read back (their times NaN) before the new ones.
 
 The key says which run a checkpoint belongs to: by default the method, the learner's
 class and parameters, the budget, the seed, the loop's options, a digest of the
@@ -117,6 +119,9 @@ class Checkpoint:
     #: Frame files already hashed: path -> ((bytes, mtime, inode), sha256), so each file
     #: is hashed once (and again only if it is replaced).
     _hashed: dict = field(default_factory=dict, repr=False)
+    #: The frame files of an unsound checkpoint that the run started over from: removed
+    #: at the first new save (what the new run does not use, inside its data_dir).
+    _stale: list = field(default_factory=list, repr=False)
 
     def __post_init__(self) -> None:
         self.directory = Path(self.directory)
@@ -150,6 +155,21 @@ class Checkpoint:
         }
         atomic_write_text(self.record_path, json.dumps(record, indent=1))
         self._remove_other_states(keep=name)
+        self._remove_stale_frames(state)
+
+    def _remove_stale_frames(self, state: LoopState) -> None:
+        """The unsound checkpoint's frame files, now that a sound one replaces it: only
+        those under the run's data_dir that its aggregate does not use."""
+        stale, self._stale = self._stale, []
+        if not stale or state.data_dir is None:
+            return
+        home = Path(state.data_dir).resolve()
+        used = {Path(p).resolve() for p in state.dataset.frame_files()}
+        for path in stale:
+            with contextlib.suppress(OSError, ValueError):
+                path = Path(path).resolve()
+                if path not in used and path.is_relative_to(home) and path.suffix == ".npy":
+                    path.unlink(missing_ok=True)
 
     def _remove_other_states(self, keep: str | None = None) -> None:
         """Older states, and temporary files a stopped save left."""
@@ -242,7 +262,18 @@ class Checkpoint:
                 RuntimeWarning,
                 stacklevel=3,
             )
+            self._stale = self._recorded_frames(data_dir)
             return None
+
+    def _recorded_frames(self, data_dir: str | None) -> list[Path]:
+        """The frame files the record names, where it can still be read; else none."""
+        try:
+            record = json.loads(self.record_path.read_text(encoding="utf-8"))
+            old = record.get("data_dir")
+            new = data_dir if old is not None and data_dir is not None else old
+            return [_located(name, old, new) for name in dict(record["frames"])]
+        except Exception:  # an unreadable record: nothing known to remove
+            return []
 
     def clear(self) -> None:
         """Remove the checkpoint's files (and the directory, if it is then empty)."""
