@@ -244,19 +244,24 @@ def test_status_shows_the_results_of_the_finished_cells_so_far(tmp_path):
     assert sorted(counted[("M = 2", "DAgger")]) == [0, 1]
     assert sorted(counted[("M = 2", "Supervised")]) == [0, 2]
     assert sorted(counted[("tree", "Supervised")]) == [0, 1, 2]
+    plain = {k: v for k, v in os.environ.items() if k not in ("FORCE_COLOR", "TTY_COMPATIBLE")}
     shown = subprocess.run(
         [DARTIL, "status", str(run), "--results"],
         capture_output=True,
         text=True,
-        env={k: v for k, v in os.environ.items() if k not in ("FORCE_COLOR", "TTY_COMPATIBLE")},
+        env={**plain, "COLUMNS": "200"},
         check=True,
     ).stdout
-    # DAgger's last iteration over its two finished trials, worked out here.
-    last = frame[(frame["method"] == "DAgger") & (frame["iteration"] == 2)][spec.metric]
-    expected = f"{last.mean():.4g} +- {last.std() / len(last) ** 0.5:.2g}"
     assert "M = 2:" in shown and "tree:" in shown
-    dagger_rows = [line for line in shown.splitlines() if "DAgger" in line and " 2 " in line]
-    assert any(expected in line for line in dagger_rows), shown
+    # Each iteration of DAgger over its two finished trials, worked out here, on its row.
+    rows = [[c.strip() for c in line.split("│")[1:-1]] for line in shown.splitlines()]
+    dagger = {r[1]: r for r in rows if len(r) == 7 and r[0] == "DAgger"}
+    assert sorted(dagger) == ["0", "1", "2"]
+    for iteration, row in dagger.items():
+        values = frame[(frame["method"] == "DAgger") & (frame["iteration"] == int(iteration))]
+        values = values[spec.metric]
+        assert row[3] == "2"  # trials
+        assert row[4] == f"{values.mean():.4g} +- {values.std() / 2**0.5:.2g}"
     empty = tmp_path / "empty" / spec.run_name
     empty.mkdir(parents=True)
     (empty / "spec.json").write_text((run / "spec.json").read_text())

@@ -524,8 +524,8 @@ class EpsilonGreedy(Noise):
         return uniforms, rng.integers(1, max(self.n_actions, 2), horizon)
 
     def apply(self, intended, uniforms, offsets):
-        # intended: checked int64 actions; the draws: this step's arrays (as perturb and
-        # perturb_uniform compute, without their conversions of other inputs).
+        # intended: int64 actions as check() returns them; the draws: this step's arrays
+        # (what perturb and perturb_uniform compute, without their input conversions).
         if self.law == "uniform":
             return np.where(uniforms < self.epsilon, offsets, intended)
         return np.where(uniforms < self.epsilon, (intended + offsets) % self.n_actions, intended)

@@ -423,8 +423,8 @@ class _Lockstep:
         # J compares the actions as executed: the learner's clipped to the bounds too.
         predicted = noise.executable(noise.check(raw, len(active), "learner", names))
         self.tally.add(active, predicted, labels)
-        if beta == 0.0:  # the learner acts at every step (what np.where would pick)
-            return labels, predicted
+        if beta == 0.0:  # the learner acts at every step: its actions, as np.where would
+            return labels, predicted.copy()  # (copied: a learner may reuse its output array)
         executed = noise.apply(labels, *draws)
         if beta == 1.0:  # the supervisor acts at every step
             return labels, executed

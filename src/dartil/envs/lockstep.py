@@ -59,7 +59,8 @@ class StepError(Exception):
 
 class BatchStepper(Protocol):
     def step(self, rows: np.ndarray, actions: np.ndarray) -> BatchStep:
-        """Step the envs ``rows`` (distinct indices into the batch) with ``actions``."""
+        """Step the envs ``rows`` (distinct indices into the batch, ascending, as
+        ``collect`` passes its running episodes) with ``actions``."""
 
     def close(self) -> None:
         """Leave every env as its own ``step`` calls would have (also after an error)."""

@@ -384,10 +384,12 @@ def _run_spec(directory: Path) -> FigureSpec:
 
 
 def finished_results(directory: str | os.PathLike):
-    """The rows of every finished cell of the run in ``directory`` (``OUT/<figure>``),
-    as one DataFrame (None where no cell is finished), and the run's spec: its results
-    so far. Only cells whose files are sound (as ``--resume`` checks them) count; nothing
-    is changed."""
+    """``(spec, rows)``: the run's spec, and the rows of every finished cell of the run in
+    ``directory`` (``OUT/<figure>``) as one DataFrame, one row per (cell, iteration) as
+    the cells hold them (None where no cell is finished): its results so far. Only cells
+    whose files are sound (as ``--resume`` checks them) count; nothing is changed.
+    :func:`dartil.experiments.plots.curves` summarises them as ``status --results``
+    prints them."""
     import pandas as pd
 
     directory = Path(directory)
