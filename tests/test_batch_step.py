@@ -305,3 +305,32 @@ def test_the_array_walk_is_the_step_by_step_walk(steps):
             ("heads", "halves", "used", "kept", "kept_half"), expected, got, strict=True
         ):
             assert array[row].tolist() == want, (name, row)
+
+
+@pytest.mark.parametrize("who", ["noisy supervisor", "learner"])
+def test_some_episodes_of_a_batch_are_what_collecting_them_alone_gives(who):
+    # How train runs the evaluation and DART's estimation rollouts: one batch, split.
+    behaviour = Behaviour(1.0, EpsilonGreedy(0.5)) if who != "learner" else Behaviour(0.0)
+    envs = [gym.make("dartil/GridWorld-v0", layout_seed=1, horizon=40) for _ in range(9)]
+    supervisor = dartil.TabularSupervisor.from_env(envs[0])
+    learner = _fitted_tree()
+    seeds = episode_seeds(4, 1, Purpose.EVALUATE, 9)
+    whole = collect(envs, supervisor, RolloutRequest(seeds, behaviour, 40, 5, learner=learner))
+    chosen = [1, 4, 5, 8]
+    part = whole.episodes_of(chosen)
+    alone = collect(
+        envs,
+        supervisor,
+        RolloutRequest([seeds[i] for i in chosen], behaviour, 40, 5, learner=learner),
+    )
+    assert part.n_episodes == 4 and len(part.labels) == int(alone.lengths.sum())
+    for name in (*rollout._STEP_FIELDS, *rollout._EPISODE_FIELDS):
+        a, b = getattr(part, name), getattr(alone, name)
+        if b is None:
+            assert a is None, name
+            continue
+        assert a.dtype == b.dtype, name
+        np.testing.assert_array_equal(a, b, err_msg=name)
+    assert part.infos.keys() == alone.infos.keys()
+    for key, values in alone.infos.items():
+        np.testing.assert_array_equal(part.infos[key], values)

@@ -113,6 +113,29 @@ class RolloutBatch:
     def n_episodes(self) -> int:
         return len(self.returns)
 
+    def episodes_of(self, chosen: Sequence[int] | np.ndarray) -> RolloutBatch:
+        """Episodes ``chosen`` (indices into this batch, ascending) alone, numbered 0, 1,
+        ...: what one :func:`collect` of just those episodes gives, since an episode's
+        trajectory does not depend on the others in its batch."""
+        chosen = np.asarray(chosen, dtype=np.int64)
+        renumbered = np.full(self.n_episodes, -1, dtype=np.int64)
+        renumbered[chosen] = np.arange(len(chosen))
+        kept = renumbered[self.episodes] >= 0
+
+        def of_steps(values):
+            return None if values is None else values[kept]
+
+        def of_episodes(values):
+            return None if values is None else values[chosen]
+
+        fields = {name: of_steps(getattr(self, name)) for name in _STEP_FIELDS}
+        fields["episodes"] = renumbered[self.episodes[kept]]
+        return RolloutBatch(
+            **fields,
+            **{name: of_episodes(getattr(self, name)) for name in _EPISODE_FIELDS},
+            infos={key: values[kept] for key, values in self.infos.items()},
+        )
+
 
 class RolloutError(RuntimeError):
     """A supervisor, learner or env raised while collecting; names the episode.

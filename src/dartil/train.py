@@ -476,8 +476,13 @@ class _Loop:
         learner,
         record: bool = False,
     ) -> RolloutBatch:
-        request = RolloutRequest(
-            episode_seeds(self.seed, iteration, purpose, count),
+        seeds = episode_seeds(self.seed, iteration, purpose, count)
+        return self.collector.rollouts(self.request(seeds, behaviour, learner, record))
+
+    def request(self, seeds, behaviour: Behaviour, learner, record: bool = False):
+        """The rollout request of episodes ``seeds`` under ``behaviour``."""
+        return RolloutRequest(
+            seeds,
             behaviour,
             self.task.horizon,
             self.task.action_space,
@@ -485,7 +490,6 @@ class _Loop:
             record=record,
             clip_supervisor=self.clip_supervisor,
         )
-        return self.collector.rollouts(request)
 
     def run(
         self, aggregate: Callable[[], Dataset], data_dir, progress: bool
@@ -589,18 +593,40 @@ class _Loop:
         if self.tabulate:
             self.policy = tabulated(self.fitted, self.task.observation_space)
         fitted = time.perf_counter()
-        evaluation = self.rollouts(
-            n, Purpose.EVALUATE, self.budget.eval_rollouts, Behaviour(beta=0.0), self.policy
-        )
         self.estimate = None
         if n < self.budget.iterations and self.method.estimates_after(n):
             c = self.method.estimation_rollouts
-            estimation_behaviour = self.method.estimation_behaviour(behaviour)
-            estimation = self.rollouts(n, Purpose.ESTIMATE, c, estimation_behaviour, self.policy)
+            evaluation, estimation = self.evaluate_and_estimate(n, behaviour, c)
             self.extra_rollouts += c
             self.estimate = SurrogateEstimate.of(estimation, self.task.horizon)
+        else:
+            evaluation = self.rollouts(
+                n, Purpose.EVALUATE, self.budget.eval_rollouts, Behaviour(beta=0.0), self.policy
+            )
         times = (collected - started, fitted - collected, time.perf_counter() - fitted)
         return self.record(n, behaviour, evaluation), times
+
+    def evaluate_and_estimate(
+        self, n: int, behaviour: Behaviour, c: int
+    ) -> tuple[RolloutBatch, RolloutBatch]:
+        """The evaluation rollouts and DART's C estimation rollouts of iteration n.
+
+        Where both are the learner's own rollouts (Alg. 2's policy evaluation), they run as
+        one lockstep batch (one call's set-up, steps shared), each episode with its own
+        seed, so each part is what a call of its own would give
+        (:meth:`dartil.rollout.RolloutBatch.episodes_of`)."""
+        evaluating = Behaviour(beta=0.0)
+        estimating = self.method.estimation_behaviour(behaviour)
+        count = self.budget.eval_rollouts
+        if estimating != evaluating:
+            evaluation = self.rollouts(n, Purpose.EVALUATE, count, evaluating, self.policy)
+            return evaluation, self.rollouts(n, Purpose.ESTIMATE, c, estimating, self.policy)
+        seeds = [
+            *episode_seeds(self.seed, n, Purpose.EVALUATE, count),
+            *episode_seeds(self.seed, n, Purpose.ESTIMATE, c),
+        ]
+        both = self.collector.rollouts(self.request(seeds, evaluating, self.policy))
+        return both.episodes_of(range(count)), both.episodes_of(range(count, count + c))
 
     def record(self, n: int, behaviour: Behaviour, evaluation: RolloutBatch) -> IterationRecord:
         reward = float(evaluation.returns.mean())
