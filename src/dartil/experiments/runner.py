@@ -253,18 +253,26 @@ class _Progress:
             self.on_progress(self.done, self.total)
 
 
-def _execute(spec, todo, cell_dir, backend, jobs: int, progress: _Progress, tracking=None):
+def _execute(
+    spec, todo, cell_dir, backend, jobs: int, progress: _Progress, tracking=None, read=None
+):
     """Run the tasks in this process (``jobs == 1``) or a forkserver pool of ``jobs``.
 
-    A task that fits a torch learner uses ``cpus // jobs`` threads.
+    A task that fits a torch learner uses ``cpus // jobs`` threads. ``read(environment,
+    cells)`` is called as each task finishes (the pool's other tasks still running), so
+    the finished cells' files are read while the rest compute.
     """
     threads = max(1, (os.cpu_count() or 1) // jobs)
-    finished = progress.advance
+    read = read or (lambda environment, cells: None)
+
+    def finished(environment, cells, count):
+        read(environment, cells)
+        progress.advance(count)
+
     if jobs == 1:
         for environment, cells in todo.values():
-            finished(
-                _run_environment(spec, environment, cells, cell_dir, backend, threads, tracking)
-            )
+            count = _run_environment(spec, environment, cells, cell_dir, backend, threads, tracking)
+            finished(environment, cells, count)
         return
     if not todo:
         return
@@ -275,14 +283,14 @@ def _execute(spec, todo, cell_dir, backend, jobs: int, progress: _Progress, trac
         initargs=(os.getpid(),),  # each job's watchdog ends it if this process dies
     )
     try:
-        futures = [
+        futures = {
             pool.submit(
                 _run_environment, spec, environment, cells, cell_dir, backend, threads, tracking
-            )
+            ): (environment, cells)
             for environment, cells in todo.values()
-        ]
+        }
         for future in as_completed(futures):
-            finished(future.result())
+            finished(*futures[future], future.result())
     except BaseException:
         terminate_pool(pool)  # an error or an interrupt: finished cells stay on disk
         raise
@@ -337,14 +345,14 @@ def run_figure(
     digest = spec_digest(spec)
     todo, kept = _tasks(spec, cell_dir, all_cells, digest, warn)
     progress = _Progress(len(kept), len(all_cells), on_progress)
-    _execute(spec, todo, cell_dir, backend, jobs, progress, tracking)
 
-    def rows(cell):  # a kept cell as read on resume; a new one from the file just written
-        if cell in kept:
-            return kept[cell]
-        return read_cell(cell_dir / f"{cell_name(*cell)}.csv", digest, _rows_of(spec, cell[0]))
+    def read(environment, cells):  # a new cell, from the file its task has just written
+        for p, m in cells:
+            path = cell_dir / f"{cell_name(p, m, environment)}.csv"
+            kept[p, m, environment] = read_cell(path, digest, _rows_of(spec, p))
 
-    frame = pd.concat([rows(cell) for cell in sorted(all_cells)], ignore_index=True)
+    _execute(spec, todo, cell_dir, backend, jobs, progress, tracking, read)
+    frame = pd.concat([kept[cell] for cell in sorted(all_cells)], ignore_index=True)
     atomic_write_text(directory / "results.csv", frame.to_csv(index=False))
     return frame
 
