@@ -30,7 +30,7 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 
-from dartil.validation import out_of_range, probability
+from dartil.validation import any_out_of_range, probability
 
 __all__ = [
     "FAMILIES",
@@ -524,11 +524,9 @@ class EpsilonGreedy(Noise):
         return uniforms, rng.integers(1, max(self.n_actions, 2), horizon)
 
     def apply(self, intended, uniforms, offsets):
-        # intended: int64 actions as check() returns them; the draws: this step's arrays
-        # (what perturb and perturb_uniform compute, without their input conversions).
         if self.law == "uniform":
-            return np.where(uniforms < self.epsilon, offsets, intended)
-        return np.where(uniforms < self.epsilon, (intended + offsets) % self.n_actions, intended)
+            return perturb_uniform(intended, self.epsilon, uniforms, offsets)
+        return perturb(intended, self.epsilon, self.n_actions, uniforms, offsets)
 
     @property
     def deviation_rate(self) -> float:
@@ -543,7 +541,7 @@ class EpsilonGreedy(Noise):
         if (
             array.dtype == np.int64
             and array.shape == (n_active,)
-            and not np.count_nonzero(out_of_range(array, self._bound))
+            and not any_out_of_range(array, self._bound)
         ):
             return array
         if array.shape != (n_active,) and array.size == n_active:

@@ -11,7 +11,14 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["count", "optional_count", "out_of_range", "positive_int", "probability"]
+__all__ = [
+    "any_out_of_range",
+    "count",
+    "optional_count",
+    "out_of_range",
+    "positive_int",
+    "probability",
+]
 
 
 def count(name: str, value: Any, minimum: int = 1) -> int:
@@ -65,3 +72,11 @@ def out_of_range(values: np.ndarray, high) -> np.ndarray:
     """Where int64 ``values`` fall outside ``[0, high)`` (``high`` broadcasts), in one
     comparison: a negative value viewed as unsigned is larger than any bound."""
     return values.view(np.uint64) >= np.asarray(high, dtype=np.uint64)
+
+
+def any_out_of_range(values: np.ndarray, high) -> bool:
+    """Whether any of :func:`out_of_range` holds (for the per-step checks of a rollout:
+    ``count_nonzero`` is a few times faster than ``ndarray.any()`` on a short array,
+    which goes through a Python wrapper; pass ``high`` as uint64 to skip its
+    conversion)."""
+    return bool(np.count_nonzero(out_of_range(values, high)))

@@ -54,7 +54,7 @@ from gymnasium import spaces
 from dartil.batch_random import CoinPlan, supports
 from dartil.envs.lockstep import BatchStep, StepError
 from dartil.mdp import TabularModel
-from dartil.validation import count, out_of_range, positive_int, probability
+from dartil.validation import any_out_of_range, count, out_of_range, positive_int, probability
 
 __all__ = ["ACTIONS", "GridWorld"]
 
@@ -421,22 +421,14 @@ class _GridBatch:
 
     def _checked(self, rows: np.ndarray, actions) -> np.ndarray:
         """The actions as integers, or a StepError naming the first row with a bad one."""
-        if (
-            type(actions) is np.ndarray
-            and actions.dtype == np.int64
-            and actions.shape == rows.shape
-            and not np.count_nonzero(out_of_range(actions, _N_ACTIONS))
-        ):
-            return actions  # what collect passes: checked int64 actions
         actions = np.asarray(actions)
         if actions.shape != rows.shape:
             raise StepError(0, ValueError(f"{len(rows)} actions expected, got {actions!r}"))
         if actions.dtype.kind not in "iub":
             raise StepError(0, ValueError(_bad_action(actions[0].item())))
         actions = actions.astype(np.int64, copy=False)
-        outside = out_of_range(actions, len(ACTIONS))
-        if outside.any():
-            row = int(np.argmax(outside))
+        if any_out_of_range(actions, _N_ACTIONS):
+            row = int(np.argmax(out_of_range(actions, _N_ACTIONS)))
             raise StepError(row, ValueError(_bad_action(actions[row].item())))
         return actions
 

@@ -18,7 +18,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from dartil.validation import out_of_range
+from dartil.validation import any_out_of_range
 
 __all__ = ["LIMIT", "Tabulated", "tabulate"]
 
@@ -37,7 +37,7 @@ class Tabulated:
 
     def predict(self, X) -> np.ndarray:
         rows = np.asarray(X).reshape(len(X), -1).astype(np.int64) - self.low
-        if np.count_nonzero(out_of_range(rows, self._bounds)):
+        if any_out_of_range(rows, self._bounds):
             np.ravel_multi_index(rows.T, self.sizes)  # raises, naming the bad observation
         return self.table[rows @ self.strides]
 
