@@ -593,33 +593,33 @@ class _Loop:
         if self.tabulate:
             self.policy = tabulated(self.fitted, self.task.observation_space)
         fitted = time.perf_counter()
+        estimating = n < self.budget.iterations and self.method.estimates_after(n)
+        c = self.method.estimation_rollouts if estimating else 0
+        evaluation, estimation = self.evaluate_and_estimate(n, behaviour, c)
+        self.extra_rollouts += c
         self.estimate = None
-        if n < self.budget.iterations and self.method.estimates_after(n):
-            c = self.method.estimation_rollouts
-            evaluation, estimation = self.evaluate_and_estimate(n, behaviour, c)
-            self.extra_rollouts += c
+        if estimation is not None:
             self.estimate = SurrogateEstimate.of(estimation, self.task.horizon)
-        else:
-            evaluation = self.rollouts(
-                n, Purpose.EVALUATE, self.budget.eval_rollouts, Behaviour(beta=0.0), self.policy
-            )
         times = (collected - started, fitted - collected, time.perf_counter() - fitted)
         return self.record(n, behaviour, evaluation), times
 
     def evaluate_and_estimate(
         self, n: int, behaviour: Behaviour, c: int
-    ) -> tuple[RolloutBatch, RolloutBatch]:
-        """The evaluation rollouts and DART's C estimation rollouts of iteration n.
+    ) -> tuple[RolloutBatch, RolloutBatch | None]:
+        """The evaluation rollouts and DART's ``c`` estimation rollouts of iteration n
+        (None for ``c = 0``: no estimate after this iteration).
 
         Where both are the learner's own rollouts (Alg. 2's policy evaluation), they run as
         one lockstep batch (one call's set-up, steps shared), each episode with its own
         seed, so each part is what a call of its own would give
         (:meth:`dartil.rollout.RolloutBatch.episodes_of`)."""
         evaluating = Behaviour(beta=0.0)
-        estimating = self.method.estimation_behaviour(behaviour)
+        estimating = self.method.estimation_behaviour(behaviour) if c else None
         count = self.budget.eval_rollouts
         if estimating != evaluating:
             evaluation = self.rollouts(n, Purpose.EVALUATE, count, evaluating, self.policy)
+            if not c:
+                return evaluation, None
             return evaluation, self.rollouts(n, Purpose.ESTIMATE, c, estimating, self.policy)
         seeds = [
             *episode_seeds(self.seed, n, Purpose.EVALUATE, count),
