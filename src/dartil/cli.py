@@ -351,16 +351,16 @@ def _status(args: argparse.Namespace, console: Console) -> int:
     parts = [f"{counts[state]} {state}" for state in order]
     console.print(f"{len(cells)} cells: " + ", ".join(p for p in parts if not p.startswith("0 ")))
     if args.results:
-        _print_results_so_far(directory, console)
+        _print_results_so_far(directory, cells, console)
     return 0
 
 
-def _print_results_so_far(directory: Path, console: Console) -> None:
+def _print_results_so_far(directory: Path, cells, console: Console) -> None:
     """Per panel, each method's curve over its finished cells (mean +- s.e. and J/T)."""
     from dartil.experiments.plots import curves, supervisor_level
     from dartil.experiments.runner import finished_results
 
-    spec, frame = finished_results(directory)
+    spec, frame = finished_results(directory, cells)
     if frame is None:
         console.print("no finished cells yet: no results")
         return

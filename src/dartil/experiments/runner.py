@@ -34,15 +34,15 @@ run repeats exactly, resumed or not, at the same ``--jobs`` on the same machine.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import shutil
 import warnings
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 from dartil.backends import BackendConfig
 from dartil.checkpoint import Checkpoint
@@ -372,6 +372,7 @@ class CellStatus:
         iteration: for a checkpointed cell, the last iteration its checkpoint holds.
         iterations: the cell's iterations, N + 1.
         modified: when its cell file or checkpoint was last written (POSIX time).
+        rows: a done cell's rows, as its file holds them (None for any other state).
     """
 
     cell: str
@@ -382,6 +383,7 @@ class CellStatus:
     iteration: int | None
     iterations: int
     modified: float | None
+    rows: Any = field(default=None, repr=False, compare=False)
 
 
 def _run_spec(directory: Path) -> FigureSpec:
@@ -391,26 +393,20 @@ def _run_spec(directory: Path) -> FigureSpec:
     return FigureSpec.from_dict(stored)
 
 
-def finished_results(directory: str | os.PathLike):
+def finished_results(directory: str | os.PathLike, cells: list[CellStatus] | None = None):
     """``(spec, rows)``: the run's spec, and the rows of every finished cell of the run in
     ``directory`` (``OUT/<figure>``) as one DataFrame, one row per (cell, iteration) as
     the cells hold them (None where no cell is finished): its results so far. Only cells
     whose files are sound (as ``--resume`` checks them) count; nothing is changed.
+    ``cells``: the run's :func:`run_status`, where the caller has it (not read again).
     :func:`dartil.experiments.plots.curves` summarises them as ``status --results``
     prints them."""
     import pandas as pd
 
     directory = Path(directory)
-    spec = _run_spec(directory)
-    digest, frames = spec_digest(spec), []
-    for e in range(spec.environments):
-        for p in range(len(spec.panels)):
-            for m in range(len(spec.panels[p].methods)):
-                path = directory / "cells" / f"{cell_name(p, m, e)}.csv"
-                if path.exists():
-                    with contextlib.suppress(CellError):
-                        frames.append(read_cell(path, digest, _rows_of(spec, p)))
-    return spec, (pd.concat(frames, ignore_index=True) if frames else None)
+    cells = run_status(directory) if cells is None else cells
+    frames = [cell.rows for cell in cells if cell.state == "done"]
+    return _run_spec(directory), (pd.concat(frames, ignore_index=True) if frames else None)
 
 
 def run_status(directory: str | os.PathLike) -> list[CellStatus]:
@@ -425,7 +421,7 @@ def run_status(directory: str | os.PathLike) -> list[CellStatus]:
         for p, panel in enumerate(spec.panels):
             for m, line in enumerate(panel.methods):
                 name = cell_name(p, m, e)
-                state, iteration, modified = _cell_state(spec, directory, name, p, digest)
+                state, iteration, modified, rows = _cell_state(spec, directory, name, p, digest)
                 statuses.append(
                     CellStatus(
                         name,
@@ -436,6 +432,7 @@ def run_status(directory: str | os.PathLike) -> list[CellStatus]:
                         iteration,
                         _rows_of(spec, p),
                         modified,
+                        rows,
                     )
                 )
     return statuses
@@ -445,17 +442,17 @@ def _cell_state(spec, directory: Path, name: str, panel: int, digest: str):
     path = directory / "cells" / f"{name}.csv"
     if path.exists():
         try:
-            read_cell(path, digest, _rows_of(spec, panel))
-            return "done", None, path.stat().st_mtime
+            rows = read_cell(path, digest, _rows_of(spec, panel))
+            return "done", None, path.stat().st_mtime, rows
         except CellError:
-            return "unsound", None, path.stat().st_mtime
+            return "unsound", None, path.stat().st_mtime, None
     record = Checkpoint(directory / "checkpoints" / name).record_path
     try:
         iteration = int(json.loads(record.read_text())["iteration"])
-        return "checkpointed", iteration, record.stat().st_mtime
+        return "checkpointed", iteration, record.stat().st_mtime, None
     except (OSError, ValueError, KeyError, TypeError):
         pass
     frames = directory / "frames" / name
     if frames.is_dir():
-        return "started", None, frames.stat().st_mtime
-    return "not started", None, None
+        return "started", None, frames.stat().st_mtime, None
+    return "not started", None, None, None
