@@ -216,8 +216,7 @@ class Checkpoint:
             raise CheckpointError(f"its state file is unreadable ({error})") from None
         if hashlib.sha256(data).hexdigest() != record.get("sha256"):
             raise CheckpointError(f"{state_path.name} does not match its checksum")
-        old = record.get("data_dir")
-        new = data_dir if old is not None and data_dir is not None else old
+        old, new = _data_dirs(record, data_dir)
         try:
             for path, (size, sha) in dict(record.get("frames", {})).items():
                 self._check_frames(_located(path, old, new), int(size), str(sha))
@@ -269,8 +268,7 @@ class Checkpoint:
         """The frame files the record names, where it can still be read; else none."""
         try:
             record = json.loads(self.record_path.read_text(encoding="utf-8"))
-            old = record.get("data_dir")
-            new = data_dir if old is not None and data_dir is not None else old
+            old, new = _data_dirs(record, data_dir)
             return [_located(name, old, new) for name in dict(record["frames"])]
         except Exception:  # an unreadable record: nothing known to remove
             return []
@@ -303,6 +301,13 @@ def _relative(path: Path, data_dir: str | None) -> str:
         except ValueError:
             pass
     return str(path)
+
+
+def _data_dirs(record: dict, data_dir: str | None) -> tuple[str | None, str | None]:
+    """(where the record's frames were written, where they are now): ``data_dir`` when
+    the run keeps them somewhere (a moved run directory), else where they were."""
+    old = record.get("data_dir")
+    return old, (data_dir if old is not None and data_dir is not None else old)
 
 
 def _located(name: str, old: str | None, new: str | None) -> Path:
