@@ -22,6 +22,7 @@ import gymnasium as gym
 
 from dartil.backends import make_backend
 from dartil.envs.driving import PlannerSupervisor
+from dartil.machine import summary
 from dartil.methods import Behaviour
 from dartil.noise import EpsilonGreedy
 from dartil.rollout import Purpose, RolloutRequest, episode_seeds
@@ -34,6 +35,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--repeats", type=int, default=7)
     args = parser.parse_args()
+    print(f"machine: {summary()}")  # where these numbers were measured
 
     import ray
 

@@ -27,6 +27,7 @@ from torch import nn
 from dartil.allocator import keep_freed_memory
 from dartil.learners import CNNClassifier
 from dartil.learners.space_to_depth import SpaceToDepthCNN, _HiddenLayer
+from dartil.machine import summary
 
 SIDE, FEATURES = 300, 5 * 294 * 294
 
@@ -129,6 +130,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=512)
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
+    print(f"machine: {summary()}")  # where these numbers were measured
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (args.frames, SIDE, SIDE), dtype=np.uint8)

@@ -24,6 +24,7 @@ import dartil
 from dartil import rollout
 from dartil.experiments.domains import DOMAINS
 from dartil.learners.tabulated import tabulate
+from dartil.machine import summary
 from dartil.methods import Behaviour
 from dartil.noise import EpsilonGreedy
 from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
@@ -53,6 +54,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
+    print(f"machine: {summary()}")  # where these numbers were measured
 
     setting = DOMAINS["gridworld"].setting(0)
     make_env, supervisor = setting.make_env, setting.supervisor

@@ -19,12 +19,14 @@ import time
 import numpy as np
 
 from dartil.envs.driving import DrivingEnv, PlannerSupervisor
+from dartil.machine import summary
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=100)
     args = parser.parse_args()
+    print(f"machine: {summary()}")  # where these numbers were measured
 
     env = DrivingEnv()
     rng = np.random.default_rng(0)

@@ -34,6 +34,7 @@ import dartil  # noqa: F401 - registers the envs
 from dartil.data import Dataset
 from dartil.envs.driving import PlannerSupervisor
 from dartil.learners import CNNClassifier
+from dartil.machine import summary
 from dartil.methods import Behaviour
 from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
 
@@ -120,6 +121,7 @@ def main() -> None:
     )
     parser.add_argument("--memory-only", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    print(f"machine: {summary()}")  # where these numbers were measured
     if args.memory_only:
         print(json.dumps(memory(args.frames, args.convolution)))
         return

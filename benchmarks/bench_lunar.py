@@ -20,6 +20,7 @@ import numpy as np
 from gymnasium.envs.box2d.lunar_lander import heuristic
 
 from dartil.envs.lunar import HeuristicSupervisor, make_lunar
+from dartil.machine import summary
 from dartil.methods import Behaviour
 from dartil.noise import Gaussian
 from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
@@ -48,6 +49,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=40)
     args = parser.parse_args()
+    print(f"machine: {summary()}")  # where these numbers were measured
     envs = [make_lunar() for _ in range(args.episodes)]
     seeds = episode_seeds(0, 1, Purpose.TRAIN, args.episodes)
     results = {}

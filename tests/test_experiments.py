@@ -233,6 +233,7 @@ def test_lines_are_found_by_method_and_parameters():
 
 def test_status_shows_the_results_of_the_finished_cells_so_far(tmp_path):
     from dartil.experiments.runner import finished_results
+    from dartil.machine import describe, summary
 
     spec = tiny_spec(environments=3)
     run_figure(spec, tmp_path)
@@ -262,6 +263,12 @@ def test_status_shows_the_results_of_the_finished_cells_so_far(tmp_path):
         values = values[spec.metric]
         assert row[3] == "2"  # trials
         assert row[4] == f"{values.mean():.4g} +- {values.std() / 2**0.5:.2g}"
+    # Where the cells were computed: this machine, as each cell's header records it.
+    header = json.loads((run / "cells" / "p0-m00-e000.csv").read_text().splitlines()[0][14:])
+    assert header["machine"]["cpu"] == describe()["cpu"]
+    assert header["machine"]["vector"] == describe()["vector"]
+    done = len(list((run / "cells").glob("*.csv"))) - 1  # less the unsound one
+    assert f"computed on {summary(header['machine'])}: {done} cells" in shown
     empty = tmp_path / "empty" / spec.run_name
     empty.mkdir(parents=True)
     (empty / "spec.json").write_text((run / "spec.json").read_text())

@@ -350,9 +350,25 @@ def _status(args: argparse.Namespace, console: Console) -> int:
     order = ("done", "checkpointed", "started", "unsound", "not started")
     parts = [f"{counts[state]} {state}" for state in order]
     console.print(f"{len(cells)} cells: " + ", ".join(p for p in parts if not p.startswith("0 ")))
+    _print_machines(cells, console)
     if args.results:
         _print_results_so_far(directory, cells, console)
     return 0
+
+
+def _print_machines(cells, console: Console) -> None:
+    """Where the finished cells were computed, one line per machine (a fit's last bits
+    depend on the CPU and its thread count)."""
+    from collections import Counter
+
+    from dartil.machine import summary
+
+    done = [cell for cell in cells if cell.state == "done"]
+    machines = Counter(
+        f"computed on {summary(c.machine)}" if c.machine else "machine not recorded" for c in done
+    )
+    for line, count in machines.most_common():
+        console.print(f"{line}: {count} cell{'s' * (count != 1)}")
 
 
 def _print_results_so_far(directory: Path, cells, console: Console) -> None:

@@ -4,8 +4,13 @@ A cell file is the cell's rows of the tidy table as CSV, after one header line t
 what they were computed from and lets a resumed run check them::
 
     # dartil-cell {"format": 1, "cell": "p0-m01-e003", "spec": "<sha256 of the spec>",
-    #              "dartil": "0.1.0", "rows": 16, "sha256": "<sha256 of the CSV below>"}
+    #              "dartil": "0.1.0", "rows": 16, "sha256": "<sha256 of the CSV below>",
+    #              "machine": {"cpu": "...", "cpus": 2, "vector": ["avx2", ...]}}
     figure,panel,method,...
+
+``machine`` (:func:`dartil.machine.describe`) says where the cell was computed: a fit's
+last bits depend on the CPU and the thread count, and a figure's cells may come from
+several machines. It is a record, not a check: a cell from another machine is sound.
 
 :func:`read_cell` returns the rows only when the header parses, names this cell and this
 spec, and the checksum and the row count match; otherwise it says why, and the runner
@@ -41,6 +46,7 @@ def spec_digest(spec) -> str:
 def write_cell(path: Path, frame, digest: str) -> None:
     """Write a cell's rows with their header, atomically."""
     from dartil import __version__
+    from dartil.machine import describe
 
     body = frame.to_csv(index=False)
     header = {
@@ -50,12 +56,16 @@ def write_cell(path: Path, frame, digest: str) -> None:
         "dartil": __version__,
         "rows": len(frame),
         "sha256": hashlib.sha256(body.encode()).hexdigest(),
+        "machine": describe(),
     }
     atomic_write_text(path, _MAGIC + json.dumps(header) + "\n" + body)
 
 
 def read_cell(path: Path, digest: str, rows: int):
-    """The cell's rows as a DataFrame, or a :class:`CellError` saying why they are unsound."""
+    """The cell's rows as a DataFrame, or a :class:`CellError` saying why they are unsound.
+
+    The frame's ``attrs["machine"]`` is the header's record of where the cell was
+    computed (None for a cell written before dartil recorded it)."""
     import pandas as pd
 
     try:
@@ -85,4 +95,5 @@ def read_cell(path: Path, digest: str, rows: int):
     frame = pd.read_csv(io.StringIO(body))
     if len(frame) != rows:
         raise CellError(f"it parses to {len(frame)} rows, not {rows}")
+    frame.attrs["machine"] = header.get("machine")  # (None: written before it was recorded)
     return frame

@@ -373,6 +373,8 @@ class CellStatus:
         iterations: the cell's iterations, N + 1.
         modified: when its cell file or checkpoint was last written (POSIX time).
         rows: a done cell's rows, as its file holds them (None for any other state).
+        machine: for a done cell, where it was computed (:func:`dartil.machine.describe`,
+            as its file records it; None if the file predates the record).
     """
 
     cell: str
@@ -384,6 +386,7 @@ class CellStatus:
     iterations: int
     modified: float | None
     rows: Any = field(default=None, repr=False, compare=False)
+    machine: dict | None = field(default=None, repr=False, compare=False)
 
 
 def _run_spec(directory: Path) -> FigureSpec:
@@ -433,6 +436,7 @@ def run_status(directory: str | os.PathLike) -> list[CellStatus]:
                         _rows_of(spec, p),
                         modified,
                         rows,
+                        None if rows is None else rows.attrs.get("machine"),
                     )
                 )
     return statuses

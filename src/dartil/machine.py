@@ -1,0 +1,62 @@
+"""The machine a result was computed on: what its numbers and its speed depend on.
+
+A run's results depend on its spec and, in their last bits, on where it ran: a CNN fit's
+floating-point summation order follows the CPU's vector instructions (AVX2, AVX-512,
+AMX) and PyTorch's thread count, and every timing follows the CPU. A figure whose cells
+are computed over several sessions may use several machines, so each cell file records
+the one it came from (:func:`describe`), and the benchmarks print it (:func:`summary`).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import sys
+from functools import lru_cache
+
+__all__ = ["describe", "summary"]
+
+#: The vector instruction sets that change a fit's arithmetic or speed, as Linux names them.
+VECTOR_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
+
+
+@lru_cache(maxsize=1)
+def _cpu() -> tuple[str, tuple[str, ...]]:
+    """(the CPU's model name, its vector flags among :data:`VECTOR_FLAGS`)."""
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as lines:
+            for line in lines:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name":
+                    model = value.strip()
+                elif key.strip() == "flags":
+                    flags = set(value.split())
+                    break  # the first CPU's: they are all the same here
+    except OSError:  # not Linux: the model from platform, no flags
+        pass
+    return model, tuple(flag for flag in VECTOR_FLAGS if flag in flags)
+
+
+def describe() -> dict:
+    """The CPU (model, logical CPUs, vector flags) and, where PyTorch is loaded, its
+    version and thread count: a JSON-ready dict."""
+    model, flags = _cpu()
+    described = {"cpu": model, "cpus": os.cpu_count(), "vector": list(flags)}
+    torch = sys.modules.get("torch")  # only where it is in use: importing it costs seconds
+    if torch is not None:
+        described["torch"] = torch.__version__
+        described["torch_threads"] = torch.get_num_threads()
+    return described
+
+
+def summary(described: dict | None = None) -> str:
+    """One line for a :func:`describe` dict (this machine's by default), e.g.
+    ``AMD EPYC, 2 CPUs, avx2, torch 2.13.0+cpu on 1 thread``."""
+    described = describe() if described is None else described
+    flags = " ".join(described.get("vector") or []) or "no AVX2 or newer"
+    line = f"{described.get('cpu', '?')}, {described.get('cpus', '?')} CPUs, {flags}"
+    if "torch" in described:
+        threads = described.get("torch_threads")
+        line += f", torch {described['torch']} on {threads} thread{'s' * (threads != 1)}"
+    return line
