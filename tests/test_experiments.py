@@ -276,3 +276,58 @@ def test_status_shows_the_results_of_the_finished_cells_so_far(tmp_path):
         [DARTIL, "status", str(empty), "--results"], capture_output=True, text=True
     )
     assert "no finished cells yet" in none.stdout
+
+
+def test_a_figure_computed_in_parts_on_two_machines_is_the_figure_in_one_go(tmp_path):
+    spec = tiny_spec()
+    whole = run_figure(spec, tmp_path / "whole")
+    first, second = tmp_path / "first", tmp_path / "second"
+    assert run_figure(spec, first, cells=["*-e000", "p1-*"]) is None  # others to come
+    done = sorted(path.stem for path in (first / spec.run_name / "cells").glob("*.csv"))
+    assert done == ["p0-m00-e000", "p0-m01-e000", "p0-m02-e000"] + [
+        f"p1-m00-e00{e}" for e in range(3)
+    ]
+    assert not (first / spec.run_name / "results.csv").exists()
+    assert run_figure(spec, second, cells=["p0-*-e001", "p0-*-e002"]) is None
+    for path in (second / spec.run_name / "cells").glob("*.csv"):  # gathered in one place
+        (first / spec.run_name / "cells" / path.name).write_bytes(path.read_bytes())
+    cells = sorted((first / spec.run_name / "cells").glob("*.csv"))
+    written = [path.stat().st_mtime_ns for path in cells]
+    gathered = run_figure(spec, first, resume=True)
+    assert [path.stat().st_mtime_ns for path in cells] == written  # nothing recomputed
+    pd.testing.assert_frame_equal(gathered, whole)
+    assert (first / spec.run_name / "results.csv").read_text() == (
+        (tmp_path / "whole" / spec.run_name / "results.csv").read_text()
+    )
+
+
+def test_cells_that_match_nothing_are_named(tmp_path):
+    spec = tiny_spec()
+    with pytest.raises(ValueError, match=r"'p9-\*' matches none of tiny's cells.*p0-m00-e000"):
+        run_figure(spec, tmp_path, cells=["p0-m00-e000", "p9-*"])
+    with pytest.raises(TypeError, match="a list of patterns, not the string 'p0-m00-e000'"):
+        run_figure(spec, tmp_path / "other", cells="p0-m00-e000")
+
+
+@pytest.mark.slow
+def test_reproduce_computes_the_chosen_cells_only(tmp_path):
+    path = tmp_path / "tiny.json"
+    path.write_text(json.dumps(tiny_spec().to_dict()))
+    out = tmp_path / "runs"
+    command = [DARTIL, "reproduce", str(path), "--out", str(out), "--jobs", "2"]
+    result = subprocess.run(
+        [*command, "--cells", "p0-m00-e001,p1-*"], capture_output=True, text=True
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "the chosen cells are done" in result.stdout
+    cells = sorted(path.stem for path in (out / "tiny" / "cells").glob("*.csv"))
+    assert cells == ["p0-m00-e001", "p1-m00-e000", "p1-m00-e001", "p1-m00-e002"]
+    assert not (out / "tiny" / "results.csv").exists()
+    for bad, says in ((",", "comma-separated cell names"), ("p0-m09-*", "matches none")):
+        refused = subprocess.run(
+            [*command, "--resume", "--cells", bad], capture_output=True, text=True
+        )
+        assert refused.returncode != 0 and says in refused.stderr, refused.stderr
+    finished = subprocess.run([*command, "--resume"], capture_output=True, text=True)
+    assert finished.returncode == 0, finished.stdout + finished.stderr
+    assert (out / "tiny" / "results.csv").exists()

@@ -141,6 +141,17 @@ _positive = _integer_at_least(1, "positive")
 _non_negative = _integer_at_least(0, "non-negative")
 
 
+def _patterns(text: str) -> list[str]:
+    """``--cells``: comma-separated cell names or shell patterns."""
+    patterns = [part.strip() for part in text.split(",")]
+    if not all(patterns):
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated cell names or patterns (e.g. p0-m02-e001,*-e002), "
+            f"got {text!r}"
+        )
+    return patterns
+
+
 def _add_collection(parser: argparse.ArgumentParser) -> None:
     """The flags of every command that collects rollouts."""
     group = parser.add_argument_group("collection (never changes the results)")
@@ -293,6 +304,13 @@ def _add_reproduce(commands) -> None:
     reproduce.add_argument("--out", default="runs", help="output root (default ./runs)")
     reproduce.add_argument("--jobs", type=_positive, default=1, help="local worker processes")
     reproduce.add_argument("--resume", action="store_true", help="finish an interrupted run")
+    reproduce.add_argument(
+        "--cells",
+        type=_patterns,
+        metavar="PATTERNS",
+        help="compute only these cells: comma-separated names or shell patterns, e.g. "
+        "'p0-m02-e001' or '*-e001' (trial 1); the figure is made once every cell is done",
+    )
     reproduce.add_argument(
         "--protocol",
         choices=("paper", "authors"),
@@ -627,7 +645,10 @@ def _update_bar(bar, task, done: int, total: int) -> None:
 
 
 def _reproduce(args: argparse.Namespace, console: Console) -> int:
-    for spec in _figure_specs(args):
+    specs = _figure_specs(args)
+    if args.cells is not None and len(specs) > 1:
+        raise ValueError(f"--cells chooses cells of one figure, not of {args.figure!r}")
+    for spec in specs:
         _reproduce_one(spec, args, console)
     return 0
 
@@ -654,13 +675,21 @@ def _reproduce_one(spec, args: argparse.Namespace, console: Console) -> None:
             warn=lambda message: console.print(f"dartil: warning: {message}"),
             # Off a terminal (a log), a line per iteration of each hour-long cell as well.
             tracking=dataclasses.replace(_tracking(args), lines=_iteration_lines(spec, console)),
+            cells=args.cells,
         )
+    directory = Path(args.out) / spec.run_name
+    if frame is None:  # --cells: others are still to be computed
+        console.print(
+            f"{spec.run_name}: the chosen cells are done in {time.perf_counter() - start:.1f} "
+            f"s; other cells are not yet (`dartil status {directory}`), so no table or plot: "
+            "the figure is made by a run that finishes the last cell"
+        )
+        return
     if spec.name == "ablation":
         _print_ablation(console, frame, spec)
     else:
         _print_summaries(console, frame, spec)
     _print_claims(console, frame, spec)
-    directory = Path(args.out) / spec.run_name
     paths = plot_figure(frame, spec, directory / spec.name)
     console.print(
         f"{spec.run_name}: {len(frame)} rows in {time.perf_counter() - start:.1f} s; "

@@ -34,11 +34,12 @@ run repeats exactly, resumed or not, at the same ``--jobs`` on the same machine.
 
 from __future__ import annotations
 
+import fnmatch
 import json
 import os
 import shutil
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -234,6 +235,36 @@ def _tasks(spec: FigureSpec, cell_dir: Path, all_cells, digest: str, warn):
     return todo, kept
 
 
+def _selected(spec: FigureSpec, all_cells, patterns: Sequence[str]) -> set:
+    """The cells whose names match any of the shell-style ``patterns`` (``p0-m02-*``), or
+    a ValueError naming a pattern that matches none."""
+    if isinstance(patterns, str):
+        raise TypeError(f"cells must be a list of patterns, not the string {patterns!r}")
+    names = {cell_name(*cell): cell for cell in all_cells}
+    chosen = set()
+    for pattern in patterns:
+        matched = fnmatch.filter(names, pattern)
+        if not matched:
+            first, last = cell_name(*all_cells[0]), cell_name(*all_cells[-1])
+            raise ValueError(
+                f"cells pattern {pattern!r} matches none of {spec.run_name}'s cells (named "
+                f"p<panel>-m<method>-e<environment>, {first} to {last}; `dartil status` "
+                "lists them)"
+            )
+        chosen.update(names[name] for name in matched)
+    return chosen
+
+
+def _only(todo: dict, chosen: set) -> dict:
+    """The tasks of ``todo`` cut to the chosen cells (a task with none left dropped)."""
+    kept = {}
+    for key, (environment, cells) in todo.items():
+        left = [(p, m) for p, m in cells if (p, m, environment) in chosen]
+        if left:
+            kept[key] = (environment, left)
+    return kept
+
+
 def _remove_leftovers(directory: Path, name: str) -> None:
     """A finished cell's checkpoint and frames, left by a run stopped just after it."""
     Checkpoint(directory / "checkpoints" / name).clear()
@@ -308,9 +339,11 @@ def run_figure(
     backend: BackendConfig | None = None,
     warn: Callable[[str], None] | None = None,
     tracking: TrackingConfig | None = None,
+    cells: Sequence[str] | None = None,
 ):
     """Run every cell of ``spec`` under ``out/<figure>/`` (``<figure>-authors`` for the
-    authors' protocol); the tidy results DataFrame.
+    authors' protocol); the tidy results DataFrame (None while ``cells`` leaves some
+    unfinished).
 
     Args:
         spec: the figure spec (see :func:`dartil.experiments.specs.figure_spec`).
@@ -325,6 +358,12 @@ def run_figure(
             :func:`warnings.warn`).
         tracking: trackers for each cell's run (:class:`dartil.tracking.TrackingConfig`);
             they watch, and never change the results.
+        cells: compute only the cells whose names match one of these shell-style
+            patterns (``["p0-m02-e001"]``, ``["*-e001"]``: trial 1). A figure's cells are
+            independent and each is deterministic, so one figure can be computed in parts,
+            on several machines, and their ``cells/`` files gathered into one directory:
+            a run with ``resume=True`` then computes only what is missing. The results
+            table (``results.csv``) is written, and returned, once every cell is finished.
     """
     import pandas as pd
 
@@ -344,6 +383,8 @@ def run_figure(
     warn = warn or (lambda message: warnings.warn(message, RuntimeWarning, stacklevel=3))
     digest = spec_digest(spec)
     todo, kept = _tasks(spec, cell_dir, all_cells, digest, warn)
+    if cells is not None:
+        todo = _only(todo, _selected(spec, all_cells, cells))
     progress = _Progress(len(kept), len(all_cells), on_progress)
 
     def read(environment, cells):  # a new cell, from the file its task has just written
@@ -352,6 +393,8 @@ def run_figure(
             kept[p, m, environment] = read_cell(path, digest, _rows_of(spec, p))
 
     _execute(spec, todo, cell_dir, backend, jobs, progress, tracking, read)
+    if len(kept) < len(all_cells):  # (only with `cells`: the others are still to come)
+        return None
     frame = pd.concat([kept[cell] for cell in sorted(all_cells)], ignore_index=True)
     atomic_write_text(directory / "results.csv", frame.to_csv(index=False))
     return frame
