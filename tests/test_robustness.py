@@ -144,7 +144,10 @@ def test_a_signal_stops_reproduce_cleanly_and_resume_finishes_it(tmp_path, signu
     while time.monotonic() < deadline and not list(cells.glob("*.csv")):
         time.sleep(0.2)
     workers = _descendants(process.pid)
-    assert workers, "no worker processes started"
+    assert workers, (
+        f"no worker processes: dartil's exit code {process.poll()}, a cell written "
+        f"{bool(list(cells.glob('*.csv')))}, its stderr: {log.read_text()}"
+    )
     if signum == signal.SIGINT:
         os.killpg(process.pid, signum)  # Ctrl-C: the whole process group
     else:
