@@ -22,7 +22,10 @@ A cell's result depends only on the spec and its (panel, method, environment), n
 the number of jobs or on which cells ran before, so a run killed at any moment (SIGKILL
 included) and restarted with ``resume=True`` recomputes only the missing cells and ends
 with exactly the table an uninterrupted run gives; a checkpointed cell loses only the
-iteration it was in.
+iteration it was in. For the same reason a figure can be computed in parts (``cells=``,
+``--cells``: only the chosen cells), on several machines or in several sessions, and
+the cell files gathered into one run directory; the run that finishes the last cell
+writes the table.
 
 Grid-World cells of one environment run in one task (its supervisor solved once); every
 driving and LunarLander cell is a task of its own (:attr:`Domain.shares_setting
