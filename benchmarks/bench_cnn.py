@@ -1,6 +1,6 @@
 """Training throughput of the paper's CNN at 300 x 300: dartil's paths beside plain PyTorch.
 
-    python benchmarks/bench_cnn.py [--frames 512] [--threads 2]
+    python benchmarks/bench_cnn.py [--frames 512] [--threads 2] [--bf16]
 
 Prints frames/s of one training epoch (batch 64, momentum SGD) for: the plain PyTorch
 network (nn.Conv2d 1 -> 5, 7 x 7, ReLU, nn.Linear 432,180 -> 60, ReLU, 60 -> 5, with a
@@ -12,7 +12,9 @@ where the CPU has them); dartil's ``convolution="space-to-depth"`` (the same net
 3 x 3 blocks, :mod:`dartil.learners.space_to_depth`) in fp32 and bf16; and where one
 step's time goes (the convolution forward and weight gradient, the fully connected
 layer as nn.Linear and as dartil's fused ReLU + FC layer, the SGD update, plain and
-fused).
+fused). Each row is printed as it is measured, after the machine's line. The bf16 rows
+run only where the CPU has bf16 instructions (``avx512_bf16`` or ``amx_bf16``), or with
+``--bf16``: elsewhere bf16 is emulated, many times slower than fp32.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from torch import nn
 from dartil.allocator import keep_freed_memory
 from dartil.learners import CNNClassifier
 from dartil.learners.space_to_depth import SpaceToDepthCNN, _HiddenLayer
-from dartil.machine import summary
+from dartil.machine import describe, summary
 
 SIDE, FEATURES = 300, 5 * 294 * 294
 
@@ -84,7 +86,7 @@ def dartil_cnn(
     return len(frames) / _best(lambda: model.fit(frames, labels))
 
 
-def breakdown() -> dict[str, float]:
+def breakdown(bf16: bool = True) -> dict[str, float]:
     """Frames/s of each part of one step on a batch of 64."""
     x = torch.rand(64, 1, SIDE, SIDE)
     conv = nn.Conv2d(1, 5, 7)
@@ -110,7 +112,7 @@ def breakdown() -> dict[str, float]:
     )
     weight = torch.rand(FEATURES, 60, requires_grad=True)  # input-major, as dartil keeps it
     bias = torch.rand(60, requires_grad=True)
-    for dtype, name in ((torch.float32, "fp32"), (torch.bfloat16, "bf16")):
+    for dtype, name in ((torch.float32, "fp32"), (torch.bfloat16, "bf16"))[: 1 + bf16]:
         maps = torch.rand(64, FEATURES).to(dtype).requires_grad_()
         parts[f"dartil's ReLU + FC layer, forward + backward, {name}"] = 64 / _best(
             lambda maps=maps: _HiddenLayer.apply(maps.clone(), weight, bias).sum().backward()
@@ -125,10 +127,21 @@ def breakdown() -> dict[str, float]:
     return parts
 
 
+#: The CPU flags (Linux's names) of hardware bf16 arithmetic: without them bf16 is emulated.
+BF16_FLAGS = {"avx512_bf16", "amx_bf16"}
+
+
+def _row(name: str, rate: float, base: float) -> None:
+    print(f"{name:48s} {rate:7.0f} frames/s  ({rate / base:.2f}x)", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=512)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--bf16", action="store_true", help="run the bf16 rows on a CPU without bf16 as well"
+    )
     args = parser.parse_args()
     print(f"machine: {summary()}")  # where these numbers were measured
     torch.set_num_threads(args.threads)
@@ -140,27 +153,39 @@ def main() -> None:
     print(f"{args.frames} frames of {SIDE} x {SIDE}, batch 64, {args.threads} threads")
     device = torch.cuda.get_device_name() if torch.cuda.is_available() else "no GPU"
     print(f"PyTorch {torch.__version__}, {device} (every path here runs on the CPU)")
-    results = {"plain PyTorch, fp32, glibc's default malloc": plain(images, targets)}
+    base = plain(images, targets)
+    _row("plain PyTorch, fp32, glibc's default malloc", base, base)
     kept = keep_freed_memory()
     print("freed memory kept for reuse (dartil.allocator):", "yes" if kept else "no (not glibc)")
-    results |= {
-        "plain PyTorch, fp32": plain(images, targets),
-        "plain PyTorch, channels-last": plain(images, targets, channels_last=True),
-        "plain PyTorch, bf16 autocast": plain(images, targets, bf16=True),
-        "dartil CNNClassifier, fp32": dartil_cnn(frames, labels, "fp32"),
-        'dartil CNNClassifier, precision="bf16"': dartil_cnn(frames, labels, "bf16"),
-        'dartil, convolution="space-to-depth", fp32': dartil_cnn(
-            frames, labels, "fp32", "space-to-depth"
+    bf16 = args.bf16 or bool(BF16_FLAGS & set(describe()["vector"]))
+    if not bf16:
+        print("bf16 rows skipped: this CPU has no bf16 instructions (--bf16 runs them, slowly)")
+    rows = (
+        ("plain PyTorch, fp32", False, lambda: plain(images, targets)),
+        ("plain PyTorch, channels-last", False, lambda: plain(images, targets, True)),
+        ("plain PyTorch, bf16 autocast", True, lambda: plain(images, targets, bf16=True)),
+        ("dartil CNNClassifier, fp32", False, lambda: dartil_cnn(frames, labels, "fp32")),
+        (
+            'dartil CNNClassifier, precision="bf16"',
+            True,
+            lambda: dartil_cnn(frames, labels, "bf16"),
         ),
-        'dartil, convolution="space-to-depth", bf16': dartil_cnn(
-            frames, labels, "bf16", "space-to-depth"
+        (
+            'dartil, convolution="space-to-depth", fp32',
+            False,
+            lambda: dartil_cnn(frames, labels, "fp32", "space-to-depth"),
         ),
-    }
-    base = results["plain PyTorch, fp32, glibc's default malloc"]
-    for name, rate in results.items():
-        print(f"{name:48s} {rate:7.0f} frames/s  ({rate / base:.2f}x)")
+        (
+            'dartil, convolution="space-to-depth", bf16',
+            True,
+            lambda: dartil_cnn(frames, labels, "bf16", "space-to-depth"),
+        ),
+    )
+    for name, is_bf16, measure in rows:
+        if bf16 or not is_bf16:
+            _row(name, measure(), base)
     print("where a step's time goes (frames/s of each part alone):")
-    for name, rate in breakdown().items():
+    for name, rate in breakdown(bf16).items():
         print(f"  {name:52s} {rate:7.0f} frames/s")
 
 
