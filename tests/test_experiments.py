@@ -282,7 +282,12 @@ def test_a_figure_computed_in_parts_on_two_machines_is_the_figure_in_one_go(tmp_
     spec = tiny_spec()
     whole = run_figure(spec, tmp_path / "whole")
     first, second = tmp_path / "first", tmp_path / "second"
-    assert run_figure(spec, first, cells=["*-e000", "p1-*"]) is None  # others to come
+    progress = []
+    assert (
+        run_figure(spec, first, cells=["*-e000", "p1-*"], on_progress=lambda *p: progress.append(p))
+        is None
+    )  # others to come
+    assert progress[0] == (0, 6) and progress[-1] == (6, 6)  # the chosen cells' progress
     done = sorted(path.stem for path in (first / spec.run_name / "cells").glob("*.csv"))
     assert done == ["p0-m00-e000", "p0-m01-e000", "p0-m02-e000"] + [
         f"p1-m00-e00{e}" for e in range(3)

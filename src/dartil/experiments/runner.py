@@ -354,7 +354,8 @@ def run_figure(
         jobs: local worker processes (cells of one environment run in one process).
         resume: finish a run already started in that directory.
         scale: recorded in ``meta.json``.
-        on_progress: called as ``on_progress(done, total)`` in cells.
+        on_progress: called as ``on_progress(done, total)`` in cells (``total``: the
+            cells finished and those this call computes: with ``cells``, the chosen).
         backend: where each cell's rollouts run (a :class:`dartil.backends.BackendConfig`;
             default serial); it never changes the results.
         warn: called with a message for each unsound cell file found on resume (default:
@@ -388,7 +389,8 @@ def run_figure(
     todo, kept = _tasks(spec, cell_dir, all_cells, digest, warn)
     if cells is not None:
         todo = _only(todo, _selected(spec, all_cells, cells))
-    progress = _Progress(len(kept), len(all_cells), on_progress)
+    # Out of the finished cells and those to compute now (with `cells`, not the figure's).
+    progress = _Progress(len(kept), len(kept) + sum(len(c) for _, c in todo.values()), on_progress)
 
     def read(environment, cells):  # a new cell, from the file its task has just written
         for p, m in cells:
