@@ -12,6 +12,8 @@ import pytest
 pytest.importorskip("ray")
 
 RAY = str(Path(sys.executable).with_name("ray"))
+#: What Ray's client server says when it fails its own start (not dartil's doing).
+RAY_START_FAILURES = ("Starting Ray client server failed", "Initialization failure from server")
 
 SCRIPT = """
 import sys
@@ -51,7 +53,9 @@ def test_a_local_ray_cluster_gives_the_serial_history(tmp_path):
         started = subprocess.run(start, capture_output=True, text=True, timeout=180)
         assert started.returncode == 0, started.stderr
         for address in ("auto", f"ray://127.0.0.1:{client_port}"):
-            for _ in range(2):  # Ray's client server sometimes fails its own start once
+            # Ray's client server sometimes fails its own start (on a slow machine its
+            # per-client server can die starting: "Initialization failure from server").
+            for _ in range(3):
                 joined = subprocess.run(
                     [sys.executable, str(script), address],
                     capture_output=True,
@@ -60,7 +64,7 @@ def test_a_local_ray_cluster_gives_the_serial_history(tmp_path):
                     env=environment,
                     cwd=tmp_path,
                 )
-                if "Starting Ray client server failed" not in joined.stderr:
+                if not any(failed in joined.stderr for failed in RAY_START_FAILURES):
                     break
             assert joined.returncode == 0, joined.stderr[-3000:]
             assert joined.stdout.strip().splitlines()[-1] == "same", address
