@@ -29,7 +29,7 @@ from torch import nn
 from dartil.allocator import keep_freed_memory
 from dartil.learners import CNNClassifier
 from dartil.learners.space_to_depth import SpaceToDepthCNN, _HiddenLayer
-from dartil.machine import describe, summary
+from dartil.machine import has_bf16, summary
 
 SIDE, FEATURES = 300, 5 * 294 * 294
 
@@ -127,10 +127,6 @@ def breakdown(bf16: bool = True) -> dict[str, float]:
     return parts
 
 
-#: The CPU flags (Linux's names) of hardware bf16 arithmetic: without them bf16 is emulated.
-BF16_FLAGS = {"avx512_bf16", "amx_bf16"}
-
-
 def _row(name: str, rate: float, base: float) -> None:
     print(f"{name:48s} {rate:7.0f} frames/s  ({rate / base:.2f}x)", flush=True)
 
@@ -157,7 +153,7 @@ def main() -> None:
     _row("plain PyTorch, fp32, glibc's default malloc", base, base)
     kept = keep_freed_memory()
     print("freed memory kept for reuse (dartil.allocator):", "yes" if kept else "no (not glibc)")
-    bf16 = args.bf16 or bool(BF16_FLAGS & set(describe()["vector"]))
+    bf16 = args.bf16 or has_bf16()
     if not bf16:
         print("bf16 rows skipped: this CPU has no bf16 instructions (--bf16 runs them, slowly)")
     rows = (

@@ -264,7 +264,8 @@ def test_status_shows_the_results_of_the_finished_cells_so_far(tmp_path):
         assert row[3] == "2"  # trials
         assert row[4] == f"{values.mean():.4g} +- {values.std() / 2**0.5:.2g}"
     # Where the cells were computed: this machine, as each cell's header records it.
-    header = json.loads((run / "cells" / "p0-m00-e000.csv").read_text().splitlines()[0][14:])
+    first = (run / "cells" / "p0-m00-e000.csv").read_text().splitlines()[0]
+    header = json.loads(first.removeprefix("# dartil-cell "))
     assert header["machine"]["cpu"] == describe()["cpu"]
     assert header["machine"]["vector"] == describe()["vector"]
     done = len(list((run / "cells").glob("*.csv"))) - 1  # less the unsound one

@@ -6,7 +6,7 @@ import os
 import pandas as pd
 
 from dartil.experiments.cells import read_cell, write_cell
-from dartil.machine import VECTOR_FLAGS, describe, summary
+from dartil.machine import VECTOR_FLAGS, describe, has_bf16, summary
 
 
 def test_the_description_is_this_machines_cpu_and_its_vector_flags():
@@ -28,6 +28,13 @@ def test_a_summary_line_names_the_cpu_flags_and_torch_threads():
     one = {"cpu": "EPYC", "cpus": 4, "vector": [], "torch": "2.13.0", "torch_threads": 1}
     assert summary(one) == "EPYC, 4 CPUs, no AVX2 or newer, torch 2.13.0 on 1 thread"
     assert summary({**one, "torch_threads": 2}).endswith("on 2 threads")
+
+
+def test_bf16_hardware_is_told_by_the_flags():
+    assert has_bf16({"vector": ["avx2", "avx512f", "amx_bf16", "amx_tile"]})
+    assert has_bf16({"vector": ["avx512_bf16"]})
+    assert not has_bf16({"vector": ["avx2", "avx512f"]})
+    assert not has_bf16({"cpu": "older dartil's record"})
 
 
 def test_a_cell_records_its_machine_and_an_older_cell_reads_without_one(tmp_path):

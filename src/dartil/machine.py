@@ -14,10 +14,12 @@ import platform
 import sys
 from functools import lru_cache
 
-__all__ = ["describe", "summary"]
+__all__ = ["describe", "has_bf16", "summary"]
 
 #: The vector instruction sets that change a fit's arithmetic or speed, as Linux names them.
 VECTOR_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
+#: Those of hardware bf16 arithmetic: without one of them, bf16 is emulated (slowly).
+BF16_FLAGS = ("avx512_bf16", "amx_bf16")
 
 
 @lru_cache(maxsize=1)
@@ -60,3 +62,10 @@ def summary(described: dict | None = None) -> str:
         threads = described.get("torch_threads")
         line += f", torch {described['torch']} on {threads} thread{'s' * (threads != 1)}"
     return line
+
+
+def has_bf16(described: dict | None = None) -> bool:
+    """Whether the CPU of a :func:`describe` dict (this machine's by default) computes
+    bf16 in hardware."""
+    described = describe() if described is None else described
+    return any(flag in BF16_FLAGS for flag in described.get("vector") or [])

@@ -421,8 +421,6 @@ class CellStatus:
         iterations: the cell's iterations, N + 1.
         modified: when its cell file or checkpoint was last written (POSIX time).
         rows: a done cell's rows, as its file holds them (None for any other state).
-        machine: for a done cell, where it was computed (:func:`dartil.machine.describe`,
-            as its file records it; None if the file predates the record).
     """
 
     cell: str
@@ -434,7 +432,12 @@ class CellStatus:
     iterations: int
     modified: float | None
     rows: Any = field(default=None, repr=False, compare=False)
-    machine: dict | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def machine(self) -> dict | None:
+        """For a done cell, where it was computed (:func:`dartil.machine.describe`, as its
+        file records it); None for any other state or a file that predates the record."""
+        return None if self.rows is None else self.rows.attrs.get("machine")
 
 
 def _run_spec(directory: Path) -> FigureSpec:
@@ -484,7 +487,6 @@ def run_status(directory: str | os.PathLike) -> list[CellStatus]:
                         _rows_of(spec, p),
                         modified,
                         rows,
-                        None if rows is None else rows.attrs.get("machine"),
                     )
                 )
     return statuses
