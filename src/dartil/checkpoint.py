@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dartil.data import moved
+from dartil.data import moved, rebased
 from dartil.files import atomic_write_text, atomic_writer
 
 __all__ = ["Checkpoint", "CheckpointError", "LoopState", "run_key"]
@@ -316,7 +316,4 @@ def _located(name: str, old: str | None, new: str | None) -> Path:
     path = Path(name)
     if not path.is_absolute():
         return Path(new) / path
-    if old is not None and new is not None:
-        with contextlib.suppress(ValueError):
-            return Path(new) / path.relative_to(old)
-    return path
+    return path if old is None or new is None else rebased(path, old, new)

@@ -43,15 +43,19 @@ def moved(old: str | os.PathLike, new: str | os.PathLike) -> Iterator[None]:
         _MOVED.reset(token)
 
 
+def rebased(path: str | os.PathLike, old: str | os.PathLike, new: str | os.PathLike) -> Path:
+    """Where ``path`` is now if it lay under ``old`` and that directory is now ``new`` (a
+    run directory moved or copied); ``path`` itself where it is not under ``old``. A
+    relative ``path`` is taken as from where this process runs."""
+    try:
+        return Path(new) / Path(path).resolve().relative_to(Path(old).resolve())
+    except ValueError:
+        return Path(path)
+
+
 def _relocated(path: Path | None) -> Path | None:
     where = _MOVED.get()
-    if path is None or where is None:
-        return path
-    old, new = where
-    try:  # (a relative path as from where this process runs)
-        return new / Path(path).resolve().relative_to(old.resolve())
-    except ValueError:  # not under the old directory: where it was
-        return path
+    return path if path is None or where is None else rebased(path, *where)
 
 
 #: The per-step arrays, one row per labelled step.
