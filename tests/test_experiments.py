@@ -247,13 +247,22 @@ def test_status_shows_the_results_of_the_finished_cells_so_far(tmp_path):
     assert sorted(counted[("tree", "Supervised")]) == [0, 1, 2]
     plain = {k: v for k, v in os.environ.items() if k not in ("FORCE_COLOR", "TTY_COMPATIBLE")}
     shown = subprocess.run(
-        [DARTIL, "status", str(run), "--results"],
+        [DARTIL, "status", str(run), "--results", "--plot", str(tmp_path / "so-far.png")],
         capture_output=True,
         text=True,
         env={**plain, "COLUMNS": "200"},
         check=True,
     ).stdout
     assert "M = 2:" in shown and "tree:" in shown
+    assert "plot of the results so far" in shown and (tmp_path / "so-far.png").stat().st_size
+    # The plot says how many trials each line holds where it is fewer than the spec's.
+    import matplotlib
+
+    with matplotlib.rc_context({"svg.fonttype": "none"}):  # (text kept as text)
+        (svg,) = [p for p in plot_figure(frame, spec, tmp_path / "text") if p.suffix == ".svg"]
+    drawn = svg.read_text()
+    assert "DAgger (2 of 3)" in drawn and "Supervised (2 of 3)" in drawn
+    assert "so far 10 of its 12 cells" in drawn and "Supervised (3 of 3)" not in drawn
     # Each iteration of DAgger over its two finished trials, worked out here, on its row.
     rows = [[c.strip() for c in line.split("│")[1:-1]] for line in shown.splitlines()]
     dagger = {r[1]: r for r in rows if len(r) == 7 and r[0] == "DAgger"}

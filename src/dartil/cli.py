@@ -337,6 +337,12 @@ def _add_status(commands) -> None:
         help="also print the results so far: per method and iteration, the mean and "
         "standard error over the finished cells, and J/T",
     )
+    status.add_argument(
+        "--plot",
+        metavar="FILE",
+        help="also draw the figure over the finished cells so far as FILE (.png and "
+        ".svg); each line's legend says how many of its trials it has",
+    )
 
 
 def _status(args: argparse.Namespace, console: Console) -> int:
@@ -371,7 +377,22 @@ def _status(args: argparse.Namespace, console: Console) -> int:
     _print_machines(cells, console)
     if args.results:
         _print_results_so_far(directory, cells, console)
+    if args.plot:
+        _plot_so_far(directory, cells, args.plot, console)
     return 0
+
+
+def _plot_so_far(directory: Path, cells, path: str, console: Console) -> None:
+    """The figure over the finished cells (``status --plot``)."""
+    from dartil.experiments.plots import plot_figure
+    from dartil.experiments.runner import finished_results
+
+    spec, frame = finished_results(directory, cells)
+    if frame is None:
+        console.print("no finished cells yet: no plot")
+        return
+    written = plot_figure(frame, spec, path)
+    console.print("plot of the results so far: " + ", ".join(str(p) for p in written))
 
 
 def _print_machines(cells, console: Console) -> None:

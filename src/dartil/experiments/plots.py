@@ -9,6 +9,7 @@ supervisor's level as a dashed line.
 from __future__ import annotations
 
 import os
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +59,9 @@ def plot_figure(frame, spec: FigureSpec, path: str | Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     metrics = spec.metrics
+    trials = _trials_shown(frame)
+    cells = sum(trials.values())
+    total = spec.environments * sum(len(panel.methods) for panel in spec.panels)
     figure, axes = plt.subplots(
         len(metrics),
         len(spec.panels),
@@ -72,7 +76,11 @@ def plot_figure(frame, spec: FigureSpec, path: str | Path) -> list[Path]:
                 line = table[(table["panel"] == panel.name) & (table["method"] == method.label)]
                 if line.empty:
                     continue
-                (drawn,) = axis.plot(line["x"], line["mean"], marker="o", ms=3, label=method.label)
+                shown = trials.get((panel.name, method.label), 0)
+                label = method.label + (
+                    f" ({shown} of {spec.environments})" if shown < spec.environments else ""
+                )
+                (drawn,) = axis.plot(line["x"], line["mean"], marker="o", ms=3, label=label)
                 axis.fill_between(
                     line["x"],
                     line["mean"] - line["sem"],
@@ -91,9 +99,21 @@ def plot_figure(frame, spec: FigureSpec, path: str | Path) -> list[Path]:
             axis.grid(alpha=0.3)
             axis.legend(fontsize=7, loc="lower right")
         axes[row][0].set_ylabel(spec.label_of(metric))
-    figure.suptitle(f"{spec.title}, {spec.environments} {spec.units}")
+    title = f"{spec.title}, {spec.environments} {spec.units}"
+    if cells < total:
+        title += f"; so far {cells} of its {total} cells"
+    # (wrapped to the figure's width: about 9 characters an inch at the title's size)
+    figure.suptitle(textwrap.fill(title, width=int(9 * figure.get_figwidth())))
     figure.tight_layout()
     return save_figure(figure, path)
+
+
+def _trials_shown(frame) -> dict[tuple[str, str], int]:
+    """(panel, method) -> how many of its runs (environments, trials) ``frame`` holds: all
+    of them for a finished figure, fewer for the results so far (``dartil status
+    --plot``), which the legend then says."""
+    runs = frame.groupby(["panel", "method"], sort=False)["environment"].nunique()
+    return {key: int(count) for key, count in runs.items()}
 
 
 def supervisor_level(frame, panel: str, metric: str = "reward") -> float:
