@@ -110,6 +110,41 @@ def test_demonstrations_to_match_on_a_hand_made_table():
     assert demonstrations_to_match(frame, "DAgger", "DART") == (None, 331.0)
 
 
+def test_fig4_claims_on_a_hand_made_table():
+    """Each of the paper's Fig. 4 claims, worked out here from a two-trial table (trial
+    values 1 below and 1 above each mean: a standard error of exactly 1)."""
+    from dartil.experiments.claims import claims
+
+    spec = figure_spec("fig4", "quick")  # M = 20 and DAgger-10
+    lines = {  # label: (x per iteration, mean reward per iteration, J/T)
+        "Supervised": ((1, 21, 41), (10, 15, 20), 0.4),
+        "DAgger": ((1, 21, 41), (10, 30, 55), 0.2),
+        "DAgger-10": ((1, 11, 21), (10, 35, 45), 0.25),
+        "50/50": ((1, 21, 41), (10, 20, 30), 0.3),
+        "DART": ((1, 23, 45), (10, 40, 60), 0.1),
+    }
+    rows = [
+        (label, trial, n, x, reward + offset, loss)
+        for label, (xs, rewards, loss) in lines.items()
+        for trial, offset in ((0, -1.0), (1, 1.0))
+        for n, (x, reward) in enumerate(zip(xs, rewards, strict=True))
+    ]
+    frame = pd.DataFrame(
+        rows,
+        columns=["method", "environment", "iteration", "x", "reward", "surrogate_loss_rate"],
+    )
+    frame["panel"], frame["epsilon"], frame["supervisor_return"] = "M = 20", 0.0, 70.0
+    measured = [claim.measured for claim in claims(frame, spec)]
+    assert measured == [
+        "45 of DAgger's 41: 110% (10% more)",  # DART's 60 is the first at DAgger's 55
+        "DART 60.0 +- 1.0 (J/T 0.10); DAgger 55.0 +- 1.0 (J/T 0.20); 50/50 30.0 +- 1.0 "
+        "(J/T 0.30); Supervised 20.0 +- 1.0 (J/T 0.40) (2 trials each)",
+        "DART 40.0 +- 1.0, DAgger 30.0 +- 1.0",
+        "at 21: DAgger-10 45.0 +- 1.0, DAgger 30.0 +- 1.0",
+        "70.0",
+    ]
+
+
 def test_driving_spec_errors_are_clear():
     with pytest.raises(ValueError, match="domain must be one of"):
         dataclasses.replace(figure_spec("fig4", "quick"), domain="moon")

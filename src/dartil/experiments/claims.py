@@ -137,7 +137,7 @@ def demonstrations_to_match(frame, method: str, target: str, metric: str = "rewa
 
 
 def _fig4(frame, spec: FigureSpec) -> list[Claim]:
-    s = final_summary(frame, "reward")
+    table = curves(frame, "reward")
     panel = spec.panels[0]
     dart, dagger = panel.line("dart"), panel.line("dagger")
     half = next((m for m in panel.methods if m.method == "dagger" and m.batch_size), None)
@@ -150,11 +150,30 @@ def _fig4(frame, spec: FigureSpec) -> list[Claim]:
         share = first / dagger_x
         change = f"{1 - share:.0%} fewer" if share <= 1 else f"{share - 1:.0%} more"
         matched = f"{first:.0f} of DAgger's {dagger_x:.0f}: {share:.0%} ({change})"
-    supervisor = supervisor_level(frame, panel.name)
+
+    def line(method: MethodSpec):
+        rows = table[(table["panel"] == panel.name) & (table["method"] == method.label)]
+        if rows.empty:
+            raise KeyError(f"no line {method.label!r} in panel {panel.name!r}")
+        return rows.sort_values("iteration")
+
+    def value(row, loss: bool = False) -> str:
+        shown = f"{row['mean']:.1f}" + (f" +- {row['sem']:.1f}" if row["n"] > 1 else "")
+        return shown + (f" (J/T {row['surrogate_loss_rate']:.2f})" if loss else "")
+
     finals = [
-        (m.label, _final(s, panel, m))
+        f"{m.label} {value(line(m).iloc[-1], loss=True)}"
         for m in (dart, dagger, panel.line("mixture"), panel.line("bc"))
     ]
+    small = line(half).iloc[-1]
+    equal = line(dagger)[line(dagger)["x"] == small["x"]]
+    at_equal = value(equal.iloc[0]) if not equal.empty else "n/a"
+    first_batch = {m.label: line(m).iloc[1] if len(line(m)) > 1 else None for m in (dart, dagger)}
+    early = ", ".join(
+        f"{label} {'n/a' if row is None else value(row)}" for label, row in first_batch.items()
+    )
+    fewest, most = int(table["n"].min()), int(table["n"].max())
+    trials = f"{fewest}" if fewest == most else f"{fewest}-{most}"
     return [
         Claim(
             "DART reaches DAgger's final distance with a fraction of its demonstrations",
@@ -162,16 +181,26 @@ def _fig4(frame, spec: FigureSpec) -> list[Claim]:
             matched,
         ),
         Claim(
-            "Final steps before a crash: DART, DAgger, 50/50, Supervised",
+            "Final steps before a crash (mean +- s.e., the learner's J/T on its own rollouts): "
+            "DART, DAgger, 50/50, Supervised",
             "DART >= DAgger > 50/50, Supervised",
-            ", ".join(f"{label} {value:.1f}" for label, value in finals),
+            "; ".join(finals) + f" ({trials} trial{'s' * (most > 1)} each)",
         ),
         Claim(
-            f"Smaller batches help DAgger: {half.label} against DAgger",
-            "DAgger-50 above DAgger",
-            f"{half.label} {_final(s, panel, half):.1f}, DAgger {_final(s, panel, dagger):.1f}",
+            "DART is more robust early on: after the first batch",
+            "DART above DAgger",
+            early,
         ),
-        Claim("The supervisor's steps before a crash", "about 70", f"{supervisor:.1f}"),
+        Claim(
+            f"Smaller batches help DAgger: {half.label} against DAgger at equal demonstrations",
+            f"{half.label} above DAgger",
+            f"at {small['x']:.0f}: {half.label} {value(small)}, DAgger {at_equal}",
+        ),
+        Claim(
+            "The supervisor's steps before a crash",
+            "about 70",
+            f"{supervisor_level(frame, panel.name):.1f}",
+        ),
     ]
 
 
