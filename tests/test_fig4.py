@@ -84,6 +84,9 @@ def test_fig4_cli_end_to_end_and_resume(tmp_path):
     assert (table["reward"] <= 30).all() and (table["supervisor_return"] > 0).all()
     assert not any((out / "fig4" / "frames").iterdir()), "a cell left its frames on disk"
     assert (out / "fig4" / "fig4.png").stat().st_size > 1000
+    status = [DARTIL, "status", str(out / "fig4"), "--results"]
+    shown = subprocess.run(status, capture_output=True, text=True, check=True).stdout
+    assert "claims against the finished cells so far" in shown
     # A lost cell is recomputed, the same, by --resume at the same --jobs.
     lost = out / "fig4" / "cells" / "p0-m04-e001.csv"
     before = pd.read_csv(lost)

@@ -439,6 +439,7 @@ def _print_results_so_far(directory: Path, cells, console: Console) -> None:
                 f"{row.epsilon:.2f}",
             )
         console.print(table)
+    _print_claims(console, frame, spec, "the finished cells so far")
 
 
 def _add_render(commands) -> None:
@@ -760,12 +761,12 @@ def _print_ablation(console: Console, frame, spec) -> None:
     console.print(grid)
 
 
-def _print_claims(console: Console, frame, spec) -> None:
+def _print_claims(console: Console, frame, spec, whose: str = "this run") -> None:
     from dartil.experiments.claims import claims
 
     found = claims(frame, spec)
     if found:
-        table = Table(title=f"{spec.run_name}: the paper's claims against this run")
+        table = Table(title=f"{spec.run_name}: the paper's claims against {whose}")
         for column in ("claim", "paper", "measured"):
             table.add_column(column)
         for claim in found:
