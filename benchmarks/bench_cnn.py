@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Iterator
 
 import numpy as np
 import torch
@@ -86,13 +87,14 @@ def dartil_cnn(
     return len(frames) / _best(lambda: model.fit(frames, labels))
 
 
-def breakdown(bf16: bool = True) -> dict[str, float]:
-    """Frames/s of each part of one step on a batch of 64."""
+def breakdown(bf16: bool = True) -> Iterator[tuple[str, float]]:
+    """(part, frames/s) of each part of one step on a batch of 64, as each is measured."""
     x = torch.rand(64, 1, SIDE, SIDE)
     conv = nn.Conv2d(1, 5, 7)
-    with torch.no_grad():
-        parts = {"conv forward": 64 / _best(lambda: conv(x))}
-    parts["conv forward + weight gradient"] = 64 / _best(lambda: conv(x).sum().backward())
+    with torch.no_grad():  # (measured inside, yielded outside: grad mode is per thread)
+        rate = 64 / _best(lambda: conv(x))
+    yield "conv forward", rate
+    yield "conv forward + weight gradient", 64 / _best(lambda: conv(x).sum().backward())
     blocks = SpaceToDepthCNN(_network(), SIDE, SIDE, 3)
     functional = torch.nn.functional
 
@@ -101,30 +103,30 @@ def breakdown(bf16: bool = True) -> dict[str, float]:
         return functional.conv2d(pieces, blocks.block_kernel(), blocks.bias.repeat_interleave(9))
 
     with torch.no_grad():
-        parts["space-to-depth conv forward"] = 64 / _best(block_conv)
-    parts["space-to-depth conv forward + weight gradient"] = 64 / _best(
-        lambda: block_conv().sum().backward()
+        rate = 64 / _best(block_conv)
+    yield "space-to-depth conv forward", rate
+    yield (
+        "space-to-depth conv forward + weight gradient",
+        64 / _best(lambda: block_conv().sum().backward()),
     )
     hidden = torch.rand(64, FEATURES, requires_grad=True)
     linear = nn.Linear(FEATURES, 60)
-    parts["FC 432,180 -> 60 forward + backward"] = 64 / _best(
-        lambda: linear(hidden).sum().backward()
-    )
+    yield "FC 432,180 -> 60 forward + backward", 64 / _best(lambda: linear(hidden).sum().backward())
     weight = torch.rand(FEATURES, 60, requires_grad=True)  # input-major, as dartil keeps it
     bias = torch.rand(60, requires_grad=True)
     for dtype, name in ((torch.float32, "fp32"), (torch.bfloat16, "bf16"))[: 1 + bf16]:
         maps = torch.rand(64, FEATURES).to(dtype).requires_grad_()
-        parts[f"dartil's ReLU + FC layer, forward + backward, {name}"] = 64 / _best(
+        rate = 64 / _best(
             lambda maps=maps: _HiddenLayer.apply(maps.clone(), weight, bias).sum().backward()
         )
+        yield f"dartil's ReLU + FC layer, forward + backward, {name}", rate
     network = _network()
     for parameter in network.parameters():
         parameter.grad = torch.zeros_like(parameter)
     optimizer = torch.optim.SGD(network.parameters(), lr=0.003, momentum=0.9)
-    parts["SGD update (momentum)"] = 64 / _best(optimizer.step)
+    yield "SGD update (momentum)", 64 / _best(optimizer.step)
     fused = torch.optim.SGD(network.parameters(), lr=0.003, momentum=0.9, fused=True)
-    parts["SGD update (momentum), fused (as dartil's)"] = 64 / _best(fused.step)
-    return parts
+    yield "SGD update (momentum), fused (as dartil's)", 64 / _best(fused.step)
 
 
 def _row(name: str, rate: float, base: float) -> None:
@@ -181,8 +183,8 @@ def main() -> None:
         if bf16 or not is_bf16:
             _row(name, measure(), base)
     print("where a step's time goes (frames/s of each part alone):")
-    for name, rate in breakdown(bf16).items():
-        print(f"  {name:52s} {rate:7.0f} frames/s")
+    for name, rate in breakdown(bf16):
+        print(f"  {name:52s} {rate:7.0f} frames/s", flush=True)
 
 
 if __name__ == "__main__":
