@@ -375,22 +375,24 @@ def _status(args: argparse.Namespace, console: Console) -> int:
     parts = [f"{counts[state]} {state}" for state in order]
     console.print(f"{len(cells)} cells: " + ", ".join(p for p in parts if not p.startswith("0 ")))
     _print_machines(cells, console)
-    if args.results:
-        _print_results_so_far(directory, cells, console)
-    if args.plot:
-        _plot_so_far(directory, cells, args.plot, console)
+    if args.results or args.plot:
+        from dartil.experiments.runner import finished_results
+
+        spec, frame = finished_results(directory, cells)  # (read once for both)
+        if frame is None:
+            console.print("no finished cells yet: no results" + " or plot" * bool(args.plot))
+            return 0
+        if args.results:
+            _print_results_so_far(spec, frame, console)
+        if args.plot:
+            _plot_so_far(spec, frame, args.plot, console)
     return 0
 
 
-def _plot_so_far(directory: Path, cells, path: str, console: Console) -> None:
-    """The figure over the finished cells (``status --plot``)."""
+def _plot_so_far(spec, frame, path: str, console: Console) -> None:
+    """The figure over the finished cells' rows (``status --plot``)."""
     from dartil.experiments.plots import plot_figure
-    from dartil.experiments.runner import finished_results
 
-    spec, frame = finished_results(directory, cells)
-    if frame is None:
-        console.print("no finished cells yet: no plot")
-        return
     written = plot_figure(frame, spec, path)
     console.print("plot of the results so far: " + ", ".join(str(p) for p in written))
 
@@ -410,15 +412,11 @@ def _print_machines(cells, console: Console) -> None:
         console.print(f"{line}: {count} cell{'s' * (count != 1)}")
 
 
-def _print_results_so_far(directory: Path, cells, console: Console) -> None:
-    """Per panel, each method's curve over its finished cells (mean +- s.e. and J/T)."""
+def _print_results_so_far(spec, frame, console: Console) -> None:
+    """Per panel, each method's curve over the finished cells' rows (mean +- s.e. and
+    J/T), then the paper's claims against them."""
     from dartil.experiments.plots import curves, supervisor_level
-    from dartil.experiments.runner import finished_results
 
-    spec, frame = finished_results(directory, cells)
-    if frame is None:
-        console.print("no finished cells yet: no results")
-        return
     label = spec.label_of(spec.metric)
     for panel, rows in curves(frame, spec.metric).groupby("panel", sort=False):
         level = supervisor_level(frame, panel, spec.metric)
