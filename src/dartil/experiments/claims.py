@@ -158,19 +158,18 @@ def _fig4(frame, spec: FigureSpec) -> list[Claim]:
         return rows.sort_values("iteration")
 
     def value(row, loss: bool = False) -> str:
-        shown = f"{row['mean']:.1f}" + (f" +- {row['sem']:.1f}" if row["n"] > 1 else "")
-        return shown + (f" (J/T {row['surrogate_loss_rate']:.2f})" if loss else "")
+        text = f"{row['mean']:.1f}" + (f" +- {row['sem']:.1f}" if row["n"] > 1 else "")
+        return text + (f" (J/T {row['surrogate_loss_rate']:.2f})" if loss else "")
 
-    finals = [
-        f"{m.label} {value(line(m).iloc[-1], loss=True)}"
-        for m in (dart, dagger, panel.line("mixture"), panel.line("bc"))
-    ]
-    small = line(half).iloc[-1]
-    equal = line(dagger)[line(dagger)["x"] == small["x"]]
+    shown = (dart, dagger, panel.line("mixture"), panel.line("bc"))
+    lines = {m.label: line(m) for m in (*shown, half)}
+    finals = [f"{m.label} {value(lines[m.label].iloc[-1], loss=True)}" for m in shown]
+    small = lines[half.label].iloc[-1]
+    equal = lines[dagger.label][lines[dagger.label]["x"] == small["x"]]
     at_equal = value(equal.iloc[0]) if not equal.empty else "n/a"
-    first_batch = {m.label: line(m).iloc[1] if len(line(m)) > 1 else None for m in (dart, dagger)}
-    early = ", ".join(
-        f"{label} {'n/a' if row is None else value(row)}" for label, row in first_batch.items()
+    early = ", ".join(  # after the first batch: iteration 1
+        f"{m.label} {value(lines[m.label].iloc[1]) if len(lines[m.label]) > 1 else 'n/a'}"
+        for m in (dart, dagger)
     )
     fewest, most = int(table["n"].min()), int(table["n"].max())
     trials = f"{fewest}" if fewest == most else f"{fewest}-{most}"
