@@ -264,7 +264,6 @@ def test_status_shows_the_results_of_the_finished_cells_so_far(tmp_path):
     assert "DAgger (2 of 3)" in drawn and "Supervised (2 of 3)" in drawn
     assert "so far 10 of its 12 cells" in drawn and "Supervised (3 of 3)" not in drawn
     assert "tiny, 3 environments; so far" in drawn
-
     # Each iteration of DAgger over its two finished trials, worked out here, on its row.
     rows = [[c.strip() for c in line.split("│")[1:-1]] for line in shown.splitlines()]
     dagger = {r[1]: r for r in rows if len(r) == 7 and r[0] == "DAgger"}
@@ -293,12 +292,10 @@ def test_status_shows_the_results_of_the_finished_cells_so_far(tmp_path):
 def test_the_plot_title_names_the_count_of_runs_once():
     from dataclasses import replace
 
-    from dartil.experiments.plots import _title
-
-    assert _title(tiny_spec()) == "tiny, 3 environments"
+    assert tiny_spec().heading == "tiny, 3 environments"
     said = replace(tiny_spec(), title="tiny: 3 environments (trees)")
-    assert _title(said) == "tiny: 3 environments (trees)"
-    assert _title(replace(said, environments=2)) == "tiny: 3 environments (trees), 2 environments"
+    assert said.heading == "tiny: 3 environments (trees)"
+    assert replace(said, environments=2).heading == "tiny: 3 environments (trees), 2 environments"
 
 
 def test_a_figure_computed_in_parts_on_two_machines_is_the_figure_in_one_go(tmp_path):

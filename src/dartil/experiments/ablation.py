@@ -71,6 +71,6 @@ def plot_ablation(frame, spec: FigureSpec, path: str | Path) -> list[Path]:
         axis.set_xlabel("Normalized performance")
         axis.grid(alpha=0.3)
     axes[0].set_yticks(positions, variants, fontsize=8)
-    figure.suptitle(f"{spec.title}, {spec.environments} {spec.units}", fontsize=10)
+    figure.suptitle(spec.heading, fontsize=10)
     figure.tight_layout()
     return save_figure(figure, path)

@@ -99,19 +99,13 @@ def plot_figure(frame, spec: FigureSpec, path: str | Path) -> list[Path]:
             axis.grid(alpha=0.3)
             axis.legend(fontsize=7, loc="lower right")
         axes[row][0].set_ylabel(spec.label_of(metric))
-    title = _title(spec)
+    title = spec.heading
     if cells < total:
         title += f"; so far {cells} of its {total} cells"
     # (wrapped to the figure's width: about 9 characters an inch at the title's size)
     figure.suptitle(textwrap.fill(title, width=int(9 * figure.get_figwidth())))
     figure.tight_layout()
     return save_figure(figure, path)
-
-
-def _title(spec: FigureSpec) -> str:
-    """The spec's title with its count of runs ("3 trials") added, unless it says it."""
-    count = f"{spec.environments} {spec.units}"
-    return spec.title if count in spec.title else f"{spec.title}, {count}"
 
 
 def _trials_shown(frame) -> dict[tuple[str, str], int]:

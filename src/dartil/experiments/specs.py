@@ -179,6 +179,12 @@ class FigureSpec:
         """What ``environments`` counts: Grid-World layouts, or trials of the algorithm."""
         return DOMAINS[self.domain].units
 
+    @property
+    def heading(self) -> str:
+        """The title with its count of runs ("3 trials") added, unless the title says it."""
+        count = f"{self.environments} {self.units}"
+        return self.title if count in self.title else f"{self.title}, {count}"
+
     def panel(self, **attributes: Any) -> Panel:
         """The one panel whose attributes have these values, e.g. ``panel(batch_size=10)``."""
         found = [p for p in self.panels if all(getattr(p, k) == v for k, v in attributes.items())]
