@@ -380,7 +380,8 @@ def _status(args: argparse.Namespace, console: Console) -> int:
 
         spec, frame = finished_results(directory, cells)  # (read once for both)
         if frame is None:
-            console.print("no finished cells yet: no results" + " or plot" * bool(args.plot))
+            asked = [name for name in ("results", "plot") if getattr(args, name)]
+            console.print("no finished cells yet: no " + " or ".join(asked))
             return 0
         if args.results:
             _print_results_so_far(spec, frame, console)
