@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+import os
 from functools import partial
 
 import gymnasium as gym
 import pytest
 
 import dartil
+
+# Ray starts its workers at nice 15, so they yield to every other process: beside the
+# other pytest-xdist process (or anything else busy on these 2 cores) a Ray worker got
+# about 1/30 of a core, and the Ray tests took 10 minutes. The tests run them at nice 0.
+os.environ.setdefault("RAY_worker_niceness", "0")
 
 
 @pytest.fixture(scope="session")
