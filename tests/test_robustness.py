@@ -20,7 +20,7 @@ import dartil
 from dartil.experiments.cells import CellError, read_cell, spec_digest
 from dartil.experiments.runner import run_figure
 from dartil.experiments.specs import FigureSpec, MethodSpec, Panel
-from dartil.files import atomic_write_text
+from dartil.files import FileLock, atomic_write_text, lock_holder
 
 DARTIL = str(Path(sys.executable).with_name("dartil"))
 
@@ -93,6 +93,113 @@ def test_files_get_the_umask_permissions(tmp_path):
     assert len(written) >= 5
     for path in written:
         assert path.stat().st_mode & 0o777 == 0o644, path
+
+
+# -- two runs on one directory ---------------------------------------------------------------
+_HOLD = """
+import sys, time
+from dartil.files import FileLock
+lock = FileLock(sys.argv[1])
+assert lock.acquire()
+print("held", flush=True)
+time.sleep(300)
+"""
+
+
+def test_a_file_lock_is_exclusive_and_ends_with_its_holder(tmp_path):
+    import socket
+
+    path = tmp_path / "running" / "cell.lock"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", _HOLD, str(path)], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert not FileLock(path).acquire()
+        said = lock_holder(path)
+        assert (said["pid"], said["host"]) == (holder.pid, socket.gethostname())
+        assert abs(said["since"] - time.time()) < 120
+    finally:
+        holder.kill()  # SIGKILL: the kernel lets go of the lock
+        holder.wait()
+    assert path.exists() and lock_holder(path) is None  # a file left, but nobody holds it
+    with FileLock(path) as lock:
+        assert lock.acquire() and lock_holder(path)["pid"] == os.getpid()
+        assert not FileLock(path).acquire()  # a second lock in this process too
+    assert not path.exists() and lock_holder(path) is None
+
+
+def test_a_cell_another_run_holds_is_left_to_it_and_resume_finishes_it(tmp_path):
+    from dartil.experiments.runner import cell_lock
+
+    spec = tiny_spec()
+    reference = run_figure(spec, tmp_path / "reference")
+    out = tmp_path / "out"
+    messages, progress = [], []
+    with cell_lock(out / "tiny", "p0-m01-e001") as held:
+        assert held.acquire()
+        frame = run_figure(
+            spec, out, warn=messages.append, on_progress=lambda *p: progress.append(p)
+        )
+    assert frame is None and not (out / "tiny" / "results.csv").exists()
+    assert len(messages) == 1, messages
+    assert messages[0].startswith(
+        f"p0-m01-e001 is being computed by another run (pid {os.getpid()}"
+    )
+    assert progress[-1] == (3, 3)  # the held cell is not counted as this run's
+    done = sorted(path.stem for path in (out / "tiny" / "cells").glob("*.csv"))
+    assert done == ["p0-m00-e000", "p0-m00-e001", "p0-m01-e000"]
+    pd.testing.assert_frame_equal(run_figure(spec, out, resume=True), reference)
+
+
+def test_a_cell_another_run_finishes_meanwhile_is_not_computed_again(tmp_path):
+    spec = tiny_spec()
+    reference = run_figure(spec, tmp_path)
+    cell = tmp_path / "tiny" / "cells" / "p0-m01-e001.csv"
+    finished = cell.read_bytes()
+    cell.unlink()
+    written = []
+
+    def another_run_finishes_it(done, total):  # (called once the tasks are planned)
+        if not written:
+            cell.write_bytes(finished)
+            written.append(cell.stat().st_mtime_ns)
+
+    resumed = run_figure(spec, tmp_path, resume=True, on_progress=another_run_finishes_it)
+    assert cell.stat().st_mtime_ns == written[0]  # read, not computed and written again
+    pd.testing.assert_frame_equal(resumed, reference)
+
+
+def test_reproduce_and_status_name_the_run_that_holds_a_cell(tmp_path):
+    from dartil.experiments.runner import cell_lock
+
+    spec_file = tmp_path / "tiny.json"
+    spec_file.write_text(json.dumps(tiny_spec().to_dict()))
+    out = tmp_path / "out"
+    plain = {k: v for k, v in os.environ.items() if k not in ("FORCE_COLOR", "TTY_COMPATIBLE")}
+    plain["COLUMNS"] = "200"
+    reproduce = [DARTIL, "reproduce", str(spec_file), "--out", str(out)]
+    with cell_lock(out / "tiny", "p0-m00-e001") as held:
+        assert held.acquire()
+        first = subprocess.run(reproduce, capture_output=True, text=True, env=plain)
+        status = subprocess.run(
+            [DARTIL, "status", str(out / "tiny")], capture_output=True, text=True, env=plain
+        )
+    assert first.returncode == 0, first.stdout + first.stderr
+    said = " ".join(first.stdout.split())  # (rich wraps long lines)
+    assert f"warning: p0-m00-e001 is being computed by another run (pid {os.getpid()}" in said
+    assert "this run's cells are done" in said and "no table or plot" in said
+    assert status.returncode == 0, status.stderr
+    assert f"running now: p0-m00-e001 (pid {os.getpid()} on " in status.stdout
+    row = next(line for line in status.stdout.splitlines() if "p0-m00-e001" in line and "│" in line)
+    assert "not started, running" in row
+    after = subprocess.run(
+        [DARTIL, "status", str(out / "tiny")], capture_output=True, text=True, env=plain
+    )
+    assert "running now" not in after.stdout
+    finished = subprocess.run([*reproduce, "--resume"], capture_output=True, text=True, env=plain)
+    assert finished.returncode == 0, finished.stdout + finished.stderr
+    assert (out / "tiny" / "results.csv").exists()
 
 
 # -- signals ---------------------------------------------------------------------------------

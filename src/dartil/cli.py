@@ -363,6 +363,8 @@ def _status(args: argparse.Namespace, console: Console) -> int:
         state = cell.state
         if state == "checkpointed":
             state = f"checkpointed: {cell.iteration + 1}/{cell.iterations} done"
+        if cell.holder is not None:
+            state += ", running"
         when = (
             ""
             if cell.modified is None
@@ -374,6 +376,9 @@ def _status(args: argparse.Namespace, console: Console) -> int:
     order = ("done", "checkpointed", "started", "unsound", "not started")
     parts = [f"{counts[state]} {state}" for state in order]
     console.print(f"{len(cells)} cells: " + ", ".join(p for p in parts if not p.startswith("0 ")))
+    for cell in cells:
+        if cell.holder is not None:
+            console.print(f"running now: {cell.cell}" + (f" ({cell.running})" * bool(cell.running)))
     _print_machines(cells, console)
     if args.results or args.plot:
         from dartil.experiments.runner import finished_results
@@ -699,9 +704,10 @@ def _reproduce_one(spec, args: argparse.Namespace, console: Console) -> None:
             cells=args.cells,
         )
     directory = Path(args.out) / spec.run_name
-    if frame is None:  # --cells: others are still to be computed
+    if frame is None:  # --cells, or cells another run holds: others are still to come
+        chosen = "the chosen cells" if args.cells is not None else "this run's cells"
         console.print(
-            f"{spec.run_name}: the chosen cells are done in {time.perf_counter() - start:.1f} "
+            f"{spec.run_name}: {chosen} are done in {time.perf_counter() - start:.1f} "
             f"s; other cells are not yet (`dartil status {directory}`), so no table or plot: "
             "the figure is made by a run that finishes the last cell"
         )

@@ -1,22 +1,41 @@
-"""Files dartil writes: atomically, with the permissions the umask gives.
+"""Files dartil writes: atomically, with the permissions the umask gives; and locks.
 
 Every result file is written to a temporary file beside its target, flushed, synced and
 renamed over it, so that no reader (a resumed run, another process) ever sees half of
 one. ``tempfile.mkstemp`` makes its file ``0600``; the rename keeps that mode, so the
 temporary file gets the mode an ordinary ``open`` would give (``0666`` less the umask:
 ``0644`` under the usual umask 022) before it is renamed.
+
+A :class:`FileLock` says that one process is computing something (a figure's cell): an
+advisory ``flock`` on a file that names its holder, released when the holder lets go or
+ends, however it ends (SIGKILL included), so a crash never leaves a stale lock.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
+import socket
 import tempfile
+import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_writer", "default_mode"]
+try:
+    import fcntl
+except ImportError:  # (not POSIX: no locks, see FileLock)
+    fcntl = None
+
+__all__ = [
+    "FileLock",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "atomic_writer",
+    "default_mode",
+    "lock_holder",
+]
 
 
 def default_mode() -> int:
@@ -57,3 +76,99 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """:func:`atomic_write_bytes` of ``text`` in UTF-8."""
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+class FileLock:
+    """An exclusive, non-blocking lock on ``path`` that records who holds it.
+
+    :meth:`acquire` takes an ``flock`` on the file (made if missing) and writes the
+    holder (pid, host, start time) into it; :meth:`release` removes the file and lets
+    go. The kernel releases the lock when the holding process ends, so a killed holder
+    leaves at most an unlocked file, which the next :meth:`acquire` takes over. Locks
+    work between the processes of one machine, and across machines on a shared file
+    system whose ``flock`` does (NFS v4 does). Where there is no ``fcntl`` (Windows),
+    :meth:`acquire` always succeeds and nothing is locked.
+    """
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        self._fd: int | None = None
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def acquire(self) -> bool:
+        """Take the lock; False, at once, if another process (or lock) holds it."""
+        if self._fd is not None:
+            raise RuntimeError(f"{self.path} is already held by this lock")
+        if fcntl is None:
+            return True
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tries = 5  # lock_holder's shared lock lasts microseconds: a refusal is retried
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, default_mode())
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                tries -= 1
+                if tries == 0:
+                    return False
+                time.sleep(0.01)
+                continue
+            # A holder releasing meanwhile removed the file this fd opened: lock the one
+            # now at the path instead (else two processes could both hold "the" lock).
+            if _inode(self.path) == os.fstat(fd).st_ino:
+                break
+            os.close(fd)
+        holder = {"pid": os.getpid(), "host": socket.gethostname(), "since": time.time()}
+        os.ftruncate(fd, 0)
+        os.write(fd, json.dumps(holder).encode())
+        self._fd = fd
+        return True
+
+    def release(self) -> None:
+        """Let go (the file is removed first, while still held); a no-op if not held."""
+        if self._fd is None:
+            return
+        self.path.unlink(missing_ok=True)
+        os.close(self._fd)
+        self._fd = None
+
+    def __enter__(self) -> FileLock:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def lock_holder(path: str | os.PathLike) -> dict[str, Any] | None:
+    """Who holds the :class:`FileLock` at ``path`` now (its pid, host and ``since``, a
+    POSIX time; ``{}`` while it is being written), or None if nobody does."""
+    if fcntl is None:
+        return None
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            try:
+                holder = json.loads(os.read(fd, 4096) or b"{}")
+            except ValueError:
+                holder = {}
+            return holder if isinstance(holder, dict) else {}
+        fcntl.flock(fd, fcntl.LOCK_UN)  # free: a file a killed holder left
+        return None
+    finally:
+        os.close(fd)
+
+
+def _inode(path: Path) -> int | None:
+    try:
+        return os.stat(path).st_ino
+    except FileNotFoundError:
+        return None

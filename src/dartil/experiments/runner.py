@@ -17,6 +17,10 @@ Layout of a run directory ``OUT/<figure>/``:
                     finished iteration (:mod:`dartil.checkpoint`), so that ``resume`` goes
                     on inside a cell of hours rather than starting it over; checked before
                     it is used, and removed when the cell ends
+    running/<cell>.lock  held (``flock``) by the process computing the cell, naming it
+                    (:class:`dartil.files.FileLock`): a second run on the same directory
+                    leaves that cell to it rather than computing it twice into the same
+                    frames and checkpoint, and ``dartil status`` shows who runs what
 
 A cell's result depends only on the spec and its (panel, method, environment), never on
 the number of jobs or on which cells ran before, so a run killed at any moment (SIGKILL
@@ -41,6 +45,7 @@ import fnmatch
 import json
 import os
 import shutil
+import time
 import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -53,7 +58,7 @@ from dartil.checkpoint import Checkpoint
 from dartil.experiments.cells import CellError, read_cell, spec_digest, write_cell
 from dartil.experiments.domains import DOMAINS, Setting
 from dartil.experiments.specs import FigureSpec, MethodSpec, Panel
-from dartil.files import atomic_write_text
+from dartil.files import FileLock, atomic_write_text, lock_holder
 from dartil.interrupts import forkserver, terminate_pool, worker_signals
 from dartil.learners import named_learner
 from dartil.tracking import TrackingConfig, tracked
@@ -74,6 +79,20 @@ def cell_name(panel: int, method: int, environment: int) -> str:
     return f"p{panel}-m{method:02d}-e{environment:03d}"
 
 
+@dataclass
+class _TaskOutcome:
+    """What a task did: the cells it finished, and those another run was computing
+    (by name, with the lock's holder: :func:`dartil.files.lock_holder`)."""
+
+    done: list[tuple[int, int]] = field(default_factory=list)
+    busy: dict[str, dict] = field(default_factory=dict)
+
+
+def cell_lock(directory: Path, name: str) -> FileLock:
+    """The lock a run holds on a cell while computing it (``running/<cell>.lock``)."""
+    return FileLock(directory / "running" / f"{name}.lock")
+
+
 def _run_environment(
     spec: FigureSpec,
     environment: int,
@@ -82,62 +101,84 @@ def _run_environment(
     backend: BackendConfig,
     threads: int | None = None,
     tracking: TrackingConfig | None = None,
-) -> int:
+) -> _TaskOutcome:
     """Run the given cells of one environment (its supervisor built once), writing each.
 
+    Each cell is computed under its lock (:func:`cell_lock`): a cell that another run
+    holds is left to it, and one that another run finished meanwhile is not recomputed.
     With ``tracking``, each cell's run has its own trackers, named ``<run>/<cell>``."""
-    import pandas as pd
-
     if threads is not None and any(p.learner in ("cnn", "torch-mlp") for p in spec.panels):
         import torch
 
         torch.set_num_threads(threads)
-    domain, digest = DOMAINS[spec.domain], spec_digest(spec)
+    digest = spec_digest(spec)
     settings: dict[str, Setting] = {}  # one per distinct panel options (the ablation's)
+    outcome = _TaskOutcome()
     for panel_index, method_index in cells:
-        panel = spec.panels[panel_index]
-        line = panel.methods[method_index]
-        env_options, supervisor_options = spec.options_of(panel)
-        key = json.dumps([env_options, supervisor_options], sort_keys=True)
-        if key not in settings:
-            settings[key] = domain.setting(environment, supervisor_options, **env_options)
-        setting = settings[key]
         name = cell_name(panel_index, method_index, environment)
-        # Frames on disk (driving): one directory per cell, gone once the cell is done.
-        frames = cell_dir.parent / "frames" / name if domain.frames_on_disk else None
-        checkpoint = None
-        if domain.checkpoints:
-            checkpoint = Checkpoint(cell_dir.parent / "checkpoints" / name, f"{digest}/{name}")
-        if frames is not None and not (checkpoint and checkpoint.exists()):
-            shutil.rmtree(frames, ignore_errors=True)  # left by a killed run
-        watched = {"panel": panel.name, "method": line.label, "environment": environment}
-        try:
-            with tracked(tracking, f"{spec.run_name}/{name}", watched) as callbacks:
-                run = train(
-                    setting.make_env,
-                    setting.supervisor,
-                    named_learner(panel.learner, **panel.learner_options),
-                    line.build(),
-                    iterations=panel.iterations,
-                    batch_size=line.batch_size or panel.batch_size,
-                    eval_rollouts=spec.eval_rollouts,
-                    seed=spec.seed + environment,
-                    data_dir=frames,
-                    backend=backend,
-                    callbacks=callbacks,
-                    checkpoint=checkpoint,
-                )
-        except BaseException:
-            if checkpoint is None and frames is not None:
-                shutil.rmtree(frames, ignore_errors=True)  # kept with a checkpoint
-            raise
-        rows = _rows(spec, panel, line, environment, run)
-        write_cell(cell_dir / f"{name}.csv", pd.DataFrame(rows), digest)
-        if checkpoint is not None:
-            checkpoint.clear()
-        if frames is not None:
-            shutil.rmtree(frames, ignore_errors=True)
-    return len(cells)
+        lock = cell_lock(cell_dir.parent, name)
+        if not lock.acquire():
+            outcome.busy[name] = lock_holder(lock.path) or {}
+            continue
+        with lock:
+            path = cell_dir / f"{name}.csv"
+            try:  # finished by another run since this one planned its tasks?
+                read_cell(path, digest, _rows_of(spec, panel_index))
+            except CellError:
+                cell = (panel_index, method_index, environment)
+                _run_cell(spec, cell, settings, cell_dir, backend, tracking)
+        outcome.done.append((panel_index, method_index))
+    return outcome
+
+
+def _run_cell(spec, cell, settings, cell_dir: Path, backend, tracking) -> None:
+    """Compute one cell and write its file (``settings``: the environment's, by options)."""
+    import pandas as pd
+
+    panel_index, method_index, environment = cell
+    domain, digest = DOMAINS[spec.domain], spec_digest(spec)
+    panel = spec.panels[panel_index]
+    line = panel.methods[method_index]
+    env_options, supervisor_options = spec.options_of(panel)
+    key = json.dumps([env_options, supervisor_options], sort_keys=True)
+    if key not in settings:
+        settings[key] = domain.setting(environment, supervisor_options, **env_options)
+    setting = settings[key]
+    name = cell_name(*cell)
+    # Frames on disk (driving): one directory per cell, gone once the cell is done.
+    frames = cell_dir.parent / "frames" / name if domain.frames_on_disk else None
+    checkpoint = None
+    if domain.checkpoints:
+        checkpoint = Checkpoint(cell_dir.parent / "checkpoints" / name, f"{digest}/{name}")
+    if frames is not None and not (checkpoint and checkpoint.exists()):
+        shutil.rmtree(frames, ignore_errors=True)  # left by a killed run
+    watched = {"panel": panel.name, "method": line.label, "environment": environment}
+    try:
+        with tracked(tracking, f"{spec.run_name}/{name}", watched) as callbacks:
+            run = train(
+                setting.make_env,
+                setting.supervisor,
+                named_learner(panel.learner, **panel.learner_options),
+                line.build(),
+                iterations=panel.iterations,
+                batch_size=line.batch_size or panel.batch_size,
+                eval_rollouts=spec.eval_rollouts,
+                seed=spec.seed + environment,
+                data_dir=frames,
+                backend=backend,
+                callbacks=callbacks,
+                checkpoint=checkpoint,
+            )
+    except BaseException:
+        if checkpoint is None and frames is not None:
+            shutil.rmtree(frames, ignore_errors=True)  # kept with a checkpoint
+        raise
+    rows = _rows(spec, panel, line, environment, run)
+    write_cell(cell_dir / f"{name}.csv", pd.DataFrame(rows), digest)
+    if checkpoint is not None:
+        checkpoint.clear()
+    if frames is not None:
+        shutil.rmtree(frames, ignore_errors=True)
 
 
 def _rows(spec: FigureSpec, panel: Panel, line: MethodSpec, environment: int, run: Run):
@@ -268,6 +309,17 @@ def _only(todo: dict, chosen: set) -> dict:
     return kept
 
 
+def _holder_text(holder: dict) -> str:
+    """``pid 5010 on epyc, since 2026-12-17 10:19``, from what a lock file says (``""``
+    when it says nothing yet)."""
+    known = []
+    if "pid" in holder:
+        known.append(f"pid {holder['pid']}" + (f" on {holder['host']}" if "host" in holder else ""))
+    if isinstance(holder.get("since"), (int, float)):
+        known.append(time.strftime("since %Y-%m-%d %H:%M", time.localtime(holder["since"])))
+    return ", ".join(known)
+
+
 def _remove_leftovers(directory: Path, name: str) -> None:
     """A finished cell's checkpoint and frames, left by a run stopped just after it."""
     Checkpoint(directory / "checkpoints" / name).clear()
@@ -288,25 +340,43 @@ class _Progress:
 
 
 def _execute(
-    spec, todo, cell_dir, backend, jobs: int, progress: _Progress, tracking=None, read=None
+    spec,
+    todo,
+    cell_dir,
+    backend,
+    jobs: int,
+    progress: _Progress,
+    tracking=None,
+    read=None,
+    warn=None,
 ):
     """Run the tasks in this process (``jobs == 1``) or a forkserver pool of ``jobs``.
 
     A task that fits a torch learner uses ``cpus // jobs`` threads. ``read(environment,
     cells)`` is called as each task finishes (the pool's other tasks still running), so
-    the finished cells' files are read while the rest compute.
+    the finished cells' files are read while the rest compute; ``warn`` names each cell
+    left to another run that holds it.
     """
     threads = max(1, (os.cpu_count() or 1) // jobs)
     read = read or (lambda environment, cells: None)
 
-    def finished(environment, cells, count):
-        read(environment, cells)
-        progress.advance(count)
+    def finished(environment, outcome: _TaskOutcome):
+        read(environment, outcome.done)
+        for name, holder in outcome.busy.items():
+            who = _holder_text(holder)
+            warn(
+                f"{name} is being computed by another run{f' ({who})' if who else ''}: it is "
+                "left to that run (once it is done, --resume makes the table)"
+            )
+        progress.total -= len(outcome.busy)
+        progress.advance(len(outcome.done))
 
     if jobs == 1:
         for environment, cells in todo.values():
-            count = _run_environment(spec, environment, cells, cell_dir, backend, threads, tracking)
-            finished(environment, cells, count)
+            outcome = _run_environment(
+                spec, environment, cells, cell_dir, backend, threads, tracking
+            )
+            finished(environment, outcome)
         return
     if not todo:
         return
@@ -324,7 +394,7 @@ def _execute(
             for environment, cells in todo.values()
         }
         for future in as_completed(futures):
-            finished(*futures[future], future.result())
+            finished(futures[future][0], future.result())
     except BaseException:
         terminate_pool(pool)  # an error or an interrupt: finished cells stay on disk
         raise
@@ -397,7 +467,7 @@ def run_figure(
             path = cell_dir / f"{cell_name(p, m, environment)}.csv"
             kept[p, m, environment] = read_cell(path, digest, _rows_of(spec, p))
 
-    _execute(spec, todo, cell_dir, backend, jobs, progress, tracking, read)
+    _execute(spec, todo, cell_dir, backend, jobs, progress, tracking, read, warn)
     if len(kept) < len(all_cells):  # (only with `cells`: the others are still to come)
         return None
     frame = pd.concat([kept[cell] for cell in sorted(all_cells)], ignore_index=True)
@@ -421,6 +491,8 @@ class CellStatus:
         iterations: the cell's iterations, N + 1.
         modified: when its cell file or checkpoint was last written (POSIX time).
         rows: a done cell's rows, as its file holds them (None for any other state).
+        holder: while a run computes the cell, what its lock says (pid, host, ``since``:
+            :func:`dartil.files.lock_holder`); None when no run holds it.
     """
 
     cell: str
@@ -432,6 +504,13 @@ class CellStatus:
     iterations: int
     modified: float | None
     rows: Any = field(default=None, repr=False, compare=False)
+    holder: dict | None = None
+
+    @property
+    def running(self) -> str | None:
+        """Who computes the cell now, in words (``pid 5010 on epyc, since ...``; ``""``
+        while the lock file is being written); None when no run does."""
+        return None if self.holder is None else _holder_text(self.holder)
 
     @property
     def machine(self) -> dict | None:
@@ -487,6 +566,7 @@ def run_status(directory: str | os.PathLike) -> list[CellStatus]:
                         _rows_of(spec, p),
                         modified,
                         rows,
+                        lock_holder(cell_lock(directory, name).path),
                     )
                 )
     return statuses
