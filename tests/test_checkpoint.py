@@ -21,7 +21,7 @@ import pytest
 from sklearn.svm import LinearSVC
 
 import dartil  # noqa: F401  (registers the envs)
-from dartil.checkpoint import Checkpoint
+from dartil.checkpoint import Checkpoint, CheckpointInUse
 from dartil.data import STEP_FIELDS
 from dartil.experiments.runner import run_figure, run_status
 from dartil.methods import DART, DAgger
@@ -232,6 +232,21 @@ def test_another_runs_checkpoint_is_refused(tmp_path):
         _train(checkpoint=directory, data_dir=tmp_path / "elsewhere")
 
 
+def test_a_checkpoint_another_process_holds_is_refused_naming_it(tmp_path):
+    from dartil.files import FileLock
+
+    directory = _interrupted(tmp_path, 1)
+    with FileLock(directory / "lock") as other:  # (flock: a second lock in one process fails too)
+        assert other.acquire()
+        with pytest.raises(
+            CheckpointInUse, match=rf"in use by another run \(pid {os.getpid()} on "
+        ):
+            _train(checkpoint=directory)
+    resumed = _train(checkpoint=directory)  # once it is free, the run goes on from it
+    _same_run(resumed, _train())
+    assert not (directory / "lock").exists()  # (the run let go of it)
+
+
 def test_a_checkpoint_with_another_key_is_refused(tmp_path):
     directory = _interrupted(tmp_path, 0)
     record = json.loads((directory / "checkpoint.json").read_text())
@@ -294,7 +309,7 @@ def test_a_driving_cell_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
 #: p0-m00-e001 has written its checkpoint of iteration 0.
 _KILLED_AFTER_A_CHECKPOINT = """
 import os, signal, sys
-from dartil.checkpoint import Checkpoint
+from dartil.checkpoint import Checkpoint, CheckpointInUse
 save = Checkpoint.save
 def save_then_die(self, state):
     save(self, state)

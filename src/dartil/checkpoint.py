@@ -47,17 +47,22 @@ from pathlib import Path
 from typing import Any
 
 from dartil.data import moved, rebased
-from dartil.files import atomic_write_text, atomic_writer
+from dartil.files import FileLock, atomic_write_text, atomic_writer, holder_text, lock_holder
 
-__all__ = ["Checkpoint", "CheckpointError", "LoopState", "run_key"]
+__all__ = ["Checkpoint", "CheckpointError", "CheckpointInUse", "LoopState", "run_key"]
 
 _FORMAT = 1
 _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
 _RECORD = "checkpoint.json"
+_LOCK = "lock"  # held by the run that uses the checkpoint (dartil.files.FileLock)
 
 
 class CheckpointError(ValueError):
     """A checkpoint that cannot be trusted; the message says why."""
+
+
+class CheckpointInUse(CheckpointError):
+    """Another run (another process) holds the checkpoint: it is saving into it."""
 
 
 @dataclass
@@ -272,6 +277,21 @@ class Checkpoint:
             return [_located(name, old, new) for name in dict(record["frames"])]
         except Exception:  # an unreadable record: nothing known to remove
             return []
+
+    @contextlib.contextmanager
+    def held(self):
+        """Hold the checkpoint for one run (``lock`` in its directory); a
+        :class:`CheckpointInUse` naming the holder if another process holds it."""
+        lock = FileLock(self.directory / _LOCK)
+        if not lock.acquire():
+            who = holder_text(lock_holder(lock.path) or {})
+            raise CheckpointInUse(
+                f"the checkpoint in {self.directory} is in use by another run"
+                f"{f' ({who})' if who else ''}; let it finish (the same call then returns "
+                "its run), or choose another checkpoint directory"
+            )
+        with lock:
+            yield self
 
     def clear(self) -> None:
         """Remove the checkpoint's files (and the directory, if it is then empty)."""

@@ -34,6 +34,7 @@ __all__ = [
     "atomic_write_text",
     "atomic_writer",
     "default_mode",
+    "holder_text",
     "lock_holder",
 ]
 
@@ -165,6 +166,17 @@ def lock_holder(path: str | os.PathLike) -> dict[str, Any] | None:
         return None
     finally:
         os.close(fd)
+
+
+def holder_text(holder: dict) -> str:
+    """``pid 5010 on epyc, since 2026-12-17 10:19``, from what a lock file says (``""``
+    when it says nothing yet)."""
+    known = []
+    if "pid" in holder:
+        known.append(f"pid {holder['pid']}" + (f" on {holder['host']}" if "host" in holder else ""))
+    if isinstance(holder.get("since"), (int, float)):
+        known.append(time.strftime("since %Y-%m-%d %H:%M", time.localtime(holder["since"])))
+    return ", ".join(known)
 
 
 def _inode(path: Path) -> int | None:

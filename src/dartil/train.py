@@ -15,6 +15,7 @@ Each iteration leaves one :class:`IterationRecord` in ``run.history``.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import os
@@ -307,7 +308,10 @@ def train(
             loop's state is written after every iteration; called again with it, the run
             goes on from the iteration after the last one written and ends exactly as an
             uninterrupted run would (:mod:`dartil.checkpoint`). It is refused where it
-            holds another run's checkpoint (another method, learner, budget or seed).
+            holds another run's checkpoint (another method, learner, budget or seed),
+            and while another process runs with it (:class:`dartil.checkpoint.
+            CheckpointInUse`, naming that process: the run holds the checkpoint's lock
+            file from start to end).
 
     Returns:
         A :class:`Run` with ``history`` (N + 1 records), the final ``learner`` and ``data``.
@@ -346,32 +350,35 @@ def train(
                 initial_data=None if initial_data is None else _fingerprint(initial_data),
             ),
         )
-    # A backend passed in ready-made is the caller's to reuse and to close.
-    owned = not isinstance(backend, Backend)
-    collector = make_backend(backend)
-    try:
-        collector.start(task.factory, supervisor)
-        loop = _Loop(
-            task,
-            supervisor,
-            learner,
-            method,
-            budget,
-            seed,
-            collector,
-            bool(clip_supervisor),
-            bool(tabulate),
-            callbacks,
-            normalization,
-            checkpoint,
-        )
-        history = loop.run(lambda: _aggregate(data_dir, initial_data, task), data_dir, progress)
-    except BaseException:
+    # Saving into it is this run's alone: a second run on it is refused, not interleaved.
+    held = checkpoint.held() if checkpoint is not None else contextlib.nullcontext()
+    with held:
+        # A backend passed in ready-made is the caller's to reuse and to close.
+        owned = not isinstance(backend, Backend)
+        collector = make_backend(backend)
+        try:
+            collector.start(task.factory, supervisor)
+            loop = _Loop(
+                task,
+                supervisor,
+                learner,
+                method,
+                budget,
+                seed,
+                collector,
+                bool(clip_supervisor),
+                bool(tabulate),
+                callbacks,
+                normalization,
+                checkpoint,
+            )
+            history = loop.run(lambda: _aggregate(data_dir, initial_data, task), data_dir, progress)
+        except BaseException:
+            if owned:
+                collector.abort()  # an error or an interrupt: stop the workers now
+            raise
         if owned:
-            collector.abort()  # an error or an interrupt: stop the workers now
-        raise
-    if owned:
-        collector.close()
+            collector.close()
     return Run(
         history,
         loop.fitted,

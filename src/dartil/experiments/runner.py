@@ -45,7 +45,6 @@ import fnmatch
 import json
 import os
 import shutil
-import time
 import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -58,7 +57,7 @@ from dartil.checkpoint import Checkpoint
 from dartil.experiments.cells import CellError, read_cell, spec_digest, write_cell
 from dartil.experiments.domains import DOMAINS, Setting
 from dartil.experiments.specs import FigureSpec, MethodSpec, Panel
-from dartil.files import FileLock, atomic_write_text, lock_holder
+from dartil.files import FileLock, atomic_write_text, holder_text, lock_holder
 from dartil.interrupts import forkserver, terminate_pool, worker_signals
 from dartil.learners import named_learner
 from dartil.tracking import TrackingConfig, tracked
@@ -309,17 +308,6 @@ def _only(todo: dict, chosen: set) -> dict:
     return kept
 
 
-def _holder_text(holder: dict) -> str:
-    """``pid 5010 on epyc, since 2026-12-17 10:19``, from what a lock file says (``""``
-    when it says nothing yet)."""
-    known = []
-    if "pid" in holder:
-        known.append(f"pid {holder['pid']}" + (f" on {holder['host']}" if "host" in holder else ""))
-    if isinstance(holder.get("since"), (int, float)):
-        known.append(time.strftime("since %Y-%m-%d %H:%M", time.localtime(holder["since"])))
-    return ", ".join(known)
-
-
 def _remove_leftovers(directory: Path, name: str) -> None:
     """A finished cell's checkpoint and frames, left by a run stopped just after it."""
     Checkpoint(directory / "checkpoints" / name).clear()
@@ -363,7 +351,7 @@ def _execute(
     def finished(environment, outcome: _TaskOutcome):
         read(environment, outcome.done)
         for name, holder in outcome.busy.items():
-            who = _holder_text(holder)
+            who = holder_text(holder)
             warn(
                 f"{name} is being computed by another run{f' ({who})' if who else ''}: it is "
                 "left to that run (once it is done, --resume makes the table)"
@@ -510,7 +498,7 @@ class CellStatus:
     def running(self) -> str | None:
         """Who computes the cell now, in words (``pid 5010 on epyc, since ...``; ``""``
         while the lock file is being written); None when no run does."""
-        return None if self.holder is None else _holder_text(self.holder)
+        return None if self.holder is None else holder_text(self.holder)
 
     @property
     def machine(self) -> dict | None:
