@@ -309,7 +309,7 @@ def test_a_driving_cell_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
 #: p0-m00-e001 has written its checkpoint of iteration 0.
 _KILLED_AFTER_A_CHECKPOINT = """
 import os, signal, sys
-from dartil.checkpoint import Checkpoint, CheckpointInUse
+from dartil.checkpoint import Checkpoint
 save = Checkpoint.save
 def save_then_die(self, state):
     save(self, state)
@@ -337,6 +337,9 @@ def test_a_driving_run_killed_mid_cell_resumes_to_the_same_table(tmp_path):
     assert killed.returncode == -9, killed.stderr
     run = tmp_path / "parts" / spec.run_name
     assert (run / "checkpoints" / "p0-m00-e001" / "checkpoint.json").exists()
+    # The killed run's lock files are left, unlocked: the resumed run takes them over.
+    assert (run / "running" / "p0-m00-e001.lock").exists()
+    assert (run / "checkpoints" / "p0-m00-e001" / "lock").exists()
     assert sorted(p.name for p in (run / "cells").iterdir()) == [
         "p0-m00-e000.csv",
         "p0-m01-e000.csv",
@@ -355,6 +358,9 @@ def test_a_driving_run_killed_mid_cell_resumes_to_the_same_table(tmp_path):
     assert lines[0].startswith(f"{spec.run_name}/p0-m00-e001: iteration 0 done")
     assert lines[0].endswith("(read back)") and not lines[1].endswith("(read back)")
     pd.testing.assert_frame_equal(pd.read_csv(run / "results.csv"), whole)
+    assert (
+        not any((run / "running").iterdir()) and not (run / "checkpoints" / "p0-m00-e001").exists()
+    )
 
 
 def test_a_finished_cells_leftovers_are_removed_on_resume(tmp_path):

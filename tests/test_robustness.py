@@ -129,7 +129,65 @@ def test_a_file_lock_is_exclusive_and_ends_with_its_holder(tmp_path):
     assert not path.exists() and lock_holder(path) is None
 
 
-def test_a_cell_another_run_holds_is_left_to_it_and_resume_finishes_it(tmp_path):
+_FORK_THEN_HOLD = """
+import os, sys, time
+from dartil.files import FileLock
+lock = FileLock(sys.argv[1])
+assert lock.acquire()
+child = os.fork()
+if child == 0:
+    time.sleep(300)
+    os._exit(0)
+print(child, flush=True)
+time.sleep(300)
+"""
+
+
+def test_a_lock_ends_with_its_holder_not_with_a_child_it_forked(tmp_path):
+    path = tmp_path / "cell.lock"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", _FORK_THEN_HOLD, str(path)], stdout=subprocess.PIPE, text=True
+    )
+    child = int(holder.stdout.readline())
+    try:
+        assert lock_holder(path)["pid"] == holder.pid
+        holder.kill()
+        holder.wait()
+        assert lock_holder(path) is None  # the child, still alive, does not hold it
+        with FileLock(path) as lock:
+            assert lock.acquire()
+    finally:
+        os.kill(child, signal.SIGKILL)
+
+
+def test_a_lock_is_taken_past_a_status_probe_and_a_holder_releasing_meanwhile(
+    tmp_path, monkeypatch
+):
+    import fcntl
+    import threading
+
+    import dartil.files
+
+    path = tmp_path / "cell.lock"
+    path.write_text("")
+    probe = os.open(path, os.O_RDONLY)
+    fcntl.flock(probe, fcntl.LOCK_SH)  # what lock_holder does, for microseconds; here 50 ms
+    threading.Timer(0.05, lambda: os.close(probe)).start()
+    with FileLock(path) as lock:
+        assert lock.acquire()  # retried past the probe
+    # A holder that lets go between our open and our lock removes the file we opened:
+    # the lock taken must be on the file now at the path, not on the removed one.
+    inodes = iter([-1])
+    real = dartil.files._inode
+    monkeypatch.setattr(dartil.files, "_inode", lambda p: next(inodes, None) or real(p))
+    with FileLock(path) as lock:
+        assert lock.acquire()
+        assert os.fstat(lock._fd).st_ino == os.stat(path).st_ino
+        assert next(inodes, "used") == "used"  # (the mismatch was seen, then tried again)
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_a_cell_another_run_holds_is_left_to_it_and_resume_finishes_it(tmp_path, jobs):
     from dartil.experiments.runner import cell_lock
 
     spec = tiny_spec()
@@ -139,7 +197,7 @@ def test_a_cell_another_run_holds_is_left_to_it_and_resume_finishes_it(tmp_path)
     with cell_lock(out / "tiny", "p0-m01-e001") as held:
         assert held.acquire()
         frame = run_figure(
-            spec, out, warn=messages.append, on_progress=lambda *p: progress.append(p)
+            spec, out, jobs=jobs, warn=messages.append, on_progress=lambda *p: progress.append(p)
         )
     assert frame is None and not (out / "tiny" / "results.csv").exists()
     assert len(messages) == 1, messages
@@ -150,6 +208,26 @@ def test_a_cell_another_run_holds_is_left_to_it_and_resume_finishes_it(tmp_path)
     done = sorted(path.stem for path in (out / "tiny" / "cells").glob("*.csv"))
     assert done == ["p0-m00-e000", "p0-m00-e001", "p0-m01-e000"]
     pd.testing.assert_frame_equal(run_figure(spec, out, resume=True), reference)
+
+
+def test_of_two_runs_that_left_cells_to_each_other_the_last_makes_the_table(tmp_path):
+    from dartil.experiments.runner import cell_lock
+
+    spec = tiny_spec()
+    reference = run_figure(spec, tmp_path / "reference")
+    finished = (tmp_path / "reference" / "tiny" / "cells" / "p0-m00-e000.csv").read_bytes()
+    out = tmp_path / "out"
+    other = cell_lock(out / "tiny", "p0-m00-e000")
+    assert other.acquire()
+
+    def the_other_run_finishes_its_cell(message):  # (while this run goes on with the rest)
+        (out / "tiny" / "cells" / "p0-m00-e000.csv").write_bytes(finished)
+        other.release()
+
+    frame = run_figure(spec, out, warn=the_other_run_finishes_its_cell)
+    assert not other.held
+    pd.testing.assert_frame_equal(frame, reference)
+    assert (out / "tiny" / "results.csv").exists()
 
 
 def test_a_cell_another_run_finishes_meanwhile_is_not_computed_again(tmp_path):

@@ -13,6 +13,8 @@ was running when the run stopped is lost. Layout of ``DIR``::
                        "sha256": <of the state file>, "data_dir": <the frames' directory>,
                        "frames": {name: [bytes, sha256]}, "dartil": <version>}
     state-000n.pkl    the loop's state after iteration n (a pickle)
+    lock              held (``flock``) by the process running with the checkpoint, naming
+                      it (:meth:`Checkpoint.held`): a second run on ``DIR`` is refused
 
 Each file is written atomically (:mod:`dartil.files`), the state before the record that
 names it, so a run stopped while writing leaves the previous checkpoint whole. Nothing is
@@ -61,7 +63,7 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be trusted; the message says why."""
 
 
-class CheckpointInUse(CheckpointError):
+class CheckpointInUse(RuntimeError):
     """Another run (another process) holds the checkpoint: it is saving into it."""
 
 
@@ -115,7 +117,8 @@ class Checkpoint:
     """A run's checkpoint directory (see the module docs).
 
     Args:
-        directory: where the checkpoint lives (created on the first save).
+        directory: where the checkpoint lives (created when a run takes its lock,
+            :meth:`held`; removed again if the run ends before its first save).
         key: which run it belongs to; a checkpoint with another key is refused.
     """
 
@@ -290,8 +293,12 @@ class Checkpoint:
                 f"{f' ({who})' if who else ''}; let it finish (the same call then returns "
                 "its run), or choose another checkpoint directory"
             )
-        with lock:
-            yield self
+        try:
+            with lock:
+                yield self
+        finally:
+            with contextlib.suppress(OSError):  # (made for the lock: a run stopped before
+                self.directory.rmdir()  # its first save leaves no empty directory)
 
     def clear(self) -> None:
         """Remove the checkpoint's files (and the directory, if it is then empty)."""

@@ -26,6 +26,7 @@ from rich.table import Table
 from rich.text import Text
 
 from dartil.backends import BACKENDS, BackendConfig, CollectionError
+from dartil.checkpoint import CheckpointInUse
 from dartil.experiments.domains import GRIDWORLD_ID
 from dartil.learners import LEARNERS, make_learner
 from dartil.methods import METHODS, Method, make_method
@@ -978,6 +979,7 @@ def _theory(args: argparse.Namespace, console: Console) -> int:
 #: The errors a user's input causes: one line, exit code 2.
 _USER_ERRORS = (
     ValueError,
+    CheckpointInUse,
     TypeError,
     KeyError,
     FileExistsError,

@@ -79,6 +79,23 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
+#: The descriptors of the locks this process holds. A forked child shares their locks,
+#: so it closes its copies at once: a lock then ends with the process that took it, not
+#: with the last child it forked (a DataLoader's workers, a user's subprocess).
+_HELD: set[int] = set()
+
+
+def _close_held_in_child() -> None:
+    for fd in _HELD:
+        with contextlib.suppress(OSError):
+            os.close(fd)
+    _HELD.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_close_held_in_child)
+
+
 class FileLock:
     """An exclusive, non-blocking lock on ``path`` that records who holds it.
 
@@ -94,6 +111,9 @@ class FileLock:
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
         self._fd: int | None = None
+        self._owner = 0  # the pid that holds it
+
+    # (``with lock:`` releases at the block's end; acquire first, and check its answer.)
 
     @property
     def held(self) -> bool:
@@ -106,15 +126,16 @@ class FileLock:
         if fcntl is None:
             return True
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        tries = 5  # lock_holder's shared lock lasts microseconds: a refusal is retried
+        # lock_holder's probe holds a shared lock for microseconds (longer on a loaded
+        # machine or NFS): a refusal is tried again for up to half a second.
+        deadline = time.monotonic() + 0.5
         while True:
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT, default_mode())
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 os.close(fd)
-                tries -= 1
-                if tries == 0:
+                if time.monotonic() > deadline:
                     return False
                 time.sleep(0.01)
                 continue
@@ -123,17 +144,26 @@ class FileLock:
             if _inode(self.path) == os.fstat(fd).st_ino:
                 break
             os.close(fd)
-        holder = {"pid": os.getpid(), "host": socket.gethostname(), "since": time.time()}
-        os.ftruncate(fd, 0)
-        os.write(fd, json.dumps(holder).encode())
-        self._fd = fd
+        try:
+            holder = {"pid": os.getpid(), "host": socket.gethostname(), "since": time.time()}
+            os.ftruncate(fd, 0)
+            os.write(fd, json.dumps(holder).encode())
+        except BaseException:
+            os.close(fd)  # (a full disk: not held, rather than held by nobody's fd)
+            raise
+        self._fd, self._owner = fd, os.getpid()
+        _HELD.add(fd)
         return True
 
     def release(self) -> None:
         """Let go (the file is removed first, while still held); a no-op if not held."""
         if self._fd is None:
             return
+        if os.getpid() != self._owner:  # a forked child: the lock is its parent's
+            self._fd = None
+            return
         self.path.unlink(missing_ok=True)
+        _HELD.discard(self._fd)
         os.close(self._fd)
         self._fd = None
 
@@ -151,7 +181,7 @@ def lock_holder(path: str | os.PathLike) -> dict[str, Any] | None:
         return None
     try:
         fd = os.open(path, os.O_RDONLY)
-    except (FileNotFoundError, NotADirectoryError):
+    except OSError:  # none there, or one this process may not read: nothing known
         return None
     try:
         try:

@@ -120,11 +120,9 @@ def _run_environment(
             outcome.busy[name] = lock_holder(lock.path) or {}
             continue
         with lock:
-            path = cell_dir / f"{name}.csv"
-            try:  # finished by another run since this one planned its tasks?
-                read_cell(path, digest, _rows_of(spec, panel_index))
-            except CellError:
-                cell = (panel_index, method_index, environment)
+            cell = (panel_index, method_index, environment)
+            # (finished by another run since this one planned its tasks: read, not redone)
+            if _finished(spec, cell_dir, cell, digest) is None:
                 _run_cell(spec, cell, settings, cell_dir, backend, tracking)
         outcome.done.append((panel_index, method_index))
     return outcome
@@ -257,6 +255,14 @@ def _sound(spec: FigureSpec, cell_dir: Path, cell: tuple[int, int, int], digest:
         return None
 
 
+def _finished(spec: FigureSpec, cell_dir: Path, cell: tuple[int, int, int], digest: str):
+    """A cell's rows if its file is there and sound, else None (nothing removed)."""
+    try:
+        return read_cell(cell_dir / f"{cell_name(*cell)}.csv", digest, _rows_of(spec, cell[0]))
+    except CellError:
+        return None
+
+
 def _tasks(spec: FigureSpec, cell_dir: Path, all_cells, digest: str, warn):
     """(the unfinished cells as tasks, {cell: rows} of the sound finished ones).
 
@@ -352,10 +358,7 @@ def _execute(
         read(environment, outcome.done)
         for name, holder in outcome.busy.items():
             who = holder_text(holder)
-            warn(
-                f"{name} is being computed by another run{f' ({who})' if who else ''}: it is "
-                "left to that run (once it is done, --resume makes the table)"
-            )
+            warn(f"{name} is being computed by another run{f' ({who})' if who else ''}: left to it")
         progress.total -= len(outcome.busy)
         progress.advance(len(outcome.done))
 
@@ -456,7 +459,13 @@ def run_figure(
             kept[p, m, environment] = read_cell(path, digest, _rows_of(spec, p))
 
     _execute(spec, todo, cell_dir, backend, jobs, progress, tracking, read, warn)
-    if len(kept) < len(all_cells):  # (only with `cells`: the others are still to come)
+    # Cells left to other runs (or to come, with `cells`) that are finished by now: of
+    # two runs that skipped each other's cells, the one that ends last makes the table.
+    for cell in set(all_cells) - set(kept):
+        rows = _finished(spec, cell_dir, cell, digest)
+        if rows is not None:
+            kept[cell] = rows
+    if len(kept) < len(all_cells):
         return None
     frame = pd.concat([kept[cell] for cell in sorted(all_cells)], ignore_index=True)
     atomic_write_text(directory / "results.csv", frame.to_csv(index=False))
@@ -492,7 +501,7 @@ class CellStatus:
     iterations: int
     modified: float | None
     rows: Any = field(default=None, repr=False, compare=False)
-    holder: dict | None = None
+    holder: dict | None = field(default=None, compare=False)
 
     @property
     def running(self) -> str | None:
