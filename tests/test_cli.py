@@ -39,6 +39,17 @@ def test_train_checkpoint_goes_on_and_refuses_another_run(tmp_path):
     other = _dartil(*base, "--seed", "3")
     assert other.returncode == 2
     assert "holds the checkpoint of another run" in other.stdout + other.stderr
+    # While another process runs with it: refused, naming it, before any tracker opens.
+    import os
+
+    from dartil.files import FileLock
+
+    with FileLock(tmp_path / "ck" / "lock") as running:
+        assert running.acquire()
+        busy = _dartil(*base, "--tensorboard", str(tmp_path / "tb"))
+    assert busy.returncode == 2
+    assert f"is in use by another run (pid {os.getpid()} on" in busy.stderr
+    assert not (tmp_path / "tb").exists()
 
 
 def test_compare_prints_a_table_and_writes_csv(tmp_path):

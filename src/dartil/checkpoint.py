@@ -130,6 +130,8 @@ class Checkpoint:
     #: The frame files of an unsound checkpoint that the run started over from: removed
     #: at the first new save (what the new run does not use, inside its data_dir).
     _stale: list = field(default_factory=list, repr=False)
+    #: The lock while a :meth:`held` block of this object runs (None otherwise).
+    _lock: Any = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         self.directory = Path(self.directory)
@@ -284,7 +286,12 @@ class Checkpoint:
     @contextlib.contextmanager
     def held(self):
         """Hold the checkpoint for one run (``lock`` in its directory); a
-        :class:`CheckpointInUse` naming the holder if another process holds it."""
+        :class:`CheckpointInUse` naming the holder if another process holds it. Inside
+        a ``held()`` block of the same object (the CLI's, around its trackers, and then
+        :func:`dartil.train`'s), a nested one holds nothing more."""
+        if self._lock is not None:
+            yield self
+            return
         lock = FileLock(self.directory / _LOCK)
         if not lock.acquire():
             who = holder_text(lock_holder(lock.path) or {})
@@ -293,10 +300,12 @@ class Checkpoint:
                 f"{f' ({who})' if who else ''}; let it finish (the same call then returns "
                 "its run), or choose another checkpoint directory"
             )
+        self._lock = lock
         try:
             with lock:
                 yield self
         finally:
+            self._lock = None
             with contextlib.suppress(OSError):  # (made for the lock: a run stopped before
                 self.directory.rmdir()  # its first save leaves no empty directory)
 

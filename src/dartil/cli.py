@@ -811,7 +811,9 @@ def _train(args: argparse.Namespace, console: Console) -> int:
                 **{k: getattr(args, k) for k in what},
             ),
         )
-    with _tracking(args).session(name, config) as callbacks:
+    # (the checkpoint is taken before the trackers open: a refused run leaves no log)
+    held = checkpoint.held() if checkpoint is not None else contextlib.nullcontext()
+    with held, _tracking(args).session(name, config) as callbacks:
         run = train(
             task.make_env,
             task.supervisor,
