@@ -353,6 +353,7 @@ def _execute(
     """
     threads = max(1, (os.cpu_count() or 1) // jobs)
     read = read or (lambda environment, cells: None)
+    warn = warn or (lambda message: warnings.warn(message, RuntimeWarning, stacklevel=2))
 
     def finished(environment, outcome: _TaskOutcome):
         read(environment, outcome.done)
