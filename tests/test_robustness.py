@@ -280,6 +280,28 @@ def test_reproduce_and_status_name_the_run_that_holds_a_cell(tmp_path):
     assert (out / "tiny" / "results.csv").exists()
 
 
+@pytest.mark.slow
+def test_two_reproduce_runs_at_once_on_one_directory_make_the_one_table(tmp_path):
+    spec = tiny_spec(environments=6)
+    spec_file = tmp_path / "tiny.json"
+    spec_file.write_text(json.dumps(spec.to_dict()))
+    reference = run_figure(spec, tmp_path / "reference")
+    out = tmp_path / "out"
+    command = [DARTIL, "reproduce", str(spec_file), "--out", str(out), "--resume"]
+    plain = {k: v for k, v in os.environ.items() if k not in ("FORCE_COLOR", "TTY_COMPATIBLE")}
+    runs = [
+        subprocess.Popen(
+            command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=plain
+        )
+        for _ in range(2)
+    ]
+    results = [run.communicate(timeout=600) for run in runs]
+    for run, (stdout, stderr) in zip(runs, results, strict=True):
+        assert run.returncode == 0, stdout + stderr
+    pd.testing.assert_frame_equal(pd.read_csv(out / "tiny" / "results.csv"), reference)
+    assert not any((out / "tiny" / "running").iterdir())  # every lock let go
+
+
 # -- signals ---------------------------------------------------------------------------------
 def _descendants(pid: int) -> set[int]:
     """Every live process below ``pid`` (from /proc)."""

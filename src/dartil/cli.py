@@ -28,6 +28,7 @@ from rich.text import Text
 from dartil.backends import BACKENDS, BackendConfig, CollectionError
 from dartil.checkpoint import CheckpointInUse
 from dartil.experiments.domains import GRIDWORLD_ID
+from dartil.files import atomic_writer
 from dartil.learners import LEARNERS, make_learner
 from dartil.methods import METHODS, Method, make_method
 from dartil.rollout import RolloutError
@@ -919,16 +920,15 @@ def _render(args: argparse.Namespace, console: Console) -> int:
     batch = collect([env], setting.supervisor, request)
     images = [Image.fromarray(frame) for frame in env.frames]
     fps = env.metadata.get("render_fps", 10)
-    partial_path = out.with_name(f".{out.name}.tmp")
-    images[0].save(
-        partial_path,
-        format="GIF",
-        save_all=True,
-        append_images=images[1:],
-        duration=int(1000 / fps),
-        loop=0,
-    )
-    partial_path.replace(out)
+    with atomic_writer(out) as file:
+        images[0].save(
+            file,
+            format="GIF",
+            save_all=True,
+            append_images=images[1:],
+            duration=int(1000 / fps),
+            loop=0,
+        )
     distance = f", {env.info['distance']:.1f} m" if "distance" in env.info else ""
     steps, total = int(batch.lengths[0]), float(batch.returns[0])
     console.print(f"{steps} steps, return {total:g}{distance}: wrote {out}")

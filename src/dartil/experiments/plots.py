@@ -8,13 +8,13 @@ supervisor's level as a dashed line.
 
 from __future__ import annotations
 
-import os
 import textwrap
 from pathlib import Path
 
 import numpy as np
 
 from dartil.experiments.specs import FigureSpec
+from dartil.files import atomic_writer
 
 __all__ = ["curves", "final_summary", "plot_figure", "save_figure", "supervisor_level"]
 
@@ -137,9 +137,9 @@ def save_figure(figure, path: str | Path) -> list[Path]:
     written = []
     for suffix in (".png", ".svg"):
         target = stem.with_suffix(suffix)
-        partial = target.with_name(f".{target.name}.tmp")
-        figure.savefig(partial, dpi=120, format=suffix[1:])
-        os.replace(partial, target)  # never a half-written plot
+        # Never a half-written plot, nor two runs' temporary files crossed (each its own).
+        with atomic_writer(target) as file:
+            figure.savefig(file, dpi=120, format=suffix[1:])
         written.append(target)
     plt.close(figure)
     return written
