@@ -12,9 +12,8 @@ import pytest
 
 pytest.importorskip("torch")
 
-# Three fits of the paper's CNN at 300 x 300, one minibatch each (its 110 MB activations
-# are what glibc would mmap afresh at every step): the weights' hash, and the page faults
-# of the third fit.
+# Three fits of the paper's CNN at 300 x 300 (its 110 MB activations are what glibc would
+# mmap afresh at every step): the weights' hash, and the page faults of the third fit.
 _SCRIPT = """
 import hashlib, json, resource
 import numpy as np, torch
@@ -22,8 +21,8 @@ from dartil.allocator import keep_freed_memory
 from dartil.learners import CNNClassifier
 torch.set_num_threads(1)
 rng = np.random.default_rng(0)
-frames = rng.integers(0, 256, (64, 300, 300), dtype=np.uint8)
-labels = rng.integers(0, 5, 64)
+frames = rng.integers(0, 256, (128, 300, 300), dtype=np.uint8)
+labels = rng.integers(0, 5, 128)
 model = CNNClassifier(epochs=1, random_state=3, device="cpu")
 model.fit(frames, labels)
 model.fit(frames, labels)
@@ -54,9 +53,8 @@ def test_kept_memory_gives_the_same_fit_with_a_fraction_of_the_page_faults():
     default, kept = _fit("0"), _fit("1")
     assert (default["kept"], kept["kept"]) == (False, True)
     assert kept["sha"] == default["sha"]  # bit-identical weights and predictions
-    # Under glibc's default every fit faults its fresh tensors in again (one step of 64
-    # frames: 315,000 pages, 1.2 GB, measured on an EPYC); kept, the third fit reuses the
-    # first two's memory (1 page fault there).
+    # Under glibc's default every step faults its ~300 MB of fresh tensors in again
+    # (about 75,000 pages a step, two steps); kept, the third fit reuses the first two's.
     if default["faults"] < 50_000:  # huge pages for every mapping (THP "always"): few
         pytest.skip(f"only {default['faults']} page faults under glibc's default here")
     assert kept["faults"] < default["faults"] / 10

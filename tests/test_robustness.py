@@ -135,10 +135,11 @@ from dartil.files import FileLock
 lock = FileLock(sys.argv[1])
 assert lock.acquire()
 child = os.fork()
-if child == 0:
+if child == 0:  # (its at-fork handlers have run once fork returns here)
+    os.write(1, f"child {os.getpid()}\\n".encode())  # (one write each: lines never mix)
     time.sleep(300)
     os._exit(0)
-print(child, flush=True)
+os.write(1, f"parent {child}\\n".encode())
 time.sleep(300)
 """
 
@@ -148,7 +149,9 @@ def test_a_lock_ends_with_its_holder_not_with_a_child_it_forked(tmp_path):
     holder = subprocess.Popen(
         [sys.executable, "-c", _FORK_THEN_HOLD, str(path)], stdout=subprocess.PIPE, text=True
     )
-    child = int(holder.stdout.readline())
+    said = dict(holder.stdout.readline().split() for _ in range(2))  # both are running
+    child = int(said["child"])
+    assert int(said["parent"]) == child
     try:
         assert lock_holder(path)["pid"] == holder.pid
         holder.kill()
