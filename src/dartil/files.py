@@ -105,7 +105,8 @@ class FileLock:
     leaves at most an unlocked file, which the next :meth:`acquire` takes over. Locks
     work between the processes of one machine, and across machines on a shared file
     system whose ``flock`` does (NFS v4 does). Where there is no ``fcntl`` (Windows),
-    :meth:`acquire` always succeeds and nothing is locked.
+    :meth:`acquire` always succeeds and nothing is locked. ``with lock:`` releases at
+    the block's end; it does not acquire (call :meth:`acquire` and check its answer).
     """
 
     def __init__(self, path: str | os.PathLike) -> None:
@@ -113,14 +114,13 @@ class FileLock:
         self._fd: int | None = None
         self._owner = 0  # the pid that holds it
 
-    # (``with lock:`` releases at the block's end; acquire first, and check its answer.)
-
     @property
     def held(self) -> bool:
         return self._fd is not None
 
     def acquire(self) -> bool:
-        """Take the lock; False, at once, if another process (or lock) holds it."""
+        """Take the lock; False if another process (or lock) holds it (a refusal is
+        retried for half a second, never waited out longer)."""
         if self._fd is not None:
             raise RuntimeError(f"{self.path} is already held by this lock")
         if fcntl is None:
