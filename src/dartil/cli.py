@@ -330,7 +330,9 @@ def _add_reproduce(commands) -> None:
 
 def _add_status(commands) -> None:
     status = commands.add_parser(
-        "status", help="where each cell of a figure run stands (done, checkpointed, ...)"
+        "status",
+        help="where each cell of a figure run stands (done, checkpointed, ...) and which "
+        "run computes it now (its pid and host)",
     )
     status.add_argument("run", help="the run's directory, e.g. runs/fig4 (OUT/<figure>)")
     status.add_argument(
