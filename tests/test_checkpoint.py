@@ -289,9 +289,17 @@ def test_a_driving_cell_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
     states = {s.cell: (s.state, s.iteration) for s in run_status(run)}
     assert states == {"p0-m00-e000": ("checkpointed", 1), "p0-m01-e000": ("not started", None)}
     shown = subprocess.run(
-        [DARTIL, "status", str(run)], capture_output=True, text=True, env=PLAIN_OUTPUT
+        [DARTIL, "status", str(run)],
+        capture_output=True,
+        text=True,
+        env={**PLAIN_OUTPUT, "COLUMNS": "200"},  # (no row wrapped)
     )
-    assert "checkpointed: 2/3 done" in shown.stdout  # iterations 0 and 1 of 0, 1, 2
+    # iterations 0 and 1 of 0, 1, 2, with the figure's metric after each, as in the table
+    (cell,) = [s for s in run_status(run) if s.cell == "p0-m00-e000"]
+    measured = whole[(whole["method"] == cell.method) & (whole["environment"] == 0)]
+    assert cell.progress == pytest.approx(tuple(measured[spec.metric].iloc[:2]), rel=1e-12)
+    values = ", ".join(f"{value:.4g}" for value in cell.progress)
+    assert f"checkpointed: 2/3 done ({values})" in shown.stdout
     assert "2 cells: 1 done" not in shown.stdout
     assert "2 cells: 1 checkpointed, 1 not started" in shown.stdout
     resumed = run_figure(spec, out, resume=True)

@@ -11,7 +11,9 @@ was running when the run stopped is lost. Layout of ``DIR``::
 
     checkpoint.json   {"format": 1, "key": ..., "iteration": n, "state": "state-000n.pkl",
                        "sha256": <of the state file>, "data_dir": <the frames' directory>,
-                       "frames": {name: [bytes, sha256]}, "dartil": <version>}
+                       "frames": {name: [bytes, sha256]}, "dartil": <version>,
+                       "progress": [{"reward", "normalized_reward", "surrogate_loss_rate"}
+                       of each finished iteration: shown by `dartil status`, not read back]}
     state-000n.pkl    the loop's state after iteration n (a pickle)
     lock              held (``flock``) by the process running with the checkpoint, naming
                       it (:meth:`Checkpoint.held`): a second run on ``DIR`` is refused
@@ -41,6 +43,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import math
 import pickle
 import re
 import warnings
@@ -57,6 +60,8 @@ _FORMAT = 1
 _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
 _RECORD = "checkpoint.json"
 _LOCK = "lock"  # held by the run that uses the checkpoint (dartil.files.FileLock)
+#: The measures of each finished iteration the record carries ("progress").
+_PROGRESS = ("reward", "normalized_reward", "surrogate_loss_rate")
 
 
 class CheckpointError(ValueError):
@@ -162,6 +167,11 @@ class Checkpoint:
                 for p in state.dataset.frame_files()
             },
             "dartil": _version(),
+            # What each finished iteration measured, for `dartil status` (not read back).
+            "progress": [
+                {name: float(getattr(r, name, math.nan)) for name in _PROGRESS}
+                for r in state.history
+            ],
         }
         atomic_write_text(self.record_path, json.dumps(record, indent=1))
         self._remove_other_states(keep=name)

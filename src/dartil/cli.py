@@ -367,6 +367,8 @@ def _status(args: argparse.Namespace, console: Console) -> int:
         state = cell.state
         if state == "checkpointed":
             state = f"checkpointed: {cell.iteration + 1}/{cell.iterations} done"
+            if cell.progress:
+                state += " (" + ", ".join(f"{value:.4g}" for value in cell.progress) + ")"
         if cell.holder is not None:
             state += ", running"
         when = (

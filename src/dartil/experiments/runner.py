@@ -491,6 +491,8 @@ class CellStatus:
         rows: a done cell's rows, as its file holds them (None for any other state).
         holder: while a run computes the cell, what its lock says (pid, host, ``since``:
             :func:`dartil.files.lock_holder`); None when no run holds it.
+        progress: for a checkpointed cell, the figure's metric after each finished
+            iteration, as its checkpoint record says (None where it says nothing).
     """
 
     cell: str
@@ -503,6 +505,7 @@ class CellStatus:
     modified: float | None
     rows: Any = field(default=None, repr=False, compare=False)
     holder: dict | None = field(default=None, compare=False)
+    progress: tuple[float, ...] | None = None
 
     @property
     def running(self) -> str | None:
@@ -552,7 +555,9 @@ def run_status(directory: str | os.PathLike) -> list[CellStatus]:
         for p, panel in enumerate(spec.panels):
             for m, line in enumerate(panel.methods):
                 name = cell_name(p, m, e)
-                state, iteration, modified, rows = _cell_state(spec, directory, name, p, digest)
+                state, iteration, modified, rows, progress = _cell_state(
+                    spec, directory, name, p, digest
+                )
                 statuses.append(
                     CellStatus(
                         name,
@@ -565,6 +570,7 @@ def run_status(directory: str | os.PathLike) -> list[CellStatus]:
                         modified,
                         rows,
                         lock_holder(cell_lock(directory, name).path),
+                        progress,
                     )
                 )
     return statuses
@@ -575,16 +581,32 @@ def _cell_state(spec, directory: Path, name: str, panel: int, digest: str):
     if path.exists():
         try:
             rows = read_cell(path, digest, _rows_of(spec, panel))
-            return "done", None, path.stat().st_mtime, rows
+            return "done", None, path.stat().st_mtime, rows, None
         except CellError:
-            return "unsound", None, path.stat().st_mtime, None
-    record = Checkpoint(directory / "checkpoints" / name).record_path
+            return "unsound", None, path.stat().st_mtime, None, None
+    record_path = Checkpoint(directory / "checkpoints" / name).record_path
     try:
-        iteration = int(json.loads(record.read_text())["iteration"])
-        return "checkpointed", iteration, record.stat().st_mtime, None
+        record = json.loads(record_path.read_text())
+        iteration = int(record["iteration"])
     except (OSError, ValueError, KeyError, TypeError):
         pass
+    else:
+        return (
+            "checkpointed",
+            iteration,
+            record_path.stat().st_mtime,
+            None,
+            _progress(record, spec.metric),
+        )
     frames = directory / "frames" / name
     if frames.is_dir():
-        return "started", None, frames.stat().st_mtime, None
-    return "not started", None, None, None
+        return "started", None, frames.stat().st_mtime, None, None
+    return "not started", None, None, None, None
+
+
+def _progress(record: dict, metric: str) -> tuple[float, ...] | None:
+    """``metric`` after each iteration a checkpoint record lists (None: none it knows)."""
+    try:
+        return tuple(float(entry[metric]) for entry in record["progress"]) or None
+    except (KeyError, TypeError, ValueError):
+        return None  # (a record from before dartil wrote "progress")
