@@ -123,17 +123,17 @@ def _run_environment(
             cell = (panel_index, method_index, environment)
             # (finished by another run since this one planned its tasks: read, not redone)
             if _finished(spec, cell_dir, cell, digest) is None:
-                _run_cell(spec, cell, settings, cell_dir, backend, tracking)
+                _run_cell(spec, cell, settings, cell_dir, digest, backend, tracking)
         outcome.done.append((panel_index, method_index))
     return outcome
 
 
-def _run_cell(spec, cell, settings, cell_dir: Path, backend, tracking) -> None:
+def _run_cell(spec, cell, settings, cell_dir: Path, digest: str, backend, tracking) -> None:
     """Compute one cell and write its file (``settings``: the environment's, by options)."""
     import pandas as pd
 
     panel_index, method_index, environment = cell
-    domain, digest = DOMAINS[spec.domain], spec_digest(spec)
+    domain = DOMAINS[spec.domain]
     panel = spec.panels[panel_index]
     line = panel.methods[method_index]
     env_options, supervisor_options = spec.options_of(panel)
@@ -327,8 +327,10 @@ class _Progress:
         self.done, self.total, self.on_progress = done, total, on_progress
         self.advance(0)
 
-    def advance(self, count: int) -> None:
+    def advance(self, count: int, left: int = 0) -> None:
+        """``count`` more cells done; ``left`` of the total left to other runs."""
         self.done += count
+        self.total -= left
         if self.on_progress:
             self.on_progress(self.done, self.total)
 
@@ -360,8 +362,7 @@ def _execute(
         for name, holder in outcome.busy.items():
             who = holder_text(holder)
             warn(f"{name} is being computed by another run{f' ({who})' if who else ''}: left to it")
-        progress.total -= len(outcome.busy)
-        progress.advance(len(outcome.done))
+        progress.advance(len(outcome.done), left=len(outcome.busy))
 
     if jobs == 1:
         for environment, cells in todo.values():
