@@ -27,6 +27,13 @@ def grid_supervisor(make_grid):
     return dartil.TabularSupervisor.from_env(make_grid())
 
 
+@pytest.fixture
+def plain_output():
+    """The environment for a CLI whose output a test reads: this one, less what forces
+    colour or terminal control codes onto a pipe (a copy: a test may add to it)."""
+    return {k: v for k, v in os.environ.items() if k not in ("FORCE_COLOR", "TTY_COMPATIBLE")}
+
+
 def pytest_collection_modifyitems(config, items):
     """Under pytest-xdist (``make test``: ``-n 2 --dist loadgroup``) the tests that start
     Ray run in one worker, one after another: two Rays at once on one machine contend for

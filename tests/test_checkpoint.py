@@ -29,8 +29,6 @@ from dartil.supervisors import TabularSupervisor
 from dartil.train import train
 
 DARTIL = str(Path(sys.executable).with_name("dartil"))
-#: The environment of a CLI whose output a test reads: no colour forced on a pipe.
-PLAIN_OUTPUT = {k: v for k, v in os.environ.items() if k not in ("FORCE_COLOR", "TTY_COMPATIBLE")}
 MAKE = partial(gym.make, "dartil/GridWorld-v0", layout_seed=3)
 SUPERVISOR = TabularSupervisor.from_env(MAKE())
 ITERATIONS = 5
@@ -267,7 +265,7 @@ def _tiny_driving_spec():
     )
 
 
-def test_a_driving_cell_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
+def test_a_driving_cell_goes_on_from_its_checkpoint(tmp_path, monkeypatch, plain_output):
     spec = _tiny_driving_spec()
     whole = run_figure(spec, tmp_path / "whole")
     saves = []
@@ -292,7 +290,7 @@ def test_a_driving_cell_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
         [DARTIL, "status", str(run)],
         capture_output=True,
         text=True,
-        env={**PLAIN_OUTPUT, "COLUMNS": "200"},  # (no row wrapped)
+        env={**plain_output, "COLUMNS": "200"},  # (no row wrapped)
     )
     # iterations 0 and 1 of 0, 1, 2, with the figure's metric after each, as in the table
     (cell,) = [s for s in run_status(run) if s.cell == "p0-m00-e000"]
@@ -330,7 +328,7 @@ sys.exit(main(sys.argv[1:]))
 
 
 @pytest.mark.slow
-def test_a_driving_run_killed_mid_cell_resumes_to_the_same_table(tmp_path):
+def test_a_driving_run_killed_mid_cell_resumes_to_the_same_table(tmp_path, plain_output):
     """SIGKILL of the real CLI inside a cell, after a checkpoint; --resume finishes it."""
     spec = dataclasses.replace(_tiny_driving_spec(), environments=2)
     whole = run_figure(spec, tmp_path / "whole")
@@ -357,7 +355,7 @@ def test_a_driving_run_killed_mid_cell_resumes_to_the_same_table(tmp_path):
         capture_output=True,
         text=True,
         timeout=600,
-        env=PLAIN_OUTPUT,
+        env=plain_output,
     )
     assert result.returncode == 0, result.stdout + result.stderr
     assert "unsound" not in result.stderr

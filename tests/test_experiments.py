@@ -100,7 +100,7 @@ def test_resume_refuses_a_different_spec(tmp_path):
         run_figure(tiny_spec(3), tmp_path, resume=True)
 
 
-def test_sigkill_then_resume_gives_the_uninterrupted_table(tmp_path):
+def test_sigkill_then_resume_gives_the_uninterrupted_table(tmp_path, plain_output):
     spec = tiny_spec(environments=8)
     spec_file = tmp_path / "tiny.json"
     spec_file.write_text(json.dumps(spec.to_dict()))
@@ -122,13 +122,12 @@ def test_sigkill_then_resume_gives_the_uninterrupted_table(tmp_path):
     assert 3 <= finished < 8 * 4, "the kill should land mid-run"
     assert not (out / "tiny" / "results.csv").exists()
 
-    plain = {k: v for k, v in os.environ.items() if k not in ("FORCE_COLOR", "TTY_COMPATIBLE")}
     result = subprocess.run(
         [DARTIL, "reproduce", str(spec_file), "--out", str(out), "--resume"],
         capture_output=True,
         text=True,
         timeout=300,
-        env=plain,  # (the progress lines are for a log, not a terminal)
+        env=plain_output,  # (the progress lines are for a log, not a terminal)
     )
     assert result.returncode == 0, result.stdout + result.stderr
     pd.testing.assert_frame_equal(pd.read_csv(out / "tiny" / "results.csv"), reference)
@@ -231,7 +230,7 @@ def test_lines_are_found_by_method_and_parameters():
     assert fig4.panels[0].line("dagger", batch_size=10).label == "DAgger-10"
 
 
-def test_status_shows_the_results_of_the_finished_cells_so_far(tmp_path):
+def test_status_shows_the_results_of_the_finished_cells_so_far(tmp_path, plain_output):
     from dartil.experiments.runner import finished_results
     from dartil.machine import describe, summary
 
@@ -245,12 +244,11 @@ def test_status_shows_the_results_of_the_finished_cells_so_far(tmp_path):
     assert sorted(counted[("M = 2", "DAgger")]) == [0, 1]
     assert sorted(counted[("M = 2", "Supervised")]) == [0, 2]
     assert sorted(counted[("tree", "Supervised")]) == [0, 1, 2]
-    plain = {k: v for k, v in os.environ.items() if k not in ("FORCE_COLOR", "TTY_COMPATIBLE")}
     shown = subprocess.run(
         [DARTIL, "status", str(run), "--results", "--plot", str(tmp_path / "so-far.png")],
         capture_output=True,
         text=True,
-        env={**plain, "COLUMNS": "200"},
+        env={**plain_output, "COLUMNS": "200"},
         check=True,
     ).stdout
     assert "M = 2:" in shown and "tree:" in shown

@@ -251,20 +251,19 @@ def test_a_cell_another_run_finishes_meanwhile_is_not_computed_again(tmp_path):
     pd.testing.assert_frame_equal(resumed, reference)
 
 
-def test_reproduce_and_status_name_the_run_that_holds_a_cell(tmp_path):
+def test_reproduce_and_status_name_the_run_that_holds_a_cell(tmp_path, plain_output):
     from dartil.experiments.runner import cell_lock
 
     spec_file = tmp_path / "tiny.json"
     spec_file.write_text(json.dumps(tiny_spec().to_dict()))
     out = tmp_path / "out"
-    plain = {k: v for k, v in os.environ.items() if k not in ("FORCE_COLOR", "TTY_COMPATIBLE")}
-    plain["COLUMNS"] = "200"
+    plain_output["COLUMNS"] = "200"
     reproduce = [DARTIL, "reproduce", str(spec_file), "--out", str(out)]
     with cell_lock(out / "tiny", "p0-m00-e001") as held:
         assert held.acquire()
-        first = subprocess.run(reproduce, capture_output=True, text=True, env=plain)
+        first = subprocess.run(reproduce, capture_output=True, text=True, env=plain_output)
         status = subprocess.run(
-            [DARTIL, "status", str(out / "tiny")], capture_output=True, text=True, env=plain
+            [DARTIL, "status", str(out / "tiny")], capture_output=True, text=True, env=plain_output
         )
     assert first.returncode == 0, first.stdout + first.stderr
     said = " ".join(first.stdout.split())  # (rich wraps long lines)
@@ -275,26 +274,27 @@ def test_reproduce_and_status_name_the_run_that_holds_a_cell(tmp_path):
     row = next(line for line in status.stdout.splitlines() if "p0-m00-e001" in line and "│" in line)
     assert "not started, running" in row
     after = subprocess.run(
-        [DARTIL, "status", str(out / "tiny")], capture_output=True, text=True, env=plain
+        [DARTIL, "status", str(out / "tiny")], capture_output=True, text=True, env=plain_output
     )
     assert "running now" not in after.stdout
-    finished = subprocess.run([*reproduce, "--resume"], capture_output=True, text=True, env=plain)
+    finished = subprocess.run(
+        [*reproduce, "--resume"], capture_output=True, text=True, env=plain_output
+    )
     assert finished.returncode == 0, finished.stdout + finished.stderr
     assert (out / "tiny" / "results.csv").exists()
 
 
 @pytest.mark.slow
-def test_two_reproduce_runs_at_once_on_one_directory_make_the_one_table(tmp_path):
+def test_two_reproduce_runs_at_once_on_one_directory_make_the_one_table(tmp_path, plain_output):
     spec = tiny_spec(environments=6)
     spec_file = tmp_path / "tiny.json"
     spec_file.write_text(json.dumps(spec.to_dict()))
     reference = run_figure(spec, tmp_path / "reference")
     out = tmp_path / "out"
     command = [DARTIL, "reproduce", str(spec_file), "--out", str(out), "--resume"]
-    plain = {k: v for k, v in os.environ.items() if k not in ("FORCE_COLOR", "TTY_COMPATIBLE")}
     runs = [
         subprocess.Popen(
-            command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=plain
+            command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=plain_output
         )
         for _ in range(2)
     ]
