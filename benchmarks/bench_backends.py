@@ -4,30 +4,84 @@
 
 Collects ``--episodes`` (M = 20) planner-supervised rollouts with 300 x 300 images
 recorded (the data a DART iteration aggregates, eps = 0.5) with each backend at 1 and
-2 workers. All backends are started and warmed up first, then timed in turns (every
+2 workers, the 2-worker ones also with one equal share of the episodes per worker
+(``Pace.per_worker = 1``) against the default, chunks a free worker takes in turn. All
+backends are started and warmed up first, then timed in turns (every
 repeat runs each once), so that a change in the shared machine's speed hits them alike.
 Prints the median wall time, the speedup against serial, and the overhead: the share of
 the wall time not explained by the serial work divided among the workers,
 ``1 - (serial / workers) / wall`` (transfers, task start-up and load imbalance together).
+
+And the machine's own ceiling for 2 workers: the two equal shares (or 8 chunks, taken in
+turns) collected in two plain processes that send nothing back, timed inside them (the
+busier one). On a shared
+virtual machine two busy processes can run well below twice one's speed (its cores'
+caches and memory, and its neighbours, are shared), so that a backend is best judged
+against this ceiling, measured in the same turns, as much as against 2x.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
+from concurrent.futures import ProcessPoolExecutor
 from functools import partial
 
 import gymnasium as gym
 
 from dartil.backends import make_backend
+from dartil.backends.base import Worker
 from dartil.envs.driving import PlannerSupervisor
+from dartil.interrupts import forkserver
 from dartil.machine import summary
 from dartil.methods import Behaviour
 from dartil.noise import EpsilonGreedy
 from dartil.rollout import Purpose, RolloutRequest, episode_seeds
 
-CONFIGURATIONS = (("serial", 1), ("processes", 1), ("processes", 2), ("ray", 1), ("ray", 2))
+#: (backend, workers, chunks per worker at most: dartil.backends.Pace; 1 is one equal share
+#: each, as before the pace)
+CONFIGURATIONS = (
+    ("serial", 1, 1),
+    ("processes", 1, 1),
+    ("processes", 2, 1),
+    ("processes", 2, 4),
+    ("ray", 1, 1),
+    ("ray", 2, 1),
+    ("ray", 2, 4),
+)
+
+BEHAVIOUR = Behaviour(beta=1.0, noise=EpsilonGreedy(0.5))  # DART's noisy supervisor
+_WORKER: Worker | None = None  # in each process of the ceiling's pool
+
+
+def _request(iteration: int, episodes: int) -> RolloutRequest:
+    seeds = episode_seeds(0, iteration, Purpose.TRAIN, episodes)
+    return RolloutRequest(seeds, BEHAVIOUR, 100, 5, record=True)
+
+
+def _start_worker() -> None:
+    global _WORKER
+    _WORKER = Worker(partial(gym.make, "dartil/Driving-v0"), PlannerSupervisor())
+
+
+def _share_seconds(task: tuple[int, int, int, int]) -> tuple[int, float]:
+    """Collect chunk ``k`` of ``parts`` of the request: (this pid, the seconds it took)."""
+    iteration, episodes, k, parts = task
+    share = _request(iteration, episodes).split(parts)[k]
+    start = time.perf_counter()
+    _WORKER.collect(share)
+    return os.getpid(), time.perf_counter() - start
+
+
+def _ceiling(pool: ProcessPoolExecutor, iteration: int, episodes: int, parts: int) -> float:
+    """The busier process's seconds, ``parts`` chunks taken in turns by the two."""
+    busy: dict[int, float] = {}
+    tasks = [(iteration, episodes, k, parts) for k in range(parts)]
+    for pid, seconds in pool.map(_share_seconds, tasks):
+        busy[pid] = busy.get(pid, 0.0) + seconds
+    return max(busy.values())
 
 
 def main() -> None:
@@ -39,43 +93,56 @@ def main() -> None:
 
     import ray
 
-    # Room for the 1- and the 2-actor backend at once; only one of them runs at a time.
-    ray.init(num_cpus=3, include_dashboard=False, log_to_driver=False)
+    # Room for the 1- and both 2-actor backends at once; only one of them runs at a time.
+    ray.init(num_cpus=5, include_dashboard=False, log_to_driver=False)
     make_env = partial(gym.make, "dartil/Driving-v0")
-    behaviour = Behaviour(beta=1.0, noise=EpsilonGreedy(0.5))  # DART's noisy supervisor
     backends = {}
-    for name, workers in CONFIGURATIONS:
+    for name, workers, per_worker in CONFIGURATIONS:
         backend = make_backend(name, workers)
+        backend.pace.per_worker = per_worker
         backend.start(make_env, PlannerSupervisor())
-        backends[name, workers] = backend
+        backends[name, workers, per_worker] = backend
 
     def step(backend, iteration):
-        seeds = episode_seeds(0, iteration, Purpose.TRAIN, args.episodes)
-        return backend.rollouts(RolloutRequest(seeds, behaviour, 100, 5, record=True))
+        return backend.rollouts(_request(iteration, args.episodes))
 
+    pool = ProcessPoolExecutor(2, mp_context=forkserver(), initializer=_start_worker)
+    _ceiling(pool, 0, args.episodes, 2)
     for backend in backends.values():
-        step(backend, 0)  # warm-up: workers started, envs built
+        step(backend, 0)  # warm-up: workers started, envs built, the pace measured
     times = {key: [] for key in backends}
+    ceiling: dict[int, list[float]] = {2: [], 8: []}  # one share each; 8 chunks in turns
     for repeat in range(args.repeats):
         for key, backend in backends.items():
             start = time.perf_counter()
             batch = step(backend, 1 + repeat)
             times[key].append(time.perf_counter() - start)
+        for parts, measured in ceiling.items():
+            measured.append(_ceiling(pool, 1 + repeat, args.episodes, parts))
     for backend in backends.values():
         backend.close()
     ray.shutdown()
+    pool.shutdown()
 
-    serial = statistics.median(times["serial", 1])
+    serial = statistics.median(times["serial", 1, 1])
     print(
         f"{args.episodes} episodes, the last of {len(batch.labels)} frames "
         f"({batch.observations.nbytes / 1e6:.0f} MB); medians of {args.repeats}"
     )
-    for (name, workers), measured in times.items():
+    for (name, workers, per_worker), measured in times.items():
         wall = statistics.median(measured)
         overhead = max(0.0, 1 - (serial / workers) / wall)
+        split = "" if workers == 1 else " one share each" if per_worker == 1 else " in turns     "
         print(
-            f"{name:9s} workers={workers}: {wall:.3f} s, speedup {serial / wall:.2f}x, "
+            f"{name:9s} workers={workers}{split}: {wall:.3f} s, speedup {serial / wall:.2f}x, "
             f"overhead {overhead:.1%}"
+        )
+    for parts, measured in ceiling.items():
+        wall = statistics.median(measured)
+        split = "one share each" if parts == 2 else f"{parts} chunks in turns"
+        print(
+            f"ceiling, 2 plain processes, {split}, nothing sent: {wall:.3f} s, "
+            f"speedup {serial / wall:.2f}x"
         )
 
 
