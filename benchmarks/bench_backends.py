@@ -4,20 +4,20 @@
 
 Collects ``--episodes`` (M = 20) planner-supervised rollouts with 300 x 300 images
 recorded (the data a DART iteration aggregates, eps = 0.5) with each backend at 1 and
-2 workers, the 2-worker ones also with one equal share of the episodes per worker
-(``Pace.per_worker = 1``) against the default, chunks a free worker takes in turn. All
-backends are started and warmed up first, then timed in turns (every
+2 workers. All backends are started and warmed up first, then timed in turns (every
 repeat runs each once), so that a change in the shared machine's speed hits them alike.
 Prints the median wall time, the speedup against serial, and the overhead: the share of
 the wall time not explained by the serial work divided among the workers,
 ``1 - (serial / workers) / wall`` (transfers, task start-up and load imbalance together).
 
-And the machine's own ceiling for 2 workers: the two equal shares (or 8 chunks, taken in
-turns) collected in two plain processes that send nothing back, timed inside them (the
-busier one). On a shared
-virtual machine two busy processes can run well below twice one's speed (its cores'
-caches and memory, and its neighbours, are shared), so that a backend is best judged
-against this ceiling, measured in the same turns, as much as against 2x.
+And the machine's own ceiling for 2 workers, measured in the same turns: the two equal
+shares the backends deal (or 8 smaller chunks, which two processes take in turns) collected
+in two plain processes that send nothing back, timed inside them (the busier one's sum).
+On a shared virtual machine two busy processes can run well below twice one's speed (the
+cores' caches and memory, and the host's other guests, are shared), so a backend is judged
+against this ceiling as much as against 2x; the 8-chunk row is the most that dealing
+episodes out in turns could add here, before its own cost (each chunk runs its own
+lockstep loop, whose per-step work does not shrink with fewer episodes).
 """
 
 from __future__ import annotations
@@ -40,17 +40,7 @@ from dartil.methods import Behaviour
 from dartil.noise import EpsilonGreedy
 from dartil.rollout import Purpose, RolloutRequest, episode_seeds
 
-#: (backend, workers, chunks per worker at most: dartil.backends.Pace; 1 is one equal share
-#: each, as before the pace)
-CONFIGURATIONS = (
-    ("serial", 1, 1),
-    ("processes", 1, 1),
-    ("processes", 2, 1),
-    ("processes", 2, 4),
-    ("ray", 1, 1),
-    ("ray", 2, 1),
-    ("ray", 2, 4),
-)
+CONFIGURATIONS = (("serial", 1), ("processes", 1), ("processes", 2), ("ray", 1), ("ray", 2))
 
 BEHAVIOUR = Behaviour(beta=1.0, noise=EpsilonGreedy(0.5))  # DART's noisy supervisor
 _WORKER: Worker | None = None  # in each process of the ceiling's pool
@@ -93,15 +83,14 @@ def main() -> None:
 
     import ray
 
-    # Room for the 1- and both 2-actor backends at once; only one of them runs at a time.
-    ray.init(num_cpus=5, include_dashboard=False, log_to_driver=False)
+    # Room for the 1- and the 2-actor backend at once; only one of them runs at a time.
+    ray.init(num_cpus=3, include_dashboard=False, log_to_driver=False)
     make_env = partial(gym.make, "dartil/Driving-v0")
     backends = {}
-    for name, workers, per_worker in CONFIGURATIONS:
+    for name, workers in CONFIGURATIONS:
         backend = make_backend(name, workers)
-        backend.pace.per_worker = per_worker
         backend.start(make_env, PlannerSupervisor())
-        backends[name, workers, per_worker] = backend
+        backends[name, workers] = backend
 
     def step(backend, iteration):
         return backend.rollouts(_request(iteration, args.episodes))
@@ -109,7 +98,7 @@ def main() -> None:
     pool = ProcessPoolExecutor(2, mp_context=forkserver(), initializer=_start_worker)
     _ceiling(pool, 0, args.episodes, 2)
     for backend in backends.values():
-        step(backend, 0)  # warm-up: workers started, envs built, the pace measured
+        step(backend, 0)  # warm-up: workers started, envs built
     times = {key: [] for key in backends}
     ceiling: dict[int, list[float]] = {2: [], 8: []}  # one share each; 8 chunks in turns
     for repeat in range(args.repeats):
@@ -124,17 +113,16 @@ def main() -> None:
     ray.shutdown()
     pool.shutdown()
 
-    serial = statistics.median(times["serial", 1, 1])
+    serial = statistics.median(times["serial", 1])
     print(
         f"{args.episodes} episodes, the last of {len(batch.labels)} frames "
         f"({batch.observations.nbytes / 1e6:.0f} MB); medians of {args.repeats}"
     )
-    for (name, workers, per_worker), measured in times.items():
+    for (name, workers), measured in times.items():
         wall = statistics.median(measured)
         overhead = max(0.0, 1 - (serial / workers) / wall)
-        split = "" if workers == 1 else " one share each" if per_worker == 1 else " in turns     "
         print(
-            f"{name:9s} workers={workers}{split}: {wall:.3f} s, speedup {serial / wall:.2f}x, "
+            f"{name:9s} workers={workers}: {wall:.3f} s, speedup {serial / wall:.2f}x, "
             f"overhead {overhead:.1%}"
         )
     for parts, measured in ceiling.items():

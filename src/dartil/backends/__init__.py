@@ -32,7 +32,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from dartil.backends.base import Backend, CollectionError, Pace, SerialBackend
+from dartil.backends.base import Backend, CollectionError, SerialBackend
 from dartil.backends.processes import ProcessBackend
 from dartil.backends.ray import RayBackend
 from dartil.validation import optional_count
@@ -42,7 +42,6 @@ __all__ = [
     "Backend",
     "BackendConfig",
     "CollectionError",
-    "Pace",
     "ProcessBackend",
     "RayBackend",
     "SerialBackend",

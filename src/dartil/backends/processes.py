@@ -151,9 +151,10 @@ class ProcessBackend(Backend):
                 list(self._pool.map(_process_pid, range(self.workers)))
         return sorted(self._pool._processes)
 
-    def _collect(self, chunks: list[RolloutRequest]) -> RolloutBatch:
-        """As :meth:`Backend._collect`; the merged batch owns its frames, and the shared
+    def rollouts(self, request: RolloutRequest) -> RolloutBatch:
+        """As :meth:`Backend.rollouts`; the merged batch owns its frames, and the shared
         memory the chunks were read from is freed before it returns."""
+        chunks = request.split(self.workers)
         results = self._run(chunks)
         merged = None
         try:
