@@ -244,8 +244,10 @@ def test_status_shows_the_results_of_the_finished_cells_so_far(tmp_path, plain_o
     assert sorted(counted[("M = 2", "DAgger")]) == [0, 1]
     assert sorted(counted[("M = 2", "Supervised")]) == [0, 2]
     assert sorted(counted[("tree", "Supervised")]) == [0, 1, 2]
+    table = tmp_path / "tables" / "so-far.csv"
+    asked = ["--results", "--plot", str(tmp_path / "so-far.png"), "--table", str(table)]
     shown = subprocess.run(
-        [DARTIL, "status", str(run), "--results", "--plot", str(tmp_path / "so-far.png")],
+        [DARTIL, "status", str(run), *asked],
         capture_output=True,
         text=True,
         env={**plain_output, "COLUMNS": "200"},
@@ -253,6 +255,14 @@ def test_status_shows_the_results_of_the_finished_cells_so_far(tmp_path, plain_o
     ).stdout
     assert "M = 2:" in shown and "tree:" in shown
     assert "plot of the results so far" in shown and (tmp_path / "so-far.png").stat().st_size
+    # The table: the finished cells' rows, as the run's own results.csv holds them.
+    assert f"table of the results so far: {table} ({len(frame)} rows)" in shown
+    assert table.read_text() == frame.to_csv(index=False)
+    assert table.read_text().splitlines()[0] == (run / "results.csv").read_text().splitlines()[0]
+    refused = subprocess.run(
+        [DARTIL, "status", str(run), "--table", str(tmp_path)], capture_output=True, text=True
+    )
+    assert refused.returncode == 2 and "is a directory; give a file name" in refused.stderr
     # The plot says how many trials each line holds where it is fewer than the spec's.
     import matplotlib
 

@@ -28,7 +28,7 @@ from rich.text import Text
 from dartil.backends import BACKENDS, BackendConfig, CollectionError
 from dartil.checkpoint import CheckpointInUse
 from dartil.experiments.domains import GRIDWORLD_ID
-from dartil.files import atomic_writer
+from dartil.files import atomic_write_text, atomic_writer
 from dartil.learners import LEARNERS, make_learner
 from dartil.methods import METHODS, Method, make_method
 from dartil.rollout import RolloutError
@@ -347,6 +347,12 @@ def _add_status(commands) -> None:
         help="also draw the figure over the finished cells so far as FILE (.png and "
         ".svg); each line's legend says how many of its trials it has",
     )
+    status.add_argument(
+        "--table",
+        metavar="FILE",
+        help="also write the finished cells' rows so far as a CSV FILE, in the columns of "
+        "the run's results.csv (which the run writes only once every cell is done)",
+    )
 
 
 def _status(args: argparse.Namespace, console: Console) -> int:
@@ -359,6 +365,8 @@ def _status(args: argparse.Namespace, console: Console) -> int:
         directory = directory.parent  # (given a file or folder inside the run)
     if not (directory / "spec.json").exists():
         raise ValueError(f"{args.run!r} is not a figure run's directory (it has no spec.json)")
+    if args.table and Path(args.table).is_dir():
+        raise ValueError(f"--table {args.table!r} is a directory; give a file name")
     cells = run_status(directory)
     table = Table(title=Text(str(directory)))
     for column in ("cell", "method", "trial", "state (iterations)", "last written"):
@@ -386,18 +394,21 @@ def _status(args: argparse.Namespace, console: Console) -> int:
         if cell.holder is not None:
             console.print(f"running now: {cell.cell}" + (f" ({cell.running})" * bool(cell.running)))
     _print_machines(cells, console)
-    if args.results or args.plot:
+    if args.results or args.plot or args.table:
         from dartil.experiments.runner import finished_results
 
-        spec, frame = finished_results(directory, cells)  # (read once for both)
+        spec, frame = finished_results(directory, cells)  # (read once for all)
         if frame is None:
-            asked = [name for name in ("results", "plot") if getattr(args, name)]
+            asked = [name for name in ("results", "plot", "table") if getattr(args, name)]
             console.print("no finished cells yet: no " + " or ".join(asked))
             return 0
         if args.results:
             _print_results_so_far(spec, frame, console)
         if args.plot:
             _plot_so_far(spec, frame, args.plot, console)
+        if args.table:
+            atomic_write_text(Path(args.table), frame.to_csv(index=False))
+            console.print(f"table of the results so far: {args.table} ({len(frame)} rows)")
     return 0
 
 
