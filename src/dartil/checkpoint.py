@@ -52,7 +52,7 @@ from pathlib import Path
 from typing import Any
 
 from dartil.data import moved, rebased
-from dartil.files import FileLock, atomic_write_text, atomic_writer, holder_text, lock_holder
+from dartil.files import FileLock, atomic_write_text, atomic_writer, holder_note, lock_holder
 
 __all__ = ["Checkpoint", "CheckpointError", "CheckpointInUse", "LoopState", "run_key"]
 
@@ -304,10 +304,9 @@ class Checkpoint:
             return
         lock = FileLock(self.directory / _LOCK)
         if not lock.acquire():
-            who = holder_text(lock_holder(lock.path) or {})
             raise CheckpointInUse(
                 f"the checkpoint in {self.directory} is in use by another run"
-                f"{f' ({who})' if who else ''}; let it finish (the same call then returns "
+                f"{holder_note(lock_holder(lock.path))}; let it finish (the same call then returns "
                 "its run), or choose another checkpoint directory"
             )
         self._lock = lock

@@ -28,7 +28,7 @@ from rich.text import Text
 from dartil.backends import BACKENDS, BackendConfig, CollectionError
 from dartil.checkpoint import CheckpointInUse
 from dartil.experiments.domains import GRIDWORLD_ID
-from dartil.files import atomic_write_text, atomic_writer
+from dartil.files import atomic_write_text, atomic_writer, holder_note
 from dartil.learners import LEARNERS, make_learner
 from dartil.methods import METHODS, Method, make_method
 from dartil.rollout import RolloutError
@@ -392,7 +392,7 @@ def _status(args: argparse.Namespace, console: Console) -> int:
     console.print(f"{len(cells)} cells: " + ", ".join(p for p in parts if not p.startswith("0 ")))
     for cell in cells:
         if cell.holder is not None:
-            console.print(f"running now: {cell.cell}" + (f" ({cell.running})" * bool(cell.running)))
+            console.print(f"running now: {cell.cell}{holder_note(cell.holder)}")
     _print_machines(cells, console)
     if args.results or args.plot or args.table:
         from dartil.experiments.runner import finished_results

@@ -34,6 +34,7 @@ __all__ = [
     "atomic_write_text",
     "atomic_writer",
     "default_mode",
+    "holder_note",
     "holder_text",
     "lock_holder",
 ]
@@ -207,6 +208,13 @@ def holder_text(holder: dict) -> str:
     if isinstance(holder.get("since"), (int, float)):
         known.append(time.strftime("since %Y-%m-%d %H:%M", time.localtime(holder["since"])))
     return ", ".join(known)
+
+
+def holder_note(holder: dict | None) -> str:
+    """:func:`holder_text` in parentheses after a space, for the end of a message (``""``
+    when the lock file says nothing yet, or there is none)."""
+    text = holder_text(holder or {})
+    return f" ({text})" if text else ""
 
 
 def _inode(path: Path) -> int | None:

@@ -57,7 +57,7 @@ from dartil.checkpoint import Checkpoint
 from dartil.experiments.cells import CellError, read_cell, spec_digest, write_cell
 from dartil.experiments.domains import DOMAINS, Setting
 from dartil.experiments.specs import FigureSpec, MethodSpec, Panel
-from dartil.files import FileLock, atomic_write_text, holder_text, lock_holder
+from dartil.files import FileLock, atomic_write_text, holder_note, lock_holder
 from dartil.interrupts import forkserver, terminate_pool, worker_signals
 from dartil.learners import named_learner
 from dartil.tracking import TrackingConfig, tracked
@@ -360,8 +360,7 @@ def _execute(
     def finished(environment, outcome: _TaskOutcome):
         read(environment, outcome.done)
         for name, holder in outcome.busy.items():
-            who = holder_text(holder)
-            warn(f"{name} is being computed by another run{f' ({who})' if who else ''}: left to it")
+            warn(f"{name} is being computed by another run{holder_note(holder)}: left to it")
         progress.advance(len(outcome.done), left=len(outcome.busy))
 
     if jobs == 1:
@@ -507,12 +506,6 @@ class CellStatus:
     rows: Any = field(default=None, repr=False, compare=False)
     holder: dict | None = field(default=None, compare=False)
     progress: tuple[float, ...] | None = None
-
-    @property
-    def running(self) -> str | None:
-        """Who computes the cell now, in words (``pid 5010 on epyc, since ...``; ``""``
-        while the lock file is being written); None when no run does."""
-        return None if self.holder is None else holder_text(self.holder)
 
     @property
     def machine(self) -> dict | None:
