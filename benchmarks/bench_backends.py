@@ -8,7 +8,8 @@ recorded (the data a DART iteration aggregates, eps = 0.5) with each backend at 
 repeat runs each once), so that a change in the shared machine's speed hits them alike.
 Prints the median wall time, the speedup against serial, and the overhead: the share of
 the wall time not explained by the serial work divided among the workers,
-``1 - (serial / workers) / wall`` (transfers, task start-up and load imbalance together).
+``1 - (serial / workers) / wall`` (transfers, task start-up and load imbalance together);
+for 2 workers also the share of the ceiling (below) reached, ``ceiling / wall``.
 
 And the machine's own ceiling for 2 workers, measured in the same turns: the two equal
 shares the backends deal (or 8 smaller chunks, which two processes take in turns) collected
@@ -118,12 +119,14 @@ def main() -> None:
         f"{args.episodes} episodes, the last of {len(batch.labels)} frames "
         f"({batch.observations.nbytes / 1e6:.0f} MB); medians of {args.repeats}"
     )
+    limit = statistics.median(ceiling[2])  # what two processes give here, one share each
     for (name, workers), measured in times.items():
         wall = statistics.median(measured)
         overhead = max(0.0, 1 - (serial / workers) / wall)
+        share = f", {limit / wall:.0%} of the ceiling" if workers == 2 else ""
         print(
             f"{name:9s} workers={workers}: {wall:.3f} s, speedup {serial / wall:.2f}x, "
-            f"overhead {overhead:.1%}"
+            f"overhead {overhead:.1%}{share}"
         )
     for parts, measured in ceiling.items():
         wall = statistics.median(measured)
