@@ -4,8 +4,11 @@
 
 Collects ``--episodes`` (M = 20) planner-supervised rollouts with 300 x 300 images
 recorded (the data a DART iteration aggregates, eps = 0.5) with each backend at 1 and
-2 workers. All backends are started and warmed up first, then timed in turns (every
-repeat runs each once), so that a change in the shared machine's speed hits them alike.
+2 workers; at 2 workers both with one equal share each (the default) and with up to 4
+chunks a worker of about 0.1 s of work each, which free workers take in turns
+(``chunks_per_worker=4``, ``dartil.backends.Pace``). All backends are started and warmed
+up first, then timed in turns (every repeat runs each once), so that a change in the
+shared machine's speed hits them alike.
 Prints the median wall time, the speedup against serial, and the overhead: the share of
 the wall time not explained by the serial work divided among the workers,
 ``1 - (serial / workers) / wall`` (transfers, task start-up and load imbalance together);
@@ -32,7 +35,7 @@ from functools import partial
 
 import gymnasium as gym
 
-from dartil.backends import make_backend
+from dartil.backends import BackendConfig, make_backend
 from dartil.backends.base import Worker
 from dartil.envs.driving import PlannerSupervisor
 from dartil.interrupts import forkserver
@@ -41,7 +44,17 @@ from dartil.methods import Behaviour
 from dartil.noise import EpsilonGreedy
 from dartil.rollout import Purpose, RolloutRequest, episode_seeds
 
-CONFIGURATIONS = (("serial", 1), ("processes", 1), ("processes", 2), ("ray", 1), ("ray", 2))
+#: (backend, workers, chunks per worker at most: BackendConfig.chunks_per_worker, whose
+#: default 1 deals one equal share to each worker)
+CONFIGURATIONS = (
+    ("serial", 1, 1),
+    ("processes", 1, 1),
+    ("processes", 2, 1),
+    ("processes", 2, 4),
+    ("ray", 1, 1),
+    ("ray", 2, 1),
+    ("ray", 2, 4),
+)
 
 BEHAVIOUR = Behaviour(beta=1.0, noise=EpsilonGreedy(0.5))  # DART's noisy supervisor
 _WORKER: Worker | None = None  # in each process of the ceiling's pool
@@ -84,14 +97,14 @@ def main() -> None:
 
     import ray
 
-    # Room for the 1- and the 2-actor backend at once; only one of them runs at a time.
-    ray.init(num_cpus=3, include_dashboard=False, log_to_driver=False)
+    # Room for the 1- and both 2-actor backends at once; only one of them runs at a time.
+    ray.init(num_cpus=5, include_dashboard=False, log_to_driver=False)
     make_env = partial(gym.make, "dartil/Driving-v0")
     backends = {}
-    for name, workers in CONFIGURATIONS:
-        backend = make_backend(name, workers)
+    for name, workers, per_worker in CONFIGURATIONS:
+        backend = make_backend(BackendConfig(name, workers, chunks_per_worker=per_worker))
         backend.start(make_env, PlannerSupervisor())
-        backends[name, workers] = backend
+        backends[name, workers, per_worker] = backend
 
     def step(backend, iteration):
         return backend.rollouts(_request(iteration, args.episodes))
@@ -99,7 +112,7 @@ def main() -> None:
     pool = ProcessPoolExecutor(2, mp_context=forkserver(), initializer=_start_worker)
     _ceiling(pool, 0, args.episodes, 2)
     for backend in backends.values():
-        step(backend, 0)  # warm-up: workers started, envs built
+        step(backend, 0)  # warm-up: workers started, envs built, the pace measured
     times = {key: [] for key in backends}
     ceiling: dict[int, list[float]] = {2: [], 8: []}  # one share each; 8 chunks in turns
     for repeat in range(args.repeats):
@@ -114,18 +127,19 @@ def main() -> None:
     ray.shutdown()
     pool.shutdown()
 
-    serial = statistics.median(times["serial", 1])
+    serial = statistics.median(times["serial", 1, 1])
     print(
         f"{args.episodes} episodes, the last of {len(batch.labels)} frames "
         f"({batch.observations.nbytes / 1e6:.0f} MB); medians of {args.repeats}"
     )
     limit = statistics.median(ceiling[2])  # what two processes give here, one share each
-    for (name, workers), measured in times.items():
+    for (name, workers, per_worker), measured in times.items():
         wall = statistics.median(measured)
         overhead = max(0.0, 1 - (serial / workers) / wall)
         share = f", {limit / wall:.0%} of the ceiling" if workers == 2 else ""
+        split = "" if workers == 1 else " one share each" if per_worker == 1 else " 4 chunks each "
         print(
-            f"{name:9s} workers={workers}: {wall:.3f} s, speedup {serial / wall:.2f}x, "
+            f"{name:9s} workers={workers}{split}: {wall:.3f} s, speedup {serial / wall:.2f}x, "
             f"overhead {overhead:.1%}{share}"
         )
     for parts, measured in ceiling.items():

@@ -15,8 +15,9 @@ from sklearn.svm import LinearSVC
 
 import dartil
 import dartil.learners
-from dartil.backends import BackendConfig, CollectionError, ProcessBackend, make_backend
-from dartil.rollout import RolloutError
+from dartil.backends import BackendConfig, CollectionError, Pace, ProcessBackend, make_backend
+from dartil.methods import Behaviour
+from dartil.rollout import Purpose, RolloutError, RolloutRequest, episode_seeds
 
 
 def _run(make_grid, supervisor, learner=None, **kwargs):
@@ -55,9 +56,97 @@ def test_processes_give_the_serial_result(make_grid, grid_supervisor, serial_run
     _same(serial_run, _run(make_grid, grid_supervisor, backend=BackendConfig("processes", workers)))
 
 
+def _fine(backend):
+    """``backend`` cutting every call after its first into as many chunks as its pace
+    allows (4 a worker), however short the call."""
+    backend.pace = Pace(chunk_seconds=1e-9, per_worker=4)
+    return backend
+
+
+def test_pace_cuts_long_calls_into_chunks_a_free_worker_takes():
+    default = Pace()
+    default.observe(20, 2, seconds=1.0)
+    assert default.parts(20, 2) == 2  # by default one share each, whatever was measured
+    pace = Pace(per_worker=4)  # chunks of about 0.1 s, at most 4 a worker
+    assert pace.parts(20, 2) == 2  # nothing measured yet: one share each
+    pace.observe(20, 2, seconds=1.0)  # 0.1 s an episode in one worker
+    assert pace.seconds_per_episode == pytest.approx(0.1)
+    assert pace.parts(20, 2) == 8  # 2 s of work would be 20 chunks: capped at 4 a worker
+    assert pace.parts(3, 2) == 3  # never more chunks than episodes
+    assert pace.parts(20, 1) == 1
+    pace.observe(20, 2, seconds=0.004)  # a Grid World call: 0.4 ms an episode
+    assert pace.parts(20, 2) == 2  # 8 ms of work in all: one share each
+    with pytest.raises(ValueError, match="per_worker must be a positive integer, got 0"):
+        Pace(per_worker=0)
+    with pytest.raises(ValueError, match="chunks_per_worker must be a positive integer, got 0"):
+        BackendConfig("processes", 2, chunks_per_worker=0)
+    assert BackendConfig("ray", 2, chunks_per_worker=3).make().pace == Pace(per_worker=3)
+
+
+def test_fine_chunks_give_the_serial_result(make_grid, grid_supervisor, serial_run):
+    backend = _fine(ProcessBackend(workers=2))
+    with backend:
+        _same(serial_run, _run(make_grid, grid_supervisor, backend=backend))
+        assert backend.pace.parts(5, 2) == 5  # (the run's later calls were cut this fine)
+
+
+class _Pid(gym.Wrapper):
+    """Says in each step's info which process stepped it."""
+
+    def step(self, action):
+        observation, reward, terminated, truncated, info = self.env.step(action)
+        return observation, reward, terminated, truncated, {**info, "pid": os.getpid()}
+
+
+def _pid_grid():
+    return _Pid(gym.make("dartil/GridWorld-v0", layout_seed=1))
+
+
+class FirstEpisodeSlow:
+    """The grid supervisor, slowed down while episode 0 of a batch runs in its chunk."""
+
+    def __init__(self, inner, delay):
+        self.inner, self.delay, self.slow_env = inner, delay, None
+
+    def episode_start(self, episode, env, seed):
+        if episode == 0:
+            self.slow_env = env
+        elif env is self.slow_env:
+            self.slow_env = None  # (the env episode 0 had now runs another)
+
+    def act(self, observations, envs):
+        if any(env is self.slow_env for env in envs):
+            time.sleep(self.delay)
+        return self.inner.act(observations, envs)
+
+
+def _who_rolled_out(backend, grid_supervisor) -> dict[int, set[int]]:
+    """pid -> the episodes it rolled out, in the second of two calls of 8 episodes with a
+    slow episode 0 (the first call measures the pace)."""
+    backend.start(_pid_grid, FirstEpisodeSlow(grid_supervisor, delay=0.02))
+    request = RolloutRequest(
+        episode_seeds(0, 0, Purpose.TRAIN, 8), Behaviour(beta=1.0), 70, gym.spaces.Discrete(5)
+    )
+    backend.rollouts(request)
+    batch = backend.rollouts(request)
+    workers: dict[int, set[int]] = {}
+    for pid, episode in zip(batch.infos["pid"], batch.episodes, strict=True):
+        workers.setdefault(int(pid), set()).add(int(episode))
+    return workers
+
+
+def test_a_free_worker_takes_the_next_chunk(grid_supervisor):
+    """With one share each, the worker with the slow episode 0 would also have 2, 4 and 6;
+    with chunks, the other worker takes every chunk while episode 0 runs (1.4 s)."""
+    with _fine(ProcessBackend(workers=2)) as backend:
+        workers = _who_rolled_out(backend, grid_supervisor)
+    assert sorted(map(sorted, workers.values())) == [[0], [1, 2, 3, 4, 5, 6, 7]]
+
+
 @pytest.mark.parametrize("observation", ["state", "image"])
 def test_driving_is_identical_across_backends(observation):
-    """Images (over 1 MiB a chunk) travel back through shared memory; nothing leaks."""
+    """Images (over 1 MiB a chunk) travel back through shared memory; nothing leaks. Also
+    in as many chunks as the pace allows (the smaller ones pickled)."""
     from dartil.envs.driving import PlannerSupervisor
 
     make = partial(gym.make, "dartil/Driving-v0", observation=observation, image_size=64)
@@ -78,6 +167,8 @@ def test_driving_is_identical_across_backends(observation):
     before = _shared_blocks()
     serial, parallel = run(), run(backend=BackendConfig("processes", 2))
     _same(serial, parallel)
+    with _fine(ProcessBackend(workers=2)) as backend:  # up to 8 chunks, each its own slot
+        _same(serial, run(backend=backend))
     if observation == "image":
         assert parallel.data.observations.nbytes > 2 << 20
         assert parallel.data.observations.dtype == np.uint8
@@ -299,6 +390,23 @@ def test_ray_surfaces_worker_exceptions(local_ray, make_grid):
             initial_demonstrations=3,
             backend=BackendConfig("ray", 2),
         )
+
+
+def test_ray_with_fine_chunks_gives_the_serial_result(
+    local_ray, make_grid, grid_supervisor, serial_run
+):
+    _same(serial_run, _run(make_grid, grid_supervisor, backend=_fine(make_backend("ray", 2))))
+
+
+def test_a_free_ray_actor_takes_the_next_chunk(local_ray, grid_supervisor):
+    """An actor holds one chunk in hand beside the one it runs: the slow one has chunk 2
+    waiting behind episode 0, and the other takes every chunk after."""
+    backend = _fine(make_backend("ray", 2))
+    try:
+        workers = _who_rolled_out(backend, grid_supervisor)
+    finally:
+        backend.close()
+    assert sorted(map(sorted, workers.values())) == [[0, 2], [1, 3, 4, 5, 6, 7]]
 
 
 def test_a_killed_ray_actor_changes_nothing(local_ray, make_grid, grid_supervisor, serial_run):

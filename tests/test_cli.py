@@ -27,6 +27,21 @@ def test_train_prints_its_history(tmp_path):
     assert list(history["demonstrations"]) == [1, 3]
 
 
+def test_train_in_chunks_on_processes_gives_the_serial_history(tmp_path):
+    base = ["train", "--method", "dart", "--env-arg", "layout_seed=2", *TINY]
+    serial = _dartil(*base, "--out", str(tmp_path / "serial.csv"))
+    chunked = _dartil(
+        *base, "--backend", "processes", "--workers", "2", "--chunks-per-worker", "4",
+        "--out", str(tmp_path / "chunked.csv"),
+    )  # fmt: skip
+    assert serial.returncode == 0 and chunked.returncode == 0, chunked.stderr
+    drop = ["seconds", "fit_seconds", "collect_seconds"]  # (wall times)
+    first, second = (pd.read_csv(tmp_path / f"{n}.csv") for n in ("serial", "chunked"))
+    pd.testing.assert_frame_equal(
+        first.drop(columns=drop, errors="ignore"), second.drop(columns=drop, errors="ignore")
+    )
+
+
 def test_train_checkpoint_goes_on_and_refuses_another_run(tmp_path):
     base = ["train", "--env-arg", "layout_seed=2", *TINY, "--checkpoint", str(tmp_path / "ck")]
     first = _dartil(*base, "--out", str(tmp_path / "a.csv"))
@@ -67,6 +82,7 @@ def test_compare_prints_a_table_and_writes_csv(tmp_path):
     [
         (["train", "--method", "fixed", "--epsilon", "2"], r"epsilon must be in [0, 1], got 2.0"),
         (["train", "--batch-size", "0"], "expected a positive integer, got '0'"),
+        (["train", "--chunks-per-worker", "0"], "--chunks-per-worker: expected a positive"),
         (["train", "--env-arg", "layout_seed"], "argument --env-arg: expected KEY=VALUE"),
         (["train", "--learner-arg", "C"], "argument --learner-arg: expected KEY=VALUE"),
         (["train", "--learner", "nope"], "learner 'nope' is neither a built-in name"),

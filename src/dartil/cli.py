@@ -167,10 +167,18 @@ def _add_collection(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--address", help="with --backend ray: 'auto' or ray://host:port (default: a local Ray)"
     )
+    group.add_argument(
+        "--chunks-per-worker",
+        type=_positive,
+        default=1,
+        help="deal each batch as up to N chunks per worker, of about 0.1 s each, that free "
+        "workers take in turns (default 1: one equal share each); pays where episodes are "
+        "long and vary in length, costs where steps are cheap",
+    )
 
 
 def _backend(args: argparse.Namespace) -> BackendConfig:
-    return BackendConfig(args.backend, args.workers, args.address)
+    return BackendConfig(args.backend, args.workers, args.address, args.chunks_per_worker)
 
 
 def _add_tracking(parser: argparse.ArgumentParser) -> None:

@@ -3,11 +3,12 @@
 One interface, three backends, identical results. :func:`dartil.train` hands its backend
 one :class:`dartil.rollout.RolloutRequest` per batch of episodes (their seeds, the
 behaviour, the current learner, the horizon and the action space). A backend splits the
-request into a few chunks (one per worker, episodes dealt round-robin), each worker rolls
-its chunk out in lockstep with the env pool and supervisor it built once at start-up, and
-the chunks are merged back into the order one lockstep batch gives
-(:func:`dartil.rollout.merge`). Since every episode depends only on its own seed, the
-backend and the number of workers never change a result.
+request into a few chunks (one per worker by default, episodes dealt round-robin; with
+``chunks_per_worker`` above 1, smaller chunks that free workers take in turns:
+:class:`Pace`), each worker rolls its chunk out in lockstep with the env pool and
+supervisor it built once at start-up, and the chunks are merged back into the order one
+lockstep batch gives (:func:`dartil.rollout.merge`). Since every episode depends only on
+its own seed, the backend and the number of workers never change a result.
 
 * ``serial`` (:class:`SerialBackend`): no extra services; the default.
 * ``processes`` (:class:`ProcessBackend`): a local pool of ``workers`` processes; frames
@@ -16,13 +17,14 @@ backend and the number of workers never change a result.
 * ``ray`` (:class:`RayBackend`): Ray actors (``pip install 'dartil[ray]'``).
   ``address=None`` starts a local Ray with ``workers`` CPUs; ``"auto"`` or
   ``"ray://host:port"`` joins a running cluster. The learner goes into the object store
-  once per call (``ray.put``); all chunks are fetched with one ``ray.get``. Actors that
+  once per learner (``ray.put``); each chunk's result is fetched as it finishes. Actors that
   die are restarted by Ray and their tasks retried; if the cluster itself is gone, a
   :class:`CollectionError` says so and the experiment can be resumed with
   ``dartil reproduce ... --resume``.
 
 Where collection runs is one settings object, :class:`BackendConfig` (backend name,
-workers, address), passed whole from the command line to :func:`make_backend`.
+workers, address, chunks per worker), passed whole from the command line to
+:func:`make_backend`.
 
 What scales is collection: rollouts are independent. Fitting the learner stays in the
 driver process, once per iteration.
@@ -32,16 +34,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from dartil.backends.base import Backend, CollectionError, SerialBackend
+from dartil.backends.base import Backend, CollectionError, Pace, SerialBackend
 from dartil.backends.processes import ProcessBackend
 from dartil.backends.ray import RayBackend
-from dartil.validation import optional_count
+from dartil.validation import count, optional_count
 
 __all__ = [
     "BACKENDS",
     "Backend",
     "BackendConfig",
     "CollectionError",
+    "Pace",
     "ProcessBackend",
     "RayBackend",
     "SerialBackend",
@@ -66,11 +69,15 @@ class BackendConfig:
         workers: worker processes or Ray actors (None: the CPU count).
         address: ``backend="ray"`` only: None starts a local Ray, ``"auto"`` or
             ``"ray://host:port"`` joins a cluster.
+        chunks_per_worker: at most this many chunks per worker, of about 0.1 s of work
+            each, that free workers take in turns (:class:`Pace`); 1 (the default) deals
+            one equal share to each worker.
     """
 
     backend: str = "serial"
     workers: int | None = None
     address: str | None = None
+    chunks_per_worker: int = 1
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
@@ -78,12 +85,16 @@ class BackendConfig:
         optional_count("workers", self.workers)
         if self.address is not None and self.backend != "ray":
             raise ValueError(f"address applies to backend='ray' only, got backend={self.backend!r}")
+        count("chunks_per_worker", self.chunks_per_worker)
 
     def make(self) -> Backend:
         """A new, unstarted backend of these settings."""
         if self.backend == "ray":
-            return RayBackend(self.workers, self.address)
-        return BACKENDS[self.backend](self.workers)
+            backend = RayBackend(self.workers, self.address)
+        else:
+            backend = BACKENDS[self.backend](self.workers)
+        backend.pace = Pace(per_worker=self.chunks_per_worker)
+        return backend
 
 
 def make_backend(

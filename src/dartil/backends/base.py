@@ -2,17 +2,20 @@
 
 from __future__ import annotations
 
+import math
 import os
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
 
 from dartil.rollout import RolloutBatch, RolloutRequest, collect, merge
-from dartil.validation import optional_count
+from dartil.validation import count, optional_count
 
-__all__ = ["Backend", "CollectionError", "SerialBackend"]
+__all__ = ["Backend", "CollectionError", "Pace", "SerialBackend"]
 
 
 class CollectionError(RuntimeError):
@@ -53,6 +56,45 @@ def _same(first: tuple, second: tuple) -> bool:
     return all(key(a) is key(b) or key(a) == key(b) for a, b in zip(first, second, strict=True))
 
 
+@dataclass
+class Pace:
+    """How many chunks a backend cuts a request into: its workers take them in turns.
+
+    By default one equal share per worker (``per_worker=1``): the least overhead, and
+    right where a call is short (a Grid World batch takes milliseconds, and its batch
+    step is fastest on many episodes at once) or its steps are cheap. Where episodes are
+    long and their lengths vary (driving episodes end at a crash, from 7 to 100 steps),
+    equal shares finish unequally: the worker with the long episodes is still running
+    while the other waits. With ``per_worker`` above 1 a request is cut into chunks of
+    about :attr:`chunk_seconds` of work each, by the seconds per episode the previous
+    call measured, and at most ``per_worker`` chunks per worker; a free worker takes the
+    next chunk (the first call, with nothing measured yet, deals one share each). Each
+    chunk runs its own lockstep loop, whose per-step work does not shrink with fewer
+    episodes, so chunks pay where a step is costly (rendered images) and cost where it
+    is cheap. Measured on 2 workers (``benchmarks/bench_backends.py``, the README):
+    driving with 300 x 300 images 1.67x with ``per_worker=4`` against 1.53x; LunarLander
+    9% slower. The split never shows in the result (:func:`dartil.rollout.merge`).
+    """
+
+    chunk_seconds: float = 0.1
+    per_worker: int = 1
+    seconds_per_episode: float | None = None  # one worker's, measured on the last call
+
+    def __post_init__(self) -> None:
+        count("per_worker", self.per_worker)
+        if not self.chunk_seconds > 0:
+            raise ValueError(f"chunk_seconds must be positive, got {self.chunk_seconds!r}")
+
+    def parts(self, n_episodes: int, workers: int) -> int:
+        if workers == 1 or self.per_worker == 1 or self.seconds_per_episode is None:
+            return workers
+        wanted = math.ceil(n_episodes * self.seconds_per_episode / self.chunk_seconds)
+        return max(workers, min(wanted, workers * self.per_worker, n_episodes))
+
+    def observe(self, n_episodes: int, workers: int, seconds: float) -> None:
+        self.seconds_per_episode = seconds * workers / max(n_episodes, 1)
+
+
 class Backend(ABC):
     """Runs batches of episodes; start it with the env factory and supervisor first."""
 
@@ -60,6 +102,7 @@ class Backend(ABC):
 
     def __init__(self, workers: int | None = None) -> None:
         self.workers = optional_count("workers", workers) or 1
+        self.pace = Pace()
         self.started_with: tuple[Callable[[], gym.Env], Any] | None = None
 
     def start(self, factory: Callable[[], gym.Env], supervisor: Any) -> None:
@@ -88,7 +131,14 @@ class Backend(ABC):
 
     def rollouts(self, request: RolloutRequest) -> RolloutBatch:
         """The episodes of ``request``, merged in lockstep order whatever the split."""
-        chunks = request.split(self.workers)
+        chunks = request.split(self.pace.parts(request.n_episodes, self.workers))
+        start = time.perf_counter()
+        batch = self._collect(chunks)
+        self.pace.observe(request.n_episodes, self.workers, time.perf_counter() - start)
+        return batch
+
+    def _collect(self, chunks: list[RolloutRequest]) -> RolloutBatch:
+        """Roll the chunks out and merge them."""
         return merge(self._run(chunks), [chunk.episode_ids for chunk in chunks])
 
     def close(self) -> None:  # noqa: B027 - a no-op for backends without resources

@@ -54,7 +54,7 @@ def _load_learner(shared: tuple[int, str] | None):
 
 
 def _process_collect(
-    request: RolloutRequest, slot: tuple[str, int] | None, learner: tuple[int, str] | None
+    request: RolloutRequest, slot: tuple[int, str, int] | None, learner: tuple[int, str] | None
 ) -> RolloutBatch:
     if _PROCESS_START_ERROR is not None:
         raise CollectionError(
@@ -151,10 +151,9 @@ class ProcessBackend(Backend):
                 list(self._pool.map(_process_pid, range(self.workers)))
         return sorted(self._pool._processes)
 
-    def rollouts(self, request: RolloutRequest) -> RolloutBatch:
-        """As :meth:`Backend.rollouts`; the merged batch owns its frames, and the shared
+    def _collect(self, chunks: list[RolloutRequest]) -> RolloutBatch:
+        """As :meth:`Backend._collect`; the merged batch owns its frames, and the shared
         memory the chunks were read from is freed before it returns."""
-        chunks = request.split(self.workers)
         results = self._run(chunks)
         merged = None
         try:

@@ -133,15 +133,35 @@ class RayBackend(Backend):
             if learner is not None and (self._put is None or self._put[0] is not learner):
                 self._put = (learner, ray.put(learner))  # once per learner object
             boxed = None if learner is None else [self._put[1]]  # not resolved by Ray
-            refs = [
-                actor.collect_shared.remote(chunk.with_learner(None), boxed)
-                for actor, chunk in zip(self._actors, chunks, strict=False)
-            ]
-            return ray.get(refs)  # one get for all chunks
+            return self._deal(ray, [chunk.with_learner(None) for chunk in chunks], boxed)
         except ray.exceptions.RayTaskError as error:
             raise error.as_instanceof_cause() from None  # e.g. a RolloutError from a worker
         except Exception as error:  # dead actors, a lost head node, a failed submission
             raise CollectionError(lost.format(f"{type(error).__name__}: {error}")) from error
+
+    def _deal(self, ray, chunks: list, boxed) -> list:
+        """Each actor takes the next chunk when it is free (:class:`Pace`); the results
+        of finished chunks are fetched while the others still run. An actor holds one
+        chunk in hand beside the one it runs, so that it never waits for the driver's
+        next hand-out (a round trip through Ray's scheduler)."""
+        waiting = list(enumerate(chunks))[::-1]  # popped from the end: in order
+        running: dict[Any, tuple[int, Any]] = {}  # object ref -> (chunk, its actor)
+
+        def hand(actor) -> None:
+            if waiting:
+                index, chunk = waiting.pop()
+                running[actor.collect_shared.remote(chunk, boxed)] = (index, actor)
+
+        for _ in range(2):
+            for actor in self._actors:
+                hand(actor)
+        results: list = [None] * len(chunks)
+        while running:
+            (done,), _ = ray.wait(list(running), num_returns=1)
+            index, actor = running.pop(done)
+            hand(actor)  # before the fetch, so that the actor is not idle meanwhile
+            results[index] = ray.get(done)
+        return results
 
     def close(self) -> None:
         ray = _ray()

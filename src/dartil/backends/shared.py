@@ -22,20 +22,26 @@ __all__ = ["SHARED_MINIMUM", "SharedArray", "Transport", "share"]
 #: Observation arrays from this many bytes up travel through shared memory.
 SHARED_MINIMUM = 1 << 20
 
-_ATTACHED: dict[str, shared_memory.SharedMemory] = {}  # a worker's view of the driver's slots
+#: A worker's view of the driver's slots: chunk index -> the slot block it last attached.
+_ATTACHED: dict[int, shared_memory.SharedMemory] = {}
 
 
-def _attach(name: str) -> shared_memory.SharedMemory:
-    """Attach to a block the driver owns (and will unlink), once per process.
+def _attach(chunk: int, name: str) -> shared_memory.SharedMemory:
+    """Attach to chunk's slot, a block the driver owns (and will unlink), once per block.
 
-    The forkserver's workers share the driver's resource tracker, which already holds
-    the block: attaching adds nothing there, and the driver's unlink removes it.
+    A worker may be handed any chunk, so it keeps one view per chunk index: a view it
+    dropped would fault every page of the slot in again at its next write (each page
+    costs microseconds on a virtual machine). When the driver replaces a chunk's slot
+    (grown), the view of the old one is closed. The forkserver's workers share the
+    driver's resource tracker, which already holds the block: attaching adds nothing
+    there, and the driver's unlink removes it.
     """
-    if name not in _ATTACHED:
-        while len(_ATTACHED) >= 4:  # slots the driver has since replaced: let them go
-            _ATTACHED.pop(next(iter(_ATTACHED))).close()
-        _ATTACHED[name] = shared_memory.SharedMemory(name=name)
-    return _ATTACHED[name]
+    held = _ATTACHED.get(chunk)
+    if held is None or held.name != name:
+        if held is not None:
+            held.close()  # the driver has replaced this slot
+        _ATTACHED[chunk] = held = shared_memory.SharedMemory(name=name)
+    return held
 
 
 @dataclass(frozen=True)
@@ -52,10 +58,11 @@ class SharedArray:
         return int(np.prod(self.shape)) * np.dtype(self.dtype).itemsize
 
 
-def share(array: np.ndarray, slot: tuple[str, int] | None) -> SharedArray:
-    """Copy ``array`` into the driver's slot if it fits, else into a new block."""
-    if slot is not None and array.nbytes <= slot[1]:
-        block, in_slot = _attach(slot[0]), True
+def share(array: np.ndarray, slot: tuple[int, str, int] | None) -> SharedArray:
+    """Copy ``array`` into the driver's slot (chunk, name, size) if it fits, else into a
+    new block."""
+    if slot is not None and array.nbytes <= slot[2]:
+        block, in_slot = _attach(slot[0], slot[1]), True
     else:
         block = shared_memory.SharedMemory(create=True, size=max(array.nbytes, 1))
         resource_tracker.unregister(block._name, "shared_memory")  # the driver unlinks it
@@ -67,7 +74,7 @@ def share(array: np.ndarray, slot: tuple[str, int] | None) -> SharedArray:
     return shared
 
 
-def send(batch: RolloutBatch, slot: tuple[str, int] | None) -> RolloutBatch:
+def send(batch: RolloutBatch, slot: tuple[int, str, int] | None) -> RolloutBatch:
     """A worker's batch ready to return: large frames moved into shared memory."""
     if batch.observations is not None and batch.observations.nbytes >= SHARED_MINIMUM:
         batch.observations = share(batch.observations, slot)
@@ -82,10 +89,11 @@ class Transport:
         self._blocks: list[shared_memory.SharedMemory] = []  # one call's overflow blocks
         self._lent: list[np.ndarray] = []
 
-    def slot(self, chunk: int) -> tuple[str, int] | None:
-        """(name, size) of chunk's slot, for the worker (None before its first frames)."""
+    def slot(self, chunk: int) -> tuple[int, str, int] | None:
+        """(chunk, name, size) of chunk's slot, for the worker (None before its first
+        frames)."""
         block = self._slots.get(chunk)
-        return None if block is None else (block.name, block.size)
+        return None if block is None else (chunk, block.name, block.size)
 
     def receive(self, chunk: int, batch: RolloutBatch) -> RolloutBatch:
         """``batch`` with its observations read in place from shared memory."""
