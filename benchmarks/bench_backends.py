@@ -137,7 +137,7 @@ def main() -> None:
         wall = statistics.median(measured)
         overhead = max(0.0, 1 - (serial / workers) / wall)
         share = f", {limit / wall:.0%} of the ceiling" if workers == 2 else ""
-        split = "" if workers == 1 else " one share each" if per_worker == 1 else " 4 chunks each "
+        split = "" if workers == 1 else " one share each" if per_worker == 1 else " 4 chunks each"
         print(
             f"{name:9s} workers={workers}{split}: {wall:.3f} s, speedup {serial / wall:.2f}x, "
             f"overhead {overhead:.1%}{share}"

@@ -65,10 +65,13 @@ def _fine(backend):
 
 def test_pace_cuts_long_calls_into_chunks_a_free_worker_takes():
     default = Pace()
+    default.observe(20, 2, seconds=9.0)
     default.observe(20, 2, seconds=1.0)
     assert default.parts(20, 2) == 2  # by default one share each, whatever was measured
     pace = Pace(per_worker=4)  # chunks of about 0.1 s, at most 4 a worker
     assert pace.parts(20, 2) == 2  # nothing measured yet: one share each
+    pace.observe(20, 2, seconds=9.0)  # the first call: the workers' start-up, not used
+    assert pace.seconds_per_episode is None and pace.parts(20, 2) == 2
     pace.observe(20, 2, seconds=1.0)  # 0.1 s an episode in one worker
     assert pace.seconds_per_episode == pytest.approx(0.1)
     assert pace.parts(20, 2) == 8  # 2 s of work would be 20 chunks: capped at 4 a worker
@@ -80,6 +83,8 @@ def test_pace_cuts_long_calls_into_chunks_a_free_worker_takes():
         Pace(per_worker=0)
     with pytest.raises(ValueError, match="chunks_per_worker must be a positive integer, got 0"):
         BackendConfig("processes", 2, chunks_per_worker=0)
+    with pytest.raises(ValueError, match="chunks_per_worker applies to backend='processes'"):
+        BackendConfig("serial", chunks_per_worker=2)
     assert BackendConfig("ray", 2, chunks_per_worker=3).make().pace == Pace(per_worker=3)
 
 
@@ -88,6 +93,42 @@ def test_fine_chunks_give_the_serial_result(make_grid, grid_supervisor, serial_r
     with backend:
         _same(serial_run, _run(make_grid, grid_supervisor, backend=backend))
         assert backend.pace.parts(5, 2) == 5  # (the run's later calls were cut this fine)
+
+
+def test_a_worker_keeps_one_view_per_chunk_and_closes_stale_ones():
+    """The transport's slots, worker side and driver side in one process: a chunk's
+    frames go into its slot once the driver has one, a view is kept per chunk index, and
+    a view of a slot the driver replaced is closed."""
+    from types import SimpleNamespace
+
+    from dartil.backends import shared
+
+    transport = shared.Transport()
+
+    def call(chunk: int, mib: int, value: int):
+        frames = np.full((mib, 1 << 20), value, np.uint8)
+        sent = SimpleNamespace(observations=frames)
+        shared.send(sent, transport.slot(chunk), transport.live())
+        in_slot = sent.observations.in_slot
+        got = transport.receive(chunk, sent)
+        np.testing.assert_array_equal(got.observations, frames)
+        transport.release([got])
+        return in_slot
+
+    try:
+        assert not call(0, 2, 1) and not call(1, 2, 2)  # no slots yet: new blocks
+        assert call(0, 2, 3) and call(1, 1, 4)  # then each chunk's slot (2.5 MiB)
+        first = transport.slot(0)[1]
+        assert shared._ATTACHED[0].name == first
+        assert not call(0, 3, 5)  # too big for the slot: a new block, the slot grown
+        assert transport.slot(0)[1] != first
+        shared.forget_stale(transport.live())  # what the next task's send does
+        assert first not in {view.name for view in shared._ATTACHED.values()}
+        assert shared._ATTACHED[1].name == transport.slot(1)[1]  # still live: kept
+        assert call(0, 3, 6)  # into the grown slot
+    finally:
+        shared.forget_stale(frozenset())
+        transport.close()
 
 
 class _Pid(gym.Wrapper):
@@ -121,12 +162,13 @@ class FirstEpisodeSlow:
 
 
 def _who_rolled_out(backend, grid_supervisor) -> dict[int, set[int]]:
-    """pid -> the episodes it rolled out, in the second of two calls of 8 episodes with a
-    slow episode 0 (the first call measures the pace)."""
+    """pid -> the episodes it rolled out, in the third of three calls of 8 episodes with a
+    slow episode 0 (the first starts the workers, the second measures the pace)."""
     backend.start(_pid_grid, FirstEpisodeSlow(grid_supervisor, delay=0.02))
     request = RolloutRequest(
         episode_seeds(0, 0, Purpose.TRAIN, 8), Behaviour(beta=1.0), 70, gym.spaces.Discrete(5)
     )
+    backend.rollouts(request)
     backend.rollouts(request)
     batch = backend.rollouts(request)
     workers: dict[int, set[int]] = {}

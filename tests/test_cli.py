@@ -35,6 +35,10 @@ def test_train_in_chunks_on_processes_gives_the_serial_history(tmp_path):
         "--out", str(tmp_path / "chunked.csv"),
     )  # fmt: skip
     assert serial.returncode == 0 and chunked.returncode == 0, chunked.stderr
+    from dartil.cli import _backend, build_parser
+
+    parsed = build_parser().parse_args([*base[:1], "--backend", "ray", "--chunks-per-worker", "3"])
+    assert _backend(parsed).chunks_per_worker == 3  # the flag reaches the BackendConfig
     drop = ["seconds", "fit_seconds", "collect_seconds"]  # (wall times)
     first, second = (pd.read_csv(tmp_path / f"{n}.csv") for n in ("serial", "chunked"))
     pd.testing.assert_frame_equal(

@@ -277,9 +277,10 @@ def train(
         initial_demonstrations: the rollouts of iteration 0 (the paper uses 1).
         progress: show a progress bar over the iterations.
         backend: where rollouts run: a name (``"serial"``, ``"processes"``, ``"ray"``), a
-            :class:`dartil.backends.BackendConfig` (name, workers, address), or a started
-            or unstarted :class:`dartil.backends.Backend` instance (kept open for further
-            runs: the caller closes it); the results are the same for each.
+            :class:`dartil.backends.BackendConfig` (name, workers, address, chunks per
+            worker), or a started or unstarted :class:`dartil.backends.Backend` instance
+            (kept open for further runs: the caller closes it); the results are the same
+            for each.
         data_dir: keep the aggregate's observations in files there, read back row by row,
             rather than in memory (see :class:`dartil.data.Dataset`); the results are the
             same.

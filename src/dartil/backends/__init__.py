@@ -86,6 +86,11 @@ class BackendConfig:
         if self.address is not None and self.backend != "ray":
             raise ValueError(f"address applies to backend='ray' only, got backend={self.backend!r}")
         count("chunks_per_worker", self.chunks_per_worker)
+        if self.chunks_per_worker > 1 and self.backend == "serial":
+            raise ValueError(
+                "chunks_per_worker applies to backend='processes' and 'ray' only (serial runs "
+                f"one chunk), got chunks_per_worker={self.chunks_per_worker}"
+            )
 
     def make(self) -> Backend:
         """A new, unstarted backend of these settings."""

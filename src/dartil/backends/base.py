@@ -68,7 +68,8 @@ class Pace:
     while the other waits. With ``per_worker`` above 1 a request is cut into chunks of
     about :attr:`chunk_seconds` of work each, by the seconds per episode the previous
     call measured, and at most ``per_worker`` chunks per worker; a free worker takes the
-    next chunk (the first call, with nothing measured yet, deals one share each). Each
+    next chunk (the first two calls deal one share each: the first's time holds the
+    workers' start-up, so it is not measured). Each
     chunk runs its own lockstep loop, whose per-step work does not shrink with fewer
     episodes, so chunks pay where a step is costly (rendered images) and cost where it
     is cheap. Measured on 2 workers (``benchmarks/bench_backends.py``, the README):
@@ -80,6 +81,7 @@ class Pace:
     chunk_seconds: float = 0.1
     per_worker: int = 1
     seconds_per_episode: float | None = None  # one worker's, measured on the last call
+    calls: int = 0  # observed so far; the first, which starts the workers, is not used
 
     def __post_init__(self) -> None:
         count("per_worker", self.per_worker)
@@ -92,8 +94,11 @@ class Pace:
         wanted = math.ceil(n_episodes * self.seconds_per_episode / self.chunk_seconds)
         return max(workers, min(wanted, workers * self.per_worker, n_episodes))
 
-    def observe(self, n_episodes: int, workers: int, seconds: float) -> None:
-        self.seconds_per_episode = seconds * workers / max(n_episodes, 1)
+    def observe(self, n_episodes: int, parallel: int, seconds: float) -> None:
+        """A call of ``n_episodes`` took ``seconds`` on ``parallel`` workers at once."""
+        self.calls += 1
+        if self.calls > 1:  # (the first call's time holds the workers' start-up)
+            self.seconds_per_episode = seconds * parallel / max(n_episodes, 1)
 
 
 class Backend(ABC):
@@ -135,7 +140,8 @@ class Backend(ABC):
         chunks = request.split(self.pace.parts(request.n_episodes, self.workers))
         start = time.perf_counter()
         batch = self._collect(chunks)
-        self.pace.observe(request.n_episodes, self.workers, time.perf_counter() - start)
+        parallel = min(self.workers, len(chunks))
+        self.pace.observe(request.n_episodes, parallel, time.perf_counter() - start)
         return batch
 
     def _collect(self, chunks: list[RolloutRequest]) -> RolloutBatch:

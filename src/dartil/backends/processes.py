@@ -54,7 +54,10 @@ def _load_learner(shared: tuple[int, str] | None):
 
 
 def _process_collect(
-    request: RolloutRequest, slot: tuple[int, str, int] | None, learner: tuple[int, str] | None
+    request: RolloutRequest,
+    slot: tuple[int, str, int] | None,
+    learner: tuple[int, str] | None,
+    live: frozenset[str] = frozenset(),
 ) -> RolloutBatch:
     if _PROCESS_START_ERROR is not None:
         raise CollectionError(
@@ -63,7 +66,7 @@ def _process_collect(
         ) from _PROCESS_START_ERROR
     # One memcpy into shared memory (the driver's slot, its pages already mapped after
     # the first call) instead of a pickle of the frames through the pipe.
-    return send(_PROCESS_WORKER.collect(request, _load_learner(learner)), slot)
+    return send(_PROCESS_WORKER.collect(request, _load_learner(learner)), slot, live)
 
 
 def _process_pid(_: object = None) -> int:
@@ -200,6 +203,7 @@ class ProcessBackend(Backend):
         """Submit the chunks not in ``results`` and collect them: (pool broken, error)."""
         broken, error, futures = False, None, {}
         shared = self._shared_learner(chunks[0].learner)
+        live = self._transport.live()
         with _main_not_imported():  # workers start here, on the first submit
             try:
                 for i, chunk in enumerate(chunks):
@@ -209,6 +213,7 @@ class ProcessBackend(Backend):
                             chunk.with_learner(None),
                             self._transport.slot(i),
                             shared,
+                            live,
                         )
             except (BrokenProcessPool, OSError):
                 broken = True  # the pool could not even start its workers

@@ -144,6 +144,12 @@ class RayBackend(Backend):
         of finished chunks are fetched while the others still run. An actor holds one
         chunk in hand beside the one it runs, so that it never waits for the driver's
         next hand-out (a round trip through Ray's scheduler)."""
+        if len(chunks) <= len(self._actors):  # one share each: one get for all
+            refs = [
+                actor.collect_shared.remote(chunk, boxed)
+                for actor, chunk in zip(self._actors, chunks, strict=False)
+            ]
+            return ray.get(refs)
         waiting = list(enumerate(chunks))[::-1]  # popped from the end: in order
         running: dict[Any, tuple[int, Any]] = {}  # object ref -> (chunk, its actor)
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from dartil.rollout import RolloutBatch
 
-__all__ = ["SHARED_MINIMUM", "SharedArray", "Transport", "share"]
+__all__ = ["SHARED_MINIMUM", "SharedArray", "Transport", "forget_stale", "send", "share"]
 
 #: Observation arrays from this many bytes up travel through shared memory.
 SHARED_MINIMUM = 1 << 20
@@ -42,6 +42,16 @@ def _attach(chunk: int, name: str) -> shared_memory.SharedMemory:
             held.close()  # the driver has replaced this slot
         _ATTACHED[chunk] = held = shared_memory.SharedMemory(name=name)
     return held
+
+
+def forget_stale(live: frozenset[str]) -> None:
+    """Close a worker's views of slots the driver no longer keeps (``live``: the names of
+    those it does): a replaced slot's memory is freed only once no process maps it, and
+    the worker holding the view may not be handed that chunk index again."""
+    for chunk, held in list(_ATTACHED.items()):
+        if held.name not in live:
+            held.close()
+            del _ATTACHED[chunk]
 
 
 @dataclass(frozen=True)
@@ -74,8 +84,12 @@ def share(array: np.ndarray, slot: tuple[int, str, int] | None) -> SharedArray:
     return shared
 
 
-def send(batch: RolloutBatch, slot: tuple[int, str, int] | None) -> RolloutBatch:
-    """A worker's batch ready to return: large frames moved into shared memory."""
+def send(
+    batch: RolloutBatch, slot: tuple[int, str, int] | None, live: frozenset[str] = frozenset()
+) -> RolloutBatch:
+    """A worker's batch ready to return: large frames moved into shared memory (``live``:
+    the names of the driver's slots now, :meth:`Transport.live`)."""
+    forget_stale(live | ({slot[1]} if slot else set()))
     if batch.observations is not None and batch.observations.nbytes >= SHARED_MINIMUM:
         batch.observations = share(batch.observations, slot)
     return batch
@@ -94,6 +108,10 @@ class Transport:
         frames)."""
         block = self._slots.get(chunk)
         return None if block is None else (chunk, block.name, block.size)
+
+    def live(self) -> frozenset[str]:
+        """The names of the slots this driver keeps (a worker's other views are stale)."""
+        return frozenset(block.name for block in self._slots.values())
 
     def receive(self, chunk: int, batch: RolloutBatch) -> RolloutBatch:
         """``batch`` with its observations read in place from shared memory."""
