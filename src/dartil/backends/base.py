@@ -73,8 +73,9 @@ class Pace:
     chunk runs its own lockstep loop, whose per-step work does not shrink with fewer
     episodes, so chunks pay where a step is costly (rendered images) and cost where it
     is cheap. Measured on 2 workers (``benchmarks/bench_backends.py``, the README):
-    driving with 300 x 300 images on ``processes`` 1.56-1.67x with ``per_worker=4``
-    against 1.53-1.62x (0-9% faster), on Ray 4-5% slower; LunarLander 9% slower. The
+    driving with 300 x 300 images on ``processes`` 1.35-1.67x with ``per_worker=4``
+    against 1.40-1.62x (4% slower to 9% faster), on Ray 2-5% slower; LunarLander 9%
+    slower. The
     split never shows in the result (:func:`dartil.rollout.merge`).
     """
 
