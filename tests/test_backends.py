@@ -57,8 +57,8 @@ def test_processes_give_the_serial_result(make_grid, grid_supervisor, serial_run
 
 
 def _fine(backend):
-    """``backend`` cutting every call after its first into as many chunks as its pace
-    allows (4 a worker), however short the call."""
+    """``backend`` cutting every call after its second (the first is not measured) into
+    as many chunks as its pace allows (4 a worker), however short the call."""
     backend.pace = Pace(chunk_seconds=1e-9, per_worker=4)
     return backend
 
@@ -437,7 +437,11 @@ def test_ray_surfaces_worker_exceptions(local_ray, make_grid):
 def test_ray_with_fine_chunks_gives_the_serial_result(
     local_ray, make_grid, grid_supervisor, serial_run
 ):
-    _same(serial_run, _run(make_grid, grid_supervisor, backend=_fine(make_backend("ray", 2))))
+    backend = _fine(make_backend("ray", 2))
+    try:
+        _same(serial_run, _run(make_grid, grid_supervisor, backend=backend))
+    finally:
+        backend.close()
 
 
 def test_a_free_ray_actor_takes_the_next_chunk(local_ray, grid_supervisor):

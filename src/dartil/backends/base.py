@@ -69,14 +69,13 @@ class Pace:
     about :attr:`chunk_seconds` of work each, by the seconds per episode the previous
     call measured, and at most ``per_worker`` chunks per worker; a free worker takes the
     next chunk (the first two calls deal one share each: the first's time holds the
-    workers' start-up, so it is not measured). Each
-    chunk runs its own lockstep loop, whose per-step work does not shrink with fewer
-    episodes, so chunks pay where a step is costly (rendered images) and cost where it
-    is cheap. Measured on 2 workers (``benchmarks/bench_backends.py``, the README):
-    driving with 300 x 300 images on ``processes`` 1.35-1.67x with ``per_worker=4``
-    against 1.40-1.62x (4% slower to 9% faster), on Ray 2-5% slower; LunarLander 9%
-    slower. The
-    split never shows in the result (:func:`dartil.rollout.merge`).
+    workers' start-up, so it is not measured). Each chunk runs its own lockstep loop,
+    whose per-step work does not shrink with fewer episodes, so chunks pay where a step
+    is costly (rendered images) and cost where it is cheap. Measured on 2 workers
+    (``benchmarks/bench_backends.py``, the README): driving with 300 x 300 images on
+    ``processes`` 1.35-1.67x with ``per_worker=4`` against 1.40-1.62x (4% slower to 9%
+    faster), on Ray 2-5% slower; LunarLander 9% slower. The split never shows in the
+    result (:func:`dartil.rollout.merge`).
     """
 
     chunk_seconds: float = 0.1

@@ -57,7 +57,7 @@ def _process_collect(
     request: RolloutRequest,
     slot: tuple[int, str, int] | None,
     learner: tuple[int, str] | None,
-    live: frozenset[str] = frozenset(),
+    live: frozenset[str],
 ) -> RolloutBatch:
     if _PROCESS_START_ERROR is not None:
         raise CollectionError(

@@ -85,11 +85,12 @@ def share(array: np.ndarray, slot: tuple[int, str, int] | None) -> SharedArray:
 
 
 def send(
-    batch: RolloutBatch, slot: tuple[int, str, int] | None, live: frozenset[str] = frozenset()
+    batch: RolloutBatch, slot: tuple[int, str, int] | None, live: frozenset[str]
 ) -> RolloutBatch:
     """A worker's batch ready to return: large frames moved into shared memory (``live``:
-    the names of the driver's slots now, :meth:`Transport.live`)."""
-    forget_stale(live | ({slot[1]} if slot else set()))
+    the names of the driver's slots when it sent the task, :meth:`Transport.live`, which
+    include ``slot``'s)."""
+    forget_stale(live)
     if batch.observations is not None and batch.observations.nbytes >= SHARED_MINIMUM:
         batch.observations = share(batch.observations, slot)
     return batch
