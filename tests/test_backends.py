@@ -108,9 +108,10 @@ def test_a_worker_keeps_one_view_per_chunk_and_closes_stale_ones():
     def call(chunk: int, mib: int, value: int):
         frames = np.full((mib, 1 << 20), value, np.uint8)
         sent = SimpleNamespace(observations=frames)
-        shared.send(sent, transport.slot(chunk), transport.live())
+        delivery = transport.delivery(chunk)
+        shared.send(sent, delivery)
         in_slot = sent.observations.in_slot
-        got = transport.receive(chunk, sent)
+        got = transport.receive(delivery, sent)
         np.testing.assert_array_equal(got.observations, frames)
         transport.release([got])
         return in_slot
@@ -118,13 +119,13 @@ def test_a_worker_keeps_one_view_per_chunk_and_closes_stale_ones():
     try:
         assert not call(0, 2, 1) and not call(1, 2, 2)  # no slots yet: new blocks
         assert call(0, 2, 3) and call(1, 1, 4)  # then each chunk's slot (2.5 MiB)
-        first = transport.slot(0)[1]
+        first = transport.delivery(0).slot[0]
         assert shared._ATTACHED[0].name == first
         assert not call(0, 3, 5)  # too big for the slot: a new block, the slot grown
-        assert transport.slot(0)[1] != first
-        shared.forget_stale(transport.live())  # what the next task's send does
+        assert transport.delivery(0).slot[0] != first
+        shared.forget_stale(transport.delivery(0).live)  # what the next task's send does
         assert first not in {view.name for view in shared._ATTACHED.values()}
-        assert shared._ATTACHED[1].name == transport.slot(1)[1]  # still live: kept
+        assert shared._ATTACHED[1].name == transport.delivery(1).slot[0]  # still live: kept
         assert call(0, 3, 6)  # into the grown slot
     finally:
         shared.forget_stale(frozenset())
@@ -218,11 +219,63 @@ def test_driving_is_identical_across_backends(observation):
 
 
 def _shared_blocks() -> set[str]:
-    """The shared-memory blocks Python's SharedMemory made (``psm_*``); not the semaphores
-    other libraries leave there (scikit-learn's ``sem.loky-*``)."""
+    """The shared-memory blocks dartil makes (``dartil_*``) or Python's SharedMemory
+    names (``psm_*``); not the semaphores other libraries leave there (scikit-learn's
+    ``sem.loky-*``)."""
     if not os.path.isdir("/dev/shm"):
         return set()
-    return {name for name in os.listdir("/dev/shm") if name.startswith("psm_")}
+    return {name for name in os.listdir("/dev/shm") if name.startswith(("dartil_", "psm_"))}
+
+
+def test_a_worker_that_dies_after_writing_its_frames_leaves_no_block(tmp_path):
+    """A worker killed between writing its frames into a new block and returning its batch:
+    the chunk is re-run, the result is unchanged, and the block is unlinked at once (not
+    only when the driver ends, by the resource tracker)."""
+    from dartil.envs.driving import PlannerSupervisor
+
+    driver, flag = os.getpid(), str(tmp_path / "died")
+
+    def make():
+        if os.getpid() != driver:  # in a worker: die once, right after the first write
+            from dartil.backends import shared
+
+            share = shared.share
+
+            def share_then_die(array, delivery):
+                written = share(array, delivery)
+                try:
+                    os.close(os.open(flag, os.O_CREAT | os.O_EXCL))
+                except FileExistsError:
+                    return written
+                os.kill(os.getpid(), signal.SIGKILL)
+
+            shared.share = share_then_die
+        return gym.make("dartil/Driving-v0", observation="image", image_size=64)
+
+    def run(**kwargs):
+        return dartil.train(
+            make,
+            PlannerSupervisor(depth=2, hold=4),
+            dartil.learners.CNNClassifier(epochs=1),
+            dartil.BehaviorCloning(),
+            iterations=1,
+            batch_size=8,
+            eval_rollouts=2,
+            **kwargs,
+        )
+
+    before = _shared_blocks()
+    backend = ProcessBackend(workers=2)
+    try:
+        parallel = run(backend=backend)
+        assert os.path.exists(flag), "no worker died"
+        assert _shared_blocks() <= before | {
+            os.path.basename(block._name) for block in backend._transport._slots.values()
+        }
+    finally:
+        backend.close()
+    assert _shared_blocks() <= before
+    _same(run(), parallel)
 
 
 class SlowSupervisor:

@@ -16,7 +16,7 @@ import numpy as np
 
 from dartil.allocator import keep_freed_memory
 from dartil.backends.base import Backend, CollectionError, Worker
-from dartil.backends.shared import Transport, send
+from dartil.backends.shared import Delivery, Transport, send
 from dartil.interrupts import forkserver, terminate_pool, worker_signals
 from dartil.rollout import RolloutBatch, RolloutRequest, merge
 from dartil.validation import optional_count
@@ -54,10 +54,7 @@ def _load_learner(shared: tuple[int, str] | None):
 
 
 def _process_collect(
-    request: RolloutRequest,
-    slot: tuple[int, str, int] | None,
-    learner: tuple[int, str] | None,
-    live: frozenset[str],
+    request: RolloutRequest, learner: tuple[int, str] | None, delivery: Delivery
 ) -> RolloutBatch:
     if _PROCESS_START_ERROR is not None:
         raise CollectionError(
@@ -66,7 +63,7 @@ def _process_collect(
         ) from _PROCESS_START_ERROR
     # One memcpy into shared memory (the driver's slot, its pages already mapped after
     # the first call) instead of a pickle of the frames through the pipe.
-    return send(_PROCESS_WORKER.collect(request, _load_learner(learner)), slot, live)
+    return send(_PROCESS_WORKER.collect(request, _load_learner(learner)), delivery)
 
 
 def _process_pid(_: object = None) -> int:
@@ -176,7 +173,8 @@ class ProcessBackend(Backend):
                 raise error
             if not broken:
                 return [results[i] for i in range(len(chunks))]
-            self._pool.shutdown(wait=False, cancel_futures=True)
+            terminate_pool(self._pool)  # then no worker of this round writes any more
+            self._transport.sweep()  # the frames of the chunks whose worker died
             self._open()
         raise CollectionError(
             f"worker processes kept dying: {self.max_restarts} pools were rebuilt and "
@@ -203,23 +201,20 @@ class ProcessBackend(Backend):
         """Submit the chunks not in ``results`` and collect them: (pool broken, error)."""
         broken, error, futures = False, None, {}
         shared = self._shared_learner(chunks[0].learner)
-        live = self._transport.live()
         with _main_not_imported():  # workers start here, on the first submit
             try:
                 for i, chunk in enumerate(chunks):
                     if i not in results:
-                        futures[i] = self._pool.submit(
-                            _process_collect,
-                            chunk.with_learner(None),
-                            self._transport.slot(i),
-                            shared,
-                            live,
+                        delivery = self._transport.delivery(i)
+                        future = self._pool.submit(
+                            _process_collect, chunk.with_learner(None), shared, delivery
                         )
+                        futures[i] = (future, delivery)
             except (BrokenProcessPool, OSError):
                 broken = True  # the pool could not even start its workers
-        for i, future in futures.items():  # every future, so that no block is left
+        for i, (future, delivery) in futures.items():  # every future: no block is left
             try:
-                results[i] = self._transport.receive(i, future.result())
+                results[i] = self._transport.receive(delivery, future.result())
                 self._served += 1
             except BrokenProcessPool:
                 broken = True  # a worker died: keep what finished, re-run the rest

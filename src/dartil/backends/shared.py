@@ -6,18 +6,34 @@ calls and so already mapped, or into a new block when the slot is too small (the
 then grows the slot for the next call). The driver reads them in place
 (:meth:`Transport.receive`), and frees what it borrowed once the batch is merged
 (:meth:`Transport.release`).
+
+Nothing is left in ``/dev/shm`` when a worker dies between writing a new block and
+returning its batch: the driver names that block in advance (:attr:`Delivery.spare`), so
+it can unlink it after the round (:meth:`Transport.sweep`); and the block stays registered
+with the resource tracker the forkserver's workers share with the driver, which unlinks
+whatever is left when the driver ends, however it ends.
 """
 
 from __future__ import annotations
 
+import os
+import secrets
 from dataclasses import dataclass
-from multiprocessing import resource_tracker, shared_memory
+from multiprocessing import shared_memory
 
 import numpy as np
 
 from dartil.rollout import RolloutBatch
 
-__all__ = ["SHARED_MINIMUM", "SharedArray", "Transport", "forget_stale", "send", "share"]
+__all__ = [
+    "SHARED_MINIMUM",
+    "Delivery",
+    "SharedArray",
+    "Transport",
+    "forget_stale",
+    "send",
+    "share",
+]
 
 #: Observation arrays from this many bytes up travel through shared memory.
 SHARED_MINIMUM = 1 << 20
@@ -68,14 +84,37 @@ class SharedArray:
         return int(np.prod(self.shape)) * np.dtype(self.dtype).itemsize
 
 
-def share(array: np.ndarray, slot: tuple[int, str, int] | None) -> SharedArray:
-    """Copy ``array`` into the driver's slot (chunk, name, size) if it fits, else into a
-    new block."""
-    if slot is not None and array.nbytes <= slot[2]:
-        block, in_slot = _attach(slot[0], slot[1]), True
+@dataclass(frozen=True)
+class Delivery:
+    """What the driver tells a worker about where one chunk's frames go.
+
+    Attributes:
+        chunk: the chunk's index.
+        slot: (name, size) of the chunk's slot; None before its first frames.
+        live: the names of every slot the driver keeps (the worker's other views are
+            stale), ``slot``'s included.
+        spare: the name to give a new block when the frames do not fit the slot.
+    """
+
+    chunk: int
+    slot: tuple[str, int] | None
+    live: frozenset[str]
+    spare: str
+
+
+def share(array: np.ndarray, delivery: Delivery) -> SharedArray:
+    """Copy ``array`` into the chunk's slot if it fits, else into a new block named
+    ``delivery.spare`` (left registered with the shared resource tracker: the driver's
+    unlink unregisters it)."""
+    slot = delivery.slot
+    if slot is not None and array.nbytes <= slot[1]:
+        block, in_slot = _attach(delivery.chunk, slot[0]), True
     else:
-        block = shared_memory.SharedMemory(create=True, size=max(array.nbytes, 1))
-        resource_tracker.unregister(block._name, "shared_memory")  # the driver unlinks it
+        size = max(array.nbytes, 1)
+        try:
+            block = shared_memory.SharedMemory(delivery.spare, create=True, size=size)
+        except FileExistsError:  # pragma: no cover - a name the driver gave out twice
+            block = shared_memory.SharedMemory(create=True, size=size)
         in_slot = False
     np.ndarray(array.shape, array.dtype, buffer=block.buf)[...] = array
     shared = SharedArray(block.name, array.shape, array.dtype.str, in_slot)
@@ -84,15 +123,11 @@ def share(array: np.ndarray, slot: tuple[int, str, int] | None) -> SharedArray:
     return shared
 
 
-def send(
-    batch: RolloutBatch, slot: tuple[int, str, int] | None, live: frozenset[str]
-) -> RolloutBatch:
-    """A worker's batch ready to return: large frames moved into shared memory (``live``:
-    the names of the driver's slots when it sent the task, :meth:`Transport.live`, which
-    include ``slot``'s)."""
-    forget_stale(live)
+def send(batch: RolloutBatch, delivery: Delivery) -> RolloutBatch:
+    """A worker's batch ready to return, its large frames moved into shared memory."""
+    forget_stale(delivery.live)
     if batch.observations is not None and batch.observations.nbytes >= SHARED_MINIMUM:
-        batch.observations = share(batch.observations, slot)
+        batch.observations = share(batch.observations, delivery)
     return batch
 
 
@@ -103,20 +138,32 @@ class Transport:
         self._slots: dict[int, shared_memory.SharedMemory] = {}
         self._blocks: list[shared_memory.SharedMemory] = []  # one call's overflow blocks
         self._lent: list[np.ndarray] = []
+        self._spares: set[str] = set()  # names handed out whose batch has not arrived
+        # Short (macOS allows 31 characters), and unique to this transport.
+        self._prefix = f"dartil_{os.getpid():x}{secrets.token_hex(3)}_"
+        self._handed = 0
 
-    def slot(self, chunk: int) -> tuple[int, str, int] | None:
-        """(chunk, name, size) of chunk's slot, for the worker (None before its first
-        frames)."""
+    def delivery(self, chunk: int) -> Delivery:
+        """Where chunk's frames go, for the worker about to collect it."""
         block = self._slots.get(chunk)
-        return None if block is None else (chunk, block.name, block.size)
+        spare = self._name()
+        self._spares.add(spare)
+        return Delivery(
+            chunk,
+            None if block is None else (block.name, block.size),
+            frozenset(slot.name for slot in self._slots.values()),
+            spare,
+        )
 
-    def live(self) -> frozenset[str]:
-        """The names of the slots this driver keeps (a worker's other views are stale)."""
-        return frozenset(block.name for block in self._slots.values())
+    def _name(self) -> str:
+        self._handed += 1
+        return f"{self._prefix}{self._handed:x}"
 
-    def receive(self, chunk: int, batch: RolloutBatch) -> RolloutBatch:
-        """``batch`` with its observations read in place from shared memory."""
-        shared = batch.observations
+    def receive(self, delivery: Delivery, batch: RolloutBatch) -> RolloutBatch:
+        """``batch``, sent with ``delivery``, with its observations read in place from
+        shared memory."""
+        self._spares.discard(delivery.spare)
+        chunk, shared = delivery.chunk, batch.observations
         if isinstance(shared, SharedArray):
             if shared.in_slot:
                 block = self._slots[chunk]
@@ -133,7 +180,7 @@ class Transport:
         old = self._slots.pop(chunk, None)
         if old is not None:
             self._blocks.append(old)  # a view may still point into it: freed after merge
-        self._slots[chunk] = shared_memory.SharedMemory(create=True, size=size)
+        self._slots[chunk] = shared_memory.SharedMemory(self._name(), create=True, size=size)
 
     def lent(self, array: np.ndarray | None) -> bool:
         """Whether ``array`` is one of this call's views into shared memory."""
@@ -149,6 +196,19 @@ class Transport:
             block.close()
             block.unlink()
         self._blocks = []
+        self.sweep()
+
+    def sweep(self) -> None:
+        """Unlink the new blocks that chunks whose batch never arrived may have left (a
+        worker that died after writing its frames); call once those workers are gone."""
+        for name in self._spares:
+            try:
+                block = shared_memory.SharedMemory(name)
+            except FileNotFoundError:
+                continue  # the usual case: it never wrote one
+            block.close()
+            block.unlink()
+        self._spares = set()
 
     def close(self) -> None:
         self._blocks += self._slots.values()
