@@ -1,5 +1,6 @@
 """The aggregate on disk: frames read by row, bit-exact, streamed a minibatch at a time."""
 
+import os
 import pickle
 from functools import partial
 
@@ -9,7 +10,7 @@ import pytest
 from sklearn.svm import LinearSVC
 
 import dartil
-from dartil.data import FrameFile, FrameStore
+from dartil.data import Dataset, FrameFile, FrameStore
 
 
 def test_frame_store_indexes_like_one_array():
@@ -66,6 +67,25 @@ def test_on_disk_dataset_round_trips_bit_exactly(tmp_path, make_grid, grid_super
     assert disk.data.observations.dtype == memory.data.observations.dtype
     assert len(list((tmp_path / "frames").glob("observations-*.npy"))) == 3  # one per batch
     assert not list((tmp_path / "frames").glob(".*.tmp"))
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="reads /proc/self/fd")
+def test_frame_files_are_synced_before_they_appear(tmp_path, monkeypatch):
+    """A checkpoint may name a frame file as soon as it exists: its bytes must be on the
+    disk by then, not only in the page cache (a power cut would leave it empty)."""
+    synced, fsync = [], os.fsync
+
+    def recording_fsync(fd):
+        synced.append(os.readlink(f"/proc/self/fd/{fd}"))
+        fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", recording_fsync)
+    data = Dataset(tmp_path)
+    frames = np.arange(24, dtype=np.uint8).reshape(2, 3, 4)
+    stored = data._store("observations", frames)
+    assert synced and all(os.path.dirname(name) == str(tmp_path) for name in synced)
+    assert not os.path.exists(synced[-1])  # the temporary file, renamed since
+    np.testing.assert_array_equal(np.asarray(stored), frames)
 
 
 def test_driving_frames_stream_to_the_cnn_once_per_epoch(tmp_path):

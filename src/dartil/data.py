@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dartil.files import atomic_writer
 from dartil.rollout import Purpose, RolloutBatch
 
 __all__ = ["EPISODE_FIELDS", "STEP_FIELDS", "Dataset", "FrameFile", "FrameStore", "moved"]
@@ -338,10 +339,8 @@ class Dataset:
         if isinstance(observations, FrameFile | FrameStore):
             return observations  # already on disk
         path = self.directory / f"{kind}-{self._token}-{len(self._parts['labels']):05d}.npy"
-        partial = path.with_name(f".{path.name}.tmp")
-        with open(partial, "wb") as handle:
+        with atomic_writer(path) as handle:  # synced: a checkpoint may name it next
             np.save(handle, np.ascontiguousarray(observations))
-        os.replace(partial, path)
         return FrameFile(path)
 
     def _get(self, name: str) -> np.ndarray:
