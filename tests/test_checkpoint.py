@@ -382,3 +382,162 @@ def test_a_finished_cells_leftovers_are_removed_on_resume(tmp_path):
     run_figure(spec, tmp_path, resume=True)
     assert not (run / "checkpoints" / "p0-m00-e000").exists()
     assert not (run / "frames" / "p0-m00-e000").exists()
+
+
+# -- inside a fit -----------------------------------------------------------------------------
+def _images(n: int = 150):
+    rng = np.random.default_rng(0)
+    return rng.integers(0, 256, (n, 16, 16), dtype=np.uint8), rng.integers(0, 3, n)
+
+
+def _cnn(**options):
+    from dartil.learners import CNNClassifier
+
+    options = {"epochs": 4, "batch_size": 32, "random_state": 0, "device": "cpu", **options}
+    return CNNClassifier(filters=2, kernel_size=3, hidden_units=8, **options)
+
+
+def _same_weights(a, b) -> None:
+    for (name, x), (_, y) in zip(
+        a.network_.state_dict().items(), b.network_.state_dict().items(), strict=True
+    ):
+        assert x.equal(y), name
+
+
+def _fit_stopped_after(checkpoint: Checkpoint, epochs_saved: int, learner, X, y, iteration=1):
+    """Fit ``learner`` inside ``checkpoint``'s iteration, interrupted right after it saved
+    the progress of ``epochs_saved`` epochs."""
+    from dartil.checkpoint import FitProgress
+
+    save = FitProgress.save
+
+    def save_then_stop(self, fingerprint, epoch, state):
+        save(self, fingerprint, epoch, state)
+        if epoch == epochs_saved:
+            raise KeyboardInterrupt
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(FitProgress, "save", save_then_stop)
+        with pytest.raises(KeyboardInterrupt), checkpoint.fitting(iteration):
+            learner.fit(X, y)
+
+
+@pytest.mark.parametrize(
+    "early_stopping, convolution",
+    [(False, "direct"), (True, "direct"), (False, "space-to-depth")],
+    ids=["epochs", "early-stopping", "space-to-depth"],
+)
+def test_an_interrupted_fit_goes_on_from_its_last_saved_epoch(
+    tmp_path, early_stopping, convolution
+):
+    """The resumed fit runs only the epochs after the saved one and ends with the
+    uninterrupted fit's weights, bit for bit."""
+    from dartil.checkpoint import fit_epochs
+
+    X, y = _images()
+    options = {"early_stopping": early_stopping, "n_iter_no_change": 5}
+    options["convolution"] = convolution
+    whole = _cnn(**options).fit(X, y)
+    checkpoint = Checkpoint(tmp_path, "run", fit_every=0.0)
+    _fit_stopped_after(checkpoint, 2, _cnn(**options), X, y)
+    assert fit_epochs(tmp_path) == 2
+    batches = []
+    resumed = _cnn(**options)
+    batch = resumed._batch
+    resumed._batch = lambda images, index: batches.append(len(index)) or batch(images, index)
+    with checkpoint.fitting(1):
+        resumed.fit(X, y)
+    training = 135 if early_stopping else 150  # (the held-out rows' loss is also batched)
+    assert sum(batches) == 2 * training + (2 * 15 if early_stopping else 0)
+    _same_weights(resumed, whole)
+    assert resumed.n_epochs_ == whole.n_epochs_
+    assert not list(tmp_path.iterdir()), "the progress is removed once the fit ends"
+
+
+def test_a_fit_never_trusts_progress_that_is_not_its_own(tmp_path):
+    X, y = _images()
+    whole = _cnn().fit(X, y)
+    checkpoint = Checkpoint(tmp_path, "run", fit_every=0.0)
+
+    def stopped_then_fit(iteration=1, learner=None, data=(X, y), damage=None):
+        _fit_stopped_after(checkpoint, 2, _cnn(), X, y)
+        if damage is not None:
+            damage()
+        fresh = learner or _cnn()
+        warned = pytest.warns(RuntimeWarning, match="starts from its first epoch")
+        with warned as caught, checkpoint.fitting(iteration):
+            fresh.fit(*data)
+        return fresh, str(caught[0].message)
+
+    fresh, why = stopped_then_fit(iteration=2)  # another iteration's fit
+    assert "belongs to another fit" in why
+    _same_weights(fresh, whole)
+    other = _cnn(learning_rate=0.01)
+    _, why = stopped_then_fit(learner=other)  # another learner
+    assert "belongs to another fit" in why
+    _same_weights(other, _cnn(learning_rate=0.01).fit(X, y))
+    flipped = y.copy()
+    flipped[7] = (flipped[7] + 1) % 3
+    _, why = stopped_then_fit(data=(X, flipped))  # other labels
+    assert "belongs to another fit" in why
+
+    def flip_a_byte():
+        data = bytearray((tmp_path / "fit.pt").read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        (tmp_path / "fit.pt").write_bytes(bytes(data))
+
+    fresh, why = stopped_then_fit(damage=flip_a_byte)
+    assert "does not match its checksum" in why
+    _same_weights(fresh, whole)
+    fresh, why = stopped_then_fit(damage=lambda: (tmp_path / "fit.pt").unlink())
+    assert "FileNotFoundError" in why
+    _same_weights(fresh, whole)
+
+
+def test_a_cell_stopped_inside_a_fit_goes_on_from_the_saved_epoch(tmp_path, monkeypatch):
+    """The figure runner: a driving cell interrupted in iteration 1's fit, after epoch 1
+    of 3 was saved, resumes inside that fit, to the uninterrupted table."""
+    from dartil.checkpoint import FitProgress
+
+    base = _tiny_driving_spec()
+    panel = dataclasses.replace(base.panels[0], learner_options={"epochs": 3})
+    spec = dataclasses.replace(base, panels=(panel,))
+    whole = run_figure(spec, tmp_path / "whole")
+    monkeypatch.setattr(FitProgress, "due", lambda self: True)
+    save, load, loaded = FitProgress.save, FitProgress.load, []
+
+    def save_then_stop(self, fingerprint, epoch, state):
+        save(self, fingerprint, epoch, state)
+        if self.key.endswith("p0-m00-e000/1") and epoch == 1:
+            raise KeyboardInterrupt
+
+    def recording_load(self, fingerprint):
+        found = load(self, fingerprint)
+        loaded.append((self.key.rsplit("/", 2)[1:], None if found is None else found[0]))
+        return found
+
+    monkeypatch.setattr(FitProgress, "save", save_then_stop)
+    monkeypatch.setattr(FitProgress, "load", recording_load)
+    out = tmp_path / "parts"
+    with pytest.raises(KeyboardInterrupt):
+        run_figure(spec, out)
+    cell = out / spec.run_name / "checkpoints" / "p0-m00-e000"
+    assert sorted(p.name for p in cell.iterdir()) == [
+        "checkpoint.json",
+        "fit.json",
+        "fit.pt",
+        "state-0000.pkl",
+    ]
+    run = out / spec.run_name
+    assert {s.cell: s.fit_epochs for s in run_status(run)} == {
+        "p0-m00-e000": 1,
+        "p0-m01-e000": None,
+    }
+    shown = subprocess.run(
+        [DARTIL, "status", str(run)], capture_output=True, text=True, env={"COLUMNS": "200"}
+    )
+    assert "checkpointed: 1/3 done" in shown.stdout and "next fit: 1 epoch saved" in shown.stdout
+    loaded.clear()
+    resumed = run_figure(spec, out, resume=True)
+    assert loaded[0] == (["p0-m00-e000", "1"], 1)  # iteration 1's fit, after epoch 1
+    pd.testing.assert_frame_equal(resumed, whole)

@@ -17,6 +17,8 @@ was running when the run stopped is lost. Layout of ``DIR``::
     state-000n.pkl    the loop's state after iteration n (a pickle)
     lock              held (``flock``) by the process running with the checkpoint, naming
                       it (:meth:`Checkpoint.held`): a second run on ``DIR`` is refused
+    fit.json, fit.pt  while a torch learner's fit runs: its progress after its last saved
+                      epoch (:class:`FitProgress`), so a resumed run goes on inside the fit
 
 Each file is written atomically (:mod:`dartil.files`), the state before the record that
 names it, so a run stopped while writing leaves the previous checkpoint whole. Nothing is
@@ -31,6 +33,16 @@ so a start-over does not leave an aggregate's worth of frames behind); a checkpo
 another run (another key) is an error. The state is a pickle: load only checkpoints you
 wrote. Trackers are shown the iterations read back (their times NaN) before the new ones.
 
+Inside an iteration, a fit of dartil's torch learners (hours for the paper's CNN at 300 x
+300 on a CPU) saves its progress at the end of an epoch, at most once a minute
+(:attr:`Checkpoint.fit_every`): the weights, the optimizer's momentum, the minibatch
+order's generator and the early-stopping record. The resumed run repeats the iteration's
+collection (seeded, so the same aggregate), and the fit goes on from that epoch, to the
+weights the uninterrupted fit ends with, bit for bit at the same thread count. The
+progress names the fit it belongs to (the run's key, the iteration, and a fingerprint of
+the learner's parameters, seed and data) and is checked like the state; an unsound or
+foreign one is ignored with a warning, and the fit starts from its first epoch.
+
 The key says which run a checkpoint belongs to: by default the method, the learner's
 class and parameters, the budget, the seed, the loop's options, a digest of the
 initial data, the env's id (or a ``functools.partial``'s function and arguments) and the
@@ -41,11 +53,14 @@ to keep the same. The figure runner's key is its spec's digest and the cell's na
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import hashlib
+import io
 import json
 import math
 import pickle
 import re
+import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,7 +69,16 @@ from typing import Any
 from dartil.data import moved, rebased
 from dartil.files import FileLock, atomic_write_text, atomic_writer, holder_note, lock_holder
 
-__all__ = ["Checkpoint", "CheckpointError", "CheckpointInUse", "LoopState", "run_key"]
+__all__ = [
+    "Checkpoint",
+    "CheckpointError",
+    "CheckpointInUse",
+    "FitProgress",
+    "LoopState",
+    "current_fit_progress",
+    "fit_epochs",
+    "run_key",
+]
 
 _FORMAT = 1
 _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
@@ -62,6 +86,7 @@ _RECORD = "checkpoint.json"
 _LOCK = "lock"  # held by the run that uses the checkpoint (dartil.files.FileLock)
 #: The measures of each finished iteration the record carries ("progress").
 _PROGRESS = ("reward", "normalized_reward", "surrogate_loss_rate")
+_FIT_RECORD, _FIT_STATE = "fit.json", "fit.pt"
 
 
 class CheckpointError(ValueError):
@@ -116,6 +141,9 @@ class _HashingWriter:
         self.digest.update(data)
         return self.file.write(data)
 
+    def flush(self) -> None:
+        self.file.flush()
+
 
 @dataclass
 class Checkpoint:
@@ -135,6 +163,8 @@ class Checkpoint:
     #: The frame files of an unsound checkpoint that the run started over from: removed
     #: at the first new save (what the new run does not use, inside its data_dir).
     _stale: list = field(default_factory=list, repr=False)
+    #: Seconds between two saves of a running fit's progress (:class:`FitProgress`).
+    fit_every: float = 60.0
     #: The lock while a :meth:`held` block of this object runs (None otherwise).
     _lock: Any = field(default=None, repr=False, compare=False)
 
@@ -318,9 +348,22 @@ class Checkpoint:
             with contextlib.suppress(OSError):  # (made for the lock: a run stopped before
                 self.directory.rmdir()  # its first save leaves no empty directory)
 
+    @contextlib.contextmanager
+    def fitting(self, iteration: int):
+        """While iteration ``iteration`` fits its learner: where the fit keeps its
+        progress (:func:`current_fit_progress`), removed once the fit has ended."""
+        progress = FitProgress(self.directory, f"{self.key}/{iteration}", self.fit_every)
+        token = _FIT.set(progress)
+        try:
+            yield progress
+        finally:
+            _FIT.reset(token)
+        progress.clear()  # (not after an error or an interrupt: a resumed run reads it)
+
     def clear(self) -> None:
         """Remove the checkpoint's files (and the directory, if it is then empty)."""
         self.record_path.unlink(missing_ok=True)
+        FitProgress(self.directory, self.key).clear()
         self._remove_other_states()
         with contextlib.suppress(OSError):
             self.directory.rmdir()
@@ -362,3 +405,92 @@ def _located(name: str, old: str | None, new: str | None) -> Path:
     if not path.is_absolute():
         return Path(new) / path
     return path if old is None or new is None else rebased(path, old, new)
+
+
+_FIT: contextvars.ContextVar[FitProgress | None] = contextvars.ContextVar(
+    "dartil_fit_progress", default=None
+)
+
+
+def current_fit_progress() -> FitProgress | None:
+    """Where the running fit keeps its progress: inside a checkpointed run's fit
+    (:meth:`Checkpoint.fitting`), else None."""
+    return _FIT.get()
+
+
+@dataclass
+class FitProgress:
+    """A running fit's progress in a checkpoint directory: ``fit.pt`` (what the learner
+    saves, written with ``torch.save``) and ``fit.json`` (format, key, fingerprint, epoch
+    and the checksum of ``fit.pt``), each written atomically, the state first.
+
+    Args:
+        directory: the checkpoint's directory.
+        key: which fit (the run's key and the iteration).
+        every: seconds between two saves (:meth:`due`).
+    """
+
+    directory: Path
+    key: str
+    every: float = 60.0
+    _last: float = field(default_factory=time.monotonic, repr=False)
+
+    def due(self) -> bool:
+        """Whether ``every`` seconds have passed since the fit started or last saved."""
+        return time.monotonic() - self._last >= self.every
+
+    def save(self, fingerprint: str, epoch: int, state: dict) -> None:
+        """Keep ``state``, the fit after ``epoch`` epochs (of the fit ``fingerprint``)."""
+        import torch
+
+        self.directory.mkdir(parents=True, exist_ok=True)
+        with atomic_writer(self.directory / _FIT_STATE) as file:
+            hashing = _HashingWriter(file)
+            torch.save(state, hashing)
+        record = {
+            "format": _FORMAT,
+            "key": self.key,
+            "fingerprint": fingerprint,
+            "epoch": epoch,
+            "sha256": hashing.digest.hexdigest(),
+        }
+        atomic_write_text(self.directory / _FIT_RECORD, json.dumps(record, indent=1))
+        self._last = time.monotonic()
+
+    def load(self, fingerprint: str) -> tuple[int, dict] | None:
+        """(epochs done, state) of this fit's saved progress; None where there is none,
+        or (with a warning) where it is unsound or another fit's."""
+        record_path = self.directory / _FIT_RECORD
+        if not record_path.exists():
+            return None
+        try:
+            record = json.loads(record_path.read_text(encoding="utf-8"))
+            if record.get("key") != self.key or record.get("fingerprint") != fingerprint:
+                raise CheckpointError("it belongs to another fit")
+            data = (self.directory / _FIT_STATE).read_bytes()
+            if hashlib.sha256(data).hexdigest() != record.get("sha256"):
+                raise CheckpointError(f"{_FIT_STATE} does not match its checksum")
+            import torch
+
+            state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+            return int(record["epoch"]), state
+        except Exception as error:
+            reason = error if isinstance(error, CheckpointError) else type(error).__name__
+            warnings.warn(
+                f"the fit's progress in {self.directory} is not used ({reason}): the fit "
+                "starts from its first epoch",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            return None
+
+    def clear(self) -> None:
+        for name in (_FIT_RECORD, _FIT_STATE):
+            (self.directory / name).unlink(missing_ok=True)
+
+
+def fit_epochs(directory: Path) -> int | None:
+    """The epochs a checkpoint's running fit has saved (for ``dartil status``)."""
+    with contextlib.suppress(OSError, ValueError, TypeError, KeyError):
+        return int(json.loads((Path(directory) / _FIT_RECORD).read_text())["epoch"])
+    return None

@@ -385,6 +385,9 @@ def _status(args: argparse.Namespace, console: Console) -> int:
             state = f"checkpointed: {cell.iteration + 1}/{cell.iterations} done"
             if cell.progress:
                 state += " (" + ", ".join(f"{value:.4g}" for value in cell.progress) + ")"
+        if cell.fit_epochs is not None:
+            epochs = f"{cell.fit_epochs} epoch" + ("s" if cell.fit_epochs != 1 else "")
+            state += f", next fit: {epochs} saved"
         if cell.holder is not None:
             state += ", running"
         when = (

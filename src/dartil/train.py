@@ -594,9 +594,18 @@ class _Loop:
         collected = time.perf_counter()
         # The learner's random_state derives from the root seed and n.
         learner_seed = int(np.random.SeedSequence(self.seed, spawn_key=(n, 9)).generate_state(1)[0])
-        self.fitted = fit_learner(
-            self.learner, self.dataset.observations, self.dataset.labels, learner_seed, self.fitted
+        # (checkpointed: a long fit saves its progress, so a resumed run goes on inside it)
+        fitting = (
+            contextlib.nullcontext() if self.checkpoint is None else self.checkpoint.fitting(n)
         )
+        with fitting:
+            self.fitted = fit_learner(
+                self.learner,
+                self.dataset.observations,
+                self.dataset.labels,
+                learner_seed,
+                self.fitted,
+            )
         self.policy = self.fitted
         if self.tabulate:
             self.policy = tabulated(self.fitted, self.task.observation_space)

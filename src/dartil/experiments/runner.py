@@ -53,7 +53,7 @@ from pathlib import Path
 from typing import Any
 
 from dartil.backends import BackendConfig
-from dartil.checkpoint import Checkpoint
+from dartil.checkpoint import Checkpoint, fit_epochs
 from dartil.experiments.cells import CellError, read_cell, spec_digest, write_cell
 from dartil.experiments.domains import DOMAINS, Setting
 from dartil.experiments.specs import FigureSpec, MethodSpec, Panel
@@ -493,6 +493,8 @@ class CellStatus:
             :func:`dartil.files.lock_holder`); None when no run holds it.
         progress: for a checkpointed cell, the figure's metric after each finished
             iteration, as its checkpoint record says (None where it says nothing).
+        fit_epochs: for a cell inside a torch learner's fit, the epochs of that fit its
+            checkpoint has saved (:class:`dartil.checkpoint.FitProgress`); else None.
     """
 
     cell: str
@@ -506,6 +508,7 @@ class CellStatus:
     rows: Any = field(default=None, repr=False, compare=False)
     holder: dict | None = field(default=None, compare=False)
     progress: tuple[float, ...] | None = None
+    fit_epochs: int | None = None
 
     @property
     def machine(self) -> dict | None:
@@ -565,6 +568,7 @@ def run_status(directory: str | os.PathLike) -> list[CellStatus]:
                         rows,
                         lock_holder(cell_lock(directory, name).path),
                         progress,
+                        fit_epochs(directory / "checkpoints" / name),
                     )
                 )
     return statuses

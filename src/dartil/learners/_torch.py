@@ -8,12 +8,14 @@ rows of X into a device tensor (:meth:`TorchEstimator._batch`), and the loss.
 from __future__ import annotations
 
 import copy
+import hashlib
 
 import numpy as np
 from sklearn.base import BaseEstimator
 from sklearn.utils import check_random_state
 
 from dartil.allocator import keep_freed_memory
+from dartil.checkpoint import current_fit_progress
 from dartil.validation import positive_int
 
 __all__ = ["PRECISIONS", "TorchEstimator", "torch_module"]
@@ -103,8 +105,15 @@ class TorchEstimator(BaseEstimator):
         order = np.random.default_rng(seed)
         rows, held_out = self._split(len(X), seed)
         stopper = _EarlyStopping(self.n_iter_no_change) if held_out is not None else None
+        progress = current_fit_progress()  # inside a checkpointed run's fit, else None
+        start, fingerprint = 0, None
+        if progress is not None:
+            fingerprint = self._fingerprint(X, targets, seed, network if warm else None)
+            saved = progress.load(fingerprint)
+            if saved is not None:
+                start = _restore(saved[1], network, optimizer, order, stopper)
         network.train()
-        for epoch in range(self.epochs):
+        for epoch in range(start, self.epochs):
             total = 0.0
             permutation = order.permutation(len(X)) if rows is None else order.permutation(rows)
             for start in range(0, len(permutation), self.batch_size):
@@ -123,11 +132,28 @@ class TorchEstimator(BaseEstimator):
                 network.train()
                 if stopper.stop(loss, network):
                     break
+            if progress is not None and epoch + 1 < self.epochs and progress.due():
+                state = _progress(epoch + 1, network, optimizer, order, stopper)
+                progress.save(fingerprint, epoch + 1, state)
         if stopper is not None:
             network.load_state_dict(stopper.best_state)
         self.n_epochs_ = epoch + 1 if self.epochs else 0
         network.eval()
         self.network_ = network
+
+    def _fingerprint(self, X, targets, seed: int, start_network=None) -> str:
+        """Which fit this is, for its saved progress: the learner's parameters and seed,
+        the data's shape, its labels and 16 of its rows, and (warm) the first weights."""
+        digest = hashlib.sha256()
+        parameters = sorted(self.get_params(deep=False).items())
+        digest.update(repr((type(self).__name__, parameters, seed, X.shape, str(X.dtype))).encode())
+        digest.update(targets.detach().cpu().numpy().tobytes())
+        rows = np.unique(np.linspace(0, len(X) - 1, num=min(len(X), 16)).astype(np.int64))
+        digest.update(np.ascontiguousarray(X[rows]).tobytes())
+        if start_network is not None:
+            for value in start_network.state_dict().values():
+                digest.update(value.detach().cpu().numpy().tobytes())
+        return digest.hexdigest()
 
     def _split(self, n: int, seed: int):
         """(training rows, held-out rows) for early stopping; (None, None) without it."""
@@ -177,6 +203,38 @@ class TorchEstimator(BaseEstimator):
         if "network_" in state:
             self.device_ = self._device()
             self.network_ = self.network_.to(self.device_)
+
+
+def _progress(epochs: int, network, optimizer, order, stopper) -> dict:
+    """What a fit needs to go on after ``epochs`` epochs (:class:`FitProgress`)."""
+    state = {
+        "epochs": epochs,
+        "network": network.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "order": order.bit_generator.state,
+    }
+    if stopper is not None:
+        state["stopper"] = {
+            "best": stopper.best,
+            "waited": stopper.waited,
+            "state": stopper.best_state,
+        }
+    return state
+
+
+def _restore(state: dict, network, optimizer, order, stopper) -> int:
+    """Set a fit's objects to the saved ``state``; the epochs it had done."""
+    network.load_state_dict(state["network"])
+    optimizer.load_state_dict(state["optimizer"])
+    order.bit_generator.state = state["order"]
+    if stopper is not None:
+        saved = state["stopper"]
+        stopper.best, stopper.waited, stopper.best_state = (
+            saved["best"],
+            saved["waited"],
+            saved["state"],
+        )
+    return int(state["epochs"])
 
 
 class _EarlyStopping:
