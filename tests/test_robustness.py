@@ -21,6 +21,7 @@ from dartil.experiments.cells import CellError, read_cell, spec_digest
 from dartil.experiments.runner import run_figure
 from dartil.experiments.specs import FigureSpec, MethodSpec, Panel
 from dartil.files import FileLock, atomic_write_text, lock_holder
+from dartil.interrupts import terminate_pool, worker_pool, worker_signals, worker_task
 
 DARTIL = str(Path(sys.executable).with_name("dartil"))
 
@@ -367,10 +368,11 @@ def test_a_signal_stops_reproduce_cleanly_and_resume_finishes_it(tmp_path, signu
     stderr = log.read_text()
     assert process.returncode == code, stderr
     assert time.monotonic() - start < 20
-    # dartil's own last word is one line; a worker caught mid-start may print its own.
+    # dartil's own last word is one line, and no worker or forkserver adds its own (a
+    # traceback of a worker stopped between tasks, or of the forkserver's preload).
     lines = stderr.strip().splitlines()
-    assert any(line.startswith("dartil: interrupted by") for line in lines), stderr
-    assert "--resume" in stderr and "dartil/cli.py" not in stderr
+    assert lines[-1].startswith("dartil: interrupted by"), stderr
+    assert "--resume" in stderr and "Traceback" not in stderr and "leaked" not in stderr
     deadline = time.monotonic() + 15  # workers whose parent died get SIGTERM (Linux)
     while time.monotonic() < deadline and _alive(workers):
         time.sleep(0.2)
@@ -515,3 +517,59 @@ def test_a_worker_ends_when_its_driver_is_gone():
     finally:
         worker.kill()
         driver.wait()
+
+
+@worker_task
+def _sleep_in_a_task(started: str) -> None:
+    Path(started).touch()
+    time.sleep(120)
+
+
+@pytest.mark.parametrize("inside_a_task", [True, False], ids=["in-a-task", "between-tasks"])
+def test_a_terminated_worker_ends_at_once_and_quietly(tmp_path, inside_a_task):
+    """SIGTERM (the driver terminating its pool) ends a worker with exit code 143, inside
+    a task once its cleanup has run (a pool's worker would report the exception as the
+    task's result and wait for the next), and between tasks without a traceback."""
+    pool = worker_pool(1, worker_signals, (os.getpid(),))
+    try:
+        if inside_a_task:
+            started = tmp_path / "started"
+            pool.submit(_sleep_in_a_task, str(started))
+            deadline = time.monotonic() + 60
+            while not started.exists() and time.monotonic() < deadline:
+                time.sleep(0.05)
+        else:
+            pool.submit(int).result(timeout=60)
+        (process,) = pool._processes.values()
+        process.terminate()
+        process.join(60)
+        assert process.exitcode == 128 + signal.SIGTERM
+    finally:
+        terminate_pool(pool)
+
+
+def test_a_worker_whose_start_was_cut_off_is_quiet():
+    """The forkserver's excepthook (dartil._forkserver) silences only a process object cut
+    off while its worker read it, in multiprocessing.spawn._main."""
+    import pickle
+    from multiprocessing import spawn
+
+    from dartil import _forkserver
+
+    def raised_in(function, error):
+        try:
+            function(error)
+        except BaseException as caught:
+            return type(caught), caught, caught.__traceback__
+
+    namespace = {}
+    exec(compile("def _main(error):\n    raise error\n", spawn.__file__, "exec"), namespace)
+    assert _forkserver._cut_off_start(*raised_in(namespace["_main"], EOFError()))
+    truncated = pickle.UnpicklingError("pickle data was truncated")
+    assert _forkserver._cut_off_start(*raised_in(namespace["_main"], truncated))
+    assert not _forkserver._cut_off_start(*raised_in(namespace["_main"], ValueError()))
+
+    def _main(error):  # the same name, elsewhere
+        raise error
+
+    assert not _forkserver._cut_off_start(*raised_in(_main, EOFError()))

@@ -1032,7 +1032,7 @@ _COMMANDS = {
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from dartil.interrupts import Interrupted, exit_now, stop_on_signals
+    from dartil.interrupts import Interrupted, exit_now, quiet_resource_tracker, stop_on_signals
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -1045,6 +1045,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    quiet_resource_tracker()  # an interrupted command leaves its semaphores to it
     try:
         with stop_on_signals():
             return _COMMANDS[args.command](args, console)

@@ -6,13 +6,18 @@ cancelled, worker processes terminated and reaped, shared memory unlinked) and t
 finished cells of a figure stay on disk for ``--resume``; a second SIGINT exits at once.
 Worker processes call :func:`worker_signals` when they start: they ignore SIGINT (the
 terminal sends it to the whole process group; the driver decides), and turn SIGTERM (the
-driver terminating them) into :class:`Interrupted` so that their own ``finally`` blocks
-release what they hold.
+driver terminating them) into :class:`Terminated` so that their own ``finally`` blocks
+release what they hold; their tasks are wrapped in :func:`worker_task`, which then ends
+the process at once (a pool's worker would otherwise report the exception as the task's
+result and wait for the next one). Terminated is a SystemExit, so a worker stopped between
+tasks also ends quietly, without a traceback. The forkserver starts with SIGINT
+ignored, not only once its preload is imported (:func:`forkserver`).
 """
 
 from __future__ import annotations
 
 import ctypes
+import functools
 import multiprocessing
 import os
 import signal
@@ -20,23 +25,33 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager, suppress
 
 __all__ = [
     "FORKSERVER_PRELOAD",
     "Interrupted",
+    "Terminated",
     "exit_now",
     "forkserver",
+    "quiet_resource_tracker",
     "stop_on_signals",
     "terminate_pool",
+    "worker_pool",
     "worker_signals",
+    "worker_task",
 ]
 
 #: What the forkserver imports once, before it forks any worker: every worker of the
 #: figure runner's job pool and of the processes backend then starts with dartil and
 #: scikit-learn loaded (milliseconds), not with its own import (about 1.5 s each here).
 #: The driver's ``__main__`` is not among them (see ``processes._main_not_imported``).
-FORKSERVER_PRELOAD = ("dartil.experiments.runner", "dartil.backends.processes", "sklearn.svm")
+FORKSERVER_PRELOAD = (
+    "dartil._forkserver",  # a worker whose start is cut off ends quietly
+    "dartil.experiments.runner",
+    "dartil.backends.processes",
+    "sklearn.svm",
+)
 
 
 def forkserver():
@@ -48,7 +63,63 @@ def forkserver():
     """
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(list(FORKSERVER_PRELOAD))
+    _start_forkserver_ignoring_sigint()
     return context
+
+
+def _start_forkserver_ignoring_sigint() -> None:
+    """Start the forkserver with SIGINT ignored from its first instruction (an ignored
+    signal stays ignored across exec, and Python then installs no KeyboardInterrupt
+    handler): it ignores SIGINT anyway once its preload is imported, but a Ctrl-C during
+    that import would print a traceback. As the resource tracker's start does, and only
+    from the main thread, where the driver's handler is restored at once."""
+    from multiprocessing import forkserver as server
+
+    if threading.current_thread() is not threading.main_thread():
+        server.ensure_running()
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        server.ensure_running()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def worker_pool(workers: int, initializer, initargs: tuple) -> ProcessPoolExecutor:
+    """A ``ProcessPoolExecutor`` of ``workers`` forkserver processes (:func:`forkserver`),
+    each running ``initializer(*initargs)`` first, whose workers end quietly where the
+    process that made the pool is gone while they read from it (a task cut off in the
+    pipe): nobody is left to report to, and a traceback would only clutter the terminal."""
+    return ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=_QuietWorkers(forkserver()),
+        initializer=initializer,
+        initargs=initargs,
+    )
+
+
+class _QuietWorkers:
+    """A multiprocessing context whose processes run their target in :func:`_quietly`."""
+
+    def __init__(self, context) -> None:
+        self._context = context
+
+    def __getattr__(self, name: str):
+        return getattr(self._context, name)
+
+    def Process(self, *args, target=None, **kwargs):
+        kwargs["args"] = (target, *kwargs.get("args", ()))
+        return self._context.Process(*args, target=_quietly, **kwargs)
+
+
+def _quietly(target, *args) -> None:
+    try:
+        target(*args)
+    except (EOFError, OSError):
+        parent = multiprocessing.parent_process()
+        if parent is not None and not parent.is_alive():
+            os._exit(1)  # the pool's maker ended while this worker read from it
+        raise
 
 
 class Interrupted(BaseException):
@@ -62,6 +133,41 @@ class Interrupted(BaseException):
         self.signum = signum
         self.exit_code = 128 + signum
         super().__init__(signal.Signals(signum).name)
+
+
+class Terminated(SystemExit):
+    """In a worker process: the driver terminated it (SIGTERM); ``code`` is 143."""
+
+
+def worker_task(function):
+    """A worker process's task: where the driver terminates the worker during it, the
+    task's ``finally`` blocks run and then the process ends (exit code 143)."""
+
+    @functools.wraps(function)
+    def task(*args, **kwargs):
+        try:
+            return function(*args, **kwargs)
+        except Terminated as stop:
+            exit_now(stop.code)
+
+    return task
+
+
+def quiet_resource_tracker() -> None:
+    """Start multiprocessing's resource tracker (if not yet started) without its warnings.
+
+    A command that was interrupted leaves through :func:`exit_now`, so its pools' queues
+    never unlink their semaphores; the tracker, a process of its own, unlinks them once
+    every process of the run has ended, and warns about each ("leaked semaphore
+    objects"). dartil ended those pools itself, so the command line starts the tracker
+    with those warnings off (a ``-W`` option it inherits); the library leaves it as is.
+    """
+    from multiprocessing import resource_tracker
+
+    option = "ignore:resource_tracker:UserWarning"
+    if option not in sys.warnoptions:
+        sys.warnoptions.append(option)
+    resource_tracker.ensure_running()
 
 
 @contextmanager
@@ -87,7 +193,7 @@ def stop_on_signals() -> Iterator[None]:
 
 
 def worker_signals(driver: int | None = None) -> None:
-    """In a worker process: ignore SIGINT; SIGTERM raises :class:`Interrupted`; and, on
+    """In a worker process: ignore SIGINT; SIGTERM raises :class:`Terminated`; and, on
     Linux, a SIGTERM when the parent dies (``PR_SET_PDEATHSIG``), so that no worker
     outlives the run that started it, whatever killed that run.
 
@@ -102,7 +208,7 @@ def worker_signals(driver: int | None = None) -> None:
 
     def handler(signum, frame):
         signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a second one ends it outright
-        raise Interrupted(signum)
+        raise Terminated(128 + signum)
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, handler)

@@ -17,7 +17,7 @@ import numpy as np
 from dartil.allocator import keep_freed_memory
 from dartil.backends.base import Backend, CollectionError, Worker
 from dartil.backends.shared import Delivery, Transport, send
-from dartil.interrupts import forkserver, terminate_pool, worker_signals
+from dartil.interrupts import terminate_pool, worker_pool, worker_signals, worker_task
 from dartil.rollout import RolloutBatch, RolloutRequest, merge
 from dartil.validation import optional_count
 
@@ -53,6 +53,7 @@ def _load_learner(shared: tuple[int, str] | None):
     return _LEARNER[1]
 
 
+@worker_task
 def _process_collect(
     request: RolloutRequest, learner: tuple[int, str] | None, delivery: Delivery
 ) -> RolloutBatch:
@@ -66,6 +67,7 @@ def _process_collect(
     return send(_PROCESS_WORKER.collect(request, _load_learner(learner)), delivery)
 
 
+@worker_task
 def _process_pid(_: object = None) -> int:
     return os.getpid()
 
@@ -137,12 +139,7 @@ class ProcessBackend(Backend):
         self._open()
 
     def _open(self) -> None:
-        self._pool = ProcessPoolExecutor(
-            max_workers=self.workers,
-            mp_context=forkserver(),  # not fork: see interrupts.forkserver
-            initializer=_process_init,
-            initargs=(self._payload, os.getpid()),
-        )
+        self._pool = worker_pool(self.workers, _process_init, (self._payload, os.getpid()))
 
     def worker_pids(self) -> list[int]:
         """The pids of the pool's live worker processes (started on first use)."""

@@ -47,7 +47,7 @@ import os
 import shutil
 import warnings
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -58,7 +58,7 @@ from dartil.experiments.cells import CellError, read_cell, spec_digest, write_ce
 from dartil.experiments.domains import DOMAINS, Setting
 from dartil.experiments.specs import FigureSpec, MethodSpec, Panel
 from dartil.files import FileLock, atomic_write_text, holder_note, lock_holder
-from dartil.interrupts import forkserver, terminate_pool, worker_signals
+from dartil.interrupts import terminate_pool, worker_pool, worker_signals, worker_task
 from dartil.learners import named_learner
 from dartil.tracking import TrackingConfig, tracked
 from dartil.train import Run, train
@@ -92,6 +92,7 @@ def cell_lock(directory: Path, name: str) -> FileLock:
     return FileLock(directory / "running" / f"{name}.lock")
 
 
+@worker_task
 def _run_environment(
     spec: FigureSpec,
     environment: int,
@@ -372,12 +373,8 @@ def _execute(
         return
     if not todo:
         return
-    pool = ProcessPoolExecutor(
-        max_workers=jobs,
-        mp_context=forkserver(),  # not fork: see interrupts.forkserver
-        initializer=worker_signals,
-        initargs=(os.getpid(),),  # each job's watchdog ends it if this process dies
-    )
+    # (each job's watchdog ends it if this process dies)
+    pool = worker_pool(jobs, worker_signals, (os.getpid(),))
     try:
         futures = {
             pool.submit(
