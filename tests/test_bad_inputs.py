@@ -141,3 +141,43 @@ def test_debug_shows_the_traceback(tmp_path):
         cwd=tmp_path,
     )
     assert result.returncode != 0 and "Traceback" in result.stderr
+
+
+#: Paths a command could not write (or read) at its end: refused before any work, naming
+#: the option (run in a directory holding a file "afile" and a directory "adir").
+PATH_CASES = [
+    (["train", "--out", "nodir/x.csv"], "--out 'nodir/x.csv': the directory 'nodir' does not"),
+    (["train", "--out", "adir"], "--out 'adir' is a directory; give a file name"),
+    (["train", "--save-data", "afile/x.data"], "--save-data 'afile/x.data': 'afile' is not a"),
+    (["train", "--out", "/proc/x.csv"], "--out '/proc/x.csv': cannot write in '/proc'"),
+    (["train", "--checkpoint", "afile"], "--checkpoint 'afile' is a file, not a directory"),
+    (["train", "--checkpoint", "/proc/ck"], "--checkpoint '/proc/ck': cannot write in '/proc'"),
+    (["train", "--tensorboard", "afile"], "--tensorboard 'afile' is a file, not a directory"),
+    (["train", "--initial-data", "adir"], "--initial-data 'adir' is not a file"),
+    (["train", "--initial-data", "none.data"], "--initial-data 'none.data' does not exist"),
+    (["compare", "--plot", "nodir/c.png"], "--plot 'nodir/c.png': the directory 'nodir' does"),
+    (["reproduce", "fig1", "--out", "afile"], "--out 'afile' is a file, not a directory"),
+    (["teleop", "driving", "--out", "adir"], "--out 'adir' is a directory; give a file name"),
+    (["teleop", "driving", "--script", "adir"], "--script 'adir' is not a file"),
+    (["theory", "gridworld", "--out", "nodir/t.png"], "--out 'nodir/t.png': the directory"),
+    (["render", "driving", "--out", "adir"], "--out 'adir' is a directory; give a file name"),
+]
+
+
+@pytest.mark.parametrize(("args", "words"), PATH_CASES)
+def test_a_bad_path_is_refused_before_any_work(tmp_path, monkeypatch, capsys, args, words):
+    from dartil.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "afile").write_text("")
+    (tmp_path / "adir").mkdir()
+    started = []
+    commands = {name: lambda args, console: started.append(args) or 0 for name in _COMMAND_NAMES}
+    monkeypatch.setattr("dartil.cli._COMMANDS", commands)
+    assert main(args) == 2
+    assert words in capsys.readouterr().err
+    assert not started, "the command ran"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["adir", "afile"]
+
+
+_COMMAND_NAMES = ("compare", "reproduce", "render", "status", "teleop", "theory", "train")

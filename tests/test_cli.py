@@ -114,3 +114,39 @@ def test_demo_comparison_separates_the_methods(tmp_path):
     means = last.groupby("method")["normalized_reward"].mean()
     assert means["DAgger"] > means["BC"] + 0.2
     assert means["Fixed(eps=0.5)"] > means["BC"]
+
+
+#: The real CLI, stopped by a SIGINT to itself right after iteration 2's record.
+_INTERRUPTED_AFTER_ITERATION_2 = """
+import os, signal, sys
+from dartil.cli import main
+loop = sys.modules["dartil.train"]  # (the module: dartil.train is also the function)
+train = loop.train
+def interrupted(*args, callbacks=(), **kwargs):
+    def stop(record, times):
+        if record.iteration == 2:
+            os.kill(os.getpid(), signal.SIGINT)
+    return train(*args, callbacks=[*callbacks, stop], **kwargs)
+loop.train = interrupted
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_an_interrupted_train_keeps_the_finished_iterations_history(tmp_path):
+    base = ["train", "--method", "dart", "--iterations", "5", "--batch-size", "2"]
+    whole = _dartil(*base, "--out", str(tmp_path / "whole.csv"))
+    assert whole.returncode == 0, whole.stderr
+    stopped = subprocess.run(
+        [sys.executable, "-c", _INTERRUPTED_AFTER_ITERATION_2, *base, "--out", "part.csv"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=300,
+    )
+    assert stopped.returncode == 130, stopped.stderr
+    lines = stopped.stderr.strip().splitlines()
+    assert lines[-1] == "dartil: interrupted by SIGINT"
+    assert lines[-2].startswith("dartil: 3 of 6 iterations were finished; their history is in")
+    assert "--checkpoint DIR" in lines[-2]
+    part, expected = pd.read_csv(tmp_path / "part.csv"), pd.read_csv(tmp_path / "whole.csv")
+    pd.testing.assert_frame_equal(part, expected.iloc[:3])

@@ -245,6 +245,7 @@ def test_status_shows_the_results_of_the_finished_cells_so_far(tmp_path, plain_o
     assert sorted(counted[("M = 2", "Supervised")]) == [0, 2]
     assert sorted(counted[("tree", "Supervised")]) == [0, 1, 2]
     table = tmp_path / "tables" / "so-far.csv"
+    table.parent.mkdir()  # (a missing directory is refused before any work)
     asked = ["--results", "--plot", str(tmp_path / "so-far.png"), "--table", str(table)]
     shown = subprocess.run(
         [DARTIL, "status", str(run), *asked],

@@ -15,6 +15,7 @@ import ast
 import contextlib
 import dataclasses
 import sys
+import tempfile
 import time
 from collections.abc import Sequence
 from functools import partial
@@ -373,8 +374,6 @@ def _status(args: argparse.Namespace, console: Console) -> int:
         directory = directory.parent  # (given a file or folder inside the run)
     if not (directory / "spec.json").exists():
         raise ValueError(f"{args.run!r} is not a figure run's directory (it has no spec.json)")
-    if args.table and Path(args.table).is_dir():
-        raise ValueError(f"--table {args.table!r} is a directory; give a file name")
     cells = run_status(directory)
     table = Table(title=Text(str(directory)))
     for column in ("cell", "method", "trial", "state (iterations)", "last written"):
@@ -646,7 +645,7 @@ def _compare(args: argparse.Namespace, console: Console) -> int:
     _print_frame(console, summary, title, (*shown, "surrogate_loss_rate", "epsilon"))
     console.print(f"{len(frame)} rows in {time.perf_counter() - start:.1f} s")
     if args.out:
-        frame.to_csv(args.out, index=False)
+        atomic_write_text(Path(args.out), frame.to_csv(index=False))
         console.print(f"table written to {args.out}")
     if args.plot:
         paths = plot_comparison(frame, args.plot, title=where)
@@ -811,8 +810,6 @@ def _train(args: argparse.Namespace, console: Console) -> int:
     from dartil.data import Dataset
     from dartil.train import train
 
-    if args.save_data and Path(args.save_data).is_dir():
-        raise ValueError(f"--save-data {args.save_data!r} is a directory; give a file name")
     initial = Dataset.load(args.initial_data) if args.initial_data else None
     task = _Task.of(args)
     _check_method_args(args, [args.method])
@@ -840,7 +837,9 @@ def _train(args: argparse.Namespace, console: Console) -> int:
         )
     # (the checkpoint is taken before the trackers open: a refused run leaves no log)
     held = checkpoint.held() if checkpoint is not None else contextlib.nullcontext()
-    with held, _tracking(args).session(name, config) as callbacks:
+    finished: list = []  # the iterations done so far, kept if the run is interrupted
+    with held, _tracking(args).session(name, config) as callbacks, _kept(finished, args):
+        callbacks = [*callbacks, lambda record, times: finished.append(record)]
         run = train(
             task.make_env,
             task.supervisor,
@@ -873,12 +872,34 @@ def _train(args: argparse.Namespace, console: Console) -> int:
     )
     console.print(f"supervisor's expected return: {run.supervisor_return:.3f}")
     if args.out:
-        run.history_frame().to_csv(args.out, index=False)
+        atomic_write_text(Path(args.out), run.history_frame().to_csv(index=False))
         console.print(f"history written to {args.out}")
     if args.save_data:
         path = run.data.save(args.save_data)
         console.print(f"dataset ({len(run.data)} steps) written to {path}")
     return 0
+
+
+@contextlib.contextmanager
+def _kept(finished: list, args: argparse.Namespace):
+    """On an interrupt, write the history of the ``finished`` iterations to ``--out``
+    (and say so on stderr) before the command's one-line stop."""
+    from dartil.interrupts import Interrupted
+
+    try:
+        yield
+    except Interrupted:
+        import pandas as pd
+
+        done = f"{len(finished)} of {args.iterations + 1} iterations were finished"
+        if finished and args.out:
+            frame = pd.DataFrame([dataclasses.asdict(record) for record in finished])
+            atomic_write_text(Path(args.out), frame.to_csv(index=False))
+            done += f"; their history is in {args.out}"
+        if args.checkpoint is None:
+            done += " (--checkpoint DIR keeps a run's state, so that a rerun goes on)"
+        print(f"dartil: {done}", file=sys.stderr)
+        raise
 
 
 def _teleop(args: argparse.Namespace, console: Console) -> int:
@@ -899,7 +920,10 @@ def _teleop(args: argparse.Namespace, console: Console) -> int:
     noise = EpsilonGreedy(args.epsilon) if discrete else Gaussian(args.covariance)
     script = None
     if args.script:
-        script = json.loads(Path(args.script).read_text())
+        try:
+            script = json.loads(Path(args.script).read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as error:
+            raise ValueError(f"--script {args.script!r} is not JSON ({error})") from None
         if not isinstance(script, list) or not all(isinstance(s, list) for s in script):
             raise ValueError(f"--script {args.script!r} must hold a JSON list of key lists")
     learner_name = args.learner or ("cnn" if keys == "driving" else "torch-mlp")
@@ -934,8 +958,6 @@ def _render(args: argparse.Namespace, console: Console) -> int:
     from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
 
     out = Path(args.out)
-    if not out.parent.is_dir():
-        raise ValueError(f"--out {args.out!r}: the directory {str(out.parent)!r} does not exist")
     options = {"render_mode": "rgb_array"}
     if args.env == "driving":
         options["observation"] = "state"  # the picture is the render; skip the CNN's view
@@ -1004,6 +1026,63 @@ def _theory(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
+#: What each command writes, by option: a "file" or a "directory". Checked before any
+#: work starts (:func:`_check_paths`), so that a bad path does not cost a finished run.
+_OUTPUTS = {
+    "train": {"out": "file", "save_data": "file", "checkpoint": "directory"},
+    "compare": {"out": "file", "plot": "file"},
+    "reproduce": {"out": "directory"},
+    "status": {"table": "file", "plot": "file"},
+    "render": {"out": "file"},
+    "teleop": {"out": "file"},
+    "theory": {"out": "file"},
+}
+_TRACKING_DIRECTORIES = ("tensorboard", "wandb_dir")
+#: What commands read, by option: a file that must exist.
+_INPUTS = ("initial_data", "script")
+
+
+def _check_paths(args: argparse.Namespace) -> None:
+    """Refuse, before any work, an output the command could not write at its end (a
+    missing or unwritable directory, a directory where a file goes, a file where a
+    directory goes) or an input file that is not one; the error names the option."""
+    outputs = dict(_OUTPUTS.get(args.command, {}))
+    outputs.update({name: "directory" for name in _TRACKING_DIRECTORIES})
+    for name, kind in outputs.items():
+        value = getattr(args, name, None)
+        if value and isinstance(value, str):
+            _check_output(f"--{name.replace('_', '-')}", Path(value), kind)
+    for name in _INPUTS:
+        value = getattr(args, name, None)
+        if isinstance(value, str) and not Path(value).is_file():
+            flag = f"--{name.replace('_', '-')}"
+            missing = "does not exist" if not Path(value).exists() else "is not a file"
+            raise ValueError(f"{flag} {value!r} {missing}")
+
+
+def _check_output(flag: str, path: Path, kind: str) -> None:
+    if kind == "file" and path.is_dir():
+        raise ValueError(f"{flag} {str(path)!r} is a directory; give a file name")
+    if kind == "directory" and path.exists() and not path.is_dir():
+        raise ValueError(f"{flag} {str(path)!r} is a file, not a directory")
+    # The directory it goes in (or, for a directory to be made, its nearest existing
+    # ancestor) must exist and take a new file.
+    home = path if kind == "directory" else path.parent
+    while kind == "directory" and not home.exists() and home != home.parent:
+        home = home.parent
+    if not home.exists():
+        raise ValueError(f"{flag} {str(path)!r}: the directory {str(home)!r} does not exist")
+    if not home.is_dir():
+        raise ValueError(f"{flag} {str(path)!r}: {str(home)!r} is not a directory")
+    try:
+        with tempfile.TemporaryFile(dir=home):
+            pass
+    except OSError as error:
+        raise ValueError(
+            f"{flag} {str(path)!r}: cannot write in {str(home)!r} ({error.strerror or error})"
+        ) from None
+
+
 #: The errors a user's input causes: one line, exit code 2.
 _USER_ERRORS = (
     ValueError,
@@ -1047,6 +1126,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     quiet_resource_tracker()  # an interrupted command leaves its semaphores to it
     try:
+        _check_paths(args)
         with stop_on_signals():
             return _COMMANDS[args.command](args, console)
     except Interrupted as stop:
