@@ -181,3 +181,59 @@ def test_a_bad_path_is_refused_before_any_work(tmp_path, monkeypatch, capsys, ar
 
 
 _COMMAND_NAMES = ("compare", "reproduce", "render", "status", "teleop", "theory", "train")
+
+
+def _tiny_spec_dict() -> dict:
+    from tests.test_robustness import tiny_spec
+
+    return tiny_spec(2).to_dict()
+
+
+#: A spec file's fields with bad values: refused with the file and the field named, and
+#: nothing written (a corrected rerun must not find a run directory in its way).
+SPEC_CASES = [
+    ({"environments": 0}, "environments must be a positive integer, got 0"),
+    ({"environments": "3"}, "environments must be a positive integer, got '3'"),
+    ({"eval_rollouts": -1}, "eval_rollouts must be a positive integer, got -1"),
+    ({"seed": "x"}, "seed must be a non-negative integer, got 'x'"),
+    ({"seed": -5}, "seed must be a non-negative integer, got -5"),
+    ({"panels": []}, "figure 'tiny' has no panels"),
+    ({"name": "../../escape"}, "name must be a plain directory name"),
+    ({"name": ""}, "name must be a plain directory name"),
+    ({"panels": None}, "malformed figure spec"),
+]
+
+
+@pytest.mark.parametrize(("changes", "words"), SPEC_CASES)
+def test_a_bad_spec_file_is_refused_and_leaves_nothing(tmp_path, capsys, changes, words):
+    import json
+
+    from dartil.cli import main
+
+    spec_file = tmp_path / "spec.json"
+    spec_file.write_text(json.dumps({**_tiny_spec_dict(), **changes}))
+    assert main(["reproduce", str(spec_file), "--out", str(tmp_path / "runs")]) == 2
+    error = capsys.readouterr().err
+    assert f"spec file {str(spec_file)!r}: " in error and words in error
+    assert not (tmp_path / "runs").exists()
+
+
+def test_a_panel_without_methods_is_refused():
+    spec = _tiny_spec_dict()
+    spec["panels"][0]["methods"] = []
+    from dartil.experiments.specs import FigureSpec
+
+    with pytest.raises(ValueError, match=r"panel '.*' has no methods"):
+        FigureSpec.from_dict(spec)
+
+
+def test_a_cells_pattern_that_matches_nothing_writes_nothing(tmp_path):
+    from dartil.experiments.runner import run_figure
+    from dartil.experiments.specs import FigureSpec
+
+    spec = FigureSpec.from_dict(_tiny_spec_dict())
+    with pytest.raises(ValueError, match="cells pattern 'zzz' matches none"):
+        run_figure(spec, tmp_path / "runs", cells=["zzz"])
+    assert not (tmp_path / "runs").exists()
+    run_figure(spec, tmp_path / "runs", cells=["p0-m00-e000"])  # the corrected command
+    assert (tmp_path / "runs" / "tiny" / "cells" / "p0-m00-e000.csv").exists()

@@ -667,7 +667,10 @@ def _figure_specs(args: argparse.Namespace) -> list:
             data = json.loads(path.read_text())
         except json.JSONDecodeError as error:
             raise ValueError(f"spec file {args.figure!r} is not valid JSON: {error}") from None
-        spec = FigureSpec.from_dict(data)
+        try:
+            spec = FigureSpec.from_dict(data)
+        except ValueError as error:
+            raise ValueError(f"spec file {args.figure!r}: {error}") from None
         return [spec.at_scale(args.scale) if args.scale else spec]
     scale = args.scale or "quick"
     names = sorted(FIGURES) if args.figure == "all" else [args.figure]

@@ -434,20 +434,21 @@ def run_figure(
     backend = BackendConfig() if backend is None else backend
     directory = Path(out) / spec.run_name
     cell_dir = directory / "cells"
-    _prepare(spec, directory, resume, scale)
-    cell_dir.mkdir(parents=True, exist_ok=True)
-
     all_cells = [
         (p, m, e)
         for e in range(spec.environments)
         for p, panel in enumerate(spec.panels)
         for m in range(len(panel.methods))
     ]
+    chosen = None if cells is None else _selected(spec, all_cells, cells)  # (before any file)
+    _prepare(spec, directory, resume, scale)
+    cell_dir.mkdir(parents=True, exist_ok=True)
+
     warn = warn or (lambda message: warnings.warn(message, RuntimeWarning, stacklevel=3))
     digest = spec_digest(spec)
     todo, kept = _tasks(spec, cell_dir, all_cells, digest, warn)
-    if cells is not None:
-        todo = _only(todo, _selected(spec, all_cells, cells))
+    if chosen is not None:
+        todo = _only(todo, chosen)
     # Out of the finished cells and those to compute now (with `cells`, not the figure's).
     progress = _Progress(len(kept), len(kept) + sum(len(c) for _, c in todo.values()), on_progress)
 
@@ -518,7 +519,10 @@ def _run_spec(directory: Path) -> FigureSpec:
     stored = _read_json(directory / "spec.json")
     if stored is None:
         raise FileNotFoundError(f"{directory} holds no run (no spec.json)")
-    return FigureSpec.from_dict(stored)
+    try:
+        return FigureSpec.from_dict(stored)
+    except ValueError as error:
+        raise ValueError(f"{directory / 'spec.json'}: {error}") from None
 
 
 def finished_results(directory: str | os.PathLike, cells: list[CellStatus] | None = None):

@@ -24,13 +24,14 @@ minutes on 2 CPU cores; its changes are listed in the spec's ``notes``.
 from __future__ import annotations
 
 import dataclasses
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
 from dartil.experiments.domains import DOMAINS, Scale, domain
 from dartil.learners import LEARNERS
 from dartil.methods import Method, make_method
-from dartil.validation import optional_count, positive_int
+from dartil.validation import count, optional_count, positive_int
 
 __all__ = [
     "DOMAINS",
@@ -42,6 +43,9 @@ __all__ = [
     "Scale",
     "figure_spec",
 ]
+
+#: A figure's name, which names its run directory under ``--out``: no path in it.
+_RUN_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]*")
 
 #: What a figure can plot on its y-axes (columns of the results), and the axis labels.
 METRICS = {
@@ -113,6 +117,8 @@ class Panel:
                 positive_int(name, getattr(self, name))
         except ValueError as error:
             raise ValueError(f"panel {self.name!r}: {error}") from None
+        if not self.methods:
+            raise ValueError(f"panel {self.name!r} has no methods")
         labels = [m.label for m in self.methods]
         if len(set(labels)) != len(labels):
             raise ValueError(f"panel {self.name!r}: method labels must be unique, got {labels}")
@@ -159,6 +165,16 @@ class FigureSpec:
 
     def __post_init__(self) -> None:
         domain(self.domain)
+        if not isinstance(self.name, str) or not _RUN_NAME.fullmatch(self.name):
+            raise ValueError(
+                "name must be a plain directory name (letters, digits, '.', '_' and '-', "
+                f"not starting with '.'), got {self.name!r}"
+            )
+        if not self.panels:
+            raise ValueError(f"figure {self.name!r} has no panels")
+        count("environments", self.environments, 1)
+        count("eval_rollouts", self.eval_rollouts, 1)
+        count("seed", self.seed, 0)
         if self.protocol not in PROTOCOLS:
             raise ValueError(f"protocol must be one of {sorted(PROTOCOLS)}, got {self.protocol!r}")
         object.__setattr__(self, "secondary_metrics", tuple(self.secondary_metrics))
@@ -237,7 +253,9 @@ class FigureSpec:
                 for p in data["panels"]
             )
             return cls(**{**data, "panels": panels})
-        except (KeyError, TypeError) as error:
+        except KeyError as error:
+            raise ValueError(f"malformed figure spec: it has no field {error}") from None
+        except TypeError as error:
             raise ValueError(f"malformed figure spec: {error}") from None
 
 
