@@ -32,7 +32,7 @@ import numpy as np
 from dartil.backends import Backend, BackendConfig, make_backend
 from dartil.checkpoint import Checkpoint, LoopState, run_key
 from dartil.data import Dataset
-from dartil.learners import check_learner, fit_learner
+from dartil.learners import check_learner, check_learner_fits, fit_learner
 from dartil.learners.tabulated import tabulate as tabulated
 from dartil.methods import Behaviour, Method
 from dartil.noise import SurrogateEstimate, uniform_noise
@@ -335,6 +335,7 @@ def train(
     supervisor = as_supervisor(supervisor)
     task = _Task.probe(env)
     method = method.for_action_space(task.action_space)
+    check_learner_fits(learner, task.action_space)
     if checkpoint is not None and not isinstance(checkpoint, Checkpoint):
         checkpoint = Checkpoint(
             checkpoint,

@@ -7,6 +7,7 @@ kind of message wherever it is given: ``"batch_size must be a positive integer, 
 
 from __future__ import annotations
 
+import numbers
 from typing import Any
 
 import numpy as np
@@ -58,11 +59,12 @@ def optional_count(name: str, value: Any, minimum: int = 1) -> int | None:
 
 
 def probability(name: str, value: Any) -> float:
-    """``value`` as a float in [0, 1], or an error naming ``name`` and the value."""
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a number in [0, 1], got {value!r}") from None
+    """``value`` as a float in [0, 1], or an error naming ``name`` and the value.
+
+    Only real numbers: a string (``"0.5"``) or a boolean is refused, not converted."""
+    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a number in [0, 1], got {value!r}")
+    number = float(value)
     if not 0.0 <= number <= 1.0:
         raise ValueError(f"{name} must be in [0, 1], got {value!r}")
     return number

@@ -25,6 +25,7 @@ __all__ = [
     "TorchMLPRegressor",
     "as_features",
     "check_learner",
+    "check_learner_fits",
     "fit_learner",
     "make_learner",
     "named_learner",
@@ -38,6 +39,22 @@ def check_learner(learner: Any) -> None:
         raise TypeError(
             "learner must be a scikit-learn style estimator with fit(X, y) and predict(X); "
             f"{learner!r} has no {' or '.join(missing)}"
+        )
+
+
+def check_learner_fits(learner: Any, action_space) -> None:
+    """Refuse a regressor (scikit-learn's ``is_regressor``: Ridge, MLPRegressor, dartil's
+    TorchMLPRegressor) for a ``Discrete`` action space, before any run: its predictions
+    would be real numbers, not actions. (A classifier on a ``Box`` is refused by its own
+    fit: scikit-learn names the continuous labels.)"""
+    import gymnasium as gym
+    from sklearn.base import is_regressor
+
+    if isinstance(action_space, gym.spaces.Discrete) and is_regressor(learner):
+        raise ValueError(
+            f"learner {learner!r} is a regressor, but the env's action space "
+            f"{action_space} is discrete: it needs a classifier (e.g. 'linear-svc', 'logistic', "
+            "'tree', 'cnn'); regressors are for a continuous (Box) action space"
         )
 
 
