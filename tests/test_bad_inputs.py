@@ -104,6 +104,26 @@ PYTHON_CASES = [
     (lambda: figure_spec("fig4", protocol="authors"), ValueError, "applies to fig1, fig2"),
     (lambda: figure_spec("fig1", protocol="theirs"), ValueError, "protocol must be one of"),
     (lambda: dartil.GridWorld(size=1), ValueError, "size must be an integer >= 2, got 1"),
+    (
+        lambda: dartil.TabularSupervisor.from_env(GRID(), gamma="nan"),
+        ValueError,
+        "gamma must be a number in (0, 1), got 'nan'",
+    ),
+    (
+        lambda: dartil.TabularSupervisor.from_env(GRID(), tolerance=-1),
+        ValueError,
+        "tolerance must be a positive number or None, got -1",
+    ),
+    (
+        lambda: dartil.TabularSupervisor.from_env(GRID(), gamm=0.5),
+        TypeError,
+        "got an env object and options {'gamm': 0.5}",
+    ),
+    (
+        lambda: dartil.make_supervisor("tabular", GRID, nosuch=1),
+        ValueError,
+        "supervisor 'tabular': bad option in {'nosuch': 1}",
+    ),
     (lambda: dartil.GridWorld(slip="x"), ValueError, "slip must be one of"),
     (lambda: dartil.GridWorld(slip_probability=1.5), ValueError, "slip_probability must be"),
 ]

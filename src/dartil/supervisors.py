@@ -37,6 +37,7 @@ with :func:`register_supervisor`; or an import string ``package.module:object``.
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Callable, Sequence
 from typing import Any, Protocol, runtime_checkable
 
@@ -163,17 +164,33 @@ class TabularSupervisor:
         env: gym.Env | str,
         gamma: float = 0.99,
         value_iteration: str = "paper",
+        tolerance: float | None = None,
         **env_kwargs: Any,
     ):
-        """Value iteration on ``env``'s exact model (an env, or a Gymnasium id to make).
+        """The optimal policy of ``env``'s exact model (an env, or a Gymnasium id made
+        with ``env_kwargs``).
 
-        ``value_iteration``: ``"paper"`` (to convergence, ties to the lowest action) or
-        ``"authors"`` (see the class docs).
+        ``value_iteration``: ``"paper"`` (solved exactly, or by value iteration to
+        ``tolerance`` where one is given; ties to the lowest action) or ``"authors"`` (see
+        the class docs; its tolerance is theirs, 1e-2). ``gamma`` is in (0, 1).
         """
+        if isinstance(gamma, bool) or not isinstance(gamma, numbers.Real) or not 0 < gamma < 1:
+            raise ValueError(f"gamma must be a number in (0, 1), got {gamma!r}")
+        if tolerance is not None and (
+            isinstance(tolerance, bool)
+            or not isinstance(tolerance, numbers.Real)
+            or not tolerance > 0
+        ):
+            raise ValueError(f"tolerance must be a positive number or None, got {tolerance!r}")
         if isinstance(env, str):
             env = gym.make(env, **env_kwargs)
+        elif env_kwargs:
+            raise TypeError(
+                f"TabularSupervisor.from_env got an env object and options {env_kwargs}: "
+                "options other than gamma, value_iteration and tolerance make an env from an id"
+            )
         if value_iteration == "paper":
-            return cls(tabular_model_of(env), gamma=gamma)
+            return cls(tabular_model_of(env), gamma=gamma, tolerance=tolerance)
         if value_iteration != "authors":
             raise ValueError(
                 f"value_iteration must be 'paper' or 'authors', got {value_iteration!r}"
@@ -183,6 +200,8 @@ class TabularSupervisor:
             raise ValueError(
                 f"value_iteration='authors' needs an env with a 'Stay' action, not {env!r}"
             )
+        if tolerance is not None:
+            raise ValueError("value_iteration='authors' uses the authors' tolerance (1e-2)")
         stay = list(actions).index("Stay")
         return cls(tabular_model_of(env), gamma, tolerance=1e-2, floor=0.0, fallback_action=stay)
 
