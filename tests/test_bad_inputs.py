@@ -266,3 +266,30 @@ def test_a_cells_pattern_that_matches_nothing_writes_nothing(tmp_path):
     assert not (tmp_path / "runs").exists()
     run_figure(spec, tmp_path / "runs", cells=["p0-m00-e000"])  # the corrected command
     assert (tmp_path / "runs" / "tiny" / "cells" / "p0-m00-e000.csv").exists()
+
+
+#: Options that would be ignored: refused, naming them (in-process, before any run).
+IGNORED_CASES = [
+    (["train", "--method", "dart", "--beta", "0.5"], "--beta does not apply to method 'dart'"),
+    (["train", "--method", "bc", "--epsilon", "0.2"], "--epsilon does not apply to method 'bc'"),
+    (
+        ["train", "--method", "dart", "--epsilon", "0.7", "--method-arg", "epsilon0=0.3"],
+        "--epsilon and --method-arg epsilon0=... set the same parameter",
+    ),
+    (["train", "--backend", "serial", "--workers", "3"], "workers applies to backend='processes'"),
+    (["compare", "--methods", "bc,bc"], "--methods names a method twice: 'bc,bc'"),
+]
+
+
+@pytest.mark.parametrize(("args", "words"), IGNORED_CASES)
+def test_an_option_that_would_be_ignored_is_refused(tmp_path, monkeypatch, capsys, args, words):
+    from dartil.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    try:
+        code = main([*args, "--iterations", "1", "--batch-size", "1"])
+    except SystemExit as stop:  # argparse's own errors
+        code = stop.code
+    assert code == 2
+    assert words in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())

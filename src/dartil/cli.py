@@ -57,8 +57,23 @@ def _parameters(name: str) -> set[str]:
     return {f.name for f in dataclasses.fields(METHODS[name]) if f.init}
 
 
+#: The method flags, and the parameters each sets (``_method``).
+_METHOD_FLAGS = {"--epsilon": ("epsilon", "epsilon0"), "--beta": ("beta",)}
+
+
 def _check_method_args(args: argparse.Namespace, names: Sequence[str]) -> None:
-    """Every ``--method-arg`` must be a parameter of at least one of the methods run."""
+    """Every ``--method-arg``, ``--epsilon`` and ``--beta`` given must be a parameter of
+    at least one of the methods run, and each parameter is given once."""
+    taken = set().union(*(_parameters(name) for name in names))
+    which = f"method {names[0]!r}" if len(names) == 1 else f"methods {', '.join(names)}"
+    for flag, parameters in _METHOD_FLAGS.items():
+        if getattr(args, flag[2:]) is None:
+            continue
+        if not taken.intersection(parameters):
+            raise ValueError(f"{flag} does not apply to {which} (it sets {', '.join(parameters)})")
+        for key, _ in args.method_arg:
+            if key in parameters:
+                raise ValueError(f"{flag} and --method-arg {key}=... set the same parameter")
     for key, _ in args.method_arg:
         if not any(key in _parameters(name) for name in names):
             offered = sorted(set().union(*(_parameters(name) for name in names)))
@@ -74,6 +89,8 @@ def _method_names(text: str) -> tuple[str, ...]:
         raise argparse.ArgumentTypeError(
             f"--methods must name methods of {', '.join(METHODS)}; got {text!r}"
         )
+    if len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"--methods names a method twice: {text!r}")
     return names
 
 
