@@ -276,7 +276,7 @@ IGNORED_CASES = [
         ["train", "--method", "dart", "--epsilon", "0.7", "--method-arg", "epsilon0=0.3"],
         "--epsilon and --method-arg epsilon0=... set the same parameter",
     ),
-    (["train", "--backend", "serial", "--workers", "3"], "workers applies to backend='processes'"),
+    (["train", "--backend", "serial", "--workers", "3"], "--workers 3 applies to --backend"),
     (["compare", "--methods", "bc,bc"], "--methods names a method twice: 'bc,bc'"),
 ]
 

@@ -196,6 +196,11 @@ def _add_collection(parser: argparse.ArgumentParser) -> None:
 
 
 def _backend(args: argparse.Namespace) -> BackendConfig:
+    if args.backend == "serial" and args.workers not in (None, 1):
+        raise ValueError(
+            f"--workers {args.workers} applies to --backend processes or ray (serial "
+            "collects in this process)"
+        )
     return BackendConfig(args.backend, args.workers, args.address, args.chunks_per_worker)
 
 

@@ -83,11 +83,6 @@ class BackendConfig:
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {sorted(BACKENDS)}, got {self.backend!r}")
         optional_count("workers", self.workers)
-        if self.backend == "serial" and self.workers not in (None, 1):
-            raise ValueError(
-                "workers applies to backend='processes' and 'ray' only (serial collects in "
-                f"this process), got workers={self.workers}"
-            )
         if self.address is not None and self.backend != "ray":
             raise ValueError(f"address applies to backend='ray' only, got backend={self.backend!r}")
         count("chunks_per_worker", self.chunks_per_worker)
