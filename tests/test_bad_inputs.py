@@ -44,6 +44,11 @@ class _Box(gym.Env):
         return np.zeros(1, np.float32), 0.0, False, False, {}
 
 
+class _RaisingSupervisor:
+    def __init__(self):
+        raise RuntimeError("no expert today")
+
+
 PYTHON_CASES = [
     (lambda: _train(iterations=0), ValueError, "iterations must be a positive integer, got 0"),
     (lambda: _train(batch_size=True), ValueError, "batch_size must be a positive integer"),
@@ -104,6 +109,13 @@ PYTHON_CASES = [
     (lambda: figure_spec("fig4", protocol="authors"), ValueError, "applies to fig1, fig2"),
     (lambda: figure_spec("fig1", protocol="theirs"), ValueError, "protocol must be one of"),
     (lambda: dartil.GridWorld(size=1), ValueError, "size must be an integer >= 2, got 1"),
+    (lambda: dartil.GridWorld(layout_seed=-1), ValueError, "layout_seed must be a non-negative"),
+    (
+        lambda: dartil.make_supervisor(_RaisingSupervisor, GRID),
+        ValueError,
+        "supervisor <class 'test_bad_inputs._RaisingSupervisor'> raised RuntimeError while it "
+        "was made: no expert today",
+    ),
     (
         lambda: dartil.TabularSupervisor.from_env(GRID(), gamma="nan"),
         ValueError,

@@ -336,6 +336,15 @@ def make_supervisor(spec: Any, make_env: Callable[[], gym.Env], **options) -> Su
         if text is None or not options:
             raise
         raise ValueError(f"supervisor {text!r}: bad option in {options}: {error}") from None
+    except _Raised as raised:
+        error = raised.__cause__
+        raise ValueError(
+            f"supervisor {text or spec!r} raised {type(error).__name__} while it was made: {error}"
+        ) from error
+
+
+class _Raised(Exception):
+    """A supervisor's class raised while it was made (its cause)."""
 
 
 def _made(spec: Any, make_env, options: dict) -> Supervisor:
@@ -352,7 +361,12 @@ def _made(spec: Any, make_env, options: dict) -> Supervisor:
             )
         spec = import_object(spec, "supervisor")
     if isinstance(spec, type):
-        spec = spec(**options)
+        try:
+            spec = spec(**options)
+        except TypeError:
+            raise  # (options it does not take: named by make_supervisor)
+        except Exception as error:
+            raise _Raised from error
     elif options:
         raise ValueError(f"supervisor options {options} need a class to make, not {spec!r}")
     return as_supervisor(spec)

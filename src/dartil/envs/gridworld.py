@@ -119,7 +119,7 @@ class GridWorld(gym.Env):
                 f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}"
             )
         self.size = int(size)
-        self.layout_seed = layout_seed
+        self.layout_seed = count("layout_seed", layout_seed, 0)
         self.penalty_probability = float(penalty_probability)
         self.slip_probability = float(slip_probability)
         self.horizon = int(horizon)
