@@ -150,3 +150,13 @@ def test_an_interrupted_train_keeps_the_finished_iterations_history(tmp_path):
     assert "--checkpoint DIR" in lines[-2]
     part, expected = pd.read_csv(tmp_path / "part.csv"), pd.read_csv(tmp_path / "whole.csv")
     pd.testing.assert_frame_equal(part, expected.iloc[:3])
+
+
+def test_a_warning_is_one_line_naming_dartil(tmp_path):
+    checkpoint = tmp_path / "ck"
+    checkpoint.mkdir()
+    (checkpoint / "checkpoint.json").write_text("garbage")
+    result = _dartil("train", *TINY, "--checkpoint", str(checkpoint))
+    assert result.returncode == 0, result.stderr
+    (line,) = result.stderr.strip().splitlines()
+    assert line.startswith(f"dartil: warning: the checkpoint in {checkpoint} is unsound")

@@ -17,6 +17,7 @@ import dataclasses
 import sys
 import tempfile
 import time
+import warnings
 from collections.abc import Sequence
 from functools import partial
 from pathlib import Path
@@ -1150,6 +1151,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     quiet_resource_tracker()  # an interrupted command leaves its semaphores to it
+    warnings.showwarning = _one_line_warning
     try:
         _check_paths(args)
         with stop_on_signals():
@@ -1173,6 +1175,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 1
+
+
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """A warning as ``dartil: warning: ...`` (Python's shows the file, line and source)."""
+    print(f"dartil: warning: {message}", file=sys.stderr if file is None else file)
 
 
 def _one_line(error: BaseException) -> str:
