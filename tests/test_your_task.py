@@ -72,7 +72,7 @@ def test_cli_trains_on_driving_with_the_planner(tmp_path):
         (["--learner", "sklearn.tree:DecisionTreeClassifier", "--learner-arg", "max_dpth=2"],
          "bad option in {'max_dpth': 2}"),
         (["--method-arg", "foo=1"], "--method-arg 'foo': method 'dart' take"),
-        (["--method", "bc", "--method-arg", "law=uniform"], "'bc' take no parameters"),
+        (["--method", "bc", "--method-arg", "law=uniform"], "'bc' takes no parameters"),
         (["--plugin", "no_such_plugin"], "--plugin 'no_such_plugin': cannot import it"),
         (["--supervisor", "planner", "--supervisor-arg", "depht=2"], "bad option in {'depht'"),
     ],

@@ -79,7 +79,8 @@ def _check_method_args(args: argparse.Namespace, names: Sequence[str]) -> None:
         if not any(key in _parameters(name) for name in names):
             offered = sorted(set().union(*(_parameters(name) for name in names)))
             which = f"method {names[0]!r}" if len(names) == 1 else f"methods {', '.join(names)}"
-            takes = f"take {', '.join(offered)}" if offered else "take no parameters"
+            verb = "takes" if len(names) == 1 else "take"
+            takes = f"{verb} {', '.join(offered)}" if offered else f"{verb} no parameters"
             raise ValueError(f"--method-arg {key!r}: {which} {takes}")
 
 
