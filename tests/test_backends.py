@@ -613,3 +613,21 @@ def test_the_learner_goes_to_the_workers_once_per_fit(make_grid, grid_supervisor
     assert len(CountedSVC.pickled) == len(run.history) == 3
     serial = _run(make_grid, grid_supervisor, CountedSVC(), tabulate=False)
     assert serial.history == run.history
+
+
+@pytest.mark.skipif(not os.path.isdir("/dev/shm"), reason="makes a block by its file")
+def test_a_block_made_but_never_sized_is_swept():
+    """A worker stopped between creating its new block and sizing it leaves an empty one,
+    which cannot be attached: the sweep still removes it, and the next one works."""
+    from dartil.backends import shared
+
+    transport = shared.Transport()
+    try:
+        spare = transport.delivery(0).spare
+        os.close(os.open(f"/dev/shm/{spare}", os.O_CREAT | os.O_RDWR, 0o600))
+        transport.sweep()
+        assert spare not in _shared_blocks()
+        transport.delivery(0)
+        transport.sweep()  # (nothing left over from the last sweep)
+    finally:
+        transport.close()

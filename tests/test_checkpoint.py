@@ -451,7 +451,16 @@ def test_an_interrupted_fit_goes_on_from_its_last_saved_epoch(
     assert sum(batches) == 2 * training + (2 * 15 if early_stopping else 0)
     _same_weights(resumed, whole)
     assert resumed.n_epochs_ == whole.n_epochs_
-    assert not list(tmp_path.iterdir()), "the progress is removed once the fit ends"
+    # The last epoch is kept until the iteration's state is saved: a stop before that
+    # save (during the evaluation) costs no epoch; the fit, run again, trains nothing.
+    assert fit_epochs(tmp_path) == 4
+    batches.clear()
+    again = _cnn(**options)
+    again._batch = lambda images, index: batches.append(len(index)) or batch(images, index)
+    with checkpoint.fitting(1):
+        again.fit(X, y)
+    assert sum(batches) == 0 and again.n_epochs_ == whole.n_epochs_
+    _same_weights(again, whole)
 
 
 def test_a_fit_never_trusts_progress_that_is_not_its_own(tmp_path):
@@ -460,6 +469,8 @@ def test_a_fit_never_trusts_progress_that_is_not_its_own(tmp_path):
     checkpoint = Checkpoint(tmp_path, "run", fit_every=0.0)
 
     def stopped_then_fit(iteration=1, learner=None, data=(X, y), damage=None):
+        for left in tmp_path.iterdir():  # (the last call's finished fit)
+            left.unlink()
         _fit_stopped_after(checkpoint, 2, _cnn(), X, y)
         if damage is not None:
             damage()

@@ -160,3 +160,14 @@ def test_a_warning_is_one_line_naming_dartil(tmp_path):
     assert result.returncode == 0, result.stderr
     (line,) = result.stderr.strip().splitlines()
     assert line.startswith(f"dartil: warning: the checkpoint in {checkpoint} is unsound")
+
+
+def test_out_writes_through_a_link_and_to_a_device(tmp_path):
+    target, link = tmp_path / "target.csv", tmp_path / "link.csv"
+    link.symlink_to(target)
+    through = _dartil("train", *TINY, "--out", str(link))
+    assert through.returncode == 0, through.stderr
+    assert link.is_symlink() and list(pd.read_csv(target)["iteration"]) == [0, 1]
+    shown = _dartil("train", *TINY, "--out", "/dev/stdout")
+    assert shown.returncode == 0, shown.stderr
+    assert "iteration,demonstrations" in shown.stdout

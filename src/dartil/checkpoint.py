@@ -35,7 +35,8 @@ wrote. Trackers are shown the iterations read back (their times NaN) before the 
 
 Inside an iteration, a fit of dartil's torch learners (hours for the paper's CNN at 300 x
 300 on a CPU) saves its progress at the end of an epoch, at most once a minute
-(:attr:`Checkpoint.fit_every`): the weights, the optimizer's momentum, the minibatch
+(:attr:`Checkpoint.fit_every`), and after its last epoch (removed when the iteration's
+state is saved): the weights, the optimizer's momentum, the minibatch
 order's generator and the early-stopping record. The resumed run repeats the iteration's
 collection (seeded, so the same aggregate), and the fit goes on from that epoch, to the
 weights the uninterrupted fit ends with, bit for bit at the same thread count. The
@@ -204,6 +205,7 @@ class Checkpoint:
             ],
         }
         atomic_write_text(self.record_path, json.dumps(record, indent=1))
+        FitProgress(self.directory, self.key).clear()  # the state holds the fit now
         self._remove_other_states(keep=name)
         self._remove_stale_frames(state)
 
@@ -351,14 +353,15 @@ class Checkpoint:
     @contextlib.contextmanager
     def fitting(self, iteration: int):
         """While iteration ``iteration`` fits its learner: where the fit keeps its
-        progress (:func:`current_fit_progress`), removed once the fit has ended."""
+        progress (:func:`current_fit_progress`). The fit saves its last epoch too, and
+        the progress stays until the iteration's state is saved (:meth:`save`), so a
+        stop after the fit and before that save does not cost the fit."""
         progress = FitProgress(self.directory, f"{self.key}/{iteration}", self.fit_every)
         token = _FIT.set(progress)
         try:
             yield progress
         finally:
             _FIT.reset(token)
-        progress.clear()  # (not after an error or an interrupt: a resumed run reads it)
 
     def clear(self) -> None:
         """Remove the checkpoint's files (and the directory, if it is then empty)."""

@@ -40,7 +40,8 @@ from dartil.tracking import TrackingConfig
 def _method(args: argparse.Namespace, name: str | None = None) -> Method:
     """``--method`` (or ``name``) with those of ``--epsilon``, ``--beta``,
     ``--estimation-rollouts`` that the method takes (``--epsilon`` is FixedNoise's eps and
-    DART's eps_0), then the ``--method-arg`` s it takes (they win over those flags)."""
+    DART's eps_0), then the ``--method-arg`` s it takes (a parameter is given once:
+    :func:`_check_method_args`)."""
     name = name or args.method
     epsilon = 0.5 if args.epsilon is None else args.epsilon
     offered = {
@@ -441,7 +442,7 @@ def _status(args: argparse.Namespace, console: Console) -> int:
         if args.plot:
             _plot_so_far(spec, frame, args.plot, console)
         if args.table:
-            atomic_write_text(Path(args.table), frame.to_csv(index=False))
+            _write_output(args.table, frame.to_csv(index=False))
             console.print(f"table of the results so far: {args.table} ({len(frame)} rows)")
     return 0
 
@@ -669,7 +670,7 @@ def _compare(args: argparse.Namespace, console: Console) -> int:
     _print_frame(console, summary, title, (*shown, "surrogate_loss_rate", "epsilon"))
     console.print(f"{len(frame)} rows in {time.perf_counter() - start:.1f} s")
     if args.out:
-        atomic_write_text(Path(args.out), frame.to_csv(index=False))
+        _write_output(args.out, frame.to_csv(index=False))
         console.print(f"table written to {args.out}")
     if args.plot:
         paths = plot_comparison(frame, args.plot, title=where)
@@ -899,7 +900,7 @@ def _train(args: argparse.Namespace, console: Console) -> int:
     )
     console.print(f"supervisor's expected return: {run.supervisor_return:.3f}")
     if args.out:
-        atomic_write_text(Path(args.out), run.history_frame().to_csv(index=False))
+        _write_output(args.out, run.history_frame().to_csv(index=False))
         console.print(f"history written to {args.out}")
     if args.save_data:
         path = run.data.save(args.save_data)
@@ -921,7 +922,7 @@ def _kept(finished: list, args: argparse.Namespace):
         done = f"{len(finished)} of {args.iterations + 1} iterations were finished"
         if finished and args.out:
             frame = pd.DataFrame([dataclasses.asdict(record) for record in finished])
-            atomic_write_text(Path(args.out), frame.to_csv(index=False))
+            _write_output(args.out, frame.to_csv(index=False))
             done += f"; their history is in {args.out}"
         if args.checkpoint is None:
             done += " (--checkpoint DIR keeps a run's state, so that a rerun goes on)"
@@ -1087,7 +1088,25 @@ def _check_paths(args: argparse.Namespace) -> None:
             raise ValueError(f"{flag} {value!r} {missing}")
 
 
+def _write_output(path: str, text: str) -> None:
+    """Write a command's text output: atomically to a file (through a symbolic link, to
+    its target), straight to a device or a pipe (``/dev/stdout``)."""
+    if _is_stream(Path(path)):
+        with open(path, "w", encoding="utf-8") as stream:
+            stream.write(text)
+    else:
+        atomic_write_text(Path(path).resolve(), text)
+
+
+def _is_stream(path: Path) -> bool:
+    """Whether ``path`` (its links followed) is a device or a pipe, not a file or folder."""
+    return path.exists() and not path.is_file() and not path.is_dir()
+
+
 def _check_output(flag: str, path: Path, kind: str) -> None:
+    if kind == "file" and _is_stream(path):
+        return  # a device or a pipe (/dev/stdout): written straight, nothing to check
+    path = path.resolve() if path.is_symlink() else path
     if kind == "file" and path.is_dir():
         raise ValueError(f"{flag} {str(path)!r} is a directory; give a file name")
     if kind == "directory" and path.exists() and not path.is_dir():

@@ -16,6 +16,7 @@ whatever is left when the driver ends, however it ends.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import secrets
 from dataclasses import dataclass
@@ -68,6 +69,14 @@ def forget_stale(live: frozenset[str]) -> None:
         if held.name not in live:
             held.close()
             del _ATTACHED[chunk]
+
+
+def _unlink_name(name: str) -> None:
+    """Remove a block by name where it cannot be attached (POSIX; elsewhere nothing)."""
+    unlink = getattr(getattr(shared_memory, "_posixshmem", None), "shm_unlink", None)
+    if unlink is not None:
+        with contextlib.suppress(OSError):
+            unlink("/" + name if not name.startswith("/") else name)
 
 
 @dataclass(frozen=True)
@@ -201,14 +210,17 @@ class Transport:
     def sweep(self) -> None:
         """Unlink the new blocks that chunks whose batch never arrived may have left (a
         worker that died after writing its frames); call once those workers are gone."""
-        for name in self._spares:
+        spares, self._spares = self._spares, set()
+        for name in spares:
             try:
                 block = shared_memory.SharedMemory(name)
             except FileNotFoundError:
                 continue  # the usual case: it never wrote one
+            except (OSError, ValueError):  # e.g. made but not sized (empty: no mmap)
+                _unlink_name(name)
+                continue
             block.close()
             block.unlink()
-        self._spares = set()
 
     def close(self) -> None:
         self._blocks += self._slots.values()

@@ -50,7 +50,11 @@ def check_learner_fits(learner: Any, action_space) -> None:
     import gymnasium as gym
     from sklearn.base import is_regressor
 
-    if isinstance(action_space, gym.spaces.Discrete) and is_regressor(learner):
+    try:
+        regressor = is_regressor(learner)
+    except Exception:  # (an estimator-like object without scikit-learn's tags)
+        regressor = getattr(learner, "_estimator_type", None) == "regressor"
+    if isinstance(action_space, gym.spaces.Discrete) and regressor:
         raise ValueError(
             f"learner {learner!r} is a regressor, but the env's action space "
             f"{action_space} is discrete: it needs a classifier (e.g. 'linear-svc', 'logistic', "

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import warnings
 
 import numpy as np
 from sklearn.base import BaseEstimator
@@ -94,26 +95,45 @@ class TorchEstimator(BaseEstimator):
         keep_freed_memory()  # large tensors reused, not faulted in again each step
         rng = check_random_state(self.random_state)
         seed = int(rng.integers(2**31)) if hasattr(rng, "integers") else int(rng.randint(2**31))
-        if warm:
-            network = self.network_
-        else:
-            devices = [self.device_.index or 0] if self.device_.type == "cuda" else []
-            with torch.random.fork_rng(devices=devices):
-                torch.manual_seed(seed)
-                network = make_network().to(self.device_)
-        optimizer = optimizer_factory(network.parameters())
-        order = np.random.default_rng(seed)
-        rows, held_out = self._split(len(X), seed)
-        stopper = _EarlyStopping(self.n_iter_no_change) if held_out is not None else None
         progress = current_fit_progress()  # inside a checkpointed run's fit, else None
-        start, fingerprint = 0, None
+        if warm and progress is not None:  # (kept, should the saved progress not load)
+            first = {k: v.detach().clone() for k, v in self.network_.state_dict().items()}
+
+        def begin():
+            """The fit's objects at its first epoch."""
+            if warm:
+                network = self.network_
+            else:
+                devices = [self.device_.index or 0] if self.device_.type == "cuda" else []
+                with torch.random.fork_rng(devices=devices):
+                    torch.manual_seed(seed)
+                    network = make_network().to(self.device_)
+            stopper = _EarlyStopping(self.n_iter_no_change) if held_out is not None else None
+            optimizer = optimizer_factory(network.parameters())
+            return network, optimizer, np.random.default_rng(seed), stopper
+
+        rows, held_out = self._split(len(X), seed)
+        network, optimizer, order, stopper = begin()
+        done, fingerprint = 0, None
         if progress is not None:
             fingerprint = self._fingerprint(X, targets, seed, network if warm else None)
             saved = progress.load(fingerprint)
-            if saved is not None:
-                start = _restore(saved[1], network, optimizer, order, stopper)
+            try:
+                if saved is not None:
+                    done = _restore(saved[1], network, optimizer, order, stopper)
+            except Exception as error:  # e.g. saved by another torch: the fit starts over
+                warnings.warn(
+                    f"the fit's progress could not be restored ({type(error).__name__}: "
+                    f"{error}): the fit starts from its first epoch",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+                if warm:
+                    self.network_.load_state_dict(first)
+                network, optimizer, order, stopper = begin()
+                done = 0
         network.train()
-        for epoch in range(start, self.epochs):
+        for epoch in range(done, self.epochs):
             total = 0.0
             permutation = order.permutation(len(X)) if rows is None else order.permutation(rows)
             for start in range(0, len(permutation), self.batch_size):
@@ -124,6 +144,7 @@ class TorchEstimator(BaseEstimator):
                 loss.backward()
                 optimizer.step()
                 total += float(loss.detach()) * len(index)
+            done = epoch + 1
             if self.verbose:
                 print(f"epoch {epoch + 1}/{self.epochs}: loss {total / len(permutation):.4f}")
             if stopper is not None:
@@ -132,12 +153,15 @@ class TorchEstimator(BaseEstimator):
                 network.train()
                 if stopper.stop(loss, network):
                     break
-            if progress is not None and epoch + 1 < self.epochs and progress.due():
-                state = _progress(epoch + 1, network, optimizer, order, stopper)
-                progress.save(fingerprint, epoch + 1, state)
+            # The last epoch is always kept: a stop before the iteration's own save (its
+            # evaluation, say) then costs no epoch of the fit.
+            if progress is not None and (done == self.epochs or progress.due()):
+                progress.save(
+                    fingerprint, done, _progress(done, network, optimizer, order, stopper)
+                )
         if stopper is not None:
             network.load_state_dict(stopper.best_state)
-        self.n_epochs_ = epoch + 1 if self.epochs else 0
+        self.n_epochs_ = done
         network.eval()
         self.network_ = network
 
@@ -225,7 +249,10 @@ def _progress(epochs: int, network, optimizer, order, stopper) -> dict:
 def _restore(state: dict, network, optimizer, order, stopper) -> int:
     """Set a fit's objects to the saved ``state``; the epochs it had done."""
     network.load_state_dict(state["network"])
-    optimizer.load_state_dict(state["optimizer"])
+    # The momentum buffers; the hyperparameters (and device flags such as fused) are this
+    # fit's own, as built now.
+    groups = optimizer.state_dict()["param_groups"]
+    optimizer.load_state_dict({"state": state["optimizer"]["state"], "param_groups": groups})
     order.bit_generator.state = state["order"]
     if stopper is not None:
         saved = state["stopper"]
