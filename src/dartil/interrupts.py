@@ -135,6 +135,11 @@ class Interrupted(BaseException):
         super().__init__(signal.Signals(signum).name)
 
 
+#: Seconds a terminated worker has for its cleanup before it ends regardless (less than
+#: :func:`terminate_pool`'s wait before its SIGKILL).
+TERMINATION_GRACE = 3.0
+
+
 class Terminated(SystemExit):
     """In a worker process: the driver terminated it (SIGTERM); ``code`` is 143."""
 
@@ -208,18 +213,23 @@ def worker_signals(driver: int | None = None) -> None:
 
     def handler(signum, frame):
         signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a second one ends it outright
+        # The exception may land where a pool's worker loop swallows it (while it sends
+        # a result back); the process then ends anyway, its cleanup given a grace period.
+        ender = threading.Timer(TERMINATION_GRACE, os._exit, (128 + signum,))
+        ender.daemon = True
+        ender.start()
         raise Terminated(128 + signum)
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, handler)
     parent = os.getppid()
     if sys.platform.startswith("linux"):
-        try:
+        with suppress(OSError, AttributeError):  # (a libc without prctl: no death signal)
             ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-        except (OSError, AttributeError):  # pragma: no cover - a libc without prctl
-            return
-        if os.getppid() != parent:  # the parent died before the request took effect
-            os.kill(os.getpid(), signal.SIGTERM)
+            if os.getppid() != parent:  # the parent died before the request took effect
+                os.kill(os.getpid(), signal.SIGTERM)  # (still the default: it ends here)
+    # Last: a SIGTERM before this ends the process as SIGTERM does; one after it raises
+    # Terminated outside the pool's initializer (which would log it as a traceback).
+    signal.signal(signal.SIGTERM, handler)
 
 
 _PR_SET_PDEATHSIG = 1

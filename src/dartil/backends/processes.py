@@ -17,7 +17,14 @@ import numpy as np
 from dartil.allocator import keep_freed_memory
 from dartil.backends.base import Backend, CollectionError, Worker
 from dartil.backends.shared import Delivery, Transport, send
-from dartil.interrupts import Terminated, terminate_pool, worker_pool, worker_signals, worker_task
+from dartil.interrupts import (
+    Terminated,
+    exit_now,
+    terminate_pool,
+    worker_pool,
+    worker_signals,
+    worker_task,
+)
 from dartil.rollout import RolloutBatch, RolloutRequest, merge
 from dartil.validation import optional_count
 
@@ -34,8 +41,8 @@ def _process_init(payload: bytes, driver: int | None = None) -> None:
     try:
         # Unpickled here, not by the pool, so that a failure is reported, not fatal.
         _PROCESS_WORKER = Worker(*pickle.loads(payload))
-    except Terminated:
-        raise  # the driver is stopping the pool: end now
+    except Terminated as stop:
+        exit_now(stop.code)  # the driver is stopping the pool: end now, quietly
     except BaseException as error:  # reported by the first task, not as a dying pool
         _PROCESS_START_ERROR = error
 
