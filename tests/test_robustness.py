@@ -569,6 +569,13 @@ def test_a_worker_whose_start_was_cut_off_is_quiet():
     assert _forkserver._cut_off_start(*raised_in(namespace["_main"], truncated))
     assert not _forkserver._cut_off_start(*raised_in(namespace["_main"], ValueError()))
 
+    from multiprocessing import reduction
+
+    exec(compile("def recvfds(error):\n    raise error\n", reduction.__file__, "exec"), namespace)
+    received = RuntimeError("received 0 items of ancdata")
+    assert _forkserver._cut_off_start(*raised_in(namespace["recvfds"], received))
+    assert not _forkserver._cut_off_start(*raised_in(namespace["recvfds"], KeyError()))
+
     def _main(error):  # the same name, elsewhere
         raise error
 
