@@ -77,9 +77,8 @@ def _check_method_args(args: argparse.Namespace, names: Sequence[str]) -> None:
             if key in parameters:
                 raise ValueError(f"{flag} and --method-arg {key}=... set the same parameter")
     for key, _ in args.method_arg:
-        if not any(key in _parameters(name) for name in names):
-            offered = sorted(set().union(*(_parameters(name) for name in names)))
-            which = f"method {names[0]!r}" if len(names) == 1 else f"methods {', '.join(names)}"
+        if key not in taken:
+            offered = sorted(taken)
             verb = "takes" if len(names) == 1 else "take"
             takes = f"{verb} {', '.join(offered)}" if offered else f"{verb} no parameters"
             raise ValueError(f"--method-arg {key!r}: {which} {takes}")
@@ -917,12 +916,11 @@ def _kept(finished: list, args: argparse.Namespace):
     try:
         yield
     except Interrupted:
-        import pandas as pd
+        from dartil.train import history_frame
 
         done = f"{len(finished)} of {args.iterations + 1} iterations were finished"
         if finished and args.out:
-            frame = pd.DataFrame([dataclasses.asdict(record) for record in finished])
-            _write_output(args.out, frame.to_csv(index=False))
+            _write_output(args.out, history_frame(finished).to_csv(index=False))
             done += f"; their history is in {args.out}"
         if args.checkpoint is None:
             done += " (--checkpoint DIR keeps a run's state, so that a rerun goes on)"

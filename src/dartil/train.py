@@ -102,6 +102,14 @@ class IterationRecord:
     deviation_rate: float = 0.0
 
 
+def history_frame(history: Sequence[IterationRecord]):
+    """Iteration records as a pandas DataFrame, one row per iteration (also a run's
+    finished iterations, where it was stopped before it returned)."""
+    import pandas as pd
+
+    return pd.DataFrame([asdict(record) for record in history])
+
+
 @dataclass
 class Run:
     """The outcome of :func:`train`."""
@@ -121,9 +129,7 @@ class Run:
 
     def history_frame(self):
         """The history as a pandas DataFrame, one row per iteration."""
-        import pandas as pd
-
-        return pd.DataFrame([asdict(record) for record in self.history])
+        return history_frame(self.history)
 
     def __repr__(self) -> str:
         last = self.history[-1]
