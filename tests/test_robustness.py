@@ -541,8 +541,14 @@ def test_a_terminated_worker_ends_at_once_and_quietly(tmp_path, inside_a_task):
         else:
             pool.submit(int).result(timeout=60)
         (process,) = pool._processes.values()
+        manager = pool._executor_manager_thread
         process.terminate()
-        process.join(60)
+        # The pool's manager thread sees the worker die and joins it: a second join from
+        # here would race it for the exit code the forkserver sends (CPython's forkserver
+        # Popen is not thread-safe; the loser reads EOF and records 255). So wait for the
+        # manager, then read the code it got.
+        manager.join(60)
+        assert not manager.is_alive()
         assert process.exitcode == 128 + signal.SIGTERM
     finally:
         terminate_pool(pool)
