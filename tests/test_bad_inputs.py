@@ -290,6 +290,19 @@ IGNORED_CASES = [
     ),
     (["train", "--backend", "serial", "--workers", "3"], "--workers 3 applies to --backend"),
     (["compare", "--methods", "bc,bc"], "--methods names a method twice: 'bc,bc'"),
+    (
+        ["compare", "--methods", "bc,dagger", "--estimation-rollouts", "3"],
+        "--estimation-rollouts does not apply to methods bc, dagger",
+    ),
+    (["compare", "--trials", "2"], "--trials does not apply: the Grid World"),
+    (
+        ["compare", "--env", "CartPole-v1", "--layouts", "3", "--first-layout", "2"],
+        "--layouts, --first-layout does not apply: only the Grid World",
+    ),
+    (
+        ["compare", "--env-arg", "size=8", "--layouts", "3"],
+        "--env dartil/GridWorld-v0 here runs --trials",
+    ),
 ]
 
 

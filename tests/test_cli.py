@@ -171,3 +171,19 @@ def test_out_writes_through_a_link_and_to_a_device(tmp_path):
     shown = _dartil("train", *TINY, "--out", "/dev/stdout")
     assert shown.returncode == 0, shown.stderr
     assert "iteration,demonstrations" in shown.stdout
+
+
+def test_method_flags_reach_the_method_and_leave_its_defaults_alone():
+    from dartil.cli import _method, build_parser
+    from dartil.methods import DART, DAgger
+
+    def method(*flags):
+        return _method(build_parser().parse_args(["train", *flags]))
+
+    assert method("--method", "dart") == DART()  # DART's own defaults (C = 5, eps_0 by space)
+    assert method("--method", "dart", "--estimation-rollouts", "3") == DART(estimation_rollouts=3)
+    assert method("--method", "dart", "--epsilon", "0.2").epsilon0 == 0.2
+    assert method("--method", "dagger", "--beta", "0.3") == DAgger(beta=0.3)
+    assert method("--method", "fixed").epsilon == 0.5  # the command line's eps
+    covariance = method("--method", "fixed", "--method-arg", "covariance=0.1")
+    assert covariance.epsilon is None and covariance.name == "Fixed(Sigma=0.1 I)"

@@ -162,3 +162,34 @@ def test_some_episodes_of_a_lunar_batch_are_what_collecting_them_alone_gives():
         "final_observations",
     ):
         np.testing.assert_array_equal(getattr(part, name), getattr(alone, name), err_msg=name)
+
+
+def test_gaussian_noise_from_the_cli(tmp_path):
+    """`compare` and `train` on a continuous env: DART takes Gaussian noise by default
+    (Sigma_0 = 0, then its estimate) and fixed noise its --method-arg covariance; the
+    command line's eps-greedy default does not get in their way."""
+    task = [
+        "--env", "LunarLander-v3", "--env-arg", "continuous=True", "--supervisor", "heuristic",
+        "--learner", "ridge", "--iterations", "2", "--batch-size", "1", "--eval-rollouts", "1",
+    ]  # fmt: skip
+    out = tmp_path / "compare.csv"
+    args = ["--methods", "fixed,dart", "--method-arg", "covariance=0.1", "--trials", "1"]
+    result = subprocess.run(
+        [DARTIL, "compare", *task, *args, "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "tr Sigma" in result.stdout  # the summary shows Gaussian noise, not eps
+    table = pd.read_csv(out)
+    fixed = table[table["method"] == "Fixed(Sigma=0.1 I)"]
+    dart = table[table["method"] == "DART"]
+    assert np.allclose(fixed["noise_trace"], 0.2)  # 0.1 I in two dimensions
+    # Supervised demonstrations, then Sigma_0 = 0, then the estimate from that fit's rollouts
+    assert list(dart["noise_trace"].iloc[:2]) == [0, 0] and dart["noise_trace"].iloc[2] > 0
+    eps_greedy = subprocess.run(
+        [DARTIL, "train", *task, "--method", "fixed"], capture_output=True, text=True, timeout=300
+    )
+    assert eps_greedy.returncode == 2
+    assert "for continuous actions, give covariance" in eps_greedy.stderr

@@ -36,23 +36,32 @@ from dartil.methods import METHODS, Method, make_method
 from dartil.rollout import RolloutError
 from dartil.tracking import TrackingConfig
 
+#: ``fixed``'s eps where neither ``--epsilon`` nor a covariance is given (DART's own
+#: default eps_0 is also 0.5, on a discrete action space; on a continuous one, Sigma_0 = 0).
+_FIXED_EPSILON = 0.5
+
 
 def _method(args: argparse.Namespace, name: str | None = None) -> Method:
     """``--method`` (or ``name``) with those of ``--epsilon``, ``--beta``,
     ``--estimation-rollouts`` that the method takes (``--epsilon`` is FixedNoise's eps and
     DART's eps_0), then the ``--method-arg`` s it takes (a parameter is given once:
-    :func:`_check_method_args`)."""
+    :func:`_check_method_args`). A flag not given leaves the method's default, except
+    FixedNoise's eps: :data:`_FIXED_EPSILON` unless a ``covariance`` is given (Gaussian
+    noise, for continuous actions)."""
     name = name or args.method
-    epsilon = 0.5 if args.epsilon is None else args.epsilon
+    method_args = dict(args.method_arg)
+    epsilon = args.epsilon
+    if epsilon is None and "covariance" not in method_args:
+        epsilon = _FIXED_EPSILON
     offered = {
         "epsilon": epsilon,
-        "epsilon0": epsilon,
+        "epsilon0": args.epsilon,
         "beta": args.beta,
         "estimation_rollouts": args.estimation_rollouts,
     }
     takes = _parameters(name)
     params = {k: v for k, v in offered.items() if k in takes and v is not None}
-    return make_method(name, **{**params, **{k: v for k, v in args.method_arg if k in takes}})
+    return make_method(name, **{**params, **{k: v for k, v in method_args.items() if k in takes}})
 
 
 def _parameters(name: str) -> set[str]:
@@ -60,16 +69,21 @@ def _parameters(name: str) -> set[str]:
 
 
 #: The method flags, and the parameters each sets (``_method``).
-_METHOD_FLAGS = {"--epsilon": ("epsilon", "epsilon0"), "--beta": ("beta",)}
+_METHOD_FLAGS = {
+    "--epsilon": ("epsilon", "epsilon0"),
+    "--beta": ("beta",),
+    "--estimation-rollouts": ("estimation_rollouts",),
+}
 
 
 def _check_method_args(args: argparse.Namespace, names: Sequence[str]) -> None:
-    """Every ``--method-arg``, ``--epsilon`` and ``--beta`` given must be a parameter of
-    at least one of the methods run, and each parameter is given once."""
+    """Every ``--method-arg``, ``--epsilon``, ``--beta`` and ``--estimation-rollouts``
+    given must be a parameter of at least one of the methods run, and each parameter is
+    given once."""
     taken = set().union(*(_parameters(name) for name in names))
     which = f"method {names[0]!r}" if len(names) == 1 else f"methods {', '.join(names)}"
     for flag, parameters in _METHOD_FLAGS.items():
-        if getattr(args, flag[2:]) is None:
+        if getattr(args, flag[2:].replace("-", "_")) is None:
             continue
         if not taken.intersection(parameters):
             raise ValueError(f"{flag} does not apply to {which} (it sets {', '.join(parameters)})")
@@ -276,10 +290,15 @@ def _add_task(parser: argparse.ArgumentParser) -> None:
         metavar="MODULE",
         help="import this module first (it may register envs and supervisors; repeatable)",
     )
-    parser.add_argument("--epsilon", type=float, help="eps (fixed) or eps_0 (dart); default 0.5")
+    parser.add_argument(
+        "--epsilon",
+        type=float,
+        help="eps (fixed; default 0.5 unless --method-arg covariance=...) or eps_0 (dart; "
+        "default 0.5 on discrete actions)",
+    )
     parser.add_argument("--beta", type=float, help="DAgger's base b of b**n, or the mixture's beta")
     parser.add_argument(
-        "--estimation-rollouts", type=_positive, default=5, help="DART's C (default 5)"
+        "--estimation-rollouts", type=_positive, help="DART's C (default: DART's, 5)"
     )
     _add_options(parser, "--method-arg", "a parameter of the method, e.g. law=uniform")
 
@@ -299,17 +318,29 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: ``compare``'s defaults: random Grid Worlds, or root seeds on any other env.
+_COMPARE_LAYOUTS, _COMPARE_TRIALS = 10, 5
+
+
 def _add_compare(commands) -> None:
     compare = commands.add_parser(
         "compare",
         help="compare BC, DAgger, 50/50, fixed noise and DART on Grid Worlds or any env",
     )
     compare.add_argument(
-        "--layouts", type=_positive, default=10, help="random Grid Worlds (the Grid World)"
+        "--layouts",
+        type=_positive,
+        help=f"random Grid Worlds (the Grid World only; default {_COMPARE_LAYOUTS})",
     )
-    compare.add_argument("--first-layout", type=_non_negative, default=0, help="first layout_seed")
     compare.add_argument(
-        "--trials", type=_positive, default=5, help="root seeds on another env (default 5)"
+        "--first-layout",
+        type=_non_negative,
+        help="first layout_seed (the Grid World only; default 0)",
+    )
+    compare.add_argument(
+        "--trials",
+        type=_positive,
+        help=f"root seeds (any env but the Grid World; default {_COMPARE_TRIALS})",
     )
     compare.add_argument(
         "--methods",
@@ -617,6 +648,26 @@ def _print_frame(console: Console, frame, title: str, columns: Sequence[str]) ->
     console.print(table)
 
 
+def _compare_units(args: argparse.Namespace, on_grid: bool) -> tuple[range, int]:
+    """The layouts (the paper's Grid World comparison) or the trials (any other task)
+    ``compare`` runs; the options of the other kind are refused, not ignored."""
+    given = {"--layouts": args.layouts, "--first-layout": args.first_layout}
+    unused = [flag for flag, value in given.items() if value is not None] if not on_grid else []
+    if on_grid and args.trials is not None:
+        unused = ["--trials"]
+    if unused:
+        why = (
+            "the Grid World with its tabular supervisor compares on --layouts"
+            if on_grid
+            else "only the Grid World with its tabular supervisor and no --env-arg compares "
+            f"on random layouts; --env {args.env} here runs --trials"
+        )
+        raise ValueError(f"{', '.join(unused)} does not apply: {why}")
+    first = args.first_layout or 0
+    layouts = range(first, first + (args.layouts or _COMPARE_LAYOUTS))
+    return layouts, args.trials or _COMPARE_TRIALS
+
+
 def _compare(args: argparse.Namespace, console: Console) -> int:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
@@ -634,7 +685,8 @@ def _compare(args: argparse.Namespace, console: Console) -> int:
     _check_method_args(args, args.methods)
     methods = [_method(args, name) for name in args.methods]
     on_grid = args.env == GRIDWORLD_ID and args.supervisor == "tabular" and not args.env_arg
-    units = args.layouts if on_grid else args.trials
+    layouts, trials = _compare_units(args, on_grid)
+    units = len(layouts) if on_grid else trials
     start = time.perf_counter()
     columns = ("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn())
     with Progress(*columns, TimeRemainingColumn(), console=console, transient=True) as bar:
@@ -651,22 +703,23 @@ def _compare(args: argparse.Namespace, console: Console) -> int:
             tracking=_tracking(args),
         )
         if on_grid:  # the paper's comparison: a new random Grid World per layout
-            layouts = range(args.first_layout, args.first_layout + args.layouts)
             frame = gridworld_comparison(layouts, methods, options=options)
-            where = f"Grid World, {args.layouts} layouts"
+            where = f"Grid World, {len(layouts)} layouts"
         else:
             found = _Task.of(args)
             setting = Setting(found.make_env, found.supervisor)
             name = args.env.replace("/", "-")
-            frame = comparison(setting, args.trials, methods, name=name, options=options)
-            where = f"{args.env}, {args.trials} trials"
+            frame = comparison(setting, trials, methods, name=name, options=options)
+            where = f"{args.env}, {trials} trials"
     summary = summarise(frame)
     title = (
         f"{where}, M = {args.batch_size}, N = {args.iterations}, {args.learner}: the final "
         "iteration (normalised reward 1.0 = the supervisor)"
     )
     shown = ("demonstrations", "extra_rollouts", "normalized_reward", "sem")
-    _print_frame(console, summary, title, (*shown, "surrogate_loss_rate", "epsilon"))
+    gaussian = "noise_trace" in summary and summary["noise_trace"].any()  # (continuous actions)
+    noise = "noise_trace" if gaussian else "epsilon"
+    _print_frame(console, summary, title, (*shown, "surrogate_loss_rate", noise))
     console.print(f"{len(frame)} rows in {time.perf_counter() - start:.1f} s")
     if args.out:
         _write_output(args.out, frame.to_csv(index=False))

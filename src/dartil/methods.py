@@ -43,7 +43,7 @@ import copy
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 
@@ -249,12 +249,18 @@ class _NoisyMethod(Method):
 
     uses_noise = True
     noise: Noise
+    #: The parameter that picks the noise for discrete and for continuous actions (named
+    #: where the noise given does not fit the env).
+    family_parameters: ClassVar[dict[str, str]] = {}
 
     def for_action_space(self, space: gym.Space) -> Method:
         noise = self.noise
         if not noise.fits(space):
+            kind = "discrete" if isinstance(space, gym.spaces.Discrete) else "continuous"
+            wanted = self.family_parameters.get(kind)
+            hint = f" (for {kind} actions, give {wanted})" if wanted else ""
             raise ValueError(
-                f"{self.name} injects {noise.family} noise, which {noise.mismatch(space)}"
+                f"{self.name} injects {noise.family} noise, which {noise.mismatch(space)}{hint}"
             )
         bound = copy.copy(self)
         object.__setattr__(bound, "noise", noise.bind(space))
@@ -291,6 +297,10 @@ class FixedNoise(_NoisyMethod):
     covariance: object = field(default=None, compare=False)
     law: str = "others"
     noise: Noise = field(init=False, repr=False, compare=False)
+    family_parameters: ClassVar[dict[str, str]] = {
+        "discrete": "epsilon",
+        "continuous": "covariance",
+    }
 
     def __post_init__(self) -> None:
         _one_family(
@@ -371,6 +381,10 @@ class DART(_NoisyMethod):
     grid: Any = 10
     grid_statistic: str = "mean"
     noise: Noise | None = field(init=False, repr=False, compare=False)
+    family_parameters: ClassVar[dict[str, str]] = {
+        "discrete": "epsilon0",
+        "continuous": "covariance0 or trace_budget",
+    }
 
     def __post_init__(self) -> None:
         if self.epsilon0 is not None:

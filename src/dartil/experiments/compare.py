@@ -166,6 +166,7 @@ def summarise(frame):
         sem=("normalized_reward", _sem),
         surrogate_loss_rate=("surrogate_loss_rate", "mean"),
         epsilon=("epsilon", "mean"),
+        **({"noise_trace": ("noise_trace", "mean")} if "noise_trace" in frame else {}),
     )
     return summary.loc[order]
 
