@@ -49,6 +49,26 @@ class _RaisingSupervisor:
         raise RuntimeError("no expert today")
 
 
+def _compare(methods):
+    """A comparison on the Box env that must refuse before its first run (``on_cell``
+    counts the runs that ended)."""
+    from dartil.experiments.compare import comparison
+    from dartil.experiments.domains import Setting
+
+    ended = []
+    comparison(
+        Setting(_Box, lambda o, e: np.zeros((len(e), 1))),
+        1,
+        methods,
+        learner="ridge",
+        iterations=1,
+        batch_size=1,
+        eval_rollouts=1,
+        on_cell=lambda: ended.append(1),
+    )
+    raise AssertionError(f"the comparison ran ({len(ended)} runs) instead of refusing")
+
+
 PYTHON_CASES = [
     (lambda: _train(iterations=0), ValueError, "iterations must be a positive integer, got 0"),
     (lambda: _train(batch_size=True), ValueError, "batch_size must be a positive integer"),
@@ -91,6 +111,30 @@ PYTHON_CASES = [
     (lambda: dartil.DART(0.5, grid=1), ValueError, "grid must have at least 2 points"),
     (lambda: dartil.DART(estimation_rollouts=0), ValueError, "estimation_rollouts must be"),
     (lambda: dartil.DART(0.5, isotropic=True), ValueError, "not both"),
+    (lambda: dartil.DART(isotropic="false"), TypeError, "isotropic must be True or False"),
+    (lambda: dartil.DART(grid=5), ValueError, "grid and grid_statistic apply to update='grid'"),
+    (
+        lambda: dartil.DART(grid_statistic="worst"),
+        ValueError,
+        "apply to update='grid' (the grid search), not to update='closed-form'",
+    ),
+    (
+        lambda: dartil.DART(law="uniform").for_action_space(_Box().action_space),
+        ValueError,
+        "DART(uniform law) injects epsilon-greedy noise, which needs a discrete action space; "
+        "the env's action space is Box(-2.0, 2.0, (1,), float32) (for continuous actions, give "
+        "covariance0 or trace_budget)",
+    ),
+    (
+        lambda: _compare([dartil.BehaviorCloning(), dartil.FixedNoise(0.5)]),
+        ValueError,
+        "Fixed(eps=0.5) injects epsilon-greedy noise",
+    ),
+    (
+        lambda: _compare([dartil.DART(estimation_rollouts=1), dartil.DART(estimation_rollouts=2)]),
+        ValueError,
+        "share the name 'DART', by which the comparison groups its rows",
+    ),
     (lambda: dartil.Mixture(2.0), ValueError, "beta must be in [0, 1], got 2.0"),
     (lambda: dartil.DART(epsilon0="0.5"), TypeError, "epsilon0 must be a number in [0, 1]"),
     (lambda: dartil.DART(epsilon0=True), TypeError, "epsilon0 must be a number in [0, 1]"),
@@ -290,6 +334,7 @@ IGNORED_CASES = [
     ),
     (["train", "--backend", "serial", "--workers", "3"], "--workers 3 applies to --backend"),
     (["compare", "--methods", "bc,bc"], "--methods names a method twice: 'bc,bc'"),
+    (["train", "--wandb-dir", "wandb"], "--wandb-dir wandb applies with --wandb"),
     (
         ["compare", "--methods", "bc,dagger", "--estimation-rollouts", "3"],
         "--estimation-rollouts does not apply to methods bc, dagger",

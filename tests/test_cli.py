@@ -177,13 +177,52 @@ def test_method_flags_reach_the_method_and_leave_its_defaults_alone():
     from dartil.cli import _method, build_parser
     from dartil.methods import DART, DAgger
 
-    def method(*flags):
-        return _method(build_parser().parse_args(["train", *flags]))
+    def method(*flags, discrete=True):
+        return _method(build_parser().parse_args(["train", *flags]), discrete=discrete)
 
-    assert method("--method", "dart") == DART()  # DART's own defaults (C = 5, eps_0 by space)
-    assert method("--method", "dart", "--estimation-rollouts", "3") == DART(estimation_rollouts=3)
+    assert method("--method", "dart") == DART(0.5)  # --epsilon's default, on discrete actions
+    assert method("--method", "dart", discrete=False) == DART()  # Gaussian: DART's own
+    assert method("--method", "dart", "--estimation-rollouts", "3") == DART(0.5, 3)
     assert method("--method", "dart", "--epsilon", "0.2").epsilon0 == 0.2
     assert method("--method", "dagger", "--beta", "0.3") == DAgger(beta=0.3)
-    assert method("--method", "fixed").epsilon == 0.5  # the command line's eps
-    covariance = method("--method", "fixed", "--method-arg", "covariance=0.1")
+    assert method("--method", "fixed").epsilon == 0.5
+    covariance = method("--method", "fixed", "--method-arg", "covariance=0.1", discrete=False)
     assert covariance.epsilon is None and covariance.name == "Fixed(Sigma=0.1 I)"
+
+
+def test_key_value_options_read_words_as_a_shell_user_writes_them():
+    from dartil.cli import build_parser
+
+    parsed = build_parser().parse_args(
+        ["train", "--env-arg", "continuous=false", "--env-arg", "a=True", "--env-arg", "b=none",
+         "--env-arg", "c=0.5", "--env-arg", "d=[1, 2]", "--env-arg", "e=falsy"]
+    )  # fmt: skip
+    assert dict(parsed.env_arg) == {
+        "continuous": False, "a": True, "b": None, "c": 0.5, "d": [1, 2], "e": "falsy"
+    }  # fmt: skip
+
+
+def test_the_summary_says_when_a_run_has_no_normalised_reward():
+    import warnings
+
+    from dartil.experiments.compare import summarise
+
+    frame = pd.DataFrame(
+        {
+            "method": ["A"] * 3 + ["B"] * 3,
+            "trial": [0, 1, 2] * 2,
+            "iteration": [1] * 6,
+            "demonstrations": [2] * 6,
+            "extra_rollouts": [0] * 6,
+            "normalized_reward": [0.2, 0.4, float("nan"), 0.1, 0.2, 0.6],
+            "surrogate_loss_rate": [0.1] * 6,
+            "epsilon": [0.0] * 6,
+        }
+    )
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        summary = summarise(frame)
+    assert "1 of 6 runs have no normalised reward" in str(caught[0].message)
+    assert list(summary["runs"]) == [2, 3]
+    assert summary.loc["A", "normalized_reward"] == pytest.approx(0.3)
+    assert summary.loc["A", "sem"] == pytest.approx(0.1)  # std 0.1414 / sqrt(2), both defined

@@ -196,3 +196,63 @@ def test_method_args_win_over_the_flags_and_reach_every_method_that_takes_them(t
     frame = pd.read_csv(table)
     uniform = frame[frame["method"] != "BC"]
     np.testing.assert_allclose(uniform["deviation_rate"], uniform["epsilon"] * 4 / 5)
+
+
+def test_the_cli_imports_from_the_current_directory_and_module_colon_env_ids(tmp_path):
+    """A user's module beside them is found without PYTHONPATH, as `python -m` finds it,
+    for --supervisor and for Gymnasium's `module:EnvId` form of --env."""
+    source = Path(PLUGINS, "dartil_test_plugin.py").read_text()
+    (tmp_path / "my_cartpole.py").write_text(source)
+    result = subprocess.run(
+        [DARTIL, "train", "--env", "my_cartpole:dartil-test/DictCartPole-v0",
+         "--supervisor", "my_cartpole:dict_balance", "--learner", "logistic", "--method",
+         "dagger", *TINY],
+        capture_output=True, text=True, timeout=300, cwd=tmp_path,
+        env={k: v for k, v in os.environ.items() if k != "PYTHONPATH"},
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "DAgger on my_cartpole:dartil-test/DictCartPole-v0" in result.stdout
+    missing = subprocess.run(
+        [DARTIL, "train", "--env", "no_such_module:Env-v0"], capture_output=True, text=True,
+        timeout=300, cwd=tmp_path,
+    )  # fmt: skip
+    assert missing.returncode == 2
+    assert "--env 'no_such_module:Env-v0': 'no_such_module': cannot import it" in missing.stderr
+
+
+def test_a_failed_train_keeps_its_finished_iterations(tmp_path):
+    """A supervisor that raises in iteration 2 of 3: the CLI's one-line error, and the
+    history of iterations 0 and 1 in --out, the same as the run without the failure."""
+    (tmp_path / "flaky.py").write_text(
+        "import numpy as np\n"
+        "from dartil_test_plugin import balance\n"
+        "class Flaky:\n"
+        "    calls = 0\n"
+        "    def act(self, observations, envs):\n"
+        "        Flaky.calls += 1\n"
+        "        if Flaky.calls > 1600:\n"
+        "            raise RuntimeError('the expert hung up')\n"
+        "        return balance(observations, envs)\n"
+    )
+    task = ["--env", "CartPole-v1", "--learner", "logistic", "--method", "dagger",
+            "--iterations", "3", "--batch-size", "1", "--eval-rollouts", "1"]  # fmt: skip
+    failed = _dartil(
+        "train", *task, "--supervisor", "flaky:Flaky", "--out", "failed.csv", tmp_path=tmp_path
+    )
+    assert failed.returncode == 2
+    assert "the expert hung up" in failed.stderr
+    assert "iterations were finished; their history is in failed.csv" in failed.stderr
+    whole = _dartil(
+        "train", *task, "--supervisor", "dartil_test_plugin:balance", "--out", "whole.csv",
+        tmp_path=tmp_path,
+    )  # fmt: skip
+    assert whole.returncode == 0, whole.stderr
+    import pandas as pd
+
+    kept, full = (pd.read_csv(tmp_path / name) for name in ("failed.csv", "whole.csv"))
+    assert 1 <= len(kept) < len(full)
+    drop = ["seconds", "fit_seconds", "collect_seconds"]
+    pd.testing.assert_frame_equal(
+        kept.drop(columns=drop, errors="ignore"),
+        full.head(len(kept)).drop(columns=drop, errors="ignore"),
+    )

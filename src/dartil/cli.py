@@ -14,6 +14,7 @@ import argparse
 import ast
 import contextlib
 import dataclasses
+import os
 import sys
 import tempfile
 import time
@@ -36,26 +37,23 @@ from dartil.methods import METHODS, Method, make_method
 from dartil.rollout import RolloutError
 from dartil.tracking import TrackingConfig
 
-#: ``fixed``'s eps where neither ``--epsilon`` nor a covariance is given (DART's own
-#: default eps_0 is also 0.5, on a discrete action space; on a continuous one, Sigma_0 = 0).
-_FIXED_EPSILON = 0.5
+#: ``--epsilon``'s default on a discrete action space (on a continuous one there is none:
+#: DART takes its Gaussian form, Sigma_0 = 0, and fixed noise a ``covariance``).
+_EPSILON = 0.5
 
 
-def _method(args: argparse.Namespace, name: str | None = None) -> Method:
+def _method(args: argparse.Namespace, name: str | None = None, discrete: bool = True) -> Method:
     """``--method`` (or ``name``) with those of ``--epsilon``, ``--beta``,
     ``--estimation-rollouts`` that the method takes (``--epsilon`` is FixedNoise's eps and
-    DART's eps_0), then the ``--method-arg`` s it takes (a parameter is given once:
-    :func:`_check_method_args`). A flag not given leaves the method's default, except
-    FixedNoise's eps: :data:`_FIXED_EPSILON` unless a ``covariance`` is given (Gaussian
-    noise, for continuous actions)."""
+    DART's eps_0, :data:`_EPSILON` by default where the actions are ``discrete``), then the
+    ``--method-arg`` s it takes (a parameter is given once: :func:`_check_method_args`). A
+    flag not given leaves the method's own default."""
     name = name or args.method
     method_args = dict(args.method_arg)
-    epsilon = args.epsilon
-    if epsilon is None and "covariance" not in method_args:
-        epsilon = _FIXED_EPSILON
+    epsilon = _EPSILON if args.epsilon is None and discrete else args.epsilon
     offered = {
         "epsilon": epsilon,
-        "epsilon0": args.epsilon,
+        "epsilon0": epsilon,
         "beta": args.beta,
         "estimation_rollouts": args.estimation_rollouts,
     }
@@ -111,9 +109,20 @@ def _method_names(text: str) -> tuple[str, ...]:
 
 
 def _env_maker(env_id: str, env_kwargs: dict, flag: str = "--env"):
-    """A picklable maker of the Gymnasium env ``env_id``, or a ValueError naming it."""
+    """A picklable maker of the Gymnasium env ``env_id``, or a ValueError naming it.
+
+    ``module:EnvId`` (Gymnasium's form) imports ``module`` first, which registers the env.
+    """
+    module, sep, name = env_id.rpartition(":")
+    if sep:
+        from dartil.plugins import load_plugins
+
+        try:
+            load_plugins([module])
+        except ValueError as error:
+            raise ValueError(f"{flag} {env_id!r}: {error}".replace("--plugin ", "")) from None
     try:
-        gym.spec(env_id)
+        gym.spec(name if sep else env_id)
     except gym.error.Error as error:
         raise ValueError(f"{flag} {env_id!r}: {error}") from None
     return partial(gym.make, env_id, **env_kwargs)
@@ -128,6 +137,7 @@ class _Task:
     make_env: object
     supervisor: object
     learner_options: tuple
+    discrete: bool  # a Discrete action space (--epsilon's default applies)
 
     @classmethod
     def of(cls, args: argparse.Namespace) -> _Task:
@@ -140,22 +150,28 @@ class _Task:
         supervisor = make_supervisor(args.supervisor, make_env, **dict(args.supervisor_arg))
         learner_options = tuple(args.learner_arg)
         make_learner(args.learner, **dict(learner_options))  # a bad one fails now, by name
-        return cls(args.env, env_kwargs, make_env, supervisor, learner_options)
+        return cls(args.env, env_kwargs, make_env, supervisor, learner_options, _discrete(make_env))
 
     def learner(self, args: argparse.Namespace):
         return make_learner(args.learner, **dict(self.learner_options))
 
 
 def _key_value(text: str) -> tuple[str, object]:
-    """``KEY=VALUE``, the value read as a Python literal where it is one (argparse names
-    the flag in its error)."""
+    """``KEY=VALUE``, the value read as a Python literal where it is one, and
+    ``true``/``false``/``none`` in any case (argparse names the flag in its error)."""
     key, sep, value = text.partition("=")
     if not sep or not key:
         raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    if value.lower() in _WORDS:  # true/false/none as a shell user writes them
+        return key, _WORDS[value.lower()]
     try:
         return key, ast.literal_eval(value)
     except (ValueError, SyntaxError):
         return key, value
+
+
+#: ``KEY=VALUE`` words read in any case (``continuous=false`` is False, not a string).
+_WORDS = {"true": True, "false": False, "none": None, "null": None}
 
 
 def _integer_at_least(minimum: int, kind: str):
@@ -235,6 +251,8 @@ def _add_tracking(parser: argparse.ArgumentParser) -> None:
 
 
 def _tracking(args: argparse.Namespace) -> TrackingConfig:
+    if args.wandb_dir is not None and not args.wandb:
+        raise ValueError(f"--wandb-dir {args.wandb_dir} applies with --wandb (offline W&B runs)")
     return TrackingConfig(tensorboard=args.tensorboard, wandb=args.wandb, wandb_dir=args.wandb_dir)
 
 
@@ -252,6 +270,19 @@ def _add_budget(parser: argparse.ArgumentParser) -> None:
     )
     _add_options(parser, "--learner-arg", "a keyword argument of the learner")
     parser.add_argument("--seed", type=_non_negative, default=0, help="root seed (default 0)")
+    parser.add_argument(
+        "--normalization",
+        choices=("auto", "supervisor", "random"),
+        default="auto",
+        help="normalised reward: R/R_sup, (R-R_rand)/(R_sup-R_rand), or auto (the first "
+        "where R_sup > 0)",
+    )
+    parser.add_argument(
+        "--clip-supervisor",
+        action="store_true",
+        help="clip a continuous supervisor's actions to the action space's bounds (else an "
+        "action outside them is an error)",
+    )
     _add_task(parser)
     _add_collection(parser)
     _add_tracking(parser)
@@ -293,8 +324,7 @@ def _add_task(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--epsilon",
         type=float,
-        help="eps (fixed; default 0.5 unless --method-arg covariance=...) or eps_0 (dart; "
-        "default 0.5 on discrete actions)",
+        help="eps (fixed) or eps_0 (dart), on discrete actions; default 0.5",
     )
     parser.add_argument("--beta", type=float, help="DAgger's base b of b**n, or the mixture's beta")
     parser.add_argument(
@@ -609,13 +639,6 @@ def _add_train(commands) -> None:
         help="write the run's state to DIR after every iteration; the same command run "
         "again goes on from the last one written (an interrupted run loses one iteration)",
     )
-    run.add_argument(
-        "--normalization",
-        choices=("auto", "supervisor", "random"),
-        default="auto",
-        help="normalised reward: R/R_sup, (R-R_rand)/(R_sup-R_rand), or auto (the first "
-        "where R_sup > 0)",
-    )
 
 
 #: Short headers for the printed tables (the CSV files keep the full names).
@@ -646,6 +669,29 @@ def _print_frame(console: Console, frame, title: str, columns: Sequence[str]) ->
     for i, index in enumerate(frame.index):
         table.add_row(str(index), *(formatted[c][i] for c in columns))
     console.print(table)
+
+
+def _noise_column(frame) -> str:
+    """``noise_trace`` where the noise was Gaussian (continuous actions), else ``epsilon``."""
+    return "noise_trace" if "noise_trace" in frame and frame["noise_trace"].any() else "epsilon"
+
+
+def _normalised(run) -> str:
+    """What a run's normalised reward is, in words."""
+    if run.normalization == "random":
+        return (
+            f"normalised reward (R - R_rand) / (R_sup - R_rand), R_rand = {run.random_return:.3f}"
+        )
+    return "normalised reward R / R_sup"
+
+
+def _discrete(make_env) -> bool:
+    """Whether the env's action space is Discrete."""
+    env = make_env()
+    try:
+        return isinstance(env.action_space, gym.spaces.Discrete)
+    finally:
+        env.close()
 
 
 def _compare_units(args: argparse.Namespace, on_grid: bool) -> tuple[range, int]:
@@ -683,9 +729,10 @@ def _compare(args: argparse.Namespace, console: Console) -> int:
 
     load_plugins(args.plugin)  # (again in _Task.of off the Grid World: imports are once)
     _check_method_args(args, args.methods)
-    methods = [_method(args, name) for name in args.methods]
     on_grid = args.env == GRIDWORLD_ID and args.supervisor == "tabular" and not args.env_arg
     layouts, trials = _compare_units(args, on_grid)
+    found = None if on_grid else _Task.of(args)
+    methods = [_method(args, name, on_grid or found.discrete) for name in args.methods]
     units = len(layouts) if on_grid else trials
     start = time.perf_counter()
     columns = ("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn())
@@ -701,25 +748,29 @@ def _compare(args: argparse.Namespace, console: Console) -> int:
             on_cell=lambda: bar.advance(task),
             backend=_backend(args),
             tracking=_tracking(args),
+            normalization=args.normalization,
+            clip_supervisor=args.clip_supervisor,
         )
         if on_grid:  # the paper's comparison: a new random Grid World per layout
             frame = gridworld_comparison(layouts, methods, options=options)
             where = f"Grid World, {len(layouts)} layouts"
         else:
-            found = _Task.of(args)
             setting = Setting(found.make_env, found.supervisor)
             name = args.env.replace("/", "-")
             frame = comparison(setting, trials, methods, name=name, options=options)
             where = f"{args.env}, {trials} trials"
     summary = summarise(frame)
+    scale = "1.0 = the supervisor"
+    if "random" in set(frame.get("normalization", ())):
+        scale += ", 0 = random"  # (mixed rules have had their warning)
     title = (
         f"{where}, M = {args.batch_size}, N = {args.iterations}, {args.learner}: the final "
-        "iteration (normalised reward 1.0 = the supervisor)"
+        f"iteration (normalised reward {scale})"
     )
     shown = ("demonstrations", "extra_rollouts", "normalized_reward", "sem")
-    gaussian = "noise_trace" in summary and summary["noise_trace"].any()  # (continuous actions)
-    noise = "noise_trace" if gaussian else "epsilon"
-    _print_frame(console, summary, title, (*shown, "surrogate_loss_rate", noise))
+    if (summary["runs"] < units).any():  # some runs had no normalised reward (a warning)
+        shown = (*shown, "runs")
+    _print_frame(console, summary, title, (*shown, "surrogate_loss_rate", _noise_column(summary)))
     console.print(f"{len(frame)} rows in {time.perf_counter() - start:.1f} s")
     if args.out:
         _write_output(args.out, frame.to_csv(index=False))
@@ -893,7 +944,7 @@ def _train(args: argparse.Namespace, console: Console) -> int:
     initial = Dataset.load(args.initial_data) if args.initial_data else None
     task = _Task.of(args)
     _check_method_args(args, [args.method])
-    method = _method(args)
+    method = _method(args, discrete=task.discrete)
     name = f"train/{args.env.replace('/', '-')}/{method.name}"
     config = {"env": args.env, **task.env_kwargs, "seed": args.seed}
     checkpoint = None
@@ -911,8 +962,9 @@ def _train(args: argparse.Namespace, console: Console) -> int:
                 eval_rollouts=args.eval_rollouts,
                 seed=args.seed,
                 normalization=args.normalization,
-                initial_data=args.initial_data,
+                initial_data=None if initial is None else initial.digest(),
                 **{k: getattr(args, k) for k in what},
+                **({"clip_supervisor": True} if args.clip_supervisor else {}),
             ),
         )
     # (the checkpoint is taken before the trackers open: a refused run leaves no log)
@@ -934,23 +986,25 @@ def _train(args: argparse.Namespace, console: Console) -> int:
             initial_data=initial,
             callbacks=callbacks,
             normalization=args.normalization,
+            clip_supervisor=args.clip_supervisor,
             checkpoint=checkpoint,
         )
+    history = run.history_frame().set_index("iteration")
     _print_frame(
         console,
-        run.history_frame().set_index("iteration"),
+        history,
         f"{method.name} on {args.env} {task.env_kwargs or ''}".strip(),
         (
             "demonstrations",
             "extra_rollouts",
             "beta",
-            "epsilon",
+            _noise_column(history),
             "reward",
             "normalized_reward",
             "surrogate_loss_rate",
         ),
     )
-    console.print(f"supervisor's expected return: {run.supervisor_return:.3f}")
+    console.print(f"supervisor's expected return: {run.supervisor_return:.3f}; {_normalised(run)}")
     if args.out:
         _write_output(args.out, run.history_frame().to_csv(index=False))
         console.print(f"history written to {args.out}")
@@ -962,15 +1016,17 @@ def _train(args: argparse.Namespace, console: Console) -> int:
 
 @contextlib.contextmanager
 def _kept(finished: list, args: argparse.Namespace):
-    """On an interrupt, write the history of the ``finished`` iterations to ``--out``
-    (and say so on stderr) before the command's one-line stop."""
+    """On an interrupt or an error, write the history of the ``finished`` iterations to
+    ``--out`` (and say so on stderr) before the command's one-line stop."""
     from dartil.interrupts import Interrupted
 
     try:
         yield
-    except Interrupted:
+    except (Interrupted, Exception) as stop:
         from dartil.train import history_frame
 
+        if not finished and not isinstance(stop, Interrupted):
+            raise  # (an error before the first iteration ended: nothing to keep)
         done = f"{len(finished)} of {args.iterations + 1} iterations were finished"
         if finished and args.out:
             _write_output(args.out, history_frame(finished).to_csv(index=False))
@@ -1222,6 +1278,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     quiet_resource_tracker()  # an interrupted command leaves its semaphores to it
+    _import_from_here()
     warnings.showwarning = _one_line_warning
     try:
         _check_paths(args)
@@ -1246,6 +1303,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 1
+
+
+def _import_from_here() -> None:
+    """Import strings and ``--plugin`` modules are found in the current directory too, as
+    ``python -m`` finds them (last on ``sys.path``: an installed package of the same name
+    wins; the processes backend's workers inherit the path)."""
+    here = os.getcwd()
+    if here not in sys.path and "" not in sys.path:
+        sys.path.append(here)
 
 
 def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:

@@ -458,6 +458,17 @@ class Dataset:
             rows[episode] = order[bounds[k] : bounds[k + 1]]
         return rows
 
+    def digest(self) -> str:
+        """``"<n> steps, <sha256>"``: a digest of the labels, episode seeds, lengths and
+        iterations (not the frames, which may be gigabytes), naming a run's initial data
+        in its checkpoint key."""
+        import hashlib
+
+        digest = hashlib.sha256()
+        for array in (self.labels, self.episode_seed, self.episode_length, self.iterations):
+            digest.update(np.ascontiguousarray(array).tobytes())
+        return f"{len(self)} steps, {digest.hexdigest()}"
+
     def save(self, path: str | os.PathLike) -> Path:
         """Write every field to ``path``, atomically (:mod:`dartil.dataset_file`).
 

@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import gymnasium as gym
+import numpy as np
 
 from dartil.noise import EpsilonGreedy, Gaussian, Noise, SurrogateEstimate, noise_free
 from dartil.validation import positive_int, probability
@@ -390,6 +391,8 @@ class DART(_NoisyMethod):
         if self.epsilon0 is not None:
             probability("epsilon0", self.epsilon0)
         positive_int("estimation_rollouts", self.estimation_rollouts)
+        if not isinstance(self.isotropic, bool | np.bool_):
+            raise TypeError(f"isotropic must be True or False, got {self.isotropic!r}")
         object.__setattr__(self, "grid", self._eps_noise(0.0).grid)  # validated, as points
         _one_family(
             "DART",
@@ -408,7 +411,7 @@ class DART(_NoisyMethod):
 
     def _start(self, space: gym.Space | None) -> Noise | None:
         """eps_0 or Sigma_0 as a noise object; None while the family is open (no space)."""
-        open_on_a_box = space is not None and self.epsilon0 is None and Gaussian().fits(space)
+        open_on_a_box = space is not None and not self._eps_asked and Gaussian().fits(space)
         if self._gaussian_asked or open_on_a_box:
             return Gaussian(
                 0.0 if self.covariance0 is None else self.covariance0,
@@ -421,6 +424,11 @@ class DART(_NoisyMethod):
 
     def _eps_noise(self, epsilon: float) -> EpsilonGreedy:
         return EpsilonGreedy(epsilon, self.law, self.update, self.grid, self.grid_statistic)
+
+    @property
+    def _eps_asked(self) -> bool:
+        """Whether a parameter of eps-greedy noise alone was given (not picked by space)."""
+        return self.epsilon0 is not None or self.law != "others" or self.update != "closed-form"
 
     @property
     def _gaussian_asked(self) -> bool:

@@ -511,6 +511,13 @@ class EpsilonGreedy(Noise):
                 f"grid_statistic must be one of {GRID_STATISTICS}, got {self.grid_statistic!r}"
             )
         object.__setattr__(self, "grid", _grid_points(self.grid))
+        searched = self.grid != _grid_points(_DEFAULT_GRID) or self.grid_statistic != "mean"
+        if searched and self.update != "grid":
+            raise ValueError(
+                "grid and grid_statistic apply to update='grid' (the grid search), not to "
+                f"update={self.update!r}; got grid_statistic={self.grid_statistic!r} and "
+                f"{len(self.grid)} grid points"
+            )
 
     def _bind(self, space: gym.spaces.Discrete) -> EpsilonGreedy:
         if space.start != 0:
@@ -604,6 +611,10 @@ class EpsilonGreedy(Noise):
     @property
     def label(self) -> str:
         return f"eps={self.epsilon:g}" + (", uniform law" if self.law == "uniform" else "")
+
+
+#: The authors' grid: 10 points of linspace(0, 1, 10).
+_DEFAULT_GRID = 10
 
 
 def _grid_points(grid: Any) -> tuple[float, ...]:

@@ -355,7 +355,7 @@ def train(
                 clip_supervisor=bool(clip_supervisor),
                 tabulate=bool(tabulate),
                 normalization=normalization,
-                initial_data=None if initial_data is None else _fingerprint(initial_data),
+                initial_data=None if initial_data is None else initial_data.digest(),
             ),
         )
     # Saving into it is this run's alone: a second run on it is refused, not interleaved.
@@ -417,16 +417,6 @@ def _parameters(learner) -> Any:
     if hasattr(learner, "get_params"):
         return (_describe(type(learner)), sorted(learner.get_params(deep=True).items()))
     return learner
-
-
-def _fingerprint(data: Dataset) -> str:
-    """A digest of a dataset's labels, episode seeds and lengths (not its frames)."""
-    import hashlib
-
-    digest = hashlib.sha256()
-    for array in (data.labels, data.episode_seed, data.episode_length, data.iterations):
-        digest.update(np.ascontiguousarray(array).tobytes())
-    return f"{len(data)} steps, {digest.hexdigest()}"
 
 
 def _callbacks(callbacks) -> tuple:

@@ -61,6 +61,7 @@ class CompareOptions:
     backend: BackendConfig | None = None
     tracking: TrackingConfig | None = None
     normalization: str = "auto"
+    clip_supervisor: bool = False
 
 
 def gridworld_comparison(
@@ -107,11 +108,34 @@ def _options(options: CompareOptions | None, values: dict) -> CompareOptions:
     return options or CompareOptions(**values)
 
 
+def _check_methods(methods: Sequence[Method], setting: Setting) -> None:
+    """Before any run: each method fits the env's action space (a wrong noise family is
+    named now, not after the methods before it have run), and no two share a name (the
+    rows are grouped by it)."""
+    env = setting.make_env()
+    try:
+        space = env.action_space
+    finally:
+        env.close()
+    seen: dict[str, Method] = {}
+    for method in methods:
+        method.for_action_space(space)
+        if method.name in seen:
+            raise ValueError(
+                f"methods {seen[method.name]!r} and {method!r} share the name "
+                f"{method.name!r}, by which the comparison groups its rows: compare them "
+                "in separate calls"
+            )
+        seen[method.name] = method
+
+
 def _run(cells: Iterable[tuple[dict, Setting, int]], methods, options: CompareOptions, where):
     import pandas as pd
 
     rows = []
-    for columns, setting, seed in cells:
+    for index, (columns, setting, seed) in enumerate(cells):
+        if index == 0:
+            _check_methods(methods, setting)
         for method in methods:
             name = f"compare/{where(columns)}/{method.name}"
             with tracked(options.tracking, name, {**columns, "seed": seed}) as callbacks:
@@ -127,6 +151,7 @@ def _run(cells: Iterable[tuple[dict, Setting, int]], methods, options: CompareOp
                     backend=options.backend or BackendConfig(),
                     callbacks=callbacks,
                     normalization=options.normalization,
+                    clip_supervisor=options.clip_supervisor,
                 )
             rule = {"normalization": run.normalization}
             rows += [{**columns, "method": method.name, **rule, **asdict(r)} for r in run.history]
@@ -136,6 +161,9 @@ def _run(cells: Iterable[tuple[dict, Setting, int]], methods, options: CompareOp
 
 
 def _sem(values) -> float:
+    """The standard error of the mean, over the defined values (as pandas' mean is)."""
+    values = np.asarray(values, dtype=float)
+    values = values[~np.isnan(values)]
     return float(np.std(values, ddof=1) / np.sqrt(len(values))) if len(values) > 1 else np.nan
 
 
@@ -152,16 +180,29 @@ def summarise(frame):
         counts = frame.groupby("normalization")["method"].size().to_dict()
         warnings.warn(
             f"the runs normalised rewards by different rules ({counts} rows): pass "
-            "normalization='supervisor' or 'random' to compare like with like",
+            "normalization='supervisor' or 'random' (--normalization) to compare like with like",
             RuntimeWarning,
             stacklevel=2,
         )
     last = frame[frame["iteration"] == frame["iteration"].max()]
+    undefined = last[last["normalized_reward"].isna()]
+    if len(undefined):
+        import warnings
+
+        counts = undefined.groupby("method", sort=False).size().to_dict()
+        warnings.warn(
+            f"{len(undefined)} of {len(last)} runs have no normalised reward (a supervisor "
+            f"no better than random: {counts}); each mean and s.e. is over the others, "
+            "counted in 'runs'",
+            RuntimeWarning,
+            stacklevel=2,
+        )
     order = list(dict.fromkeys(frame["method"]))
     grouped = last.groupby("method", sort=False)
     summary = grouped.agg(
         demonstrations=("demonstrations", "first"),
         extra_rollouts=("extra_rollouts", "first"),
+        runs=("normalized_reward", "count"),
         normalized_reward=("normalized_reward", "mean"),
         sem=("normalized_reward", _sem),
         surrogate_loss_rate=("surrogate_loss_rate", "mean"),
