@@ -72,3 +72,40 @@ def test_keyboard_refuses_a_batch():
         KeyboardSupervisor(script=[]).act(np.zeros((2, 3)), [None, None])
     with pytest.raises(ValueError, match="key_map must be one of"):
         KeyboardSupervisor("piano")
+
+
+def test_a_second_session_appends_and_never_overwrites(tmp_path):
+    """An existing --out is refused (it holds a person's demonstrations); with --append the
+    new episodes follow the earlier ones, with their own seeds. The wrong noise flag for
+    the action space is refused, not ignored."""
+    pytest.importorskip("torch")
+    (tmp_path / "keys.json").write_text(json.dumps([["up"]] * 10))
+    task = [
+        DARTIL, "teleop", "driving", "--env-arg", "image_size=24", "--env-arg",
+        "pixels_per_meter=1.0", "--script", "keys.json", "--out", "demos.data",
+        "--learner-arg", "epochs=1", "--no-rollout", "--fps", "0",
+    ]  # fmt: skip
+
+    def session(*flags):
+        return subprocess.run(
+            [*task, *flags], capture_output=True, text=True, timeout=300, cwd=tmp_path,
+            env={**os.environ, "SDL_VIDEODRIVER": "dummy"},
+        )  # fmt: skip
+
+    first = session("--episodes", "1")
+    assert first.returncode == 0, first.stderr
+    before = dartil.Dataset.load(tmp_path / "demos.data")
+    refused = session("--episodes", "1")
+    assert refused.returncode == 2
+    assert "'demos.data' exists (demonstrations of an earlier session?)" in refused.stderr
+    assert len(dartil.Dataset.load(tmp_path / "demos.data")) == len(before)  # untouched
+    wrong = session("--episodes", "1", "--append", "--covariance", "0.1")
+    assert wrong.returncode == 2 and "--covariance does not apply" in wrong.stderr
+    second = session("--episodes", "1", "--append")
+    assert second.returncode == 0, second.stderr
+    after = dartil.Dataset.load(tmp_path / "demos.data")
+    assert after.n_episodes == before.n_episodes + 1
+    assert list(after.episode_index) == list(range(after.n_episodes))
+    assert len(set(after.episode_seed)) == after.n_episodes  # a new start, not a repeat
+    first_rows = after.episode_rows()[0]
+    np.testing.assert_array_equal(after.labels[first_rows], before.labels[before.episode_rows()[0]])

@@ -601,13 +601,23 @@ def _add_teleop(commands) -> None:
     teleop.add_argument("--keys", choices=("driving", "lunar"), help="the key map (for an id)")
     teleop.add_argument("--episodes", type=_positive, default=5, help="demonstrations (5)")
     teleop.add_argument(
-        "--epsilon", type=float, default=0.2, help="eps-greedy noise, discrete actions (0.2)"
+        "--epsilon", type=float, help=f"eps-greedy noise, discrete actions ({_TELEOP_EPSILON})"
     )
     teleop.add_argument(
-        "--covariance", type=float, default=0.05, help="Gaussian noise v I, continuous (0.05)"
+        "--covariance",
+        type=float,
+        help=f"Gaussian noise v I, continuous actions ({_TELEOP_COVARIANCE})",
     )
     teleop.add_argument(
-        "--out", default="demonstrations.data", help="dataset file, saved as it goes"
+        "--out",
+        default="demonstrations.data",
+        help="dataset file, saved after every episode (an existing one is refused without "
+        "--append)",
+    )
+    teleop.add_argument(
+        "--append",
+        action="store_true",
+        help="add this session's demonstrations to those already in --out",
     )
     teleop.add_argument("--learner", help="learner to fit (default: cnn for driving, else an MLP)")
     _add_options(teleop, "--learner-arg", "a keyword argument of the learner")
@@ -1037,10 +1047,31 @@ def _kept(finished: list, args: argparse.Namespace):
         raise
 
 
+#: ``teleop``'s noise where its flag is not given: eps-greedy, or Gaussian ``v I``.
+_TELEOP_EPSILON, _TELEOP_COVARIANCE = 0.2, 0.05
+
+
+def _teleop_noise(args: argparse.Namespace, space: gym.Space):
+    """``--epsilon`` on a discrete action space, ``--covariance`` on a continuous one; the
+    other flag is refused, not ignored."""
+    from dartil.noise import EpsilonGreedy, Gaussian
+
+    discrete = isinstance(space, gym.spaces.Discrete)
+    flag, value = ("--covariance", args.covariance) if discrete else ("--epsilon", args.epsilon)
+    if value is not None:
+        kind = "discrete" if discrete else "continuous"
+        use = "--epsilon" if discrete else "--covariance"
+        raise ValueError(
+            f"{flag} does not apply to {args.env}'s {kind} actions ({space}): use {use}"
+        )
+    if discrete:
+        return EpsilonGreedy(_TELEOP_EPSILON if args.epsilon is None else args.epsilon)
+    return Gaussian(_TELEOP_COVARIANCE if args.covariance is None else args.covariance)
+
+
 def _teleop(args: argparse.Namespace, console: Console) -> int:
     import json
 
-    from dartil.noise import EpsilonGreedy, Gaussian
     from dartil.teleop import KeyboardSupervisor, teleop
 
     env_id, options, keys = _TELEOP_ENVS.get(args.env, (args.env, {}, args.keys))
@@ -1051,8 +1082,7 @@ def _teleop(args: argparse.Namespace, console: Console) -> int:
     make_env = _env_maker(env_id, {**options, **dict(args.env_arg)}, "env")
     with contextlib.closing(make_env()) as probe:
         space = probe.action_space
-    discrete = isinstance(space, gym.spaces.Discrete)
-    noise = EpsilonGreedy(args.epsilon) if discrete else Gaussian(args.covariance)
+    noise = _teleop_noise(args, space)
     script = None
     if args.script:
         try:
@@ -1074,6 +1104,7 @@ def _teleop(args: argparse.Namespace, console: Console) -> int:
         learner=learner,
         seed=args.seed,
         show_rollout=not args.no_rollout,
+        append=args.append,
     )
     data = result.data
     console.print(

@@ -262,9 +262,16 @@ def teleop(
     learner: Any = None,
     seed: int = 0,
     show_rollout: bool = True,
+    append: bool = False,
 ) -> TeleopResult:
     """Collect ``episodes`` demonstrations by hand with ``noise``, saving each; then fit
-    ``learner`` and show its rollout (see the module docs)."""
+    ``learner`` (on every demonstration in ``out``) and show its rollout (see the module
+    docs).
+
+    An existing ``out`` is refused (it may hold another session's demonstrations) unless
+    ``append``: the new episodes then follow its episodes, with the next seeds of ``seed``
+    (a session that goes on, at the same ``seed``, gets new starting states).
+    """
     from dartil.train import horizon_of
     from dartil.validation import positive_int
 
@@ -272,11 +279,18 @@ def teleop(
     out = Path(out)
     if out.is_dir():
         raise IsADirectoryError(f"out {str(out)!r} is a directory; give a file name")
+    if out.exists() and not append:
+        raise FileExistsError(
+            f"out {str(out)!r} exists (demonstrations of an earlier session?): append to it "
+            "(append=True, --append) or give another file"
+        )
+    earlier = Dataset.load(out, observations="memory") if out.exists() else Dataset()
     env = _EndOnClose(make_env(), keyboard)
     try:
         horizon, space = horizon_of(env), env.action_space
         behaviour = Behaviour(1.0, None if noise is None else noise.bind(space))
-        data = _demonstrate(env, keyboard, behaviour, horizon, episodes, out, seed)
+        session = _Session(episodes, out, seed, earlier)
+        data = _demonstrate(env, keyboard, behaviour, horizon, session)
         closed = keyboard.closed
         fitted = rollout_return = None
         if learner is not None and len(data):
@@ -289,19 +303,37 @@ def teleop(
     return TeleopResult(data, out, fitted, rollout_return, closed)
 
 
-def _demonstrate(env, keyboard, behaviour: Behaviour, horizon: int, episodes, out, seed):
-    """The demonstrations, one episode at a time, each saved to ``out`` as it ends."""
+@dataclass(frozen=True)
+class _Session:
+    """What one teleoperation session adds to: ``episodes`` more, saved to ``out``, after
+    the ``earlier`` ones (empty, or ``out``'s own when appending)."""
+
+    episodes: int
+    out: Path
+    seed: int
+    earlier: Dataset
+
+    @property
+    def first(self) -> int:
+        """The number of the session's first episode (at iteration 0, teleop's)."""
+        numbers = self.earlier.episode_index[self.earlier.episode_iteration == 0]
+        return int(numbers.max()) + 1 if len(numbers) else 0
+
+
+def _demonstrate(env, keyboard, behaviour: Behaviour, horizon: int, session: _Session):
+    """The demonstrations, one episode at a time, each saved to ``out`` (after the
+    earlier ones) as it ends."""
     space = env.action_space
     levels = {"beta": 1.0, **behaviour.levels}
-    data = Dataset()
+    data = session.earlier
     with _ctrl_c_closes(keyboard):
-        for k in range(episodes):
+        for k in range(session.first, session.first + session.episodes):
             if keyboard.closed:
                 break
-            seeds = episode_seeds(seed, 0, Purpose.TRAIN, 1, start=k)
+            seeds = episode_seeds(session.seed, 0, Purpose.TRAIN, 1, start=k)
             request = RolloutRequest(seeds, behaviour, horizon, space, episode_ids=np.array([k]))
             data.add(collect([env], keyboard, request), 0, levels, first_episode=k)
-            data.save(out)  # after every episode: nothing demonstrated is lost
+            data.save(session.out)  # after every episode: nothing demonstrated is lost
     return data
 
 
