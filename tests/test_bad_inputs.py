@@ -194,6 +194,11 @@ def test_bad_python_input(make, error, words):
 
 CLI_CASES = [
     (["train", "--env", "Nope-v0"], "dartil: error: --env 'Nope-v0'"),
+    (
+        ["train", "--env", "CliffWalking-v1", "--method", "bc", "--iterations", "1"],
+        "env 'CliffWalking-v1' has no horizon: give it a `horizon` attribute or make it with "
+        "max_episode_steps (--env-arg max_episode_steps=T on the command line",
+    ),
     (["train", "--batch-size", "0"], "argument --batch-size: expected a positive integer"),
     (["train", "--seed", "-3"], "argument --seed: expected a non-negative integer, got '-3'"),
     (["train", "--method", "fixed", "--epsilon", "2"], "epsilon must be in [0, 1], got 2.0"),

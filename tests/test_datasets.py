@@ -1,12 +1,15 @@
 """Full transitions in the aggregate, its file, and the formats others read (issue 17)."""
 
 import json
+import sys
 import zipfile
 from functools import partial
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
+from sklearn.linear_model import LogisticRegression
 from sklearn.svm import LinearSVC
 
 import dartil
@@ -213,6 +216,7 @@ def test_minari_export_reads_back_and_trains(tmp_path, monkeypatch, grid_run, ma
         np.testing.assert_array_equal(getattr(back, name), getattr(data, name)[order])
     np.testing.assert_array_equal(back.infos["state"], data.infos["state"][order])
     np.testing.assert_array_equal(back.episode_iteration, data.episode_iteration)
+    np.testing.assert_array_equal(back.episode_seed, data.episode_seed)  # the reset seeds
     # Someone else's demonstrations start a DAgger run, in place of iteration 0's.
     run = dartil.train(
         make_grid,
@@ -240,6 +244,20 @@ def test_initial_data_is_checked(make_grid, grid_supervisor, grid_run):
     lunar_like.extend(steps, episodes)
     with pytest.raises(ValueError, match=r"initial_data's observations are \(8,\)"):
         _grid_run(make_grid, grid_supervisor, initial_data=lunar_like)
+    wrong_labels = dartil.Dataset()
+    wrong_labels.extend(
+        {
+            **steps,
+            "observations": grid_run.data.observations,
+            "labels": np.where(steps["labels"] == 0, 7, steps["labels"]),
+        },
+        episodes,
+    )
+    with pytest.raises(
+        ValueError,
+        match=r"initial_data's labels include \[7\], outside the env's space Discrete\(5\)",
+    ):
+        _grid_run(make_grid, grid_supervisor, initial_data=wrong_labels)
     with pytest.raises(TypeError, match=r"initial_data must be a dartil\.Dataset"):
         _grid_run(make_grid, grid_supervisor, initial_data=[1, 2])
     with pytest.raises(ValueError, match="missing: rewards"):
@@ -371,3 +389,31 @@ def test_frames_on_disk_are_a_dataset_s_own_and_views_are_snapshots(
     monkeypatch.chdir(elsewhere)
     first.data.save(path)  # another dataset now has that name
     np.testing.assert_array_equal(np.asarray(loaded.observations), grid_run.data.observations)
+
+
+def test_minari_export_of_dict_observations_asks_for_the_flat_space(tmp_path, monkeypatch):
+    """dartil flattens a Dict observation: the export refuses the Dict space before Minari
+    writes anything, and with the flat space it reads back."""
+    pytest.importorskip("minari")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    sys.path.insert(0, str(Path(__file__).parent / "plugins"))
+    try:
+        import dartil_test_plugin as plugin
+    finally:
+        sys.path.pop(0)
+    env_id = "dartil-test/DictCartPole-v0"
+    run = dartil.train(
+        env_id, plugin.dict_balance, LogisticRegression(), dartil.BehaviorCloning(),
+        iterations=1, batch_size=1, eval_rollouts=1,
+    )  # fmt: skip
+    env = gym.make(env_id)  # (its entry point is a function: Minari cannot record the env)
+    spaces = {"observation_space": env.observation_space, "action_space": env.action_space}
+    with pytest.raises(ValueError, match="observation space is Dict, which dartil stores flat"):
+        run.data.to_minari("dartil/dict-v0", **spaces)
+    assert not (tmp_path / "minari").exists() or not any((tmp_path / "minari").rglob("*.json"))
+    flat = gym.spaces.flatten_space(env.observation_space)
+    run.data.to_minari("dartil/dict-v0", **{**spaces, "observation_space": flat})
+    back = dartil.Dataset.from_minari("dartil/dict-v0")
+    np.testing.assert_array_equal(
+        back.labels, run.data.labels[np.concatenate(run.data.episode_rows())]
+    )

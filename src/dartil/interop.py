@@ -31,6 +31,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
 from dartil.data import EPISODE_FIELDS, STEP_FIELDS, Dataset
@@ -97,6 +98,7 @@ def to_minari(
 
     if not dataset.n_episodes:
         raise ValueError("the dataset has no episodes to export")
+    _check_flat_spaces(env, observation_space)
     buffers = []
     for k, rows in enumerate(dataset.episode_rows()):
         steps = _episode_steps(dataset, rows, k)
@@ -131,6 +133,8 @@ def to_minari(
     minari_options.setdefault("jpeg_encoding", False)
     with warnings.catch_warnings():  # its advice on optional metadata left unset
         warnings.filterwarnings("ignore", message=".* is set to None", category=UserWarning)
+        if env is None:  # (spaces given instead, as the docstring offers)
+            warnings.filterwarnings("ignore", message="env_spec is None", category=UserWarning)
         return minari.create_dataset_from_buffers(
             dataset_id,
             buffers,
@@ -142,6 +146,23 @@ def to_minari(
             description=description
             or "collected with dartil (supervisor labels in infos['label'])",
             **minari_options,
+        )
+
+
+def _check_flat_spaces(env: Any, observation_space) -> None:
+    """Before Minari writes anything: dartil holds a Dict or Tuple observation flattened,
+    so the space Minari records must be the flat one (else its encoder fails midway and
+    leaves a dataset directory without its episodes)."""
+    if observation_space is None and env is not None:
+        made = gym.make(env) if isinstance(env, str | gym.envs.registration.EnvSpec) else env
+        observation_space = made.observation_space
+        if made is not env:
+            made.close()
+    if isinstance(observation_space, gym.spaces.Dict | gym.spaces.Tuple):
+        raise ValueError(
+            f"the env's observation space is {type(observation_space).__name__}, which "
+            "dartil stores flattened: give observation_space=gymnasium.spaces."
+            "flatten_space(space) (the dataset's observations are that space's)"
         )
 
 
@@ -157,8 +178,13 @@ def from_minari(dataset_id: str, directory: str | os.PathLike | None = None) -> 
     minari = _require("minari", "minari")
     source = minari.load_dataset(dataset_id)
     dataset = Dataset(directory)
-    for episode in source.iterate_episodes():
-        dataset.extend(*_from_episode(episode, dataset_id))
+    indices = list(source.episode_indices)
+    metadata = source.storage.get_episode_metadata(indices)
+    for episode, about in zip(source.iterate_episodes(indices), metadata, strict=True):
+        steps, episodes, infos = _from_episode(episode, dataset_id)
+        seed = about.get("seed")  # (the reset seed, where the episode recorded one)
+        episodes["seed"][:] = -1 if seed is None else int(seed)
+        dataset.extend(steps, episodes, infos)
     if not len(dataset):
         raise ValueError(f"the Minari dataset {dataset_id!r} has no steps")
     return dataset

@@ -813,7 +813,9 @@ class UniformBox(Gaussian):
         if not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
             raise ValueError(
                 f"a uniformly random policy needs finite action bounds; the env's action "
-                f"space is {space}"
+                f"space is {space} (the 'random' normalisation needs one, and 'auto' picks it "
+                "where the supervisor's return is <= 0: give normalization='supervisor', "
+                "--normalization supervisor)"
             )
         return dataclasses.replace(self, covariance=None, space=space, factor=None)
 

@@ -51,6 +51,7 @@ from dartil.mdp import (
     policy_iteration,
     value_iteration,
 )
+from dartil.validation import env_name
 
 __all__ = [
     "SUPERVISORS",
@@ -105,7 +106,7 @@ def tabular_model_of(env: gym.Env) -> TabularModel:
         initial = getattr(inner, "initial_state_distrib", None)
         return TabularModel.from_toy_text(inner.P, initial)
     raise TypeError(
-        f"env {inner!r} exposes no exact model: it needs a tabular_model() method or a "
+        f"env {env_name(env)} exposes no exact model: it needs a tabular_model() method or a "
         "toy-text P table (env.unwrapped.P)"
     )
 

@@ -39,7 +39,7 @@ from dartil.noise import SurrogateEstimate, uniform_noise
 from dartil.rollout import Purpose, RolloutBatch, RolloutRequest, action_space_of, episode_seeds
 from dartil.supervisors import Supervisor, as_supervisor
 from dartil.tracking import Callback, IterationTimes
-from dartil.validation import count, positive_int
+from dartil.validation import count, env_name, positive_int
 
 __all__ = [
     "NORMALIZATIONS",
@@ -172,8 +172,9 @@ def horizon_of(env: gym.Env) -> int:
     horizon = min(limits) if limits else None
     if horizon is None:
         raise ValueError(
-            f"env {env.unwrapped!r} has no horizon: give it a `horizon` attribute or make it "
-            "with max_episode_steps (T is needed for the rollouts and for DART's eps = J/T)"
+            f"env {env_name(env)} has no horizon: give it a `horizon` attribute or make it "
+            "with max_episode_steps (--env-arg max_episode_steps=T on the command line; T is "
+            "needed for the rollouts and for DART's eps = J/T)"
         )
     return int(horizon)
 
@@ -442,8 +443,30 @@ def _aggregate(data_dir, initial_data: Dataset | None, task: _Task) -> Dataset:
             f"initial_data's observations are {tuple(initial_data.observations.shape[1:])}, "
             f"the env's observation space is {task.observation_space}"
         )
+    _check_in_space("labels", initial_data.labels, task.action_space)
+    if isinstance(task.observation_space, gym.spaces.Discrete):  # (frames are not read)
+        _check_in_space("observations", initial_data.observations, task.observation_space)
     dataset.append_episodes(initial_data, iteration=-1)
     return dataset
+
+
+def _check_in_space(what: str, values, space: gym.Space) -> None:
+    """initial_data's labels (or observations) fit the env's space: a Discrete range, or
+    a Box's shape (another env's data fails here, not in the fit)."""
+    values = np.asarray(values)
+    if isinstance(space, gym.spaces.Discrete):
+        start, stop = int(space.start), int(space.start + space.n)
+        outside = values[(values < start) | (values >= stop)]
+        if len(outside):
+            raise ValueError(
+                f"initial_data's {what} include {np.unique(outside)[:5].tolist()}, outside "
+                f"the env's space {space}"
+            )
+    elif isinstance(space, gym.spaces.Box) and tuple(values.shape[1:]) != tuple(space.shape):
+        raise ValueError(
+            f"initial_data's {what} have shape {tuple(values.shape[1:])} per step, the env's "
+            f"space is {space}"
+        )
 
 
 @dataclass

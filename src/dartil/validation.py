@@ -15,6 +15,7 @@ import numpy as np
 __all__ = [
     "any_out_of_range",
     "count",
+    "env_name",
     "optional_count",
     "out_of_range",
     "positive_int",
@@ -82,3 +83,12 @@ def any_out_of_range(values: np.ndarray, high) -> bool:
     which goes through a Python wrapper; pass ``high`` as uint64 to skip its
     conversion)."""
     return bool(np.count_nonzero(out_of_range(values, high)))
+
+
+def env_name(env: Any) -> str:
+    """A Gymnasium env as a message names it: its id where it has a spec, else its class
+    (never its repr, which is an object address)."""
+    spec = getattr(env, "spec", None)
+    if spec is not None:
+        return repr(spec.id)
+    return type(getattr(env, "unwrapped", env)).__name__
