@@ -195,6 +195,10 @@ def test_bad_python_input(make, error, words):
 CLI_CASES = [
     (["train", "--env", "Nope-v0"], "dartil: error: --env 'Nope-v0'"),
     (
+        ["train", "--env", "CartPole-v1", "--supervisor", "planner"],
+        "--supervisor planner acts on a DrivingEnv; the env is 'CartPole-v1' (CartPoleEnv)",
+    ),
+    (
         ["train", "--env", "CliffWalking-v1", "--method", "bc", "--iterations", "1"],
         "env 'CliffWalking-v1' has no horizon: give it a `horizon` attribute or make it with "
         "max_episode_steps (--env-arg max_episode_steps=T on the command line",

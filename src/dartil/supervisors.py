@@ -306,11 +306,36 @@ def _import_factory(text: str) -> SupervisorFactory:
     return factory
 
 
+def _for_env(name: str, factory: SupervisorFactory, env_class: str) -> SupervisorFactory:
+    """``factory``, for the envs whose unwrapped class is named ``env_class`` only: a
+    built-in supervisor on another env is refused by name, not failed on inside."""
+
+    def checked(make_env, **options):
+        env = make_env()
+        try:
+            found = type(env.unwrapped).__name__
+            if found != env_class:
+                raise ValueError(
+                    f"--supervisor {name} acts on a {env_class}; the env is {env_name(env)} "
+                    f"({found}): give another supervisor (an import string "
+                    "package.module:object)"
+                )
+        finally:
+            env.close()
+        return factory(make_env, **options)
+
+    return checked
+
+
 #: Supervisors by name, each a :data:`SupervisorFactory` (``--supervisor NAME``).
 SUPERVISORS: dict[str, SupervisorFactory] = {
     "tabular": _tabular,
-    "planner": _import_factory("dartil.envs.driving:PlannerSupervisor"),
-    "heuristic": _import_factory("dartil.envs.lunar:HeuristicSupervisor"),
+    "planner": _for_env(
+        "planner", _import_factory("dartil.envs.driving:PlannerSupervisor"), "DrivingEnv"
+    ),
+    "heuristic": _for_env(
+        "heuristic", _import_factory("dartil.envs.lunar:HeuristicSupervisor"), "LunarLander"
+    ),
     "keyboard": _import_factory("dartil.teleop:KeyboardSupervisor"),
 }
 
