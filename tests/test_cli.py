@@ -146,7 +146,7 @@ def test_an_interrupted_train_keeps_the_finished_iterations_history(tmp_path):
     assert stopped.returncode == 130, stopped.stderr
     lines = stopped.stderr.strip().splitlines()
     assert lines[-1] == "dartil: interrupted by SIGINT"
-    assert lines[-2].startswith("dartil: 3 of 6 iterations were finished; their history is in")
+    assert lines[-2].startswith("dartil: 3 of 6 iterations were finished; their table is in")
     assert "--checkpoint DIR" in lines[-2]
     part, expected = pd.read_csv(tmp_path / "part.csv"), pd.read_csv(tmp_path / "whole.csv")
     pd.testing.assert_frame_equal(part, expected.iloc[:3])

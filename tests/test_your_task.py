@@ -241,7 +241,7 @@ def test_a_failed_train_keeps_its_finished_iterations(tmp_path):
     )
     assert failed.returncode == 2
     assert "the expert hung up" in failed.stderr
-    assert "iterations were finished; their history is in failed.csv" in failed.stderr
+    assert "iterations were finished; their table is in failed.csv" in failed.stderr
     whole = _dartil(
         "train", *task, "--supervisor", "dartil_test_plugin:balance", "--out", "whole.csv",
         tmp_path=tmp_path,
@@ -255,4 +255,38 @@ def test_a_failed_train_keeps_its_finished_iterations(tmp_path):
     pd.testing.assert_frame_equal(
         kept.drop(columns=drop, errors="ignore"),
         full.head(len(kept)).drop(columns=drop, errors="ignore"),
+    )
+
+
+def test_a_failed_compare_keeps_its_finished_runs(tmp_path):
+    """The supervisor fails in the second method's run: the first run's rows are in --out,
+    the same as that run's rows in a comparison that does not fail."""
+    (tmp_path / "flaky.py").write_text(
+        "from dartil_test_plugin import balance\n"
+        "class Flaky:\n"
+        "    calls = 0\n"
+        "    def act(self, observations, envs):\n"
+        "        Flaky.calls += 1\n"
+        "        if Flaky.calls > 2500:\n"
+        "            raise RuntimeError('the expert hung up')\n"
+        "        return balance(observations, envs)\n"
+    )
+    task = ["compare", "--env", "CartPole-v1", "--learner", "logistic", "--methods",
+            "bc,dagger", "--trials", "1", "--iterations", "1", "--batch-size", "1",
+            "--eval-rollouts", "1"]  # fmt: skip
+    failed = _dartil(*task, "--supervisor", "flaky:Flaky", "--out", "failed.csv", tmp_path=tmp_path)
+    assert failed.returncode == 2, failed.stderr
+    assert "1 of 2 runs were finished; their table is in failed.csv" in failed.stderr
+    whole = _dartil(
+        *task, "--supervisor", "dartil_test_plugin:balance", "--out", "whole.csv",
+        tmp_path=tmp_path,
+    )  # fmt: skip
+    assert whole.returncode == 0, whole.stderr
+    import pandas as pd
+
+    kept, full = (pd.read_csv(tmp_path / name) for name in ("failed.csv", "whole.csv"))
+    drop = ["seconds", "fit_seconds", "collect_seconds"]
+    pd.testing.assert_frame_equal(
+        kept.drop(columns=drop, errors="ignore"),
+        full[full["method"] == "BC"].drop(columns=drop, errors="ignore"),
     )

@@ -746,7 +746,10 @@ def _compare(args: argparse.Namespace, console: Console) -> int:
     units = len(layouts) if on_grid else trials
     start = time.perf_counter()
     columns = ("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn())
-    with Progress(*columns, TimeRemainingColumn(), console=console, transient=True) as bar:
+    finished: list = []  # each finished run's rows, kept if the comparison stops
+    kept = _kept(args, finished, units * len(methods), "runs", _rows_csv)
+    progress = Progress(*columns, TimeRemainingColumn(), console=console, transient=True)
+    with kept, progress as bar:
         task = bar.add_task("runs", total=units * len(methods))
         options = CompareOptions(
             learner=args.learner,
@@ -756,6 +759,7 @@ def _compare(args: argparse.Namespace, console: Console) -> int:
             eval_rollouts=args.eval_rollouts,
             seed=args.seed,
             on_cell=lambda: bar.advance(task),
+            on_rows=finished.append,
             backend=_backend(args),
             tracking=_tracking(args),
             normalization=args.normalization,
@@ -980,7 +984,8 @@ def _train(args: argparse.Namespace, console: Console) -> int:
     # (the checkpoint is taken before the trackers open: a refused run leaves no log)
     held = checkpoint.held() if checkpoint is not None else contextlib.nullcontext()
     finished: list = []  # the iterations done so far, kept if the run is interrupted
-    with held, _tracking(args).session(name, config) as callbacks, _kept(finished, args):
+    kept = _kept(args, finished, args.iterations + 1, "iterations", _history_csv)
+    with held, _tracking(args).session(name, config) as callbacks, kept:
         callbacks = [*callbacks, lambda record, times: finished.append(record)]
         run = train(
             task.make_env,
@@ -1025,26 +1030,37 @@ def _train(args: argparse.Namespace, console: Console) -> int:
 
 
 @contextlib.contextmanager
-def _kept(finished: list, args: argparse.Namespace):
-    """On an interrupt or an error, write the history of the ``finished`` iterations to
-    ``--out`` (and say so on stderr) before the command's one-line stop."""
+def _kept(args: argparse.Namespace, finished: list, total: int, what: str, csv):
+    """On an interrupt or an error, write what was ``finished`` (of ``total`` ``what``:
+    a train's iterations, a comparison's runs) to ``--out`` as ``csv(finished)``, and say
+    so on stderr, before the command's one-line stop."""
     from dartil.interrupts import Interrupted
 
     try:
         yield
     except (Interrupted, Exception) as stop:
-        from dartil.train import history_frame
-
         if not finished and not isinstance(stop, Interrupted):
-            raise  # (an error before the first iteration ended: nothing to keep)
-        done = f"{len(finished)} of {args.iterations + 1} iterations were finished"
+            raise  # (an error before the first one ended: nothing to keep)
+        done = f"{len(finished)} of {total} {what} were finished"
         if finished and args.out:
-            _write_output(args.out, history_frame(finished).to_csv(index=False))
-            done += f"; their history is in {args.out}"
-        if args.checkpoint is None:
+            _write_output(args.out, csv(finished))
+            done += f"; their table is in {args.out}"
+        if getattr(args, "checkpoint", "") is None:
             done += " (--checkpoint DIR keeps a run's state, so that a rerun goes on)"
         print(f"dartil: {done}", file=sys.stderr)
         raise
+
+
+def _history_csv(records: list) -> str:
+    from dartil.train import history_frame
+
+    return history_frame(records).to_csv(index=False)
+
+
+def _rows_csv(runs: list[list[dict]]) -> str:
+    import pandas as pd
+
+    return pd.DataFrame([row for rows in runs for row in rows]).to_csv(index=False)
 
 
 #: ``teleop``'s noise where its flag is not given: eps-greedy, or Gaussian ``v I``.

@@ -48,7 +48,8 @@ class CompareOptions:
 
     ``learner`` is a name in :data:`dartil.learners.LEARNERS`, an import string or an
     estimator (a fresh one per run, with ``learner_options``); ``on_cell`` is called
-    after each run.
+    after each run, and ``on_rows`` with its rows (the table's, as dicts: a caller keeps
+    the finished runs of a comparison that stops).
     """
 
     learner: Any = "linear-svc"
@@ -58,6 +59,7 @@ class CompareOptions:
     eval_rollouts: int = 20
     seed: int = 0
     on_cell: Callable[[], None] | None = None
+    on_rows: Callable[[list[dict]], None] | None = None
     backend: BackendConfig | None = None
     tracking: TrackingConfig | None = None
     normalization: str = "auto"
@@ -154,7 +156,10 @@ def _run(cells: Iterable[tuple[dict, Setting, int]], methods, options: CompareOp
                     clip_supervisor=options.clip_supervisor,
                 )
             rule = {"normalization": run.normalization}
-            rows += [{**columns, "method": method.name, **rule, **asdict(r)} for r in run.history]
+            done = [{**columns, "method": method.name, **rule, **asdict(r)} for r in run.history]
+            rows += done
+            if options.on_rows is not None:
+                options.on_rows(done)
             if options.on_cell is not None:
                 options.on_cell()
     return pd.DataFrame(rows)
