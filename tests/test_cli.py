@@ -226,3 +226,19 @@ def test_the_summary_says_when_a_run_has_no_normalised_reward():
     assert list(summary["runs"]) == [2, 3]
     assert summary.loc["A", "normalized_reward"] == pytest.approx(0.3)
     assert summary.loc["A", "sem"] == pytest.approx(0.1)  # std 0.1414 / sqrt(2), both defined
+
+
+def test_the_learner_help_sorts_every_built_in_learner_by_its_action_space():
+    from sklearn.base import is_regressor
+
+    from dartil.cli import build_parser
+    from dartil.learners import LEARNERS, make_learner
+
+    text = " ".join(
+        build_parser()._subparsers._group_actions[0].choices["train"].format_help().split()
+    )
+    discrete = text.split("discrete actions: ")[1].split(";")[0].split(", ")
+    continuous = text.split("continuous: ")[1].split(")")[0].split(", ")
+    assert sorted(discrete + continuous) == sorted(LEARNERS)
+    assert not any(is_regressor(make_learner(name)) for name in discrete)
+    assert all(is_regressor(make_learner(name)) for name in continuous)

@@ -265,8 +265,9 @@ def _add_budget(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--learner",
         default="linear-svc",
-        help=f"a built-in name ({', '.join(sorted(LEARNERS))}) or an import string "
-        "package.module:Estimator (default linear-svc)",
+        help="a built-in name (discrete actions: linear-svc, tree, logistic, cnn; continuous: "
+        "torch-mlp, mlp, ridge) or an import string package.module:Estimator (default "
+        "linear-svc)",
     )
     _add_options(parser, "--learner-arg", "a keyword argument of the learner")
     parser.add_argument("--seed", type=_non_negative, default=0, help="root seed (default 0)")
@@ -619,7 +620,9 @@ def _add_teleop(commands) -> None:
         action="store_true",
         help="add this session's demonstrations to those already in --out",
     )
-    teleop.add_argument("--learner", help="learner to fit (default: cnn for driving, else an MLP)")
+    teleop.add_argument(
+        "--learner", help="learner to fit (default: cnn for driving, else torch-mlp)"
+    )
     _add_options(teleop, "--learner-arg", "a keyword argument of the learner")
     teleop.add_argument("--fps", type=float, default=10.0, help="steps per second (10)")
     teleop.add_argument("--scale", type=_positive, default=2, help="window pixels per pixel (2)")
