@@ -74,7 +74,10 @@ def test_cli_trains_on_driving_with_the_planner(tmp_path):
         (["--method-arg", "foo=1"], "--method-arg 'foo': method 'dart' take"),
         (["--method", "bc", "--method-arg", "law=uniform"], "'bc' takes no parameters"),
         (["--plugin", "no_such_plugin"], "--plugin 'no_such_plugin': cannot import it"),
-        (["--supervisor", "planner", "--supervisor-arg", "depht=2"], "bad option in {'depht'"),
+        (["--env", "dartil/Driving-v0", "--env-arg", "observation=state", "--supervisor",
+          "planner", "--supervisor-arg", "depht=2"], "bad option in {'depht'"),
+        (["--supervisor", "planner"], "--supervisor planner acts on a DrivingEnv; the env is "
+         "'dartil/GridWorld-v0' (GridWorld)"),
     ],
 )  # fmt: skip
 def test_bad_strings_get_clear_errors(args, message, capsys):

@@ -199,7 +199,7 @@ class TabularSupervisor:
         actions = getattr(env.unwrapped, "action_names", None)
         if actions is None or "Stay" not in actions:
             raise ValueError(
-                f"value_iteration='authors' needs an env with a 'Stay' action, not {env!r}"
+                f"value_iteration='authors' needs an env with a 'Stay' action, not {env_name(env)}"
             )
         if tolerance is not None:
             raise ValueError("value_iteration='authors' uses the authors' tolerance (1e-2)")
