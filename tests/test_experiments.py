@@ -365,3 +365,38 @@ def test_reproduce_computes_the_chosen_cells_only(tmp_path):
     finished = subprocess.run([*command, "--resume"], capture_output=True, text=True)
     assert finished.returncode == 0, finished.stdout + finished.stderr
     assert (out / "tiny" / "results.csv").exists()
+
+
+def test_resume_compares_specs_as_the_cells_are_keyed_and_spares_unchosen_cells(tmp_path):
+    """A spec that differs only as 1 from 1.0 is another spec to the cells, so --resume
+    refuses it rather than recomputing every cell; a spec built with lists resumes; and a
+    run with `cells` never removes a file outside them, sound or not."""
+    import dataclasses
+    import warnings
+
+    def with_beta(beta):
+        tiny = tiny_spec(environments=2)
+        methods = list(tiny.panels[0].methods)
+        methods[1] = MethodSpec("DAgger", "dagger", {"beta": beta})
+        first = dataclasses.replace(tiny.panels[0], methods=tuple(methods))
+        return dataclasses.replace(tiny, panels=(first, tiny.panels[1]))
+
+    spec, floats = with_beta(1), with_beta(1.0)
+    assert spec == floats  # (as dataclasses: 1 == 1.0)
+    run_figure(spec, tmp_path)
+    cells = sorted((tmp_path / "tiny" / "cells").glob("*.csv"))
+    before = {path: path.read_bytes() for path in cells}
+    with pytest.raises(ValueError, match="holds a run of a different spec"):
+        run_figure(floats, tmp_path, resume=True)
+    lists = dataclasses.replace(spec, panels=list(spec.panels))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no cell is found unsound
+        run_figure(lists, tmp_path, resume=True)
+    assert {path: path.read_bytes() for path in cells} == before
+    bad = tmp_path / "tiny" / "cells" / "p0-m01-e001.csv"
+    bad.write_text("not a cell")
+    with pytest.warns(RuntimeWarning, match="p0-m00-e000.csv is not sound"):
+        (tmp_path / "tiny" / "cells" / "p0-m00-e000.csv").write_text("not a cell either")
+        run_figure(spec, tmp_path, resume=True, cells=["p0-m00-e000"])
+    assert bad.read_text() == "not a cell"  # outside the chosen cells: left alone
+    assert not (tmp_path / "tiny" / "results.csv").exists()  # it no longer matched

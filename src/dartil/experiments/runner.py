@@ -225,7 +225,8 @@ def _prepare(spec: FigureSpec, directory: Path, resume: bool, scale: str) -> Non
             f"{directory} already holds a run; pass --resume to finish it, or choose another --out"
         )
     try:
-        same = stored is None or FigureSpec.from_dict(stored) == spec
+        # By digest, as the cells are keyed (1 and 1.0 are ==, but not the same cells).
+        same = stored is None or spec_digest(FigureSpec.from_dict(stored)) == spec_digest(spec)
     except ValueError as error:
         raise ValueError(f"{spec_path}: {error}") from None
     if not same:
@@ -244,15 +245,18 @@ def _rows_of(spec: FigureSpec, panel: int) -> int:
 
 def _sound(spec: FigureSpec, cell_dir: Path, cell: tuple[int, int, int], digest: str, warn):
     """A finished cell's rows if its file can be trusted, else None (a bad file is named
-    in a warning and removed)."""
+    in a warning and removed, with the run's ``results.csv``, which it no longer makes)."""
     path = cell_dir / f"{cell_name(*cell)}.csv"
     if not path.exists():
         return None
     try:
         return read_cell(path, digest, _rows_of(spec, cell[0]))
     except CellError as why:
-        warn(f"{path} is not sound ({why}): it is recomputed")
+        results = cell_dir.parent / "results.csv"
+        also = f" (and {results} is removed until the run ends)" if results.exists() else ""
+        warn(f"{path} is not sound ({why}): it is recomputed{also}")
         path.unlink(missing_ok=True)
+        results.unlink(missing_ok=True)
         return None
 
 
@@ -264,18 +268,22 @@ def _finished(spec: FigureSpec, cell_dir: Path, cell: tuple[int, int, int], dige
         return None
 
 
-def _tasks(spec: FigureSpec, cell_dir: Path, all_cells, digest: str, warn):
+def _tasks(spec: FigureSpec, cell_dir: Path, all_cells, digest: str, warn, chosen=None):
     """(the unfinished cells as tasks, {cell: rows} of the sound finished ones).
 
     A task is {key: (environment, [(panel, method), ...])}. A cell counts as finished
-    only if its file is sound (:func:`_sound`). Cells of one environment share a task
-    where the domain builds its setting once for them (the Grid World's value
-    iteration); elsewhere every cell is a task.
+    only if its file is sound (:func:`_sound`); a cell outside the ``chosen`` ones (the
+    ``cells`` patterns) is read if sound but never removed (it is another run's). Cells
+    of one environment share a task where the domain builds its setting once for them
+    (the Grid World's value iteration); elsewhere every cell is a task.
     """
     todo: dict[tuple, tuple[int, list[tuple[int, int]]]] = {}
     kept = {}
     for p, m, e in all_cells:
-        rows = _sound(spec, cell_dir, (p, m, e), digest, warn)
+        if chosen is None or (p, m, e) in chosen:
+            rows = _sound(spec, cell_dir, (p, m, e), digest, warn)
+        else:
+            rows = _finished(spec, cell_dir, (p, m, e), digest)
         if rows is not None:
             kept[p, m, e] = rows
             _remove_leftovers(cell_dir.parent, cell_name(p, m, e))
@@ -446,7 +454,7 @@ def run_figure(
 
     warn = warn or (lambda message: warnings.warn(message, RuntimeWarning, stacklevel=3))
     digest = spec_digest(spec)
-    todo, kept = _tasks(spec, cell_dir, all_cells, digest, warn)
+    todo, kept = _tasks(spec, cell_dir, all_cells, digest, warn, chosen)
     if chosen is not None:
         todo = _only(todo, chosen)
     # Out of the finished cells and those to compute now (with `cells`, not the figure's).
