@@ -237,6 +237,8 @@ def test_status_shows_the_results_of_the_finished_cells_so_far(tmp_path, plain_o
     spec = tiny_spec(environments=3)
     run_figure(spec, tmp_path)
     run = tmp_path / spec.run_name
+    _, whole = finished_results(run)  # every cell: the run's results.csv, row for row
+    assert whole.to_csv(index=False) == (run / "results.csv").read_text()
     (run / "cells" / "p0-m01-e002.csv").unlink()  # DAgger's third trial: not finished
     (run / "cells" / "p0-m00-e001.csv").write_text("torn")  # unsound: does not count
     _, frame = finished_results(run)

@@ -146,6 +146,8 @@ def test_fig4_claims_on_a_hand_made_table():
         "at 21: DAgger-10 45.0 +- 1.0, DAgger 30.0 +- 1.0",
         "70.0",
     ]
+    # A run in progress, DAgger's cells not finished yet: no claims (and no error).
+    assert claims(frame[frame["method"] != "DAgger"], spec) == []
 
 
 def test_driving_spec_errors_are_clear():

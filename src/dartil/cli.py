@@ -498,13 +498,13 @@ def _status(args: argparse.Namespace, console: Console) -> int:
             asked = [name for name in ("results", "plot", "table") if getattr(args, name)]
             console.print("no finished cells yet: no " + " or ".join(asked))
             return 0
-        if args.results:
-            _print_results_so_far(spec, frame, console)
-        if args.plot:
-            _plot_so_far(spec, frame, args.plot, console)
-        if args.table:
+        if args.table:  # (the files first: a failure while printing loses neither)
             _write_output(args.table, frame.to_csv(index=False))
             console.print(f"table of the results so far: {args.table} ({len(frame)} rows)")
+        if args.plot:
+            _plot_so_far(spec, frame, args.plot, console)
+        if args.results:
+            _print_results_so_far(spec, frame, console)
     return 0
 
 

@@ -36,6 +36,8 @@ def best_fixed_epsilon(frame, panel: str) -> tuple[float, float, float]:
     """(best eps, its final normalised reward, the learner's J/T there) in a fixed-eps panel."""
     summary = final_summary(frame)
     rows = summary[summary["panel"] == panel]
+    if rows.empty:
+        raise KeyError(f"no finished line in panel {panel!r}")
     best = rows.loc[rows["mean"].idxmax()]
     return float(best["epsilon"]), float(best["mean"]), float(best["surrogate_loss_rate"])
 
@@ -130,7 +132,10 @@ def demonstrations_to_match(frame, method: str, target: str, metric: str = "rewa
     """
     table = curves(frame, metric)
     line = table[table["method"] == method].sort_values("iteration")
-    goal = table[table["method"] == target].sort_values("iteration").iloc[-1]
+    targets = table[table["method"] == target].sort_values("iteration")
+    if targets.empty:
+        raise KeyError(f"no line {target!r}")
+    goal = targets.iloc[-1]
     reached = line[line["mean"] >= goal["mean"]]
     first = float(reached["x"].iloc[0]) if not reached.empty else None
     return first, float(goal["x"])
@@ -211,5 +216,7 @@ def claims(frame, spec: FigureSpec) -> list[Claim]:
     apply). Lines are found by their method and parameters in the spec."""
     try:
         return _CLAIMS[spec.name](frame, spec) if spec.name in _CLAIMS else []
-    except KeyError:
-        return []  # a trimmed spec (say, a quick fig2 without eps 0.8) lacks a line
+    except (KeyError, IndexError):
+        # A trimmed spec (say, a quick fig2 without eps 0.8) lacks a line, or a run in
+        # progress has none of its cells finished yet.
+        return []

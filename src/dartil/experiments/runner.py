@@ -545,7 +545,9 @@ def finished_results(directory: str | os.PathLike, cells: list[CellStatus] | Non
 
     directory = Path(directory)
     cells = run_status(directory) if cells is None else cells
-    frames = [cell.rows for cell in cells if cell.state == "done"]
+    # In results.csv's order: by panel, method, environment (as the cells' names sort).
+    done = sorted((cell for cell in cells if cell.state == "done"), key=lambda c: c.cell)
+    frames = [cell.rows for cell in done]
     return _run_spec(directory), (pd.concat(frames, ignore_index=True) if frames else None)
 
 
