@@ -195,6 +195,11 @@ def test_bad_python_input(make, error, words):
 CLI_CASES = [
     (["train", "--env", "Nope-v0"], "dartil: error: --env 'Nope-v0'"),
     (
+        ["reproduce", "mine.json", "--protocol", "authors"],
+        "--protocol applies to the named figures (fig1, ...), not to a spec file",
+    ),
+    (["reproduce", "fig2", "--dagger-beta-grid"], "--dagger-beta-grid applies to fig1"),
+    (
         ["train", "--env", "CartPole-v1", "--supervisor", "planner"],
         "--supervisor planner acts on a DrivingEnv; the env is 'CartPole-v1' (CartPoleEnv)",
     ),

@@ -798,6 +798,13 @@ def _compare(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
+#: ``reproduce``'s options for the named figures, and whether each was given.
+_FIGURE_OPTIONS = {
+    "--protocol": lambda args: args.protocol != "paper",
+    "--dagger-beta-grid": lambda args: args.dagger_beta_grid,
+}
+
+
 def _figure_specs(args: argparse.Namespace) -> list:
     """The specs ``dartil reproduce`` runs: named figures at a scale, or a spec file."""
     import json
@@ -805,6 +812,12 @@ def _figure_specs(args: argparse.Namespace) -> list:
     from dartil.experiments.specs import FIGURES, FigureSpec, figure_spec
 
     if args.figure.endswith(".json"):
+        given = [f for f, on in _FIGURE_OPTIONS.items() if on(args)]
+        if given:
+            raise ValueError(
+                f"{', '.join(given)} applies to the named figures (fig1, ...), not to a spec "
+                f"file: {args.figure} says its own protocol and lines"
+            )
         path = Path(args.figure)
         if not path.is_file():
             raise ValueError(f"spec file {args.figure!r} does not exist")
@@ -821,6 +834,8 @@ def _figure_specs(args: argparse.Namespace) -> list:
     names = sorted(FIGURES) if args.figure == "all" else [args.figure]
     if args.figure == "all" and args.protocol != "paper":
         names = ["fig1", "fig2", "fig5"]  # the figures the authors' protocol applies to
+    if args.dagger_beta_grid and "fig1" not in names:
+        raise ValueError(f"--dagger-beta-grid applies to fig1 (and all), not to {args.figure}")
     specs = []
     for name in names:
         options = {"dagger_beta_grid": True} if name == "fig1" and args.dagger_beta_grid else {}
