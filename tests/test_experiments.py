@@ -402,3 +402,14 @@ def test_resume_compares_specs_as_the_cells_are_keyed_and_spares_unchosen_cells(
         run_figure(spec, tmp_path, resume=True, cells=["p0-m00-e000"])
     assert bad.read_text() == "not a cell"  # outside the chosen cells: left alone
     assert not (tmp_path / "tiny" / "results.csv").exists()  # it no longer matched
+
+
+def test_a_plot_keeps_the_dots_in_its_name(tmp_path):
+    import matplotlib.pyplot as plt
+
+    from dartil.experiments.plots import save_figure
+
+    for given, stem in (("fig.v2.png", "fig.v2"), ("fig.v2", "fig.v2"), ("fig.SVG", "fig")):
+        written = save_figure(plt.figure(), tmp_path / given)
+        assert [p.name for p in written] == [f"{stem}.png", f"{stem}.svg"]
+        assert all(p.stat().st_size > 0 for p in written)

@@ -132,11 +132,13 @@ def save_figure(figure, path: str | Path) -> list[Path]:
     """Write ``figure`` as PNG and SVG beside ``path``, each atomically; close it."""
     import matplotlib.pyplot as plt
 
-    stem = Path(path).with_suffix("")
+    path = Path(path)
+    # Only .png or .svg is taken off: a dot inside the name stays ("fig.v2.png").
+    stem = path.with_suffix("") if path.suffix.lower() in (".png", ".svg") else path
     stem.parent.mkdir(parents=True, exist_ok=True)
     written = []
     for suffix in (".png", ".svg"):
-        target = stem.with_suffix(suffix)
+        target = stem.with_name(stem.name + suffix)
         # Never a half-written plot, nor two runs' temporary files crossed (each its own).
         with atomic_writer(target) as file:
             figure.savefig(file, dpi=120, format=suffix[1:])
