@@ -300,6 +300,18 @@ SPEC_CASES = [
     ({"name": "../../escape"}, "name must be a plain directory name"),
     ({"name": ""}, "name must be a plain directory name"),
     ({"panels": None}, "malformed figure spec"),
+    ({"title": None}, "title must be a string, got None"),
+    ({"count_extra_rollouts": "yes"}, "count_extra_rollouts must be true or false, got 'yes'"),
+    ({"extra": [1]}, "extra must be an object (a dict), got [1]"),
+    ({"secondary_metrics": "reward"}, "secondary_metrics must be a list of metrics"),
+    (
+        {"supervisor_options": {"nope": 1}},
+        "supervisor_options ['nope']: the gridworld domain's supervisor takes value_iteration",
+    ),
+    (
+        {"env_options": {"value_iteration": "authors"}},
+        "env_options ['value_iteration']: the gridworld domain's supervisor takes",
+    ),
 ]
 
 

@@ -54,7 +54,9 @@ class Domain:
 
     Attributes:
         name: the key in :data:`DOMAINS` (a spec's ``domain``).
-        build: ``build(environment, **env_options) -> Setting``.
+        build: ``build(environment, **supervisor_options, **env_options) -> Setting``.
+        supervisor_options: the names of the options the domain's supervisor takes (the
+            others are the env's).
         scales: per scale name, its :class:`Scale`.
         units: what ``environments`` counts: ``"environments"`` or ``"trials"``.
         frames_on_disk: whether a running cell keeps its aggregate's observations in files.
@@ -74,6 +76,7 @@ class Domain:
     checkpoints: bool = False
     shares_setting: bool = False
     noise_column: str = "epsilon"
+    supervisor_options: tuple[str, ...] = ()
 
     def setting(
         self, environment: int, supervisor_options: dict | None = None, **env_options: Any
@@ -81,9 +84,27 @@ class Domain:
         """The env maker and supervisor of ``environment`` (a layout or a trial).
 
         ``supervisor_options`` go to the domain's supervisor (the Grid World's
-        ``value_iteration="authors"``), ``env_options`` to its env.
+        ``value_iteration="authors"``), ``env_options`` to its env; an option given to the
+        wrong one is refused by name (each would otherwise reach the other).
         """
-        return self.build(environment, **(supervisor_options or {}), **env_options)
+        supervisor_options = dict(supervisor_options or {})
+        self.check_options(supervisor_options, env_options)
+        return self.build(environment, **supervisor_options, **env_options)
+
+    def check_options(self, supervisor_options: dict, env_options: dict) -> None:
+        """Each option where it belongs: the supervisor's names in ``supervisor_options``,
+        every other in ``env_options`` (a ValueError names the misplaced ones)."""
+        taken = ", ".join(self.supervisor_options) or "none"
+        for kind, options, wrong in (
+            ("supervisor_options", supervisor_options, lambda k: k not in self.supervisor_options),
+            ("env_options", env_options, lambda k: k in self.supervisor_options),
+        ):
+            bad = sorted(k for k in options if wrong(k))
+            if bad:
+                raise ValueError(
+                    f"{kind} {bad}: the {self.name} domain's supervisor takes {taken} (the "
+                    "env's options go in env_options)"
+                )
 
 
 def _gridworld(environment: int, value_iteration: str = "paper", **env_options) -> Setting:
@@ -120,6 +141,7 @@ DOMAINS: dict[str, Domain] = {
         {"quick": Scale(environments=4, eval_rollouts=10), "paper": Scale(50, 20)},
         units="environments",
         shares_setting=True,
+        supervisor_options=("value_iteration",),
     ),
     "driving": Domain(
         "driving",
@@ -127,6 +149,7 @@ DOMAINS: dict[str, Domain] = {
         {"quick": Scale(environments=5, eval_rollouts=10), "paper": Scale(20, 20)},
         frames_on_disk=True,
         checkpoints=True,
+        supervisor_options=("planner",),
     ),
     "lunar": Domain(
         "lunar",

@@ -55,6 +55,16 @@ METRICS = {
 }
 
 
+def _typed(name: str, value: Any, kind: type) -> None:
+    """A spec field of the right JSON type (a null title or a "yes" flag fails here, not
+    after the cells have run)."""
+    if not isinstance(value, kind):
+        raise TypeError(f"{name} must be {_KINDS[kind]}, got {value!r}")
+
+
+_KINDS = {str: "a string", dict: "an object (a dict)", bool: "true or false"}
+
+
 @dataclass(frozen=True)
 class MethodSpec:
     """One line of a panel: a method by its registered name, with its keyword arguments,
@@ -74,6 +84,8 @@ class MethodSpec:
     batch_size: int | None = None
 
     def __post_init__(self) -> None:
+        _typed("method label", self.label, str)
+        _typed(f"method {self.label!r}: params", self.params, dict)
         object.__setattr__(self, "params", dict(self.params))
         try:
             self.build()
@@ -107,6 +119,10 @@ class Panel:
     supervisor_options: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        _typed("panel name", self.name, str)
+        for name in ("learner_options", "env_options", "supervisor_options"):
+            _typed(f"panel {self.name!r}: {name}", getattr(self, name), dict)
+        object.__setattr__(self, "methods", tuple(self.methods))
         if self.learner not in LEARNERS:
             raise ValueError(
                 f"panel {self.name!r}: learner must be one of {sorted(LEARNERS)}, "
@@ -172,6 +188,21 @@ class FigureSpec:
             )
         if not self.panels:
             raise ValueError(f"figure {self.name!r} has no panels")
+        object.__setattr__(self, "panels", tuple(self.panels))
+        _typed("title", self.title, str)
+        _typed("notes", self.notes, str)
+        _typed("count_extra_rollouts", self.count_extra_rollouts, bool)
+        for name in ("extra", "env_options", "labels", "supervisor_options"):
+            _typed(name, getattr(self, name), dict)
+        if isinstance(self.secondary_metrics, str):
+            raise TypeError(
+                f"secondary_metrics must be a list of metrics, got {self.secondary_metrics!r}"
+            )
+        for panel in self.panels:  # each option where it goes: the supervisor's or the env's
+            try:
+                DOMAINS[self.domain].check_options(*reversed(self.options_of(panel)))
+            except ValueError as error:
+                raise ValueError(f"panel {panel.name!r}: {error}") from None
         count("environments", self.environments, 1)
         count("eval_rollouts", self.eval_rollouts, 1)
         count("seed", self.seed, 0)
