@@ -389,3 +389,16 @@ def test_an_option_that_would_be_ignored_is_refused(tmp_path, monkeypatch, capsy
     assert code == 2
     assert words in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
+
+
+def test_a_spec_file_records_its_scale_as_custom_whatever_its_name(tmp_path):
+    """A spec file named like a figure ("fig1") is not fig1 at quick scale."""
+    import json
+
+    from dartil.cli import main
+
+    spec_file = tmp_path / "mine.json"
+    spec_file.write_text(json.dumps({**_tiny_spec_dict(), "name": "fig1"}))
+    out = tmp_path / "runs"
+    assert main(["reproduce", str(spec_file), "--out", str(out), "--cells", "p0-m00-e000"]) == 0
+    assert json.loads((out / "fig1" / "meta.json").read_text())["scale"] == "custom"

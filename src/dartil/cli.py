@@ -874,7 +874,6 @@ def _reproduce_one(spec, args: argparse.Namespace, console: Console) -> None:
 
     from dartil.experiments.plots import plot_figure
     from dartil.experiments.runner import run_figure
-    from dartil.experiments.specs import FIGURES
 
     start = time.perf_counter()
     columns = ("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn())
@@ -885,7 +884,7 @@ def _reproduce_one(spec, args: argparse.Namespace, console: Console) -> None:
             args.out,
             jobs=args.jobs,
             resume=args.resume,
-            scale=args.scale or ("quick" if spec.name in FIGURES else "custom"),
+            scale=args.scale or ("custom" if args.figure.endswith(".json") else "quick"),
             on_progress=partial(_update_bar, bar, task),
             backend=_backend(args),
             warn=lambda message: console.print(f"dartil: warning: {message}"),
