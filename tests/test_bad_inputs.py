@@ -194,6 +194,7 @@ def test_bad_python_input(make, error, words):
 
 CLI_CASES = [
     (["train", "--env", "Nope-v0"], "dartil: error: --env 'Nope-v0'"),
+    (["render", "gridworld", "--out", "g.png"], "render writes a GIF; give a file name ending"),
     (
         ["reproduce", "mine.json", "--protocol", "authors"],
         "--protocol applies to the named figures (fig1, ...), not to a spec file",
@@ -345,6 +346,8 @@ def test_a_cells_pattern_that_matches_nothing_writes_nothing(tmp_path):
     spec = FigureSpec.from_dict(_tiny_spec_dict())
     with pytest.raises(ValueError, match="cells pattern 'zzz' matches none"):
         run_figure(spec, tmp_path / "runs", cells=["zzz"])
+    with pytest.raises(ValueError, match="cells must hold at least one pattern"):
+        run_figure(spec, tmp_path / "runs", cells=[])
     assert not (tmp_path / "runs").exists()
     run_figure(spec, tmp_path / "runs", cells=["p0-m00-e000"])  # the corrected command
     assert (tmp_path / "runs" / "tiny" / "cells" / "p0-m00-e000.csv").exists()

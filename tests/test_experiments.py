@@ -413,3 +413,11 @@ def test_a_plot_keeps_the_dots_in_its_name(tmp_path):
         written = save_figure(plt.figure(), tmp_path / given)
         assert [p.name for p in written] == [f"{stem}.png", f"{stem}.svg"]
         assert all(p.stat().st_size > 0 for p in written)
+
+
+def test_headings_and_the_fig1_claim_read_as_sentences():
+    from dartil.experiments.claims import _change
+
+    assert tiny_spec(environments=1).heading == "tiny, 1 environment"
+    assert tiny_spec(environments=2).heading == "tiny, 2 environments"
+    assert (_change(0.45), _change(-0.16)) == ("0.45 lower", "0.16 higher")

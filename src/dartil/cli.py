@@ -1157,6 +1157,8 @@ def _render(args: argparse.Namespace, console: Console) -> int:
     from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
 
     out = Path(args.out)
+    if out.suffix.lower() != ".gif":
+        raise ValueError(f"--out {args.out}: render writes a GIF; give a file name ending in .gif")
     options = {"render_mode": "rgb_array"}
     if args.env == "driving":
         options["observation"] = "state"  # the picture is the render; skip the CNN's view

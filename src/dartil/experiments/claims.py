@@ -42,6 +42,11 @@ def best_fixed_epsilon(frame, panel: str) -> tuple[float, float, float]:
     return float(best["epsilon"]), float(best["mean"]), float(best["surrogate_loss_rate"])
 
 
+def _change(drop: float) -> str:
+    """A drop from M = 10 to M = 20 in words: ``0.45 lower`` or ``0.16 higher``."""
+    return f"{abs(drop):.2f} {'lower' if drop >= 0 else 'higher'}"
+
+
 def _fig1(frame, spec: FigureSpec) -> list[Claim]:
     s = final_summary(frame)
     small, large = spec.panel(batch_size=10), spec.panel(batch_size=20)
@@ -55,7 +60,7 @@ def _fig1(frame, spec: FigureSpec) -> list[Claim]:
         Claim(
             "From M = 10 to M = 20, DAgger degrades and DART does not",
             "DAgger drops, DART about level",
-            f"DAgger {dagger_drop:+.2f} lower at M = 20, DART (eps0 0.5) {dart_drop:+.2f} lower",
+            f"DAgger {_change(dagger_drop)} at M = 20, DART (eps0 0.5) {_change(dart_drop)}",
         ),
         Claim(
             "Supervised learning does poorly (M = 20)", "lowest line", f"{final(large, 'bc'):.2f}"

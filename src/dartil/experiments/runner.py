@@ -298,6 +298,8 @@ def _selected(spec: FigureSpec, all_cells, patterns: Sequence[str]) -> set:
     a ValueError naming a pattern that matches none."""
     if isinstance(patterns, str):
         raise TypeError(f"cells must be a list of patterns, not the string {patterns!r}")
+    if not patterns:
+        raise ValueError("cells must hold at least one pattern (None: every cell)")
     names = {cell_name(*cell): cell for cell in all_cells}
     chosen = set()
     for pattern in patterns:

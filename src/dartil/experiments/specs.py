@@ -229,7 +229,8 @@ class FigureSpec:
     @property
     def heading(self) -> str:
         """The title with its count of runs ("3 trials") added, unless the title says it."""
-        count = f"{self.environments} {self.units}"
+        units = self.units if self.environments != 1 else self.units.removesuffix("s")
+        count = f"{self.environments} {units}"
         return self.title if count in self.title else f"{self.title}, {count}"
 
     def panel(self, **attributes: Any) -> Panel:
@@ -557,7 +558,7 @@ def figure_spec(name: str, scale: str = "paper", protocol: str = "paper", **opti
     """The spec of figure ``name`` at ``scale`` (``quick`` or ``paper``), following
     ``protocol`` (``"paper"``, the text; ``"authors"``, their code: Grid-World figures)."""
     if name not in FIGURES:
-        raise ValueError(f"figure must be one of {sorted(FIGURES)} or 'all', got {name!r}")
+        raise ValueError(f"figure must be one of {sorted(FIGURES)}, got {name!r}")
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol must be one of {sorted(PROTOCOLS)}, got {protocol!r}")
     return PROTOCOLS[protocol](FIGURES[name](scale, **options))
