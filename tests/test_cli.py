@@ -242,3 +242,12 @@ def test_the_learner_help_sorts_every_built_in_learner_by_its_action_space():
     assert sorted(discrete + continuous) == sorted(LEARNERS)
     assert not any(is_regressor(make_learner(name)) for name in discrete)
     assert all(is_regressor(make_learner(name)) for name in continuous)
+
+
+def test_printed_counts_are_whole_numbers_and_the_rest_three_decimals():
+    from dartil.cli import _formatted
+
+    assert _formatted(pd.Series([201.0, 101.0], name="demonstrations")) == ["201", "101"]
+    assert _formatted(pd.Series([201.5, 101.0], name="x")) == ["201.500", "101.000"]
+    assert _formatted(pd.Series([1.0, 0.0], name="mean")) == ["1.000", "0.000"]
+    assert _formatted(pd.Series([3, 4], name="trials")) == ["3", "4"]

@@ -24,6 +24,7 @@ from functools import partial
 from pathlib import Path
 
 import gymnasium as gym
+import numpy as np
 from rich.console import Console
 from rich.table import Table
 from rich.text import Text
@@ -676,12 +677,25 @@ def _print_frame(console: Console, frame, title: str, columns: Sequence[str]) ->
     table.add_column(str(frame.index.name), justify="left")
     for column in columns:
         table.add_column(_HEADERS.get(column, column), justify="right")
-    formatted = {
-        c: [f"{v:.3f}" if frame[c].dtype.kind == "f" else str(v) for v in frame[c]] for c in columns
-    }
+    formatted = {c: _formatted(frame[c]) for c in columns}
     for i, index in enumerate(frame.index):
         table.add_row(str(index), *(formatted[c][i] for c in columns))
     console.print(table)
+
+
+#: The printed columns that count things: whole numbers even where pandas made them floats.
+_COUNTS = {"demonstrations", "extra_rollouts", "samples", "x", "runs"}
+
+
+def _formatted(values) -> list[str]:
+    """A column's cells: floats to 3 decimals, counts (:data:`_COUNTS`) as whole numbers
+    where they are whole (a mean over runs that agree)."""
+    if values.dtype.kind != "f":
+        return [str(v) for v in values]
+    finite = values[np.isfinite(values)]
+    if values.name in _COUNTS and (finite == finite.round()).all():
+        return [str(int(v)) if np.isfinite(v) else "nan" for v in values]
+    return [f"{v:.3f}" for v in values]
 
 
 def _noise_column(frame) -> str:
