@@ -417,3 +417,17 @@ def test_minari_export_of_dict_observations_asks_for_the_flat_space(tmp_path, mo
     np.testing.assert_array_equal(
         back.labels, run.data.labels[np.concatenate(run.data.episode_rows())]
     )
+
+
+def test_a_dataset_refuses_steps_of_another_shape(grid_run):
+    """Another env's frames would make a file that cannot be read back: refused, and the
+    dataset is as it was."""
+    data = dartil.Dataset()
+    steps = {name: getattr(grid_run.data, name) for name in STEP_FIELDS}
+    episodes = {name: getattr(grid_run.data, "episode_" + name) for name in EPISODE_FIELDS}
+    data.extend(steps, episodes)
+    n = len(data)
+    wider = {**steps, "observations": np.zeros((len(grid_run.data), 3))}
+    with pytest.raises(ValueError, match=r"observations of shape \(3,\) per step, but this"):
+        data.extend(wider, episodes)
+    assert len(data) == n

@@ -193,3 +193,20 @@ def test_gaussian_noise_from_the_cli(tmp_path):
     )
     assert eps_greedy.returncode == 2
     assert "for continuous actions, give covariance" in eps_greedy.stderr
+
+
+def test_the_heuristic_takes_a_subclass_of_lunarlander():
+    """`--supervisor heuristic` checks its env's class, and a user's subclass passes."""
+    from gymnasium.envs.box2d.lunar_lander import LunarLander
+
+    import dartil
+
+    class WindyLander(LunarLander):
+        pass
+
+    supervisor = dartil.make_supervisor(
+        "heuristic", lambda: WindyLander(continuous=True, enable_wind=True)
+    )
+    assert isinstance(supervisor, HeuristicSupervisor)
+    with pytest.raises(ValueError, match="--supervisor heuristic acts on a LunarLander"):
+        dartil.make_supervisor("heuristic", lambda: gym.make("CartPole-v1"))

@@ -101,6 +101,15 @@ def test_a_second_session_appends_and_never_overwrites(tmp_path):
     assert len(dartil.Dataset.load(tmp_path / "demos.data")) == len(before)  # untouched
     wrong = session("--episodes", "1", "--append", "--covariance", "0.1")
     assert wrong.returncode == 2 and "--covariance does not apply" in wrong.stderr
+    bytes_before = (tmp_path / "demos.data").read_bytes()
+    other = subprocess.run(
+        [*task[:4], "image_size=32", *task[5:], "--episodes", "1", "--append"],
+        capture_output=True, text=True, timeout=300, cwd=tmp_path,
+        env={**os.environ, "SDL_VIDEODRIVER": "dummy"},
+    )  # fmt: skip
+    assert other.returncode == 2
+    assert "holds demonstrations of another env or setting" in other.stderr
+    assert (tmp_path / "demos.data").read_bytes() == bytes_before  # not a byte changed
     second = session("--episodes", "1", "--append")
     assert second.returncode == 0, second.stderr
     after = dartil.Dataset.load(tmp_path / "demos.data")

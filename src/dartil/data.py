@@ -302,6 +302,8 @@ class Dataset:
         ]
         if missing:
             raise ValueError(f"Dataset.extend needs every field; missing: {', '.join(missing)}")
+        self._check_like_its_parts(steps, self._parts, "step")
+        self._check_like_its_parts(episodes, self._episode_parts, "episode")
         steps = dict(steps)
         episodes = dict(episodes)
         if self.directory is not None:
@@ -315,6 +317,20 @@ class Dataset:
             self._episode_parts[name].append(episodes[name])
         self._info_parts.append(dict(infos or {}))
         self._cache.clear()
+
+    @staticmethod
+    def _check_like_its_parts(new: dict, parts: dict, kind: str) -> None:
+        """Every field of ``new`` has the per-row shape of the parts already held (another
+        env's frames, say, would make a dataset that cannot be saved or read back)."""
+        for name, held in parts.items():
+            if not held:
+                continue
+            have, given = np.shape(held[0])[1:], np.shape(new[name])[1:]
+            if have != given:
+                raise ValueError(
+                    f"Dataset.extend: {name} of shape {given} per {kind}, but this dataset's "
+                    f"are {have} (data of another env or setting?)"
+                )
 
     def append_episodes(self, other: Dataset, iteration: int) -> None:
         """Append all of ``other``'s episodes as one ``iteration``, numbered 0, 1, ...

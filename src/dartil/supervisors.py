@@ -307,14 +307,15 @@ def _import_factory(text: str) -> SupervisorFactory:
 
 
 def _for_env(name: str, factory: SupervisorFactory, env_class: str) -> SupervisorFactory:
-    """``factory``, for the envs whose unwrapped class is named ``env_class`` only: a
-    built-in supervisor on another env is refused by name, not failed on inside."""
+    """``factory``, for the envs whose unwrapped class is named ``env_class`` (or derives
+    from it) only: a built-in supervisor on another env is refused by name, not failed on
+    inside."""
 
     def checked(make_env, **options):
         env = make_env()
         try:
             found = type(env.unwrapped).__name__
-            if found != env_class:
+            if all(kind.__name__ != env_class for kind in type(env.unwrapped).__mro__):
                 raise ValueError(
                     f"--supervisor {name} acts on a {env_class}; the env is {env_name(env)} "
                     f"({found}): give another supervisor (an import string "

@@ -288,6 +288,8 @@ def teleop(
     env = _EndOnClose(make_env(), keyboard)
     try:
         horizon, space = horizon_of(env), env.action_space
+        if len(earlier):
+            _check_earlier(earlier, env, out)
         behaviour = Behaviour(1.0, None if noise is None else noise.bind(space))
         session = _Session(episodes, out, seed, earlier)
         data = _demonstrate(env, keyboard, behaviour, horizon, session)
@@ -301,6 +303,27 @@ def teleop(
         keyboard.close()
         env.close()
     return TeleopResult(data, out, fitted, rollout_return, closed)
+
+
+def _check_earlier(earlier: Dataset, env: gym.Env, out: Path) -> None:
+    """The demonstrations to append to are of this env (its observation shape and action
+    space): else nothing is collected and ``out`` is left as it is."""
+    from dartil.train import _check_in_space
+
+    shape = getattr(env.observation_space, "shape", None)
+    held = tuple(earlier.observations.shape[1:])
+    try:
+        if shape is not None and held != tuple(shape):
+            raise ValueError(
+                f"its observations are {held}, the env's observation space is "
+                f"{env.observation_space}"
+            )
+        _check_in_space("labels", earlier.labels, env.action_space)
+    except ValueError as error:
+        raise ValueError(
+            f"out {str(out)!r} holds demonstrations of another env or setting ({error}); "
+            "append to a session of the same env, or give another file"
+        ) from None
 
 
 @dataclass(frozen=True)
