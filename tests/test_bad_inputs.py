@@ -123,7 +123,7 @@ PYTHON_CASES = [
         ValueError,
         "DART(uniform law) injects epsilon-greedy noise, which needs a discrete action space; "
         "the env's action space is Box(-2.0, 2.0, (1,), float32) (for continuous actions, give "
-        "covariance0 or trace_budget)",
+        "covariance0 or trace_budget (or nothing) instead of epsilon0 / law / update)",
     ),
     (
         lambda: _compare([dartil.BehaviorCloning(), dartil.FixedNoise(0.5)]),
@@ -311,7 +311,8 @@ SPEC_CASES = [
     ),
     (
         {"env_options": {"value_iteration": "authors"}},
-        "env_options ['value_iteration']: the gridworld domain's supervisor takes",
+        "env_options ['value_iteration']: options of the gridworld domain's supervisor, not of "
+        "its env: move them to supervisor_options",
     ),
 ]
 
@@ -363,6 +364,11 @@ IGNORED_CASES = [
     ),
     (["train", "--backend", "serial", "--workers", "3"], "--workers 3 applies to --backend"),
     (["compare", "--methods", "bc,bc"], "--methods names a method twice: 'bc,bc'"),
+    (["train", "--clip-supervisor"], "--clip-supervisor applies to continuous actions"),
+    (
+        ["train", "--method", "dart", "--method-arg", "isotropic=true"],
+        "DART(Gaussian, isotropic) injects Gaussian noise, which needs a continuous action",
+    ),
     (["train", "--wandb-dir", "wandb"], "--wandb-dir wandb applies with --wandb"),
     (
         ["compare", "--methods", "bc,dagger", "--estimation-rollouts", "3"],

@@ -192,7 +192,7 @@ def test_gaussian_noise_from_the_cli(tmp_path):
         [DARTIL, "train", *task, "--method", "fixed"], capture_output=True, text=True, timeout=300
     )
     assert eps_greedy.returncode == 2
-    assert "for continuous actions, give covariance" in eps_greedy.stderr
+    assert "for continuous actions, give covariance instead of epsilon" in eps_greedy.stderr
 
 
 def test_the_heuristic_takes_a_subclass_of_lunarlander():

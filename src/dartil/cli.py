@@ -43,6 +43,10 @@ from dartil.tracking import TrackingConfig
 _EPSILON = 0.5
 
 
+#: The methods' parameters of Gaussian noise (given, they take the place of eps).
+_GAUSSIAN_PARAMETERS = {"covariance", "covariance0", "trace_budget", "isotropic"}
+
+
 def _method(args: argparse.Namespace, name: str | None = None, discrete: bool = True) -> Method:
     """``--method`` (or ``name``) with those of ``--epsilon``, ``--beta``,
     ``--estimation-rollouts`` that the method takes (``--epsilon`` is FixedNoise's eps and
@@ -51,7 +55,8 @@ def _method(args: argparse.Namespace, name: str | None = None, discrete: bool = 
     flag not given leaves the method's own default."""
     name = name or args.method
     method_args = dict(args.method_arg)
-    epsilon = _EPSILON if args.epsilon is None and discrete else args.epsilon
+    gaussian = _GAUSSIAN_PARAMETERS.intersection(method_args)  # (asked for: no eps default)
+    epsilon = _EPSILON if args.epsilon is None and discrete and not gaussian else args.epsilon
     offered = {
         "epsilon": epsilon,
         "epsilon0": epsilon,
@@ -712,6 +717,13 @@ def _normalised(run) -> str:
     return "normalised reward R / R_sup"
 
 
+def _check_clip(args: argparse.Namespace, discrete: bool) -> None:
+    if args.clip_supervisor and discrete:
+        raise ValueError(
+            f"--clip-supervisor applies to continuous actions; --env {args.env} has discrete ones"
+        )
+
+
 def _discrete(make_env) -> bool:
     """Whether the env's action space is Discrete."""
     env = make_env()
@@ -759,7 +771,9 @@ def _compare(args: argparse.Namespace, console: Console) -> int:
     on_grid = args.env == GRIDWORLD_ID and args.supervisor == "tabular" and not args.env_arg
     layouts, trials = _compare_units(args, on_grid)
     found = None if on_grid else _Task.of(args)
-    methods = [_method(args, name, on_grid or found.discrete) for name in args.methods]
+    discrete = on_grid or found.discrete
+    _check_clip(args, discrete)
+    methods = [_method(args, name, discrete) for name in args.methods]
     units = len(layouts) if on_grid else trials
     start = time.perf_counter()
     columns = ("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn())
@@ -989,6 +1003,7 @@ def _train(args: argparse.Namespace, console: Console) -> int:
     initial = Dataset.load(args.initial_data) if args.initial_data else None
     task = _Task.of(args)
     _check_method_args(args, [args.method])
+    _check_clip(args, task.discrete)
     method = _method(args, discrete=task.discrete)
     name = f"train/{args.env.replace('/', '-')}/{method.name}"
     config = {"env": args.env, **task.env_kwargs, "seed": args.seed}

@@ -299,8 +299,8 @@ class FixedNoise(_NoisyMethod):
     law: str = "others"
     noise: Noise = field(init=False, repr=False, compare=False)
     family_parameters: ClassVar[dict[str, str]] = {
-        "discrete": "epsilon",
-        "continuous": "covariance",
+        "discrete": "epsilon instead of covariance",
+        "continuous": "covariance instead of epsilon",
     }
 
     def __post_init__(self) -> None:
@@ -383,8 +383,8 @@ class DART(_NoisyMethod):
     grid_statistic: str = "mean"
     noise: Noise | None = field(init=False, repr=False, compare=False)
     family_parameters: ClassVar[dict[str, str]] = {
-        "discrete": "epsilon0",
-        "continuous": "covariance0 or trace_budget",
+        "discrete": "epsilon0 (or nothing) instead of covariance0 / trace_budget / isotropic",
+        "continuous": "covariance0 or trace_budget (or nothing) instead of epsilon0 / law / update",
     }
 
     def __post_init__(self) -> None:

@@ -95,16 +95,18 @@ class Domain:
         """Each option where it belongs: the supervisor's names in ``supervisor_options``,
         every other in ``env_options`` (a ValueError names the misplaced ones)."""
         taken = ", ".join(self.supervisor_options) or "none"
-        for kind, options, wrong in (
-            ("supervisor_options", supervisor_options, lambda k: k not in self.supervisor_options),
-            ("env_options", env_options, lambda k: k in self.supervisor_options),
-        ):
-            bad = sorted(k for k in options if wrong(k))
-            if bad:
-                raise ValueError(
-                    f"{kind} {bad}: the {self.name} domain's supervisor takes {taken} (the "
-                    "env's options go in env_options)"
-                )
+        misplaced = sorted(k for k in supervisor_options if k not in self.supervisor_options)
+        if misplaced:
+            raise ValueError(
+                f"supervisor_options {misplaced}: the {self.name} domain's supervisor takes "
+                f"{taken} (the env's options go in env_options)"
+            )
+        misplaced = sorted(k for k in env_options if k in self.supervisor_options)
+        if misplaced:
+            raise ValueError(
+                f"env_options {misplaced}: options of the {self.name} domain's supervisor, "
+                "not of its env: move them to supervisor_options"
+            )
 
 
 def _gridworld(environment: int, value_iteration: str = "paper", **env_options) -> Setting:

@@ -535,6 +535,12 @@ def _run_spec(directory: Path) -> FigureSpec:
         raise ValueError(f"{directory / 'spec.json'}: {error}") from None
 
 
+def _cell_indices(cell) -> tuple[int, int, int]:
+    """(panel, method, environment) of a cell status, from its name ``p0-m02-e013``."""
+    p, m, e = cell.cell.split("-")
+    return int(p[1:]), int(m[1:]), int(e[1:])
+
+
 def finished_results(directory: str | os.PathLike, cells: list[CellStatus] | None = None):
     """``(spec, rows)``: the run's spec, and the rows of every finished cell of the run in
     ``directory`` (``OUT/<figure>``) as one DataFrame, one row per (cell, iteration) as
@@ -547,8 +553,8 @@ def finished_results(directory: str | os.PathLike, cells: list[CellStatus] | Non
 
     directory = Path(directory)
     cells = run_status(directory) if cells is None else cells
-    # In results.csv's order: by panel, method, environment (as the cells' names sort).
-    done = sorted((cell for cell in cells if cell.state == "done"), key=lambda c: c.cell)
+    # In results.csv's order: by panel, method, environment (as run_figure sorts cells).
+    done = sorted((cell for cell in cells if cell.state == "done"), key=_cell_indices)
     frames = [cell.rows for cell in done]
     return _run_spec(directory), (pd.concat(frames, ignore_index=True) if frames else None)
 
