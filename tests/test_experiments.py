@@ -409,7 +409,8 @@ def test_a_plot_keeps_the_dots_in_its_name(tmp_path):
 
     from dartil.experiments.plots import save_figure
 
-    for given, stem in (("fig.v2.png", "fig.v2"), ("fig.v2", "fig.v2"), ("fig.SVG", "fig")):
+    cases = (("fig.v2.png", "fig.v2"), ("fig.v2", "fig.v2"), ("fig.SVG", "fig"), ("f.pdf", "f"))
+    for given, stem in cases:
         written = save_figure(plt.figure(), tmp_path / given)
         assert [p.name for p in written] == [f"{stem}.png", f"{stem}.svg"]
         assert all(p.stat().st_size > 0 for p in written)

@@ -703,6 +703,10 @@ def _formatted(values) -> list[str]:
     return [f"{v:.3f}" for v in values]
 
 
+def _counted(n: int, thing: str) -> str:
+    return f"{n} {thing}{'s' * (n != 1)}"
+
+
 def _noise_column(frame) -> str:
     """``noise_trace`` where the noise was Gaussian (continuous actions), else ``epsilon``."""
     return "noise_trace" if "noise_trace" in frame and frame["noise_trace"].any() else "epsilon"
@@ -798,12 +802,12 @@ def _compare(args: argparse.Namespace, console: Console) -> int:
         )
         if on_grid:  # the paper's comparison: a new random Grid World per layout
             frame = gridworld_comparison(layouts, methods, options=options)
-            where = f"Grid World, {len(layouts)} layouts"
+            where = f"Grid World, {_counted(len(layouts), 'layout')}"
         else:
             setting = Setting(found.make_env, found.supervisor)
             name = args.env.replace("/", "-")
             frame = comparison(setting, trials, methods, name=name, options=options)
-            where = f"{args.env}, {trials} trials"
+            where = f"{args.env}, {_counted(trials, 'trial')}"
     summary = summarise(frame)
     scale = "1.0 = the supervisor"
     if "random" in set(frame.get("normalization", ())):
@@ -1089,8 +1093,11 @@ def _kept(args: argparse.Namespace, finished: list, total: int, what: str, csv):
             raise  # (an error before the first one ended: nothing to keep)
         done = f"{len(finished)} of {total} {what} were finished"
         if finished and args.out:
-            _write_output(args.out, csv(finished))
-            done += f"; their table is in {args.out}"
+            try:
+                _write_output(args.out, csv(finished))
+                done += f"; their table is in {args.out}"
+            except OSError as error:  # (the stop's own error comes next, not this one)
+                done += f"; writing their table to {args.out} failed ({error})"
         if getattr(args, "checkpoint", "") is None:
             done += " (--checkpoint DIR keeps a run's state, so that a rerun goes on)"
         print(f"dartil: {done}", file=sys.stderr)

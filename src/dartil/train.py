@@ -301,7 +301,9 @@ def train(
             :meth:`~dartil.data.Dataset.load` or :meth:`~dartil.data.Dataset.from_minari`)
             the aggregate starts with, as iteration -1, beside iteration 0's
             ``initial_demonstrations`` (which may then be 0). Its episodes count as
-            demonstrations; its labels are used as they are.
+            demonstrations; its labels are used as they are, once checked against the
+            env's action space (and its observations against a Discrete observation
+            space, and their shape against any other).
         callbacks: callables ``f(record, times)`` called after every iteration with its
             :class:`IterationRecord` and :class:`dartil.tracking.IterationTimes`, e.g. a
             :class:`dartil.tracking.TensorBoardTracker` (the caller closes trackers). A

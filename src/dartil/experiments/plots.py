@@ -128,13 +128,17 @@ def supervisor_level(frame, panel: str, metric: str = "reward") -> float:
     return float(rows.groupby(["method", "environment"])["supervisor_return"].first().mean())
 
 
+#: Suffixes a plot path may end in: it is written as PNG and SVG beside it, whichever.
+_IMAGE_SUFFIXES = (".png", ".svg", ".pdf", ".jpg", ".jpeg", ".gif")
+
+
 def save_figure(figure, path: str | Path) -> list[Path]:
     """Write ``figure`` as PNG and SVG beside ``path``, each atomically; close it."""
     import matplotlib.pyplot as plt
 
     path = Path(path)
-    # Only .png or .svg is taken off: a dot inside the name stays ("fig.v2.png").
-    stem = path.with_suffix("") if path.suffix.lower() in (".png", ".svg") else path
+    # Only an image's suffix is taken off: a dot inside the name stays ("fig.v2.png").
+    stem = path.with_suffix("") if path.suffix.lower() in _IMAGE_SUFFIXES else path
     stem.parent.mkdir(parents=True, exist_ok=True)
     written = []
     for suffix in (".png", ".svg"):
