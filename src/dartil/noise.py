@@ -189,7 +189,7 @@ def validate_covariance(covariance, dimension: int | None = None, name: str = "c
     if dimension is not None and array.shape[0] != dimension:
         raise ValueError(
             f"{name} is {array.shape[0]} x {array.shape[0]}, but the actions have "
-            f"{dimension} dimensions"
+            f"{dimension} dimension{'s' * (dimension != 1)}"
         )
     if not np.isfinite(array).all():
         raise ValueError(f"{name} must be finite, got {covariance!r}")

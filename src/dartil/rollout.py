@@ -173,7 +173,8 @@ def _ask(who: str, call, observations, envs, episodes, t: int):
 
         culprit = _culprit(call, observations, envs, episodes)
         listed = ", ".join(str(int(e)) for e in episodes)
-        where = f"episode {culprit}" if culprit is not None else f"episodes {listed}"
+        one = culprit if culprit is not None else (listed if len(episodes) == 1 else None)
+        where = f"episode {one}" if one is not None else f"episodes {listed}"
         raise RolloutError(
             f"the {who} raised {type(error).__name__}: {error} at step {t} of {where}\n"
             + "".join(traceback.format_exception(error))
