@@ -365,6 +365,7 @@ IGNORED_CASES = [
     (["train", "--backend", "serial", "--workers", "3"], "--workers 3 applies to --backend"),
     (["compare", "--methods", "bc,bc"], "--methods names a method twice: 'bc,bc'"),
     (["train", "--clip-supervisor"], "--clip-supervisor applies to continuous actions"),
+    (["compare", "--supervisor-arg", "gama=0.5"], "supervisor_options ['gama']: the gridworld"),
     (
         ["train", "--method", "dart", "--method-arg", "isotropic=true"],
         "DART(Gaussian, isotropic) injects Gaussian noise, which needs a continuous action",

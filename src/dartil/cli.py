@@ -801,7 +801,10 @@ def _compare(args: argparse.Namespace, console: Console) -> int:
             clip_supervisor=args.clip_supervisor,
         )
         if on_grid:  # the paper's comparison: a new random Grid World per layout
-            frame = gridworld_comparison(layouts, methods, options=options)
+            supervisor = dict(args.supervisor_arg)  # (value_iteration="authors")
+            frame = gridworld_comparison(
+                layouts, methods, options=options, supervisor_options=supervisor
+            )
             where = f"Grid World, {_counted(len(layouts), 'layout')}"
         else:
             setting = Setting(found.make_env, found.supervisor)

@@ -71,16 +71,20 @@ def gridworld_comparison(
     methods: Sequence[Method] = DEFAULT_METHODS,
     *,
     options: CompareOptions | None = None,
+    supervisor_options: dict | None = None,
     **option_values,
 ):
     """Every method on every layout; a pandas DataFrame, one row per iteration.
 
     Options as :class:`CompareOptions` (or its fields as keywords); runs are tracked as
-    ``compare/layout-<seed>/<method>``.
+    ``compare/layout-<seed>/<method>``. ``supervisor_options`` go to each layout's
+    supervisor (``value_iteration="authors"``).
     """
     options = _options(options, option_values)
+    grid = DOMAINS["gridworld"]
+    grid.check_options(supervisor_options or {}, {})  # (before the first layout's solve)
     cells = (
-        ({"layout": int(layout)}, DOMAINS["gridworld"].setting(int(layout)), options.seed)
+        ({"layout": int(layout)}, grid.setting(int(layout), supervisor_options), options.seed)
         for layout in layouts
     )
     return _run(cells, methods, options, lambda c: f"layout-{c['layout']}")
