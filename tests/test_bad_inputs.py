@@ -196,6 +196,11 @@ CLI_CASES = [
     (["train", "--env", "Nope-v0"], "dartil: error: --env 'Nope-v0'"),
     (["render", "gridworld", "--out", "g.png"], "render writes a GIF; give a file name ending"),
     (
+        ["teleop", "LunarLander-v3", "--keys", "lunar", "--out", "t.data"],
+        "the lunar key map commands actions of Box(-1.0, 1.0, (2,), float32); the env's "
+        "action space is Discrete(4)",
+    ),
+    (
         ["reproduce", "mine.json", "--protocol", "authors"],
         "--protocol applies to the named figures (fig1, ...), not to a spec file",
     ),

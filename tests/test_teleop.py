@@ -118,3 +118,10 @@ def test_a_second_session_appends_and_never_overwrites(tmp_path):
     assert len(set(after.episode_seed)) == after.n_episodes  # a new start, not a repeat
     first_rows = after.episode_rows()[0]
     np.testing.assert_array_equal(after.labels[first_rows], before.labels[before.episode_rows()[0]])
+
+
+def test_a_script_with_an_unknown_key_is_refused_by_step():
+    from dartil.teleop import KeyboardSupervisor
+
+    with pytest.raises(ValueError, match="script step 1: unknown key name 'upp'"):
+        KeyboardSupervisor("lunar", script=[["up"], ["upp"]])

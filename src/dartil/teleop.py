@@ -57,11 +57,27 @@ class KeyMap:
         name: the map's name in :data:`KEY_MAPS`.
         command: ``command(held)`` -> the action, from the set of held key names.
         help: one line telling the human which key does what.
+        action_space: the actions its commands are (an env must have this space).
     """
 
     name: str
     command: Callable[[frozenset[str]], Any]
     help: str
+    action_space: gym.Space | None = None
+
+    def check(self, space: gym.Space) -> None:
+        """A ValueError unless the env's action ``space`` is the one this map commands."""
+        wanted = self.action_space
+        if wanted is None:
+            return
+        same = type(space) is type(wanted) and getattr(space, "n", None) == getattr(
+            wanted, "n", None
+        )
+        if not same or getattr(space, "shape", None) != getattr(wanted, "shape", None):
+            raise ValueError(
+                f"the {self.name} key map commands actions of {wanted}; the env's action "
+                f"space is {space}"
+            )
 
 
 def _shift(held: frozenset[str]) -> bool:
@@ -90,13 +106,34 @@ KEY_MAPS: dict[str, KeyMap] = {
         "driving",
         _driving_command,
         "Left/Up: steer left 15 deg, Right/Down: right 15 deg, with Shift 30 deg",
+        gym.spaces.Discrete(5),
     ),
     "lunar": KeyMap(
         "lunar",
         _lunar_command,
         "Up: main engine, Left: left engine, Right: right engine",
+        gym.spaces.Box(-1.0, 1.0, (2,), np.float32),
     ),
 }
+
+
+def _check_key_names(script: list[list[str]]) -> None:
+    """Every key a script holds is one pygame knows (named with its step)."""
+    import warnings
+
+    import pygame
+
+    for step, keys in enumerate(script):
+        for name in keys:
+            try:
+                with warnings.catch_warnings():  # (its names need no display)
+                    warnings.simplefilter("ignore")
+                    pygame.key.key_code(name)
+            except ValueError:
+                raise ValueError(
+                    f"script step {step}: unknown key name {name!r} (pygame's names: 'up', "
+                    "'left shift', 'a', ...)"
+                ) from None
 
 
 class KeyboardSupervisor:
@@ -122,6 +159,8 @@ class KeyboardSupervisor:
             key_map = KEY_MAPS[key_map]
         self.key_map, self.fps, self.scale = key_map, float(fps), int(scale)
         self.script = None if script is None else [list(step) for step in script]
+        if self.script is not None:
+            _check_key_names(self.script)
         self.held: set[str] = set()
         self.closed = False
         self.watching = False  # showing the learner: no commands asked
@@ -288,6 +327,7 @@ def teleop(
     env = _EndOnClose(make_env(), keyboard)
     try:
         horizon, space = horizon_of(env), env.action_space
+        keyboard.key_map.check(space)
         if len(earlier):
             _check_earlier(earlier, env, out)
         behaviour = Behaviour(1.0, None if noise is None else noise.bind(space))
