@@ -190,7 +190,7 @@ def test_gaussian_dart_trains_and_repeats():
     assert (history["noise_trace"][2:] > 0).all()
     assert list(history["extra_rollouts"]) == [0, 2, 4, 4]
     assert history["estimated_loss"][1:3].notna().all()
-    assert run.method.continuous and run.method.name == "DART(Gaussian)"
+    assert run.method.continuous and run.method.name == "DART(Gaussian, C=2)"
     assert _train(dartil.DART(estimation_rollouts=2)).history == run.history
     assert _train(dartil.DART(estimation_rollouts=2), seed=1).history != run.history
     # The estimation rollouts are the noisy supervisor's and stay out of the data.

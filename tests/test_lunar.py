@@ -125,7 +125,8 @@ def test_lunar_spec():
     assert spec.environments == 20 and spec.panels[0].learner == "torch-mlp"
     box = gym.spaces.Box(-1.0, 1.0, (2,))
     methods = [m.build().for_action_space(box) for m in spec.panels[0].methods]
-    assert [m.name for m in methods] == ["BC", "DAgger", "Fixed(tr Sigma=0.2)", "DART(Gaussian)"]
+    names = ["BC", "DAgger", "Fixed(tr Sigma=0.2)", "DART(Gaussian, C=2)"]
+    assert [m.name for m in methods] == names
     assert [m.behaviour(1, None).noise_trace for m in methods] == [0.0, 0.0, 0.2, 0.0]
 
 

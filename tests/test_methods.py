@@ -88,3 +88,19 @@ def test_dart_picks_its_noise_family_from_the_action_space():
     assert discrete.estimation_behaviour(discrete.behaviour(1, None)).beta == 0.0
     noisy = gaussian.behaviour(1, None)
     assert gaussian.estimation_behaviour(noisy) is noisy
+
+
+def test_two_darts_that_differ_have_two_names():
+    """compare groups its rows by name: what differs from DART's defaults is in it."""
+    darts = [
+        DART(),
+        DART(0.5),
+        DART(0.5, 3),
+        DART(estimation_rollouts=2),
+        DART(covariance0=0.1),
+        DART(trace_budget=2.0),
+        DART(covariance0=0.1, estimation_rollouts=2),
+    ]
+    names = [d.name for d in darts]
+    assert len(set(names)) == len(names), names
+    assert names[:4] == ["DART", "DART(eps0=0.5)", "DART(eps0=0.5, C=3)", "DART(C=2)"]

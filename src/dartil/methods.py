@@ -425,6 +425,9 @@ class DART(_NoisyMethod):
     def _eps_noise(self, epsilon: float) -> EpsilonGreedy:
         return EpsilonGreedy(epsilon, self.law, self.update, self.grid, self.grid_statistic)
 
+    def _sigma0_text(self) -> str:
+        return Gaussian(self.covariance0).label.replace("Sigma=", "")
+
     @property
     def _eps_asked(self) -> bool:
         """Whether a parameter of eps-greedy noise alone was given (not picked by space)."""
@@ -463,13 +466,24 @@ class DART(_NoisyMethod):
 
     @property
     def name(self) -> str:
+        """``DART``, with what differs from the defaults (two DARTs of one name run alike,
+        but for parameters whose object has no short text: a covariance matrix's trace
+        stands for it)."""
+        rollouts = (f"C={self.estimation_rollouts}", self.estimation_rollouts != 5)
         if self.continuous:
-            return "DART(Gaussian" + (", isotropic" if self.isotropic else "") + ")"
+            parts = ["Gaussian"]
+            if self.covariance0 is not None and np.any(np.asarray(self.covariance0) != 0):
+                parts.append(f"Sigma0 {self._sigma0_text()}")  # (0, the default, unnamed)
+            if self.trace_budget is not None:
+                parts.append(f"trace budget {self.trace_budget:g}")
+            parts += ["isotropic"] * bool(self.isotropic) + [rollouts[0]] * rollouts[1]
+            return f"DART({', '.join(parts)})"
         options = "".join(
             f", {text}"
             for text, on in (
                 ("uniform law", self.law == "uniform"),
                 (f"grid of {len(self.grid)}, {self.grid_statistic} J", self.update == "grid"),
+                rollouts,
             )
             if on
         )
