@@ -131,9 +131,9 @@ PYTHON_CASES = [
         "Fixed(eps=0.5) injects epsilon-greedy noise",
     ),
     (
-        lambda: _compare([dartil.DART(estimation_rollouts=1), dartil.DART(estimation_rollouts=2)]),
+        lambda: _compare([dartil.DAgger(), dartil.DAgger()]),
         ValueError,
-        "share the name 'DART', by which the comparison groups its rows",
+        "share the name 'DAgger', by which the comparison groups its rows",
     ),
     (lambda: dartil.Mixture(2.0), ValueError, "beta must be in [0, 1], got 2.0"),
     (lambda: dartil.DART(epsilon0="0.5"), TypeError, "epsilon0 must be a number in [0, 1]"),
