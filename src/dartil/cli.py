@@ -728,22 +728,25 @@ def _check_clip(args: argparse.Namespace, discrete: bool) -> None:
         )
 
 
+def _action_space(make_env) -> gym.Space:
+    """The action space of the env ``make_env`` makes (made, read, closed)."""
+    with contextlib.closing(make_env()) as env:
+        return env.action_space
+
+
 def _discrete(make_env) -> bool:
     """Whether the env's action space is Discrete."""
-    env = make_env()
-    try:
-        return isinstance(env.action_space, gym.spaces.Discrete)
-    finally:
-        env.close()
+    return isinstance(_action_space(make_env), gym.spaces.Discrete)
 
 
 def _compare_units(args: argparse.Namespace, on_grid: bool) -> tuple[range, int]:
     """The layouts (the paper's Grid World comparison) or the trials (any other task)
     ``compare`` runs; the options of the other kind are refused, not ignored."""
-    given = {"--layouts": args.layouts, "--first-layout": args.first_layout}
-    unused = [flag for flag, value in given.items() if value is not None] if not on_grid else []
-    if on_grid and args.trials is not None:
-        unused = ["--trials"]
+    if on_grid:
+        given = {"--trials": args.trials}
+    else:
+        given = {"--layouts": args.layouts, "--first-layout": args.first_layout}
+    unused = [flag for flag, value in given.items() if value is not None]
     if unused:
         why = (
             "the Grid World with its tabular supervisor compares on --layouts"
@@ -1152,9 +1155,7 @@ def _teleop(args: argparse.Namespace, console: Console) -> int:
     if args.keys is not None and args.keys != keys:
         raise ValueError(f"--keys {args.keys}: {args.env} uses the {keys!r} key map")
     make_env = _env_maker(env_id, {**options, **dict(args.env_arg)}, "env")
-    with contextlib.closing(make_env()) as probe:
-        space = probe.action_space
-    noise = _teleop_noise(args, space)
+    noise = _teleop_noise(args, _action_space(make_env))
     script = None
     if args.script:
         try:

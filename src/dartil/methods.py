@@ -324,6 +324,10 @@ class FixedNoise(_NoisyMethod):
         return f"Fixed({self.noise.label})"
 
 
+#: DART's default C (Sec. 6.1's; a name shows any other).
+_DART_C = 5
+
+
 @dataclass(frozen=True)
 class DART(_NoisyMethod):
     """DART (Alg. 2): the noisy supervisor, its noise set from the learner's surrogate loss.
@@ -373,7 +377,7 @@ class DART(_NoisyMethod):
     """
 
     epsilon0: float | None = None
-    estimation_rollouts: int = 5
+    estimation_rollouts: int = _DART_C
     covariance0: object = field(default=None, compare=False)
     trace_budget: float | None = None
     isotropic: bool = False
@@ -469,14 +473,17 @@ class DART(_NoisyMethod):
         """``DART``, with what differs from the defaults (two DARTs of one name run alike,
         but for parameters whose object has no short text: a covariance matrix's trace
         stands for it)."""
-        rollouts = (f"C={self.estimation_rollouts}", self.estimation_rollouts != 5)
+        rollouts = (f"C={self.estimation_rollouts}", self.estimation_rollouts != _DART_C)
         if self.continuous:
             parts = ["Gaussian"]
             if self.covariance0 is not None and np.any(np.asarray(self.covariance0) != 0):
-                parts.append(f"Sigma0 {self._sigma0_text()}")  # (0, the default, unnamed)
+                parts.append(f"Sigma0 {self._sigma0_text()}")  # (0, the default: unnamed)
             if self.trace_budget is not None:
                 parts.append(f"trace budget {self.trace_budget:g}")
-            parts += ["isotropic"] * bool(self.isotropic) + [rollouts[0]] * rollouts[1]
+            if self.isotropic:
+                parts.append("isotropic")
+            if rollouts[1]:
+                parts.append(rollouts[0])
             return f"DART({', '.join(parts)})"
         options = "".join(
             f", {text}"

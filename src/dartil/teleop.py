@@ -346,19 +346,12 @@ def teleop(
 
 
 def _check_earlier(earlier: Dataset, env: gym.Env, out: Path) -> None:
-    """The demonstrations to append to are of this env (its observation shape and action
-    space): else nothing is collected and ``out`` is left as it is."""
-    from dartil.train import _check_in_space
+    """The demonstrations to append to are of this env (as ``initial_data`` is checked):
+    else nothing is collected and ``out`` is left as it is."""
+    from dartil.train import check_data_fits
 
-    shape = getattr(env.observation_space, "shape", None)
-    held = tuple(earlier.observations.shape[1:])
     try:
-        if shape is not None and held != tuple(shape):
-            raise ValueError(
-                f"its observations are {held}, the env's observation space is "
-                f"{env.observation_space}"
-            )
-        _check_in_space("labels", earlier.labels, env.action_space)
+        check_data_fits(earlier, env.observation_space, env.action_space, whose="its")
     except ValueError as error:
         raise ValueError(
             f"out {str(out)!r} holds demonstrations of another env or setting ({error}); "

@@ -439,35 +439,43 @@ def _aggregate(data_dir, initial_data: Dataset | None, task: _Task) -> Dataset:
         return dataset
     if not len(initial_data):
         raise ValueError("initial_data is empty")
-    shape = getattr(task.observation_space, "shape", None)
-    if shape is not None and tuple(initial_data.observations.shape[1:]) != tuple(shape):
-        raise ValueError(
-            f"initial_data's observations are {tuple(initial_data.observations.shape[1:])}, "
-            f"the env's observation space is {task.observation_space}"
-        )
-    _check_in_space("labels", initial_data.labels, task.action_space)
-    if isinstance(task.observation_space, gym.spaces.Discrete):  # (frames are not read)
-        _check_in_space("observations", initial_data.observations, task.observation_space)
+    check_data_fits(initial_data, task.observation_space, task.action_space)
     dataset.append_episodes(initial_data, iteration=-1)
     return dataset
 
 
+def check_data_fits(
+    data: Dataset, observation_space: gym.Space, action_space: gym.Space, whose="initial_data's"
+) -> None:
+    """Data (``initial_data``, or the demonstrations a teleop session appends to) is of
+    this env: its observations' shape (and range, for a Discrete space: frames are not
+    read) and its labels fit the env's spaces. Another env's data fails here, not in the
+    fit; the ValueError's message starts with ``whose``."""
+    shape = getattr(observation_space, "shape", None)
+    if shape is not None and tuple(data.observations.shape[1:]) != tuple(shape):
+        raise ValueError(
+            f"{whose} observations are {tuple(data.observations.shape[1:])}, the env's "
+            f"observation space is {observation_space}"
+        )
+    _check_in_space(f"{whose} labels", data.labels, action_space)
+    if isinstance(observation_space, gym.spaces.Discrete):
+        _check_in_space(f"{whose} observations", data.observations, observation_space)
+
+
 def _check_in_space(what: str, values, space: gym.Space) -> None:
-    """initial_data's labels (or observations) fit the env's space: a Discrete range, or
-    a Box's shape (another env's data fails here, not in the fit)."""
+    """``what`` (some data's labels or observations) fit ``space``: a Discrete range, or
+    a Box's shape."""
     values = np.asarray(values)
     if isinstance(space, gym.spaces.Discrete):
         start, stop = int(space.start), int(space.start + space.n)
         outside = values[(values < start) | (values >= stop)]
         if len(outside):
             raise ValueError(
-                f"initial_data's {what} include {np.unique(outside)[:5].tolist()}, outside "
-                f"the env's space {space}"
+                f"{what} include {np.unique(outside)[:5].tolist()}, outside the env's space {space}"
             )
     elif isinstance(space, gym.spaces.Box) and tuple(values.shape[1:]) != tuple(space.shape):
         raise ValueError(
-            f"initial_data's {what} have shape {tuple(values.shape[1:])} per step, the env's "
-            f"space is {space}"
+            f"{what} have shape {tuple(values.shape[1:])} per step, the env's space is {space}"
         )
 
 

@@ -81,8 +81,7 @@ def gridworld_comparison(
     supervisor (``value_iteration="authors"``).
     """
     options = _options(options, option_values)
-    grid = DOMAINS["gridworld"]
-    grid.check_options(supervisor_options or {}, {})  # (before the first layout's solve)
+    grid = DOMAINS["gridworld"]  # (its setting checks the options before it solves)
     cells = (
         ({"layout": int(layout)}, grid.setting(int(layout), supervisor_options), options.seed)
         for layout in layouts

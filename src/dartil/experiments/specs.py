@@ -199,8 +199,9 @@ class FigureSpec:
                 f"secondary_metrics must be a list of metrics, got {self.secondary_metrics!r}"
             )
         for panel in self.panels:  # each option where it goes: the supervisor's or the env's
+            env_options, supervisor_options = self.options_of(panel)
             try:
-                DOMAINS[self.domain].check_options(*reversed(self.options_of(panel)))
+                DOMAINS[self.domain].check_options(supervisor_options, env_options)
             except ValueError as error:
                 raise ValueError(f"panel {panel.name!r}: {error}") from None
         count("environments", self.environments, 1)
