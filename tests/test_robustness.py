@@ -21,7 +21,13 @@ from dartil.experiments.cells import CellError, read_cell, spec_digest
 from dartil.experiments.runner import run_figure
 from dartil.experiments.specs import FigureSpec, MethodSpec, Panel
 from dartil.files import FileLock, atomic_write_text, lock_holder
-from dartil.interrupts import terminate_pool, worker_pool, worker_signals, worker_task
+from dartil.interrupts import (
+    TERMINATION_GRACE,
+    terminate_pool,
+    worker_pool,
+    worker_signals,
+    worker_task,
+)
 
 DARTIL = str(Path(sys.executable).with_name("dartil"))
 
@@ -552,6 +558,55 @@ def test_a_terminated_worker_ends_at_once_and_quietly(tmp_path, inside_a_task):
         assert process.exitcode == 128 + signal.SIGTERM
     finally:
         terminate_pool(pool)
+
+
+_SIGNAL_IN_A_FINALIZER = """
+import os, signal, sys, time
+from dartil.interrupts import Interrupted, stop_on_signals, worker_signals
+
+class Finalized:
+    def __del__(self):  # the signal's handler runs here, where it cannot raise
+        os.kill(os.getpid(), signal.{name})
+        for _ in range(10**6):
+            pass
+
+def work():
+    Finalized()
+    time.sleep(20)
+    print("went on")
+
+if sys.argv[1] == "driver":
+    with stop_on_signals():
+        try:
+            work()
+        except Interrupted as stop:
+            print("stopped by", stop.signum)
+else:
+    worker_signals()
+    work()
+"""
+
+
+@pytest.mark.parametrize(
+    ("role", "name"), [("driver", "SIGINT"), ("driver", "SIGTERM"), ("worker", "SIGTERM")]
+)
+def test_a_signal_that_lands_in_a_finalizer_still_stops_and_quietly(role, name):
+    """A signal's handler that runs inside a finalizer (in CI: multiprocessing's Finalize
+    in a worker) cannot raise there; Python would print "Exception ignored in" and go
+    on. The signal is sent again and stops the work at the next point that can raise."""
+    code = _SIGNAL_IN_A_FINALIZER.replace("{name}", name)
+    start = time.monotonic()
+    result = subprocess.run(
+        [sys.executable, "-c", code, role], capture_output=True, text=True, timeout=60
+    )
+    signum = int(getattr(signal, name))
+    assert result.stderr == ""
+    assert "went on" not in result.stdout
+    if role == "driver":
+        assert (result.returncode, result.stdout) == (0, f"stopped by {signum}\n")
+    else:  # raised in the main code, long before the grace period's forced exit
+        assert result.returncode == 128 + signum
+        assert time.monotonic() - start < TERMINATION_GRACE + 10
 
 
 def test_a_worker_whose_start_was_cut_off_is_quiet():

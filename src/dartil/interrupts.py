@@ -12,6 +12,13 @@ the process at once (a pool's worker would otherwise report the exception as the
 result and wait for the next one). Terminated is a SystemExit, so a worker stopped between
 tasks also ends quietly, without a traceback. The forkserver starts with SIGINT
 ignored, not only once its preload is imported (:func:`forkserver`).
+
+Python runs a signal's handler in the main thread wherever that thread is, and where it
+is inside a finalizer (a ``__del__``, a weakref callback such as multiprocessing's
+``Finalize``), the exception cannot propagate: Python prints it as "Exception ignored
+in" and goes on as if no signal had come. Both handlers therefore install a
+``sys.unraisablehook`` that sends the signal again a moment later (:func:`_raise_again`),
+once the finalizer has returned, and prints nothing.
 """
 
 from __future__ import annotations
@@ -143,6 +150,43 @@ TERMINATION_GRACE = 3.0
 class Terminated(SystemExit):
     """In a worker process: the driver terminated it (SIGTERM); ``code`` is 143."""
 
+    @property
+    def signum(self) -> int:
+        return self.code - 128
+
+
+#: The signals :func:`_raise_again` sent again, which their handler must treat as the
+#: first arrival it could not raise, not as a second signal.
+_SENT_AGAIN: set[int] = set()
+
+
+def _raise_again(unraisable) -> None:
+    """A ``sys.unraisablehook``: an :class:`Interrupted` or :class:`Terminated` that a
+    signal's handler raised inside a finalizer is sent again as its signal, to be raised
+    where it can be; anything else goes to Python's own hook."""
+    stop = unraisable.exc_value
+    if isinstance(stop, (Interrupted, Terminated)):
+        # Not from here: the handler would run at once, inside this hook, which cannot
+        # raise either. A moment later the finalizer has returned.
+        _SENT_AGAIN.add(stop.signum)
+        again = threading.Timer(_AGAIN_AFTER, os.kill, (os.getpid(), stop.signum))
+        again.daemon = True
+        again.start()
+    else:
+        sys.__unraisablehook__(unraisable)
+
+
+#: Seconds after which :func:`_raise_again` sends the signal again.
+_AGAIN_AFTER = 0.01
+
+
+def _sent_again(signum: int) -> bool:
+    """Whether this arrival of ``signum`` is one :func:`_raise_again` sent."""
+    if signum in _SENT_AGAIN:
+        _SENT_AGAIN.discard(signum)
+        return True
+    return False
+
 
 def worker_task(function):
     """A worker process's task: where the driver terminates the worker during it, the
@@ -184,15 +228,18 @@ def stop_on_signals() -> Iterator[None]:
     received: list[int] = []
 
     def handler(signum, frame):
-        if received and signum == signal.SIGINT:
-            os._exit(128 + signum)  # the second Ctrl-C: now
-        received.append(signum)
+        if not _sent_again(signum):
+            if received and signum == signal.SIGINT:
+                os._exit(128 + signum)  # the second Ctrl-C: now
+            received.append(signum)
         raise Interrupted(signum)
 
     previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous_hook, sys.unraisablehook = sys.unraisablehook, _raise_again
     try:
         yield
     finally:
+        sys.unraisablehook = previous_hook
         for signum, old in previous.items():
             signal.signal(signum, old)
 
@@ -211,16 +258,22 @@ def worker_signals(driver: int | None = None) -> None:
     if driver is not None:
         threading.Thread(target=_watch, args=(driver,), daemon=True, name="dartil-watchdog").start()
 
+    received: list[int] = []
+
     def handler(signum, frame):
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a second one ends it outright
-        # The exception may land where a pool's worker loop swallows it (while it sends
-        # a result back); the process then ends anyway, its cleanup given a grace period.
-        ender = threading.Timer(TERMINATION_GRACE, os._exit, (128 + signum,))
-        ender.daemon = True
-        ender.start()
+        if not _sent_again(signum):
+            if received:
+                os._exit(128 + signum)  # a second SIGTERM ends it outright
+            received.append(signum)
+            # The exception may land where a pool's worker loop swallows it (while it
+            # sends a result back); the process then ends anyway, after a grace period.
+            ender = threading.Timer(TERMINATION_GRACE, os._exit, (128 + signum,))
+            ender.daemon = True
+            ender.start()
         raise Terminated(128 + signum)
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    sys.unraisablehook = _raise_again
     parent = os.getppid()
     if sys.platform.startswith("linux"):
         with suppress(OSError, AttributeError):  # (a libc without prctl: no death signal)
