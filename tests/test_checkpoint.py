@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 import os
 import shutil
 import subprocess
@@ -20,9 +19,9 @@ import pandas as pd
 import pytest
 from sklearn.svm import LinearSVC
 
-import dartil  # noqa: F401  (registers the envs)
+import dartil
 from dartil.checkpoint import Checkpoint, CheckpointInUse
-from dartil.data import STEP_FIELDS
+from dartil.data import EPISODE_FIELDS, STEP_FIELDS
 from dartil.experiments.runner import run_figure, run_status
 from dartil.methods import DART, DAgger
 from dartil.supervisors import TabularSupervisor
@@ -77,15 +76,18 @@ def test_a_resumed_run_is_the_uninterrupted_run(tmp_path, on_disk, method):
     assert json.loads((directory / "checkpoint.json").read_text())["iteration"] == 2
     (directory / ".state-0003.pkl.left.tmp").write_bytes(b"a save stopped half way")
     seen = []  # (iteration, whether it ran now) as trackers see them
-    note = [lambda r, t: seen.append((r.iteration, not math.isnan(t.total)))]
+    note = [lambda r, t: seen.append((r.iteration, not t.replayed))]
     resumed = _train(checkpoint=directory, callbacks=note, **options)
     # Trackers see every iteration; only those after the checkpoint ran again.
     assert seen == [(0, False), (1, False), (2, False), (3, True), (4, True), (5, True)]
     _same_run(resumed, whole)
-    # Called once more, the finished run comes back whole without running anything.
+    # Called once more, the finished run comes back whole without running anything,
+    # with the times its iterations took when they ran.
     seen.clear()
-    again = _train(checkpoint=directory, callbacks=note, **options)
+    times = []
+    again = _train(checkpoint=directory, callbacks=[*note, lambda r, t: times.append(t)], **options)
     assert seen == [(n, False) for n in range(6)]
+    assert all(t.total > 0 and t.collect + t.fit + t.evaluate <= t.total for t in times)
     _same_run(again, whole)
     assert sorted(p.name for p in directory.iterdir()) == ["checkpoint.json", "state-0005.pkl"]
 
@@ -104,7 +106,7 @@ def test_a_moved_run_directory_goes_on_from_its_checkpoint(tmp_path, monkeypatch
         resumed = _train(
             checkpoint=after / "ck",
             data_dir=after / "frames",
-            callbacks=[lambda r, t: ran.append(not math.isnan(t.total))],
+            callbacks=[lambda r, t: ran.append(not t.replayed)],
         )
     assert ran == [False, False, False, True, True, True]
     _same_run(resumed, _train())
@@ -143,7 +145,7 @@ def test_an_unsound_checkpoint_is_reported_and_the_run_starts_over(tmp_path, dam
         resumed = _train(
             checkpoint=directory,
             data_dir=frames,
-            callbacks=[lambda r, t: ran.append(not math.isnan(t.total))],
+            callbacks=[lambda r, t: ran.append(not t.replayed)],
         )
     assert ran == [True] * (ITERATIONS + 1)  # all of it again
     _same_run(resumed, _train())
@@ -200,7 +202,7 @@ def test_a_record_with_absolute_frame_paths_still_goes_on(tmp_path):
         resumed = _train(
             checkpoint=directory,
             data_dir=frames,
-            callbacks=[lambda r, t: ran.append(not math.isnan(t.total))],
+            callbacks=[lambda r, t: ran.append(not t.replayed)],
         )
     assert ran == [False, False, False, True, True, True]
     _same_run(resumed, _train())
@@ -228,6 +230,78 @@ def test_another_runs_checkpoint_is_refused(tmp_path):
         )
     with pytest.raises(ValueError, match="data_dir"):
         _train(checkpoint=directory, data_dir=tmp_path / "elsewhere")
+
+
+def test_a_plain_function_supervisor_or_other_initial_data_is_another_run(tmp_path):
+    """A supervisor given as a plain function is keyed by its code and the values it
+    closes over, not only as "a function"; initial data by its observations too."""
+
+    def expert(bias):
+        return lambda observations, envs: SUPERVISOR.act(observations, envs) * 0 + bias
+
+    first, second = expert(1), expert(2)  # one code, other values
+    directory = _interrupted(tmp_path, 1, supervisor=first, method=DAgger())
+    with pytest.raises(ValueError, match="checkpoint of another run"):
+        _train(checkpoint=directory, supervisor=second, method=DAgger())
+    assert _train(checkpoint=directory, supervisor=expert(1), method=DAgger()).history
+    data = _train(iterations=1).data
+    assert dartil.Dataset.load(data.save(tmp_path / "copy.data")).digest() == data.digest()
+    changed = dartil.Dataset()
+    steps = {name: getattr(data, name) for name in STEP_FIELDS}
+    steps["observations"] = steps["observations"][::-1].copy()  # other states, same labels
+    episodes = {name: getattr(data, "episode_" + name) for name in EPISODE_FIELDS}
+    changed.extend(steps, episodes, data.infos)
+    assert changed.digest() != data.digest()
+
+
+def test_a_checkpoint_that_cannot_be_read_now_stops_the_run_and_stays(tmp_path, monkeypatch):
+    """Permissions or a storage error are not damage: the run stops with the OSError,
+    naming the file, and the checkpoint is left as it was (not started over)."""
+    directory = _interrupted(tmp_path, 1)
+    (state,) = directory.glob("state-*.pkl")
+    read = Path.read_bytes
+
+    def denied(path):
+        if path.name == state.name:
+            raise PermissionError(13, "Permission denied", str(path))
+        return read(path)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(Path, "read_bytes", denied)
+        with pytest.raises(OSError, match=f"cannot read the checkpoint file .*{state.name}"):
+            _train(checkpoint=directory)
+    assert state.exists()
+    _same_run(_train(checkpoint=directory), _train())
+
+
+def test_a_directory_that_is_not_a_checkpoint_is_refused_and_kept(tmp_path):
+    directory = tmp_path / "mine"
+    directory.mkdir()
+    for name in ("notes.txt", "state-mine.pkl", ".editor.tmp"):
+        (directory / name).write_text("mine")
+    with pytest.raises(ValueError, match=r"holds files that are not a dartil checkpoint's"):
+        _train(checkpoint=directory)
+    assert sorted(p.name for p in directory.iterdir()) == [
+        ".editor.tmp", "notes.txt", "state-mine.pkl"
+    ]  # fmt: skip
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "checkpoint.json").write_text('{"epoch": 12, "model": "resnet"}')
+    with pytest.raises(ValueError, match="is not a dartil checkpoint's record"):
+        _train(checkpoint=other)
+    assert (other / "checkpoint.json").read_text() == '{"epoch": 12, "model": "resnet"}'
+    empty = tmp_path / "empty"  # given, and stopped before its first save: it stays
+    empty.mkdir()
+    with pytest.raises(Stop):
+        _train(checkpoint=empty, callbacks=[_stop_after(0)])
+    assert empty.is_dir()
+
+
+def test_state_files_without_their_record_are_reported(tmp_path):
+    directory = _interrupted(tmp_path, 2)
+    (directory / "checkpoint.json").unlink()
+    with pytest.warns(RuntimeWarning, match=r"state files but no checkpoint.json .*state-0002"):
+        _same_run(_train(checkpoint=directory), _train())
 
 
 def test_a_checkpoint_another_process_holds_is_refused_naming_it(tmp_path):

@@ -152,6 +152,40 @@ def test_an_interrupted_train_keeps_the_finished_iterations_history(tmp_path):
     pd.testing.assert_frame_equal(part, expected.iloc[:3])
 
 
+def test_a_stopped_rerun_keeps_the_whole_table_and_says_how_to_go_on(tmp_path):
+    """A rerun stopped partway does not replace an earlier run's whole --out table: its
+    part goes beside it; with --checkpoint, the same command then goes on to the end."""
+    base = ["train", "--method", "dart", "--iterations", "5", "--batch-size", "2"]
+    assert _dartil(*base, "--out", "whole.csv", cwd=tmp_path).returncode == 0
+    before = (tmp_path / "whole.csv").read_text()
+    command = [*base, "--out", "whole.csv", "--checkpoint", "ck"]
+    stopped = subprocess.run(
+        [sys.executable, "-c", _INTERRUPTED_AFTER_ITERATION_2, *command],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=300,
+    )
+    assert stopped.returncode == 130, stopped.stderr
+    assert (tmp_path / "whole.csv").read_text() == before
+    assert (
+        "3 of 6 iterations were finished; their table is in whole.partial.csv; the same "
+        "command goes on from the state in ck"
+    ) in stopped.stderr
+    part, whole = pd.read_csv(tmp_path / "whole.partial.csv"), pd.read_csv(tmp_path / "whole.csv")
+    pd.testing.assert_frame_equal(part, whole.iloc[:3])
+    resumed = _dartil(*command, cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr
+    assert (tmp_path / "whole.csv").read_text() == before
+
+
+@pytest.mark.parametrize("flag", ["--checkpoint", "--out", "--save-data"])
+def test_an_empty_path_is_refused(flag):
+    result = _dartil("train", *TINY, flag, "")
+    assert result.returncode == 2
+    assert f"{flag} is empty; give a" in result.stderr
+
+
 def test_a_warning_is_one_line_naming_dartil(tmp_path):
     checkpoint = tmp_path / "ck"
     checkpoint.mkdir()

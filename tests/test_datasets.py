@@ -1,5 +1,6 @@
 """Full transitions in the aggregate, its file, and the formats others read (issue 17)."""
 
+import importlib
 import json
 import sys
 import zipfile
@@ -431,3 +432,75 @@ def test_a_dataset_refuses_steps_of_another_shape(grid_run):
     with pytest.raises(ValueError, match=r"observations of shape \(3,\) per step, but this"):
         data.extend(wider, episodes)
     assert len(data) == n
+
+
+def test_a_minari_export_that_cannot_be_made_leaves_its_id_free(
+    tmp_path, monkeypatch, grid_run, make_grid
+):
+    """Each refusal comes before Minari writes anything; a failure inside Minari removes
+    its partial dataset; the id then takes the dataset."""
+    minari = pytest.importorskip("minari")
+    minari_utils = importlib.import_module("minari.utils")
+    root = tmp_path / "minari"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    data, spec = grid_run.data, make_grid().spec
+    refused = (
+        ("dartil/grid-v0", {"env": "CartPole-v1"}, r"the dataset's observations are \(2,\)"),
+        ("dartil/grid-v0", {}, "give env="),
+        ("dartil/grid", {"env": spec}, "dataset_id must be of the form .*'dartil/grid'"),
+        ("has space-v0", {"env": spec}, "dataset_id must be of the form"),
+    )
+    for dataset_id, options, message in refused:
+        with pytest.raises(ValueError, match=message):
+            data.to_minari(dataset_id, **options)
+        assert not list(root.rglob("*")), dataset_id
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("Minari failed midway")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(minari_utils, "_generate_dataset_metadata", broken)
+        with pytest.raises(RuntimeError, match="midway"):
+            data.to_minari("dartil/grid-v0", env=spec)
+    assert not (root / "dartil" / "grid-v0").exists()
+    data.to_minari("dartil/grid-v0", env=spec)
+    assert len(minari.load_dataset("dartil/grid-v0")) == data.n_episodes
+    with pytest.raises(ValueError, match="'dartil/grid-v0' exists already"):
+        data.to_minari("dartil/grid-v0", env=spec)
+    minari.list_local_datasets()  # (no broken directory left to trip it)
+
+
+def test_parts_of_other_dtypes_are_kept_whole_in_a_file(tmp_path, grid_run):
+    """A dataset whose parts differ in dtype (uint8 then int64 observations, float32 then
+    float64) is saved in their common dtype: nothing is cast down to the first part's."""
+    source = grid_run.data
+    steps = {name: getattr(source, name) for name in STEP_FIELDS}
+    episodes = {name: getattr(source, "episode_" + name) for name in EPISODE_FIELDS}
+    for small, large, values in (
+        (np.uint8, np.int64, (300, -1)),
+        (np.float32, np.float64, (1e-50, 0.1234567890123)),
+    ):
+        data = dartil.Dataset()
+        first = {**steps, "observations": steps["observations"].astype(small)}
+        data.extend(first, episodes)
+        wide = steps["observations"].astype(large)
+        wide[0, :2] = values
+        later = {**episodes, "iteration": episodes["iteration"] + 100}
+        data.extend({**steps, "iterations": steps["iterations"] + 100, "observations": wide}, later)
+        back = dartil.Dataset.load(data.save(tmp_path / f"{small.__name__}.data"))
+        assert back.observations.dtype == large
+        np.testing.assert_array_equal(back.observations, np.asarray(data.observations))
+        np.testing.assert_array_equal(back.observations[len(source)], wide[0])
+
+
+def test_an_episode_cannot_be_added_twice(grid_run):
+    """Two episodes of one (iteration, index) would interleave their steps: refused, and
+    the dataset is as it was."""
+    data = dartil.Dataset()
+    data.append_episodes(grid_run.data, iteration=0)
+    n = len(data)
+    with pytest.raises(ValueError, match=r"episodes \(iteration 0, episode 0\).* already"):
+        data.append_episodes(grid_run.data, iteration=0)
+    assert len(data) == n
+    data.append_episodes(grid_run.data, iteration=1)
+    assert [len(rows) for rows in data.episode_rows()] == 2 * list(grid_run.data.episode_length)

@@ -1,5 +1,6 @@
 """Runs people can watch: the per-iteration callback and the trackers (issue 17)."""
 
+import contextlib
 import csv
 import subprocess
 import sys
@@ -163,10 +164,131 @@ def test_line_tracker_prints_a_line_per_iteration(capsys):
     tracker = LineTracker("fig4/p0-m01-e002")
     tracker(record, IterationTimes(1.0, 2.0, 3.0, 90.0))
     tracker(record, IterationTimes(*[math.nan] * 4))
+    tracker(record, IterationTimes(1.0, 2.0, 3.0, 90.0, replayed=True))  # the earlier run's
     lines = capsys.readouterr().out.splitlines()
     assert lines == [
         "fig4/p0-m01-e002: iteration 3 done, reward 12.25 (1.5 min)",
         "fig4/p0-m01-e002: iteration 3 done, reward 12.25 (read back)",
+        "fig4/p0-m01-e002: iteration 3 done, reward 12.25 (read back)",
     ]
     assert TrackingConfig(lines=True).enabled and not TrackingConfig().enabled
     assert isinstance(TrackingConfig(lines=True).open("x")[0], LineTracker)
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_a_resumed_run_holds_each_step_once_in_tensorboard(tmp_path, make_grid, grid_supervisor):
+    """A resumed run replays its earlier iterations, with the times they took, to a new
+    event file in the same run directory; TensorBoard's readers then see each step once
+    (the new file purges the earlier ones' steps), and a repeated run changes nothing."""
+    pytest.importorskip("tensorboard")
+    from dartil.tracking import TensorBoardTracker
+
+    def stop_at_1(record, times):
+        if record.iteration == 1:
+            raise _Stop
+
+    checkpoint, logdir = tmp_path / "checkpoint", tmp_path / "tb" / "run"
+    with pytest.raises(_Stop), TensorBoardTracker(logdir) as board:
+        _train(make_grid, grid_supervisor, checkpoint=checkpoint, callbacks=[board, stop_at_1])
+    for _ in range(2):  # resumed, then repeated once it is finished
+        time.sleep(1.1)  # (event files are named by the second they start in)
+        with TensorBoardTracker(logdir) as board:
+            run = _train(make_grid, grid_supervisor, checkpoint=checkpoint, callbacks=[board])
+        from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+        accumulator = EventAccumulator(str(logdir))
+        accumulator.Reload()
+        steps = [e.step for e in accumulator.Scalars("dartil/reward")]
+        assert steps == [0, 1, 2]
+        assert [e.value for e in accumulator.Scalars("dartil/reward")] == pytest.approx(
+            [r.reward for r in run.history]
+        )
+        fit = accumulator.Scalars("dartil/fit_seconds")
+        assert [e.step for e in fit] == [0, 1, 2] and all(e.value >= 0 for e in fit)
+    assert len(list(logdir.glob("events.out.tfevents.*"))) == 3
+
+
+def test_a_session_opens_its_trackers_at_the_first_iteration_and_closes_them_with_the_exit(
+    tmp_path, monkeypatch
+):
+    """A run refused before its first iteration leaves no log; one that an error or a
+    signal stops closes its trackers as stopped, with that exit code (W&B then lists it
+    as failed, not finished)."""
+    from types import SimpleNamespace
+
+    from dartil.interrupts import Interrupted
+    from dartil.tracking import Tracker
+
+    ended = []
+
+    class Recorder(Tracker):
+        def log(self, step, values):
+            pass
+
+        def close(self):
+            ended.append(0)
+
+        def stopped(self, exit_code):
+            ended.append(exit_code)
+
+    monkeypatch.setattr(TrackingConfig, "open", lambda self, name, config=None: [Recorder()])
+    config = TrackingConfig(lines=True)
+    record = SimpleNamespace(**{name: 0.5 for name in SCALARS}, iteration=0)
+    times = IterationTimes(1.0, 1.0, 1.0, 3.0)
+    for stop, code in (
+        (ValueError("refused"), None),
+        (ValueError("failed"), 1),
+        (Interrupted(15), 143),
+        (None, 0),
+    ):
+        ended.clear()
+        with contextlib.suppress(ValueError, Interrupted), config.session("run") as callbacks:
+            if code is not None:
+                callbacks[0](record, times)
+            if stop is not None:
+                raise stop
+        assert ended == ([] if code is None else [code])
+    ended.clear()
+    with pytest.raises(ValueError), Recorder():
+        raise ValueError
+    assert ended == [1]
+
+
+def test_csv_tracker_refuses_a_path_that_cannot_be_a_file(tmp_path):
+    (tmp_path / "file").write_text("")
+    for path, what in (
+        (tmp_path, "a directory"),
+        (tmp_path / "file" / "log.csv", "under the file"),
+    ):
+        with pytest.raises(ValueError, match=f"path must name a CSV file.*{what}"):
+            CSVTracker(path)
+
+
+def test_cli_runs_that_differ_are_separate_tensorboard_runs_and_a_refused_one_leaves_none(
+    tmp_path,
+):
+    pytest.importorskip("tensorboard")
+    tiny = ["--iterations", "1", "--batch-size", "2", "--eval-rollouts", "2"]
+    board = tmp_path / "tb"
+    for extra in (["--seed", "1"], ["--seed", "2"], ["--seed", "2", "--learner", "tree"]):
+        result = subprocess.run(
+            [DARTIL, "train", *tiny, *extra, "--tensorboard", str(board)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert result.returncode == 0, result.stderr
+    refused = subprocess.run(
+        [DARTIL, "train", *tiny, "--learner", "ridge", "--tensorboard", str(board)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert refused.returncode == 2, refused.stderr
+    runs = sorted(p.parent.relative_to(board) for p in board.rglob("events.out.tfevents.*"))
+    assert len(runs) == 3, runs
+    assert [p.parts[:3] for p in runs] == [("train", "dartil-GridWorld-v0", "DART(eps0=0.5)")] * 3
+    assert sorted(p.name.split("-")[1] for p in runs) == ["1", "2", "2"]

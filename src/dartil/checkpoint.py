@@ -113,6 +113,9 @@ class LoopState:
     random_return: float
     normalization: str
     data_dir: str | None = None
+    #: The history's IterationTimes, replayed to a resumed run's trackers (empty in a
+    #: checkpoint of a dartil that did not keep them: the trackers then get NaN times).
+    times: tuple = ()
 
 
 def run_key(**parts: Any) -> str:
@@ -223,11 +226,31 @@ class Checkpoint:
                 if path not in used and path.is_relative_to(home) and path.suffix == ".npy":
                     path.unlink(missing_ok=True)
 
+    def _states(self) -> list[Path]:
+        """The state files in the directory (``state-<4 digits>.pkl``)."""
+        return sorted(p for p in self.directory.glob("state-*.pkl") if _STATE.fullmatch(p.name))
+
     def _remove_other_states(self, keep: str | None = None) -> None:
-        """Older states, and temporary files a stopped save left."""
-        for old in [*self.directory.glob("state-*.pkl"), *self.directory.glob(".*.tmp")]:
+        """Older states, and temporary files a stopped save of one of dartil's own files
+        left (:func:`dartil.files.atomic_writer` names them ``.<name>.<random>.tmp``)."""
+        left = [p for p in self.directory.glob(".*.tmp") if _own(p.name)]
+        for old in [*self._states(), *left]:
             if old.name != keep:
                 old.unlink(missing_ok=True)
+
+    def check_own(self) -> None:
+        """The directory is new, empty or a checkpoint's: one that holds other files and
+        no record is refused (a ValueError naming some), as a run would remove files in
+        it that look like its own."""
+        if self.exists() or not self.directory.is_dir():
+            return
+        foreign = sorted(p.name for p in self.directory.iterdir() if not _own(p.name))
+        if foreign:
+            raise ValueError(
+                f"the checkpoint directory {self.directory} holds files that are not a "
+                f"dartil checkpoint's ({', '.join(foreign[:3])}"
+                f"{', ...' if len(foreign) > 3 else ''}): give a new or empty directory"
+            )
 
     def _frame_digest(self, path: Path) -> list:
         found = _identity(path)
@@ -250,22 +273,28 @@ class Checkpoint:
         if not self.exists():
             return None
         try:
-            record = json.loads(self.record_path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+            record = json.loads(_read(self.record_path).decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as error:
             raise CheckpointError(f"{self.record_path} is unreadable ({error})") from None
+        if isinstance(record, dict) and not {"format", "key"} & set(record):
+            raise ValueError(
+                f"{self.record_path} is not a dartil checkpoint's record (it has neither "
+                "'format' nor 'key'): give a checkpoint directory of its own"
+            )
         if not isinstance(record, dict) or record.get("format") != _FORMAT:
             raise CheckpointError(f"{self.record_path} is not a format-{_FORMAT} record")
         if record.get("key") != self.key:
             raise ValueError(
-                f"{self.directory} holds the checkpoint of another run (another method, "
-                "learner, budget, seed or spec); choose another checkpoint directory, or "
-                "remove it to start this run over"
+                f"{self.directory} holds the checkpoint of another run (its key differs: "
+                "another env, supervisor, learner, method, budget, seed, initial data or "
+                "option); choose another checkpoint directory, or remove it to start this "
+                "run over there (its finished iterations are then lost)"
             )
         state_path = self.directory / str(record.get("state"))
         try:
-            data = state_path.read_bytes()
-        except OSError as error:
-            raise CheckpointError(f"its state file is unreadable ({error})") from None
+            data = _read(state_path)
+        except FileNotFoundError:
+            raise CheckpointError(f"its state file {state_path.name} is gone") from None
         if hashlib.sha256(data).hexdigest() != record.get("sha256"):
             raise CheckpointError(f"{state_path.name} does not match its checksum")
         old, new = _data_dirs(record, data_dir)
@@ -296,7 +325,7 @@ class Checkpoint:
     def _check_frames(self, path: Path, size: int, sha: str) -> None:
         try:
             found = _identity(path)
-        except OSError:
+        except FileNotFoundError:
             raise CheckpointError(f"the aggregate's frame file {path} is gone") from None
         if found[0] != size or _sha256(path) != sha:
             raise CheckpointError(f"the aggregate's frame file {path} has changed")
@@ -304,7 +333,18 @@ class Checkpoint:
 
     def resume(self, data_dir: str | None = None) -> LoopState | None:
         """:meth:`load`, or None with a warning where the checkpoint is unsound (its
-        files are left until the first new save replaces them)."""
+        files are left until the first new save replaces them). A file that cannot be
+        read now (permissions, an I/O error) is not unsound: its OSError propagates, and
+        nothing is removed."""
+        if not self.exists() and self._states():
+            warnings.warn(
+                f"the checkpoint in {self.directory} has state files but no {_RECORD} to "
+                f"vouch for them ({', '.join(p.name for p in self._states())}): the run "
+                "starts over",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+            return None
         try:
             return self.load(data_dir)
         except CheckpointError as error:
@@ -334,6 +374,8 @@ class Checkpoint:
         if self._lock is not None:
             yield self
             return
+        self.check_own()
+        made = not self.directory.exists()
         lock = FileLock(self.directory / _LOCK)
         if not lock.acquire():
             raise CheckpointInUse(
@@ -347,8 +389,9 @@ class Checkpoint:
                 yield self
         finally:
             self._lock = None
-            with contextlib.suppress(OSError):  # (made for the lock: a run stopped before
-                self.directory.rmdir()  # its first save leaves no empty directory)
+            if made:  # (made for the lock: a run stopped before its first save leaves
+                with contextlib.suppress(OSError):  # no empty directory; a given one stays)
+                    self.directory.rmdir()
 
     @contextlib.contextmanager
     def fitting(self, iteration: int):
@@ -370,6 +413,36 @@ class Checkpoint:
         self._remove_other_states()
         with contextlib.suppress(OSError):
             self.directory.rmdir()
+
+
+_STATE = re.compile(r"state-\d{4,}\.pkl")
+
+
+def _own(name: str) -> bool:
+    """Whether a file name is one a checkpoint writes (or a save of one left, stopped)."""
+    if name.startswith(".") and name.endswith(".tmp"):
+        return _own_name(".".join(name.split(".")[1:-2]))
+    return _own_name(name)
+
+
+def _own_name(name: str) -> bool:
+    return name in (_RECORD, _LOCK, _FIT_RECORD, _FIT_STATE) or bool(_STATE.fullmatch(name))
+
+
+def _read(path: Path) -> bytes:
+    """A checkpoint file's bytes. An OSError other than the file being gone says it
+    cannot be read now (permissions, storage), not that it is unsound: it is raised as
+    such, naming the file, so that the run stops and its checkpoint stays as it is."""
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise
+    except OSError as error:
+        raise OSError(
+            error.errno,
+            f"cannot read the checkpoint file {path} ({error.strerror}); it is left as it "
+            "is: make it readable and run again",
+        ) from None
 
 
 def _identity(path: Path) -> tuple[int, int, int]:

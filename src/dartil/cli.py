@@ -30,7 +30,7 @@ from rich.table import Table
 from rich.text import Text
 
 from dartil.backends import BACKENDS, BackendConfig, CollectionError
-from dartil.checkpoint import CheckpointInUse
+from dartil.checkpoint import CheckpointInUse, run_key
 from dartil.experiments.domains import GRIDWORLD_ID
 from dartil.files import atomic_write_text, atomic_writer, holder_note
 from dartil.learners import LEARNERS, make_learner
@@ -760,6 +760,23 @@ def _compare_units(args: argparse.Namespace, on_grid: bool) -> tuple[range, int]
     return layouts, args.trials or _COMPARE_TRIALS
 
 
+def _compare_key(args: argparse.Namespace, methods: list, units) -> str:
+    """The key of a comparison, of everything its results depend on (as :func:`_train`'s;
+    ``units``: its layouts or its number of trials): in its runs' tracking names, so that
+    two comparisons are separate runs there."""
+    return run_key(
+        methods=methods,
+        units=units,
+        iterations=args.iterations,
+        batch_size=args.batch_size,
+        eval_rollouts=args.eval_rollouts,
+        seed=args.seed,
+        normalization=args.normalization,
+        clip_supervisor=args.clip_supervisor,
+        **_run_arguments(args),
+    )
+
+
 def _compare(args: argparse.Namespace, console: Console) -> int:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
@@ -782,6 +799,7 @@ def _compare(args: argparse.Namespace, console: Console) -> int:
     _check_clip(args, discrete)
     methods = [_method(args, name, discrete) for name in args.methods]
     units = len(layouts) if on_grid else trials
+    which = list(layouts) if on_grid else trials  # (for the key: which layouts)
     start = time.perf_counter()
     columns = ("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn())
     finished: list = []  # each finished run's rows, kept if the comparison stops
@@ -800,6 +818,7 @@ def _compare(args: argparse.Namespace, console: Console) -> int:
             on_rows=finished.append,
             backend=_backend(args),
             tracking=_tracking(args),
+            tracking_name=f"compare/{_compare_key(args, methods, which)[:8]}",
             normalization=args.normalization,
             clip_supervisor=args.clip_supervisor,
         )
@@ -1015,29 +1034,33 @@ def _train(args: argparse.Namespace, console: Console) -> int:
     _check_method_args(args, [args.method])
     _check_clip(args, task.discrete)
     method = _method(args, discrete=task.discrete)
-    name = f"train/{args.env.replace('/', '-')}/{method.name}"
-    config = {"env": args.env, **task.env_kwargs, "seed": args.seed}
+    # The run's key, of everything its results depend on (the env, supervisor and
+    # learner as named on the command line): its checkpoint's, and in its tracking name,
+    # so that runs that differ in any of it are separate runs in TensorBoard.
+    key = run_key(
+        method=method,
+        iterations=args.iterations,
+        batch_size=args.batch_size,
+        eval_rollouts=args.eval_rollouts,
+        seed=args.seed,
+        normalization=args.normalization,
+        initial_data=None if initial is None else initial.digest(),
+        **_run_arguments(args),
+        **({"clip_supervisor": True} if args.clip_supervisor else {}),
+    )
+    name = f"train/{args.env.replace('/', '-')}/{method.name}/seed-{args.seed}-{key[:8]}"
+    config = {
+        "env": args.env,
+        **task.env_kwargs,
+        "method": method.name,
+        **_budget_config(args),
+        "initial_data": args.initial_data,
+    }
     checkpoint = None
     if args.checkpoint:
-        from dartil.checkpoint import Checkpoint, run_key
+        from dartil.checkpoint import Checkpoint
 
-        # The command's own key: the env, supervisor and learner as named on it.
-        what = ("env", "env_arg", "supervisor", "supervisor_arg", "learner", "learner_arg")
-        checkpoint = Checkpoint(
-            args.checkpoint,
-            run_key(
-                method=method,
-                iterations=args.iterations,
-                batch_size=args.batch_size,
-                eval_rollouts=args.eval_rollouts,
-                seed=args.seed,
-                normalization=args.normalization,
-                initial_data=None if initial is None else initial.digest(),
-                **{k: getattr(args, k) for k in what},
-                **({"clip_supervisor": True} if args.clip_supervisor else {}),
-            ),
-        )
-    # (the checkpoint is taken before the trackers open: a refused run leaves no log)
+        checkpoint = Checkpoint(args.checkpoint, key)
     held = checkpoint.held() if checkpoint is not None else contextlib.nullcontext()
     finished: list = []  # the iterations done so far, kept if the run is interrupted
     kept = _kept(args, finished, args.iterations + 1, "iterations", _history_csv)
@@ -1085,6 +1108,36 @@ def _train(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
+#: What names a run's env, supervisor and learner on the command line.
+_RUN_ARGUMENTS = ("env", "env_arg", "supervisor", "supervisor_arg", "learner", "learner_arg")
+
+
+def _run_arguments(args: argparse.Namespace) -> dict:
+    """:data:`_RUN_ARGUMENTS` for a run's key; KEY=VALUE options sorted by key (their
+    order on the command line changes nothing)."""
+    return {
+        name: sorted(value, key=lambda pair: pair[0]) if name.endswith("_arg") else value
+        for name, value in ((name, getattr(args, name)) for name in _RUN_ARGUMENTS)
+    }
+
+
+def _budget_config(args: argparse.Namespace) -> dict:
+    """The configuration a W&B run shows beside the env and method: the supervisor, the
+    learner, the budget and the seed, as the command line gave them."""
+    return {
+        "supervisor": args.supervisor,
+        **{f"supervisor.{k}": v for k, v in args.supervisor_arg},
+        "learner": args.learner,
+        **{f"learner.{k}": v for k, v in args.learner_arg},
+        "iterations": args.iterations,
+        "batch_size": args.batch_size,
+        "eval_rollouts": args.eval_rollouts,
+        "normalization": args.normalization,
+        "clip_supervisor": args.clip_supervisor,
+        "seed": args.seed,
+    }
+
+
 @contextlib.contextmanager
 def _kept(args: argparse.Namespace, finished: list, total: int, what: str, csv):
     """On an interrupt or an error, write what was ``finished`` (of ``total`` ``what``:
@@ -1099,15 +1152,29 @@ def _kept(args: argparse.Namespace, finished: list, total: int, what: str, csv):
             raise  # (an error before the first one ended: nothing to keep)
         done = f"{len(finished)} of {total} {what} were finished"
         if finished and args.out:
+            out = _partial_path(args.out)
             try:
-                _write_output(args.out, csv(finished))
-                done += f"; their table is in {args.out}"
+                _write_output(out, csv(finished))
+                done += f"; their table is in {out}"
             except OSError as error:  # (the stop's own error comes next, not this one)
-                done += f"; writing their table to {args.out} failed ({error})"
-        if getattr(args, "checkpoint", "") is None:
+                done += f"; writing their table to {out} failed ({error})"
+        checkpoint = getattr(args, "checkpoint", "")
+        if checkpoint is None:
             done += " (--checkpoint DIR keeps a run's state, so that a rerun goes on)"
+        elif checkpoint:
+            done += f"; the same command goes on from the state in {checkpoint}"
         print(f"dartil: {done}", file=sys.stderr)
         raise
+
+
+def _partial_path(out: str) -> str:
+    """Where a stopped command writes its finished part: ``--out`` itself, unless a file
+    is there already (an earlier run's whole table, which a part must not replace): then
+    beside it, ``<name>.partial<suffix>``."""
+    path = Path(out)
+    if _is_stream(path) or not path.exists():
+        return out
+    return str(path.with_name(f"{path.stem}.partial{path.suffix}"))
 
 
 def _history_csv(records: list) -> str:
@@ -1291,6 +1358,8 @@ def _check_paths(args: argparse.Namespace) -> None:
     outputs.update({name: "directory" for name in _TRACKING_DIRECTORIES})
     for name, kind in outputs.items():
         value = getattr(args, name, None)
+        if value == "":  # (an unset shell variable: the run would keep nothing)
+            raise ValueError(f"--{name.replace('_', '-')} is empty; give a {kind} name")
         if value and isinstance(value, str):
             _check_output(f"--{name.replace('_', '-')}", Path(value), kind)
     for name in _INPUTS:

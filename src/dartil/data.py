@@ -157,6 +157,12 @@ class FrameFile:
             os.close(self._fd)
 
 
+def spaced_rows(n: int, count: int) -> np.ndarray:
+    """``count`` evenly spaced row indices of ``n`` rows (all of them where ``n`` is at
+    most ``count``), first and last included: a sample of a dataset for a digest."""
+    return np.unique(np.linspace(0, n - 1, num=min(n, count)).astype(np.int64))
+
+
 class FrameStore:
     """Rows of several arrays (:class:`FrameFile` or in-memory), seen as one (read-only).
 
@@ -178,7 +184,9 @@ class FrameStore:
 
     @property
     def dtype(self) -> np.dtype:
-        return self.parts[0].dtype
+        """The parts' common dtype (NumPy's promotion, as ``np.concatenate``'s: parts of
+        uint8 and int64 read as int64, never cast down to the first part's)."""
+        return np.result_type(*(part.dtype for part in self.parts))
 
     @property
     def ndim(self) -> int:
@@ -304,6 +312,7 @@ class Dataset:
             raise ValueError(f"Dataset.extend needs every field; missing: {', '.join(missing)}")
         self._check_like_its_parts(steps, self._parts, "step")
         self._check_like_its_parts(episodes, self._episode_parts, "episode")
+        self._check_new_episodes(episodes)
         steps = dict(steps)
         episodes = dict(episodes)
         if self.directory is not None:
@@ -332,11 +341,27 @@ class Dataset:
                     f"are {have} (data of another env or setting?)"
                 )
 
+    def _check_new_episodes(self, episodes: dict) -> None:
+        """No two episodes share an (iteration, index): :meth:`episode_rows` tells the
+        episodes' steps apart by it (two would interleave, in an export too)."""
+        new = np.stack([np.asarray(episodes[k], dtype=np.int64) for k in ("iteration", "index")], 1)
+        held = np.stack([self.episode_iteration, self.episode_index], 1) if self.n_episodes else ()
+        keys, counts = np.unique(
+            np.concatenate([np.reshape(held, (-1, 2)), new]), axis=0, return_counts=True
+        )
+        if (counts > 1).any():
+            twice = ", ".join(f"(iteration {i}, episode {e})" for i, e in keys[counts > 1][:3])
+            raise ValueError(
+                f"Dataset.extend: episodes {twice} are in this dataset already (or twice in "
+                "the new ones): give the new episodes another iteration or other indices"
+            )
+
     def append_episodes(self, other: Dataset, iteration: int) -> None:
         """Append all of ``other``'s episodes as one ``iteration``, numbered 0, 1, ...
 
         Frames are not copied (a view over files stays one). :func:`dartil.train` starts
-        from given data this way, as iteration -1.
+        from given data this way, as iteration -1. An ``iteration`` this dataset holds
+        already is refused (its episodes' numbers would clash).
         """
         rows = other.episode_rows()
         number = np.empty(len(other), dtype=np.int64)
@@ -475,14 +500,22 @@ class Dataset:
         return rows
 
     def digest(self) -> str:
-        """``"<n> steps, <sha256>"``: a digest of the labels, episode seeds, lengths and
-        iterations (not the frames, which may be gigabytes), naming a run's initial data
-        in its checkpoint key."""
+        """``"<n> steps, <sha256>"``: a digest of the labels, actions, episode seeds,
+        lengths and iterations, and of the observations (their shape and dtype, and every
+        row where they are in memory and up to 64 MiB; else 64 evenly spaced rows, as
+        frames on disk may be gigabytes), naming a run's initial data in its checkpoint
+        key."""
         import hashlib
 
         digest = hashlib.sha256()
-        for array in (self.labels, self.episode_seed, self.episode_length, self.iterations):
+        steps = (self.labels, self.actions, self.episode_seed, self.episode_length)
+        for array in (*steps, self.iterations):
             digest.update(np.ascontiguousarray(array).tobytes())
+        observations = self.observations
+        digest.update(repr((observations.shape, str(observations.dtype))).encode())
+        whole = isinstance(observations, np.ndarray) and observations.nbytes <= 64 << 20
+        rows = slice(None) if whole else spaced_rows(len(self), 64)
+        digest.update(np.ascontiguousarray(observations[rows]).tobytes())
         return f"{len(self)} steps, {digest.hexdigest()}"
 
     def save(self, path: str | os.PathLike) -> Path:

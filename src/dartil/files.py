@@ -40,11 +40,12 @@ __all__ = [
 ]
 
 
-def default_mode() -> int:
-    """``0o666`` less this process's umask: the mode ``open(path, "w")`` gives."""
+def default_mode(directory: bool = False) -> int:
+    """``0o666`` less this process's umask: the mode ``open(path, "w")`` gives (for a
+    ``directory``, ``0o777`` less it: what ``mkdir`` gives)."""
     mask = os.umask(0o022)
     os.umask(mask)
-    return 0o666 & ~mask
+    return (0o777 if directory else 0o666) & ~mask
 
 
 @contextlib.contextmanager

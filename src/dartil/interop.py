@@ -5,7 +5,8 @@
   ``EpisodeBuffer`` s, in Minari's Arrow format, without JPEG (lossless). Each episode
   has T + 1 observations (its final one included) and T actions: the *executed* actions,
   as Minari expects. ``infos`` carry dartil's own columns, T + 1 entries like Minari's
-  (the last one padding: -1, or NaN for continuous labels): ``label`` (the supervisor's
+  (the last one padding: -1, NaN for continuous labels, False for a boolean env info):
+  ``label`` (the supervisor's
   intended action, the training target), ``actor`` (0 supervisor, 1 learner),
   ``iteration``, ``beta``, ``epsilon`` and ``noise_trace`` (the behaviour that collected
   it), and as ``env_<key>`` the env's own kept ``info`` entries.
@@ -35,6 +36,7 @@ import gymnasium as gym
 import numpy as np
 
 from dartil.data import EPISODE_FIELDS, STEP_FIELDS, Dataset
+from dartil.files import default_mode
 from dartil.rollout import Actor, Purpose
 
 __all__ = ["from_minari", "to_imitation", "to_minari"]
@@ -53,13 +55,14 @@ def _require(module: str, extra: str):
 
 
 def _padded(values: np.ndarray):
-    """``values`` with one more row: -1 for integers, NaN for floats (Minari's T + 1).
+    """``values`` with one more row: -1 for integers, NaN for floats, False for booleans
+    (Minari's T + 1).
 
     One value per step goes as a list: minari 0.5.4's Arrow storage writes a 1-d array's
     empty shape in a way it cannot read back.
     """
     values = np.asarray(values)
-    fill = np.nan if values.dtype.kind == "f" else -1
+    fill = {"f": np.nan, "b": False}.get(values.dtype.kind, -1)
     pad = np.full((1, *values.shape[1:]), fill, dtype=values.dtype)
     padded = np.concatenate([values, pad])
     return padded.tolist() if padded.ndim == 1 else padded
@@ -92,13 +95,20 @@ def to_minari(
     ``env`` (a Gymnasium id, ``EnvSpec`` or env) is what Minari records to recover the
     environment; without it give ``observation_space`` and ``action_space``. Other
     keywords go to ``minari.create_dataset_from_buffers``.
+
+    Checked before anything is written: the id's form (``(namespace/)name-v<version>``),
+    that no dataset has it yet, the spaces, and that the dataset's observations, labels
+    and actions fit them. If Minari fails midway all the same, its partial dataset is
+    removed, so that the id stays free.
     """
     minari = _require("minari", "minari")
     from minari.data_collector import EpisodeBuffer
 
     if not dataset.n_episodes:
         raise ValueError("the dataset has no episodes to export")
-    _check_flat_spaces(env, observation_space)
+    path = _free_dataset_path(dataset_id)
+    spaces = _spaces(env, observation_space, action_space)
+    _check_fits(dataset, *spaces)
     buffers = []
     for k, rows in enumerate(dataset.episode_rows()):
         steps = _episode_steps(dataset, rows, k)
@@ -135,35 +145,74 @@ def to_minari(
         warnings.filterwarnings("ignore", message=".* is set to None", category=UserWarning)
         if env is None:  # (spaces given instead, as the docstring offers)
             warnings.filterwarnings("ignore", message="env_spec is None", category=UserWarning)
-        return minari.create_dataset_from_buffers(
-            dataset_id,
-            buffers,
-            env=env,
-            observation_space=observation_space,
-            action_space=action_space,
-            algorithm_name=algorithm_name,
-            author=author,
-            description=description
-            or "collected with dartil (supervisor labels in infos['label'])",
-            **minari_options,
+        try:
+            return minari.create_dataset_from_buffers(
+                dataset_id,
+                buffers,
+                env=env,
+                observation_space=observation_space,
+                action_space=action_space,
+                algorithm_name=algorithm_name,
+                author=author,
+                description=description
+                or "collected with dartil (supervisor labels in infos['label'])",
+                **minari_options,
+            )
+        except BaseException:
+            shutil.rmtree(path, ignore_errors=True)  # (it was free: this call made it)
+            raise
+
+
+def _free_dataset_path(dataset_id: str) -> Path:
+    """The directory of a new local Minari dataset ``dataset_id``, checked to be a
+    well-formed id (with its version) that no dataset has yet."""
+    from minari.dataset.minari_dataset import parse_dataset_id
+    from minari.storage.datasets_root_dir import get_dataset_path
+
+    form = "(namespace/)name-v<version>, e.g. 'dartil/gridworld-dagger-v0'"
+    try:
+        parse_dataset_id(dataset_id)
+    except (ValueError, TypeError):  # (TypeError: minari 0.5.4 on an id without version)
+        raise ValueError(f"dataset_id must be of the form {form}, got {dataset_id!r}") from None
+    path = get_dataset_path(dataset_id)
+    if path.exists():
+        raise ValueError(
+            f"a Minari dataset {dataset_id!r} exists already ({path}): Minari does not "
+            "overwrite one; give another name or version, or minari.delete_dataset it"
         )
+    return path
 
 
-def _check_flat_spaces(env: Any, observation_space) -> None:
-    """Before Minari writes anything: dartil holds a Dict or Tuple observation flattened,
-    so the space Minari records must be the flat one (else its encoder fails midway and
-    leaves a dataset directory without its episodes)."""
-    if observation_space is None and env is not None:
+def _spaces(env: Any, observation_space, action_space) -> tuple[gym.Space, gym.Space]:
+    """The spaces Minari records: those given, else the env's. dartil holds a Dict or
+    Tuple observation flattened, so the observation space must be the flat one (Minari's
+    encoder would fail midway)."""
+    if env is not None and (observation_space is None or action_space is None):
         made = gym.make(env) if isinstance(env, str | gym.envs.registration.EnvSpec) else env
-        observation_space = made.observation_space
+        observation_space = observation_space or made.observation_space
+        action_space = action_space or made.action_space
         if made is not env:
             made.close()
+    if observation_space is None or action_space is None:
+        raise ValueError(
+            "give env= (a Gymnasium id, EnvSpec or env), or both observation_space= and "
+            "action_space=: Minari records the spaces of a dataset"
+        )
     if isinstance(observation_space, gym.spaces.Dict | gym.spaces.Tuple):
         raise ValueError(
             f"the env's observation space is {type(observation_space).__name__}, which "
             "dartil stores flattened: give observation_space=gymnasium.spaces."
             "flatten_space(space) (the dataset's observations are that space's)"
         )
+    return observation_space, action_space
+
+
+def _check_fits(dataset: Dataset, observation_space: gym.Space, action_space: gym.Space):
+    """The dataset's observations, labels and actions are of these spaces (data of
+    another env is refused here, not by Minari's encoder halfway through)."""
+    from dartil.train import check_data_fits
+
+    check_data_fits(dataset, observation_space, action_space, whose="the dataset's")
 
 
 def from_minari(dataset_id: str, directory: str | os.PathLike | None = None) -> Dataset:
@@ -304,6 +353,7 @@ def _save_directory(table, path: Path) -> None:
     partial = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}."))
     old = None
     try:
+        partial.chmod(default_mode(directory=True))  # (mkdtemp's is 0700)
         table.save_to_disk(str(partial))
         if path.exists():  # moved aside, not deleted, until the new one is in place
             old = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.old."))

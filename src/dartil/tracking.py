@@ -15,7 +15,15 @@ times, kept out of the record so that records stay the same from run to run). An
 
 Each is a context manager that closes its file. :class:`TrackingConfig` names trackers
 from the command line (``--tensorboard DIR``, ``--wandb``) and opens one set per run, also
-inside the figure runner's worker processes.
+inside the figure runner's worker processes, at the run's first finished iteration: a run
+refused or failed before it leaves no log. A run that stops (an error, Ctrl-C) closes its
+trackers with its exit code (:meth:`Tracker.stopped`), so W&B does not list it as finished.
+
+A resumed run (``checkpoint=``) calls its callbacks with the iterations it read back
+first, with their times as the earlier run measured them (``IterationTimes.replayed``):
+a tracker opened for the resumed run holds the whole run. A TensorBoard log directory
+holds one run: a new tracker's events replace those of earlier event files in it, so a
+resumed or repeated run leaves no duplicate steps.
 """
 
 from __future__ import annotations
@@ -54,12 +62,15 @@ class IterationTimes:
         fit: fitting the learner on the aggregate (and tabulating it).
         evaluate: the evaluation rollouts and DART's estimation rollouts.
         total: the whole iteration.
+        replayed: a resumed run's iteration read back from its checkpoint, not run now
+            (its times are the earlier run's; NaN where that checkpoint did not keep them).
     """
 
     collect: float
     fit: float
     evaluate: float
     total: float
+    replayed: bool = False
 
 
 class Callback(Protocol):
@@ -83,18 +94,17 @@ SCALARS = (
 
 
 def scalars(record: Any, times: IterationTimes) -> dict[str, float]:
-    """What a tracker logs for one iteration: :data:`SCALARS` that are defined (not NaN),
-    and the times as ``collect_seconds``, ``fit_seconds``, ``evaluate_seconds``,
-    ``iteration_seconds``."""
+    """What a tracker logs for one iteration: :data:`SCALARS` and the times, as
+    ``collect_seconds``, ``fit_seconds``, ``evaluate_seconds``, ``iteration_seconds``;
+    those that are defined (not NaN)."""
     values = {name: float(getattr(record, name)) for name in SCALARS}
-    values = {name: value for name, value in values.items() if not math.isnan(value)}
     values |= {
         "collect_seconds": times.collect,
         "fit_seconds": times.fit,
         "evaluate_seconds": times.evaluate,
         "iteration_seconds": times.total,
     }
-    return values
+    return {name: value for name, value in values.items() if not math.isnan(value)}
 
 
 class Tracker(ABC):
@@ -111,22 +121,44 @@ class Tracker(ABC):
     def close(self) -> None:
         """Flush and release the file or run."""
 
+    def stopped(self, exit_code: int) -> None:
+        """Close a run that did not finish: an error (``exit_code`` 1) or a signal (128 +
+        its number). As :meth:`close`, unless the tool records how a run ended."""
+        self.close()
+
     def __enter__(self) -> Tracker:
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, kind, error, traceback) -> None:
+        if error is None:
+            self.close()
+        else:
+            self.stopped(_exit_code(error))
+
+
+def _exit_code(error: BaseException) -> int:
+    """The exit code of a run that ``error`` stopped: 128 + the signal's number for a
+    signal (:class:`dartil.interrupts.Interrupted`), a SystemExit's own, else 1."""
+    code = getattr(error, "exit_code", None)
+    if code is None and isinstance(error, SystemExit):
+        code = error.code
+    return code if isinstance(code, int) and code != 0 else 1
 
 
 class CSVTracker(Tracker):
     """One CSV row per iteration (``iteration`` and every scalar), flushed at each row.
 
     The file is made (or replaced) at the first row, not before: a run that fails before
-    its first iteration leaves an earlier file as it was.
+    its first iteration leaves an earlier file as it was. A ``path`` that cannot be a
+    file (a directory, or under a file) is refused at once.
     """
 
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
+        blocking = next((p for p in self.path.parents if p.exists()), None)
+        if self.path.is_dir() or (blocking is not None and not blocking.is_dir()):
+            what = "a directory" if self.path.is_dir() else f"under the file {blocking}"
+            raise ValueError(f"path must name a CSV file to write, got {str(path)!r} ({what})")
         self._file = None
         self._writer: csv.DictWriter | None = None
 
@@ -149,7 +181,10 @@ class CSVTracker(Tracker):
 class TensorBoardTracker(Tracker):
     """Scalars in a TensorBoard event file under ``logdir``, step = the iteration n.
 
-    Tags are ``dartil/<scalar>``; ``tensorboard --logdir DIR`` shows them.
+    Tags are ``dartil/<scalar>``; ``tensorboard --logdir DIR`` shows them. ``logdir``
+    holds one run: the new file's events replace those of its earlier event files (it
+    starts with TensorBoard's purge of every step from 0), so that a resumed run, which
+    logs its earlier iterations again, or a repeated one leaves no duplicate steps.
     """
 
     def __init__(self, logdir: str | os.PathLike) -> None:
@@ -161,7 +196,7 @@ class TensorBoardTracker(Tracker):
                 "pip install 'dartil[tensorboard]'"
             ) from error
         self.logdir = Path(logdir)
-        self._writer = SummaryWriter(log_dir=str(self.logdir))
+        self._writer = SummaryWriter(log_dir=str(self.logdir), purge_step=0)
 
     def log(self, step: int, values: dict[str, float]) -> None:
         for name, value in values.items():
@@ -221,6 +256,9 @@ class WandbTracker(Tracker):
     def close(self) -> None:
         self._run.finish()
 
+    def stopped(self, exit_code: int) -> None:
+        self._run.finish(exit_code=exit_code)  # W&B lists the run as failed
+
 
 class LineTracker(Tracker):
     """One line per iteration on standard output: the run's name, the iteration, its
@@ -228,6 +266,12 @@ class LineTracker(Tracker):
 
     def __init__(self, name: str) -> None:
         self.name = name
+
+    def __call__(self, record: Any, times: IterationTimes) -> None:
+        values = scalars(record, times)
+        if times.replayed:  # (the earlier run's time is not this run's)
+            values.pop("iteration_seconds", None)
+        self.log(int(record.iteration), values)
 
     def log(self, step: int, values: dict[str, float]) -> None:
         seconds = values.get("iteration_seconds", math.nan)
@@ -282,14 +326,44 @@ class TrackingConfig:
         return trackers
 
     @contextlib.contextmanager
-    def session(self, name: str, config: dict | None = None) -> Iterator[list[Tracker]]:
+    def session(self, name: str, config: dict | None = None) -> Iterator[list[Callback]]:
         """``with config.session(name) as callbacks: train(..., callbacks=callbacks)``:
-        the run's trackers, all closed when the block ends, however it ends."""
+        one callback that opens the run's trackers (:meth:`open`) at the first iteration
+        it is given; they are closed when the block ends, as :meth:`Tracker.stopped` with
+        the exit code where an exception ends it. A run that stops before its first
+        iteration opens none, and leaves no log."""
+        opening = _Opening(self, name, config)
+        try:
+            yield [opening]
+        except BaseException as error:
+            opening.close(_exit_code(error))
+            raise
+        opening.close(0)
+
+
+class _Opening:
+    """The callback of :meth:`TrackingConfig.session`: one run's trackers, opened at the
+    first iteration."""
+
+    def __init__(self, tracking: TrackingConfig, name: str, config: dict | None) -> None:
+        self.tracking, self.name, self.config = tracking, name, config
+        self.trackers: list[Tracker] | None = None
+
+    def __call__(self, record: Any, times: IterationTimes) -> None:
+        if self.trackers is None:
+            self.trackers = self.tracking.open(self.name, self.config)
+        for tracker in self.trackers:
+            tracker(record, times)
+
+    def close(self, code: int) -> None:
+        """Close every tracker (each, even where one fails: the first error is raised)."""
+        trackers, self.trackers = self.trackers or [], []
         with contextlib.ExitStack() as stack:
-            trackers = self.open(name, config)
-            for tracker in trackers:
-                stack.callback(tracker.close)
-            yield trackers
+            for tracker in reversed(trackers):  # (an ExitStack closes the last first)
+                if code == 0:
+                    stack.callback(tracker.close)
+                else:
+                    stack.callback(tracker.stopped, code)
 
 
 def tracked(tracking: TrackingConfig | None, name: str, config: dict | None = None):

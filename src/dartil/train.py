@@ -17,12 +17,13 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import hashlib
 import math
 import os
 import time
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -30,14 +31,14 @@ import gymnasium as gym
 import numpy as np
 
 from dartil.backends import Backend, BackendConfig, make_backend
-from dartil.checkpoint import Checkpoint, LoopState, run_key
+from dartil.checkpoint import _ADDRESS, Checkpoint, LoopState, run_key
 from dartil.data import Dataset
 from dartil.learners import check_learner, check_learner_fits, fit_learner
 from dartil.learners.tabulated import tabulate as tabulated
 from dartil.methods import Behaviour, Method
 from dartil.noise import SurrogateEstimate, uniform_noise
 from dartil.rollout import Purpose, RolloutBatch, RolloutRequest, action_space_of, episode_seeds
-from dartil.supervisors import Supervisor, as_supervisor
+from dartil.supervisors import Supervisor, _CallableSupervisor, as_supervisor
 from dartil.tracking import Callback, IterationTimes
 from dartil.validation import count, env_name, positive_int
 
@@ -350,7 +351,7 @@ def train(
             checkpoint,
             run_key(
                 env=_describe(env),
-                supervisor=_describe(type(supervisor)),
+                supervisor=_describe_supervisor(supervisor),
                 method=method,
                 learner=_parameters(learner),
                 budget=budget,
@@ -404,15 +405,50 @@ def train(
 
 
 def _describe(maker) -> str:
-    """A stable name of an env (an id, a ``functools.partial`` or a callable), for a
-    checkpoint's key: no object addresses."""
+    """A stable name of an env (an id, a ``functools.partial`` or a callable) or of a
+    supervisor's function, for a checkpoint's key: no object addresses. A function's
+    name carries a digest of its code (two lambdas, or two versions of one function, are
+    two names), not of where its lines are in its file."""
     if isinstance(maker, str):
         return maker
     if isinstance(maker, functools.partial):
         keywords = sorted(maker.keywords.items())
         return f"{_describe(maker.func)}{maker.args!r}{keywords!r}"
     name = getattr(maker, "__qualname__", type(maker).__qualname__)
-    return f"{getattr(maker, '__module__', '')}.{name}"
+    code = getattr(maker, "__code__", None)
+    body = ""
+    if code is not None:  # (and the values it closes over, and its defaults)
+        cells = [_contents(cell) for cell in maker.__closure__ or ()]
+        bound = _ADDRESS.sub("", repr((cells, maker.__defaults__, maker.__kwdefaults__)))
+        body = f"#{hashlib.sha256((_code_digest(code) + bound).encode()).hexdigest()[:12]}"
+    return f"{getattr(maker, '__module__', '')}.{name}{body}"
+
+
+def _contents(cell):
+    try:
+        return cell.cell_contents
+    except ValueError:  # (a cell not yet bound)
+        return None
+
+
+def _code_digest(code) -> str:
+    """A digest of a code object's instructions, names and constants (nested functions'
+    code included), not of its file or line numbers."""
+    digest = hashlib.sha256(code.co_code)
+    digest.update(repr((code.co_names, code.co_varnames)).encode())
+    for constant in code.co_consts:
+        is_code = hasattr(constant, "co_code")
+        digest.update((_code_digest(constant) if is_code else repr(constant)).encode())
+    return digest.hexdigest()
+
+
+def _describe_supervisor(supervisor: Supervisor) -> str:
+    """A supervisor for a checkpoint's key: a plain function's own name and code (see
+    :func:`_describe`), else the class (its contents are the caller's to keep)."""
+    function = getattr(supervisor, "function", None)
+    if isinstance(supervisor, _CallableSupervisor) and function is not None:
+        return _describe(function)
+    return _describe(type(supervisor))
 
 
 def _parameters(learner) -> Any:
@@ -447,10 +483,10 @@ def _aggregate(data_dir, initial_data: Dataset | None, task: _Task) -> Dataset:
 def check_data_fits(
     data: Dataset, observation_space: gym.Space, action_space: gym.Space, whose="initial_data's"
 ) -> None:
-    """Data (``initial_data``, or the demonstrations a teleop session appends to) is of
-    this env: its observations' shape (and range, for a Discrete space: frames are not
-    read) and its labels fit the env's spaces. Another env's data fails here, not in the
-    fit; the ValueError's message starts with ``whose``."""
+    """Data (``initial_data``, the demonstrations a teleop session appends to, a dataset
+    to export) is of this env: its observations' shape (and range, for a Discrete space:
+    frames are not read), its labels and its actions fit the env's spaces. Another env's
+    data fails here, not in the fit; the ValueError's message starts with ``whose``."""
     shape = getattr(observation_space, "shape", None)
     if shape is not None and tuple(data.observations.shape[1:]) != tuple(shape):
         raise ValueError(
@@ -458,6 +494,7 @@ def check_data_fits(
             f"observation space is {observation_space}"
         )
     _check_in_space(f"{whose} labels", data.labels, action_space)
+    _check_in_space(f"{whose} actions", data.actions, action_space)
     if isinstance(observation_space, gym.spaces.Discrete):
         _check_in_space(f"{whose} observations", data.observations, observation_space)
 
@@ -537,22 +574,22 @@ class _Loop:
         state = self.checkpoint.resume(data_dir) if self.checkpoint is not None else None
         if state is None:
             self.start(aggregate())
-            history = []
+            history, timing = [], []
         else:
-            history = self.restore(state, data_dir)
+            history, timing = self.restore(state, data_dir)
         with _progress(progress, self.budget.iterations + 1, self.method.name) as advance:
-            unknown = IterationTimes(math.nan, math.nan, math.nan, math.nan)
-            for record in history:  # trackers see the whole run, resumed or not
-                for callback in self.callbacks:
-                    callback(record, unknown)
+            for record, times in zip(history, timing, strict=True):  # trackers see the
+                for callback in self.callbacks:  # whole run, resumed or not
+                    callback(record, times)
                 advance()
             for n in range(len(history), self.budget.iterations + 1):
                 started = time.perf_counter()
                 record, times = self.iteration(n)
                 times = IterationTimes(*times, time.perf_counter() - started)
                 history.append(record)
+                timing.append(times)
                 if self.checkpoint is not None:
-                    self.checkpoint.save(self.state(n, history, data_dir))
+                    self.checkpoint.save(self.state(n, history, timing, data_dir))
                 for callback in self.callbacks:
                     callback(record, times)
                 advance()
@@ -566,7 +603,7 @@ class _Loop:
         if self.normalization == "random":
             self.random_return = _random_return(self)
 
-    def state(self, n: int, history: list, data_dir: str | None) -> LoopState:
+    def state(self, n: int, history: list, timing: list, data_dir: str | None) -> LoopState:
         """What iteration n + 1 needs: the checkpoint's content."""
         return LoopState(
             n,
@@ -580,10 +617,12 @@ class _Loop:
             self.random_return,
             self.normalization,
             data_dir,
+            tuple(timing),
         )
 
-    def restore(self, state: LoopState, data_dir: str | None) -> list[IterationRecord]:
-        """Go on from a checkpoint's state; its history."""
+    def restore(self, state: LoopState, data_dir: str | None) -> tuple[list, list]:
+        """Go on from a checkpoint's state; its history and the times of its iterations,
+        as replayed (:class:`dartil.tracking.IterationTimes`)."""
         if state.data_dir != data_dir:
             raise ValueError(
                 f"the checkpoint in {self.checkpoint.directory} keeps its aggregate in "
@@ -596,7 +635,10 @@ class _Loop:
         self.policy = self.fitted
         if self.tabulate:
             self.policy = tabulated(self.fitted, self.task.observation_space)
-        return list(state.history)
+        unknown = IterationTimes(math.nan, math.nan, math.nan, math.nan)
+        timing = list(state.times)  # (empty in a LoopState pickled before it had times)
+        timing += [unknown] * (len(state.history) - len(timing))
+        return list(state.history), [replace(t, replayed=True) for t in timing]
 
     def normalization_rule(self) -> str:
         """``"supervisor"`` or ``"random"``: the rule ``"auto"`` resolves to here."""

@@ -49,7 +49,8 @@ class CompareOptions:
     ``learner`` is a name in :data:`dartil.learners.LEARNERS`, an import string or an
     estimator (a fresh one per run, with ``learner_options``); ``on_cell`` is called
     after each run, and ``on_rows`` with its rows (the table's, as dicts: a caller keeps
-    the finished runs of a comparison that stops).
+    the finished runs of a comparison that stops). With ``tracking``, each run's trackers
+    are named ``<tracking_name>/<layout or trial>/<method>``.
     """
 
     learner: Any = "linear-svc"
@@ -62,6 +63,7 @@ class CompareOptions:
     on_rows: Callable[[list[dict]], None] | None = None
     backend: BackendConfig | None = None
     tracking: TrackingConfig | None = None
+    tracking_name: str = "compare"
     normalization: str = "auto"
     clip_supervisor: bool = False
 
@@ -77,8 +79,8 @@ def gridworld_comparison(
     """Every method on every layout; a pandas DataFrame, one row per iteration.
 
     Options as :class:`CompareOptions` (or its fields as keywords); runs are tracked as
-    ``compare/layout-<seed>/<method>``. ``supervisor_options`` go to each layout's
-    supervisor (``value_iteration="authors"``).
+    ``compare/layout-<seed>/<method>`` (``compare``: ``options.tracking_name``).
+    ``supervisor_options`` go to each layout's supervisor (``value_iteration="authors"``).
     """
     options = _options(options, option_values)
     grid = DOMAINS["gridworld"]  # (its setting checks the options before it solves)
@@ -100,7 +102,8 @@ def comparison(
 ):
     """Every method on one env and supervisor, ``trials`` times (root seed ``seed + trial``).
 
-    Runs are tracked as ``compare/<name>/trial-<k>/<method>``.
+    Runs are tracked as ``compare/<name>/trial-<k>/<method>`` (``compare``:
+    ``options.tracking_name``).
     """
     options = _options(options, option_values)
     cells = (({"trial": k}, setting, options.seed + k) for k in range(trials))
@@ -142,8 +145,9 @@ def _run(cells: Iterable[tuple[dict, Setting, int]], methods, options: CompareOp
         if index == 0:
             _check_methods(methods, setting)
         for method in methods:
-            name = f"compare/{where(columns)}/{method.name}"
-            with tracked(options.tracking, name, {**columns, "seed": seed}) as callbacks:
+            name = f"{options.tracking_name}/{where(columns)}/{method.name}"
+            config = {"method": method.name, **columns, **_config(options), "seed": seed}
+            with tracked(options.tracking, name, config) as callbacks:
                 run = train(
                     setting.make_env,
                     setting.supervisor,
@@ -166,6 +170,20 @@ def _run(cells: Iterable[tuple[dict, Setting, int]], methods, options: CompareOp
             if options.on_cell is not None:
                 options.on_cell()
     return pd.DataFrame(rows)
+
+
+def _config(options: CompareOptions) -> dict:
+    """The configuration a run's W&B run shows: the learner and the budget."""
+    learner = options.learner if isinstance(options.learner, str) else repr(options.learner)
+    return {
+        "learner": learner,
+        **{f"learner.{k}": v for k, v in options.learner_options},
+        "iterations": options.iterations,
+        "batch_size": options.batch_size,
+        "eval_rollouts": options.eval_rollouts,
+        "normalization": options.normalization,
+        "clip_supervisor": options.clip_supervisor,
+    }
 
 
 def _sem(values) -> float:

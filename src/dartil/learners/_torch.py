@@ -17,6 +17,7 @@ from sklearn.utils import check_random_state
 
 from dartil.allocator import keep_freed_memory
 from dartil.checkpoint import current_fit_progress
+from dartil.data import spaced_rows
 from dartil.validation import positive_int
 
 __all__ = ["PRECISIONS", "TorchEstimator", "torch_module"]
@@ -172,8 +173,7 @@ class TorchEstimator(BaseEstimator):
         parameters = sorted(self.get_params(deep=False).items())
         digest.update(repr((type(self).__name__, parameters, seed, X.shape, str(X.dtype))).encode())
         digest.update(targets.detach().cpu().numpy().tobytes())
-        rows = np.unique(np.linspace(0, len(X) - 1, num=min(len(X), 16)).astype(np.int64))
-        digest.update(np.ascontiguousarray(X[rows]).tobytes())
+        digest.update(np.ascontiguousarray(X[spaced_rows(len(X), 16)]).tobytes())
         if start_network is not None:
             for value in start_network.state_dict().values():
                 digest.update(value.detach().cpu().numpy().tobytes())
