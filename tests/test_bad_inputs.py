@@ -216,7 +216,10 @@ CLI_CASES = [
     ),
     (["train", "--batch-size", "0"], "argument --batch-size: expected a positive integer"),
     (["train", "--seed", "-3"], "argument --seed: expected a non-negative integer, got '-3'"),
-    (["train", "--method", "fixed", "--epsilon", "2"], "epsilon must be in [0, 1], got 2.0"),
+    (
+        ["train", "--method", "fixed", "--epsilon", "2"],
+        "--epsilon: expected a number in [0, 1], got '2'",
+    ),
     (["render", "driving", "--out", "/nonexistent/dir/x.gif"], "the directory '/nonexistent"),
     (["theory", "gridworld", "--layout-seed", "-1"], "argument --layout-seed: expected a non"),
     (["reproduce", "fig4", "--protocol", "authors"], "applies to fig1, fig2 and fig5"),

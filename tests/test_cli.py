@@ -84,7 +84,11 @@ def test_compare_prints_a_table_and_writes_csv(tmp_path):
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["train", "--method", "fixed", "--epsilon", "2"], r"epsilon must be in [0, 1], got 2.0"),
+        (
+            ["train", "--method", "fixed", "--epsilon", "2"],
+            "--epsilon: expected a number in [0, 1]",
+        ),
+        (["train", "--method", "dagger", "--beta", "1.5"], "--beta: expected a number in [0, 1]"),
         (["train", "--batch-size", "0"], "expected a positive integer, got '0'"),
         (["train", "--chunks-per-worker", "0"], "--chunks-per-worker: expected a positive"),
         (["train", "--env-arg", "layout_seed"], "argument --env-arg: expected KEY=VALUE"),

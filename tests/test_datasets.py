@@ -111,15 +111,19 @@ def test_a_damaged_or_foreign_file_is_refused_by_name(tmp_path, grid_run):
     np.savez(old, observations=np.zeros(3), labels=np.zeros(3))  # dartil 0.1's layout
     with pytest.raises(DatasetFileError, match=r"no dartil-dataset.json.*dartil 0.1"):
         dartil.Dataset.load(old)
-    newer = tmp_path / "newer.data"
-    with zipfile.ZipFile(path) as source, zipfile.ZipFile(newer, "w") as target:
-        for name in source.namelist():
-            data = source.read(name)
-            if name == "dartil-dataset.json":
-                data = json.dumps({**json.loads(data), "version": 3}).encode()
-            target.writestr(name, data)
-    with pytest.raises(DatasetFileError, match="version 3; this dartil reads"):
-        dartil.Dataset.load(newer)
+    for name, index, message in (
+        ("newer", lambda index: {**index, "version": 3}, "version 3; this dartil reads"),
+        ("list", lambda index: list(index), r"list.data's dartil-dataset.json is not a dartil"),
+    ):
+        other = tmp_path / f"{name}.data"
+        with zipfile.ZipFile(path) as source, zipfile.ZipFile(other, "w") as target:
+            for member in source.namelist():
+                data = source.read(member)
+                if member == "dartil-dataset.json":
+                    data = json.dumps(index(json.loads(data))).encode()
+                target.writestr(member, data)
+        with pytest.raises(DatasetFileError, match=message):
+            dartil.Dataset.load(other)
     with pytest.raises(IsADirectoryError, match="is a directory"):
         grid_run.data.save(tmp_path)
     with pytest.raises(ValueError, match="observations must be 'auto', 'memory' or 'disk'"):

@@ -90,6 +90,7 @@ def test_tensorboard_and_csv_trackers_write_every_iteration(tmp_path, make_grid,
     assert earlier.read_text() == "kept\n"
     assert [int(r["iteration"]) for r in rows] == [0, 1, 2]
     assert [float(r["reward"]) for r in rows] == [r.reward for r in run.history]
+    assert [r["samples"] for r in rows] == [str(r.samples) for r in run.history]  # "70"
 
 
 @pytest.mark.slow

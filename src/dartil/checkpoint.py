@@ -31,7 +31,11 @@ read) is reported and the run starts over (at its first new save, the frame file
 unsound record names inside ``data_dir`` and that the new run does not use are removed,
 so a start-over does not leave an aggregate's worth of frames behind); a checkpoint of
 another run (another key) is an error. The state is a pickle: load only checkpoints you
-wrote. Trackers are shown the iterations read back (their times NaN) before the new ones.
+wrote. Trackers are shown the iterations read back (with the times they took, kept in the
+state) before the new ones. A file that cannot be read now (permissions, an I/O error)
+is not unsound: its OSError stops the run and nothing is removed. A directory that holds
+other files and no record is refused (:meth:`Checkpoint.check_own`), as a run removes
+files of its own names in it.
 
 Inside an iteration, a fit of dartil's torch learners (hours for the paper's CNN at 300 x
 300 on a CPU) saves its progress at the end of an epoch, at most once a minute

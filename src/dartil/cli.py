@@ -199,6 +199,17 @@ _positive = _integer_at_least(1, "positive")
 _non_negative = _integer_at_least(0, "non-negative")
 
 
+def _probability(text: str) -> float:
+    """An argparse type: a number in [0, 1] (eps, beta; argparse names the option)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
+    return value
+
+
 def _patterns(text: str) -> list[str]:
     """``--cells``: comma-separated cell names or shell patterns."""
     patterns = [part.strip() for part in text.split(",")]
@@ -330,10 +341,12 @@ def _add_task(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--epsilon",
-        type=float,
+        type=_probability,
         help="eps (fixed) or eps_0 (dart), on discrete actions; default 0.5",
     )
-    parser.add_argument("--beta", type=float, help="DAgger's base b of b**n, or the mixture's beta")
+    parser.add_argument(
+        "--beta", type=_probability, help="DAgger's base b of b**n, or the mixture's beta"
+    )
     parser.add_argument(
         "--estimation-rollouts", type=_positive, help="DART's C (default: DART's, 5)"
     )
@@ -608,7 +621,9 @@ def _add_teleop(commands) -> None:
     teleop.add_argument("--keys", choices=("driving", "lunar"), help="the key map (for an id)")
     teleop.add_argument("--episodes", type=_positive, default=5, help="demonstrations (5)")
     teleop.add_argument(
-        "--epsilon", type=float, help=f"eps-greedy noise, discrete actions ({_TELEOP_EPSILON})"
+        "--epsilon",
+        type=_probability,
+        help=f"eps-greedy noise, discrete actions ({_TELEOP_EPSILON})",
     )
     teleop.add_argument(
         "--covariance",

@@ -152,6 +152,8 @@ def _index(archive: zipfile.ZipFile, path: Path) -> dict:
             "data again to save it in this version)"
         )
     index = json.loads(archive.read(_INDEX))
+    if not isinstance(index, dict):
+        raise DatasetFileError(f"{path}'s {_INDEX} is not a dartil index (a JSON object)")
     if index.get("format") != FORMAT or index.get("version") != VERSION:
         raise DatasetFileError(
             f"{path} is a {index.get('format')!r} file of version {index.get('version')!r}; "

@@ -93,6 +93,10 @@ SCALARS = (
 )
 
 
+#: The scalars that count things (whole numbers, written as such in a CSV).
+_COUNTS = ("samples", "demonstrations")
+
+
 def scalars(record: Any, times: IterationTimes) -> dict[str, float]:
     """What a tracker logs for one iteration: :data:`SCALARS` and the times, as
     ``collect_seconds``, ``fit_seconds``, ``evaluate_seconds``, ``iteration_seconds``;
@@ -163,7 +167,8 @@ class CSVTracker(Tracker):
         self._writer: csv.DictWriter | None = None
 
     def log(self, step: int, values: dict[str, float]) -> None:
-        row = {"iteration": step, **values}
+        counts = {name: int(values[name]) for name in _COUNTS if name in values}
+        row = {"iteration": step, **values, **counts}  # (70, not 70.0)
         if self._writer is None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = open(self.path, "w", newline="")  # noqa: SIM115 (closed by close())
@@ -247,8 +252,9 @@ class WandbTracker(Tracker):
 
     @property
     def run_dir(self) -> Path | None:
-        """The run's local directory."""
-        return Path(self._run.dir) if getattr(self._run, "dir", None) else None
+        """The run's local directory (``.../wandb/offline-run-<time>-<id>``: what
+        ``wandb sync`` takes)."""
+        return Path(self._run.dir).parent if getattr(self._run, "dir", None) else None
 
     def log(self, step: int, values: dict[str, float]) -> None:
         self._run.log(values, step=step)
