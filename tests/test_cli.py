@@ -1,5 +1,6 @@
 """End-to-end runs of the real ``dartil`` console script with tiny budgets."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -289,3 +290,17 @@ def test_printed_counts_are_whole_numbers_and_the_rest_three_decimals():
     assert _formatted(pd.Series([201.5, 101.0], name="x")) == ["201.500", "101.000"]
     assert _formatted(pd.Series([1.0, 0.0], name="mean")) == ["1.000", "0.000"]
     assert _formatted(pd.Series([3, 4], name="trials")) == ["3", "4"]
+
+
+def test_train_keeps_its_aggregate_on_disk_with_data_dir(tmp_path):
+    """--data-dir: the aggregate's observations in files there, the same history."""
+    memory = _dartil("train", *TINY, "--out", "memory.csv", cwd=tmp_path)
+    disk = _dartil(
+        "train", *TINY, "--data-dir", "frames", "--checkpoint", "ck", "--out", "disk.csv",
+        cwd=tmp_path,
+    )  # fmt: skip
+    assert memory.returncode == 0 and disk.returncode == 0, disk.stderr
+    assert (tmp_path / "memory.csv").read_text() == (tmp_path / "disk.csv").read_text()
+    assert list((tmp_path / "frames").glob("observations-*.npy"))
+    record = json.loads((tmp_path / "ck" / "checkpoint.json").read_text())
+    assert record["frames"] and record["data_dir"] == str((tmp_path / "frames").resolve())

@@ -544,25 +544,31 @@ class FitProgress:
         if not record_path.exists():
             return None
         try:
-            record = json.loads(record_path.read_text(encoding="utf-8"))
+            record = json.loads(_read(record_path).decode("utf-8"))
             if record.get("key") != self.key or record.get("fingerprint") != fingerprint:
                 raise CheckpointError("it belongs to another fit")
-            data = (self.directory / _FIT_STATE).read_bytes()
+            data = _read(self.directory / _FIT_STATE)
             if hashlib.sha256(data).hexdigest() != record.get("sha256"):
                 raise CheckpointError(f"{_FIT_STATE} does not match its checksum")
             import torch
 
             state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
             return int(record["epoch"]), state
-        except Exception as error:
-            reason = error if isinstance(error, CheckpointError) else type(error).__name__
-            warnings.warn(
-                f"the fit's progress in {self.directory} is not used ({reason}): the fit "
-                "starts from its first epoch",
-                RuntimeWarning,
-                stacklevel=2,
-            )
-            return None
+        except OSError as error:
+            if not isinstance(error, FileNotFoundError):
+                raise  # (cannot be read now: not unsound, and its epochs are not given up)
+            reason = f"{Path(error.filename or '?').name} is gone"
+        except CheckpointError as error:
+            reason = str(error)
+        except Exception as error:  # (a malformed record, or a state torch cannot read)
+            reason = f"{type(error).__name__}: {error}"
+        warnings.warn(
+            f"the fit's progress in {self.directory} is not used ({reason}): the fit "
+            "starts from its first epoch",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        return None
 
     def clear(self) -> None:
         for name in (_FIT_RECORD, _FIT_STATE):

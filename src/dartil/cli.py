@@ -673,6 +673,12 @@ def _add_train(commands) -> None:
         help="write the run's state to DIR after every iteration; the same command run "
         "again goes on from the last one written (an interrupted run loses one iteration)",
     )
+    run.add_argument(
+        "--data-dir",
+        metavar="DIR",
+        help="keep the aggregate's observations in files in DIR, not in memory (images: "
+        "a --checkpoint then names those files instead of copying them at every save)",
+    )
 
 
 #: Short headers for the printed tables (the CSV files keep the full names).
@@ -747,6 +753,18 @@ def _action_space(make_env) -> gym.Space:
     """The action space of the env ``make_env`` makes (made, read, closed)."""
     with contextlib.closing(make_env()) as env:
         return env.action_space
+
+
+def _check_initial_data(initial, path: str, make_env) -> None:
+    """``--initial-data`` is of the command's env (as ``train`` checks ``initial_data``,
+    but naming the option and the file)."""
+    from dartil.train import check_data_fits, env_source
+
+    if not len(initial):
+        raise ValueError(f"--initial-data {path!r} holds no steps")
+    with contextlib.closing(make_env()) as env:
+        spaces = env.observation_space, env.action_space
+        check_data_fits(initial, *spaces, f"--initial-data {path!r}:", env_source(env))
 
 
 def _discrete(make_env) -> bool:
@@ -1046,6 +1064,8 @@ def _train(args: argparse.Namespace, console: Console) -> int:
 
     initial = Dataset.load(args.initial_data) if args.initial_data else None
     task = _Task.of(args)
+    if initial is not None:
+        _check_initial_data(initial, args.initial_data, task.make_env)
     _check_method_args(args, [args.method])
     _check_clip(args, task.discrete)
     method = _method(args, discrete=task.discrete)
@@ -1097,6 +1117,7 @@ def _train(args: argparse.Namespace, console: Console) -> int:
             normalization=args.normalization,
             clip_supervisor=args.clip_supervisor,
             checkpoint=checkpoint,
+            data_dir=args.data_dir,
         )
     history = run.history_frame().set_index("iteration")
     _print_frame(
@@ -1352,7 +1373,12 @@ def _theory(args: argparse.Namespace, console: Console) -> int:
 #: What each command writes, by option: a "file" or a "directory". Checked before any
 #: work starts (:func:`_check_paths`), so that a bad path does not cost a finished run.
 _OUTPUTS = {
-    "train": {"out": "file", "save_data": "file", "checkpoint": "directory"},
+    "train": {
+        "out": "file",
+        "save_data": "file",
+        "checkpoint": "directory",
+        "data_dir": "directory",
+    },
     "compare": {"out": "file", "plot": "file"},
     "reproduce": {"out": "directory"},
     "status": {"table": "file", "plot": "file"},

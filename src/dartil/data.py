@@ -239,6 +239,11 @@ class Dataset:
     ``episode_noise_trace``.
     """
 
+    #: Where the data was collected: ``{"env": id, "env_kwargs": {...}}`` of the env's
+    #: Gymnasium spec (:func:`dartil.train.env_source`), saved in its file; None where
+    #: unknown (an env made without a spec, or a file written before 2026-12-17).
+    source: dict | None = None
+
     def __init__(self, directory: str | os.PathLike | None = None) -> None:
         self._parts: dict[str, list[np.ndarray]] = {name: [] for name in STEP_FIELDS}
         self._episode_parts: dict[str, list[np.ndarray]] = {name: [] for name in EPISODE_FIELDS}

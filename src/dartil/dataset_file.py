@@ -71,6 +71,7 @@ def write_dataset(dataset: Dataset, path: str | os.PathLike) -> Path:
         "steps": len(dataset),
         "episodes": dataset.n_episodes,
         "infos": sorted(dataset.infos),
+        **({"source": dataset.source} if dataset.source is not None else {}),
     }
     with atomic_writer(path) as file, zipfile.ZipFile(file, "w", zipfile.ZIP_STORED) as archive:
         archive.writestr(_INDEX, json.dumps(index, indent=1))
@@ -135,6 +136,8 @@ def read_dataset(cls, path: str | os.PathLike, observations: str = "auto") -> Da
     )
     if len(dataset) != index["steps"] or dataset.n_episodes != index["episodes"]:
         raise DatasetFileError(f"{path}: its arrays do not hold the steps its index counts")
+    if isinstance(index.get("source"), dict):
+        dataset.source = index["source"]
     return dataset
 
 

@@ -311,7 +311,7 @@ def teleop(
     ``append``: the new episodes then follow its episodes, with the next seeds of ``seed``
     (a session that goes on, at the same ``seed``, gets new starting states).
     """
-    from dartil.train import horizon_of
+    from dartil.train import env_source, horizon_of
     from dartil.validation import positive_int
 
     positive_int("episodes", episodes)
@@ -330,6 +330,8 @@ def teleop(
         keyboard.key_map.check(space)
         if len(earlier):
             _check_earlier(earlier, env, out)
+        if earlier.source is None:  # (its file then names the env)
+            earlier.source = env_source(env)
         behaviour = Behaviour(1.0, None if noise is None else noise.bind(space))
         session = _Session(episodes, out, seed, earlier)
         data = _demonstrate(env, keyboard, behaviour, horizon, session)
@@ -348,10 +350,11 @@ def teleop(
 def _check_earlier(earlier: Dataset, env: gym.Env, out: Path) -> None:
     """The demonstrations to append to are of this env (as ``initial_data`` is checked):
     else nothing is collected and ``out`` is left as it is."""
-    from dartil.train import check_data_fits
+    from dartil.train import check_data_fits, env_source
 
     try:
-        check_data_fits(earlier, env.observation_space, env.action_space, whose="its")
+        spaces = env.observation_space, env.action_space
+        check_data_fits(earlier, *spaces, whose="its", source=env_source(env))
     except ValueError as error:
         raise ValueError(
             f"out {str(out)!r} holds demonstrations of another env or setting ({error}); "

@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import hashlib
+import json
 import math
 import os
 import time
@@ -227,6 +228,7 @@ class _Task:
     horizon: int
     success: Callable[[np.ndarray], float]
     observation_space: gym.Space
+    source: dict | None = None  # (env_source: where its data comes from)
 
     @classmethod
     def probe(cls, env: str | Callable[[], gym.Env]) -> _Task:
@@ -241,9 +243,38 @@ class _Task:
                 horizon_of(probe),
                 success_rule(probe),
                 probe.observation_space,
+                env_source(probe),
             )
         finally:
             probe.close()
+
+
+def env_source(env: gym.Env) -> dict | None:
+    """Where an env's data comes from, as a dataset records it (``Dataset.source``): the
+    id and constructor options of the env's Gymnasium spec (its ``render_mode`` left
+    out: it does not change the data), as JSON values; None for an env made without one."""
+    spec = getattr(env, "spec", None)
+    if spec is None or not getattr(spec, "id", None):
+        return None
+    options = {**_defaults(spec.entry_point), **(spec.kwargs or {})}
+    options = {k: v for k, v in sorted(options.items()) if k != "render_mode"}
+    return {"env": spec.id, "env_kwargs": json.loads(json.dumps(options, default=repr))}
+
+
+def _defaults(entry_point) -> dict:
+    """The keyword defaults of an env's constructor: an option given at its default is
+    the same env as one left out. Empty where the entry point cannot be inspected."""
+    import inspect
+
+    from gymnasium.envs.registration import load_env_creator
+
+    try:
+        creator = load_env_creator(entry_point) if isinstance(entry_point, str) else entry_point
+        parameters = inspect.signature(creator).parameters.values()
+    except Exception:  # (a C extension, an entry point that does not import here)
+        return {}
+    named = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    return {p.name: p.default for p in parameters if p.kind in named and p.default is not p.empty}
 
 
 def train(
@@ -471,22 +502,31 @@ def _callbacks(callbacks) -> tuple:
 def _aggregate(data_dir, initial_data: Dataset | None, task: _Task) -> Dataset:
     """The run's aggregate: empty, or the given data as iteration -1."""
     dataset = Dataset(data_dir)
+    dataset.source = task.source
     if initial_data is None:
         return dataset
     if not len(initial_data):
         raise ValueError("initial_data is empty")
-    check_data_fits(initial_data, task.observation_space, task.action_space)
+    check_data_fits(initial_data, task.observation_space, task.action_space, source=task.source)
     dataset.append_episodes(initial_data, iteration=-1)
     return dataset
 
 
 def check_data_fits(
-    data: Dataset, observation_space: gym.Space, action_space: gym.Space, whose="initial_data's"
+    data: Dataset,
+    observation_space: gym.Space,
+    action_space: gym.Space,
+    whose="initial_data's",
+    source: dict | None = None,
 ) -> None:
     """Data (``initial_data``, the demonstrations a teleop session appends to, a dataset
-    to export) is of this env: its observations' shape (and range, for a Discrete space:
-    frames are not read), its labels and its actions fit the env's spaces. Another env's
-    data fails here, not in the fit; the ValueError's message starts with ``whose``."""
+    to export) is of this env: the env it was collected on, where both it and ``source``
+    (:func:`env_source`) name one; its observations' shape (and range, for a Discrete
+    space: frames are not read), its labels and its actions fit the env's spaces.
+    Another env's data fails here, not in the fit; the ValueError's message starts with
+    ``whose``."""
+    if data.source is not None and source is not None and data.source != source:
+        raise ValueError(f"{whose} episodes were {_source_difference(data.source, source)}")
     shape = getattr(observation_space, "shape", None)
     if shape is not None and tuple(data.observations.shape[1:]) != tuple(shape):
         raise ValueError(
@@ -497,6 +537,19 @@ def check_data_fits(
     _check_in_space(f"{whose} actions", data.actions, action_space)
     if isinstance(observation_space, gym.spaces.Discrete):
         _check_in_space(f"{whose} observations", data.observations, observation_space)
+
+
+def _source_difference(collected: dict, this: dict) -> str:
+    """How the env some data was collected on differs from this one, in words."""
+    if collected.get("env") != this.get("env"):
+        return f"collected on {collected.get('env')!r}, this env is {this.get('env')!r}"
+    old, new = collected.get("env_kwargs", {}), this.get("env_kwargs", {})
+    differ = sorted(k for k in old.keys() | new.keys() if old.get(k, ...) != new.get(k, ...))
+
+    def options(values: dict) -> str:
+        return ", ".join(f"{k}={values[k]!r}" if k in values else f"{k} unset" for k in differ)
+
+    return f"collected on {this.get('env')!r} with {options(old)}; this one has {options(new)}"
 
 
 def _check_in_space(what: str, values, space: gym.Space) -> None:
