@@ -254,6 +254,30 @@ def test_a_plain_function_supervisor_or_other_initial_data_is_another_run(tmp_pa
     assert changed.digest() != data.digest()
 
 
+def test_a_function_s_key_is_the_same_in_every_process():
+    """A lambda's key holds its code and constants, whose reprs (a set's order) follow
+    the string hash seed: the key does not."""
+    code = (
+        "from dartil.train import _describe\n"
+        "def make(k):\n"
+        "    return lambda o, e: o if o in {'a', 'b', 'c', 'd', k} else e\n"
+        "print(_describe(make({'x', 'y', 'z'} and 'w')), _describe(make))\n"
+    )
+    keys = {
+        subprocess.run(
+            [sys.executable, "-c", code],
+            capture_output=True,
+            text=True,
+            check=True,
+            env={**os.environ, "PYTHONHASHSEED": str(seed)},
+        ).stdout
+        for seed in (1, 2, 3)
+    }
+    assert len(keys) == 1
+    (key,) = keys
+    assert "#" in key.split()[0] and "#" not in key.split()[1]  # (a module's function: its name)
+
+
 def test_a_checkpoint_that_cannot_be_read_now_stops_the_run_and_stays(tmp_path, monkeypatch):
     """Permissions or a storage error are not damage: the run stops with the OSError,
     naming the file, and the checkpoint is left as it was (not started over)."""
@@ -290,6 +314,16 @@ def test_a_directory_that_is_not_a_checkpoint_is_refused_and_kept(tmp_path):
     with pytest.raises(ValueError, match="is not a dartil checkpoint's record"):
         _train(checkpoint=other)
     assert (other / "checkpoint.json").read_text() == '{"epoch": 12, "model": "resnet"}'
+    for name, entries in (("frames", ["frames/"]), ("hidden", [".DS_Store"]), ("fit", ["fit.pt"])):
+        given = tmp_path / name  # its own data_dir inside, a hidden file: a checkpoint's
+        given.mkdir()
+        for entry in entries:
+            (given / entry.rstrip("/")).mkdir() if entry.endswith("/") else (given / entry).touch()
+        if name == "fit":  # (a fit.pt without its fit.json is someone else's: refused)
+            with pytest.raises(ValueError, match=r"not a dartil checkpoint's \(fit.pt\)"):
+                _train(checkpoint=given, iterations=1)
+        else:
+            assert _train(checkpoint=given, iterations=1).history
     empty = tmp_path / "empty"  # given, and stopped before its first save: it stays
     empty.mkdir()
     with pytest.raises(Stop):
@@ -575,7 +609,7 @@ def test_a_fit_never_trusts_progress_that_is_not_its_own(tmp_path):
     assert "does not match its checksum" in why
     _same_weights(fresh, whole)
     fresh, why = stopped_then_fit(damage=lambda: (tmp_path / "fit.pt").unlink())
-    assert "FileNotFoundError" in why
+    assert "fit.pt is gone" in why
     _same_weights(fresh, whole)
 
 

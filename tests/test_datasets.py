@@ -3,6 +3,7 @@
 import importlib
 import json
 import sys
+import warnings
 import zipfile
 from functools import partial
 from pathlib import Path
@@ -510,11 +511,12 @@ def test_an_episode_cannot_be_added_twice(grid_run):
     assert [len(rows) for rows in data.episode_rows()] == 2 * list(grid_run.data.episode_length)
 
 
-def test_a_dataset_names_the_env_it_came_from_and_other_envs_refuse_it(
+def test_a_dataset_names_the_env_it_came_from_and_other_envs_are_warned_of(
     tmp_path, grid_run, make_grid, grid_supervisor
 ):
-    """Data of another layout (the same shapes and ranges) is refused by the env it was
-    collected on, recorded in its file; an option given at its default is the same env."""
+    """Data of another layout (the same shapes and ranges) is named in a warning, by the
+    env it was collected on, recorded in its file; an option given at its default is
+    the same env."""
     source = grid_run.data.source
     assert source["env"] == "dartil/GridWorld-v0" and source["env_kwargs"]["layout_seed"] == 1
     back = dartil.Dataset.load(grid_run.data.save(tmp_path / "grid.data"))
@@ -526,16 +528,13 @@ def test_a_dataset_names_the_env_it_came_from_and_other_envs_refuse_it(
             iterations=1, batch_size=1, eval_rollouts=1, initial_data=back,
         )  # fmt: skip
 
-    with pytest.raises(
-        ValueError,
-        match="collected on 'dartil/GridWorld-v0' with layout_seed=1; this one has layout_seed=4",
-    ):
-        run_on(partial(gym.make, "dartil/GridWorld-v0", layout_seed=4))
+    other = partial(gym.make, "dartil/GridWorld-v0", layout_seed=4)
+    difference = "collected on 'dartil/GridWorld-v0' with layout_seed=1; this one has layout_seed=4"
+    with pytest.warns(RuntimeWarning, match=difference):
+        run_on(other)
     same = partial(gym.make, "dartil/GridWorld-v0", layout_seed=1, horizon=70)  # (T's default)
-    assert run_on(same).history[0].demonstrations > 0
-    unknown = dartil.Dataset.load(back.save(tmp_path / "again.data"))
-    unknown.source = None  # (a file of an earlier dartil: its spaces are all there is)
-    assert dartil.train(
-        partial(gym.make, "dartil/GridWorld-v0", layout_seed=4), grid_supervisor, LinearSVC(),
-        dartil.DAgger(), iterations=1, batch_size=1, eval_rollouts=1, initial_data=unknown,
-    ).history  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert run_on(same).history[0].demonstrations > 0
+        back.source = None  # (a file of an earlier dartil: its spaces are all there is)
+        assert run_on(other).history

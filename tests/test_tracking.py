@@ -293,3 +293,25 @@ def test_cli_runs_that_differ_are_separate_tensorboard_runs_and_a_refused_one_le
     assert len(runs) == 3, runs
     assert [p.parts[:3] for p in runs] == [("train", "dartil-GridWorld-v0", "DART(eps0=0.5)")] * 3
     assert sorted(p.name.split("-")[1] for p in runs) == ["1", "2", "2"]
+
+
+def test_a_csv_log_whose_first_rows_were_read_back_without_times_goes_on(tmp_path):
+    """A run resumed from a checkpoint that kept no times: its CSV has every time column
+    from the first row on, so the new iterations' times fit in."""
+    from types import SimpleNamespace
+
+    record = SimpleNamespace(**{name: 0.5 for name in SCALARS}, iteration=0)
+    with CSVTracker(tmp_path / "log.csv") as table:
+        table(record, IterationTimes(*[float("nan")] * 4, replayed=True))
+        record.iteration = 1
+        table(record, IterationTimes(1.0, 2.0, 3.0, 6.5))
+    with open(tmp_path / "log.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert [(r["iteration"], r["fit_seconds"]) for r in rows] == [("0", ""), ("1", "2.0")]
+
+
+def test_a_run_ended_by_sys_exit_0_closes_its_trackers_as_finished():
+    from dartil.tracking import _exit_code
+
+    assert [_exit_code(e) for e in (SystemExit(), SystemExit(0), SystemExit(3))] == [0, 0, 3]
+    assert [_exit_code(e) for e in (KeyboardInterrupt(), ValueError())] == [130, 1]

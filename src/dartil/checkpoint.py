@@ -244,11 +244,17 @@ class Checkpoint:
 
     def check_own(self) -> None:
         """The directory is new, empty or a checkpoint's: one that holds other files and
-        no record is refused (a ValueError naming some), as a run would remove files in
-        it that look like its own."""
+        no record is refused (a ValueError naming some). Subdirectories (a run's own
+        ``data_dir`` inside it, say) and hidden files (``.DS_Store``, NFS's ``.nfs*``)
+        do not count: a run never removes those; a ``fit.pt`` without its ``fit.json``
+        does (a run would remove it)."""
         if self.exists() or not self.directory.is_dir():
             return
-        foreign = sorted(p.name for p in self.directory.iterdir() if not _own(p.name))
+        names = {p.name for p in self.directory.iterdir() if not p.is_dir()}
+        mine = {n for n in names if _own(n) or n.startswith(".")}
+        if _FIT_STATE in names and _FIT_RECORD not in names:
+            mine.discard(_FIT_STATE)
+        foreign = sorted(names - mine)
         if foreign:
             raise ValueError(
                 f"the checkpoint directory {self.directory} holds files that are not a "
@@ -329,7 +335,7 @@ class Checkpoint:
     def _check_frames(self, path: Path, size: int, sha: str) -> None:
         try:
             found = _identity(path)
-        except FileNotFoundError:
+        except (FileNotFoundError, NotADirectoryError):
             raise CheckpointError(f"the aggregate's frame file {path} is gone") from None
         if found[0] != size or _sha256(path) != sha:
             raise CheckpointError(f"the aggregate's frame file {path} has changed")

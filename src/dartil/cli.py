@@ -1197,7 +1197,7 @@ def _kept(args: argparse.Namespace, finished: list, total: int, what: str, csv):
         checkpoint = getattr(args, "checkpoint", "")
         if checkpoint is None:
             done += " (--checkpoint DIR keeps a run's state, so that a rerun goes on)"
-        elif checkpoint:
+        elif checkpoint and (Path(checkpoint) / "checkpoint.json").exists():
             done += f"; the same command goes on from the state in {checkpoint}"
         print(f"dartil: {done}", file=sys.stderr)
         raise

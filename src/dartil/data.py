@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import functools
 import os
 import uuid
 from collections.abc import Iterator
@@ -174,6 +175,9 @@ class FrameStore:
     def __init__(self, parts: list[np.ndarray]) -> None:
         self.parts = list(parts)  # a snapshot: the dataset's later parts are not its
         self.bounds = np.cumsum([0] + [len(part) for part in parts])
+        # The parts' common dtype (NumPy's promotion, as np.concatenate's: parts of uint8
+        # and int64 read as int64, never cast down to the first part's).
+        self._dtype = functools.reduce(np.promote_types, (part.dtype for part in self.parts))
 
     def __len__(self) -> int:
         return int(self.bounds[-1])
@@ -184,9 +188,8 @@ class FrameStore:
 
     @property
     def dtype(self) -> np.dtype:
-        """The parts' common dtype (NumPy's promotion, as ``np.concatenate``'s: parts of
-        uint8 and int64 read as int64, never cast down to the first part's)."""
-        return np.result_type(*(part.dtype for part in self.parts))
+        """The parts' common dtype (promoted: see ``__init__``)."""
+        return self._dtype
 
     @property
     def ndim(self) -> int:
@@ -350,10 +353,10 @@ class Dataset:
         """No two episodes share an (iteration, index): :meth:`episode_rows` tells the
         episodes' steps apart by it (two would interleave, in an export too)."""
         new = np.stack([np.asarray(episodes[k], dtype=np.int64) for k in ("iteration", "index")], 1)
-        held = np.stack([self.episode_iteration, self.episode_index], 1) if self.n_episodes else ()
-        keys, counts = np.unique(
-            np.concatenate([np.reshape(held, (-1, 2)), new]), axis=0, return_counts=True
-        )
+        held = np.empty((0, 2), dtype=np.int64)
+        if self.n_episodes:
+            held = np.stack([self.episode_iteration, self.episode_index], 1).astype(np.int64)
+        keys, counts = np.unique(np.concatenate([held, new]), axis=0, return_counts=True)
         if (counts > 1).any():
             twice = ", ".join(f"(iteration {i}, episode {e})" for i, e in keys[counts > 1][:3])
             raise ValueError(
@@ -507,9 +510,9 @@ class Dataset:
     def digest(self) -> str:
         """``"<n> steps, <sha256>"``: a digest of the labels, actions, episode seeds,
         lengths and iterations, and of the observations (their shape and dtype, and every
-        row where they are in memory and up to 64 MiB; else 64 evenly spaced rows, as
-        frames on disk may be gigabytes), naming a run's initial data in its checkpoint
-        key."""
+        row where they are up to 64 MiB; else 64 evenly spaced rows, as frames may be
+        gigabytes; the same in memory or on disk), naming a run's initial data in its
+        checkpoint key."""
         import hashlib
 
         digest = hashlib.sha256()
@@ -518,8 +521,8 @@ class Dataset:
             digest.update(np.ascontiguousarray(array).tobytes())
         observations = self.observations
         digest.update(repr((observations.shape, str(observations.dtype))).encode())
-        whole = isinstance(observations, np.ndarray) and observations.nbytes <= 64 << 20
-        rows = slice(None) if whole else spaced_rows(len(self), 64)
+        size = int(np.prod(observations.shape, dtype=np.int64)) * observations.dtype.itemsize
+        rows = slice(None) if size <= 64 << 20 else spaced_rows(len(self), 64)
         digest.update(np.ascontiguousarray(observations[rows]).tobytes())
         return f"{len(self)} steps, {digest.hexdigest()}"
 

@@ -129,11 +129,14 @@ def read_dataset(cls, path: str | os.PathLike, observations: str = "auto") -> Da
             f"{path} is not a complete dartil dataset file (truncated or damaged?): {error}"
         ) from error
     dataset = cls()
-    dataset.extend(
-        {name: arrays[f"steps/{name}.npy"] for name in STEP_FIELDS},
-        {name: arrays[f"episodes/{name}.npy"] for name in EPISODE_FIELDS},
-        {key: arrays[f"infos/{key}.npy"] for key in index["infos"]},
-    )
+    try:
+        dataset.extend(
+            {name: arrays[f"steps/{name}.npy"] for name in STEP_FIELDS},
+            {name: arrays[f"episodes/{name}.npy"] for name in EPISODE_FIELDS},
+            {key: arrays[f"infos/{key}.npy"] for key in index["infos"]},
+        )
+    except ValueError as error:  # (e.g. two episodes of one number, written by hand)
+        raise DatasetFileError(f"{path} holds data dartil cannot use: {error}") from None
     if len(dataset) != index["steps"] or dataset.n_episodes != index["episodes"]:
         raise DatasetFileError(f"{path}: its arrays do not hold the steps its index counts")
     if isinstance(index.get("source"), dict):

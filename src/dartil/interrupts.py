@@ -156,24 +156,39 @@ class Terminated(SystemExit):
 
 
 #: The signals :func:`_raise_again` sent again, which their handler must treat as the
-#: first arrival it could not raise, not as a second signal.
+#: first arrival it could not raise, not as a second signal; and their timers.
 _SENT_AGAIN: set[int] = set()
+_AGAIN_TIMERS: list[threading.Timer] = []
 
 
-def _raise_again(unraisable) -> None:
+def _raise_again(previous_hook):
     """A ``sys.unraisablehook``: an :class:`Interrupted` or :class:`Terminated` that a
     signal's handler raised inside a finalizer is sent again as its signal, to be raised
-    where it can be; anything else goes to Python's own hook."""
-    stop = unraisable.exc_value
-    if isinstance(stop, (Interrupted, Terminated)):
+    where it can be; anything else goes to ``previous_hook`` (the hook it replaces)."""
+
+    def hook(unraisable) -> None:
+        stop = unraisable.exc_value
+        if not isinstance(stop, (Interrupted, Terminated)):
+            previous_hook(unraisable)
+            return
         # Not from here: the handler would run at once, inside this hook, which cannot
-        # raise either. A moment later the finalizer has returned.
+        # raise either. A moment later the finalizer has returned. (raise_signal, not
+        # os.kill: on Windows os.kill ends the process.)
         _SENT_AGAIN.add(stop.signum)
-        again = threading.Timer(_AGAIN_AFTER, os.kill, (os.getpid(), stop.signum))
+        again = threading.Timer(_AGAIN_AFTER, signal.raise_signal, (stop.signum,))
         again.daemon = True
+        _AGAIN_TIMERS.append(again)
         again.start()
-    else:
-        sys.__unraisablehook__(unraisable)
+
+    return hook
+
+
+def _forget_sent_again() -> None:
+    """Cancel the signals :func:`_raise_again` is about to send (their handler is going)."""
+    for timer in _AGAIN_TIMERS:
+        timer.cancel()
+    _AGAIN_TIMERS.clear()
+    _SENT_AGAIN.clear()
 
 
 #: Seconds after which :func:`_raise_again` sends the signal again.
@@ -235,11 +250,13 @@ def stop_on_signals() -> Iterator[None]:
         raise Interrupted(signum)
 
     previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    previous_hook, sys.unraisablehook = sys.unraisablehook, _raise_again
+    previous_hook = sys.unraisablehook
+    sys.unraisablehook = _raise_again(previous_hook)
     try:
         yield
     finally:
         sys.unraisablehook = previous_hook
+        _forget_sent_again()  # (the block is over: a late re-send would meet SIG_DFL)
         for signum, old in previous.items():
             signal.signal(signum, old)
 
@@ -273,7 +290,7 @@ def worker_signals(driver: int | None = None) -> None:
         raise Terminated(128 + signum)
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    sys.unraisablehook = _raise_again
+    sys.unraisablehook = _raise_again(sys.unraisablehook)
     parent = os.getppid()
     if sys.platform.startswith("linux"):
         with suppress(OSError, AttributeError):  # (a libc without prctl: no death signal)

@@ -40,6 +40,7 @@ from typing import Any, Protocol
 
 __all__ = [
     "SCALARS",
+    "TIMES",
     "CSVTracker",
     "Callback",
     "IterationTimes",
@@ -95,6 +96,8 @@ SCALARS = (
 
 #: The scalars that count things (whole numbers, written as such in a CSV).
 _COUNTS = ("samples", "demonstrations")
+#: The times :func:`scalars` adds (where known).
+TIMES = ("collect_seconds", "fit_seconds", "evaluate_seconds", "iteration_seconds")
 
 
 def scalars(record: Any, times: IterationTimes) -> dict[str, float]:
@@ -134,18 +137,22 @@ class Tracker(ABC):
         return self
 
     def __exit__(self, kind, error, traceback) -> None:
-        if error is None:
+        code = 0 if error is None else _exit_code(error)
+        if code == 0:
             self.close()
         else:
-            self.stopped(_exit_code(error))
+            self.stopped(code)
 
 
 def _exit_code(error: BaseException) -> int:
     """The exit code of a run that ``error`` stopped: 128 + the signal's number for a
-    signal (:class:`dartil.interrupts.Interrupted`), a SystemExit's own, else 1."""
+    signal (:class:`dartil.interrupts.Interrupted`; 130 for a KeyboardInterrupt), a
+    SystemExit's own (0 for ``sys.exit()``), else 1."""
+    if isinstance(error, KeyboardInterrupt):
+        return 130
+    if isinstance(error, SystemExit):
+        return error.code if isinstance(error.code, int) else (0 if error.code is None else 1)
     code = getattr(error, "exit_code", None)
-    if code is None and isinstance(error, SystemExit):
-        code = error.code
     return code if isinstance(code, int) and code != 0 else 1
 
 
@@ -172,7 +179,10 @@ class CSVTracker(Tracker):
         if self._writer is None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = open(self.path, "w", newline="")  # noqa: SIM115 (closed by close())
-            fields = ["iteration", *SCALARS, *(k for k in values if k not in SCALARS)]
+            # Every scalar and time has its column from the first row on (a resumed run's
+            # first rows may lack times: those of a checkpoint that did not keep them).
+            known = (*SCALARS, *TIMES)
+            fields = ["iteration", *known, *(k for k in values if k not in known)]
             self._writer = csv.DictWriter(self._file, fieldnames=fields, restval="")
             self._writer.writeheader()
         self._writer.writerow(row)
@@ -331,6 +341,16 @@ class TrackingConfig:
             raise
         return trackers
 
+    def check_installed(self) -> None:
+        """The packages the trackers need are installed (an ImportError saying which)."""
+        import importlib.util
+
+        needed = ["tensorboard"] if self.tensorboard is not None else []
+        needed += ["wandb"] if self.wandb else []
+        for module in needed:  # (each the name of its extra too)
+            if importlib.util.find_spec(module) is None:
+                raise ImportError(f"{module} tracking needs it: pip install 'dartil[{module}]'")
+
     @contextlib.contextmanager
     def session(self, name: str, config: dict | None = None) -> Iterator[list[Callback]]:
         """``with config.session(name) as callbacks: train(..., callbacks=callbacks)``:
@@ -338,6 +358,7 @@ class TrackingConfig:
         it is given; they are closed when the block ends, as :meth:`Tracker.stopped` with
         the exit code where an exception ends it. A run that stops before its first
         iteration opens none, and leaves no log."""
+        self.check_installed()  # (now, not after the run's first iteration)
         opening = _Opening(self, name, config)
         try:
             yield [opening]

@@ -258,7 +258,7 @@ def env_source(env: gym.Env) -> dict | None:
         return None
     options = {**_defaults(spec.entry_point), **(spec.kwargs or {})}
     options = {k: v for k, v in sorted(options.items()) if k != "render_mode"}
-    return {"env": spec.id, "env_kwargs": json.loads(json.dumps(options, default=repr))}
+    return {"env": spec.id, "env_kwargs": json.loads(json.dumps(options, default=_stable_repr))}
 
 
 def _defaults(entry_point) -> dict:
@@ -340,7 +340,8 @@ def train(
             :class:`IterationRecord` and :class:`dartil.tracking.IterationTimes`, e.g. a
             :class:`dartil.tracking.TensorBoardTracker` (the caller closes trackers). A
             run resumed from a ``checkpoint`` first calls them with each iteration it
-            read back, its times NaN.
+            read back, with the times it took (``times.replayed`` True; NaN times from
+            a checkpoint that did not keep them).
         normalization: ``"auto"`` (default): the paper's R / R_sup where the
             supervisor's return R_sup is > 0, else ``"random"``: (R - R_random) /
             (R_sup - R_random), with R_random a uniformly random policy's return estimated
@@ -437,9 +438,11 @@ def train(
 
 def _describe(maker) -> str:
     """A stable name of an env (an id, a ``functools.partial`` or a callable) or of a
-    supervisor's function, for a checkpoint's key: no object addresses. A function's
-    name carries a digest of its code (two lambdas, or two versions of one function, are
-    two names), not of where its lines are in its file."""
+    supervisor's function, for a checkpoint's key: no object addresses. A function that
+    its module and name do not tell apart (a lambda, one defined inside another) carries
+    a digest of its code and of the values it closes over, not of where its lines are
+    (two lambdas are two names); a module's own function is named by its name alone
+    (``gymnasium.make`` stays itself across upgrades), its contents the caller's to keep."""
     if isinstance(maker, str):
         return maker
     if isinstance(maker, functools.partial):
@@ -448,11 +451,24 @@ def _describe(maker) -> str:
     name = getattr(maker, "__qualname__", type(maker).__qualname__)
     code = getattr(maker, "__code__", None)
     body = ""
-    if code is not None:  # (and the values it closes over, and its defaults)
+    if code is not None and "<" in name:  # (<lambda>, <locals>)
         cells = [_contents(cell) for cell in maker.__closure__ or ()]
-        bound = _ADDRESS.sub("", repr((cells, maker.__defaults__, maker.__kwdefaults__)))
+        bound = _stable_repr((cells, maker.__defaults__, maker.__kwdefaults__))
         body = f"#{hashlib.sha256((_code_digest(code) + bound).encode()).hexdigest()[:12]}"
     return f"{getattr(maker, '__module__', '')}.{name}{body}"
+
+
+def _stable_repr(value) -> str:
+    """``repr`` that is the same in every process: sets and dicts in sorted order (a
+    set's order follows the string hash seed), object addresses left out."""
+    if isinstance(value, set | frozenset):
+        return "{" + ", ".join(sorted(_stable_repr(v) for v in value)) + "}"
+    if isinstance(value, dict):
+        items = sorted(f"{_stable_repr(k)}: {_stable_repr(v)}" for k, v in value.items())
+        return "{" + ", ".join(items) + "}"
+    if isinstance(value, list | tuple):
+        return type(value).__name__ + "(" + ", ".join(_stable_repr(v) for v in value) + ")"
+    return _ADDRESS.sub("", repr(value))
 
 
 def _contents(cell):
@@ -469,7 +485,7 @@ def _code_digest(code) -> str:
     digest.update(repr((code.co_names, code.co_varnames)).encode())
     for constant in code.co_consts:
         is_code = hasattr(constant, "co_code")
-        digest.update((_code_digest(constant) if is_code else repr(constant)).encode())
+        digest.update((_code_digest(constant) if is_code else _stable_repr(constant)).encode())
     return digest.hexdigest()
 
 
@@ -520,13 +536,19 @@ def check_data_fits(
     source: dict | None = None,
 ) -> None:
     """Data (``initial_data``, the demonstrations a teleop session appends to, a dataset
-    to export) is of this env: the env it was collected on, where both it and ``source``
-    (:func:`env_source`) name one; its observations' shape (and range, for a Discrete
+    to export) is of this env: its observations' shape (and range, for a Discrete
     space: frames are not read), its labels and its actions fit the env's spaces.
     Another env's data fails here, not in the fit; the ValueError's message starts with
-    ``whose``."""
+    ``whose``. Where both the data and ``source`` (:func:`env_source`) name the env,
+    another env or other options are a RuntimeWarning naming the difference, not an
+    error: data of another horizon, or of a release that added an option, is fine."""
     if data.source is not None and source is not None and data.source != source:
-        raise ValueError(f"{whose} episodes were {_source_difference(data.source, source)}")
+        warnings.warn(
+            f"{whose} episodes were {_source_difference(data.source, source)}: "
+            "check that this is the data you meant",
+            RuntimeWarning,
+            stacklevel=3,
+        )
     shape = getattr(observation_space, "shape", None)
     if shape is not None and tuple(data.observations.shape[1:]) != tuple(shape):
         raise ValueError(
