@@ -18,6 +18,7 @@ import numpy as np
 import pandas as pd
 import pytest
 from sklearn.svm import LinearSVC
+from tests.test_train import outputs_across_hash_seeds
 
 import dartil
 from dartil.checkpoint import Checkpoint, CheckpointInUse
@@ -263,16 +264,7 @@ def test_a_function_s_key_is_the_same_in_every_process():
         "    return lambda o, e: o if o in {'a', 'b', 'c', 'd', k} else e\n"
         "print(_describe(make({'x', 'y', 'z'} and 'w')), _describe(make))\n"
     )
-    keys = {
-        subprocess.run(
-            [sys.executable, "-c", code],
-            capture_output=True,
-            text=True,
-            check=True,
-            env={**os.environ, "PYTHONHASHSEED": str(seed)},
-        ).stdout
-        for seed in (1, 2, 3)
-    }
+    keys = outputs_across_hash_seeds(code, seeds=(1, 2, 3))
     assert len(keys) == 1
     (key,) = keys
     assert "#" in key.split()[0] and "#" not in key.split()[1]  # (a module's function: its name)

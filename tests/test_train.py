@@ -171,17 +171,22 @@ print([(r.reward, r.epsilon, r.surrogate_loss) for r in run.history])
 """
 
 
-def test_same_seed_same_history_across_processes():
-    outputs = {
+def outputs_across_hash_seeds(code: str, seeds=(1, 2)) -> set[str]:
+    """What ``python -c code`` prints under each string hash seed (one, if it is the same)."""
+    return {
         subprocess.run(
-            [sys.executable, "-c", _SCRIPT],
+            [sys.executable, "-c", code],
             capture_output=True,
             text=True,
             check=True,
-            env={**os.environ, "PYTHONHASHSEED": str(hash_seed)},
+            env={**os.environ, "PYTHONHASHSEED": str(seed)},
         ).stdout
-        for hash_seed in (1, 2)
+        for seed in seeds
     }
+
+
+def test_same_seed_same_history_across_processes():
+    outputs = outputs_across_hash_seeds(_SCRIPT)
     assert len(outputs) == 1
 
 

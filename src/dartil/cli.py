@@ -797,17 +797,7 @@ def _compare_key(args: argparse.Namespace, methods: list, units) -> str:
     """The key of a comparison, of everything its results depend on (as :func:`_train`'s;
     ``units``: its layouts or its number of trials): in its runs' tracking names, so that
     two comparisons are separate runs there."""
-    return run_key(
-        methods=methods,
-        units=units,
-        iterations=args.iterations,
-        batch_size=args.batch_size,
-        eval_rollouts=args.eval_rollouts,
-        seed=args.seed,
-        normalization=args.normalization,
-        clip_supervisor=args.clip_supervisor,
-        **_run_arguments(args),
-    )
+    return run_key(methods=methods, units=units, **_key_parts(args))
 
 
 def _compare(args: argparse.Namespace, console: Console) -> int:
@@ -1072,17 +1062,8 @@ def _train(args: argparse.Namespace, console: Console) -> int:
     # The run's key, of everything its results depend on (the env, supervisor and
     # learner as named on the command line): its checkpoint's, and in its tracking name,
     # so that runs that differ in any of it are separate runs in TensorBoard.
-    key = run_key(
-        method=method,
-        iterations=args.iterations,
-        batch_size=args.batch_size,
-        eval_rollouts=args.eval_rollouts,
-        seed=args.seed,
-        normalization=args.normalization,
-        initial_data=None if initial is None else initial.digest(),
-        **_run_arguments(args),
-        **({"clip_supervisor": True} if args.clip_supervisor else {}),
-    )
+    initial_digest = None if initial is None else initial.digest()
+    key = run_key(method=method, initial_data=initial_digest, **_key_parts(args))
     name = f"train/{args.env.replace('/', '-')}/{method.name}/seed-{args.seed}-{key[:8]}"
     config = {
         "env": args.env,
@@ -1148,12 +1129,23 @@ def _train(args: argparse.Namespace, console: Console) -> int:
 _RUN_ARGUMENTS = ("env", "env_arg", "supervisor", "supervisor_arg", "learner", "learner_arg")
 
 
-def _run_arguments(args: argparse.Namespace) -> dict:
-    """:data:`_RUN_ARGUMENTS` for a run's key; KEY=VALUE options sorted by key (their
-    order on the command line changes nothing)."""
-    return {
+def _key_parts(args: argparse.Namespace) -> dict:
+    """What a run's key (:func:`dartil.checkpoint.run_key`) takes from the command line
+    beside its method: the budget, the seed, the loop's options and
+    :data:`_RUN_ARGUMENTS`, KEY=VALUE options sorted by key (their order on the command
+    line changes nothing)."""
+    named = {
         name: sorted(value, key=lambda pair: pair[0]) if name.endswith("_arg") else value
         for name, value in ((name, getattr(args, name)) for name in _RUN_ARGUMENTS)
+    }
+    return {
+        "iterations": args.iterations,
+        "batch_size": args.batch_size,
+        "eval_rollouts": args.eval_rollouts,
+        "seed": args.seed,
+        "normalization": args.normalization,
+        **named,
+        **({"clip_supervisor": True} if args.clip_supervisor else {}),
     }
 
 
