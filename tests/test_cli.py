@@ -304,3 +304,28 @@ def test_train_keeps_its_aggregate_on_disk_with_data_dir(tmp_path):
     assert list((tmp_path / "frames").glob("observations-*.npy"))
     record = json.loads((tmp_path / "ck" / "checkpoint.json").read_text())
     assert record["frames"] and record["data_dir"] == str((tmp_path / "frames").resolve())
+
+
+def test_an_interrupted_compare_goes_on_from_its_checkpoint(tmp_path):
+    """compare --checkpoint: each run's state in DIR/<layout>/<method>; the same command
+    after a Ctrl-C reads the finished runs back, goes on inside the stopped one, and
+    ends with the uninterrupted comparison's table."""
+    base = ["compare", "--layouts", "2", "--methods", "bc,dagger", "--iterations", "3"]
+    base += ["--batch-size", "2", "--eval-rollouts", "2"]
+    assert _dartil(*base, "--out", "whole.csv", cwd=tmp_path).returncode == 0
+    command = [*base, "--checkpoint", "ck", "--out", "part.csv"]
+    stopped = subprocess.run(
+        [sys.executable, "-c", _INTERRUPTED_AFTER_ITERATION_2, *command],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=300,
+    )
+    assert stopped.returncode == 130, stopped.stderr
+    assert "the same command goes on from the state in ck" in stopped.stderr
+    assert (tmp_path / "ck" / "layout-0" / "BC" / "checkpoint.json").exists()
+    resumed = _dartil(*command, cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr
+    pd.testing.assert_frame_equal(
+        pd.read_csv(tmp_path / "part.csv"), pd.read_csv(tmp_path / "whole.csv")
+    )

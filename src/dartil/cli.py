@@ -401,6 +401,12 @@ def _add_compare(commands) -> None:
     _add_budget(compare)
     compare.add_argument("--out", help="also write the per-iteration table to this CSV file")
     compare.add_argument("--plot", help="also draw normalised reward against demonstrations here")
+    compare.add_argument(
+        "--checkpoint",
+        metavar="DIR",
+        help="keep each run's state in DIR/<layout or trial>/<method> after every iteration; "
+        "the same command again reads the finished runs back and goes on",
+    )
 
 
 def _add_reproduce(commands) -> None:
@@ -842,6 +848,7 @@ def _compare(args: argparse.Namespace, console: Console) -> int:
             backend=_backend(args),
             tracking=_tracking(args),
             tracking_name=f"compare/{_compare_key(args, methods, which)[:8]}",
+            checkpoint=args.checkpoint,
             normalization=args.normalization,
             clip_supervisor=args.clip_supervisor,
         )
@@ -1189,7 +1196,7 @@ def _kept(args: argparse.Namespace, finished: list, total: int, what: str, csv):
         checkpoint = getattr(args, "checkpoint", "")
         if checkpoint is None:
             done += " (--checkpoint DIR keeps a run's state, so that a rerun goes on)"
-        elif checkpoint and (Path(checkpoint) / "checkpoint.json").exists():
+        elif checkpoint and any(Path(checkpoint).rglob("checkpoint.json")):
             done += f"; the same command goes on from the state in {checkpoint}"
         print(f"dartil: {done}", file=sys.stderr)
         raise
@@ -1371,7 +1378,7 @@ _OUTPUTS = {
         "checkpoint": "directory",
         "data_dir": "directory",
     },
-    "compare": {"out": "file", "plot": "file"},
+    "compare": {"out": "file", "plot": "file", "checkpoint": "directory"},
     "reproduce": {"out": "directory"},
     "status": {"table": "file", "plot": "file"},
     "render": {"out": "file"},

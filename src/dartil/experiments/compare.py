@@ -9,6 +9,7 @@ last iteration's mean and standard error, and :func:`plot_comparison` the curves
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -50,7 +51,10 @@ class CompareOptions:
     estimator (a fresh one per run, with ``learner_options``); ``on_cell`` is called
     after each run, and ``on_rows`` with its rows (the table's, as dicts: a caller keeps
     the finished runs of a comparison that stops). With ``tracking``, each run's trackers
-    are named ``<tracking_name>/<layout or trial>/<method>``.
+    are named ``<tracking_name>/<layout or trial>/<method>``. With ``checkpoint`` (a
+    directory), each run keeps its state in ``checkpoint/<layout or trial>/<method>``
+    (``train(checkpoint=)``): the same comparison again reads its finished runs back and
+    goes on inside the one that stopped; a run of other options is refused there.
     """
 
     learner: Any = "linear-svc"
@@ -64,6 +68,7 @@ class CompareOptions:
     backend: BackendConfig | None = None
     tracking: TrackingConfig | None = None
     tracking_name: str = "compare"
+    checkpoint: str | None = None
     normalization: str = "auto"
     clip_supervisor: bool = False
 
@@ -161,6 +166,7 @@ def _run(cells: Iterable[tuple[dict, Setting, int]], methods, options: CompareOp
                     callbacks=callbacks,
                     normalization=options.normalization,
                     clip_supervisor=options.clip_supervisor,
+                    checkpoint=_run_checkpoint(options, where(columns), method),
                 )
             rule = {"normalization": run.normalization}
             done = [{**columns, "method": method.name, **rule, **asdict(r)} for r in run.history]
@@ -170,6 +176,14 @@ def _run(cells: Iterable[tuple[dict, Setting, int]], methods, options: CompareOp
             if options.on_cell is not None:
                 options.on_cell()
     return pd.DataFrame(rows)
+
+
+def _run_checkpoint(options: CompareOptions, where: str, method: Method):
+    """One run's checkpoint directory in ``options.checkpoint`` (None without one); the
+    method's name made a plain directory name."""
+    if options.checkpoint is None:
+        return None
+    return Path(options.checkpoint) / where / re.sub(r"[^\w.=+-]+", "_", method.name).strip("_")
 
 
 def _config(options: CompareOptions) -> dict:
