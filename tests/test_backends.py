@@ -3,9 +3,12 @@
 import os
 import re
 import signal
+import subprocess
+import sys
 import threading
 import time
 from functools import partial
+from pathlib import Path
 from typing import ClassVar
 
 import gymnasium as gym
@@ -477,7 +480,7 @@ def test_stateful_supervisors_are_told_each_episode_start(
 
 
 def test_ray_surfaces_worker_exceptions(local_ray, make_grid):
-    with pytest.raises(RolloutError, match="supervisor raised KeyError"):
+    with pytest.raises(RolloutError, match="supervisor raised KeyError") as raised:
         _bc_once(
             make_grid,
             _raise_on_start_plus_one,
@@ -485,6 +488,10 @@ def test_ray_surfaces_worker_exceptions(local_ray, make_grid):
             initial_demonstrations=3,
             backend=BackendConfig("ray", 2),
         )
+    # The worker's own error, one line, as on the other backends (not Ray's coloured
+    # traceback of the actor).
+    message = str(raised.value)
+    assert message.startswith("the supervisor raised KeyError") and "\x1b" not in message
 
 
 def test_ray_with_fine_chunks_gives_the_serial_result(
@@ -631,3 +638,73 @@ def test_a_block_made_but_never_sized_is_swept():
         transport.sweep()  # (nothing left over from the last sweep)
     finally:
         transport.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("workers", [2, 3])
+def test_continuous_actions_are_identical_across_backends(workers):
+    """A regressor's predictions do not change with how many rows it is asked with (the
+    episodes a worker holds): every predict call has PREDICT_BLOCK rows."""
+    from sklearn.linear_model import Ridge
+
+    def controller(observations, envs):
+        theta = np.arctan2(observations[:, 1], observations[:, 0])
+        return np.clip(-10 * theta - 2 * observations[:, 2], -2, 2)[:, None]
+
+    def run(backend):
+        return dartil.train(
+            "Pendulum-v1", controller, Ridge(), dartil.DART(), iterations=2, batch_size=3,
+            eval_rollouts=3, backend=backend,
+        )  # fmt: skip
+
+    serial = run("serial")
+    spread = run(BackendConfig("processes", workers))
+    assert spread.history == serial.history
+    np.testing.assert_array_equal(spread.data.actions, serial.data.actions)
+
+
+def test_an_env_registered_only_in_the_driver_is_made_in_the_workers(tmp_path):
+    """An env a --plugin module (or a script) registers is made in the workers by its
+    spec, without that registration there."""
+    (tmp_path / "registers.py").write_text(
+        "import gymnasium as gym\n"
+        "gym.register('registers/CP-v0', max_episode_steps=50,\n"
+        "             entry_point='gymnasium.envs.classic_control.cartpole:CartPoleEnv')\n"
+    )
+    common = ["train", "--learner", "logistic", "--iterations", "1", "--batch-size", "2"]
+    common += ["--eval-rollouts", "2", "--plugin", "registers", "--env", "registers/CP-v0"]
+    common += ["--supervisor", "dartil_test_plugin:balance"]
+    outputs = []
+    for backend in (["--backend", "serial"], ["--backend", "processes", "--workers", "2"]):
+        env = {**os.environ, "PYTHONPATH": f"{tmp_path}:{Path(__file__).parent / 'plugins'}"}
+        result = subprocess.run(
+            [str(Path(sys.executable).with_name("dartil")), *common, *backend,
+             "--out", str(tmp_path / f"{backend[1]}.csv")],
+            capture_output=True, text=True, timeout=300, env=env,
+        )  # fmt: skip
+        assert result.returncode == 0, result.stderr
+        outputs.append((tmp_path / f"{backend[1]}.csv").read_text())
+    assert outputs[0] == outputs[1]
+
+
+def test_a_started_backend_serves_two_runs_of_one_env_id():
+    from dartil.learners import make_learner
+
+    def balance(observations, envs):  # (a local function: it travels by value)
+        return (observations[:, 2] + observations[:, 3] > 0).astype(np.int64)
+
+    with ProcessBackend(2) as backend:
+        runs = [
+            dartil.train(
+                "CartPole-v1",
+                balance,
+                make_learner("logistic"),
+                dartil.DAgger(),
+                iterations=1,
+                batch_size=2,
+                eval_rollouts=2,
+                backend=backend,
+            )
+            for _ in range(2)
+        ]
+    assert runs[0].history == runs[1].history

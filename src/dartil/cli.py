@@ -127,11 +127,12 @@ def _env_maker(env_id: str, env_kwargs: dict, flag: str = "--env"):
             load_plugins([module])
         except ValueError as error:
             raise ValueError(f"{flag} {env_id!r}: {error}".replace("--plugin ", "")) from None
-    try:
-        gym.spec(name if sep else env_id)
+    from dartil.train import RegisteredEnv
+
+    try:  # (by its spec: workers make it without the plugin's registration)
+        return RegisteredEnv.of(name if sep else env_id, **env_kwargs)
     except gym.error.Error as error:
         raise ValueError(f"{flag} {env_id!r}: {error}") from None
-    return partial(gym.make, env_id, **env_kwargs)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -24,7 +24,7 @@ import gymnasium as gym
 import numpy as np
 
 from dartil.envs.lockstep import StepError, batch_stepper
-from dartil.learners import as_features
+from dartil.learners import batch_free_predict
 from dartil.methods import Behaviour
 from dartil.noise import Noise, choose_supervisor, noise_free
 from dartil.supervisors import Supervisor
@@ -443,7 +443,7 @@ class _Lockstep:
         if learner is None:
             return labels, noise.apply(labels, *draws)
         raw = _ask(
-            "learner", lambda obs, _envs: learner.predict(as_features(obs)), current, envs, names, t
+            "learner", lambda obs, _envs: batch_free_predict(learner, obs), current, envs, names, t
         )
         # J compares the actions as executed: the learner's clipped to the bounds too.
         predicted = noise.executable(noise.check(raw, len(active), "learner", names))

@@ -149,15 +149,35 @@ class Run:
 NORMALIZATIONS = ("auto", "supervisor", "random")
 
 
+@dataclass(frozen=True)
+class RegisteredEnv:
+    """A zero-argument maker of a registered Gymnasium env, by its spec as registered
+    here: a worker process or Ray actor makes it without the registration (a
+    ``--plugin`` module's, a script's ``gym.register``), as the spec names its entry
+    point. Equal for equal specs and options, so a backend started for one run is the
+    same for the next run's ``"CartPole-v1"``."""
+
+    spec: Any  # gymnasium.envs.registration.EnvSpec
+    options: tuple = ()  # (name, value) pairs, sorted: the env's constructor options
+
+    @classmethod
+    def of(cls, env_id: str, **options: Any) -> RegisteredEnv:
+        """The maker of ``env_id`` (a gymnasium error naming it if not registered)."""
+        return cls(gym.spec(env_id), tuple(sorted(options.items())))
+
+    def __call__(self) -> gym.Env:
+        return gym.make(self.spec, **dict(self.options))
+
+    def describe(self) -> str:
+        """Its name in a checkpoint's key: the id and the options."""
+        return f"{self.spec.id}{list(self.options)!r}"
+
+
 def make_env_factory(env: str | Callable[[], gym.Env], **env_kwargs: Any) -> Callable[[], gym.Env]:
-    """A zero-argument env maker from a Gymnasium id (with kwargs) or a callable."""
+    """A zero-argument env maker from a Gymnasium id (with kwargs: a
+    :class:`RegisteredEnv`) or a callable."""
     if isinstance(env, str):
-        gym.spec(env)  # fails early, naming the id, if it is not registered
-
-        def factory() -> gym.Env:
-            return gym.make(env, **env_kwargs)
-
-        return factory
+        return RegisteredEnv.of(env, **env_kwargs)
     if callable(env):
         if env_kwargs:
             raise TypeError("env_kwargs apply to a Gymnasium id, not to a callable env")
@@ -445,6 +465,8 @@ def _describe(maker) -> str:
     (``gymnasium.make`` stays itself across upgrades), its contents the caller's to keep."""
     if isinstance(maker, str):
         return maker
+    if isinstance(maker, RegisteredEnv):
+        return maker.describe()
     if isinstance(maker, functools.partial):
         keywords = sorted(maker.keywords.items())
         return f"{_describe(maker.func)}{maker.args!r}{keywords!r}"

@@ -134,8 +134,11 @@ class RayBackend(Backend):
                 self._put = (learner, ray.put(learner))  # once per learner object
             boxed = None if learner is None else [self._put[1]]  # not resolved by Ray
             return self._deal(ray, [chunk.with_learner(None) for chunk in chunks], boxed)
-        except ray.exceptions.RayTaskError as error:
-            raise error.as_instanceof_cause() from None  # e.g. a RolloutError from a worker
+        except ray.exceptions.RayTaskError as error:  # e.g. a RolloutError from a worker:
+            cause = getattr(error, "cause", None)  # itself, whose message is one line (not
+            if isinstance(cause, Exception):  # Ray's coloured traceback of the actor)
+                raise cause from None
+            raise error.as_instanceof_cause() from None
         except Exception as error:  # dead actors, a lost head node, a failed submission
             raise CollectionError(lost.format(f"{type(error).__name__}: {error}")) from error
 

@@ -24,6 +24,7 @@ __all__ = [
     "CNNClassifier",
     "TorchMLPRegressor",
     "as_features",
+    "batch_free_predict",
     "check_learner",
     "check_learner_fits",
     "fit_learner",
@@ -60,6 +61,33 @@ def check_learner_fits(learner: Any, action_space) -> None:
             f"{action_space} is discrete: it needs a classifier (e.g. 'linear-svc', 'logistic', "
             "'tree', 'cnn'); regressors are for a continuous (Box) action space"
         )
+
+
+#: Rows per ``predict`` call of a learner in a rollout, where it does not fix its own
+#: (dartil's torch learners' ``predict_chunk``): the last block padded with its last row.
+PREDICT_BLOCK = 32
+
+
+def batch_free_predict(learner: Any, observations: np.ndarray) -> np.ndarray:
+    """``learner.predict`` of each row, whatever other rows it is asked with.
+
+    BLAS sums a matrix product in an order that depends on its shape, so a regressor's
+    prediction for a row changes in its last digits with how many rows come with it (the
+    episodes still running, how a backend cut the batch). Here every call has exactly
+    :data:`PREDICT_BLOCK` rows, the last block padded: the results do not depend on the
+    backend or its workers. A learner with its own fixed blocks (``predict_chunk``) or a
+    table lookup is asked directly.
+    """
+    X = as_features(observations)
+    if getattr(learner, "predict_chunk", None) or getattr(learner, "is_table", False):
+        return learner.predict(X)
+    size, parts = PREDICT_BLOCK, []
+    for start in range(0, len(X), size):
+        rows = X[start : start + size]
+        if len(rows) < size:
+            rows = np.concatenate([rows, np.repeat(rows[-1:], size - len(rows), axis=0)])
+        parts.append(np.asarray(learner.predict(rows))[: min(size, len(X) - start)])
+    return np.concatenate(parts) if parts else np.asarray(learner.predict(X))
 
 
 def as_features(observations: np.ndarray) -> np.ndarray:

@@ -29,6 +29,9 @@ LIMIT = 100_000
 class Tabulated:
     """``predict`` by table lookup; ``learner`` is the fitted learner it was made from."""
 
+    #: Each row looked up on its own: asked directly, in any batch (batch_free_predict).
+    is_table = True
+
     def __init__(self, learner: Any, low: np.ndarray, sizes: np.ndarray, table: np.ndarray):
         self.learner, self.low, self.sizes, self.table = learner, low, sizes, table
         self._bounds = np.asarray(sizes, dtype=np.uint64)
