@@ -215,8 +215,12 @@ def test_learner_is_asked_once_per_step_for_all_active_episodes(make_grid, grid_
         )
         return CountingLogistic.calls
 
-    # Iteration 0: 5 evaluation rollouts; iteration 1: 6 DAgger rollouts, 5 evaluations.
-    assert calls(tabulate=False) == [5] * 70 + [6] * 70 + [5] * 70
+    # Iteration 0: 5 evaluation rollouts; iteration 1: 6 DAgger rollouts, 5 evaluations:
+    # one call a step each, of PREDICT_BLOCK rows (padded: the rows of a call do not
+    # change a row's prediction, whatever the backend cut the batch into).
+    from dartil.learners import PREDICT_BLOCK
+
+    assert calls(tabulate=False) == [PREDICT_BLOCK] * (70 * 3)
     # Tabulated (the default on the Grid World): twice per fit for all 900 cells, no more.
     assert calls(tabulate=True) == [900, 900] * 2
 

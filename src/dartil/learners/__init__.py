@@ -21,6 +21,7 @@ import numpy as np
 
 __all__ = [
     "LEARNERS",
+    "PREDICT_BLOCK",
     "CNNClassifier",
     "TorchMLPRegressor",
     "as_features",
