@@ -137,6 +137,17 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
+def _interrupted_after_iteration_2(command: list, cwd):
+    """The dartil ``command``, in ``cwd``, with a SIGINT once its iteration 2 is done."""
+    return subprocess.run(
+        [sys.executable, "-c", _INTERRUPTED_AFTER_ITERATION_2, *command],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=300,
+    )
+
+
 def test_an_interrupted_train_keeps_the_finished_iterations_history(tmp_path):
     base = ["train", "--method", "dart", "--iterations", "5", "--batch-size", "2"]
     whole = _dartil(*base, "--out", str(tmp_path / "whole.csv"))
@@ -164,13 +175,7 @@ def test_a_stopped_rerun_keeps_the_whole_table_and_says_how_to_go_on(tmp_path):
     assert _dartil(*base, "--out", "whole.csv", cwd=tmp_path).returncode == 0
     before = (tmp_path / "whole.csv").read_text()
     command = [*base, "--out", "whole.csv", "--checkpoint", "ck"]
-    stopped = subprocess.run(
-        [sys.executable, "-c", _INTERRUPTED_AFTER_ITERATION_2, *command],
-        capture_output=True,
-        text=True,
-        cwd=tmp_path,
-        timeout=300,
-    )
+    stopped = _interrupted_after_iteration_2(command, tmp_path)
     assert stopped.returncode == 130, stopped.stderr
     assert (tmp_path / "whole.csv").read_text() == before
     assert (
@@ -314,13 +319,7 @@ def test_an_interrupted_compare_goes_on_from_its_checkpoint(tmp_path):
     base += ["--batch-size", "2", "--eval-rollouts", "2"]
     assert _dartil(*base, "--out", "whole.csv", cwd=tmp_path).returncode == 0
     command = [*base, "--checkpoint", "ck", "--out", "part.csv"]
-    stopped = subprocess.run(
-        [sys.executable, "-c", _INTERRUPTED_AFTER_ITERATION_2, *command],
-        capture_output=True,
-        text=True,
-        cwd=tmp_path,
-        timeout=300,
-    )
+    stopped = _interrupted_after_iteration_2(command, tmp_path)
     assert stopped.returncode == 130, stopped.stderr
     assert "the same command goes on from the state in ck" in stopped.stderr
     assert (tmp_path / "ck" / "layout-0" / "BC" / "checkpoint.json").exists()
