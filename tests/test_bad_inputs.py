@@ -226,7 +226,8 @@ CLI_CASES = [
     (["reproduce", "nofile.json"], "spec file 'nofile.json' does not exist"),
     (["reproduce", "fig9"], "figure must be one of"),
     (["status", "nowhere"], "'nowhere' is not a figure run's directory (it has no spec.json)"),
-    (["reproduce", "fig1", "--backend", "serial", "--address", "auto"], "address applies to"),
+    (["reproduce", "fig1", "--backend", "serial", "--address", "auto"], "--address auto applies"),
+    (["train", "--chunks-per-worker", "2"], "--chunks-per-worker 2 applies to --backend"),
 ]
 
 

@@ -246,10 +246,18 @@ def _add_collection(parser: argparse.ArgumentParser) -> None:
 
 
 def _backend(args: argparse.Namespace) -> BackendConfig:
+    """The backend the flags name; a flag the chosen backend ignores is refused by name."""
     if args.backend == "serial" and args.workers not in (None, 1):
         raise ValueError(
             f"--workers {args.workers} applies to --backend processes or ray (serial "
             "collects in this process)"
+        )
+    if args.address is not None and args.backend != "ray":
+        raise ValueError(f"--address {args.address} applies to --backend ray only")
+    if args.chunks_per_worker > 1 and args.backend == "serial":
+        raise ValueError(
+            f"--chunks-per-worker {args.chunks_per_worker} applies to --backend processes "
+            "or ray (serial runs one batch)"
         )
     return BackendConfig(args.backend, args.workers, args.address, args.chunks_per_worker)
 
