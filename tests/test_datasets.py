@@ -2,6 +2,7 @@
 
 import importlib
 import json
+import pickle
 import sys
 import warnings
 import zipfile
@@ -507,6 +508,9 @@ def test_an_episode_cannot_be_added_twice(grid_run):
     with pytest.raises(ValueError, match=r"episodes \(iteration 0, episode 0\).* already"):
         data.append_episodes(grid_run.data, iteration=0)
     assert len(data) == n
+    copied = pickle.loads(pickle.dumps(data))  # (a checkpoint's: it knows its episodes too)
+    with pytest.raises(ValueError, match=r"episodes \(iteration 0, episode 0\).* already"):
+        copied.append_episodes(grid_run.data, iteration=0)
     data.append_episodes(grid_run.data, iteration=1)
     assert [len(rows) for rows in data.episode_rows()] == 2 * list(grid_run.data.episode_length)
 

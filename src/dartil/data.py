@@ -18,6 +18,7 @@ import contextvars
 import functools
 import os
 import uuid
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -320,7 +321,7 @@ class Dataset:
             raise ValueError(f"Dataset.extend needs every field; missing: {', '.join(missing)}")
         self._check_like_its_parts(steps, self._parts, "step")
         self._check_like_its_parts(episodes, self._episode_parts, "episode")
-        self._check_new_episodes(episodes)
+        keys = self._new_episode_keys(episodes)
         steps = dict(steps)
         episodes = dict(episodes)
         if self.directory is not None:
@@ -334,6 +335,7 @@ class Dataset:
             self._episode_parts[name].append(episodes[name])
         self._info_parts.append(dict(infos or {}))
         self._cache.clear()
+        self._episode_keys().update(keys)
 
     @staticmethod
     def _check_like_its_parts(new: dict, parts: dict, kind: str) -> None:
@@ -349,20 +351,32 @@ class Dataset:
                     f"are {have} (data of another env or setting?)"
                 )
 
-    def _check_new_episodes(self, episodes: dict) -> None:
-        """No two episodes share an (iteration, index): :meth:`episode_rows` tells the
-        episodes' steps apart by it (two would interleave, in an export too)."""
-        new = np.stack([np.asarray(episodes[k], dtype=np.int64) for k in ("iteration", "index")], 1)
-        held = np.empty((0, 2), dtype=np.int64)
-        if self.n_episodes:
-            held = np.stack([self.episode_iteration, self.episode_index], 1).astype(np.int64)
-        keys, counts = np.unique(np.concatenate([held, new]), axis=0, return_counts=True)
-        if (counts > 1).any():
-            twice = ", ".join(f"(iteration {i}, episode {e})" for i, e in keys[counts > 1][:3])
+    def _new_episode_keys(self, episodes: dict) -> list[tuple[int, int]]:
+        """The new episodes' (iteration, index), checked: no two episodes share one, as
+        :meth:`episode_rows` tells the episodes' steps apart by it (two would interleave,
+        in an export too)."""
+        iterations, indices = (np.asarray(episodes[k]).tolist() for k in ("iteration", "index"))
+        new = list(zip(iterations, indices, strict=True))
+        held = self._episode_keys()
+        twice = {key for key in new if key in held} | {k for k, n in Counter(new).items() if n > 1}
+        if twice:
+            listed = ", ".join(f"(iteration {i}, episode {e})" for i, e in sorted(twice)[:3])
             raise ValueError(
-                f"Dataset.extend: episodes {twice} are in this dataset already (or twice in "
+                f"Dataset.extend: episodes {listed} are in this dataset already (or twice in "
                 "the new ones): give the new episodes another iteration or other indices"
             )
+        return new
+
+    def _episode_keys(self) -> set[tuple[int, int]]:
+        """The (iteration, index) of every episode held, kept as episodes are added (made
+        from the episode arrays where missing: a dataset unpickled, which drops it)."""
+        keys = self.__dict__.get("_keys")
+        if keys is None:
+            keys = self._keys = set()
+            if self.n_episodes:
+                held = (self.episode_iteration.tolist(), self.episode_index.tolist())
+                keys.update(zip(*held, strict=True))
+        return keys
 
     def append_episodes(self, other: Dataset, iteration: int) -> None:
         """Append all of ``other``'s episodes as one ``iteration``, numbered 0, 1, ...
@@ -438,8 +452,8 @@ class Dataset:
             return np.empty(0)
         return FrameStore(parts)
 
-    def __getstate__(self):
-        return {**self.__dict__, "_cache": {}}  # concatenated copies: made again on demand
+    def __getstate__(self):  # (concatenated copies and episode keys: made again on demand)
+        return {k: v for k, v in {**self.__dict__, "_cache": {}}.items() if k != "_keys"}
 
     def __setstate__(self, state) -> None:
         self.__dict__.update(state)
