@@ -346,10 +346,11 @@ class Checkpoint:
         files are left until the first new save replaces them). A file that cannot be
         read now (permissions, an I/O error) is not unsound: its OSError propagates, and
         nothing is removed."""
-        if not self.exists() and self._states():
+        orphans = [] if self.exists() else self._states()
+        if orphans:
             warnings.warn(
                 f"the checkpoint in {self.directory} has state files but no {_RECORD} to "
-                f"vouch for them ({', '.join(p.name for p in self._states())}): the run "
+                f"vouch for them ({', '.join(p.name for p in orphans)}): the run "
                 "starts over",
                 RuntimeWarning,
                 stacklevel=3,
@@ -429,13 +430,10 @@ _STATE = re.compile(r"state-\d{4,}\.pkl")
 
 
 def _own(name: str) -> bool:
-    """Whether a file name is one a checkpoint writes (or a save of one left, stopped)."""
+    """Whether a file name is one a checkpoint writes (or a save of one left, stopped:
+    ``.<name>.<random>.tmp``, :func:`dartil.files.atomic_writer`'s)."""
     if name.startswith(".") and name.endswith(".tmp"):
-        return _own_name(".".join(name.split(".")[1:-2]))
-    return _own_name(name)
-
-
-def _own_name(name: str) -> bool:
+        name = ".".join(name.split(".")[1:-2])
     return name in (_RECORD, _LOCK, _FIT_RECORD, _FIT_STATE) or bool(_STATE.fullmatch(name))
 
 

@@ -771,15 +771,17 @@ def _action_space(make_env) -> gym.Space:
 
 
 def _check_initial_data(initial, path: str, make_env) -> None:
-    """``--initial-data`` is of the command's env (as ``train`` checks ``initial_data``,
-    but naming the option and the file)."""
-    from dartil.train import check_data_fits, env_source
+    """``--initial-data`` fits the command's spaces (as ``train`` checks ``initial_data``,
+    but with errors naming the option and the file; the warning of data from another
+    env or setting is train's alone)."""
+    from dartil.train import check_data_fits
 
     if not len(initial):
         raise ValueError(f"--initial-data {path!r} holds no steps")
     with contextlib.closing(make_env()) as env:
-        spaces = env.observation_space, env.action_space
-        check_data_fits(initial, *spaces, f"--initial-data {path!r}:", env_source(env))
+        check_data_fits(
+            initial, env.observation_space, env.action_space, f"--initial-data {path!r}:"
+        )
 
 
 def _discrete(make_env) -> bool:
@@ -1202,7 +1204,7 @@ def _kept(args: argparse.Namespace, finished: list, total: int, what: str, csv):
                 done += f"; their table is in {out}"
             except OSError as error:  # (the stop's own error comes next, not this one)
                 done += f"; writing their table to {out} failed ({error})"
-        checkpoint = getattr(args, "checkpoint", "")
+        checkpoint = args.checkpoint  # (train's and compare's)
         if checkpoint is None:
             done += " (--checkpoint DIR keeps a run's state, so that a rerun goes on)"
         elif checkpoint and any(Path(checkpoint).rglob("checkpoint.json")):

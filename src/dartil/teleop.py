@@ -328,10 +328,11 @@ def teleop(
     try:
         horizon, space = horizon_of(env), env.action_space
         keyboard.key_map.check(space)
+        source = env_source(env)
         if len(earlier):
-            _check_earlier(earlier, env, out)
+            _check_earlier(earlier, env, out, source)
         if earlier.source is None:  # (its file then names the env)
-            earlier.source = env_source(env)
+            earlier.source = source
         behaviour = Behaviour(1.0, None if noise is None else noise.bind(space))
         session = _Session(episodes, out, seed, earlier)
         data = _demonstrate(env, keyboard, behaviour, horizon, session)
@@ -347,14 +348,14 @@ def teleop(
     return TeleopResult(data, out, fitted, rollout_return, closed)
 
 
-def _check_earlier(earlier: Dataset, env: gym.Env, out: Path) -> None:
-    """The demonstrations to append to are of this env (as ``initial_data`` is checked):
-    else nothing is collected and ``out`` is left as it is."""
-    from dartil.train import check_data_fits, env_source
+def _check_earlier(earlier: Dataset, env: gym.Env, out: Path, source: dict | None) -> None:
+    """The demonstrations to append to are of this env, whose ``source`` is given (as
+    ``initial_data`` is checked): else nothing is collected and ``out`` is left as it is."""
+    from dartil.train import check_data_fits
 
     try:
         spaces = env.observation_space, env.action_space
-        check_data_fits(earlier, *spaces, whose="its", source=env_source(env))
+        check_data_fits(earlier, *spaces, whose="its", source=source)
     except ValueError as error:
         raise ValueError(
             f"out {str(out)!r} holds demonstrations of another env or setting ({error}); "

@@ -105,12 +105,7 @@ def scalars(record: Any, times: IterationTimes) -> dict[str, float]:
     ``collect_seconds``, ``fit_seconds``, ``evaluate_seconds``, ``iteration_seconds``;
     those that are defined (not NaN)."""
     values = {name: float(getattr(record, name)) for name in SCALARS}
-    values |= {
-        "collect_seconds": times.collect,
-        "fit_seconds": times.fit,
-        "evaluate_seconds": times.evaluate,
-        "iteration_seconds": times.total,
-    }
+    values |= zip(TIMES, (times.collect, times.fit, times.evaluate, times.total), strict=True)
     return {name: value for name, value in values.items() if not math.isnan(value)}
 
 
@@ -133,15 +128,18 @@ class Tracker(ABC):
         its number). As :meth:`close`, unless the tool records how a run ended."""
         self.close()
 
+    def end(self, exit_code: int) -> None:
+        """:meth:`close` for a run that finished (``exit_code`` 0), else :meth:`stopped`."""
+        if exit_code == 0:
+            self.close()
+        else:
+            self.stopped(exit_code)
+
     def __enter__(self) -> Tracker:
         return self
 
     def __exit__(self, kind, error, traceback) -> None:
-        code = 0 if error is None else _exit_code(error)
-        if code == 0:
-            self.close()
-        else:
-            self.stopped(code)
+        self.end(0 if error is None else _exit_code(error))
 
 
 def _exit_code(error: BaseException) -> int:
@@ -387,10 +385,7 @@ class _Opening:
         trackers, self.trackers = self.trackers or [], []
         with contextlib.ExitStack() as stack:
             for tracker in reversed(trackers):  # (an ExitStack closes the last first)
-                if code == 0:
-                    stack.callback(tracker.close)
-                else:
-                    stack.callback(tracker.stopped, code)
+                stack.callback(tracker.end, code)
 
 
 def tracked(tracking: TrackingConfig | None, name: str, config: dict | None = None):

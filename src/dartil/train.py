@@ -514,9 +514,8 @@ def _code_digest(code) -> str:
 def _describe_supervisor(supervisor: Supervisor) -> str:
     """A supervisor for a checkpoint's key: a plain function's own name and code (see
     :func:`_describe`), else the class (its contents are the caller's to keep)."""
-    function = getattr(supervisor, "function", None)
-    if isinstance(supervisor, _CallableSupervisor) and function is not None:
-        return _describe(function)
+    if isinstance(supervisor, _CallableSupervisor):
+        return _describe(supervisor.function)
     return _describe(type(supervisor))
 
 
