@@ -271,23 +271,14 @@ def test_csv_tracker_refuses_a_path_that_cannot_be_a_file(tmp_path):
 def test_cli_runs_that_differ_are_separate_tensorboard_runs_and_a_refused_one_leaves_none(
     tmp_path,
 ):
+    from tests.test_cli import TINY, _dartil
+
     pytest.importorskip("tensorboard")
-    tiny = ["--iterations", "1", "--batch-size", "2", "--eval-rollouts", "2"]
     board = tmp_path / "tb"
     for extra in (["--seed", "1"], ["--seed", "2"], ["--seed", "2", "--learner", "tree"]):
-        result = subprocess.run(
-            [DARTIL, "train", *tiny, *extra, "--tensorboard", str(board)],
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
+        result = _dartil("train", *TINY, *extra, "--tensorboard", str(board))
         assert result.returncode == 0, result.stderr
-    refused = subprocess.run(
-        [DARTIL, "train", *tiny, "--learner", "ridge", "--tensorboard", str(board)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    refused = _dartil("train", *TINY, "--learner", "ridge", "--tensorboard", str(board))
     assert refused.returncode == 2, refused.stderr
     runs = sorted(p.parent.relative_to(board) for p in board.rglob("events.out.tfevents.*"))
     assert len(runs) == 3, runs
