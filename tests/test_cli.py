@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -148,24 +149,32 @@ def _interrupted_after_iteration_2(command: list, cwd):
     )
 
 
-def test_an_interrupted_train_keeps_the_finished_iterations_history(tmp_path):
+def test_an_interrupted_train_keeps_the_finished_iterations_history_and_data(tmp_path):
+    """Without --checkpoint too: --out gets the finished iterations' rows, --save-data
+    the episodes collected so far (iterations 0-2), each as the whole run has it."""
+    from dartil.data import Dataset
+
     base = ["train", "--method", "dart", "--iterations", "5", "--batch-size", "2"]
-    whole = _dartil(*base, "--out", str(tmp_path / "whole.csv"))
+    whole = _dartil(*base, "--out", "whole.csv", "--save-data", "whole.npz", cwd=tmp_path)
     assert whole.returncode == 0, whole.stderr
-    stopped = subprocess.run(
-        [sys.executable, "-c", _INTERRUPTED_AFTER_ITERATION_2, *base, "--out", "part.csv"],
-        capture_output=True,
-        text=True,
-        cwd=tmp_path,
-        timeout=300,
+    stopped = _interrupted_after_iteration_2(
+        [*base, "--out", "part.csv", "--save-data", "part.npz"], tmp_path
     )
     assert stopped.returncode == 130, stopped.stderr
     lines = stopped.stderr.strip().splitlines()
     assert lines[-1] == "dartil: interrupted by SIGINT"
     assert lines[-2].startswith("dartil: 3 of 6 iterations were finished; their table is in")
     assert "--checkpoint DIR" in lines[-2]
+    assert lines[-3].startswith("dartil: the dataset collected so far (")
+    assert lines[-3].endswith("is in part.npz")
     part, expected = pd.read_csv(tmp_path / "part.csv"), pd.read_csv(tmp_path / "whole.csv")
     pd.testing.assert_frame_equal(part, expected.iloc[:3])
+    kept, full = (Dataset.load(tmp_path / name) for name in ("part.npz", "whole.npz"))
+    assert set(kept.iterations) == {0, 1, 2}
+    first = full.iterations <= 2
+    assert len(kept) == int(first.sum()) < len(full)
+    np.testing.assert_array_equal(kept.observations, np.asarray(full.observations)[first])
+    np.testing.assert_array_equal(kept.labels, full.labels[first])
 
 
 def test_a_stopped_rerun_keeps_the_whole_table_and_says_how_to_go_on(tmp_path):

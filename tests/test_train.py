@@ -391,3 +391,55 @@ def test_random_learners_and_large_or_continuous_spaces_are_not_tabulated():
     learner = object()
     assert tabulate(learner, gym.spaces.Box(-1.0, 1.0, (2,))) is learner
     assert tabulate(learner, gym.spaces.MultiDiscrete([1000, 1000])) is learner
+
+
+def test_save_data_writes_the_whole_aggregate_at_the_end(tmp_path, make_grid, grid_supervisor):
+    run = _train(make_grid, grid_supervisor, DAgger(), save_data=tmp_path / "all.npz")
+    saved = dartil.Dataset.load(tmp_path / "all.npz")
+    np.testing.assert_array_equal(saved.labels, run.data.labels)
+    np.testing.assert_array_equal(saved.iterations, run.data.iterations)
+
+
+def test_a_stopped_run_saves_the_data_collected_so_far_and_says_so(
+    tmp_path, make_grid, grid_supervisor
+):
+    """An error in iteration 2's callback: the file holds iterations 0-2's episodes, as
+    the whole run has them, and a note on the error names it."""
+    from dartil.interrupts import notes
+
+    whole = _train(make_grid, grid_supervisor, DAgger())
+
+    def fail(record, times):
+        if record.iteration == 2:
+            raise RuntimeError("the tracker's disk is full")
+
+    with pytest.raises(RuntimeError, match="disk is full") as stopped:
+        _train(make_grid, grid_supervisor, DAgger(), save_data=tmp_path / "d.npz", callbacks=fail)
+    saved = dartil.Dataset.load(tmp_path / "d.npz")
+    first = whole.data.iterations <= 2
+    assert set(saved.iterations) == {0, 1, 2} and len(saved) == first.sum()
+    np.testing.assert_array_equal(saved.observations, whole.data.observations[first])
+    [note] = notes(stopped.value)
+    assert note.startswith("the dataset collected so far (9 episodes, ") and "d.npz" in note
+
+
+def test_save_data_keeps_what_a_failed_fit_leaves_and_refuses_a_directory_first(
+    tmp_path, make_grid, grid_supervisor
+):
+    class Broken(ConstantAction):
+        def fit(self, X, y):
+            raise ValueError("no fit today")
+
+    with pytest.raises(ValueError, match="no fit today"):
+        dartil.train(
+            make_grid, grid_supervisor, Broken(), DAgger(), iterations=1, batch_size=1,
+            save_data=tmp_path / "d.npz",
+        )  # fmt: skip
+    # (iteration 0's demonstration was collected before the fit failed: it is kept)
+    assert dartil.Dataset.load(tmp_path / "d.npz").n_episodes == 1
+    calls = []
+    with pytest.raises(ValueError, match=r"save_data .* is a directory"):
+        _train(make_grid, grid_supervisor, DAgger(), save_data=tmp_path, callbacks=calls.append)
+    assert not calls
+    with pytest.raises(ValueError, match=r"save_data .*: no directory "):
+        _train(make_grid, grid_supervisor, DAgger(), save_data=tmp_path / "no" / "d.npz")

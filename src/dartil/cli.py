@@ -675,7 +675,10 @@ def _add_train(commands) -> None:
     _add_budget(run)
     run.add_argument("--out", help="also write the history to this CSV file")
     run.add_argument(
-        "--save-data", metavar="PATH", help="save the aggregate dataset to this file at the end"
+        "--save-data",
+        metavar="PATH",
+        help="save the aggregate dataset to this file at the end (and, on a stop, the "
+        "episodes collected so far)",
     )
     run.add_argument(
         "--initial-data",
@@ -1117,6 +1120,7 @@ def _train(args: argparse.Namespace, console: Console) -> int:
             clip_supervisor=args.clip_supervisor,
             checkpoint=checkpoint,
             data_dir=args.data_dir,
+            save_data=args.save_data,
         )
     history = run.history_frame().set_index("iteration")
     _print_frame(
@@ -1138,8 +1142,7 @@ def _train(args: argparse.Namespace, console: Console) -> int:
         _write_output(args.out, run.history_frame().to_csv(index=False))
         console.print(f"history written to {args.out}")
     if args.save_data:
-        path = run.data.save(args.save_data)
-        console.print(f"dataset ({len(run.data)} steps) written to {path}")
+        console.print(f"dataset ({len(run.data)} steps) written to {args.save_data}")
     return 0
 
 
@@ -1189,13 +1192,15 @@ def _kept(args: argparse.Namespace, finished: list, total: int, what: str, csv):
     """On an interrupt or an error, write what was ``finished`` (of ``total`` ``what``:
     a train's iterations, a comparison's runs) to ``--out`` as ``csv(finished)``, and say
     so on stderr, before the command's one-line stop."""
-    from dartil.interrupts import Interrupted
+    from dartil.interrupts import Interrupted, notes
 
     try:
         yield
     except (Interrupted, Exception) as stop:
+        for note in notes(stop):  # (what the run kept itself: --save-data's data)
+            print(f"dartil: {note}", file=sys.stderr)
         if not finished and not isinstance(stop, Interrupted):
-            raise  # (an error before the first one ended: nothing to keep)
+            raise  # (an error before the first one ended: nothing else to keep)
         done = f"{len(finished)} of {total} {what} were finished"
         if finished and args.out:
             out = _partial_path(args.out)

@@ -39,8 +39,10 @@ __all__ = [
     "FORKSERVER_PRELOAD",
     "Interrupted",
     "Terminated",
+    "add_note",
     "exit_now",
     "forkserver",
+    "notes",
     "quiet_resource_tracker",
     "stop_on_signals",
     "terminate_pool",
@@ -127,6 +129,20 @@ def _quietly(target, *args) -> None:
         if parent is not None and not parent.is_alive():
             os._exit(1)  # the pool's maker ended while this worker read from it
         raise
+
+
+def add_note(error: BaseException, note: str) -> None:
+    """Add ``note`` to ``error`` as :meth:`BaseException.add_note` does (Python 3.11),
+    on Python 3.10 too; :func:`notes` reads them back."""
+    if hasattr(error, "add_note"):
+        error.add_note(note)
+    else:
+        error.__notes__ = [*notes(error), note]
+
+
+def notes(error: BaseException) -> list[str]:
+    """The notes :func:`add_note` left on ``error``."""
+    return list(getattr(error, "__notes__", ()))
 
 
 class Interrupted(BaseException):

@@ -34,6 +34,7 @@ import numpy as np
 from dartil.backends import Backend, BackendConfig, make_backend
 from dartil.checkpoint import _ADDRESS, Checkpoint, LoopState, run_key
 from dartil.data import Dataset
+from dartil.interrupts import add_note
 from dartil.learners import check_learner, check_learner_fits, fit_learner
 from dartil.learners.tabulated import tabulate as tabulated
 from dartil.methods import Behaviour, Method
@@ -317,6 +318,7 @@ def train(
     callbacks: Sequence[Callback] = (),
     normalization: str = "auto",
     checkpoint: str | os.PathLike | Checkpoint | None = None,
+    save_data: str | os.PathLike | None = None,
 ) -> Run:
     """Train ``learner`` to imitate ``supervisor`` with ``method``.
 
@@ -375,6 +377,11 @@ def train(
             and while another process runs with it (:class:`dartil.checkpoint.
             CheckpointInUse`, naming that process: the run holds the checkpoint's lock
             file from start to end).
+        save_data: write the aggregate dataset to this file (:meth:`dartil.data.Dataset.
+            save`) when the run ends, and also when it stops early (an interrupt or an
+            error after the loop began): then it holds the episodes collected so far,
+            each with its iteration, and a note on the exception says so (or why the
+            write failed). A resumed or rerun command writes the whole one at its end.
 
     Returns:
         A :class:`Run` with ``history`` (N + 1 records), the final ``learner`` and ``data``.
@@ -394,6 +401,8 @@ def train(
             f"FixedNoise(eps), DART()), got {method!r}"
         )
     check_learner(learner)
+    if save_data is not None:
+        _check_data_path(save_data)
     supervisor = as_supervisor(supervisor)
     task = _Task.probe(env)
     method = method.for_action_space(task.action_space)
@@ -416,6 +425,7 @@ def train(
         )
     # Saving into it is this run's alone: a second run on it is refused, not interleaved.
     held = checkpoint.held() if checkpoint is not None else contextlib.nullcontext()
+    loop = None
     with held:
         # A backend passed in ready-made is the caller's to reuse and to close.
         owned = not isinstance(backend, Backend)
@@ -437,12 +447,16 @@ def train(
                 checkpoint,
             )
             history = loop.run(lambda: _aggregate(data_dir, initial_data, task), data_dir, progress)
-        except BaseException:
+        except BaseException as stop:
             if owned:
                 collector.abort()  # an error or an interrupt: stop the workers now
+            if save_data is not None and loop is not None:
+                _save_collected(loop.dataset, save_data, stop)
             raise
         if owned:
             collector.close()
+    if save_data is not None:
+        loop.dataset.save(save_data)
     return Run(
         history,
         loop.fitted,
@@ -453,6 +467,32 @@ def train(
         clip_supervisor,
         loop.normalization,
         loop.random_return,
+    )
+
+
+def _check_data_path(path) -> None:
+    """Refuse, before any work, a ``save_data`` that could not be written at the end."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"save_data {str(path)!r} is a directory; give a file name")
+    if not path.parent.is_dir():
+        raise ValueError(f"save_data {str(path)!r}: no directory {str(path.parent)!r}")
+
+
+def _save_collected(dataset: Dataset | None, path, stop: BaseException) -> None:
+    """On a stopped run: write the episodes collected so far to ``path``, and note on
+    ``stop`` that it did (or why not), for the caller's message."""
+    if dataset is None or not dataset.n_episodes:
+        return
+    try:
+        written = dataset.save(path)
+    except Exception as error:  # (the stop itself is what the caller must see)
+        add_note(stop, f"writing the dataset collected so far to {path} failed: {error}")
+        return
+    add_note(
+        stop,
+        f"the dataset collected so far ({dataset.n_episodes} episodes, {len(dataset)} "
+        f"steps) is in {written}",
     )
 
 
