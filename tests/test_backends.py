@@ -338,7 +338,7 @@ def test_exception_in_a_worker_surfaces_with_its_episode(make_grid, backend):
             _raise_on_start_plus_one,
             batch_size=3,
             initial_demonstrations=3,
-            backend=BackendConfig(backend, 2),
+            backend=BackendConfig(backend, None if backend == "serial" else 2),
         )
     message = str(raised.value)
     assert "supervisor raised KeyError: 'no label for this state'" in message
@@ -367,7 +367,10 @@ def test_lambdas_and_closures_travel_to_worker_processes(make_grid, grid_supervi
 
     def run(backend):
         return _bc_once(
-            lambda: make_grid(), closure, batch_size=3, backend=BackendConfig(backend, 2)
+            lambda: make_grid(),
+            closure,
+            batch_size=3,
+            backend=BackendConfig(backend, None if backend == "serial" else 2),
         )
 
     assert run("processes").history == run("serial").history
@@ -459,7 +462,11 @@ def test_stateful_supervisors_are_told_each_episode_start(
     local_ray, make_grid, grid_supervisor, backend
 ):
     def run(name):
-        return _run(make_grid, _FirstStepMarker(grid_supervisor), backend=BackendConfig(name, 2))
+        return _run(
+            make_grid,
+            _FirstStepMarker(grid_supervisor),
+            backend=BackendConfig(name, None if name == "serial" else 2),
+        )
 
     result = run(backend)
     data = result.data

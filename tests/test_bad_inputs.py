@@ -149,6 +149,11 @@ PYTHON_CASES = [
     (lambda: dartil.BackendConfig("threads"), ValueError, "backend must be one of"),
     (lambda: dartil.BackendConfig("processes", 0), ValueError, "workers must be a positive"),
     (lambda: dartil.BackendConfig("serial", address="auto"), ValueError, "address applies to"),
+    (
+        lambda: dartil.BackendConfig("serial", workers=3),
+        ValueError,
+        "(serial runs in this process), got workers=3",
+    ),
     (lambda: MethodSpec("x", "fixed", {"eps": 0.1}), ValueError, "method 'x': method 'fixed'"),
     (lambda: figure_spec("fig4", protocol="authors"), ValueError, "applies to fig1, fig2"),
     (lambda: figure_spec("fig1", protocol="theirs"), ValueError, "protocol must be one of"),

@@ -490,8 +490,8 @@ supervisor = dartil.TabularSupervisor.from_env(gym.make("dartil/GridWorld-v0", l
 histories = [
     dartil.train(lambda: gym.make("dartil/GridWorld-v0", layout_seed=1), expert, LinearSVC(),
                  dartil.DART(0.5, estimation_rollouts=2), iterations=1, batch_size=3,
-                 eval_rollouts=2, backend=dartil.BackendConfig(name, 2)).history
-    for name in ("processes", "serial")
+                 eval_rollouts=2, backend=dartil.BackendConfig(*config)).history
+    for config in (("processes", 2), ("serial",))
 ]
 assert histories[0] == histories[1], histories
 print("same on processes and serial")

@@ -66,7 +66,8 @@ class BackendConfig:
 
     Attributes:
         backend: a key of :data:`BACKENDS`.
-        workers: worker processes or Ray actors (None: the CPU count).
+        workers: worker processes or Ray actors (None: the CPU count); serial takes
+            none (1 at most).
         address: ``backend="ray"`` only: None starts a local Ray, ``"auto"`` or
             ``"ray://host:port"`` joins a cluster.
         chunks_per_worker: at most this many chunks per worker, of about 0.1 s of work
@@ -83,6 +84,11 @@ class BackendConfig:
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {sorted(BACKENDS)}, got {self.backend!r}")
         optional_count("workers", self.workers)
+        if self.backend == "serial" and self.workers not in (None, 1):
+            raise ValueError(
+                "workers applies to backend='processes' and 'ray' only (serial runs in this "
+                f"process), got workers={self.workers}"
+            )
         if self.address is not None and self.backend != "ray":
             raise ValueError(f"address applies to backend='ray' only, got backend={self.backend!r}")
         count("chunks_per_worker", self.chunks_per_worker)
