@@ -715,3 +715,57 @@ def test_a_started_backend_serves_two_runs_of_one_env_id():
             for _ in range(2)
         ]
     assert runs[0].history == runs[1].history
+
+
+def test_learner_directories_of_killed_drivers_are_removed_by_the_next_one(tmp_path, monkeypatch):
+    """A SIGKILLed driver cannot remove its pickled learners (a CNN's is 100 MB): the
+    next driver removes every directory whose lock nobody holds, never a live one's."""
+    from dartil.backends.processes import learner_directory
+
+    killed = subprocess.run(
+        [sys.executable, "-c", "import os, signal\n"
+         "from dartil.backends.processes import learner_directory\n"
+         "print(learner_directory()[0], flush=True)\n"
+         "os.kill(os.getpid(), signal.SIGKILL)"],
+        capture_output=True, text=True, env={**os.environ, "TMPDIR": str(tmp_path)},
+    )  # fmt: skip
+    assert killed.returncode == -signal.SIGKILL
+    abandoned = Path(killed.stdout.strip())
+    assert abandoned.parent == tmp_path and (abandoned / "lock").exists()
+    old = time.time() - 120
+    os.utime(abandoned / "lock", (old, old))
+    before_locks = tmp_path / "dartil-learner-old"  # (dartil before the lock: a day's wait)
+    before_locks.mkdir()
+    os.utime(before_locks, (old - 86_400, old - 86_400))
+    recent = tmp_path / "dartil-learner-recent"  # (lock-less, or a driver starting up)
+    recent.mkdir()
+    monkeypatch.setattr("tempfile.tempdir", str(tmp_path))
+    live, lock = learner_directory()
+    os.utime(Path(live) / "lock", (old, old))
+    try:
+        assert not abandoned.exists() and not before_locks.exists() and recent.exists()
+        _, second = learner_directory()  # (another driver's start: the live one stays)
+        second.release()
+        assert Path(live, "lock").exists()
+    finally:
+        lock.release()
+
+
+def test_a_process_backend_holds_its_learner_directory_until_it_closes(make_grid):
+    from dartil.files import lock_holder
+
+    backend = make_backend("processes", 1)
+    supervisor = dartil.TabularSupervisor.from_env(make_grid())
+    learner = dartil.learners.fit_learner(LinearSVC(), np.zeros((2, 2)), np.array([0, 1]), 0)
+    try:
+        backend.start(make_grid, supervisor)
+        request = RolloutRequest(
+            episode_seeds(0, 1, Purpose.EVALUATE, 2), Behaviour(beta=0.0), 10,
+            gym.spaces.Discrete(5), learner=learner,
+        )  # fmt: skip
+        backend.rollouts(request)
+        directory = Path(backend._learner_dir)
+        assert lock_holder(directory / "lock")["pid"] == os.getpid()
+    finally:
+        backend.close()
+    assert not directory.exists()

@@ -37,6 +37,7 @@ __all__ = [
     "holder_note",
     "holder_text",
     "lock_holder",
+    "locks_work",
 ]
 
 
@@ -174,6 +175,11 @@ class FileLock:
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+def locks_work() -> bool:
+    """Whether :class:`FileLock` locks anything here (not where there is no ``fcntl``)."""
+    return fcntl is not None
 
 
 def lock_holder(path: str | os.PathLike) -> dict[str, Any] | None:

@@ -8,8 +8,10 @@ import pickle
 import shutil
 import sys
 import tempfile
+import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
 
 import cloudpickle
 import numpy as np
@@ -17,6 +19,7 @@ import numpy as np
 from dartil.allocator import keep_freed_memory
 from dartil.backends.base import Backend, CollectionError, Worker
 from dartil.backends.shared import Delivery, Transport, send
+from dartil.files import FileLock, lock_holder, locks_work
 from dartil.interrupts import (
     Terminated,
     exit_now,
@@ -28,7 +31,46 @@ from dartil.interrupts import (
 from dartil.rollout import RolloutBatch, RolloutRequest, merge
 from dartil.validation import optional_count
 
-__all__ = ["ProcessBackend"]
+__all__ = ["ProcessBackend", "learner_directory"]
+
+#: The driver's directory of its pickled learners: ``<tmp>/dartil-learner-XXXXXXXX``.
+LEARNER_PREFIX = "dartil-learner-"
+
+#: A directory without a lock (from dartil before 2026-12-18) counts as abandoned after
+#: this many seconds unchanged; one whose lock file nobody holds, after a minute.
+_UNLOCKED_AGE, _LOCKED_AGE = 86_400.0, 60.0
+
+
+def learner_directory() -> tuple[str, FileLock]:
+    """A new directory for the driver's pickled learners, held by a lock in it while the
+    backend runs (removed by its ``close``, ``abort`` or an error). A driver that was
+    killed (SIGKILL, a crash) cannot remove its directory, and a CNN's file is 100 MB: so
+    a new one first removes this user's abandoned ones (:func:`_remove_abandoned`)."""
+    _remove_abandoned(Path(tempfile.gettempdir()))
+    directory = tempfile.mkdtemp(prefix=LEARNER_PREFIX)
+    lock = FileLock(Path(directory) / "lock")
+    lock.acquire()  # (a fresh directory: nobody else holds it)
+    return directory, lock
+
+
+def _remove_abandoned(tmp: Path) -> None:
+    """Remove the learner directories under ``tmp`` whose driver has ended: its lock file
+    is held by nobody (the kernel let go when the process ended) and a minute old, or
+    (older dartil) it has none and has not changed for a day. Only this user's; none
+    where file locks do not work (Windows: a lock cannot tell a live driver there)."""
+    if not locks_work():
+        return
+    now = time.time()
+    for directory in tmp.glob(f"{LEARNER_PREFIX}*"):
+        with contextlib.suppress(OSError):  # (gone meanwhile, or not ours to read)
+            if not directory.is_dir() or directory.stat().st_uid != os.getuid():
+                continue
+            lock = directory / "lock"
+            locked = lock.exists()
+            age = now - (lock.stat().st_mtime if locked else directory.stat().st_mtime)
+            if age > (_LOCKED_AGE if locked else _UNLOCKED_AGE) and lock_holder(lock) is None:
+                shutil.rmtree(directory, ignore_errors=True)
+
 
 # -- in each worker process ------------------------------------------------------------------
 _PROCESS_WORKER: Worker | None = None
@@ -132,6 +174,7 @@ class ProcessBackend(Backend):
         self._served = 0  # chunks the workers have returned, over the backend's life
         self._learner: tuple[object, tuple[int, str]] | None = None  # (learner, its file)
         self._learner_dir: str | None = None
+        self._learner_lock: FileLock | None = None
 
     def _start(self, factory, supervisor) -> None:
         # The merge of each call's frames reuses memory rather than faulting in 50 MB.
@@ -193,7 +236,7 @@ class ProcessBackend(Backend):
             return None
         if self._learner is None or self._learner[0] is not learner:
             if self._learner_dir is None:
-                self._learner_dir = tempfile.mkdtemp(prefix="dartil-learner-")
+                self._learner_dir, self._learner_lock = learner_directory()
             token = 0 if self._learner is None else self._learner[1][0] + 1
             path = os.path.join(self._learner_dir, f"learner-{token}.pkl")
             with open(path, "wb") as file:
@@ -245,4 +288,5 @@ class ProcessBackend(Backend):
         self._transport.close()
         if self._learner_dir is not None:
             shutil.rmtree(self._learner_dir, ignore_errors=True)
+            self._learner_lock.release()
         self._learner_dir, self._learner = None, None
