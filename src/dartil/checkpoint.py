@@ -80,6 +80,7 @@ __all__ = [
     "CheckpointInUse",
     "FitProgress",
     "LoopState",
+    "address_free_repr",
     "current_fit_progress",
     "fit_epochs",
     "run_key",
@@ -124,11 +125,15 @@ class LoopState:
 
 def run_key(**parts: Any) -> str:
     """A key naming a run by its parts' reprs (sorted by name), object addresses left
-    out (``<function f at 0x...>`` differs between processes)."""
-    text = json.dumps(
-        {name: _ADDRESS.sub("", repr(value)) for name, value in sorted(parts.items())}
-    )
+    out (:func:`address_free_repr`)."""
+    text = json.dumps({name: address_free_repr(value) for name, value in sorted(parts.items())})
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+def address_free_repr(value: Any) -> str:
+    """``repr(value)`` without object addresses (``<function f at 0x...>`` differs
+    between processes)."""
+    return _ADDRESS.sub("", repr(value))
 
 
 def _sha256(path: Path) -> str:

@@ -32,7 +32,7 @@ import gymnasium as gym
 import numpy as np
 
 from dartil.backends import Backend, BackendConfig, make_backend
-from dartil.checkpoint import _ADDRESS, Checkpoint, LoopState, run_key
+from dartil.checkpoint import Checkpoint, LoopState, address_free_repr, run_key
 from dartil.data import Dataset
 from dartil.interrupts import add_note
 from dartil.learners import check_learner, check_learner_fits, fit_learner
@@ -530,7 +530,7 @@ def _stable_repr(value) -> str:
         return "{" + ", ".join(items) + "}"
     if isinstance(value, list | tuple):
         return type(value).__name__ + "(" + ", ".join(_stable_repr(v) for v in value) + ")"
-    return _ADDRESS.sub("", repr(value))
+    return address_free_repr(value)
 
 
 def _contents(cell):
