@@ -222,7 +222,7 @@ def test_drawing_from_an_env_generator_during_a_batch_warns():
         stepper.close()
 
 
-def test_a_bad_action_in_a_batch_step_names_its_episode(grid_supervisor, make_grid):
+def test_a_bad_action_in_a_batch_step_names_its_episode(grid_supervisor, make_grid, monkeypatch):
     class Wrong:
         def act(self, observations, envs):
             actions = np.zeros(len(envs), dtype=np.int64)
@@ -233,9 +233,16 @@ def test_a_bad_action_in_a_batch_step_names_its_episode(grid_supervisor, make_gr
     request = RolloutRequest(
         episode_seeds(0, 0, Purpose.TRAIN, 3), Behaviour(1.0), 70, 8, episode_ids=[4, 5, 6]
     )
+    steppers = []
+
+    def spy(envs, steps):  # (the batch path raised it: collect made a batch stepper)
+        steppers.append(batch_stepper(envs, steps))
+        return steppers[-1]
+
+    monkeypatch.setattr(rollout, "batch_stepper", spy)
     with pytest.raises(RolloutError, match=r"ValueError: action must be .* got 7 at step 0 of "):
         collect(envs, Wrong(), request)
-    assert batch_stepper(envs, 70) is not None  # the batch path raised it
+    assert len(steppers) == 1 and steppers[0] is not None
     grids = [env.unwrapped for env in envs]
     before = [(g.s, g.t) for g in grids]
     with pytest.raises(RolloutError, match="episode 6"):

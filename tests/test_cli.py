@@ -29,7 +29,10 @@ def test_train_prints_its_history(tmp_path):
     assert list(history["demonstrations"]) == [1, 3]
 
 
-def test_train_in_chunks_on_processes_gives_the_serial_history(tmp_path):
+def test_train_on_processes_takes_chunks_per_worker_and_gives_the_serial_history(tmp_path):
+    """The flag reaches the backend, and the run's history is serial's. (These Grid-World
+    calls are too short for Pace to cut them: the cut itself is tested in
+    test_backends.test_chunked_collection_gives_the_serial_result.)"""
     base = ["train", "--method", "dart", "--env-arg", "layout_seed=2", *TINY]
     serial = _dartil(*base, "--out", str(tmp_path / "serial.csv"))
     chunked = _dartil(
@@ -105,8 +108,13 @@ def test_bad_arguments_get_a_clear_error(args, message):
 
 
 def test_version_and_help():
-    assert _dartil("--version").stdout.startswith("dartil ")
-    assert _dartil().returncode == 2
+    import dartil
+
+    assert _dartil("--version").stdout.strip() == f"dartil {dartil.__version__}"
+    bare = _dartil()  # no command: the help, and exit code 2
+    assert bare.returncode == 2 and bare.stdout.startswith("usage: dartil")
+    for command in ("train", "compare", "reproduce", "status", "teleop"):
+        assert command in bare.stdout
 
 
 @pytest.mark.slow

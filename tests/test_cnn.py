@@ -101,7 +101,9 @@ def test_bf16_computes_the_same_network_within_its_precision():
     # bf16 keeps 8 bits of mantissa: errors of about 2^-8 of the values summed.
     scale = float(exact.abs().max())
     assert float((fast - exact).abs().max()) < 0.05 * scale + 1e-3
-    assert np.mean(model.predict(X) == CNNClassifier.predict(model, X)) == 1.0
+    # predict follows the bf16 logits, which pick fp32's class where it is not a near tie.
+    np.testing.assert_array_equal(model.predict(X), model.classes_[fast.argmax(1).numpy()])
+    assert np.mean(model.predict(X) == model.classes_[exact.argmax(1).numpy()]) > 0.9
     # Still independent of which rows are predicted together.
     np.testing.assert_array_equal(model._logits(X[:7]).numpy(), fast[:7].numpy())
 
@@ -142,6 +144,15 @@ def test_early_stopping_stops_and_keeps_the_best_epoch():
         epochs=50, learning_rate=0.05, random_state=0, early_stopping=True, n_iter_no_change=2
     ).fit(X, y)  # random labels: the held-out loss soon stops falling
     assert 2 < model.n_epochs_ < 50
+    # It stopped n_iter_no_change epochs after its best one, and kept that one's weights:
+    # those of the same fit run for exactly that many epochs (the last epoch's, 2 epochs
+    # of lr 0.05 later, would differ).
+    best = CNNClassifier(
+        epochs=model.n_epochs_ - 2, learning_rate=0.05, random_state=0, early_stopping=True,
+        n_iter_no_change=50,
+    ).fit(X, y)  # fmt: skip
+    for p, q in zip(model.network_.parameters(), best.network_.parameters(), strict=True):
+        assert torch.equal(p, q)
     full = CNNClassifier(epochs=5, random_state=0).fit(X, y)
     assert full.n_epochs_ == 5
     with pytest.raises(ValueError, match="validation_fraction must be in"):

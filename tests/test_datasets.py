@@ -346,9 +346,14 @@ def test_uniform_noise_is_uniform():
     n = 20_000
     (draws,) = noise.draw(np.random.default_rng(0), n)
     actions = noise.apply(np.zeros((n, 2)), draws)
-    assert actions.min(axis=0).tolist() >= [-1, 0] and actions.max(axis=0).tolist() <= [1, 4]
-    # Mean (low + high) / 2, standard error width / sqrt(12 n): within 5 of them.
-    np.testing.assert_allclose(actions.mean(axis=0), [0, 2], atol=5 * 4 / np.sqrt(12 * n))
+    assert np.all(actions >= box.low) and np.all(actions <= box.high)
+    # Each component's deciles hold a tenth of the draws each: the standard error of a
+    # share is sqrt(p (1 - p) / n); within 5 of them (a constant or a normal fails).
+    width = box.high - box.low
+    deciles = np.floor((actions - box.low) / width * 10).clip(0, 9).astype(int)
+    for column in deciles.T:
+        shares = np.bincount(column, minlength=10) / n
+        assert np.all(np.abs(shares - 0.1) < 5 * np.sqrt(0.1 * 0.9 / n)), shares
     discrete = uniform_noise(gym.spaces.Discrete(5))
     uniforms, offsets = discrete.draw(np.random.default_rng(1), n)
     counts = np.bincount(

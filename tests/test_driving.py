@@ -120,13 +120,11 @@ def test_episode_rewards_termination_and_distance():
     assert info["distance"] == pytest.approx(100.0)
     env.reset(seed=0)
     env.cars[0] = [0.0, 0.0, math.radians(30), 10.0, 0.0]
-    steps = 0
-    while True:
+    for steps in range(1, 20):  # (bounded: a regression fails here rather than hangs)
         _, reward, terminated, _, info = env.step(4)  # hard left, off the road
-        steps += 1
         if terminated:
             break
-    assert reward == 0.0 and info["crash"] == "off road" and steps < 20
+    assert terminated and reward == 0.0 and info["crash"] == "off road" and steps < 20
 
 
 def test_initial_heading_is_uniform_in_plus_minus_30_degrees():
@@ -246,6 +244,14 @@ def test_planner_is_deterministic_and_uses_privileged_state():
     first = planner.act(None, [env, env])
     assert first.tolist() == planner.act(None, [env, env]).tolist()
     assert first[0] == first[1] and 0 <= first[0] < 5
+    # No observation given: the action follows the env's own state, the cars. A car 8 m
+    # straight ahead makes it steer; the same car 80 m ahead leaves it going straight (2).
+    one = DrivingEnv(image_size=16, n_cars=1)
+    one.reset(seed=0)
+    one.cars[:] = [[0.0, 0.0, 0.0, 10.0, 0.0], [8.0, 0.0, 0.0, 5.0, 0.0]]
+    assert planner.act(None, [one])[0] != 2
+    one.cars[1, 0] = 80.0
+    assert planner.act(None, [one])[0] == 2
 
 
 def test_driving_plugs_into_train_with_the_cnn():

@@ -91,6 +91,10 @@ def test_the_authors_layout_rule():
     assert len(goals) > 30  # spread over the grid, not near the start only
     far = [GridWorld(size=15, layout_seed=s, layout="authors").goal for s in range(200)]
     assert max(x + y for x, y in far) > 20  # the paper's rule would cap it at T // 2 = 35
+    # Uniform over the other 224 cells: 27 of them lie within distance 6 of the start,
+    # where the paper's rule (distance 7 to 35 on 15 x 15) puts none. Within 5 s.e.:
+    p, near = 27 / 224, sum(x + y < 7 for x, y in far)
+    assert abs(near - 200 * p) < 5 * np.sqrt(200 * p * (1 - p)) and near > 0
 
 
 def test_the_authors_slip_model_against_their_definition():

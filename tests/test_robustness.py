@@ -532,10 +532,12 @@ def _sleep_in_a_task(started: str) -> None:
 
 
 @pytest.mark.parametrize("inside_a_task", [True, False], ids=["in-a-task", "between-tasks"])
-def test_a_terminated_worker_ends_at_once_and_quietly(tmp_path, inside_a_task):
+def test_a_terminated_worker_ends_at_once(tmp_path, inside_a_task):
     """SIGTERM (the driver terminating its pool) ends a worker with exit code 143, inside
     a task once its cleanup has run (a pool's worker would report the exception as the
-    task's result and wait for the next), and between tasks without a traceback."""
+    task's result and wait for the next), and between tasks. (That it ends without a
+    traceback is checked where the workers' stderr is the command's:
+    test_a_signal_stops_reproduce_cleanly_and_resume_finishes_it.)"""
     pool = worker_pool(1, worker_signals, (os.getpid(),))
     try:
         if inside_a_task:
@@ -544,6 +546,7 @@ def test_a_terminated_worker_ends_at_once_and_quietly(tmp_path, inside_a_task):
             deadline = time.monotonic() + 60
             while not started.exists() and time.monotonic() < deadline:
                 time.sleep(0.05)
+            assert started.exists()  # (else this would be the between-tasks case)
         else:
             pool.submit(int).result(timeout=60)
         (process,) = pool._processes.values()

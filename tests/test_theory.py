@@ -211,6 +211,9 @@ def test_gridworld_sweep_is_consistent():
     )
     # Theorem 5.1 holds on the 30 x 30 grid, computed exactly.
     assert np.all(frame["exact_gap"] <= frame["bound"] + 1e-9)
-    # The sampled gap estimates the exact one (30 rollouts: loose, but not arbitrary).
-    assert np.all(np.abs(frame["sampled_gap"] - frame["exact_gap"]) < 15)
-    assert all(0 <= eps <= 0.8 for eps in choices.values())
+    # The sampled gap estimates the exact one, within 5 standard errors of 30 rollouts.
+    assert np.all(frame["sampled_gap_se"] > 0)
+    assert np.all(np.abs(frame["sampled_gap"] - frame["exact_gap"]) < 5 * frame["sampled_gap_se"])
+    closed, maximiser = choices.values()
+    assert closed == closed_form_epsilon(frame["learner_loss"][0], 70)
+    assert 0 <= maximiser <= 0.8

@@ -260,8 +260,13 @@ def test_toy_text_env_that_terminates_early():
         eval_rollouts=5,
     )
     assert run.data.observations.ndim == 1  # scalar state indices, one feature to the learner
-    assert run.history[-1].samples < 3 * 5 * 100
-    assert all(0 <= r.surrogate_loss_rate <= 1 for r in run.history)
+    # Episodes that end in a hole or at the goal end there, before the horizon of 100,
+    # with the env's terminated flag on their last step only.
+    lengths = run.data.episode_length
+    assert lengths.min() < 100 and run.history[-1].samples == lengths.sum() < 11 * 100
+    ends = np.cumsum(lengths) - 1
+    assert run.data.terminated[ends][lengths < 100].all()
+    assert run.data.terminated.sum() == run.data.terminated[ends].sum()
 
 
 def test_dataset_round_trips(tmp_path, make_grid, grid_supervisor):

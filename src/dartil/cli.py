@@ -1366,7 +1366,7 @@ def _theory(args: argparse.Namespace, console: Console) -> int:
         rollouts=args.rollouts,
     )
     table = Table(title=f"Theorem 5.1 on Grid World {args.layout_seed} ({args.learner})")
-    for column in ("eps", "E d_eps", "bound", "exact gap", "sampled gap"):
+    for column in ("eps", "E d_eps", "bound", "exact gap", "sampled gap (+- s.e.)"):
         table.add_column(column, justify="right")
     for row in frame.iloc[::5].itertuples():
         table.add_row(
@@ -1374,7 +1374,7 @@ def _theory(args: argparse.Namespace, console: Console) -> int:
             f"{row.expected_d_epsilon:.3g}",
             f"{row.bound:.2f}",
             f"{row.exact_gap:.2f}",
-            f"{row.sampled_gap:.2f}",
+            f"{row.sampled_gap:.2f} +- {row.sampled_gap_se:.2f}",
         )
     console.print(table)
     for name, value in choices.items():

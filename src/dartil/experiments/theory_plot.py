@@ -78,6 +78,10 @@ def gridworld_theory(
                 "bound": noise_bound(T, exact.d_epsilon),
                 "exact_gap": abs(exact.learner_loss - exact.noisy_supervisor_loss),
                 "sampled_gap": abs(learner_losses.mean() - noisy.mean()),
+                # (the standard error of the two means' difference, the rollouts independent)
+                "sampled_gap_se": float(
+                    np.sqrt(learner_losses.var(ddof=1) / rollouts + noisy.var(ddof=1) / rollouts)
+                ),
                 "learner_loss": exact.learner_loss,
                 "noisy_supervisor_loss": exact.noisy_supervisor_loss,
             }
@@ -102,7 +106,11 @@ def plot_theory(frame, choices: dict, path: str | os.PathLike, title: str) -> li
     figure, axis = plt.subplots(figsize=(6.4, 4.2))
     axis.plot(frame["epsilon"], frame["bound"], label="Theorem 5.1 bound T sqrt(1 - E d_eps^2)")
     axis.plot(frame["epsilon"], frame["exact_gap"], label="|E_theta J - E_theta*,eps J| (exact)")
-    axis.plot(frame["epsilon"], frame["sampled_gap"], ls="--", label="the same, sampled")
+    sampled = axis.plot(frame["epsilon"], frame["sampled_gap"], ls="--", label="the same, sampled")
+    if "sampled_gap_se" in frame:  # (+- 2 standard errors of the sampled gap)
+        band = 2 * frame["sampled_gap_se"]
+        low, high = frame["sampled_gap"] - band, frame["sampled_gap"] + band
+        axis.fill_between(frame["epsilon"], low, high, color=sampled[0].get_color(), alpha=0.15)
     for (name, value), style in zip(choices.items(), (":", "-."), strict=False):
         axis.axvline(
             value, color="black", ls=style, lw=1, label=f"DART's eps: {name} = {value:.2f}"
