@@ -652,3 +652,18 @@ def test_a_cell_stopped_inside_a_fit_goes_on_from_the_saved_epoch(tmp_path, monk
     resumed = run_figure(spec, out, resume=True)
     assert loaded[0] == (["p0-m00-e000", "1"], 1)  # iteration 1's fit, after epoch 1
     pd.testing.assert_frame_equal(resumed, whole)
+
+
+def test_a_run_key_leaves_object_addresses_out():
+    """Two objects of one class (two addresses, as two processes give) name one run."""
+    from dartil.checkpoint import address_free_repr, run_key
+
+    class Expert:  # (repr: <...Expert object at 0x7f...>)
+        pass
+
+    first, second = Expert(), Expert()
+    assert repr(first) != repr(second) and " at 0x" in repr(first)
+    assert address_free_repr(first) == address_free_repr(second)
+    assert " at 0x" not in address_free_repr(first) and "Expert object" in address_free_repr(first)
+    assert run_key(supervisor=first, seed=0) == run_key(seed=0, supervisor=second)
+    assert run_key(supervisor=first, seed=0) != run_key(supervisor=first, seed=1)

@@ -345,3 +345,20 @@ def test_an_interrupted_compare_goes_on_from_its_checkpoint(tmp_path):
     pd.testing.assert_frame_equal(
         pd.read_csv(tmp_path / "part.csv"), pd.read_csv(tmp_path / "whole.csv")
     )
+
+
+def test_normalization_random_reaches_train_and_its_history(tmp_path):
+    """--normalization random: R_rand is estimated and said, and each normalised reward
+    is (R - R_rand) / (R_sup - R_rand) from the printed returns."""
+    import re
+
+    out = tmp_path / "h.csv"
+    result = _dartil("train", *TINY, "--normalization", "random", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    text = " ".join(result.stdout.split())
+    supervisor = float(re.search(r"supervisor's expected return: (-?[\d.]+)", text)[1])
+    rand = float(re.search(r"R_rand = (-?[\d.]+)", text)[1])
+    history = pd.read_csv(out)
+    expected = (history["reward"] - rand) / (supervisor - rand)
+    np.testing.assert_allclose(history["normalized_reward"], expected, atol=2e-3)
+    assert not np.allclose(history["normalized_reward"], history["reward"] / supervisor)

@@ -120,11 +120,11 @@ def test_episode_rewards_termination_and_distance():
     assert info["distance"] == pytest.approx(100.0)
     env.reset(seed=0)
     env.cars[0] = [0.0, 0.0, math.radians(30), 10.0, 0.0]
-    for steps in range(1, 20):  # (bounded: a regression fails here rather than hangs)
+    for _ in range(19):  # off the road within 19 steps (and a regression fails, not hangs)
         _, reward, terminated, _, info = env.step(4)  # hard left, off the road
         if terminated:
             break
-    assert terminated and reward == 0.0 and info["crash"] == "off road" and steps < 20
+    assert terminated and reward == 0.0 and info["crash"] == "off road"
 
 
 def test_initial_heading_is_uniform_in_plus_minus_30_degrees():

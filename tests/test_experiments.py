@@ -82,7 +82,7 @@ def test_resume_recomputes_only_missing_cells(tmp_path):
     partial = tmp_path / "partial"
     run_figure(spec, partial)
     cells = sorted((partial / "tiny" / "cells").glob("*.csv"))
-    kept = cells[0].stat().st_mtime_ns
+    kept = [cell.stat().st_mtime_ns for cell in cells[:3]]
     for cell in cells[3:]:
         cell.unlink()
     (partial / "tiny" / "results.csv").unlink()
@@ -91,7 +91,7 @@ def test_resume_recomputes_only_missing_cells(tmp_path):
         run_figure(spec, partial)
     resumed = run_figure(spec, partial, resume=True)
     pd.testing.assert_frame_equal(resumed, full)
-    assert cells[0].stat().st_mtime_ns == kept  # a finished cell is not recomputed
+    assert [cell.stat().st_mtime_ns for cell in cells[:3]] == kept  # none recomputed
 
 
 def test_resume_refuses_a_different_spec(tmp_path):

@@ -109,6 +109,10 @@ def test_every_readme_example_runs_as_written(tmp_path, monkeypatch):
     assert (learner.epochs, method.estimation_rollouts, options["batch_size"]) == (10, 10, 100)
 
 
+#: The README's shell blocks: unlabelled fences and those labelled a shell.
+_SHELL_FENCES = ("", "bash", "sh", "shell", "console")
+
+
 def _command_lines() -> list[tuple[int, str]]:
     """(line number, command) of each ``dartil ...`` line in the README's shell blocks:
     backslash continuations joined, comments cut."""
@@ -117,7 +121,7 @@ def _command_lines() -> list[tuple[int, str]]:
         if line.startswith("```"):
             fence = None if fence is not None else line[3:].strip()
             continue
-        if fence != "":
+        if fence not in _SHELL_FENCES:
             continue
         if pending is not None:
             pending = (pending[0], pending[1] + " " + line.strip())

@@ -98,8 +98,21 @@ def test_toy_text_p_table():
     assert supervisor.policy.shape == (16,)
     env.reset(seed=0)
     assert supervisor.act(None, [env]).tolist() == [supervisor.policy[0]]
-    # The known optimum of slippery FrozenLake 4x4 reaches the goal ~74% of the time.
-    assert 0.6 < supervisor.expected_return(100) < 0.85
+    # The known optimum of slippery FrozenLake 4x4 reaches the goal ~74% of the time; its
+    # expected return, computed forward here from Gymnasium's own P table (the state
+    # distribution pushed through 100 steps of the policy), is the supervisor's exactly.
+    P, n = env.unwrapped.P, env.observation_space.n
+    distribution, reward = np.eye(n)[0], 0.0
+    for _ in range(100):
+        after = np.zeros(n)
+        for state in np.flatnonzero(distribution):
+            for probability, to, gain, done in P[state][supervisor.policy[state]]:
+                reward += distribution[state] * probability * gain
+                if not done:
+                    after[to] += distribution[state] * probability
+        distribution = after
+    assert 0.7 < reward < 0.78
+    assert supervisor.expected_return(100) == pytest.approx(reward, abs=1e-9)
 
 
 def test_env_without_a_model_is_refused():

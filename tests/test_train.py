@@ -150,13 +150,22 @@ def test_same_seed_same_history(make_grid, grid_supervisor, method):
 
 
 def test_nested_estimators_are_seeded(make_grid, grid_supervisor):
+    """A forest inside a pipeline gets its random_state from the run's seed: two runs
+    fit the same trees (an unseeded forest would draw other bootstrap samples)."""
+
     def run():
         learner = make_pipeline(StandardScaler(), RandomForestClassifier(n_estimators=5))
         return dartil.train(
             make_grid, grid_supervisor, learner, DAgger(), iterations=2, batch_size=3
-        ).history
+        )
 
-    assert run() == run()
+    first, second = run(), run()
+    assert first.history == second.history
+    forests = [r.learner.steps[-1][1] for r in (first, second)]
+    assert all(isinstance(f.random_state, int) for f in forests)
+    assert forests[0].random_state == forests[1].random_state
+    for a, b in zip(forests[0].estimators_, forests[1].estimators_, strict=True):
+        np.testing.assert_array_equal(a.tree_.threshold, b.tree_.threshold)
 
 
 _SCRIPT = """
