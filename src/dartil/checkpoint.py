@@ -166,6 +166,8 @@ class Checkpoint:
         directory: where the checkpoint lives (created when a run takes its lock,
             :meth:`held`; removed again if the run ends before its first save).
         key: which run it belongs to; a checkpoint with another key is refused.
+        fit_every: seconds between two saves of a running torch fit's progress (after
+            an epoch, at most this often; :class:`FitProgress`).
     """
 
     directory: Path

@@ -271,7 +271,8 @@ class Dataset:
         """Append a recorded batch collected at ``iteration``.
 
         ``levels`` is the collecting behaviour's ``beta``, ``epsilon`` and ``noise_trace``
-        (:attr:`dartil.methods.Behaviour.levels`; NaN where not given). The batch's
+        (``{"beta": behaviour.beta, **behaviour.levels}``, as :func:`dartil.train` passes
+        it; other entries are not kept; NaN where not given). The batch's
         episodes are numbered from ``first_episode`` within the iteration (for an
         iteration collected in several batches, as teleoperation does, one at a time).
         """

@@ -93,8 +93,10 @@ def to_minari(
     """Write ``dataset`` as the local Minari dataset ``dataset_id``; the ``MinariDataset``.
 
     ``env`` (a Gymnasium id, ``EnvSpec`` or env) is what Minari records to recover the
-    environment; without it give ``observation_space`` and ``action_space``. Other
-    keywords go to ``minari.create_dataset_from_buffers``.
+    environment; without it give ``observation_space`` and ``action_space``.
+    ``algorithm_name`` ("dartil"), ``author`` and ``description`` are Minari's metadata
+    (the description by default says that the supervisor's labels are in
+    ``infos["label"]``). Other keywords go to ``minari.create_dataset_from_buffers``.
 
     Checked before anything is written: the id's form (``(namespace/)name-v<version>``),
     that no dataset has it yet, the spaces, and that the dataset's observations, labels
