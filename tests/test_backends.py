@@ -303,7 +303,7 @@ def test_a_killed_worker_changes_nothing(make_grid, grid_supervisor, serial_run)
         time.sleep(1.0)  # inside the first iterations' collection
         pid = backend.worker_pids()[0]
         os.kill(pid, signal.SIGKILL)
-        killed.append(pid)
+        killed.append(time.monotonic())
 
     supervisor = SlowSupervisor(
         grid_supervisor, delay=0.01
@@ -314,10 +314,11 @@ def test_a_killed_worker_changes_nothing(make_grid, grid_supervisor, serial_run)
     killer.start()
     try:
         run = _run(make_grid, supervisor, backend=backend)
+        ended = time.monotonic()
     finally:
         killer.join()
         backend.close()
-    assert killed, "the test did not kill a worker"
+    assert killed and killed[0] < ended, "the kill did not land while the run went on"
     _same(serial_run, run)
 
 
@@ -536,16 +537,17 @@ def test_a_killed_ray_actor_changes_nothing(local_ray, make_grid, grid_superviso
     def kill_one_actor():
         time.sleep(1.0)
         os.kill(pids[0], signal.SIGKILL)
-        killed.append(pids[0])
+        killed.append(time.monotonic())
 
     killer = threading.Thread(target=kill_one_actor)
     killer.start()
     try:
         run = _run(make_grid, supervisor, backend=backend)
+        ended = time.monotonic()
     finally:
         killer.join()
         backend.close()
-    assert killed
+    assert killed and killed[0] < ended, "the kill did not land while the run went on"
     _same(serial_run, run)
 
 

@@ -422,3 +422,70 @@ def test_headings_and_the_fig1_claim_read_as_sentences():
     assert tiny_spec(environments=1).heading == "tiny, 1 environment"
     assert tiny_spec(environments=2).heading == "tiny, 2 environments"
     assert (_change(0.45), _change(-0.16)) == ("0.45 lower", "0.16 higher")
+
+
+def _hand_made(spec, final, loss=lambda panel, line: 0.2):
+    """A two-environment results table of ``spec``'s lines: iteration 1 ends at
+    ``final(panel, line)`` (the environments 0.01 below and above it), at x = 1 + M."""
+    rows = [
+        {
+            "panel": panel.name,
+            "method": line.label,
+            "environment": environment,
+            "iteration": iteration,
+            "x": 1 + iteration * panel.batch_size,
+            "normalized_reward": (final(panel, line) if iteration else 0.0) + offset,
+            "surrogate_loss_rate": loss(panel, line),
+            "epsilon": line.params.get("epsilon", 0.0),
+        }
+        for panel in spec.panels
+        for line in panel.methods
+        for environment, offset in ((0, -0.01), (1, 0.01))
+        for iteration in (0, 1)
+    ]
+    return pd.DataFrame(rows)
+
+
+def test_the_grid_world_claims_on_hand_made_tables():
+    """Figs. 1, 2 and 5: each claim's numbers, worked out here from a made-up table."""
+    from dartil.experiments.claims import claims
+
+    fig1 = figure_spec("fig1", "quick")
+    finals = {  # (M, label): final normalised reward
+        (10, "DAgger"): 0.9, (20, "DAgger"): 0.6, (10, "DART eps0=0.5"): 0.8,
+        (20, "DART eps0=0.5"): 0.82, (20, "Supervised"): 0.3, (20, "50/50"): 0.5,
+    }  # fmt: skip
+    table = _hand_made(fig1, lambda panel, line: finals.get((panel.batch_size, line.label), 0.7))
+    assert [claim.measured for claim in claims(table, fig1)] == [
+        "DAgger 0.30 lower at M = 20, DART (eps0 0.5) 0.02 higher",
+        "0.30",
+        "50/50 0.50, DAgger 0.60, DART 0.82",
+        "DAgger n/a -> n/a; DART n/a -> n/a",  # (no line reaches x = 61 here)
+        "DAgger n/a -> n/a; DART n/a -> n/a",
+    ]
+    # With both panels' iteration 1 moved to x = 61, the claim at 61 compares them.
+    at_21 = table.copy()
+    at_21.loc[at_21["x"] == 11, "x"] = 61
+    at_21.loc[at_21["x"] == 21, "x"] = 61
+    assert claims(at_21, fig1)[3].measured == (
+        "DAgger 0.90 +- 0.01 -> 0.60 +- 0.01; DART 0.80 +- 0.01 -> 0.82 +- 0.01"
+    )
+
+    fig2 = figure_spec("fig2", "quick")
+    values = {"eps=0.2": 0.5, "eps=0.5": 0.75, "eps=0.8": 0.25, "eps0=0.5": 0.7, "eps0=0.8": 0.61}
+    table = _hand_made(fig2, lambda panel, line: values.get(line.label, 0.4))
+    assert [claim.measured for claim in claims(table, fig2)] == [
+        "0.25", "0.61", "eps = 0.5, +0.05",
+    ]  # fmt: skip
+
+    fig5 = figure_spec("fig5", "quick")
+    best = {"linear-svc": 0.6, "tree": 0.1}  # each panel's best fixed eps
+
+    def value(panel, line):
+        return 0.9 - abs(line.params["epsilon"] - best[panel.learner])
+
+    def loss(panel, line):
+        return {"linear-svc": 0.21, "tree": 0.04}[panel.learner] + line.params["epsilon"] / 100
+
+    table = _hand_made(fig5, value, loss)
+    assert [claim.measured for claim in claims(table, fig5)] == ["0.6", "0.22", "0.1", "0.04"]

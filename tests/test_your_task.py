@@ -293,3 +293,30 @@ def test_a_failed_compare_keeps_its_finished_runs(tmp_path):
         kept.drop(columns=drop, errors="ignore"),
         full[full["method"] == "BC"].drop(columns=drop, errors="ignore"),
     )
+
+
+def test_a_stateful_supervisor_class_from_the_cli_is_made_with_its_args_in_each_worker(
+    tmp_path,
+):
+    """``--supervisor module:Class --supervisor-arg k=v``: the class is made with its
+    options and told each episode's start (``episode_start``) wherever the episode runs,
+    so 2 worker processes give serial's history; a wrong reset would show, since the
+    start depends on the episode."""
+    import pandas as pd
+
+    task = ["train", "--env", "CartPole-v1", "--supervisor", "dartil_test_plugin:Hysteresis",
+            "--supervisor-arg", "margin=0.05", "--learner", "logistic", "--method", "dart",
+            "--iterations", "2", "--batch-size", "4", "--eval-rollouts", "2"]  # fmt: skip
+    serial = _dartil(*task, "--out", "serial.csv", tmp_path=tmp_path)
+    assert serial.returncode == 0, serial.stderr
+    parallel = _dartil(
+        *task, "--backend", "processes", "--workers", "2", "--out", "p.csv", tmp_path=tmp_path
+    )
+    assert parallel.returncode == 0, parallel.stderr
+    drop = ["seconds", "fit_seconds", "collect_seconds"]
+    first, second = (pd.read_csv(tmp_path / n).drop(columns=drop, errors="ignore")
+                     for n in ("serial.csv", "p.csv"))  # fmt: skip
+    pd.testing.assert_frame_equal(first, second)
+    other = _dartil(*task[:6], "margin=0.5", *task[7:], "--out", "o.csv", tmp_path=tmp_path)
+    assert other.returncode == 0, other.stderr
+    assert not pd.read_csv(tmp_path / "o.csv").drop(columns=drop, errors="ignore").equals(first)
