@@ -320,3 +320,27 @@ def test_a_stateful_supervisor_class_from_the_cli_is_made_with_its_args_in_each_
     other = _dartil(*task[:6], "margin=0.5", *task[7:], "--out", "o.csv", tmp_path=tmp_path)
     assert other.returncode == 0, other.stderr
     assert not pd.read_csv(tmp_path / "o.csv").drop(columns=drop, errors="ignore").equals(first)
+
+
+def test_clip_supervisor_from_the_cli(tmp_path):
+    """A supervisor's torque of 5 on Pendulum's [-2, 2]: refused, naming the bound; with
+    --clip-supervisor the labels are the clipped 2."""
+    task = ["train", "--env", "Pendulum-v1", "--supervisor", "dartil_test_plugin:push_hard",
+            "--learner", "ridge", "--method", "bc", *TINY]  # fmt: skip
+    refused = _dartil(*task, tmp_path=tmp_path)
+    assert refused.returncode == 2 and "outside" in refused.stderr and "[-2, 2]" in refused.stderr
+    assert "--clip-supervisor" in refused.stderr  # (the error says what to pass)
+    clipped = _dartil(*task, "--clip-supervisor", "--save-data", "d.npz", tmp_path=tmp_path)
+    assert clipped.returncode == 0, clipped.stderr
+    assert np.all(dartil.Dataset.load(tmp_path / "d.npz").labels == 2.0)
+
+
+def test_compare_starts_at_first_layout(tmp_path):
+    result = _dartil(
+        "compare", "--methods", "bc", "--layouts", "2", "--first-layout", "3", *TINY,
+        "--out", "c.csv", tmp_path=tmp_path,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    import pandas as pd
+
+    assert sorted(set(pd.read_csv(tmp_path / "c.csv")["layout"])) == [3, 4]

@@ -759,7 +759,8 @@ class Gaussian(Noise):
             raise ValueError(
                 f"{who} returned action {actions[i].tolist()} for episode {episodes[i]}, "
                 f"outside the action space's bounds (component {k} must be in "
-                f"[{low[k]:g}, {high[k]:g}]); clip it, or train with clip_supervisor=True"
+                f"[{low[k]:g}, {high[k]:g}]); clip it, or train with clip_supervisor=True "
+                "(on the command line: --clip-supervisor)"
             )
         return actions
 

@@ -61,3 +61,8 @@ def _make_dict_cartpole(**kwargs):
 if "dartil-test/DictCartPole-v0" not in gym.registry:
     gym.register("dartil-test/DictCartPole-v0", entry_point=_make_dict_cartpole)
 dartil.register_supervisor("dict-balance", lambda make_env, **options: dict_balance)
+
+
+def push_hard(observations, envs):
+    """A continuous supervisor (Pendulum's torque) beyond the action space's +-2."""
+    return np.full((len(envs), 1), 5.0)
