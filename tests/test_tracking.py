@@ -112,6 +112,27 @@ def test_wandb_tracker_writes_an_offline_run(tmp_path, make_grid, grid_superviso
     assert b"surrogate_loss_rate" in content and b"collect_seconds" in content
 
 
+@pytest.mark.slow
+def test_cli_train_with_wandb_writes_an_offline_run_with_its_config(tmp_path):
+    pytest.importorskip("wandb")
+    tiny = ["--iterations", "1", "--batch-size", "2", "--eval-rollouts", "2"]
+    result = subprocess.run(
+        [DARTIL, "train", *tiny, "--method", "dagger", "--wandb", "--wandb-dir", "runs"],
+        capture_output=True, text=True, timeout=300, cwd=tmp_path,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    (log,) = (tmp_path / "runs").rglob("offline-run-*/run-*.wandb")
+    deadline, content = time.monotonic() + 20, b""
+    while time.monotonic() < deadline:  # (W&B's service may write its last records late)
+        content = log.read_bytes()
+        if b"surrogate_loss_rate" in content:
+            break
+        time.sleep(0.2)
+    assert b"surrogate_loss_rate" in content
+    for value in (b"DAgger", b"linear-svc", b"batch_size"):  # the run's config
+        assert value in content, value
+
+
 def test_cli_train_tracks_saves_and_restarts_from_its_data(tmp_path):
     pytest.importorskip("tensorboard")
     tiny = ["--iterations", "1", "--batch-size", "2", "--eval-rollouts", "2"]
