@@ -771,3 +771,16 @@ def test_a_process_backend_holds_its_learner_directory_until_it_closes(make_grid
     finally:
         backend.close()
     assert not directory.exists()
+
+
+def test_a_lock_is_free_only_where_its_file_is_there_and_nobody_holds_it(tmp_path):
+    from dartil.files import FileLock, lock_is_free
+
+    path = tmp_path / "lock"
+    assert not lock_is_free(path)  # (missing: nothing to tell)
+    lock = FileLock(path)
+    assert lock.acquire()
+    assert not lock_is_free(path)  # held, by this process too
+    lock.release()
+    path.write_text("{}")  # what a killed holder leaves: the file, unlocked
+    assert lock_is_free(path)

@@ -455,5 +455,55 @@ def test_save_data_keeps_what_a_failed_fit_leaves_and_refuses_a_directory_first(
     with pytest.raises(ValueError, match=r"save_data .* is a directory"):
         _train(make_grid, grid_supervisor, DAgger(), save_data=tmp_path, callbacks=calls.append)
     assert not calls
-    with pytest.raises(ValueError, match=r"save_data .*: no directory "):
+    with pytest.raises(ValueError, match=r"save_data .*: the directory .* does not exist"):
         _train(make_grid, grid_supervisor, DAgger(), save_data=tmp_path / "no" / "d.npz")
+
+
+def test_a_stopped_run_does_not_replace_a_finished_runs_dataset(
+    tmp_path, make_grid, grid_supervisor
+):
+    path = tmp_path / "d.npz"
+    whole = _train(make_grid, grid_supervisor, DAgger(), save_data=path)
+    assert whole.saved_data == path
+    before = path.read_bytes()
+
+    def fail(record, times):
+        if record.iteration == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt) as stopped:
+        _train(make_grid, grid_supervisor, DAgger(), save_data=path, callbacks=fail)
+    assert path.read_bytes() == before
+    part = dartil.Dataset.load(tmp_path / "d.partial.npz")
+    assert set(part.iterations) == {0, 1}
+    from dartil.interrupts import notes
+
+    assert notes(stopped.value)[0].endswith(f"is in {tmp_path / 'd.partial.npz'}")
+
+
+def test_a_failed_final_save_warns_and_keeps_the_run(
+    tmp_path, make_grid, grid_supervisor, monkeypatch
+):
+    def full_disk(self, path):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(dartil.Dataset, "save", full_disk)
+    with pytest.warns(RuntimeWarning, match="the run finished, but writing its dataset to .*"
+                      "No space left on device.*run.data holds it"):  # fmt: skip
+        run = _train(make_grid, grid_supervisor, DAgger(), save_data=tmp_path / "d.npz")
+    assert run.saved_data is None and len(run.history) == 4 and run.data.n_episodes == 13
+
+
+def test_settle_drops_a_part_an_interrupt_cut_short(make_grid, grid_supervisor, tmp_path):
+    run = _train(make_grid, grid_supervisor, DAgger())
+    data = run.data
+    whole = (len(data), data.n_episodes, data.labels.copy())
+    # An interrupt after extend appended two step fields of a new part, and nothing else:
+    data._parts["observations"].append(data._parts["observations"][0])
+    data._parts["labels"].append(data._parts["labels"][0])
+    data.settle()
+    assert (len(data), data.n_episodes) == whole[:2]
+    np.testing.assert_array_equal(data.labels, whole[2])
+    back = dartil.Dataset.load(data.save(tmp_path / "d.npz"))
+    np.testing.assert_array_equal(back.labels, whole[2])
+    assert back.n_episodes == whole[1]

@@ -16,7 +16,6 @@ import contextlib
 import dataclasses
 import os
 import sys
-import tempfile
 import time
 import warnings
 from collections.abc import Sequence
@@ -32,7 +31,14 @@ from rich.text import Text
 from dartil.backends import BACKENDS, BackendConfig, CollectionError
 from dartil.checkpoint import CheckpointInUse, run_key
 from dartil.experiments.domains import GRIDWORLD_ID
-from dartil.files import atomic_write_text, atomic_writer, holder_note
+from dartil.files import (
+    atomic_write_text,
+    atomic_writer,
+    check_output,
+    holder_note,
+    is_stream,
+    partial_path,
+)
 from dartil.learners import LEARNERS, make_learner
 from dartil.methods import METHODS, Method, make_method
 from dartil.rollout import RolloutError
@@ -1141,8 +1147,11 @@ def _train(args: argparse.Namespace, console: Console) -> int:
     if args.out:
         _write_output(args.out, run.history_frame().to_csv(index=False))
         console.print(f"history written to {args.out}")
+    if args.save_data and run.saved_data is None:  # (the warning above said why)
+        print(f"dartil: error: the dataset was not written to {args.save_data}", file=sys.stderr)
+        return 1
     if args.save_data:
-        console.print(f"dataset ({len(run.data)} steps) written to {args.save_data}")
+        console.print(f"dataset ({len(run.data)} steps) written to {run.saved_data}")
     return 0
 
 
@@ -1203,7 +1212,7 @@ def _kept(args: argparse.Namespace, finished: list, total: int, what: str, csv):
             raise  # (an error before the first one ended: nothing else to keep)
         done = f"{len(finished)} of {total} {what} were finished"
         if finished and args.out:
-            out = _partial_path(args.out)
+            out = partial_path(args.out)
             try:
                 _write_output(out, csv(finished))
                 done += f"; their table is in {out}"
@@ -1216,16 +1225,6 @@ def _kept(args: argparse.Namespace, finished: list, total: int, what: str, csv):
             done += f"; the same command goes on from the state in {checkpoint}"
         print(f"dartil: {done}", file=sys.stderr)
         raise
-
-
-def _partial_path(out: str) -> str:
-    """Where a stopped command writes its finished part: ``--out`` itself, unless a file
-    is there already (an earlier run's whole table, which a part must not replace): then
-    beside it, ``<name>.partial<suffix>``."""
-    path = Path(out)
-    if _is_stream(path) or not path.exists():
-        return out
-    return str(path.with_name(f"{path.stem}.partial{path.suffix}"))
 
 
 def _history_csv(records: list) -> str:
@@ -1417,7 +1416,7 @@ def _check_paths(args: argparse.Namespace) -> None:
         if value == "":  # (an unset shell variable: the run would keep nothing)
             raise ValueError(f"--{name.replace('_', '-')} is empty; give a {kind} name")
         if value and isinstance(value, str):
-            _check_output(f"--{name.replace('_', '-')}", Path(value), kind)
+            check_output(f"--{name.replace('_', '-')}", Path(value), kind)
     for name in _INPUTS:
         value = getattr(args, name, None)
         if isinstance(value, str) and not Path(value).is_file():
@@ -1429,42 +1428,11 @@ def _check_paths(args: argparse.Namespace) -> None:
 def _write_output(path: str, text: str) -> None:
     """Write a command's text output: atomically to a file (through a symbolic link, to
     its target), straight to a device or a pipe (``/dev/stdout``)."""
-    if _is_stream(Path(path)):
+    if is_stream(Path(path)):
         with open(path, "w", encoding="utf-8") as stream:
             stream.write(text)
     else:
         atomic_write_text(Path(path).resolve(), text)
-
-
-def _is_stream(path: Path) -> bool:
-    """Whether ``path`` (its links followed) is a device or a pipe, not a file or folder."""
-    return path.exists() and not path.is_file() and not path.is_dir()
-
-
-def _check_output(flag: str, path: Path, kind: str) -> None:
-    if kind == "file" and _is_stream(path):
-        return  # a device or a pipe (/dev/stdout): written straight, nothing to check
-    path = path.resolve() if path.is_symlink() else path
-    if kind == "file" and path.is_dir():
-        raise ValueError(f"{flag} {str(path)!r} is a directory; give a file name")
-    if kind == "directory" and path.exists() and not path.is_dir():
-        raise ValueError(f"{flag} {str(path)!r} is a file, not a directory")
-    # The directory it goes in (or, for a directory to be made, its nearest existing
-    # ancestor) must exist and take a new file.
-    home = path if kind == "directory" else path.parent
-    while kind == "directory" and not home.exists() and home != home.parent:
-        home = home.parent
-    if not home.exists():
-        raise ValueError(f"{flag} {str(path)!r}: the directory {str(home)!r} does not exist")
-    if not home.is_dir():
-        raise ValueError(f"{flag} {str(path)!r}: {str(home)!r} is not a directory")
-    try:
-        with tempfile.TemporaryFile(dir=home):
-            pass
-    except OSError as error:
-        raise ValueError(
-            f"{flag} {str(path)!r}: cannot write in {str(home)!r} ({error.strerror or error})"
-        ) from None
 
 
 #: The errors a user's input causes: one line, exit code 2.

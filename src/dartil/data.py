@@ -330,13 +330,24 @@ class Dataset:
             episodes["final_observations"] = self._store(
                 "final-observations", episodes["final_observations"]
             )
+        self._cache.clear()
         for name in STEP_FIELDS:
             self._parts[name].append(steps[name])
         for name in EPISODE_FIELDS:
             self._episode_parts[name].append(episodes[name])
         self._info_parts.append(dict(infos or {}))
-        self._cache.clear()
         self._episode_keys().update(keys)
+
+    def settle(self) -> None:
+        """Drop a part that an interrupt (a Ctrl-C) cut off while :meth:`extend` added it,
+        so that what is held is whole again: the fields are appended one after another,
+        so every field keeps as many parts as the shortest one has."""
+        lists = [*self._parts.values(), *self._episode_parts.values(), self._info_parts]
+        whole = min(len(parts) for parts in lists)
+        for parts in lists:
+            del parts[whole:]
+        self._cache.clear()
+        self.__dict__.pop("_keys", None)  # (made again from the episodes kept)
 
     @staticmethod
     def _check_like_its_parts(new: dict, parts: dict, kind: str) -> None:

@@ -33,11 +33,15 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_text",
     "atomic_writer",
+    "check_output",
     "default_mode",
     "holder_note",
     "holder_text",
+    "is_stream",
     "lock_holder",
+    "lock_is_free",
     "locks_work",
+    "partial_path",
 ]
 
 
@@ -206,6 +210,28 @@ def lock_holder(path: str | os.PathLike) -> dict[str, Any] | None:
         os.close(fd)
 
 
+def lock_is_free(path: str | os.PathLike) -> bool:
+    """Whether the :class:`FileLock` file at ``path`` is there and held by nobody (its
+    holder ended): False where it is held, missing, or cannot be probed (an error, or no
+    ``fcntl``), so that a caller removing what a dead holder left never takes a live
+    one's."""
+    if fcntl is None:
+        return False
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except OSError:  # held (BlockingIOError), or the probe itself failed
+        return False
+    else:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return True
+    finally:
+        os.close(fd)
+
+
 def holder_text(holder: dict) -> str:
     """``pid 5010 on epyc, since 2026-12-17 10:19``, from what a lock file says (``""``
     when it says nothing yet)."""
@@ -229,3 +255,49 @@ def _inode(path: Path) -> int | None:
         return os.stat(path).st_ino
     except FileNotFoundError:
         return None
+
+
+def is_stream(path: str | os.PathLike) -> bool:
+    """Whether ``path`` (its links followed) is a device or a pipe, not a file or folder."""
+    path = Path(path)
+    return path.exists() and not path.is_file() and not path.is_dir()
+
+
+def partial_path(path: str) -> str:
+    """Where a stopped run writes its finished part: ``path`` itself, unless a file is
+    there already (an earlier run's whole result, which a part must not replace): then
+    beside it, ``<name>.partial<suffix>``."""
+    given = Path(path)
+    if is_stream(given) or not given.exists():
+        return str(path)
+    return str(given.with_name(f"{given.stem}.partial{given.suffix}"))
+
+
+def check_output(name: str, path: Path, kind: str) -> None:
+    """Refuse, before any work, an output ``path`` (a ``"file"`` or a ``"directory"``)
+    that could not be written at the end: a missing or unwritable directory, a directory
+    where a file goes, a file where a directory goes. The ValueError names ``name`` (an
+    option or a parameter) and the path."""
+    if kind == "file" and is_stream(path):
+        return  # a device or a pipe (/dev/stdout): written straight, nothing to check
+    path = path.resolve() if path.is_symlink() else path
+    if kind == "file" and path.is_dir():
+        raise ValueError(f"{name} {str(path)!r} is a directory; give a file name")
+    if kind == "directory" and path.exists() and not path.is_dir():
+        raise ValueError(f"{name} {str(path)!r} is a file, not a directory")
+    # The directory it goes in (or, for a directory to be made, its nearest existing
+    # ancestor) must exist and take a new file.
+    home = path if kind == "directory" else path.parent
+    while kind == "directory" and not home.exists() and home != home.parent:
+        home = home.parent
+    if not home.exists():
+        raise ValueError(f"{name} {str(path)!r}: the directory {str(home)!r} does not exist")
+    if not home.is_dir():
+        raise ValueError(f"{name} {str(path)!r}: {str(home)!r} is not a directory")
+    try:
+        with tempfile.TemporaryFile(dir=home):
+            pass
+    except OSError as error:
+        raise ValueError(
+            f"{name} {str(path)!r}: cannot write in {str(home)!r} ({error.strerror or error})"
+        ) from None

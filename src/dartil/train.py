@@ -21,6 +21,7 @@ import hashlib
 import json
 import math
 import os
+import sys
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -34,6 +35,7 @@ import numpy as np
 from dartil.backends import Backend, BackendConfig, make_backend
 from dartil.checkpoint import Checkpoint, LoopState, address_free_repr, run_key
 from dartil.data import Dataset
+from dartil.files import check_output, partial_path
 from dartil.interrupts import add_note
 from dartil.learners import check_learner, check_learner_fits, fit_learner
 from dartil.learners.tabulated import tabulate as tabulated
@@ -129,6 +131,9 @@ class Run:
     normalization: str = "supervisor"
     #: A uniformly random policy's estimated return (NaN unless normalised by it).
     random_return: float = math.nan
+    #: Where ``train(save_data=...)`` wrote the dataset (None: not asked, or the write
+    #: failed, with a warning that says why: ``data`` holds it all the same).
+    saved_data: Path | None = None
 
     def history_frame(self):
         """The history as a pandas DataFrame, one row per iteration."""
@@ -455,8 +460,6 @@ def train(
             raise
         if owned:
             collector.close()
-    if save_data is not None:
-        loop.dataset.save(save_data)
     return Run(
         history,
         loop.fitted,
@@ -467,33 +470,53 @@ def train(
         clip_supervisor,
         loop.normalization,
         loop.random_return,
+        None if save_data is None else _save_finished(loop.dataset, save_data),
     )
 
 
 def _check_data_path(path) -> None:
     """Refuse, before any work, a ``save_data`` that could not be written at the end."""
-    path = Path(path)
-    if path.is_dir():
-        raise ValueError(f"save_data {str(path)!r} is a directory; give a file name")
-    if not path.parent.is_dir():
-        raise ValueError(f"save_data {str(path)!r}: no directory {str(path.parent)!r}")
+    check_output("save_data", Path(path), "file")
+
+
+def _save_finished(dataset: Dataset, path) -> Path | None:
+    """A finished run's dataset to ``path``; where that fails (a full disk, say), a
+    warning rather than an error: the run's result is returned all the same."""
+    try:
+        return dataset.save(path)
+    except OSError as error:
+        warnings.warn(
+            f"the run finished, but writing its dataset to {path} failed ({error}): "
+            "run.data holds it",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return None
 
 
 def _save_collected(dataset: Dataset | None, path, stop: BaseException) -> None:
-    """On a stopped run: write the episodes collected so far to ``path``, and note on
-    ``stop`` that it did (or why not), for the caller's message."""
-    if dataset is None or not dataset.n_episodes:
+    """On a stopped run: write the episodes collected so far (not only given data) to
+    ``path``, or beside it where a file is there already (a finished run's, which a part
+    must not replace: :func:`dartil.files.partial_path`), and note on ``stop`` where (or
+    why not), for the caller's message."""
+    if dataset is None:
         return
+    dataset.settle()  # (the stop may have cut an extend short)
+    collected = dataset.episode_iteration >= 0 if dataset.n_episodes else np.zeros(0, bool)
+    if not collected.any():
+        return
+    path = partial_path(os.fspath(path))
+    what = f"the dataset collected so far ({dataset.n_episodes} episodes, {len(dataset)} steps)"
+    print(f"dartil: stopped; writing {what} to {path}", file=sys.stderr, flush=True)
     try:
         written = dataset.save(path)
     except Exception as error:  # (the stop itself is what the caller must see)
-        add_note(stop, f"writing the dataset collected so far to {path} failed: {error}")
+        add_note(stop, f"writing {what} to {path} failed: {error}")
         return
-    add_note(
-        stop,
-        f"the dataset collected so far ({dataset.n_episodes} episodes, {len(dataset)} "
-        f"steps) is in {written}",
-    )
+    except BaseException as again:  # a second stop during the write: it was not written
+        add_note(again, f"writing {what} to {path} was stopped: not written")
+        raise
+    add_note(stop, f"{what} is in {written}")
 
 
 def _describe(maker) -> str:

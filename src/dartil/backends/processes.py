@@ -19,7 +19,7 @@ import numpy as np
 from dartil.allocator import keep_freed_memory
 from dartil.backends.base import Backend, CollectionError, Worker
 from dartil.backends.shared import Delivery, Transport, send
-from dartil.files import FileLock, lock_holder, locks_work
+from dartil.files import FileLock, lock_is_free, locks_work
 from dartil.interrupts import (
     Terminated,
     exit_now,
@@ -49,7 +49,12 @@ def learner_directory() -> tuple[str, FileLock]:
     _remove_abandoned(Path(tempfile.gettempdir()))
     directory = tempfile.mkdtemp(prefix=LEARNER_PREFIX)
     lock = FileLock(Path(directory) / "lock")
-    lock.acquire()  # (a fresh directory: nobody else holds it)
+    try:
+        if not lock.acquire():  # (a fresh directory: nobody else can hold it)
+            raise RuntimeError(f"could not lock the new learner directory {directory}")
+    except BaseException:
+        shutil.rmtree(directory, ignore_errors=True)
+        raise
     return directory, lock
 
 
@@ -66,9 +71,11 @@ def _remove_abandoned(tmp: Path) -> None:
             if not directory.is_dir() or directory.stat().st_uid != os.getuid():
                 continue
             lock = directory / "lock"
-            locked = lock.exists()
-            age = now - (lock.stat().st_mtime if locked else directory.stat().st_mtime)
-            if age > (_LOCKED_AGE if locked else _UNLOCKED_AGE) and lock_holder(lock) is None:
+            if lock.exists():
+                abandoned = now - lock.stat().st_mtime > _LOCKED_AGE and lock_is_free(lock)
+            else:
+                abandoned = now - directory.stat().st_mtime > _UNLOCKED_AGE
+            if abandoned:
                 shutil.rmtree(directory, ignore_errors=True)
 
 
@@ -287,6 +294,10 @@ class ProcessBackend(Backend):
     def _release_all(self) -> None:
         self._transport.close()
         if self._learner_dir is not None:
-            shutil.rmtree(self._learner_dir, ignore_errors=True)
+            # The learners' files first (the large part), then the lock, then the rest: a
+            # driver killed before the lock went keeps it, free for the next to find.
+            for learner in Path(self._learner_dir).glob("learner-*.pkl"):
+                learner.unlink(missing_ok=True)
             self._learner_lock.release()
+            shutil.rmtree(self._learner_dir, ignore_errors=True)
         self._learner_dir, self._learner = None, None

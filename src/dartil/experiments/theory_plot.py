@@ -78,9 +78,12 @@ def gridworld_theory(
                 "bound": noise_bound(T, exact.d_epsilon),
                 "exact_gap": abs(exact.learner_loss - exact.noisy_supervisor_loss),
                 "sampled_gap": abs(learner_losses.mean() - noisy.mean()),
-                # (the standard error of the two means' difference, the rollouts independent)
+                # (the standard error of the two means' difference, the rollouts independent;
+                # NaN from a single rollout)
                 "sampled_gap_se": float(
-                    np.sqrt(learner_losses.var(ddof=1) / rollouts + noisy.var(ddof=1) / rollouts)
+                    np.sqrt((learner_losses.var(ddof=1) + noisy.var(ddof=1)) / rollouts)
+                    if rollouts > 1
+                    else np.nan
                 ),
                 "learner_loss": exact.learner_loss,
                 "noisy_supervisor_loss": exact.noisy_supervisor_loss,
