@@ -489,3 +489,16 @@ def test_the_grid_world_claims_on_hand_made_tables():
 
     table = _hand_made(fig5, value, loss)
     assert [claim.measured for claim in claims(table, fig5)] == ["0.6", "0.22", "0.1", "0.04"]
+
+
+def test_torch_threads_share_the_cpus_unless_omp_num_threads_says(monkeypatch):
+    from dartil.experiments.runner import torch_threads
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr("os.cpu_count", lambda: 8)
+    assert [torch_threads(jobs) for jobs in (1, 2, 3, 16)] == [8, 4, 2, 1]
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # two `reproduce --cells` side by side
+    assert torch_threads(1) == 1
+    for unusable in ("", "0", "two"):
+        monkeypatch.setenv("OMP_NUM_THREADS", unusable)
+        assert torch_threads(2) == 4

@@ -34,9 +34,11 @@ writes the table.
 Grid-World cells of one environment run in one task (its supervisor solved once); every
 driving and LunarLander cell is a task of its own (:attr:`Domain.shares_setting
 <dartil.experiments.domains.Domain>`). A task that fits the CNN uses ``cpus // jobs`` PyTorch
-threads, so ``--jobs`` never oversubscribes the cores. On the CPU a CNN fit is bit-exact
+threads, so ``--jobs`` never oversubscribes the cores, or ``OMP_NUM_THREADS`` where that
+is set (:func:`torch_threads`: two ``reproduce --cells`` runs side by side on 2 cores
+want 1 each, which ``--jobs 1`` alone would make 2). On the CPU a CNN fit is bit-exact
 for a given thread count only (the order of a sum's terms changes with it), so a driving
-run repeats exactly, resumed or not, at the same ``--jobs`` on the same machine.
+run repeats exactly, resumed or not, with the same threads on the same machine.
 """
 
 from __future__ import annotations
@@ -71,6 +73,7 @@ __all__ = [
     "finished_results",
     "run_figure",
     "run_status",
+    "torch_threads",
 ]
 
 
@@ -90,6 +93,16 @@ class _TaskOutcome:
 def cell_lock(directory: Path, name: str) -> FileLock:
     """The lock a run holds on a cell while computing it (``running/<cell>.lock``)."""
     return FileLock(directory / "running" / f"{name}.lock")
+
+
+def torch_threads(jobs: int) -> int:
+    """The PyTorch threads of each of ``jobs`` tasks: ``OMP_NUM_THREADS`` where it is set
+    to a positive integer (the user's choice, as PyTorch itself reads it), else the CPUs
+    shared out, ``cpus // jobs`` (at least 1)."""
+    given = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if given.isdigit() and int(given) > 0:
+        return int(given)
+    return max(1, (os.cpu_count() or 1) // jobs)
 
 
 @worker_task
@@ -359,12 +372,12 @@ def _execute(
 ):
     """Run the tasks in this process (``jobs == 1``) or a forkserver pool of ``jobs``.
 
-    A task that fits a torch learner uses ``cpus // jobs`` threads. ``read(environment,
+    A task that fits a torch learner uses :func:`torch_threads` threads. ``read(environment,
     cells)`` is called as each task finishes (the pool's other tasks still running), so
     the finished cells' files are read while the rest compute; ``warn`` names each cell
     left to another run that holds it.
     """
-    threads = max(1, (os.cpu_count() or 1) // jobs)
+    threads = torch_threads(jobs)
     read = read or (lambda environment, cells: None)
     warn = warn or (lambda message: warnings.warn(message, RuntimeWarning, stacklevel=2))
 
