@@ -2,6 +2,7 @@
 
 import contextlib
 import csv
+import os
 import subprocess
 import sys
 import time
@@ -113,8 +114,16 @@ def test_wandb_tracker_writes_an_offline_run(tmp_path, make_grid, grid_superviso
 
 
 @pytest.mark.slow
-def test_cli_train_with_wandb_writes_an_offline_run_with_its_config(tmp_path):
-    pytest.importorskip("wandb")
+def test_cli_train_with_wandb_writes_an_offline_run_with_its_config(tmp_path, monkeypatch):
+    """Started by a process that runs W&B itself (as a notebook or this test session
+    does), the command hands its run to that process's W&B service (WANDB_SERVICE is
+    inherited), which resolves paths from its own directory: the run's file must still
+    land in --wandb-dir. (With a relative directory it was never written.)"""
+    wandb = pytest.importorskip("wandb")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    parent = wandb.init(mode="offline", dir=str(tmp_path / "parent"), project="parent")
+    parent.finish()
+    assert "WANDB_SERVICE" in os.environ  # (the service the command will join)
     tiny = ["--iterations", "1", "--batch-size", "2", "--eval-rollouts", "2"]
     result = subprocess.run(
         [DARTIL, "train", *tiny, "--method", "dagger", "--wandb", "--wandb-dir", "runs"],

@@ -273,7 +273,7 @@ def test_toy_text_env_that_terminates_early():
     # with the env's terminated flag on their last step only.
     lengths = run.data.episode_length
     assert lengths.min() < 100 and run.history[-1].samples == lengths.sum() < 11 * 100
-    ends = np.cumsum(lengths) - 1
+    ends = np.array([rows[-1] for rows in run.data.episode_rows()])
     assert run.data.terminated[ends][lengths < 100].all()
     assert run.data.terminated.sum() == run.data.terminated[ends].sum()
 

@@ -246,14 +246,17 @@ class WandbTracker(Tracker):
             import wandb
         except ImportError as error:
             raise ImportError("W&B tracking needs wandb: pip install 'dartil[wandb]'") from error
-        if dir is not None:
-            Path(dir).mkdir(parents=True, exist_ok=True)
+        # Absolute: a process started by one that runs W&B (WANDB_SERVICE inherited)
+        # hands its run to that parent's service, whose working directory differs; a
+        # relative directory was then resolved there, and the run's file never written.
+        dir = Path("." if dir is None else dir).resolve()
+        dir.mkdir(parents=True, exist_ok=True)
         self._run = wandb.init(
             project=project,
             name=name,
             config=config or {},
             mode=mode,
-            dir=None if dir is None else str(dir),
+            dir=str(dir),
             reinit="create_new",
             settings=wandb.Settings(silent=True),  # no banner in dartil's tables
         )
