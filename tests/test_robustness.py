@@ -567,8 +567,11 @@ _SIGNAL_IN_A_FINALIZER = """
 import os, signal, sys, time
 from dartil.interrupts import Interrupted, stop_on_signals, worker_signals
 
+sent = []
+
 class Finalized:
     def __del__(self):  # the signal's handler runs here, where it cannot raise
+        sent.append(time.monotonic())
         os.kill(os.getpid(), signal.{name})
         for _ in range(10**6):
             pass
@@ -578,15 +581,21 @@ def work():
     time.sleep(20)
     print("went on")
 
+def took():
+    return f"{time.monotonic() - sent[0]:.3f}"
+
 if sys.argv[1] == "driver":
     with stop_on_signals():
         try:
             work()
         except Interrupted as stop:
-            print("stopped by", stop.signum)
+            print("stopped by", stop.signum, "after", took())
 else:
     worker_signals()
-    work()
+    try:
+        work()
+    finally:  # (not reached where the grace period's forced exit ends it)
+        print("after", took(), flush=True)
 """
 
 
@@ -605,11 +614,15 @@ def test_a_signal_that_lands_in_a_finalizer_still_stops_and_quietly(role, name):
     signum = int(getattr(signal, name))
     assert result.stderr == ""
     assert "went on" not in result.stdout
+    # Raised in the main code at once, cutting its sleep short: well before the 20 s
+    # sleep ends, and (a worker) before the grace period's forced exit.
+    after = float(result.stdout.split("after ")[-1])
+    assert after < TERMINATION_GRACE / 2, result.stdout
     if role == "driver":
-        assert (result.returncode, result.stdout) == (0, f"stopped by {signum}\n")
-    else:  # raised in the main code, long before the grace period's forced exit
+        assert (result.returncode, result.stdout) == (0, f"stopped by {signum} after {after:.3f}\n")
+    else:
         assert result.returncode == 128 + signum
-        assert time.monotonic() - start < TERMINATION_GRACE + 10
+    assert time.monotonic() - start < 20  # (the sleep was not waited out)
 
 
 def test_a_worker_whose_start_was_cut_off_is_quiet():

@@ -188,15 +188,27 @@ def _raise_again(previous_hook):
             previous_hook(unraisable)
             return
         # Not from here: the handler would run at once, inside this hook, which cannot
-        # raise either. A moment later the finalizer has returned. (raise_signal, not
-        # os.kill: on Windows os.kill ends the process.)
+        # raise either. A moment later the finalizer has returned.
         _SENT_AGAIN.add(stop.signum)
-        again = threading.Timer(_AGAIN_AFTER, signal.raise_signal, (stop.signum,))
+        again = threading.Timer(_AGAIN_AFTER, _to_main_thread, (stop.signum,))
         again.daemon = True
         _AGAIN_TIMERS.append(again)
         again.start()
 
     return hook
+
+
+def _to_main_thread(signum: int) -> None:
+    """Send ``signum`` to the main thread, which runs its handler: delivered to that
+    thread, it also cuts short a blocking call there (a sleep, a wait on a result), as
+    the first arrival would have. ``signal.raise_signal`` from this timer's thread would
+    only mark it pending until the main thread's call returned (20 s of a sleep, in the
+    test). Where there is no ``pthread_kill`` (Windows), ``raise_signal`` it is: not
+    ``os.kill``, which ends a Windows process."""
+    if hasattr(signal, "pthread_kill"):
+        signal.pthread_kill(threading.main_thread().ident, signum)
+    else:
+        signal.raise_signal(signum)
 
 
 def _forget_sent_again() -> None:
