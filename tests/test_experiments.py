@@ -1,5 +1,6 @@
 """The figure runner: specs, resume after a crash, parallel jobs, plots, and bad input."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -201,16 +202,26 @@ def test_cli_reports_bad_spec_files(tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("figure", ["fig1", "fig2", "fig5"])
 def test_quick_reproductions_run(tmp_path, figure):
+    """Fig. 1 by its name, as `make demo` runs it; Figs. 2 and 5 from their quick specs
+    written as JSON with 2 of their 4 environments (the same panels, lines, plot and
+    claims, in half the time)."""
+    if figure == "fig1":
+        given, environments = figure, 4
+    else:
+        spec = dataclasses.replace(figure_spec(figure, "quick"), environments=2)
+        given, environments = str(tmp_path / f"{figure}.json"), 2
+        Path(given).write_text(json.dumps(spec.to_dict()))
     result = subprocess.run(
-        [DARTIL, "reproduce", figure, "--scale", "quick", "--jobs", "2", "--out", str(tmp_path)],
+        [DARTIL, "reproduce", given, "--jobs", "2", "--out", str(tmp_path / "out")],
         capture_output=True,
         text=True,
         timeout=900,
     )
     assert result.returncode == 0, result.stdout + result.stderr
-    assert (tmp_path / figure / f"{figure}.png").stat().st_size > 1000
-    table = pd.read_csv(tmp_path / figure / "results.csv")
-    assert table["environment"].nunique() == 4
+    assert (tmp_path / "out" / figure / f"{figure}.png").stat().st_size > 1000
+    table = pd.read_csv(tmp_path / "out" / figure / "results.csv")
+    assert table["environment"].nunique() == environments
+    assert "the paper's claims" in " ".join(result.stdout.split())
 
 
 def test_lines_are_found_by_method_and_parameters():
