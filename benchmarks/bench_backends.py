@@ -35,6 +35,7 @@ from functools import partial
 
 import gymnasium as gym
 
+from dartil.allocator import keep_freed_memory
 from dartil.backends import BackendConfig, make_backend
 from dartil.backends.base import Worker
 from dartil.envs.driving import PlannerSupervisor
@@ -67,6 +68,7 @@ def _request(iteration: int, episodes: int) -> RolloutRequest:
 
 def _start_worker() -> None:
     global _WORKER
+    keep_freed_memory()  # (as dartil's own workers do: the ceiling is theirs, less sending)
     _WORKER = Worker(partial(gym.make, "dartil/Driving-v0"), PlannerSupervisor())
 
 

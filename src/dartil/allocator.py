@@ -14,9 +14,11 @@ the fits are bit-identical (tested).
 The cost: memory a process has freed stays its own (reused by its next allocations, not
 returned to the system) until the process ends, so its resident size stays at its peak.
 dartil calls :func:`keep_freed_memory` where a torch learner fits or predicts, in the
-process that does it, and where the processes or Ray backend starts, in the driver that
+process that does it; where the processes or Ray backend starts, in the driver that
 merges the workers' frames (a 51 MB merge of 20 driving episodes took 15-70 ms,
-faulting its pages in, and 8-13 ms with them reused). ``DARTIL_MALLOPT=0`` in the
+faulting its pages in, and 8-13 ms with them reused); and in each worker process and
+Ray actor as it starts, whose collections make the frames (a call of 20 driving
+episodes, 62 MB: 11,000 page faults and 0.70-0.75 s, against 6 and 0.62-0.69 s). ``DARTIL_MALLOPT=0`` in the
 environment turns it off; it does nothing where the C library is not glibc.
 """
 

@@ -14,6 +14,7 @@ class _RayWorker(Worker):
     """A worker that fetches each learner from the object store once, not once a call."""
 
     def __init__(self, factory, supervisor) -> None:
+        keep_freed_memory()  # (each call's frames in reused memory, as a process worker's)
         super().__init__(factory, supervisor)
         self._learner: tuple[str, Any] | None = None  # (object id, learner)
 
