@@ -18,8 +18,9 @@ process that does it; where the processes or Ray backend starts, in the driver t
 merges the workers' frames (a 51 MB merge of 20 driving episodes took 15-70 ms,
 faulting its pages in, and 8-13 ms with them reused); and in each worker process and
 Ray actor as it starts, whose collections make the frames (a call of 20 driving
-episodes, 62 MB: 11,000 page faults and 0.70-0.75 s, against 6 and 0.62-0.69 s). ``DARTIL_MALLOPT=0`` in the
-environment turns it off; it does nothing where the C library is not glibc.
+episodes, 62 MB: 11,000 page faults and 0.70-0.75 s, against 6 and 0.62-0.69 s).
+``DARTIL_MALLOPT=0`` in the environment turns it off; it does nothing where the C
+library is not glibc.
 """
 
 from __future__ import annotations
