@@ -21,8 +21,8 @@ from dartil.allocator import keep_freed_memory
 from dartil.learners import CNNClassifier
 torch.set_num_threads(1)
 rng = np.random.default_rng(0)
-frames = rng.integers(0, 256, (64, 300, 300), dtype=np.uint8)  # one minibatch a fit
-labels = rng.integers(0, 5, 64)
+frames = rng.integers(0, 256, (128, 300, 300), dtype=np.uint8)
+labels = rng.integers(0, 5, 128)
 model = CNNClassifier(epochs=1, random_state=3, device="cpu")
 model.fit(frames, labels)
 model.fit(frames, labels)
@@ -54,8 +54,7 @@ def test_kept_memory_gives_the_same_fit_with_a_fraction_of_the_page_faults():
     assert (default["kept"], kept["kept"]) == (False, True)
     assert kept["sha"] == default["sha"]  # bit-identical weights and predictions
     # Under glibc's default every step faults its ~300 MB of fresh tensors in again
-    # (about 75,000 pages a step, one step a fit); kept, the third fit reuses the first
-    # two's.
+    # (about 75,000 pages a step, two steps); kept, the third fit reuses the first two's.
     if default["faults"] < 50_000:  # huge pages for every mapping (THP "always"): few
         pytest.skip(f"only {default['faults']} page faults under glibc's default here")
     assert kept["faults"] < default["faults"] / 10
