@@ -191,23 +191,7 @@ def lock_holder(path: str | os.PathLike) -> dict[str, Any] | None:
     POSIX time; ``{}`` while it is being written), or None if nobody does."""
     if fcntl is None:
         return None
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # none there, or one this process may not read: nothing known
-        return None
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-        except BlockingIOError:
-            try:
-                holder = json.loads(os.read(fd, 4096) or b"{}")
-            except ValueError:
-                holder = {}
-            return holder if isinstance(holder, dict) else {}
-        fcntl.flock(fd, fcntl.LOCK_UN)  # free: a file a killed holder left
-        return None
-    finally:
-        os.close(fd)
+    return _probe(path)[1]
 
 
 def lock_is_free(path: str | os.PathLike) -> bool:
@@ -218,16 +202,30 @@ def lock_is_free(path: str | os.PathLike) -> bool:
     if fcntl is None:
         return False
     try:
+        return _probe(path)[0] == "free"
+    except OSError:  # (the probe itself failed)
+        return False
+
+
+def _probe(path: str | os.PathLike) -> tuple[str | None, dict[str, Any] | None]:
+    """``("held", holder)``, ``("free", None)`` (a file a killed holder left), or
+    ``(None, None)`` where there is no file or this process may not read it: nothing
+    known. A shared lock is tried for an instant; ``flock``'s own errors propagate."""
+    try:
         fd = os.open(path, os.O_RDONLY)
     except OSError:
-        return False
+        return None, None
     try:
-        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-    except OSError:  # held (BlockingIOError), or the probe itself failed
-        return False
-    else:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            try:
+                holder = json.loads(os.read(fd, 4096) or b"{}")
+            except ValueError:
+                holder = {}
+            return "held", holder if isinstance(holder, dict) else {}
         fcntl.flock(fd, fcntl.LOCK_UN)
-        return True
+        return "free", None
     finally:
         os.close(fd)
 

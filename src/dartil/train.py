@@ -406,8 +406,8 @@ def train(
             f"FixedNoise(eps), DART()), got {method!r}"
         )
     check_learner(learner)
-    if save_data is not None:
-        _check_data_path(save_data)
+    if save_data is not None:  # (refused before any work if it could not be written)
+        check_output("save_data", Path(save_data), "file")
     supervisor = as_supervisor(supervisor)
     task = _Task.probe(env)
     method = method.for_action_space(task.action_space)
@@ -474,11 +474,6 @@ def train(
     )
 
 
-def _check_data_path(path) -> None:
-    """Refuse, before any work, a ``save_data`` that could not be written at the end."""
-    check_output("save_data", Path(path), "file")
-
-
 def _save_finished(dataset: Dataset, path) -> Path | None:
     """A finished run's dataset to ``path``; where that fails (a full disk, say), a
     warning rather than an error: the run's result is returned all the same."""
@@ -502,9 +497,8 @@ def _save_collected(dataset: Dataset | None, path, stop: BaseException) -> None:
     if dataset is None:
         return
     dataset.settle()  # (the stop may have cut an extend short)
-    collected = dataset.episode_iteration >= 0 if dataset.n_episodes else np.zeros(0, bool)
-    if not collected.any():
-        return
+    if not dataset.n_episodes or not (dataset.episode_iteration >= 0).any():
+        return  # (nothing collected: at most the given initial data)
     path = partial_path(os.fspath(path))
     what = f"the dataset collected so far ({dataset.n_episodes} episodes, {len(dataset)} steps)"
     print(f"dartil: stopped; writing {what} to {path}", file=sys.stderr, flush=True)

@@ -33,7 +33,8 @@ from dartil.validation import optional_count
 
 __all__ = ["ProcessBackend", "learner_directory"]
 
-#: The driver's directory of its pickled learners: ``<tmp>/dartil-learner-XXXXXXXX``.
+#: The driver's directory of its pickled learners: ``<tmp>/dartil-learner-<random>``
+#: (:func:`tempfile.mkdtemp`'s name).
 LEARNER_PREFIX = "dartil-learner-"
 
 #: A directory without a lock (from dartil before 2026-12-18) counts as abandoned after
