@@ -35,16 +35,19 @@ def test_a_coin_plan_gives_what_each_generator_would(buffered):
             g.integers(3), r.integers(3)
     steps, p = 80, 0.4
     plan = CoinPlan(generators, steps, p)
-    ks = np.random.default_rng(9).integers(2, 6, size=(6, steps))
+    ks = np.random.default_rng(9).integers(2, 7, size=(6, steps))
+    levels = 60  # every k of 2 .. 6 divides it
+    codes = plan.codes(levels)
     for row, reference in enumerate(references):
         for t in range(steps):
             heads = reference.random() < p
             assert plan.heads[row, t] == heads
             if heads:
-                assert CoinPlan.choices(plan.halves[row, t], ks[row, t]) == reference.integers(
-                    ks[row, t]
-                )
-    assert 0.3 < plan.heads.mean() < 0.5 and not plan.rejects([2, 3, 4, 5])
+                k = ks[row, t]
+                assert codes[row, t] // (levels // k) == reference.integers(k)
+            else:
+                assert codes[row, t] == levels
+    assert 0.3 < plan.heads.mean() < 0.5 and not plan.rejects([2, 3, 4, 5, 6])
     # Left where their own calls would have left them, at any step of each row.
     taken = [0, 1, 17, 40, 79, 80]
     generators, references = _twins(6, seed=int(buffered))

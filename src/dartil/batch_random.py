@@ -47,7 +47,7 @@ class CoinPlan:
     Attributes:
         heads: ``(rows, steps)`` bool, each step's coin.
         halves: ``(rows, steps)`` uint64, the 32-bit value each heads step's
-            ``integers(k)`` maps (see :meth:`choices`); 0 on tails.
+            ``integers(k)`` maps (see :meth:`codes`); 0 on tails.
     """
 
     def __init__(
@@ -80,14 +80,22 @@ class CoinPlan:
         self.heads, self.halves = walk.heads, walk.halves
         # Per row and step: words taken, whether PCG64 then keeps a half, and that half.
         self._used, self._has_half, self._half = walk.used, walk.kept, walk.kept_half
-        # The same, step-major: one step's values for every row lie together.
+        # The same, step-major: one step's coins for every row lie together.
         self.heads_by_step = np.ascontiguousarray(self.heads.T)
-        self.halves_by_step = np.ascontiguousarray(self.halves.T)
 
-    @staticmethod
-    def choices(halves: np.ndarray, k: np.ndarray | int) -> np.ndarray:
-        """``integers(k)`` from each 32-bit half (valid where :meth:`rejects` is False)."""
-        return ((halves * np.asarray(k, dtype=np.uint64)) >> np.uint64(32)).astype(np.int64)
+    def codes(self, levels: int) -> np.ndarray:
+        """Each row's and step's coin and half as one number: ``levels`` on tails, and on
+        heads ``floor(half * levels / 2**32)``, in ``[0, levels)``.
+
+        For every k that divides ``levels``, a heads step's ``integers(k)`` is then
+        ``code // (levels // k)``: with ``x = half * levels / 2**32``, ``floor(x / m) ==
+        floor(floor(x) / m)`` for a whole ``m``. So a table indexed by code gives a step's
+        outcome, coin and choice at once. ``(rows, steps)`` int64.
+        """
+        if not 1 <= levels <= 0xFFFFFFFF:
+            raise ValueError(f"levels must be in [1, 2**32), got {levels}")
+        scaled = (self.halves * np.uint64(levels)) >> np.uint64(32)
+        return np.where(self.heads, scaled.astype(np.int64), levels)
 
     def rejects(self, ks: Sequence[int]) -> bool:
         """Whether numpy would draw again for some heads step, for some k in ``ks``."""

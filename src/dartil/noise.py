@@ -511,7 +511,7 @@ class EpsilonGreedy(Noise):
                 f"grid_statistic must be one of {GRID_STATISTICS}, got {self.grid_statistic!r}"
             )
         object.__setattr__(self, "grid", _grid_points(self.grid))
-        searched = self.grid != _grid_points(_DEFAULT_GRID) or self.grid_statistic != "mean"
+        searched = self.grid != _DEFAULT_POINTS or self.grid_statistic != "mean"
         if searched and self.update != "grid":
             raise ValueError(
                 "grid and grid_statistic apply to update='grid' (the grid search), not to "
@@ -619,6 +619,8 @@ _DEFAULT_GRID = 10
 
 def _grid_points(grid: Any) -> tuple[float, ...]:
     """``grid`` as a tuple of points in [0, 1]: n points of linspace(0, 1, n), or as given."""
+    if grid is _DEFAULT_POINTS or (type(grid) is int and grid == _DEFAULT_GRID):
+        return _DEFAULT_POINTS
     if isinstance(grid, int | np.integer) and not isinstance(grid, bool):
         if grid < 2:
             raise ValueError(f"grid must have at least 2 points, got {grid!r}")
@@ -630,6 +632,10 @@ def _grid_points(grid: Any) -> tuple[float, ...]:
     if not points:
         raise ValueError("grid must not be empty")
     return points
+
+
+#: The default grid's points, checked once (every bound copy of a noise passes them again).
+_DEFAULT_POINTS = tuple(float(e) for e in np.linspace(0.0, 1.0, _DEFAULT_GRID))
 
 
 def grid_epsilon(

@@ -42,6 +42,7 @@ module compute on the same MDP that ``step`` samples from.
 
 from __future__ import annotations
 
+import math
 import operator
 from dataclasses import dataclass
 from functools import cached_property
@@ -385,9 +386,20 @@ class _Tables:
     coordinates: np.ndarray  # (S, 2) each state's observation
 
     @cached_property
-    def flat_slips(self) -> np.ndarray:
-        """``slips`` as one row: the target of (pair, choice) at ``pair * B + choice``."""
-        return np.ascontiguousarray(self.slips).ravel()
+    def levels(self) -> int:
+        """The codes of :meth:`dartil.batch_random.CoinPlan.codes` the table is read with:
+        the least common multiple of the ks (12 for the paper's 2, 3 and 4 targets)."""
+        return math.lcm(*self.ks)
+
+    @cached_property
+    def by_code(self) -> np.ndarray:
+        """The next state of (pair, code) at ``pair * (levels + 1) + code``: code
+        ``levels`` the intended outcome (tails), a smaller code the slip target that
+        ``integers(k)`` picks, ``code // (levels // k)``."""
+        k = np.full(len(self.outcomes), 5) if self.choices is None else self.choices
+        choice = np.arange(self.levels)[None, :] // (self.levels // k.astype(np.int64))[:, None]
+        slips = np.take_along_axis(self.slips, choice, axis=1)
+        return np.ascontiguousarray(np.concatenate([slips, self.outcomes[:, None]], axis=1).ravel())
 
 
 class _GridBatch:
@@ -402,6 +414,8 @@ class _GridBatch:
     def __init__(self, envs: list[GridWorld], plan: CoinPlan) -> None:
         self.envs, self.grid, self.plan = envs, envs[0], plan
         self.tables = envs[0]._lockstep_tables
+        self.codes = plan.codes(self.tables.levels)  # (rows, steps)
+        self.codes_by_step = np.ascontiguousarray(self.codes.T)
         self.states = np.array([env.s for env in envs], dtype=np.int64)
         self.times = np.array([env.t for env in envs], dtype=np.int64)
         self.taken = np.zeros(len(envs), dtype=np.int64)  # steps since the plan began
@@ -441,20 +455,17 @@ class _GridBatch:
             t = self.together
             if t >= plan.heads.shape[1]:
                 raise StepError(0, _past_horizon())
-            states, slipped, halves = self.states, plan.heads_by_step[t], plan.halves_by_step[t]
+            states, slipped, codes = self.states, plan.heads_by_step[t], self.codes_by_step[t]
         else:
             self.together = None
             taken = self.taken[rows]
             if taken.max(initial=0) >= plan.heads.shape[1]:
                 raise StepError(int(np.argmax(taken >= plan.heads.shape[1])), _past_horizon())
             states, slipped = self.states[rows], plan.heads[rows, taken]
-            halves = plan.halves[rows, taken]
+            codes = self.codes[rows, taken]
+        # The coin and the slip's choice are in the code: one lookup gives the next state.
         pairs = states * len(ACTIONS) + actions
-        # Every row's slip target is worked out (tails have half 0: any valid slot).
-        k = 5 if tables.choices is None else tables.choices.take(pairs)
-        choice = CoinPlan.choices(halves, k)
-        slip_to = tables.flat_slips.take(pairs * tables.slips.shape[1] + choice)
-        next_states = np.where(slipped, slip_to, tables.outcomes.take(pairs))
+        next_states = tables.by_code.take(pairs * (tables.levels + 1) + codes)
         if everyone:
             self.states, self.times = next_states, self.times + 1
             self.taken += 1
