@@ -1,20 +1,17 @@
 """Bad input, one row each: what is given, the error expected, and the words its message
 must contain (the parameter or file it names, and the bad value)."""
 
-import subprocess
-import sys
 from functools import partial
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
 from sklearn.svm import LinearSVC
+from tests.forked_cli import DARTIL, run_cli
 
 import dartil
 from dartil.experiments.specs import MethodSpec, figure_spec
 
-DARTIL = str(Path(sys.executable).with_name("dartil"))
 GRID = partial(gym.make, "dartil/GridWorld-v0", layout_seed=1)
 
 
@@ -238,19 +235,15 @@ CLI_CASES = [
 
 @pytest.mark.parametrize(("args", "words"), CLI_CASES)
 def test_bad_command_line_input_gets_one_line(tmp_path, args, words):
-    result = subprocess.run(
-        [DARTIL, *args], capture_output=True, text=True, timeout=120, cwd=tmp_path
-    )
+    result = run_cli([DARTIL, *args], timeout=120, cwd=tmp_path)
     assert result.returncode == 2, result.stderr
     assert words in result.stderr
     assert "Traceback" not in result.stderr
 
 
 def test_debug_shows_the_traceback(tmp_path):
-    result = subprocess.run(
+    result = run_cli(
         [DARTIL, "--debug", "train", "--env", "Nope-v0"],
-        capture_output=True,
-        text=True,
         timeout=120,
         cwd=tmp_path,
     )

@@ -18,6 +18,7 @@ import numpy as np
 import pandas as pd
 import pytest
 from sklearn.svm import LinearSVC
+from tests.forked_cli import DARTIL, run_cli
 from tests.test_train import outputs_across_hash_seeds
 
 import dartil
@@ -28,7 +29,6 @@ from dartil.methods import DART, DAgger
 from dartil.supervisors import TabularSupervisor
 from dartil.train import train
 
-DARTIL = str(Path(sys.executable).with_name("dartil"))
 MAKE = partial(gym.make, "dartil/GridWorld-v0", layout_seed=3)
 SUPERVISOR = TabularSupervisor.from_env(MAKE())
 ITERATIONS = 5
@@ -386,10 +386,8 @@ def test_a_driving_cell_goes_on_from_its_checkpoint(tmp_path, monkeypatch, plain
     assert any((run / "frames" / "p0-m00-e000").iterdir()), "the checkpoint's frames are kept"
     states = {s.cell: (s.state, s.iteration) for s in run_status(run)}
     assert states == {"p0-m00-e000": ("checkpointed", 1), "p0-m01-e000": ("not started", None)}
-    shown = subprocess.run(
+    shown = run_cli(
         [DARTIL, "status", str(run)],
-        capture_output=True,
-        text=True,
         env={**plain_output, "COLUMNS": "200"},  # (no row wrapped)
     )
     # iterations 0 and 1 of 0, 1, 2, with the figure's metric after each, as in the table
@@ -450,10 +448,8 @@ def test_a_driving_run_killed_mid_cell_resumes_to_the_same_table(tmp_path, plain
         "p0-m00-e000.csv",
         "p0-m01-e000.csv",
     ]
-    result = subprocess.run(
+    result = run_cli(
         [DARTIL, *arguments, "--resume"],
-        capture_output=True,
-        text=True,
         timeout=600,
         env=plain_output,
     )
@@ -644,9 +640,7 @@ def test_a_cell_stopped_inside_a_fit_goes_on_from_the_saved_epoch(tmp_path, monk
         "p0-m00-e000": 1,
         "p0-m01-e000": None,
     }
-    shown = subprocess.run(
-        [DARTIL, "status", str(run)], capture_output=True, text=True, env={"COLUMNS": "200"}
-    )
+    shown = run_cli([DARTIL, "status", str(run)], env={"COLUMNS": "200"})
     assert "checkpointed: 1/3 done" in shown.stdout and "next fit: 1 epoch saved" in shown.stdout
     loaded.clear()
     resumed = run_figure(spec, out, resume=True)

@@ -3,18 +3,17 @@
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
+from tests.forked_cli import DARTIL, run_cli
 
-DARTIL = str(Path(sys.executable).with_name("dartil"))
 TINY = ["--iterations", "1", "--batch-size", "2", "--eval-rollouts", "2"]
 
 
 def _dartil(*args, cwd=None):
-    return subprocess.run([DARTIL, *args], capture_output=True, text=True, cwd=cwd, timeout=300)
+    return run_cli([DARTIL, *args], cwd=cwd, timeout=300)
 
 
 def test_train_prints_its_history(tmp_path):

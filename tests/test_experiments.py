@@ -5,18 +5,16 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pandas as pd
 import pytest
+from tests.forked_cli import DARTIL, run_cli
 
 from dartil.experiments.plots import final_summary, plot_figure
 from dartil.experiments.runner import run_figure
 from dartil.experiments.specs import FIGURES, FigureSpec, MethodSpec, Panel, figure_spec
-
-DARTIL = str(Path(sys.executable).with_name("dartil"))
 
 
 def tiny_spec(environments: int = 3) -> FigureSpec:
@@ -123,10 +121,8 @@ def test_sigkill_then_resume_gives_the_uninterrupted_table(tmp_path, plain_outpu
     assert 3 <= finished < 8 * 4, "the kill should land mid-run"
     assert not (out / "tiny" / "results.csv").exists()
 
-    result = subprocess.run(
+    result = run_cli(
         [DARTIL, "reproduce", str(spec_file), "--out", str(out), "--resume"],
-        capture_output=True,
-        text=True,
         timeout=300,
         env=plain_output,  # (the progress lines are for a log, not a terminal)
     )
@@ -193,9 +189,9 @@ def test_malformed_specs_get_clear_errors(make, message):
 def test_cli_reports_bad_spec_files(tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
-    result = subprocess.run([DARTIL, "reproduce", str(bad)], capture_output=True, text=True)
+    result = run_cli([DARTIL, "reproduce", str(bad)])
     assert result.returncode == 2 and "not valid JSON" in result.stderr
-    result = subprocess.run([DARTIL, "reproduce", "fig7"], capture_output=True, text=True)
+    result = run_cli([DARTIL, "reproduce", "fig7"])
     assert result.returncode == 2 and "figure must be one of" in result.stderr
 
 
@@ -211,10 +207,8 @@ def test_quick_reproductions_run(tmp_path, figure):
         spec = dataclasses.replace(figure_spec(figure, "quick"), environments=2)
         given, environments = str(tmp_path / f"{figure}.json"), 2
         Path(given).write_text(json.dumps(spec.to_dict()))
-    result = subprocess.run(
+    result = run_cli(
         [DARTIL, "reproduce", given, "--jobs", "2", "--out", str(tmp_path / "out")],
-        capture_output=True,
-        text=True,
         timeout=900,
     )
     assert result.returncode == 0, result.stdout + result.stderr
@@ -260,10 +254,8 @@ def test_status_shows_the_results_of_the_finished_cells_so_far(tmp_path, plain_o
     table = tmp_path / "tables" / "so-far.csv"
     table.parent.mkdir()  # (a missing directory is refused before any work)
     asked = ["--results", "--plot", str(tmp_path / "so-far.png"), "--table", str(table)]
-    shown = subprocess.run(
+    shown = run_cli(
         [DARTIL, "status", str(run), *asked],
-        capture_output=True,
-        text=True,
         env={**plain_output, "COLUMNS": "200"},
         check=True,
     ).stdout
@@ -273,9 +265,7 @@ def test_status_shows_the_results_of_the_finished_cells_so_far(tmp_path, plain_o
     assert f"table of the results so far: {table} ({len(frame)} rows)" in shown
     assert table.read_text() == frame.to_csv(index=False)
     assert table.read_text().splitlines()[0] == (run / "results.csv").read_text().splitlines()[0]
-    refused = subprocess.run(
-        [DARTIL, "status", str(run), "--table", str(tmp_path)], capture_output=True, text=True
-    )
+    refused = run_cli([DARTIL, "status", str(run), "--table", str(tmp_path)])
     assert refused.returncode == 2 and "is a directory; give a file name" in refused.stderr
     # The plot says how many trials each line holds where it is fewer than the spec's.
     import matplotlib
@@ -305,9 +295,7 @@ def test_status_shows_the_results_of_the_finished_cells_so_far(tmp_path, plain_o
     empty = tmp_path / "empty" / spec.run_name
     empty.mkdir(parents=True)
     (empty / "spec.json").write_text((run / "spec.json").read_text())
-    none = subprocess.run(
-        [DARTIL, "status", str(empty), "--results"], capture_output=True, text=True
-    )
+    none = run_cli([DARTIL, "status", str(empty), "--results"])
     assert "no finished cells yet" in none.stdout
 
 
@@ -362,20 +350,16 @@ def test_reproduce_computes_the_chosen_cells_only(tmp_path):
     path.write_text(json.dumps(tiny_spec().to_dict()))
     out = tmp_path / "runs"
     command = [DARTIL, "reproduce", str(path), "--out", str(out), "--jobs", "2"]
-    result = subprocess.run(
-        [*command, "--cells", "p0-m00-e001,p1-*"], capture_output=True, text=True
-    )
+    result = run_cli([*command, "--cells", "p0-m00-e001,p1-*"])
     assert result.returncode == 0, result.stdout + result.stderr
     assert "the chosen cells are done" in result.stdout
     cells = sorted(path.stem for path in (out / "tiny" / "cells").glob("*.csv"))
     assert cells == ["p0-m00-e001", "p1-m00-e000", "p1-m00-e001", "p1-m00-e002"]
     assert not (out / "tiny" / "results.csv").exists()
     for bad, says in ((",", "comma-separated cell names"), ("p0-m09-*", "matches none")):
-        refused = subprocess.run(
-            [*command, "--resume", "--cells", bad], capture_output=True, text=True
-        )
+        refused = run_cli([*command, "--resume", "--cells", bad])
         assert refused.returncode != 0 and says in refused.stderr, refused.stderr
-    finished = subprocess.run([*command, "--resume"], capture_output=True, text=True)
+    finished = run_cli([*command, "--resume"])
     assert finished.returncode == 0, finished.stdout + finished.stderr
     assert (out / "tiny" / "results.csv").exists()
 

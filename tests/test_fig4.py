@@ -2,19 +2,15 @@
 
 import dataclasses
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import pandas as pd
 import pytest
+from tests.forked_cli import DARTIL, run_cli
 
 from dartil.backends import BackendConfig
 from dartil.experiments.claims import demonstrations_to_match
 from dartil.experiments.runner import run_figure
 from dartil.experiments.specs import FigureSpec, MethodSpec, figure_spec
-
-DARTIL = str(Path(sys.executable).with_name("dartil"))
 
 
 def tiny_fig4() -> FigureSpec:
@@ -70,7 +66,7 @@ def test_fig4_cli_end_to_end_and_resume(tmp_path):
     path.write_text(json.dumps(spec.to_dict()))
     out = tmp_path / "runs"
     command = [DARTIL, "reproduce", str(path), "--out", str(out), "--jobs", "2"]
-    result = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    result = run_cli(command, timeout=600)
     assert result.returncode == 0, result.stdout + result.stderr
     assert "the paper's claims" in result.stdout and "trials" in result.stdout
     table = pd.read_csv(out / "fig4" / "results.csv")
@@ -85,13 +81,13 @@ def test_fig4_cli_end_to_end_and_resume(tmp_path):
     assert not any((out / "fig4" / "frames").iterdir()), "a cell left its frames on disk"
     assert (out / "fig4" / "fig4.png").stat().st_size > 1000
     status = [DARTIL, "status", str(out / "fig4"), "--results"]
-    shown = subprocess.run(status, capture_output=True, text=True, check=True).stdout
+    shown = run_cli(status, check=True).stdout
     assert "claims against the finished cells so far" in shown
     # A lost cell is recomputed, the same, by --resume at the same --jobs.
     lost = out / "fig4" / "cells" / "p0-m04-e001.csv"
     before = pd.read_csv(lost)
     lost.unlink()
-    result = subprocess.run([*command, "--resume"], capture_output=True, text=True, timeout=600)
+    result = run_cli([*command, "--resume"], timeout=600)
     assert result.returncode == 0, result.stdout + result.stderr
     pd.testing.assert_frame_equal(pd.read_csv(lost), before)
 

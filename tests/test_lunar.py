@@ -3,15 +3,13 @@
 import dataclasses
 import json
 import pickle
-import subprocess
-import sys
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pandas as pd
 import pytest
 from sklearn.base import clone
+from tests.forked_cli import DARTIL, run_cli
 
 import dartil
 from dartil.backends import BackendConfig
@@ -24,8 +22,6 @@ from gymnasium.envs.box2d.lunar_lander import heuristic  # noqa: E402
 from dartil.envs.lunar import HeuristicSupervisor, make_lunar  # noqa: E402
 from dartil.experiments.specs import figure_spec  # noqa: E402
 from dartil.learners import TorchMLPRegressor  # noqa: E402
-
-DARTIL = str(Path(sys.executable).with_name("dartil"))
 
 
 def test_torch_mlp_fits_a_smooth_map_and_repeats():
@@ -96,10 +92,8 @@ def test_dart_on_lunar_is_the_same_on_every_backend():
 def test_lunar_experiment_cli_end_to_end(tmp_path):
     path = tmp_path / "lunar.json"
     path.write_text(json.dumps(_tiny_lunar().to_dict()))
-    result = subprocess.run(
+    result = run_cli(
         [DARTIL, "reproduce", str(path), "--out", str(tmp_path), "--jobs", "2"],
-        capture_output=True,
-        text=True,
         timeout=600,
     )
     assert result.returncode == 0, result.stdout + result.stderr
@@ -175,10 +169,8 @@ def test_gaussian_noise_from_the_cli(tmp_path):
     ]  # fmt: skip
     out = tmp_path / "compare.csv"
     args = ["--methods", "fixed,dart", "--method-arg", "covariance=0.1", "--trials", "1"]
-    result = subprocess.run(
+    result = run_cli(
         [DARTIL, "compare", *task, *args, "--out", str(out)],
-        capture_output=True,
-        text=True,
         timeout=300,
     )
     assert result.returncode == 0, result.stderr
@@ -189,9 +181,7 @@ def test_gaussian_noise_from_the_cli(tmp_path):
     assert np.allclose(fixed["noise_trace"], 0.2)  # 0.1 I in two dimensions
     # Supervised demonstrations, then Sigma_0 = 0, then the estimate from that fit's rollouts
     assert list(dart["noise_trace"].iloc[:2]) == [0, 0] and dart["noise_trace"].iloc[2] > 0
-    eps_greedy = subprocess.run(
-        [DARTIL, "train", *task, "--method", "fixed"], capture_output=True, text=True, timeout=300
-    )
+    eps_greedy = run_cli([DARTIL, "train", *task, "--method", "fixed"], timeout=300)
     assert eps_greedy.returncode == 2
     assert "for continuous actions, give covariance instead of epsilon" in eps_greedy.stderr
 

@@ -3,14 +3,12 @@ against its definition, and the protocol and the ablation end to end."""
 
 import dataclasses
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pandas as pd
 import pytest
+from tests.forked_cli import DARTIL, run_cli
 
 import dartil
 from dartil.envs.gridworld import ACTIONS, GridWorld
@@ -18,7 +16,6 @@ from dartil.experiments.specs import AUTHORS_DIFFERENCES, FigureSpec, figure_spe
 from dartil.noise import EpsilonGreedy, SurrogateEstimate, epsilon_greedy, grid_epsilon
 from dartil.supervisors import TabularSupervisor
 
-DARTIL = str(Path(sys.executable).with_name("dartil"))
 STAY = ACTIONS.index("Stay")
 
 
@@ -171,9 +168,7 @@ def test_the_authors_protocol_spec_and_its_json_round_trip():
 
 def _reproduce(*args: str) -> str:
     """``dartil reproduce ARGS``' standard output, after checking that it succeeded."""
-    result = subprocess.run(
-        [DARTIL, "reproduce", *args], capture_output=True, text=True, timeout=900
-    )
+    result = run_cli([DARTIL, "reproduce", *args], timeout=900)
     assert result.returncode == 0, result.stderr
     return " ".join(result.stdout.split())
 
@@ -182,15 +177,19 @@ def _reproduce(*args: str) -> str:
 def test_the_authors_protocol_and_the_ablation_from_the_cli(tmp_path):
     small = figure_spec("fig2", "quick", protocol="authors")
     assert small.environments == 4
-    # The quick ablation on two layouts rather than four (the table and plot are the same
-    # code; figure_spec("ablation", "quick") itself is checked above).
-    ablation = dataclasses.replace(figure_spec("ablation", "quick"), environments=2)
+    # The quick ablation on two layouts rather than four and 3 iterations rather than 15
+    # (the table and plot are the same code; figure_spec("ablation", "quick") itself is
+    # checked above).
+    quick = figure_spec("ablation", "quick")
+    panels = tuple(dataclasses.replace(panel, iterations=3) for panel in quick.panels)
+    ablation = dataclasses.replace(quick, environments=2, panels=panels)
     spec_file = tmp_path / "ablation.json"
     spec_file.write_text(json.dumps(ablation.to_dict()))
     stdout = _reproduce(str(spec_file), "--out", str(tmp_path), "--jobs", "2")
     assert "one difference at a time" in stdout
     frame = pd.read_csv(tmp_path / "ablation" / "results.csv")
     assert frame["panel"].nunique() == len(AUTHORS_DIFFERENCES) + 2
+    assert frame["iteration"].max() == 3
     assert set(frame["method"]) == {
         "Fixed eps=0.8",
         "DART eps0=0.8",

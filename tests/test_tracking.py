@@ -3,19 +3,16 @@
 import contextlib
 import csv
 import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from sklearn.svm import LinearSVC
+from tests.forked_cli import DARTIL, run_cli
 
 import dartil
 from dartil.tracking import SCALARS, CSVTracker, IterationTimes, TrackingConfig, scalars
-
-DARTIL = str(Path(sys.executable).with_name("dartil"))
 
 
 def _train(make_grid, grid_supervisor, **kwargs):
@@ -125,10 +122,11 @@ def test_cli_train_with_wandb_writes_an_offline_run_with_its_config(tmp_path, mo
     parent.finish()
     assert "WANDB_SERVICE" in os.environ  # (the service the command will join)
     tiny = ["--iterations", "1", "--batch-size", "2", "--eval-rollouts", "2"]
-    result = subprocess.run(
+    result = run_cli(
         [DARTIL, "train", *tiny, "--method", "dagger", "--wandb", "--wandb-dir", "runs"],
-        capture_output=True, text=True, timeout=300, cwd=tmp_path,
-    )  # fmt: skip
+        timeout=300,
+        cwd=tmp_path,
+    )
     assert result.returncode == 0, result.stderr
     (log,) = (tmp_path / "runs").rglob("offline-run-*/run-*.wandb")
     deadline, content = time.monotonic() + 20, b""
@@ -146,28 +144,22 @@ def test_cli_train_tracks_saves_and_restarts_from_its_data(tmp_path):
     pytest.importorskip("tensorboard")
     tiny = ["--iterations", "1", "--batch-size", "2", "--eval-rollouts", "2"]
     data = tmp_path / "grid.data"
-    result = subprocess.run(
+    result = run_cli(
         [DARTIL, "train", *tiny, "--tensorboard", str(tmp_path / "tb"), "--save-data", str(data)],
-        capture_output=True,
-        text=True,
         timeout=300,
     )
     assert result.returncode == 0, result.stderr
     assert f"dataset (210 steps) written to {data}" in result.stdout.replace("\n", "")
     assert "dartil/reward" in _event_scalars(tmp_path / "tb")
-    again = subprocess.run(
+    again = run_cli(
         [DARTIL, "train", *tiny, "--initial-data", str(data), "--method", "dagger"],
-        capture_output=True,
-        text=True,
         timeout=300,
     )
     assert again.returncode == 0, again.stderr
     assert dartil.Dataset.load(data).n_episodes == 3
     broken = tmp_path / "broken.data"
     broken.write_bytes(data.read_bytes()[:100])
-    bad = subprocess.run(
-        [DARTIL, "train", *tiny, "--initial-data", str(broken)], capture_output=True, text=True
-    )
+    bad = run_cli([DARTIL, "train", *tiny, "--initial-data", str(broken)])
     assert bad.returncode == 2 and "broken.data is not a complete dartil dataset" in bad.stderr
 
 

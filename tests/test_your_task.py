@@ -1,20 +1,18 @@
 """Bring your own env, expert and learner: import strings, plugins, adapters (issue 18)."""
 
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
 from sklearn.linear_model import LogisticRegression
+from tests.forked_cli import DARTIL, run_cli
 
 import dartil
 from dartil.cli import main
 
 PLUGINS = str(Path(__file__).parent / "plugins")
-DARTIL = str(Path(sys.executable).with_name("dartil"))
 TINY = ["--iterations", "1", "--batch-size", "2", "--eval-rollouts", "2"]
 
 
@@ -25,9 +23,7 @@ def plugins_importable(monkeypatch):
 
 def _dartil(*args, tmp_path):
     env = {**os.environ, "PYTHONPATH": PLUGINS}
-    return subprocess.run(
-        [DARTIL, *args], capture_output=True, text=True, timeout=300, cwd=tmp_path, env=env
-    )
+    return run_cli([DARTIL, *args], timeout=300, cwd=tmp_path, env=env)
 
 
 def test_cli_trains_dart_on_cartpole_with_a_controller_by_import_string(tmp_path):
@@ -206,17 +202,16 @@ def test_the_cli_imports_from_the_current_directory_and_module_colon_env_ids(tmp
     for --supervisor and for Gymnasium's `module:EnvId` form of --env."""
     source = Path(PLUGINS, "dartil_test_plugin.py").read_text()
     (tmp_path / "my_cartpole.py").write_text(source)
-    result = subprocess.run(
+    result = run_cli(
         [DARTIL, "train", "--env", "my_cartpole:dartil-test/DictCartPole-v0",
          "--supervisor", "my_cartpole:dict_balance", "--learner", "logistic", "--method",
-         "dagger", *TINY],
-        capture_output=True, text=True, timeout=300, cwd=tmp_path,
+         "dagger", *TINY], timeout=300, cwd=tmp_path,
         env={k: v for k, v in os.environ.items() if k != "PYTHONPATH"},
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     assert "DAgger on my_cartpole:dartil-test/DictCartPole-v0" in result.stdout
-    missing = subprocess.run(
-        [DARTIL, "train", "--env", "no_such_module:Env-v0"], capture_output=True, text=True,
+    missing = run_cli(
+        [DARTIL, "train", "--env", "no_such_module:Env-v0"],
         timeout=300, cwd=tmp_path,
     )  # fmt: skip
     assert missing.returncode == 2
