@@ -15,6 +15,7 @@ import numpy as np
 import pandas as pd
 import pytest
 from gymnasium import spaces
+from tests.forked_cli import DARTIL, run_cli
 
 import dartil
 from dartil.experiments.cells import CellError, read_cell, spec_digest
@@ -28,8 +29,6 @@ from dartil.interrupts import (
     worker_signals,
     worker_task,
 )
-
-DARTIL = str(Path(sys.executable).with_name("dartil"))
 
 
 def tiny_spec(environments: int = 2) -> FigureSpec:
@@ -268,10 +267,8 @@ def test_reproduce_and_status_name_the_run_that_holds_a_cell(tmp_path, plain_out
     reproduce = [DARTIL, "reproduce", str(spec_file), "--out", str(out)]
     with cell_lock(out / "tiny", "p0-m00-e001") as held:
         assert held.acquire()
-        first = subprocess.run(reproduce, capture_output=True, text=True, env=plain_output)
-        status = subprocess.run(
-            [DARTIL, "status", str(out / "tiny")], capture_output=True, text=True, env=plain_output
-        )
+        first = run_cli(reproduce, env=plain_output)
+        status = run_cli([DARTIL, "status", str(out / "tiny")], env=plain_output)
     assert first.returncode == 0, first.stdout + first.stderr
     said = " ".join(first.stdout.split())  # (rich wraps long lines)
     assert f"warning: p0-m00-e001 is being computed by another run (pid {os.getpid()}" in said
@@ -280,13 +277,9 @@ def test_reproduce_and_status_name_the_run_that_holds_a_cell(tmp_path, plain_out
     assert f"running now: p0-m00-e001 (pid {os.getpid()} on " in status.stdout
     row = next(line for line in status.stdout.splitlines() if "p0-m00-e001" in line and "│" in line)
     assert "not started, running" in row
-    after = subprocess.run(
-        [DARTIL, "status", str(out / "tiny")], capture_output=True, text=True, env=plain_output
-    )
+    after = run_cli([DARTIL, "status", str(out / "tiny")], env=plain_output)
     assert "running now" not in after.stdout
-    finished = subprocess.run(
-        [*reproduce, "--resume"], capture_output=True, text=True, env=plain_output
-    )
+    finished = run_cli([*reproduce, "--resume"], env=plain_output)
     assert finished.returncode == 0, finished.stdout + finished.stderr
     assert (out / "tiny" / "results.csv").exists()
 
@@ -385,7 +378,7 @@ def test_a_signal_stops_reproduce_cleanly_and_resume_finishes_it(tmp_path, signu
     assert not _alive(workers), "worker processes outlived dartil"
     done = len(list(cells.glob("*.csv")))
     assert 0 < done < 12
-    resumed = subprocess.run([*command, "--resume"], capture_output=True, text=True, timeout=300)
+    resumed = run_cli([*command, "--resume"], timeout=300)
     assert resumed.returncode == 0, resumed.stderr
     table = pd.read_csv(tmp_path / "run" / "tiny" / "results.csv")
     expected = run_figure(spec, tmp_path / "uninterrupted")

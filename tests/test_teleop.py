@@ -2,17 +2,14 @@
 
 import json
 import os
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from tests.forked_cli import DARTIL, run_cli
 
 import dartil
 
 pytest.importorskip("pygame")
-DARTIL = str(Path(sys.executable).with_name("dartil"))
 
 
 def test_driving_key_map():
@@ -39,12 +36,12 @@ def test_teleop_end_to_end_with_scripted_keys_and_a_closed_window(tmp_path):
     script = [["up"]] * 25 + [[]] * 15 + [["down", "left shift"]] * 25 + [["right"]] * 55
     (tmp_path / "keys.json").write_text(json.dumps(script))
     out = tmp_path / "demos.data"
-    result = subprocess.run(
+    result = run_cli(
         [DARTIL, "teleop", "driving", "--env-arg", "image_size=24",
          "--env-arg", "pixels_per_meter=1.0", "--episodes", "100", "--epsilon", "0.5",
          "--script", str(tmp_path / "keys.json"), "--out", str(out),
          "--learner-arg", "epochs=1"],
-        capture_output=True, text=True, timeout=300, cwd=tmp_path,
+        timeout=300, cwd=tmp_path,
         env={**os.environ, "SDL_VIDEODRIVER": "dummy"},
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
@@ -87,8 +84,8 @@ def test_a_second_session_appends_and_never_overwrites(tmp_path):
     ]  # fmt: skip
 
     def session(*flags):
-        return subprocess.run(
-            [*task, *flags], capture_output=True, text=True, timeout=300, cwd=tmp_path,
+        return run_cli(
+            [*task, *flags], timeout=300, cwd=tmp_path,
             env={**os.environ, "SDL_VIDEODRIVER": "dummy"},
         )  # fmt: skip
 
@@ -102,9 +99,9 @@ def test_a_second_session_appends_and_never_overwrites(tmp_path):
     wrong = session("--episodes", "1", "--append", "--covariance", "0.1")
     assert wrong.returncode == 2 and "--covariance does not apply" in wrong.stderr
     bytes_before = (tmp_path / "demos.data").read_bytes()
-    other = subprocess.run(
+    other = run_cli(
         [*task[:4], "image_size=32", *task[5:], "--episodes", "1", "--append"],
-        capture_output=True, text=True, timeout=300, cwd=tmp_path,
+        timeout=300, cwd=tmp_path,
         env={**os.environ, "SDL_VIDEODRIVER": "dummy"},
     )  # fmt: skip
     assert other.returncode == 2

@@ -174,15 +174,12 @@ def test_enumeration_refuses_large_problems_with_the_size():
 
 
 def test_theory_cli_plots_the_bound_and_the_gap(tmp_path):
-    import subprocess
-    import sys
-    from pathlib import Path
+    from tests.forked_cli import DARTIL, run_cli
 
     out = tmp_path / "theory.png"
-    dartil_script = str(Path(sys.executable).with_name("dartil"))
-    result = subprocess.run(
+    result = run_cli(
         [
-            dartil_script,
+            DARTIL,
             "theory",
             "gridworld",
             "--layout-seed",
@@ -194,8 +191,6 @@ def test_theory_cli_plots_the_bound_and_the_gap(tmp_path):
             "--out",
             str(out),
         ],
-        capture_output=True,
-        text=True,
         timeout=300,
     )
     assert result.returncode == 0, result.stderr
