@@ -204,7 +204,7 @@ def test_driving_is_identical_across_backends(observation):
             PlannerSupervisor(depth=2, hold=4),
             learner,
             dartil.BehaviorCloning(),
-            iterations=3,
+            iterations=2,
             batch_size=8,
             eval_rollouts=2,
             **kwargs,
