@@ -356,9 +356,8 @@ def test_uniform_noise_is_uniform():
         assert np.all(np.abs(shares - 0.1) < 5 * np.sqrt(0.1 * 0.9 / n)), shares
     discrete = uniform_noise(gym.spaces.Discrete(5))
     uniforms, offsets = discrete.draw(np.random.default_rng(1), n)
-    counts = np.bincount(
-        discrete.apply(np.zeros(n, dtype=np.int64), uniforms, offsets), minlength=5
-    )
+    (deviations,) = discrete.prepare((uniforms, offsets))
+    counts = np.bincount(discrete.apply(np.zeros(n, dtype=np.int64), deviations), minlength=5)
     p = 1 / 5
     assert np.all(np.abs(counts / n - p) < 5 * np.sqrt(p * (1 - p) / n))
     with pytest.raises(ValueError, match="needs finite action bounds"):

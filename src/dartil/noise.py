@@ -396,9 +396,16 @@ class Noise(ABC):
     def draw(self, rng: np.random.Generator, horizon: int) -> tuple[np.ndarray, ...]:
         """One episode's randomness for ``horizon`` steps, each array led by the step axis."""
 
+    def prepare(self, draws: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+        """A batch's draws (:meth:`draw`'s arrays of every episode, stacked:
+        ``(episodes, horizon, ...)``) in the form :meth:`apply` takes them, worked out
+        once per batch rather than at every step. By default, as drawn."""
+        return draws
+
     @abstractmethod
-    def apply(self, intended: np.ndarray, *draws: np.ndarray) -> np.ndarray:
-        """The executed actions for ``intended`` (checked, one per episode) at one step."""
+    def apply(self, intended: np.ndarray, *prepared: np.ndarray) -> np.ndarray:
+        """The executed actions for ``intended`` (checked, one per episode) at one step,
+        from that step's :meth:`prepare`-d draws."""
 
     @abstractmethod
     def check(self, actions: Any, n_active: int, who: str, episodes) -> np.ndarray:
@@ -530,10 +537,21 @@ class EpsilonGreedy(Noise):
             return uniforms, rng.integers(0, self.n_actions, horizon)
         return uniforms, rng.integers(1, max(self.n_actions, 2), horizon)
 
-    def apply(self, intended, uniforms, offsets):
+    def prepare(self, draws):
+        """Each step's deviation worked out ahead: for the paper's law the shift
+        ``(intended + shift) mod K`` makes (0 where the coin says keep; see
+        :func:`perturb`), for the uniform law the action that replaces the intended one
+        (-1 where it is kept; :func:`perturb_uniform`)."""
+        uniforms, offsets = draws
+        deviate = uniforms < self.epsilon
         if self.law == "uniform":
-            return perturb_uniform(intended, self.epsilon, uniforms, offsets)
-        return perturb(intended, self.epsilon, self.n_actions, uniforms, offsets)
+            return (np.where(deviate, offsets, -1),)
+        return (np.where(deviate, offsets, 0),)
+
+    def apply(self, intended, deviations):
+        if self.law == "uniform":
+            return np.where(deviations >= 0, deviations, intended)
+        return (intended + deviations) % self.n_actions
 
     @property
     def deviation_rate(self) -> float:

@@ -353,10 +353,11 @@ def _reset(envs: Sequence[gym.Env], seeds: np.ndarray, names: np.ndarray) -> lis
     return observations
 
 
-def _randomness(seeds, horizon: int, noise: Noise) -> tuple[np.ndarray, list[np.ndarray]]:
+def _randomness(seeds, horizon: int, noise: Noise) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
     """Each episode's noise stream, drawn up front from its own generator.
 
-    The beta coins first, then the noise's own draws: ``(episodes, horizon, ...)`` arrays.
+    The beta coins first, then the noise's own draws: ``(episodes, horizon, ...)`` arrays,
+    the draws as the noise prepares them for its steps (:meth:`dartil.noise.Noise.prepare`).
     """
     streams = [
         np.random.default_rng(np.random.SeedSequence(seed.entropy, spawn_key=(*seed.spawn_key, 1)))
@@ -364,7 +365,7 @@ def _randomness(seeds, horizon: int, noise: Noise) -> tuple[np.ndarray, list[np.
     ]
     coins = np.stack([rng.random(horizon) for rng in streams])
     per_episode = [noise.draw(rng, horizon) for rng in streams]
-    return coins, [np.stack(parts) for parts in zip(*per_episode, strict=True)]
+    return coins, noise.prepare(tuple(np.stack(parts) for parts in zip(*per_episode, strict=True)))
 
 
 class _Lockstep:
@@ -377,8 +378,6 @@ class _Lockstep:
         self.noise, self.tally, self.observer = noise, tally, observer
         self.names = request.episode_ids
         n = request.n_episodes
-        self.returns = np.zeros(n)
-        self.lengths = np.zeros(n, dtype=np.int64)
         self.reset_seeds: np.ndarray | None = None
         # Per step, what it logs (the step indices follow from the episodes' counts).
         self.log: dict[str, list[np.ndarray]] = {n: [] for n in _STEP_FIELDS if n != "steps"}
@@ -462,18 +461,12 @@ class _Lockstep:
             done = self._batch_step(t, active, executed)
         else:
             done = self._step_each(t, envs, active, executed)
-        rewards, flags, following, still_active = done
-        if len(active) == len(self.returns):  # every episode still runs
-            self.returns += rewards
-            self.lengths += 1
-        else:
-            self.returns[active] += rewards
-            self.lengths[active] += 1
+        rewards, terminated, truncated, following, still_active = done
         if t == self.request.horizon - 1:  # dartil's horizon cuts what is still running
-            flags[1] |= ~flags[0]
+            truncated = truncated | ~terminated
         self.log["rewards"].append(rewards)
-        self.log["terminated"].append(flags[0])
-        self.log["truncated"].append(flags[1])
+        self.log["terminated"].append(terminated)
+        self.log["truncated"].append(truncated)
         return still_active, following
 
     def _batch_step(self, t, active, executed):
@@ -485,17 +478,19 @@ class _Lockstep:
                 f"the env raised {type(cause).__name__}: {cause} at step {t} of episode "
                 f"{self.names[active[error.row]]}"
             ) from cause
-        flags = np.array((result.terminated, result.truncated), dtype=bool)
+        terminated = np.asarray(result.terminated, dtype=bool)
+        truncated = np.asarray(result.truncated, dtype=bool)
         if self.request.record:
             self.info_blocks.append(result.infos)
-        ended = flags[0] | flags[1]
+        ended = terminated | truncated
         if not np.count_nonzero(ended):  # (faster than .any() on a short array)
-            return result.rewards, flags, result.observations, active
+            return result.rewards, terminated, truncated, result.observations, active
         if self.request.record:
             for i, obs in zip(active[ended], result.observations[ended], strict=True):
                 self.finals[i] = obs
         running = ~ended
-        return result.rewards, flags, result.observations[running], active[running]
+        following = result.observations[running]
+        return result.rewards, terminated, truncated, following, active[running]
 
     def _step_each(self, t, envs, active, executed):
         next_observations, still_active = [], []
@@ -519,10 +514,14 @@ class _Lockstep:
                 still_active.append(i)
             elif record:
                 self.finals[i] = self.observer.flat(obs)
-        return rewards, flags, next_observations, np.asarray(still_active, dtype=np.int64)
+        still_active = np.asarray(still_active, dtype=np.int64)
+        return rewards, flags[0], flags[1], next_observations, still_active
 
     def batch(self, losses: np.ndarray, error_outer: np.ndarray | None) -> RolloutBatch:
         dtype = self.noise.action_dtype
+        episodes = np.concatenate(self.log["episodes"]).astype(np.int64, copy=False)
+        rewards = np.concatenate(self.log["rewards"])
+        n = self.request.n_episodes
         return RolloutBatch(
             observations=_join_frames(self.log["observations"]) if self.request.record else None,
             labels=np.concatenate(self.log["labels"]).astype(dtype, copy=False),
@@ -530,17 +529,18 @@ class _Lockstep:
             actors=np.where(np.concatenate(self.log["actors"]), _SUPERVISOR, _LEARNER).astype(
                 np.int8
             ),
-            episodes=np.concatenate(self.log["episodes"]).astype(np.int64, copy=False),
+            episodes=episodes,
             # Step t's rows are its active episodes: t repeated as many times.
             steps=np.repeat(
                 np.arange(len(self.log["episodes"]), dtype=np.int64),
                 [len(part) for part in self.log["episodes"]],
             ),
-            returns=self.returns,
-            lengths=self.lengths,
+            # Each episode's rewards added in its steps' order, as a running sum would.
+            returns=np.bincount(episodes, weights=rewards, minlength=n),
+            lengths=np.bincount(episodes, minlength=n),
             losses=losses,
             error_outer=error_outer,
-            rewards=np.concatenate(self.log["rewards"]),
+            rewards=rewards,
             terminated=np.concatenate(self.log["terminated"]),
             truncated=np.concatenate(self.log["truncated"]),
             infos=self._infos() if self.request.record else {},

@@ -40,7 +40,8 @@ __all__ = ["BatchStep", "BatchStepper", "StepError", "batch_stepper"]
 
 class BatchStep(NamedTuple):
     """One step of the given rows: ``(n, ...)`` observations and ``(n,)`` arrays; ``infos``
-    maps each info key to its ``(n,)`` array (numbers or booleans)."""
+    maps each info key to its ``(n,)`` array (numbers or booleans). The arrays are the
+    caller's to keep: a stepper never changes them after it returns them."""
 
     observations: np.ndarray
     rewards: np.ndarray
