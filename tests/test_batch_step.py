@@ -13,7 +13,7 @@ from sklearn.tree import DecisionTreeClassifier
 import dartil
 from dartil import rollout
 from dartil.batch_random import CoinPlan, supports
-from dartil.envs.lockstep import batch_stepper
+from dartil.envs.lockstep import StepError, batch_stepper
 from dartil.methods import Behaviour
 from dartil.noise import EpsilonGreedy
 from dartil.rollout import Purpose, RolloutError, RolloutRequest, collect, episode_seeds
@@ -251,6 +251,26 @@ def test_a_bad_action_in_a_batch_step_names_its_episode(grid_supervisor, make_gr
     with pytest.raises(RolloutError, match="episode 6"):
         collect(envs, Wrong(), request)
     assert [(g.s, g.t) for g in grids] == before  # nothing moved
+
+
+def test_a_stepper_checks_actions_unless_they_were_checked_against_its_own_space(make_grid):
+    """collect vouches for its actions (checked against the request's action space); the
+    Grid World's stepper skips its own check only where that space is its own."""
+    envs = [make_grid() for _ in range(2)]
+    rows, bad = np.arange(2), np.array([0, 5])
+    for space, checks in ((gym.spaces.Discrete(8), True), (gym.spaces.Discrete(5), False)):
+        for env in envs:
+            env.reset(seed=0)
+        stepper = batch_stepper(envs, 3)
+        stepper.assume_valid(space)
+        if checks:
+            with pytest.raises(StepError):
+                stepper.step(rows, bad)
+        else:
+            stepper.step(rows, bad)  # taken as vouched for: stepped, not checked
+        stepper.step(rows, np.array([1, 4]))
+        stepper.close()
+        assert [env.unwrapped.t for env in envs] == ([1, 1] if checks else [2, 2])
 
 
 def test_where_numpy_would_redraw_the_envs_step_one_at_a_time(monkeypatch):

@@ -387,6 +387,9 @@ class _Lockstep:
         self.stepper = None
         if observer.space is None:
             self.stepper = batch_stepper(envs[:n], request.horizon)
+        vouch = getattr(self.stepper, "assume_valid", None)
+        if vouch is not None:  # every action it is given is checked (_act) and in the space
+            vouch(request.action_space)
         self.finals: list[Any] = [None] * n  # each episode's last observation, when recorded
         # A random policy that records nothing and asks no learner: no labels are needed.
         self.ask_supervisor = not (

@@ -421,6 +421,7 @@ class _GridBatch:
         self.taken = np.zeros(len(envs), dtype=np.int64)  # steps since the plan began
         # While every row has been stepped at every step: how many steps (else None).
         self.together: int | None = 0
+        self.check_actions = True  # (False once the caller vouches for them)
 
     @classmethod
     def of(cls, envs: list[GridWorld], steps: int) -> _GridBatch | None:
@@ -432,6 +433,11 @@ class _GridBatch:
             plan.leave([0] * len(envs))
             return None  # so these envs step one at a time
         return cls(envs, plan)
+
+    def assume_valid(self, space: gym.Space) -> None:
+        """The caller's actions are valid members of ``space`` (:mod:`dartil.envs.lockstep`):
+        if that is the Grid World's own action space, each step's check is skipped."""
+        self.check_actions = space != self.grid.action_space
 
     def _checked(self, rows: np.ndarray, actions) -> np.ndarray:
         """The actions as integers, or a StepError naming the first row with a bad one."""
@@ -448,7 +454,8 @@ class _GridBatch:
 
     def step(self, rows: np.ndarray, actions) -> BatchStep:
         grid, plan, tables = self.grid, self.plan, self.tables
-        actions = self._checked(rows, actions)
+        if self.check_actions:
+            actions = self._checked(rows, actions)
         everyone = len(rows) == len(self.envs)  # (rows are distinct indices)
         if everyone and self.together is not None:
             # Every row, all at the same step so far: columns, not gathers.

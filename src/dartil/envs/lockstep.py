@@ -67,6 +67,12 @@ class BatchStepper(Protocol):
         """Leave every env as its own ``step`` calls would have (also after an error)."""
 
 
+# Optional: ``assume_valid(space)``. ``collect`` calls it, where a stepper has it, with the
+# space its actions are checked against (every action it passes is then a valid member:
+# labels and learner actions are checked, noise keeps them in the space). A stepper whose
+# envs' action space is that space may skip its own check of each step's actions.
+
+
 def batch_stepper(envs: Sequence[gym.Env], steps: int) -> BatchStepper | None:
     """The batch stepper of ``envs`` for up to ``steps`` steps, or None where they are
     stepped one at a time."""
