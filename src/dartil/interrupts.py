@@ -102,9 +102,20 @@ def worker_pool(workers: int, initializer, initargs: tuple) -> ProcessPoolExecut
     return ProcessPoolExecutor(
         max_workers=workers,
         mp_context=_QuietWorkers(forkserver()),
-        initializer=initializer,
-        initargs=initargs,
+        initializer=_initialize,
+        initargs=(initializer, *initargs),
     )
+
+
+def _initialize(initializer, *initargs) -> None:
+    """A pool worker's ``initializer(*initargs)``; where the driver terminates the worker
+    while it runs (its handler installed, its start not done), the worker ends quietly
+    (exit code 143), rather than as the pool logs an initializer's exception: with a
+    traceback, under the command's own last line."""
+    try:
+        initializer(*initargs)
+    except Terminated as stop:
+        exit_now(stop.code)
 
 
 class _QuietWorkers:

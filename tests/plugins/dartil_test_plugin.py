@@ -66,3 +66,13 @@ dartil.register_supervisor("dict-balance", lambda make_env, **options: dict_bala
 def push_hard(observations, envs):
     """A continuous supervisor (Pendulum's torque) beyond the action space's +-2."""
     return np.full((len(envs), 1), 5.0)
+
+
+def slow_worker_start(driver: int) -> None:
+    """A pool worker's initializer that is still starting when the test terminates it."""
+    import time
+
+    from dartil.interrupts import worker_signals
+
+    worker_signals(driver)
+    time.sleep(30)

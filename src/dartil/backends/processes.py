@@ -88,10 +88,10 @@ _PROCESS_START_ERROR: BaseException | None = None
 def _process_init(payload: bytes, driver: int | None = None) -> None:
     global _PROCESS_WORKER, _PROCESS_START_ERROR
     worker_signals(driver)
-    # Each call's frames (62 MB for 20 driving episodes) in reused memory, not faulted in
-    # afresh: 11,000 page faults and 8% of a call's time here (dartil.allocator).
-    keep_freed_memory()
     try:
+        # Each call's frames (62 MB for 20 driving episodes) in reused memory, not
+        # faulted in afresh: 11,000 page faults and 8% of a call's time (dartil.allocator).
+        keep_freed_memory()
         # Unpickled here, not by the pool, so that a failure is reported, not fatal.
         _PROCESS_WORKER = Worker(*pickle.loads(payload))
     except Terminated as stop:
