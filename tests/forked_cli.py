@@ -6,27 +6,37 @@ SciPy, pandas, matplotlib: about 1.6 s of the 1.9 s of a one-iteration ``train``
 2-core EPYC the suite runs on), and the suite starts the command well over a hundred
 times. :func:`run_cli` has one server process per test process import all of that once;
 each run is a child forked from it, which sets up its working directory, environment,
-standard streams and ``sys.argv`` as a fresh ``dartil`` process would have them and then
-calls ``dartil.cli.main`` and exits the way the interpreter does (non-daemon threads
-joined, ``atexit`` handlers run). So a run is still a separate process, with its own
-exit status, signals, files and children; what differs from the console script is only
-that the modules are already imported.
+standard streams and ``sys.argv`` as a fresh ``dartil`` process would have them, reseeds
+what a fork would otherwise share (numpy's global generator; Python's ``random`` reseeds
+itself), runs the console script's ``sys.exit(main())`` and ends through the
+interpreter's own shutdown (threads joined, ``atexit`` handlers and finalizers run). Its
+output comes back through named pipes read to their end, as ``subprocess.run`` reads its
+pipes: a run whose worker or forkserver outlives it and keeps them open makes the call
+wait (and time out), not pass.
 
-Where that difference could matter, the run goes to a real ``subprocess.run`` instead:
-an environment whose ``PYTHON*`` variables differ from the server's (they act at the
-interpreter's start), or a platform without ``os.fork``. Tests that signal the command,
-read it while it runs or time its start use ``subprocess`` directly.
+What differs from the console script: the modules are already imported, so settings
+read at import time are the server's. The server starts from the environment the test
+process had when this module was imported, in ``/``; a run whose environment differs
+from it in a variable read at start or import (``PYTHON*``, the BLAS and OpenMP thread
+counts, the locale, matplotlib's settings, ``HOME``, ``TZ``) goes to a real
+``subprocess.run`` instead, as it does where there is no ``os.fork``. String hashing uses
+the server's seed in every run (a fresh process draws its own). Tests that signal the
+command, read it while it runs or time its start use ``subprocess`` directly.
 """
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import json
+import locale
 import os
 import select
 import signal
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 DARTIL = str(Path(sys.executable).with_name("dartil"))
@@ -41,92 +51,80 @@ _PRELOAD = (
     "matplotlib.pyplot",
 )
 
+#: The environment the server starts from (this process's, before any test changes it).
+_ENVIRONMENT = dict(os.environ)
+#: Variables that act when the interpreter starts or a preloaded module is imported.
+_AT_START = ("PYTHON", "OMP_", "OPENBLAS_", "MKL_", "MPL", "LANG", "LC_", "HOME", "TZ")
+
 _SERVER = r"""
+import importlib, json, os, sys
 sys.path[0] = os.path.dirname(DARTIL)  # where the console script's own path starts
 import matplotlib
 matplotlib.use("Agg")
 for name in PRELOAD:
     importlib.import_module(name)
-requests, replies = os.fdopen(0, "r"), os.fdopen(1, "w", buffering=1)
+
+
+def run(request):
+    os.chdir(request["cwd"])
+    os.environ.clear()
+    os.environ.update(request["env"])
+    for path, target, flags in (
+        (request["stdin"], 0, os.O_RDONLY),
+        (request["stdout"], 1, os.O_WRONLY),
+        (request["stderr"], 2, os.O_WRONLY),
+    ):
+        opened = os.open(path, flags)
+        os.dup2(opened, target)
+        os.close(opened)
+    # sys.stdin, stdout and stderr are the interpreter's own, on these descriptors now
+    # (never written by the server: nothing of its own is buffered in them).
+    import numpy
+    numpy.random.seed()  # (what a fresh process's global generator would be: unseeded)
+    sys.argv = [DARTIL, *request["args"]]
+    from dartil.cli import main
+    sys.exit(main())  # out of the server's loop: the interpreter's own shutdown follows
+
+
+requests = open(0, "r", closefd=False)
+replies = open(1, "w", buffering=1, closefd=False)
 for line in requests:
     request = json.loads(line)
     pid = os.fork()
     if pid == 0:
-        run(request)  # never returns
-    replies.write(json.dumps({"pid": pid}) + "\n")
+        run(request)
+    replies.write(json.dumps({"id": request["id"], "pid": pid}) + "\n")
     _, status = os.waitpid(pid, 0)
-    replies.write(json.dumps({"status": os.waitstatus_to_exitcode(status)}) + "\n")
-"""
-
-_CHILD = r"""
-def run(request):
-    import atexit, threading, traceback
-    code = 1
-    try:
-        os.chdir(request["cwd"])
-        os.environ.clear()
-        os.environ.update(request["env"])
-        stdin = os.open(request["stdin"], os.O_RDONLY)
-        stdout = os.open(request["stdout"], os.O_WRONLY)
-        stderr = os.open(request["stderr"], os.O_WRONLY)
-        for source, target in ((stdin, 0), (stdout, 1), (stderr, 2)):
-            os.dup2(source, target)
-            os.close(source)
-        sys.stdin = open(0, "r", closefd=False)
-        sys.stdout = open(1, "w", closefd=False)
-        sys.stderr = open(2, "w", closefd=False, buffering=1)
-        sys.argv = [DARTIL, *request["args"]]
-        from dartil.cli import main
-        try:
-            code = main()
-        except SystemExit as exit:
-            code = exit.code
-        if code is None:
-            code = 0
-        elif not isinstance(code, int):
-            print(code, file=sys.stderr)
-            code = 1
-        threading._shutdown()
-        atexit._run_exitfuncs()
-    except BaseException:
-        traceback.print_exc()
-        code = 1
-    finally:
-        for stream in (sys.stdout, sys.stderr):
-            try:
-                stream.flush()
-            except Exception:
-                pass
-        os._exit(code)
+    code = os.waitstatus_to_exitcode(status)
+    replies.write(json.dumps({"id": request["id"], "status": code}) + "\n")
 """
 
 
 class _Server:
     def __init__(self) -> None:
-        source = (
-            f"import importlib, json, os, sys\nDARTIL = {DARTIL!r}\nPRELOAD = {_PRELOAD!r}\n"
-            + _CHILD
-            + _SERVER
-        )
+        source = f"DARTIL = {DARTIL!r}\nPRELOAD = {_PRELOAD!r}\n" + _SERVER
         self.process = subprocess.Popen(
             [sys.executable, "-c", source],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
-            text=True,
-            bufsize=1,
+            env=_ENVIRONMENT,
+            cwd="/",
         )
-        self.environment = dict(os.environ)
+        self.pending = b""
 
     def alive(self) -> bool:
         return self.process.poll() is None
 
-    def reply(self, timeout: float | None) -> dict:
-        ready, _, _ = select.select([self.process.stdout], [], [], timeout)
-        if not ready:
-            raise TimeoutError
-        line = self.process.stdout.readline()
-        if not line:
-            raise ConnectionError("the CLI server ended")
+    def send(self, request: dict) -> None:
+        self.process.stdin.write(json.dumps(request).encode() + b"\n")
+        self.process.stdin.flush()
+
+    def reply(self) -> dict | None:
+        """A complete reply line read so far, or None."""
+        line, newline, rest = self.pending.partition(b"\n")
+        if not newline:
+            return None
+        self.pending = rest
         return json.loads(line)
 
     def close(self) -> None:
@@ -135,14 +133,14 @@ class _Server:
 
 
 _server: _Server | None = None
+_ids = itertools.count()
 
 
 def _forkable(env: dict[str, str]) -> bool:
     if not hasattr(os, "fork"):
         return False
-    server = _server.environment if _server is not None else os.environ
-    names = {k for k in (*env, *server) if k.startswith("PYTHON")}
-    return all(env.get(k) == server.get(k) for k in names)
+    names = {k for k in (*env, *_ENVIRONMENT) if k.startswith(_AT_START)}
+    return all(env.get(k) == _ENVIRONMENT.get(k) for k in names)
 
 
 def run_cli(
@@ -151,7 +149,6 @@ def run_cli(
     cwd: str | os.PathLike | None = None,
     env: dict[str, str] | None = None,
     timeout: float | None = None,
-    input: str | None = None,
     check: bool = False,
 ) -> subprocess.CompletedProcess:
     """``subprocess.run(command, capture_output=True, text=True, ...)`` for a ``command``
@@ -165,38 +162,104 @@ def run_cli(
     if not _forkable(env):
         return subprocess.run(
             [DARTIL, *args], capture_output=True, text=True, cwd=cwd, env=env,
-            timeout=timeout, input=input, check=check,
+            timeout=timeout, check=check,
         )  # fmt: skip
+    directory = Path(cwd if cwd is not None else os.getcwd()).resolve()
+    if not directory.is_dir():  # (as subprocess.run raises for a missing cwd)
+        raise FileNotFoundError(f"no such directory: {str(directory)!r}")
     if _server is None or not _server.alive():
         _server = _Server()
-    with tempfile.TemporaryDirectory(prefix="dartil-cli-") as scratch:
-        streams = {name: Path(scratch, name) for name in ("stdin", "stdout", "stderr")}
-        streams["stdin"].write_text(input or "")
-        for name in ("stdout", "stderr"):
-            streams[name].touch()
-        request = {
-            "args": args,
-            "cwd": str(Path(cwd if cwd is not None else os.getcwd()).resolve()),
-            "env": env,
-            **{name: str(path) for name, path in streams.items()},
-        }
-        _server.process.stdin.write(json.dumps(request) + "\n")
-        _server.process.stdin.flush()
-        pid = _server.reply(30)["pid"]
-        try:
-            status = _server.reply(timeout)["status"]
-        except TimeoutError:
-            os.kill(pid, signal.SIGKILL)
-            _server.reply(30)
-            raise subprocess.TimeoutExpired(
-                [DARTIL, *args],
-                timeout,
-                streams["stdout"].read_text(),
-                streams["stderr"].read_text(),
-            ) from None
-        result = subprocess.CompletedProcess(
-            [DARTIL, *args], status, streams["stdout"].read_text(), streams["stderr"].read_text()
-        )
+    try:
+        returncode, stdout, stderr = _run(_server, args, directory, env, timeout)
+    except BaseException:
+        # Whatever went wrong (a timeout, Ctrl-C), the server's replies are out of step
+        # with this caller: a fresh server for the next run.
+        _server.close()
+        _server = None
+        raise
+    result = subprocess.CompletedProcess([DARTIL, *args], returncode, stdout, stderr)
     if check:
         result.check_returncode()
     return result
+
+
+def _run(server: _Server, args, directory: Path, env, timeout) -> tuple[int, str, str]:
+    deadline = None if timeout is None else time.monotonic() + timeout
+    with tempfile.TemporaryDirectory(prefix="dartil-cli-") as scratch:
+        stdin = Path(scratch, "stdin")
+        stdin.write_text("")
+        pipes = {name: Path(scratch, name) for name in ("stdout", "stderr")}
+        readers, writers, output = {}, [], {}
+        for name, path in pipes.items():
+            os.mkfifo(path)
+            readers[os.open(path, os.O_RDONLY | os.O_NONBLOCK)] = name
+            # Held until the run's status is in, so that the pipes read as ended only
+            # once the run and everything it started have closed them.
+            writers.append(os.open(path, os.O_WRONLY | os.O_NONBLOCK))
+            output[name] = []
+        request_id = next(_ids)
+        request = {"id": request_id, "args": args, "cwd": str(directory), "env": env}
+        server.send({**request, "stdin": str(stdin), **{n: str(p) for n, p in pipes.items()}})
+        pid, status, replies = None, None, server.process.stdout.fileno()
+        try:
+            while readers:
+                waiting = [*readers, *([replies] if status is None else [])]
+                left = None if deadline is None else deadline - time.monotonic()
+                ready = select.select(waiting, [], [], left)[0] if left is None or left > 0 else []
+                if not ready:
+                    if pid is not None:
+                        with contextlib.suppress(ProcessLookupError):  # (ended meanwhile)
+                            os.kill(pid, signal.SIGKILL)
+                        _reaped(server, request_id, replies)
+                    text = [_text(output[n]) for n in ("stdout", "stderr")]
+                    raise subprocess.TimeoutExpired([DARTIL, *args], timeout, *text)
+                for fd in ready:
+                    if fd == replies:
+                        chunk = os.read(fd, 65536)
+                        if not chunk:
+                            raise ConnectionError("the CLI server ended")
+                        server.pending += chunk
+                        while (reply := server.reply()) is not None:
+                            if reply["id"] != request_id:
+                                continue  # (an earlier run's: not ours)
+                            pid = reply.get("pid", pid)
+                            if "status" in reply:
+                                status = reply["status"]
+                                for writer in writers:
+                                    os.close(writer)
+                                writers.clear()
+                        continue
+                    chunk = os.read(fd, 65536)
+                    if chunk:
+                        output[readers[fd]].append(chunk)
+                    else:
+                        os.close(fd)
+                        del readers[fd]
+        finally:
+            for fd in [*readers, *writers]:
+                os.close(fd)
+    return status, _text(output["stdout"]), _text(output["stderr"])
+
+
+def _reaped(server: _Server, request_id: int, replies: int, wait: float = 10.0) -> None:
+    """Wait (up to ``wait`` seconds) for the server to report the killed run's status:
+    then it has reaped the run, which leaves no zombie behind."""
+    deadline = time.monotonic() + wait
+    while time.monotonic() < deadline:
+        reply = server.reply()
+        if reply is None:
+            if not select.select([replies], [], [], max(0.0, deadline - time.monotonic()))[0]:
+                return
+            chunk = os.read(replies, 65536)
+            if not chunk:
+                return
+            server.pending += chunk
+        elif reply["id"] == request_id and "status" in reply:
+            return
+
+
+def _text(chunks: list[bytes]) -> str:
+    """What ``subprocess.run(..., text=True)`` makes of the bytes: the locale's decoding
+    and universal newlines."""
+    data = b"".join(chunks).decode(locale.getpreferredencoding(False))
+    return data.replace("\r\n", "\n").replace("\r", "\n")

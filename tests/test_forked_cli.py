@@ -18,10 +18,15 @@ record = {
     "argv0": sys.argv[0],
     "pid": os.getpid(),
     "preloaded": "matplotlib.pyplot" in sys.modules,
+    "draw": __import__("numpy").random.random(),
 }
 with open("probe.json", "w") as file:
     json.dump(record, file)
 time.sleep(float(os.environ.get("DARTIL_PROBE_SLEEP", "0")))
+if os.environ.get("DARTIL_PROBE_LATE") and os.fork() == 0:  # outlives the command
+    time.sleep(1.0)
+    print("written late", flush=True)
+    os._exit(0)
 """
 
 
@@ -77,3 +82,27 @@ def test_a_run_past_its_timeout_is_killed_and_the_next_one_runs(tmp_path):
         os.kill(_recorded(tmp_path)["pid"], 0)
     command, env = _probe(tmp_path)
     assert run_cli(command, cwd=tmp_path, env=env).returncode == 0
+
+
+def test_a_forked_run_is_read_to_the_end_of_its_output_as_subprocess_reads_it(tmp_path):
+    """Output written by a process the command started, after the command ended, is
+    read (as subprocess.run reads its pipes until every writer closes them)."""
+    command, env = _probe(tmp_path, DARTIL_PROBE_LATE="1")
+    result = run_cli(command, cwd=tmp_path, env=env)
+    assert result.returncode == 0 and "written late" in result.stdout, result.stdout
+
+
+def test_forked_runs_do_not_share_a_global_generator(tmp_path):
+    command, env = _probe(tmp_path)
+    draws = []
+    for _ in range(2):
+        assert run_cli(command, cwd=tmp_path, env=env).returncode == 0
+        draws.append(_recorded(tmp_path)["draw"])
+    assert draws[0] != draws[1]
+
+
+def test_check_and_a_missing_directory_behave_as_in_subprocess(tmp_path):
+    with pytest.raises(subprocess.CalledProcessError):
+        run_cli([DARTIL, "train", "--no-such-flag"], check=True)
+    with pytest.raises(FileNotFoundError):
+        run_cli([DARTIL, "--version"], cwd=tmp_path / "missing")

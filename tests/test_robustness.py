@@ -503,16 +503,16 @@ def test_a_plain_script_and_python_c_run_on_processes(tmp_path):
 
 
 _TERMINATED_WHILE_STARTING = """
-import os, signal, sys, time
+import os, pathlib, signal, sys, time
 sys.path.insert(0, sys.argv[1])
 import dartil_test_plugin
 from dartil.interrupts import worker_pool
-pool = worker_pool(1, dartil_test_plugin.slow_worker_start, (os.getpid(),))
+marker = pathlib.Path(sys.argv[2])
+pool = worker_pool(1, dartil_test_plugin.slow_worker_start, (os.getpid(), str(marker)))
 pool.submit(os.getpid)  # starts the worker, which is then in its initializer for 30 s
 deadline = time.monotonic() + 60
-while not pool._processes and time.monotonic() < deadline:
+while not marker.exists() and time.monotonic() < deadline:  # its handler is in place
     time.sleep(0.05)
-time.sleep(1.5)
 (worker,) = pool._processes.values()
 os.kill(worker.pid, signal.SIGTERM)
 worker.join(10)
@@ -521,17 +521,18 @@ pool.shutdown(wait=False, cancel_futures=True)
 """
 
 
-def test_a_worker_terminated_while_it_starts_ends_quietly():
+def test_a_worker_terminated_while_it_starts_ends_quietly(tmp_path):
     """A SIGTERM that lands in a pool worker's initializer (after its handler is in
     place, before its start is done) ends it without an "Exception in initializer"
     traceback: the driver's stop is dartil's last word on the terminal. (The exit code
     that reaches the driver through the forkserver is not checked: it reads 255.)"""
     plugins = str(Path(__file__).parent / "plugins")
     result = subprocess.run(
-        [sys.executable, "-c", _TERMINATED_WHILE_STARTING, plugins],
+        [sys.executable, "-c", _TERMINATED_WHILE_STARTING, plugins, str(tmp_path / "started")],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert result.stdout.split() == ["ended"], result.stdout + result.stderr
+    assert (tmp_path / "started").exists()  # (terminated inside its initializer)
     assert "Traceback" not in result.stderr and "initializer" not in result.stderr, result.stderr
 
 

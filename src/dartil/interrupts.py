@@ -112,6 +112,8 @@ def _initialize(initializer, *initargs) -> None:
     while it runs (its handler installed, its start not done), the worker ends quietly
     (exit code 143), rather than as the pool logs an initializer's exception: with a
     traceback, under the command's own last line."""
+    if initializer is None:
+        return
     try:
         initializer(*initargs)
     except Terminated as stop:

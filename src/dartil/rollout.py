@@ -396,7 +396,7 @@ class _Lockstep:
             noise.ignores_intended and request.learner is None and not request.record
         )
 
-    def roll(self, first: list, coins: np.ndarray, draws: list[np.ndarray]) -> None:
+    def roll(self, first: list, coins: np.ndarray, draws: tuple[np.ndarray, ...]) -> None:
         active = np.arange(self.request.n_episodes)
         current, seen = self.observer.stack(first)  # the learner's, the supervisor's
         envs, envs_of = [], None

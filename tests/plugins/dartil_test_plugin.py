@@ -68,11 +68,14 @@ def push_hard(observations, envs):
     return np.full((len(envs), 1), 5.0)
 
 
-def slow_worker_start(driver: int) -> None:
-    """A pool worker's initializer that is still starting when the test terminates it."""
+def slow_worker_start(driver: int, marker: str) -> None:
+    """A pool worker's initializer that is still starting when the test terminates it:
+    it writes ``marker`` once its signal handler is in place."""
+    import pathlib
     import time
 
     from dartil.interrupts import worker_signals
 
     worker_signals(driver)
+    pathlib.Path(marker).write_text("started")
     time.sleep(30)
