@@ -401,13 +401,21 @@ class _Lockstep:
         current, seen = self.observer.stack(first)  # the learner's, the supervisor's
         envs, envs_of = [], None
         everyone = len(active)
+        beta = self.request.behaviour.beta
+        # Where beta is 0 or 1 the coins decide nothing: one read-only answer for all steps.
+        constant = np.full(everyone, beta == 1.0) if beta in (0.0, 1.0) else None
+        if constant is not None:
+            constant.flags.writeable = False
         for t in range(self.request.horizon):
             if active is not envs_of:  # the same episodes run on: the same envs
                 # (a tuple: a supervisor may keep what it works out from it while it lasts)
                 envs, envs_of = tuple(self.envs[i] for i in active), active
             # While every episode runs, a step's draws are columns (no gather).
             at_t = slice(None) if len(active) == everyone else active
-            supervisor_acts = choose_supervisor(self.request.behaviour.beta, coins[at_t, t])
+            if constant is not None:
+                supervisor_acts = constant[: len(active)]
+            else:
+                supervisor_acts = choose_supervisor(beta, coins[at_t, t])
             step_draws = [d[at_t, t] for d in draws]
             labels, executed = self._act(
                 t, (current, seen), envs, active, supervisor_acts, step_draws

@@ -278,7 +278,8 @@ class GridWorld(gym.Env):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
-        self.s = self.state_index(*self.start)
+        x, y = self.start
+        self.s = int(y) * self.size + int(x)  # (state_index, without numpy: once per episode)
         self.t = 0
         return self._observation(), {"state": self.s}
 
