@@ -5,7 +5,8 @@
 Prints, each as the median over repeats on this machine:
   * Grid-World env steps per second in lockstep batches of 20 (and 100) episodes:
     supervisor acting, a fitted LinearSVC acting (one predict call per time step) and
-    the LinearSVC tabulated (what train does); and without the Grid World's batch step;
+    the LinearSVC tabulated (what train does); a call's set-up and its time a step; and
+    without the Grid World's batch step;
   * the tabular supervisor's solve on the 30 x 30 grid (policy iteration), and value
     iteration to tolerance 1e-10 (gamma = 0.99);
   * wall time of one dartil.train run with DART, N = 6, M = 20, LinearSVC.
@@ -63,9 +64,9 @@ def main() -> None:
         make_env, supervisor, LinearSVC(), dartil.BehaviorCloning(), iterations=1, batch_size=5
     )
 
-    def rollouts(learner, behaviour, episodes=20):
+    def rollouts(learner, behaviour, episodes=20, horizon=70):
         seeds = episode_seeds(0, 0, Purpose.TRAIN, episodes)
-        request = RolloutRequest(seeds, behaviour, 70, 5, learner=learner)
+        request = RolloutRequest(seeds, behaviour, horizon, 5, learner=learner)
         return collect(envs[:episodes], supervisor, request)
 
     noisy = Behaviour(1.0, EpsilonGreedy(0.5))
@@ -85,6 +86,14 @@ def main() -> None:
             f"lockstep batch of {episodes} episodes, {label}: "
             f"{episodes * 70 / seconds:,.0f} env steps/s"
         )
+    # A call of one step is its set-up and teardown (the seeding, resets, coin plan):
+    # what a batch of 20 pays besides its steps.
+    one_step = _median_seconds(lambda: rollouts(None, noisy, horizon=1), args.repeats)
+    whole = _median_seconds(lambda: rollouts(None, noisy), args.repeats)
+    print(
+        f"lockstep batch of 20 episodes, supervisor acting: {one_step * 1000:.2f} ms of "
+        f"set-up and teardown a call, then {(whole - one_step) / 69 * 1e6:.0f} us a step"
+    )
     with _one_env_at_a_time():
         seconds = _median_seconds(lambda: rollouts(None, noisy), args.repeats)
     print(
