@@ -8,8 +8,9 @@ times. :func:`run_cli` has one server process per test process import all of tha
 each run is a child forked from it, which sets up its working directory, environment,
 standard streams and ``sys.argv`` as a fresh ``dartil`` process would have them, reseeds
 what a fork would otherwise share (numpy's global generator; Python's ``random`` reseeds
-itself), runs the console script's ``sys.exit(main())`` and ends through the
-interpreter's own shutdown (threads joined, ``atexit`` handlers and finalizers run). Its
+itself), runs the console script's ``sys.exit(main())`` and ends as the interpreter's
+shutdown would (non-daemon threads joined, ``atexit`` handlers run, the streams
+flushed), but without tearing the preloaded modules down (half a second a run). Its
 output comes back through named pipes read to their end, as ``subprocess.run`` reads its
 pipes: a run whose worker or forkserver outlives it and keeps them open makes the call
 wait (and time out), not pass.
@@ -83,7 +84,39 @@ def run(request):
     numpy.random.seed()  # (what a fresh process's global generator would be: unseeded)
     sys.argv = [DARTIL, *request["args"]]
     from dartil.cli import main
-    sys.exit(main())  # out of the server's loop: the interpreter's own shutdown follows
+    code = finish(main)
+    # The interpreter's shutdown as it matters to a run (threads, atexit, the streams'
+    # last flush), less the teardown of the preloaded modules (half a second a run).
+    import atexit, threading
+    threading._shutdown()
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except Exception:
+            code = 120  # (what Python exits with when its last flush fails)
+    os._exit(code)
+
+
+def finish(main):
+    # The console script's sys.exit(main()), as the exit code Python would give.
+    import traceback
+    try:
+        code = main()
+    except SystemExit as exit:
+        code = exit.code
+    except KeyboardInterrupt:
+        traceback.print_exc()
+        return 130
+    except BaseException:
+        traceback.print_exc()
+        return 1
+    if code is None:
+        return 0
+    if isinstance(code, int):
+        return code & 0xFF
+    print(code, file=sys.stderr)
+    return 1
 
 
 requests = open(0, "r", closefd=False)
