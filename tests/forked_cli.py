@@ -54,8 +54,10 @@ _PRELOAD = (
 
 #: The environment the server starts from (this process's, before any test changes it).
 _ENVIRONMENT = dict(os.environ)
-#: Variables that act when the interpreter starts or a preloaded module is imported.
+#: Variables that act when the interpreter starts or a preloaded module is imported...
 _AT_START = ("PYTHON", "OMP_", "OPENBLAS_", "MKL_", "MPL", "LANG", "LC_", "HOME", "TZ")
+#: ... but for these, read when used (Ray's driver sets PYTHONBREAKPOINT in its process).
+_WHEN_USED = ("PYTHONBREAKPOINT",)
 
 _SERVER = r"""
 import importlib, json, os, sys
@@ -169,11 +171,15 @@ _server: _Server | None = None
 _ids = itertools.count()
 
 
+def start_differences(env: dict[str, str]) -> set[str]:
+    """The variables that act at start or import on which ``env`` differs from the
+    server's environment (any: the run gets a fresh process)."""
+    names = {k for k in (*env, *_ENVIRONMENT) if k.startswith(_AT_START)} - set(_WHEN_USED)
+    return {k for k in names if env.get(k) != _ENVIRONMENT.get(k)}
+
+
 def _forkable(env: dict[str, str]) -> bool:
-    if not hasattr(os, "fork"):
-        return False
-    names = {k for k in (*env, *_ENVIRONMENT) if k.startswith(_AT_START)}
-    return all(env.get(k) == _ENVIRONMENT.get(k) for k in names)
+    return hasattr(os, "fork") and not start_differences(env)
 
 
 def run_cli(

@@ -7,7 +7,7 @@ import os
 import subprocess
 
 import pytest
-from tests.forked_cli import DARTIL, run_cli
+from tests.forked_cli import DARTIL, run_cli, start_differences
 
 # A --plugin module that records, when the command imports it, where and how it runs.
 _PROBE = """
@@ -60,7 +60,9 @@ def test_a_forked_run_has_its_own_process_directory_and_environment(tmp_path):
     record = _recorded(tmp_path)
     assert record["cwd"] == str(tmp_path.resolve()) and record["marker"] == "here"
     assert record["argv0"] == DARTIL and record["pid"] != os.getpid()
-    assert record["preloaded"]  # forked from the server, not started afresh
+    # Forked from the server, not started afresh (whatever earlier tests did to this
+    # process's environment: Ray's driver, for one, sets PYTHONBREAKPOINT in it).
+    assert record["preloaded"], start_differences(env)
     # Nothing of the run's environment stays for the next run.
     del env["DARTIL_PROBE_MARKER"]
     assert run_cli(command, cwd=tmp_path, env=env).returncode == 0
