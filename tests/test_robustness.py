@@ -502,6 +502,35 @@ def test_a_plain_script_and_python_c_run_on_processes(tmp_path):
         assert result.stdout.count("same on processes and serial") == 1  # ran once, not per worker
 
 
+_SECOND_CTRL_C_WHILE_SAVING = """
+import os, signal, sys, time
+from dartil.files import atomic_writer
+from dartil.interrupts import Interrupted, stop_on_signals
+with stop_on_signals():
+    try:
+        os.kill(os.getpid(), signal.SIGINT)  # the first Ctrl-C
+        time.sleep(5)
+    except Interrupted:
+        with atomic_writer(sys.argv[1]) as file:  # what the stop saves
+            file.write(b"part of it")
+            os.kill(os.getpid(), signal.SIGINT)  # the second Ctrl-C: out at once
+            time.sleep(5)
+print("went on")
+"""
+
+
+def test_a_second_ctrl_c_during_a_save_leaves_no_temporary_file(tmp_path):
+    """The second Ctrl-C ends the process at once (as it always has), and now removes
+    the temporary file of the write it cut off; the file itself is never half-written."""
+    target = tmp_path / "data.npz"
+    result = subprocess.run(
+        [sys.executable, "-c", _SECOND_CTRL_C_WHILE_SAVING, str(target)],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert result.returncode == 130 and "went on" not in result.stdout, result.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
 _TERMINATED_WHILE_STARTING = """
 import os, pathlib, signal, sys, time
 sys.path.insert(0, sys.argv[1])

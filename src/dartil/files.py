@@ -53,6 +53,21 @@ def default_mode(directory: bool = False) -> int:
     return (0o777 if directory else 0o666) & ~mask
 
 
+#: The temporary files of this process's atomic writes in progress, with the pid that
+#: made each (a forked child does not own its parent's): what an exit that skips their
+#: own cleanup (a second Ctrl-C) removes first (:func:`remove_unfinished`).
+_UNFINISHED: set[tuple[int, str]] = set()
+
+
+def remove_unfinished() -> None:
+    """Remove the temporary files of this process's atomic writes in progress (before an
+    exit that skips Python's unwinding, which would have removed them)."""
+    for pid, temporary in list(_UNFINISHED):
+        if pid == os.getpid():
+            with contextlib.suppress(OSError):
+                os.unlink(temporary)
+
+
 @contextlib.contextmanager
 def atomic_writer(path: str | os.PathLike) -> Iterator[BinaryIO]:
     """A binary file that becomes ``path`` only when the block ends without an error.
@@ -63,6 +78,8 @@ def atomic_writer(path: str | os.PathLike) -> Iterator[BinaryIO]:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    unfinished = (os.getpid(), temporary)
+    _UNFINISHED.add(unfinished)
     try:
         with os.fdopen(handle, "wb") as file:
             yield file
@@ -73,6 +90,8 @@ def atomic_writer(path: str | os.PathLike) -> Iterator[BinaryIO]:
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
         raise
+    finally:
+        _UNFINISHED.discard(unfinished)
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:

@@ -35,6 +35,8 @@ from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager, suppress
 
+from dartil.files import remove_unfinished
+
 __all__ = [
     "FORKSERVER_PRELOAD",
     "Interrupted",
@@ -286,7 +288,7 @@ def stop_on_signals() -> Iterator[None]:
     def handler(signum, frame):
         if not _sent_again(signum):
             if received and signum == signal.SIGINT:
-                os._exit(128 + signum)  # the second Ctrl-C: now
+                _exit_at_once(128 + signum)  # the second Ctrl-C: now
             received.append(signum)
         raise Interrupted(signum)
 
@@ -321,11 +323,11 @@ def worker_signals(driver: int | None = None) -> None:
     def handler(signum, frame):
         if not _sent_again(signum):
             if received:
-                os._exit(128 + signum)  # a second SIGTERM ends it outright
+                _exit_at_once(128 + signum)  # a second SIGTERM ends it outright
             received.append(signum)
             # The exception may land where a pool's worker loop swallows it (while it
             # sends a result back); the process then ends anyway, after a grace period.
-            ender = threading.Timer(TERMINATION_GRACE, os._exit, (128 + signum,))
+            ender = threading.Timer(TERMINATION_GRACE, _exit_at_once, (128 + signum,))
             ender.daemon = True
             ender.start()
         raise Terminated(128 + signum)
@@ -364,7 +366,7 @@ def _running(pid: int) -> bool:
 def _watch(driver: int, period: float = 0.5) -> None:
     while _running(driver):
         time.sleep(period)
-    os._exit(128 + signal.SIGTERM)  # the driver is gone: so is its work
+    _exit_at_once(128 + signal.SIGTERM)  # the driver is gone: so is its work
 
 
 def terminate_pool(pool, timeout: float = 5.0) -> None:
@@ -379,6 +381,13 @@ def terminate_pool(pool, timeout: float = 5.0) -> None:
         if process.is_alive():
             process.kill()
             process.join(timeout)
+
+
+def _exit_at_once(code: int) -> None:
+    """End the process now, without Python's unwinding; first remove the temporary files
+    of the atomic writes it was in the middle of (which that unwinding would have)."""
+    remove_unfinished()
+    os._exit(code)
 
 
 def exit_now(code: int) -> None:
