@@ -87,10 +87,8 @@ def perturb(
     batched; :func:`epsilon_greedy` draws them from a generator.
     """
     intended = np.asarray(intended)
-    deviate = np.asarray(uniforms) < epsilon
-    return np.where(deviate, (intended + offsets) % n_actions, intended).astype(
-        intended.dtype, copy=False
-    )
+    shifts = _deviations(uniforms, epsilon, offsets, "others")
+    return _deviate(intended, shifts, n_actions, "others").astype(intended.dtype, copy=False)
 
 
 def perturb_uniform(
@@ -100,9 +98,22 @@ def perturb_uniform(
     the action becomes ``choice``, uniform over all K actions (the intended one included),
     so the action actually changes with probability ``epsilon (K - 1) / K``."""
     intended = np.asarray(intended)
-    return np.where(np.asarray(uniforms) < epsilon, choices, intended).astype(
-        intended.dtype, copy=False
-    )
+    replacements = _deviations(uniforms, epsilon, choices, "uniform")
+    return _deviate(intended, replacements, 0, "uniform").astype(intended.dtype, copy=False)
+
+
+def _deviations(uniforms, epsilon, offsets, law: str) -> np.ndarray:
+    """Each draw's deviation, whatever the intended action: for the paper's law
+    (``"others"``) the shift ``(intended + shift) mod K`` makes, 0 where the coin says
+    keep; for the uniform law the action that replaces the intended one, -1 where kept."""
+    return np.where(np.asarray(uniforms) < epsilon, offsets, -1 if law == "uniform" else 0)
+
+
+def _deviate(intended: np.ndarray, deviations: np.ndarray, n_actions: int, law: str):
+    """The executed actions: ``intended`` (in ``[0, K)``) with :func:`_deviations` applied."""
+    if law == "uniform":
+        return np.where(deviations >= 0, deviations, intended)
+    return (intended + deviations) % n_actions
 
 
 #: The eps-greedy laws: "others" (the paper's text, Sec. 5.1: each of the K - 1 other
@@ -538,20 +549,13 @@ class EpsilonGreedy(Noise):
         return uniforms, rng.integers(1, max(self.n_actions, 2), horizon)
 
     def prepare(self, draws):
-        """Each step's deviation worked out ahead: for the paper's law the shift
-        ``(intended + shift) mod K`` makes (0 where the coin says keep; see
-        :func:`perturb`), for the uniform law the action that replaces the intended one
-        (-1 where it is kept; :func:`perturb_uniform`)."""
+        """Each step's deviation worked out ahead (:func:`_deviations`: the shift, or the
+        replacement, that :func:`perturb` or :func:`perturb_uniform` applies)."""
         uniforms, offsets = draws
-        deviate = uniforms < self.epsilon
-        if self.law == "uniform":
-            return (np.where(deviate, offsets, -1),)
-        return (np.where(deviate, offsets, 0),)
+        return (_deviations(uniforms, self.epsilon, offsets, self.law),)
 
     def apply(self, intended, deviations):
-        if self.law == "uniform":
-            return np.where(deviations >= 0, deviations, intended)
-        return (intended + deviations) % self.n_actions
+        return _deviate(intended, deviations, self.n_actions, self.law)
 
     @property
     def deviation_rate(self) -> float:
