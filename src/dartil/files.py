@@ -42,6 +42,7 @@ __all__ = [
     "lock_is_free",
     "locks_work",
     "partial_path",
+    "remove_unfinished",
 ]
 
 

@@ -22,7 +22,6 @@ from dartil.backends.shared import Delivery, Transport, send
 from dartil.files import FileLock, lock_is_free, locks_work
 from dartil.interrupts import (
     Terminated,
-    exit_now,
     terminate_pool,
     worker_pool,
     worker_signals,
@@ -94,8 +93,8 @@ def _process_init(payload: bytes, driver: int | None = None) -> None:
         keep_freed_memory()
         # Unpickled here, not by the pool, so that a failure is reported, not fatal.
         _PROCESS_WORKER = Worker(*pickle.loads(payload))
-    except Terminated as stop:
-        exit_now(stop.code)  # the driver is stopping the pool: end now, quietly
+    except Terminated:
+        raise  # the driver is stopping the pool: interrupts._initialize ends it quietly
     except BaseException as error:  # reported by the first task, not as a dying pool
         _PROCESS_START_ERROR = error
 
