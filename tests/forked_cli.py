@@ -154,13 +154,23 @@ class _Server:
         self.process.stdin.write(json.dumps(request).encode() + b"\n")
         self.process.stdin.flush()
 
-    def reply(self) -> dict | None:
-        """A complete reply line read so far, or None."""
-        line, newline, rest = self.pending.partition(b"\n")
-        if not newline:
-            return None
-        self.pending = rest
-        return json.loads(line)
+    def receive(self) -> bool:
+        """Read what the server has sent (False: it ended)."""
+        chunk = os.read(self.process.stdout.fileno(), 65536)
+        self.pending += chunk
+        return bool(chunk)
+
+    def replies_for(self, request_id: int):
+        """The complete replies received so far to ``request_id`` (others are dropped:
+        an earlier run's)."""
+        while True:
+            line, newline, rest = self.pending.partition(b"\n")
+            if not newline:
+                return
+            self.pending = rest
+            reply = json.loads(line)
+            if reply["id"] == request_id:
+                yield reply
 
     def close(self) -> None:
         self.process.kill()
@@ -254,13 +264,9 @@ def _run(server: _Server, args, directory: Path, env, timeout) -> tuple[int, str
                     raise subprocess.TimeoutExpired([DARTIL, *args], timeout, *text)
                 for fd in ready:
                     if fd == replies:
-                        chunk = os.read(fd, 65536)
-                        if not chunk:
+                        if not server.receive():
                             raise ConnectionError("the CLI server ended")
-                        server.pending += chunk
-                        while (reply := server.reply()) is not None:
-                            if reply["id"] != request_id:
-                                continue  # (an earlier run's: not ours)
+                        for reply in server.replies_for(request_id):
                             pid = reply.get("pid", pid)
                             if "status" in reply:
                                 status = reply["status"]
@@ -284,16 +290,9 @@ def _reaped(server: _Server, request_id: int, replies: int, wait: float = 10.0) 
     """Wait (up to ``wait`` seconds) for the server to report the killed run's status:
     then it has reaped the run, which leaves no zombie behind."""
     deadline = time.monotonic() + wait
-    while time.monotonic() < deadline:
-        reply = server.reply()
-        if reply is None:
-            if not select.select([replies], [], [], max(0.0, deadline - time.monotonic()))[0]:
-                return
-            chunk = os.read(replies, 65536)
-            if not chunk:
-                return
-            server.pending += chunk
-        elif reply["id"] == request_id and "status" in reply:
+    while not any("status" in reply for reply in server.replies_for(request_id)):
+        left = deadline - time.monotonic()
+        if left <= 0 or not select.select([replies], [], [], left)[0] or not server.receive():
             return
 
 
