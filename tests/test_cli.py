@@ -447,3 +447,7 @@ def test_fixed_noise_on_a_continuous_env_names_the_method_arg(tmp_path):
     assert "--method-arg covariance=" in done.stderr and len(done.stderr.strip().splitlines()) == 1
     given = _pendulum(tmp_path, "--method", "fixed", "--method-arg", "covariance=0.1")
     assert given.returncode == 0, given.stderr
+    assert "random_trace=V" in done.stderr
+    drawn = _pendulum(tmp_path, "--method", "fixed", "--method-arg", "random_trace=0.3")
+    assert drawn.returncode == 0, drawn.stderr
+    assert "Fixed(random Sigma, tr=0.3)" in drawn.stdout

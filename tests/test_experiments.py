@@ -152,7 +152,8 @@ def test_figure_specs_follow_the_paper():
     assert [p.learner for p in fig5.panels] == ["linear-svc", "tree"]
     assert len(fig5.panels[0].methods) == 11 and fig5.environments == 4
     assert set(FIGURES) == {
-        *("fig1", "fig2", "fig4", "fig5", "lunar", "ablation", "fig4-ablation", "mujoco")
+        *("fig1", "fig2", "fig4", "fig5", "lunar", "ablation", "fig4-ablation", "mujoco"),
+        "mujoco-random",
     }
 
 

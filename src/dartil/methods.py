@@ -48,7 +48,14 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 
-from dartil.noise import EpsilonGreedy, Gaussian, Noise, SurrogateEstimate, noise_free
+from dartil.noise import (
+    EpsilonGreedy,
+    Gaussian,
+    Noise,
+    SurrogateEstimate,
+    noise_free,
+    random_covariance,
+)
 from dartil.validation import positive_int, probability
 
 __all__ = [
@@ -132,8 +139,13 @@ class Method(ABC):
     #: Whether each estimate pools the earlier ones' rollouts.
     pools_estimates: bool = False
 
-    def for_action_space(self, space: gym.Space) -> Method:
-        """This method in the form for ``space`` (Discrete or Box), or a clear ValueError."""
+    def for_action_space(self, space: gym.Space, seed: int = 0) -> Method:
+        """This method in the form for ``space`` (Discrete or Box), or a clear ValueError.
+
+        ``seed`` is the run's root seed: a method whose noise is drawn once per run
+        (:class:`FixedNoise`'s ``random_trace``) draws it from there, so a trial's noise is
+        its seed's.
+        """
         noise_free(space)  # refuses spaces no noise family acts on
         return self
 
@@ -331,7 +343,7 @@ class _NoisyMethod(Method):
     #: where the noise given does not fit the env).
     family_parameters: ClassVar[dict[str, str]] = {}
 
-    def for_action_space(self, space: gym.Space) -> Method:
+    def for_action_space(self, space: gym.Space, seed: int = 0) -> Method:
         noise = self.noise
         if not noise.fits(space):
             kind = "discrete" if isinstance(space, gym.spaces.Discrete) else "continuous"
@@ -341,8 +353,12 @@ class _NoisyMethod(Method):
                 f"{self.name} injects {noise.family} noise, which {noise.mismatch(space)}{hint}"
             )
         bound = copy.copy(self)
-        object.__setattr__(bound, "noise", noise.bind(space))
+        object.__setattr__(bound, "noise", self._drawn(noise, space, seed).bind(space))
         return bound
+
+    def _drawn(self, noise: Noise, space: gym.Space, seed: int) -> Noise:
+        """The noise this run injects: by default the one given."""
+        return noise
 
 
 def _one_family(method: str, discrete: dict[str, Any], continuous: dict[str, Any]) -> None:
@@ -369,35 +385,55 @@ class FixedNoise(_NoisyMethod):
             two; with neither, ``epsilon = 0`` (no noise).
         law: the eps-greedy law, ``"others"`` (the paper's) or ``"uniform"`` (the
             authors' code's; see :class:`dartil.noise.EpsilonGreedy`).
+        random_trace: instead of ``covariance``, a random Sigma = W^T W scaled to this
+            trace, W's entries i.i.d. N(0, 1) and drawn from the run's seed, so each trial
+            has its own (:func:`dartil.noise.random_covariance`; the CoRL version's
+            appendix baseline, traces 0.005, 0.5 and 5).
     """
 
     epsilon: float | None = None
     covariance: object = field(default=None, compare=False)
     law: str = "others"
+    random_trace: float | None = None
     noise: Noise = field(init=False, repr=False, compare=False)
     family_parameters: ClassVar[dict[str, str]] = {
         "discrete": "epsilon instead of covariance",
-        "continuous": "covariance instead of epsilon",
+        "continuous": "covariance or random_trace instead of epsilon",
     }
 
     def __post_init__(self) -> None:
         _one_family(
             "FixedNoise",
             {"epsilon": self.epsilon, "law": None if self.law == "others" else self.law},
-            {"covariance": self.covariance},
+            {"covariance": self.covariance, "random_trace": self.random_trace},
         )
-        if self.covariance is None:
+        if self.random_trace is not None:
+            if self.covariance is not None:
+                raise ValueError("FixedNoise takes covariance or random_trace, not both")
+            # (checked now; the matrix is drawn once the action space and seed are known)
+            random_covariance(1, self.random_trace, np.random.default_rng(0), "random_trace")
+            noise = Gaussian(0.0)
+        elif self.covariance is None:
             noise = EpsilonGreedy(0.0 if self.epsilon is None else self.epsilon, law=self.law)
             object.__setattr__(self, "epsilon", noise.epsilon)
         else:
             noise = Gaussian(self.covariance)
         object.__setattr__(self, "noise", noise)
 
+    def _drawn(self, noise: Noise, space: gym.Space, seed: int) -> Noise:
+        if self.random_trace is None:
+            return noise
+        # (spawn key 13: a stream of its own, apart from the loop's (n, purpose) ones)
+        rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(13,)))
+        return Gaussian(random_covariance(int(space.shape[0]), self.random_trace, rng))
+
     def behaviour(self, iteration, estimate) -> Behaviour:
         return Behaviour(beta=1.0, noise=self.noise)
 
     @property
     def name(self) -> str:
+        if self.random_trace is not None:
+            return f"Fixed(random Sigma, tr={self.random_trace:g})"
         return f"Fixed({self.noise.label})"
 
 
@@ -574,12 +610,12 @@ class DART(_NoisyMethod):
         """Whether this is the Gaussian form (asked for, or picked for a Box space)."""
         return self._gaussian_asked or isinstance(self.noise, Gaussian)
 
-    def for_action_space(self, space: gym.Space) -> Method:
+    def for_action_space(self, space: gym.Space, seed: int = 0) -> Method:
         if self.noise is None:
             opened = copy.copy(self)
             object.__setattr__(opened, "noise", self._start(space))
-            return _NoisyMethod.for_action_space(opened, space)
-        return super().for_action_space(space)
+            return _NoisyMethod.for_action_space(opened, space, seed)
+        return super().for_action_space(space, seed)
 
     def estimates_after(self, iteration: int) -> bool:
         if self.updates is not None:  # (the authors' --update: i in update refits first)

@@ -30,7 +30,7 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 
-from dartil.validation import any_out_of_range, probability
+from dartil.validation import any_out_of_range, positive_int, probability
 
 __all__ = [
     "FAMILIES",
@@ -51,6 +51,7 @@ __all__ = [
     "noise_free",
     "perturb",
     "perturb_uniform",
+    "random_covariance",
     "uniform_noise",
     "validate_covariance",
     "validate_epsilon",
@@ -214,6 +215,25 @@ def validate_covariance(covariance, dimension: int | None = None, name: str = "c
     array = (array + array.T) / 2
     array.setflags(write=False)
     return array
+
+
+def random_covariance(
+    dimension: int, trace: float, rng: np.random.Generator, name: str = "trace"
+) -> np.ndarray:
+    """A random covariance ``Sigma = W^T W``, scaled to ``tr Sigma = trace``, where W is a
+    ``(d, d)`` matrix of i.i.d. standard normals drawn from ``rng``.
+
+    The CoRL version's appendix baseline (``experiments/test_rand.py:56-59`` at
+    BerkeleyAutomation/DART 0e527fa: a new W each trial, traces 0.005, 0.5 and 5): noise
+    of a given total variance whose shape owes nothing to the learner's errors.
+    """
+    dimension = positive_int("dimension", dimension)
+    number = isinstance(trace, int | float | np.number) and not isinstance(trace, bool)
+    if not (number and np.isfinite(trace) and trace > 0):
+        raise ValueError(f"{name} must be a positive number, got {trace!r}")
+    w = rng.standard_normal((dimension, dimension))
+    sigma = w.T @ w
+    return validate_covariance(sigma * (float(trace) / np.trace(sigma)), dimension)
 
 
 def covariance_factor(covariance: np.ndarray) -> np.ndarray:

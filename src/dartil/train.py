@@ -419,7 +419,7 @@ def train(
     _check_arguments(method, learner, normalization)
     supervisor = as_supervisor(supervisor)
     task = _Task.probe(env)
-    method = method.for_action_space(task.action_space)
+    method = method.for_action_space(task.action_space, seed)
     check_learner_fits(learner, task.action_space)
     parts = _RunParts(env, supervisor, learner, method, budget, seed, data, normalization)
     loop = _Loop(

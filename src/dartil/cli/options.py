@@ -115,7 +115,7 @@ def add_options(parser: argparse.ArgumentParser, flag: str, help: str) -> None:
 EPSILON = 0.5
 
 #: The methods' parameters of Gaussian noise (given, they take the place of eps).
-_GAUSSIAN_PARAMETERS = {"covariance", "covariance0", "trace_budget", "isotropic"}
+_GAUSSIAN_PARAMETERS = {"covariance", "covariance0", "trace_budget", "isotropic", "random_trace"}
 
 #: The method flags, and the parameters each sets (:func:`method_of`).
 _METHOD_FLAGS = {
@@ -162,11 +162,12 @@ def method_of(args: argparse.Namespace, name: str | None = None, discrete: bool 
     flag not given leaves the method's own default."""
     name = name or args.method
     method_args = dict(args.method_arg)
-    if name == "fixed" and not discrete and "covariance" not in method_args:
+    if name == "fixed" and not discrete and not {"covariance", "random_trace"} & set(method_args):
         raise ValueError(
             "--method fixed on a continuous action space needs its noise's covariance: give "
             "--method-arg covariance=V (a number for V I, a list for a diagonal, or a matrix), "
-            "e.g. --method-arg covariance=0.1"
+            "e.g. --method-arg covariance=0.1, or a random one of trace V: --method-arg "
+            "random_trace=V"
         )
     gaussian = _GAUSSIAN_PARAMETERS.intersection(method_args)  # (asked for: no eps default)
     epsilon = EPSILON if args.epsilon is None and discrete and not gaussian else args.epsilon

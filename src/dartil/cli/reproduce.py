@@ -40,8 +40,8 @@ def add(commands) -> None:
     )
     parser.add_argument(
         "figure",
-        help="fig1, fig2, fig4, fig5, lunar, ablation, fig4-ablation, mujoco, all, or a spec "
-        "file (JSON)",
+        help="fig1, fig2, fig4, fig5, lunar, ablation, fig4-ablation, mujoco, mujoco-random, "
+        "all, or a spec file (JSON)",
     )
     parser.add_argument(
         "--scale",

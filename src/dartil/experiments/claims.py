@@ -253,10 +253,7 @@ def _mujoco(frame, spec: FigureSpec) -> list[Claim]:
 
 def _mujoco_task(rows, panel: Panel) -> list[Claim]:
     last = rows[rows["iteration"] == rows.groupby("method")["iteration"].transform("max")]
-    finals = ", ".join(
-        f"{m.label} {_mean_se(last.loc[last['method'] == m.label, 'normalized_reward'])}"
-        for m in panel.methods
-    )
+    finals = _finals(last, panel)
     seconds = rows.groupby(["method", "environment"], sort=False)["seconds"].sum()
     methods = dict.fromkeys(seconds.index.get_level_values(0))
     per_trial = ", ".join(f"{m} {seconds[m].mean():.0f} s" for m in methods)
@@ -279,24 +276,66 @@ def _mujoco_task(rows, panel: Panel) -> list[Claim]:
 def _behaviour_claim(rows, name: str) -> Claim:
     """What the behaviour policies earn against the noise-free expert: DART's noisy
     supervisor (after its first update) and the policies DAgger executes (from n = 1)."""
-    rows = rows[rows["iteration"] >= 1]
-
-    def share(label: str, start: int) -> str:
-        chosen = rows[(rows["method"] == label) & (rows["iteration"] >= start)]
-        per_trial = chosen.groupby("environment").apply(
-            lambda r: r["behaviour_return"].mean() / r["supervisor_return"].iloc[0] - 1.0,
-            include_groups=False,
-        )
-        return _mean_se(per_trial * 100) + "%"
-
     return Claim(
         f"{name}: the behaviour policies' return against the expert's",
         "DART's noisy supervisor -5%; DAgger's executed policies -80%",
-        f"DART {share('DART', 2)}; DAgger {share('DAgger', 1)}",
+        f"DART {_behaviour_share(rows, 'DART', 2)}; DAgger {_behaviour_share(rows, 'DAgger', 1)}",
     )
 
 
-_CLAIMS = {"fig1": _fig1, "fig2": _fig2, "fig4": _fig4, "fig5": _fig5, "mujoco": _mujoco}
+def _behaviour_share(rows, label: str, start: int) -> str:
+    """How much less than the noise-free expert line ``label``'s behaviour policy earned
+    from iteration ``start`` on, in percent, mean +- s.e. over the trials."""
+    chosen = rows[(rows["method"] == label) & (rows["iteration"] >= start)]
+    per_trial = chosen.groupby("environment").apply(
+        lambda r: r["behaviour_return"].mean() / r["supervisor_return"].iloc[0] - 1.0,
+        include_groups=False,
+    )
+    return _mean_se(per_trial * 100) + "%"
+
+
+def _finals(last, panel: Panel) -> str:
+    """Each line's final normalised reward, mean +- s.e. over the trials."""
+    return ", ".join(
+        f"{m.label} {_mean_se(last.loc[last['method'] == m.label, 'normalized_reward'])}"
+        for m in panel.methods
+    )
+
+
+def _mujoco_random(frame, spec: FigureSpec) -> list[Claim]:
+    """The appendix's comparison, per task: DART against fixed random covariances of
+    three traces, by the final normalised reward and by what the noisy expert earns."""
+    found = []
+    for panel in spec.panels:
+        rows = frame[frame["panel"] == panel.name]
+        last = rows[rows["iteration"] == rows.groupby("method")["iteration"].transform("max")]
+        found.append(
+            Claim(
+                f"{panel.name}: DART's Sigma against a random one of a given trace (final "
+                "normalised reward)",
+                "DART above the random covariances",
+                _finals(last, panel),
+            )
+        )
+        found.append(
+            Claim(
+                f"{panel.name}: the noisy expert's return against the noise-free one's "
+                "(from n = 2, after DART's first update)",
+                "(not stated)",
+                ", ".join(f"{m.label} {_behaviour_share(rows, m.label, 2)}" for m in panel.methods),
+            )
+        )
+    return found
+
+
+_CLAIMS = {
+    "fig1": _fig1,
+    "fig2": _fig2,
+    "fig4": _fig4,
+    "fig5": _fig5,
+    "mujoco": _mujoco,
+    "mujoco-random": _mujoco_random,
+}
 
 
 def claims(frame, spec: FigureSpec) -> list[Claim]:

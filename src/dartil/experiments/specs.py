@@ -557,6 +557,37 @@ def _mujoco(scale: str, tasks: tuple[str, ...] | None = None) -> FigureSpec:
     ).at_scale(scale)
 
 
+#: The appendix's random covariances: tr Sigma (test.sh at 0e527fa; Humanoid's are 0.005,
+#: 0.05 and 10).
+RANDOM_TRACES = (0.005, 0.5, 5.0)
+
+
+def _mujoco_random(scale: str, tasks: tuple[str, ...] | None = None) -> FigureSpec:
+    """The CoRL version's appendix: fixed noise of a random Sigma = W^T W scaled to a
+    trace, W drawn anew each trial (``experiments/test_rand.py:56-59`` at 0e527fa), beside
+    DART on the same protocol (its cells are the MuJoCo figure's, seed for seed)."""
+    spec = _mujoco(scale, tasks)
+    dart = next(m for p in spec.panels for m in p.methods if m.method == "dart")
+    randoms = tuple(
+        MethodSpec(f"Random tr={trace:g}", "fixed", {"random_trace": trace})
+        for trace in RANDOM_TRACES
+    )
+    panels = tuple(dataclasses.replace(p, methods=(dart, *randoms)) for p in spec.panels)
+    return dataclasses.replace(
+        spec,
+        name="mujoco-random",
+        title="The published version's appendix: DART against random covariances (T = 500)",
+        panels=panels,
+        notes=(
+            "The MuJoCo figure's protocol (one supervisor rollout an iteration, every 10th "
+            "step kept); beside DART, the supervisor with fixed noise N(0, Sigma), Sigma = "
+            "W^T W scaled to trace 0.005, 0.5 or 5, W's entries N(0, 1) drawn from each "
+            "trial's seed. Normalised reward: the learner's return over the noise-free "
+            "expert's."
+        ),
+    )
+
+
 # -- the authors' protocol: each difference from the text, one function of a panel ----------
 def _with_env(panel: Panel, **options) -> Panel:
     return dataclasses.replace(panel, env_options={**panel.env_options, **options})
@@ -810,6 +841,7 @@ FIGURES = {
     "ablation": _ablation,
     "fig4-ablation": _fig4_ablation,
     "mujoco": _mujoco,
+    "mujoco-random": _mujoco_random,
 }
 
 
