@@ -164,3 +164,84 @@ def test_an_unreachable_cluster_is_named_with_where_its_address_came_from(monkey
     assert _described("auto") == "address='auto', which is RAY_ADDRESS='10.1.2.3:6379'"
     assert _described("ray://h:1") == "address='ray://h:1' (the argument)"
     assert _described(None) == "address=None (a new local Ray)"
+
+
+# -- nodes lost and joining: a two-node cluster in a network namespace of its own ---------
+NODES = Path(__file__).with_name("ray_nodes.py")
+
+
+def _own_network() -> bool:
+    """Whether this machine lets a user make a network namespace (``unshare -rn``): in
+    one, loopback is the only interface, so Ray's GCS and raylets, which bind every
+    interface whatever ``--node-ip-address`` says, listen on loopback alone."""
+    try:
+        done = subprocess.run(
+            ["unshare", "-rn", "ip", "link", "set", "lo", "up"], capture_output=True, timeout=30
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return done.returncode == 0
+
+
+def _scenario(name: str, ray_tmp: Path, *args: str) -> dict:
+    import json
+
+    if not _own_network():
+        pytest.skip("needs a network namespace (unshare -rn) to keep Ray's sockets on loopback")
+    done = subprocess.run(
+        ["unshare", "-rn", sys.executable, str(NODES), name, str(ray_tmp), *args],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=ray_tmp,
+    )
+    assert done.returncode == 0, done.stderr[-4000:]
+    found = json.loads([line for line in done.stdout.splitlines() if line.startswith("{")][-1])
+    assert found.pop("links") == ["lo"]  # nothing but loopback to listen on
+    return found
+
+
+@pytest.mark.slow
+def test_a_node_lost_mid_run_leaves_the_serial_history(ray_tmp):
+    # Two actors, one on each node; the second node's raylet is SIGKILLed mid-collection:
+    # its chunks go to the actor left, and the run ends as a serial one does.
+    found = _scenario("node-lost", ray_tmp)
+    assert found["killed_mid_run"], found
+    assert found["same"] and found["workers_after"] == 1, found
+
+
+@pytest.mark.slow
+def test_a_node_joining_mid_run_gets_actors_and_the_serial_history(ray_tmp):
+    found = _scenario("node-joins", ray_tmp)
+    assert found["joined_mid_run"], found
+    assert found["same"] and found["workers_after"] == 2, found
+
+
+@pytest.mark.slow
+def test_every_node_lost_stops_with_one_line_and_resume_finishes(ray_tmp):
+    found = _scenario("every-node-lost", ray_tmp, str(ray_tmp))
+    assert found["first_rc"] == 2, found
+    last = found["first_stderr"].strip().splitlines()[-1]
+    assert last.startswith("dartil: error: the Ray cluster lost every rollout worker"), last
+    assert "the actor on 127.0.0.3" in last and "--resume" in last, last
+    assert "Traceback" not in found["first_stderr"]
+    assert 1 <= found["cells_before_resume"] < 4, found
+    assert found["resumed_rc"] == 0, found["resumed_stderr"]
+    assert found["same_table"], found  # the resumed table is the serial run's
+
+
+def test_a_lost_actor_is_named_by_its_node_and_cause():
+    from dartil.backends.ray import _why_lost
+
+    node = RuntimeError(
+        "The actor died unexpectedly before finishing this task.\n\tclass_name: _RayWorker\n"
+        "\tactor_id: 2be8\n\tip: 127.0.0.3\nThe actor died because its node has died. Node "
+        "Id: caa6\n\tthe actor's node was terminated unexpectedly"
+    )
+    assert _why_lost(node) == "the actor on 127.0.0.3: its node has died"
+    process = RuntimeError(
+        "The actor died unexpectedly before finishing this task.\n\tclass_name: A\n\tpid: 21\n"
+        "\tip: 10.0.0.5\nThe actor is dead because its worker process has died. Worker exit"
+    )
+    assert _why_lost(process) == "the actor on 10.0.0.5 (pid 21): its worker process has died"
+    assert _why_lost(ValueError("first\nsecond")) == "ValueError: first"

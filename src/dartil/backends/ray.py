@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import re
 import tempfile
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -31,9 +34,11 @@ class _RayWorker(Worker):
         return self.collect(request, learner)
 
 
-#: Whether the Ray this process runs is a local one that dartil started (it is kept for
-#: the next run, which saves seconds per run, and replaced if a later run names a cluster).
-_LOCAL_RAY = False
+#: The Ray this process runs, where dartil started it: ``"local"`` (a local Ray) or the
+#: address of the cluster it joined; None where Ray is not dartil's (the user's own
+#: ``ray.init``) or not running. It is kept for the next run with the same address (a
+#: reproduce runs every cell on it, and a start costs seconds), and replaced for another.
+_STARTED: str | None = None
 
 
 def _ray():
@@ -83,13 +88,26 @@ def _current_cluster_file() -> Path:
 class RayBackend(Backend):
     """Ray actors, one per worker, each with its own envs and supervisor.
 
+    Faults. An actor lost mid-call (its process killed, or its node gone: a raylet
+    killed, a machine down) loses only the chunks it held: they go to the other actors,
+    and since an episode's seed does not depend on where it runs, the result is the one
+    a serial run gives. Before each call the actors are topped up to ``workers`` (by
+    default the cluster's CPU count, so a node that joined mid-run gets actors), as far
+    as the cluster has CPUs free; an actor that cannot be placed is not waited for. Where
+    every actor is lost and none can be placed, the call stops with one
+    :class:`CollectionError` naming what was lost (``reproduce --resume`` goes on once
+    the cluster is back). Dead actors are not restarted by Ray (its restart waits, with
+    the tasks, for a CPU a lost node took with it): dartil replaces them.
+
     Args:
-        workers: actors (default: the cluster's CPU count).
+        workers: actors (default: the cluster's CPU count, read again before each call).
         address: None starts a new local Ray, every time (even with another cluster on
             the machine, a RAY_ADDRESS set, or a stale current-cluster file left by a
             killed one); ``"auto"`` (RAY_ADDRESS, else Ray's current-cluster file),
             ``"host:port"`` or ``"ray://host:port"`` joins one.
-        max_restarts: how often Ray restarts a dead actor (its tasks are retried).
+        max_restarts: how many rounds of replacement actors one call may start after
+            losing its last actor, before it stops (actors that die as they start, say
+            on an env that cannot be made there, would otherwise be replaced forever).
     """
 
     name = "ray"
@@ -102,6 +120,9 @@ class RayBackend(Backend):
         self.address = address
         self.max_restarts = max_restarts
         self._actors: list[Any] = []
+        self._actor_class: Any = None
+        self._per_actor = 1.0  # the CPUs each actor holds
+        self._lost: list[str] = []  # why actors were lost, for the error that ends a call
         self._init_refs: tuple = ()
         self._put: tuple[Any, Any] | None = None  # (learner, its object ref)
 
@@ -109,42 +130,76 @@ class RayBackend(Backend):
         # The merge of each call's frames reuses memory rather than faulting in 50 MB.
         keep_freed_memory()
         ray = _ray()
-        global _LOCAL_RAY
-        if ray.is_initialized() and self.address is not None:
-            if not _LOCAL_RAY:
+        self._join(ray)
+        target = self._target(ray)
+        cpus = float(ray.cluster_resources().get("CPU", 1))
+        # More actors than the cluster's CPUs would wait forever for a CPU each: share them.
+        self._per_actor = min(1.0, cpus / target)
+        self._actor_class = ray.remote(num_cpus=self._per_actor, max_restarts=0)(_RayWorker)
+        # Held for the backend's life: a replacement actor is built from them.
+        self._init_refs = (ray.put(factory), ray.put(supervisor))
+        self._add_actors(target)
+
+    def _join(self, ray) -> None:
+        """Ray in this process: the cluster at ``address``, or a new local Ray."""
+        global _STARTED
+        wanted = "local" if self.address is None else self.address
+        if ray.is_initialized():
+            if self.address is None or wanted == _STARTED:
+                return  # (address None runs on the Ray running, whoever started it)
+            if _STARTED is None:
                 raise ValueError(
                     f"Ray is already running in this process, so address={self.address!r} "
                     "cannot be joined; call ray.shutdown() first, or pass address=None to use it"
                 )
-            ray.shutdown()  # a local Ray an earlier dartil run started: join the cluster
-        if not ray.is_initialized():
-            _LOCAL_RAY = self.address is None
-            options = {"include_dashboard": False, "log_to_driver": False}
-            if self.address is None and self._requested_workers:
-                options["num_cpus"] = self._requested_workers
+            ray.shutdown()  # the Ray an earlier dartil run started: join this one instead
+        _STARTED = None
+        options = {"include_dashboard": False, "log_to_driver": False}
+        if self.address is None and self._requested_workers:
+            options["num_cpus"] = self._requested_workers
+        try:
+            _reachable(self.address)
+            # None is a fresh local Ray every time: never a cluster that RAY_ADDRESS or
+            # a (stale) current-cluster file names; joining one is "auto" or an address.
+            ray.init(address=wanted, **options)
+            _STARTED = wanted
+        except Exception as error:
+            raise ConnectionError(
+                f"could not reach a Ray cluster at {_described(self.address)} "
+                f"({type(error).__name__}: {error}); start one with `ray start --head`, "
+                "or pass address=None for a local Ray"
+            ) from error
+
+    def _target(self, ray) -> int:
+        """The actors wanted: ``workers``, or the cluster's CPUs now."""
+        if self._requested_workers:
+            return self._requested_workers
+        return max(1, int(ray.cluster_resources().get("CPU", 1)))
+
+    def _add_actors(self, count: int) -> None:
+        self._actors += [self._actor_class.remote(*self._init_refs) for _ in range(count)]
+        self.workers = max(1, len(self._actors))
+
+    def _top_up(self, ray) -> int:
+        """Start actors in place of lost ones (or on a node that joined), as many as the
+        cluster has CPUs free for; how many were started."""
+        if self._requested_workers and len(self._actors) >= self._requested_workers:
+            return 0  # (no query of the cluster: the common case, every call)
+        free = float(ray.available_resources().get("CPU", 0.0))
+        placeable = int(free / self._per_actor + 1e-9)
+        count = max(0, min(self._target(ray) - len(self._actors), placeable))
+        if count:
+            self._add_actors(count)
+        return count
+
+    def rollouts(self, request):
+        ray = _ray()
+        if ray.is_initialized() and self._actor_class is not None:
             try:
-                _reachable(self.address)
-                # None is a fresh local Ray every time: never a cluster that RAY_ADDRESS or
-                # a (stale) current-cluster file names; joining one is "auto" or an address.
-                ray.init(address="local" if self.address is None else self.address, **options)
-            except Exception as error:
-                raise ConnectionError(
-                    f"could not reach a Ray cluster at {_described(self.address)} "
-                    f"({type(error).__name__}: {error}); start one with `ray start --head`, "
-                    "or pass address=None for a local Ray"
-                ) from error
-        cpus = float(ray.cluster_resources().get("CPU", 1))
-        if self._requested_workers is None:
-            self.workers = max(1, int(cpus))
-        # More actors than the cluster's CPUs would wait forever for a CPU each: share them.
-        per_actor = min(1.0, cpus / self.workers)
-        actor = ray.remote(num_cpus=per_actor, max_restarts=self.max_restarts, max_task_retries=-1)(
-            _RayWorker
-        )
-        # Held for the backend's life: a restarted actor is built again from them (Ray
-        # cannot restart an actor whose constructor arguments have left the object store).
-        self._init_refs = (ray.put(factory), ray.put(supervisor))
-        self._actors = [actor.remote(*self._init_refs) for _ in range(self.workers)]
+                self._top_up(ray)
+            except Exception as error:  # a lost head node: said by _run's error
+                self._lost.append(f"{type(error).__name__}: {error}")
+        return super().rollouts(request)
 
     def worker_pids(self) -> list[int]:
         ray = _ray()
@@ -170,42 +225,113 @@ class RayBackend(Backend):
             if isinstance(cause, Exception):  # Ray's coloured traceback of the actor)
                 raise cause from None
             raise error.as_instanceof_cause() from None
-        except Exception as error:  # dead actors, a lost head node, a failed submission
+        except CollectionError:
+            raise
+        except Exception as error:  # a lost head node, a failed submission
             raise CollectionError(lost.format(f"{type(error).__name__}: {error}")) from error
 
     def _deal(self, ray, chunks: list, boxed) -> list:
         """Each actor takes the next chunk when it is free (:class:`Pace`); the results
-        of finished chunks are fetched while the others still run. An actor holds one
-        chunk in hand beside the one it runs, so that it never waits for the driver's
-        next hand-out (a round trip through Ray's scheduler)."""
-        if len(chunks) <= len(self._actors):  # one share each: one get for all
-            refs = [
-                actor.collect_shared.remote(chunk, boxed)
-                for actor, chunk in zip(self._actors, chunks, strict=False)
-            ]
-            return ray.get(refs)
-        waiting = list(enumerate(chunks))[::-1]  # popped from the end: in order
-        running: dict[Any, tuple[int, Any]] = {}  # object ref -> (chunk, its actor)
+        of finished chunks are fetched while the others still run. Where there are more
+        chunks than actors, an actor holds one chunk in hand beside the one it runs, so
+        that it never waits for the driver's next hand-out (a round trip through Ray's
+        scheduler). A lost actor's chunks go back to the queue, for the others."""
+        deal = _Deal(ray, self, chunks, boxed)
+        deal.hand_out()
+        while deal.running:
+            (done,), _ = ray.wait(list(deal.running), num_returns=1)
+            index, actor = deal.running.pop(done)
+            deal.hand(actor)  # before the fetch, so that the actor is not idle meanwhile
+            try:
+                deal.results[index] = ray.get(done)
+            except _lost_errors(ray) as error:
+                deal.lose(index, actor, error)
+        return deal.results
 
-        def hand(actor) -> None:
-            if waiting:
-                index, chunk = waiting.pop()
-                running[actor.collect_shared.remote(chunk, boxed)] = (index, actor)
+    def _lose(self, actor, error: Exception) -> None:
+        """``actor`` is gone (its process or its node): no more chunks for it."""
+        if actor in self._actors:
+            self._actors.remove(actor)
+            self.workers = max(1, len(self._actors))
+            self._lost.append(_why_lost(error))
 
-        for _ in range(2):
-            for actor in self._actors:
-                hand(actor)
-        results: list = [None] * len(chunks)
-        while running:
-            (done,), _ = ray.wait(list(running), num_returns=1)
-            index, actor = running.pop(done)
-            hand(actor)  # before the fetch, so that the actor is not idle meanwhile
-            results[index] = ray.get(done)
-        return results
+    def _lost_all(self) -> CollectionError:
+        """The error of a call that lost every actor and could place no other."""
+        why = "; ".join(dict.fromkeys(self._lost)) or "no actor could be placed"
+        return CollectionError(
+            f"the Ray cluster lost every rollout worker and has no CPU free for another "
+            f"({why[:300]}); finished work is kept: resume the experiment (dartil "
+            "reproduce ... --resume) once the cluster has nodes again"
+        )
 
     def close(self) -> None:
         ray = _ray()
         if ray.is_initialized():  # (a lost cluster has nothing left to release)
             for actor in self._actors:
-                ray.kill(actor)
+                with contextlib.suppress(Exception):  # (an actor whose node is gone)
+                    ray.kill(actor)
         self._actors, self._init_refs, self._put = [], (), None
+
+
+def _lost_errors(ray) -> tuple[type[Exception], ...]:
+    """What a chunk's result raises when its actor or its stored result is gone."""
+    return (ray.exceptions.RayActorError, ray.exceptions.ObjectLostError)
+
+
+def _why_lost(error: Exception) -> str:
+    """Which actor was lost and why, from Ray's error: ``the actor on 127.0.0.3 (pid
+    4242): its node has died``, or the error's first line where it says neither."""
+    text = str(error)
+    where = re.search(r"^\s*ip: (\S+)", text, re.MULTILINE)
+    pid = re.search(r"^\s*pid: (\d+)", text, re.MULTILINE)
+    why = re.search(r"The actor (?:is dead|died) because ([^.]*)", text)
+    if where and why:
+        return f"the actor on {where[1]}{f' (pid {pid[1]})' if pid else ''}: {why[1]}"
+    lines = text.strip().splitlines()
+    return f"{type(error).__name__}: {lines[0] if lines else ''}"[:200]
+
+
+class _Deal:
+    """One call's chunks, the actors holding them, and the results so far."""
+
+    def __init__(self, ray, backend: RayBackend, chunks: list, boxed) -> None:
+        self.ray, self.backend, self.chunks, self.boxed = ray, backend, chunks, boxed
+        self.waiting = deque(range(len(chunks)))  # chunk indices, in order
+        self.running: dict[Any, tuple[int, Any]] = {}  # object ref -> (chunk, its actor)
+        self.results: list = [None] * len(chunks)
+        self.rounds = 0  # of replacement actors after losing the last one
+
+    @property
+    def in_hand(self) -> int:
+        """The chunks an actor holds at once: two where there are more than actors."""
+        return 1 if len(self.chunks) <= len(self.backend._actors) else 2
+
+    def hand(self, actor) -> None:
+        if self.waiting and actor in self.backend._actors:
+            index = self.waiting.popleft()
+            self.running[actor.collect_shared.remote(self.chunks[index], self.boxed)] = (
+                index,
+                actor,
+            )
+
+    def hand_out(self) -> None:
+        """Fill every actor up to :attr:`in_hand` chunks."""
+        held = {}
+        for _, actor in self.running.values():
+            held[actor] = held.get(actor, 0) + 1
+        for _ in range(self.in_hand):
+            for actor in list(self.backend._actors):
+                if held.get(actor, 0) < self.in_hand:
+                    self.hand(actor)
+                    held[actor] = held.get(actor, 0) + 1
+
+    def lose(self, index: int, actor, error: Exception) -> None:
+        """The chunk ``index`` is lost with ``actor``: back to the front of the queue,
+        for the actors left (or new ones, where the last is gone and CPUs are free)."""
+        self.backend._lose(actor, error)
+        self.waiting.appendleft(index)
+        if not self.backend._actors:
+            self.rounds += 1
+            if self.rounds > self.backend.max_restarts or not self.backend._top_up(self.ray):
+                raise self.backend._lost_all()
+        self.hand_out()
