@@ -6,6 +6,7 @@ import contextlib
 import os
 import re
 import tempfile
+import time
 from collections import deque
 from pathlib import Path
 from typing import Any
@@ -123,6 +124,7 @@ class RayBackend(Backend):
         self._actor_class: Any = None
         self._per_actor = 1.0  # the CPUs each actor holds
         self._lost: list[str] = []  # why actors were lost, for the error that ends a call
+        self._asked = 0.0  # when the cluster's free CPUs were last read (time.monotonic)
         self._init_refs: tuple = ()
         self._put: tuple[Any, Any] | None = None  # (learner, its object ref)
 
@@ -180,11 +182,16 @@ class RayBackend(Backend):
         self._actors += [self._actor_class.remote(*self._init_refs) for _ in range(count)]
         self.workers = max(1, len(self._actors))
 
-    def _top_up(self, ray) -> int:
+    def _top_up(self, ray, now: bool = False) -> int:
         """Start actors in place of lost ones (or on a node that joined), as many as the
-        cluster has CPUs free for; how many were started."""
+        cluster has CPUs free for; how many were started. Without ``now``, the cluster is
+        asked at most once a second (two queries take milliseconds, a Grid-World batch
+        not many more)."""
         if self._requested_workers and len(self._actors) >= self._requested_workers:
             return 0  # (no query of the cluster: the common case, every call)
+        if not now and time.monotonic() - self._asked < 1.0:
+            return 0
+        self._asked = time.monotonic()
         free = float(ray.available_resources().get("CPU", 0.0))
         placeable = int(free / self._per_actor + 1e-9)
         count = max(0, min(self._target(ray) - len(self._actors), placeable))
@@ -254,6 +261,8 @@ class RayBackend(Backend):
             self._actors.remove(actor)
             self.workers = max(1, len(self._actors))
             self._lost.append(_why_lost(error))
+            with contextlib.suppress(Exception):  # (a result lost from a live actor: its
+                _ray().kill(actor)  # CPU is freed for a replacement, and nothing leaks)
 
     def _lost_all(self) -> CollectionError:
         """The error of a call that lost every actor and could place no other."""
@@ -332,6 +341,6 @@ class _Deal:
         self.waiting.appendleft(index)
         if not self.backend._actors:
             self.rounds += 1
-            if self.rounds > self.backend.max_restarts or not self.backend._top_up(self.ray):
+            if self.rounds > self.backend.max_restarts or not self.backend._top_up(self.ray, True):
                 raise self.backend._lost_all()
         self.hand_out()
