@@ -104,29 +104,33 @@ def after(seconds: float, action) -> threading.Thread:
     return thread
 
 
+def run_with_fault(backend, seconds: float, fault) -> dict:
+    """Train on ``backend`` with ``fault()`` ``seconds`` into the run, then serially."""
+    struck = []
+    began = time.monotonic()
+    striker = after(seconds, lambda: (fault(), struck.append(time.monotonic())))
+    clustered = train(backend)
+    ended = time.monotonic()
+    striker.join()
+    workers = backend.workers
+    backend.close()
+    return {
+        "same": clustered.history == train("serial").history,
+        "mid_run": bool(struck) and began < struck[0] < ended,
+        "workers_after": workers,
+        "seconds": round(ended - began, 1),
+    }
+
+
 def node_lost(temp: str) -> dict:
     """Two actors, one a node; the second node's raylet is killed mid-collection."""
     from dartil.backends import RayBackend
 
     start_node(temp, HEAD, 1, head=True)
     start_node(temp, SECOND, 1)
-    backend = RayBackend(workers=2, address=f"{HEAD}:{PORT}")
-    killed = []
     victim = raylet_of(SECOND, temp)
-    began = time.monotonic()
-    killer = after(4.0, lambda: (os.kill(victim, signal.SIGKILL), killed.append(time.monotonic())))
-    clustered = train(backend)
-    ended = time.monotonic()
-    killer.join()
-    workers = backend.workers
-    backend.close()
-    serial = train("serial")
-    return {
-        "same": clustered.history == serial.history,
-        "killed_mid_run": bool(killed) and began < killed[0] < ended,
-        "workers_after": workers,
-        "seconds": round(ended - began, 1),
-    }
+    backend = RayBackend(workers=2, address=f"{HEAD}:{PORT}")
+    return run_with_fault(backend, 4.0, lambda: os.kill(victim, signal.SIGKILL))
 
 
 def node_joins(temp: str) -> dict:
@@ -135,21 +139,7 @@ def node_joins(temp: str) -> dict:
 
     start_node(temp, HEAD, 1, head=True)
     backend = RayBackend(address=f"{HEAD}:{PORT}")  # workers: the cluster's CPUs
-    joined = []
-    joiner = after(3.0, lambda: (start_node(temp, SECOND, 1), joined.append(time.monotonic())))
-    began = time.monotonic()
-    clustered = train(backend)
-    ended = time.monotonic()
-    joiner.join()
-    workers = backend.workers
-    backend.close()
-    serial = train("serial")
-    return {
-        "same": clustered.history == serial.history,
-        "joined_mid_run": bool(joined) and joined[0] < ended,
-        "workers_after": workers,
-        "seconds": round(ended - began, 1),
-    }
+    return run_with_fault(backend, 3.0, lambda: start_node(temp, SECOND, 1))
 
 
 def small_spec(path: Path) -> Path:

@@ -7,6 +7,7 @@ import json
 import gymnasium as gym
 import numpy as np
 import pytest
+from tests.claim_rows import claim_rows
 from tests.forked_cli import DARTIL, run_cli
 
 import dartil
@@ -256,28 +257,14 @@ def test_the_mujoco_claims_by_hand():
     from dartil.experiments.claims import claims
 
     spec = figure_spec("mujoco", "quick", tasks=("Hopper-v5",))
-    rows = []
-    for method, final, behaviour in (
+    lines = (
         ("BC", 0.2, 100.0),
         ("DAgger", 0.9, 20.0),
         ("DAgger-B", 0.8, 30.0),
         ("DART", 0.85, 95.0),
         ("Isotropic", 0.3, 50.0),
-    ):
-        for env in (0, 1):
-            for n in range(3):
-                rows.append(
-                    dict(
-                        panel="Hopper",
-                        method=method,
-                        environment=env,
-                        iteration=n,
-                        normalized_reward=final + 0.1 * env if n == 2 else 0.0,
-                        behaviour_return=100.0 if n == 0 else behaviour,
-                        supervisor_return=100.0,
-                        seconds=2.0 + env,
-                    )
-                )
+    )
+    rows = claim_rows(lines, noisy_from=1)
     found = {
         c.claim.split(":")[1].strip()[:12]: c.measured for c in claims(pd.DataFrame(rows), spec)
     }

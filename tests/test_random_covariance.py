@@ -7,6 +7,7 @@ import numpy as np
 import pandas as pd
 import pytest
 from sklearn.linear_model import Ridge
+from tests.claim_rows import claim_rows
 
 import dartil
 from dartil.experiments.claims import claims
@@ -138,25 +139,13 @@ def test_the_appendix_figure_is_darts_protocol_with_random_lines():
 
 def test_the_appendix_claims_by_hand():
     spec = figure_spec("mujoco-random", "quick", tasks=("Hopper-v5",))
-    rows = [
-        dict(
-            panel="Hopper",
-            method=method,
-            environment=env,
-            iteration=n,
-            normalized_reward=final + 0.1 * env if n == 2 else 0.0,
-            behaviour_return=100.0 if n < 2 else behaviour,
-            supervisor_return=100.0,
-        )
-        for method, final, behaviour in (
-            ("DART", 0.85, 90.0),
-            ("Random tr=0.005", 0.5, 99.0),
-            ("Random tr=0.5", 0.4, 60.0),
-            ("Random tr=5", 0.1, 10.0),
-        )
-        for env in (0, 1)
-        for n in range(3)
-    ]
+    lines = (
+        ("DART", 0.85, 90.0),
+        ("Random tr=0.005", 0.5, 99.0),
+        ("Random tr=0.5", 0.4, 60.0),
+        ("Random tr=5", 0.1, 10.0),
+    )
+    rows = claim_rows(lines, noisy_from=2)
     finals, returns = (c.measured for c in claims(pd.DataFrame(rows), spec))
     # Finals over the two trials: DART (0.85, 0.95) is 0.90 +- 0.05.
     assert finals.startswith("DART 0.90 +- 0.05, Random tr=0.005 0.55 +- 0.05")

@@ -206,14 +206,14 @@ def test_a_node_lost_mid_run_leaves_the_serial_history(ray_tmp):
     # Two actors, one on each node; the second node's raylet is SIGKILLed mid-collection:
     # its chunks go to the actor left, and the run ends as a serial one does.
     found = _scenario("node-lost", ray_tmp)
-    assert found["killed_mid_run"], found
+    assert found["mid_run"], found
     assert found["same"] and found["workers_after"] == 1, found
 
 
 @pytest.mark.slow
 def test_a_node_joining_mid_run_gets_actors_and_the_serial_history(ray_tmp):
     found = _scenario("node-joins", ray_tmp)
-    assert found["joined_mid_run"], found
+    assert found["mid_run"], found
     assert found["same"] and found["workers_after"] == 2, found
 
 
