@@ -552,6 +552,45 @@ def test_a_killed_ray_actor_changes_nothing(local_ray, make_grid, grid_superviso
     _same(serial_run, run)
 
 
+def _grid_request(episodes=4):
+    return RolloutRequest(
+        episode_seeds(0, 0, Purpose.TRAIN, episodes), Behaviour(), 70, 5, record=True
+    )
+
+
+def test_every_ray_actor_lost_between_calls_is_replaced_or_named(local_ray, make_grid, grid_supervisor):
+    from dartil.backends import RayBackend
+
+    backend = RayBackend(workers=2)
+    backend.start(make_grid, grid_supervisor)
+    try:
+        expected = backend.rollouts(_grid_request())
+        for pid in backend.worker_pids():
+            os.kill(pid, signal.SIGKILL)  # both actors, between two calls
+        time.sleep(1.0)
+        # Their CPUs are free again: the next call starts new actors and gives the same.
+        again = backend.rollouts(_grid_request())
+        np.testing.assert_array_equal(again.observations, expected.observations)
+        assert len(backend.worker_pids()) == 2
+        # Now every CPU is taken by someone else's actors and ours are killed: one line.
+        blockers = [_Blocker.remote() for _ in range(2)]
+        for pid in backend.worker_pids():
+            os.kill(pid, signal.SIGKILL)
+        ray.get([b.ready.remote() for b in blockers])
+        with pytest.raises(CollectionError, match=r"lost every rollout worker and has no CPU"):
+            backend.rollouts(_grid_request())
+    finally:
+        for blocker in locals().get("blockers", []):
+            ray.kill(blocker)
+        backend.close()
+
+
+@ray.remote(num_cpus=1)
+class _Blocker:
+    def ready(self):
+        return True
+
+
 def test_an_address_is_refused_while_ray_runs(local_ray, make_grid, grid_supervisor):
     from dartil.backends import RayBackend
 
@@ -561,16 +600,12 @@ def test_an_address_is_refused_while_ray_runs(local_ray, make_grid, grid_supervi
 
 def test_a_lost_ray_cluster_gives_a_clear_error(local_ray, make_grid, grid_supervisor):
     from dartil.backends import RayBackend
-    from dartil.methods import Behaviour
-    from dartil.rollout import Purpose, RolloutRequest, episode_seeds
 
     backend = RayBackend(workers=2)
     backend.start(make_grid, grid_supervisor)
     ray.shutdown()  # the cluster goes away between two iterations
     with pytest.raises(CollectionError, match=r"lost the rollout workers.*--resume"):
-        backend.rollouts(
-            RolloutRequest(episode_seeds(0, 0, Purpose.TRAIN, 4), Behaviour(), 70, 5, record=True)
-        )
+        backend.rollouts(_grid_request())
 
 
 def test_bad_ray_address_gets_a_clear_error(make_grid, grid_supervisor):

@@ -388,7 +388,9 @@ class FixedNoise(_NoisyMethod):
         random_trace: instead of ``covariance``, a random Sigma = W^T W scaled to this
             trace, W's entries i.i.d. N(0, 1) and drawn from the run's seed, so each trial
             has its own (:func:`dartil.noise.random_covariance`; the CoRL version's
-            appendix baseline, traces 0.005, 0.5 and 5).
+            appendix baseline, traces 0.005, 0.5 and 5). W depends on the seed alone, so
+            lines of several traces on one trial share it and differ only in size (common
+            random numbers; the authors' separate runs drew one W each).
     """
 
     epsilon: float | None = None
@@ -428,6 +430,11 @@ class FixedNoise(_NoisyMethod):
         return Gaussian(random_covariance(int(space.shape[0]), self.random_trace, rng))
 
     def behaviour(self, iteration, estimate) -> Behaviour:
+        if self.random_trace is not None and np.ndim(self.noise.covariance) != 2:
+            raise RuntimeError(
+                f"{self.name} draws its Sigma once bound to a run: call "
+                "for_action_space(space, seed) first (dartil.train does)"
+            )
         return Behaviour(beta=1.0, noise=self.noise)
 
     @property

@@ -35,11 +35,21 @@ class _RayWorker(Worker):
         return self.collect(request, learner)
 
 
-#: The Ray this process runs, where dartil started it: ``"local"`` (a local Ray) or the
-#: address of the cluster it joined; None where Ray is not dartil's (the user's own
-#: ``ray.init``) or not running. It is kept for the next run with the same address (a
-#: reproduce runs every cell on it, and a start costs seconds), and replaced for another.
-_STARTED: str | None = None
+#: The Ray this process runs, where dartil started it: (``"local"`` or the address of the
+#: cluster it joined, the connection's job id); None where Ray is not dartil's or not
+#: running. It is kept for the next run with the same address (a reproduce runs every
+#: cell on it, and a start costs seconds), and replaced for another. The job id tells a
+#: Ray the user started since (``ray.shutdown()``, then their own ``ray.init``) from it.
+_STARTED: tuple[str, str] | None = None
+
+
+def _ours(ray) -> str | None:
+    """What dartil started the Ray running now for (``"local"``, an address), or None
+    where it did not start it."""
+    if _STARTED is None or not ray.is_initialized():
+        return None
+    wanted, job = _STARTED
+    return wanted if ray.get_runtime_context().get_job_id() == job else None
 
 
 def _ray():
@@ -102,10 +112,12 @@ class RayBackend(Backend):
 
     Args:
         workers: actors (default: the cluster's CPU count, read again before each call).
-        address: None starts a new local Ray, every time (even with another cluster on
+        address: None runs on the Ray already running in this process (whoever started
+            it), else starts a new local Ray, every time (even with another cluster on
             the machine, a RAY_ADDRESS set, or a stale current-cluster file left by a
             killed one); ``"auto"`` (RAY_ADDRESS, else Ray's current-cluster file),
-            ``"host:port"`` or ``"ray://host:port"`` joins one.
+            ``"host:port"`` or ``"ray://host:port"`` joins one (a Ray dartil started
+            for another address is shut down first; one the user started is refused).
         max_restarts: how many rounds of replacement actors one call may start after
             losing its last actor, before it stops (actors that die as they start, say
             on an env that cannot be made there, would otherwise be replaced forever).
@@ -147,9 +159,10 @@ class RayBackend(Backend):
         global _STARTED
         wanted = "local" if self.address is None else self.address
         if ray.is_initialized():
-            if self.address is None or wanted == _STARTED:
+            ours = _ours(ray)
+            if self.address is None or wanted == ours:
                 return  # (address None runs on the Ray running, whoever started it)
-            if _STARTED is None:
+            if ours is None:
                 raise ValueError(
                     f"Ray is already running in this process, so address={self.address!r} "
                     "cannot be joined; call ray.shutdown() first, or pass address=None to use it"
@@ -164,7 +177,7 @@ class RayBackend(Backend):
             # None is a fresh local Ray every time: never a cluster that RAY_ADDRESS or
             # a (stale) current-cluster file names; joining one is "auto" or an address.
             ray.init(address=wanted, **options)
-            _STARTED = wanted
+            _STARTED = (wanted, ray.get_runtime_context().get_job_id())
         except Exception as error:
             raise ConnectionError(
                 f"could not reach a Ray cluster at {_described(self.address)} "
@@ -178,9 +191,24 @@ class RayBackend(Backend):
             return self._requested_workers
         return max(1, int(ray.cluster_resources().get("CPU", 1)))
 
-    def _add_actors(self, count: int) -> None:
-        self._actors += [self._actor_class.remote(*self._init_refs) for _ in range(count)]
+    def _add_actors(self, count: int, placed_within: float | None = None) -> int:
+        """Start ``count`` actors; with ``placed_within``, keep only those Ray placed
+        within that many seconds (the cluster's view of free CPUs lags: an actor that
+        cannot be placed would hold its chunks for ever). How many were kept."""
+        ray = _ray()
+        new = [self._actor_class.remote(*self._init_refs) for _ in range(count)]
+        if placed_within is not None and new:
+            ready = [actor.__ray_ready__.remote() for actor in new]
+            done, _ = ray.wait(ready, num_returns=len(ready), timeout=placed_within)
+            placed = {ref.hex() for ref in done}
+            for actor, ref in zip(new[:], ready, strict=True):
+                if ref.hex() not in placed:
+                    new.remove(actor)
+                    with contextlib.suppress(Exception):
+                        ray.kill(actor)
+        self._actors += new
         self.workers = max(1, len(self._actors))
+        return len(new)
 
     def _top_up(self, ray, now: bool = False) -> int:
         """Start actors in place of lost ones (or on a node that joined), as many as the
@@ -195,12 +223,11 @@ class RayBackend(Backend):
         free = float(ray.available_resources().get("CPU", 0.0))
         placeable = int(free / self._per_actor + 1e-9)
         count = max(0, min(self._target(ray) - len(self._actors), placeable))
-        if count:
-            self._add_actors(count)
-        return count
+        return self._add_actors(count, placed_within=_PLACED_WITHIN) if count else 0
 
     def rollouts(self, request):
         ray = _ray()
+        self._lost = []  # (what this call loses: the error that may end it names it)
         if ray.is_initialized() and self._actor_class is not None:
             try:
                 self._top_up(ray)
@@ -244,6 +271,8 @@ class RayBackend(Backend):
         that it never waits for the driver's next hand-out (a round trip through Ray's
         scheduler). A lost actor's chunks go back to the queue, for the others."""
         deal = _Deal(ray, self, chunks, boxed)
+        if not self._actors:  # (every actor lost in an earlier call, none placed since)
+            deal.replace_all()
         deal.hand_out()
         while deal.running:
             (done,), _ = ray.wait(list(deal.running), num_returns=1)
@@ -264,13 +293,19 @@ class RayBackend(Backend):
             with contextlib.suppress(Exception):  # (a result lost from a live actor: its
                 _ray().kill(actor)  # CPU is freed for a replacement, and nothing leaks)
 
-    def _lost_all(self) -> CollectionError:
-        """The error of a call that lost every actor and could place no other."""
+    def _lost_all(self, rounds: int | None = None) -> CollectionError:
+        """The error of a call that lost every actor and could place no other (or whose
+        replacements kept dying: ``rounds`` of them)."""
         why = "; ".join(dict.fromkeys(self._lost)) or "no actor could be placed"
+        what = (
+            "has no CPU free for another"
+            if rounds is None
+            else f"its replacements died too ({rounds} rounds)"
+        )
         return CollectionError(
-            f"the Ray cluster lost every rollout worker and has no CPU free for another "
-            f"({why[:300]}); finished work is kept: resume the experiment (dartil "
-            "reproduce ... --resume) once the cluster has nodes again"
+            f"the Ray cluster lost every rollout worker and {what} ({why[:300]}); finished "
+            "work is kept: resume the experiment (dartil reproduce ... --resume) once the "
+            "cluster has nodes again"
         )
 
     def close(self) -> None:
@@ -280,6 +315,14 @@ class RayBackend(Backend):
                 with contextlib.suppress(Exception):  # (an actor whose node is gone)
                     ray.kill(actor)
         self._actors, self._init_refs, self._put = [], (), None
+
+
+#: How long a replacement actor may take to be placed and built before it is given up.
+_PLACED_WITHIN = 30.0
+
+#: After the last actor is lost: how long the cluster's view of free CPUs may take to
+#: count the CPUs it freed (a killed actor's), asked every half second.
+_GRACE_SECONDS = 5.0
 
 
 def _lost_errors(ray) -> tuple[type[Exception], ...]:
@@ -340,7 +383,17 @@ class _Deal:
         self.backend._lose(actor, error)
         self.waiting.appendleft(index)
         if not self.backend._actors:
-            self.rounds += 1
-            if self.rounds > self.backend.max_restarts or not self.backend._top_up(self.ray, True):
-                raise self.backend._lost_all()
+            self.replace_all()
         self.hand_out()
+
+    def replace_all(self) -> None:
+        """With no actor left: new ones where CPUs are free (waiting a few seconds for
+        the cluster to count the CPUs the lost ones freed), or the call's end."""
+        self.rounds += 1
+        if self.rounds > self.backend.max_restarts:
+            raise self.backend._lost_all(self.rounds - 1)
+        deadline = time.monotonic() + _GRACE_SECONDS
+        while not self.backend._top_up(self.ray, now=True):
+            if time.monotonic() > deadline:
+                raise self.backend._lost_all()
+            time.sleep(0.5)
