@@ -49,29 +49,35 @@ def ablation_table(frame, spec: FigureSpec, metric: str | None = None):
 
 
 def plot_ablation(frame, spec: FigureSpec, path: str | Path) -> list[Path]:
-    """A dot per variant and line (final normalised reward, one s.e. bars), a column per
-    line; the paper's text is the dashed reference. PNG and SVG."""
+    """A dot per variant and line (the final value, one s.e. bars), a column per line and
+    a row per metric (Fig. 4's ablation: the steps, then their running mean); the paper's
+    text is the dashed reference. PNG and SVG."""
+    import textwrap
+
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    table = ablation_table(frame, spec)
-    lines = list(dict.fromkeys(table["line"]))
     variants = [panel.name for panel in spec.panels]
+    tables = [ablation_table(frame, spec, metric) for metric in spec.metrics]
+    lines = list(dict.fromkeys(tables[0]["line"]))
+    width, height = 3.5 * len(lines) + 2.0, 0.45 * len(variants) + 1.4
     figure, axes = plt.subplots(
-        1, len(lines), figsize=(3.0 * len(lines), 0.45 * len(variants) + 1.6), sharey=True
+        len(tables), len(lines), figsize=(width, height * len(tables) + 0.6), squeeze=False
     )
-    axes = np.atleast_1d(axes)
     positions = np.arange(len(variants))[::-1]
-    for axis, line in zip(axes, lines, strict=True):
-        rows = table[table["line"] == line].set_index("variant").reindex(variants)
-        axis.errorbar(rows["value"], positions, xerr=rows["sem"], fmt="o", ms=4)
-        axis.axvline(rows["value"].iloc[0], color="black", lw=0.8, ls="--")
-        axis.set_title(line, fontsize=9)
-        axis.set_xlabel(spec.label_of(spec.metric))
-        axis.grid(alpha=0.3)
-    axes[0].set_yticks(positions, variants, fontsize=8)
-    figure.suptitle(spec.heading, fontsize=10)
+    for row, (metric, table) in enumerate(zip(spec.metrics, tables, strict=True)):
+        for axis, line in zip(axes[row], lines, strict=True):
+            rows = table[table["line"] == line].set_index("variant").reindex(variants)
+            axis.errorbar(rows["value"], positions, xerr=rows["sem"], fmt="o", ms=4)
+            axis.axvline(rows["value"].iloc[0], color="black", lw=0.8, ls="--")
+            if row == 0:
+                axis.set_title(line, fontsize=9)
+            axis.set_xlabel(spec.label_of(metric), fontsize=8)
+            axis.set_yticks(positions, variants if axis is axes[row][0] else [], fontsize=8)
+            axis.grid(alpha=0.3)
+    # (wrapped to the figure's width: about 9 characters an inch at the title's size)
+    figure.suptitle(textwrap.fill(spec.heading, width=int(9 * width)), fontsize=10)
     figure.tight_layout()
     return save_figure(figure, path)
