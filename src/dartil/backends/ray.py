@@ -274,6 +274,15 @@ class RayBackend(Backend):
         if not self._actors:  # (every actor lost in an earlier call, none placed since)
             deal.replace_all()
         deal.hand_out()
+        if len(chunks) <= len(self._actors):  # one share each, the usual case: one get
+            try:
+                values = ray.get(list(deal.running))
+            except _lost_errors(ray):
+                pass  # (the loop below finds the lost ones and deals them again)
+            else:
+                for (index, _), value in zip(deal.running.values(), values, strict=True):
+                    deal.results[index] = value
+                return deal.results
         while deal.running:
             (done,), _ = ray.wait(list(deal.running), num_returns=1)
             index, actor = deal.running.pop(done)
