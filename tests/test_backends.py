@@ -558,7 +558,9 @@ def _grid_request(episodes=4):
     )
 
 
-def test_every_ray_actor_lost_between_calls_is_replaced_or_named(local_ray, make_grid, grid_supervisor):
+def test_every_ray_actor_lost_between_calls_is_replaced_or_named(
+    local_ray, make_grid, grid_supervisor
+):
     from dartil.backends import RayBackend
 
     backend = RayBackend(workers=2)
