@@ -56,7 +56,7 @@ from dartil.noise import (
     noise_free,
     random_covariance,
 )
-from dartil.validation import positive_int, probability
+from dartil.validation import positive_int, positive_number, probability
 
 __all__ = [
     "BETA_SCHEDULES",
@@ -413,7 +413,7 @@ class FixedNoise(_NoisyMethod):
             if self.covariance is not None:
                 raise ValueError("FixedNoise takes covariance or random_trace, not both")
             # (checked now; the matrix is drawn once the action space and seed are known)
-            random_covariance(1, self.random_trace, np.random.default_rng(0), "random_trace")
+            positive_number("random_trace", self.random_trace)
             noise = Gaussian(0.0)
         elif self.covariance is None:
             noise = EpsilonGreedy(0.0 if self.epsilon is None else self.epsilon, law=self.law)

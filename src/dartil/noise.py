@@ -30,7 +30,7 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 
-from dartil.validation import any_out_of_range, positive_int, probability
+from dartil.validation import any_out_of_range, positive_int, positive_number, probability
 
 __all__ = [
     "FAMILIES",
@@ -217,9 +217,7 @@ def validate_covariance(covariance, dimension: int | None = None, name: str = "c
     return array
 
 
-def random_covariance(
-    dimension: int, trace: float, rng: np.random.Generator, name: str = "trace"
-) -> np.ndarray:
+def random_covariance(dimension: int, trace: float, rng: np.random.Generator) -> np.ndarray:
     """A random covariance ``Sigma = W^T W``, scaled to ``tr Sigma = trace``, where W is a
     ``(d, d)`` matrix of i.i.d. standard normals drawn from ``rng``.
 
@@ -228,12 +226,10 @@ def random_covariance(
     of a given total variance whose shape owes nothing to the learner's errors.
     """
     dimension = positive_int("dimension", dimension)
-    number = isinstance(trace, int | float | np.number) and not isinstance(trace, bool)
-    if not (number and np.isfinite(trace) and trace > 0):
-        raise ValueError(f"{name} must be a positive number, got {trace!r}")
+    trace = positive_number("trace", trace)
     w = rng.standard_normal((dimension, dimension))
     sigma = w.T @ w
-    return validate_covariance(sigma * (float(trace) / np.trace(sigma)), dimension)
+    return validate_covariance(sigma * (trace / np.trace(sigma)), dimension)
 
 
 def covariance_factor(covariance: np.ndarray) -> np.ndarray:

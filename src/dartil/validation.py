@@ -7,6 +7,7 @@ kind of message wherever it is given: ``"batch_size must be a positive integer, 
 
 from __future__ import annotations
 
+import math
 import numbers
 from typing import Any
 
@@ -19,6 +20,7 @@ __all__ = [
     "optional_count",
     "out_of_range",
     "positive_int",
+    "positive_number",
     "probability",
 ]
 
@@ -46,6 +48,15 @@ def _kind(minimum: int) -> str:
 def positive_int(name: str, value: Any) -> int:
     """``value`` as a positive int, or a ValueError naming ``name``."""
     return count(name, value, 1)
+
+
+def positive_number(name: str, value: Any) -> float:
+    """``value`` as a finite float above 0, or a ValueError naming ``name`` and the value
+    (a string or a boolean is refused, not converted)."""
+    real = isinstance(value, numbers.Real) and not isinstance(value, bool | np.bool_)
+    if not (real and math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a positive number, got {value!r}")
+    return float(value)
 
 
 def optional_count(name: str, value: Any, minimum: int = 1) -> int | None:
