@@ -252,8 +252,7 @@ def _mujoco(frame, spec: FigureSpec) -> list[Claim]:
 
 
 def _mujoco_task(rows, panel: Panel) -> list[Claim]:
-    last = rows[rows["iteration"] == rows.groupby("method")["iteration"].transform("max")]
-    finals = _finals(last, panel)
+    finals = _finals(rows, panel)
     seconds = rows.groupby(["method", "environment"], sort=False)["seconds"].sum()
     methods = dict.fromkeys(seconds.index.get_level_values(0))
     per_trial = ", ".join(f"{m} {seconds[m].mean():.0f} s" for m in methods)
@@ -294,8 +293,10 @@ def _behaviour_share(rows, label: str, start: int) -> str:
     return _mean_se(per_trial * 100) + "%"
 
 
-def _finals(last, panel: Panel) -> str:
-    """Each line's final normalised reward, mean +- s.e. over the trials."""
+def _finals(rows, panel: Panel) -> str:
+    """Each line's final normalised reward (its last iteration's), mean +- s.e. over the
+    trials."""
+    last = rows[rows["iteration"] == rows.groupby("method")["iteration"].transform("max")]
     return ", ".join(
         f"{m.label} {_mean_se(last.loc[last['method'] == m.label, 'normalized_reward'])}"
         for m in panel.methods
@@ -308,13 +309,12 @@ def _mujoco_random(frame, spec: FigureSpec) -> list[Claim]:
     found = []
     for panel in spec.panels:
         rows = frame[frame["panel"] == panel.name]
-        last = rows[rows["iteration"] == rows.groupby("method")["iteration"].transform("max")]
         found.append(
             Claim(
                 f"{panel.name}: DART's Sigma against a random one of a given trace (final "
                 "normalised reward)",
                 "DART above the random covariances",
-                _finals(last, panel),
+                _finals(rows, panel),
             )
         )
         found.append(
