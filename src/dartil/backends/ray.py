@@ -7,7 +7,7 @@ import os
 import re
 import tempfile
 import time
-from collections import deque
+from collections import Counter, deque
 from pathlib import Path
 from typing import Any
 
@@ -201,11 +201,10 @@ class RayBackend(Backend):
             ready = [actor.__ray_ready__.remote() for actor in new]
             done, _ = ray.wait(ready, num_returns=len(ready), timeout=placed_within)
             placed = {ref.hex() for ref in done}
-            for actor, ref in zip(new[:], ready, strict=True):
+            for actor, ref in zip(new, ready, strict=True):
                 if ref.hex() not in placed:
-                    new.remove(actor)
-                    with contextlib.suppress(Exception):
-                        ray.kill(actor)
+                    _kill(ray, actor)
+            new = [a for a, ref in zip(new, ready, strict=True) if ref.hex() in placed]
         self._actors += new
         self.workers = max(1, len(self._actors))
         return len(new)
@@ -299,8 +298,7 @@ class RayBackend(Backend):
             self._actors.remove(actor)
             self.workers = max(1, len(self._actors))
             self._lost.append(_why_lost(error))
-            with contextlib.suppress(Exception):  # (a result lost from a live actor: its
-                _ray().kill(actor)  # CPU is freed for a replacement, and nothing leaks)
+            _kill(_ray(), actor)  # (a result lost from a live actor: its CPU is freed)
 
     def _lost_all(self, rounds: int | None = None) -> CollectionError:
         """The error of a call that lost every actor and could place no other (or whose
@@ -321,8 +319,7 @@ class RayBackend(Backend):
         ray = _ray()
         if ray.is_initialized():  # (a lost cluster has nothing left to release)
             for actor in self._actors:
-                with contextlib.suppress(Exception):  # (an actor whose node is gone)
-                    ray.kill(actor)
+                _kill(ray, actor)
         self._actors, self._init_refs, self._put = [], (), None
 
 
@@ -332,6 +329,12 @@ _PLACED_WITHIN = 30.0
 #: After the last actor is lost: how long the cluster's view of free CPUs may take to
 #: count the CPUs it freed (a killed actor's), asked every half second.
 _GRACE_SECONDS = 5.0
+
+
+def _kill(ray, actor) -> None:
+    """End ``actor`` where it still runs (one whose node is gone has nothing to end)."""
+    with contextlib.suppress(Exception):
+        ray.kill(actor)
 
 
 def _lost_errors(ray) -> tuple[type[Exception], ...]:
@@ -376,15 +379,14 @@ class _Deal:
             )
 
     def hand_out(self) -> None:
-        """Fill every actor up to :attr:`in_hand` chunks."""
-        held = {}
-        for _, actor in self.running.values():
-            held[actor] = held.get(actor, 0) + 1
-        for _ in range(self.in_hand):
+        """Fill every actor up to :attr:`in_hand` chunks, a round at a time."""
+        in_hand = self.in_hand
+        held = Counter(actor for _, actor in self.running.values())
+        for _ in range(in_hand):
             for actor in list(self.backend._actors):
-                if held.get(actor, 0) < self.in_hand:
+                if held[actor] < in_hand:
                     self.hand(actor)
-                    held[actor] = held.get(actor, 0) + 1
+                    held[actor] += 1
 
     def lose(self, index: int, actor, error: Exception) -> None:
         """The chunk ``index`` is lost with ``actor``: back to the front of the queue,
