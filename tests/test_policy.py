@@ -164,45 +164,22 @@ def test_a_callback_stops_the_run_and_sees_it_start_and_end(make_grid, grid_supe
 def test_evaluate_from_the_cli_on_the_grid_world_and_pendulum(tmp_path):
     from tests.forked_cli import DARTIL, run_cli
 
-    trained = run_cli(
-        [
-            DARTIL,
-            "train",
-            "--iterations",
-            "1",
-            "--batch-size",
-            "2",
-            "--eval-rollouts",
-            "2",
-            "--save-learner",
-            "grid",
-        ],
-        cwd=tmp_path,
-        timeout=300,
-    )
+    def dartil_cli(*args):
+        return run_cli([DARTIL, *args], cwd=tmp_path, timeout=300)
+
+    trained = dartil_cli(
+        "train", "--iterations", "1", "--batch-size", "2", "--eval-rollouts", "2",
+        "--save-learner", "grid",
+    )  # fmt: skip
     assert trained.returncode == 0, trained.stderr
-    serial = run_cli(
-        [
-            DARTIL,
-            "evaluate",
-            "grid",
-            "--episodes",
-            "4",
-            "--supervisor",
-            "tabular",
-            "--render",
-            "g.gif",
-        ],
-        cwd=tmp_path,
-        timeout=300,
+    serial = dartil_cli(
+        "evaluate", "grid", "--episodes", "4", "--supervisor", "tabular", "--render", "g.gif"
     )
     assert serial.returncode == 0, serial.stderr
     assert "over 4 episodes; normalised" in " ".join(serial.stdout.split())
     assert (tmp_path / "g.gif").stat().st_size > 0
-    parallel = run_cli(
-        [DARTIL, "evaluate", "grid", "--episodes", "4", "--backend", "processes", "--workers", "2"],
-        cwd=tmp_path,
-        timeout=300,
+    parallel = dartil_cli(
+        "evaluate", "grid", "--episodes", "4", "--backend", "processes", "--workers", "2"
     )
     assert parallel.returncode == 0, parallel.stderr
     # The same episodes' returns on either backend.
@@ -210,17 +187,13 @@ def test_evaluate_from_the_cli_on_the_grid_world_and_pendulum(tmp_path):
         serial.stdout.split("return ")[1].split()[0]
         == parallel.stdout.split("return ")[1].split()[0]
     )
-    other = run_cli([DARTIL, "evaluate", "grid", "--env", "CartPole-v1"], cwd=tmp_path, timeout=300)
+    other = dartil_cli("evaluate", "grid", "--env", "CartPole-v1")
     assert other.returncode == 2 and "give the env it was trained on" in other.stderr
     from tests.test_cli import _pendulum  # (its supervisor module, written to tmp_path)
 
     pendulum = _pendulum(tmp_path, "--method", "bc", "--learner", "ridge", "--save-learner", "pend")
     assert pendulum.returncode == 0, pendulum.stderr
-    evaluated = run_cli(
-        [DARTIL, "evaluate", "pend", "--episodes", "3", "--supervisor", "pend:act"],
-        cwd=tmp_path,
-        timeout=300,
-    )
+    evaluated = dartil_cli("evaluate", "pend", "--episodes", "3", "--supervisor", "pend:act")
     assert evaluated.returncode == 0, evaluated.stderr
     assert "Pendulum-v1: return" in evaluated.stdout
 
