@@ -451,6 +451,13 @@ class Noise(ABC):
     def check(self, actions: Any, n_active: int, who: str, episodes) -> np.ndarray:
         """``actions`` as an array of ``n_active`` valid actions, or a ValueError."""
 
+    def unbounded(self, intended: np.ndarray, *prepared: np.ndarray) -> np.ndarray:
+        """The executed actions for ``intended`` before the space's bounds clamp them:
+        the noise added to a raw (possibly out-of-bounds) action, as the authors' MuJoCo
+        code adds it (``train(raw_actions=True)``; :meth:`executable` then clamps). By
+        default, :meth:`apply`'s."""
+        return self.apply(intended, *prepared)
+
     def executable(self, actions: np.ndarray) -> np.ndarray:
         """The learner's checked actions as the env executes them."""
         return actions
@@ -805,6 +812,11 @@ class Gaussian(Noise):
             return np.clip(intended, low, high)
         return gaussian_perturb(intended, self.factor, normals, low, high)
 
+    def unbounded(self, intended, normals):
+        if self.factor is None:
+            return np.asarray(intended, dtype=float)
+        return gaussian_perturb(intended, self.factor, normals)
+
     def check(self, actions, n_active, who, episodes):
         d = self.dimension
         array = np.asarray(actions, dtype=float)
@@ -903,6 +915,9 @@ class UniformBox(Gaussian):
     def apply(self, intended, uniforms):
         low, high = self._bounds
         return low + uniforms * (high - low)
+
+    def unbounded(self, intended, uniforms):
+        return self.apply(intended, uniforms)  # (drawn inside the bounds)
 
     @property
     def levels(self) -> dict[str, float]:

@@ -232,6 +232,11 @@ class RolloutRequest:
             for :func:`merge` (default 0, 1, ...).
         clip_supervisor: clip a continuous supervisor's out-of-bounds actions to the
             bounds (the clipped action is then the label), rather than refuse them.
+        raw_actions: the authors' MuJoCo convention (BerkeleyAutomation/DART 0e527fa,
+            ``supervisor.py:11-14``, ``statistics.py:120-122``): the label is the
+            supervisor's raw action, out of bounds or not; the noise is added to it; only
+            what reaches the env is clamped to the bounds. The learner's raw action is
+            what J compares with the label, and is clamped when it acts.
     """
 
     seeds: tuple[np.random.SeedSequence, ...]
@@ -242,6 +247,7 @@ class RolloutRequest:
     record: bool = True
     episode_ids: np.ndarray | None = None
     clip_supervisor: bool = False
+    raw_actions: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "seeds", tuple(self.seeds))
@@ -469,23 +475,36 @@ class _Lockstep:
         else:
             asked = noise.placeholder(len(active))
         labels = noise.check(asked, len(active), "supervisor", names)
-        labels = noise.bounded(labels, "supervisor", names, self.request.clip_supervisor)
+        raw_actions = self.request.raw_actions
+        if not raw_actions:  # (raw: the label is the supervisor's action, in bounds or not)
+            labels = noise.bounded(labels, "supervisor", names, self.request.clip_supervisor)
         learner, beta = self.request.learner, self.request.behaviour.beta
         if learner is None:
-            return labels, noise.apply(labels, *draws)
+            return labels, self._noisy(labels, draws)
         raw = _ask(
             "learner", lambda obs, _envs: batch_free_predict(learner, obs), current, envs, names, t
         )
-        # J compares the actions as executed: the learner's clipped to the bounds too.
-        predicted = noise.executable(noise.check(raw, len(active), "learner", names))
-        self.tally.add(active, predicted, labels)
+        predicted = noise.check(raw, len(active), "learner", names)
+        if raw_actions:  # J compares the raw actions; the learner's acts clamped
+            self.tally.add(active, predicted, labels)
+            predicted = noise.executable(predicted)
+        else:  # J compares the actions as executed: the learner's clipped to the bounds too
+            predicted = noise.executable(predicted)
+            self.tally.add(active, predicted, labels)
         if beta == 0.0:  # the learner acts at every step: its actions, as np.where would
             return labels, predicted.copy()  # (copied: a learner may reuse its output array)
-        executed = noise.apply(labels, *draws)
+        executed = self._noisy(labels, draws)
         if beta == 1.0:  # the supervisor acts at every step
             return labels, executed
         mask = supervisor_acts.reshape((-1,) + (1,) * (executed.ndim - 1))
         return labels, np.where(mask, executed, predicted)
+
+    def _noisy(self, labels, draws):
+        """The supervisor's executed actions: the noise on its labels, clipped to the
+        bounds (or, with ``raw_actions``, on its raw labels, then clamped)."""
+        if self.request.raw_actions:
+            return self.noise.executable(self.noise.unbounded(labels, *draws))
+        return self.noise.apply(labels, *draws)
 
     def _step(self, t, envs, active, executed):
         """Step every active env; the episodes still running and their observations."""

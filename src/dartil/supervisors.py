@@ -14,6 +14,10 @@ Supervisors may also offer:
 
 * ``expected_return(horizon)``, their exact expected return; the training loop then
   normalises rewards by it instead of by a sampled estimate;
+* ``unclipped()``, the same supervisor without a clip of its own actions to the action
+  space's bounds (dartil's MuJoCo experts clip, as SB3's ``predict`` does): what
+  ``train(raw_actions=True)`` labels with (:func:`unclipped`); a supervisor without it is
+  taken to give its raw actions already;
 * ``episode_start(episode, env, seed)``, called as each episode starts (after its env's
   reset, before its first ``act``), with the episode's index in its batch, its env, and
   the int the env was reset with. A controller with per-episode state (a filter, an
@@ -62,6 +66,7 @@ __all__ = [
     "make_supervisor",
     "register_supervisor",
     "tabular_model_of",
+    "unclipped",
 ]
 
 
@@ -95,6 +100,13 @@ def as_supervisor(supervisor: Any) -> Supervisor:
         "supervisor must have an act(observations, envs) method or be a callable "
         f"f(observations, envs), got {supervisor!r}"
     )
+
+
+def unclipped(supervisor: Supervisor) -> Supervisor:
+    """``supervisor`` giving its raw actions: its ``unclipped()`` where it offers one (a
+    supervisor that clips its own output), else itself."""
+    method = getattr(supervisor, "unclipped", None)
+    return method() if callable(method) else supervisor
 
 
 def tabular_model_of(env: gym.Env) -> TabularModel:

@@ -50,7 +50,7 @@ from dartil.rollout import (
     episode_seeds,
     subsample_steps,
 )
-from dartil.supervisors import Supervisor, _CallableSupervisor, as_supervisor
+from dartil.supervisors import Supervisor, _CallableSupervisor, as_supervisor, unclipped
 from dartil.tracking import Callback, Hooks, IterationTimes, ProgressBar, RunStart
 from dartil.validation import count, env_name, positive_int
 
@@ -335,6 +335,7 @@ def train(
     checkpoint: str | os.PathLike | Checkpoint | None = None,
     save_data: str | os.PathLike | None = None,
     subsample: int | None = None,
+    raw_actions: bool = False,
 ) -> Run:
     """Train ``learner`` to imitate ``supervisor`` with ``method``.
 
@@ -406,6 +407,17 @@ def train(
             random offset (the CoRL version's MuJoCo protocol: 50 of T = 500, after Ho and
             Ermon); the other steps are held out, for DART's ``estimate_on="held-out"``.
             None (the default): every step is kept.
+        raw_actions: the authors' MuJoCo convention, for a continuous action space
+            (BerkeleyAutomation/DART 0e527fa: ``supervisor.py:11-14`` labels with the TRPO
+            policy's raw mean, ``statistics.py:120-122`` adds the noise to it, MuJoCo's
+            ``ctrllimited`` clamps the sum): the label is the supervisor's raw action (its
+            ``unclipped()`` where it clips its own, :func:`dartil.supervisors.unclipped`),
+            the noise is added to it, and only what reaches the env is clamped to the
+            bounds; the learner is fitted to the raw labels, J compares its raw actions
+            with them, and its actions are clamped when it acts. The dataset keeps both:
+            ``labels`` raw, ``actions`` as executed (clamped). False (the default, dartil
+            0.2's convention): labels are in the bounds (refused outside them, or clipped
+            with ``clip_supervisor``) and the noisy action is clipped again.
 
     Returns:
         A :class:`Run` with ``history`` (N + 1 records), the final ``learner`` and ``data``.
@@ -413,12 +425,15 @@ def train(
     budget = Budget(
         iterations, batch_size, eval_rollouts, initial_demonstrations, initial_data is not None
     )
-    data = DataOptions(initial_data, data_dir, clip_supervisor, tabulate, subsample)
+    data = DataOptions(initial_data, data_dir, clip_supervisor, tabulate, subsample, raw_actions)
     saved = Persistence(checkpoint, save_data)
     seed = count("seed", seed, minimum=0)
     _check_arguments(method, learner, normalization)
     supervisor = as_supervisor(supervisor)
     task = _Task.probe(env)
+    if data.raw_actions:
+        _check_raw_actions(task.action_space, data)
+        supervisor = unclipped(supervisor)
     method = method.for_action_space(task.action_space, seed)
     check_learner_fits(learner, task.action_space)
     parts = _RunParts(env, supervisor, learner, method, budget, seed, data, normalization)
@@ -437,6 +452,20 @@ def train(
     history = _run_on(loop, backend, saved.save_data)
     written = None if save_data is None else _save_finished(loop.dataset, save_data)
     return _outcome(loop, parts, history, written)
+
+
+def _check_raw_actions(action_space: gym.Space, data: DataOptions) -> None:
+    """``raw_actions`` is for a continuous action space, and says what clipping does."""
+    if not isinstance(action_space, gym.spaces.Box):
+        raise ValueError(
+            f"raw_actions applies to a continuous action space (a Box); this env's is "
+            f"{action_space}"
+        )
+    if data.clip_supervisor:
+        raise ValueError(
+            "raw_actions keeps the supervisor's raw actions as labels; clip_supervisor would "
+            "clip them: give one of the two"
+        )
 
 
 def _outcome(loop: _Loop, parts: _RunParts, history: list, written: Path | None) -> Run:
@@ -459,7 +488,11 @@ def _outcome(loop: _Loop, parts: _RunParts, history: list, written: Path | None)
             "env": _describe(parts.env),
             "env_source": loop.task.source,
             "supervisor": _describe_supervisor(parts.supervisor),
-            "options": {**asdict(parts.budget), "clip_supervisor": parts.data.clip_supervisor},
+            "options": {
+                **asdict(parts.budget),
+                "clip_supervisor": parts.data.clip_supervisor,
+                **({"raw_actions": True} if parts.data.raw_actions else {}),
+            },
         },
     )
 
@@ -486,6 +519,7 @@ class DataOptions:
         clip_supervisor: clip a continuous supervisor's actions to the bounds.
         tabulate: ask a learner on a small finite observation space once per observation.
         subsample: keep every k-th step of each training rollout; the rest are held out.
+        raw_actions: the authors' MuJoCo convention: raw labels, the clamp last.
     """
 
     initial_data: Dataset | None = None
@@ -493,6 +527,7 @@ class DataOptions:
     clip_supervisor: bool = False
     tabulate: bool = True
     subsample: int | None = None
+    raw_actions: bool = False
 
     def __post_init__(self) -> None:
         if self.initial_data is not None and not isinstance(self.initial_data, Dataset):
@@ -503,6 +538,7 @@ class DataOptions:
             object.__setattr__(self, "subsample", positive_int("subsample", self.subsample))
         object.__setattr__(self, "clip_supervisor", bool(self.clip_supervisor))
         object.__setattr__(self, "tabulate", bool(self.tabulate))
+        object.__setattr__(self, "raw_actions", bool(self.raw_actions))
 
     @property
     def resolved_dir(self) -> str | None:
@@ -540,6 +576,7 @@ class _RunParts:
             normalization=self.normalization,
             initial_data=None if initial is None else initial.digest(),
             **({} if subsample is None else {"subsample": subsample}),
+            **({"raw_actions": True} if self.data.raw_actions else {}),
         )
 
 
@@ -764,6 +801,7 @@ class _Loop:
             learner=learner,
             record=record,
             clip_supervisor=self.data.clip_supervisor,
+            raw_actions=self.data.raw_actions,
         )
 
     def run(self) -> list[IterationRecord]:

@@ -148,6 +148,7 @@ def _options(args: argparse.Namespace, methods: list, which, on_cell, on_rows):
         checkpoint=args.checkpoint,
         normalization=args.normalization,
         clip_supervisor=args.clip_supervisor,
+        raw_actions=args.raw_actions,
     )
 
 

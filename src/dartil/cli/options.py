@@ -314,10 +314,14 @@ def add_task(parser: argparse.ArgumentParser) -> None:
 
 def check_clip(args: argparse.Namespace, discrete: bool) -> None:
     """``--clip-supervisor`` applies to continuous actions only."""
-    if args.clip_supervisor and discrete:
-        raise ValueError(
-            f"--clip-supervisor applies to continuous actions; --env {args.env} has discrete ones"
-        )
+    for flag, given in (
+        ("--clip-supervisor", args.clip_supervisor),
+        ("--raw-actions", args.raw_actions),
+    ):
+        if given and discrete:
+            raise ValueError(
+                f"{flag} applies to continuous actions; --env {args.env} has discrete ones"
+            )
 
 
 # -- the budget, and the runs' keys -------------------------------------------------------
@@ -353,6 +357,13 @@ def add_budget(parser: argparse.ArgumentParser) -> None:
         help="clip a continuous supervisor's actions to the action space's bounds (else an "
         "action outside them is an error)",
     )
+    parser.add_argument(
+        "--raw-actions",
+        action="store_true",
+        help="the authors' MuJoCo convention: the supervisor's raw (unclipped) action is "
+        "the label, the noise is added to it, and only what reaches the env is clamped to "
+        "the bounds (as the learner's action is)",
+    )
     add_task(parser)
     add_collection(parser)
     add_tracking(parser)
@@ -379,6 +390,7 @@ def key_parts(args: argparse.Namespace) -> dict:
         "normalization": args.normalization,
         **named,
         **({"clip_supervisor": True} if args.clip_supervisor else {}),
+        **({"raw_actions": True} if args.raw_actions else {}),
     }
 
 
@@ -395,6 +407,7 @@ def budget_config(args: argparse.Namespace) -> dict:
         "eval_rollouts": args.eval_rollouts,
         "normalization": args.normalization,
         "clip_supervisor": args.clip_supervisor,
+        "raw_actions": args.raw_actions,
         "seed": args.seed,
     }
 

@@ -139,6 +139,7 @@ def _train(args: argparse.Namespace, console: Console, task: Task, method, initi
             callbacks=callbacks,
             normalization=args.normalization,
             clip_supervisor=args.clip_supervisor,
+            raw_actions=args.raw_actions,
             checkpoint=checkpoint,
             data_dir=args.data_dir,
             save_data=args.save_data,

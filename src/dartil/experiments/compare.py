@@ -71,6 +71,7 @@ class CompareOptions:
     checkpoint: str | None = None
     normalization: str = "auto"
     clip_supervisor: bool = False
+    raw_actions: bool = False
 
 
 def gridworld_comparison(
@@ -166,6 +167,7 @@ def _run(cells: Iterable[tuple[dict, Setting, int]], methods, options: CompareOp
                     callbacks=callbacks,
                     normalization=options.normalization,
                     clip_supervisor=options.clip_supervisor,
+                    raw_actions=options.raw_actions,
                     checkpoint=_run_checkpoint(options, where(columns), method),
                 )
             rule = {"normalization": run.normalization}
@@ -197,6 +199,7 @@ def _config(options: CompareOptions) -> dict:
         "eval_rollouts": options.eval_rollouts,
         "normalization": options.normalization,
         "clip_supervisor": options.clip_supervisor,
+        "raw_actions": options.raw_actions,
     }
 
 

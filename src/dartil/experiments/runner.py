@@ -195,6 +195,7 @@ def _run_cell(spec, cell, settings, cell_dir: Path, digest: str, how: CellRun) -
                 callbacks=callbacks,
                 checkpoint=checkpoint,
                 subsample=panel.subsample,
+                raw_actions=panel.raw_actions,
             )
     except BaseException:
         if checkpoint is None and frames is not None:

@@ -52,6 +52,7 @@ METRICS = {
     "normalized_reward": "Normalized performance",
     "reward": "Return",
     "success_rate": "Success rate",
+    "surrogate_loss_rate": "Surrogate loss (per step, on the learner's rollouts)",
 }
 #: A metric's running mean over a run's iterations (the mean of every evaluation since
 #: the run began: the authors' driving script reports it): ``running_mean_`` + a metric.
@@ -131,9 +132,13 @@ class Panel:
     #: Keep every k-th step of each demonstration (``train(subsample=)``): the CoRL
     #: version's MuJoCo protocol keeps 50 of 500; None keeps all.
     subsample: int | None = None
+    #: The authors' MuJoCo convention (``train(raw_actions=True)``): the expert's raw
+    #: action is the label, the noise is added to it, the env gets the sum clamped.
+    raw_actions: bool = False
 
     def __post_init__(self) -> None:
         _typed("panel name", self.name, str)
+        _typed(f"panel {self.name!r}: raw_actions", self.raw_actions, bool)
         for name in ("learner_options", "env_options", "supervisor_options"):
             _typed(f"panel {self.name!r}: {name}", getattr(self, name), dict)
         object.__setattr__(self, "methods", tuple(self.methods))
@@ -302,6 +307,8 @@ class FigureSpec:
                 del panel["first_batch"]
             if panel["subsample"] is None:
                 del panel["subsample"]
+            if not panel["raw_actions"]:
+                del panel["raw_actions"]
             for line in panel["methods"]:
                 if line["iterations"] is None:
                     del line["iterations"]
@@ -778,10 +785,34 @@ def _fig4_authors(spec: FigureSpec) -> FigureSpec:
     )
 
 
+def _mujoco_authors(spec: FigureSpec) -> FigureSpec:
+    """The MuJoCo figures under the authors' action convention (BerkeleyAutomation/DART
+    0e527fa: the label is the TRPO policy's raw mean, ``supervisor.py:11-14``; the noise
+    is added to it, ``statistics.py:120-122``; MuJoCo's ``ctrllimited`` clamps the sum),
+    with the learner's surrogate loss plotted, as the paper's Fig. 4 and the appendix's
+    random-Sigma figure plot it (``plot_loss_rand.py:37-76``)."""
+    panels = tuple(dataclasses.replace(p, raw_actions=True) for p in spec.panels)
+    note = (
+        "The authors' action convention: the expert's raw (unclipped) mean is the label, "
+        "the noise is added to it and the env gets the sum clamped to the bounds; the "
+        "learner regresses the raw labels and its action is clamped when it acts."
+    )
+    return dataclasses.replace(
+        spec,
+        title=spec.title + " [the authors' convention]",
+        panels=panels,
+        notes=(spec.notes + " " + note).strip(),
+        protocol="authors",
+        secondary_metrics=("surrogate_loss_rate", *spec.secondary_metrics),
+    )
+
+
 def _authors_any(spec: FigureSpec) -> FigureSpec:
-    """The authors' protocol of a Grid-World figure or of Fig. 4."""
+    """The authors' protocol of a Grid-World figure, of Fig. 4 or of the MuJoCo ones."""
     if spec.name == "fig4":
         return _fig4_authors(spec)
+    if spec.domain == "mujoco":
+        return _mujoco_authors(spec)
     return _authors(spec)
 
 

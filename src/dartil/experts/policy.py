@@ -16,6 +16,7 @@ using it needs neither torch nor stable-baselines3.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
 import json
@@ -50,6 +51,9 @@ class ExpertPolicy:
         obs_mean, obs_var, clip_obs, epsilon: VecNormalize's observation statistics.
         low, high: the action bounds the output is clipped to.
         card: what ``card.json`` says (empty for a policy not yet saved).
+        clip_actions: clip the output to ``[low, high]`` (SB3's ``predict``); False gives
+            the network's raw mean, the label of the authors' MuJoCo convention
+            (:meth:`unclipped`, ``train(raw_actions=True)``).
     """
 
     weights: tuple[np.ndarray, ...]
@@ -62,6 +66,7 @@ class ExpertPolicy:
     low: np.ndarray
     high: np.ndarray
     card: dict[str, Any] | None = None
+    clip_actions: bool = True
 
     def __post_init__(self) -> None:
         if self.activation not in ACTIVATIONS:
@@ -78,7 +83,8 @@ class ExpertPolicy:
         return int(self.low.shape[0])
 
     def predict(self, observations) -> np.ndarray:
-        """The mean action at each observation (a batch ``(n, d)``, or one ``(d,)``)."""
+        """The mean action at each observation (a batch ``(n, d)``, or one ``(d,)``),
+        clipped to the bounds unless ``clip_actions`` is False."""
         x = np.asarray(observations, dtype=np.float64)
         single = x.ndim == 1
         x = np.atleast_2d(x)
@@ -95,8 +101,15 @@ class ExpertPolicy:
         act = ACTIVATIONS[self.activation]
         for weight, bias in zip(self.weights[:-1], self.biases[:-1], strict=True):
             x = act(x @ weight.T + bias)
-        actions = np.clip(x @ self.weights[-1].T + self.biases[-1], self.low, self.high)
+        actions = x @ self.weights[-1].T + self.biases[-1]
+        if self.clip_actions:
+            actions = np.clip(actions, self.low, self.high)
         return actions[0] if single else actions
+
+    def unclipped(self) -> ExpertPolicy:
+        """This expert giving its raw mean action, not clipped to the bounds (the
+        supervisor protocol's hook for ``train(raw_actions=True)``)."""
+        return dataclasses.replace(self, clip_actions=False)
 
     def act(self, observations, envs: Sequence[Any] = ()) -> np.ndarray:
         """The supervisor protocol (:mod:`dartil.supervisors`): a batch of actions."""
