@@ -4,6 +4,7 @@ raw action is what J compares, clamped when it acts. Checked by hand on a point 
 supervisor saturates, then on the shipped Hopper expert."""
 
 import json
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -140,8 +141,9 @@ def test_the_cli_refuses_raw_actions_on_discrete_actions():
 def test_the_authors_mujoco_figures_run_raw_and_the_clipped_ones_keep_their_digests():
     for name in ("mujoco", "mujoco-random"):
         clipped = figure_spec(name, "paper")
-        committed = json.loads(open(f"docs/results/{name}/spec.json").read())
-        header = open(f"docs/results/{name}/cells/p0-m00-e000.csv").readline()
+        results = Path("docs/results") / name
+        committed = json.loads((results / "spec.json").read_text())
+        header = (results / "cells" / "p0-m00-e000.csv").read_text().splitlines()[0]
         assert spec_digest(clipped) in header  # the 0.2 cells are this spec's
         assert "raw_actions" not in json.dumps(committed)
         authors = figure_spec(name, "paper", "authors")
