@@ -259,7 +259,7 @@ def test_a_function_s_key_is_the_same_in_every_process():
     """A lambda's key holds its code and constants, whose reprs (a set's order) follow
     the string hash seed: the key does not."""
     code = (
-        "from dartil.train import _describe\n"
+        "from dartil.run_config import describe as _describe\n"
         "def make(k):\n"
         "    return lambda o, e: o if o in {'a', 'b', 'c', 'd', k} else e\n"
         "print(_describe(make({'x', 'y', 'z'} and 'w')), _describe(make))\n"

@@ -72,9 +72,9 @@ class _Constant:
 
 
 def test_sigma_from_the_held_out_steps_by_hand():
-    from dartil.train import _Loop
+    from dartil.loop import Loop
 
-    loop = _Loop.__new__(_Loop)
+    loop = Loop.__new__(Loop)
     loop.fitted = _Constant([1.0, 0.0])
     loop.task = type("Task", (), {"horizon": 500})()
     # Two demonstrations' held-out steps: labels (1, 2), (1, 0) and (3, 0); errors

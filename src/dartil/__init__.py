@@ -22,6 +22,7 @@ from dartil.methods import (
 )
 from dartil.noise import EpsilonGreedy, Gaussian
 from dartil.policy import Policy, load_policy
+from dartil.run_config import Budget, RunConfig
 from dartil.supervisors import (
     SB3Supervisor,
     Supervisor,
@@ -39,6 +40,7 @@ __all__ = [
     "BackendConfig",
     "BehaviorCloning",
     "Behaviour",
+    "Budget",
     "DAgger",
     "Dataset",
     "EpsilonGreedy",
@@ -52,6 +54,7 @@ __all__ = [
     "Mixture",
     "Policy",
     "Run",
+    "RunConfig",
     "SB3Supervisor",
     "StopAtReward",
     "Supervisor",

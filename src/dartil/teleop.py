@@ -311,8 +311,8 @@ def teleop(
     ``append``: the new episodes then follow its episodes, with the next seeds of ``seed``
     (a session that goes on, at the same ``seed``, gets new starting states).
     """
+    from dartil.envs.probe import horizon_of
     from dartil.envs.source import env_source
-    from dartil.train import horizon_of
     from dartil.validation import positive_int
 
     positive_int("episodes", episodes)

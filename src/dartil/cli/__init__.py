@@ -114,6 +114,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
+    if getattr(args, "config", None):
+        try:
+            args = options.with_config(args, argv)
+        except ValueError as error:
+            print(f"dartil: error: {_one_line(error)}", file=sys.stderr)
+            return 2
     console = Console()
     if args.version:
         from dartil._version import __version__

@@ -78,9 +78,9 @@ def _env_of(args: argparse.Namespace, card: dict) -> tuple[str, dict]:
 def _request(make_env, policy, args: argparse.Namespace):
     """The ``--episodes`` episodes' rollout request, from one probe of the env (which
     also checks the policy's spaces against it)."""
+    from dartil.envs.probe import horizon_of
     from dartil.methods import Behaviour
     from dartil.rollout import Purpose, RolloutRequest, action_space_of, episode_seeds
-    from dartil.train import horizon_of
 
     probe = make_env()
     try:

@@ -161,6 +161,11 @@ def method_of(args: argparse.Namespace, name: str | None = None, discrete: bool 
     ``--method-arg`` s it takes (a parameter is given once: :func:`check_method_args`). A
     flag not given leaves the method's own default."""
     name = name or args.method
+    return make_method(name, **method_params(args, name, discrete))
+
+
+def method_params(args: argparse.Namespace, name: str, discrete: bool = True) -> dict:
+    """The parameters :func:`method_of` gives the method ``name``."""
     method_args = dict(args.method_arg)
     if name == "fixed" and not discrete and not {"covariance", "random_trace"} & set(method_args):
         raise ValueError(
@@ -179,7 +184,7 @@ def method_of(args: argparse.Namespace, name: str | None = None, discrete: bool 
     }
     takes = method_parameters(name)
     params = {k: v for k, v in offered.items() if k in takes and v is not None}
-    return make_method(name, **{**params, **{k: v for k, v in method_args.items() if k in takes}})
+    return {**params, **{k: v for k, v in method_args.items() if k in takes}}
 
 
 def method_parameters(name: str) -> set[str]:
@@ -213,24 +218,11 @@ def check_method_args(args: argparse.Namespace, names: Sequence[str]) -> None:
 
 
 def env_maker(env_id: str, env_kwargs: dict, flag: str = "--env"):
-    """A picklable maker of the Gymnasium env ``env_id``, or a ValueError naming it.
+    """A picklable maker of the Gymnasium env ``env_id``, or a ValueError naming it
+    (:func:`dartil.envs.probe.registered`)."""
+    from dartil.envs.probe import registered
 
-    ``module:EnvId`` (Gymnasium's form) imports ``module`` first, which registers the env.
-    """
-    module, sep, name = env_id.rpartition(":")
-    if sep:
-        from dartil.plugins import load_plugins
-
-        try:
-            load_plugins([module])
-        except ValueError as error:
-            raise ValueError(f"{flag} {env_id!r}: {error}".replace("--plugin ", "")) from None
-    from dartil.train import RegisteredEnv
-
-    try:  # (by its spec: workers make it without the plugin's registration)
-        return RegisteredEnv.of(name if sep else env_id, **env_kwargs)
-    except gym.error.Error as error:
-        raise ValueError(f"{flag} {env_id!r}: {error}") from None
+    return registered(env_id, env_kwargs, flag)
 
 
 def action_space(make_env) -> gym.Space:
@@ -394,22 +386,135 @@ def key_parts(args: argparse.Namespace) -> dict:
     }
 
 
-def budget_config(args: argparse.Namespace) -> dict:
-    """The configuration a W&B run shows beside the env and method: the supervisor, the
-    learner, the budget and the seed, as the command line gave them."""
-    return {
-        "supervisor": args.supervisor,
-        **{f"supervisor.{k}": v for k, v in args.supervisor_arg},
-        "learner": args.learner,
-        **{f"learner.{k}": v for k, v in args.learner_arg},
-        "iterations": args.iterations,
-        "batch_size": args.batch_size,
-        "eval_rollouts": args.eval_rollouts,
+# -- a run's config file (dartil.run_config's JSON form) ------------------------------------
+
+
+def add_config(parser: argparse.ArgumentParser) -> None:
+    """``--config FILE`` and ``--print-config``."""
+    group = parser.add_argument_group("the run as a file")
+    group.add_argument(
+        "--config",
+        metavar="FILE",
+        help="take the run from this JSON file (--print-config's); flags given beside it change it",
+    )
+    group.add_argument(
+        "--print-config",
+        action="store_true",
+        help="print the run as JSON (what --config reads) and exit without running it",
+    )
+    parser.set_defaults(_parser=parser)
+
+
+def run_form(args: argparse.Namespace, params: dict) -> dict:
+    """The run the command line names, in :class:`dartil.run_config.RunConfig`'s JSON
+    form (``params``: the method's, :func:`method_params`); values as JSON reads them
+    back (a tuple as a list), where they can be written."""
+    import json
+
+    form = {
+        "env": {"name": args.env, "options": dict(args.env_arg)},
+        "supervisor": {"name": args.supervisor, "options": dict(args.supervisor_arg)},
+        "learner": {"name": args.learner, "options": dict(args.learner_arg)},
+        "method": {"name": args.method, "options": params},
+        "budget": {
+            "iterations": args.iterations,
+            "batch_size": args.batch_size,
+            "eval_rollouts": args.eval_rollouts,
+            "initial_demonstrations": 1,
+            "has_initial_data": args.initial_data is not None,
+        },
+        "data": {
+            "data_dir": args.data_dir,
+            "clip_supervisor": args.clip_supervisor,
+            "tabulate": True,
+            "subsample": None,
+            "raw_actions": args.raw_actions,
+            "initial_data": args.initial_data,
+        },
+        "backend": {
+            "backend": args.backend,
+            "workers": args.workers,
+            "address": args.address,
+            "chunks_per_worker": args.chunks_per_worker,
+        },
+        "persistence": {"checkpoint": args.checkpoint, "save_data": args.save_data},
         "normalization": args.normalization,
-        "clip_supervisor": args.clip_supervisor,
-        "raw_actions": args.raw_actions,
         "seed": args.seed,
     }
+    try:
+        return json.loads(json.dumps(form))
+    except (TypeError, ValueError):
+        return form  # (a value JSON cannot hold: the run is as given, --print-config says)
+
+
+#: Where each part of a config file goes on the command line: (part, field) -> option.
+_CONFIG_FLAGS = {
+    ("budget", "iterations"): "iterations",
+    ("budget", "batch_size"): "batch_size",
+    ("budget", "eval_rollouts"): "eval_rollouts",
+    ("data", "data_dir"): "data_dir",
+    ("data", "clip_supervisor"): "clip_supervisor",
+    ("data", "raw_actions"): "raw_actions",
+    ("data", "initial_data"): "initial_data",
+    ("backend", "backend"): "backend",
+    ("backend", "workers"): "workers",
+    ("backend", "address"): "address",
+    ("backend", "chunks_per_worker"): "chunks_per_worker",
+    ("persistence", "checkpoint"): "checkpoint",
+    ("persistence", "save_data"): "save_data",
+}
+#: What a config file may hold that has no flag, with the only value the command takes.
+_FIXED = {
+    ("budget", "initial_demonstrations"): 1,
+    ("data", "tabulate"): True,
+    ("data", "subsample"): None,
+}
+
+
+def config_defaults(path: str) -> dict:
+    """The command line's defaults that the config file ``path`` gives (flags given beside
+    it override them); a ValueError naming the file and what is wrong in it."""
+    import json
+
+    from dartil.run_config import checked_form
+
+    try:
+        form = checked_form(json.loads(Path(path).read_text()))
+    except OSError as error:
+        raise ValueError(f"--config {path}: cannot read it ({error.strerror})") from None
+    except json.JSONDecodeError as error:
+        raise ValueError(f"--config {path}: not JSON ({error})") from None
+    except ValueError as error:
+        raise ValueError(f"--config {path}: {error}") from None
+    defaults = {"normalization": form["normalization"], "seed": form["seed"]}
+    for part in ("env", "supervisor", "learner", "method"):
+        defaults[part] = form[part]["name"]
+        arg = "method_arg" if part == "method" else f"{part}_arg"
+        defaults[arg] = list(form[part]["options"].items())
+    for part in ("budget", "data", "backend", "persistence"):
+        for name, value in form[part].items():
+            if (part, name) in _CONFIG_FLAGS:
+                defaults[_CONFIG_FLAGS[part, name]] = value
+            elif (part, name) in _FIXED and value != _FIXED[part, name]:
+                raise ValueError(
+                    f"--config {path}: {part}.{name} = {value!r}; the command line runs "
+                    f"{_FIXED[part, name]!r} (dartil.train in Python takes any)"
+                )
+            elif (part, name) not in _FIXED and name != "has_initial_data":
+                raise ValueError(f"--config {path}: {part} has no field {name!r}")
+    return defaults
+
+
+def with_config(args: argparse.Namespace, argv) -> argparse.Namespace:
+    """``args`` again with ``--config``'s file as the command's defaults: what the file
+    says, changed by the flags given beside it."""
+    parser = args._parser
+    parser.set_defaults(**config_defaults(args.config))
+    argv = list(sys.argv[1:] if argv is None else argv)
+    at = argv.index(args.command)  # (before it, only the top level's --debug, --version)
+    again = parser.parse_args(argv[at + 1 :])
+    again.command, again.debug, again.version = args.command, args.debug, args.version
+    return again
 
 
 # -- collection and tracking --------------------------------------------------------------

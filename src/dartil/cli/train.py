@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import sys
 
 from rich.console import Console
@@ -11,14 +12,14 @@ from rich.console import Console
 from dartil.cli.options import (
     Task,
     add_budget,
+    add_config,
     add_method,
     backend_config,
-    budget_config,
     check_clip,
     check_method_args,
     kept,
-    key_parts,
-    method_of,
+    method_params,
+    run_form,
     tracking_config,
     write_output,
 )
@@ -68,20 +69,28 @@ def add(commands) -> None:
         help="keep the aggregate's observations in files in DIR, not in memory (images: "
         "a --checkpoint then names those files instead of copying them at every save)",
     )
+    add_config(parser)
 
 
 def run(args: argparse.Namespace, console: Console) -> int:
     from dartil.data import Dataset
 
-    initial = Dataset.load(args.initial_data) if args.initial_data else None
     task = Task.of(args)
-    if initial is not None:
-        _check_initial_data(initial, args.initial_data, task.make_env)
     check_method_args(args, [args.method])
     check_clip(args, task.discrete)
-    method = method_of(args, discrete=task.discrete)
-    result = _train(args, console, task, method, initial)
-    _print_history(args, console, task, method, result)
+    params = method_params(args, args.method, discrete=task.discrete)
+    form = run_form(args, params)
+    if args.print_config:
+        import json
+
+        print(json.dumps(form, indent=2))
+        return 0
+    initial = Dataset.load(args.initial_data) if args.initial_data else None
+    if initial is not None:
+        _check_initial_data(initial, args.initial_data, task.make_env)
+    config = _config(args, console, task, form, initial)
+    result = _train(args, config)
+    _print_history(args, console, task, config.method, result)
     if args.out:
         write_output(args.out, result.history_frame().to_csv(index=False))
         console.print(f"history written to {args.out}")
@@ -95,55 +104,48 @@ def run(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
-def _train(args: argparse.Namespace, console: Console, task: Task, method, initial):
-    """The run (:func:`dartil.train.train`), checkpointed, tracked, and its finished
-    iterations kept if it stops."""
-    from dartil.checkpoint import run_key
+def _config(args: argparse.Namespace, console: Console, task: Task, form: dict, initial):
+    """The run's :class:`dartil.run_config.RunConfig`: its JSON form, with the parts the
+    command made already (the env, supervisor, learner and method, the initial data)."""
+    from dartil.methods import make_method
+    from dartil.run_config import DataOptions, RunConfig
+
+    data = form["data"]
+    return RunConfig.from_dict(
+        {**form, "backend": dataclasses.asdict(backend_config(args))},
+        env=task.make_env,
+        supervisor=task.supervisor,
+        learner=task.learner(args),
+        method=make_method(args.method, **form["method"]["options"]),
+        data=DataOptions(
+            initial,
+            data["data_dir"],
+            data["clip_supervisor"],
+            data["tabulate"],
+            data["subsample"],
+            data["raw_actions"],
+        ),
+        progress=console.is_terminal,
+    )
+
+
+def _train(args: argparse.Namespace, config):
+    """The run (:func:`dartil.train.train`), checkpointed (under its key,
+    :meth:`~dartil.run_config.RunConfig.key`), tracked, and its finished iterations kept
+    if it stops."""
     from dartil.train import train
 
     # The run's key, of everything its results depend on (the env, supervisor and
     # learner as named on the command line): its checkpoint's, and in its tracking name,
     # so that runs that differ in any of it are separate runs in TensorBoard.
-    initial_digest = None if initial is None else initial.digest()
-    key = run_key(method=method, initial_data=initial_digest, **key_parts(args))
-    name = f"train/{args.env.replace('/', '-')}/{method.name}/seed-{args.seed}-{key[:8]}"
-    config = {
-        "env": args.env,
-        **task.env_kwargs,
-        "method": method.name,
-        **budget_config(args),
-        "initial_data": args.initial_data,
-    }
-    checkpoint = None
-    if args.checkpoint:
-        from dartil.checkpoint import Checkpoint
-
-        checkpoint = Checkpoint(args.checkpoint, key)
-    held = checkpoint.held() if checkpoint is not None else contextlib.nullcontext()
+    key = config.key()
+    name = f"train/{args.env.replace('/', '-')}/{config.method.name}/seed-{args.seed}-{key[:8]}"
+    tracked = {**config.tracked_config(), "initial_data": args.initial_data}
     finished: list = []  # the iterations done so far, kept if the run is interrupted
     keeping = kept(args, finished, args.iterations + 1, "iterations", _history_csv)
-    with held, tracking_config(args).session(name, config) as callbacks, keeping:
+    with tracking_config(args).session(name, tracked) as callbacks, keeping:
         callbacks = [*callbacks, lambda record, times: finished.append(record)]
-        return train(
-            task.make_env,
-            task.supervisor,
-            task.learner(args),
-            method,
-            iterations=args.iterations,
-            batch_size=args.batch_size,
-            eval_rollouts=args.eval_rollouts,
-            seed=args.seed,
-            progress=console.is_terminal,
-            backend=backend_config(args),
-            initial_data=initial,
-            callbacks=callbacks,
-            normalization=args.normalization,
-            clip_supervisor=args.clip_supervisor,
-            raw_actions=args.raw_actions,
-            checkpoint=checkpoint,
-            data_dir=args.data_dir,
-            save_data=args.save_data,
-        )
+        return train(config, callbacks=callbacks)
 
 
 def _print_history(args: argparse.Namespace, console: Console, task: Task, method, result):

@@ -21,6 +21,7 @@ from dartil.backends import BackendConfig
 from dartil.experiments.domains import DOMAINS, Setting
 from dartil.learners import make_learner
 from dartil.methods import DART, BehaviorCloning, DAgger, FixedNoise, Method, Mixture
+from dartil.run_config import Budget, DataOptions, Persistence, RunConfig
 from dartil.tracking import TrackingConfig, tracked
 from dartil.train import train
 
@@ -152,24 +153,10 @@ def _run(cells: Iterable[tuple[dict, Setting, int]], methods, options: CompareOp
             _check_methods(methods, setting)
         for method in methods:
             name = f"{options.tracking_name}/{where(columns)}/{method.name}"
-            config = {"method": method.name, **columns, **_config(options), "seed": seed}
-            with tracked(options.tracking, name, config) as callbacks:
-                run = train(
-                    setting.make_env,
-                    setting.supervisor,
-                    make_learner(options.learner, **dict(options.learner_options)),
-                    method,
-                    iterations=options.iterations,
-                    batch_size=options.batch_size,
-                    eval_rollouts=options.eval_rollouts,
-                    seed=seed,
-                    backend=options.backend or BackendConfig(),
-                    callbacks=callbacks,
-                    normalization=options.normalization,
-                    clip_supervisor=options.clip_supervisor,
-                    raw_actions=options.raw_actions,
-                    checkpoint=_run_checkpoint(options, where(columns), method),
-                )
+            config = _trial_config(options, setting, method, seed, where(columns))
+            tracked_config = {**columns, **config.tracked_config(), **_learner_named(options)}
+            with tracked(options.tracking, name, tracked_config) as callbacks:
+                run = train(config, callbacks=callbacks)
             rule = {"normalization": run.normalization}
             done = [{**columns, "method": method.name, **rule, **asdict(r)} for r in run.history]
             rows += done
@@ -188,19 +175,26 @@ def _run_checkpoint(options: CompareOptions, where: str, method: Method):
     return Path(options.checkpoint) / where / re.sub(r"[^\w.=+-]+", "_", method.name).strip("_")
 
 
-def _config(options: CompareOptions) -> dict:
-    """The configuration a run's W&B run shows: the learner and the budget."""
+def _trial_config(options: CompareOptions, setting, method: Method, seed: int, where: str):
+    """One trial's run: ``method`` on ``setting`` with the comparison's options."""
+    return RunConfig(
+        setting.make_env,
+        setting.supervisor,
+        make_learner(options.learner, **dict(options.learner_options)),
+        method,
+        Budget(options.iterations, options.batch_size, options.eval_rollouts),
+        DataOptions(clip_supervisor=options.clip_supervisor, raw_actions=options.raw_actions),
+        options.backend or BackendConfig(),
+        Persistence(checkpoint=_run_checkpoint(options, where, method)),
+        options.normalization,
+        seed,
+    )
+
+
+def _learner_named(options: CompareOptions) -> dict:
+    """The learner as the comparison names it (for its trackers)."""
     learner = options.learner if isinstance(options.learner, str) else repr(options.learner)
-    return {
-        "learner": learner,
-        **{f"learner.{k}": v for k, v in options.learner_options},
-        "iterations": options.iterations,
-        "batch_size": options.batch_size,
-        "eval_rollouts": options.eval_rollouts,
-        "normalization": options.normalization,
-        "clip_supervisor": options.clip_supervisor,
-        "raw_actions": options.raw_actions,
-    }
+    return {"learner": learner, **{f"learner.{k}": v for k, v in options.learner_options}}
 
 
 def _sem(values) -> float:

@@ -62,6 +62,7 @@ from dartil.experiments.specs import FigureSpec, MethodSpec, Panel
 from dartil.files import FileLock, atomic_write_text, holder_note, lock_holder
 from dartil.interrupts import terminate_pool, worker_pool, worker_signals, worker_task
 from dartil.learners import named_learner
+from dartil.run_config import Budget, DataOptions, Persistence, RunConfig
 from dartil.tracking import TrackingConfig, tracked
 from dartil.train import Run, train
 from dartil.validation import positive_int
@@ -178,25 +179,8 @@ def _run_cell(spec, cell, settings, cell_dir: Path, digest: str, how: CellRun) -
     try:
         with tracked(how.tracking, f"{spec.run_name}/{name}", watched) as callbacks:
             callbacks = [*callbacks, lambda record, times: seconds.append(times.total)]
-            run = train(
-                setting.make_env,
-                setting.supervisor,
-                named_learner(panel.learner, **panel.learner_options),
-                line.build(),
-                iterations=panel.iterations_of(line),
-                batch_size=line.batch_size or panel.batch_size,
-                initial_demonstrations=(line.batch_size or panel.batch_size)
-                if panel.first_batch
-                else 1,
-                eval_rollouts=spec.eval_rollouts,
-                seed=spec.seed + environment,
-                data_dir=frames,
-                backend=how.backend,
-                callbacks=callbacks,
-                checkpoint=checkpoint,
-                subsample=panel.subsample,
-                raw_actions=panel.raw_actions,
-            )
+            config = _cell_config(spec, cell, setting, how, frames=frames, checkpoint=checkpoint)
+            run = train(config, callbacks=callbacks)
     except BaseException:
         if checkpoint is None and frames is not None:
             shutil.rmtree(frames, ignore_errors=True)  # kept with a checkpoint
@@ -211,6 +195,31 @@ def _run_cell(spec, cell, settings, cell_dir: Path, digest: str, how: CellRun) -
         checkpoint.clear()
     if frames is not None:
         shutil.rmtree(frames, ignore_errors=True)
+
+
+def _cell_config(spec, cell, setting, how: CellRun, *, frames, checkpoint) -> RunConfig:
+    """The run of one cell: its panel's line on its trial (``frames``: where its frames
+    go, or None; ``checkpoint``: its checkpoint, or None)."""
+    panel_index, method_index, environment = cell
+    panel = spec.panels[panel_index]
+    line = panel.methods[method_index]
+    batch_size = line.batch_size or panel.batch_size
+    return RunConfig(
+        setting.make_env,
+        setting.supervisor,
+        named_learner(panel.learner, **panel.learner_options),
+        line.build(),
+        Budget(
+            panel.iterations_of(line),
+            batch_size,
+            spec.eval_rollouts,
+            batch_size if panel.first_batch else 1,
+        ),
+        DataOptions(data_dir=frames, subsample=panel.subsample, raw_actions=panel.raw_actions),
+        how.backend,
+        Persistence(checkpoint=checkpoint),
+        seed=spec.seed + environment,
+    )
 
 
 def _rows(spec: FigureSpec, panel: Panel, line: MethodSpec, environment: int, run: Run):

@@ -1,0 +1,469 @@
+"""The one learning loop behind every method (Algs. 1 and 2 of the paper).
+
+For n = 0, 1, ..., N:
+
+1. collect rollouts with the method's behaviour for iteration n: the initial
+   demonstration(s) at n = 0, a batch of M rollouts at n >= 1;
+2. label every visited state with the supervisor's intended action and aggregate;
+3. fit a fresh learner theta_{n+1} on the aggregate;
+4. evaluate it on ``eval_rollouts`` learner rollouts (reward, surrogate loss J);
+5. if the method asks (DART), roll the learner out C more times for J_hat, which sets the
+   next iteration's behaviour.
+
+Each iteration leaves one :class:`dartil.results.IterationRecord` in ``run.history``.
+:func:`dartil.train` makes a :class:`Loop` of a :class:`dartil.run_config.RunConfig`
+and runs it on a backend.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from dartil.backends import Backend
+from dartil.checkpoint import Checkpoint, LoopState
+from dartil.data import Dataset
+from dartil.envs.probe import horizon_of, make_env_factory, success_rule
+from dartil.envs.source import env_source
+from dartil.learners import fit_learner
+from dartil.learners.tabulated import tabulate as tabulated
+from dartil.methods import Behaviour, Method
+from dartil.noise import SurrogateEstimate, uniform_noise
+from dartil.results import IterationRecord
+from dartil.rollout import (
+    Purpose,
+    RolloutBatch,
+    RolloutRequest,
+    action_space_of,
+    episode_seeds,
+    subsample_steps,
+)
+from dartil.run_config import Budget, DataOptions, RunConfig
+from dartil.supervisors import Supervisor
+from dartil.tracking import Hooks, IterationTimes, RunStart
+
+__all__ = ["EnvFacts", "Loop"]
+
+
+@dataclass(frozen=True)
+class EnvFacts:
+    """What the env says about itself, probed once: its maker, actions, T and success."""
+
+    factory: Callable[[], gym.Env]
+    action_space: gym.Space
+    horizon: int
+    success: Callable[[np.ndarray], float]
+    observation_space: gym.Space
+    source: dict | None = None  # (env_source: where its data comes from)
+
+    @classmethod
+    def probe(cls, env: str | Callable[[], gym.Env]) -> EnvFacts:
+        factory = make_env_factory(env)
+        probe = factory()
+        if not isinstance(probe, gym.Env):
+            raise TypeError(f"the env factory {factory!r} returned {probe!r}, not a gymnasium.Env")
+        try:
+            return cls(
+                factory,
+                action_space_of(probe.action_space),
+                horizon_of(probe),
+                success_rule(probe),
+                probe.observation_space,
+                env_source(probe),
+            )
+        finally:
+            probe.close()
+
+
+def _aggregate(data_dir, initial_data: Dataset | None, task: EnvFacts) -> Dataset:
+    """The run's aggregate: empty, or the given data as iteration -1."""
+    dataset = Dataset(data_dir)
+    dataset.source = task.source
+    if initial_data is None:
+        return dataset
+    if not len(initial_data):
+        raise ValueError("initial_data is empty")
+    initial_data.check_fits(task.observation_space, task.action_space, source=task.source)
+    dataset.append_episodes(initial_data, iteration=-1)
+    return dataset
+
+
+@dataclass
+class Loop:
+    """The iterations of one :func:`dartil.train` call, and the state they carry.
+
+    ``config`` is the run's, its method bound to the env's action space (and its
+    supervisor unclipped under ``raw_actions``)."""
+
+    task: EnvFacts
+    config: RunConfig
+    callbacks: tuple = ()
+    checkpoint: Checkpoint | None = None
+    #: The normalisation rule: the config's, until ``"auto"`` is resolved at the start.
+    normalization: str = field(default="auto", init=False)
+    #: Where the rollouts run (set by :func:`dartil.train`).
+    collector: Backend | None = field(default=None, init=False)
+    #: Whether a callback stopped the run early.
+    stopped: bool = field(default=False, init=False)
+    fitted: Any = field(default=None, init=False)
+    #: The learner that acts in the rollouts (the last fit's, but for DAgger-B).
+    actor: Any = field(default=None, init=False)
+    #: Per training episode so far, its held-out (observations, labels) (``subsample``).
+    held_out: list = field(default_factory=list, init=False)
+    #: What the rollouts ask: the fitted learner, or its table.
+    policy: Any = field(default=None, init=False)
+    estimate: SurrogateEstimate | None = field(default=None, init=False)
+    demonstrations: int = field(default=0, init=False)
+    extra_rollouts: int = field(default=0, init=False)
+    dataset: Dataset | None = field(default=None, init=False)
+    supervisor_return: float = field(default=math.nan, init=False)
+    random_return: float = field(default=math.nan, init=False)
+
+    def __post_init__(self) -> None:
+        self.normalization = self.config.normalization
+
+    # The run's parts, as its config names them.
+    @property
+    def supervisor(self) -> Supervisor:
+        return self.config.supervisor
+
+    @property
+    def learner(self) -> Any:
+        return self.config.learner
+
+    @property
+    def method(self) -> Method:
+        return self.config.method
+
+    @property
+    def budget(self) -> Budget:
+        return self.config.budget
+
+    @property
+    def seed(self) -> int:
+        return self.config.seed
+
+    @property
+    def data(self) -> DataOptions:
+        return self.config.data
+
+    def rollouts(
+        self,
+        iteration: int,
+        purpose: Purpose,
+        count: int,
+        behaviour: Behaviour,
+        learner,
+        record: bool = False,
+    ) -> RolloutBatch:
+        seeds = episode_seeds(self.seed, iteration, purpose, count)
+        return self.collector.rollouts(self.request(seeds, behaviour, learner, record))
+
+    def request(self, seeds, behaviour: Behaviour, learner, record: bool = False):
+        """The rollout request of episodes ``seeds`` under ``behaviour``."""
+        return RolloutRequest(
+            seeds,
+            behaviour,
+            self.task.horizon,
+            self.task.action_space,
+            learner=learner,
+            record=record,
+            clip_supervisor=self.data.clip_supervisor,
+            raw_actions=self.data.raw_actions,
+        )
+
+    def run(self) -> list[IterationRecord]:
+        """Every iteration (those after a checkpoint's last one, when there is one)."""
+        data_dir = self.data.resolved_dir
+        state = self.checkpoint.resume(data_dir) if self.checkpoint is not None else None
+        if state is None:
+            self.start(_aggregate(self.data.data_dir, self.data.initial_data, self.task))
+            history, timing = [], []
+        else:
+            history, timing = self.restore(state, data_dir)
+        hooks = Hooks(self.callbacks)
+        hooks.start(RunStart(self.method.name, self.budget.iterations + 1, len(history)))
+        stopped = False
+        try:
+            for record, times in zip(history, timing, strict=True):  # trackers see the
+                stopped = hooks.each(record, times) or stopped  # whole run, resumed or not
+            for n in range(len(history), self.budget.iterations + 1):
+                if stopped:
+                    break
+                started = time.perf_counter()
+                record, times = self.iteration(n)
+                times = IterationTimes(*times, time.perf_counter() - started)
+                history.append(record)
+                timing.append(times)
+                if self.checkpoint is not None:
+                    self.checkpoint.save(self.state(n, history, timing, data_dir))
+                stopped = hooks.each(record, times)
+        finally:
+            hooks.end(history, stopped)
+        self.stopped = stopped and len(history) < self.budget.iterations + 1
+        return history
+
+    def start(self, dataset: Dataset) -> None:
+        self.dataset = dataset
+        self.demonstrations = dataset.n_episodes  # the given data's episodes count
+        self.supervisor_return = _supervisor_return(self)
+        self.normalization = self.normalization_rule()
+        if self.normalization == "random":
+            self.random_return = _random_return(self)
+
+    def state(self, n: int, history: list, timing: list, data_dir: str | None) -> LoopState:
+        """What iteration n + 1 needs: the checkpoint's content."""
+        return LoopState(
+            n,
+            list(history),
+            self.dataset,
+            self.fitted,
+            self.estimate,
+            self.demonstrations,
+            self.extra_rollouts,
+            self.supervisor_return,
+            self.random_return,
+            self.normalization,
+            data_dir,
+            tuple(timing),
+            tuple(self.held_out),
+            None if self.actor is self.policy else self.actor,
+        )
+
+    def restore(self, state: LoopState, data_dir: str | None) -> tuple[list, list]:
+        """Go on from a checkpoint's state; its history and the times of its iterations,
+        as replayed (:class:`dartil.tracking.IterationTimes`)."""
+        if state.data_dir != data_dir:
+            raise ValueError(
+                f"the checkpoint in {self.checkpoint.directory} keeps its aggregate in "
+                f"data_dir={state.data_dir!r}, not {data_dir!r}: pass the same data_dir"
+            )
+        self.dataset, self.fitted, self.estimate = state.dataset, state.fitted, state.estimate
+        self.demonstrations, self.extra_rollouts = state.demonstrations, state.extra_rollouts
+        self.supervisor_return, self.random_return = state.supervisor_return, state.random_return
+        self.normalization = state.normalization
+        self.policy = self.fitted
+        if self.data.tabulate:
+            self.policy = tabulated(self.fitted, self.task.observation_space)
+        self.held_out = list(getattr(state, "held_out", ()))
+        actor = getattr(state, "actor", None)
+        self.actor = self.policy if actor is None else actor
+        unknown = IterationTimes(math.nan, math.nan, math.nan, math.nan)
+        timing = list(state.times)  # (empty in a LoopState pickled before it had times)
+        timing += [unknown] * (len(state.history) - len(timing))
+        return list(state.history), [replace(t, replayed=True) for t in timing]
+
+    def normalization_rule(self) -> str:
+        """``"supervisor"`` or ``"random"``: the rule ``"auto"`` resolves to here."""
+        if self.normalization == "auto":
+            return "supervisor" if self.supervisor_return > 0 else "random"
+        return self.normalization
+
+    def iteration(self, n: int) -> tuple[IterationRecord, tuple[float, float, float]]:
+        """Collect, aggregate, fit, evaluate and (DART) estimate: iteration n's record,
+        and the seconds spent collecting, fitting and evaluating."""
+        started = time.perf_counter()
+        behaviour = self.method.behaviour(n, self.estimate)
+        if n == 0 and behaviour.needs_learner:
+            raise ValueError(
+                f"{self.method.name} lets the learner act at iteration 0, before any fit"
+            )
+        count = self.budget.rollouts(n)
+        learner = self.actor if behaviour.needs_learner else None
+        if count:
+            batch = self.hold_out(
+                n, self.rollouts(n, Purpose.TRAIN, count, behaviour, learner, True)
+            )
+            levels = {"beta": behaviour.beta, **behaviour.levels}
+            self.dataset.add(batch, n, levels)
+        # (on disk with data_dir: the batch's frames need not stay in memory)
+        self.demonstrations += count
+        collected = time.perf_counter()
+        # The learner's random_state derives from the root seed and n.
+        learner_seed = int(np.random.SeedSequence(self.seed, spawn_key=(n, 9)).generate_state(1)[0])
+        # (a method may keep its learner: DART's freeze, a refit schedule)
+        refit = n == 0 or self.method.refits(n, self.estimate)
+        if refit:
+            self.fit(n, learner_seed)
+            if n == 0 or self.method.updates_actor(n):
+                self.actor = self.policy
+        fitted = time.perf_counter()
+        estimating = refit and n < self.budget.iterations and self.method.estimates_after(n)
+        source = self.method.estimate_on if estimating else None
+        c = self.method.estimation_rollouts if source == "extra" else 0
+        evaluation, estimation = self.evaluate_and_estimate(n, behaviour, c)
+        if source == "evaluation":  # (the evaluations themselves: no further queries)
+            estimation = evaluation
+        self.extra_rollouts += c
+        self.estimate = self.next_estimate(estimation)
+        if source == "held-out":
+            self.estimate = self.held_out_estimate(self.method.estimation_window)
+            estimation = self.estimate
+        times = (collected - started, fitted - collected, time.perf_counter() - fitted)
+        return self.record(n, behaviour, evaluation, estimation is not None), times
+
+    def next_estimate(self, estimation: RolloutBatch | None):
+        """The estimate the next behaviour comes from: this iteration's (pooled with the
+        earlier ones' rollouts where the method pools them), or, where none was made (a
+        kept learner, a schedule of updates), the last one: the behaviour it set stays."""
+        if estimation is None:
+            return self.estimate
+        estimate = SurrogateEstimate.of(estimation, self.task.horizon)
+        if self.method.pools_estimates and self.estimate is not None:
+            estimate = self.estimate.joined(estimate)
+        return estimate
+
+    def hold_out(self, n: int, batch: RolloutBatch) -> RolloutBatch:
+        """The steps of a training batch the aggregate keeps (all of them, or every
+        ``subsample``-th of each episode from a random offset); the others are held out,
+        per episode, in ``held_out``."""
+        if self.data.subsample is None:
+            return batch
+        rng = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(n, 11)))
+        kept = subsample_steps(batch, self.data.subsample, rng)
+        held = batch.steps_of(~kept)
+        for e in range(batch.n_episodes):
+            rows = held.episodes == e
+            self.held_out.append((held.observations[rows], held.labels[rows]))
+        return batch.steps_of(kept)
+
+    def held_out_estimate(self, window: int) -> SurrogateEstimate:
+        """The fitted learner's errors on the held-out steps of the last ``window``
+        demonstrations: per demonstration J = sum |e|^2 and sum e e^T (so Sigma_hat is
+        the mean over them of (1/T_c) sum e e^T, the authors' ``sample_covariance_trajs``)."""
+        if not self.held_out:
+            raise ValueError(
+                "estimate_on='held-out' needs held-out steps: train with subsample= (the "
+                "steps of each demonstration that the aggregate does not keep)"
+            )
+        losses, lengths, outer = [], [], []
+        for observations, labels in self.held_out[-window:]:
+            errors = np.asarray(self.fitted.predict(observations), dtype=float)
+            errors = errors.reshape(len(labels), -1) - np.asarray(labels, float).reshape(
+                len(labels), -1
+            )
+            losses.append(float(np.sum(errors**2)))
+            lengths.append(len(labels))
+            outer.append(errors.T @ errors)
+        return SurrogateEstimate(
+            np.asarray(losses),
+            np.asarray(lengths),
+            self.task.horizon,
+            error_outer=np.asarray(outer),
+        )
+
+    def fit(self, n: int, learner_seed: int) -> None:
+        """A fresh learner fitted on the aggregate (its table too, where it tabulates)."""
+        # (checkpointed: a long fit saves its progress, so a resumed run goes on inside it)
+        fitting = (
+            contextlib.nullcontext() if self.checkpoint is None else self.checkpoint.fitting(n)
+        )
+        with fitting:
+            self.fitted = fit_learner(
+                self.learner,
+                self.dataset.observations,
+                self.dataset.labels,
+                learner_seed,
+                self.fitted,
+                groups=self.dataset.trajectory_ids,
+            )
+        self.policy = self.fitted
+        if self.data.tabulate:
+            self.policy = tabulated(self.fitted, self.task.observation_space)
+
+    def evaluate_and_estimate(
+        self, n: int, behaviour: Behaviour, c: int
+    ) -> tuple[RolloutBatch, RolloutBatch | None]:
+        """The evaluation rollouts and DART's ``c`` estimation rollouts of iteration n
+        (None for ``c = 0``: no estimate after this iteration).
+
+        Where both are the learner's own rollouts (Alg. 2's policy evaluation), they run as
+        one lockstep batch (one call's set-up, steps shared), each episode with its own
+        seed, so each part is what a call of its own would give
+        (:meth:`dartil.rollout.RolloutBatch.episodes_of`)."""
+        evaluating = Behaviour(beta=0.0)
+        estimating = self.method.estimation_behaviour(behaviour) if c else None
+        count = self.budget.eval_rollouts
+        if estimating != evaluating:
+            evaluation = self.rollouts(n, Purpose.EVALUATE, count, evaluating, self.policy)
+            if not c:
+                return evaluation, None
+            return evaluation, self.rollouts(n, Purpose.ESTIMATE, c, estimating, self.policy)
+        seeds = [
+            *episode_seeds(self.seed, n, Purpose.EVALUATE, count),
+            *episode_seeds(self.seed, n, Purpose.ESTIMATE, c),
+        ]
+        both = self.collector.rollouts(self.request(seeds, evaluating, self.policy))
+        return both.episodes_of(range(count)), both.episodes_of(range(count, count + c))
+
+    def record(
+        self, n: int, behaviour: Behaviour, evaluation: RolloutBatch, estimated: bool = True
+    ) -> IterationRecord:
+        reward = float(evaluation.returns.mean())
+        levels = behaviour.levels
+        return IterationRecord(
+            iteration=n,
+            demonstrations=self.demonstrations,
+            extra_rollouts=self.extra_rollouts,
+            samples=len(self.dataset),
+            beta=behaviour.beta,
+            epsilon=levels["epsilon"],
+            reward=reward,
+            reward_std=float(evaluation.returns.std()),
+            normalized_reward=_normalise(reward, self.supervisor_return, self.random_return),
+            surrogate_loss=float(evaluation.losses.mean()),
+            surrogate_loss_rate=float(
+                (evaluation.losses / np.maximum(evaluation.lengths, 1)).mean()
+            ),
+            estimated_loss=self.estimate.j_hat if estimated else math.nan,
+            noise_trace=levels["noise_trace"],
+            success_rate=self.task.success(evaluation.returns),
+            deviation_rate=levels["deviation_rate"],
+        )
+
+
+def _supervisor_return(loop: Loop) -> float:
+    """The deterministic supervisor's expected return: exact if it can say, else sampled."""
+    exact = getattr(loop.supervisor, "expected_return", None)
+    if callable(exact):
+        return float(exact(loop.task.horizon))
+    batch = loop.rollouts(0, Purpose.REFERENCE, loop.budget.eval_rollouts, Behaviour(), None)
+    return float(batch.returns.mean())
+
+
+def _random_return(loop: Loop) -> float:
+    """A uniformly random policy's expected return, sampled like the supervisor's."""
+    behaviour = Behaviour(beta=1.0, noise=uniform_noise(loop.task.action_space))
+    batch = loop.rollouts(0, Purpose.BASELINE, loop.budget.eval_rollouts, behaviour, None)
+    return float(batch.returns.mean())
+
+
+def _normalise(reward: float, supervisor_return: float, random_return: float) -> float:
+    if not math.isnan(random_return):
+        span = supervisor_return - random_return
+        if span <= 0:
+            warnings.warn(
+                f"the supervisor's return {supervisor_return:.4g} does not exceed a random "
+                f"policy's {random_return:.4g}, so the normalised reward is undefined; it is NaN",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+            return math.nan
+        return (reward - random_return) / span
+    if supervisor_return <= 0:
+        warnings.warn(
+            f"the supervisor's expected return is {supervisor_return:.4g} <= 0, so the "
+            "normalised reward (reward / supervisor return) is undefined; it is NaN",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return math.nan
+    return reward / supervisor_return

@@ -1,0 +1,135 @@
+"""What a run gives: a record per iteration (:class:`IterationRecord`) and the outcome
+(:class:`Run`), which saves its final learner as a policy."""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dartil.data import Dataset
+from dartil.methods import Method
+
+__all__ = ["IterationRecord", "Run", "history_frame"]
+
+
+@dataclass(frozen=True)
+class IterationRecord:
+    """What iteration n collected, and how the learner fitted after it performs.
+
+    Attributes:
+        iteration: n (0 = the initial demonstration).
+        demonstrations: supervisor-labelled training rollouts aggregated so far.
+        extra_rollouts: further supervisor-queried rollouts so far (DART's C per update).
+        samples: labelled steps aggregated so far.
+        beta: probability the supervisor acted at each step of this iteration's rollouts.
+        epsilon: eps-greedy noise on the supervisor's actions in this iteration.
+        noise_trace: tr(Sigma) of the Gaussian noise in this iteration (continuous
+            actions; 0 otherwise).
+        reward: mean return of the fitted learner over the evaluation rollouts.
+        reward_std: standard deviation of those returns.
+        normalized_reward: ``reward`` over the deterministic supervisor's expected return
+            (the paper's), or ``(reward - R_random) / (R_supervisor - R_random)`` under the
+            ``"random"`` normalisation (see :func:`dartil.train`'s ``normalization``).
+        surrogate_loss: mean J, steps where learner and supervisor disagree, per rollout
+            (continuous actions: the sum of squared action errors).
+        surrogate_loss_rate: mean J_c / T_c, the per-step disagreement rate (continuous
+            actions: the mean squared action error).
+        estimated_loss: DART's J_hat from its C rollouts after this fit (NaN if none).
+        success_rate: the share of evaluation rollouts that count as a success by their
+            return (:func:`dartil.envs.probe.success_rule`: an env's ``success_return``,
+            200 for dartil's LunarLander); NaN where the env defines no success.
+        deviation_rate: the probability that the supervisor's executed action differs
+            from its intended one when it acts in this iteration: eps for the paper's
+            eps-greedy law, eps (K - 1) / K for the authors' uniform law, 1 for Gaussian
+            noise, 0 without noise.
+    """
+
+    iteration: int
+    demonstrations: int
+    extra_rollouts: int
+    samples: int
+    beta: float
+    epsilon: float
+    reward: float
+    reward_std: float
+    normalized_reward: float
+    surrogate_loss: float
+    surrogate_loss_rate: float
+    estimated_loss: float = math.nan
+    noise_trace: float = 0.0
+    success_rate: float = math.nan
+    deviation_rate: float = 0.0
+
+
+def history_frame(history: Sequence[IterationRecord]):
+    """Iteration records as a pandas DataFrame, one row per iteration (also a run's
+    finished iterations, where it was stopped before it returned)."""
+    import pandas as pd
+
+    return pd.DataFrame([asdict(record) for record in history])
+
+
+@dataclass
+class Run:
+    """The outcome of :func:`dartil.train`."""
+
+    history: list[IterationRecord]
+    learner: Any
+    data: Dataset
+    supervisor_return: float
+    method: Method
+    seed: int
+    #: Whether out-of-bounds supervisor actions were clipped (see :func:`dartil.train`).
+    clip_supervisor: bool = False
+    #: How ``normalized_reward`` was computed: ``"supervisor"`` or ``"random"``.
+    normalization: str = "supervisor"
+    #: A uniformly random policy's estimated return (NaN unless normalised by it).
+    random_return: float = math.nan
+    #: Where ``train(save_data=...)`` wrote the dataset (None: not asked, or the write
+    #: failed, with a warning that says why: ``data`` holds it all the same).
+    saved_data: Path | None = None
+    #: Whether a callback stopped the run before its last iteration (returned False).
+    stopped: bool = False
+    #: What :meth:`save` records of the run: the env's spaces, the env and supervisor as
+    #: named in the run's key, and the run's options.
+    observation_space: Any = None
+    action_space: Any = None
+    about: dict = field(default_factory=dict)
+
+    def save(self, directory: str | os.PathLike) -> Path:
+        """Write the final learner as a policy directory (:mod:`dartil.policy_file`:
+        ``card.json`` and the learner, each checksummed, written atomically: joblib for a
+        scikit-learn estimator, the state_dict and constructor parameters for a torch
+        learner), which :func:`dartil.load_policy` reads anywhere."""
+        from dartil.policy import save_policy
+
+        last = self.history[-1]
+        card = {
+            "method": self.method.name,
+            "noise": {"epsilon": last.epsilon, "noise_trace": last.noise_trace},
+            "seed": self.seed,
+            "normalization": self.normalization,
+            "observation_space": repr(self.observation_space),
+            "action_space": repr(self.action_space),
+            **self.about,
+            "last_record": asdict(last),
+            "stopped": self.stopped,
+        }
+        return save_policy(directory, card, self.learner)
+
+    def history_frame(self):
+        """The history as a pandas DataFrame, one row per iteration."""
+        return history_frame(self.history)
+
+    def __repr__(self) -> str:
+        last = self.history[-1]
+        return (
+            f"Run({self.method.name}, {len(self.history)} iterations, seed {self.seed}: "
+            f"last reward {last.reward:.4g} (normalised {last.normalized_reward:.3f}), "
+            f"J/T {last.surrogate_loss_rate:.3f}, {last.demonstrations} demonstrations, "
+            f"{last.samples} samples)"
+        )
