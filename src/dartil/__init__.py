@@ -22,6 +22,7 @@ from dartil.methods import (
 )
 from dartil.noise import EpsilonGreedy, Gaussian
 from dartil.policy import Policy, load_policy
+from dartil.evaluation import evaluate_policy
 from dartil.run_config import Budget, RunConfig
 from dartil.supervisors import (
     SB3Supervisor,
@@ -60,6 +61,7 @@ __all__ = [
     "Supervisor",
     "TabularSupervisor",
     "__version__",
+    "evaluate_policy",
     "load_policy",
     "make_method",
     "make_supervisor",

@@ -20,7 +20,6 @@ from __future__ import annotations
 import contextlib
 import math
 import time
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -37,7 +36,7 @@ from dartil.learners import fit_learner
 from dartil.learners.tabulated import tabulate as tabulated
 from dartil.methods import Behaviour, Method
 from dartil.noise import SurrogateEstimate, uniform_noise
-from dartil.results import IterationRecord
+from dartil.results import IterationRecord, normalise, normalization_rule
 from dartil.rollout import (
     Purpose,
     RolloutBatch,
@@ -263,9 +262,7 @@ class Loop:
 
     def normalization_rule(self) -> str:
         """``"supervisor"`` or ``"random"``: the rule ``"auto"`` resolves to here."""
-        if self.normalization == "auto":
-            return "supervisor" if self.supervisor_return > 0 else "random"
-        return self.normalization
+        return normalization_rule(self.normalization, self.supervisor_return)
 
     def iteration(self, n: int) -> tuple[IterationRecord, tuple[float, float, float]]:
         """Collect, aggregate, fit, evaluate and (DART) estimate: iteration n's record,
@@ -418,7 +415,7 @@ class Loop:
             epsilon=levels["epsilon"],
             reward=reward,
             reward_std=float(evaluation.returns.std()),
-            normalized_reward=_normalise(reward, self.supervisor_return, self.random_return),
+            normalized_reward=normalise(reward, self.supervisor_return, self.random_return),
             surrogate_loss=float(evaluation.losses.mean()),
             surrogate_loss_rate=float(
                 (evaluation.losses / np.maximum(evaluation.lengths, 1)).mean()
@@ -444,26 +441,3 @@ def _random_return(loop: Loop) -> float:
     behaviour = Behaviour(beta=1.0, noise=uniform_noise(loop.task.action_space))
     batch = loop.rollouts(0, Purpose.BASELINE, loop.budget.eval_rollouts, behaviour, None)
     return float(batch.returns.mean())
-
-
-def _normalise(reward: float, supervisor_return: float, random_return: float) -> float:
-    if not math.isnan(random_return):
-        span = supervisor_return - random_return
-        if span <= 0:
-            warnings.warn(
-                f"the supervisor's return {supervisor_return:.4g} does not exceed a random "
-                f"policy's {random_return:.4g}, so the normalised reward is undefined; it is NaN",
-                RuntimeWarning,
-                stacklevel=3,
-            )
-            return math.nan
-        return (reward - random_return) / span
-    if supervisor_return <= 0:
-        warnings.warn(
-            f"the supervisor's expected return is {supervisor_return:.4g} <= 0, so the "
-            "normalised reward (reward / supervisor return) is undefined; it is NaN",
-            RuntimeWarning,
-            stacklevel=3,
-        )
-        return math.nan
-    return reward / supervisor_return

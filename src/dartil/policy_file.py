@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -45,9 +46,22 @@ def write_policy(directory: str | Path, card: dict[str, Any], files: dict[str, b
     for name, data in files.items():
         atomic_write_bytes(directory / name, data)
     sums = {name: hashlib.sha256(data).hexdigest() for name, data in files.items()}
-    card = {**card, "format": FORMAT, "files": sums}
-    atomic_write_text(directory / CARD, json.dumps(card, indent=2, sort_keys=True, default=str))
+    card = _strict({**card, "format": FORMAT, "files": sums})
+    text = json.dumps(card, indent=2, sort_keys=True, default=str, allow_nan=False)
+    atomic_write_text(directory / CARD, text)
     return directory
+
+
+def _strict(value: Any) -> Any:
+    """``value`` with every NaN or infinite float as None (JSON's null): strict JSON,
+    which every reader takes (``JSON.parse`` refuses NaN)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {key: _strict(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [_strict(item) for item in value]
+    return value
 
 
 def read_policy(directory: str | Path, version: str) -> tuple[dict[str, Any], dict[str, bytes]]:

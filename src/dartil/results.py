@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -13,7 +14,7 @@ from typing import Any
 from dartil.data import Dataset
 from dartil.methods import Method
 
-__all__ = ["IterationRecord", "Run", "history_frame"]
+__all__ = ["IterationRecord", "Run", "history_frame", "normalise", "normalization_rule"]
 
 
 @dataclass(frozen=True)
@@ -133,3 +134,38 @@ class Run:
             f"J/T {last.surrogate_loss_rate:.3f}, {last.demonstrations} demonstrations, "
             f"{last.samples} samples)"
         )
+
+
+def normalization_rule(rule: str, supervisor_return: float) -> str:
+    """``"supervisor"`` or ``"random"``: what ``rule`` (:data:`dartil.run_config.
+    NORMALIZATIONS`) is where the supervisor returns ``supervisor_return``: ``"auto"`` is
+    the paper's R / R_sup where R_sup > 0, else the random policy's rule."""
+    if rule == "auto":
+        return "supervisor" if supervisor_return > 0 else "random"
+    return rule
+
+
+def normalise(reward: float, supervisor_return: float, random_return: float = math.nan) -> float:
+    """The normalised reward: ``(R - R_random) / (R_sup - R_random)`` where a random
+    policy's return is given, else ``R / R_sup``; NaN, with a warning, where that is
+    undefined (R_sup <= R_random, or R_sup <= 0)."""
+    if not math.isnan(random_return):
+        span = supervisor_return - random_return
+        if span <= 0:
+            warnings.warn(
+                f"the supervisor's return {supervisor_return:.4g} does not exceed a random "
+                f"policy's {random_return:.4g}, so the normalised reward is undefined; it is NaN",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+            return math.nan
+        return (reward - random_return) / span
+    if supervisor_return <= 0:
+        warnings.warn(
+            f"the supervisor's expected return is {supervisor_return:.4g} <= 0, so the "
+            "normalised reward (reward / supervisor return) is undefined; it is NaN",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return math.nan
+    return reward / supervisor_return

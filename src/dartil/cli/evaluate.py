@@ -32,39 +32,73 @@ def add(commands) -> None:
     parser.add_argument("--seed", type=non_negative, default=0, help="root seed of the episodes")
     parser.add_argument(
         "--supervisor",
-        help="a supervisor (as train's --supervisor) to normalise by: its return on the same "
-        "episodes' seeds is the 1.0",
+        help="a supervisor (as train's --supervisor: expert with --supervisor-arg path=DIR "
+        "for one's own) to normalise by: its return on the same episodes' seeds is the 1.0",
+    )
+    add_options(parser, "--supervisor-arg", "a keyword argument of the supervisor")
+    parser.add_argument(
+        "--normalization",
+        choices=("auto", "supervisor", "random"),
+        default="auto",
+        help="with --supervisor: R/R_sup, (R-R_rand)/(R_sup-R_rand), or auto (the first "
+        "where R_sup > 0), as train's",
     )
     parser.add_argument("--render", metavar="GIF", help="also write a GIF of the first episode")
     add_collection(parser)
 
 
 def run(args: argparse.Namespace, console: Console) -> int:
+    from dartil.evaluation import evaluate_policy
     from dartil.policy import load_policy
 
     policy = load_policy(args.policy)
     env_id, env_kwargs = _env_of(args, policy.card)
     make_env = env_maker(env_id, env_kwargs)
-    request = _request(make_env, policy, args)
-    returns = _returns(make_env, policy, request, args)
-    mean, sem = returns.mean(), returns.std(ddof=1) / max(len(returns), 2) ** 0.5
-    text = f"{env_id}: return {mean:.2f} +- {sem:.2f} (s.e.) over {len(returns)} episodes"
+    supervisor = None
     if args.supervisor:
         from dartil.supervisors import make_supervisor
 
-        supervisor = make_supervisor(args.supervisor, make_env)
-        expert = _returns(make_env, supervisor, request, args).mean()
-        text += f"; normalised {mean / expert:.3f} (the supervisor's {expert:.2f})"
+        supervisor = make_supervisor(args.supervisor, make_env, **dict(args.supervisor_arg))
+    elif args.supervisor_arg or args.normalization != "auto":
+        raise ValueError("--supervisor-arg and --normalization apply with --supervisor")
+    result = evaluate_policy(
+        policy,
+        make_env,
+        args.episodes,
+        args.seed,
+        supervisor=supervisor,
+        normalization=args.normalization,
+        backend=backend_config(args),
+    )
+    text = (
+        f"{env_id}: return {result.mean:.2f} +- {result.sem:.2f} (s.e.) over "
+        f"{len(result.returns)} episodes"
+    )
+    if supervisor is not None:
+        text += f"; normalised {result.normalized:.3f} ({_rule(result)})"
     console.print(text + f" ({policy.card.get('method')})")
     if args.render:
+        from dartil.envs.probe import horizon_of
+
         env = env_maker(env_id, {**env_kwargs, "render_mode": "rgb_array"})()
-        steps, total, _ = film(env, policy, args.seed, request.horizon, Path(args.render))
+        steps, total, _ = film(env, policy, args.seed, horizon_of(env), Path(args.render))
         console.print(f"{steps} steps, return {total:g}: wrote {args.render}")
     return 0
 
 
+def _rule(result) -> str:
+    """What the normalised reward divides by, in words."""
+    if result.normalization == "random":
+        return (
+            f"(R - R_random) / (R_sup - R_random): the supervisor's {result.supervisor_return:.2f}"
+            f", a random policy's {result.random_return:.2f}"
+        )
+    return f"R / R_sup: the supervisor's {result.supervisor_return:.2f}"
+
+
 def _env_of(args: argparse.Namespace, card: dict) -> tuple[str, dict]:
-    """The env to evaluate in: --env (with --env-arg), else the one the card names."""
+    """The env to evaluate in: --env (with --env-arg), else the one the card names, with
+    the options it was trained with (its time limit among them)."""
     if args.env:
         return args.env, dict(args.env_arg)
     source = card.get("env_source") or {}
@@ -73,33 +107,3 @@ def _env_of(args: argparse.Namespace, card: dict) -> tuple[str, dict]:
             f"the policy in {args.policy} names no Gymnasium env it was trained on: give --env"
         )
     return source["env"], {**source.get("env_kwargs", {}), **dict(args.env_arg)}
-
-
-def _request(make_env, policy, args: argparse.Namespace):
-    """The ``--episodes`` episodes' rollout request, from one probe of the env (which
-    also checks the policy's spaces against it)."""
-    from dartil.envs.probe import horizon_of
-    from dartil.methods import Behaviour
-    from dartil.rollout import Purpose, RolloutRequest, action_space_of, episode_seeds
-
-    probe = make_env()
-    try:
-        policy.check_env(probe)
-        space, horizon = action_space_of(probe.action_space), horizon_of(probe)
-    finally:
-        probe.close()
-    seeds = episode_seeds(args.seed, 0, Purpose.EVALUATE, args.episodes)
-    # (a regressor's actions just past a bound are clipped to it, not refused)
-    return RolloutRequest(seeds, Behaviour(), horizon, space, record=False, clip_supervisor=True)
-
-
-def _returns(make_env, actor, request, args: argparse.Namespace):
-    """The returns of ``actor`` acting alone in ``request``'s episodes on the backend."""
-    from dartil.backends import make_backend
-
-    backend = make_backend(backend_config(args))
-    backend.start(make_env, actor)
-    try:
-        return backend.rollouts(request).returns
-    finally:
-        backend.close()

@@ -19,12 +19,25 @@ def env_source(env: Any) -> dict | None:
 def spec_source(spec: Any) -> dict | None:
     """The id and constructor options of a Gymnasium ``EnvSpec`` (its ``render_mode``
     left out: it does not change the data; options at their defaults filled in), as JSON
-    values; None without a spec or an id."""
+    values; None without a spec or an id. A time limit other than the registered one
+    (``gym.make(id, max_episode_steps=T)``) is one of the options: the same id with
+    another T is another env."""
     if spec is None or not getattr(spec, "id", None):
         return None
     options = {**_defaults(spec.entry_point), **(spec.kwargs or {})}
     options = {k: v for k, v in sorted(options.items()) if k != "render_mode"}
+    limit = getattr(spec, "max_episode_steps", None)
+    if limit is not None and limit != _registered_limit(spec.id):
+        options["max_episode_steps"] = int(limit)
     return {"env": spec.id, "env_kwargs": json.loads(json.dumps(options, default=stable_repr))}
+
+
+def _registered_limit(env_id: str) -> int | None:
+    """The time limit ``env_id`` is registered with (None where it is not registered)."""
+    import gymnasium as gym
+
+    registered = gym.registry.get(env_id)
+    return None if registered is None else registered.max_episode_steps
 
 
 def _defaults(entry_point) -> dict:

@@ -1,0 +1,129 @@
+"""A saved policy's return on fresh episodes, normalised as :func:`dartil.train`
+normalises: :func:`evaluate_policy` (``dartil evaluate`` runs it).
+
+The episodes' seeds are ``episode_seeds(seed, 0, EVALUATE, episodes)``: the same seed,
+the same episodes, on any backend. The supervisor (and, under the ``"random"`` rule, a
+uniformly random policy) runs on the same episodes, so the normalised reward compares
+like with like. Under the default ``"auto"`` rule the paper's R / R_sup applies where
+R_sup > 0, and (R - R_random) / (R_sup - R_random) elsewhere (Pendulum's and Reacher's
+returns are negative: their ratio would read a policy 8 times worse than its supervisor
+as 7.8).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from dartil.backends import BackendConfig, make_backend
+from dartil.envs.probe import horizon_of
+from dartil.methods import Behaviour
+from dartil.noise import uniform_noise
+from dartil.results import normalise, normalization_rule
+from dartil.rollout import Purpose, RolloutRequest, action_space_of, episode_seeds
+from dartil.run_config import NORMALIZATIONS
+from dartil.supervisors import as_supervisor
+from dartil.validation import count, positive_int
+
+__all__ = ["Evaluation", "evaluate_policy"]
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """What :func:`evaluate_policy` measured.
+
+    Attributes:
+        returns: the policy's return in each episode.
+        supervisor_return: the supervisor's mean return on the same episodes (NaN
+            without a supervisor).
+        random_return: a uniformly random policy's mean return on them (NaN unless the
+            ``"random"`` rule applies).
+        normalization: the rule applied: ``"supervisor"``, ``"random"`` or None.
+        normalized: the normalised mean return (NaN without a supervisor).
+    """
+
+    returns: np.ndarray
+    supervisor_return: float = math.nan
+    random_return: float = math.nan
+    normalization: str | None = None
+    normalized: float = math.nan
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.returns))
+
+    @property
+    def sem(self) -> float:
+        """The standard error of the mean return (0 for one episode)."""
+        n = len(self.returns)
+        return float(np.std(self.returns, ddof=1) / math.sqrt(n)) if n > 1 else 0.0
+
+
+def evaluate_policy(
+    policy: Any,
+    make_env: Callable[[], gym.Env],
+    episodes: int = 20,
+    seed: int = 0,
+    *,
+    supervisor: Any = None,
+    normalization: str = "auto",
+    backend: str | BackendConfig = "serial",
+) -> Evaluation:
+    """The return of ``policy`` (a :class:`dartil.Policy`, :func:`dartil.load_policy`'s,
+    or any object with ``act(observations, envs)``) acting alone in ``episodes`` fresh
+    episodes of the env ``make_env`` makes, from root ``seed``; with a ``supervisor``,
+    normalised by its return on the same episodes under ``normalization`` (as
+    :func:`dartil.train`'s)."""
+    episodes = positive_int("episodes", episodes)
+    seed = count("seed", seed, minimum=0)
+    if normalization not in NORMALIZATIONS:
+        raise ValueError(f"normalization must be one of {NORMALIZATIONS}, got {normalization!r}")
+    request = _request(policy, make_env, episodes, seed)
+    returns = _returns(make_env, policy, request, backend)
+    if supervisor is None:
+        return Evaluation(returns)
+    supervisor = as_supervisor(supervisor)
+    expert = float(_returns(make_env, supervisor, request, backend).mean())
+    rule = normalization_rule(normalization, expert)
+    random = math.nan
+    if rule == "random":
+        noise = uniform_noise(request.action_space)
+        randomly = RolloutRequest(
+            request.seeds, Behaviour(1.0, noise), request.horizon, request.action_space,
+            record=False,
+        )  # fmt: skip
+        random = float(_returns(make_env, supervisor, randomly, backend).mean())
+    normalized = normalise(float(np.mean(returns)), expert, random)
+    return Evaluation(returns, expert, random, rule, normalized)
+
+
+def _request(policy, make_env, episodes: int, seed: int) -> RolloutRequest:
+    """The episodes' request, from one probe of the env (which also checks the policy's
+    spaces against it, where the policy can)."""
+    probe = make_env()
+    try:
+        check = getattr(policy, "check_env", None)
+        if callable(check):
+            check(probe)
+        space, horizon = action_space_of(probe.action_space), horizon_of(probe)
+    finally:
+        probe.close()
+    seeds = episode_seeds(seed, 0, Purpose.EVALUATE, episodes)
+    # (a regressor's actions just past a bound are clipped to it, not refused)
+    return RolloutRequest(seeds, Behaviour(), horizon, space, record=False, clip_supervisor=True)
+
+
+def _returns(make_env, actor, request: RolloutRequest, backend) -> np.ndarray:
+    """The returns of ``actor`` (anything with ``act(observations, envs)``: a policy, a
+    supervisor) acting in ``request``'s episodes on ``backend``."""
+    collector = make_backend(backend)
+    collector.start(make_env, as_supervisor(actor))
+    try:
+        return collector.rollouts(request).returns
+    finally:
+        collector.close()
