@@ -224,7 +224,7 @@ CLI_CASES = [
     ),
     (["render", "driving", "--out", "/nonexistent/dir/x.gif"], "the directory '/nonexistent"),
     (["theory", "gridworld", "--layout-seed", "-1"], "argument --layout-seed: expected a non"),
-    (["reproduce", "lunar", "--protocol", "authors"], "applies to fig1, fig2, fig4 and fig5"),
+    (["reproduce", "lunar", "--protocol", "authors"], "applies to fig1, fig2, fig4, fig5, mujoco"),
     (["reproduce", "nofile.json"], "spec file 'nofile.json' does not exist"),
     (["reproduce", "fig9"], "figure must be one of"),
     (["status", "nowhere"], "'nowhere' is not a figure run's directory (it has no spec.json)"),

@@ -225,7 +225,7 @@ def test_a_stopped_rerun_keeps_the_whole_table_and_says_how_to_go_on(tmp_path):
     base = ["train", "--method", "dart", "--iterations", "5", "--batch-size", "2"]
     assert _dartil(*base, "--out", "whole.csv", cwd=tmp_path).returncode == 0
     before = (tmp_path / "whole.csv").read_text()
-    command = [*base, "--out", "whole.csv", "--checkpoint", "ck"]
+    command = [*base, "--out", "whole.csv", "--checkpoint", "ck", "--overwrite"]
     stopped = _interrupted_after_iteration_2(command, tmp_path)
     assert stopped.returncode == 130, stopped.stderr
     assert (tmp_path / "whole.csv").read_text() == before
@@ -238,6 +238,27 @@ def test_a_stopped_rerun_keeps_the_whole_table_and_says_how_to_go_on(tmp_path):
     resumed = _dartil(*command, cwd=tmp_path)
     assert resumed.returncode == 0, resumed.stderr
     assert (tmp_path / "whole.csv").read_text() == before
+
+
+def test_a_second_run_does_not_replace_the_first_runs_outputs(tmp_path):
+    """--out, --save-data and --save-learner that exist are refused in one line naming
+    the flag, before any work, and left as they were; --overwrite replaces them, and a
+    run resumed from its --checkpoint writes them again."""
+    outputs = ["--out", "h.csv", "--save-data", "d.npz", "--save-learner", "p"]
+    assert _dartil("train", *TINY, *outputs, cwd=tmp_path).returncode == 0
+    kept = {name: (tmp_path / name).stat().st_mtime_ns for name in ("h.csv", "d.npz")}
+    for flag, value in zip(outputs[::2], outputs[1::2], strict=True):
+        again = _dartil("train", *TINY, "--seed", "1", flag, value, cwd=tmp_path)
+        assert again.returncode == 2
+        assert f"{flag} {value} exists" in again.stderr and "--overwrite" in again.stderr
+        assert again.stderr.count("\n") == 1
+    assert kept == {name: (tmp_path / name).stat().st_mtime_ns for name in kept}
+    replaced = _dartil("train", *TINY, "--seed", "1", *outputs, "--overwrite", cwd=tmp_path)
+    assert replaced.returncode == 0, replaced.stderr
+    assert kept["h.csv"] != (tmp_path / "h.csv").stat().st_mtime_ns
+    checkpointed = [*TINY, "--out", "c.csv", "--checkpoint", "ck"]
+    assert _dartil("train", *checkpointed, cwd=tmp_path).returncode == 0
+    assert _dartil("train", *checkpointed, cwd=tmp_path).returncode == 0  # resumed
 
 
 @pytest.mark.parametrize("flag", ["--checkpoint", "--out", "--save-data"])

@@ -162,7 +162,7 @@ def test_the_authors_protocol_spec_and_its_json_round_trip():
     ) == ("uniform", "grid", "mean-loss", 20, 10, 0.15)
     assert FigureSpec.from_dict(json.loads(json.dumps(spec.to_dict()))) == spec
     assert figure_spec("fig2", "quick") == figure_spec("fig2", "quick", protocol="paper")
-    with pytest.raises(ValueError, match="applies to fig1, fig2, fig4 and fig5"):
+    with pytest.raises(ValueError, match="applies to fig1, fig2, fig4, fig5, mujoco"):
         figure_spec("lunar", "quick", protocol="authors")
     ablation = figure_spec("ablation", "quick")
     assert len(ablation.panels) == len(AUTHORS_DIFFERENCES) + 2

@@ -8,6 +8,7 @@ from dartil._version import __version__
 from dartil.backends import BackendConfig
 from dartil.data import Dataset
 from dartil.envs import GridWorld, register_envs
+from dartil.evaluation import evaluate_policy
 from dartil.methods import (
     DART,
     BehaviorCloning,
@@ -22,7 +23,6 @@ from dartil.methods import (
 )
 from dartil.noise import EpsilonGreedy, Gaussian
 from dartil.policy import Policy, load_policy
-from dartil.evaluation import evaluate_policy
 from dartil.run_config import Budget, RunConfig
 from dartil.supervisors import (
     SB3Supervisor,

@@ -322,7 +322,13 @@ def check_clip(args: argparse.Namespace, discrete: bool) -> None:
 def add_budget(parser: argparse.ArgumentParser) -> None:
     """The options of every command that trains: the budget, the learner, the seed, the
     normalisation, then the task, the collection and the tracking."""
-    parser.add_argument("--iterations", type=positive, default=6, help="N (default 6)")
+    parser.add_argument(
+        "--iterations",
+        type=positive,
+        default=6,
+        help="N, the batches after the initial demonstration: a run has N + 1 iterations, "
+        "0 to N (default 6)",
+    )
     parser.add_argument("--batch-size", type=positive, default=20, help="M (default 20)")
     parser.add_argument(
         "--eval-rollouts", type=positive, default=20, help="learner rollouts per evaluation"

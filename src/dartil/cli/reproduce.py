@@ -36,7 +36,8 @@ def add(commands) -> None:
     parser = commands.add_parser(
         "reproduce",
         help="reproduce a figure of the paper (fig1, fig2, fig4, fig5), the continuous-action "
-        "experiment (lunar), the ablation of the authors' settings, or all",
+        "experiments (lunar; mujoco and mujoco-random, the published version's), the "
+        "ablations of the authors' settings (ablation, fig4-ablation), or all",
     )
     parser.add_argument(
         "figure",
@@ -68,8 +69,9 @@ def add(commands) -> None:
         "--protocol",
         choices=("paper", "authors"),
         default="paper",
-        help="fig1, fig2, fig4 and fig5: the paper's text (default) or the authors' code's "
-        "settings",
+        help="fig1, fig2, fig4, fig5, mujoco and mujoco-random: the paper's text (default) "
+        "or the authors' code's settings (MuJoCo: their action convention, raw labels and "
+        "the clamp last)",
     )
     parser.add_argument(
         "--dagger-beta-grid",

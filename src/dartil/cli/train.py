@@ -69,12 +69,19 @@ def add(commands) -> None:
         help="keep the aggregate's observations in files in DIR, not in memory (images: "
         "a --checkpoint then names those files instead of copying them at every save)",
     )
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing --out, --save-data or --save-learner (else refused; a "
+        "run resumed from its --checkpoint writes them again)",
+    )
     add_config(parser)
 
 
 def run(args: argparse.Namespace, console: Console) -> int:
     from dartil.data import Dataset
 
+    _refuse_overwrites(args)
     task = Task.of(args)
     check_method_args(args, [args.method])
     check_clip(args, task.discrete)
@@ -102,6 +109,34 @@ def run(args: argparse.Namespace, console: Console) -> int:
     if args.save_learner:
         console.print(f"policy written to {result.save(args.save_learner)}")
     return 0
+
+
+#: The outputs a second run would replace, and what each holds.
+_KEPT_OUTPUTS = {"out": "a history", "save_data": "a dataset", "save_learner": "a policy"}
+
+
+def _refuse_overwrites(args: argparse.Namespace) -> None:
+    """An existing ``--out``, ``--save-data`` or ``--save-learner`` is another run's: it
+    is refused before any work, unless ``--overwrite``, or this run resumes from its
+    ``--checkpoint`` (the same run, writing them again)."""
+    from pathlib import Path
+
+    checkpoint = args.checkpoint and Path(args.checkpoint)
+    resuming = bool(checkpoint) and checkpoint.is_dir() and any(checkpoint.iterdir())
+    if args.overwrite or resuming:
+        return
+    for name, holds in _KEPT_OUTPUTS.items():
+        value = getattr(args, name)
+        path = Path(value) if value else None
+        if path is None or not path.exists() or (path.is_dir() and not any(path.iterdir())):
+            continue
+        if path.is_char_device() or path.is_fifo():  # (/dev/stdout: a stream, not a file)
+            continue
+        flag = f"--{name.replace('_', '-')}"
+        raise FileExistsError(
+            f"{flag} {value} exists ({holds} of another run?): give --overwrite to replace "
+            "it, or another path"
+        )
 
 
 def _config(args: argparse.Namespace, console: Console, task: Task, form: dict, initial):

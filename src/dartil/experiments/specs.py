@@ -665,8 +665,8 @@ def _authors(spec: FigureSpec) -> FigureSpec:
     """The spec as the authors' code ran it: every difference of AUTHORS_DIFFERENCES."""
     if spec.domain != "gridworld" or spec.name == "ablation":
         raise ValueError(
-            f"protocol='authors' applies to fig1, fig2, fig4 and fig5, not {spec.name} (the "
-            "ablations run both protocols themselves)"
+            f"protocol='authors' applies to fig1, fig2, fig4, fig5, mujoco and "
+            f"mujoco-random, not {spec.name} (the ablations run both protocols themselves)"
         )
     panels = tuple(_all_differences(panel, spec.name) for panel in spec.panels)
     note = (
