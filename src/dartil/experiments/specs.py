@@ -595,6 +595,59 @@ def _mujoco_random(scale: str, tasks: tuple[str, ...] | None = None) -> FigureSp
     )
 
 
+def _mujoco_caps(scale: str, tasks: tuple[str, ...] = ("Hopper-v5",)) -> FigureSpec:
+    """What caps the learners near half the expert (issue 43): BC and DART under the
+    authors' convention, the protocol beside one change at a time: every step kept
+    (DART's Sigma then from one extra rollout of its noisy supervisor per update, as no
+    step is held out), 300 epochs rather than 50, the targets standardised."""
+    base = _mujoco_authors(_mujoco(scale, tasks))
+    panels = []
+    for panel in base.panels:
+        lines = tuple(m for m in panel.methods if m.label in ("BC", "DART"))
+        protocol = dataclasses.replace(panel, name=f"{panel.name}: the protocol", methods=lines)
+        every = dataclasses.replace(
+            _with_params(protocol, "dart", estimate_on="extra", estimation_rollouts=1),
+            name=f"{panel.name}: every step kept",
+            subsample=None,
+        )
+        every = dataclasses.replace(
+            every,
+            methods=tuple(
+                dataclasses.replace(
+                    m, params={k: v for k, v in m.params.items() if k != "estimation_window"}
+                )
+                for m in every.methods
+            ),
+        )
+        options = protocol.learner_options
+        panels += [
+            protocol,
+            every,
+            dataclasses.replace(
+                protocol,
+                name=f"{panel.name}: 300 epochs",
+                learner_options={**options, "epochs": 300},
+            ),
+            dataclasses.replace(
+                protocol,
+                name=f"{panel.name}: targets standardised",
+                learner_options={**options, "standardize_targets": True},
+            ),
+        ]
+    return dataclasses.replace(
+        base,
+        name="mujoco-caps",
+        title="What caps the MuJoCo learners: one change at a time [the authors' convention]",
+        panels=tuple(panels),
+        notes=(
+            base.notes + " Beside the protocol, one change at a time: every step of each "
+            "demonstration kept (DART's Sigma from one extra rollout of its noisy supervisor "
+            "per update, no step being held out), 300 epochs rather than 50, the regression "
+            "targets standardised."
+        ),
+    )
+
+
 # -- the authors' protocol: each difference from the text, one function of a panel ----------
 def _with_env(panel: Panel, **options) -> Panel:
     return dataclasses.replace(panel, env_options={**panel.env_options, **options})
@@ -791,6 +844,8 @@ def _mujoco_authors(spec: FigureSpec) -> FigureSpec:
     is added to it, ``statistics.py:120-122``; MuJoCo's ``ctrllimited`` clamps the sum),
     with the learner's surrogate loss plotted, as the paper's Fig. 4 and the appendix's
     random-Sigma figure plot it (``plot_loss_rand.py:37-76``)."""
+    if spec.protocol == "authors":  # (mujoco-caps is built under it)
+        return spec
     panels = tuple(dataclasses.replace(p, raw_actions=True) for p in spec.panels)
     note = (
         "The authors' action convention: the expert's raw (unclipped) mean is the label, "
@@ -803,7 +858,7 @@ def _mujoco_authors(spec: FigureSpec) -> FigureSpec:
         panels=panels,
         notes=(spec.notes + " " + note).strip(),
         protocol="authors",
-        secondary_metrics=("surrogate_loss_rate", *spec.secondary_metrics),
+        secondary_metrics=tuple(dict.fromkeys(("surrogate_loss_rate", *spec.secondary_metrics))),
     )
 
 
@@ -873,6 +928,7 @@ FIGURES = {
     "fig4-ablation": _fig4_ablation,
     "mujoco": _mujoco,
     "mujoco-random": _mujoco_random,
+    "mujoco-caps": _mujoco_caps,
 }
 
 
