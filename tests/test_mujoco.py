@@ -272,6 +272,10 @@ def test_the_mujoco_claims_by_hand():
     assert (
         "DART 0.90 +- 0.05" in found["DART about m"] and "BC 0.25 +- 0.05" in found["DART about m"]
     )
+    # Final J/T: DART (0.15, 0.05): 0.10 +- 0.05; BC (0.8, 0.7): 0.75 +- 0.05.
+    assert (
+        "DART 0.10 +- 0.05" in found["the learner'"] and "BC 0.75 +- 0.05" in found["the learner'"]
+    )
     # DART's noisy supervisor after its first update earns 95 of 100: -5%; DAgger's 20: -80%.
     assert found["the behaviou"] == "DART -5.00 +- 0.00%; DAgger -80.00 +- 0.00%"
     # Seconds per trial: 3 iterations of 2 s and of 3 s, a mean of 7.5 s.

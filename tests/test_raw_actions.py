@@ -172,3 +172,32 @@ def test_an_expert_gives_its_raw_mean_unclipped():
     np.testing.assert_allclose(expert.predict(np.asarray(observations)), np.clip(means, -1, 1))
     assert (np.abs(means) > 1).mean() > 0.05  # Hopper saturates often (31% in issue 43)
     assert unclipped(as_supervisor(raw_homing)).act is not None  # (no hook: itself)
+
+
+def test_the_caps_ablation_changes_one_thing_a_panel_and_its_claims_by_hand():
+    import dataclasses
+
+    import pandas as pd
+    from tests.claim_rows import claim_rows
+
+    from dartil.experiments.claims import claims
+
+    spec = figure_spec("mujoco-caps", "quick")
+    protocol, every, epochs, scaled = spec.panels
+    assert all(panel.raw_actions for panel in spec.panels)
+    assert [m.label for m in protocol.methods] == ["BC", "DART"]
+    assert every.subsample is None and protocol.subsample == 10
+    assert every.line("dart").params["estimate_on"] == "extra"  # (no step held out)
+    assert epochs.learner_options == {**protocol.learner_options, "epochs": 300}
+    assert scaled.learner_options == {**protocol.learner_options, "standardize_targets": True}
+    for panel in (epochs, scaled):
+        assert dataclasses.replace(panel, name=protocol.name, learner_options={}) == (
+            dataclasses.replace(protocol, learner_options={})
+        )
+    rows = []
+    for k, panel in enumerate(spec.panels):  # the protocol 0.5 / 0.6, each change + 0.1 k
+        for row in claim_rows((("BC", 0.5 + 0.1 * k, 100.0), ("DART", 0.6, 90.0)), 1):
+            rows.append({**row, "panel": panel.name})
+    found = [c.measured for c in claims(pd.DataFrame(rows), spec)]
+    assert found[0] == "BC 0.55 +- 0.05, DART 0.65 +- 0.05"
+    assert found[3] == "BC 0.85 +- 0.05, DART 0.65 +- 0.05"

@@ -263,6 +263,12 @@ def _mujoco_task(rows, panel: Panel) -> list[Claim]:
             "DART ~ DAgger > BC, Isotropic",
             finals,
         ),
+        Claim(
+            f"{panel.name}: the learner's surrogate loss on its own rollouts (final, per "
+            "step: the metric the paper's figure plots)",
+            "(plotted, not stated)",
+            _finals(rows, panel, "surrogate_loss_rate"),
+        ),
         _behaviour_claim(rows, panel.name),
         Claim(
             f"{panel.name}: wall time per trial",
@@ -293,12 +299,12 @@ def _behaviour_share(rows, label: str, start: int) -> str:
     return _mean_se(per_trial * 100) + "%"
 
 
-def _finals(rows, panel: Panel) -> str:
-    """Each line's final normalised reward (its last iteration's), mean +- s.e. over the
+def _finals(rows, panel: Panel, metric: str = "normalized_reward") -> str:
+    """Each line's final ``metric`` (its last iteration's), mean +- s.e. over the
     trials."""
     last = rows[rows["iteration"] == rows.groupby("method")["iteration"].transform("max")]
     return ", ".join(
-        f"{m.label} {_mean_se(last.loc[last['method'] == m.label, 'normalized_reward'])}"
+        f"{m.label} {_mean_se(last.loc[last['method'] == m.label, metric])}"
         for m in panel.methods
     )
 
@@ -328,6 +334,19 @@ def _mujoco_random(frame, spec: FigureSpec) -> list[Claim]:
     return found
 
 
+def _mujoco_caps(frame, spec: FigureSpec) -> list[Claim]:
+    """Per change, BC's and DART's final normalised reward beside the protocol's: which
+    change lifts the learners (issue 43)."""
+    return [
+        Claim(
+            f"{panel.name} (final normalised reward)",
+            "(not stated: what caps the learners near 0.6)",
+            _finals(frame[frame["panel"] == panel.name], panel),
+        )
+        for panel in spec.panels
+    ]
+
+
 _CLAIMS = {
     "fig1": _fig1,
     "fig2": _fig2,
@@ -335,6 +354,7 @@ _CLAIMS = {
     "fig5": _fig5,
     "mujoco": _mujoco,
     "mujoco-random": _mujoco_random,
+    "mujoco-caps": _mujoco_caps,
 }
 
 
