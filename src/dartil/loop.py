@@ -185,29 +185,37 @@ class Loop:
         state = self.checkpoint.resume(data_dir) if self.checkpoint is not None else None
         if state is None:
             self.start(_aggregate(self.data.data_dir, self.data.initial_data, self.task))
-            history, timing = [], []
+            history, timing, first = [], [], 0
         else:
             history, timing = self.restore(state, data_dir)
+            first = state.iteration + 1
         hooks = Hooks(self.callbacks)
-        hooks.start(RunStart(self.method.name, self.budget.iterations + 1, len(history)))
-        stopped = False
+        hooks.start(RunStart(self.method.name, self.budget.records, len(history)))
+        stopped, n = False, first - 1
+        unrecorded = [0.0, 0.0, 0.0, 0.0]  # the seconds of iterations not evaluated
         try:
             for record, times in zip(history, timing, strict=True):  # trackers see the
                 stopped = hooks.each(record, times) or stopped  # whole run, resumed or not
-            for n in range(len(history), self.budget.iterations + 1):
+            for n in range(first, self.budget.iterations + 1):
                 if stopped:
                     break
                 started = time.perf_counter()
-                record, times = self.iteration(n)
-                times = IterationTimes(*times, time.perf_counter() - started)
-                history.append(record)
-                timing.append(times)
+                record, parts = self.iteration(n)
+                spent = (*parts, time.perf_counter() - started)
+                if record is None:  # (its time goes to the next record's)
+                    unrecorded = [a + b for a, b in zip(unrecorded, spent, strict=True)]
+                else:
+                    times = IterationTimes(*(a + b for a, b in zip(unrecorded, spent, strict=True)))
+                    unrecorded = [0.0, 0.0, 0.0, 0.0]
+                    history.append(record)
+                    timing.append(times)
                 if self.checkpoint is not None:
                     self.checkpoint.save(self.state(n, history, timing, data_dir))
-                stopped = hooks.each(record, times)
+                if record is not None:
+                    stopped = hooks.each(record, times)
         finally:
             hooks.end(history, stopped)
-        self.stopped = stopped and len(history) < self.budget.iterations + 1
+        self.stopped = stopped and n < self.budget.iterations
         return history
 
     def start(self, dataset: Dataset) -> None:
@@ -264,14 +272,21 @@ class Loop:
         """``"supervisor"`` or ``"random"``: the rule ``"auto"`` resolves to here."""
         return normalization_rule(self.normalization, self.supervisor_return)
 
-    def iteration(self, n: int) -> tuple[IterationRecord, tuple[float, float, float]]:
-        """Collect, aggregate, fit, evaluate and (DART) estimate: iteration n's record,
-        and the seconds spent collecting, fitting and evaluating."""
+    def iteration(self, n: int) -> tuple[IterationRecord | None, tuple[float, float, float]]:
+        """Collect, aggregate, fit, evaluate and (DART) estimate: iteration n's record
+        (None where n is not evaluated: ``Budget.evaluate_at``), and the seconds spent
+        collecting, fitting and evaluating. A learner is fitted where n is evaluated or
+        the method needs one to collect n + 1 (:meth:`Method.needs_fit_after`)."""
         started = time.perf_counter()
         behaviour = self.method.behaviour(n, self.estimate)
         if n == 0 and behaviour.needs_learner:
             raise ValueError(
                 f"{self.method.name} lets the learner act at iteration 0, before any fit"
+            )
+        if behaviour.needs_learner and self.actor is None:
+            raise ValueError(
+                f"{self.method.name} lets the learner act at iteration {n}, but its "
+                f"needs_fit_after({n - 1}) said no learner was needed: none was fitted"
             )
         count = self.budget.rollouts(n)
         learner = self.actor if behaviour.needs_learner else None
@@ -287,7 +302,9 @@ class Loop:
         # The learner's random_state derives from the root seed and n.
         learner_seed = int(np.random.SeedSequence(self.seed, spawn_key=(n, 9)).generate_state(1)[0])
         # (a method may keep its learner: DART's freeze, a refit schedule)
-        refit = n == 0 or self.method.refits(n, self.estimate)
+        evaluated = self.budget.evaluates(n)
+        wanted = evaluated or (n < self.budget.iterations and self.method.needs_fit_after(n))
+        refit = wanted and (n == 0 or self.method.refits(n, self.estimate))
         if refit:
             self.fit(n, learner_seed)
             if n == 0 or self.method.updates_actor(n):
@@ -296,7 +313,10 @@ class Loop:
         estimating = refit and n < self.budget.iterations and self.method.estimates_after(n)
         source = self.method.estimate_on if estimating else None
         c = self.method.estimation_rollouts if source == "extra" else 0
-        evaluation, estimation = self.evaluate_and_estimate(n, behaviour, c)
+        if evaluated or source == "evaluation":
+            evaluation, estimation = self.evaluate_and_estimate(n, behaviour, c)
+        else:
+            evaluation, estimation = None, self.estimation_only(n, behaviour, c)
         if source == "evaluation":  # (the evaluations themselves: no further queries)
             estimation = evaluation
         self.extra_rollouts += c
@@ -305,7 +325,17 @@ class Loop:
             self.estimate = self.held_out_estimate(self.method.estimation_window)
             estimation = self.estimate
         times = (collected - started, fitted - collected, time.perf_counter() - fitted)
+        if not evaluated:
+            return None, times
         return self.record(n, behaviour, evaluation, estimation is not None), times
+
+    def estimation_only(self, n: int, behaviour: Behaviour, c: int) -> RolloutBatch | None:
+        """DART's ``c`` estimation rollouts after n's fit where n is not evaluated (the
+        same episodes as beside an evaluation: their seeds are their own)."""
+        if not c:
+            return None
+        estimating = self.method.estimation_behaviour(behaviour)
+        return self.rollouts(n, Purpose.ESTIMATE, c, estimating, self.policy)
 
     def next_estimate(self, estimation: RolloutBatch | None):
         """The estimate the next behaviour comes from: this iteration's (pooled with the

@@ -176,6 +176,14 @@ class Method(ABC):
         not, the acting learner stays the last one that did."""
         return True
 
+    def needs_fit_after(self, iteration: int) -> bool:
+        """Whether collecting iteration + 1 needs the learner fitted after ``iteration``:
+        the learner acts in it (DAgger, 50/50), or its behaviour comes from that learner's
+        errors (DART's updates). Where not, the loop fits only at the iterations it
+        evaluates (``Budget.evaluate_at``): off-policy stretches need no learner. Always,
+        by default (a method of one's own is fitted every iteration)."""
+        return True
+
     def refits(self, iteration: int, estimate: SurrogateEstimate | None) -> bool:
         """Whether the loop fits a new learner after collecting ``iteration`` (n >= 1;
         iteration 0 always fits). Where it does not, the last learner is kept: it acts in
@@ -247,6 +255,9 @@ class BehaviorCloning(Method):
     def behaviour(self, iteration, estimate) -> Behaviour:
         return Behaviour(beta=1.0)
 
+    def needs_fit_after(self, iteration: int) -> bool:
+        return False  # (the supervisor alone collects)
+
     @property
     def name(self) -> str:
         return "BC"
@@ -288,6 +299,9 @@ class DAgger(Method):
     def updates_actor(self, iteration: int) -> bool:
         # (test_dagger_b.py:65-66: `if i in update: lnr.train()` before iteration i)
         return self.actor_updates is None or iteration + 1 in self.actor_updates
+
+    def needs_fit_after(self, iteration: int) -> bool:
+        return self.updates_actor(iteration)  # (DAgger-B: at its updates only)
 
     def behaviour(self, iteration, estimate) -> Behaviour:
         if iteration == 0:
@@ -436,6 +450,9 @@ class FixedNoise(_NoisyMethod):
                 "for_action_space(space, seed) first (dartil.train does)"
             )
         return Behaviour(beta=1.0, noise=self.noise)
+
+    def needs_fit_after(self, iteration: int) -> bool:
+        return False  # (the noise is fixed: the noisy supervisor alone collects)
 
     @property
     def name(self) -> str:
@@ -629,6 +646,9 @@ class DART(_NoisyMethod):
             return iteration + 1 in self.updates
         # eps_0 covers iterations 0 and 1; the first update follows the first batch's fit.
         return iteration >= self.first_update
+
+    def needs_fit_after(self, iteration: int) -> bool:
+        return self.estimates_after(iteration)  # (the noise comes from that fit's errors)
 
     @property
     def pools_estimates(self) -> bool:

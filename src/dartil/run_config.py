@@ -49,7 +49,14 @@ NORMALIZATIONS = ("auto", "supervisor", "random")
 
 @dataclass(frozen=True)
 class Budget:
-    """How much a run collects: N, M, the evaluations, and iteration 0's demonstrations."""
+    """How much a run collects: N, M, the evaluations, and iteration 0's demonstrations.
+
+    ``evaluate_at``: the iterations whose fitted learner is evaluated and recorded (the
+    last, N, always is); None (the default) evaluates every iteration. Between them the
+    loop fits only where the method needs a learner to collect
+    (:meth:`dartil.methods.Method.needs_fit_after`): BC and fixed noise never, DART at
+    its noise updates, DAgger every iteration. A learner that warm-starts from the last
+    fit (the CNN's ``warm_start``) then starts from the last fit made."""
 
     iterations: int
     batch_size: int
@@ -57,6 +64,8 @@ class Budget:
     initial_demonstrations: int = 1
     #: Whether iteration 0 may collect nothing (it starts from given data).
     has_initial_data: bool = False
+    #: (left out of the repr, so that a run without it keeps its key)
+    evaluate_at: tuple[int, ...] | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         for name in ("iterations", "batch_size", "eval_rollouts"):
@@ -65,6 +74,29 @@ class Budget:
             count("initial_demonstrations", self.initial_demonstrations, minimum=0)
         else:
             positive_int("initial_demonstrations", self.initial_demonstrations)
+        if self.evaluate_at is not None:
+            object.__setattr__(self, "evaluate_at", self._checked(self.evaluate_at))
+
+    def _checked(self, chosen) -> tuple[int, ...]:
+        if isinstance(chosen, str | int) or not hasattr(chosen, "__iter__"):
+            raise TypeError(f"evaluate_at must be a list of iterations, got {chosen!r}")
+        values = list(chosen)
+        bad = [v for v in values if isinstance(v, bool) or not isinstance(v, int)]
+        bad += [v for v in values if v not in bad and not 0 <= v <= self.iterations]
+        if bad:
+            raise ValueError(
+                f"evaluate_at must hold iterations 0 to N = {self.iterations}, got {bad[0]!r}"
+            )
+        return tuple(sorted({*values, self.iterations}))
+
+    def evaluates(self, iteration: int) -> bool:
+        """Whether ``iteration``'s learner is evaluated (and leaves a record)."""
+        return self.evaluate_at is None or iteration in self.evaluate_at
+
+    @property
+    def records(self) -> int:
+        """The records a whole run leaves: N + 1, or those of ``evaluate_at``."""
+        return self.iterations + 1 if self.evaluate_at is None else len(self.evaluate_at)
 
     def rollouts(self, iteration: int) -> int:
         """The training rollouts of ``iteration``: the demonstrations at 0, else M."""
@@ -325,6 +357,8 @@ class RunConfig:
             later["subsample"] = self.data.subsample
         if self.data.raw_actions:
             later["raw_actions"] = True
+        if self.budget.evaluate_at is not None:
+            later["evaluate_at"] = list(self.budget.evaluate_at)
         return later
 
     def tracked_config(self) -> dict:

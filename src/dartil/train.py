@@ -75,6 +75,7 @@ def train(
     save_data: str | os.PathLike | None = None,
     subsample: int | None = None,
     raw_actions: bool = False,
+    evaluate_at: Sequence[int] | None = None,
 ) -> Run:
     """Train ``learner`` to imitate ``supervisor`` with ``method``: the run a
     :class:`dartil.run_config.RunConfig` describes (``train(config, callbacks=...)``), or
@@ -161,6 +162,13 @@ def train(
             ``labels`` raw, ``actions`` as executed (clamped). False (the default, dartil
             0.2's convention): labels are in the bounds (refused outside them, or clipped
             with ``clip_supervisor``) and the noisy action is clipped again.
+        evaluate_at: the iterations whose learner is evaluated and recorded (N always
+            is); None (the default) evaluates every one. Between them a learner is fitted
+            only where the method needs one to collect (:meth:`dartil.methods.Method.
+            needs_fit_after`: never for BC and fixed noise, at DART's noise updates, every
+            iteration for DAgger), so 200 DART demonstrations and one policy cost the fits
+            its updates need, not 200. ``run.history`` then holds those records, each with
+            the seconds of the iterations since the last.
 
     Returns:
         A :class:`Run` with ``history`` (N + 1 records), the final ``learner`` and ``data``.
@@ -197,6 +205,7 @@ _KEYWORD_DEFAULTS = {
     "save_data": None,
     "subsample": None,
     "raw_actions": False,
+    "evaluate_at": None,
 }
 
 
@@ -225,6 +234,7 @@ def _config_of(env, k: dict) -> RunConfig:
         k["eval_rollouts"],
         k["initial_demonstrations"],
         k["initial_data"] is not None,
+        None if k["evaluate_at"] is None else tuple(k["evaluate_at"]),
     )
     data = DataOptions(
         k["initial_data"],

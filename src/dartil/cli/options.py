@@ -334,6 +334,15 @@ def add_budget(parser: argparse.ArgumentParser) -> None:
         "--eval-rollouts", type=positive, default=20, help="learner rollouts per evaluation"
     )
     parser.add_argument(
+        "--evaluate-every",
+        type=positive,
+        metavar="K",
+        help="evaluate (and record) the learner every K iterations and at the last; between "
+        "them it is fitted only where the method needs one to collect (BC and fixed noise "
+        "never, DART at its updates; default: every iteration)",
+    )
+    parser.set_defaults(evaluate_at=None)  # (a --config file's budget.evaluate_at)
+    parser.add_argument(
         "--learner",
         default=None,
         help="a built-in name (discrete actions: linear-svc, tree, logistic, cnn; continuous: "
@@ -428,6 +437,7 @@ def run_form(args: argparse.Namespace, params: dict) -> dict:
             "eval_rollouts": args.eval_rollouts,
             "initial_demonstrations": 1,
             "has_initial_data": args.initial_data is not None,
+            "evaluate_at": evaluate_at(args),
         },
         "data": {
             "data_dir": args.data_dir,
@@ -453,8 +463,18 @@ def run_form(args: argparse.Namespace, params: dict) -> dict:
         return form  # (a value JSON cannot hold: the run is as given, --print-config says)
 
 
+def evaluate_at(args: argparse.Namespace) -> list[int] | None:
+    """The iterations to evaluate: ``--evaluate-every K``'s (K, 2K, ... and N), else a
+    config file's ``evaluate_at``, else None (every iteration)."""
+    if args.evaluate_every is None:
+        return args.evaluate_at
+    every = range(args.evaluate_every, args.iterations + 1, args.evaluate_every)
+    return sorted({*every, args.iterations})
+
+
 #: Where each part of a config file goes on the command line: (part, field) -> option.
 _CONFIG_FLAGS = {
+    ("budget", "evaluate_at"): "evaluate_at",
     ("budget", "iterations"): "iterations",
     ("budget", "batch_size"): "batch_size",
     ("budget", "eval_rollouts"): "eval_rollouts",

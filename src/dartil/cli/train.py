@@ -177,7 +177,8 @@ def _train(args: argparse.Namespace, config):
     name = f"train/{args.env.replace('/', '-')}/{config.method.name}/seed-{args.seed}-{key[:8]}"
     tracked = {**config.tracked_config(), "initial_data": args.initial_data}
     finished: list = []  # the iterations done so far, kept if the run is interrupted
-    keeping = kept(args, finished, args.iterations + 1, "iterations", _history_csv)
+    what = "iterations" if config.budget.evaluate_at is None else "evaluated iterations"
+    keeping = kept(args, finished, config.budget.records, what, _history_csv)
     with tracking_config(args).session(name, tracked) as callbacks, keeping:
         callbacks = [*callbacks, lambda record, times: finished.append(record)]
         return train(config, callbacks=callbacks)

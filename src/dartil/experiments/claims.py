@@ -304,8 +304,7 @@ def _finals(rows, panel: Panel, metric: str = "normalized_reward") -> str:
     trials."""
     last = rows[rows["iteration"] == rows.groupby("method")["iteration"].transform("max")]
     return ", ".join(
-        f"{m.label} {_mean_se(last.loc[last['method'] == m.label, metric])}"
-        for m in panel.methods
+        f"{m.label} {_mean_se(last.loc[last['method'] == m.label, metric])}" for m in panel.methods
     )
 
 
