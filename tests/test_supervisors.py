@@ -198,3 +198,15 @@ def test_the_supervisor_reads_each_envs_current_state_whatever_it_is_asked_with(
     assert len(first) == 3
     # The envs it was last asked about are not part of the supervisor when it travels.
     assert "_inner" not in pickle.loads(pickle.dumps(supervisor)).__dict__
+
+
+def test_a_bad_supervisor_option_names_the_ones_it_takes():
+    from dartil.supervisors import make_supervisor
+
+    pytest.importorskip("mujoco")
+    from functools import partial
+
+    from dartil.envs.mujoco import make_mujoco
+
+    with pytest.raises(ValueError, match=r"bad option in \{'pth': 'x'\}.*\(it takes path\)"):
+        make_supervisor("expert", partial(make_mujoco, "Hopper-v5"), pth="x")

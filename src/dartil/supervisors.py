@@ -392,12 +392,36 @@ def make_supervisor(spec: Any, make_env: Callable[[], gym.Env], **options) -> Su
     except TypeError as error:  # a class or factory given options it does not take
         if text is None or not options:
             raise
-        raise ValueError(f"supervisor {text!r}: bad option in {options}: {error}") from None
+        takes = _options_of(text)
+        said = f" (it takes {', '.join(takes)})" if takes else " (it takes no options)"
+        if takes is None:
+            said = ""
+        raise ValueError(f"supervisor {text!r}: bad option in {options}: {error}{said}") from None
     except _Raised as raised:
         error = raised.__cause__
         raise ValueError(
             f"supervisor {text or spec!r} raised {type(error).__name__} while it was made: {error}"
         ) from error
+
+
+def _options_of(name: str) -> list[str] | None:
+    """The keyword options the supervisor ``name`` takes (a built-in's factory, less its
+    env maker; an import string's class), or None where they cannot be told."""
+    import inspect
+
+    factory = SUPERVISORS.get(name)
+    try:
+        if factory is None:
+            from dartil.plugins import import_object
+
+            factory = import_object(name, "supervisor")
+        parameters = list(inspect.signature(factory).parameters.values())
+    except (TypeError, ValueError, ImportError):
+        return None
+    if name in SUPERVISORS:
+        parameters = parameters[1:]  # (make_env)
+    kinds = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    return [p.name for p in parameters if p.kind in kinds]
 
 
 class _Raised(Exception):
