@@ -268,3 +268,32 @@ def test_the_site_builds_without_a_warning(tmp_path):
     assert "WARNING" not in built.stderr, built.stderr[-3000:]
     reference = (tmp_path / "cli" / "index.html").read_text()
     assert "dartil expert train" in reference and "--protocol" in reference
+
+
+def _glance_rows() -> list[tuple[str, str]]:
+    """(figure, row) of each row of docs/reproducing.md's "Every figure at a glance"."""
+    text = (DOCS / "reproducing.md").read_text(encoding="utf-8")
+    table = text.split("## Every figure at a glance", 1)[1].split("\n## ", 1)[0]
+    rows = []
+    for line in table.splitlines():
+        found = re.search(r"`dartil reproduce (\S+)", line)
+        if line.startswith("|") and found:
+            rows.append((found.group(1), line))
+    return rows
+
+
+def test_the_figures_at_a_glance_name_figures_and_results_that_exist():
+    """Each row of the at-a-glance table runs a figure dartil has; a figure whose results
+    are committed (docs/results/<name>/results.csv) is not "not measured yet"; and every
+    committed figure has its row."""
+    from dartil.experiments.specs import FIGURES
+
+    rows = _glance_rows()
+    assert len(rows) >= 8
+    for figure, row in rows:
+        assert figure in FIGURES, f"the at-a-glance row {row[:60]!r} names no figure"
+        if (DOCS / "results" / figure / "results.csv").exists():
+            assert "not measured" not in row, f"{figure}'s results are committed: {row[:80]}"
+    committed = {p.parent.name for p in (DOCS / "results").glob("*/results.csv")}
+    named = {figure for figure, _ in rows}
+    assert committed & set(FIGURES) <= named, f"no row for {sorted(committed - named)}"

@@ -189,3 +189,61 @@ def test_a_bad_config_file_is_one_line(tmp_path, text, message):
 def test_data_options_keep_their_checks():
     with pytest.raises(ValueError, match="subsample"):
         DataOptions(subsample=0)
+
+
+def test_method_flags_beside_a_config_change_it(tmp_path):
+    flags = ["--iterations", "1", "--batch-size", "2", "--method", "dart", "--epsilon", "0.3"]
+    path = tmp_path / "run.json"
+    path.write_text(run_cli([DARTIL, "train", *flags, "--print-config"]).stdout)
+
+    def method(*more):
+        printed = run_cli([DARTIL, "train", "--config", path, *more, "--print-config"])
+        assert printed.returncode == 0, printed.stderr
+        return json.loads(printed.stdout)["method"]
+
+    assert method() == {"name": "dart", "options": {"epsilon0": 0.3}}
+    assert method("--epsilon", "0.2") == {"name": "dart", "options": {"epsilon0": 0.2}}
+    assert method("--method", "bc") == {"name": "bc", "options": {}}
+    assert method("--method-arg", "law=uniform")["options"] == {"epsilon0": 0.3, "law": "uniform"}
+
+
+def test_the_cli_key_of_values_json_would_change_is_the_flags_one():
+    """A value JSON holds otherwise (an int key, a tuple) keys the run as parsed, as
+    dartil train keyed it before configs (key_parts)."""
+    from dartil.checkpoint import run_key
+    from dartil.cli import build_parser, options
+
+    argv = ["train", "--learner", "logistic", "--learner-arg", "class_weight={0: 1}"]
+    argv += ["--method", "dart", "--method-arg", "law=uniform"]
+    args = build_parser().parse_args(argv)
+    args.learner = "logistic"
+    method = options.method_of(args)
+    form = options.run_form(args, options.method_params(args, "dart"))
+    config = RunConfig.from_dict(form, env=GRID, supervisor=lambda o, e: o, method=method)
+    assert config.key() == run_key(method=method, initial_data=None, **options.key_parts(args))
+
+
+def test_replace_keeps_a_named_configs_form_where_it_can(tmp_path):
+    config = RunConfig.from_dict(
+        {
+            "env": {"name": GRID, "options": {}},
+            "supervisor": {"name": "tabular", "options": {}},
+            "learner": {"name": "tree", "options": {}},
+            "method": {"name": "bc", "options": {}},
+            "budget": {"iterations": 1, "batch_size": 1},
+            "data": {},
+            "backend": {"backend": "serial"},
+            "persistence": {"checkpoint": None, "save_data": None},
+            "normalization": "auto",
+            "seed": 0,
+        }
+    )
+    processes = config.replace(backend="processes")
+    assert processes.to_dict()["backend"]["backend"] == "processes"
+    dataset = dartil.train(config).data
+    with pytest.raises(ValueError, match="only a config made from names"):
+        config.replace(data=DataOptions(initial_data=dataset)).to_dict()
+    five = config.replace(budget=Budget(1, 1, initial_demonstrations=5))
+    assert five.key() != config.key()  # (a file may set what the CLI fixes)
+    with pytest.raises(ValueError, match=r"run config: budget: .*unexpected keyword"):
+        RunConfig.from_dict({**config.to_dict(), "budget": {"iterations": 1, "size": 2}})

@@ -107,3 +107,45 @@ def test_evaluate_every_from_the_cli(tmp_path):
     again = run_cli([DARTIL, "train", "--config", "run.json", "--out", "g.csv"], cwd=tmp_path)
     assert again.returncode == 0, again.stderr
     assert list(pd.read_csv(tmp_path / "g.csv")["iteration"]) == [4, 6]
+
+
+def test_dagger_b_acts_with_iteration_zeros_learner_between_evaluations(make_grid, grid_supervisor):
+    method = dartil.DAgger(beta=0.5, actor_updates=[2])
+    every, _ = _run(make_grid, grid_supervisor, method)
+    some, fits = _run(make_grid, grid_supervisor, method, evaluate_at=[3])
+    assert fits == 4  # 0 (it acts first), 1 (refit before 2), 3 and 5 (evaluated)
+    assert some.history == [every.history[3], every.history[5]]
+
+
+class StopsAtEpisode:
+    """The Grid World's supervisor, stopping the run as episode ``stop`` starts."""
+
+    def __init__(self, supervisor, stop: int) -> None:
+        self.supervisor, self.stop, self.started = supervisor, stop, 0
+
+    def act(self, observations, envs):
+        return self.supervisor.act(observations, envs)
+
+    def expected_return(self, horizon):
+        return self.supervisor.expected_return(horizon)
+
+    def episode_start(self, episode, env, seed):
+        self.started += 1
+        if self.started == self.stop:
+            raise RuntimeError("stopped here")
+
+
+def test_a_run_resumes_from_a_checkpoint_saved_before_its_first_fit(
+    make_grid, grid_supervisor, tmp_path
+):
+    whole, _ = _run(make_grid, grid_supervisor, dartil.BehaviorCloning(), evaluate_at=[4])
+    with pytest.raises(RuntimeError, match="stopped here"):  # in iteration 2: no fit yet
+        _run(
+            make_grid, StopsAtEpisode(grid_supervisor, 4), dartil.BehaviorCloning(),
+            evaluate_at=[4], checkpoint=tmp_path,
+        )  # fmt: skip
+    again, _ = _run(
+        make_grid, StopsAtEpisode(grid_supervisor, 0), dartil.BehaviorCloning(),
+        evaluate_at=[4], checkpoint=tmp_path,
+    )  # fmt: skip (the same supervisor's class: the same run's key)
+    pd.testing.assert_frame_equal(again.history_frame(), whole.history_frame())

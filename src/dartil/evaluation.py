@@ -12,6 +12,7 @@ as 7.8).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -93,10 +94,7 @@ def evaluate_policy(
     random = math.nan
     if rule == "random":
         noise = uniform_noise(request.action_space)
-        randomly = RolloutRequest(
-            request.seeds, Behaviour(1.0, noise), request.horizon, request.action_space,
-            record=False,
-        )  # fmt: skip
+        randomly = dataclasses.replace(request, behaviour=Behaviour(1.0, noise))
         random = float(_returns(make_env, supervisor, randomly, backend).mean())
     normalized = normalise(float(np.mean(returns)), expert, random)
     return Evaluation(returns, expert, random, rule, normalized)

@@ -10,7 +10,8 @@ For n = 0, 1, ..., N:
 5. if the method asks (DART), roll the learner out C more times for J_hat, which sets the
    next iteration's behaviour.
 
-Each iteration leaves one :class:`dartil.results.IterationRecord` in ``run.history``.
+Each evaluated iteration (every one, unless ``Budget.evaluate_at`` says which) leaves one
+:class:`dartil.results.IterationRecord` in ``run.history``.
 :func:`dartil.train` makes a :class:`Loop` of a :class:`dartil.run_config.RunConfig`
 and runs it on a backend.
 """
@@ -202,7 +203,9 @@ class Loop:
                 started = time.perf_counter()
                 record, parts = self.iteration(n)
                 spent = (*parts, time.perf_counter() - started)
-                if record is None:  # (its time goes to the next record's)
+                # (its time goes to the next record's; not checkpointed: a resumed run's
+                # next record lacks the seconds of the unrecorded iterations before it)
+                if record is None:
                     unrecorded = [a + b for a, b in zip(unrecorded, spent, strict=True)]
                 else:
                     times = IterationTimes(*(a + b for a, b in zip(unrecorded, spent, strict=True)))
@@ -257,8 +260,8 @@ class Loop:
         self.demonstrations, self.extra_rollouts = state.demonstrations, state.extra_rollouts
         self.supervisor_return, self.random_return = state.supervisor_return, state.random_return
         self.normalization = state.normalization
-        self.policy = self.fitted
-        if self.data.tabulate:
+        self.policy = self.fitted  # (None: a checkpoint saved before the first fit)
+        if self.data.tabulate and self.fitted is not None:
             self.policy = tabulated(self.fitted, self.task.observation_space)
         self.held_out = list(getattr(state, "held_out", ()))
         actor = getattr(state, "actor", None)

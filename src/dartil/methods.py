@@ -301,7 +301,9 @@ class DAgger(Method):
         return self.actor_updates is None or iteration + 1 in self.actor_updates
 
     def needs_fit_after(self, iteration: int) -> bool:
-        return self.updates_actor(iteration)  # (DAgger-B: at its updates only)
+        # (iteration 0's learner acts first, whatever the updates; DAgger-B then only at
+        # its updates)
+        return iteration == 0 or self.updates_actor(iteration)
 
     def behaviour(self, iteration, estimate) -> Behaviour:
         if iteration == 0:

@@ -346,6 +346,13 @@ class RunConfig:
             learner=names["learner"]["name"],
             **pairs,
             **({"clip_supervisor": True} if self.data.clip_supervisor else {}),
+            # (options the command line fixes, keyed where a config file sets them)
+            **(
+                {"initial_demonstrations": n}
+                if (n := self.budget.initial_demonstrations) != 1
+                else {}
+            ),
+            **({"tabulate": False} if not self.data.tabulate else {}),
             **self._later_options(),
         )
 
@@ -422,15 +429,26 @@ class RunConfig:
             from dartil.methods import make_method
 
             made["method"] = make_method(data["method"]["name"], **data["method"]["options"])
+        parts = {
+            "budget": lambda: Budget(**data["budget"]),
+            "data": lambda: made.get("data") or _data_options(data["data"]),
+            "backend": lambda: BackendConfig(**data["backend"]),
+            "persistence": lambda: Persistence(**data["persistence"]),
+        }
+        for name, make in parts.items():
+            try:
+                made[name] = make()
+            except TypeError as error:  # (a field it does not have, a value of a bad type)
+                raise ValueError(f"run config: {name}: {error}") from None
         return cls(
             env=env,
             supervisor=made["supervisor"],
             learner=made["learner"],
             method=made["method"],
-            budget=Budget(**data["budget"]),
-            data=made.get("data") or _data_options(data["data"]),
-            backend=BackendConfig(**data["backend"]),
-            persistence=Persistence(**data["persistence"]),
+            budget=made["budget"],
+            data=made["data"],
+            backend=made["backend"],
+            persistence=made["persistence"],
             normalization=data["normalization"],
             seed=data["seed"],
             progress=bool(made.get("progress", False)),
@@ -451,8 +469,16 @@ class RunConfig:
     def replace(self, **changes: Any) -> RunConfig:
         """This config with ``changes`` (checked again); its JSON form, where it has one,
         follows the budget, data, backend, persistence, normalisation and seed."""
+        if isinstance(changes.get("backend"), str):
+            changes["backend"] = BackendConfig(changes["backend"])
         config = dataclasses.replace(self, **changes)
-        if self.names is None or set(changes) & set(_NAMED):
+        unnamed = (  # (what a JSON form cannot hold: objects, another dataset)
+            set(changes) & set(_NAMED)
+            or isinstance(config.backend, Backend)
+            or isinstance(config.persistence.checkpoint, Checkpoint)
+            or ("data" in changes and config.data.initial_data is not self.data.initial_data)
+        )
+        if self.names is None or unnamed:
             return dataclasses.replace(config, names=None)
         names = dict(self.names)
         for name in set(changes) & {"budget", "backend", "persistence"}:

@@ -171,7 +171,8 @@ def train(
             the seconds of the iterations since the last.
 
     Returns:
-        A :class:`Run` with ``history`` (N + 1 records), the final ``learner`` and ``data``.
+        A :class:`Run` with ``history`` (N + 1 records, or those of ``evaluate_at``), the
+        final ``learner`` and ``data``.
     """
 
     keywords = dict(locals())

@@ -165,26 +165,36 @@ def method_of(args: argparse.Namespace, name: str | None = None, discrete: bool 
 
 
 def method_params(args: argparse.Namespace, name: str, discrete: bool = True) -> dict:
-    """The parameters :func:`method_of` gives the method ``name``."""
+    """The parameters :func:`method_of` gives the method ``name``: a ``--config`` file's
+    (where it names the same method), under the flags given, under ``--method-arg``."""
     method_args = dict(args.method_arg)
-    if name == "fixed" and not discrete and not {"covariance", "random_trace"} & set(method_args):
+    filed = getattr(args, "config_method", None) or {}
+    base = dict(filed.get("options", {})) if filed.get("name") == name else {}
+    given = {**base, **method_args}
+    if name == "fixed" and not discrete and not {"covariance", "random_trace"} & set(given):
         raise ValueError(
             "--method fixed on a continuous action space needs its noise's covariance: give "
             "--method-arg covariance=V (a number for V I, a list for a diagonal, or a matrix), "
             "e.g. --method-arg covariance=0.1, or a random one of trace V: --method-arg "
             "random_trace=V"
         )
-    gaussian = _GAUSSIAN_PARAMETERS.intersection(method_args)  # (asked for: no eps default)
-    epsilon = EPSILON if args.epsilon is None and discrete and not gaussian else args.epsilon
-    offered = {
-        "epsilon": epsilon,
-        "epsilon0": epsilon,
+    gaussian = _GAUSSIAN_PARAMETERS.intersection(given)  # (asked for: no eps default)
+    default = EPSILON if discrete and not gaussian else None
+    flags = {
+        "epsilon": args.epsilon,
+        "epsilon0": args.epsilon,
         "beta": args.beta,
         "estimation_rollouts": args.estimation_rollouts,
     }
+    defaults = {"epsilon": default, "epsilon0": default}
     takes = method_parameters(name)
-    params = {k: v for k, v in offered.items() if k in takes and v is not None}
-    return {**params, **{k: v for k, v in method_args.items() if k in takes}}
+    merged = {
+        **{k: v for k, v in defaults.items() if v is not None},
+        **base,
+        **{k: v for k, v in flags.items() if v is not None},
+        **method_args,
+    }
+    return {k: v for k, v in merged.items() if k in takes}
 
 
 def method_parameters(name: str) -> set[str]:
@@ -422,10 +432,8 @@ def add_config(parser: argparse.ArgumentParser) -> None:
 
 def run_form(args: argparse.Namespace, params: dict) -> dict:
     """The run the command line names, in :class:`dartil.run_config.RunConfig`'s JSON
-    form (``params``: the method's, :func:`method_params`); values as JSON reads them
-    back (a tuple as a list), where they can be written."""
-    import json
-
+    form (``params``: the method's, :func:`method_params`), its values as parsed (the
+    run's key is made of them; :func:`json_form` writes it)."""
     form = {
         "env": {"name": args.env, "options": dict(args.env_arg)},
         "supervisor": {"name": args.supervisor, "options": dict(args.supervisor_arg)},
@@ -457,17 +465,36 @@ def run_form(args: argparse.Namespace, params: dict) -> dict:
         "normalization": args.normalization,
         "seed": args.seed,
     }
+    return form
+
+
+def json_form(form: dict) -> str:
+    """``form`` as JSON text (``--print-config``), or a ValueError naming a value JSON
+    cannot hold; a warning where JSON changes one (a tuple becomes a list, an int key a
+    string): a run from the file then has another key than the flags' run."""
+    import json
+    import warnings
+
     try:
-        return json.loads(json.dumps(form))
-    except (TypeError, ValueError):
-        return form  # (a value JSON cannot hold: the run is as given, --print-config says)
+        text = json.dumps(form, indent=2)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"--print-config: the run holds a value JSON cannot: {error}") from None
+    if json.loads(text) != form:
+        warnings.warn(
+            "JSON holds some of the run's values otherwise (a tuple as a list, an int key as "
+            "a string): a run from this file is keyed apart from the flags' run",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    return text
 
 
 def evaluate_at(args: argparse.Namespace) -> list[int] | None:
     """The iterations to evaluate: ``--evaluate-every K``'s (K, 2K, ... and N), else a
     config file's ``evaluate_at``, else None (every iteration)."""
-    if args.evaluate_every is None:
-        return args.evaluate_at
+    if args.evaluate_every is None:  # (a file's, within this --iterations)
+        chosen = args.evaluate_at
+        return None if chosen is None else [n for n in chosen if n <= args.iterations]
     every = range(args.evaluate_every, args.iterations + 1, args.evaluate_every)
     return sorted({*every, args.iterations})
 
@@ -513,10 +540,12 @@ def config_defaults(path: str) -> dict:
     except ValueError as error:
         raise ValueError(f"--config {path}: {error}") from None
     defaults = {"normalization": form["normalization"], "seed": form["seed"]}
-    for part in ("env", "supervisor", "learner", "method"):
+    for part in ("env", "supervisor", "learner"):
         defaults[part] = form[part]["name"]
-        arg = "method_arg" if part == "method" else f"{part}_arg"
-        defaults[arg] = list(form[part]["options"].items())
+        defaults[f"{part}_arg"] = list(form[part]["options"].items())
+    # The method's options apply where --method names the file's method; flags override.
+    defaults["method"] = form["method"]["name"]
+    defaults["config_method"] = form["method"]
     for part in ("budget", "data", "backend", "persistence"):
         for name, value in form[part].items():
             if (part, name) in _CONFIG_FLAGS:

@@ -17,6 +17,7 @@ from dartil.cli.options import (
     backend_config,
     check_clip,
     check_method_args,
+    json_form,
     kept,
     method_params,
     run_form,
@@ -81,17 +82,15 @@ def add(commands) -> None:
 def run(args: argparse.Namespace, console: Console) -> int:
     from dartil.data import Dataset
 
-    _refuse_overwrites(args)
     task = Task.of(args)
     check_method_args(args, [args.method])
     check_clip(args, task.discrete)
     params = method_params(args, args.method, discrete=task.discrete)
     form = run_form(args, params)
     if args.print_config:
-        import json
-
-        print(json.dumps(form, indent=2))
+        print(json_form(form))
         return 0
+    _refuse_overwrites(args)
     initial = Dataset.load(args.initial_data) if args.initial_data else None
     if initial is not None:
         _check_initial_data(initial, args.initial_data, task.make_env)
