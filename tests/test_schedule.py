@@ -145,7 +145,10 @@ def test_a_run_resumes_from_a_checkpoint_saved_before_its_first_fit(
             evaluate_at=[4], checkpoint=tmp_path,
         )  # fmt: skip
     again, _ = _run(
-        make_grid, StopsAtEpisode(grid_supervisor, 0), dartil.BehaviorCloning(),
-        evaluate_at=[4], checkpoint=tmp_path,
+        make_grid,
+        StopsAtEpisode(grid_supervisor, 0),
+        dartil.BehaviorCloning(),
+        evaluate_at=[4],
+        checkpoint=tmp_path,
     )  # fmt: skip (the same supervisor's class: the same run's key)
     pd.testing.assert_frame_equal(again.history_frame(), whole.history_frame())
