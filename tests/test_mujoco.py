@@ -226,7 +226,7 @@ def test_expert_train_and_reproduce_mujoco_end_to_end(tmp_path):
         timeout=600,
     )
     assert trained.returncode == 0, trained.stderr
-    assert "return at T = 1000" in trained.stdout
+    assert "return at T = 1000" in trained.stdout and "rl-baselines3-zoo" in trained.stdout
     card = json.loads((out / "card.json").read_text())
     assert card["env"] == "Hopper-v5" and card["steps"] == 2048 and card["algorithm"] == "TRPO"
     assert {"return_T1000", "return_T500", "versions", "training_seconds"} <= set(card)
@@ -312,3 +312,49 @@ def test_the_shipped_expert_as_a_named_supervisor():
     assert run.history[-1].demonstrations == 2
     with pytest.raises(ValueError, match="no expert 'Pendulum-v1'"):
         make_supervisor("expert", partial(gym.make, "Pendulum-v1"))
+
+
+def test_an_expert_for_any_env_at_an_algorithms_defaults(tmp_path):
+    """`dartil expert train ENV --algorithm ...` for an env dartil has no recipe for: the
+    card says whose settings, its return is at the env's own horizon, and the exported
+    policy acts as the SB3 model does (SAC's squashed actor too)."""
+    from dartil.experts.recipes import recipe
+
+    with pytest.raises(ValueError, match="give an algorithm"):
+        recipe("Pendulum-v1")
+    with pytest.raises(ValueError, match="algorithm must be one of"):
+        recipe("Pendulum-v1", "dqn")
+    assert recipe("Hopper-v5", "trpo") is recipe("Hopper-v5")
+    out = tmp_path / "pendulum"
+    trained = run_cli(
+        [DARTIL, "expert", "train", "Pendulum-v1", "--algorithm", "ppo", "--steps", "256",
+         "--out", out, "--no-progress"],
+        timeout=600,
+    )  # fmt: skip
+    assert trained.returncode == 0, trained.stderr
+    card = json.loads((out / "card.json").read_text())
+    assert card["algorithm"] == "PPO" and "default settings for PPO" in card["settings_from"]
+    assert "return_T200" in card and "return_T1000" not in card  # Pendulum's T = 200
+    assert "mujoco" not in card["versions"]
+    evaluated = run_cli([DARTIL, "expert", "eval", out, "--horizon", "200", "--episodes", "2"])
+    assert evaluated.returncode == 0, evaluated.stderr
+
+
+@pytest.mark.parametrize("name", ["SAC", "TD3", "PPO"])
+def test_an_exported_actor_acts_as_its_model(name, tmp_path):
+    import stable_baselines3
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from dartil.experts.training import export_policy
+
+    venv = VecNormalize(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model = getattr(stable_baselines3, name)("MlpPolicy", venv, seed=0, device="cpu")
+    venv.obs_rms.mean[:], venv.obs_rms.var[:] = [0.1, -0.2, 0.3], [0.5, 2.0, 4.0]
+    policy = export_policy(model, venv)
+    observations = np.random.default_rng(0).uniform(-1, 1, (16, 3))
+    expected, _ = model.predict(venv.normalize_obs(observations), deterministic=True)
+    np.testing.assert_allclose(policy.predict(observations), expected, atol=1e-5)
+    assert policy.squash == (name != "PPO")
+    policy.save(tmp_path / "expert", {"env": "Pendulum-v1"})
+    loaded = ExpertPolicy.load(tmp_path / "expert")
+    np.testing.assert_array_equal(loaded.predict(observations), policy.predict(observations))

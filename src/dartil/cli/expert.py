@@ -19,9 +19,21 @@ def add(commands) -> None:
     )
     actions = parser.add_subparsers(dest="expert_command", required=True)
     train = actions.add_parser(
-        "train", help="train an expert (RL Zoo's settings), checkpointed and resumable"
+        "train",
+        help="train an expert (RL Zoo's settings, or an algorithm's defaults for any env), "
+        "checkpointed and resumable",
     )
-    train.add_argument("env", help="a MuJoCo env id: Hopper-v5, Walker2d-v5, HalfCheetah-v5")
+    train.add_argument(
+        "env",
+        help="a Gymnasium id with a Box action space: Hopper-v5, Walker2d-v5, HalfCheetah-v5 "
+        "(RL Zoo's tuned settings), or any other with --algorithm",
+    )
+    train.add_argument(
+        "--algorithm",
+        choices=("ppo", "trpo", "a2c", "sac", "td3"),
+        help="the algorithm, at its library's default settings (the card says so) where "
+        "dartil has no tuned recipe for the env (default: the env's recipe)",
+    )
     train.add_argument(
         "--out", required=True, help="the expert's directory (run again to resume from it)"
     )
@@ -55,17 +67,22 @@ def _train(args: argparse.Namespace, console: Console) -> None:
     policy = train_expert(
         args.env,
         args.out,
+        algorithm=args.algorithm,
         steps=args.steps,
         seed=args.seed,
         progress=not args.no_progress,
         checkpoint_every=args.checkpoint_every,
     )
     card = policy.card
+    returns = ", ".join(
+        f"at T = {key.removeprefix('return_T')} {value['mean']:.0f}"
+        for key, value in card.items()
+        if key.startswith("return_T")
+    )
     console.print(
         f"{card['env']}: {card['algorithm']}, {card['steps']:,} steps in "
-        f"{card['training_seconds'] / 3600:.2f} h; return at T = 1000 "
-        f"{card['return_T1000']['mean']:.0f}, at T = 500 {card['return_T500']['mean']:.0f}: "
-        f"wrote {args.out}"
+        f"{card['training_seconds'] / 3600:.2f} h ({card['settings_from']}); return "
+        f"{returns}: wrote {args.out}"
     )
 
 

@@ -54,6 +54,8 @@ class ExpertPolicy:
         clip_actions: clip the output to ``[low, high]`` (SB3's ``predict``); False gives
             the network's raw mean, the label of the authors' MuJoCo convention
             (:meth:`unclipped`, ``train(raw_actions=True)``).
+        squash: the output goes through a tanh into ``[low, high]`` (SAC's and TD3's
+            actors): ``low + (tanh(x) + 1) (high - low) / 2``, in the bounds already.
     """
 
     weights: tuple[np.ndarray, ...]
@@ -67,6 +69,7 @@ class ExpertPolicy:
     high: np.ndarray
     card: dict[str, Any] | None = None
     clip_actions: bool = True
+    squash: bool = False
 
     def __post_init__(self) -> None:
         if self.activation not in ACTIVATIONS:
@@ -102,7 +105,9 @@ class ExpertPolicy:
         for weight, bias in zip(self.weights[:-1], self.biases[:-1], strict=True):
             x = act(x @ weight.T + bias)
         actions = x @ self.weights[-1].T + self.biases[-1]
-        if self.clip_actions:
+        if self.squash:
+            actions = self.low + (np.tanh(actions) + 1.0) * 0.5 * (self.high - self.low)
+        elif self.clip_actions:
             actions = np.clip(actions, self.low, self.high)
         return actions[0] if single else actions
 
@@ -145,6 +150,7 @@ class ExpertPolicy:
             "epsilon": np.array(self.epsilon),
             "low": self.low,
             "high": self.high,
+            **({"squash": np.array(True)} if self.squash else {}),
         }
         for i, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
             arrays[f"weight_{i}"], arrays[f"bias_{i}"] = weight, bias
@@ -193,6 +199,7 @@ class ExpertPolicy:
             np.asarray(arrays["low"], np.float64),
             np.asarray(arrays["high"], np.float64),
             card,
+            squash=bool(arrays.get("squash", False)),
         )
 
 

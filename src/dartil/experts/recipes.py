@@ -1,9 +1,12 @@
-"""How dartil trains each MuJoCo expert: the algorithm and RL Zoo's tuned settings.
+"""How dartil trains an expert: the algorithm and its settings.
 
-The settings are rl-baselines3-zoo's tuned ones for the MuJoCo v4 tasks
-(``hyperparams/trpo.yml`` and ``hyperparams/ppo.yml``), used on Gymnasium's v5 envs. TRPO
-(sb3-contrib) trains Hopper and Walker2d; HalfCheetah, where TRPO is weak, uses PPO.
-Observations are normalised (VecNormalize), and the statistics ship with the policy.
+For the shipped MuJoCo experts the settings are rl-baselines3-zoo's tuned ones for the
+MuJoCo v4 tasks (``hyperparams/trpo.yml`` and ``hyperparams/ppo.yml``), used on
+Gymnasium's v5 envs. TRPO (sb3-contrib) trains Hopper and Walker2d; HalfCheetah, where
+TRPO is weak, uses PPO. Any other Gymnasium env with a Box action space trains with an
+algorithm one names (:data:`ALGORITHMS`) at stable-baselines3's (or sb3-contrib's)
+default settings, and its card says so. Observations are normalised (VecNormalize), and
+the statistics ship with the policy.
 """
 
 from __future__ import annotations
@@ -11,7 +14,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["RECIPES", "Recipe", "recipe"]
+__all__ = ["ALGORITHMS", "RECIPES", "Recipe", "recipe"]
+
+#: The algorithms an expert can be trained with: stable-baselines3's PPO, A2C, SAC and
+#: TD3, sb3-contrib's TRPO.
+ALGORITHMS = ("PPO", "TRPO", "A2C", "SAC", "TD3")
+#: The steps of a recipe made of an algorithm's defaults (``--steps`` changes them).
+DEFAULT_STEPS = 1_000_000
+_ZOO = "rl-baselines3-zoo's tuned MuJoCo settings"
 
 #: rl-baselines3-zoo's TRPO settings for MuJoCo (its ``mujoco-defaults``).
 _TRPO_MUJOCO = {
@@ -52,7 +62,10 @@ class Recipe:
         n_envs: parallel copies of the env in one process (a DummyVecEnv).
         hyperparameters: the algorithm's keyword arguments.
         policy_kwargs: the policy's (its network; SB3's default is 2 x 64 tanh).
-        target_return: the return at T = 1000 the issue asks the expert to reach.
+        target_return: the return at T = 1000 the issue asks the expert to reach (NaN:
+            none set).
+        settings_from: where the settings come from, as the card says it.
+        horizons: the T of each return on the card; empty: the env's own time limit.
     """
 
     env_id: str
@@ -62,6 +75,8 @@ class Recipe:
     n_envs: int = 2
     hyperparameters: dict[str, Any] = field(default_factory=dict)
     policy_kwargs: dict[str, Any] = field(default_factory=dict)
+    settings_from: str = _ZOO
+    horizons: tuple[int, ...] = (1000, 500)
 
 
 RECIPES: dict[str, Recipe] = {
@@ -82,8 +97,34 @@ RECIPES: dict[str, Recipe] = {
 }
 
 
-def recipe(env_id: str) -> Recipe:
-    """The recipe for ``env_id``, or a ValueError naming those dartil has."""
-    if env_id not in RECIPES:
-        raise ValueError(f"no expert recipe for env {env_id!r}; dartil has {sorted(RECIPES)}")
-    return RECIPES[env_id]
+def recipe(env_id: str, algorithm: str | None = None) -> Recipe:
+    """The recipe for ``env_id``: its tuned one (where dartil has one and ``algorithm`` is
+    None or its own), else ``algorithm`` at its library's defaults; a ValueError naming
+    what to give otherwise."""
+    tuned = RECIPES.get(env_id)
+    if algorithm is None:
+        if tuned is None:
+            raise ValueError(
+                f"no tuned expert recipe for env {env_id!r} (dartil has {sorted(RECIPES)}): "
+                f"give an algorithm ({', '.join(a.lower() for a in ALGORITHMS)}; on the "
+                "command line --algorithm) to train at its library's default settings"
+            )
+        return tuned
+    name = str(algorithm).upper()
+    if name not in ALGORITHMS:
+        raise ValueError(
+            f"algorithm must be one of {', '.join(a.lower() for a in ALGORITHMS)}, got "
+            f"{algorithm!r}"
+        )
+    if tuned is not None and tuned.algorithm == name:
+        return tuned
+    library = "sb3-contrib" if name == "TRPO" else "stable-baselines3"
+    return Recipe(
+        env_id,
+        name,
+        DEFAULT_STEPS,
+        float("nan"),
+        n_envs=1,
+        settings_from=f"{library}'s default settings for {name} (no tuned ones for this env)",
+        horizons=(),
+    )

@@ -29,11 +29,12 @@ __all__ = ["evaluate_policy", "export_policy", "train_expert"]
 _TRAINING = "training"
 
 
-def _needs():
-    """stable-baselines3, sb3-contrib and Gymnasium's MuJoCo envs, or an ImportError
-    naming the extra."""
+def _needs(env_id: str = "Hopper-v5"):
+    """stable-baselines3, sb3-contrib (and, for a MuJoCo env, the mujoco package), or an
+    ImportError naming the extra."""
     try:
-        import mujoco  # noqa: F401
+        if _is_mujoco(env_id):
+            import mujoco  # noqa: F401
         import sb3_contrib
         import stable_baselines3
     except ImportError as error:
@@ -43,8 +44,27 @@ def _needs():
     return stable_baselines3, sb3_contrib
 
 
-def _algorithm(name: str):
-    stable_baselines3, sb3_contrib = _needs()
+def _is_mujoco(env_id: str) -> bool:
+    import gymnasium as gym
+
+    try:
+        entry = gym.spec(env_id).entry_point
+    except gym.error.Error:
+        return False
+    return "mujoco" in str(entry)
+
+
+def _horizons(spec: Recipe) -> tuple[int, ...]:
+    """The T of the card's returns: the recipe's, else the env's own time limit."""
+    if spec.horizons:
+        return spec.horizons
+    import gymnasium as gym
+
+    return (int(gym.spec(spec.env_id).max_episode_steps or 1000),)
+
+
+def _algorithm(name: str, env_id: str):
+    stable_baselines3, sb3_contrib = _needs(env_id)
     return sb3_contrib.TRPO if name == "TRPO" else getattr(stable_baselines3, name)
 
 
@@ -149,6 +169,7 @@ def train_expert(
     env_id: str,
     directory: str | os.PathLike,
     *,
+    algorithm: str | None = None,
     steps: int | None = None,
     seed: int = 0,
     progress: bool = True,
@@ -158,22 +179,27 @@ def train_expert(
     """Train (or go on training) the expert of ``env_id`` and write it to ``directory``.
 
     Args:
-        env_id: a MuJoCo env with a :data:`~dartil.experts.recipes.RECIPES` entry.
+        env_id: a Gymnasium env with a Box action space: one of
+            :data:`~dartil.experts.recipes.RECIPES` (RL Zoo's tuned settings), or any
+            other with ``algorithm``.
+        algorithm: ``"ppo"``, ``"trpo"``, ``"a2c"``, ``"sac"`` or ``"td3"`` at its
+            library's default settings (None: the env's tuned recipe).
         directory: where the expert (``policy.npz``, ``card.json``) and the checkpoint
             (``training/``) go.
         steps: the environment steps (default: the recipe's).
         seed: the algorithm's and the envs' seed.
         progress: a progress bar with the mean return of the last 20 episodes.
         checkpoint_every: the steps between checkpoints.
-        evaluation_episodes: the episodes of each return on the card (T = 1000 and 500).
+        evaluation_episodes: the episodes of each return on the card (T = 1000 and 500
+            for the MuJoCo recipes; the env's own time limit for the others).
     """
     import torch
 
-    spec = recipe(env_id)
+    spec = recipe(env_id, algorithm)
     steps = spec.steps if steps is None else int(steps)
     directory = Path(directory)
     torch.set_num_threads(1)
-    algorithm = _algorithm(spec.algorithm)
+    algorithm = _algorithm(spec.algorithm, env_id)
     saved = _Saved(directory)
     elapsed = 0.0
     if saved.exists():
@@ -207,7 +233,7 @@ def train_expert(
     seconds = saved.read()["seconds"] if saved.exists() else elapsed
     policy = export_policy(model, venv)
     card = _card(spec, model, seed, seconds)
-    for horizon in (1000, 500):
+    for horizon in _horizons(spec):
         mean, std = evaluate_policy(policy, env_id, horizon, evaluation_episodes, seed=10_000)
         card[f"return_T{horizon}"] = {"mean": mean, "std": std, "episodes": evaluation_episodes}
     policy.save(directory, card)
@@ -216,7 +242,6 @@ def train_expert(
 
 def _card(spec: Recipe, model, seed: int, seconds: float) -> dict[str, Any]:
     import gymnasium
-    import mujoco
     import stable_baselines3
     import torch
 
@@ -226,10 +251,13 @@ def _card(spec: Recipe, model, seed: int, seconds: float) -> dict[str, Any]:
         "dartil": __version__,
         "stable_baselines3": stable_baselines3.__version__,
         "gymnasium": gymnasium.__version__,
-        "mujoco": mujoco.__version__,
         "torch": torch.__version__.split("+")[0],
         "python": platform.python_version(),
     }
+    if _is_mujoco(spec.env_id):
+        import mujoco
+
+        versions["mujoco"] = mujoco.__version__
     if spec.algorithm == "TRPO":
         import sb3_contrib
 
@@ -247,9 +275,8 @@ def _card(spec: Recipe, model, seed: int, seconds: float) -> dict[str, Any]:
         "training_seconds": round(seconds, 1),
         "machine": summary(),
         "versions": versions,
-        "settings_from": "rl-baselines3-zoo's tuned MuJoCo settings (hyperparams/"
-        + spec.algorithm.lower()
-        + ".yml)",
+        "settings_from": spec.settings_from
+        + (f" (hyperparams/{spec.algorithm.lower()}.yml)" if "zoo" in spec.settings_from else ""),
     }
 
 
@@ -259,8 +286,9 @@ def export_policy(model, venv) -> ExpertPolicy:
     import torch
 
     policy = model.policy
+    modules, squash = _actor_modules(policy)
     weights, biases, activation = [], [], None
-    for module in [*policy.mlp_extractor.policy_net, policy.action_net]:
+    for module in modules:
         if isinstance(module, torch.nn.Linear):
             weights.append(module.weight.detach().double().numpy().copy())
             biases.append(module.bias.detach().double().numpy().copy())
@@ -277,7 +305,25 @@ def export_policy(model, venv) -> ExpertPolicy:
         float(venv.epsilon),
         np.asarray(space.low, np.float64),
         np.asarray(space.high, np.float64),
+        squash=squash,
     )
+
+
+def _actor_modules(policy) -> tuple[list, bool]:
+    """The deterministic actor's layers, input first, and whether its output is squashed
+    by a tanh into the bounds: an actor-critic's policy net and action head (PPO, TRPO,
+    A2C), SAC's latent layers and mean head, TD3's actor (its last Tanh the squash)."""
+    import torch
+
+    if hasattr(policy, "mlp_extractor"):  # on-policy: Gaussian mean, clipped
+        return [*policy.mlp_extractor.policy_net, policy.action_net], False
+    actor = policy.actor
+    if hasattr(actor, "latent_pi"):  # SAC: tanh(mu(latent))
+        return [*actor.latent_pi, actor.mu], True
+    layers = list(actor.mu)  # TD3: the Sequential ends in its Tanh
+    if layers and isinstance(layers[-1], torch.nn.Tanh):
+        layers = layers[:-1]
+    return layers, True
 
 
 def evaluate_policy(
