@@ -91,31 +91,19 @@ def test_without_noise_the_raw_convention_executes_the_clipped_action():
     np.testing.assert_allclose(executed, np.clip(labels, -1, 1), atol=1e-6)
 
 
+def _raw_run():
+    return dartil.train(
+        PointMass, raw_homing, Ridge(), dartil.FixedNoise(covariance=0.04),
+        iterations=1, batch_size=3, eval_rollouts=2, raw_actions=True,
+    )  # fmt: skip
+
+
 def test_train_with_raw_actions_keeps_raw_labels_and_clamped_actions():
-    run = dartil.train(
-        PointMass,
-        raw_homing,
-        Ridge(),
-        dartil.FixedNoise(covariance=0.04),
-        iterations=1,
-        batch_size=3,
-        eval_rollouts=2,
-        raw_actions=True,
-    )
+    run = _raw_run()
     labels, actions = np.asarray(run.data.labels), np.asarray(run.data.actions)
     assert np.abs(labels).max() > 1 and np.abs(actions).max() <= 1
     assert run.about["options"]["raw_actions"] is True
-    again = dartil.train(
-        PointMass,
-        raw_homing,
-        Ridge(),
-        dartil.FixedNoise(covariance=0.04),
-        iterations=1,
-        batch_size=3,
-        eval_rollouts=2,
-        raw_actions=True,
-    )
-    assert again.history == run.history  # same seed, same history
+    assert _raw_run().history == run.history  # same seed, same history
 
 
 def test_raw_actions_refuses_discrete_actions_and_clip_supervisor(make_grid, grid_supervisor):

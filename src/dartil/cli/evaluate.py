@@ -9,6 +9,7 @@ from rich.console import Console
 
 from dartil.cli.options import (
     add_collection,
+    add_normalization,
     add_options,
     backend_config,
     env_maker,
@@ -36,13 +37,7 @@ def add(commands) -> None:
         "for one's own) to normalise by: its return on the same episodes' seeds is the 1.0",
     )
     add_options(parser, "--supervisor-arg", "a keyword argument of the supervisor")
-    parser.add_argument(
-        "--normalization",
-        choices=("auto", "supervisor", "random"),
-        default="auto",
-        help="with --supervisor: R/R_sup, (R-R_rand)/(R_sup-R_rand), or auto (the first "
-        "where R_sup > 0), as train's",
-    )
+    add_normalization(parser, "with --supervisor, as train's")
     parser.add_argument("--render", metavar="GIF", help="also write a GIF of the first episode")
     add_collection(parser)
 

@@ -326,6 +326,18 @@ def check_clip(args: argparse.Namespace, discrete: bool) -> None:
             )
 
 
+def add_normalization(parser: argparse.ArgumentParser, what: str) -> None:
+    """``--normalization``: train's rules (:data:`dartil.run_config.NORMALIZATIONS`)."""
+    from dartil.run_config import NORMALIZATIONS
+
+    parser.add_argument(
+        "--normalization",
+        choices=NORMALIZATIONS,
+        default="auto",
+        help=f"{what}: R/R_sup, (R-R_rand)/(R_sup-R_rand), or auto (the first where R_sup > 0)",
+    )
+
+
 # -- the budget, and the runs' keys -------------------------------------------------------
 
 
@@ -361,13 +373,7 @@ def add_budget(parser: argparse.ArgumentParser) -> None:
     )
     add_options(parser, "--learner-arg", "a keyword argument of the learner")
     parser.add_argument("--seed", type=non_negative, default=0, help="root seed (default 0)")
-    parser.add_argument(
-        "--normalization",
-        choices=("auto", "supervisor", "random"),
-        default="auto",
-        help="normalised reward: R/R_sup, (R-R_rand)/(R_sup-R_rand), or auto (the first "
-        "where R_sup > 0)",
-    )
+    add_normalization(parser, "normalised reward")
     parser.add_argument(
         "--clip-supervisor",
         action="store_true",

@@ -100,7 +100,7 @@ def _figure_specs(args: argparse.Namespace) -> list:
     scale = args.scale or "quick"
     names = sorted(FIGURES) if args.figure == "all" else [args.figure]
     if args.figure == "all" and args.protocol != "paper":
-        names = ["fig1", "fig2", "fig4", "fig5"]  # those the authors' protocol applies to
+        names = ["fig1", "fig2", "fig4", "fig5", "mujoco", "mujoco-random"]  # (its figures)
     if args.dagger_beta_grid and "fig1" not in names:
         raise ValueError(f"--dagger-beta-grid applies to fig1 (and all), not to {args.figure}")
     specs = []

@@ -728,12 +728,19 @@ def _authors(spec: FigureSpec) -> FigureSpec:
         + ". The figure's methods and learners are the paper's; docs/gridworld-authors.md "
         "gives each rule's source."
     )
+    return _as_authors(spec, panels, note)
+
+
+def _as_authors(spec, panels, note: str, tag: str = "the authors' protocol", **changes):
+    """``spec`` under the authors' protocol: its ``panels``, its title tagged, ``note``
+    after its notes."""
     return dataclasses.replace(
         spec,
-        title=spec.title + " [the authors' protocol]",
-        panels=panels,
+        title=f"{spec.title} [{tag}]",
+        panels=tuple(panels),
         notes=(spec.notes + " " + note).strip(),
         protocol="authors",
+        **changes,
     )
 
 
@@ -827,12 +834,10 @@ def _fig4_authors(spec: FigureSpec) -> FigureSpec:
         "as committed injects no noise: its adaptive form is inferred (docs/"
         "driving-authors.md)."
     )
-    return dataclasses.replace(
+    return _as_authors(
         spec,
-        title=spec.title + " [the authors' protocol]",
-        panels=tuple(panels),
-        notes=(spec.notes + " " + note).strip(),
-        protocol="authors",
+        panels,
+        note,
         secondary_metrics=(RUNNING_MEAN + spec.metric, *spec.secondary_metrics),
         labels={**spec.labels, RUNNING_MEAN + spec.metric: "Running mean of the time steps"},
     )
@@ -852,14 +857,8 @@ def _mujoco_authors(spec: FigureSpec) -> FigureSpec:
         "the noise is added to it and the env gets the sum clamped to the bounds; the "
         "learner regresses the raw labels and its action is clamped when it acts."
     )
-    return dataclasses.replace(
-        spec,
-        title=spec.title + " [the authors' convention]",
-        panels=panels,
-        notes=(spec.notes + " " + note).strip(),
-        protocol="authors",
-        secondary_metrics=tuple(dict.fromkeys(("surrogate_loss_rate", *spec.secondary_metrics))),
-    )
+    metrics = tuple(dict.fromkeys(("surrogate_loss_rate", *spec.secondary_metrics)))
+    return _as_authors(spec, panels, note, "the authors' convention", secondary_metrics=metrics)
 
 
 def _authors_any(spec: FigureSpec) -> FigureSpec:
