@@ -208,7 +208,10 @@ def _print_summaries(console: Console, frame, spec) -> None:
     noise = DOMAINS[spec.domain].noise_column
     for metric in spec.metrics:
         summary = final_summary(frame, metric).set_index("method")
+        if metric in summary.columns:  # (the loss, which the summary has already)
+            summary = summary.drop(columns=metric)
         summary = summary.rename(columns={"mean": metric})
+        columns = tuple(dict.fromkeys(("x", metric, "sem", "surrogate_loss_rate", noise)))
         for panel in spec.panels:
             held = frame.loc[frame["panel"] == panel.name, "environment"].nunique()
             print_frame(
@@ -216,7 +219,7 @@ def _print_summaries(console: Console, frame, spec) -> None:
                 summary[summary["panel"] == panel.name],
                 f"{spec.title}: {panel.name}, {spec.label_of(metric).lower()} at the last "
                 f"iteration, {held} {spec.units}",
-                ("x", metric, "sem", "surrogate_loss_rate", noise),
+                columns,
             )
 
 
