@@ -189,3 +189,26 @@ def test_the_caps_ablation_changes_one_thing_a_panel_and_its_claims_by_hand():
     found = [c.measured for c in claims(pd.DataFrame(rows), spec)]
     assert found[0] == "BC 0.55 +- 0.05, DART 0.65 +- 0.05"
     assert found[3] == "BC 0.85 +- 0.05, DART 0.65 +- 0.05"
+
+
+def test_reproduce_mujoco_under_the_authors_convention_end_to_end(tmp_path):
+    """The CLI runs a tiny authors' MuJoCo spec to its table, claims and plot (the loss
+    row included: its summary once held the loss column twice; a behaviour claim without
+    its lines' iterations says n/a, where it once failed)."""
+    pytest.importorskip("mujoco")
+    import dataclasses
+
+    from dartil.experiments.specs import FigureSpec
+
+    spec = figure_spec("mujoco", "quick", "authors", tasks=("Hopper-v5",))
+    (panel,) = spec.panels
+    lines = tuple(m for m in panel.methods if m.label in ("BC", "DART"))
+    panel = dataclasses.replace(panel, iterations=1, methods=lines)
+    spec = dataclasses.replace(spec, panels=(panel,), environments=1)
+    path = tmp_path / "spec.json"
+    path.write_text(json.dumps(spec.to_dict()))
+    assert FigureSpec.from_dict(json.loads(path.read_text())) == spec
+    done = run_cli([DARTIL, "reproduce", path, "--out", tmp_path / "runs"], timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert "surrogate" in done.stdout and "DART n/a" in " ".join(done.stdout.split())
+    assert (tmp_path / "runs" / "mujoco-authors" / "mujoco.png").stat().st_size > 0

@@ -292,6 +292,8 @@ def _behaviour_share(rows, label: str, start: int) -> str:
     """How much less than the noise-free expert line ``label``'s behaviour policy earned
     from iteration ``start`` on, in percent, mean +- s.e. over the trials."""
     chosen = rows[(rows["method"] == label) & (rows["iteration"] >= start)]
+    if chosen.empty:  # (no such line, or a run too short to reach ``start``)
+        return "n/a"
     per_trial = chosen.groupby("environment").apply(
         lambda r: r["behaviour_return"].mean() / r["supervisor_return"].iloc[0] - 1.0,
         include_groups=False,
