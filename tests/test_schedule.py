@@ -8,6 +8,7 @@ from sklearn.tree import DecisionTreeClassifier
 from tests.forked_cli import DARTIL, run_cli
 
 import dartil
+from dartil.backends.base import SerialBackend
 from dartil.run_config import Budget
 
 
@@ -152,3 +153,44 @@ def test_a_run_resumes_from_a_checkpoint_saved_before_its_first_fit(
         checkpoint=tmp_path,
     )  # fmt: skip (the same supervisor's class: the same run's key)
     pd.testing.assert_frame_equal(again.history_frame(), whole.history_frame())
+
+
+class CountingBackend(SerialBackend):
+    """The serial backend, keeping the episodes of each training call (recorded)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.training_calls: list[int] = []
+
+    def rollouts(self, request):
+        if request.record:
+            self.training_calls.append(request.n_episodes)
+        return super().rollouts(request)
+
+
+@pytest.mark.parametrize(
+    ("method", "calls"),
+    [
+        (dartil.BehaviorCloning(), [11, 4]),  # 0-5 (1 + 5 x 2), then 6-7 after the fit at 5
+        (dartil.DART(epsilon0=0.5, updates=[3]), [5, 6, 4]),  # 0-2 | its update | 3-5 | 6-7
+        (dartil.DAgger(), [1, 2, 2, 2, 2, 2, 2, 2]),  # the learner acts: one at a time
+    ],
+    ids=["bc", "dart", "dagger"],
+)
+def test_off_policy_stretches_are_collected_as_one_batch(make_grid, grid_supervisor, method, calls):
+    """Between two fits the off-policy iterations' demonstrations are one call (the
+    workers share it), and the data are what one call per iteration gives."""
+    backend = CountingBackend()
+    run = dartil.train(
+        make_grid, grid_supervisor, CountedTree(), method,
+        iterations=7, batch_size=2, eval_rollouts=2, seed=2, evaluate_at=[5],
+        backend=backend,
+    )  # fmt: skip
+    backend.close()
+    assert backend.training_calls == calls
+    every = dartil.train(
+        make_grid, grid_supervisor, CountedTree(), method,
+        iterations=7, batch_size=2, eval_rollouts=2, seed=2,
+    )  # fmt: skip
+    assert run.data.digest() == every.data.digest()
+    assert run.history[-1] == every.history[-1]

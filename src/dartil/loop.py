@@ -83,6 +83,19 @@ class EnvFacts:
             probe.close()
 
 
+def _same_behaviour(a: Behaviour, b: Behaviour) -> bool:
+    """Whether two behaviours collect alike: the same beta and the same noise, to the
+    byte (a DART's noise is remade from one estimate at each iteration)."""
+    import pickle
+
+    if a.beta != b.beta or type(a.noise) is not type(b.noise):
+        return False
+    try:
+        return pickle.dumps(a.noise) == pickle.dumps(b.noise)
+    except Exception:  # (a noise that does not pickle: taken as another)
+        return False
+
+
 def _aggregate(data_dir, initial_data: Dataset | None, task: EnvFacts) -> Dataset:
     """The run's aggregate: empty, or the given data as iteration -1."""
     dataset = Dataset(data_dir)
@@ -118,6 +131,8 @@ class Loop:
     actor: Any = field(default=None, init=False)
     #: Per training episode so far, its held-out (observations, labels) (``subsample``).
     held_out: list = field(default_factory=list, init=False)
+    #: Training batches collected ahead, by iteration (:meth:`training_rollouts`).
+    ahead: dict = field(default_factory=dict, init=False, repr=False)
     #: What the rollouts ask: the fitted learner, or its table.
     policy: Any = field(default=None, init=False)
     estimate: SurrogateEstimate | None = field(default=None, init=False)
@@ -294,9 +309,7 @@ class Loop:
         count = self.budget.rollouts(n)
         learner = self.actor if behaviour.needs_learner else None
         if count:
-            batch = self.hold_out(
-                n, self.rollouts(n, Purpose.TRAIN, count, behaviour, learner, True)
-            )
+            batch = self.hold_out(n, self.training_rollouts(n, behaviour, learner))
             levels = {"beta": behaviour.beta, **behaviour.levels}
             self.dataset.add(batch, n, levels)
         # (on disk with data_dir: the batch's frames need not stay in memory)
@@ -306,8 +319,7 @@ class Loop:
         learner_seed = int(np.random.SeedSequence(self.seed, spawn_key=(n, 9)).generate_state(1)[0])
         # (a method may keep its learner: DART's freeze, a refit schedule)
         evaluated = self.budget.evaluates(n)
-        wanted = evaluated or (n < self.budget.iterations and self.method.needs_fit_after(n))
-        refit = wanted and (n == 0 or self.method.refits(n, self.estimate))
+        refit = self.fits_after(n) and (n == 0 or self.method.refits(n, self.estimate))
         if refit:
             self.fit(n, learner_seed)
             if n == 0 or self.method.updates_actor(n):
@@ -331,6 +343,47 @@ class Loop:
         if not evaluated:
             return None, times
         return self.record(n, behaviour, evaluation, estimation is not None), times
+
+    def fits_after(self, n: int) -> bool:
+        """Whether iteration n asks for a fit (where it is evaluated, or where the method
+        needs a learner to collect n + 1)."""
+        return self.budget.evaluates(n) or (
+            n < self.budget.iterations and self.method.needs_fit_after(n)
+        )
+
+    def training_rollouts(self, n: int, behaviour: Behaviour, learner) -> RolloutBatch:
+        """Iteration n's training rollouts. Where no fit comes between n and the
+        iterations after it, and they collect as n does without a learner (BC, fixed
+        noise, DART between its updates), they are collected with n as one batch, which
+        the backend's workers share; each iteration then takes its own episodes, the
+        same as a call of its own gives (each episode's seeds are its own)."""
+        if n in self.ahead:
+            return self.ahead.pop(n)
+        stretch = [n] if learner is not None else self.off_policy_stretch(n, behaviour)
+        counts = [self.budget.rollouts(k) for k in stretch]
+        seeds = [
+            seed
+            for k, c in zip(stretch, counts, strict=True)
+            for seed in episode_seeds(self.seed, k, Purpose.TRAIN, c)
+        ]
+        batch = self.collector.rollouts(self.request(seeds, behaviour, learner, record=True))
+        if len(stretch) == 1:
+            return batch
+        first = 0
+        for k, c in zip(stretch, counts, strict=True):
+            self.ahead[k] = batch.episodes_of(range(first, first + c))
+            first += c
+        return self.ahead.pop(n)
+
+    def off_policy_stretch(self, n: int, behaviour: Behaviour) -> list[int]:
+        """n and the iterations after it that collect as n does, with no fit between."""
+        stretch = [n]
+        while stretch[-1] < self.budget.iterations and not self.fits_after(stretch[-1]):
+            following = self.method.behaviour(stretch[-1] + 1, self.estimate)
+            if following.needs_learner or not _same_behaviour(following, behaviour):
+                break
+            stretch.append(stretch[-1] + 1)
+        return stretch
 
     def estimation_only(self, n: int, behaviour: Behaviour, c: int) -> RolloutBatch | None:
         """DART's ``c`` estimation rollouts after n's fit where n is not evaluated (the
