@@ -472,3 +472,14 @@ def test_fixed_noise_on_a_continuous_env_names_the_method_arg(tmp_path):
     drawn = _pendulum(tmp_path, "--method", "fixed", "--method-arg", "random_trace=0.3")
     assert drawn.returncode == 0, drawn.stderr
     assert "Fixed(random Sigma, tr=0.3)" in drawn.stdout
+
+
+def test_a_piped_train_says_each_iteration_and_a_resumed_one_says_so(tmp_path):
+    command = ["train", *TINY, "--checkpoint", "ck"]
+    first = _dartil(*command, cwd=tmp_path)
+    assert first.returncode == 0, first.stderr
+    assert ": iteration 0 done, reward" in first.stdout  # (a pipe: a line an iteration)
+    assert "resuming" not in first.stderr
+    again = _dartil(*command, cwd=tmp_path)
+    assert "dartil: resuming from the checkpoint in ck: 2 of 2 records read back" in again.stderr
+    assert "iteration 1 done, reward" in again.stdout and "(read back)" in again.stdout

@@ -137,8 +137,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         with stop_on_signals():
             return _COMMANDS[args.command](args, console)
     except Interrupted as stop:
-        resume = " (the finished cells are kept: run it again with --resume)"
-        hint = resume if args.command == "reproduce" else ""
+        hints = {
+            "reproduce": " (the finished cells are kept: run it again with --resume)",
+            "expert": " (the training's last checkpoint is kept in --out: run the same "
+            "command again to go on from it)",
+        }
+        hint = hints.get(args.command, "")
         print(f"dartil: interrupted by {stop}{hint}", file=sys.stderr)
         exit_now(stop.exit_code)
     except _USER_ERRORS as error:

@@ -178,9 +178,31 @@ def _train(args: argparse.Namespace, config):
     finished: list = []  # the iterations done so far, kept if the run is interrupted
     what = "iterations" if config.budget.evaluate_at is None else "evaluated iterations"
     keeping = kept(args, finished, config.budget.records, what, _history_csv)
-    with tracking_config(args).session(name, tracked) as callbacks, keeping:
-        callbacks = [*callbacks, lambda record, times: finished.append(record)]
+    # Off a terminal (a log, a pipe), a line per iteration as it ends.
+    tracking = dataclasses.replace(tracking_config(args), lines=not sys.stdout.isatty())
+    with tracking.session(name, tracked) as callbacks, keeping:
+        said = _SaysResumed(args.checkpoint)
+        callbacks = [said, *callbacks, lambda record, times: finished.append(record)]
         return train(config, callbacks=callbacks)
+
+
+class _SaysResumed:
+    """Says on stderr, as the run starts, that it goes on from its checkpoint."""
+
+    def __init__(self, checkpoint: str | None) -> None:
+        self.checkpoint = checkpoint
+
+    def on_start(self, start) -> None:
+        if start.resumed:
+            print(
+                f"dartil: resuming from the checkpoint in {self.checkpoint}: "
+                f"{start.resumed} of {start.iterations} records read back",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    def __call__(self, record, times) -> None:
+        return None
 
 
 def _print_history(args: argparse.Namespace, console: Console, task: Task, method, result):
