@@ -114,3 +114,38 @@ def test_evaluate_from_the_cli_uses_the_training_env_and_trains_rules(tmp_path):
     assert f"normalised {result.normalized:.3f}" in out
     lone = run_cli([DARTIL, "evaluate", "pend", "--normalization", "random"], cwd=tmp_path)
     assert lone.returncode == 2 and "apply with --supervisor" in lone.stderr
+
+
+def test_evaluate_renders_at_most_max_frames(tmp_path):
+    from PIL import Image
+
+    trained = run_cli(
+        [DARTIL, "train", "--iterations", "1", "--batch-size", "2", "--eval-rollouts", "2",
+         "--save-learner", "grid"],
+        cwd=tmp_path,
+    )  # fmt: skip
+    assert trained.returncode == 0, trained.stderr
+    filmed = run_cli(
+        [DARTIL, "evaluate", "grid", "--episodes", "1", "--render", "g.gif", "--max-frames", "9"],
+        cwd=tmp_path,
+    )
+    assert filmed.returncode == 0, filmed.stderr
+    with Image.open(tmp_path / "g.gif") as gif:
+        assert 1 < gif.n_frames <= 9
+    every = run_cli(
+        [DARTIL, "evaluate", "grid", "--episodes", "1", "--render", "all.gif"], cwd=tmp_path
+    )
+    assert every.returncode == 0, every.stderr
+    with Image.open(tmp_path / "all.gif") as gif:
+        assert gif.n_frames > 9  # (the whole episode: 70 steps unless it ends sooner)
+
+
+def test_the_kept_frames_by_hand():
+    from dartil.cli.output import _kept_frames
+
+    frames = list(range(100))  # rendered at 50 frames a second: 2 s
+    assert _kept_frames(frames, 50, None, None) == (frames, 0.02)
+    kept, seconds = _kept_frames(frames, 50, 10, None)
+    assert kept == list(range(0, 100, 5)) and seconds == pytest.approx(0.1)
+    kept, seconds = _kept_frames(frames, 50, None, 7)  # every 15th: 7 frames of 0.3 s
+    assert kept == list(range(0, 100, 15)) and seconds == pytest.approx(0.3)

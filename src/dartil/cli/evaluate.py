@@ -39,6 +39,14 @@ def add(commands) -> None:
     add_options(parser, "--supervisor-arg", "a keyword argument of the supervisor")
     add_normalization(parser, "with --supervisor, as train's")
     parser.add_argument("--render", metavar="GIF", help="also write a GIF of the first episode")
+    parser.add_argument(
+        "--fps",
+        type=positive,
+        help="the GIF's frames a second (default: the env's; fewer keep every k-th frame)",
+    )
+    parser.add_argument(
+        "--max-frames", type=positive, help="at most this many frames (more keep every k-th)"
+    )
     add_collection(parser)
 
 
@@ -73,12 +81,36 @@ def run(args: argparse.Namespace, console: Console) -> int:
         text += f"; normalised {result.normalized:.3f} ({_rule(result)})"
     console.print(text + f" ({policy.card.get('method')})")
     if args.render:
-        from dartil.envs.probe import horizon_of
-
-        env = env_maker(env_id, {**env_kwargs, "render_mode": "rgb_array"})()
-        steps, total, _ = film(env, policy, args.seed, horizon_of(env), Path(args.render))
+        steps, total = _render(args, env_id, env_kwargs, policy)
         console.print(f"{steps} steps, return {total:g}: wrote {args.render}")
     return 0
+
+
+def _render(args: argparse.Namespace, env_id: str, env_kwargs: dict, policy):
+    """The GIF of the first episode; on a machine without a display, MuJoCo renders
+    offscreen (``MUJOCO_GL=egl`` unless set), and a rendering error says what to set."""
+    import os
+
+    from dartil.envs.probe import horizon_of
+
+    if not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        env = env_maker(env_id, {**env_kwargs, "render_mode": "rgb_array"})()
+        steps, total, _ = film(
+            env, policy, args.seed, horizon_of(env), Path(args.render), args.fps,
+            args.max_frames,
+        )  # fmt: skip
+    except Exception as error:
+        said = f"{type(error).__name__} {error}".lower()
+        if not any(word in said for word in ("opengl", "glfw", "egl", "osmesa", "mujoco_gl")):
+            raise
+        raise ValueError(
+            f"--render: the env could not render ({type(error).__name__}: {error}); on a "
+            "machine without a display set MUJOCO_GL=egl or MUJOCO_GL=osmesa (now "
+            f"{os.environ.get('MUJOCO_GL')!r})"
+        ) from None
+    return steps, total
 
 
 def _rule(result) -> str:

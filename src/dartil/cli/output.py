@@ -89,10 +89,15 @@ def print_claims(console: Console, frame, spec, whose: str = "this run") -> None
         console.print(table)
 
 
-def film(env, actor, seed: int, steps: int, out: Path) -> tuple[int, float, dict]:
+def film(
+    env, actor, seed: int, steps: int, out: Path, fps: float | None = None,
+    max_frames: int | None = None,
+) -> tuple[int, float, dict]:  # fmt: skip
     """One rollout of ``actor`` (a supervisor, or a policy) in ``env`` (made with
     ``render_mode="rgb_array"``), episode seeds as train's evaluation; the GIF of its
-    frames written atomically to ``out``. Its steps, its return and its last step's info."""
+    frames written atomically to ``out``, in real time: at ``fps`` frames a second (the
+    env's ``render_fps`` by default; fewer keep every k-th frame), at most ``max_frames``
+    of them (more keep every k-th). Its steps, its return and its last step's info."""
     import gymnasium as gym
     from PIL import Image
 
@@ -117,15 +122,28 @@ def film(env, actor, seed: int, steps: int, out: Path) -> tuple[int, float, dict
     seeds = episode_seeds(seed, 0, Purpose.EVALUATE, 1)
     request = RolloutRequest(seeds, Behaviour(), steps, filmed.action_space, record=False)
     batch = collect([filmed], actor, request)
-    images = [Image.fromarray(frame) for frame in filmed.frames]
-    fps = filmed.metadata.get("render_fps", 10)
+    frames, seconds = _kept_frames(
+        filmed.frames, filmed.metadata.get("render_fps") or 10, fps, max_frames
+    )
+    images = [Image.fromarray(frame) for frame in frames]
     with atomic_writer(out) as file:
         images[0].save(
             file,
             format="GIF",
             save_all=True,
             append_images=images[1:],
-            duration=int(1000 / fps),
+            duration=max(int(1000 * seconds), 20),  # (GIF viewers slow below 20 ms)
             loop=0,
         )
     return int(batch.lengths[0]), float(batch.returns[0]), filmed.info
+
+
+def _kept_frames(frames: list, source_fps: float, fps: float | None, max_frames: int | None):
+    """Every k-th of ``frames`` (rendered at ``source_fps``) for ``fps`` and
+    ``max_frames``, and the seconds each kept frame stands for (real time)."""
+    import math
+
+    stride = 1 if fps is None else max(1, round(source_fps / fps))
+    if max_frames is not None and math.ceil(len(frames) / stride) > max_frames:
+        stride = math.ceil(len(frames) / max_frames)
+    return frames[::stride], stride / source_fps
