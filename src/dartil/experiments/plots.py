@@ -113,7 +113,10 @@ def plot_figure(frame, spec: FigureSpec, path: str | Path) -> list[Path]:
                 "Demonstrations" + (" (with extra rollouts)" if spec.count_extra_rollouts else "")
             )
             axis.grid(alpha=0.3)
-            axis.legend(fontsize=7, loc="lower right")
+            loss = metric.startswith("surrogate_loss")  # (a loss falls by decades: log)
+            if loss:
+                axis.set_yscale("log", nonpositive="clip")
+            axis.legend(fontsize=7, loc="upper right" if loss else "lower right")
         axes[row][0].set_ylabel(spec.label_of(metric))
     title = spec.heading
     if cells < total:
