@@ -2,6 +2,7 @@
 
 import importlib
 import json
+import os
 import pickle
 import sys
 import warnings
@@ -16,7 +17,7 @@ from sklearn.linear_model import LogisticRegression
 from sklearn.svm import LinearSVC
 
 import dartil
-from dartil.data import EPISODE_FIELDS, STEP_FIELDS, FrameStore
+from dartil.data import EPISODE_FIELDS, STEP_FIELDS, Dataset, FrameStore
 from dartil.dataset_file import DatasetFileError
 
 
@@ -548,3 +549,40 @@ def test_a_dataset_names_the_env_it_came_from_and_other_envs_are_warned_of(
         assert run_on(same).history[0].demonstrations > 0
         back.source = None  # (a file of an earlier dartil: its spaces are all there is)
         assert run_on(other).history
+
+
+def test_dataset_export_and_import_from_the_cli(tmp_path):
+    """`dartil dataset info / export --format minari / import`: the round trip keeps
+    each episode's steps and the env it was collected in (its time limit included)."""
+    pytest.importorskip("minari")
+    from tests.forked_cli import DARTIL, run_cli
+
+    env = {**os.environ, "MINARI_DATASETS_PATH": str(tmp_path / "minari")}
+
+    def dartil_cli(*args):
+        return run_cli([DARTIL, *args], cwd=tmp_path, env=env, timeout=300)
+
+    trained = dartil_cli(
+        "train", "--env-arg", "max_episode_steps=40", "--iterations", "1", "--batch-size",
+        "2", "--eval-rollouts", "2", "--save-data", "d.npz",
+    )  # fmt: skip
+    assert trained.returncode == 0, trained.stderr
+    info = dartil_cli("dataset", "info", "d.npz")
+    assert "3 episodes" in info.stdout and "max_episode_steps" in info.stdout
+    exported = dartil_cli(
+        "dataset", "export", "d.npz", "--format", "minari", "--to", "dartil/grid-v0"
+    )
+    assert exported.returncode == 0, exported.stderr
+    imported = dartil_cli("dataset", "import", "dartil/grid-v0", "--out", "back.npz")
+    assert imported.returncode == 0, imported.stderr
+    again = dartil_cli("dataset", "import", "dartil/grid-v0", "--out", "back.npz")
+    assert again.returncode == 2 and "--out back.npz exists" in again.stderr
+    first, back = Dataset.load(tmp_path / "d.npz"), Dataset.load(tmp_path / "back.npz")
+    assert back.source == first.source and back.source["env_kwargs"]["max_episode_steps"] == 40
+    for rows, rows_back in zip(first.episode_rows(), back.episode_rows(), strict=True):
+        np.testing.assert_array_equal(first.labels[rows], back.labels[rows_back])
+        np.testing.assert_array_equal(first.observations[rows], back.observations[rows_back])
+    missing = dartil_cli(
+        "dataset", "export", "d.npz", "--format", "imitation", "--to", "i", "--env", "x"
+    )
+    assert missing.returncode == 2 and "--env applies to --format minari" in missing.stderr

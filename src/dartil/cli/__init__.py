@@ -8,6 +8,7 @@ dartil teleop     demonstrations by keyboard with noise injected, then the learn
 dartil render     a GIF of a supervisor rollout
 dartil theory     the paper's bounds against the exact quantities on a Grid World
 dartil expert     train, evaluate or list the MuJoCo experts (dartil[mujoco])
+dartil dataset    a saved dataset's contents; its export to Minari or imitation, import
 
 Each command is a module here, with ``add(commands)`` (its sub-parser), ``run(args,
 console)`` (the command, its exit code) and ``OUTPUTS`` (what it writes, checked before
@@ -31,6 +32,7 @@ from dartil.backends import CollectionError
 from dartil.checkpoint import CheckpointInUse
 from dartil.cli import (
     compare,
+    dataset,
     evaluate,
     expert,
     options,
@@ -47,6 +49,7 @@ from dartil.rollout import RolloutError
 #: The commands, by name: their modules.
 _MODULES = {
     "compare": compare,
+    "dataset": dataset,
     "evaluate": evaluate,
     "expert": expert,
     "reproduce": reproduce,
