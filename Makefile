@@ -57,8 +57,15 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_core.py
 
 # The documentation site (mkdocs-material, the API from the docstrings, the CLI reference
-# from the parser), built strictly (a warning fails it) into build/site.
-docs: $(STAMP)
+# from the parser), built strictly (a warning fails it) into build/site: the docs extra
+# only (no PyTorch, Ray or MuJoCo), where `make install` has not put everything there.
+DOCS_STAMP := $(VENV)/.installed-docs
+
+$(DOCS_STAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet -e '.[docs]'
+	touch $(DOCS_STAMP)
+
+docs: $(DOCS_STAMP)
 	$(BIN)/mkdocs build --strict --site-dir build/site
 
 # The sdist and the wheel, checked by twine, in dist/.
