@@ -23,6 +23,7 @@ nav:
       - "The authors' driving simulator": driving-authors.md
       - "Fig. 4 at 300 x 300: the cells": results/fig4-300/README.md
       - "MuJoCo at paper scale: the cells": results/mujoco/README.md
+      - "MuJoCo under the authors' convention: the cells": results/mujoco-authors/README.md
       - "MuJoCo's appendix: the cells": results/mujoco-random/README.md
   - Your own task: your-task.md
   - Datasets and tracking: datasets.md
