@@ -274,7 +274,8 @@ def test_a_warning_is_one_line_naming_dartil(tmp_path):
     (checkpoint / "checkpoint.json").write_text("garbage")
     result = _dartil("train", *TINY, "--checkpoint", str(checkpoint))
     assert result.returncode == 0, result.stderr
-    (line,) = result.stderr.strip().splitlines()
+    # (beside the lines of a piped run's iterations)
+    (line,) = [line for line in result.stderr.splitlines() if line.startswith("dartil:")]
     assert line.startswith(f"dartil: warning: the checkpoint in {checkpoint} is unsound")
 
 
@@ -478,8 +479,8 @@ def test_a_piped_train_says_each_iteration_and_a_resumed_one_says_so(tmp_path):
     command = ["train", *TINY, "--checkpoint", "ck"]
     first = _dartil(*command, cwd=tmp_path)
     assert first.returncode == 0, first.stderr
-    assert ": iteration 0 done, reward" in first.stdout  # (a pipe: a line an iteration)
+    assert ": iteration 0 done, reward" in first.stderr  # (a pipe: a line an iteration)
     assert "resuming" not in first.stderr
     again = _dartil(*command, cwd=tmp_path)
     assert "dartil: resuming from the checkpoint in ck: 2 of 2 records read back" in again.stderr
-    assert "iteration 1 done, reward" in again.stdout and "(read back)" in again.stdout
+    assert "iteration 1 done, reward" in again.stderr and "(read back)" in again.stderr

@@ -32,6 +32,7 @@ import contextlib
 import csv
 import math
 import os
+import sys
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -382,8 +383,9 @@ class LineTracker(Tracker):
     """One line per iteration on standard output: the run's name, the iteration, its
     reward and minutes (flushed, so that a log shows it at once)."""
 
-    def __init__(self, name: str) -> None:
+    def __init__(self, name: str, stream: Any = None) -> None:
         self.name = name
+        self.stream = stream  # (None: standard output)
 
     def __call__(self, record: Any, times: IterationTimes) -> None:
         values = scalars(record, times)
@@ -395,7 +397,8 @@ class LineTracker(Tracker):
         seconds = values.get("iteration_seconds", math.nan)
         took = "read back" if math.isnan(seconds) else f"{seconds / 60:.1f} min"
         reward = values.get("reward", math.nan)
-        print(f"{self.name}: iteration {step} done, reward {reward:.2f} ({took})", flush=True)
+        line = f"{self.name}: iteration {step} done, reward {reward:.2f} ({took})"
+        print(line, file=self.stream or sys.stdout, flush=True)
 
     def close(self) -> None:
         pass

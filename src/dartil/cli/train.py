@@ -167,6 +167,7 @@ def _train(args: argparse.Namespace, config):
     """The run (:func:`dartil.train.train`), checkpointed (under its key,
     :meth:`~dartil.run_config.RunConfig.key`), tracked, and its finished iterations kept
     if it stops."""
+    from dartil.tracking import LineTracker
     from dartil.train import train
 
     # The run's key, of everything its results depend on (the env, supervisor and
@@ -178,11 +179,12 @@ def _train(args: argparse.Namespace, config):
     finished: list = []  # the iterations done so far, kept if the run is interrupted
     what = "iterations" if config.budget.evaluate_at is None else "evaluated iterations"
     keeping = kept(args, finished, config.budget.records, what, _history_csv)
-    # Off a terminal (a log, a pipe), a line per iteration as it ends.
-    tracking = dataclasses.replace(tracking_config(args), lines=not sys.stdout.isatty())
-    with tracking.session(name, tracked) as callbacks, keeping:
+    # Off a terminal (a log, a pipe), a line per iteration as it ends, on stderr (stdout
+    # may carry the history: --out /dev/stdout).
+    lines = [] if sys.stderr.isatty() and sys.stdout.isatty() else [LineTracker(name, sys.stderr)]
+    with tracking_config(args).session(name, tracked) as callbacks, keeping:
         said = _SaysResumed(args.checkpoint)
-        callbacks = [said, *callbacks, lambda record, times: finished.append(record)]
+        callbacks = [said, *lines, *callbacks, lambda record, times: finished.append(record)]
         return train(config, callbacks=callbacks)
 
 
