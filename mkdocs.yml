@@ -25,6 +25,7 @@ nav:
       - "MuJoCo at paper scale: the cells": results/mujoco/README.md
       - "MuJoCo under the authors' convention: the cells": results/mujoco-authors/README.md
       - "MuJoCo's appendix: the cells": results/mujoco-random/README.md
+      - "MuJoCo's appendix under the authors' convention: the cells": results/mujoco-random-authors/README.md
   - Your own task: your-task.md
   - Datasets and tracking: datasets.md
   - Parallel and Ray: parallel.md
