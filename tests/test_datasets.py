@@ -586,3 +586,25 @@ def test_dataset_export_and_import_from_the_cli(tmp_path):
         "dataset", "export", "d.npz", "--format", "imitation", "--to", "i", "--env", "x"
     )
     assert missing.returncode == 2 and "--env applies to --format minari" in missing.stderr
+
+
+@pytest.mark.parametrize(
+    ("offset", "value"),
+    [(10, b"\x63\x00"), (8, b"\x01\x00")],  # compression method 99; the "encrypted" flag
+    ids=["compression", "encrypted"],
+)
+def test_a_damaged_member_header_is_one_line(tmp_path, make_grid, grid_supervisor, offset, value):
+    """A member whose central-directory entry names a compression method zipfile lacks,
+    or says it is encrypted (what the fuzz test found), is a DatasetFileError naming the
+    file, not zipfile's NotImplementedError or RuntimeError."""
+    run = dartil.train(
+        make_grid, grid_supervisor, LinearSVC(), dartil.BehaviorCloning(),
+        iterations=1, batch_size=1, eval_rollouts=1,
+    )  # fmt: skip
+    path = run.data.save(tmp_path / "d.npz")
+    raw = bytearray(path.read_bytes())
+    entry = raw.index(b"PK\x01\x02")  # the first member's central-directory entry
+    raw[entry + offset : entry + offset + 2] = value
+    path.write_bytes(bytes(raw))
+    with pytest.raises(DatasetFileError, match="not a complete dartil dataset file"):
+        Dataset.load(path)

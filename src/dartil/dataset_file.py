@@ -124,7 +124,12 @@ def read_dataset(cls, path: str | os.PathLike, observations: str = "auto") -> An
                 name: _read_member(archive, path, name, observations)
                 for name in _expected(index, path, archive)
             }
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as error:
+    # (a damaged header can also name a compression method zipfile lacks, or say that
+    # a member is encrypted: NotImplementedError, RuntimeError)
+    except (
+        zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError, NotImplementedError,
+        RuntimeError,
+    ) as error:  # fmt: skip
         if isinstance(error, DatasetFileError) or _not_content(error):
             raise
         raise DatasetFileError(
