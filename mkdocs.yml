@@ -26,6 +26,7 @@ nav:
       - "MuJoCo under the authors' convention: the cells": results/mujoco-authors/README.md
       - "MuJoCo's appendix: the cells": results/mujoco-random/README.md
       - "MuJoCo's appendix under the authors' convention: the cells": results/mujoco-random-authors/README.md
+      - "What caps the MuJoCo learners: the cells": results/mujoco-caps/README.md
   - Your own task: your-task.md
   - Datasets and tracking: datasets.md
   - Parallel and Ray: parallel.md
