@@ -208,7 +208,7 @@ class Loop:
         hooks = Hooks(self.callbacks)
         hooks.start(RunStart(self.method.name, self.budget.records, len(history)))
         stopped, n = False, first - 1
-        unrecorded = [0.0, 0.0, 0.0, 0.0]  # the seconds of iterations not evaluated
+        unrecorded = np.zeros(4)  # the seconds of iterations not evaluated yet recorded
         try:
             for record, times in zip(history, timing, strict=True):  # trackers see the
                 stopped = hooks.each(record, times) or stopped  # whole run, resumed or not
@@ -217,14 +217,12 @@ class Loop:
                     break
                 started = time.perf_counter()
                 record, parts = self.iteration(n)
-                spent = (*parts, time.perf_counter() - started)
-                # (its time goes to the next record's; not checkpointed: a resumed run's
-                # next record lacks the seconds of the unrecorded iterations before it)
-                if record is None:
-                    unrecorded = [a + b for a, b in zip(unrecorded, spent, strict=True)]
-                else:
-                    times = IterationTimes(*(a + b for a, b in zip(unrecorded, spent, strict=True)))
-                    unrecorded = [0.0, 0.0, 0.0, 0.0]
+                # (an unrecorded iteration's time goes to the next record's; not
+                # checkpointed: a resumed run's next record lacks the seconds before it)
+                unrecorded += (*parts, time.perf_counter() - started)
+                if record is not None:
+                    times = IterationTimes(*map(float, unrecorded))
+                    unrecorded = np.zeros(4)
                     history.append(record)
                     timing.append(times)
                 if self.checkpoint is not None:
@@ -386,8 +384,9 @@ class Loop:
         return stretch
 
     def estimation_only(self, n: int, behaviour: Behaviour, c: int) -> RolloutBatch | None:
-        """DART's ``c`` estimation rollouts after n's fit where n is not evaluated (the
-        same episodes as beside an evaluation: their seeds are their own)."""
+        """DART's ``c`` estimation rollouts after n's fit, in a call of their own (None for
+        ``c = 0``): where n is not evaluated, or where they and the evaluation do not share
+        a behaviour (their seeds are their own: the same episodes either way)."""
         if not c:
             return None
         estimating = self.method.estimation_behaviour(behaviour)
@@ -477,9 +476,7 @@ class Loop:
         count = self.budget.eval_rollouts
         if estimating != evaluating:
             evaluation = self.rollouts(n, Purpose.EVALUATE, count, evaluating, self.policy)
-            if not c:
-                return evaluation, None
-            return evaluation, self.rollouts(n, Purpose.ESTIMATE, c, estimating, self.policy)
+            return evaluation, self.estimation_only(n, behaviour, c)
         seeds = [
             *episode_seeds(self.seed, n, Purpose.EVALUATE, count),
             *episode_seeds(self.seed, n, Purpose.ESTIMATE, c),
