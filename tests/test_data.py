@@ -121,3 +121,20 @@ def test_driving_frames_stream_to_the_cnn_once_per_epoch(tmp_path):
     per_epoch = np.concatenate(seen).reshape(3, -1)
     for epoch in per_epoch:
         np.testing.assert_array_equal(np.sort(epoch), np.arange(len(frames)))
+
+
+def test_episode_rows_hold_only_an_episodes_kept_steps(make_grid, grid_supervisor):
+    """With every 7th step kept (``subsample``) an episode's stored rows are fewer than its
+    length: each episode's rows are its own, in time order, and every row is one's."""
+    run = dartil.train(
+        make_grid, grid_supervisor, LinearSVC(), dartil.BehaviorCloning(), iterations=2,
+        batch_size=3,
+        eval_rollouts=1, subsample=7, seed=0,
+    )  # fmt: skip
+    data = run.data
+    rows = data.episode_rows()
+    assert sum(map(len, rows)) == len(data) < int(data.episode_length.sum())
+    for k, episode in enumerate(rows):
+        assert (data.iterations[episode] == data.episode_iteration[k]).all()
+        assert (data.episodes[episode] == data.episode_index[k]).all()
+        assert (np.diff(data.steps[episode]) > 0).all()

@@ -154,6 +154,7 @@ def test_figure_specs_follow_the_paper():
     assert set(FIGURES) == {
         *("fig1", "fig2", "fig4", "fig5", "lunar", "ablation", "fig4-ablation", "mujoco"),
         *("mujoco-random", "mujoco-caps"),
+        *("interactive-gridworld", "interactive-lunar", "interactive-hopper"),
     }
 
 

@@ -67,7 +67,12 @@ def test_bad_parameters(make, message):
 
 
 def test_the_registry_builds_every_method_by_name():
-    assert set(METHODS) == {"bc", "dagger", "mixture", "fixed", "dart"}
+    assert set(METHODS) == {"bc", "dagger", "mixture", "fixed", "dart"} | {
+        "hg-dagger",
+        "safe-dagger",
+        "lazy-dagger",
+        "ensemble-dagger",
+    }
     assert make_method("dart", epsilon0=0.4) == DART(epsilon0=0.4)
     assert make_method("dagger", beta=0.5).name == "DAgger(beta=0.5)"
     assert make_method("mixture").name == "50/50"

@@ -122,3 +122,60 @@ def test_a_script_with_an_unknown_key_is_refused_by_step():
 
     with pytest.raises(ValueError, match="script step 1: unknown key name 'upp'"):
         KeyboardSupervisor("lunar", script=[["up"], ["upp"]])
+
+
+def test_a_takeover_session_keeps_only_the_persons_segments(tmp_path):
+    """HG-DAgger with a person (issue 47): the learner drives, Space held takes over; only
+    the held steps join the data, labelled with the keys' commands, as the next
+    iteration; the takeovers are counted."""
+    pytest.importorskip("torch")
+    from dartil.rollout import Actor
+    from dartil.teleop import KEY_MAPS
+
+    task = [
+        DARTIL, "teleop", "driving", "--env-arg", "image_size=24", "--env-arg",
+        "pixels_per_meter=1.0", "--out", "demos.data", "--learner-arg", "epochs=1",
+        "--no-rollout", "--fps", "0", "--epsilon", "0",
+    ]  # fmt: skip
+
+    def session(script, *flags):
+        (tmp_path / "keys.json").write_text(json.dumps(script))
+        return run_cli(
+            [*task, "--script", "keys.json", *flags], timeout=300, cwd=tmp_path,
+            env={**os.environ, "SDL_VIDEODRIVER": "dummy"},
+        )  # fmt: skip
+
+    missing = session([[]], "--takeover")
+    assert missing.returncode != 0 and "needs demonstrations to fit the learner" in missing.stderr
+    first = session([["up"]] * 10, "--episodes", "1")
+    assert first.returncode == 0, first.stderr
+    before = dartil.Dataset.load(tmp_path / "demos.data")
+    # 30 steps: the learner drives 5, the person holds Space (and Left) 5, lets go 10,
+    # takes over again 4 (Right), lets go; the script's end closes the window.
+    script = [[]] * 5 + [["space", "left"]] * 5 + [[]] * 10 + [["space", "right"]] * 4 + [[]] * 6
+    took = session(script, "--takeover", "--episodes", "3")
+    assert took.returncode == 0, took.stderr
+    after = dartil.Dataset.load(tmp_path / "demos.data")
+    assert after.episode_rows()[0].tolist() == before.episode_rows()[0].tolist()
+    assert (after.actors == Actor.SUPERVISOR).all()
+    # The script runs on across the session's episodes (the learner may crash early):
+    # step t of a new episode is script step offset + t. The new rows are exactly the
+    # steps where Space was held, labelled with the other keys' command.
+    command = KEY_MAPS["driving"].command
+    new_episodes = np.flatnonzero(after.episode_iteration == 1)
+    offset, kept, takeovers = 0, [], 0
+    for e in new_episodes:
+        rows = after.episode_rows()[e]
+        steps = after.steps[rows] + offset
+        kept += [(int(t), int(label)) for t, label in zip(steps, after.labels[rows], strict=True)]
+        held = [("space" in script[t]) if t < len(script) else False
+                for t in range(offset, offset + int(after.episode_length[e]))]  # fmt: skip
+        takeovers += sum(1 for i, h in enumerate(held) if h and (i == 0 or not held[i - 1]))
+        offset += int(after.episode_length[e])
+    expected = [
+        (t, command(frozenset(script[t]) - {"space"}))
+        for t in range(min(offset, len(script)))
+        if "space" in script[t]
+    ]
+    assert kept == expected and len(kept) > 0
+    assert f"{takeovers} takeovers this session" in " ".join(took.stdout.split())

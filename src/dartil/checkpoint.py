@@ -132,6 +132,9 @@ class LoopState:
     #: subsamples; the learner that acts in the rollouts where it is not the last fit.
     held_out: tuple = ()
     actor: Any = None
+    #: A gated method's fitted gate, and its takeovers, learner and failure steps so far.
+    gate: Any = None
+    interaction: Any = None
 
 
 def run_key(**parts: Any) -> str:

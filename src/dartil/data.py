@@ -341,19 +341,23 @@ class Dataset:
         )
 
     def episode_rows(self) -> list[np.ndarray]:
-        """Per episode (in episode order), the rows of its steps in time order."""
+        """Per episode (in episode order), the rows of its steps in time order.
+
+        An episode's rows are found by its (iteration, index), so an episode of which only
+        some steps were kept (held-out steps, a gated method's supervisor segments) has
+        just those, and one with none kept an empty array."""
         iterations, episodes, steps = self.iterations, self.episodes, self.steps
         order = np.lexsort((steps, episodes, iterations))
-        lengths = self.episode_length
-        keys = np.stack([self.episode_iteration, self.episode_index], axis=1)
-        # The steps sorted by (iteration, episode) come in the same order as the episodes
-        # sorted so; map back to the order the episodes were added in.
-        by_key = np.lexsort((keys[:, 1], keys[:, 0]))
-        bounds = np.cumsum([0, *lengths[by_key]])
-        rows: list[np.ndarray] = [np.empty(0, dtype=np.int64)] * len(lengths)
-        for k, episode in enumerate(by_key):
-            rows[episode] = order[bounds[k] : bounds[k + 1]]
-        return rows
+
+        # (iteration, episode) as one sortable integer: iterations from -1 (initial data)
+        def key(iteration, episode):
+            return (np.asarray(iteration, np.int64) + 1) << 32 | np.asarray(episode, np.int64)
+
+        sorted_keys = key(iterations, episodes)[order]
+        wanted = key(self.episode_iteration, self.episode_index)
+        starts = np.searchsorted(sorted_keys, wanted, side="left")
+        stops = np.searchsorted(sorted_keys, wanted, side="right")
+        return [order[a:b] for a, b in zip(starts, stops, strict=True)]
 
     def digest(self) -> str:
         """``"<n> steps, <sha256>"``: a digest of the labels, actions, episode seeds,

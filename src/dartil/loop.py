@@ -35,10 +35,11 @@ from dartil.envs.probe import horizon_of, make_env_factory, success_rule
 from dartil.envs.source import env_source
 from dartil.learners import fit_learner
 from dartil.learners.tabulated import tabulate as tabulated
-from dartil.methods import Behaviour, Method
+from dartil.methods import Behaviour, GateFit, Method
 from dartil.noise import SurrogateEstimate, uniform_noise
-from dartil.results import IterationRecord, normalise, normalization_rule
+from dartil.results import InteractionTally, IterationRecord, normalise, normalization_rule
 from dartil.rollout import (
+    Actor,
     Purpose,
     RolloutBatch,
     RolloutRequest,
@@ -141,6 +142,9 @@ class Loop:
     dataset: Dataset | None = field(default=None, init=False)
     supervisor_return: float = field(default=math.nan, init=False)
     random_return: float = field(default=math.nan, init=False)
+    #: A gated method's gate as fitted after the last fit (None: its rule as it is).
+    gate: Any = field(default=None, init=False)
+    interaction: InteractionTally = field(default_factory=InteractionTally, init=False)
 
     def __post_init__(self) -> None:
         self.normalization = self.config.normalization
@@ -259,6 +263,8 @@ class Loop:
             tuple(timing),
             tuple(self.held_out),
             None if self.actor is self.policy else self.actor,
+            self.gate,
+            replace(self.interaction),
         )
 
     def restore(self, state: LoopState, data_dir: str | None) -> tuple[list, list]:
@@ -279,6 +285,8 @@ class Loop:
         self.held_out = list(getattr(state, "held_out", ()))
         actor = getattr(state, "actor", None)
         self.actor = self.policy if actor is None else actor
+        self.gate = getattr(state, "gate", None)
+        self.interaction = replace(getattr(state, "interaction", None) or InteractionTally())
         unknown = IterationTimes(math.nan, math.nan, math.nan, math.nan)
         timing = list(state.times)  # (empty in a LoopState pickled before it had times)
         timing += [unknown] * (len(state.history) - len(timing))
@@ -295,6 +303,8 @@ class Loop:
         the method needs one to collect n + 1 (:meth:`Method.needs_fit_after`)."""
         started = time.perf_counter()
         behaviour = self.method.behaviour(n, self.estimate)
+        if behaviour.gate is not None and self.gate is not None:
+            behaviour = replace(behaviour, gate=self.gate)  # (its models as last fitted)
         if n == 0 and behaviour.needs_learner:
             raise ValueError(
                 f"{self.method.name} lets the learner act at iteration 0, before any fit"
@@ -307,7 +317,8 @@ class Loop:
         count = self.budget.rollouts(n)
         learner = self.actor if behaviour.needs_learner else None
         if count:
-            batch = self.hold_out(n, self.training_rollouts(n, behaviour, learner))
+            batch = self.labelled(self.training_rollouts(n, behaviour, learner))
+            batch = self.hold_out(n, batch)
             levels = {"beta": behaviour.beta, **behaviour.levels}
             self.dataset.add(batch, n, levels)
         # (on disk with data_dir: the batch's frames need not stay in memory)
@@ -322,6 +333,8 @@ class Loop:
             self.fit(n, learner_seed)
             if n == 0 or self.method.updates_actor(n):
                 self.actor = self.policy
+            if self.method.gated:
+                self.gate = self.method.fit_gate(self.gate_fit(n))
         fitted = time.perf_counter()
         estimating = refit and n < self.budget.iterations and self.method.estimates_after(n)
         source = self.method.estimate_on if estimating else None
@@ -341,6 +354,27 @@ class Loop:
         if not evaluated:
             return None, times
         return self.record(n, behaviour, evaluation, estimation is not None), times
+
+    def labelled(self, batch: RolloutBatch) -> RolloutBatch:
+        """The steps of a training batch that join the aggregate: all of them, or, for
+        a gated method, the supervisor's segments (its takeovers, learner steps and
+        failure steps counted first)."""
+        self.interaction.add(batch)
+        if not self.method.gated:
+            return batch
+        return batch.steps_of(batch.actors == Actor.SUPERVISOR)
+
+    def gate_fit(self, n: int) -> GateFit:
+        """What a gated method fits its gate on after iteration n's fit."""
+        seed = int(np.random.SeedSequence(self.seed, spawn_key=(n, 14)).generate_state(1)[0])
+        return GateFit(
+            self.dataset.observations,
+            self.dataset.labels,
+            self.dataset.trajectory_ids,
+            self.learner,
+            self.fitted,
+            seed,
+        )
 
     def fits_after(self, n: int) -> bool:
         """Whether iteration n asks for a fit (where it is evaluated, or where the method
@@ -507,6 +541,9 @@ class Loop:
             noise_trace=levels["noise_trace"],
             success_rate=self.task.success(evaluation.returns),
             deviation_rate=levels["deviation_rate"],
+            interventions=self.interaction.interventions,
+            robot_steps=self.interaction.robot_steps,
+            failure_steps=self.interaction.failure_steps,
         )
 
 

@@ -42,12 +42,13 @@ from __future__ import annotations
 import copy
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 
+from dartil.gates import ClassifierGate, DiscrepancyGate, EnsembleGate, Gate
 from dartil.noise import (
     EpsilonGreedy,
     Gaussian,
@@ -62,14 +63,20 @@ __all__ = [
     "BETA_SCHEDULES",
     "DART",
     "METHODS",
+    "PAPER_METHODS",
     "BehaviorCloning",
     "Behaviour",
     "DAgger",
+    "EnsembleDAgger",
     "Exponential",
     "FixedNoise",
+    "GateFit",
+    "HGDAgger",
     "Indicator",
+    "LazyDAgger",
     "Method",
     "Mixture",
+    "SafeDAgger",
     "Squared",
     "SurrogateEstimate",
     "make_method",
@@ -78,15 +85,18 @@ __all__ = [
 
 @dataclass(frozen=True)
 class Behaviour:
-    """The behaviour policy of one iteration's rollouts: beta and one noise.
+    """The behaviour policy of one iteration's rollouts: beta and one noise, or a gate.
 
     At each step the supervisor acts with probability ``beta`` (else the learner acts), and
     when it acts its intended action goes through ``noise`` (a :class:`dartil.noise.Noise`:
     eps-greedy for a discrete action space, Gaussian for a continuous one; None for none).
+    With a ``gate`` (:class:`dartil.gates.Gate`) the learner acts unless the gate says the
+    supervisor takes over (``beta`` is then unused): the gated interactive methods.
     """
 
     beta: float = 1.0
     noise: Noise | None = None
+    gate: Gate | None = None
 
     def __post_init__(self) -> None:
         probability("beta", self.beta)
@@ -95,10 +105,12 @@ class Behaviour:
                 "noise must be a dartil.noise.Noise (EpsilonGreedy(eps), Gaussian(Sigma)) "
                 f"or None, got {self.noise!r}"
             )
+        if self.gate is not None and not isinstance(self.gate, Gate):
+            raise TypeError(f"gate must be a dartil.gates.Gate or None, got {self.gate!r}")
 
     @property
     def needs_learner(self) -> bool:
-        return self.beta < 1.0
+        return self.beta < 1.0 or self.gate is not None
 
     def noise_in(self, space: gym.Space) -> Noise:
         """The behaviour's noise bound to ``space`` (the family's noise-free one if None)."""
@@ -138,6 +150,9 @@ class Method(ABC):
     estimation_window: int = 5
     #: Whether each estimate pools the earlier ones' rollouts.
     pools_estimates: bool = False
+    #: Whether a gate decides who acts and only the supervisor's steps are labelled
+    #: (the gated interactive family; :meth:`fit_gate` fits the gate after each fit).
+    gated: ClassVar[bool] = False
 
     def for_action_space(self, space: gym.Space, seed: int = 0) -> Method:
         """This method in the form for ``space`` (Discrete or Box), or a clear ValueError.
@@ -721,6 +736,279 @@ class DART(_NoisyMethod):
         return f"DART({eps0}{options})".replace("(, ", "(")
 
 
+# -- the gated interactive family -------------------------------------------------------------
+@dataclass(frozen=True)
+class GateFit:
+    """What a gated method fits its gate on after the loop's fit: the aggregate (its
+    observations, supervisor labels and trajectory ids), the learner as configured (a
+    template to clone) and as fitted, and a seed of the iteration's own."""
+
+    observations: np.ndarray
+    labels: np.ndarray
+    groups: np.ndarray
+    learner: Any
+    fitted: Any
+    seed: int
+
+
+class _Gated(Method):
+    """A gated interactive method: iteration 0 is the supervisor's demonstration; from
+    n = 1 the learner drives and the gate (:mod:`dartil.gates`) hands control to the
+    supervisor where it says so, with ``noise`` on the supervisor's actions while it acts
+    (LazyDAgger's; none for the others). Only the supervisor's steps join the aggregate.
+    The loop refits after every iteration, and :meth:`fit_gate` fits the gate's models
+    after each fit; that gate then collects the next iteration."""
+
+    gated: ClassVar[bool] = True
+
+    def gate_rule(self) -> Gate:
+        """The gate before any fit (its models, where it has any, not yet fitted)."""
+        raise NotImplementedError
+
+    def fit_gate(self, fit: GateFit) -> Gate:
+        """The gate with its models fitted on ``fit`` (by default the rule as it is)."""
+        return self.gate_rule()
+
+    def intervention_noise(self) -> Noise | None:
+        return None
+
+    def behaviour(self, iteration, estimate) -> Behaviour:
+        if iteration == 0:
+            return Behaviour(beta=1.0)
+        return Behaviour(beta=0.0, noise=self.intervention_noise(), gate=self.gate_rule())
+
+
+def _out_of_fold_discrepancy(fit: GateFit) -> np.ndarray:
+    """The learner's discrepancy at each aggregated state, from a fit on the other half
+    of the trajectories (two folds by trajectory id; by the rows' halves with one
+    trajectory), so a flexible learner's near-zero training error does not hide where it
+    errs: SafeDAgger's separate safety set (Zhang & Cho 2017, Sec. 3.2), by cross-fitting."""
+    from dartil.gates import discrepancy
+    from dartil.learners import batch_free_predict, fit_learner
+
+    n = len(fit.labels)
+    groups = np.asarray(fit.groups)
+    folds = groups % 2 if len(np.unique(groups)) > 1 else (np.arange(n) >= n // 2).astype(int)
+    if len(np.unique(folds)) < 2:
+        folds = (np.arange(n) >= n // 2).astype(int)
+    errors = np.zeros(n)
+    for fold in (0, 1):
+        held = folds == fold
+        if held.all() or not held.any():
+            continue
+        model = fit_learner(fit.learner, fit.observations[~held], fit.labels[~held], fit.seed)
+        predicted = np.asarray(batch_free_predict(model, fit.observations[held]))
+        errors[held] = discrepancy(predicted, fit.labels[held])
+    return errors
+
+
+def _safety_classifier(fit: GateFit, tau: float, classifier: Any):
+    """A classifier of ``1[discrepancy > tau]`` on the aggregate's states."""
+    from dartil.learners import fit_learner
+
+    unsafe = (_out_of_fold_discrepancy(fit) > tau).astype(np.int64)
+    if classifier is None:
+        from sklearn.ensemble import HistGradientBoostingClassifier
+
+        classifier = HistGradientBoostingClassifier(max_iter=50)
+    features = np.asarray(fit.observations, dtype=float).reshape(len(unsafe), -1)
+    return fit_learner(classifier, features, unsafe, fit.seed)
+
+
+@dataclass(frozen=True)
+class HGDAgger(_Gated):
+    """HG-DAgger (Kelly et al. 2019, Alg. 1): the learner drives; the human expert takes
+    over where they judge it unsafe, drives until they hand back, and only their
+    segments are aggregated.
+
+    Args:
+        gate: the human: a :class:`dartil.gates.Gate` (a :class:`~dartil.gates.PersonGate`
+            for a person at the keyboard), or None for the simulated human of the other
+            parameters (:class:`~dartil.gates.DiscrepancyGate`).
+        tau: the simulated human takes over where ``||pi(x) - pi*(x)|| > tau``
+            (continuous actions; any disagreement for discrete ones).
+        patience: and hands back after this many agreeing steps in a row.
+        safety: a safety rule (:data:`dartil.gates.SAFETY_RULES`) that also makes them
+            take over, or None.
+        lapse: the probability they miss a takeover at a step.
+        gate_seed: the simulated human's own seed.
+    """
+
+    gate: Gate | None = None
+    tau: float = 0.5
+    patience: int = 5
+    safety: str | None = None
+    lapse: float = 0.0
+    gate_seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.gate is None:
+            self.gate_rule()  # (checks the simulated human's parameters now)
+        elif not isinstance(self.gate, Gate):
+            raise TypeError(f"gate must be a dartil.gates.Gate or None, got {self.gate!r}")
+
+    def gate_rule(self) -> Gate:
+        if self.gate is not None:
+            return self.gate
+        return DiscrepancyGate(
+            tau=self.tau,
+            patience=self.patience,
+            safety=self.safety,
+            lapse=self.lapse,
+            seed=self.gate_seed,
+        )
+
+    @property
+    def name(self) -> str:
+        if self.gate is not None:
+            return f"HG-DAgger({type(self.gate).__name__})"
+        parts = [f"tau={self.tau:g}"]
+        if self.patience != 5:
+            parts.append(f"k={self.patience}")
+        if self.safety:
+            parts.append(f"safety={self.safety}")
+        if self.lapse:
+            parts.append(f"lapse={self.lapse:g}")
+        return f"HG-DAgger({', '.join(parts)})"
+
+
+@dataclass(frozen=True)
+class SafeDAgger(_Gated):
+    """SafeDAgger (Zhang & Cho 2017, Alg. 1): a safety classifier, fitted after each fit
+    to predict where the learner's discrepancy exceeds ``tau`` (Eq. 4; out of fold, by
+    cross-fitting the learner on half the trajectories), hands control to the supervisor
+    at the states it calls unsafe, step by step (Eq. 5).
+
+    Args:
+        tau: the discrepancy that counts as unsafe.
+        threshold: the classifier's probability above which the supervisor acts.
+        classifier: a scikit-learn classifier (default: a histogram gradient-boosted
+            one, 50 iterations).
+    """
+
+    tau: float = 0.5
+    threshold: float = 0.5
+    classifier: Any = field(default=None, compare=False)
+
+    def __post_init__(self) -> None:
+        self.gate_rule()
+
+    def gate_rule(self) -> ClassifierGate:
+        return ClassifierGate(tau=self.tau, threshold=self.threshold)
+
+    def fit_gate(self, fit: GateFit) -> ClassifierGate:
+        model = _safety_classifier(fit, self.tau, self.classifier)
+        return replace(self.gate_rule(), model=model)
+
+    @property
+    def name(self) -> str:
+        return f"SafeDAgger(tau={self.tau:g})"
+
+
+@dataclass(frozen=True)
+class LazyDAgger(_Gated, _NoisyMethod):
+    """LazyDAgger (Hoque et al. 2021, Alg. 1): SafeDAgger's safety classifier switches
+    to the supervisor, which keeps control until the actual discrepancy falls below
+    ``hysteresis * tau`` (fewer, longer interventions), and noise is injected into the
+    supervisor's actions during its interventions (Sec. IV-C) as DART injects it.
+
+    Args:
+        tau, threshold, classifier: as :class:`SafeDAgger`'s.
+        hysteresis: beta_H, the share of tau below which control returns.
+        epsilon: eps-greedy noise during interventions (discrete actions).
+        covariance: Gaussian noise N(pi*(x), Sigma) during interventions (continuous
+            ones): a matrix, a diagonal or a number. Neither: no noise.
+    """
+
+    tau: float = 0.5
+    threshold: float = 0.5
+    hysteresis: float = 0.5
+    epsilon: float | None = None
+    covariance: object = field(default=None, compare=False)
+    classifier: Any = field(default=None, compare=False)
+    noise: Noise = field(init=False, repr=False, compare=False)
+    family_parameters: ClassVar[dict[str, str]] = {
+        "discrete": "epsilon instead of covariance",
+        "continuous": "covariance instead of epsilon",
+    }
+
+    def __post_init__(self) -> None:
+        _one_family("LazyDAgger", {"epsilon": self.epsilon}, {"covariance": self.covariance})
+        self.gate_rule()
+        if self.covariance is not None:
+            noise = Gaussian(self.covariance)
+        else:
+            noise = EpsilonGreedy(0.0 if self.epsilon is None else self.epsilon)
+        object.__setattr__(self, "noise", noise)
+
+    def for_action_space(self, space: gym.Space, seed: int = 0) -> Method:
+        if self.epsilon is None and self.covariance is None and not self.noise.fits(space):
+            bound = copy.copy(self)  # (no noise asked: the space's noise-free one)
+            object.__setattr__(bound, "noise", noise_free(space))
+            return bound
+        return _NoisyMethod.for_action_space(self, space, seed)
+
+    def intervention_noise(self) -> Noise | None:
+        return self.noise
+
+    def gate_rule(self) -> ClassifierGate:
+        return ClassifierGate(tau=self.tau, threshold=self.threshold, hysteresis=self.hysteresis)
+
+    def fit_gate(self, fit: GateFit) -> ClassifierGate:
+        model = _safety_classifier(fit, self.tau, self.classifier)
+        return replace(self.gate_rule(), model=model)
+
+    @property
+    def name(self) -> str:
+        noise = "" if self.noise.magnitude == 0 else f", {self.noise.label}"
+        return f"LazyDAgger(tau={self.tau:g}, h={self.hysteresis:g}{noise})"
+
+
+@dataclass(frozen=True)
+class EnsembleDAgger(_Gated):
+    """EnsembleDAgger (Menda et al. 2019, Alg. 1): an ensemble of ``members`` learners,
+    each fitted on a bootstrap resample of the aggregate; the learner acts where the
+    members' variance is at most ``variance_threshold`` and its action is within
+    ``discrepancy_threshold`` of the supervisor's, and the supervisor acts elsewhere.
+
+    The learner that acts (and is evaluated) is the run's, fitted on all the data; the
+    members only gate (the paper's novice is the ensemble's mean).
+    """
+
+    members: int = 5
+    variance_threshold: float = 0.05
+    discrepancy_threshold: float = 0.5
+
+    def __post_init__(self) -> None:
+        positive_int("members", self.members)
+        self.gate_rule()
+
+    def gate_rule(self) -> EnsembleGate:
+        return EnsembleGate(
+            variance_threshold=self.variance_threshold,
+            discrepancy_threshold=self.discrepancy_threshold,
+        )
+
+    def fit_gate(self, fit: GateFit) -> EnsembleGate:
+        from dartil.learners import fit_learner
+
+        rng = np.random.default_rng(fit.seed)
+        n = len(fit.labels)
+        members = []
+        for k in range(self.members):
+            rows = rng.integers(0, n, n)
+            seed = int(np.random.SeedSequence(fit.seed, spawn_key=(k,)).generate_state(1)[0])
+            members.append(fit_learner(fit.learner, fit.observations[rows], fit.labels[rows], seed))
+        return replace(self.gate_rule(), members=tuple(members))
+
+    @property
+    def name(self) -> str:
+        return (
+            f"EnsembleDAgger({self.members} members, chi={self.variance_threshold:g}, "
+            f"tau={self.discrepancy_threshold:g})"
+        )
+
+
 #: The methods by the names the command line and the experiment specs use.
 METHODS: dict[str, type[Method]] = {
     "bc": BehaviorCloning,
@@ -728,7 +1016,15 @@ METHODS: dict[str, type[Method]] = {
     "mixture": Mixture,
     "fixed": FixedNoise,
     "dart": DART,
+    "hg-dagger": HGDAgger,
+    "safe-dagger": SafeDAgger,
+    "lazy-dagger": LazyDAgger,
+    "ensemble-dagger": EnsembleDAgger,
 }
+
+
+#: The paper's methods (``dartil compare``'s default), the gated family aside.
+PAPER_METHODS = ("bc", "dagger", "mixture", "fixed", "dart")
 
 
 def make_method(name: str, **params: Any) -> Method:

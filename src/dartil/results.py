@@ -11,10 +11,20 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from dartil.data import Dataset
 from dartil.methods import Method
 
-__all__ = ["IterationRecord", "Run", "history_frame", "normalise", "normalization_rule"]
+__all__ = [
+    "GATED_FIELDS",
+    "InteractionTally",
+    "IterationRecord",
+    "Run",
+    "history_frame",
+    "normalise",
+    "normalization_rule",
+]
 
 
 @dataclass(frozen=True)
@@ -47,6 +57,15 @@ class IterationRecord:
             from its intended one when it acts in this iteration: eps for the paper's
             eps-greedy law, eps (K - 1) / K for the authors' uniform law, 1 for Gaussian
             noise, 0 without noise.
+        interventions: a gated method's takeovers so far (context switches from the
+            learner to the supervisor, :mod:`dartil.gates`); 0 for the others.
+        robot_steps: the training steps so far where the learner acted (a gated
+            method's unlabelled steps; DAgger's learner steps, which it labels).
+        failure_steps: the training steps so far where a gate's safety rule fired
+            (NaN without a rule).
+
+    ``samples`` counts the supervisor-labelled steps: every visited state for the
+    ungated methods, the supervisor's segments alone for a gated one.
     """
 
     iteration: int
@@ -64,6 +83,33 @@ class IterationRecord:
     noise_trace: float = 0.0
     success_rate: float = math.nan
     deviation_rate: float = 0.0
+    interventions: int = 0
+    robot_steps: int = 0
+    failure_steps: float = math.nan
+
+
+#: The record fields of the gated family (a figure's table has them for gated lines).
+GATED_FIELDS = ("interventions", "robot_steps", "failure_steps")
+
+
+@dataclass
+class InteractionTally:
+    """The training rollouts' takeovers, learner steps and failure steps so far."""
+
+    interventions: int = 0
+    robot_steps: int = 0
+    failure_steps: float = math.nan
+
+    def add(self, batch) -> None:
+        """Count a training batch (:class:`dartil.rollout.RolloutBatch`)."""
+        from dartil.rollout import Actor
+
+        self.robot_steps += int(np.count_nonzero(batch.actors == Actor.LEARNER))
+        if batch.interventions is not None:
+            self.interventions += int(batch.interventions.sum())
+        if batch.failure_steps is not None:
+            so_far = 0.0 if math.isnan(self.failure_steps) else self.failure_steps
+            self.failure_steps = so_far + float(batch.failure_steps.sum())
 
 
 def history_frame(history: Sequence[IterationRecord]):

@@ -24,6 +24,7 @@ import gymnasium as gym
 import numpy as np
 
 from dartil.envs.lockstep import StepError, batch_stepper
+from dartil.gates import GateView
 from dartil.learners import batch_free_predict
 from dartil.methods import Behaviour
 from dartil.noise import Noise, choose_supervisor, noise_free
@@ -84,8 +85,10 @@ class RolloutBatch:
     batch, one array per key; only when recorded). Per episode: ``returns``, ``lengths``,
     ``losses`` (J, the steps where the learner's action differs from the supervisor's;
     NaN where the learner was not queried), ``reset_seeds`` (the seed each env was reset
-    with) and ``final_observations`` (the observation after the last step, so an episode
-    of T actions has T + 1 observations; only when recorded). For continuous actions
+    with), ``final_observations`` (the observation after the last step, so an episode
+    of T actions has T + 1 observations; only when recorded), and under a gate
+    (:mod:`dartil.gates`) ``interventions`` (the supervisor's takeovers) and
+    ``failure_steps`` (the steps its safety rule fired; None without one). For continuous actions
     labels and actions are ``(steps, d)`` floats, J is the sum of squared errors
     ``|pi_theta(x) - pi*(x)|^2``, and ``error_outer`` holds per episode the sum of
     ``e e^T`` over its steps (``(E, d, d)``; None for discrete actions or when the learner
@@ -108,6 +111,8 @@ class RolloutBatch:
     infos: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
     reset_seeds: np.ndarray | None = None
     final_observations: np.ndarray | None = None
+    interventions: np.ndarray | None = None
+    failure_steps: np.ndarray | None = None
 
     @property
     def n_episodes(self) -> int:
@@ -418,6 +423,9 @@ class _Lockstep:
         if vouch is not None:  # every action it is given is checked (_act) and in the space
             vouch(request.action_space)
         self.finals: list[Any] = [None] * n  # each episode's last observation, when recorded
+        # The gate's per-episode state, where the behaviour has a gate (dartil.gates).
+        gate = request.behaviour.gate
+        self.gate = None if gate is None else gate.session(request.seeds)
         # A random policy that records nothing and asks no learner: no labels are needed.
         self.ask_supervisor = not (
             noise.ignores_intended and request.learner is None and not request.record
@@ -444,7 +452,7 @@ class _Lockstep:
             else:
                 supervisor_acts = choose_supervisor(beta, coins[at_t, t])
             step_draws = [d[at_t, t] for d in draws]
-            labels, executed = self._act(
+            labels, executed, supervisor_acts = self._act(
                 t, (current, seen), envs, active, supervisor_acts, step_draws
             )
             if self.request.record:
@@ -465,8 +473,9 @@ class _Lockstep:
                 self.finals[i] = obs
 
     def _act(self, t, observations, envs, active, supervisor_acts, draws):
-        """(labels, executed actions) of the active episodes at step t (``draws``: this
-        step's noise draws of the active episodes)."""
+        """(labels, executed actions, whether the supervisor acted) of the active episodes
+        at step t (``draws``: this step's noise draws of the active episodes; a gate, where
+        the behaviour has one, decides who acts instead of the coins)."""
         names = self.names if len(active) == len(self.names) else self.names[active]
         noise = self.noise
         current, seen = observations
@@ -480,24 +489,31 @@ class _Lockstep:
             labels = noise.bounded(labels, "supervisor", names, self.request.clip_supervisor)
         learner, beta = self.request.learner, self.request.behaviour.beta
         if learner is None:
-            return labels, self._noisy(labels, draws)
+            return labels, self._noisy(labels, draws), supervisor_acts
         raw = _ask(
             "learner", lambda obs, _envs: batch_free_predict(learner, obs), current, envs, names, t
         )
         predicted = noise.check(raw, len(active), "learner", names)
         if raw_actions:  # J compares the raw actions; the learner's acts clamped
             self.tally.add(active, predicted, labels)
-            predicted = noise.executable(predicted)
+            compared, predicted = predicted, noise.executable(predicted)
         else:  # J compares the actions as executed: the learner's clipped to the bounds too
             predicted = noise.executable(predicted)
             self.tally.add(active, predicted, labels)
-        if beta == 0.0:  # the learner acts at every step: its actions, as np.where would
-            return labels, predicted.copy()  # (copied: a learner may reuse its output array)
+            compared = predicted
+        if self.gate is not None:
+            view = GateView(t, active, current, compared, labels, envs, self.supervisor)
+            supervisor_acts = _ask(
+                "gate", lambda _obs, _envs: self.gate.decide(view), current, envs, names, t
+            )
+        elif beta == 0.0:  # the learner acts at every step: its actions, as np.where would
+            # (copied: a learner may reuse its output array)
+            return labels, predicted.copy(), supervisor_acts
         executed = self._noisy(labels, draws)
-        if beta == 1.0:  # the supervisor acts at every step
-            return labels, executed
+        if beta == 1.0 and self.gate is None:  # the supervisor acts at every step
+            return labels, executed, supervisor_acts
         mask = supervisor_acts.reshape((-1,) + (1,) * (executed.ndim - 1))
-        return labels, np.where(mask, executed, predicted)
+        return labels, np.where(mask, executed, predicted), supervisor_acts
 
     def _noisy(self, labels, draws):
         """The supervisor's executed actions: the noise on its labels, clipped to the
@@ -597,7 +613,16 @@ class _Lockstep:
             infos=self._infos() if self.request.record else {},
             reset_seeds=self.reset_seeds,
             final_observations=np.stack(self.finals) if self.request.record else None,
+            **self._gate_counts(),
         )
+
+    def _gate_counts(self) -> dict[str, np.ndarray | None]:
+        """Per episode, the gate's takeovers and the steps its safety rule fired (None
+        without a gate; the failure steps None without a safety rule)."""
+        if self.gate is None:
+            return {}
+        failures = self.gate.failure_steps if self.gate.gate.safety is not None else None
+        return {"interventions": self.gate.interventions, "failure_steps": failures}
 
     def _infos(self) -> dict[str, np.ndarray]:
         if self.stepper is None:
@@ -718,4 +743,6 @@ _EPISODE_FIELDS = (
     "error_outer",
     "reset_seeds",
     "final_observations",
+    "interventions",
+    "failure_steps",
 )

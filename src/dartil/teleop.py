@@ -144,6 +144,8 @@ class KeyboardSupervisor:
         fps: steps per second shown (the pace of the demonstration); 0 runs unpaced.
         scale: window pixels per image pixel.
         script: keys held at each step, for headless runs (see the module docs).
+        takeover_key: the key a person holds to take over from the learner in a takeover
+            session (:func:`teleop` with ``takeover=True``; HG-DAgger's human gate).
     """
 
     def __init__(
@@ -152,12 +154,14 @@ class KeyboardSupervisor:
         fps: float = 10.0,
         scale: int = 3,
         script: Sequence[Sequence[str]] | None = None,
+        takeover_key: str = "space",
     ) -> None:
         if isinstance(key_map, str):
             if key_map not in KEY_MAPS:
                 raise ValueError(f"key_map must be one of {sorted(KEY_MAPS)}, got {key_map!r}")
             key_map = KEY_MAPS[key_map]
         self.key_map, self.fps, self.scale = key_map, float(fps), int(scale)
+        self.takeover_key = takeover_key
         self.script = None if script is None else [list(step) for step in script]
         if self.script is not None:
             _check_key_names(self.script)
@@ -187,6 +191,11 @@ class KeyboardSupervisor:
         if quit:
             self.close()
         return command
+
+    def takes_over(self, observations, envs: Sequence[gym.Env]) -> np.ndarray:
+        """Whether the person holds the take-over key at this step (read by :meth:`act`,
+        which the rollout asks first): :class:`dartil.gates.PersonGate`'s hook."""
+        return np.asarray([self.takeover_key in self.held and not self.closed])
 
     # -- the window -------------------------------------------------------------------
     def _pygame(self):
@@ -282,6 +291,7 @@ class TeleopResult:
         learner: the learner fit on them (None if nothing was collected).
         rollout_return: the return of the learner's rollout shown after (None if not shown).
         closed: whether the window was closed (or Ctrl-C pressed) before the last episode.
+        takeovers: a takeover session's takeovers (0 otherwise).
     """
 
     data: Dataset
@@ -289,6 +299,7 @@ class TeleopResult:
     learner: Any
     rollout_return: float | None
     closed: bool
+    takeovers: int = 0
 
 
 def teleop(
@@ -302,6 +313,7 @@ def teleop(
     seed: int = 0,
     show_rollout: bool = True,
     append: bool = False,
+    takeover: bool = False,
 ) -> TeleopResult:
     """Collect ``episodes`` demonstrations by hand with ``noise``, saving each; then fit
     ``learner`` (on every demonstration in ``out``) and show its rollout (see the module
@@ -310,6 +322,13 @@ def teleop(
     An existing ``out`` is refused (it may hold another session's demonstrations) unless
     ``append``: the new episodes then follow its episodes, with the next seeds of ``seed``
     (a session that goes on, at the same ``seed``, gets new starting states).
+
+    With ``takeover`` (HG-DAgger with a person, Kelly et al. 2019): the learner, fitted on
+    the demonstrations already in ``out`` (which must exist; the session adds to it),
+    drives while the person watches, and they hold the keyboard's ``takeover_key`` to take
+    over. Only their segments are kept, with ``noise`` on what they command (LazyDAgger's
+    noise during interventions), as the next iteration of ``out``; the learner is refit
+    after every episode.
     """
     from dartil.envs.probe import horizon_of
     from dartil.envs.source import env_source
@@ -319,6 +338,9 @@ def teleop(
     out = Path(out)
     if out.is_dir():
         raise IsADirectoryError(f"out {str(out)!r} is a directory; give a file name")
+    if takeover:
+        _check_takeover(out, learner)
+        append = True
     if out.exists() and not append:
         raise FileExistsError(
             f"out {str(out)!r} exists (demonstrations of an earlier session?): append to it "
@@ -334,9 +356,13 @@ def teleop(
             _check_earlier(earlier, env, out, source)
         if earlier.source is None:  # (its file then names the env)
             earlier.source = source
-        behaviour = Behaviour(1.0, None if noise is None else noise.bind(space))
+        bound = None if noise is None else noise.bind(space)
         session = _Session(episodes, out, seed, earlier)
-        data = _demonstrate(env, keyboard, behaviour, horizon, session)
+        takeovers = 0
+        if takeover:
+            data, takeovers = _take_over(env, keyboard, bound, horizon, session, learner)
+        else:
+            data = _demonstrate(env, keyboard, Behaviour(1.0, bound), horizon, session)
         closed = keyboard.closed
         fitted = rollout_return = None
         if learner is not None and len(data):
@@ -346,7 +372,47 @@ def teleop(
     finally:  # the window and the env, whatever happened
         keyboard.close()
         env.close()
-    return TeleopResult(data, out, fitted, rollout_return, closed)
+    return TeleopResult(data, out, fitted, rollout_return, closed, takeovers)
+
+
+def _check_takeover(out: Path, learner) -> None:
+    if learner is None:
+        raise ValueError("a takeover session needs a learner to drive (learner=, --learner)")
+    if not out.exists():
+        raise FileNotFoundError(
+            f"a takeover session needs demonstrations to fit the learner first: {str(out)!r} "
+            "does not exist (run `dartil teleop` without --takeover to make it)"
+        )
+
+
+def _take_over(env, keyboard, noise, horizon: int, session: _Session, learner):
+    """A takeover session: per episode the learner (refit on everything so far) drives
+    and the person's segments join the data, as iteration ``last + 1`` of ``out``; the
+    data and the takeovers."""
+    from dartil.gates import PersonGate
+    from dartil.rollout import Actor
+
+    data = session.earlier
+    if not len(data):
+        raise ValueError(f"{str(session.out)!r} holds no steps to fit the learner on")
+    iteration = int(np.max(data.episode_iteration)) + 1
+    behaviour = Behaviour(0.0, noise, gate=PersonGate())
+    levels = {"beta": 0.0, **behaviour.levels}
+    space, takeovers = env.action_space, 0
+    with _ctrl_c_closes(keyboard):
+        for k in range(session.episodes):
+            if keyboard.closed:
+                break
+            fitted = fit_learner(learner, data.observations, data.labels, session.seed)
+            seeds = episode_seeds(session.seed, iteration, Purpose.TRAIN, 1, start=k)
+            request = RolloutRequest(
+                seeds, behaviour, horizon, space, learner=fitted, episode_ids=np.array([k])
+            )
+            batch = collect([env], keyboard, request)
+            takeovers += int(batch.interventions.sum())
+            data.add(batch.steps_of(batch.actors == Actor.SUPERVISOR), iteration, levels, k)
+            data.save(session.out)  # after every episode: nothing demonstrated is lost
+    return data, takeovers
 
 
 def _check_earlier(earlier: Dataset, env: gym.Env, out: Path, source: dict | None) -> None:

@@ -25,7 +25,7 @@ from dartil.cli.options import (
 )
 from dartil.cli.output import counted, noise_column, print_frame
 from dartil.experiments.domains import GRIDWORLD_ID
-from dartil.methods import METHODS
+from dartil.methods import METHODS, PAPER_METHODS
 
 #: What the command writes, by option: a "file" or a "directory" (checked before any work).
 OUTPUTS = {"out": "file", "plot": "file", "checkpoint": "directory"}
@@ -57,8 +57,9 @@ def add(commands) -> None:
     parser.add_argument(
         "--methods",
         type=method_names,
-        default=tuple(METHODS),
-        help=f"comma-separated methods of {', '.join(METHODS)} (default all)",
+        default=PAPER_METHODS,
+        help=f"comma-separated methods of {', '.join(METHODS)} (default: the paper's, "
+        f"{', '.join(PAPER_METHODS)})",
     )
     add_budget(parser)
     parser.add_argument("--out", help="also write the per-iteration table to this CSV file")

@@ -127,8 +127,11 @@ _METHOD_FLAGS = {
 #: ``--method``'s help: each method in a few words.
 _METHOD_HELP = (
     "the method (default: %(default)s): bc (behavior cloning), dagger (DAgger), mixture "
-    "(the 50/50 mix of supervisor and learner), fixed (the supervisor with fixed noise) or "
-    "dart (noise set from the learner's errors)"
+    "(the 50/50 mix of supervisor and learner), fixed (the supervisor with fixed noise), "
+    "dart (noise set from the learner's errors), or the gated family, where the learner "
+    "drives and the supervisor takes over: hg-dagger (a simulated human gate), safe-dagger "
+    "(a learned safety classifier), lazy-dagger (its gate with hysteresis, noise while the "
+    "supervisor acts) or ensemble-dagger (an ensemble's variance)"
 )
 
 

@@ -22,6 +22,8 @@ HEADERS = {
     "reward": "return",
     "success_rate": "success",
     "noise_trace": "tr Sigma",
+    "samples": "labelled steps",
+    "interventions": "takeovers",
 }
 
 

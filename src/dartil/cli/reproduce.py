@@ -37,12 +37,14 @@ def add(commands) -> None:
         "reproduce",
         help="reproduce a figure of the paper (fig1, fig2, fig4, fig5), the continuous-action "
         "experiments (lunar; mujoco and mujoco-random, the published version's), the "
-        "ablations of the authors' settings (ablation, fig4-ablation), or all",
+        "ablations of the authors' settings (ablation, fig4-ablation, mujoco-caps), the "
+        "gated interactive family beside DART (interactive), or all",
     )
     parser.add_argument(
         "figure",
         help="fig1, fig2, fig4, fig5, lunar, ablation, fig4-ablation, mujoco, mujoco-random, "
-        "all, or a spec file (JSON)",
+        "mujoco-caps, interactive (interactive-gridworld, interactive-lunar and "
+        "interactive-hopper), all, or a spec file (JSON)",
     )
     parser.add_argument(
         "--scale",
@@ -93,12 +95,13 @@ def run(args: argparse.Namespace, console: Console) -> int:
 
 def _figure_specs(args: argparse.Namespace) -> list:
     """The specs the command runs: named figures at a scale, or a spec file."""
-    from dartil.experiments.specs import FIGURES, figure_spec
+    from dartil.experiments.specs import FIGURE_GROUPS, FIGURES, figure_spec
 
     if args.figure.endswith(".json"):
         return [_spec_file(args)]
     scale = args.scale or "quick"
     names = sorted(FIGURES) if args.figure == "all" else [args.figure]
+    names = list(FIGURE_GROUPS.get(args.figure, names))
     if args.figure == "all" and args.protocol != "paper":
         names = ["fig1", "fig2", "fig4", "fig5", "mujoco", "mujoco-random"]  # (its figures)
     if args.dagger_beta_grid and "fig1" not in names:

@@ -70,6 +70,13 @@ def add(commands) -> None:
     parser.add_argument(
         "--script", help="a JSON list of the keys held at each step (headless runs, tests)"
     )
+    parser.add_argument(
+        "--takeover",
+        action="store_true",
+        help="HG-DAgger with you as the gate: the learner, fitted on --out's demonstrations, "
+        "drives; hold Space to take over. Only your segments are kept (with the noise), "
+        "added to --out",
+    )
 
 
 def run(args: argparse.Namespace, console: Console) -> int:
@@ -87,7 +94,10 @@ def run(args: argparse.Namespace, console: Console) -> int:
     learner_name = args.learner or ("cnn" if keys == "driving" else "torch-mlp")
     learner = make_learner(learner_name, **dict(args.learner_arg))
     keyboard = KeyboardSupervisor(keys, fps=args.fps, scale=args.scale, script=script)
-    console.print(f"dartil teleop {args.env}: {keyboard.key_map.help}; close the window to stop")
+    takeover = "; hold Space to take over from the learner" if args.takeover else ""
+    console.print(
+        f"dartil teleop {args.env}: {keyboard.key_map.help}{takeover}; close the window to stop"
+    )
     result = teleop(
         make_env,
         keyboard,
@@ -98,11 +108,13 @@ def run(args: argparse.Namespace, console: Console) -> int:
         seed=args.seed,
         show_rollout=not args.no_rollout,
         append=args.append,
+        takeover=args.takeover,
     )
     data = result.data
+    took = f"; {result.takeovers} takeovers this session" if args.takeover else ""
     console.print(
         f"{data.n_episodes} demonstrations ({len(data)} steps, {noise.label}) saved to "
-        f"{result.path}" + (" (the window was closed)" if result.closed else "")
+        f"{result.path}{took}" + (" (the window was closed)" if result.closed else "")
     )
     if result.rollout_return is not None:
         console.print(f"the learner's rollout: return {result.rollout_return:.2f}")

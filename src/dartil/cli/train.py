@@ -210,14 +210,15 @@ class _SaysResumed:
 def _print_history(args: argparse.Namespace, console: Console, task: Task, method, result):
     """The run's history, a row per iteration, and what its normalised reward is."""
     history = result.history_frame().set_index("iteration")
+    # (a gated method: who acted, not beta; the labelled steps beside the demonstrations)
+    who = ("samples", "interventions") if method.gated else ("extra_rollouts", "beta")
     print_frame(
         console,
         history,
         f"{method.name} on {args.env} {task.env_kwargs or ''}".strip(),
         (
             "demonstrations",
-            "extra_rollouts",
-            "beta",
+            *who,
             noise_column(history, task.discrete),
             "reward",
             "normalized_reward",

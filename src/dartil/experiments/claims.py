@@ -348,6 +348,79 @@ def _mujoco_caps(frame, spec: FigureSpec) -> list[Claim]:
     ]
 
 
+def _interactive(frame, spec: FigureSpec) -> list[Claim]:
+    """The gated papers' own qualitative claims, per panel, and where DART stands: the
+    final ``spec.metric``, supervisor-labelled steps and takeovers of each line."""
+    found = []
+    for panel in spec.panels:
+        rows = frame[frame["panel"] == panel.name]
+        last = rows[rows["iteration"] == rows.groupby("method")["iteration"].transform("max")]
+
+        def final(label: str, column: str = spec.metric, rows=last) -> str:
+            return _mean_se(rows.loc[rows["method"] == label, column])
+
+        def mean(label: str, column: str, rows=last) -> float:
+            return float(rows.loc[rows["method"] == label, column].mean())
+
+        found += [
+            Claim(
+                f"{panel.name}: HG-DAgger beats DAgger and BC (final {spec.metric})",
+                "HG-DAgger > DAgger, BC (Kelly et al. 2019, simulated and real driving)",
+                ", ".join(f"{m} {final(m)}" for m in _labels(panel, "hg-dagger", "dagger", "bc")),
+            ),
+            Claim(
+                f"{panel.name}: LazyDAgger's context switches against SafeDAgger's, at about "
+                f"the same {spec.metric}",
+                "60% fewer (Hoque et al. 2021, 3 continuous-control tasks)",
+                _fewer(last, panel, mean, final),
+            ),
+            Claim(
+                f"{panel.name}: SafeDAgger asks the supervisor less than DAgger at about "
+                "its performance (final labelled steps; final metric)",
+                "fewer queries, similar performance (Zhang & Cho 2017)",
+                "; ".join(
+                    f"{m} {mean(m, 'samples'):.0f} steps, {final(m)}"
+                    for m in _labels(panel, "safe-dagger", "dagger")
+                ),
+            ),
+            Claim(
+                f"{panel.name}: every line's final {spec.metric} (labelled steps, takeovers)",
+                "(where DART stands among the gated family: not stated)",
+                ", ".join(
+                    f"{m.label} {final(m.label)} ({mean(m.label, 'samples'):.0f}, "
+                    f"{mean(m.label, 'interventions'):.0f})"
+                    for m in panel.methods
+                ),
+            ),
+        ]
+    return found
+
+
+def _labels(panel: Panel, *methods: str) -> list[str]:
+    """The label of the first line of each method in ``panel`` (a KeyError: none)."""
+    found = []
+    for method in methods:
+        lines = [m.label for m in panel.methods if m.method == method]
+        if not lines:
+            raise KeyError(f"no {method} line in panel {panel.name!r}")
+        found.append(lines[0])
+    return found
+
+
+def _fewer(last, panel: Panel, mean, final) -> str:
+    """LazyDAgger's takeovers against SafeDAgger's: how many fewer, and their metrics."""
+    lazy, safe = _labels(panel, "lazy-dagger", "safe-dagger")
+    ours, theirs = mean(lazy, "interventions"), mean(safe, "interventions")
+    share = "n/a"
+    if theirs > 0:
+        change = (1 - ours / theirs) * 100
+        share = f"{abs(change):.0f}% {'fewer' if change >= 0 else 'more'}"
+    return (
+        f"{lazy} {ours:.0f}, {safe} {theirs:.0f} takeovers ({share}); "
+        f"{lazy} {final(lazy)}, {safe} {final(safe)}"
+    )
+
+
 _CLAIMS = {
     "fig1": _fig1,
     "fig2": _fig2,
@@ -356,6 +429,9 @@ _CLAIMS = {
     "mujoco": _mujoco,
     "mujoco-random": _mujoco_random,
     "mujoco-caps": _mujoco_caps,
+    "interactive-gridworld": _interactive,
+    "interactive-lunar": _interactive,
+    "interactive-hopper": _interactive,
 }
 
 

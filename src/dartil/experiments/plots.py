@@ -13,8 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from dartil.experiments.specs import RUNNING_MEAN, FigureSpec
+from dartil.experiments.specs import RUNNING_MEAN, X_AXES, FigureSpec
 from dartil.files import atomic_writer
+from dartil.methods import METHODS
 
 __all__ = [
     "curves",
@@ -42,7 +43,12 @@ def curves(frame, metric: str = "normalized_reward"):
     if metric.startswith(RUNNING_MEAN) and metric not in frame:
         frame = with_running_mean(frame, metric.removeprefix(RUNNING_MEAN))
     grouped = frame.groupby(["panel", "method", "iteration"], sort=False)
-    noise = {"noise_trace": ("noise_trace", "mean")} if "noise_trace" in frame else {}
+    # (the noise trace, and the gated family's counts, where the table has them)
+    optional = {
+        name: (name, "mean")
+        for name in ("noise_trace", "interventions", "robot_steps", "samples")
+        if name in frame
+    }
     table = grouped.agg(
         x=("x", "mean"),
         mean=(metric, "mean"),
@@ -50,7 +56,7 @@ def curves(frame, metric: str = "normalized_reward"):
         n=(metric, "size"),
         surrogate_loss_rate=("surrogate_loss_rate", "mean"),
         epsilon=("epsilon", "mean"),
-        **noise,
+        **optional,
     ).reset_index()
     table["sem"] = (table["std"] / np.sqrt(table["n"])).fillna(0.0)
     return table
@@ -74,21 +80,26 @@ def plot_figure(frame, spec: FigureSpec, path: str | Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    metrics = spec.metrics
+    # A row per metric against the x-axis, then the main metric against each extra one.
+    rows = [(metric, "x", spec.x_label) for metric in spec.metrics] + [
+        (spec.metric, axis, X_AXES[axis]) for axis in spec.extra_x_axes
+    ]
     trials = _trials_shown(frame)
     cells = sum(trials.values())
     total = spec.environments * sum(len(panel.methods) for panel in spec.panels)
     figure, axes = plt.subplots(
-        len(metrics),
+        len(rows),
         len(spec.panels),
-        figsize=(5.2 * len(spec.panels), 4.0 * len(metrics)),
+        figsize=(5.2 * len(spec.panels), 4.0 * len(rows)),
         squeeze=False,
         sharey="row",
     )
-    for row, metric in enumerate(metrics):
+    for row, (metric, x, x_label) in enumerate(rows):
         table = curves(frame, metric)
         for axis, panel in zip(axes[row], spec.panels, strict=True):
             for method in panel.methods:
+                if x != "x" and not METHODS[method.method].gated:
+                    continue  # (the ungated lines have no takeovers to count)
                 line = table[(table["panel"] == panel.name) & (table["method"] == method.label)]
                 if line.empty:
                     continue
@@ -96,9 +107,9 @@ def plot_figure(frame, spec: FigureSpec, path: str | Path) -> list[Path]:
                 label = method.label + (
                     f" ({shown} of {spec.environments})" if shown < spec.environments else ""
                 )
-                (drawn,) = axis.plot(line["x"], line["mean"], marker="o", ms=3, label=label)
+                (drawn,) = axis.plot(line[x], line["mean"], marker="o", ms=3, label=label)
                 axis.fill_between(
-                    line["x"],
+                    line[x],
                     line["mean"] - line["sem"],
                     line["mean"] + line["sem"],
                     color=drawn.get_color(),
@@ -109,9 +120,7 @@ def plot_figure(frame, spec: FigureSpec, path: str | Path) -> list[Path]:
                 axis.axhline(level, color="black", lw=0.8, ls="--", label="Supervisor")
             if row == 0:
                 axis.set_title(panel.name)
-            axis.set_xlabel(
-                "Demonstrations" + (" (with extra rollouts)" if spec.count_extra_rollouts else "")
-            )
+            axis.set_xlabel(x_label)
             axis.grid(alpha=0.3)
             loss = metric.startswith("surrogate_loss")  # (a loss falls by decades: log)
             if loss:

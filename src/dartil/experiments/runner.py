@@ -62,6 +62,7 @@ from dartil.experiments.specs import FigureSpec, MethodSpec, Panel
 from dartil.files import FileLock, atomic_write_text, holder_note, lock_holder
 from dartil.interrupts import terminate_pool, worker_pool, worker_signals, worker_task
 from dartil.learners import named_learner
+from dartil.results import GATED_FIELDS
 from dartil.run_config import Budget, DataOptions, Persistence, RunConfig
 from dartil.tracking import TrackingConfig, tracked
 from dartil.train import Run, train
@@ -225,9 +226,15 @@ def _cell_config(spec, cell, setting, how: CellRun, *, frames, checkpoint) -> Ru
 def _rows(spec: FigureSpec, panel: Panel, line: MethodSpec, environment: int, run: Run):
     """A cell's rows of the tidy table, one per iteration."""
     rows = []
+    # (the gated family's counts only in a figure with a gated line: older figures' cells
+    # keep their columns)
+    gated = spec.has_gated_lines
     for record in run.history:
         row = asdict(record)
-        x = row["demonstrations"] + (row["extra_rollouts"] if spec.count_extra_rollouts else 0)
+        if not gated:
+            for name in GATED_FIELDS:
+                row.pop(name)
+        x = row[spec.x_axis] + (row["extra_rollouts"] if spec.count_extra_rollouts else 0)
         rows.append(
             {
                 "figure": spec.name,

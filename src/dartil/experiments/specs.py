@@ -30,7 +30,7 @@ from typing import Any
 
 from dartil.experiments.domains import DOMAINS, Scale, domain
 from dartil.learners import LEARNERS
-from dartil.methods import Method, make_method
+from dartil.methods import METHODS, Method, make_method
 from dartil.validation import count, optional_count, positive_int
 
 __all__ = [
@@ -53,6 +53,12 @@ METRICS = {
     "reward": "Return",
     "success_rate": "Success rate",
     "surrogate_loss_rate": "Surrogate loss (per step, on the learner's rollouts)",
+}
+#: What a figure's x-axes count: a record's column, by its label.
+X_AXES = {
+    "demonstrations": "Demonstrations",
+    "samples": "Supervisor-labelled steps",
+    "interventions": "Interventions (the supervisor's takeovers)",
 }
 #: A metric's running mean over a run's iterations (the mean of every evaluation since
 #: the run began: the authors' driving script reports it): ``running_mean_`` + a metric.
@@ -201,9 +207,22 @@ class FigureSpec:
     supervisor_options: dict = field(default_factory=dict)
     #: Which protocol the settings follow: "paper" (the text) or "authors" (their code).
     protocol: str = "paper"
+    #: The x-axis (a key of :data:`X_AXES`): demonstrations, or the supervisor-labelled
+    #: steps (the gated family's burden); ``extra_x_axes``: further rows of the main
+    #: metric against other counts (the interventions).
+    x_axis: str = "demonstrations"
+    extra_x_axes: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         domain(self.domain)
+        if self.x_axis not in ("demonstrations", "samples"):
+            raise ValueError(f"x_axis must be 'demonstrations' or 'samples', got {self.x_axis!r}")
+        if isinstance(self.extra_x_axes, str):
+            raise TypeError(f"extra_x_axes must be a list of counts, got {self.extra_x_axes!r}")
+        object.__setattr__(self, "extra_x_axes", tuple(self.extra_x_axes))
+        for axis in self.extra_x_axes:
+            if axis not in X_AXES:
+                raise ValueError(f"extra_x_axes: each one of {sorted(X_AXES)}, got {axis!r}")
         if not isinstance(self.name, str) or not _RUN_NAME.fullmatch(self.name):
             raise ValueError(
                 "name must be a plain directory name (letters, digits, '.', '_' and '-', "
@@ -241,6 +260,16 @@ class FigureSpec:
     def metrics(self) -> tuple[str, ...]:
         """Every plotted metric, the main one first."""
         return (self.metric, *self.secondary_metrics)
+
+    @property
+    def has_gated_lines(self) -> bool:
+        """Whether a line runs a gated method (its table then has the gated counts)."""
+        return any(METHODS[m.method].gated for p in self.panels for m in p.methods)
+
+    @property
+    def x_label(self) -> str:
+        label = X_AXES[self.x_axis]
+        return label + (" (with extra rollouts)" if self.count_extra_rollouts else "")
 
     def label_of(self, metric: str) -> str:
         if metric.startswith(RUNNING_MEAN) and metric not in self.labels:
@@ -312,6 +341,10 @@ class FigureSpec:
             for line in panel["methods"]:
                 if line["iterations"] is None:
                     del line["iterations"]
+        if data["x_axis"] == "demonstrations":
+            del data["x_axis"]
+        if not data["extra_x_axes"]:
+            del data["extra_x_axes"]
         return data
 
     @classmethod
@@ -648,6 +681,104 @@ def _mujoco_caps(scale: str, tasks: tuple[str, ...] = ("Hopper-v5",)) -> FigureS
     )
 
 
+# -- the gated interactive family beside DART (issue 47) -----------------------------------
+def _gated_lines(tau: float, noise: dict, safety: str | None = None) -> tuple[MethodSpec, ...]:
+    """HG-DAgger's simulated human, SafeDAgger, EnsembleDAgger and LazyDAgger (its
+    ``noise`` during interventions), each at discrepancy ``tau``."""
+    human = {"tau": tau, **({"safety": safety} if safety else {})}
+    return (
+        MethodSpec("HG-DAgger", "hg-dagger", human),
+        MethodSpec("SafeDAgger", "safe-dagger", {"tau": tau}),
+        MethodSpec("EnsembleDAgger", "ensemble-dagger", {"discrepancy_threshold": tau}),
+        MethodSpec("LazyDAgger", "lazy-dagger", {"tau": tau, **noise}),
+    )
+
+
+def _interactive_spec(spec: FigureSpec, name: str, title: str, note: str) -> FigureSpec:
+    """A figure of the gated family: x the supervisor-labelled steps, a row against the
+    interventions."""
+    return dataclasses.replace(
+        spec,
+        name=name,
+        title=title,
+        notes=note,
+        x_axis="samples",
+        extra_x_axes=("interventions",),
+        count_extra_rollouts=False,
+        environments=min(spec.environments, 10),  # (the issue's 10 trials at paper scale)
+    )
+
+
+_GATED_NOTE = (
+    " The gated methods' learner drives from iteration 1 and the supervisor takes over "
+    "where the gate says so; only its steps are labelled. HG-DAgger's human is simulated "
+    "(takes over past the discrepancy tau, hands back after 5 agreeing steps); SafeDAgger "
+    "and LazyDAgger learn a classifier of where the learner errs past tau (LazyDAgger "
+    "hands back below tau / 2 and injects noise while the supervisor acts); "
+    "EnsembleDAgger gates by 5 bootstrap members' variance and the discrepancy."
+)
+
+
+def _interactive_gridworld(scale: str) -> FigureSpec:
+    """The Grid World (Fig. 1's M = 10, N = 15) with LinearSVC and a tree."""
+    lines = (
+        MethodSpec("Supervised", "bc"),
+        MethodSpec("DAgger", "dagger"),
+        _dart(0.5),
+        *_gated_lines(0.5, {"epsilon": 0.2}),
+    )
+    panels = tuple(
+        Panel(label, batch_size=10, iterations=15, learner=learner, methods=lines)
+        for label, learner in (("LinearSVC", "linear-svc"), ("Decision tree", "tree"))
+    )
+    base = FigureSpec(name="interactive-gridworld", title="", panels=panels).at_scale(scale)
+    return _interactive_spec(
+        base,
+        "interactive-gridworld",
+        "The gated interactive family beside DART: the Grid World (M = 10)",
+        "Discrete actions: any disagreement counts past tau; LazyDAgger's noise is eps = 0.2."
+        + _GATED_NOTE,
+    )
+
+
+def _interactive_lunar(scale: str) -> FigureSpec:
+    """LunarLander's continuous figure (M = 2, N = 6, torch MLP) with the gated family."""
+    spec = _lunar(scale)
+    (panel,) = spec.panels
+    kept = tuple(m for m in panel.methods if m.method != "fixed")
+    lines = (*kept, *_gated_lines(0.5, {"covariance": 0.1}))
+    return _interactive_spec(
+        dataclasses.replace(spec, panels=(dataclasses.replace(panel, methods=lines),)),
+        "interactive-lunar",
+        "The gated interactive family beside DART: LunarLander, continuous actions",
+        "tau = 0.5 on actions in [-1, 1]^2; LazyDAgger's noise is Sigma = 0.1 I." + _GATED_NOTE,
+    )
+
+
+def _interactive_hopper(scale: str) -> FigureSpec:
+    """Hopper under the MuJoCo figure's protocol and the authors' action convention
+    (one rollout an iteration, every 10th step kept), with the gated family; HG-DAgger's
+    human also takes over where the hopper is about to fall."""
+    base = _mujoco_authors(_mujoco(scale, ("Hopper-v5",)))
+    (panel,) = base.panels
+    kept = tuple(m for m in panel.methods if m.label in ("BC", "DAgger", "DART"))
+    lines = (*kept, *_gated_lines(1.0, {"covariance": 0.04}, safety="fall"))
+    return _interactive_spec(
+        dataclasses.replace(base, panels=(dataclasses.replace(panel, methods=lines),)),
+        "interactive-hopper",
+        "The gated interactive family beside DART: Hopper [the authors' convention]",
+        base.notes + " tau = 1 on Hopper's raw actions; LazyDAgger's noise is Sigma = 0.04 I; "
+        "HG-DAgger's human also takes over where the torso angle passes 3/4 of its healthy "
+        "range." + _GATED_NOTE,
+    )
+
+
+#: Figures run together under one name (``dartil reproduce interactive``).
+FIGURE_GROUPS = {
+    "interactive": ("interactive-gridworld", "interactive-lunar", "interactive-hopper"),
+}
+
+
 # -- the authors' protocol: each difference from the text, one function of a panel ----------
 def _with_env(panel: Panel, **options) -> Panel:
     return dataclasses.replace(panel, env_options={**panel.env_options, **options})
@@ -928,6 +1059,9 @@ FIGURES = {
     "mujoco": _mujoco,
     "mujoco-random": _mujoco_random,
     "mujoco-caps": _mujoco_caps,
+    "interactive-gridworld": _interactive_gridworld,
+    "interactive-lunar": _interactive_lunar,
+    "interactive-hopper": _interactive_hopper,
 }
 
 
