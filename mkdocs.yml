@@ -27,7 +27,10 @@ nav:
       - "MuJoCo's appendix: the cells": results/mujoco-random/README.md
       - "MuJoCo's appendix under the authors' convention: the cells": results/mujoco-random-authors/README.md
       - "What caps the MuJoCo learners: the cells": results/mujoco-caps/README.md
+      - "The gated family on the Grid World: the cells": results/interactive-gridworld/README.md
   - Your own task: your-task.md
+  - "Your own continuous task, end to end": your-continuous-task.md
+  - "The gated interactive family": interactive.md
   - Datasets and tracking: datasets.md
   - Parallel and Ray: parallel.md
   - Stopping and resuming: resuming.md

@@ -23,12 +23,12 @@ from dartil.methods import Behaviour
 from dartil.rollout import Purpose, RolloutError, RolloutRequest, episode_seeds
 
 
-def _run(make_grid, supervisor, learner=None, **kwargs):
+def _run(make_grid, supervisor, learner=None, method=None, **kwargs):
     return dartil.train(
         make_grid,
         supervisor,
         LinearSVC() if learner is None else learner,
-        dartil.DART(0.5, estimation_rollouts=3),
+        dartil.DART(0.5, estimation_rollouts=3) if method is None else method,
         iterations=2,
         batch_size=5,
         eval_rollouts=4,
@@ -822,3 +822,17 @@ def test_a_lock_is_free_only_where_its_file_is_there_and_nobody_holds_it(tmp_pat
     lock.release()
     path.write_text("{}")  # what a killed holder leaves: the file, unlocked
     assert lock_is_free(path)
+
+
+@pytest.mark.parametrize("method", [dartil.HGDAgger(lapse=0.2), dartil.SafeDAgger()])
+def test_a_gated_method_gives_one_history_on_every_backend(
+    local_ray, make_grid, grid_supervisor, method
+):
+    """The gated family's gates decide from each episode's own seed: serial, worker
+    processes and Ray give the same history and data (issue 47)."""
+    runs = [
+        _run(make_grid, grid_supervisor, method=method, backend=BackendConfig(name, workers))
+        for name, workers in (("serial", None), ("processes", 2), ("ray", 2))
+    ]
+    for other in runs[1:]:
+        _same(runs[0], other)

@@ -219,10 +219,15 @@ def test_minari_export_reads_back_and_trains(tmp_path, monkeypatch, grid_run, ma
         np.testing.assert_array_equal(episode.rewards, data.rewards[rows])
         assert episode.infos["epsilon"][0] == data.episode_epsilon[k]
     back = dartil.Dataset.from_minari("dartil/grid-dart-v0")
-    order = np.concatenate(data.episode_rows())
-    for name in ("observations", "labels", "actions", "actors", "rewards", "truncated"):
-        np.testing.assert_array_equal(getattr(back, name), getattr(data, name)[order])
-    np.testing.assert_array_equal(back.infos["state"], data.infos["state"][order])
+    # The round trip gives the dataset back as it was: its rows in their order (time-major
+    # lockstep batches), its episodes' keys and lengths, its steps' t.
+    steps = ("observations", "labels", "actions", "actors", "rewards", "truncated")
+    for name in (*steps, "iterations", "episodes", "steps"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(data, name))
+    np.testing.assert_array_equal(back.infos["state"], data.infos["state"])
+    np.testing.assert_array_equal(back.episode_index, data.episode_index)
+    np.testing.assert_array_equal(back.episode_length, data.episode_length)
+    assert list(data.episode_index) != list(range(data.n_episodes))  # (per iteration)
     np.testing.assert_array_equal(back.episode_iteration, data.episode_iteration)
     np.testing.assert_array_equal(back.episode_seed, data.episode_seed)  # the reset seeds
     # The env the data came from survives the round trip (Minari keeps its spec).
@@ -608,3 +613,23 @@ def test_a_damaged_member_header_is_one_line(tmp_path, make_grid, grid_superviso
     path.write_bytes(bytes(raw))
     with pytest.raises(DatasetFileError, match="not a complete dartil dataset file"):
         Dataset.load(path)
+
+
+def test_a_subsampled_dataset_survives_the_minari_round_trip(tmp_path, monkeypatch, make_grid):
+    """Episodes that keep every 7th step (the MuJoCo protocol's ``subsample``): Minari's
+    episodes hold those steps; read back, each episode has its own steps' t and its
+    full length, in the exported rows' order."""
+    pytest.importorskip("minari")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    run = dartil.train(
+        make_grid, dartil.TabularSupervisor.from_env(make_grid()), LinearSVC(),
+        dartil.DAgger(), iterations=2, batch_size=3, eval_rollouts=1, subsample=7, seed=0,
+    )  # fmt: skip
+    data = run.data
+    data.to_minari("dartil/grid-kept-v0", env=make_grid().spec)
+    back = dartil.Dataset.from_minari("dartil/grid-kept-v0")
+    for name in ("observations", "labels", "actions", "actors", "iterations", "episodes"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(data, name))
+    np.testing.assert_array_equal(back.steps, data.steps)
+    np.testing.assert_array_equal(back.episode_length, data.episode_length)
+    assert len(back) < int(back.episode_length.sum())  # (only the kept steps)

@@ -297,3 +297,76 @@ def test_the_figures_at_a_glance_name_figures_and_results_that_exist():
     committed = {p.parent.name for p in (DOCS / "results").glob("*/results.csv")}
     named = {figure for figure, _ in rows}
     assert committed & set(FIGURES) <= named, f"no row for {sorted(committed - named)}"
+
+
+#: The lines of a ``<!-- run -->`` shell block that the test does not run: the install
+#: from a clone (the suite runs on the installed tree).
+_NOT_RUN = ("git clone", "make install", ". .venv/bin/activate")
+
+
+def shell_runs(page: Path) -> list[Block]:
+    """The ```bash blocks marked ``<!-- run -->`` (with their replacements): walkthroughs
+    whose ``dartil`` commands the slow test runs in order."""
+    lines = page.read_text().splitlines()
+    blocks = []
+    for start, label, body in fences(page):
+        if label != "bash":
+            continue
+        block, run, above = Block(page, start + 1, "\n".join(body) + "\n"), False, start - 2
+        while above >= 0 and lines[above].strip().startswith("<!--"):
+            marker = lines[above].strip()
+            if marker == "<!-- run -->":
+                run = True
+            elif match := _REPLACE.fullmatch(marker):
+                block.replacements.insert(0, (json.loads(match[1]), json.loads(match[2])))
+            above -= 1
+        if run:
+            blocks.append(block)
+    return blocks
+
+
+def _commands_of(block: Block) -> list[str]:
+    """The block's commands (continuations joined, comments cut), its replacements made."""
+    commands, pending = [], ""
+    for line in block.runnable().splitlines():
+        text = line.split("#")[0].rstrip() if not line.lstrip().startswith("#") else ""
+        if not text.strip():
+            continue
+        pending = f"{pending} {text.strip()}".strip()
+        if pending.endswith("\\"):
+            pending = pending[:-1].rstrip()
+            continue
+        commands.append(pending)
+        pending = ""
+    return commands
+
+
+_WALKTHROUGHS = [b for page in PAGES for b in shell_runs(page)]
+
+
+def test_the_walkthroughs_are_found_and_say_only_what_runs():
+    assert any(b.page.name == "your-continuous-task.md" for b in _WALKTHROUGHS)
+    for block in _WALKTHROUGHS:
+        for command in _commands_of(block):
+            assert command.startswith("dartil ") or command.startswith(_NOT_RUN), command
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("block", _WALKTHROUGHS, ids=[b.name for b in _WALKTHROUGHS])
+def test_every_command_of_a_walkthrough_runs(block, tmp_path):
+    """Each ``dartil`` line of a walkthrough, in order, in one scratch directory, as a
+    reader would type them (smaller budgets by the page's replacements)."""
+    from tests.forked_cli import DARTIL, run_cli
+
+    pytest.importorskip("torch")
+    pytest.importorskip("minari")
+    pytest.importorskip("stable_baselines3")
+    env = {**os.environ, "MINARI_DATASETS_PATH": str(tmp_path / "minari"), "MPLBACKEND": "Agg"}
+    ran = 0
+    for command in _commands_of(block):
+        if command.startswith(_NOT_RUN):
+            continue
+        result = run_cli([DARTIL, *shlex.split(command)[1:]], cwd=tmp_path, env=env, timeout=900)
+        assert result.returncode == 0, f"{command}\n{result.stdout}\n{result.stderr}"
+        ran += 1
+    assert ran >= 5

@@ -330,3 +330,49 @@ def test_the_cli_takes_a_gates_parameters_and_names_a_bad_one(tmp_path, plain_ou
     bad = run_cli([*base, "--method-arg", "safety=cliff"], env=plain_output)
     assert bad.returncode != 0 and "safety must be one of" in bad.stderr
     assert "Traceback" not in bad.stderr
+
+
+def test_the_interactive_figure_runs_from_its_spec_with_its_claims(tmp_path):
+    """The Grid World's interactive figure, trimmed to one panel of 4 iterations and 2
+    layouts: x is the supervisor-labelled steps, the table has the gated counts, the plot
+    has a row against the takeovers, and the gated papers' claims are printed."""
+    import dataclasses
+    import json
+
+    from dartil.experiments.specs import figure_spec
+
+    spec = figure_spec("interactive-gridworld", "quick")
+    panel = dataclasses.replace(spec.panels[1], iterations=4, batch_size=3)
+    spec = dataclasses.replace(spec, panels=(panel,), environments=2, eval_rollouts=3)
+    assert spec.x_axis == "samples" and spec.extra_x_axes == ("interventions",)
+    given = tmp_path / "interactive.json"
+    given.write_text(json.dumps(spec.to_dict()))
+    result = run_cli(
+        [DARTIL, "reproduce", str(given), "--out", str(tmp_path / "out")], timeout=900
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    table = pd.read_csv(tmp_path / "out" / "interactive-gridworld" / "results.csv")
+    assert (table["x"] == table["samples"]).all()
+    gated = table[table["method"].isin(["HG-DAgger", "SafeDAgger", "LazyDAgger"])]
+    assert (gated.groupby("method")["interventions"].max() > 0).all()
+    assert (table[table["method"] == "DAgger"]["interventions"] == 0).all()
+    from dartil.experiments.claims import claims
+
+    found = {c.claim: c for c in claims(table, spec)}
+    human = found[f"{panel.name}: HG-DAgger beats DAgger and BC (final normalized_reward)"]
+    assert human.measured.startswith("HG-DAgger ") and "Supervised" in human.measured
+    lazy = next(c for c in found.values() if "context switches" in c.claim)
+    assert "60% fewer" in lazy.paper and "takeovers (" in lazy.measured
+    assert "Hoque" in result.stdout  # (the claims table is printed)
+    assert (tmp_path / "out" / "interactive-gridworld" / "interactive-gridworld.png").exists()
+
+
+def test_older_figures_keep_their_columns_and_digests():
+    """A figure without a gated line writes no gated counts, and its spec's JSON (its
+    digest) has no x-axis fields."""
+    from dartil.experiments.specs import figure_spec
+
+    spec = figure_spec("fig1", "quick")
+    assert not spec.has_gated_lines
+    assert "x_axis" not in spec.to_dict() and "extra_x_axes" not in spec.to_dict()
+    assert figure_spec("interactive-lunar", "quick").to_dict()["x_axis"] == "samples"

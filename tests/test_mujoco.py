@@ -321,10 +321,17 @@ def test_an_expert_for_any_env_at_an_algorithms_defaults(tmp_path):
     from dartil.experts.recipes import recipe
 
     with pytest.raises(ValueError, match="give an algorithm"):
-        recipe("Pendulum-v1")
+        recipe("InvertedPendulum-v5")
     with pytest.raises(ValueError, match="algorithm must be one of"):
         recipe("Pendulum-v1", "dqn")
     assert recipe("Hopper-v5", "trpo") is recipe("Hopper-v5")
+    # rl-baselines3-zoo's tuned settings where it has them, said on the card's line:
+    zoo = recipe("Pendulum-v1")
+    assert zoo is recipe("Pendulum-v1", "sac") and zoo.algorithm == "SAC"
+    assert zoo.steps == 20_000 and zoo.hyperparameters == {"learning_rate": 1e-3}
+    assert "rl-baselines3-zoo's tuned settings for SAC on Pendulum-v1" in zoo.settings_from
+    assert recipe("Swimmer-v5", "sac").hyperparameters["gamma"] == 0.9999
+    assert recipe("Hopper-v5", "sac").settings_from.endswith("Hopper-v3 (hyperparams/sac.yml)")
     out = tmp_path / "pendulum"
     trained = run_cli(
         [DARTIL, "expert", "train", "Pendulum-v1", "--algorithm", "ppo", "--steps", "256",

@@ -339,3 +339,19 @@ def test_compare_starts_at_first_layout(tmp_path):
     import pandas as pd
 
     assert sorted(set(pd.read_csv(tmp_path / "c.csv")["layout"])) == [3, 4]
+
+
+def test_train_refuses_an_expert_of_another_env_before_any_work():
+    """In Python, as on the command line: the Hopper expert on Walker2d is one line naming
+    both spaces, raised before the first rollout (not a RolloutError at step 0)."""
+    pytest.importorskip("mujoco")
+    from sklearn.linear_model import Ridge
+
+    from dartil.experts import load_expert
+    from dartil.experts.policy import ExpertCardError
+
+    with pytest.raises(
+        ExpertCardError, match=r"trained on Hopper-v5 .*this env has observations \(17,\)"
+    ):
+        dartil.train("Walker2d-v5", load_expert("Hopper-v5"), Ridge(), dartil.BehaviorCloning(),
+                     iterations=1, batch_size=1)  # fmt: skip

@@ -3,7 +3,7 @@
 Laskey et al., "Iterative Noise Injection for Scalable Imitation Learning" (2017).
 """
 
-from dartil import noise
+from dartil import gates, noise
 from dartil._version import __version__
 from dartil.backends import BackendConfig
 from dartil.data import Dataset
@@ -14,11 +14,15 @@ from dartil.methods import (
     BehaviorCloning,
     Behaviour,
     DAgger,
+    EnsembleDAgger,
     Exponential,
     FixedNoise,
+    HGDAgger,
     Indicator,
+    LazyDAgger,
     Method,
     Mixture,
+    SafeDAgger,
     make_method,
 )
 from dartil.noise import EpsilonGreedy, Gaussian
@@ -44,24 +48,29 @@ __all__ = [
     "Budget",
     "DAgger",
     "Dataset",
+    "EnsembleDAgger",
     "EpsilonGreedy",
     "Exponential",
     "FixedNoise",
     "Gaussian",
     "GridWorld",
+    "HGDAgger",
     "Indicator",
     "IterationRecord",
+    "LazyDAgger",
     "Method",
     "Mixture",
     "Policy",
     "Run",
     "RunConfig",
     "SB3Supervisor",
+    "SafeDAgger",
     "StopAtReward",
     "Supervisor",
     "TabularSupervisor",
     "__version__",
     "evaluate_policy",
+    "gates",
     "load_policy",
     "make_method",
     "make_supervisor",

@@ -90,9 +90,15 @@ def _episode_buffer(EpisodeBuffer, dataset: Any, rows: np.ndarray, k: int):
             for name in ("beta", "epsilon", "noise_trace")
         },
     }
+    per_episode |= {  # (the episode's own key and length: a round trip keeps them)
+        "episode": np.full(len(rows), dataset.episode_index[k]),
+        "length": np.full(len(rows), dataset.episode_length[k]),
+    }
     infos = {
         "label": _padded(steps["labels"]),
         "actor": _padded(steps["actors"].astype(np.int8)),
+        "step": _padded(steps["steps"]),
+        "row": _padded(rows.astype(np.int64)),
         **{name: _padded(values) for name, values in per_episode.items()},
     }
     # (flat keys: minari 0.5.4 reads a nested info dict back as one array)
@@ -229,20 +235,29 @@ def from_minari(cls, dataset_id: str, directory: str | os.PathLike | None = None
     else's demonstrations: what the demonstrator did is what it meant). Episodes keep the
     iteration a dartil export recorded (else 0), purpose TRAIN; the noise levels are NaN
     where unknown. The dataset's ``source`` is the env Minari recorded (its spec), as
-    :func:`dartil.envs.source.env_source` writes it. The rows come back in the order
-    Minari stores the episodes (a dartil export's order: episode by episode, each in
-    time order), not in the exported dataset's step order where that interleaved them.
+    :func:`dartil.envs.source.env_source` writes it.
+
+    A dartil export comes back as it was: its episodes' keys (iteration, index) and
+    lengths, its steps' t, and its rows in the exported dataset's order (its infos
+    ``episode``, ``length``, ``step`` and ``row``). Anyone else's comes in the order
+    Minari stores its episodes, each in time order, numbered by Minari's episode ids.
     """
     minari = _require("minari", "minari")
     source = minari.load_dataset(dataset_id)
     dataset = cls(directory)
     indices = list(source.episode_indices)
     metadata = source.storage.get_episode_metadata(indices)
+    parts = []
     for episode, about in zip(source.iterate_episodes(indices), metadata, strict=True):
-        steps, episodes, infos = _from_episode(episode, dataset_id)
+        steps, episodes, infos, rows = _from_episode(episode, dataset_id)
         seed = about.get("seed")  # (the reset seed, where the episode recorded one)
         episodes["seed"][:] = -1 if seed is None else int(seed)
-        dataset.extend(steps, episodes, infos)
+        if rows is None:  # (not a dartil export: episode by episode, as Minari keeps them)
+            dataset.extend(steps, episodes, infos)
+        else:
+            parts.append((steps, episodes, infos, rows))
+    if parts:
+        dataset.extend(*_in_exported_order(parts))
     if not len(dataset):
         raise ValueError(f"the Minari dataset {dataset_id!r} has no steps")
     dataset.source = spec_source(source.spec.env_spec)  # (None where Minari kept no env)
@@ -265,14 +280,17 @@ def _from_episode(episode, dataset_id: str):
         return np.asarray(values)[:n] if values is not None else default
 
     iteration = int(info("iteration", np.zeros(1))[0]) if n else 0  # a dartil export's
+    # (a dartil export's own episode number and length; else Minari's id and the steps)
+    index = int(info("episode", np.full(1, episode.id))[0]) if n else int(episode.id)
+    length = int(info("length", np.full(1, n))[0]) if n else 0
     steps = {
         "observations": observations[:n],
         "labels": info("label", actions).astype(actions.dtype, copy=False),
         "actions": actions,
         "actors": info("actor", np.full(n, Actor.SUPERVISOR)).astype(np.int8),
         "iterations": np.full(n, iteration, dtype=np.int64),
-        "episodes": np.zeros(n, dtype=np.int64),  # renumbered when joined
-        "steps": np.arange(n, dtype=np.int64),
+        "episodes": np.full(n, index, dtype=np.int64),
+        "steps": info("step", np.arange(n)).astype(np.int64),
         "rewards": np.asarray(episode.rewards, dtype=float),
         "terminated": np.asarray(episode.terminations, dtype=bool),
         "truncated": np.asarray(episode.truncations, dtype=bool),
@@ -284,21 +302,33 @@ def _from_episode(episode, dataset_id: str):
     episodes = {
         "final_observations": observations[n : n + 1],
         "iteration": np.array([iteration], dtype=np.int64),
-        "index": np.array([int(episode.id)], dtype=np.int64),
+        "index": np.array([index], dtype=np.int64),
         "purpose": np.array([int(Purpose.TRAIN)], dtype=np.int8),
         "seed": np.array([-1], dtype=np.int64),
-        "length": np.array([n], dtype=np.int64),
+        "length": np.array([length], dtype=np.int64),
         "return": np.array([float(np.sum(steps["rewards"]))]),
         **{name: level(name) for name in ("beta", "epsilon", "noise_trace")},
     }
-    steps["episodes"][:] = int(episode.id)
     kept = {
         key.removeprefix("env_"): np.asarray(values)[:n]
         for key, values in infos.items()
         if key.startswith("env_") and np.asarray(values).ndim == 1
     }
     assert set(episodes) == set(EPISODE_FIELDS)
-    return steps, episodes, kept
+    rows = infos.get("row")
+    return steps, episodes, kept, None if rows is None else np.asarray(rows)[:n].astype(np.int64)
+
+
+def _in_exported_order(parts: list) -> tuple[dict, dict, dict]:
+    """A dartil export's episodes joined, their steps put back in the exported rows'
+    order (each step's ``row``): (steps, episodes, infos) for one ``Dataset.extend``."""
+    rows = np.concatenate([part[3] for part in parts])
+    order = np.argsort(rows, kind="stable")
+    steps = {name: np.concatenate([part[0][name] for part in parts])[order] for name in parts[0][0]}
+    episodes = {name: np.concatenate([part[1][name] for part in parts]) for name in parts[0][1]}
+    shared = set.intersection(*(set(part[2]) for part in parts))
+    infos = {key: np.concatenate([part[2][key] for part in parts])[order] for key in sorted(shared)}
+    return steps, episodes, infos
 
 
 def to_imitation(dataset: Any, path: str | os.PathLike, acts: str = "labels") -> Path:

@@ -66,12 +66,17 @@ class EnvFacts:
     source: dict | None = None  # (env_source: where its data comes from)
 
     @classmethod
-    def probe(cls, env: str | Callable[[], gym.Env]) -> EnvFacts:
+    def probe(cls, env: str | Callable[[], gym.Env], supervisor: Any = None) -> EnvFacts:
+        """The env's facts, from one instance; a ``supervisor`` with a ``check_env(env)``
+        hook (an expert, which knows its spaces) checks it too, before any work."""
         factory = make_env_factory(env)
         probe = factory()
         if not isinstance(probe, gym.Env):
             raise TypeError(f"the env factory {factory!r} returned {probe!r}, not a gymnasium.Env")
         try:
+            check = getattr(supervisor, "check_env", None)
+            if callable(check):
+                check(probe)
             return cls(
                 factory,
                 action_space_of(probe.action_space),

@@ -264,7 +264,7 @@ def _run(config: RunConfig, callbacks) -> Run:
     """The run ``config`` describes: the env probed, the method bound to its actions, the
     loop run on the backend under the checkpoint."""
     callbacks = _callbacks(callbacks) + ((ProgressBar(),) if config.progress else ())
-    task = EnvFacts.probe(config.env)
+    task = EnvFacts.probe(config.env, config.supervisor)
     if config.data.raw_actions:
         _check_raw_actions(task.action_space, config.data)
         config = replace(config, supervisor=unclipped(config.supervisor))

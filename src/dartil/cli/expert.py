@@ -26,13 +26,15 @@ def add(commands) -> None:
     train.add_argument(
         "env",
         help="a Gymnasium id with a Box action space: Hopper-v5, Walker2d-v5, HalfCheetah-v5 "
-        "(RL Zoo's tuned settings), or any other with --algorithm",
+        "(the shipped experts' RL Zoo settings), Pendulum-v1 (RL Zoo's SAC), or any other "
+        "with --algorithm",
     )
     train.add_argument(
         "--algorithm",
         choices=("ppo", "trpo", "a2c", "sac", "td3"),
-        help="the algorithm, at its library's default settings (the card says so) where "
-        "dartil has no tuned recipe for the env (default: the env's recipe)",
+        help="the algorithm: RL Zoo's tuned settings where it has them for the env (SAC on "
+        "Pendulum-v1 and the MuJoCo v5 tasks), else its library's defaults (the card says "
+        "which; default: the env's recipe)",
     )
     train.add_argument(
         "--out", required=True, help="the expert's directory (run again to resume from it)"

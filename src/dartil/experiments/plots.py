@@ -97,7 +97,7 @@ def plot_figure(frame, spec: FigureSpec, path: str | Path) -> list[Path]:
     for row, (metric, x, x_label) in enumerate(rows):
         table = curves(frame, metric)
         for axis, panel in zip(axes[row], spec.panels, strict=True):
-            for method in panel.methods:
+            for index, method in enumerate(panel.methods):
                 if x != "x" and not METHODS[method.method].gated:
                     continue  # (the ungated lines have no takeovers to count)
                 line = table[(table["panel"] == panel.name) & (table["method"] == method.label)]
@@ -107,7 +107,10 @@ def plot_figure(frame, spec: FigureSpec, path: str | Path) -> list[Path]:
                 label = method.label + (
                     f" ({shown} of {spec.environments})" if shown < spec.environments else ""
                 )
-                (drawn,) = axis.plot(line[x], line["mean"], marker="o", ms=3, label=label)
+                # (a line's colour is its place in the panel: the same in every row)
+                (drawn,) = axis.plot(
+                    line[x], line["mean"], marker="o", ms=3, label=label, color=f"C{index % 10}"
+                )
                 axis.fill_between(
                     line[x],
                     line["mean"] - line["sem"],

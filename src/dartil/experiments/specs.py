@@ -756,18 +756,31 @@ def _interactive_lunar(scale: str) -> FigureSpec:
 
 
 def _interactive_hopper(scale: str) -> FigureSpec:
-    """Hopper under the MuJoCo figure's protocol and the authors' action convention
-    (one rollout an iteration, every 10th step kept), with the gated family; HG-DAgger's
-    human also takes over where the hopper is about to fall."""
+    """Hopper under the authors' action convention, one rollout an iteration, with the
+    gated family, every labelled step kept (a person's labels are the cost the gated
+    family cuts: none is thrown away; ``mujoco-caps``' "every step kept" panel, DART's
+    Sigma from one extra rollout of its noisy supervisor per update). HG-DAgger's human
+    also takes over where the hopper is about to fall."""
     base = _mujoco_authors(_mujoco(scale, ("Hopper-v5",)))
     (panel,) = base.panels
-    kept = tuple(m for m in panel.methods if m.label in ("BC", "DAgger", "DART"))
+    every = _with_params(panel, "dart", estimate_on="extra", estimation_rollouts=1)
+    kept = tuple(
+        dataclasses.replace(
+            m, params={k: v for k, v in m.params.items() if k != "estimation_window"}
+        )
+        for m in every.methods
+        if m.label in ("BC", "DAgger", "DART")
+    )
     lines = (*kept, *_gated_lines(1.0, {"covariance": 0.04}, safety="fall"))
     return _interactive_spec(
-        dataclasses.replace(base, panels=(dataclasses.replace(panel, methods=lines),)),
+        dataclasses.replace(
+            base, panels=(dataclasses.replace(panel, methods=lines, subsample=None),)
+        ),
         "interactive-hopper",
         "The gated interactive family beside DART: Hopper [the authors' convention]",
-        base.notes + " tau = 1 on Hopper's raw actions; LazyDAgger's noise is Sigma = 0.04 I; "
+        "One rollout an iteration, every labelled step kept (DART's Sigma from one extra "
+        "rollout of its noisy supervisor, before iterations 1 and 7); the authors' action "
+        "convention. tau = 1 on Hopper's raw actions; LazyDAgger's noise is Sigma = 0.04 I; "
         "HG-DAgger's human also takes over where the torso angle passes 3/4 of its healthy "
         "range." + _GATED_NOTE,
     )

@@ -3,9 +3,11 @@
 For the shipped MuJoCo experts the settings are rl-baselines3-zoo's tuned ones for the
 MuJoCo v4 tasks (``hyperparams/trpo.yml`` and ``hyperparams/ppo.yml``), used on
 Gymnasium's v5 envs. TRPO (sb3-contrib) trains Hopper and Walker2d; HalfCheetah, where
-TRPO is weak, uses PPO. Any other Gymnasium env with a Box action space trains with an
-algorithm one names (:data:`ALGORITHMS`) at stable-baselines3's (or sb3-contrib's)
-default settings, and its card says so. Observations are normalised (VecNormalize), and
+TRPO is weak, uses PPO. Where rl-baselines3-zoo has tuned settings for an env and an
+algorithm (:data:`ZOO`: its SAC for Pendulum and the MuJoCo tasks), those are used. Any
+other Gymnasium env with a Box action space trains with an algorithm one names
+(:data:`ALGORITHMS`) at stable-baselines3's (or sb3-contrib's) default settings, and its
+card says so. Observations are normalised (VecNormalize), and
 the statistics ship with the policy.
 """
 
@@ -14,7 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["ALGORITHMS", "RECIPES", "Recipe", "recipe"]
+__all__ = ["ALGORITHMS", "RECIPES", "ZOO", "Recipe", "recipe"]
 
 #: The algorithms an expert can be trained with: stable-baselines3's PPO, A2C, SAC and
 #: TD3, sb3-contrib's TRPO.
@@ -97,17 +99,56 @@ RECIPES: dict[str, Recipe] = {
 }
 
 
+def _zoo_sac(env_id: str, steps: int, source: str, **hyperparameters) -> Recipe:
+    """rl-baselines3-zoo's tuned SAC for ``env_id`` (``hyperparams/sac.yml``, its entry
+    ``source``), at the env's own horizon."""
+    return Recipe(
+        env_id,
+        "SAC",
+        steps,
+        float("nan"),
+        n_envs=1,
+        hyperparameters=hyperparameters,
+        settings_from=f"rl-baselines3-zoo's tuned settings for SAC on {source} "
+        "(hyperparams/sac.yml)",
+        horizons=(),
+    )
+
+
+#: rl-baselines3-zoo's tuned settings for other envs, by (env, algorithm): its SAC entries
+#: for Pendulum and for the MuJoCo tasks (its v3 entries: 1 M steps, 10,000 random steps
+#: first; 2 M for Humanoid; gamma 0.9999 for Swimmer), used on Gymnasium's v5 envs.
+ZOO: dict[tuple[str, str], Recipe] = {
+    ("Pendulum-v1", "SAC"): _zoo_sac("Pendulum-v1", 20_000, "Pendulum-v1", learning_rate=1e-3),
+    **{
+        (f"{task}-v5", "SAC"): _zoo_sac(
+            f"{task}-v5",
+            2_000_000 if task == "Humanoid" else 1_000_000,
+            f"{task}-v3",
+            learning_starts=10_000,
+            **({"gamma": 0.9999} if task == "Swimmer" else {}),
+        )
+        for task in ("HalfCheetah", "Ant", "Hopper", "Walker2d", "Humanoid", "Swimmer")
+    },
+}
+
+
 def recipe(env_id: str, algorithm: str | None = None) -> Recipe:
-    """The recipe for ``env_id``: its tuned one (where dartil has one and ``algorithm`` is
-    None or its own), else ``algorithm`` at its library's defaults; a ValueError naming
-    what to give otherwise."""
+    """The recipe for ``env_id``: its shipped expert's (where dartil has one and
+    ``algorithm`` is None or its own), rl-baselines3-zoo's tuned one for ``algorithm`` (or,
+    with none given, for the env's one tuned algorithm) where :data:`ZOO` has it, else
+    ``algorithm`` at its library's defaults; a ValueError naming what to give otherwise."""
     tuned = RECIPES.get(env_id)
     if algorithm is None:
+        zoo = [r for (env, _), r in ZOO.items() if env == env_id]
+        if tuned is None and len(zoo) == 1:
+            return zoo[0]
         if tuned is None:
             raise ValueError(
-                f"no tuned expert recipe for env {env_id!r} (dartil has {sorted(RECIPES)}): "
-                f"give an algorithm ({', '.join(a.lower() for a in ALGORITHMS)}; on the "
-                "command line --algorithm) to train at its library's default settings"
+                f"no tuned expert recipe for env {env_id!r} (dartil has {sorted(RECIPES)}, "
+                f"and rl-baselines3-zoo's for {sorted({env for env, _ in ZOO})}): give an "
+                f"algorithm ({', '.join(a.lower() for a in ALGORITHMS)}; on the command "
+                "line --algorithm) to train at its library's default settings"
             )
         return tuned
     name = str(algorithm).upper()
@@ -118,6 +159,8 @@ def recipe(env_id: str, algorithm: str | None = None) -> Recipe:
         )
     if tuned is not None and tuned.algorithm == name:
         return tuned
+    if (env_id, name) in ZOO:
+        return ZOO[env_id, name]
     library = "sb3-contrib" if name == "TRPO" else "stable-baselines3"
     return Recipe(
         env_id,
