@@ -347,9 +347,7 @@ def test_the_interactive_figure_runs_from_its_spec_with_its_claims(tmp_path):
     assert spec.x_axis == "samples" and spec.extra_x_axes == ("interventions",)
     given = tmp_path / "interactive.json"
     given.write_text(json.dumps(spec.to_dict()))
-    result = run_cli(
-        [DARTIL, "reproduce", str(given), "--out", str(tmp_path / "out")], timeout=900
-    )
+    result = run_cli([DARTIL, "reproduce", str(given), "--out", str(tmp_path / "out")], timeout=900)
     assert result.returncode == 0, result.stdout + result.stderr
     table = pd.read_csv(tmp_path / "out" / "interactive-gridworld" / "results.csv")
     assert (table["x"] == table["samples"]).all()
