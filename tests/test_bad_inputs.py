@@ -196,7 +196,7 @@ def test_bad_python_input(make, error, words):
 
 CLI_CASES = [
     (["train", "--env", "Nope-v0"], "dartil: error: --env 'Nope-v0'"),
-    (["render", "gridworld", "--out", "g.png"], "render writes a GIF; give a file name ending"),
+    (["render", "gridworld", "--out", "g.png"], "render writes a GIF or an mp4; give a file"),
     (
         ["teleop", "LunarLander-v3", "--keys", "lunar", "--out", "t.data"],
         "the lunar key map commands actions of Box(-1.0, 1.0, (2,), float32); the env's "

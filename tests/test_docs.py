@@ -48,6 +48,7 @@ NEEDS = {
     "CNNClassifier": "torch",
     "to_minari": "minari",
     "to_imitation": "datasets",
+    "to_lerobot": "av",
     "TensorBoardTracker": "tensorboard",
     "WandbTracker": "wandb",
 }

@@ -446,6 +446,19 @@ class Dataset:
 
         return from_minari(cls, dataset_id, **kwargs)
 
+    def to_lerobot(self, root: str | os.PathLike, **kwargs) -> Path:
+        """This dataset as a LeRobotDataset v3.0 (:func:`dartil.lerobot.to_lerobot`)."""
+        from dartil.lerobot import to_lerobot
+
+        return to_lerobot(self, root, **kwargs)
+
+    @classmethod
+    def from_lerobot(cls, root: str | os.PathLike, **kwargs) -> Dataset:
+        """A LeRobotDataset v3.0 as a dartil dataset (:func:`dartil.lerobot.from_lerobot`)."""
+        from dartil.lerobot import from_lerobot
+
+        return from_lerobot(cls, root, **kwargs)
+
     def to_imitation(self, path: str | os.PathLike, **kwargs) -> Path:
         """This dataset in ``imitation``'s layout (:func:`dartil.interop.to_imitation`)."""
         from dartil.interop import to_imitation

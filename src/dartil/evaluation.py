@@ -31,7 +31,7 @@ from dartil.run_config import NORMALIZATIONS
 from dartil.supervisors import as_supervisor
 from dartil.validation import count, positive_int
 
-__all__ = ["Evaluation", "evaluate_policy"]
+__all__ = ["Evaluation", "evaluate_policy", "reference_returns"]
 
 
 @dataclass(frozen=True)
@@ -98,6 +98,22 @@ def evaluate_policy(
         random = float(_returns(make_env, supervisor, randomly, backend).mean())
     normalized = normalise(float(np.mean(returns)), expert, random)
     return Evaluation(returns, expert, random, rule, normalized)
+
+
+def reference_returns(
+    supervisor: Any, make_env: Callable[[], gym.Env], episodes: int = 100, seed: int = 0
+) -> tuple[float, float]:
+    """(a uniformly random policy's, the supervisor's) mean return on ``episodes`` fresh
+    episodes, as :func:`evaluate_policy` measures them: Minari's ``ref_min_score`` and
+    ``ref_max_score`` (``dartil dataset export --format minari --supervisor ...``)."""
+    episodes = positive_int("episodes", episodes)
+    supervisor = as_supervisor(supervisor)
+    request = _request(supervisor, make_env, episodes, count("seed", seed, minimum=0))
+    expert = float(_returns(make_env, supervisor, request, "serial").mean())
+    randomly = dataclasses.replace(
+        request, behaviour=Behaviour(1.0, uniform_noise(request.action_space))
+    )
+    return float(_returns(make_env, supervisor, randomly, "serial").mean()), expert
 
 
 def _request(policy, make_env, episodes: int, seed: int) -> RolloutRequest:

@@ -38,7 +38,12 @@ def add(commands) -> None:
     )
     add_options(parser, "--supervisor-arg", "a keyword argument of the supervisor")
     add_normalization(parser, "with --supervisor, as train's")
-    parser.add_argument("--render", metavar="GIF", help="also write a GIF of the first episode")
+    parser.add_argument(
+        "--render",
+        metavar="FILE",
+        help="also write the first episode as a GIF, or as an mp4 video for a name ending in "
+        ".mp4 (dartil[lerobot]: PyAV)",
+    )
     parser.add_argument(
         "--fps",
         type=positive,

@@ -96,8 +96,9 @@ def film(
     max_frames: int | None = None,
 ) -> tuple[int, float, dict]:  # fmt: skip
     """One rollout of ``actor`` (a supervisor, or a policy) in ``env`` (made with
-    ``render_mode="rgb_array"``), episode seeds as train's evaluation; the GIF of its
-    frames written atomically to ``out``, in real time: at ``fps`` frames a second (the
+    ``render_mode="rgb_array"``), episode seeds as train's evaluation; the GIF (or, for
+    a path ending in ``.mp4``, the H.264 video) of its frames written atomically to
+    ``out``, in real time: at ``fps`` frames a second (the
     env's ``render_fps`` by default; fewer keep every k-th frame), at most ``max_frames``
     of them (more keep every k-th). Its steps, its return and its last step's info."""
     import gymnasium as gym
@@ -127,6 +128,11 @@ def film(
     frames, seconds = _kept_frames(
         filmed.frames, filmed.metadata.get("render_fps") or 10, fps, max_frames
     )
+    if Path(out).suffix.lower() == ".mp4":  # (H.264 by PyAV, at the frames' real rate)
+        from dartil.video import write_video
+
+        write_video(out, np.stack(frames), 1.0 / seconds)
+        return int(batch.lengths[0]), float(batch.returns[0]), filmed.info
     images = [Image.fromarray(frame) for frame in frames]
     with atomic_writer(out) as file:
         images[0].save(

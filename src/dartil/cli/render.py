@@ -1,4 +1,4 @@
-"""``dartil render``: a GIF of a supervisor rollout."""
+"""``dartil render``: a GIF (or an mp4 video) of a supervisor rollout."""
 
 from __future__ import annotations
 
@@ -15,9 +15,13 @@ OUTPUTS = {"out": "file"}
 
 
 def add(commands) -> None:
-    parser = commands.add_parser("render", help="write a GIF of a supervisor rollout")
+    parser = commands.add_parser("render", help="write a GIF (or an mp4) of a supervisor rollout")
     parser.add_argument("env", choices=("driving", "gridworld"), help="which simulator")
-    parser.add_argument("--out", default="rollout.gif", help="GIF path (default rollout.gif)")
+    parser.add_argument(
+        "--out",
+        default="rollout.gif",
+        help="a .gif, or a .mp4 (dartil[lerobot]: PyAV) path (default rollout.gif)",
+    )
     parser.add_argument(
         "--seed", type=non_negative, default=0, help="root seed of the rollout (as train's)"
     )
@@ -28,8 +32,11 @@ def run(args: argparse.Namespace, console: Console) -> int:
     from dartil.experiments.domains import DOMAINS
 
     out = Path(args.out)
-    if out.suffix.lower() != ".gif":
-        raise ValueError(f"--out {args.out}: render writes a GIF; give a file name ending in .gif")
+    if out.suffix.lower() not in (".gif", ".mp4"):
+        raise ValueError(
+            f"--out {args.out}: render writes a GIF or an mp4; give a file name ending in .gif "
+            "or .mp4"
+        )
     options = {"render_mode": "rgb_array"}
     if args.env == "driving":
         options["observation"] = "state"  # the picture is the render; skip the CNN's view
