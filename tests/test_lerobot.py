@@ -253,3 +253,65 @@ def test_a_minari_export_carries_its_reference_scores(kept_run, tmp_path, grid_s
     bad = run_cli([DARTIL, "dataset", "export", saved, "--format", "lerobot", "--to",
                    tmp_path / "x", "--supervisor", "tabular"])  # fmt: skip
     assert bad.returncode != 0 and "applies to --format minari" in bad.stderr
+
+
+def test_a_damaged_lerobot_dataset_is_a_one_line_error(kept_run, tmp_path):
+    data = kept_run.data
+    root = data.to_lerobot(tmp_path / "grid")
+    part = root / "data/chunk-000/file-000.parquet"
+    whole = part.read_bytes()
+    part.write_bytes(whole[: len(whole) // 2])
+    with pytest.raises(ValueError, match=r"file-000\.parquet is not a readable parquet file"):
+        dartil.Dataset.from_lerobot(root)
+    part.write_bytes(whole)
+    info = root / "meta/info.json"
+    text = info.read_text()
+    info.write_text(text[:40])
+    with pytest.raises(ValueError, match=r"info\.json is not valid JSON"):
+        dartil.Dataset.from_lerobot(root)
+    info.write_text(json.dumps({**json.loads(text), "total_frames": len(data) + 5}))
+    with pytest.raises(ValueError, match=r"its info\.json says"):
+        dartil.Dataset.from_lerobot(root)
+    (root / "meta/episodes/chunk-000/file-000.parquet").unlink()
+    with pytest.raises(ValueError, match="holds no meta/episodes"):
+        dartil.Dataset.from_lerobot(root)
+    broken = run_cli([DARTIL, "dataset", "import", root, "--format", "lerobot", "--out",
+                      tmp_path / "x.data"])  # fmt: skip
+    assert broken.returncode != 0 and "Traceback" not in broken.stderr
+    assert len(broken.stderr.strip().splitlines()) == 1
+
+
+def test_a_video_that_lost_frames_is_named(tmp_path):
+    pytest.importorskip("av")
+    from dartil.lerobot import _read_video
+    from dartil.video import write_video
+
+    path = write_video(tmp_path / "v.mp4", np.zeros((4, 8, 8), np.uint8), fps=10)
+    with pytest.raises(ValueError, match="holds 4 frames, the data 9"):
+        _read_video(path, 9, (8, 8))
+    (tmp_path / "w.mp4").write_bytes(b"not a video")
+    with pytest.raises(ValueError, match="is not a readable video"):
+        _read_video(tmp_path / "w.mp4", 1, (8, 8))
+
+
+def test_evaluate_and_render_write_a_video_beside_the_gif(tmp_path, make_grid, grid_supervisor):
+    pytest.importorskip("av")
+    import os
+    import stat
+
+    from dartil.video import read_video
+
+    result = run_cli([DARTIL, "render", "gridworld", "--out", tmp_path / "r.gif", "--video",
+                      tmp_path / "r.mp4", "--steps", "8"])  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert len(read_video(tmp_path / "r.mp4")) == 9 and (tmp_path / "r.gif").stat().st_size
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE((tmp_path / "r.mp4").stat().st_mode) == 0o666 & ~umask
+    run = dartil.train(make_grid, grid_supervisor, LinearSVC(), dartil.BehaviorCloning(),
+                       iterations=1, batch_size=2, eval_rollouts=1, seed=0)  # fmt: skip
+    run.save(tmp_path / "policy")
+    shown = run_cli([DARTIL, "evaluate", tmp_path / "policy", "--episodes", "2", "--video",
+                     tmp_path / "p.mp4"])  # fmt: skip
+    assert shown.returncode == 0, shown.stderr
+    assert len(read_video(tmp_path / "p.mp4")) >= 2 and "p.mp4" in shown.stdout

@@ -200,7 +200,14 @@ def _stats(columns: dict, frames: np.ndarray | None) -> dict:
 def _read_video(path: Path, count: int, shape: tuple[int, ...]) -> np.ndarray:
     """The first ``count`` frames of the mp4, as the dataset's frames (gray where it was;
     the padding to even sides cut off)."""
-    frames = read_video(path, count)[:, : shape[0], : shape[1]]
+    av = _require("av")
+    try:
+        frames = read_video(path, count)
+    except (OSError, av.FFmpegError, ValueError) as error:
+        raise ValueError(f"{path} is not a readable video ({error})") from None
+    if len(frames) < count:
+        raise ValueError(f"{path} holds {len(frames)} frames, the data {count}")
+    frames = frames[:, : shape[0], : shape[1]]
     if len(shape) == 2:
         return frames.mean(axis=3).round().astype(np.uint8)
     return frames[..., :1] if shape[2] == 1 else frames
@@ -338,20 +345,20 @@ def _write_meta(staging, dataset, columns, frames, fps, task, robot_type, image)
 
 def from_lerobot(cls, root: str | os.PathLike, directory: str | os.PathLike | None = None):
     """The LeRobotDataset v3.0 in ``root`` as a :class:`dartil.data.Dataset` (see the
-    module docs): a dartil export as it was, anyone's with its ``action`` as the labels."""
-    pq = _require("pyarrow.parquet")
+    module docs): a dartil export as it was, anyone's with its ``action`` as the labels.
+    A missing, damaged or inconsistent part is a one-line ValueError naming it."""
     root = Path(root)
     info = _info(root)
-    data = pq.read_table(root / _DATA).to_pydict() if (root / _DATA).exists() else None
-    if data is None:
-        files = sorted((root / "data").glob("*/*.parquet"))
-        if not files:
-            raise ValueError(f"{root} holds no data parquet files")
-        import pyarrow as pa
-
-        data = pa.concat_tables([pq.read_table(f) for f in files]).to_pydict()
-    episodes = pq.read_table(sorted((root / "meta" / "episodes").glob("*/*.parquet"))[0])
-    episodes = episodes.to_pydict()
+    data = _tables(root, "data")
+    episodes = _tables(root, "meta/episodes")
+    for name in ("action", "episode_index", "frame_index", "index"):
+        if name not in data:
+            raise ValueError(f"{root}: its data has no {name!r} column")
+    if len(data["index"]) != info.get("total_frames", len(data["index"])):
+        raise ValueError(
+            f"{root}: its data has {len(data['index'])} frames, its info.json says "
+            f"{info.get('total_frames')} (a truncated or mixed dataset)"
+        )
     dataset = cls(directory)
     steps, about, infos = _steps_of(root, info, data, episodes)
     dataset.extend(steps, about, infos)
@@ -359,11 +366,37 @@ def from_lerobot(cls, root: str | os.PathLike, directory: str | os.PathLike | No
     return dataset
 
 
+def _tables(root: Path, folder: str) -> dict:
+    """Every ``folder/chunk-*/file-*.parquet`` of ``root``, in order, as one dict of
+    columns; a ValueError naming a missing or unreadable file."""
+    pa, pq = _require("pyarrow"), _require("pyarrow.parquet")
+    files = sorted((root / folder).glob("chunk-*/file-*.parquet"))
+    if not files:
+        raise ValueError(f"{root} holds no {folder}/chunk-*/file-*.parquet files")
+    tables = []
+    for path in files:
+        try:
+            tables.append(pq.read_table(path))
+        except (OSError, pa.ArrowException) as error:
+            raise ValueError(f"{path} is not a readable parquet file ({error})") from None
+    try:
+        return pa.concat_tables(tables).to_pydict()
+    except pa.ArrowException as error:
+        raise ValueError(
+            f"{root / folder}: its files disagree in their columns ({error})"
+        ) from None
+
+
 def _info(root: Path) -> dict:
     path = root / "meta" / "info.json"
     if not path.is_file():
         raise ValueError(f"{root} is not a LeRobot dataset: it has no meta/info.json")
-    info = json.loads(path.read_text())
+    try:
+        info = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ValueError(f"{path} is not valid JSON ({error})") from None
+    if not isinstance(info, dict) or "features" not in info:
+        raise ValueError(f"{path} has no features: not a LeRobot dataset's info.json")
     if info.get("codebase_version") != CODEBASE_VERSION:
         raise ValueError(
             f"{root} is a LeRobot dataset of version {info.get('codebase_version')!r}; "

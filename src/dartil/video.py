@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dartil.files import default_mode
+
 __all__ = ["write_video"]
 
 
@@ -62,6 +64,7 @@ def write_video(path: str | os.PathLike, frames, fps: float, codec: str = "libx2
                     container.mux(packet)
             for packet in stream.encode():
                 container.mux(packet)
+        os.chmod(temporary, default_mode())  # (the umask's, as dartil's other files)
         os.replace(temporary, path)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)

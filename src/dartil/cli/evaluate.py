@@ -19,7 +19,7 @@ from dartil.cli.options import (
 from dartil.cli.output import film
 
 #: What the command writes, by option: a "file" or a "directory" (checked before any work).
-OUTPUTS = {"render": "file"}
+OUTPUTS = {"render": "file", "video": "file"}
 
 
 def add(commands) -> None:
@@ -40,9 +40,13 @@ def add(commands) -> None:
     add_normalization(parser, "with --supervisor, as train's")
     parser.add_argument(
         "--render",
-        metavar="FILE",
-        help="also write the first episode as a GIF, or as an mp4 video for a name ending in "
-        ".mp4 (dartil[lerobot]: PyAV)",
+        metavar="GIF",
+        help="also write the first episode as a GIF (an mp4 for a name ending in .mp4)",
+    )
+    parser.add_argument(
+        "--video",
+        metavar="MP4",
+        help="also write the first episode as an mp4 video (H.264; dartil[lerobot]: PyAV)",
     )
     parser.add_argument(
         "--fps",
@@ -85,15 +89,18 @@ def run(args: argparse.Namespace, console: Console) -> int:
     if supervisor is not None:
         text += f"; normalised {result.normalized:.3f} ({_rule(result)})"
     console.print(text + f" ({policy.card.get('method')})")
-    if args.render:
-        steps, total = _render(args, env_id, env_kwargs, policy)
-        console.print(f"{steps} steps, return {total:g}: wrote {args.render}")
+    outputs = [Path(path) for path in (args.render, args.video) if path]
+    if outputs:
+        steps, total = _render(args, env_id, env_kwargs, policy, outputs)
+        written = " and ".join(str(path) for path in outputs)
+        console.print(f"{steps} steps, return {total:g}: wrote {written}")
     return 0
 
 
-def _render(args: argparse.Namespace, env_id: str, env_kwargs: dict, policy):
-    """The GIF of the first episode; on a machine without a display, MuJoCo renders
-    offscreen (``MUJOCO_GL=egl`` unless set), and a rendering error says what to set."""
+def _render(args: argparse.Namespace, env_id: str, env_kwargs: dict, policy, outputs):
+    """The first episode as a GIF and/or an mp4 (``outputs``); on a machine without a
+    display, MuJoCo renders offscreen (``MUJOCO_GL=egl`` unless set), and a rendering
+    error says what to set."""
     import os
 
     from dartil.envs.probe import horizon_of
@@ -103,8 +110,7 @@ def _render(args: argparse.Namespace, env_id: str, env_kwargs: dict, policy):
     try:
         env = env_maker(env_id, {**env_kwargs, "render_mode": "rgb_array"})()
         steps, total, _ = film(
-            env, policy, args.seed, horizon_of(env), Path(args.render), args.fps,
-            args.max_frames,
+            env, policy, args.seed, horizon_of(env), outputs, args.fps, args.max_frames,
         )  # fmt: skip
     except Exception as error:
         said = f"{type(error).__name__} {error}".lower()

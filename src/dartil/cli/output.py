@@ -92,7 +92,7 @@ def print_claims(console: Console, frame, spec, whose: str = "this run") -> None
 
 
 def film(
-    env, actor, seed: int, steps: int, out: Path, fps: float | None = None,
+    env, actor, seed: int, steps: int, out: Path | Sequence[Path], fps: float | None = None,
     max_frames: int | None = None,
 ) -> tuple[int, float, dict]:  # fmt: skip
     """One rollout of ``actor`` (a supervisor, or a policy) in ``env`` (made with
@@ -102,9 +102,7 @@ def film(
     env's ``render_fps`` by default; fewer keep every k-th frame), at most ``max_frames``
     of them (more keep every k-th). Its steps, its return and its last step's info."""
     import gymnasium as gym
-    from PIL import Image
 
-    from dartil.files import atomic_writer
     from dartil.methods import Behaviour
     from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
 
@@ -128,13 +126,25 @@ def film(
     frames, seconds = _kept_frames(
         filmed.frames, filmed.metadata.get("render_fps") or 10, fps, max_frames
     )
-    if Path(out).suffix.lower() == ".mp4":  # (H.264 by PyAV, at the frames' real rate)
+    for path in [out] if isinstance(out, str | Path) else out:
+        _write_frames(Path(path), frames, seconds)
+    return int(batch.lengths[0]), float(batch.returns[0]), filmed.info
+
+
+def _write_frames(path: Path, frames: list, seconds: float) -> None:
+    """The frames as an mp4 (H.264 by PyAV, a name ending in .mp4) or a GIF, each frame
+    ``seconds`` long, written atomically."""
+    from PIL import Image
+
+    from dartil.files import atomic_writer
+
+    if path.suffix.lower() == ".mp4":
         from dartil.video import write_video
 
-        write_video(out, np.stack(frames), 1.0 / seconds)
-        return int(batch.lengths[0]), float(batch.returns[0]), filmed.info
+        write_video(path, np.stack(frames), 1.0 / seconds)
+        return
     images = [Image.fromarray(frame) for frame in frames]
-    with atomic_writer(out) as file:
+    with atomic_writer(path) as file:
         images[0].save(
             file,
             format="GIF",
@@ -143,7 +153,6 @@ def film(
             duration=max(int(1000 * seconds), 20),  # (GIF viewers slow below 20 ms)
             loop=0,
         )
-    return int(batch.lengths[0]), float(batch.returns[0]), filmed.info
 
 
 def _kept_frames(frames: list, source_fps: float, fps: float | None, max_frames: int | None):

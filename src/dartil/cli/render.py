@@ -11,7 +11,7 @@ from dartil.cli.options import non_negative, positive
 from dartil.cli.output import film
 
 #: What the command writes, by option: a "file" or a "directory" (checked before any work).
-OUTPUTS = {"out": "file"}
+OUTPUTS = {"out": "file", "video": "file"}
 
 
 def add(commands) -> None:
@@ -21,6 +21,9 @@ def add(commands) -> None:
         "--out",
         default="rollout.gif",
         help="a .gif, or a .mp4 (dartil[lerobot]: PyAV) path (default rollout.gif)",
+    )
+    parser.add_argument(
+        "--video", metavar="MP4", help="also write the rollout as an mp4 video (H.264)"
     )
     parser.add_argument(
         "--seed", type=non_negative, default=0, help="root seed of the rollout (as train's)"
@@ -41,7 +44,11 @@ def run(args: argparse.Namespace, console: Console) -> int:
     if args.env == "driving":
         options["observation"] = "state"  # the picture is the render; skip the CNN's view
     setting = DOMAINS[args.env].setting(0, **options)
-    steps, total, info = film(setting.make_env(), setting.supervisor, args.seed, args.steps, out)
+    outputs = [out, *([Path(args.video)] if args.video else [])]
+    steps, total, info = film(
+        setting.make_env(), setting.supervisor, args.seed, args.steps, outputs
+    )
     distance = f", {info['distance']:.1f} m" if "distance" in info else ""
-    console.print(f"{steps} steps, return {total:g}{distance}: wrote {out}")
+    written = " and ".join(str(path) for path in outputs)
+    console.print(f"{steps} steps, return {total:g}{distance}: wrote {written}")
     return 0
