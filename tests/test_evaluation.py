@@ -141,7 +141,7 @@ def test_evaluate_renders_at_most_max_frames(tmp_path):
 
 
 def test_the_kept_frames_by_hand():
-    from dartil.cli.output import _kept_frames
+    from dartil.rollout import kept_frames as _kept_frames
 
     frames = list(range(100))  # rendered at 50 frames a second: 2 s
     assert _kept_frames(frames, 50, None, None) == (frames, 0.02)

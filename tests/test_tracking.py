@@ -16,15 +16,9 @@ from dartil.tracking import SCALARS, CSVTracker, IterationTimes, TrackingConfig,
 
 
 def _train(make_grid, grid_supervisor, **kwargs):
+    options = {"iterations": 2, "batch_size": 2, "eval_rollouts": 2} | kwargs
     return dartil.train(
-        make_grid,
-        grid_supervisor,
-        LinearSVC(),
-        dartil.DART(0.5, estimation_rollouts=3),
-        iterations=2,
-        batch_size=2,
-        eval_rollouts=2,
-        **kwargs,
+        make_grid, grid_supervisor, LinearSVC(), dartil.DART(0.5, estimation_rollouts=3), **options
     )
 
 
@@ -328,3 +322,101 @@ def test_a_run_ended_by_sys_exit_0_closes_its_trackers_as_finished():
 
     assert [_exit_code(e) for e in (SystemExit(), SystemExit(0), SystemExit(3))] == [0, 0, 3]
     assert [_exit_code(e) for e in (KeyboardInterrupt(), ValueError())] == [130, 1]
+
+
+class _Watching(CSVTracker):
+    """A tracker that keeps the videos it is shown, and the steps whose scalars it had
+    logged by then."""
+
+    def __init__(self, path):
+        super().__init__(path)
+        self.videos, self.logged = [], []
+
+    def log(self, step, values):
+        self.logged.append(step)
+        super().log(step, values)
+
+    def log_video(self, step, path, frames, fps):
+        self.videos.append((step, Path(path).name, len(frames), fps, list(self.logged)))
+
+
+def test_rollout_videos_every_k_iterations_reach_the_trackers(tmp_path, make_grid, grid_supervisor):
+    """Iterations 0, 2 and N = 3 (k = 2) are filmed: one learner rollout each, an mp4 in
+    the directory, handed to every tracker after that iteration's scalars; the run's
+    records are the same as without."""
+    pytest.importorskip("av")
+    import functools
+
+    from dartil.tracking import RolloutVideo
+    from dartil.video import read_video
+
+    make_rendered = functools.partial(make_grid, render_mode="rgb_array")
+    with _Watching(tmp_path / "log.csv") as watching:
+        video = RolloutVideo(make_rendered, 2, tmp_path / "videos", (watching,), iterations=3)
+        filmed = _train(make_grid, grid_supervisor, callbacks=[watching, video], iterations=3)
+    plain = _train(make_grid, grid_supervisor, iterations=3)
+    assert filmed.history == plain.history
+    assert [v[0] for v in watching.videos] == [0, 2, 3]
+    for step, name, frames, fps, logged in watching.videos:
+        assert name == f"iteration-{step:03d}.mp4" and step in logged
+        assert len(read_video(tmp_path / "videos" / name)) == frames and fps > 0
+    assert sorted(p.name for p in video.written) == [v[1] for v in watching.videos]
+    with pytest.raises(ValueError, match="every"):
+        RolloutVideo(make_rendered, 0, tmp_path)
+
+
+def test_tensorboard_shows_the_rollout_as_an_animated_image(tmp_path, make_grid, grid_supervisor):
+    pytest.importorskip("tensorboard")
+    pytest.importorskip("av")
+    import functools
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from dartil.tracking import RolloutVideo, TensorBoardTracker
+
+    make_rendered = functools.partial(make_grid, render_mode="rgb_array")
+    with TensorBoardTracker(tmp_path / "tb") as board:
+        video = RolloutVideo(make_rendered, 1, tmp_path / "videos", (board,), max_frames=20)
+        _train(make_grid, grid_supervisor, callbacks=[board, video])
+    (events,) = (tmp_path / "tb").rglob("events.out.tfevents.*")
+    accumulator = EventAccumulator(str(events.parent), size_guidance={"images": 0})
+    accumulator.Reload()
+    images = accumulator.Images("dartil/rollout")
+    assert [image.step for image in images] == [0, 1, 2]
+    assert images[0].encoded_image_string[:6] == b"GIF89a"
+
+
+def test_cli_train_films_the_learner(tmp_path):
+    pytest.importorskip("av")
+    result = run_cli(
+        [DARTIL, "train", "--env", "dartil/GridWorld-v0", "--iterations", "2", "--batch-size",
+         "1", "--eval-rollouts", "1", "--video-every", "2", "--video-dir", tmp_path / "v"],
+        cwd=tmp_path,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert sorted(p.name for p in (tmp_path / "v").iterdir()) == [
+        "iteration-000.mp4",
+        "iteration-002.mp4",
+    ]
+    refused = run_cli([DARTIL, "train", "--video-dir", tmp_path / "w", "--iterations", "1"])
+    assert refused.returncode != 0 and "--video-dir applies with --video-every" in refused.stderr
+
+
+@pytest.mark.slow
+def test_wandb_gets_the_rollout_videos_on_their_own_axis(tmp_path, make_grid, grid_supervisor):
+    pytest.importorskip("wandb")
+    pytest.importorskip("av")
+    import functools
+
+    from dartil.tracking import RolloutVideo
+
+    config = TrackingConfig(wandb=True, wandb_dir=str(tmp_path))
+    (tracker,) = config.open("grid/video", {"seed": 0})
+    make_rendered = functools.partial(make_grid, render_mode="rgb_array")
+    with tracker:
+        video = RolloutVideo(make_rendered, 2, tmp_path / "videos", (tracker,), max_frames=20)
+        _train(make_grid, grid_supervisor, callbacks=[tracker, video])
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and len(list(tmp_path.rglob("media/videos/**/*.mp4"))) < 2:
+        time.sleep(0.2)
+    assert len(list(tmp_path.rglob("media/videos/**/*.mp4"))) == 2  # iterations 0 and 2

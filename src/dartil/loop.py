@@ -237,6 +237,7 @@ class Loop:
                 if self.checkpoint is not None:
                     self.checkpoint.save(self.state(n, history, timing, data_dir))
                 if record is not None:
+                    hooks.fitted(record, self.policy)
                     stopped = hooks.each(record, times)
         finally:
             hooks.end(history, stopped)

@@ -28,7 +28,7 @@ from dartil.gates import GateView
 from dartil.learners import batch_free_predict
 from dartil.methods import Behaviour
 from dartil.noise import Noise, choose_supervisor, noise_free
-from dartil.supervisors import Supervisor
+from dartil.supervisors import Supervisor, as_supervisor
 
 __all__ = [
     "Actor",
@@ -39,6 +39,7 @@ __all__ = [
     "action_space_of",
     "collect",
     "episode_seeds",
+    "filmed_rollout",
     "merge",
 ]
 
@@ -746,3 +747,76 @@ _EPISODE_FIELDS = (
     "interventions",
     "failure_steps",
 )
+
+
+@dataclass(frozen=True)
+class Film:
+    """A filmed rollout: the frames kept, the seconds each stands for (real time), and
+    the episode's length, return and last step's info."""
+
+    frames: list
+    seconds: float
+    length: int
+    total: float
+    info: dict
+
+
+def filmed_rollout(
+    env: gym.Env,
+    actor: Any,
+    seed: int,
+    steps: int,
+    fps: float | None = None,
+    max_frames: int | None = None,
+) -> Film:
+    """One episode of ``actor`` (a supervisor or a policy: ``act(observations, envs)``)
+    acting alone in ``env`` (made with ``render_mode="rgb_array"``), from the episode
+    seeds of train's evaluation, and its rendered frames: every one at the env's
+    ``render_fps``, or every k-th for ``fps`` frames a second, at most ``max_frames`` of
+    them (more keep every k-th)."""
+
+    class Filmed(gym.Wrapper):
+        """Keeps every rendered frame of the episode it runs, and the last step's info."""
+
+        def reset(self, **kwargs):
+            observation, self.info = self.env.reset(**kwargs)
+            self.frames = [self.env.render()]
+            return observation, self.info
+
+        def step(self, action):
+            observation, reward, terminated, truncated, self.info = self.env.step(action)
+            self.frames.append(self.env.render())
+            return observation, reward, terminated, truncated, self.info
+
+    if not callable(getattr(actor, "act", None)):  # (a fitted learner: its predictions)
+        learner = actor
+
+        def actor(observations, envs):
+            return batch_free_predict(learner, observations)
+
+        actor = as_supervisor(actor)
+    filmed = Filmed(env)
+    seeds = episode_seeds(seed, 0, Purpose.EVALUATE, 1)
+    request = RolloutRequest(seeds, Behaviour(), steps, filmed.action_space, record=False)
+    batch = collect([filmed], actor, request)
+    frames, seconds = kept_frames(
+        filmed.frames, filmed.metadata.get("render_fps") or 10, fps, max_frames
+    )
+    return Film(
+        frames,
+        seconds,
+        int(batch.lengths[0]),
+        float(batch.returns[0]),
+        filmed.info,
+    )
+
+
+def kept_frames(frames: list, source_fps: float, fps: float | None, max_frames: int | None):
+    """Every k-th of ``frames`` (rendered at ``source_fps``) for ``fps`` and
+    ``max_frames``, and the seconds each kept frame stands for (real time)."""
+    import math
+
+    stride = 1 if fps is None else max(1, round(source_fps / fps))
+    if max_frames is not None and math.ceil(len(frames) / stride) > max_frames:
+        stride = math.ceil(len(frames) / max_frames)
+    return frames[::stride], stride / source_fps

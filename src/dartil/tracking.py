@@ -48,6 +48,7 @@ __all__ = [
     "IterationTimes",
     "LineTracker",
     "ProgressBar",
+    "RolloutVideo",
     "RunStart",
     "StopAtReward",
     "TensorBoardTracker",
@@ -169,6 +170,13 @@ class Hooks:
             if callable(getattr(callback, "on_start", None)):
                 callback.on_start(start)
 
+    def fitted(self, record: Any, policy: Any) -> None:
+        """Give the learner evaluated in ``record`` to the callbacks that take it (an
+        ``on_policy(record, policy)`` hook: :class:`RolloutVideo`)."""
+        for callback in self.callbacks:
+            if callable(getattr(callback, "on_policy", None)):
+                callback.on_policy(record, policy)
+
     def each(self, record: Any, times: IterationTimes) -> bool:
         """Call every callback; whether one of them asked the run to stop."""
         answers = [callback(record, times) for callback in self.callbacks]
@@ -224,6 +232,11 @@ class Tracker(ABC):
     @abstractmethod
     def close(self) -> None:
         """Flush and release the file or run."""
+
+    def log_video(self, step: int, path: Path, frames: list, fps: float) -> None:
+        """Show a rollout video of iteration ``step`` (``path``: its mp4; ``frames``: its
+        RGB frames at ``fps``), where the tool shows videos (by default it does not)."""
+        return None
 
     def stopped(self, exit_code: int) -> None:
         """Close a run that did not finish: an error (``exit_code`` 1) or a signal (128 +
@@ -321,6 +334,26 @@ class TensorBoardTracker(Tracker):
     def close(self) -> None:
         self._writer.close()
 
+    def log_video(self, step: int, path: Path, frames: list, fps: float) -> None:
+        """The rollout as an animated GIF in TensorBoard's images (``dartil/rollout``),
+        encoded by Pillow (TensorBoard's own ``add_video`` needs moviepy)."""
+        import io
+
+        from PIL import Image
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        images = [Image.fromarray(frame) for frame in frames]
+        buffer = io.BytesIO()
+        images[0].save(buffer, format="GIF", save_all=True, append_images=images[1:],
+                       duration=max(int(1000 / fps), 20), loop=0)  # fmt: skip
+        height, width = frames[0].shape[:2]
+        image = Summary.Image(
+            height=height, width=width, colorspace=3, encoded_image_string=buffer.getvalue()
+        )
+        summary = Summary(value=[Summary.Value(tag="dartil/rollout", image=image)])
+        self._writer._get_file_writer().add_summary(summary, step)
+        self._writer.flush()
+
 
 class WandbTracker(Tracker):
     """A Weights & Biases run; offline unless ``mode="online"`` (which needs a network).
@@ -372,11 +405,112 @@ class WandbTracker(Tracker):
     def log(self, step: int, values: dict[str, float]) -> None:
         self._run.log(values, step=step)
 
+    def log_video(self, step: int, path: Path, frames: list, fps: float) -> None:
+        """The mp4 as ``rollout/video``, on an axis of its own (``rollout/iteration``): a
+        video encoded after its iteration's scalars still lands at its iteration."""
+        import wandb
+
+        self._run.define_metric("rollout/*", step_metric="rollout/iteration")
+        self._run.log({"rollout/video": wandb.Video(str(path), format="mp4"),
+                       "rollout/iteration": step})  # fmt: skip
+
     def close(self) -> None:
         self._run.finish()
 
     def stopped(self, exit_code: int) -> None:
         self._run.finish(exit_code=exit_code)  # W&B lists the run as failed
+
+
+class RolloutVideo:
+    """A callback that films one rollout of the learner every ``every``-th recorded
+    iteration (0, k, 2k, ...; the last one too), writes it as ``directory/iteration-NNN.mp4``
+    and shows it on ``trackers`` (:meth:`Tracker.log_video`: TensorBoard, W&B).
+
+    The rollout runs in the driver on an env from ``make_env`` (which must render:
+    ``render_mode="rgb_array"``), from the episode seeds of train's evaluation (``seed``);
+    its frames are encoded and handed to the trackers in a background thread, so that the
+    run goes on while they are written. ``dartil train --video-every K``.
+    """
+
+    def __init__(
+        self,
+        make_env,
+        every: int,
+        directory: str | os.PathLike,
+        trackers: tuple = (),  # (or one session callback: its trackers once opened)
+        *,
+        fps: float | None = None,
+        max_frames: int | None = 300,
+        seed: int = 0,
+        iterations: int | None = None,
+    ) -> None:
+        from dartil.validation import positive_int
+
+        self.make_env, self.every = make_env, positive_int("every", every)
+        self.directory, self.trackers = Path(directory), tuple(trackers)
+        self.fps, self.max_frames, self.seed = fps, max_frames, seed
+        self.last = iterations  # (N: its video is made whatever k)
+        self.written: list[Path] = []
+        self._pending: list = []
+        self._shot = None  # (this iteration's, handed on after the trackers saw its record)
+        self._pool = None
+
+    def __call__(self, record: Any, times: IterationTimes) -> None:
+        """Hand this iteration's rollout (if it was filmed) to the background writer: after
+        ``on_policy``, and after the trackers before this callback saw the record."""
+        if self._shot is None:
+            return
+        from concurrent.futures import ThreadPoolExecutor
+
+        n, frames, fps = self._shot
+        self._shot = None
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="dartil-video")
+        self._pending.append(self._pool.submit(self._deliver, n, frames, fps))
+
+    def _trackers(self) -> tuple:
+        trackers = self.trackers
+        if len(trackers) == 1 and hasattr(trackers[0], "trackers"):  # (a session's opener)
+            return tuple(trackers[0].trackers or ())
+        return trackers
+
+    def due(self, iteration: int) -> bool:
+        return iteration % self.every == 0 or iteration == self.last
+
+    def on_policy(self, record: Any, policy: Any) -> None:
+        n = int(record.iteration)
+        if not self.due(n):
+            return
+        from dartil.rollout import filmed_rollout
+
+        env = self.make_env()
+        try:
+            steps = env.spec.max_episode_steps if env.spec else None
+            shot = filmed_rollout(env, policy, self.seed, steps or 1000, self.fps, self.max_frames)
+        finally:
+            env.close()
+        self._shot = (n, shot.frames, 1 / shot.seconds)
+
+    def _deliver(self, n: int, frames: list, fps: float) -> Path:
+        import numpy as np
+
+        from dartil.video import write_video
+
+        path = write_video(self.directory / f"iteration-{n:03d}.mp4", np.stack(frames), fps)
+        for tracker in self._trackers():
+            tracker.log_video(n, path, frames, fps)
+        return path
+
+    def on_end(self, history: list, stopped: bool) -> None:
+        """Wait for the videos still being written (an error in one is raised here)."""
+        try:
+            for future in self._pending:
+                self.written.append(future.result())
+        finally:
+            self._pending = []
+            if self._pool is not None:
+                self._pool.shutdown()
+                self._pool = None
 
 
 class LineTracker(Tracker):

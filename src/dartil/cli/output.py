@@ -96,39 +96,15 @@ def film(
     max_frames: int | None = None,
 ) -> tuple[int, float, dict]:  # fmt: skip
     """One rollout of ``actor`` (a supervisor, or a policy) in ``env`` (made with
-    ``render_mode="rgb_array"``), episode seeds as train's evaluation; the GIF (or, for
-    a path ending in ``.mp4``, the H.264 video) of its frames written atomically to
-    ``out``, in real time: at ``fps`` frames a second (the
-    env's ``render_fps`` by default; fewer keep every k-th frame), at most ``max_frames``
-    of them (more keep every k-th). Its steps, its return and its last step's info."""
-    import gymnasium as gym
+    ``render_mode="rgb_array"``; :func:`dartil.rollout.filmed_rollout`), the GIF (or, for
+    a path ending in ``.mp4``, the H.264 video) of its frames written atomically to each
+    ``out``, in real time. Its steps, its return and its last step's info."""
+    from dartil.rollout import filmed_rollout
 
-    from dartil.methods import Behaviour
-    from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
-
-    class Filmed(gym.Wrapper):
-        """Keeps every rendered frame of the episode it runs, and the last step's info."""
-
-        def reset(self, **kwargs):
-            observation, self.info = self.env.reset(**kwargs)
-            self.frames = [self.env.render()]
-            return observation, self.info
-
-        def step(self, action):
-            observation, reward, terminated, truncated, self.info = self.env.step(action)
-            self.frames.append(self.env.render())
-            return observation, reward, terminated, truncated, self.info
-
-    filmed = Filmed(env)
-    seeds = episode_seeds(seed, 0, Purpose.EVALUATE, 1)
-    request = RolloutRequest(seeds, Behaviour(), steps, filmed.action_space, record=False)
-    batch = collect([filmed], actor, request)
-    frames, seconds = _kept_frames(
-        filmed.frames, filmed.metadata.get("render_fps") or 10, fps, max_frames
-    )
+    shot = filmed_rollout(env, actor, seed, steps, fps, max_frames)
     for path in [out] if isinstance(out, str | Path) else out:
-        _write_frames(Path(path), frames, seconds)
-    return int(batch.lengths[0]), float(batch.returns[0]), filmed.info
+        _write_frames(Path(path), shot.frames, shot.seconds)
+    return shot.length, shot.total, shot.info
 
 
 def _write_frames(path: Path, frames: list, seconds: float) -> None:
@@ -153,14 +129,3 @@ def _write_frames(path: Path, frames: list, seconds: float) -> None:
             duration=max(int(1000 * seconds), 20),  # (GIF viewers slow below 20 ms)
             loop=0,
         )
-
-
-def _kept_frames(frames: list, source_fps: float, fps: float | None, max_frames: int | None):
-    """Every k-th of ``frames`` (rendered at ``source_fps``) for ``fps`` and
-    ``max_frames``, and the seconds each kept frame stands for (real time)."""
-    import math
-
-    stride = 1 if fps is None else max(1, round(source_fps / fps))
-    if max_frames is not None and math.ceil(len(frames) / stride) > max_frames:
-        stride = math.ceil(len(frames) / max_frames)
-    return frames[::stride], stride / source_fps

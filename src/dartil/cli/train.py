@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import dataclasses
 import sys
+from pathlib import Path
 
 from rich.console import Console
 
@@ -20,6 +21,7 @@ from dartil.cli.options import (
     json_form,
     kept,
     method_params,
+    positive,
     run_form,
     tracking_config,
     write_output,
@@ -33,6 +35,7 @@ OUTPUTS = {
     "save_learner": "directory",
     "checkpoint": "directory",
     "data_dir": "directory",
+    "video_dir": "directory",
 }
 
 
@@ -75,6 +78,18 @@ def add(commands) -> None:
         action="store_true",
         help="replace an existing --out, --save-data or --save-learner (else refused; a "
         "run resumed from its --checkpoint writes them again)",
+    )
+    parser.add_argument(
+        "--video-every",
+        type=positive,
+        metavar="K",
+        help="film one rollout of the learner at iterations 0, K, 2K, ... and N: an mp4 in "
+        "--video-dir, shown by --tensorboard and --wandb (dartil[lerobot]: PyAV)",
+    )
+    parser.add_argument(
+        "--video-dir",
+        metavar="DIR",
+        help="where --video-every's videos go (default: videos/<the run's tracking name>)",
     )
     add_config(parser)
 
@@ -184,8 +199,28 @@ def _train(args: argparse.Namespace, config):
     lines = [] if sys.stderr.isatty() and sys.stdout.isatty() else [LineTracker(name, sys.stderr)]
     with tracking_config(args).session(name, tracked) as callbacks, keeping:
         said = _SaysResumed(args.checkpoint)
-        callbacks = [said, *lines, *callbacks, lambda record, times: finished.append(record)]
+        videos = _videos(args, config, name, callbacks)
+        callbacks = [said, *lines, *callbacks, *videos, lambda r, t: finished.append(r)]
         return train(config, callbacks=callbacks)
+
+
+def _videos(args: argparse.Namespace, config, name: str, callbacks: list) -> list:
+    """``--video-every``: the callback that films the learner, shown on the run's
+    trackers (the session's callback, whose trackers open at the first iteration)."""
+    if args.video_every is None:
+        if args.video_dir is not None:
+            raise ValueError("--video-dir applies with --video-every")
+        return []
+    from dartil.cli.options import env_maker
+    from dartil.tracking import RolloutVideo
+
+    make_env = env_maker(args.env, {**dict(args.env_arg), "render_mode": "rgb_array"})
+    directory = Path(args.video_dir) if args.video_dir else Path("videos") / name
+    video = RolloutVideo(
+        make_env, args.video_every, directory, tuple(callbacks), iterations=args.iterations,
+        seed=config.seed,
+    )  # fmt: skip
+    return [video]
 
 
 class _SaysResumed:
