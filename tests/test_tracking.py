@@ -420,3 +420,30 @@ def test_wandb_gets_the_rollout_videos_on_their_own_axis(tmp_path, make_grid, gr
     while time.monotonic() < deadline and len(list(tmp_path.rglob("media/videos/**/*.mp4"))) < 2:
         time.sleep(0.2)
     assert len(list(tmp_path.rglob("media/videos/**/*.mp4"))) == 2  # iterations 0 and 2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("env", "supervisor", "module"),
+    [("Hopper-v5", "expert", "mujoco"), ("LunarLander-v3", "heuristic", "Box2D")],
+)
+def test_the_cli_films_mujoco_and_lunarlander_headless(tmp_path, env, supervisor, module):
+    """Without a display (MuJoCo renders by EGL, which train sets as evaluate does) and
+    with a regressor whose actions may pass a bound (clipped, as evaluate clips them)."""
+    pytest.importorskip(module)
+    pytest.importorskip("av")
+    from dartil.video import read_video
+
+    options = ["--env-arg", "continuous=True"] if module == "Box2D" else []
+    environment = {k: v for k, v in os.environ.items() if k != "DISPLAY"}
+    result = run_cli(
+        [DARTIL, "train", "--env", env, *options, "--env-arg", "max_episode_steps=60",
+         "--supervisor", supervisor, "--learner", "ridge", "--method", "bc", "--iterations",
+         "1", "--batch-size", "1", "--eval-rollouts", "1", "--video-every", "1",
+         "--video-dir", tmp_path / "v"],
+        cwd=tmp_path, env=environment, timeout=600,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    for name in ("iteration-000.mp4", "iteration-001.mp4"):
+        frames = read_video(tmp_path / "v" / name)
+        assert 1 < len(frames) <= 61 and frames.std() > 0  # (a picture, not a blank)

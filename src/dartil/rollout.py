@@ -797,7 +797,10 @@ def filmed_rollout(
         actor = as_supervisor(actor)
     filmed = Filmed(env)
     seeds = episode_seeds(seed, 0, Purpose.EVALUATE, 1)
-    request = RolloutRequest(seeds, Behaviour(), steps, filmed.action_space, record=False)
+    # (a regressor's actions just past a bound are clipped to it, as evaluate's are)
+    request = RolloutRequest(
+        seeds, Behaviour(), steps, filmed.action_space, record=False, clip_supervisor=True
+    )
     batch = collect([filmed], actor, request)
     frames, seconds = kept_frames(
         filmed.frames, filmed.metadata.get("render_fps") or 10, fps, max_frames

@@ -211,9 +211,13 @@ def _videos(args: argparse.Namespace, config, name: str, callbacks: list) -> lis
         if args.video_dir is not None:
             raise ValueError("--video-dir applies with --video-every")
         return []
+    import os
+
     from dartil.cli.options import env_maker
     from dartil.tracking import RolloutVideo
 
+    if not os.environ.get("DISPLAY"):  # (MuJoCo renders offscreen, as evaluate's videos)
+        os.environ.setdefault("MUJOCO_GL", "egl")
     make_env = env_maker(args.env, {**dict(args.env_arg), "render_mode": "rgb_array"})
     directory = Path(args.video_dir) if args.video_dir else Path("videos") / name
     video = RolloutVideo(
