@@ -33,7 +33,7 @@ from dartil.checkpoint import Checkpoint, LoopState
 from dartil.data import Dataset
 from dartil.envs.probe import horizon_of, make_env_factory, success_rule
 from dartil.envs.source import env_source
-from dartil.learners import fit_learner
+from dartil.learners import batch_free_predict, fit_learner
 from dartil.learners.tabulated import tabulate as tabulated
 from dartil.methods import Behaviour, GateFit, Method
 from dartil.noise import SurrogateEstimate, uniform_noise
@@ -150,6 +150,8 @@ class Loop:
     #: A gated method's gate as fitted after the last fit (None: its rule as it is).
     gate: Any = field(default=None, init=False)
     interaction: InteractionTally = field(default_factory=InteractionTally, init=False)
+    #: The held-out supervisor rollouts' (observations, labels, episodes, lengths).
+    supervisor_set: tuple | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.normalization = self.config.normalization
@@ -251,6 +253,37 @@ class Loop:
         self.normalization = self.normalization_rule()
         if self.normalization == "random":
             self.random_return = _random_return(self)
+        self.hold_out_supervisor()
+
+    def hold_out_supervisor(self) -> None:
+        """The noise-free supervisor's ``Budget.supervisor_rollouts`` held-out rollouts
+        (their own seeds: the same on a resumed run), kept for the learner's loss on the
+        supervisor's distribution (:meth:`supervisor_loss_rate`)."""
+        count = self.budget.supervisor_rollouts
+        if not count:
+            return
+        batch = self.rollouts(0, Purpose.HELD_OUT, count, Behaviour(), None, record=True)
+        self.supervisor_set = (batch.observations, batch.labels, batch.episodes, batch.lengths)
+
+    def supervisor_loss_rate(self) -> float:
+        """The fitted learner's J / T on the held-out supervisor rollouts (its actions as
+        the surrogate loss compares them: clipped to the bounds, or raw under
+        ``raw_actions``); NaN without them."""
+        if self.supervisor_set is None:
+            return math.nan
+        observations, labels, episodes, lengths = self.supervisor_set
+        predicted = np.asarray(batch_free_predict(self.policy, observations))
+        labels = np.asarray(labels)
+        if np.issubdtype(labels.dtype, np.integer):
+            per_step = (predicted.reshape(labels.shape) != labels).astype(float)
+        else:
+            predicted = predicted.reshape(labels.shape).astype(float)
+            space = self.task.action_space
+            if not self.data.raw_actions and isinstance(space, gym.spaces.Box):
+                predicted = np.clip(predicted, space.low, space.high)
+            per_step = np.sum((predicted - labels) ** 2, axis=1)
+        losses = np.bincount(episodes, weights=per_step, minlength=len(lengths))
+        return float(np.mean(losses / np.maximum(lengths, 1)))
 
     def state(self, n: int, history: list, timing: list, data_dir: str | None) -> LoopState:
         """What iteration n + 1 needs: the checkpoint's content."""
@@ -292,6 +325,7 @@ class Loop:
         actor = getattr(state, "actor", None)
         self.actor = self.policy if actor is None else actor
         self.gate = getattr(state, "gate", None)
+        self.hold_out_supervisor()  # (recollected: its seeds are its own)
         self.interaction = replace(getattr(state, "interaction", None) or InteractionTally())
         unknown = IterationTimes(math.nan, math.nan, math.nan, math.nan)
         timing = list(state.times)  # (empty in a LoopState pickled before it had times)
@@ -550,6 +584,7 @@ class Loop:
             interventions=self.interaction.interventions,
             robot_steps=self.interaction.robot_steps,
             failure_steps=self.interaction.failure_steps,
+            supervisor_loss_rate=self.supervisor_loss_rate(),
         )
 
 

@@ -63,6 +63,10 @@ class IterationRecord:
             method's unlabelled steps; DAgger's learner steps, which it labels).
         failure_steps: the training steps so far where a gate's safety rule fired
             (NaN without a rule).
+        supervisor_loss_rate: the fitted learner's J / T on the noise-free supervisor's
+            held-out rollouts (``Budget.supervisor_rollouts``): its loss on the
+            supervisor's distribution, beside ``surrogate_loss_rate`` on its own (the
+            gap is the covariate shift of Thm. 4.1); NaN unless asked.
 
     ``samples`` counts the supervisor-labelled steps: every visited state for the
     ungated methods, the supervisor's segments alone for a gated one.
@@ -86,6 +90,7 @@ class IterationRecord:
     interventions: int = 0
     robot_steps: int = 0
     failure_steps: float = math.nan
+    supervisor_loss_rate: float = math.nan
 
 
 #: The record fields of the gated family (a figure's table has them for gated lines).

@@ -62,6 +62,7 @@ class Purpose(enum.IntEnum):
     EVALUATE = 2  # the reported reward and surrogate loss
     REFERENCE = 3  # the deterministic supervisor's return, when it has no exact one
     BASELINE = 4  # a uniformly random policy's return, for the "random" normalisation
+    HELD_OUT = 5  # the noise-free supervisor's held-out rollouts (supervisor_loss_rate)
 
 
 def episode_seeds(

@@ -66,6 +66,10 @@ class Budget:
     has_initial_data: bool = False
     #: (left out of the repr, so that a run without it keeps its key)
     evaluate_at: tuple[int, ...] | None = field(default=None, repr=False)
+    #: Noise-free supervisor rollouts held out once per run, on which each record's
+    #: ``supervisor_loss_rate`` is the learner's J / T: its loss on the supervisor's
+    #: distribution (0: none, the default; the paper's E_{theta*} J of Thm. 4.1).
+    supervisor_rollouts: int = field(default=0, repr=False)
 
     def __post_init__(self) -> None:
         for name in ("iterations", "batch_size", "eval_rollouts"):
@@ -76,6 +80,7 @@ class Budget:
             positive_int("initial_demonstrations", self.initial_demonstrations)
         if self.evaluate_at is not None:
             object.__setattr__(self, "evaluate_at", self._checked(self.evaluate_at))
+        count("supervisor_rollouts", self.supervisor_rollouts, minimum=0)
 
     def _checked(self, chosen) -> tuple[int, ...]:
         if isinstance(chosen, str | int) or not hasattr(chosen, "__iter__"):
@@ -366,6 +371,8 @@ class RunConfig:
             later["raw_actions"] = True
         if self.budget.evaluate_at is not None:
             later["evaluate_at"] = list(self.budget.evaluate_at)
+        if self.budget.supervisor_rollouts:
+            later["supervisor_rollouts"] = self.budget.supervisor_rollouts
         return later
 
     def tracked_config(self) -> dict:

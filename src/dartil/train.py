@@ -76,6 +76,7 @@ def train(
     subsample: int | None = None,
     raw_actions: bool = False,
     evaluate_at: Sequence[int] | None = None,
+    supervisor_rollouts: int = 0,
 ) -> Run:
     """Train ``learner`` to imitate ``supervisor`` with ``method``: the run a
     :class:`dartil.run_config.RunConfig` describes (``train(config, callbacks=...)``), or
@@ -169,6 +170,10 @@ def train(
             iteration for DAgger), so 200 DART demonstrations and one policy cost the fits
             its updates need, not 200. ``run.history`` then holds those records, each with
             the seconds of the iterations since the last.
+        supervisor_rollouts: noise-free supervisor rollouts held out once (seeds of their
+            own), on which each record's ``supervisor_loss_rate`` is the learner's J / T:
+            its loss on the supervisor's distribution, beside ``surrogate_loss_rate`` on
+            its own (0, the default: none; the run's key is then as before).
 
     Returns:
         A :class:`Run` with ``history`` (N + 1 records, or those of ``evaluate_at``), the
@@ -207,6 +212,7 @@ _KEYWORD_DEFAULTS = {
     "subsample": None,
     "raw_actions": False,
     "evaluate_at": None,
+    "supervisor_rollouts": 0,
 }
 
 
@@ -236,6 +242,7 @@ def _config_of(env, k: dict) -> RunConfig:
         k["initial_demonstrations"],
         k["initial_data"] is not None,
         None if k["evaluate_at"] is None else tuple(k["evaluate_at"]),
+        k["supervisor_rollouts"],
     )
     data = DataOptions(
         k["initial_data"],

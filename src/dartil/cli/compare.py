@@ -147,6 +147,7 @@ def _options(args: argparse.Namespace, methods: list, which, on_cell, on_rows):
         tracking=tracking_config(args),
         tracking_name=f"compare/{_key(args, methods, which)[:8]}",
         checkpoint=args.checkpoint,
+        supervisor_rollouts=args.supervisor_rollouts,
         normalization=args.normalization,
         clip_supervisor=args.clip_supervisor,
         raw_actions=args.raw_actions,

@@ -368,6 +368,15 @@ def add_budget(parser: argparse.ArgumentParser) -> None:
     )
     parser.set_defaults(evaluate_at=None)  # (a --config file's budget.evaluate_at)
     parser.add_argument(
+        "--supervisor-rollouts",
+        type=non_negative,
+        default=0,
+        metavar="K",
+        help="hold out K noise-free supervisor rollouts; each iteration then records the "
+        "learner's loss on them (supervisor_loss_rate: its loss on the supervisor's "
+        "distribution, beside J / T on its own; default 0: none)",
+    )
+    parser.add_argument(
         "--learner",
         default=None,
         help="a built-in name (discrete actions: linear-svc, tree, logistic, cnn; continuous: "
@@ -455,6 +464,7 @@ def run_form(args: argparse.Namespace, params: dict) -> dict:
             "initial_demonstrations": 1,
             "has_initial_data": args.initial_data is not None,
             "evaluate_at": evaluate_at(args),
+            "supervisor_rollouts": args.supervisor_rollouts,
         },
         "data": {
             "data_dir": args.data_dir,
@@ -511,6 +521,7 @@ def evaluate_at(args: argparse.Namespace) -> list[int] | None:
 #: Where each part of a config file goes on the command line: (part, field) -> option.
 _CONFIG_FLAGS = {
     ("budget", "evaluate_at"): "evaluate_at",
+    ("budget", "supervisor_rollouts"): "supervisor_rollouts",
     ("budget", "iterations"): "iterations",
     ("budget", "batch_size"): "batch_size",
     ("budget", "eval_rollouts"): "eval_rollouts",

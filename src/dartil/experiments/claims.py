@@ -269,6 +269,7 @@ def _mujoco_task(rows, panel: Panel) -> list[Claim]:
             "(plotted, not stated)",
             _finals(rows, panel, "surrogate_loss_rate"),
         ),
+        *_covariate_shift(rows, panel),
         _behaviour_claim(rows, panel.name),
         Claim(
             f"{panel.name}: wall time per trial",
@@ -383,6 +384,7 @@ def _interactive(frame, spec: FigureSpec) -> list[Claim]:
                     for m in _labels(panel, "safe-dagger", "dagger")
                 ),
             ),
+            *_covariate_shift(rows, panel),
             Claim(
                 f"{panel.name}: every line's final {spec.metric} (labelled steps, takeovers)",
                 "(where DART stands among the gated family: not stated)",
@@ -394,6 +396,23 @@ def _interactive(frame, spec: FigureSpec) -> list[Claim]:
             ),
         ]
     return found
+
+
+def _covariate_shift(rows, panel: Panel) -> list[Claim]:
+    """The learner's final loss on its own rollouts and on the supervisor's held-out
+    ones, per line (where the figure measured the second: ``supervisor_rollouts``)."""
+    if "supervisor_loss_rate" not in rows or rows["supervisor_loss_rate"].isna().all():
+        return []
+    return [
+        Claim(
+            f"{panel.name}: the learner's final loss per step on its own rollouts, then on "
+            "the supervisor's (the covariate shift, Thm. 4.1)",
+            "(not stated)",
+            _finals(rows, panel, "surrogate_loss_rate")
+            + "; on the supervisor's: "
+            + _finals(rows, panel, "supervisor_loss_rate"),
+        )
+    ]
 
 
 def _labels(panel: Panel, *methods: str) -> list[str]:

@@ -71,6 +71,8 @@ class CompareOptions:
     tracking_name: str = "compare"
     checkpoint: str | None = None
     normalization: str = "auto"
+    #: Held-out supervisor rollouts per run (``Budget.supervisor_rollouts``; 0: none).
+    supervisor_rollouts: int = 0
     clip_supervisor: bool = False
     raw_actions: bool = False
 
@@ -182,7 +184,12 @@ def _trial_config(options: CompareOptions, setting, method: Method, seed: int, w
         setting.supervisor,
         make_learner(options.learner, **dict(options.learner_options)),
         method,
-        Budget(options.iterations, options.batch_size, options.eval_rollouts),
+        Budget(
+            options.iterations,
+            options.batch_size,
+            options.eval_rollouts,
+            supervisor_rollouts=options.supervisor_rollouts,
+        ),
         DataOptions(clip_supervisor=options.clip_supervisor, raw_actions=options.raw_actions),
         options.backend or BackendConfig(),
         Persistence(checkpoint=_run_checkpoint(options, where, method)),

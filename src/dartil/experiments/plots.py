@@ -46,7 +46,13 @@ def curves(frame, metric: str = "normalized_reward"):
     # (the noise trace, and the gated family's counts, where the table has them)
     optional = {
         name: (name, "mean")
-        for name in ("noise_trace", "interventions", "robot_steps", "samples")
+        for name in (
+            "noise_trace",
+            "interventions",
+            "robot_steps",
+            "samples",
+            "supervisor_loss_rate",
+        )
         if name in frame
     }
     table = grouped.agg(
@@ -125,7 +131,8 @@ def plot_figure(frame, spec: FigureSpec, path: str | Path) -> list[Path]:
                 axis.set_title(panel.name)
             axis.set_xlabel(x_label)
             axis.grid(alpha=0.3)
-            loss = metric.startswith("surrogate_loss")  # (a loss falls by decades: log)
+            # (a loss falls by decades: log)
+            loss = metric.startswith(("surrogate_loss", "supervisor_loss"))
             if loss:
                 axis.set_yscale("log", nonpositive="clip")
             axis.legend(fontsize=7, loc="upper right" if loss else "lower right")

@@ -215,6 +215,7 @@ def _cell_config(spec, cell, setting, how: CellRun, *, frames, checkpoint) -> Ru
             batch_size,
             spec.eval_rollouts,
             batch_size if panel.first_batch else 1,
+            supervisor_rollouts=spec.supervisor_rollouts,
         ),
         DataOptions(data_dir=frames, subsample=panel.subsample, raw_actions=panel.raw_actions),
         how.backend,
@@ -234,6 +235,8 @@ def _rows(spec: FigureSpec, panel: Panel, line: MethodSpec, environment: int, ru
         if not gated:
             for name in GATED_FIELDS:
                 row.pop(name)
+        if not spec.supervisor_rollouts:  # (asked for: older figures' cells keep their columns)
+            row.pop("supervisor_loss_rate")
         x = row[spec.x_axis] + (row["extra_rollouts"] if spec.count_extra_rollouts else 0)
         rows.append(
             {

@@ -53,6 +53,7 @@ METRICS = {
     "reward": "Return",
     "success_rate": "Success rate",
     "surrogate_loss_rate": "Surrogate loss (per step, on the learner's rollouts)",
+    "supervisor_loss_rate": "Loss on the supervisor's distribution (per step, held out)",
 }
 #: What a figure's x-axes count: a record's column, by its label.
 X_AXES = {
@@ -212,6 +213,9 @@ class FigureSpec:
     #: metric against other counts (the interventions).
     x_axis: str = "demonstrations"
     extra_x_axes: tuple[str, ...] = ()
+    #: Noise-free supervisor rollouts held out per cell: each record's
+    #: ``supervisor_loss_rate`` (the learner's loss on the supervisor's distribution).
+    supervisor_rollouts: int = 0
 
     def __post_init__(self) -> None:
         domain(self.domain)
@@ -247,6 +251,7 @@ class FigureSpec:
             except ValueError as error:
                 raise ValueError(f"panel {panel.name!r}: {error}") from None
         count("environments", self.environments, 1)
+        count("supervisor_rollouts", self.supervisor_rollouts, 0)
         count("eval_rollouts", self.eval_rollouts, 1)
         count("seed", self.seed, 0)
         if self.protocol not in PROTOCOLS:
@@ -255,6 +260,11 @@ class FigureSpec:
         for metric in (self.metric, *self.secondary_metrics):
             if metric not in METRICS:
                 raise ValueError(f"metric must be one of {sorted(METRICS)}, got {metric!r}")
+        if "supervisor_loss_rate" in self.metrics and not self.supervisor_rollouts:
+            raise ValueError(
+                "the metric supervisor_loss_rate needs supervisor_rollouts (the held-out "
+                "supervisor rollouts it is measured on)"
+            )
 
     @property
     def metrics(self) -> tuple[str, ...]:
@@ -345,6 +355,8 @@ class FigureSpec:
             del data["x_axis"]
         if not data["extra_x_axes"]:
             del data["extra_x_axes"]
+        if not data["supervisor_rollouts"]:
+            del data["supervisor_rollouts"]
         return data
 
     @classmethod
@@ -772,10 +784,14 @@ def _interactive_hopper(scale: str) -> FigureSpec:
         if m.label in ("BC", "DAgger", "DART")
     )
     lines = (*kept, *_gated_lines(1.0, {"covariance": 0.04}, safety="fall"))
+    spec = dataclasses.replace(
+        base,
+        panels=(dataclasses.replace(panel, methods=lines, subsample=None),),
+        supervisor_rollouts=5,  # (the learner's loss on the expert's distribution too)
+        secondary_metrics=(*base.secondary_metrics, "supervisor_loss_rate"),
+    )
     return _interactive_spec(
-        dataclasses.replace(
-            base, panels=(dataclasses.replace(panel, methods=lines, subsample=None),)
-        ),
+        spec,
         "interactive-hopper",
         "The gated interactive family beside DART: Hopper [the authors' convention]",
         "One rollout an iteration, every labelled step kept (DART's Sigma from one extra "
