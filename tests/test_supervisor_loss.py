@@ -8,25 +8,13 @@ import math
 import numpy as np
 import pandas as pd
 import pytest
-from sklearn.base import BaseEstimator, ClassifierMixin
 from sklearn.svm import LinearSVC
 from tests.forked_cli import DARTIL, run_cli
+from tests.test_train import ConstantAction as Constant
 
 import dartil
 from dartil.methods import Behaviour
 from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
-
-
-class Constant(ClassifierMixin, BaseEstimator):
-    def __init__(self, action=0):
-        self.action = action
-
-    def fit(self, X, y):
-        self.classes_ = np.unique(y)
-        return self
-
-    def predict(self, X):
-        return np.full(len(X), self.action)
 
 
 def _run(make_grid, supervisor, learner, **options):
