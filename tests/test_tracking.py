@@ -65,7 +65,8 @@ def test_tensorboard_and_csv_trackers_write_every_iteration(tmp_path, make_grid,
     with TensorBoardTracker(tmp_path / "tb") as board, CSVTracker(tmp_path / "log.csv") as table:
         run = _train(make_grid, grid_supervisor, callbacks=[board, table])
     found = _event_scalars(tmp_path / "tb")
-    expected = {f"dartil/{name}" for name in SCALARS if name != "success_rate"}
+    unset = ("success_rate", "failure_steps", "supervisor_loss_rate")  # (NaN here: not logged)
+    expected = {f"dartil/{name}" for name in SCALARS if name not in unset}
     expected |= {"dartil/collect_seconds", "dartil/fit_seconds"}
     assert expected <= set(found)
     for name in ("reward", "surrogate_loss_rate", "epsilon", "samples"):

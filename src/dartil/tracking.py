@@ -201,11 +201,15 @@ SCALARS = (
     "samples",
     "demonstrations",
     "success_rate",
+    "interventions",
+    "robot_steps",
+    "failure_steps",
+    "supervisor_loss_rate",
 )
 
 
 #: The scalars that count things (whole numbers, written as such in a CSV).
-_COUNTS = ("samples", "demonstrations")
+_COUNTS = ("samples", "demonstrations", "interventions", "robot_steps")
 #: The times :func:`scalars` adds (where known).
 TIMES = ("collect_seconds", "fit_seconds", "evaluate_seconds", "iteration_seconds")
 
