@@ -315,3 +315,17 @@ def test_evaluate_and_render_write_a_video_beside_the_gif(tmp_path, make_grid, g
                      tmp_path / "p.mp4"])  # fmt: skip
     assert shown.returncode == 0, shown.stderr
     assert len(read_video(tmp_path / "p.mp4")) >= 2 and "p.mp4" in shown.stdout
+
+
+def test_a_runs_minari_export_carries_the_runs_own_reference_scores(
+    tmp_path, monkeypatch, make_grid, grid_supervisor
+):
+    minari = pytest.importorskip("minari")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    run = dartil.train(make_grid, grid_supervisor, LinearSVC(), dartil.DAgger(), iterations=1,
+                       batch_size=2, eval_rollouts=2, seed=0, normalization="random")  # fmt: skip
+    run.to_minari("me/run-v0", env=make_grid().spec)
+    metadata = minari.load_dataset("me/run-v0").storage.metadata
+    assert metadata["ref_max_score"] == pytest.approx(run.supervisor_return)
+    assert metadata["ref_min_score"] == pytest.approx(run.random_return)
+    assert metadata.get("eval_env_spec")

@@ -177,6 +177,20 @@ class Run:
         """The history as a pandas DataFrame, one row per iteration."""
         return history_frame(self.history)
 
+    def to_minari(self, dataset_id: str, **kwargs):
+        """The run's data as a Minari dataset (:meth:`dartil.data.Dataset.to_minari`)
+        with the reference scores the run computed: ``ref_max_score`` the supervisor's
+        expected return, ``ref_min_score`` the random policy's (where the run measured
+        it: the "random" normalisation; else Minari measures it on the eval env, as it
+        does, over ``num_episodes_average_score`` episodes). ``env`` is also the eval env
+        unless ``eval_env`` is given. Keywords given win."""
+        scores = {"ref_max_score": float(self.supervisor_return)}
+        if math.isfinite(self.random_return):
+            scores["ref_min_score"] = float(self.random_return)
+        if "env" in kwargs:
+            scores["eval_env"] = kwargs["env"]
+        return self.data.to_minari(dataset_id, **{**scores, **kwargs})
+
     def __repr__(self) -> str:
         last = self.history[-1]
         return (
