@@ -35,6 +35,7 @@ fires (``failure_steps``).
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -178,7 +179,7 @@ class GateSession:
 
 # -- the gates -------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class Gate:
+class Gate(ABC):
     """Base class: a gate says per step where the supervisor takes over
     (:meth:`triggers`' ``take``) and where the hand-back condition holds (``release``);
     the supervisor hands back after ``patience`` steps in a row of it (and never while
@@ -222,8 +223,9 @@ class Gate:
             take, release = take | unsafe, release & ~unsafe
         return take, release
 
+    @abstractmethod
     def doubt(self, view: GateView) -> tuple[np.ndarray, np.ndarray]:
-        raise NotImplementedError
+        """(take over, hand-back condition) per active episode, from the gate's own signal."""
 
 
 @dataclass(frozen=True)

@@ -761,9 +761,9 @@ class _Gated(Method):
 
     gated: ClassVar[bool] = True
 
+    @abstractmethod
     def gate_rule(self) -> Gate:
         """The gate before any fit (its models, where it has any, not yet fitted)."""
-        raise NotImplementedError
 
     def fit_gate(self, fit: GateFit) -> Gate:
         """The gate with its models fitted on ``fit`` (by default the rule as it is)."""
@@ -787,9 +787,8 @@ def _out_of_fold_discrepancy(fit: GateFit) -> np.ndarray:
     from dartil.learners import batch_free_predict, fit_learner
 
     n = len(fit.labels)
-    groups = np.asarray(fit.groups)
-    folds = groups % 2 if len(np.unique(groups)) > 1 else (np.arange(n) >= n // 2).astype(int)
-    if len(np.unique(folds)) < 2:
+    folds = np.asarray(fit.groups) % 2
+    if len(np.unique(folds)) < 2:  # (one trajectory, or ids of one parity)
         folds = (np.arange(n) >= n // 2).astype(int)
     errors = np.zeros(n)
     for fold in (0, 1):
