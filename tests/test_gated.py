@@ -374,3 +374,22 @@ def test_older_figures_keep_their_columns_and_digests():
     assert not spec.has_gated_lines
     assert "x_axis" not in spec.to_dict() and "extra_x_axes" not in spec.to_dict()
     assert figure_spec("interactive-lunar", "quick").to_dict()["x_axis"] == "samples"
+
+
+def test_a_gate_that_raises_is_a_rollout_error_naming_the_gate(make_grid, grid_supervisor):
+    """A gate keeps state per episode, so it is not asked again episode by episode to find
+    a culprit: the error names the gate, the step and the episodes of the call."""
+    from dataclasses import dataclass
+
+    from dartil.rollout import RolloutError
+
+    @dataclass(frozen=True)
+    class Broken(DiscrepancyGate):
+        def doubt(self, view):
+            raise ZeroDivisionError("no doubt")
+
+    with pytest.raises(
+        RolloutError,
+        match=r"the gate raised ZeroDivisionError: no doubt at step 0 of episodes 0, 1",
+    ):
+        _gated_run(make_grid, grid_supervisor, HGDAgger(gate=Broken()), batch_size=2)

@@ -192,14 +192,16 @@ def _culprit(call, observations: np.ndarray, envs: Sequence[gym.Env], episodes) 
     return None
 
 
-def _ask(who: str, call, observations, envs, episodes, t: int):
-    """``call(observations, envs)``, turning an exception into a RolloutError naming its episode."""
+def _ask(who: str, call, observations, envs, episodes, t: int, find_culprit: bool = True):
+    """``call(observations, envs)``, turning an exception into a RolloutError naming its
+    episode (found by asking again one episode at a time, unless ``find_culprit`` is
+    False: a call that keeps state per episode, a gate's, is not asked twice)."""
     try:
         return call(observations, envs)
     except Exception as error:
         import traceback
 
-        culprit = _culprit(call, observations, envs, episodes)
+        culprit = _culprit(call, observations, envs, episodes) if find_culprit else None
         listed = ", ".join(str(int(e)) for e in episodes)
         one = culprit if culprit is not None else (listed if len(episodes) == 1 else None)
         where = f"episode {one}" if one is not None else f"episodes {listed}"
@@ -506,8 +508,9 @@ class _Lockstep:
         if self.gate is not None:
             view = GateView(t, active, current, compared, labels, envs, self.supervisor)
             supervisor_acts = _ask(
-                "gate", lambda _obs, _envs: self.gate.decide(view), current, envs, names, t
-            )
+                "gate", lambda _obs, _envs: self.gate.decide(view), current, envs, names, t,
+                find_culprit=False,
+            )  # fmt: skip
         elif beta == 0.0:  # the learner acts at every step: its actions, as np.where would
             # (copied: a learner may reuse its output array)
             return labels, predicted.copy(), supervisor_acts
