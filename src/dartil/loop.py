@@ -150,8 +150,8 @@ class Loop:
     #: A gated method's gate as fitted after the last fit (None: its rule as it is).
     gate: Any = field(default=None, init=False)
     interaction: InteractionTally = field(default_factory=InteractionTally, init=False)
-    #: The held-out supervisor rollouts' (observations, labels, episodes, lengths).
-    supervisor_set: tuple | None = field(default=None, init=False, repr=False)
+    #: The held-out supervisor rollouts (``Budget.supervisor_rollouts``), recorded.
+    supervisor_set: RolloutBatch | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.normalization = self.config.normalization
@@ -262,28 +262,29 @@ class Loop:
         count = self.budget.supervisor_rollouts
         if not count:
             return
-        batch = self.rollouts(0, Purpose.HELD_OUT, count, Behaviour(), None, record=True)
-        self.supervisor_set = (batch.observations, batch.labels, batch.episodes, batch.lengths)
+        self.supervisor_set = self.rollouts(
+            0, Purpose.HELD_OUT, count, Behaviour(), None, record=True
+        )
 
     def supervisor_loss_rate(self) -> float:
-        """The fitted learner's J / T on the held-out supervisor rollouts (its actions as
-        the surrogate loss compares them: clipped to the bounds, or raw under
+        """The fitted learner's J / T on the held-out supervisor rollouts, J as the
+        collector tallies it on the learner's own (:meth:`dartil.noise.Noise.tally`, step
+        by step; the learner's actions clipped to the bounds, or raw under
         ``raw_actions``); NaN without them."""
-        if self.supervisor_set is None:
+        held = self.supervisor_set
+        if held is None:
             return math.nan
-        observations, labels, episodes, lengths = self.supervisor_set
-        predicted = np.asarray(batch_free_predict(self.policy, observations))
-        labels = np.asarray(labels)
-        if np.issubdtype(labels.dtype, np.integer):
-            per_step = (predicted.reshape(labels.shape) != labels).astype(float)
-        else:
-            predicted = predicted.reshape(labels.shape).astype(float)
-            space = self.task.action_space
-            if not self.data.raw_actions and isinstance(space, gym.spaces.Box):
-                predicted = np.clip(predicted, space.low, space.high)
-            per_step = np.sum((predicted - labels) ** 2, axis=1)
-        losses = np.bincount(episodes, weights=per_step, minlength=len(lengths))
-        return float(np.mean(losses / np.maximum(lengths, 1)))
+        noise = Behaviour().noise_in(self.task.action_space)
+        raw = batch_free_predict(self.policy, held.observations)
+        predicted = noise.check(raw, len(held.labels), "learner", held.episodes)
+        if not self.data.raw_actions:
+            predicted = noise.executable(predicted)
+        tally = noise.tally(held.n_episodes)
+        for t in np.unique(held.steps):  # (each step's episodes once, as collect adds them)
+            rows = held.steps == t
+            tally.add(held.episodes[rows], predicted[rows], held.labels[rows])
+        losses = tally.fields()["losses"]
+        return float(np.mean(losses / np.maximum(held.lengths, 1)))
 
     def state(self, n: int, history: list, timing: list, data_dir: str | None) -> LoopState:
         """What iteration n + 1 needs: the checkpoint's content."""
