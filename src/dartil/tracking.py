@@ -34,7 +34,7 @@ import math
 import os
 import sys
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -441,7 +441,7 @@ class RolloutVideo:
         make_env,
         every: int,
         directory: str | os.PathLike,
-        trackers: tuple = (),  # (or one session callback: its trackers once opened)
+        trackers: tuple | Callable[[], tuple] = (),
         *,
         fps: float | None = None,
         max_frames: int | None = 300,
@@ -451,7 +451,10 @@ class RolloutVideo:
         from dartil.validation import positive_int
 
         self.make_env, self.every = make_env, positive_int("every", every)
-        self.directory, self.trackers = Path(directory), tuple(trackers)
+        self.directory = Path(directory)
+        # (a callable: the trackers as they are when a video is ready, as a session's,
+        # which open at the run's first iteration)
+        self.trackers = trackers if callable(trackers) else (lambda: tuple(trackers))
         self.fps, self.max_frames, self.seed = fps, max_frames, seed
         self.last = iterations  # (N: its video is made whatever k)
         self.written: list[Path] = []
@@ -471,12 +474,6 @@ class RolloutVideo:
         if self._pool is None:
             self._pool = ThreadPoolExecutor(1, thread_name_prefix="dartil-video")
         self._pending.append(self._pool.submit(self._deliver, n, frames, fps))
-
-    def _trackers(self) -> tuple:
-        trackers = self.trackers
-        if len(trackers) == 1 and hasattr(trackers[0], "trackers"):  # (a session's opener)
-            return tuple(trackers[0].trackers or ())
-        return trackers
 
     def due(self, iteration: int) -> bool:
         return iteration % self.every == 0 or iteration == self.last
@@ -501,7 +498,7 @@ class RolloutVideo:
         from dartil.video import write_video
 
         path = write_video(self.directory / f"iteration-{n:03d}.mp4", np.stack(frames), fps)
-        for tracker in self._trackers():
+        for tracker in self.trackers():
             tracker.log_video(n, path, frames, fps)
         return path
 

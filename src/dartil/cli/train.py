@@ -221,10 +221,16 @@ def _videos(args: argparse.Namespace, config, name: str, callbacks: list) -> lis
     make_env = env_maker(args.env, {**dict(args.env_arg), "render_mode": "rgb_array"})
     directory = Path(args.video_dir) if args.video_dir else Path("videos") / name
     video = RolloutVideo(
-        make_env, args.video_every, directory, tuple(callbacks), iterations=args.iterations,
+        make_env, args.video_every, directory, lambda: _opened(callbacks),
+        iterations=args.iterations,
         seed=config.seed,
     )  # fmt: skip
     return [video]
+
+
+def _opened(callbacks: list) -> tuple:
+    """The trackers a tracking session's callbacks have opened so far."""
+    return tuple(t for c in callbacks for t in (getattr(c, "trackers", None) or ()))
 
 
 class _SaysResumed:
