@@ -38,21 +38,13 @@ import numpy as np
 from dartil.envs.source import spec_source
 from dartil.files import default_mode
 from dartil.frames import EPISODE_FIELDS, STEP_FIELDS
+from dartil.plugins import import_extra
 from dartil.rollout import Actor, Purpose
 
 __all__ = ["from_minari", "to_imitation", "to_minari"]
 
 #: dartil's per-step columns in Minari's ``infos``.
 MINARI_INFOS = ("label", "actor", "iteration", "beta", "epsilon", "noise_trace")
-
-
-def _require(module: str, extra: str):
-    import importlib
-
-    try:
-        return importlib.import_module(module)
-    except ImportError as error:
-        raise ImportError(f"this needs {module}: pip install 'dartil[{extra}]'") from error
 
 
 def _padded(values: np.ndarray):
@@ -141,7 +133,7 @@ def to_minari(
     and actions fit them. If Minari fails midway all the same, its partial dataset is
     removed, so that the id stays free.
     """
-    minari = _require("minari", "minari")
+    minari = import_extra("minari", "minari")
     from minari.data_collector import EpisodeBuffer
 
     if not dataset.n_episodes:
@@ -242,7 +234,7 @@ def from_minari(cls, dataset_id: str, directory: str | os.PathLike | None = None
     ``episode``, ``length``, ``step`` and ``row``). Anyone else's comes in the order
     Minari stores its episodes, each in time order, numbered by Minari's episode ids.
     """
-    minari = _require("minari", "minari")
+    minari = import_extra("minari", "minari")
     source = minari.load_dataset(dataset_id)
     dataset = cls(directory)
     indices = list(source.episode_indices)
@@ -344,7 +336,7 @@ def to_imitation(dataset: Any, path: str | os.PathLike, acts: str = "labels") ->
     """
     if acts not in ("labels", "actions"):
         raise ValueError(f"acts must be 'labels' or 'actions', got {acts!r}")
-    datasets = _require("datasets", "imitation")
+    datasets = import_extra("datasets", "imitation")
     if not dataset.n_episodes:
         raise ValueError("the dataset has no episodes to export")
     columns: dict[str, list] = {"obs": [], "acts": [], "infos": [], "terminal": [], "rews": []}

@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from dartil.files import atomic_write_text
+from dartil.plugins import import_extra
 from dartil.rollout import Actor, Purpose
 from dartil.video import read_video, rgb, write_video
 
@@ -52,15 +53,6 @@ _DATA = "data/chunk-000/file-000.parquet"
 _EPISODES = "meta/episodes/chunk-000/file-000.parquet"
 _VIDEO_KEY = "observation.image"
 _VIDEO = f"videos/{_VIDEO_KEY}/chunk-000/file-000.mp4"
-
-
-def _require(module: str):
-    import importlib
-
-    try:
-        return importlib.import_module(module)
-    except ImportError as error:
-        raise ImportError(f"this needs {module}: pip install 'dartil[lerobot]'") from error
 
 
 def _is_image(observations: np.ndarray) -> bool:
@@ -157,7 +149,7 @@ def _columns(dataset, rows: np.ndarray, episode_of_row: np.ndarray, fps: float, 
 
 
 def _table(columns: dict):
-    pa = _require("pyarrow")
+    pa = import_extra("pyarrow", "lerobot")
     arrays = {}
     for name, values in columns.items():
         values = np.asarray(values)
@@ -200,7 +192,7 @@ def _stats(columns: dict, frames: np.ndarray | None) -> dict:
 def _read_video(path: Path, count: int, shape: tuple[int, ...]) -> np.ndarray:
     """The first ``count`` frames of the mp4, as the dataset's frames (gray where it was;
     the padding to even sides cut off)."""
-    av = _require("av")
+    av = import_extra("av", "lerobot")
     try:
         frames = read_video(path, count)
     except (OSError, av.FFmpegError, ValueError) as error:
@@ -234,7 +226,7 @@ def to_lerobot(
     ``root`` must not exist: the dataset is written beside it and renamed into place, so
     a failed export leaves nothing.
     """
-    pq = _require("pyarrow.parquet")
+    pq = import_extra("pyarrow.parquet", "lerobot")
     if not dataset.n_episodes:
         raise ValueError("the dataset has no episodes to export")
     if not (isinstance(fps, int | float) and np.isfinite(fps) and fps > 0):
@@ -369,7 +361,7 @@ def from_lerobot(cls, root: str | os.PathLike, directory: str | os.PathLike | No
 def _tables(root: Path, folder: str) -> dict:
     """Every ``folder/chunk-*/file-*.parquet`` of ``root``, in order, as one dict of
     columns; a ValueError naming a missing or unreadable file."""
-    pa, pq = _require("pyarrow"), _require("pyarrow.parquet")
+    pa, pq = import_extra("pyarrow", "lerobot"), import_extra("pyarrow.parquet", "lerobot")
     files = sorted((root / folder).glob("chunk-*/file-*.parquet"))
     if not files:
         raise ValueError(f"{root} holds no {folder}/chunk-*/file-*.parquet files")

@@ -14,7 +14,16 @@ import importlib
 from collections.abc import Iterable
 from typing import Any
 
-__all__ = ["import_object", "is_import_string", "load_plugins"]
+__all__ = ["import_extra", "import_object", "is_import_string", "load_plugins"]
+
+
+def import_extra(module: str, extra: str) -> Any:
+    """The optional ``module`` a feature needs, or an ImportError naming the dartil
+    extra that installs it (``pip install 'dartil[extra]'``)."""
+    try:
+        return importlib.import_module(module)
+    except ImportError as error:
+        raise ImportError(f"this needs {module}: pip install 'dartil[{extra}]'") from error
 
 
 def is_import_string(text: str) -> bool:

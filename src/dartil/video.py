@@ -14,16 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from dartil.files import default_mode
+from dartil.plugins import import_extra
 
 __all__ = ["write_video"]
-
-
-def _av():
-    try:
-        import av
-    except ImportError as error:
-        raise ImportError("an mp4 needs PyAV: pip install 'dartil[lerobot]'") from error
-    return av
 
 
 def rgb(frames: np.ndarray) -> np.ndarray:
@@ -39,7 +32,7 @@ def write_video(path: str | os.PathLike, frames, fps: float, codec: str = "libx2
     atomically (beside ``path``, then renamed): yuv420p, odd sides padded by their edge.
     ``codec``: ``"libx264"`` (H.264, default) or ``"libsvtav1"`` (AV1 as LeRobot writes
     it: a key frame every 2 frames, crf 30)."""
-    av = _av()
+    av = import_extra("av", "lerobot")
     path = Path(path)
     frames = rgb(np.stack(list(frames)) if not isinstance(frames, np.ndarray) else frames)
     if not len(frames):
@@ -74,7 +67,7 @@ def write_video(path: str | os.PathLike, frames, fps: float, codec: str = "libx2
 
 def read_video(path: str | os.PathLike, count: int | None = None) -> np.ndarray:
     """The first ``count`` frames (all: None) of a video, as ``(n, H, W, 3)`` uint8 RGB."""
-    av = _av()
+    av = import_extra("av", "lerobot")
     frames = []
     with av.open(str(path)) as container:
         for frame in container.decode(video=0):
