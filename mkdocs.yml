@@ -29,6 +29,7 @@ nav:
       - "What caps the MuJoCo learners: the cells": results/mujoco-caps/README.md
       - "The gated family on the Grid World: the cells": results/interactive-gridworld/README.md
       - "The gated family on LunarLander: the cells": results/interactive-lunar/README.md
+      - "The gated family on Hopper: the cells so far": results/interactive-hopper/README.md
   - Your own task: your-task.md
   - "Your own continuous task, end to end": your-continuous-task.md
   - "The gated interactive family": interactive.md
