@@ -621,8 +621,10 @@ def test_a_terminated_worker_ends_at_once(tmp_path, inside_a_task):
 
 _SIGNAL_IN_A_FINALIZER = """
 import os, signal, sys, time
+import dartil.interrupts
 from dartil.interrupts import Interrupted, stop_on_signals, worker_signals
 
+dartil.interrupts._AGAIN_AFTER = {delay}
 sent = []
 
 class Finalized:
@@ -655,14 +657,20 @@ else:
 """
 
 
+@pytest.mark.parametrize("delay", ["0.01", "0.0"], ids=["as-shipped", "no-delay"])
 @pytest.mark.parametrize(
     ("role", "name"), [("driver", "SIGINT"), ("driver", "SIGTERM"), ("worker", "SIGTERM")]
 )
-def test_a_signal_that_lands_in_a_finalizer_still_stops_and_quietly(role, name):
+def test_a_signal_that_lands_in_a_finalizer_still_stops_and_quietly(role, name, delay):
     """A signal's handler that runs inside a finalizer (in CI: multiprocessing's Finalize
     in a worker) cannot raise there; Python would print "Exception ignored in" and go
-    on. The signal is sent again and stops the work at the next point that can raise."""
-    code = _SIGNAL_IN_A_FINALIZER.replace("{name}", name)
+    on. The signal is sent again and stops the work at the next point that can raise.
+
+    With no delay before the second sending, it arrives while the hook that schedules it
+    is still starting its thread, as a loaded CI machine once made the 10 ms delay run
+    out: the sending waits until the hook has returned (a plain Timer failed this every
+    time)."""
+    code = _SIGNAL_IN_A_FINALIZER.replace("{name}", name).replace("{delay}", delay)
     start = time.monotonic()
     result = subprocess.run(
         [sys.executable, "-c", code, role], capture_output=True, text=True, timeout=60

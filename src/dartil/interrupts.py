@@ -194,7 +194,7 @@ class Terminated(SystemExit):
 #: The signals :func:`_raise_again` sent again, which their handler must treat as the
 #: first arrival it could not raise, not as a second signal; and their timers.
 _SENT_AGAIN: set[int] = set()
-_AGAIN_TIMERS: list[threading.Timer] = []
+_AGAIN_TIMERS: list["_SendAgain"] = []
 
 
 def _raise_again(previous_hook):
@@ -210,12 +210,35 @@ def _raise_again(previous_hook):
         # Not from here: the handler would run at once, inside this hook, which cannot
         # raise either. A moment later the finalizer has returned.
         _SENT_AGAIN.add(stop.signum)
-        again = threading.Timer(_AGAIN_AFTER, _to_main_thread, (stop.signum,))
-        again.daemon = True
+        again = _SendAgain(stop.signum)
         _AGAIN_TIMERS.append(again)
         again.start()
+        again.armed.set()  # (only now: a signal inside start() would land in this hook)
 
     return hook
+
+
+class _SendAgain(threading.Thread):
+    """Sends ``signum`` to the main thread :data:`_AGAIN_AFTER` seconds after it is
+    ``armed``. :func:`_raise_again`'s hook arms it once ``start()`` has returned: under
+    load, a plain Timer's delay could run out while the hook still waited in
+    ``start()``, and the handler then raised inside the hook, which cannot raise
+    ("Exception ignored in sys.unraisablehook"; seen in CI)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(daemon=True, name="dartil-send-again")
+        self.signum = signum
+        self.armed = threading.Event()
+        self.cancelled = threading.Event()
+
+    def run(self) -> None:
+        self.armed.wait()
+        if not self.cancelled.wait(_AGAIN_AFTER):
+            _to_main_thread(self.signum)
+
+    def cancel(self) -> None:
+        self.cancelled.set()
+        self.armed.set()
 
 
 def _to_main_thread(signum: int) -> None:
