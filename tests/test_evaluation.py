@@ -149,3 +149,66 @@ def test_the_kept_frames_by_hand():
     assert kept == list(range(0, 100, 5)) and seconds == pytest.approx(0.1)
     kept, seconds = _kept_frames(frames, 50, None, 7)  # every 15th: 7 frames of 0.3 s
     assert kept == list(range(0, 100, 15)) and seconds == pytest.approx(0.3)
+
+
+class Pushed(gym.Env):
+    """Reward a_0 (the first action component, in [-1, 1]) every step, T = 20."""
+
+    horizon = 20
+
+    def __init__(self) -> None:
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        assert self.action_space.contains(np.asarray(action, dtype=np.float32))
+        self.t += 1
+        return np.zeros(1, np.float32), float(action[0]), False, self.t >= 20, {}
+
+
+class Saturated:
+    """A supervisor whose raw action (5, 0) is far beyond the bounds; it clips itself
+    unless unclipped, as an expert does."""
+
+    def __init__(self, clip: bool = True) -> None:
+        self.clip = clip
+
+    def act(self, observations, envs):
+        raw = np.tile([5.0, 0.0], (len(observations), 1))
+        return np.clip(raw, -1.0, 1.0) if self.clip else raw
+
+    def unclipped(self):
+        return Saturated(clip=False)
+
+
+def test_the_supervisor_under_noise_by_hand_in_both_conventions():
+    """Noise N(0, 0.01 I) on a supervisor saturated at a_0 = 5 (raw) or 1 (clipped).
+    The authors' convention clamps 5 + z to 1 always: the noise-free return exactly. The
+    clipped one executes min(1, 1 + z): E = 1 - sd / sqrt(2 pi) = 0.96011 per step, with a
+    per-step sd of sqrt(sd^2 / 2 - (sd / sqrt(2 pi))^2) = 0.0584, so over 50 x 20 steps
+    the mean is within 4 s.e. = 0.0074 of it."""
+    from dartil.evaluation import supervisor_under_noise
+
+    raw = supervisor_under_noise(Saturated(), Pushed, 0.01, episodes=50, raw_actions=True)
+    assert raw.supervisor_return == 20.0 and np.all(raw.returns == 20.0) and raw.normalized == 1
+    clipped = supervisor_under_noise(Saturated(), Pushed, 0.01, episodes=50)
+    assert clipped.supervisor_return == 20.0
+    sd = 0.1
+    expected = 1 - sd / math.sqrt(2 * math.pi)
+    step_sd = math.sqrt(sd**2 / 2 - (sd / math.sqrt(2 * math.pi)) ** 2)
+    assert abs(clipped.normalized - expected) < 4 * step_sd / math.sqrt(50 * 20)
+    again = supervisor_under_noise(Saturated(), Pushed, 0.01, episodes=50)
+    np.testing.assert_array_equal(again.returns, clipped.returns)  # same seed, same noise
+    with pytest.raises(ValueError, match="continuous action space"):
+        supervisor_under_noise(lambda o, e: np.zeros(len(o), int), _discrete, 0.01)
+    with pytest.raises(ValueError, match="episodes"):
+        supervisor_under_noise(Saturated(), Pushed, 0.01, episodes=0)
+
+
+def _discrete():
+    return gym.make("CartPole-v1", max_episode_steps=5)

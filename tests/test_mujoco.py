@@ -345,6 +345,15 @@ def test_an_expert_for_any_env_at_an_algorithms_defaults(tmp_path):
     assert "mujoco" not in card["versions"]
     evaluated = run_cli([DARTIL, "expert", "eval", out, "--horizon", "200", "--episodes", "2"])
     assert evaluated.returncode == 0, evaluated.stderr
+    # PPO keeps its training noise: the expert under it, beside its noise-free return.
+    noisy = run_cli(
+        [DARTIL, "expert", "eval", out, "--horizon", "50", "--episodes", "2", "--noise",
+         "training", "--raw-actions"],
+    )  # fmt: skip
+    assert noisy.returncode == 0, noisy.stderr
+    trace = float(np.trace(load_expert(out).training_covariance()))
+    assert f"its training noise, tr Sigma {trace:.3g})" in noisy.stdout
+    assert "without noise on the same episodes" in noisy.stdout
 
 
 @pytest.mark.parametrize("name", ["SAC", "TD3", "PPO"])
@@ -362,6 +371,25 @@ def test_an_exported_actor_acts_as_its_model(name, tmp_path):
     expected, _ = model.predict(venv.normalize_obs(observations), deterministic=True)
     np.testing.assert_allclose(policy.predict(observations), expected, atol=1e-5)
     assert policy.squash == (name != "PPO")
+    # The training noise: PPO's state-independent log_std, kept; SAC's is
+    # state-dependent and TD3 has none.
+    if name == "PPO":
+        model.policy.log_std.data[:] = torch_tensor([-0.7])
+        policy = export_policy(model, venv)
+        np.testing.assert_allclose(policy.log_std, [-0.7], atol=1e-7)
+        np.testing.assert_allclose(policy.training_covariance(), [[np.exp(-1.4)]], atol=1e-7)
+    else:
+        assert policy.log_std is None
+        with pytest.raises(ExpertCardError, match="keeps no training noise"):
+            policy.training_covariance()
     policy.save(tmp_path / "expert", {"env": "Pendulum-v1"})
     loaded = ExpertPolicy.load(tmp_path / "expert")
     np.testing.assert_array_equal(loaded.predict(observations), policy.predict(observations))
+    if name == "PPO":
+        np.testing.assert_array_equal(loaded.log_std, policy.log_std)
+
+
+def torch_tensor(values):
+    import torch
+
+    return torch.tensor(values)

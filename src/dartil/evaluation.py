@@ -24,14 +24,14 @@ import numpy as np
 from dartil.backends import BackendConfig, make_backend
 from dartil.envs.probe import horizon_of
 from dartil.methods import Behaviour
-from dartil.noise import uniform_noise
+from dartil.noise import Gaussian, uniform_noise
 from dartil.results import normalise, normalization_rule
 from dartil.rollout import Purpose, RolloutRequest, action_space_of, episode_seeds
 from dartil.run_config import NORMALIZATIONS
-from dartil.supervisors import as_supervisor
+from dartil.supervisors import as_supervisor, unclipped
 from dartil.validation import count, positive_int
 
-__all__ = ["Evaluation", "evaluate_policy", "reference_returns"]
+__all__ = ["Evaluation", "evaluate_policy", "reference_returns", "supervisor_under_noise"]
 
 
 @dataclass(frozen=True)
@@ -114,6 +114,47 @@ def reference_returns(
         request, behaviour=Behaviour(1.0, uniform_noise(request.action_space))
     )
     return float(_returns(make_env, supervisor, randomly, "serial").mean()), expert
+
+
+def supervisor_under_noise(
+    supervisor: Any,
+    make_env: Callable[[], gym.Env],
+    covariance,
+    episodes: int = 20,
+    seed: int = 0,
+    *,
+    raw_actions: bool = False,
+    backend: str | BackendConfig = "serial",
+) -> Evaluation:
+    """The return of a continuous ``supervisor`` executing its actions with Gaussian noise
+    N(0, ``covariance``), as DART's collection executes them, beside its noise-free return
+    on the same episodes (``supervisor_return``; ``normalized`` is their ratio).
+
+    ``raw_actions`` picks the convention as :func:`dartil.train`'s does: False adds the
+    noise to the supervisor's clipped action and clips the sum (dartil's default); True
+    adds it to the raw action and clamps only what reaches the env (the authors' MuJoCo
+    convention). An expert's own training noise is
+    :meth:`~dartil.experts.ExpertPolicy.training_covariance`
+    (``dartil expert eval ENV --noise training``).
+    """
+    episodes = positive_int("episodes", episodes)
+    supervisor = as_supervisor(unclipped(supervisor) if raw_actions else supervisor)
+    request = _request(supervisor, make_env, episodes, count("seed", seed, minimum=0))
+    if not isinstance(request.action_space, gym.spaces.Box):
+        raise ValueError(
+            f"supervisor_under_noise is for a continuous action space (a Box), got "
+            f"{request.action_space}"
+        )
+    request = dataclasses.replace(request, raw_actions=raw_actions, clip_supervisor=not raw_actions)
+    noise_free = float(_returns(make_env, supervisor, request, backend).mean())
+    noisy = dataclasses.replace(request, behaviour=Behaviour(1.0, Gaussian(covariance)))
+    returns = _returns(make_env, supervisor, noisy, backend)
+    return Evaluation(
+        returns,
+        noise_free,
+        normalization="supervisor",
+        normalized=normalise(float(returns.mean()), noise_free, math.nan),
+    )
 
 
 def _request(policy, make_env, episodes: int, seed: int) -> RolloutRequest:

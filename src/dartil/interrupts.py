@@ -194,7 +194,7 @@ class Terminated(SystemExit):
 #: The signals :func:`_raise_again` sent again, which their handler must treat as the
 #: first arrival it could not raise, not as a second signal; and their timers.
 _SENT_AGAIN: set[int] = set()
-_AGAIN_TIMERS: list["_SendAgain"] = []
+_AGAIN_TIMERS: list[_SendAgain] = []
 
 
 def _raise_again(previous_hook):

@@ -50,6 +50,19 @@ def add(commands) -> None:
     evaluate.add_argument("--horizon", type=positive, default=1000, help="T (default 1000)")
     evaluate.add_argument("--episodes", type=positive, default=20, help="episodes (default 20)")
     evaluate.add_argument("--seed", type=non_negative, default=0, help="the first reset seed")
+    evaluate.add_argument(
+        "--noise",
+        type=_noise,
+        help="the expert under Gaussian noise N(0, Sigma) on its actions, beside its "
+        "noise-free return on the same episodes: 'training' (the noise it was trained "
+        "under, where its policy.npz keeps log_std) or a variance v per dimension (v I)",
+    )
+    evaluate.add_argument(
+        "--raw-actions",
+        action="store_true",
+        help="with --noise: the noise on the raw mean and the sum clamped (the authors' "
+        "MuJoCo convention), not on the clipped action",
+    )
     actions.add_parser("list", help="the shipped experts and their cards' returns")
 
 
@@ -88,12 +101,32 @@ def _train(args: argparse.Namespace, console: Console) -> None:
     )
 
 
+def _noise(text: str) -> str | float:
+    """``--noise``: ``training`` or a non-negative variance."""
+    if text == "training":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not (value >= 0.0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(
+            f"--noise takes 'training' or a variance v >= 0 (Sigma = v I), got {text!r}"
+        )
+    return value
+
+
 def _evaluate(args: argparse.Namespace, console: Console) -> None:
     from dartil.experts import load_expert
     from dartil.experts.training import evaluate_policy
 
     policy = load_expert(args.env)
     env_id = policy.card["env"]
+    if args.noise is not None:
+        _evaluate_under_noise(policy, env_id, args, console)
+        return
+    if args.raw_actions:
+        raise ValueError("--raw-actions applies with --noise (the convention of the noise)")
     mean, std = evaluate_policy(policy, env_id, args.horizon, args.episodes, args.seed)
     sem = std / max(args.episodes - 1, 1) ** 0.5
     console.print(
@@ -112,3 +145,30 @@ def _list(console: Console) -> None:
             f"{card['return_T1000']['mean']:.0f} (T = 1000), {card['return_T500']['mean']:.0f} "
             "(T = 500)"
         )
+
+
+def _evaluate_under_noise(policy, env_id: str, args: argparse.Namespace, console: Console) -> None:
+    import functools
+
+    import gymnasium as gym
+    import numpy as np
+
+    from dartil.evaluation import supervisor_under_noise
+
+    training = args.noise == "training"
+    covariance = policy.training_covariance() if training else float(args.noise)
+    make_env = functools.partial(gym.make, env_id, max_episode_steps=args.horizon)
+    result = supervisor_under_noise(
+        policy, make_env, covariance, args.episodes, args.seed, raw_actions=args.raw_actions
+    )
+    trace = (
+        float(np.trace(np.atleast_2d(covariance))) if training else covariance * policy.action_size
+    )
+    where = "its raw mean, then clamped" if args.raw_actions else "its clipped action, then clipped"
+    console.print(
+        f"{env_id}: return {result.mean:.1f} +- {result.sem:.1f} (s.e.) over {args.episodes} "
+        f"episodes of T = {args.horizon} under N(0, Sigma) "
+        f"({'its training noise, ' if training else ''}tr Sigma {trace:.3g}) on {where}; "
+        f"{result.supervisor_return:.1f} without noise on the same episodes "
+        f"({100 * (result.normalized - 1):+.0f}%)"
+    )

@@ -784,11 +784,10 @@ def _interactive_hopper(scale: str) -> FigureSpec:
         if m.label in ("BC", "DAgger", "DART")
     )
     lines = (*kept, *_gated_lines(1.0, {"covariance": 0.04}, safety="fall"))
-    spec = dataclasses.replace(
-        base,
-        panels=(dataclasses.replace(panel, methods=lines, subsample=None),),
-        supervisor_rollouts=5,  # (the learner's loss on the expert's distribution too)
-        secondary_metrics=(*base.secondary_metrics, "supervisor_loss_rate"),
+    spec = _with_supervisor_loss(
+        dataclasses.replace(
+            base, panels=(dataclasses.replace(panel, methods=lines, subsample=None),)
+        )
     )
     return _interactive_spec(
         spec,
@@ -1021,12 +1020,29 @@ def _mujoco_authors(spec: FigureSpec) -> FigureSpec:
     return _as_authors(spec, panels, note, "the authors' convention", secondary_metrics=metrics)
 
 
+#: Noise-free supervisor rollouts held out per run where a figure shows the learner's
+#: loss on the supervisor's distribution (``supervisor_loss_rate``).
+SUPERVISOR_ROLLOUTS = 5
+
+
+def _with_supervisor_loss(spec: FigureSpec) -> FigureSpec:
+    """``spec`` with the learner's loss on the supervisor's distribution beside its loss
+    on its own: :data:`SUPERVISOR_ROLLOUTS` held-out noise-free rollouts per run."""
+    return dataclasses.replace(
+        spec,
+        supervisor_rollouts=SUPERVISOR_ROLLOUTS,
+        secondary_metrics=(*spec.secondary_metrics, "supervisor_loss_rate"),
+    )
+
+
 def _authors_any(spec: FigureSpec) -> FigureSpec:
-    """The authors' protocol of a Grid-World figure, of Fig. 4 or of the MuJoCo ones."""
+    """The authors' protocol of a Grid-World figure, of Fig. 4 or of the MuJoCo ones (the
+    MuJoCo figure and its appendix with the loss on the supervisor's distribution beside
+    the loss the paper plots, issue 43)."""
     if spec.name == "fig4":
         return _fig4_authors(spec)
     if spec.domain == "mujoco":
-        return _mujoco_authors(spec)
+        return _with_supervisor_loss(_mujoco_authors(spec))
     return _authors(spec)
 
 

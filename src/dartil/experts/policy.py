@@ -5,7 +5,8 @@ A trained expert is one directory:
 
 - ``policy.npz``: the observation statistics (``obs_mean``, ``obs_var``, ``clip_obs``,
   ``epsilon``), the layers ``weight_i`` / ``bias_i`` of the deterministic mean (the
-  policy network, then the action head) and the action bounds;
+  policy network, then the action head), the action bounds and, for an on-policy
+  algorithm's expert, ``log_std``, its training noise;
 - ``card.json``: the env, the algorithm, its settings, steps, seed, versions, training
   time, the returns measured at T = 1000 and T = 500, and the SHA-256 of ``policy.npz``.
 
@@ -56,6 +57,11 @@ class ExpertPolicy:
             (:meth:`unclipped`, ``train(raw_actions=True)``).
         squash: the output goes through a tanh into ``[low, high]`` (SAC's and TD3's
             actors): ``low + (tanh(x) + 1) (high - low) / 2``, in the bounds already.
+        log_std: the log standard deviations of the trained Gaussian policy's action
+            noise, one per action dimension, state-independent (PPO, TRPO and A2C without
+            gSDE): the noise the expert learned under (:meth:`training_covariance`).
+            None where it was not kept: SAC's is state-dependent, TD3 has none, and the
+            shipped experts were exported before dartil kept it.
     """
 
     weights: tuple[np.ndarray, ...]
@@ -70,12 +76,32 @@ class ExpertPolicy:
     card: dict[str, Any] | None = None
     clip_actions: bool = True
     squash: bool = False
+    log_std: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.activation not in ACTIVATIONS:
             raise ValueError(
                 f"activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}"
             )
+        if self.log_std is not None and np.shape(self.log_std) != (self.action_size,):
+            raise ValueError(
+                f"log_std must have one entry per action dimension ({self.action_size}), got "
+                f"shape {np.shape(self.log_std)}"
+            )
+
+    def training_covariance(self) -> np.ndarray:
+        """Sigma of the Gaussian noise the expert was trained under, ``diag(exp(2
+        log_std))``, on its raw mean action (SB3 samples ``N(mean, Sigma)`` and clips the
+        sample to the bounds); an :class:`ExpertCardError` where it was not kept."""
+        if self.log_std is None:
+            env = (self.card or {}).get("env", "this expert")
+            raise ExpertCardError(
+                f"the expert of {env} keeps no training noise (log_std): only experts of an "
+                "on-policy algorithm (ppo, trpo, a2c) exported since dartil kept it do; "
+                "export it again from its training checkpoint (dartil expert train ENV "
+                "--out DIR resumes and exports)"
+            )
+        return np.diag(np.exp(2.0 * np.asarray(self.log_std, np.float64)))
 
     @property
     def observation_size(self) -> int:
@@ -151,6 +177,7 @@ class ExpertPolicy:
             "low": self.low,
             "high": self.high,
             **({"squash": np.array(True)} if self.squash else {}),
+            **({"log_std": self.log_std} if self.log_std is not None else {}),
         }
         for i, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
             arrays[f"weight_{i}"], arrays[f"bias_{i}"] = weight, bias
@@ -200,6 +227,7 @@ class ExpertPolicy:
             np.asarray(arrays["high"], np.float64),
             card,
             squash=bool(arrays.get("squash", False)),
+            log_std=(np.asarray(arrays["log_std"], np.float64) if "log_std" in arrays else None),
         )
 
 

@@ -282,7 +282,8 @@ def _card(spec: Recipe, model, seed: int, seconds: float) -> dict[str, Any]:
 
 def export_policy(model, venv) -> ExpertPolicy:
     """The deterministic mean of an SB3 actor-critic ``model`` with the observation
-    statistics of its VecNormalize ``venv``, as an :class:`ExpertPolicy`."""
+    statistics of its VecNormalize ``venv``, as an :class:`ExpertPolicy` (with its
+    training noise's ``log_std`` where the algorithm has a state-independent one)."""
     import torch
 
     policy = model.policy
@@ -306,7 +307,19 @@ def export_policy(model, venv) -> ExpertPolicy:
         np.asarray(space.low, np.float64),
         np.asarray(space.high, np.float64),
         squash=squash,
+        log_std=_log_std(policy),
     )
+
+
+def _log_std(policy) -> np.ndarray | None:
+    """An on-policy Gaussian policy's state-independent log standard deviations (its
+    ``log_std`` parameter); None for SAC (state-dependent), TD3 (no noise) and gSDE."""
+    log_std = getattr(policy, "log_std", None)
+    if not hasattr(policy, "mlp_extractor") or getattr(policy, "use_sde", False):
+        return None
+    if log_std is None or tuple(log_std.shape) != tuple(policy.action_space.shape):
+        return None
+    return log_std.detach().double().numpy().copy()
 
 
 def _actor_modules(policy) -> tuple[list, bool]:
