@@ -153,7 +153,7 @@ def test_figure_specs_follow_the_paper():
     assert len(fig5.panels[0].methods) == 11 and fig5.environments == 4
     assert set(FIGURES) == {
         *("fig1", "fig2", "fig4", "fig5", "lunar", "ablation", "fig4-ablation", "mujoco"),
-        *("mujoco-random", "mujoco-caps"),
+        *("mujoco-random", "mujoco-caps", "mujoco-caps-walker2d"),
         *("interactive-gridworld", "interactive-lunar", "interactive-hopper"),
     }
 

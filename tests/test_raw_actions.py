@@ -189,6 +189,16 @@ def test_the_caps_ablation_changes_one_thing_a_panel_and_its_claims_by_hand():
     found = [c.measured for c in claims(pd.DataFrame(rows), spec)]
     assert found[0] == "BC 0.55 +- 0.05, DART 0.65 +- 0.05"
     assert found[3] == "BC 0.85 +- 0.05, DART 0.65 +- 0.05"
+    # Walker2d's: the same four changes, a figure of its own (Hopper's cells keep theirs).
+    walker = figure_spec("mujoco-caps-walker2d", "quick")
+    assert [p.name.split(": ")[1] for p in walker.panels] == [
+        p.name.split(": ")[1] for p in spec.panels
+    ]
+    assert {p.env_options["task"] for p in walker.panels} == {"Walker2d-v5"}
+    renamed = [dataclasses.replace(p, name=p.name.replace("Walker2d", "Hopper"),
+                                   env_options={"task": "Hopper-v5"}) for p in walker.panels]  # fmt: skip
+    assert renamed == list(spec.panels)
+    assert len(claims(pd.DataFrame([{**r, "panel": walker.panels[0].name} for r in rows]), walker))
 
 
 def test_reproduce_mujoco_under_the_authors_convention_end_to_end(tmp_path):

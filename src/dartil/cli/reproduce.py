@@ -37,13 +37,14 @@ def add(commands) -> None:
         "reproduce",
         help="reproduce a figure of the paper (fig1, fig2, fig4, fig5), the continuous-action "
         "experiments (lunar; mujoco and mujoco-random, the published version's), the "
-        "ablations of the authors' settings (ablation, fig4-ablation, mujoco-caps), the "
+        "ablations of the authors' settings (ablation, fig4-ablation, mujoco-caps and "
+        "mujoco-caps-walker2d), the "
         "gated interactive family beside DART (interactive), or all",
     )
     parser.add_argument(
         "figure",
         help="fig1, fig2, fig4, fig5, lunar, ablation, fig4-ablation, mujoco, mujoco-random, "
-        "mujoco-caps, interactive (interactive-gridworld, interactive-lunar and "
+        "mujoco-caps, mujoco-caps-walker2d, interactive (interactive-gridworld, interactive-lunar and "
         "interactive-hopper), all, or a spec file (JSON)",
     )
     parser.add_argument(

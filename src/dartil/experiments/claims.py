@@ -448,6 +448,7 @@ _CLAIMS = {
     "mujoco": _mujoco,
     "mujoco-random": _mujoco_random,
     "mujoco-caps": _mujoco_caps,
+    "mujoco-caps-walker2d": _mujoco_caps,
     "interactive-gridworld": _interactive,
     "interactive-lunar": _interactive,
     "interactive-hopper": _interactive,

@@ -693,6 +693,17 @@ def _mujoco_caps(scale: str, tasks: tuple[str, ...] = ("Hopper-v5",)) -> FigureS
     )
 
 
+def _mujoco_caps_walker2d(scale: str) -> FigureSpec:
+    """:func:`_mujoco_caps` on Walker2d, a figure of its own so that Hopper's finished
+    cells keep their spec (a cell's digest is its whole figure's)."""
+    return dataclasses.replace(
+        _mujoco_caps(scale, ("Walker2d-v5",)),
+        name="mujoco-caps-walker2d",
+        title="What caps the MuJoCo learners on Walker2d: one change at a time [the authors' "
+        "convention]",
+    )
+
+
 # -- the gated interactive family beside DART (issue 47) -----------------------------------
 def _gated_lines(tau: float, noise: dict, safety: str | None = None) -> tuple[MethodSpec, ...]:
     """HG-DAgger's simulated human, SafeDAgger, EnsembleDAgger and LazyDAgger (its
@@ -1104,6 +1115,7 @@ FIGURES = {
     "mujoco": _mujoco,
     "mujoco-random": _mujoco_random,
     "mujoco-caps": _mujoco_caps,
+    "mujoco-caps-walker2d": _mujoco_caps_walker2d,
     "interactive-gridworld": _interactive_gridworld,
     "interactive-lunar": _interactive_lunar,
     "interactive-hopper": _interactive_hopper,
