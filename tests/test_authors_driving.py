@@ -67,7 +67,7 @@ def test_the_first_batch_counting(make_grid, grid_supervisor):
     assert panel.first_batch and panel.iterations == 3
     assert panel.line("dagger", batch_size=10).batch_size == 10
     dart = panel.line("dart").build()
-    assert dart.first_update == 0 and dart.estimates_after(0)
+    assert dart.schedule.first_update == 0 and dart.estimates_after(0)
     assert FigureSpec.from_dict(spec.to_dict()) == spec
     # The text's spec JSON has no first_batch key: its digest is as before.
     assert "first_batch" not in figure_spec("fig4", "quick").to_dict()["panels"][0]
@@ -191,5 +191,5 @@ def test_the_fig4_ablation_switches_each_difference_on_alone():
     assert not text.first_batch and first.first_batch and every.first_batch
     assert "max_steps" in fit.learner_options and "max_steps" not in noise.learner_options
     assert network.learner_options["padding"] == "same"
-    assert noise.line("dart").build().estimate_on == "evaluation"
+    assert noise.line("dart").build().estimation.kind == "evaluation"
     assert dataclasses.replace(spec).metrics == ("reward", "running_mean_reward")

@@ -299,7 +299,8 @@ def test_method_flags_reach_the_method_and_leave_its_defaults_alone():
 
     assert method("--method", "dart") == DART(0.5)  # --epsilon's default, on discrete actions
     assert method("--method", "dart", discrete=False) == DART()  # Gaussian: DART's own
-    assert method("--method", "dart", "--estimation-rollouts", "3") == DART(0.5, 3)
+    three = DART(0.5, estimation_rollouts=3)
+    assert method("--method", "dart", "--estimation-rollouts", "3") == three
     assert method("--method", "dart", "--epsilon", "0.2").epsilon0 == 0.2
     assert method("--method", "dagger", "--beta", "0.3") == DAgger(beta=0.3)
     assert method("--method", "fixed").epsilon == 0.5

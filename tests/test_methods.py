@@ -100,7 +100,7 @@ def test_two_darts_that_differ_have_two_names():
     darts = [
         DART(),
         DART(0.5),
-        DART(0.5, 3),
+        DART(0.5, estimation_rollouts=3),
         DART(estimation_rollouts=2),
         DART(covariance0=0.1),
         DART(trace_budget=2.0),

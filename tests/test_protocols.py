@@ -156,9 +156,9 @@ def test_the_authors_protocol_spec_and_its_json_round_trip():
         dart.law,
         dart.update,
         dart.grid_statistic,
-        dart.estimation_rollouts,
+        dart.estimation.rollouts,
         len(dart.grid),
-        dart.freeze_below,
+        dart.freeze.below,
     ) == ("uniform", "grid", "mean-loss", 20, 10, 0.15)
     assert FigureSpec.from_dict(json.loads(json.dumps(spec.to_dict()))) == spec
     assert figure_spec("fig2", "quick") == figure_spec("fig2", "quick", protocol="paper")
@@ -181,7 +181,7 @@ def test_the_authors_protocol_follows_each_figures_scripts():
         3,
     )
     dart = small.line("dart", epsilon0=0.4).build()
-    assert (dart.freeze_below, dart.estimation_rollouts, dart.grid_statistic) == (
+    assert (dart.freeze, dart.estimation.rollouts, dart.grid_statistic) == (
         None,
         50,
         "mean-loss",

@@ -195,8 +195,12 @@ def test_the_caps_ablation_changes_one_thing_a_panel_and_its_claims_by_hand():
         p.name.split(": ")[1] for p in spec.panels
     ]
     assert {p.env_options["task"] for p in walker.panels} == {"Walker2d-v5"}
-    renamed = [dataclasses.replace(p, name=p.name.replace("Walker2d", "Hopper"),
-                                   env_options={"task": "Hopper-v5"}) for p in walker.panels]  # fmt: skip
+    renamed = [
+        dataclasses.replace(
+            p, name=p.name.replace("Walker2d", "Hopper"), env_options={"task": "Hopper-v5"}
+        )
+        for p in walker.panels
+    ]
     assert renamed == list(spec.panels)
     assert len(claims(pd.DataFrame([{**r, "panel": walker.panels[0].name} for r in rows]), walker))
 

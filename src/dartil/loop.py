@@ -33,6 +33,7 @@ from dartil.checkpoint import Checkpoint, LoopState
 from dartil.data import Dataset
 from dartil.envs.probe import horizon_of, make_env_factory, success_rule
 from dartil.envs.source import env_source
+from dartil.estimates import Measured
 from dartil.learners import batch_free_predict, fit_learner
 from dartil.learners.tabulated import tabulate as tabulated
 from dartil.methods import Behaviour, GateFit, Method
@@ -378,23 +379,22 @@ class Loop:
                 self.gate = self.method.fit_gate(self.gate_fit(n))
         fitted = time.perf_counter()
         estimating = refit and n < self.budget.iterations and self.method.estimates_after(n)
-        source = self.method.estimate_on if estimating else None
-        c = self.method.estimation_rollouts if source == "extra" else 0
-        if evaluated or source == "evaluation":
-            evaluation, estimation = self.evaluate_and_estimate(n, behaviour, c)
+        source = self.method.estimation if estimating else None
+        c = source.extra_rollouts if source is not None else 0
+        if evaluated or (source is not None and source.reads_evaluation):
+            evaluation, extra = self.evaluate_and_estimate(n, behaviour, c)
         else:
-            evaluation, estimation = None, self.estimation_only(n, behaviour, c)
-        if source == "evaluation":  # (the evaluations themselves: no further queries)
-            estimation = evaluation
+            evaluation, extra = None, self.estimation_only(n, behaviour, c)
         self.extra_rollouts += c
-        self.estimate = self.next_estimate(estimation)
-        if source == "held-out":
-            self.estimate = self.held_out_estimate(self.method.estimation_window)
-            estimation = self.estimate
+        if source is not None:  # (else the last estimate stays, and the behaviour it set)
+            measured = Measured(
+                extra, evaluation, self.held_out_estimate, self.estimate, self.task.horizon
+            )
+            self.estimate = source.estimate(measured)
         times = (collected - started, fitted - collected, time.perf_counter() - fitted)
         if not evaluated:
             return None, times
-        return self.record(n, behaviour, evaluation, estimation is not None), times
+        return self.record(n, behaviour, evaluation, source is not None), times
 
     def labelled(self, batch: RolloutBatch) -> RolloutBatch:
         """The steps of a training batch that join the aggregate: all of them, or, for
@@ -467,17 +467,6 @@ class Loop:
         estimating = self.method.estimation_behaviour(behaviour)
         return self.rollouts(n, Purpose.ESTIMATE, c, estimating, self.policy)
 
-    def next_estimate(self, estimation: RolloutBatch | None):
-        """The estimate the next behaviour comes from: this iteration's (pooled with the
-        earlier ones' rollouts where the method pools them), or, where none was made (a
-        kept learner, a schedule of updates), the last one: the behaviour it set stays."""
-        if estimation is None:
-            return self.estimate
-        estimate = SurrogateEstimate.of(estimation, self.task.horizon)
-        if self.method.pools_estimates and self.estimate is not None:
-            estimate = self.estimate.joined(estimate)
-        return estimate
-
     def hold_out(self, n: int, batch: RolloutBatch) -> RolloutBatch:
         """The steps of a training batch the aggregate keeps (all of them, or every
         ``subsample``-th of each episode from a random offset); the others are held out,
@@ -498,7 +487,8 @@ class Loop:
         the mean over them of (1/T_c) sum e e^T, the authors' ``sample_covariance_trajs``)."""
         if not self.held_out:
             raise ValueError(
-                "estimate_on='held-out' needs held-out steps: train with subsample= (the "
+                "estimate_on='held-out' (HeldOutSteps) needs held-out steps: train with "
+                "subsample= (the "
                 "steps of each demonstration that the aggregate does not keep)"
             )
         losses, lengths, outer = [], [], []

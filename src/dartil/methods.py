@@ -42,12 +42,20 @@ from __future__ import annotations
 import copy
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import KW_ONLY, InitVar, dataclass, field, replace
 from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 
+from dartil.estimates import (
+    DEFAULT_C,
+    EstimateSource,
+    ExtraRollouts,
+    Freeze,
+    UpdateSchedule,
+    source_of,
+)
 from dartil.gates import ClassifierGate, DiscrepancyGate, EnsembleGate, Gate
 from dartil.noise import (
     EpsilonGreedy,
@@ -57,7 +65,7 @@ from dartil.noise import (
     noise_free,
     random_covariance,
 )
-from dartil.validation import positive_int, positive_number, probability
+from dartil.validation import iteration_schedule, positive_int, positive_number, probability
 
 __all__ = [
     "BETA_SCHEDULES",
@@ -136,20 +144,13 @@ class Method(ABC):
     """Base class: a method maps an iteration to its :class:`Behaviour`.
 
     Attributes:
-        estimation_rollouts: C, the rollouts the method needs after each fit to choose
-            the next behaviour (DART's policy evaluation); 0 for the others.
         uses_noise: whether the method injects noise into the supervisor's actions.
     """
 
-    estimation_rollouts: int = 0
     uses_noise: bool = False
-    #: Where the estimate comes from (:data:`ESTIMATES_ON`): C extra rollouts, the
-    #: evaluation rollouts, or the training rollouts' held-out steps.
-    estimate_on: str = "extra"
-    #: With ``estimate_on="held-out"``: the last this many demonstrations' held-out steps.
-    estimation_window: int = 5
-    #: Whether each estimate pools the earlier ones' rollouts.
-    pools_estimates: bool = False
+    #: Where the estimate that chooses the next behaviour comes from
+    #: (:mod:`dartil.estimates`); None: the method makes none.
+    estimation: EstimateSource | None = None
     #: Whether a gate decides who acts and only the supervisor's steps are labelled
     #: (the gated interactive family; :meth:`fit_gate` fits the gate after each fit).
     gated: ClassVar[bool] = False
@@ -182,8 +183,9 @@ class Method(ABC):
         """
 
     def estimates_after(self, iteration: int) -> bool:
-        """Whether the learner fitted after ``iteration`` is rolled out C times for J_hat."""
-        return self.estimation_rollouts > 0
+        """Whether the learner fitted after ``iteration`` is estimated (its
+        :attr:`estimation` then says from what)."""
+        return self.estimation is not None
 
     def updates_actor(self, iteration: int) -> bool:
         """Whether the learner fitted after ``iteration`` acts in the rollouts from
@@ -209,17 +211,6 @@ class Method(ABC):
     @property
     def name(self) -> str:
         return type(self).__name__
-
-
-def _iterations(name: str, values) -> tuple[int, ...]:
-    """A schedule of iterations: non-negative integers, as a sorted tuple."""
-    try:
-        chosen = tuple(sorted({int(v) for v in values}))
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a list of iterations, got {values!r}") from None
-    if not chosen or chosen[0] < 0 or any(float(v) != int(v) for v in values):
-        raise ValueError(f"{name} must be non-negative whole iterations, got {values!r}")
-    return chosen
 
 
 # -- beta schedules -------------------------------------------------------------------------
@@ -308,7 +299,7 @@ class DAgger(Method):
             object.__setattr__(self, "beta", schedule(probability("beta", self.beta)))
         if self.actor_updates is not None:
             object.__setattr__(
-                self, "actor_updates", _iterations("actor_updates", self.actor_updates)
+                self, "actor_updates", iteration_schedule("actor_updates", self.actor_updates)
             )
 
     def updates_actor(self, iteration: int) -> bool:
@@ -478,13 +469,6 @@ class FixedNoise(_NoisyMethod):
         return f"Fixed({self.noise.label})"
 
 
-#: Where DART's estimate of J comes from: C extra learner rollouts, or the evaluations.
-ESTIMATES_ON = ("extra", "evaluation", "held-out")
-
-#: DART's default C (Sec. 6.1's; a name shows any other).
-_DART_C = 5
-
-
 @dataclass(frozen=True)
 class DART(_NoisyMethod):
     """DART (Alg. 2): the noisy supervisor, its noise set from the learner's surrogate loss.
@@ -516,11 +500,20 @@ class DART(_NoisyMethod):
     With none of the parameters of either form, the form is picked from the env's action
     space (eps_0 = 0.5 for a discrete one, Sigma_0 = 0 for a continuous one).
 
+    The estimate is three named parts (:mod:`dartil.estimates`): where it comes from
+    (``estimation``: Alg. 2's C extra rollouts by default), when it is made
+    (``schedule``) and the freeze; the authors' protocols choose other parts
+    (``dartil.experiments.specs``). The flat keywords DART took before its parts were
+    named still build them, as the figures' specs and ``--method-arg`` give them:
+    ``estimation_rollouts`` (C), ``estimate_on`` (``"extra"``, ``"evaluation"`` or
+    ``"held-out"``), ``estimation_window``, ``pooled``, ``updates``, ``first_update`` and
+    ``freeze_below``; its repr is that flat form, so a run's key is what it was.
+
     Args:
         epsilon0: eps_0, in [0, 1] (discrete actions; default 0.5).
-        estimation_rollouts: C, the rollouts per estimate (5 in Sec. 6.1, 10 in
-            Sec. 6.2; the authors' code used 50); they are extra supervisor queries,
-            counted in ``extra_rollouts``.
+        covariance0: Sigma_0 (continuous actions): a matrix, diagonal, or number.
+        trace_budget: alpha (continuous actions), or None to use the estimate as it is.
+        isotropic: use a multiple of the identity with the estimate's trace.
         law: the eps-greedy law, ``"others"`` (the paper's) or ``"uniform"`` (the
             authors' code's).
         update: ``"closed-form"`` (eps = J_hat / T, the paper's) or ``"grid"`` (the grid
@@ -529,39 +522,16 @@ class DART(_NoisyMethod):
             ``linspace(0, 1, n)``, the authors' 10, or the points) and ``"mean"``,
             ``"mean-loss"`` (the authors' code) or ``"worst"`` (see
             :class:`dartil.noise.EpsilonGreedy`).
-        covariance0: Sigma_0 (continuous actions): a matrix, diagonal, or number.
-        trace_budget: alpha (continuous actions), or None to use the estimate as it is.
-        isotropic: use a multiple of the identity with the estimate's trace.
-        estimate_on: ``"extra"`` (Alg. 2): C more learner rollouts after each fit, extra
-            supervisor queries counted in ``extra_rollouts``; ``"evaluation"``: the
-            iteration's evaluation rollouts themselves (the authors' driving code
-            reuses its 20; no extra queries, C is then unused); ``"held-out"``: the
-            held-out steps of the last ``estimation_window`` demonstrations of a run that
-            subsamples them (``train(subsample=)``), with the fitted learner's errors
-            there: the CoRL version's MuJoCo code (BerkeleyAutomation/DART,
-            ``test_dart.py:47-58``, ``noise.py:34-50``).
-        estimation_window: the demonstrations ``"held-out"`` reads (the authors': 5).
-        updates: None, or the iterations that start with a new estimate: the authors'
-            ``--update 1 7`` (the learner fitted on the data before iteration 1, and
-            before 7, sets the noise from then on). None: after every fit from
-            ``first_update`` on (Alg. 2).
-        pooled: the estimate pools every estimation rollout since the run began, not
-            the last fit's alone (the authors' driving ``cal_eps``, dart_agent.py:46-60).
-        first_update: the iteration whose fit the first update follows (1: eps_0 covers
-            the initial demonstration and the first batch, Alg. 2 as dartil counts it;
-            0 where iteration 0 is itself a batch of M, the authors' driving counting).
-        freeze_below: the freeze of the authors' code (jon--lee/grid 44fe41a,
-            ``scikit_supervise.py:125-126, 151-152``): once an update sets the noise
-            below this level (eps, or tr Sigma for Gaussian noise;
-            :attr:`dartil.noise.Noise.magnitude`), the noise and the learner stay as
-            they are for the rest of the run: collection goes on with that noise, the
-            learner is not refit, and no more estimation rollouts are made. An early
-            stop for a learner that later refits into worse policies. None (the
-            default, the paper's Alg. 2): no freeze.
+        estimation: where each estimate comes from: :class:`ExtraRollouts` (Alg. 2, C
+            of them, extra supervisor queries counted in ``extra_rollouts``),
+            :class:`EvaluationRollouts` or :class:`HeldOutSteps`.
+        schedule: when the noise is updated (:class:`UpdateSchedule`; Alg. 2's: after
+            every fit from n = 1 on).
+        freeze: the authors' freeze (:class:`Freeze`), or None (Alg. 2: none).
     """
 
     epsilon0: float | None = None
-    estimation_rollouts: int = _DART_C
+    _: KW_ONLY  # (the rest by keyword: DART's second positional was once C)
     covariance0: object = field(default=None, compare=False)
     trace_budget: float | None = None
     isotropic: bool = False
@@ -569,37 +539,26 @@ class DART(_NoisyMethod):
     update: str = "closed-form"
     grid: Any = 10
     grid_statistic: str = "mean"
-    estimate_on: str = "extra"
-    estimation_window: int = 5
-    updates: tuple[int, ...] | None = None
-    pooled: bool = False
-    first_update: int = 1
-    freeze_below: float | None = None
+    estimation: EstimateSource = field(default_factory=ExtraRollouts)
+    schedule: UpdateSchedule = field(default_factory=UpdateSchedule)
+    freeze: Freeze | None = None
     noise: Noise | None = field(init=False, repr=False, compare=False)
+    estimation_rollouts: InitVar[int | None] = None
+    estimate_on: InitVar[str | None] = None
+    estimation_window: InitVar[int | None] = None
+    pooled: InitVar[bool | None] = None
+    updates: InitVar[Any] = None
+    first_update: InitVar[int | None] = None
+    freeze_below: InitVar[float | None] = None
     family_parameters: ClassVar[dict[str, str]] = {
         "discrete": "epsilon0 (or nothing) instead of covariance0 / trace_budget / isotropic",
         "continuous": "covariance0 or trace_budget (or nothing) instead of epsilon0 / law / update",
     }
 
-    def __post_init__(self) -> None:
+    def __post_init__(self, *flat) -> None:
         if self.epsilon0 is not None:
             probability("epsilon0", self.epsilon0)
-        positive_int("estimation_rollouts", self.estimation_rollouts)
-        if self.estimate_on not in ESTIMATES_ON:
-            raise ValueError(f"estimate_on must be one of {ESTIMATES_ON}, got {self.estimate_on!r}")
-        positive_int("estimation_window", self.estimation_window)
-        if self.updates is not None:
-            object.__setattr__(self, "updates", _iterations("updates", self.updates))
-        if not isinstance(self.pooled, bool | np.bool_):
-            raise TypeError(f"pooled must be True or False, got {self.pooled!r}")
-        if self.first_update not in (0, 1):
-            raise ValueError(f"first_update must be 0 or 1, got {self.first_update!r}")
-        if self.freeze_below is not None:
-            level = self.freeze_below
-            if isinstance(level, bool) or not isinstance(level, int | float | np.number):
-                raise TypeError(f"freeze_below must be a number or None, got {level!r}")
-            if not (np.isfinite(level) and level > 0):
-                raise ValueError(f"freeze_below must be a positive noise level, got {level!r}")
+        self._parts_from(*flat)
         if not isinstance(self.isotropic, bool | np.bool_):
             raise TypeError(f"isotropic must be True or False, got {self.isotropic!r}")
         object.__setattr__(self, "grid", self._eps_noise(0.0).grid)  # validated, as points
@@ -617,6 +576,70 @@ class DART(_NoisyMethod):
             },
         )
         object.__setattr__(self, "noise", self._start(None))
+
+    def _parts_from(self, rollouts, on, window, pooled, updates, first, below) -> None:
+        """The estimate's parts from the flat keywords, where any is given."""
+        for name, part, kind in (
+            ("estimation", self.estimation, EstimateSource),
+            ("schedule", self.schedule, UpdateSchedule),
+        ):
+            if not isinstance(part, kind):
+                raise TypeError(f"{name} must be a dartil.estimates.{kind.__name__}, got {part!r}")
+        if self.freeze is not None and not isinstance(self.freeze, Freeze):
+            raise TypeError(
+                f"freeze must be a dartil.estimates.Freeze or None, got {self.freeze!r}"
+            )
+        given = {
+            "estimation": (rollouts, on, window, pooled),
+            "schedule": (updates, first),
+            "freeze": (below,),
+        }
+        defaults = {"estimation": ExtraRollouts(), "schedule": UpdateSchedule(), "freeze": None}
+        for part, values in given.items():
+            if all(v is None for v in values):
+                continue
+            if getattr(self, part) != defaults[part]:
+                raise TypeError(
+                    f"DART takes its {part} as a part ({part}=) or as flat keywords, not both"
+                )
+        source = self.estimation
+        if any(v is not None for v in given["estimation"]):
+            source = source_of(
+                "extra" if on is None else on,
+                DEFAULT_C if rollouts is None else rollouts,
+                5 if window is None else window,
+                False if pooled is None else pooled,
+            )
+        schedule = self.schedule
+        if updates is not None or first is not None:
+            schedule = UpdateSchedule(updates, 1 if first is None else first)
+        object.__setattr__(self, "estimation", source)
+        object.__setattr__(self, "schedule", schedule)
+        if below is not None:
+            object.__setattr__(self, "freeze", Freeze(below))
+
+    def __repr__(self) -> str:
+        """The flat constructor form (the keywords DART took before its parts were
+        named): the same text, so the same run key, as before."""
+        source = self.estimation
+        flat = {
+            "epsilon0": self.epsilon0,
+            "estimation_rollouts": source.extra_rollouts or DEFAULT_C,
+            "covariance0": self.covariance0,
+            "trace_budget": self.trace_budget,
+            "isotropic": self.isotropic,
+            "law": self.law,
+            "update": self.update,
+            "grid": self.grid,
+            "grid_statistic": self.grid_statistic,
+            "estimate_on": source.kind,
+            "estimation_window": getattr(source, "window", 5),
+            "updates": self.schedule.updates,
+            "pooled": source.pooled,
+            "first_update": self.schedule.first_update,
+            "freeze_below": None if self.freeze is None else self.freeze.below,
+        }
+        return "DART(" + ", ".join(f"{key}={value!r}" for key, value in flat.items()) + ")"
 
     def _start(self, space: gym.Space | None) -> Noise | None:
         """eps_0 or Sigma_0 as a noise object; None while the family is open (no space)."""
@@ -659,17 +682,10 @@ class DART(_NoisyMethod):
         return super().for_action_space(space, seed)
 
     def estimates_after(self, iteration: int) -> bool:
-        if self.updates is not None:  # (the authors' --update: i in update refits first)
-            return iteration + 1 in self.updates
-        # eps_0 covers iterations 0 and 1; the first update follows the first batch's fit.
-        return iteration >= self.first_update
+        return self.schedule.estimates_after(iteration)
 
     def needs_fit_after(self, iteration: int) -> bool:
         return self.estimates_after(iteration)  # (the noise comes from that fit's errors)
-
-    @property
-    def pools_estimates(self) -> bool:
-        return bool(self.pooled)
 
     def estimation_behaviour(self, behaviour: Behaviour) -> Behaviour:
         if behaviour.noise is not None and behaviour.noise.estimates_under_noise:
@@ -678,17 +694,16 @@ class DART(_NoisyMethod):
 
     def behaviour(self, iteration, estimate) -> Behaviour:
         noise = self.noise if self.noise is not None else self._eps_noise(0.5)
-        early = self.updates is None and iteration <= self.first_update
-        if early or estimate is None:
+        if self.schedule.starts(iteration) or estimate is None:
             return Behaviour(beta=1.0, noise=noise)
         return Behaviour(beta=1.0, noise=noise.updated(estimate))
 
     def frozen(self, estimate: SurrogateEstimate | None) -> bool:
-        """Whether ``estimate`` set the noise below ``freeze_below`` (then nothing moves)."""
-        if self.freeze_below is None or estimate is None:
+        """Whether ``estimate`` set the noise below the freeze's level (then nothing moves)."""
+        if self.freeze is None or estimate is None:
             return False
         noise = self.noise if self.noise is not None else self._eps_noise(0.5)
-        return noise.updated(estimate).magnitude < self.freeze_below
+        return self.freeze.holds(noise.updated(estimate).magnitude)
 
     def refits(self, iteration, estimate) -> bool:
         # (scikit_supervise.py:151-152 at 44fe41a: train() refits only while unfrozen)
@@ -699,41 +714,35 @@ class DART(_NoisyMethod):
         """``DART``, with what differs from the defaults (two DARTs of one name run alike,
         but for parameters whose object has no short text: a covariance matrix's trace
         stands for it)."""
-        rollouts = (f"C={self.estimation_rollouts}", self.estimation_rollouts != _DART_C)
-        if self.estimate_on != "extra":
-            rollouts = (f"J from the {self.estimate_on} steps", True)
-            if self.estimate_on == "held-out":
-                rollouts = (f"Sigma from {self.estimation_window} held-out demos", True)
-        authors = (
-            ("pooled", bool(self.pooled)),
-            ("first update after n = 0", self.first_update == 0),
-        )
-        freeze = (f"freeze below {self.freeze_below}", self.freeze_below is not None)
+        parts = self._continuous_parts() if self.continuous else self._discrete_parts()
+        estimate = [self.estimation.label(self.continuous)]
+        estimate.append(None if self.freeze is None else self.freeze.label())
+        parts += [text for text in estimate if text]
         if self.continuous:
-            parts = ["Gaussian"]
-            if self.covariance0 is not None and np.any(np.asarray(self.covariance0) != 0):
-                parts.append(f"Sigma0 {self._sigma0_text()}")  # (0, the default: unnamed)
-            if self.trace_budget is not None:
-                parts.append(f"trace budget {self.trace_budget:g}")
-            if self.isotropic:
-                parts.append("isotropic")
-            parts += [text for text, on in (rollouts, freeze) if on]
             return f"DART({', '.join(parts)})"
-        options = "".join(
-            f", {text}"
-            for text, on in (
-                ("uniform law", self.law == "uniform"),
-                (f"grid of {len(self.grid)}, {self.grid_statistic} J", self.update == "grid"),
-                *authors,
-                rollouts,
-                freeze,
-            )
-            if on
-        )
-        if self.epsilon0 is None and not options:
+        if self.epsilon0 is None and not parts:
             return "DART"  # its form is picked from the env's action space
-        eps0 = "" if self.epsilon0 is None else f"eps0={self.epsilon0:g}"
-        return f"DART({eps0}{options})".replace("(, ", "(")
+        eps0 = [] if self.epsilon0 is None else [f"eps0={self.epsilon0:g}"]
+        return f"DART({', '.join(eps0 + parts)})"
+
+    def _continuous_parts(self) -> list[str]:
+        parts = ["Gaussian"]
+        if self.covariance0 is not None and np.any(np.asarray(self.covariance0) != 0):
+            parts.append(f"Sigma0 {self._sigma0_text()}")  # (0, the default: unnamed)
+        if self.trace_budget is not None:
+            parts.append(f"trace budget {self.trace_budget:g}")
+        if self.isotropic:
+            parts.append("isotropic")
+        return parts
+
+    def _discrete_parts(self) -> list[str]:
+        named = (
+            ("uniform law", self.law == "uniform"),
+            (f"grid of {len(self.grid)}, {self.grid_statistic} J", self.update == "grid"),
+            ("pooled", self.estimation.pooled),
+            (self.schedule.label(), self.schedule.label() is not None),
+        )
+        return [text for text, on in named if on]
 
 
 # -- the gated interactive family -------------------------------------------------------------

@@ -17,6 +17,7 @@ __all__ = [
     "any_out_of_range",
     "count",
     "env_name",
+    "iteration_schedule",
     "optional_count",
     "out_of_range",
     "positive_int",
@@ -103,3 +104,14 @@ def env_name(env: Any) -> str:
     if spec is not None:
         return repr(spec.id)
     return type(getattr(env, "unwrapped", env)).__name__
+
+
+def iteration_schedule(name: str, values) -> tuple[int, ...]:
+    """A schedule of iterations: non-negative integers, as a sorted tuple."""
+    try:
+        chosen = tuple(sorted({int(v) for v in values}))
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a list of iterations, got {values!r}") from None
+    if not chosen or chosen[0] < 0 or any(float(v) != int(v) for v in values):
+        raise ValueError(f"{name} must be non-negative whole iterations, got {values!r}")
+    return chosen

@@ -8,6 +8,7 @@ import argparse
 import ast
 import contextlib
 import dataclasses
+import inspect
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -201,8 +202,8 @@ def method_params(args: argparse.Namespace, name: str, discrete: bool = True) ->
 
 
 def method_parameters(name: str) -> set[str]:
-    """The parameters the method ``name`` takes."""
-    return {f.name for f in dataclasses.fields(METHODS[name]) if f.init}
+    """The parameters the method ``name`` takes (DART's flat keywords included)."""
+    return set(inspect.signature(METHODS[name]).parameters)
 
 
 def check_method_args(args: argparse.Namespace, names: Sequence[str]) -> None:

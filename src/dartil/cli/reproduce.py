@@ -44,8 +44,8 @@ def add(commands) -> None:
     parser.add_argument(
         "figure",
         help="fig1, fig2, fig4, fig5, lunar, ablation, fig4-ablation, mujoco, mujoco-random, "
-        "mujoco-caps, mujoco-caps-walker2d, interactive (interactive-gridworld, interactive-lunar and "
-        "interactive-hopper), all, or a spec file (JSON)",
+        "mujoco-caps, mujoco-caps-walker2d, interactive (interactive-gridworld, "
+        "interactive-lunar and interactive-hopper), all, or a spec file (JSON)",
     )
     parser.add_argument(
         "--scale",
