@@ -56,6 +56,52 @@ def test_scalars_hold_what_the_issue_lists(make_grid, grid_supervisor):
         assert values[name] == getattr(record, name)
     assert values["collect_seconds"] == 1.0 and values["fit_seconds"] == 2.0
     assert "success_rate" not in values  # NaN: the Grid World defines no success
+    assert values["compute_seconds"] == 3.5  # (6.5 less the evaluation's 3)
+    assert "label_seconds" not in values  # (NaN: not measured)
+
+
+class Slow:
+    """A supervisor that takes at least 3 ms a call (what a planner's labels cost)."""
+
+    def __init__(self, supervisor) -> None:
+        self.supervisor, self.calls = supervisor, 0
+
+    def act(self, observations, envs):
+        self.calls += 1
+        time.sleep(0.003)
+        return self.supervisor.act(observations, envs)
+
+
+def test_the_seconds_split_into_labelling_fitting_estimation_and_evaluation(
+    make_grid, grid_supervisor
+):
+    """Each part is its own interval inside the iteration, so the parts add up to at most
+    the total; the labelling is inside the collection, at least its calls' sleeps; only
+    DART estimates; the compute is the total less the evaluation (issue 46)."""
+    slow = Slow(grid_supervisor)
+    seen = []
+
+    def run(method):
+        seen.clear()
+        dartil.train(
+            make_grid, slow, LinearSVC(), method, iterations=2, batch_size=2, eval_rollouts=2,
+            callbacks=[lambda r, t: seen.append(t)],
+        )  # fmt: skip
+        return list(seen)
+
+    for times in run(dartil.DART(0.5, estimation_rollouts=3)):
+        parts = (times.collect, times.fit, times.estimate, times.evaluate)
+        assert min(parts) >= 0 and sum(parts) <= times.total + 1e-6
+        assert times.compute == times.total - times.evaluate
+        assert 0 < times.label <= times.collect
+    labelling = [t.label for t in seen]
+    assert all(t.estimate > 0 for t in seen[1:2])  # (C = 3 rollouts after n = 1's fit)
+    # The supervisor labels every step it visits, training steps included: each of
+    # iteration 0's calls slept 3 ms, and there was at least one a step of the longest
+    # of its 2 demonstrations.
+    assert labelling[0] >= 0.003
+    bc = run(dartil.BehaviorCloning())
+    assert [t.estimate for t in bc] == [0.0] * 3  # (no estimate is made: none is timed)
 
 
 def test_tensorboard_and_csv_trackers_write_every_iteration(tmp_path, make_grid, grid_supervisor):

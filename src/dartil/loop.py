@@ -116,6 +116,32 @@ def _aggregate(data_dir, initial_data: Dataset | None, task: EnvFacts) -> Datase
     return dataset
 
 
+class Clock:
+    """The seconds of one iteration's parts, as :class:`dartil.tracking.IterationTimes`
+    names them: ``collect`` (the training rollouts, their labels included), ``label``
+    (the supervisor's labelling calls within them), ``fit``, ``estimate`` (DART's
+    estimation rollouts and its estimate) and ``evaluate``."""
+
+    PARTS = ("collect", "label", "fit", "estimate", "evaluate")
+
+    def __init__(self) -> None:
+        self.spent = dict.fromkeys(self.PARTS, 0.0)
+
+    @contextlib.contextmanager
+    def part(self, name: str):
+        started = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.spent[name] += time.perf_counter() - started
+
+    def move(self, source: str, to: str, share: float) -> None:
+        """Move ``share`` of ``source``'s seconds to ``to`` (a call that did both)."""
+        moved = self.spent[source] * share
+        self.spent[source] -= moved
+        self.spent[to] += moved
+
+
 @dataclass
 class Loop:
     """The iterations of one :func:`dartil.train` call, and the state they carry.
@@ -220,7 +246,7 @@ class Loop:
         hooks = Hooks(self.callbacks)
         hooks.start(RunStart(self.method.name, self.budget.records, len(history)))
         stopped, n = False, first - 1
-        unrecorded = np.zeros(4)  # the seconds of iterations not evaluated yet recorded
+        unrecorded = dict.fromkeys((*Clock.PARTS, "total"), 0.0)  # (not yet recorded)
         try:
             for record, times in zip(history, timing, strict=True):  # trackers see the
                 stopped = hooks.each(record, times) or stopped  # whole run, resumed or not
@@ -231,10 +257,11 @@ class Loop:
                 record, parts = self.iteration(n)
                 # (an unrecorded iteration's time goes to the next record's; not
                 # checkpointed: a resumed run's next record lacks the seconds before it)
-                unrecorded += (*parts, time.perf_counter() - started)
+                parts = {**parts, "total": time.perf_counter() - started}
+                unrecorded = {name: unrecorded[name] + parts[name] for name in unrecorded}
                 if record is not None:
-                    times = IterationTimes(*map(float, unrecorded))
-                    unrecorded = np.zeros(4)
+                    times = IterationTimes(**unrecorded)
+                    unrecorded = dict.fromkeys(unrecorded, 0.0)
                     history.append(record)
                     timing.append(times)
                 if self.checkpoint is not None:
@@ -338,12 +365,12 @@ class Loop:
         """``"supervisor"`` or ``"random"``: the rule ``"auto"`` resolves to here."""
         return normalization_rule(self.normalization, self.supervisor_return)
 
-    def iteration(self, n: int) -> tuple[IterationRecord | None, tuple[float, float, float]]:
+    def iteration(self, n: int) -> tuple[IterationRecord | None, dict[str, float]]:
         """Collect, aggregate, fit, evaluate and (DART) estimate: iteration n's record
-        (None where n is not evaluated: ``Budget.evaluate_at``), and the seconds spent
-        collecting, fitting and evaluating. A learner is fitted where n is evaluated or
-        the method needs one to collect n + 1 (:meth:`Method.needs_fit_after`)."""
-        started = time.perf_counter()
+        (None where n is not evaluated: ``Budget.evaluate_at``), and the seconds of its
+        parts (:class:`Clock`). A learner is fitted where n is evaluated or the method
+        needs one to collect n + 1 (:meth:`Method.needs_fit_after`)."""
+        clock = Clock()
         behaviour = self.method.behaviour(n, self.estimate)
         if behaviour.gate is not None and self.gate is not None:
             behaviour = replace(behaviour, gate=self.gate)  # (its models as last fitted)
@@ -358,43 +385,46 @@ class Loop:
             )
         count = self.budget.rollouts(n)
         learner = self.actor if behaviour.needs_learner else None
-        if count:
-            batch = self.labelled(self.training_rollouts(n, behaviour, learner))
-            batch = self.hold_out(n, batch)
-            levels = {"beta": behaviour.beta, **behaviour.levels}
-            self.dataset.add(batch, n, levels)
+        with clock.part("collect"):
+            if count:
+                collected = self.training_rollouts(n, behaviour, learner)
+                clock.spent["label"] += collected.labelling_seconds
+                batch = self.hold_out(n, self.labelled(collected))
+                levels = {"beta": behaviour.beta, **behaviour.levels}
+                self.dataset.add(batch, n, levels)
         # (on disk with data_dir: the batch's frames need not stay in memory)
         self.demonstrations += count
-        collected = time.perf_counter()
         # The learner's random_state derives from the root seed and n.
         learner_seed = int(np.random.SeedSequence(self.seed, spawn_key=(n, 9)).generate_state(1)[0])
         # (a method may keep its learner: DART's freeze, a refit schedule)
         evaluated = self.budget.evaluates(n)
         refit = self.fits_after(n) and (n == 0 or self.method.refits(n, self.estimate))
-        if refit:
-            self.fit(n, learner_seed)
-            if n == 0 or self.method.updates_actor(n):
-                self.actor = self.policy
-            if self.method.gated:
-                self.gate = self.method.fit_gate(self.gate_fit(n))
-        fitted = time.perf_counter()
+        with clock.part("fit"):
+            if refit:
+                self.fit(n, learner_seed)
+                if n == 0 or self.method.updates_actor(n):
+                    self.actor = self.policy
+                if self.method.gated:
+                    self.gate = self.method.fit_gate(self.gate_fit(n))
         estimating = refit and n < self.budget.iterations and self.method.estimates_after(n)
         source = self.method.estimation if estimating else None
         c = source.extra_rollouts if source is not None else 0
+        evaluation, extra = None, None
         if evaluated or (source is not None and source.reads_evaluation):
-            evaluation, extra = self.evaluate_and_estimate(n, behaviour, c)
-        else:
-            evaluation, extra = None, self.estimation_only(n, behaviour, c)
+            evaluation, extra = self.evaluate_and_estimate(n, behaviour, c, clock)
+        elif c:
+            with clock.part("estimate"):
+                extra = self.estimation_only(n, behaviour, c)
         self.extra_rollouts += c
         if source is not None:  # (else the last estimate stays, and the behaviour it set)
             measured = Measured(
                 extra, evaluation, self.held_out_estimate, self.estimate, self.task.horizon
             )
-            self.estimate = source.estimate(measured)
-        times = (collected - started, fitted - collected, time.perf_counter() - fitted)
+            with clock.part("estimate"):
+                self.estimate = source.estimate(measured)
         if not evaluated:
-            return None, times
-        return self.record(n, behaviour, evaluation, source is not None), times
+            return None, clock.spent
+        return self.record(n, behaviour, evaluation, source is not None), clock.spent
 
     def labelled(self, batch: RolloutBatch) -> RolloutBatch:
         """The steps of a training batch that join the aggregate: all of them, or, for
@@ -527,27 +557,38 @@ class Loop:
             self.policy = tabulated(self.fitted, self.task.observation_space)
 
     def evaluate_and_estimate(
-        self, n: int, behaviour: Behaviour, c: int
+        self, n: int, behaviour: Behaviour, c: int, clock: Clock
     ) -> tuple[RolloutBatch, RolloutBatch | None]:
         """The evaluation rollouts and DART's ``c`` estimation rollouts of iteration n
-        (None for ``c = 0``: no estimate after this iteration).
+        (None for ``c = 0``: no estimate after this iteration), their seconds on ``clock``.
 
         Where both are the learner's own rollouts (Alg. 2's policy evaluation), they run as
         one lockstep batch (one call's set-up, steps shared), each episode with its own
         seed, so each part is what a call of its own would give
-        (:meth:`dartil.rollout.RolloutBatch.episodes_of`)."""
+        (:meth:`dartil.rollout.RolloutBatch.episodes_of`); its seconds are shared by the
+        parts' steps."""
         evaluating = Behaviour(beta=0.0)
         estimating = self.method.estimation_behaviour(behaviour) if c else None
         count = self.budget.eval_rollouts
         if estimating != evaluating:
-            evaluation = self.rollouts(n, Purpose.EVALUATE, count, evaluating, self.policy)
-            return evaluation, self.estimation_only(n, behaviour, c)
+            with clock.part("evaluate"):
+                evaluation = self.rollouts(n, Purpose.EVALUATE, count, evaluating, self.policy)
+            if not c:
+                return evaluation, None
+            with clock.part("estimate"):
+                return evaluation, self.estimation_only(n, behaviour, c)
         seeds = [
             *episode_seeds(self.seed, n, Purpose.EVALUATE, count),
             *episode_seeds(self.seed, n, Purpose.ESTIMATE, c),
         ]
-        both = self.collector.rollouts(self.request(seeds, evaluating, self.policy))
-        return both.episodes_of(range(count)), both.episodes_of(range(count, count + c))
+        with clock.part("evaluate"):
+            both = self.collector.rollouts(self.request(seeds, evaluating, self.policy))
+        evaluation, extra = (
+            both.episodes_of(range(count)),
+            both.episodes_of(range(count, count + c)),
+        )
+        clock.move("evaluate", "estimate", len(extra.steps) / max(len(both.steps), 1))
+        return evaluation, extra
 
     def record(
         self, n: int, behaviour: Behaviour, evaluation: RolloutBatch, estimated: bool = True

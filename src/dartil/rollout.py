@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -115,6 +116,9 @@ class RolloutBatch:
     final_observations: np.ndarray | None = None
     interventions: np.ndarray | None = None
     failure_steps: np.ndarray | None = None
+    #: Per episode, the seconds of the supervisor's labelling calls (each lockstep
+    #: call's time shared equally by the episodes it labelled): wall time, so not data.
+    label_seconds: np.ndarray | None = dataclasses.field(default=None, compare=False)
 
     @property
     def n_episodes(self) -> int:
@@ -141,6 +145,7 @@ class RolloutBatch:
             **fields,
             **{name: of_episodes(getattr(self, name)) for name in _EPISODE_FIELDS},
             infos={key: values[kept] for key, values in self.infos.items()},
+            label_seconds=of_episodes(self.label_seconds),
         )
 
     def steps_of(self, kept: np.ndarray) -> RolloutBatch:
@@ -155,7 +160,13 @@ class RolloutBatch:
             **fields,
             **{name: getattr(self, name) for name in _EPISODE_FIELDS},
             infos={key: values[kept] for key, values in self.infos.items()},
+            label_seconds=self.label_seconds,
         )
+
+    @property
+    def labelling_seconds(self) -> float:
+        """The seconds the supervisor's labelling calls took (0 where not measured)."""
+        return 0.0 if self.label_seconds is None else float(np.sum(self.label_seconds))
 
 
 def subsample_steps(batch: RolloutBatch, every: int, rng: np.random.Generator) -> np.ndarray:
@@ -427,6 +438,7 @@ class _Lockstep:
         if vouch is not None:  # every action it is given is checked (_act) and in the space
             vouch(request.action_space)
         self.finals: list[Any] = [None] * n  # each episode's last observation, when recorded
+        self.label_seconds = np.zeros(n)  # the supervisor's calls' seconds, per episode
         # The gate's per-episode state, where the behaviour has a gate (dartil.gates).
         gate = request.behaviour.gate
         self.gate = None if gate is None else gate.session(request.seeds)
@@ -484,7 +496,9 @@ class _Lockstep:
         noise = self.noise
         current, seen = observations
         if self.ask_supervisor:
+            started = time.perf_counter()
             asked = _ask("supervisor", self.supervisor.act, seen, envs, names, t)
+            self.label_seconds[active] += (time.perf_counter() - started) / len(active)
         else:
             asked = noise.placeholder(len(active))
         labels = noise.check(asked, len(active), "supervisor", names)
@@ -619,6 +633,7 @@ class _Lockstep:
             reset_seeds=self.reset_seeds,
             final_observations=np.stack(self.finals) if self.request.record else None,
             **self._gate_counts(),
+            label_seconds=self.label_seconds,
         )
 
     def _gate_counts(self) -> dict[str, np.ndarray | None]:
@@ -738,6 +753,7 @@ def merge(batches: Sequence[RolloutBatch], episode_ids: Sequence[np.ndarray]) ->
         steps=steps[order],
         **{name: episodes_of(name) for name in _EPISODE_FIELDS},
         infos=infos,
+        label_seconds=episodes_of("label_seconds"),
     )
 
 

@@ -65,12 +65,18 @@ class IterationTimes:
     """Wall-clock seconds of one iteration's parts.
 
     Attributes:
-        collect: collecting (and labelling) the training rollouts.
+        collect: collecting the training rollouts, their labelling included.
         fit: fitting the learner on the aggregate (and tabulating it).
-        evaluate: the evaluation rollouts and DART's estimation rollouts.
+        evaluate: the evaluation rollouts (DART's estimation apart since 0.3; a call that
+            rolls out both has its seconds shared by their steps).
         total: the whole iteration.
         replayed: a resumed run's iteration read back from its checkpoint, not run now
             (its times are the earlier run's; NaN where that checkpoint did not keep them).
+        label: of ``collect``, the supervisor's labelling calls (summed over the
+            workers' episodes, so up to ``workers`` times the wall time they overlap).
+        estimate: DART's estimation rollouts and its estimate (0 for the other methods).
+
+    :attr:`compute` is the run's cost: everything but the evaluation.
     """
 
     collect: float
@@ -78,6 +84,14 @@ class IterationTimes:
     evaluate: float
     total: float
     replayed: bool = False
+    label: float = math.nan
+    estimate: float = math.nan
+
+    @property
+    def compute(self) -> float:
+        """The iteration's seconds less its evaluation: what a run costs that evaluates
+        only where asked (``Budget.evaluate_at``)."""
+        return self.total - self.evaluate
 
 
 class Callback(Protocol):
@@ -211,15 +225,25 @@ SCALARS = (
 #: The scalars that count things (whole numbers, written as such in a CSV).
 _COUNTS = ("samples", "demonstrations", "interventions", "robot_steps")
 #: The times :func:`scalars` adds (where known).
-TIMES = ("collect_seconds", "fit_seconds", "evaluate_seconds", "iteration_seconds")
+TIMES = (
+    "collect_seconds",
+    "fit_seconds",
+    "evaluate_seconds",
+    "iteration_seconds",
+    "label_seconds",
+    "estimate_seconds",
+    "compute_seconds",
+)
 
 
 def scalars(record: Any, times: IterationTimes) -> dict[str, float]:
-    """What a tracker logs for one iteration: :data:`SCALARS` and the times, as
-    ``collect_seconds``, ``fit_seconds``, ``evaluate_seconds``, ``iteration_seconds``;
-    those that are defined (not NaN)."""
+    """What a tracker logs for one iteration: :data:`SCALARS` and the times (:data:`TIMES`:
+    ``collect_seconds``, ``fit_seconds``, ``evaluate_seconds``, ``iteration_seconds``,
+    ``label_seconds``, ``estimate_seconds``, ``compute_seconds``); those that are defined
+    (not NaN)."""
     values = {name: float(getattr(record, name)) for name in SCALARS}
-    values |= zip(TIMES, (times.collect, times.fit, times.evaluate, times.total), strict=True)
+    parts = (times.collect, times.fit, times.evaluate, times.total)
+    values |= zip(TIMES, (*parts, times.label, times.estimate, times.compute), strict=True)
     return {name: value for name, value in values.items() if not math.isnan(value)}
 
 

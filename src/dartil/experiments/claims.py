@@ -253,9 +253,7 @@ def _mujoco(frame, spec: FigureSpec) -> list[Claim]:
 
 def _mujoco_task(rows, panel: Panel) -> list[Claim]:
     finals = _finals(rows, panel)
-    seconds = rows.groupby(["method", "environment"], sort=False)["seconds"].sum()
-    methods = dict.fromkeys(seconds.index.get_level_values(0))
-    per_trial = ", ".join(f"{m} {seconds[m].mean():.0f} s" for m in methods)
+    per_trial = _per_trial_seconds(rows)
     return [
         Claim(
             f"{panel.name}: DART about matches DAgger and beats BC; isotropic noise is "
@@ -277,6 +275,19 @@ def _mujoco_task(rows, panel: Panel) -> list[Claim]:
             per_trial,
         ),
     ]
+
+
+def _per_trial_seconds(rows) -> str:
+    """Each line's mean seconds a trial: its compute (the time less the evaluations,
+    ``compute_seconds``) where the cells measured it, else the whole wall time (cells
+    written before dartil split it)."""
+    column = "seconds"
+    if "compute_seconds" in rows and rows["compute_seconds"].notna().all():
+        column = "compute_seconds"
+    seconds = rows.groupby(["method", "environment"], sort=False)[column].sum()
+    methods = dict.fromkeys(seconds.index.get_level_values(0))
+    text = ", ".join(f"{m} {seconds[m].mean():.0f} s" for m in methods)
+    return text + (" (compute: less the evaluations)" if column != "seconds" else " (wall time)")
 
 
 def _behaviour_claim(rows, name: str) -> Claim:

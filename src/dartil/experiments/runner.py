@@ -176,10 +176,10 @@ def _run_cell(spec, cell, settings, cell_dir: Path, digest: str, how: CellRun) -
     if frames is not None and not (checkpoint and checkpoint.exists()):
         shutil.rmtree(frames, ignore_errors=True)  # left by a killed run
     watched = {"panel": panel.name, "method": line.label, "environment": environment}
-    seconds: list[float] = []  # (each iteration's, for the behaviour columns)
+    seconds: list = []  # (each iteration's IterationTimes, for the behaviour columns)
     try:
         with tracked(how.tracking, f"{spec.run_name}/{name}", watched) as callbacks:
-            callbacks = [*callbacks, lambda record, times: seconds.append(times.total)]
+            callbacks = [*callbacks, lambda record, times: seconds.append(times)]
             config = _cell_config(spec, cell, setting, how, frames=frames, checkpoint=checkpoint)
             run = train(config, callbacks=callbacks)
     except BaseException:
@@ -254,11 +254,13 @@ def _rows(spec: FigureSpec, panel: Panel, line: MethodSpec, environment: int, ru
     return rows
 
 
-def _add_behaviour_columns(rows: list[dict], run: Run, seconds: list[float]) -> None:
+def _add_behaviour_columns(rows: list[dict], run: Run, seconds: list) -> None:
     """Per row (iteration): ``behaviour_return``, the mean return of that iteration's
     training rollouts (what the behaviour policy earned: the noisy supervisor's return
-    under DART's noise, or the return of the policy DAgger executes), and ``seconds``, the
-    iteration's wall-clock time (a resumed cell's earlier iterations: their first run's)."""
+    under DART's noise, or the return of the policy DAgger executes), ``seconds``, the
+    iteration's wall-clock time, and ``compute_seconds``, that time less its evaluation
+    (:attr:`dartil.tracking.IterationTimes.compute`; a resumed cell's earlier
+    iterations: their first run's)."""
     import numpy as np
     import pandas as pd
 
@@ -266,7 +268,8 @@ def _add_behaviour_columns(rows: list[dict], run: Run, seconds: list[float]) -> 
     returns = pd.Series(data.episode_return).groupby(np.asarray(data.episode_iteration)).mean()
     for row, spent in zip(rows, seconds, strict=True):
         row["behaviour_return"] = float(returns.get(row["iteration"], np.nan))
-        row["seconds"] = float(spent)
+        row["seconds"] = float(spent.total)
+        row["compute_seconds"] = float(spent.compute)
 
 
 def _read_json(path: Path):
