@@ -7,18 +7,19 @@ where it needs a learner (``evaluate_at``: the last iteration only).
 The published schedule: 20 demonstrations, one an iteration, every 10th step kept, DART's
 Sigma set before iterations 1 and 7 (``test.sh`` at 0e527fa); the Humanoid one: 200
 demonstrations, DART's updates at 60, 75, ..., 195. Each run is evaluated once, at its
-end, so its seconds are its compute: collection (the expert's labels included) and the
-fits its method needs (DART: 3 at the published schedule; DAgger: one per iteration,
-since its learner acts in the next; BC: 1). Prints, after the machine's line, each
-method's mean seconds per trial, with s.e., and DAgger's over DART's. Timings compare
-only within one run on one machine.
+end; its compute is its seconds less that evaluation (``IterationTimes.compute``):
+collection (the expert's labels included) and the fits its method needs (DART: 3 at the
+published schedule; DAgger: one per iteration, since its learner acts in the next; BC:
+1), and DART's estimates. Prints, after the machine's line, each method's mean compute
+per trial, with s.e., and where it went (collection, of it the labelling calls, fitting,
+estimation), then DAgger's over DART's. Timings compare only within one run on one
+machine.
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
-import time
 from functools import partial
 
 from dartil.experiments.specs import figure_spec
@@ -31,7 +32,9 @@ SCHEDULES = {
 }
 
 
-def _trial(task: str, label: str, seed: int, schedule: str, backend) -> float:
+def _trial(task: str, label: str, seed: int, schedule: str, backend):
+    """One trial's :class:`dartil.tracking.IterationTimes` (its one record's: every
+    iteration's seconds add up in it)."""
     import dartil
     from dartil.envs.mujoco import make_mujoco
     from dartil.experts import load_expert
@@ -46,7 +49,7 @@ def _trial(task: str, label: str, seed: int, schedule: str, backend) -> float:
         params["updates"] = updates
     if "actor_updates" in params:
         params["actor_updates"] = updates
-    started = time.perf_counter()
+    seen = []
     dartil.train(
         partial(make_mujoco, task),
         load_expert(task),
@@ -60,8 +63,10 @@ def _trial(task: str, label: str, seed: int, schedule: str, backend) -> float:
         raw_actions=True,
         evaluate_at=[iterations],
         backend=backend,
+        callbacks=[lambda record, times: seen.append(times)],
     )
-    return time.perf_counter() - started
+    (times,) = seen
+    return times
 
 
 def main() -> None:
@@ -80,12 +85,23 @@ def main() -> None:
     _trial(args.task, "BC", 0, "published", backend)  # warm-up: imports, the first fit
     seconds = {}
     for label in ("BC", "DAgger", "DART"):
-        times = [
+        trials = [
             _trial(args.task, label, seed, args.schedule, backend) for seed in range(args.trials)
         ]
+        times = [t.compute for t in trials]
         seconds[label] = times
         sem = statistics.stdev(times) / len(times) ** 0.5 if len(times) > 1 else 0.0
-        print(f"{label}: {statistics.mean(times):.2f} +- {sem:.2f} s a trial", flush=True)
+        parts = {
+            name: statistics.mean(getattr(t, name) for t in trials)
+            for name in ("collect", "label", "fit", "estimate", "evaluate")
+        }
+        print(
+            f"{label}: compute {statistics.mean(times):.2f} +- {sem:.2f} s a trial "
+            f"(collect {parts['collect']:.2f}, of it labels {parts['label']:.2f}; fit "
+            f"{parts['fit']:.2f}; estimate {parts['estimate']:.2f}; evaluation "
+            f"{parts['evaluate']:.2f} apart)",
+            flush=True,
+        )
     ratios = [a / b for a, b in zip(seconds["DAgger"], seconds["DART"], strict=True)]
     sem = statistics.stdev(ratios) / len(ratios) ** 0.5 if len(ratios) > 1 else 0.0
     print(f"DAgger's compute over DART's: {statistics.mean(ratios):.2f} +- {sem:.2f}")
