@@ -3,6 +3,7 @@ supervisor's segments, the counts, determinism, backends, and the CLI."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import gymnasium as gym
@@ -20,6 +21,7 @@ from dartil.gates import (
     EnsembleGate,
     GateView,
     PersonGate,
+    ThriftyGate,
     discrepancy,
     ensemble_variance,
     fall,
@@ -33,11 +35,15 @@ from dartil.methods import (
     HGDAgger,
     LazyDAgger,
     SafeDAgger,
+    ThriftyDAgger,
     make_method,
 )
 from dartil.rollout import Actor
 
-GATED = ("hg-dagger", "safe-dagger", "lazy-dagger", "ensemble-dagger")
+GATED = ("hg-dagger", "safe-dagger", "lazy-dagger", "ensemble-dagger", "thrifty-dagger")
+#: What each needs beyond its defaults on the Grid World (which defines no success:
+#: reaching the goal's cell is a positive return).
+OPTIONS = {"thrifty-dagger": {"success_return": 0.0}}
 
 
 def _view(t, learner, labels, observations=None, envs=None, supervisor=None):
@@ -225,7 +231,7 @@ def _gated_run(make_grid, supervisor, method, **options):
 
 @pytest.mark.parametrize("name", GATED)
 def test_only_the_supervisors_segments_are_labelled(make_grid, grid_supervisor, name):
-    run = _gated_run(make_grid, grid_supervisor, make_method(name))
+    run = _gated_run(make_grid, grid_supervisor, make_method(name, **OPTIONS.get(name, {})))
     assert METHODS[name].gated
     data = run.data
     assert (data.actors == Actor.SUPERVISOR).all()
@@ -253,7 +259,7 @@ def test_the_ungated_methods_count_no_takeovers(make_grid, grid_supervisor):
 def test_a_gated_run_is_deterministic_and_the_same_on_worker_processes(
     make_grid, grid_supervisor, name
 ):
-    method = make_method(name, **({"lapse": 0.3} if name == "hg-dagger" else {}))
+    method = make_method(name, **({"lapse": 0.3} if name == "hg-dagger" else OPTIONS.get(name, {})))
     a = _gated_run(make_grid, grid_supervisor, method)
     b = _gated_run(make_grid, grid_supervisor, method)
     c = _gated_run(make_grid, grid_supervisor, method, backend=BackendConfig("processes", 2))
@@ -309,9 +315,10 @@ def test_fit_gate_fits_on_out_of_fold_errors(make_grid, grid_supervisor):
 @pytest.mark.parametrize("name", GATED)
 def test_the_cli_trains_each_gated_method(tmp_path, name, plain_output):
     out = tmp_path / "h.csv"
+    options = [f"--method-arg={k}={v}" for k, v in OPTIONS.get(name, {}).items()]
     result = run_cli(
         [DARTIL, "train", "--env", "dartil/GridWorld-v0", "--method", name, "--iterations",
-         "2", "--batch-size", "2", "--eval-rollouts", "2", "--out", str(out)],
+         "2", "--batch-size", "2", "--eval-rollouts", "2", "--out", str(out), *options],
         env=plain_output,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
@@ -393,3 +400,82 @@ def test_a_gate_that_raises_is_a_rollout_error_naming_the_gate(make_grid, grid_s
         match=r"the gate raised ZeroDivisionError: no doubt at step 0 of episodes 0, 1",
     ):
         _gated_run(make_grid, grid_supervisor, HGDAgger(gate=Broken()), batch_size=2)
+
+
+class _Risk:
+    """A Q 'regressor' on [x, a]: Q = 1 - |a| (so the risk 1 - Q is |a|)."""
+
+    def predict(self, features):
+        return 1.0 - np.abs(np.asarray(features, float)[:, -1])
+
+
+def test_the_thrifty_gate_takes_over_where_novel_or_risky_and_hands_back_where_safe():
+    members = (_Stub(0.0), _Stub(0.2), _Stub(-0.2))  # novelty 0.0267 everywhere
+    calm = ThriftyGate(novelty_threshold=0.05, risk_threshold=0.3, tau=0.5, members=members,
+                       risk_model=_Risk())  # fmt: skip
+    novel = dataclasses.replace(calm, novelty_threshold=0.01)
+    seeds = [np.random.SeedSequence(i) for i in range(3)]
+    # Learner actions 0.1 (safe), 0.4 (risky: 1 - Q = 0.4 > 0.3), labels 0: risk decides.
+    view = _view(0, [0.1, 0.4, 0.2], [0.0, 0.0, 0.0])
+    assert calm.session(seeds).decide(view).tolist() == [False, True, False]
+    assert novel.session(seeds).decide(view).tolist() == [True, True, True]
+    # Hand-back: within tau and not risky; a safe action far from the label keeps control.
+    take, release = calm.doubt(_view(0, [0.2, 0.2, 0.4], [0.0, 0.9, 0.0]))
+    assert take.tolist() == [False, False, True] and release.tolist() == [True, False, False]
+    before = ThriftyGate()  # (no fit yet: neither novelty nor risk, it never takes over)
+    assert before.session(seeds).decide(view).tolist() == [False] * 3
+    with pytest.raises(ValueError, match="risk_threshold"):
+        ThriftyGate(risk_threshold=1.5)
+    with pytest.raises(ValueError, match="target_rate"):
+        ThriftyDAgger(target_rate=2.0)
+
+
+def test_thriftys_risk_learns_success_and_its_thresholds_follow_the_target_rate():
+    """The Monte Carlo Q target by hand (an episode that succeeded gives gamma^(steps to
+    its end), one that failed 0), learned; the thresholds are quantiles over the states
+    the learner drove, so alpha_h of them are above the risk's."""
+    from sklearn.linear_model import Ridge
+
+    from dartil.results import Transitions
+
+    method = ThriftyDAgger(members=2, success_return=0.0, gamma=0.99, target_rate=0.25)
+    succeeded = method._succeeded(np.array([5.0, 5.0, -1.0]), None)
+    assert (succeeded * 0.5 ** np.array([1, 0, 1])).tolist() == [0.5, 1.0, 0.0]
+    env_rule = ThriftyDAgger()._succeeded(np.array([250.0, 10.0]), lambda r: float(r[0] >= 200))
+    assert env_rule.tolist() == [1.0, 0.0]
+    # 400 states x in [0, 1), all succeeding, 100 x steps from the end: Q = 0.99^(100 x)
+    # falls with x, so the risk rises with it; the learner drove the last 300.
+    x = np.arange(400)[:, None] / 400
+    transitions = Transitions(
+        [x], [np.zeros((400, 1))], [np.arange(400) >= 100], [np.arange(400) // 4],
+        [np.full(400, 5.0)],
+    )  # fmt: skip
+    fit = GateFit(
+        x, np.zeros(400), np.zeros(400, dtype=np.int64), Ridge(), Ridge().fit(x, np.zeros(400)),
+        seed=3, transitions=transitions,
+    )  # fmt: skip
+    gate = method.fit_gate(fit)
+    risk = gate.risk(x, np.zeros((400, 1)))
+    assert risk[0] < 0.1 and risk[-1] > 0.5 and np.corrcoef(x[:, 0], risk)[0, 1] > 0.99
+    above = np.mean(risk[100:] > gate.risk_threshold)
+    assert abs(above - 0.25) <= 0.05  # (ties of 4 states in the target's steps)
+    assert gate.novelty_threshold == 0.0  # (the members agree exactly: no novelty)
+    with pytest.raises(ValueError, match="needs the task's success"):
+        ThriftyDAgger().fit_gate(dataclasses.replace(fit, success=lambda r: math.nan))
+
+
+def test_thrifty_dagger_learns_where_to_ask_on_lunarlander():
+    """LunarLander defines success (a return of 200), so ThriftyDAgger needs nothing more;
+    its learner's takeovers start once its gate is fitted."""
+    from dartil.experiments.domains import DOMAINS
+
+    setting = DOMAINS["lunar"].setting(0)
+    from sklearn.linear_model import Ridge
+
+    run = dartil.train(
+        setting.make_env, setting.supervisor, Ridge(), ThriftyDAgger(members=3),
+        iterations=2, batch_size=2, eval_rollouts=2, seed=0,
+    )  # fmt: skip
+    last = run.history[-1]
+    assert last.interventions > 0 and last.robot_steps > 0
+    assert last.samples == len(run.data)

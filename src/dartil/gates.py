@@ -1,8 +1,8 @@
 """Gates: who acts at each step of a gated interactive method's rollouts.
 
-In the gated family (HG-DAgger, SafeDAgger, EnsembleDAgger, LazyDAgger) the learner
-drives, and the supervisor takes over where a *gate* says so; only the supervisor's
-segments are labelled. A gate is an object, so a person, a learned model or a simulated
+In the gated family (HG-DAgger, SafeDAgger, EnsembleDAgger, LazyDAgger, ThriftyDAgger)
+the learner drives, and the supervisor takes over where a *gate* says so; only the
+supervisor's segments are labelled. A gate is an object, so a person, a learned model or a simulated
 human can be it. Each collection call opens a :class:`GateSession` on its episodes, which
 holds per episode whether the supervisor is intervening, and decides step by step from a
 :class:`GateView` (the learner's and the supervisor's actions at the active episodes'
@@ -19,6 +19,8 @@ ClassifierGate              a learned classifier says the learner's discrepancy
                             discrepancy is below ``hysteresis * tau`` (LazyDAgger)
 EnsembleGate                the ensemble's variance exceeds chi, or the discrepancy
                             tau; back as soon as neither holds (EnsembleDAgger)
+ThriftyGate                 the ensemble's novelty exceeds delta_h or the risk 1 - Q
+                            beta_h; back once within tau and no longer risky
 PersonGate                  the supervisor's ``takes_over`` hook says so (a person at
                             the keyboard: ``dartil teleop --takeover``)
 ==========================  =======================================================
@@ -35,6 +37,7 @@ fires (``failure_steps``).
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -53,6 +56,7 @@ __all__ = [
     "GateSession",
     "GateView",
     "PersonGate",
+    "ThriftyGate",
     "discrepancy",
     "fall",
     "near_car",
@@ -334,6 +338,57 @@ class EnsembleGate(Gate):
         close = view.discrepancy <= self.discrepancy_threshold
         take = ~(sure & close)
         return take, ~take
+
+
+@dataclass(frozen=True)
+class ThriftyGate(Gate):
+    """ThriftyDAgger's gate (Hoque et al. 2021, Alg. 1): the supervisor takes over where
+    the learner's ensemble is unsure (novelty, :func:`ensemble_variance`, above
+    ``novelty_threshold`` delta_h) or its action is risky (``1 - Q(x, pi(x))`` above
+    ``risk_threshold`` beta_h, Q the estimated probability of the task's success from
+    taking the learner's action); it hands back where the learner's action is within
+    ``tau`` of the supervisor's and the risk is at most beta_h again.
+
+    Attributes:
+        members: the fitted ensemble (None before the first fit: no novelty).
+        risk_model: a regressor of Q on ``[x, a]`` (None before the first fit: no risk).
+    """
+
+    novelty_threshold: float = math.inf
+    risk_threshold: float = 1.0
+    tau: float = 0.5
+    members: tuple = field(default=(), compare=False, repr=False)
+    risk_model: Any = field(default=None, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        positive_number("tau", self.tau)
+        if not self.novelty_threshold >= 0:
+            raise ValueError(f"novelty_threshold must be >= 0, got {self.novelty_threshold!r}")
+        probability("risk_threshold", self.risk_threshold)
+
+    def novelty(self, observations: np.ndarray) -> np.ndarray:
+        if not self.members:
+            return np.zeros(len(observations))
+        return ensemble_variance(self.members, observations)
+
+    def risk(self, observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """``1 - Q(x, a)`` per row, Q clipped to [0, 1] (0 before any fit)."""
+        if self.risk_model is None:
+            return np.zeros(len(observations))
+        features = state_actions(observations, actions)
+        return 1.0 - np.clip(np.asarray(self.risk_model.predict(features), float), 0.0, 1.0)
+
+    def doubt(self, view):
+        risky = self.risk(view.observations, view.learner_actions) > self.risk_threshold
+        novel = self.novelty(view.observations) > self.novelty_threshold
+        return novel | risky, (view.discrepancy <= self.tau) & ~risky
+
+
+def state_actions(observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """``[x, a]`` per row: a Q-function's features (a discrete action as its index)."""
+    x = np.asarray(observations, dtype=float).reshape(len(observations), -1)
+    return np.hstack([x, np.asarray(actions, dtype=float).reshape(len(x), -1)])
 
 
 def ensemble_variance(members: Sequence[Any], observations: np.ndarray) -> np.ndarray:

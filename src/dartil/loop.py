@@ -38,7 +38,13 @@ from dartil.learners import batch_free_predict, fit_learner
 from dartil.learners.tabulated import tabulate as tabulated
 from dartil.methods import Behaviour, GateFit, Method
 from dartil.noise import SurrogateEstimate, uniform_noise
-from dartil.results import InteractionTally, IterationRecord, normalise, normalization_rule
+from dartil.results import (
+    InteractionTally,
+    IterationRecord,
+    Transitions,
+    normalise,
+    normalization_rule,
+)
 from dartil.rollout import (
     Actor,
     Purpose,
@@ -276,6 +282,8 @@ class Loop:
 
     def start(self, dataset: Dataset) -> None:
         self.dataset = dataset
+        if self.method.keeps_transitions:  # (every training step, for the gate's fit)
+            self.interaction.transitions = Transitions()
         self.demonstrations = dataset.n_episodes  # the given data's episodes count
         self.supervisor_return = _supervisor_return(self)
         self.normalization = self.normalization_rule()
@@ -445,6 +453,8 @@ class Loop:
             self.learner,
             self.fitted,
             seed,
+            self.interaction.transitions,
+            self.task.success,
         )
 
     def fits_after(self, n: int) -> bool:

@@ -43,7 +43,7 @@ import copy
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import KW_ONLY, InitVar, dataclass, field, replace
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -56,7 +56,7 @@ from dartil.estimates import (
     UpdateSchedule,
     source_of,
 )
-from dartil.gates import ClassifierGate, DiscrepancyGate, EnsembleGate, Gate
+from dartil.gates import ClassifierGate, DiscrepancyGate, EnsembleGate, Gate, ThriftyGate
 from dartil.noise import (
     EpsilonGreedy,
     Gaussian,
@@ -66,6 +66,9 @@ from dartil.noise import (
     random_covariance,
 )
 from dartil.validation import iteration_schedule, positive_int, positive_number, probability
+
+if TYPE_CHECKING:
+    from dartil.results import Transitions
 
 __all__ = [
     "BETA_SCHEDULES",
@@ -154,6 +157,9 @@ class Method(ABC):
     #: Whether a gate decides who acts and only the supervisor's steps are labelled
     #: (the gated interactive family; :meth:`fit_gate` fits the gate after each fit).
     gated: ClassVar[bool] = False
+    #: Whether the loop keeps every training step for :meth:`fit_gate` (``GateFit``'s
+    #: ``transitions``; ThriftyDAgger's risk model learns from the learner's too).
+    keeps_transitions: ClassVar[bool] = False
 
     def for_action_space(self, space: gym.Space, seed: int = 0) -> Method:
         """This method in the form for ``space`` (Discrete or Box), or a clear ValueError.
@@ -758,6 +764,10 @@ class GateFit:
     learner: Any
     fitted: Any
     seed: int
+    #: Every training step so far (a method that ``keeps_transitions``), else None.
+    transitions: Transitions | None = None
+    #: The env's success rate of a batch of returns (NaN where it defines no success).
+    success: Callable[[np.ndarray], float] | None = None
 
 
 class _Gated(Method):
@@ -998,22 +1008,110 @@ class EnsembleDAgger(_Gated):
         )
 
     def fit_gate(self, fit: GateFit) -> EnsembleGate:
-        from dartil.learners import fit_learner
-
-        rng = np.random.default_rng(fit.seed)
-        n = len(fit.labels)
-        members = []
-        for k in range(self.members):
-            rows = rng.integers(0, n, n)
-            seed = int(np.random.SeedSequence(fit.seed, spawn_key=(k,)).generate_state(1)[0])
-            members.append(fit_learner(fit.learner, fit.observations[rows], fit.labels[rows], seed))
-        return replace(self.gate_rule(), members=tuple(members))
+        return replace(self.gate_rule(), members=_bootstrap_members(fit, self.members))
 
     @property
     def name(self) -> str:
         return (
             f"EnsembleDAgger({self.members} members, chi={self.variance_threshold:g}, "
             f"tau={self.discrepancy_threshold:g})"
+        )
+
+
+def _bootstrap_members(fit: GateFit, count: int) -> tuple:
+    """``count`` learners, each fitted on a bootstrap resample of the aggregate."""
+    from dartil.learners import fit_learner
+
+    rng = np.random.default_rng(fit.seed)
+    n = len(fit.labels)
+    members = []
+    for k in range(count):
+        rows = rng.integers(0, n, n)
+        seed = int(np.random.SeedSequence(fit.seed, spawn_key=(k,)).generate_state(1)[0])
+        members.append(fit_learner(fit.learner, fit.observations[rows], fit.labels[rows], seed))
+    return tuple(members)
+
+
+@dataclass(frozen=True)
+class ThriftyDAgger(_Gated):
+    """ThriftyDAgger (Hoque et al. 2021, Alg. 1): EnsembleDAgger's novelty beside a risk,
+    ``1 - Q(x, pi(x))``, Q the probability of the task's success from taking an action,
+    learned from every training step (the learner's too, not only the labelled ones).
+
+    Q is fitted after each fit by regression (scikit-learn's histogram gradient boosting)
+    of the Monte Carlo target ``1[success] gamma^(steps to the episode's end)`` on
+    ``[x, a]``, a: the executed action. Success is the env's (``success_return``: a return
+    that reaches it, dartil's LunarLander 200) or this method's ``success_return``. The
+    thresholds follow ``target_rate`` alpha_h as the paper sets them: each of delta_h and
+    beta_h is its signal's (1 - alpha_h) quantile over the states the learner visited in
+    the training rollouts so far (all of them before it has driven), at the fitted
+    learner's actions. The supervisor hands back where the learner's action is within
+    ``tau`` of its own and no longer risky.
+    """
+
+    members: int = 5
+    target_rate: float = 0.1
+    tau: float = 0.5
+    gamma: float = 0.99
+    success_return: float | None = None
+    keeps_transitions: ClassVar[bool] = True
+
+    def __post_init__(self) -> None:
+        positive_int("members", self.members)
+        probability("target_rate", self.target_rate)
+        probability("gamma", self.gamma)
+        if self.success_return is not None and not np.isfinite(self.success_return):
+            raise ValueError(
+                f"success_return must be a finite return or None, got {self.success_return!r}"
+            )
+        self.gate_rule()
+
+    def gate_rule(self) -> ThriftyGate:
+        return ThriftyGate(tau=self.tau)
+
+    def fit_gate(self, fit: GateFit) -> ThriftyGate:
+        from sklearn.ensemble import HistGradientBoostingRegressor
+
+        from dartil.gates import state_actions
+        from dartil.learners import batch_free_predict
+
+        steps = fit.transitions.arrays()
+        succeeded = self._succeeded(steps["returns"], fit.success)
+        target = succeeded * self.gamma ** steps["to_end"]
+        features = state_actions(steps["observations"], steps["actions"])
+        risk_model = HistGradientBoostingRegressor(random_state=fit.seed % 2**32)
+        risk_model.fit(features, target)
+        gate = replace(
+            self.gate_rule(),
+            members=_bootstrap_members(fit, self.members),
+            risk_model=risk_model,
+        )
+        driven = steps["driven"]
+        states = steps["observations"][driven] if driven.any() else steps["observations"]
+        actions = batch_free_predict(fit.fitted, states)
+        quantile = 1.0 - self.target_rate
+        return replace(
+            gate,
+            novelty_threshold=float(np.quantile(gate.novelty(states), quantile)),
+            risk_threshold=float(np.quantile(gate.risk(states, actions), quantile)),
+        )
+
+    def _succeeded(self, returns: np.ndarray, success) -> np.ndarray:
+        """Per step, whether its episode succeeded (a ValueError where nothing says)."""
+        if self.success_return is not None:
+            return (returns >= self.success_return).astype(float)
+        rates = np.array([success(np.array([r])) for r in returns]) if success else []
+        if len(rates) == 0 or np.isnan(rates).any():
+            raise ValueError(
+                "ThriftyDAgger needs the task's success: this env defines no success_return; "
+                "give one (ThriftyDAgger(success_return=R), --method-arg success_return=R)"
+            )
+        return rates
+
+    @property
+    def name(self) -> str:
+        return (
+            f"ThriftyDAgger({self.members} members, alpha_h={self.target_rate:g}, tau={self.tau:g})"
         )
 
 
@@ -1028,6 +1126,7 @@ METHODS: dict[str, type[Method]] = {
     "safe-dagger": SafeDAgger,
     "lazy-dagger": LazyDAgger,
     "ensemble-dagger": EnsembleDAgger,
+    "thrifty-dagger": ThriftyDAgger,
 }
 
 

@@ -21,6 +21,7 @@ __all__ = [
     "InteractionTally",
     "IterationRecord",
     "Run",
+    "Transitions",
     "history_frame",
     "normalise",
     "normalization_rule",
@@ -98,12 +99,45 @@ GATED_FIELDS = ("interventions", "robot_steps", "failure_steps")
 
 
 @dataclass
+class Transitions:
+    """Every training step so far, the learner's included (ThriftyDAgger's buffer, for
+    its risk model): the observation, the executed action, whether the learner acted
+    (``driven``), the steps left to the episode's end and the episode's return."""
+
+    observations: list = field(default_factory=list)
+    actions: list = field(default_factory=list)
+    driven: list = field(default_factory=list)
+    to_end: list = field(default_factory=list)
+    returns: list = field(default_factory=list)
+
+    def add(self, batch) -> None:
+        """Keep a training batch's steps (:class:`dartil.rollout.RolloutBatch`)."""
+        from dartil.rollout import Actor
+
+        episodes = batch.episodes
+        self.observations.append(np.asarray(batch.observations))
+        self.actions.append(np.asarray(batch.actions))
+        self.driven.append(np.asarray(batch.actors) == Actor.LEARNER)
+        self.to_end.append(batch.lengths[episodes] - 1 - batch.steps)
+        self.returns.append(batch.returns[episodes])
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The steps kept, joined: one array per field (empty before any step)."""
+        names = ("observations", "actions", "driven", "to_end", "returns")
+        if not self.driven:
+            return {name: np.zeros(0) for name in names}
+        return {name: np.concatenate(getattr(self, name)) for name in names}
+
+
+@dataclass
 class InteractionTally:
-    """The training rollouts' takeovers, learner steps and failure steps so far."""
+    """The training rollouts' takeovers, learner steps and failure steps so far, and,
+    for a method that asks (``Method.keeps_transitions``), their :class:`Transitions`."""
 
     interventions: int = 0
     robot_steps: int = 0
     failure_steps: float = math.nan
+    transitions: Transitions | None = None
 
     def add(self, batch) -> None:
         """Count a training batch (:class:`dartil.rollout.RolloutBatch`)."""
@@ -115,6 +149,8 @@ class InteractionTally:
         if batch.failure_steps is not None:
             so_far = 0.0 if math.isnan(self.failure_steps) else self.failure_steps
             self.failure_steps = so_far + float(batch.failure_steps.sum())
+        if self.transitions is not None:
+            self.transitions.add(batch)
 
 
 def history_frame(history: Sequence[IterationRecord]):
