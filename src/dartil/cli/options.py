@@ -132,7 +132,8 @@ _METHOD_HELP = (
     "dart (noise set from the learner's errors), or the gated family, where the learner "
     "drives and the supervisor takes over: hg-dagger (a simulated human gate), safe-dagger "
     "(a learned safety classifier), lazy-dagger (its gate with hysteresis, noise while the "
-    "supervisor acts) or ensemble-dagger (an ensemble's variance)"
+    "supervisor acts), ensemble-dagger (an ensemble's variance) or thrifty-dagger (its "
+    "novelty beside a learned risk of failing the task)"
 )
 
 
