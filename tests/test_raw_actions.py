@@ -162,6 +162,20 @@ def test_an_expert_gives_its_raw_mean_unclipped():
     assert unclipped(as_supervisor(raw_homing)).act is not None  # (no hook: itself)
 
 
+def test_the_shipped_hopper_expert_keeps_its_training_noise():
+    """Re-exported from a retrain that gave its weights bit for bit (its card says so):
+    TRPO's state-independent log_std, one per action dimension."""
+    pytest.importorskip("mujoco")
+    from dartil.experts import load_expert
+
+    expert = load_expert("Hopper-v5")
+    assert expert.log_std.shape == (3,) and "bit for bit" in expert.card["log_std_from"]
+    sigma = expert.training_covariance()
+    np.testing.assert_allclose(np.diag(sigma), np.exp(2 * expert.log_std))
+    assert 0.2 < np.trace(sigma) < 0.5  # (0.346: above DART's Sigma on Hopper, 0.19-0.24)
+    assert load_expert("Walker2d-v5").log_std is None  # (not re-exported: the error says)
+
+
 def test_the_caps_ablation_changes_one_thing_a_panel_and_its_claims_by_hand():
     import dataclasses
 
