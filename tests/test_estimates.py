@@ -58,6 +58,14 @@ def _old(**changes) -> str:
             {"epsilon0": 0.5, "estimate_on": "evaluation", "pooled": True, "first_update": 0},
             _old(epsilon0="0.5", estimate_on="'evaluation'", pooled="True", first_update="0"),
         ),
+        (  # Fig. 4's authors' DART: a C the evaluation source does not use, kept in the key
+            {"epsilon0": 0.5, "estimation_rollouts": 10, "estimate_on": "evaluation"},
+            _old(epsilon0="0.5", estimation_rollouts="10", estimate_on="'evaluation'"),
+        ),
+        (  # a window and a pooling the held-out and evaluation sources do not use
+            {"estimate_on": "held-out", "pooled": False, "estimation_window": 3},
+            _old(estimate_on="'held-out'", estimation_window="3"),
+        ),
     ],
 )
 def test_the_flat_keywords_build_the_parts_and_the_repr_is_what_it_was(params, old):
@@ -78,7 +86,7 @@ def test_parts_and_keywords_are_one_dart_and_not_both():
         DART(0.5, 3)  # (C was once the second positional: now by keyword)
     with pytest.raises(ValueError, match="estimate_on must be one of"):
         DART(estimate_on="nowhere")
-    with pytest.raises(ValueError, match="estimation_window must be"):
+    with pytest.raises(ValueError, match=r"window \(DART's estimation_window\) must be"):
         HeldOutSteps(0)
     with pytest.raises(ValueError, match="first_update must be 0 or 1"):
         UpdateSchedule(first_update=2)
@@ -86,6 +94,17 @@ def test_parts_and_keywords_are_one_dart_and_not_both():
         Freeze(-1.0)
     with pytest.raises(TypeError, match=r"estimation must be a dartil\.estimates\.EstimateSource"):
         DART(estimation="extra")
+
+
+def test_names_and_reprs_of_every_source():
+    assert DART(0.2, estimate_on="held-out").name == "DART(eps0=0.2, Sigma from 5 held-out demos)"
+
+    class Mine(ExtraRollouts):
+        pass
+
+    mine = DART(estimation=Mine(4))
+    assert "estimate_on=" + repr(Mine(4)) in repr(mine)  # (its own: not an extra's key)
+    assert repr(mine) != repr(DART(estimation_rollouts=4))
 
 
 def test_no_method_has_more_than_twelve_fields():

@@ -462,6 +462,14 @@ def test_thriftys_risk_learns_success_and_its_thresholds_follow_the_target_rate(
     assert gate.novelty_threshold == 0.0  # (the members agree exactly: no novelty)
     with pytest.raises(ValueError, match="needs the task's success"):
         ThriftyDAgger().fit_gate(dataclasses.replace(fit, success=lambda r: math.nan))
+    # No training step yet (given data only): the ensemble, no risk.
+    empty = dataclasses.replace(fit, transitions=Transitions())
+    assert ThriftyDAgger(members=2).fit_gate(empty).risk_model is None
+    # A continuous action space's bounds clamp the learner's actions before Q sees them.
+    box = dataclasses.replace(fit, action_space=gym.spaces.Box(-0.5, 0.5, (1,)))
+    clamped = method.fit_gate(box)
+    high, far = np.full((3, 1), 0.5), np.full((3, 1), 9.0)
+    np.testing.assert_array_equal(clamped.risk(x[:3], far), clamped.risk(x[:3], high))
 
 
 def test_thrifty_dagger_learns_where_to_ask_on_lunarlander():

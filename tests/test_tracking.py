@@ -2,6 +2,7 @@
 
 import contextlib
 import csv
+import math
 import os
 import time
 from pathlib import Path
@@ -49,7 +50,7 @@ def test_callbacks_see_every_record_and_its_times(make_grid, grid_supervisor):
 
 def test_scalars_hold_what_the_issue_lists(make_grid, grid_supervisor):
     record = _train(make_grid, grid_supervisor).history[1]
-    values = scalars(record, IterationTimes(1.0, 2.0, 3.0, 6.5))
+    values = scalars(record, IterationTimes(1.0, 2.0, 3.0, 6.5, estimate=0.5))
     for name in ("reward", "normalized_reward", "surrogate_loss", "surrogate_loss_rate"):
         assert values[name] == getattr(record, name)
     for name in ("epsilon", "beta", "samples", "demonstrations", "noise_trace"):
@@ -57,6 +58,7 @@ def test_scalars_hold_what_the_issue_lists(make_grid, grid_supervisor):
     assert values["collect_seconds"] == 1.0 and values["fit_seconds"] == 2.0
     assert "success_rate" not in values  # NaN: the Grid World defines no success
     assert values["compute_seconds"] == 3.5  # (6.5 less the evaluation's 3)
+    assert math.isnan(IterationTimes(1.0, 2.0, 3.0, 6.5).compute)  # (an older checkpoint's)
     assert "label_seconds" not in values  # (NaN: not measured)
 
 

@@ -72,7 +72,7 @@ class EstimateSource(ABC):
     #: them, evaluated iteration or not).
     reads_evaluation: ClassVar[bool] = False
     #: The ``estimate_on`` name of this source (DART's flat keyword).
-    kind: ClassVar[str]
+    kind: ClassVar[str] = "custom"
 
     @property
     def extra_rollouts(self) -> int:
@@ -118,7 +118,7 @@ class ExtraRollouts(EstimateSource):
     kind: ClassVar[str] = "extra"
 
     def __post_init__(self) -> None:
-        positive_int("estimation_rollouts", self.rollouts)
+        positive_int("rollouts (DART's estimation_rollouts)", self.rollouts)
         _flag("pooled", self.pooled)
 
     @property
@@ -158,15 +158,13 @@ class HeldOutSteps(EstimateSource):
     kind: ClassVar[str] = "held-out"
 
     def __post_init__(self) -> None:
-        positive_int("estimation_window", self.window)
+        positive_int("window (DART's estimation_window)", self.window)
 
     def estimate(self, measured: Measured) -> SurrogateEstimate:
         return measured.held_out(self.window)
 
     def label(self, continuous: bool) -> str | None:
-        if continuous:
-            return f"Sigma from {self.window} held-out demos"
-        return super().label(continuous)
+        return f"Sigma from {self.window} held-out demos"  # (both forms, as before)
 
 
 #: The sources by their ``estimate_on`` name.
@@ -239,9 +237,11 @@ class Freeze:
     def __post_init__(self) -> None:
         level = self.below
         if isinstance(level, bool) or not isinstance(level, int | float | np.number):
-            raise TypeError(f"freeze_below must be a number or None, got {level!r}")
+            raise TypeError(f"freeze_below (Freeze's below) must be a number, got {level!r}")
         if not (np.isfinite(level) and level > 0):
-            raise ValueError(f"freeze_below must be a positive noise level, got {level!r}")
+            raise ValueError(
+                f"freeze_below must be a positive noise level (Freeze's below), got {level!r}"
+            )
 
     def holds(self, magnitude: float) -> bool:
         """Whether a noise of ``magnitude`` freezes the run."""

@@ -352,6 +352,9 @@ class ThriftyGate(Gate):
     Attributes:
         members: the fitted ensemble (None before the first fit: no novelty).
         risk_model: a regressor of Q on ``[x, a]`` (None before the first fit: no risk).
+        bounds: (low, high) of a continuous action space: the learner's actions are
+            clamped to them before Q sees them, as the executed actions it learned from
+            were ((None, None): as they are).
     """
 
     novelty_threshold: float = math.inf
@@ -359,6 +362,7 @@ class ThriftyGate(Gate):
     tau: float = 0.5
     members: tuple = field(default=(), compare=False, repr=False)
     risk_model: Any = field(default=None, compare=False, repr=False)
+    bounds: tuple = field(default=(None, None), compare=False, repr=False)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -376,6 +380,9 @@ class ThriftyGate(Gate):
         """``1 - Q(x, a)`` per row, Q clipped to [0, 1] (0 before any fit)."""
         if self.risk_model is None:
             return np.zeros(len(observations))
+        low, high = self.bounds
+        if low is not None:
+            actions = np.clip(np.asarray(actions, float).reshape(len(observations), -1), low, high)
         features = state_actions(observations, actions)
         return 1.0 - np.clip(np.asarray(self.risk_model.predict(features), float), 0.0, 1.0)
 

@@ -455,6 +455,7 @@ class Loop:
             seed,
             self.interaction.transitions,
             self.task.success,
+            self.task.action_space,
         )
 
     def fits_after(self, n: int) -> bool:
@@ -484,9 +485,15 @@ class Loop:
             return batch
         first = 0
         for k, c in zip(stretch, counts, strict=True):
-            self.ahead[k] = batch.episodes_of(range(first, first + c))
+            part = batch.episodes_of(range(first, first + c))
+            # (the labels were paid now, with this collection: n's, not the later ones')
+            self.ahead[k] = replace(part, label_seconds=np.zeros(part.n_episodes))
             first += c
-        return self.ahead.pop(n)
+        own = self.ahead.pop(n)
+        return replace(
+            own,
+            label_seconds=np.full(own.n_episodes, batch.labelling_seconds / max(own.n_episodes, 1)),
+        )
 
     def off_policy_stretch(self, n: int, behaviour: Behaviour) -> list[int]:
         """n and the iterations after it that collect as n does, with no fit between."""

@@ -50,6 +50,7 @@ import numpy as np
 
 from dartil.estimates import (
     DEFAULT_C,
+    SOURCES,
     EstimateSource,
     ExtraRollouts,
     Freeze,
@@ -606,7 +607,8 @@ class DART(_NoisyMethod):
                 continue
             if getattr(self, part) != defaults[part]:
                 raise TypeError(
-                    f"DART takes its {part} as a part ({part}=) or as flat keywords, not both"
+                    f"DART takes its {part} as a part ({part}=) or as flat keywords, not both "
+                    f"(dataclasses.replace passes the parts: replace {part}= itself)"
                 )
         source = self.estimation
         if any(v is not None for v in given["estimation"]):
@@ -623,14 +625,28 @@ class DART(_NoisyMethod):
         object.__setattr__(self, "schedule", schedule)
         if below is not None:
             object.__setattr__(self, "freeze", Freeze(below))
+        # The flat values as given, a source's unused ones too (C beside the evaluation
+        # rollouts): the repr, so the run key, shows them as before. Not a field: a
+        # dataclasses.replace() builds from the parts, and shows the parts' values.
+        given_flat = {
+            "estimation_rollouts": rollouts,
+            "estimation_window": window,
+            "pooled": pooled,
+        }
+        object.__setattr__(self, "_given", {k: v for k, v in given_flat.items() if v is not None})
 
     def __repr__(self) -> str:
         """The flat constructor form (the keywords DART took before its parts were
-        named): the same text, so the same run key, as before."""
+        named): the same text, so the same run key, as before. A source of one's own
+        (not one of :data:`dartil.estimates.SOURCES`) shows as its own repr."""
         source = self.estimation
+        builtin = type(source) in SOURCES.values()
+        given = getattr(self, "_given", {})
         flat = {
             "epsilon0": self.epsilon0,
-            "estimation_rollouts": source.extra_rollouts or DEFAULT_C,
+            "estimation_rollouts": given.get(
+                "estimation_rollouts", source.extra_rollouts or DEFAULT_C
+            ),
             "covariance0": self.covariance0,
             "trace_budget": self.trace_budget,
             "isotropic": self.isotropic,
@@ -638,14 +654,15 @@ class DART(_NoisyMethod):
             "update": self.update,
             "grid": self.grid,
             "grid_statistic": self.grid_statistic,
-            "estimate_on": source.kind,
-            "estimation_window": getattr(source, "window", 5),
+            "estimate_on": source.kind if builtin else source,
+            "estimation_window": given.get("estimation_window", getattr(source, "window", 5)),
             "updates": self.schedule.updates,
-            "pooled": source.pooled,
+            "pooled": given.get("pooled", source.pooled),
             "first_update": self.schedule.first_update,
             "freeze_below": None if self.freeze is None else self.freeze.below,
         }
-        return "DART(" + ", ".join(f"{key}={value!r}" for key, value in flat.items()) + ")"
+        parts = ", ".join(f"{key}={value!r}" for key, value in flat.items())
+        return f"{type(self).__name__}({parts})"
 
     def _start(self, space: gym.Space | None) -> Noise | None:
         """eps_0 or Sigma_0 as a noise object; None while the family is open (no space)."""
@@ -768,6 +785,8 @@ class GateFit:
     transitions: Transitions | None = None
     #: The env's success rate of a batch of returns (NaN where it defines no success).
     success: Callable[[np.ndarray], float] | None = None
+    #: The env's action space (a gate that compares actions clamps them to its bounds).
+    action_space: Any = None
 
 
 class _Gated(Method):
@@ -1075,17 +1094,18 @@ class ThriftyDAgger(_Gated):
         from dartil.gates import state_actions
         from dartil.learners import batch_free_predict
 
+        bounds = getattr(fit.action_space, "low", None), getattr(fit.action_space, "high", None)
+        gate = replace(
+            self.gate_rule(), members=_bootstrap_members(fit, self.members), bounds=bounds
+        )
         steps = fit.transitions.arrays()
+        if not len(steps["driven"]):  # (no training step yet: given data only)
+            return gate
         succeeded = self._succeeded(steps["returns"], fit.success)
         target = succeeded * self.gamma ** steps["to_end"]
         features = state_actions(steps["observations"], steps["actions"])
         risk_model = HistGradientBoostingRegressor(random_state=fit.seed % 2**32)
-        risk_model.fit(features, target)
-        gate = replace(
-            self.gate_rule(),
-            members=_bootstrap_members(fit, self.members),
-            risk_model=risk_model,
-        )
+        gate = replace(gate, risk_model=risk_model.fit(features, target))
         driven = steps["driven"]
         states = steps["observations"][driven] if driven.any() else steps["observations"]
         actions = batch_free_predict(fit.fitted, states)
@@ -1100,13 +1120,14 @@ class ThriftyDAgger(_Gated):
         """Per step, whether its episode succeeded (a ValueError where nothing says)."""
         if self.success_return is not None:
             return (returns >= self.success_return).astype(float)
-        rates = np.array([success(np.array([r])) for r in returns]) if success else []
+        distinct, at = np.unique(returns, return_inverse=True)  # (a rate per episode's return)
+        rates = np.array([success(np.array([r])) for r in distinct]) if success else []
         if len(rates) == 0 or np.isnan(rates).any():
             raise ValueError(
                 "ThriftyDAgger needs the task's success: this env defines no success_return; "
                 "give one (ThriftyDAgger(success_return=R), --method-arg success_return=R)"
             )
-        return rates
+        return rates[at.reshape(-1)]
 
     @property
     def name(self) -> str:

@@ -125,7 +125,7 @@ class Transitions:
         """The steps kept, joined: one array per field (empty before any step)."""
         names = ("observations", "actions", "driven", "to_end", "returns")
         if not self.driven:
-            return {name: np.zeros(0) for name in names}
+            return {name: np.zeros(0, dtype=bool if name == "driven" else float) for name in names}
         return {name: np.concatenate(getattr(self, name)) for name in names}
 
 

@@ -90,7 +90,10 @@ class IterationTimes:
     @property
     def compute(self) -> float:
         """The iteration's seconds less its evaluation: what a run costs that evaluates
-        only where asked (``Budget.evaluate_at``)."""
+        only where asked (``Budget.evaluate_at``); NaN where the estimation was not
+        timed apart (an iteration read back from a checkpoint written before it was)."""
+        if math.isnan(self.estimate):
+            return math.nan
         return self.total - self.evaluate
 
 

@@ -1053,6 +1053,8 @@ def _authors_any(spec: FigureSpec) -> FigureSpec:
     if spec.name == "fig4":
         return _fig4_authors(spec)
     if spec.domain == "mujoco":
+        if spec.protocol == "authors":  # (mujoco-caps, interactive-hopper: built under it)
+            return spec
         return _with_supervisor_loss(_mujoco_authors(spec))
     return _authors(spec)
 

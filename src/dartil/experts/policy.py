@@ -60,8 +60,8 @@ class ExpertPolicy:
         log_std: the log standard deviations of the trained Gaussian policy's action
             noise, one per action dimension, state-independent (PPO, TRPO and A2C without
             gSDE): the noise the expert learned under (:meth:`training_covariance`).
-            None where it was not kept: SAC's is state-dependent, TD3 has none, and the
-            shipped experts were exported before dartil kept it.
+            None where it was not kept: SAC's is state-dependent, TD3 has none, and of the
+            shipped experts only Hopper-v5's has been exported again with it.
     """
 
     weights: tuple[np.ndarray, ...]
