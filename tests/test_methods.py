@@ -72,6 +72,7 @@ def test_the_registry_builds_every_method_by_name():
         "safe-dagger",
         "lazy-dagger",
         "ensemble-dagger",
+        "thrifty-dagger",
     }
     assert make_method("dart", epsilon0=0.4) == DART(epsilon0=0.4)
     assert make_method("dagger", beta=0.5).name == "DAgger(beta=0.5)"

@@ -237,7 +237,7 @@ class Freeze:
     def __post_init__(self) -> None:
         level = self.below
         if isinstance(level, bool) or not isinstance(level, int | float | np.number):
-            raise TypeError(f"freeze_below (Freeze's below) must be a number, got {level!r}")
+            raise TypeError(f"freeze_below must be a number (Freeze's below), got {level!r}")
         if not (np.isfinite(level) and level > 0):
             raise ValueError(
                 f"freeze_below must be a positive noise level (Freeze's below), got {level!r}"
