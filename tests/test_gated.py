@@ -436,7 +436,7 @@ def test_thriftys_risk_learns_success_and_its_thresholds_follow_the_target_rate(
     the learner drove, so alpha_h of them are above the risk's."""
     from sklearn.linear_model import Ridge
 
-    from dartil.results import Transitions
+    from dartil.methods import Transitions
 
     method = ThriftyDAgger(members=2, success_return=0.0, gamma=0.99, target_rate=0.25)
     succeeded = method._succeeded(np.array([5.0, 5.0, -1.0]), None)

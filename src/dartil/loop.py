@@ -36,12 +36,11 @@ from dartil.envs.source import env_source
 from dartil.estimates import Measured
 from dartil.learners import batch_free_predict, fit_learner
 from dartil.learners.tabulated import tabulate as tabulated
-from dartil.methods import Behaviour, GateFit, Method
+from dartil.methods import Behaviour, GateFit, Method, Transitions
 from dartil.noise import SurrogateEstimate, uniform_noise
 from dartil.results import (
     InteractionTally,
     IterationRecord,
-    Transitions,
     normalise,
     normalization_rule,
 )

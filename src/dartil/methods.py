@@ -43,7 +43,7 @@ import copy
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import KW_ONLY, InitVar, dataclass, field, replace
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -68,9 +68,6 @@ from dartil.noise import (
 )
 from dartil.validation import iteration_schedule, positive_int, positive_number, probability
 
-if TYPE_CHECKING:
-    from dartil.results import Transitions
-
 __all__ = [
     "BETA_SCHEDULES",
     "DART",
@@ -91,6 +88,8 @@ __all__ = [
     "SafeDAgger",
     "Squared",
     "SurrogateEstimate",
+    "ThriftyDAgger",
+    "Transitions",
     "make_method",
 ]
 
@@ -769,6 +768,36 @@ class DART(_NoisyMethod):
 
 
 # -- the gated interactive family -------------------------------------------------------------
+@dataclass
+class Transitions:
+    """Every training step so far, the learner's included (ThriftyDAgger's buffer, for
+    its risk model): the observation, the executed action, whether the learner acted
+    (``driven``), the steps left to the episode's end and the episode's return."""
+
+    observations: list = field(default_factory=list)
+    actions: list = field(default_factory=list)
+    driven: list = field(default_factory=list)
+    to_end: list = field(default_factory=list)
+    returns: list = field(default_factory=list)
+
+    def add(self, batch, driven: np.ndarray) -> None:
+        """Keep a training batch's steps (:class:`dartil.rollout.RolloutBatch`), and per
+        step whether the learner acted (``driven``)."""
+        episodes = batch.episodes
+        self.observations.append(np.asarray(batch.observations))
+        self.actions.append(np.asarray(batch.actions))
+        self.driven.append(np.asarray(driven, dtype=bool))
+        self.to_end.append(batch.lengths[episodes] - 1 - batch.steps)
+        self.returns.append(batch.returns[episodes])
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The steps kept, joined: one array per field (empty before any step)."""
+        names = ("observations", "actions", "driven", "to_end", "returns")
+        if not self.driven:
+            return {name: np.zeros(0, dtype=bool if name == "driven" else float) for name in names}
+        return {name: np.concatenate(getattr(self, name)) for name in names}
+
+
 @dataclass(frozen=True)
 class GateFit:
     """What a gated method fits its gate on after the loop's fit: the aggregate (its

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from dartil.data import Dataset
-from dartil.methods import Method
+from dartil.methods import Method, Transitions
 
 __all__ = [
     "GATED_FIELDS",
@@ -99,37 +99,6 @@ GATED_FIELDS = ("interventions", "robot_steps", "failure_steps")
 
 
 @dataclass
-class Transitions:
-    """Every training step so far, the learner's included (ThriftyDAgger's buffer, for
-    its risk model): the observation, the executed action, whether the learner acted
-    (``driven``), the steps left to the episode's end and the episode's return."""
-
-    observations: list = field(default_factory=list)
-    actions: list = field(default_factory=list)
-    driven: list = field(default_factory=list)
-    to_end: list = field(default_factory=list)
-    returns: list = field(default_factory=list)
-
-    def add(self, batch) -> None:
-        """Keep a training batch's steps (:class:`dartil.rollout.RolloutBatch`)."""
-        from dartil.rollout import Actor
-
-        episodes = batch.episodes
-        self.observations.append(np.asarray(batch.observations))
-        self.actions.append(np.asarray(batch.actions))
-        self.driven.append(np.asarray(batch.actors) == Actor.LEARNER)
-        self.to_end.append(batch.lengths[episodes] - 1 - batch.steps)
-        self.returns.append(batch.returns[episodes])
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        """The steps kept, joined: one array per field (empty before any step)."""
-        names = ("observations", "actions", "driven", "to_end", "returns")
-        if not self.driven:
-            return {name: np.zeros(0, dtype=bool if name == "driven" else float) for name in names}
-        return {name: np.concatenate(getattr(self, name)) for name in names}
-
-
-@dataclass
 class InteractionTally:
     """The training rollouts' takeovers, learner steps and failure steps so far, and,
     for a method that asks (``Method.keeps_transitions``), their :class:`Transitions`."""
@@ -150,7 +119,7 @@ class InteractionTally:
             so_far = 0.0 if math.isnan(self.failure_steps) else self.failure_steps
             self.failure_steps = so_far + float(batch.failure_steps.sum())
         if self.transitions is not None:
-            self.transitions.add(batch)
+            self.transitions.add(batch, batch.actors == Actor.LEARNER)
 
 
 def history_frame(history: Sequence[IterationRecord]):
