@@ -90,7 +90,10 @@ def test_a_figure_measures_it_only_where_its_spec_asks():
 
     hopper = figure_spec("interactive-hopper", "quick")
     assert hopper.supervisor_rollouts == 5 and "supervisor_loss_rate" in hopper.metrics
-    assert "supervisor_rollouts" not in figure_spec("mujoco", "paper", "authors").to_dict()
+    assert "supervisor_rollouts" not in figure_spec("mujoco", "paper").to_dict()  # (0.2.0's)
+    authors = figure_spec("mujoco", "paper", "authors")  # (issue 43: beside the paper's loss)
+    assert authors.supervisor_rollouts == 5 and "supervisor_loss_rate" in authors.metrics
+    assert figure_spec("mujoco-caps", "paper", "authors") == figure_spec("mujoco-caps", "paper")
     data = figure_spec("fig1", "quick").to_dict()
     data["secondary_metrics"] = ["supervisor_loss_rate"]
     with pytest.raises(ValueError, match="needs supervisor_rollouts"):
