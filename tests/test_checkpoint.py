@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import json
@@ -507,8 +508,8 @@ def _fit_stopped_after(checkpoint: Checkpoint, epochs_saved: int, learner, X, y,
 
     save = FitProgress.save
 
-    def save_then_stop(self, fingerprint, epoch, state):
-        save(self, fingerprint, epoch, state)
+    def save_then_stop(self, fingerprint, epoch, state, **unit):
+        save(self, fingerprint, epoch, state, **unit)
         if epoch == epochs_saved:
             raise KeyboardInterrupt
 
@@ -528,7 +529,7 @@ def test_an_interrupted_fit_goes_on_from_its_last_saved_epoch(
 ):
     """The resumed fit runs only the epochs after the saved one and ends with the
     uninterrupted fit's weights, bit for bit."""
-    from dartil.checkpoint import fit_epochs
+    from dartil.checkpoint import fit_saved
 
     X, y = _images()
     options = {"early_stopping": early_stopping, "n_iter_no_change": 5}
@@ -536,7 +537,7 @@ def test_an_interrupted_fit_goes_on_from_its_last_saved_epoch(
     whole = _cnn(**options).fit(X, y)
     checkpoint = Checkpoint(tmp_path, "run", fit_every=0.0)
     _fit_stopped_after(checkpoint, 2, _cnn(**options), X, y)
-    assert fit_epochs(tmp_path) == 2
+    assert fit_saved(tmp_path) == (2, "epochs")
     batches = []
     resumed = _cnn(**options)
     batch = resumed._batch
@@ -549,7 +550,7 @@ def test_an_interrupted_fit_goes_on_from_its_last_saved_epoch(
     assert resumed.n_epochs_ == whole.n_epochs_
     # The last epoch is kept until the iteration's state is saved: a stop before that
     # save (during the evaluation) costs no epoch; the fit, run again, trains nothing.
-    assert fit_epochs(tmp_path) == 4
+    assert fit_saved(tmp_path) == (4, "epochs")
     batches.clear()
     again = _cnn(**options)
     again._batch = lambda images, index: batches.append(len(index)) or batch(images, index)
@@ -557,6 +558,60 @@ def test_an_interrupted_fit_goes_on_from_its_last_saved_epoch(
         again.fit(X, y)
     assert sum(batches) == 0 and again.n_epochs_ == whole.n_epochs_
     _same_weights(again, whole)
+
+
+@pytest.mark.parametrize("warm", [False, True], ids=["fresh", "warm-start"])
+def test_an_interrupted_step_counted_fit_goes_on_from_its_last_saved_step(tmp_path, warm):
+    """The authors' step-counted fit (max_steps, batches drawn by trajectory, the
+    accuracy stop), killed after step 13 of 40 was saved, runs only steps 14-40 when
+    resumed and ends with the uninterrupted fit's weights and accuracies, bit for bit."""
+    from dartil.checkpoint import FitProgress, fit_saved
+
+    X, y = _images(200)
+    groups = np.repeat(np.arange(20), 10)
+    options = {"max_steps": 40, "batch_size": 16, "held_out_batch": 8, "warm_start": warm}
+    options["stop_accuracy"] = (1.0, 1.0)  # (never passed: all 40 steps run)
+    start = _cnn(**{**options, "max_steps": 3}).fit(X, y, groups) if warm else None
+
+    def learner():
+        fresh = _cnn(**options)
+        if warm:  # (the previous iteration's fitted network, as the loop hands it on)
+            fresh.network_ = copy.deepcopy(start.network_)
+            fresh.classes_, fresh.convolution_ = start.classes_, start.convolution_
+        return fresh
+
+    whole = learner().fit(X, y, groups)
+    assert whole.n_steps_ == 40
+    checkpoint = Checkpoint(tmp_path, "run", fit_every=0.0)
+    save = FitProgress.save
+
+    def save_then_stop(self, fingerprint, epoch, state, **unit):
+        save(self, fingerprint, epoch, state, **unit)
+        if epoch == 13:
+            raise KeyboardInterrupt
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(FitProgress, "save", save_then_stop)
+        with pytest.raises(KeyboardInterrupt), checkpoint.fitting(1):
+            learner().fit(X, y, groups)
+    assert fit_saved(tmp_path) == (13, "steps")
+    resumed, batches = learner(), []
+    batch = resumed._batch
+    resumed._batch = lambda images, index: batches.append(len(index)) or batch(images, index)
+    with checkpoint.fitting(1):
+        resumed.fit(X, y, groups)
+    held_out_checks = sum((s - 1) % 20 == 0 for s in range(14, 41))  # (step 21)
+    assert sum(batches) == 27 * 16 + held_out_checks * 8
+    _same_weights(resumed, whole)
+    assert resumed.n_steps_ == 40
+    assert (resumed.train_accuracy_, resumed.held_out_accuracy_) == (
+        whole.train_accuracy_,
+        whole.held_out_accuracy_,
+    )
+    assert fit_saved(tmp_path) == (40, "steps")  # (the last step is kept)
+    other = _cnn(**{**options, "learning_rate": 0.5})  # another fit: not its progress
+    with pytest.warns(RuntimeWarning, match="belongs to another fit"), checkpoint.fitting(1):
+        other.fit(X, y, groups)
 
 
 def test_a_fit_never_trusts_progress_that_is_not_its_own(tmp_path):
@@ -601,20 +656,30 @@ def test_a_fit_never_trusts_progress_that_is_not_its_own(tmp_path):
     _same_weights(fresh, whole)
 
 
-def test_a_cell_stopped_inside_a_fit_goes_on_from_the_saved_epoch(tmp_path, monkeypatch):
-    """The figure runner: a driving cell interrupted in iteration 1's fit, after epoch 1
-    of 3 was saved, resumes inside that fit, to the uninterrupted table."""
+_EPOCHS = {"epochs": 3}
+#: The authors' step-counted fit (fig4-300-authors' kind), small.
+_STEPS = {"max_steps": 3, "batch_size": 8, "held_out_batch": 4, "stop_accuracy": (1.0, 1.0)}
+
+
+@pytest.mark.parametrize(
+    "options, unit", [(_EPOCHS, "epoch"), (_STEPS, "step")], ids=["epochs", "steps"]
+)
+def test_a_cell_stopped_inside_a_fit_goes_on_from_the_saved_epoch(
+    tmp_path, monkeypatch, options, unit
+):
+    """The figure runner: a driving cell interrupted in iteration 1's fit, after epoch
+    (or step) 1 of 3 was saved, resumes inside that fit, to the uninterrupted table."""
     from dartil.checkpoint import FitProgress
 
     base = _tiny_driving_spec()
-    panel = dataclasses.replace(base.panels[0], learner_options={"epochs": 3})
+    panel = dataclasses.replace(base.panels[0], learner_options=options)
     spec = dataclasses.replace(base, panels=(panel,))
     whole = run_figure(spec, tmp_path / "whole")
     monkeypatch.setattr(FitProgress, "due", lambda self: True)
     save, load, loaded = FitProgress.save, FitProgress.load, []
 
-    def save_then_stop(self, fingerprint, epoch, state):
-        save(self, fingerprint, epoch, state)
+    def save_then_stop(self, fingerprint, epoch, state, **unit):
+        save(self, fingerprint, epoch, state, **unit)
         if self.key.endswith("p0-m00-e000/1") and epoch == 1:
             raise KeyboardInterrupt
 
@@ -636,12 +701,13 @@ def test_a_cell_stopped_inside_a_fit_goes_on_from_the_saved_epoch(tmp_path, monk
         "state-0000.pkl",
     ]
     run = out / spec.run_name
-    assert {s.cell: s.fit_epochs for s in run_status(run)} == {
-        "p0-m00-e000": 1,
+    assert {s.cell: s.fit_saved for s in run_status(run)} == {
+        "p0-m00-e000": (1, f"{unit}s"),
         "p0-m01-e000": None,
     }
     shown = run_cli([DARTIL, "status", str(run)], env={"COLUMNS": "200"})
-    assert "checkpointed: 1/3 done" in shown.stdout and "next fit: 1 epoch saved" in shown.stdout
+    assert "checkpointed: 1/3 done" in shown.stdout
+    assert f"next fit: 1 {unit} saved" in shown.stdout
     loaded.clear()
     resumed = run_figure(spec, out, resume=True)
     assert loaded[0] == (["p0-m00-e000", "1"], 1)  # iteration 1's fit, after epoch 1

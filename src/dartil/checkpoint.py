@@ -90,7 +90,7 @@ __all__ = [
     "LoopState",
     "address_free_repr",
     "current_fit_progress",
-    "fit_epochs",
+    "fit_saved",
     "run_key",
 ]
 
@@ -524,8 +524,9 @@ class FitProgress:
         """Whether ``every`` seconds have passed since the fit started or last saved."""
         return time.monotonic() - self._last >= self.every
 
-    def save(self, fingerprint: str, epoch: int, state: dict) -> None:
-        """Keep ``state``, the fit after ``epoch`` epochs (of the fit ``fingerprint``)."""
+    def save(self, fingerprint: str, epoch: int, state: dict, unit: str = "epochs") -> None:
+        """Keep ``state``, the fit after ``epoch`` epochs (of the fit ``fingerprint``);
+        a step-counted fit counts in ``unit="steps"``."""
         import torch
 
         self.directory.mkdir(parents=True, exist_ok=True)
@@ -537,6 +538,7 @@ class FitProgress:
             "key": self.key,
             "fingerprint": fingerprint,
             "epoch": epoch,
+            "unit": unit,
             "sha256": hashing.digest.hexdigest(),
         }
         atomic_write_text(self.directory / _FIT_RECORD, json.dumps(record, indent=1))
@@ -580,8 +582,10 @@ class FitProgress:
             (self.directory / name).unlink(missing_ok=True)
 
 
-def fit_epochs(directory: Path) -> int | None:
-    """The epochs a checkpoint's running fit has saved (for ``dartil status``)."""
+def fit_saved(directory: Path) -> tuple[int, str] | None:
+    """How far a checkpoint's running fit has saved its progress, for ``dartil status``:
+    ``(count, unit)``, the unit ``"epochs"`` or (a step-counted fit) ``"steps"``."""
     with contextlib.suppress(OSError, ValueError, TypeError, KeyError):
-        return int(json.loads((Path(directory) / _FIT_RECORD).read_text())["epoch"])
+        record = json.loads((Path(directory) / _FIT_RECORD).read_text())
+        return int(record["epoch"]), str(record.get("unit", "epochs"))
     return None

@@ -83,9 +83,9 @@ def _state(cell) -> str:
         state = f"checkpointed: {cell.iteration + 1}/{cell.iterations} done"
         if cell.progress:
             state += " (" + ", ".join(f"{value:.4g}" for value in cell.progress) + ")"
-    if cell.fit_epochs is not None:
-        epochs = f"{cell.fit_epochs} epoch" + ("s" if cell.fit_epochs != 1 else "")
-        state += f", next fit: {epochs} saved"
+    if cell.fit_saved is not None:
+        count, unit = cell.fit_saved
+        state += f", next fit: {count} {unit if count != 1 else unit[:-1]} saved"
     if cell.holder is not None:
         state += ", running"
     return state

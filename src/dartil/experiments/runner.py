@@ -55,7 +55,7 @@ from pathlib import Path
 from typing import Any
 
 from dartil.backends import BackendConfig
-from dartil.checkpoint import Checkpoint, fit_epochs
+from dartil.checkpoint import Checkpoint, fit_saved
 from dartil.experiments.cells import CellError, read_cell, spec_digest, write_cell
 from dartil.experiments.domains import DOMAINS, Setting
 from dartil.experiments.specs import FigureSpec, MethodSpec, Panel
@@ -567,8 +567,9 @@ class CellStatus:
             :func:`dartil.files.lock_holder`); None when no run holds it.
         progress: for a checkpointed cell, the figure's metric after each finished
             iteration, as its checkpoint record says (None where it says nothing).
-        fit_epochs: for a cell inside a torch learner's fit, the epochs of that fit its
-            checkpoint has saved (:class:`dartil.checkpoint.FitProgress`); else None.
+        fit_saved: for a cell inside a torch learner's fit, how far that fit's saved
+            progress goes, ``(count, "epochs" or "steps")``
+            (:class:`dartil.checkpoint.FitProgress`); else None.
     """
 
     cell: str
@@ -582,7 +583,7 @@ class CellStatus:
     rows: Any = field(default=None, repr=False, compare=False)
     holder: dict | None = field(default=None, compare=False)
     progress: tuple[float, ...] | None = None
-    fit_epochs: int | None = None
+    fit_saved: tuple[int, str] | None = None
 
     @property
     def machine(self) -> dict | None:
@@ -653,7 +654,7 @@ def run_status(directory: str | os.PathLike) -> list[CellStatus]:
                         rows,
                         lock_holder(cell_lock(directory, name).path),
                         progress,
-                        fit_epochs(directory / "checkpoints" / name),
+                        fit_saved(directory / "checkpoints" / name),
                     )
                 )
     return statuses

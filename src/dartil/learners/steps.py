@@ -7,11 +7,19 @@ accuracy is measured (before the step), every 20 the accuracy of a batch of 50 h
 rows; after the step, the fit stops once the last training accuracy exceeds 0.95 or the
 last held-out one exceeds 0.90. ``deep_learner.py:141-155`` draws each row as a random
 trajectory, then a random state of it; ``learner.py:31`` holds out 10% of the
-trajectories. A fit of this kind saves no progress inside itself: a checkpointed run
-stopped during it fits again from the iteration's start.
+trajectories.
+
+Inside a checkpointed run (:func:`dartil.learners.progress.current_fit_progress`) the
+fit saves its progress every ``Checkpoint.fit_every`` seconds and after its last step:
+the weights, SGD's momentum, the state of the generator that draws the batches, the step
+and the accuracies last measured. A resumed fit redraws the split (seeded: the same),
+restores that state and goes on from the next step, to the uninterrupted fit's weights.
 """
 
 from __future__ import annotations
+
+import copy
+import hashlib
 
 import numpy as np
 
@@ -77,27 +85,104 @@ def fit_by_steps(estimator, images, targets: np.ndarray, groups, warm: bool) -> 
     draw = trajectory_sampler(groups, rows, rng)
     held_draw = trajectory_sampler(groups, held_out, rng) if held_out is not None else None
     stop_held, stop_train = estimator.stop_accuracy or (np.inf, np.inf)
-    train_accuracy = held_accuracy = 0.0
+    fit = _Steps(network, optimizer, rng)
+    saved = _Saved.of(estimator, images, labels, groups, seed, fit, warm)
     network.train()
-    step = 0
-    for step in range(1, estimator.max_steps + 1):
+    while fit.step < estimator.max_steps and not fit.stopped:
+        fit.step += 1
         index = draw(estimator.batch_size)
         with estimator._autocast():
             outputs = network(estimator._batch(images, index))
             loss = loss_function(outputs, labels[index])
-        if (step - 1) % _TRAIN_EVERY == 0:
-            train_accuracy = _accuracy(outputs, labels[index])
-        if held_draw is not None and (step - 1) % _HELD_OUT_EVERY == 0:
-            held_accuracy = _held_out_accuracy(estimator, network, images, labels, held_draw)
+        if (fit.step - 1) % _TRAIN_EVERY == 0:
+            fit.train_accuracy = _accuracy(outputs, labels[index])
+        if held_draw is not None and (fit.step - 1) % _HELD_OUT_EVERY == 0:
+            fit.held_accuracy = _held_out_accuracy(estimator, network, images, labels, held_draw)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-        if train_accuracy > stop_train or held_accuracy > stop_held:
-            break
+        fit.stopped = fit.train_accuracy > stop_train or fit.held_accuracy > stop_held
+        saved.keep(fit, last=fit.stopped or fit.step == estimator.max_steps)
+    step, train_accuracy, held_accuracy = fit.step, fit.train_accuracy, fit.held_accuracy
     network.eval()
     estimator.network_ = network
     estimator.n_steps_ = step
     estimator.train_accuracy_, estimator.held_out_accuracy_ = train_accuracy, held_accuracy
+
+
+class _Steps:
+    """A step-counted fit's objects and where it stands (what its progress saves)."""
+
+    def __init__(self, network, optimizer, rng: np.random.Generator) -> None:
+        self.network, self.optimizer, self.rng = network, optimizer, rng
+        self.step, self.stopped = 0, False
+        self.train_accuracy = self.held_accuracy = 0.0
+
+    def state(self) -> dict:
+        return {
+            "steps": self.step,
+            "stopped": self.stopped,
+            "network": self.network.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "draws": self.rng.bit_generator.state,
+            "accuracies": (self.train_accuracy, self.held_accuracy),
+        }
+
+    def restore(self, state: dict) -> None:
+        self.network.load_state_dict(state["network"])
+        groups = self.optimizer.state_dict()["param_groups"]  # (this fit's own settings)
+        self.optimizer.load_state_dict(
+            {"state": state["optimizer"]["state"], "param_groups": groups}
+        )
+        self.rng.bit_generator.state = state["draws"]
+        self.step, self.stopped = int(state["steps"]), bool(state["stopped"])
+        self.train_accuracy, self.held_accuracy = map(float, state["accuracies"])
+
+
+class _Saved:
+    """The fit's saved progress (a :class:`dartil.checkpoint.FitProgress`), or nothing
+    outside a checkpointed run."""
+
+    def __init__(self, progress, fingerprint: str | None) -> None:
+        self.progress, self.fingerprint = progress, fingerprint
+
+    @classmethod
+    def of(cls, estimator, images, labels, groups, seed: int, fit: _Steps, warm: bool):
+        """Where ``fit`` keeps its progress; restores what was saved for this same fit
+        (on a state that cannot be restored, a warning, and the fit from its start)."""
+        import warnings
+
+        from dartil.learners.progress import current_fit_progress
+
+        progress = current_fit_progress()
+        if progress is None:
+            return cls(None, None)
+        digest = hashlib.sha256(b"steps")
+        digest.update(
+            estimator._fingerprint(images, labels, seed, fit.network if warm else None).encode()
+        )
+        digest.update(np.ascontiguousarray(groups).tobytes())
+        saved = cls(progress, digest.hexdigest())
+        found = progress.load(saved.fingerprint)
+        if found is not None:
+            first = copy.deepcopy(fit.state())
+            try:
+                fit.restore(found[1])
+            except Exception as error:
+                warnings.warn(
+                    f"the fit's progress could not be restored ({type(error).__name__}: "
+                    f"{error}): the fit starts from its first step",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+                fit.restore(first)
+        return saved
+
+    def keep(self, fit: _Steps, last: bool) -> None:
+        """Save ``fit`` where a save is due, and always after its last step (kept until
+        the iteration's state is saved: a stop after the fit then costs no step)."""
+        if self.progress is not None and (last or self.progress.due()):
+            self.progress.save(self.fingerprint, fit.step, fit.state(), unit="steps")
 
 
 def _accuracy(outputs, labels) -> float:
