@@ -727,3 +727,51 @@ def test_a_run_key_leaves_object_addresses_out():
     assert " at 0x" not in address_free_repr(first) and "Expert object" in address_free_repr(first)
     assert run_key(supervisor=first, seed=0) == run_key(seed=0, supervisor=second)
     assert run_key(supervisor=first, seed=0) != run_key(supervisor=first, seed=1)
+
+
+def test_a_loop_state_pickled_flat_by_an_older_dartil_loads_into_its_carried_form():
+    """Before :class:`dartil.loop_state.Carried`, a LoopState kept the loop's twelve
+    carried fields flat beside its own, pickled as ``dartil.checkpoint.LoopState``."""
+    import pickle
+
+    from dartil.loop_state import Carried, LoopState
+
+    flat = object.__new__(LoopState)
+    flat.__dict__.update(
+        iteration=3,
+        history=["r0"],
+        dataset="the aggregate",
+        fitted="theta",
+        estimate=0.25,
+        demonstrations=7,
+        extra_rollouts=2,
+        supervisor_return=10.0,
+        random_return=1.0,
+        normalization="supervisor",
+        data_dir="frames",
+        times=("t0",),
+        held_out=(("x", "y"),),
+    )  # (one from before the actor, the gate and the tally: they were added later)
+    older = pickle.dumps(flat).replace(b"dartil.loop_state", b"dartil.checkpoint")
+    assert b"dartil.checkpoint" in older and b"carried" not in older
+    state = pickle.loads(older)
+    assert isinstance(state, LoopState)
+    assert (state.iteration, state.history, state.data_dir, state.times) == (
+        3,
+        ["r0"],
+        "frames",
+        ("t0",),
+    )
+    assert state.carried == Carried(
+        dataset="the aggregate",
+        fitted="theta",
+        estimate=0.25,
+        demonstrations=7,
+        extra_rollouts=2,
+        supervisor_return=10.0,
+        random_return=1.0,
+        normalization="supervisor",
+        held_out=[("x", "y")],
+    )
+    assert state.dataset == "the aggregate"
+    assert pickle.loads(pickle.dumps(state)) == state  # (the new form round-trips)

@@ -371,3 +371,21 @@ def test_every_command_of_a_walkthrough_runs(block, tmp_path):
         assert result.returncode == 0, f"{command}\n{result.stdout}\n{result.stderr}"
         ran += 1
     assert ran >= 5
+
+
+def test_the_architecture_page_draws_the_layers_the_import_contract_enforces():
+    """docs/ARCHITECTURE.md's layer list (its top-level lines, the experiments' and the
+    command line's inside) is pyproject.toml's first import-linter contract, in order."""
+    import tomllib
+
+    contracts = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]
+    enforced = [
+        " | ".join(m.strip() for m in layer.split("|"))
+        for layer in contracts["contracts"][0]["layers"]
+    ]
+    page = (DOCS / "ARCHITECTURE.md").read_text()
+    drawing = page.split("```text", 1)[1].split("```", 1)[0]
+    drawn = [
+        re.split(r"\s{2,}", line)[0] for line in drawing.splitlines() if re.match(r"[a-z_]", line)
+    ]
+    assert drawn == enforced

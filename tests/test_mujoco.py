@@ -73,13 +73,14 @@ class _Constant:
 
 def test_sigma_from_the_held_out_steps_by_hand():
     from dartil.loop import Loop
+    from dartil.loop_state import Carried
 
     loop = Loop.__new__(Loop)
-    loop.fitted = _Constant([1.0, 0.0])
+    loop.carried = Carried(fitted=_Constant([1.0, 0.0]))
     loop.task = type("Task", (), {"horizon": 500})()
     # Two demonstrations' held-out steps: labels (1, 2), (1, 0) and (3, 0); errors
     # (0, -2), (0, 0) / (-2, 0). Per demonstration (1/T_c) sum e e^T, then their mean.
-    loop.held_out = [
+    loop.carried.held_out = [
         (np.zeros((9, 3)), np.zeros((9, 2))),  # older than the window of 2: not read
         (np.zeros((2, 3)), np.array([[1.0, 2.0], [1.0, 0.0]])),
         (np.zeros((1, 3)), np.array([[3.0, 0.0]])),
@@ -89,7 +90,7 @@ def test_sigma_from_the_held_out_steps_by_hand():
     second = np.array([[4.0, 0.0], [0.0, 0.0]]) / 1
     np.testing.assert_allclose(estimate.covariance, (first + second) / 2)
     np.testing.assert_allclose(estimate.losses, [4.0, 4.0])
-    loop.held_out = []
+    loop.carried.held_out = []
     with pytest.raises(ValueError, match="subsample="):
         loop.held_out_estimate(5)
 

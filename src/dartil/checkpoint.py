@@ -80,6 +80,10 @@ from dartil.files import (
     rebased,
 )
 from dartil.learners.progress import current_fit_progress, fit_progress
+
+# (LoopState lives in dartil.loop_state; named here too, as the checkpoints pickled
+# before it moved refer to dartil.checkpoint.LoopState)
+from dartil.loop_state import LoopState
 from dartil.reprs import address_free_repr
 
 __all__ = [
@@ -108,33 +112,6 @@ class CheckpointError(ValueError):
 
 class CheckpointInUse(RuntimeError):
     """Another run (another process) holds the checkpoint: it is saving into it."""
-
-
-@dataclass
-class LoopState:
-    """What :func:`dartil.train`'s loop carries from one iteration to the next."""
-
-    iteration: int  # the last finished iteration
-    history: list
-    dataset: Any
-    fitted: Any
-    estimate: Any
-    demonstrations: int
-    extra_rollouts: int
-    supervisor_return: float
-    random_return: float
-    normalization: str
-    data_dir: str | None = None
-    #: The history's IterationTimes, replayed to a resumed run's trackers (empty in a
-    #: checkpoint of a dartil that did not keep them: the trackers then get NaN times).
-    times: tuple = ()
-    #: Per training episode, its held-out steps (observations, labels) where the run
-    #: subsamples; the learner that acts in the rollouts where it is not the last fit.
-    held_out: tuple = ()
-    actor: Any = None
-    #: A gated method's fitted gate, and its takeovers, learner and failure steps so far.
-    gate: Any = None
-    interaction: Any = None
 
 
 def run_key(**parts: Any) -> str:

@@ -29,13 +29,14 @@ import gymnasium as gym
 import numpy as np
 
 from dartil.backends import Backend
-from dartil.checkpoint import Checkpoint, LoopState
+from dartil.checkpoint import Checkpoint
 from dartil.data import Dataset
 from dartil.envs.probe import horizon_of, make_env_factory, success_rule
 from dartil.envs.source import env_source
 from dartil.estimates import Measured
 from dartil.learners import batch_free_predict, fit_learner
 from dartil.learners.tabulated import tabulate as tabulated
+from dartil.loop_state import Carried, LoopState
 from dartil.methods import Behaviour, GateFit, Method, Transitions
 from dartil.noise import SurrogateEstimate, uniform_noise
 from dartil.results import (
@@ -158,35 +159,23 @@ class Loop:
     config: RunConfig
     callbacks: tuple = ()
     checkpoint: Checkpoint | None = None
-    #: The normalisation rule: the config's, until ``"auto"`` is resolved at the start.
-    normalization: str = field(default="auto", init=False)
     #: Where the rollouts run (set by :func:`dartil.train`).
     collector: Backend | None = field(default=None, init=False)
     #: Whether a callback stopped the run early.
     stopped: bool = field(default=False, init=False)
-    fitted: Any = field(default=None, init=False)
-    #: The learner that acts in the rollouts (the last fit's, but for DAgger-B).
-    actor: Any = field(default=None, init=False)
-    #: Per training episode so far, its held-out (observations, labels) (``subsample``).
-    held_out: list = field(default_factory=list, init=False)
-    #: Training batches collected ahead, by iteration (:meth:`training_rollouts`).
-    ahead: dict = field(default_factory=dict, init=False, repr=False)
+    #: What the iterations carry (:class:`dartil.loop_state.Carried`): the aggregate, the
+    #: fitted learner, DART's estimate, the counts, the returns, the gate.
+    carried: Carried = field(default_factory=Carried, init=False)
     #: What the rollouts ask: the fitted learner, or its table.
     policy: Any = field(default=None, init=False)
-    estimate: SurrogateEstimate | None = field(default=None, init=False)
-    demonstrations: int = field(default=0, init=False)
-    extra_rollouts: int = field(default=0, init=False)
-    dataset: Dataset | None = field(default=None, init=False)
-    supervisor_return: float = field(default=math.nan, init=False)
-    random_return: float = field(default=math.nan, init=False)
-    #: A gated method's gate as fitted after the last fit (None: its rule as it is).
-    gate: Any = field(default=None, init=False)
-    interaction: InteractionTally = field(default_factory=InteractionTally, init=False)
+    #: Training batches collected ahead, by iteration (:meth:`training_rollouts`).
+    ahead: dict = field(default_factory=dict, init=False, repr=False)
     #: The held-out supervisor rollouts (``Budget.supervisor_rollouts``), recorded.
     supervisor_set: RolloutBatch | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
-        self.normalization = self.config.normalization
+        self.carried = Carried(normalization=self.config.normalization)
+        self.carried.interaction = InteractionTally()
 
     # The run's parts, as its config names them.
     @property
@@ -280,14 +269,14 @@ class Loop:
         return history
 
     def start(self, dataset: Dataset) -> None:
-        self.dataset = dataset
+        self.carried.dataset = dataset
         if self.method.keeps_transitions:  # (every training step, for the gate's fit)
-            self.interaction.transitions = Transitions()
-        self.demonstrations = dataset.n_episodes  # the given data's episodes count
-        self.supervisor_return = _supervisor_return(self)
-        self.normalization = self.normalization_rule()
-        if self.normalization == "random":
-            self.random_return = _random_return(self)
+            self.carried.interaction.transitions = Transitions()
+        self.carried.demonstrations = dataset.n_episodes  # the given data's episodes count
+        self.carried.supervisor_return = _supervisor_return(self)
+        self.carried.normalization = self.normalization_rule()
+        if self.carried.normalization == "random":
+            self.carried.random_return = _random_return(self)
         self.hold_out_supervisor()
 
     def hold_out_supervisor(self) -> None:
@@ -323,24 +312,14 @@ class Loop:
 
     def state(self, n: int, history: list, timing: list, data_dir: str | None) -> LoopState:
         """What iteration n + 1 needs: the checkpoint's content."""
-        return LoopState(
-            n,
-            list(history),
-            self.dataset,
-            self.fitted,
-            self.estimate,
-            self.demonstrations,
-            self.extra_rollouts,
-            self.supervisor_return,
-            self.random_return,
-            self.normalization,
-            data_dir,
-            tuple(timing),
-            tuple(self.held_out),
-            None if self.actor is self.policy else self.actor,
-            self.gate,
-            replace(self.interaction),
+        carried = self.carried
+        kept = replace(
+            carried,
+            held_out=list(carried.held_out),
+            actor=None if carried.actor is self.policy else carried.actor,  # (None: the fit)
+            interaction=replace(carried.interaction),
         )
+        return LoopState(n, list(history), kept, data_dir, tuple(timing))
 
     def restore(self, state: LoopState, data_dir: str | None) -> tuple[list, list]:
         """Go on from a checkpoint's state; its history and the times of its iterations,
@@ -350,19 +329,14 @@ class Loop:
                 f"the checkpoint in {self.checkpoint.directory} keeps its aggregate in "
                 f"data_dir={state.data_dir!r}, not {data_dir!r}: pass the same data_dir"
             )
-        self.dataset, self.fitted, self.estimate = state.dataset, state.fitted, state.estimate
-        self.demonstrations, self.extra_rollouts = state.demonstrations, state.extra_rollouts
-        self.supervisor_return, self.random_return = state.supervisor_return, state.random_return
-        self.normalization = state.normalization
-        self.policy = self.fitted  # (None: a checkpoint saved before the first fit)
-        if self.data.tabulate and self.fitted is not None:
-            self.policy = tabulated(self.fitted, self.task.observation_space)
-        self.held_out = list(getattr(state, "held_out", ()))
-        actor = getattr(state, "actor", None)
-        self.actor = self.policy if actor is None else actor
-        self.gate = getattr(state, "gate", None)
+        carried = self.carried = replace(state.carried)
+        carried.held_out = list(carried.held_out)
+        carried.interaction = replace(carried.interaction or InteractionTally())
+        self.policy = carried.fitted  # (None: a checkpoint saved before the first fit)
+        if self.data.tabulate and carried.fitted is not None:
+            self.policy = tabulated(carried.fitted, self.task.observation_space)
+        carried.actor = self.policy if carried.actor is None else carried.actor
         self.hold_out_supervisor()  # (recollected: its seeds are its own)
-        self.interaction = replace(getattr(state, "interaction", None) or InteractionTally())
         unknown = IterationTimes(math.nan, math.nan, math.nan, math.nan)
         timing = list(state.times)  # (empty in a LoopState pickled before it had times)
         timing += [unknown] * (len(state.history) - len(timing))
@@ -370,7 +344,7 @@ class Loop:
 
     def normalization_rule(self) -> str:
         """``"supervisor"`` or ``"random"``: the rule ``"auto"`` resolves to here."""
-        return normalization_rule(self.normalization, self.supervisor_return)
+        return normalization_rule(self.carried.normalization, self.carried.supervisor_return)
 
     def iteration(self, n: int) -> tuple[IterationRecord | None, dict[str, float]]:
         """Collect, aggregate, fit, evaluate and (DART) estimate: iteration n's record
@@ -378,41 +352,41 @@ class Loop:
         parts (:class:`Clock`). A learner is fitted where n is evaluated or the method
         needs one to collect n + 1 (:meth:`Method.needs_fit_after`)."""
         clock = Clock()
-        behaviour = self.method.behaviour(n, self.estimate)
-        if behaviour.gate is not None and self.gate is not None:
-            behaviour = replace(behaviour, gate=self.gate)  # (its models as last fitted)
+        behaviour = self.method.behaviour(n, self.carried.estimate)
+        if behaviour.gate is not None and self.carried.gate is not None:
+            behaviour = replace(behaviour, gate=self.carried.gate)  # (its models as last fitted)
         if n == 0 and behaviour.needs_learner:
             raise ValueError(
                 f"{self.method.name} lets the learner act at iteration 0, before any fit"
             )
-        if behaviour.needs_learner and self.actor is None:
+        if behaviour.needs_learner and self.carried.actor is None:
             raise ValueError(
                 f"{self.method.name} lets the learner act at iteration {n}, but its "
                 f"needs_fit_after({n - 1}) said no learner was needed: none was fitted"
             )
         count = self.budget.rollouts(n)
-        learner = self.actor if behaviour.needs_learner else None
+        learner = self.carried.actor if behaviour.needs_learner else None
         with clock.part("collect"):
             if count:
                 collected = self.training_rollouts(n, behaviour, learner)
                 clock.spent["label"] += collected.labelling_seconds
                 batch = self.hold_out(n, self.labelled(collected))
                 levels = {"beta": behaviour.beta, **behaviour.levels}
-                self.dataset.add(batch, n, levels)
+                self.carried.dataset.add(batch, n, levels)
         # (on disk with data_dir: the batch's frames need not stay in memory)
-        self.demonstrations += count
+        self.carried.demonstrations += count
         # The learner's random_state derives from the root seed and n.
         learner_seed = int(np.random.SeedSequence(self.seed, spawn_key=(n, 9)).generate_state(1)[0])
         # (a method may keep its learner: DART's freeze, a refit schedule)
         evaluated = self.budget.evaluates(n)
-        refit = self.fits_after(n) and (n == 0 or self.method.refits(n, self.estimate))
+        refit = self.fits_after(n) and (n == 0 or self.method.refits(n, self.carried.estimate))
         with clock.part("fit"):
             if refit:
                 self.fit(n, learner_seed)
                 if n == 0 or self.method.updates_actor(n):
-                    self.actor = self.policy
+                    self.carried.actor = self.policy
                 if self.method.gated:
-                    self.gate = self.method.fit_gate(self.gate_fit(n))
+                    self.carried.gate = self.method.fit_gate(self.gate_fit(n))
         estimating = refit and n < self.budget.iterations and self.method.estimates_after(n)
         source = self.method.estimation if estimating else None
         c = source.extra_rollouts if source is not None else 0
@@ -422,13 +396,13 @@ class Loop:
         elif c:
             with clock.part("estimate"):
                 extra = self.estimation_only(n, behaviour, c)
-        self.extra_rollouts += c
+        self.carried.extra_rollouts += c
         if source is not None:  # (else the last estimate stays, and the behaviour it set)
             measured = Measured(
-                extra, evaluation, self.held_out_estimate, self.estimate, self.task.horizon
+                extra, evaluation, self.held_out_estimate, self.carried.estimate, self.task.horizon
             )
             with clock.part("estimate"):
-                self.estimate = source.estimate(measured)
+                self.carried.estimate = source.estimate(measured)
         if not evaluated:
             return None, clock.spent
         return self.record(n, behaviour, evaluation, source is not None), clock.spent
@@ -437,7 +411,7 @@ class Loop:
         """The steps of a training batch that join the aggregate: all of them, or, for
         a gated method, the supervisor's segments (its takeovers, learner steps and
         failure steps counted first)."""
-        self.interaction.add(batch)
+        self.carried.interaction.add(batch)
         if not self.method.gated:
             return batch
         return batch.steps_of(batch.actors == Actor.SUPERVISOR)
@@ -446,13 +420,13 @@ class Loop:
         """What a gated method fits its gate on after iteration n's fit."""
         seed = int(np.random.SeedSequence(self.seed, spawn_key=(n, 14)).generate_state(1)[0])
         return GateFit(
-            self.dataset.observations,
-            self.dataset.labels,
-            self.dataset.trajectory_ids,
+            self.carried.dataset.observations,
+            self.carried.dataset.labels,
+            self.carried.dataset.trajectory_ids,
             self.learner,
-            self.fitted,
+            self.carried.fitted,
             seed,
-            self.interaction.transitions,
+            self.carried.interaction.transitions,
             self.task.success,
             self.task.action_space,
         )
@@ -498,7 +472,7 @@ class Loop:
         """n and the iterations after it that collect as n does, with no fit between."""
         stretch = [n]
         while stretch[-1] < self.budget.iterations and not self.fits_after(stretch[-1]):
-            following = self.method.behaviour(stretch[-1] + 1, self.estimate)
+            following = self.method.behaviour(stretch[-1] + 1, self.carried.estimate)
             if following.needs_learner or not _same_behaviour(following, behaviour):
                 break
             stretch.append(stretch[-1] + 1)
@@ -524,22 +498,22 @@ class Loop:
         held = batch.steps_of(~kept)
         for e in range(batch.n_episodes):
             rows = held.episodes == e
-            self.held_out.append((held.observations[rows], held.labels[rows]))
+            self.carried.held_out.append((held.observations[rows], held.labels[rows]))
         return batch.steps_of(kept)
 
     def held_out_estimate(self, window: int) -> SurrogateEstimate:
         """The fitted learner's errors on the held-out steps of the last ``window``
         demonstrations: per demonstration J = sum |e|^2 and sum e e^T (so Sigma_hat is
         the mean over them of (1/T_c) sum e e^T, the authors' ``sample_covariance_trajs``)."""
-        if not self.held_out:
+        if not self.carried.held_out:
             raise ValueError(
                 "estimate_on='held-out' (HeldOutSteps) needs held-out steps: train with "
                 "subsample= (the "
                 "steps of each demonstration that the aggregate does not keep)"
             )
         losses, lengths, outer = [], [], []
-        for observations, labels in self.held_out[-window:]:
-            errors = np.asarray(self.fitted.predict(observations), dtype=float)
+        for observations, labels in self.carried.held_out[-window:]:
+            errors = np.asarray(self.carried.fitted.predict(observations), dtype=float)
             errors = errors.reshape(len(labels), -1) - np.asarray(labels, float).reshape(
                 len(labels), -1
             )
@@ -560,17 +534,17 @@ class Loop:
             contextlib.nullcontext() if self.checkpoint is None else self.checkpoint.fitting(n)
         )
         with fitting:
-            self.fitted = fit_learner(
+            self.carried.fitted = fit_learner(
                 self.learner,
-                self.dataset.observations,
-                self.dataset.labels,
+                self.carried.dataset.observations,
+                self.carried.dataset.labels,
                 learner_seed,
-                self.fitted,
-                groups=self.dataset.trajectory_ids,
+                self.carried.fitted,
+                groups=self.carried.dataset.trajectory_ids,
             )
-        self.policy = self.fitted
+        self.policy = self.carried.fitted
         if self.data.tabulate:
-            self.policy = tabulated(self.fitted, self.task.observation_space)
+            self.policy = tabulated(self.carried.fitted, self.task.observation_space)
 
     def evaluate_and_estimate(
         self, n: int, behaviour: Behaviour, c: int, clock: Clock
@@ -613,25 +587,27 @@ class Loop:
         levels = behaviour.levels
         return IterationRecord(
             iteration=n,
-            demonstrations=self.demonstrations,
-            extra_rollouts=self.extra_rollouts,
-            samples=len(self.dataset),
+            demonstrations=self.carried.demonstrations,
+            extra_rollouts=self.carried.extra_rollouts,
+            samples=len(self.carried.dataset),
             beta=behaviour.beta,
             epsilon=levels["epsilon"],
             reward=reward,
             reward_std=float(evaluation.returns.std()),
-            normalized_reward=normalise(reward, self.supervisor_return, self.random_return),
+            normalized_reward=normalise(
+                reward, self.carried.supervisor_return, self.carried.random_return
+            ),
             surrogate_loss=float(evaluation.losses.mean()),
             surrogate_loss_rate=float(
                 (evaluation.losses / np.maximum(evaluation.lengths, 1)).mean()
             ),
-            estimated_loss=self.estimate.j_hat if estimated else math.nan,
+            estimated_loss=self.carried.estimate.j_hat if estimated else math.nan,
             noise_trace=levels["noise_trace"],
             success_rate=self.task.success(evaluation.returns),
             deviation_rate=levels["deviation_rate"],
-            interventions=self.interaction.interventions,
-            robot_steps=self.interaction.robot_steps,
-            failure_steps=self.interaction.failure_steps,
+            interventions=self.carried.interaction.interventions,
+            robot_steps=self.carried.interaction.robot_steps,
+            failure_steps=self.carried.interaction.failure_steps,
             supervisor_loss_rate=self.supervisor_loss_rate(),
         )
 

@@ -284,7 +284,7 @@ def _run(config: RunConfig, callbacks) -> Run:
     loop = Loop(task, bound, callbacks, checkpoint)
     save_data = config.persistence.save_data
     history = _run_on(loop, config.backend, save_data)
-    written = None if save_data is None else _save_finished(loop.dataset, save_data)
+    written = None if save_data is None else _save_finished(loop.carried.dataset, save_data)
     return _outcome(loop, config, history, written)
 
 
@@ -307,14 +307,14 @@ def _outcome(loop: Loop, config: RunConfig, history: list, written: Path | None)
     about = config.about()
     return Run(
         history,
-        loop.fitted,
-        loop.dataset,
-        loop.supervisor_return,
+        loop.carried.fitted,
+        loop.carried.dataset,
+        loop.carried.supervisor_return,
         loop.method,
         loop.seed,
         config.data.clip_supervisor,
-        loop.normalization,
-        loop.random_return,
+        loop.carried.normalization,
+        loop.carried.random_return,
         written,
         loop.stopped,
         loop.task.observation_space,
@@ -340,7 +340,7 @@ def _run_on(loop: Loop, backend, save_data) -> list[IterationRecord]:
             if owned:
                 loop.collector.abort()  # an error or an interrupt: stop the workers now
             if save_data is not None:
-                _save_collected(loop.dataset, save_data, stop)
+                _save_collected(loop.carried.dataset, save_data, stop)
             raise
         if owned:
             loop.collector.close()
