@@ -41,7 +41,7 @@ from dartil.backends.base import Worker
 from dartil.envs.driving import PlannerSupervisor
 from dartil.interrupts import forkserver
 from dartil.machine import summary
-from dartil.methods import Behaviour
+from dartil.methods import Behavior
 from dartil.noise import EpsilonGreedy
 from dartil.rollout import Purpose, RolloutRequest, episode_seeds
 
@@ -57,7 +57,7 @@ CONFIGURATIONS = (
     ("ray", 2, 4),
 )
 
-BEHAVIOUR = Behaviour(beta=1.0, noise=EpsilonGreedy(0.5))  # DART's noisy supervisor
+BEHAVIOUR = Behavior(beta=1.0, noise=EpsilonGreedy(0.5))  # DART's noisy supervisor
 _WORKER: Worker | None = None  # in each process of the ceiling's pool
 
 

@@ -26,7 +26,7 @@ from dartil import rollout
 from dartil.experiments.domains import DOMAINS
 from dartil.learners.tabulated import tabulate
 from dartil.machine import summary
-from dartil.methods import Behaviour
+from dartil.methods import Behavior
 from dartil.noise import EpsilonGreedy
 from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
 
@@ -64,22 +64,22 @@ def main() -> None:
         make_env, supervisor, LinearSVC(), dartil.BehaviorCloning(), iterations=1, batch_size=5
     )
 
-    def rollouts(learner, behaviour, episodes=20, horizon=70):
+    def rollouts(learner, behavior, episodes=20, horizon=70):
         seeds = episode_seeds(0, 0, Purpose.TRAIN, episodes)
-        request = RolloutRequest(seeds, behaviour, horizon, 5, learner=learner)
+        request = RolloutRequest(seeds, behavior, horizon, 5, learner=learner)
         return collect(envs[:episodes], supervisor, request)
 
-    noisy = Behaviour(1.0, EpsilonGreedy(0.5))
+    noisy = Behavior(1.0, EpsilonGreedy(0.5))
     tabulated = tabulate(warm.learner, envs[0].observation_space)
-    for label, learner, behaviour, episodes in (
+    for label, learner, behavior, episodes in (
         ("supervisor acting", None, noisy, 20),
-        ("LinearSVC acting", warm.learner, Behaviour(0.0), 20),
-        ("LinearSVC acting, tabulated", tabulated, Behaviour(0.0), 20),
+        ("LinearSVC acting", warm.learner, Behavior(0.0), 20),
+        ("LinearSVC acting, tabulated", tabulated, Behavior(0.0), 20),
         ("supervisor acting", None, noisy, 100),
-        ("LinearSVC acting, tabulated", tabulated, Behaviour(0.0), 100),
+        ("LinearSVC acting, tabulated", tabulated, Behavior(0.0), 100),
     ):
         seconds = _median_seconds(
-            lambda: rollouts(learner, behaviour, episodes),  # noqa: B023
+            lambda: rollouts(learner, behavior, episodes),  # noqa: B023
             args.repeats,
         )
         print(

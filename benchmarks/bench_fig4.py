@@ -35,7 +35,7 @@ from dartil.data import Dataset
 from dartil.envs.driving import PlannerSupervisor
 from dartil.learners import CNNClassifier
 from dartil.machine import summary
-from dartil.methods import Behaviour
+from dartil.methods import Behavior
 from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
 
 MAKE = functools.partial(gym.make, "dartil/Driving-v0")  # 300 x 300, the paper's images
@@ -44,10 +44,10 @@ M, N, EPOCHS, EVAL, TRIALS, C = 100, 4, 10, 20, 20, 10
 
 def _batch(count: int, iteration: int, learner=None, record: bool = True):
     envs = [MAKE() for _ in range(count)]
-    behaviour = Behaviour() if learner is None else Behaviour(beta=0.0)
+    behavior = Behavior() if learner is None else Behavior(beta=0.0)
     purpose = Purpose.TRAIN if learner is None else Purpose.EVALUATE
     seeds = episode_seeds(0, iteration, purpose, count)
-    request = RolloutRequest(seeds, behaviour, 100, 5, learner=learner, record=record)
+    request = RolloutRequest(seeds, behavior, 100, 5, learner=learner, record=record)
     return collect(envs, PlannerSupervisor(), request)
 
 

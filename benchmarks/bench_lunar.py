@@ -21,7 +21,7 @@ from gymnasium.envs.box2d.lunar_lander import heuristic
 
 from dartil.envs.lunar import HeuristicSupervisor, make_lunar
 from dartil.machine import summary
-from dartil.methods import Behaviour
+from dartil.methods import Behavior
 from dartil.noise import Gaussian
 from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
 
@@ -38,9 +38,9 @@ def raw(envs, seeds) -> tuple[int, float]:
     return steps, time.perf_counter() - start
 
 
-def library(envs, seeds, behaviour) -> tuple[int, float]:
+def library(envs, seeds, behavior) -> tuple[int, float]:
     start = time.perf_counter()
-    request = RolloutRequest(seeds, behaviour, 1000, envs[0].action_space)
+    request = RolloutRequest(seeds, behavior, 1000, envs[0].action_space)
     batch = collect(envs, HeuristicSupervisor(), request)
     return int(batch.lengths.sum()), time.perf_counter() - start
 
@@ -55,10 +55,10 @@ def main() -> None:
     results = {}
     for name, run in (
         ("raw Gymnasium loop", lambda: raw(envs, seeds)),
-        ("dartil collect", lambda: library(envs, seeds, Behaviour())),
+        ("dartil collect", lambda: library(envs, seeds, Behavior())),
         (
             "dartil collect, Gaussian noise",
-            lambda: library(envs, seeds, Behaviour(noise=Gaussian(np.eye(2) * 0.1))),
+            lambda: library(envs, seeds, Behavior(noise=Gaussian(np.eye(2) * 0.1))),
         ),
     ):
         best = min((run() for _ in range(3)), key=lambda r: r[1])

@@ -19,7 +19,7 @@ from sklearn.svm import LinearSVC
 import dartil
 import dartil.learners
 from dartil.backends import BackendConfig, CollectionError, Pace, ProcessBackend, make_backend
-from dartil.methods import Behaviour
+from dartil.methods import Behavior
 from dartil.rollout import Purpose, RolloutError, RolloutRequest, episode_seeds
 
 
@@ -170,7 +170,7 @@ def _who_rolled_out(backend, grid_supervisor) -> dict[int, set[int]]:
     slow episode 0 (the first starts the workers, the second measures the pace)."""
     backend.start(_pid_grid, FirstEpisodeSlow(grid_supervisor, delay=0.02))
     request = RolloutRequest(
-        episode_seeds(0, 0, Purpose.TRAIN, 8), Behaviour(beta=1.0), 70, gym.spaces.Discrete(5)
+        episode_seeds(0, 0, Purpose.TRAIN, 8), Behavior(beta=1.0), 70, gym.spaces.Discrete(5)
     )
     backend.rollouts(request)
     backend.rollouts(request)
@@ -554,7 +554,7 @@ def test_a_killed_ray_actor_changes_nothing(local_ray, make_grid, grid_superviso
 
 def _grid_request(episodes=4):
     return RolloutRequest(
-        episode_seeds(0, 0, Purpose.TRAIN, episodes), Behaviour(), 70, 5, record=True
+        episode_seeds(0, 0, Purpose.TRAIN, episodes), Behavior(), 70, 5, record=True
     )
 
 
@@ -800,7 +800,7 @@ def test_a_process_backend_holds_its_learner_directory_until_it_closes(make_grid
     try:
         backend.start(make_grid, supervisor)
         request = RolloutRequest(
-            episode_seeds(0, 1, Purpose.EVALUATE, 2), Behaviour(beta=0.0), 10,
+            episode_seeds(0, 1, Purpose.EVALUATE, 2), Behavior(beta=0.0), 10,
             gym.spaces.Discrete(5), learner=learner,
         )  # fmt: skip
         backend.rollouts(request)

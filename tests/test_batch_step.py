@@ -14,7 +14,7 @@ import dartil
 from dartil import rollout
 from dartil.batch_random import CoinPlan, supports
 from dartil.envs.lockstep import StepError, batch_stepper
-from dartil.methods import Behaviour
+from dartil.methods import Behavior
 from dartil.noise import EpsilonGreedy
 from dartil.rollout import Purpose, RolloutError, RolloutRequest, collect, episode_seeds
 
@@ -75,7 +75,7 @@ def test_a_half_numpy_would_redraw_for_is_reported():
         CoinPlan([np.random.Generator(np.random.MT19937(0))], 3, 0.5)
 
 
-def _collect(batched, monkeypatch, behaviour, learner=None, **grid):
+def _collect(batched, monkeypatch, behavior, learner=None, **grid):
     envs = [gym.make("dartil/GridWorld-v0", **grid) for _ in range(12)]
     supervisor = dartil.TabularSupervisor.from_env(envs[0])
     used = []
@@ -88,7 +88,7 @@ def _collect(batched, monkeypatch, behaviour, learner=None, **grid):
     with monkeypatch.context() as patch:
         patch.setattr(rollout, "batch_stepper", spy)
         request = RolloutRequest(
-            episode_seeds(4, 2, Purpose.TRAIN, 12), behaviour, 70, 5, learner=learner
+            episode_seeds(4, 2, Purpose.TRAIN, 12), behavior, 70, 5, learner=learner
         )
         batch = collect(envs, supervisor, request)
     assert used == [batched]
@@ -111,13 +111,13 @@ def _fitted_tree():
 )
 @pytest.mark.parametrize("who", ["supervisor", "noisy supervisor", "learner"])
 def test_collect_with_the_batch_step_equals_stepping_one_env_at_a_time(monkeypatch, grid, who):
-    behaviour, learner = {
-        "supervisor": (Behaviour(1.0), None),
-        "noisy supervisor": (Behaviour(1.0, EpsilonGreedy(0.5)), _fitted_tree()),
-        "learner": (Behaviour(0.0), _fitted_tree()),
+    behavior, learner = {
+        "supervisor": (Behavior(1.0), None),
+        "noisy supervisor": (Behavior(1.0, EpsilonGreedy(0.5)), _fitted_tree()),
+        "learner": (Behavior(0.0), _fitted_tree()),
     }[who]
-    batched, after_batched = _collect(True, monkeypatch, behaviour, learner, **grid)
-    single, after_single = _collect(False, monkeypatch, behaviour, learner, **grid)
+    batched, after_batched = _collect(True, monkeypatch, behavior, learner, **grid)
+    single, after_single = _collect(False, monkeypatch, behavior, learner, **grid)
     for name in (*rollout._STEP_FIELDS, *rollout._EPISODE_FIELDS):
         a, b = getattr(batched, name), getattr(single, name)
         if b is None:
@@ -234,7 +234,7 @@ def test_a_bad_action_in_a_batch_step_names_its_episode(grid_supervisor, make_gr
 
     envs = [make_grid() for _ in range(3)]
     request = RolloutRequest(
-        episode_seeds(0, 0, Purpose.TRAIN, 3), Behaviour(1.0), 70, 8, episode_ids=[4, 5, 6]
+        episode_seeds(0, 0, Purpose.TRAIN, 3), Behavior(1.0), 70, 8, episode_ids=[4, 5, 6]
     )
     steppers = []
 
@@ -274,8 +274,8 @@ def test_a_stepper_checks_actions_unless_they_were_checked_against_its_own_space
 
 
 def test_where_numpy_would_redraw_the_envs_step_one_at_a_time(monkeypatch):
-    behaviour = Behaviour(1.0, EpsilonGreedy(0.3))
-    single, after_single = _collect(False, monkeypatch, behaviour, layout_seed=1)
+    behavior = Behavior(1.0, EpsilonGreedy(0.3))
+    single, after_single = _collect(False, monkeypatch, behavior, layout_seed=1)
     monkeypatch.setattr(CoinPlan, "rejects", lambda self, ks: True)
     envs = [gym.make("dartil/GridWorld-v0", layout_seed=1) for _ in range(2)]
     for env in envs:
@@ -285,7 +285,7 @@ def test_where_numpy_would_redraw_the_envs_step_one_at_a_time(monkeypatch):
     # The plan read ahead on the generators themselves: they are wound back.
     assert [env.unwrapped.np_random.bit_generator.state for env in envs] == before
     envs = [gym.make("dartil/GridWorld-v0", layout_seed=1) for _ in range(12)]
-    request = RolloutRequest(episode_seeds(4, 2, Purpose.TRAIN, 12), behaviour, 70, 5)
+    request = RolloutRequest(episode_seeds(4, 2, Purpose.TRAIN, 12), behavior, 70, 5)
     batch = collect(envs, dartil.TabularSupervisor.from_env(envs[0]), request)
     np.testing.assert_array_equal(batch.observations, single.observations)
     assert [(e.unwrapped.s, e.unwrapped.np_random.bit_generator.state) for e in envs] == [
@@ -340,18 +340,18 @@ def test_the_array_walk_is_the_step_by_step_walk(steps):
 @pytest.mark.parametrize("who", ["noisy supervisor", "learner"])
 def test_some_episodes_of_a_batch_are_what_collecting_them_alone_gives(who):
     # How train runs the evaluation and DART's estimation rollouts: one batch, split.
-    behaviour = Behaviour(1.0, EpsilonGreedy(0.5)) if who != "learner" else Behaviour(0.0)
+    behavior = Behavior(1.0, EpsilonGreedy(0.5)) if who != "learner" else Behavior(0.0)
     envs = [gym.make("dartil/GridWorld-v0", layout_seed=1, horizon=40) for _ in range(9)]
     supervisor = dartil.TabularSupervisor.from_env(envs[0])
     learner = _fitted_tree()
     seeds = episode_seeds(4, 1, Purpose.EVALUATE, 9)
-    whole = collect(envs, supervisor, RolloutRequest(seeds, behaviour, 40, 5, learner=learner))
+    whole = collect(envs, supervisor, RolloutRequest(seeds, behavior, 40, 5, learner=learner))
     chosen = [1, 4, 5, 8]
     part = whole.episodes_of(chosen)
     alone = collect(
         envs,
         supervisor,
-        RolloutRequest([seeds[i] for i in chosen], behaviour, 40, 5, learner=learner),
+        RolloutRequest([seeds[i] for i in chosen], behavior, 40, 5, learner=learner),
     )
     assert part.n_episodes == 4 and len(part.labels) == int(alone.lengths.sum())
     for name in (*rollout._STEP_FIELDS, *rollout._EPISODE_FIELDS):

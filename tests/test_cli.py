@@ -320,7 +320,7 @@ def test_key_value_options_read_words_as_a_shell_user_writes_them():
     }  # fmt: skip
 
 
-def test_the_summary_says_when_a_run_has_no_normalised_reward():
+def test_the_summary_says_when_a_run_has_no_normalized_reward():
     import warnings
 
     from dartil.experiments.compare import summarise

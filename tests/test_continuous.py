@@ -8,7 +8,7 @@ from gymnasium import spaces
 from sklearn.linear_model import Ridge
 
 import dartil
-from dartil.methods import Behaviour, SurrogateEstimate
+from dartil.methods import Behavior, SurrogateEstimate
 from dartil.noise import EpsilonGreedy, Gaussian, gaussian, validate_covariance
 from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
 from dartil.supervisors import as_supervisor
@@ -55,11 +55,11 @@ class Offset:
         return homing(X, None) + self.offset
 
 
-def _collect(behaviour, learner=None, count=4, seed=0):
+def _collect(behavior, learner=None, count=4, seed=0):
     envs = [PointMass() for _ in range(count)]
     request = RolloutRequest(
         episode_seeds(seed, 1, Purpose.TRAIN, count),
-        behaviour,
+        behavior,
         20,
         envs[0].action_space,
         learner=learner,
@@ -109,14 +109,14 @@ def test_bad_covariances_are_named(covariance, message):
 
 
 def test_the_label_stays_the_noise_free_action():
-    batch = _collect(Behaviour(noise=Gaussian(np.eye(2) * 0.25)))
+    batch = _collect(Behavior(noise=Gaussian(np.eye(2) * 0.25)))
     np.testing.assert_array_equal(
         batch.labels, np.clip(-2.0 * batch.observations, -1, 1).astype(np.float32)
     )
     assert batch.labels.dtype == np.float32 and batch.labels.shape[1] == 2
     assert np.abs(batch.actions - batch.labels).mean() > 0.1  # the executed action is noisy
     assert batch.actions.min() >= -1 and batch.actions.max() <= 1
-    clean = _collect(Behaviour())
+    clean = _collect(Behavior())
     np.testing.assert_array_equal(clean.actions, clean.labels)
 
 
@@ -137,12 +137,12 @@ def test_sigma_estimate_on_hand_made_rollouts():
     np.testing.assert_allclose(estimate.covariance, expected)
     assert estimate.j_hat == pytest.approx((4 * 6 / 2 + 4 * 9 / 1) / 2)
     dart = dartil.DART(covariance0=0.0).for_action_space(PointMass().action_space)
-    step = dart.behaviour(2, estimate)
+    step = dart.behavior(2, estimate)
     np.testing.assert_allclose(step.noise.covariance, expected)
     iso = dartil.DART(isotropic=True).for_action_space(PointMass().action_space)
-    np.testing.assert_allclose(iso.behaviour(2, estimate).noise.covariance, np.eye(2) * 6.0 / 2)
+    np.testing.assert_allclose(iso.behavior(2, estimate).noise.covariance, np.eye(2) * 6.0 / 2)
     budget = dartil.DART(trace_budget=2.0).for_action_space(PointMass().action_space)
-    scaled = budget.behaviour(2, estimate).noise.covariance
+    scaled = budget.behavior(2, estimate).noise.covariance
     np.testing.assert_allclose(scaled, 2.0 * expected / (4 * 6.0))
     assert np.trace(scaled) * 4 == pytest.approx(2.0)  # T tr(Sigma_alpha) = alpha
 
@@ -152,7 +152,7 @@ def test_sigma_estimate_from_rollouts():
     # bounds: J and Sigma compare the actions as executed. Sigma = mean over rollouts of
     # (1/T) sum_t e_t e_t^T, computed here by hand from the batch.
     offset = np.array([0.1, -0.2])
-    batch = _collect(Behaviour(), Offset(offset))
+    batch = _collect(Behavior(), Offset(offset))
     errors = np.clip(batch.labels + offset, -1, 1) - batch.labels
     assert np.any(errors != offset.astype(np.float32))  # some steps are clipped
     outer = np.einsum("ni,nj->nij", errors, errors)
@@ -163,7 +163,7 @@ def test_sigma_estimate_from_rollouts():
     np.testing.assert_allclose(
         batch.losses, [squared[batch.episodes == e].sum() for e in range(4)], rtol=1e-5
     )  # J = sum |e|^2 of the executed actions
-    exact = _collect(Behaviour(), Offset([0.0, 0.0]))
+    exact = _collect(Behavior(), Offset([0.0, 0.0]))
     exact_estimate = SurrogateEstimate.of(exact, 20)
     np.testing.assert_array_equal(exact_estimate.covariance, np.zeros((2, 2)))
 
@@ -237,7 +237,7 @@ def test_wrong_action_spaces_get_clear_errors(make_grid, grid_supervisor):
             batch_size=1,
         )
     with pytest.raises(ValueError, match="needs a discrete action space"):
-        _collect(Behaviour(noise=EpsilonGreedy(0.2)))
+        _collect(Behavior(noise=EpsilonGreedy(0.2)))
     with pytest.raises(ValueError, match="not both"):
         dartil.FixedNoise(0.1, covariance=0.1)
     with pytest.raises(ValueError, match="not both"):
@@ -254,7 +254,7 @@ def test_a_supervisor_with_the_wrong_action_shape_is_named():
             [PointMass() for _ in range(4)],
             as_supervisor(lambda obs, envs: np.zeros((len(obs), 3))),
             RolloutRequest(
-                episode_seeds(0, 1, Purpose.TRAIN, 4), Behaviour(), 5, PointMass().action_space
+                episode_seeds(0, 1, Purpose.TRAIN, 4), Behavior(), 5, PointMass().action_space
             ),
         )
 

@@ -315,7 +315,7 @@ def test_imitation_layout_column_by_column(tmp_path, grid_run):
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
 
 
-def test_normalising_by_a_random_policy(grid_supervisor, make_grid):
+def test_normalizing_by_a_random_policy(grid_supervisor, make_grid):
     make = partial(gym.make, "CliffWalking-v1", max_episode_steps=50)
     supervisor = dartil.TabularSupervisor.from_env(make())
 
@@ -371,16 +371,16 @@ def test_uniform_noise_is_uniform():
     with pytest.raises(ValueError, match="needs finite action bounds"):
         uniform_noise(gym.spaces.Box(-np.inf, np.inf, (2,)))
     # The random policy's rollouts ask no supervisor (a planner or a person need not act).
-    from dartil.methods import Behaviour
+    from dartil.methods import Behavior
     from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
 
     def never(observations, envs):
         raise AssertionError("the supervisor was asked")
 
     envs = [gym.make("CartPole-v1") for _ in range(3)]
-    behaviour = Behaviour(1.0, uniform_noise(envs[0].action_space))
+    behavior = Behavior(1.0, uniform_noise(envs[0].action_space))
     request = RolloutRequest(
-        episode_seeds(0, 0, Purpose.BASELINE, 3), behaviour, 50, 2, record=False
+        episode_seeds(0, 0, Purpose.BASELINE, 3), behavior, 50, 2, record=False
     )
     assert collect(envs, dartil.supervisors.as_supervisor(never), request).lengths.min() >= 1
 

@@ -33,7 +33,7 @@ def make_pendulum():
     return gym.make("Pendulum-v1", max_episode_steps=30)
 
 
-def test_a_negative_return_is_normalised_against_a_random_policy():
+def test_a_negative_return_is_normalized_against_a_random_policy():
     result = evaluate_policy(Idle(), make_pendulum, episodes=6, seed=1, supervisor=swing_up)
     assert result.supervisor_return < 0 and result.normalization == "random"
     expected = (result.mean - result.random_return) / (

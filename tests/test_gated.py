@@ -29,7 +29,7 @@ from dartil.gates import (
 )
 from dartil.methods import (
     METHODS,
-    Behaviour,
+    Behavior,
     EnsembleDAgger,
     GateFit,
     HGDAgger,
@@ -219,7 +219,7 @@ def test_bad_gate_parameters_name_themselves():
     with pytest.raises(ValueError, match="members"):
         EnsembleDAgger(members=0)
     with pytest.raises(TypeError, match="gate must be"):
-        Behaviour(gate="human")
+        Behavior(gate="human")
     with pytest.raises(ValueError, match=r"epsilon .*or covariance"):
         LazyDAgger(epsilon=0.1, covariance=0.1)
 

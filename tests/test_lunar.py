@@ -121,26 +121,26 @@ def test_lunar_spec():
     methods = [m.build().for_action_space(box) for m in spec.panels[0].methods]
     names = ["BC", "DAgger", "Fixed(tr Sigma=0.2)", "DART(Gaussian, C=2)"]
     assert [m.name for m in methods] == names
-    assert [m.behaviour(1, None).noise_trace for m in methods] == [0.0, 0.0, 0.2, 0.0]
+    assert [m.behavior(1, None).noise_trace for m in methods] == [0.0, 0.0, 0.2, 0.0]
 
 
 def test_some_episodes_of_a_lunar_batch_are_what_collecting_them_alone_gives():
     # Episodes that end at different times: the split keeps each one's steps in order.
-    from dartil.methods import Behaviour
+    from dartil.methods import Behavior
     from dartil.noise import Gaussian
     from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
 
     envs = [make_lunar() for _ in range(6)]
     space = envs[0].action_space
-    behaviour = Behaviour(1.0, Gaussian(0.5))
+    behavior = Behavior(1.0, Gaussian(0.5))
     seeds = episode_seeds(3, 0, Purpose.ESTIMATE, 6)
-    whole = collect(envs, HeuristicSupervisor(), RolloutRequest(seeds, behaviour, 250, space))
+    whole = collect(envs, HeuristicSupervisor(), RolloutRequest(seeds, behavior, 250, space))
     assert len(set(whole.lengths.tolist())) > 1
     chosen = [0, 2, 3]
     alone = collect(
         envs,
         HeuristicSupervisor(),
-        RolloutRequest([seeds[i] for i in chosen], behaviour, 250, space),
+        RolloutRequest([seeds[i] for i in chosen], behavior, 250, space),
     )
     part = whole.episodes_of(chosen)
     for name in (

@@ -99,7 +99,7 @@ def test_daggers_squared_beta_and_dagger_b_acting_learner(make_grid, grid_superv
     from sklearn.svm import LinearSVC
 
     squared = dartil.DAgger(0.5, beta_schedule="squared")
-    assert [squared.behaviour(n, None).beta for n in range(5)] == [
+    assert [squared.behavior(n, None).beta for n in range(5)] == [
         1.0,
         0.5,
         0.25,

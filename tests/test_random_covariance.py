@@ -57,9 +57,9 @@ def test_random_trace_refuses_a_second_noise():
 
 def test_an_unbound_random_sigma_is_refused_rather_than_noise_free():
     with pytest.raises(RuntimeError, match=r"call for_action_space\(space, seed\) first"):
-        FixedNoise(random_trace=0.5).behaviour(0, None)
+        FixedNoise(random_trace=0.5).behavior(0, None)
     bound = FixedNoise(random_trace=0.5).for_action_space(BOX, 0)
-    assert bound.behaviour(0, None).noise_trace == pytest.approx(0.5)
+    assert bound.behavior(0, None).noise_trace == pytest.approx(0.5)
 
 
 def test_the_seed_draws_sigma_one_per_trial():

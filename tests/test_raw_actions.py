@@ -16,7 +16,7 @@ from tests.test_continuous import PointMass
 import dartil
 from dartil.experiments.cells import spec_digest
 from dartil.experiments.specs import figure_spec
-from dartil.methods import Behaviour
+from dartil.methods import Behavior
 from dartil.noise import Gaussian
 from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
 from dartil.supervisors import as_supervisor, unclipped
@@ -37,11 +37,11 @@ class Shifted:
         return raw_homing(X, None) + 0.5
 
 
-def _first_steps(behaviour, raw, learner=None, count=6):
+def _first_steps(behavior, raw, learner=None, count=6):
     envs = [PointMass() for _ in range(count)]
     request = RolloutRequest(
         episode_seeds(3, 1, Purpose.TRAIN, count),
-        behaviour,
+        behavior,
         20,
         envs[0].action_space,
         learner=learner,
@@ -54,7 +54,7 @@ def _first_steps(behaviour, raw, learner=None, count=6):
 
 
 def test_a_saturated_action_keeps_its_raw_label_and_the_noise_comes_before_the_clamp():
-    noisy = Behaviour(noise=Gaussian(0.09))
+    noisy = Behavior(noise=Gaussian(0.09))
     _, raw_labels, raw_executed = _first_steps(noisy, raw=True)
     _, clipped_labels, clipped_executed = _first_steps(noisy, raw=False)
     # The same episodes' first states: the raw labels are -4 x, many beyond the bounds.
@@ -78,16 +78,16 @@ def test_a_saturated_action_keeps_its_raw_label_and_the_noise_comes_before_the_c
 
 
 def test_the_learner_is_compared_raw_and_acts_clamped():
-    batch, labels, executed = _first_steps(Behaviour(beta=0.0), raw=True, learner=Shifted())
+    batch, labels, executed = _first_steps(Behavior(beta=0.0), raw=True, learner=Shifted())
     np.testing.assert_allclose(executed, np.clip(labels + 0.5, -1, 1), atol=1e-6)
     # J per step is the squared raw error, 2 components of 0.5: 0.5 at every step.
     np.testing.assert_allclose(batch.losses / batch.lengths, 0.5)
-    clipped, _, _ = _first_steps(Behaviour(beta=0.0), raw=False, learner=Shifted())
+    clipped, _, _ = _first_steps(Behavior(beta=0.0), raw=False, learner=Shifted())
     assert (clipped.losses / clipped.lengths < 0.5).all()  # (clipped: smaller errors)
 
 
 def test_without_noise_the_raw_convention_executes_the_clipped_action():
-    _, labels, executed = _first_steps(Behaviour(), raw=True)
+    _, labels, executed = _first_steps(Behavior(), raw=True)
     np.testing.assert_allclose(executed, np.clip(labels, -1, 1), atol=1e-6)
 
 

@@ -461,11 +461,11 @@ def test_continuous_j_uses_the_executed_clipped_actions():
 
 
 def test_boolean_actions_are_accepted_for_two_actions():
-    from dartil.methods import Behaviour
+    from dartil.methods import Behavior
     from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
 
     envs = [gym.make("CartPole-v1") for _ in range(3)]
-    request = RolloutRequest(episode_seeds(0, 0, Purpose.TRAIN, 3), Behaviour(), 20, 2)
+    request = RolloutRequest(episode_seeds(0, 0, Purpose.TRAIN, 3), Behavior(), 20, 2)
     batch = collect(envs, dartil.supervisors.as_supervisor(lambda o, e: o[:, 2] > 0), request)
     assert batch.labels.dtype == np.int64 and set(np.unique(batch.labels)) <= {0, 1}
     assert batch.lengths.min() > 5  # the pole-angle rule balances a while

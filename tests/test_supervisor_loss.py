@@ -13,7 +13,7 @@ from tests.forked_cli import DARTIL, run_cli
 from tests.test_train import ConstantAction as Constant
 
 import dartil
-from dartil.methods import Behaviour
+from dartil.methods import Behavior
 from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
 
 
@@ -28,7 +28,7 @@ def test_the_loss_on_the_supervisors_rollouts_by_hand(make_grid, grid_supervisor
     run = _run(make_grid, grid_supervisor, Constant(0), supervisor_rollouts=4)
     env = make_grid()
     seeds = episode_seeds(3, 0, Purpose.HELD_OUT, 4)
-    request = RolloutRequest(seeds, Behaviour(), 70, env.action_space, record=True)
+    request = RolloutRequest(seeds, Behavior(), 70, env.action_space, record=True)
     envs = [make_grid() for _ in range(4)]
     batch = collect(envs, grid_supervisor, request)
     shares = [np.mean(batch.labels[batch.episodes == e] != 0) for e in range(4)]

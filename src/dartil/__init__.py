@@ -11,8 +11,8 @@ from dartil.envs import GridWorld, register_envs
 from dartil.evaluation import evaluate_policy
 from dartil.methods import (
     DART,
+    Behavior,
     BehaviorCloning,
-    Behaviour,
     DAgger,
     EnsembleDAgger,
     Exponential,
@@ -43,8 +43,8 @@ register_envs()
 __all__ = [
     "DART",
     "BackendConfig",
+    "Behavior",
     "BehaviorCloning",
-    "Behaviour",
     "Budget",
     "DAgger",
     "Dataset",
@@ -78,3 +78,17 @@ __all__ = [
     "register_supervisor",
     "train",
 ]
+
+
+def __getattr__(name: str):
+    """``Behaviour``, :class:`Behavior`'s old name, with a deprecation warning."""
+    if name == "Behaviour":
+        import warnings
+
+        warnings.warn(
+            "dartil's Behaviour is now Behavior (names are American English)",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return Behavior
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -84,7 +84,7 @@ class Dataset:
         """Append a recorded batch collected at ``iteration``.
 
         ``levels`` is the collecting behaviour's ``beta``, ``epsilon`` and ``noise_trace``
-        (``{"beta": behaviour.beta, **behaviour.levels}``, as :func:`dartil.train` passes
+        (``{"beta": behavior.beta, **behavior.levels}``, as :func:`dartil.train` passes
         it; other entries are not kept; NaN where not given). The batch's
         episodes are numbered from ``first_episode`` within the iteration (for an
         iteration collected in several batches, as teleoperation does, one at a time).

@@ -23,9 +23,9 @@ import numpy as np
 
 from dartil.backends import BackendConfig, make_backend
 from dartil.envs.probe import horizon_of
-from dartil.methods import Behaviour
+from dartil.methods import Behavior
 from dartil.noise import Gaussian, uniform_noise
-from dartil.results import normalise, normalization_rule
+from dartil.results import normalization_rule, normalize
 from dartil.rollout import Purpose, RolloutRequest, action_space_of, episode_seeds
 from dartil.run_config import NORMALIZATIONS
 from dartil.supervisors import as_supervisor, unclipped
@@ -94,9 +94,9 @@ def evaluate_policy(
     random = math.nan
     if rule == "random":
         noise = uniform_noise(request.action_space)
-        randomly = dataclasses.replace(request, behaviour=Behaviour(1.0, noise))
+        randomly = dataclasses.replace(request, behavior=Behavior(1.0, noise))
         random = float(_returns(make_env, supervisor, randomly, backend).mean())
-    normalized = normalise(float(np.mean(returns)), expert, random)
+    normalized = normalize(float(np.mean(returns)), expert, random)
     return Evaluation(returns, expert, random, rule, normalized)
 
 
@@ -111,7 +111,7 @@ def reference_returns(
     request = _request(supervisor, make_env, episodes, count("seed", seed, minimum=0))
     expert = float(_returns(make_env, supervisor, request, "serial").mean())
     randomly = dataclasses.replace(
-        request, behaviour=Behaviour(1.0, uniform_noise(request.action_space))
+        request, behavior=Behavior(1.0, uniform_noise(request.action_space))
     )
     return float(_returns(make_env, supervisor, randomly, "serial").mean()), expert
 
@@ -147,13 +147,13 @@ def supervisor_under_noise(
         )
     request = dataclasses.replace(request, raw_actions=raw_actions, clip_supervisor=not raw_actions)
     noise_free = float(_returns(make_env, supervisor, request, backend).mean())
-    noisy = dataclasses.replace(request, behaviour=Behaviour(1.0, Gaussian(covariance)))
+    noisy = dataclasses.replace(request, behavior=Behavior(1.0, Gaussian(covariance)))
     returns = _returns(make_env, supervisor, noisy, backend)
     return Evaluation(
         returns,
         noise_free,
         normalization="supervisor",
-        normalized=normalise(float(returns.mean()), noise_free, math.nan),
+        normalized=normalize(float(returns.mean()), noise_free, math.nan),
     )
 
 
@@ -170,7 +170,7 @@ def _request(policy, make_env, episodes: int, seed: int) -> RolloutRequest:
         probe.close()
     seeds = episode_seeds(seed, 0, Purpose.EVALUATE, episodes)
     # (a regressor's actions just past a bound are clipped to it, not refused)
-    return RolloutRequest(seeds, Behaviour(), horizon, space, record=False, clip_supervisor=True)
+    return RolloutRequest(seeds, Behavior(), horizon, space, record=False, clip_supervisor=True)
 
 
 def _returns(make_env, actor, request: RolloutRequest, backend) -> np.ndarray:

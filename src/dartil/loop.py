@@ -37,13 +37,13 @@ from dartil.estimates import Measured
 from dartil.learners import batch_free_predict, fit_learner
 from dartil.learners.tabulated import tabulate as tabulated
 from dartil.loop_state import Carried, LoopState
-from dartil.methods import Behaviour, GateFit, Method, Transitions
+from dartil.methods import Behavior, GateFit, Method, Transitions
 from dartil.noise import SurrogateEstimate, uniform_noise
 from dartil.results import (
     InteractionTally,
     IterationRecord,
-    normalise,
     normalization_rule,
+    normalize,
 )
 from dartil.rollout import (
     Actor,
@@ -96,7 +96,7 @@ class EnvFacts:
             probe.close()
 
 
-def _same_behaviour(a: Behaviour, b: Behaviour) -> bool:
+def _same_behavior(a: Behavior, b: Behavior) -> bool:
     """Whether two behaviours collect alike: the same beta and the same noise, to the
     byte (a DART's noise is remade from one estimate at each iteration)."""
     import pickle
@@ -207,18 +207,18 @@ class Loop:
         iteration: int,
         purpose: Purpose,
         count: int,
-        behaviour: Behaviour,
+        behavior: Behavior,
         learner,
         record: bool = False,
     ) -> RolloutBatch:
         seeds = episode_seeds(self.seed, iteration, purpose, count)
-        return self.collector.rollouts(self.request(seeds, behaviour, learner, record))
+        return self.collector.rollouts(self.request(seeds, behavior, learner, record))
 
-    def request(self, seeds, behaviour: Behaviour, learner, record: bool = False):
-        """The rollout request of episodes ``seeds`` under ``behaviour``."""
+    def request(self, seeds, behavior: Behavior, learner, record: bool = False):
+        """The rollout request of episodes ``seeds`` under ``behavior``."""
         return RolloutRequest(
             seeds,
-            behaviour,
+            behavior,
             self.task.horizon,
             self.task.action_space,
             learner=learner,
@@ -287,7 +287,7 @@ class Loop:
         if not count:
             return
         self.supervisor_set = self.rollouts(
-            0, Purpose.HELD_OUT, count, Behaviour(), None, record=True
+            0, Purpose.HELD_OUT, count, Behavior(), None, record=True
         )
 
     def supervisor_loss_rate(self) -> float:
@@ -298,7 +298,7 @@ class Loop:
         held = self.supervisor_set
         if held is None:
             return math.nan
-        noise = Behaviour().noise_in(self.task.action_space)
+        noise = Behavior().noise_in(self.task.action_space)
         raw = batch_free_predict(self.policy, held.observations)
         predicted = noise.check(raw, len(held.labels), "learner", held.episodes)
         if not self.data.raw_actions:
@@ -352,26 +352,26 @@ class Loop:
         parts (:class:`Clock`). A learner is fitted where n is evaluated or the method
         needs one to collect n + 1 (:meth:`Method.needs_fit_after`)."""
         clock = Clock()
-        behaviour = self.method.behaviour(n, self.carried.estimate)
-        if behaviour.gate is not None and self.carried.gate is not None:
-            behaviour = replace(behaviour, gate=self.carried.gate)  # (its models as last fitted)
-        if n == 0 and behaviour.needs_learner:
+        behavior = self.method.behavior(n, self.carried.estimate)
+        if behavior.gate is not None and self.carried.gate is not None:
+            behavior = replace(behavior, gate=self.carried.gate)  # (its models as last fitted)
+        if n == 0 and behavior.needs_learner:
             raise ValueError(
                 f"{self.method.name} lets the learner act at iteration 0, before any fit"
             )
-        if behaviour.needs_learner and self.carried.actor is None:
+        if behavior.needs_learner and self.carried.actor is None:
             raise ValueError(
                 f"{self.method.name} lets the learner act at iteration {n}, but its "
                 f"needs_fit_after({n - 1}) said no learner was needed: none was fitted"
             )
         count = self.budget.rollouts(n)
-        learner = self.carried.actor if behaviour.needs_learner else None
+        learner = self.carried.actor if behavior.needs_learner else None
         with clock.part("collect"):
             if count:
-                collected = self.training_rollouts(n, behaviour, learner)
+                collected = self.training_rollouts(n, behavior, learner)
                 clock.spent["label"] += collected.labelling_seconds
                 batch = self.hold_out(n, self.labelled(collected))
-                levels = {"beta": behaviour.beta, **behaviour.levels}
+                levels = {"beta": behavior.beta, **behavior.levels}
                 self.carried.dataset.add(batch, n, levels)
         # (on disk with data_dir: the batch's frames need not stay in memory)
         self.carried.demonstrations += count
@@ -392,10 +392,10 @@ class Loop:
         c = source.extra_rollouts if source is not None else 0
         evaluation, extra = None, None
         if evaluated or (source is not None and source.reads_evaluation):
-            evaluation, extra = self.evaluate_and_estimate(n, behaviour, c, clock)
+            evaluation, extra = self.evaluate_and_estimate(n, behavior, c, clock)
         elif c:
             with clock.part("estimate"):
-                extra = self.estimation_only(n, behaviour, c)
+                extra = self.estimation_only(n, behavior, c)
         self.carried.extra_rollouts += c
         if source is not None:  # (else the last estimate stays, and the behaviour it set)
             measured = Measured(
@@ -405,7 +405,7 @@ class Loop:
                 self.carried.estimate = source.estimate(measured)
         if not evaluated:
             return None, clock.spent
-        return self.record(n, behaviour, evaluation, source is not None), clock.spent
+        return self.record(n, behavior, evaluation, source is not None), clock.spent
 
     def labelled(self, batch: RolloutBatch) -> RolloutBatch:
         """The steps of a training batch that join the aggregate: all of them, or, for
@@ -438,7 +438,7 @@ class Loop:
             n < self.budget.iterations and self.method.needs_fit_after(n)
         )
 
-    def training_rollouts(self, n: int, behaviour: Behaviour, learner) -> RolloutBatch:
+    def training_rollouts(self, n: int, behavior: Behavior, learner) -> RolloutBatch:
         """Iteration n's training rollouts. Where no fit comes between n and the
         iterations after it, and they collect as n does without a learner (BC, fixed
         noise, DART between its updates), they are collected with n as one batch, which
@@ -446,14 +446,14 @@ class Loop:
         same as a call of its own gives (each episode's seeds are its own)."""
         if n in self.ahead:
             return self.ahead.pop(n)
-        stretch = [n] if learner is not None else self.off_policy_stretch(n, behaviour)
+        stretch = [n] if learner is not None else self.off_policy_stretch(n, behavior)
         counts = [self.budget.rollouts(k) for k in stretch]
         seeds = [
             seed
             for k, c in zip(stretch, counts, strict=True)
             for seed in episode_seeds(self.seed, k, Purpose.TRAIN, c)
         ]
-        batch = self.collector.rollouts(self.request(seeds, behaviour, learner, record=True))
+        batch = self.collector.rollouts(self.request(seeds, behavior, learner, record=True))
         if len(stretch) == 1:
             return batch
         first = 0
@@ -468,23 +468,23 @@ class Loop:
             label_seconds=np.full(own.n_episodes, batch.labelling_seconds / max(own.n_episodes, 1)),
         )
 
-    def off_policy_stretch(self, n: int, behaviour: Behaviour) -> list[int]:
+    def off_policy_stretch(self, n: int, behavior: Behavior) -> list[int]:
         """n and the iterations after it that collect as n does, with no fit between."""
         stretch = [n]
         while stretch[-1] < self.budget.iterations and not self.fits_after(stretch[-1]):
-            following = self.method.behaviour(stretch[-1] + 1, self.carried.estimate)
-            if following.needs_learner or not _same_behaviour(following, behaviour):
+            following = self.method.behavior(stretch[-1] + 1, self.carried.estimate)
+            if following.needs_learner or not _same_behavior(following, behavior):
                 break
             stretch.append(stretch[-1] + 1)
         return stretch
 
-    def estimation_only(self, n: int, behaviour: Behaviour, c: int) -> RolloutBatch | None:
+    def estimation_only(self, n: int, behavior: Behavior, c: int) -> RolloutBatch | None:
         """DART's ``c`` estimation rollouts after n's fit, in a call of their own (None for
         ``c = 0``): where n is not evaluated, or where they and the evaluation do not share
         a behaviour (their seeds are their own: the same episodes either way)."""
         if not c:
             return None
-        estimating = self.method.estimation_behaviour(behaviour)
+        estimating = self.method.estimation_behavior(behavior)
         return self.rollouts(n, Purpose.ESTIMATE, c, estimating, self.policy)
 
     def hold_out(self, n: int, batch: RolloutBatch) -> RolloutBatch:
@@ -547,7 +547,7 @@ class Loop:
             self.policy = tabulated(self.carried.fitted, self.task.observation_space)
 
     def evaluate_and_estimate(
-        self, n: int, behaviour: Behaviour, c: int, clock: Clock
+        self, n: int, behavior: Behavior, c: int, clock: Clock
     ) -> tuple[RolloutBatch, RolloutBatch | None]:
         """The evaluation rollouts and DART's ``c`` estimation rollouts of iteration n
         (None for ``c = 0``: no estimate after this iteration), their seconds on ``clock``.
@@ -557,8 +557,8 @@ class Loop:
         seed, so each part is what a call of its own would give
         (:meth:`dartil.rollout.RolloutBatch.episodes_of`); its seconds are shared by the
         parts' steps."""
-        evaluating = Behaviour(beta=0.0)
-        estimating = self.method.estimation_behaviour(behaviour) if c else None
+        evaluating = Behavior(beta=0.0)
+        estimating = self.method.estimation_behavior(behavior) if c else None
         count = self.budget.eval_rollouts
         if estimating != evaluating:
             with clock.part("evaluate"):
@@ -566,7 +566,7 @@ class Loop:
             if not c:
                 return evaluation, None
             with clock.part("estimate"):
-                return evaluation, self.estimation_only(n, behaviour, c)
+                return evaluation, self.estimation_only(n, behavior, c)
         seeds = [
             *episode_seeds(self.seed, n, Purpose.EVALUATE, count),
             *episode_seeds(self.seed, n, Purpose.ESTIMATE, c),
@@ -581,20 +581,20 @@ class Loop:
         return evaluation, extra
 
     def record(
-        self, n: int, behaviour: Behaviour, evaluation: RolloutBatch, estimated: bool = True
+        self, n: int, behavior: Behavior, evaluation: RolloutBatch, estimated: bool = True
     ) -> IterationRecord:
         reward = float(evaluation.returns.mean())
-        levels = behaviour.levels
+        levels = behavior.levels
         return IterationRecord(
             iteration=n,
             demonstrations=self.carried.demonstrations,
             extra_rollouts=self.carried.extra_rollouts,
             samples=len(self.carried.dataset),
-            beta=behaviour.beta,
+            beta=behavior.beta,
             epsilon=levels["epsilon"],
             reward=reward,
             reward_std=float(evaluation.returns.std()),
-            normalized_reward=normalise(
+            normalized_reward=normalize(
                 reward, self.carried.supervisor_return, self.carried.random_return
             ),
             surrogate_loss=float(evaluation.losses.mean()),
@@ -617,12 +617,12 @@ def _supervisor_return(loop: Loop) -> float:
     exact = getattr(loop.supervisor, "expected_return", None)
     if callable(exact):
         return float(exact(loop.task.horizon))
-    batch = loop.rollouts(0, Purpose.REFERENCE, loop.budget.eval_rollouts, Behaviour(), None)
+    batch = loop.rollouts(0, Purpose.REFERENCE, loop.budget.eval_rollouts, Behavior(), None)
     return float(batch.returns.mean())
 
 
 def _random_return(loop: Loop) -> float:
     """A uniformly random policy's expected return, sampled like the supervisor's."""
-    behaviour = Behaviour(beta=1.0, noise=uniform_noise(loop.task.action_space))
-    batch = loop.rollouts(0, Purpose.BASELINE, loop.budget.eval_rollouts, behaviour, None)
+    behavior = Behavior(beta=1.0, noise=uniform_noise(loop.task.action_space))
+    batch = loop.rollouts(0, Purpose.BASELINE, loop.budget.eval_rollouts, behavior, None)
     return float(batch.returns.mean())

@@ -1,7 +1,7 @@
 """The paper's methods: who acts while data is collected, and how that is updated.
 
 Every method is the same loop (:func:`dartil.train`); a method only says, for each
-iteration, which :class:`Behaviour` collects the data:
+iteration, which :class:`Behavior` collects the data:
 
 =================  ==============================================  =========================
 method             who acts at each step                           update after each fit
@@ -73,8 +73,8 @@ __all__ = [
     "DART",
     "METHODS",
     "PAPER_METHODS",
+    "Behavior",
     "BehaviorCloning",
-    "Behaviour",
     "DAgger",
     "EnsembleDAgger",
     "Exponential",
@@ -95,7 +95,7 @@ __all__ = [
 
 
 @dataclass(frozen=True)
-class Behaviour:
+class Behavior:
     """The behaviour policy of one iteration's rollouts: beta and one noise, or a gate.
 
     At each step the supervisor acts with probability ``beta`` (else the learner acts), and
@@ -144,7 +144,7 @@ class Behaviour:
 
 
 class Method(ABC):
-    """Base class: a method maps an iteration to its :class:`Behaviour`.
+    """Base class: a method maps an iteration to its :class:`Behavior`.
 
     Attributes:
         uses_noise: whether the method injects noise into the supervisor's actions.
@@ -171,15 +171,15 @@ class Method(ABC):
         noise_free(space)  # refuses spaces no noise family acts on
         return self
 
-    def estimation_behaviour(self, behaviour: Behaviour) -> Behaviour:
-        """Who acts in the C estimation rollouts after iteration ``behaviour``'s fit.
+    def estimation_behavior(self, behavior: Behavior) -> Behavior:
+        """Who acts in the C estimation rollouts after iteration ``behavior``'s fit.
 
         The learner alone (Alg. 2's policy evaluation), by default.
         """
-        return Behaviour(beta=0.0)
+        return Behavior(beta=0.0)
 
     @abstractmethod
-    def behaviour(self, iteration: int, estimate: SurrogateEstimate | None) -> Behaviour:
+    def behavior(self, iteration: int, estimate: SurrogateEstimate | None) -> Behavior:
         """The behaviour of ``iteration``.
 
         Args:
@@ -264,8 +264,8 @@ BETA_SCHEDULES = {"exponential": Exponential, "squared": Squared}
 class BehaviorCloning(Method):
     """Supervised learning on demonstrations of the deterministic supervisor (Sec. 3.1)."""
 
-    def behaviour(self, iteration, estimate) -> Behaviour:
-        return Behaviour(beta=1.0)
+    def behavior(self, iteration, estimate) -> Behavior:
+        return Behavior(beta=1.0)
 
     def needs_fit_after(self, iteration: int) -> bool:
         return False  # (the supervisor alone collects)
@@ -317,12 +317,12 @@ class DAgger(Method):
         # its updates)
         return iteration == 0 or self.updates_actor(iteration)
 
-    def behaviour(self, iteration, estimate) -> Behaviour:
+    def behavior(self, iteration, estimate) -> Behavior:
         if iteration == 0:
             # Every schedule starts from the deterministic supervisor's demonstration.
-            return Behaviour(beta=1.0)
+            return Behavior(beta=1.0)
         beta = self.beta(iteration)
-        return Behaviour(beta=probability(f"beta (schedule value at n={iteration})", beta))
+        return Behavior(beta=probability(f"beta (schedule value at n={iteration})", beta))
 
     @property
     def name(self) -> str:
@@ -350,8 +350,8 @@ class Mixture(Method):
     def __post_init__(self) -> None:
         probability("beta", self.beta)
 
-    def behaviour(self, iteration, estimate) -> Behaviour:
-        return Behaviour(beta=1.0 if iteration == 0 else self.beta)
+    def behavior(self, iteration, estimate) -> Behavior:
+        return Behavior(beta=1.0 if iteration == 0 else self.beta)
 
     @property
     def name(self) -> str:
@@ -457,13 +457,13 @@ class FixedNoise(_NoisyMethod):
         rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(13,)))
         return Gaussian(random_covariance(int(space.shape[0]), self.random_trace, rng))
 
-    def behaviour(self, iteration, estimate) -> Behaviour:
+    def behavior(self, iteration, estimate) -> Behavior:
         if self.random_trace is not None and np.ndim(self.noise.covariance) != 2:
             raise RuntimeError(
                 f"{self.name} draws its Sigma once bound to a run: call "
                 "for_action_space(space, seed) first (dartil.train does)"
             )
-        return Behaviour(beta=1.0, noise=self.noise)
+        return Behavior(beta=1.0, noise=self.noise)
 
     def needs_fit_after(self, iteration: int) -> bool:
         return False  # (the noise is fixed: the noisy supervisor alone collects)
@@ -709,16 +709,16 @@ class DART(_NoisyMethod):
     def needs_fit_after(self, iteration: int) -> bool:
         return self.estimates_after(iteration)  # (the noise comes from that fit's errors)
 
-    def estimation_behaviour(self, behaviour: Behaviour) -> Behaviour:
-        if behaviour.noise is not None and behaviour.noise.estimates_under_noise:
-            return behaviour  # the noisy supervisor itself (the CoRL version)
-        return Behaviour(beta=0.0)
+    def estimation_behavior(self, behavior: Behavior) -> Behavior:
+        if behavior.noise is not None and behavior.noise.estimates_under_noise:
+            return behavior  # the noisy supervisor itself (the CoRL version)
+        return Behavior(beta=0.0)
 
-    def behaviour(self, iteration, estimate) -> Behaviour:
+    def behavior(self, iteration, estimate) -> Behavior:
         noise = self.noise if self.noise is not None else self._eps_noise(0.5)
         if self.schedule.starts(iteration) or estimate is None:
-            return Behaviour(beta=1.0, noise=noise)
-        return Behaviour(beta=1.0, noise=noise.updated(estimate))
+            return Behavior(beta=1.0, noise=noise)
+        return Behavior(beta=1.0, noise=noise.updated(estimate))
 
     def frozen(self, estimate: SurrogateEstimate | None) -> bool:
         """Whether ``estimate`` set the noise below the freeze's level (then nothing moves)."""
@@ -839,10 +839,10 @@ class _Gated(Method):
     def intervention_noise(self) -> Noise | None:
         return None
 
-    def behaviour(self, iteration, estimate) -> Behaviour:
+    def behavior(self, iteration, estimate) -> Behavior:
         if iteration == 0:
-            return Behaviour(beta=1.0)
-        return Behaviour(beta=0.0, noise=self.intervention_noise(), gate=self.gate_rule())
+            return Behavior(beta=1.0)
+        return Behavior(beta=0.0, noise=self.intervention_noise(), gate=self.gate_rule())
 
 
 def _out_of_fold_discrepancy(fit: GateFit) -> np.ndarray:
@@ -1195,3 +1195,17 @@ def make_method(name: str, **params: Any) -> Method:
         return METHODS[name](**params)
     except TypeError as error:
         raise ValueError(f"method {name!r}: bad parameters {params}: {error}") from None
+
+
+def __getattr__(name: str):
+    """``Behaviour``, :class:`Behavior`'s old name, with a deprecation warning."""
+    if name == "Behaviour":
+        import warnings
+
+        warnings.warn(
+            "dartil's Behaviour is now Behavior (names are American English)",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return Behavior
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

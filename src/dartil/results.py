@@ -23,8 +23,8 @@ __all__ = [
     "Run",
     "Transitions",
     "history_frame",
-    "normalise",
     "normalization_rule",
+    "normalize",
 ]
 
 
@@ -215,7 +215,7 @@ def normalization_rule(rule: str, supervisor_return: float) -> str:
     return rule
 
 
-def normalise(reward: float, supervisor_return: float, random_return: float = math.nan) -> float:
+def normalize(reward: float, supervisor_return: float, random_return: float = math.nan) -> float:
     """The normalised reward: ``(R - R_random) / (R_sup - R_random)`` where a random
     policy's return is given, else ``R / R_sup``; NaN, with a warning, where that is
     undefined (R_sup <= R_random, or R_sup <= 0)."""

@@ -27,7 +27,7 @@ import numpy as np
 from dartil.envs.lockstep import StepError, batch_stepper
 from dartil.gates import GateView
 from dartil.learners import batch_free_predict
-from dartil.methods import Behaviour
+from dartil.methods import Behavior
 from dartil.noise import Noise, choose_supervisor, noise_free
 from dartil.supervisors import Supervisor, as_supervisor
 
@@ -245,7 +245,7 @@ class RolloutRequest:
         horizon: T, the step cap.
         action_space: the env's action space: ``Discrete(K)`` (or just K) or a 1-d
             ``Box``, whose bounds clip noisy and learner actions before they execute.
-        learner: the fitted learner, or None when ``behaviour.beta == 1`` and no surrogate
+        learner: the fitted learner, or None when ``behavior.beta == 1`` and no surrogate
             loss is wanted.
         record: keep the observations (training data); False for evaluation.
         episode_ids: the episodes' indices in their whole batch, for error messages and
@@ -260,7 +260,7 @@ class RolloutRequest:
     """
 
     seeds: tuple[np.random.SeedSequence, ...]
-    behaviour: Behaviour
+    behavior: Behavior
     horizon: int
     action_space: gym.Space
     learner: Any | None = None
@@ -310,9 +310,9 @@ def collect(
     n_episodes = request.n_episodes
     if len(envs) < n_episodes:
         raise ValueError(f"collect needs {n_episodes} envs, got {len(envs)}")
-    if request.behaviour.needs_learner and request.learner is None:
-        raise ValueError(f"behaviour {request.behaviour} lets the learner act, but learner is None")
-    noise = request.behaviour.noise_in(request.action_space)
+    if request.behavior.needs_learner and request.learner is None:
+        raise ValueError(f"behaviour {request.behavior} lets the learner act, but learner is None")
+    noise = request.behavior.noise_in(request.action_space)
     reset_seeds = np.array([_reset_seed(seed) for seed in request.seeds], dtype=np.int64)
     first = _reset(envs, reset_seeds, request.episode_ids)
     _announce(supervisor, envs, request.episode_ids, reset_seeds)
@@ -440,7 +440,7 @@ class _Lockstep:
         self.finals: list[Any] = [None] * n  # each episode's last observation, when recorded
         self.label_seconds = np.zeros(n)  # the supervisor's calls' seconds, per episode
         # The gate's per-episode state, where the behaviour has a gate (dartil.gates).
-        gate = request.behaviour.gate
+        gate = request.behavior.gate
         self.gate = None if gate is None else gate.session(request.seeds)
         # A random policy that records nothing and asks no learner: no labels are needed.
         self.ask_supervisor = not (
@@ -452,7 +452,7 @@ class _Lockstep:
         current, seen = self.observer.stack(first)  # the learner's, the supervisor's
         envs, envs_of = [], None
         everyone = len(active)
-        beta = self.request.behaviour.beta
+        beta = self.request.behavior.beta
         # Where beta is 0 or 1 the coins decide nothing: one read-only answer for all steps.
         constant = np.full(everyone, beta == 1.0) if beta in (0.0, 1.0) else None
         if constant is not None:
@@ -505,7 +505,7 @@ class _Lockstep:
         raw_actions = self.request.raw_actions
         if not raw_actions:  # (raw: the label is the supervisor's action, in bounds or not)
             labels = noise.bounded(labels, "supervisor", names, self.request.clip_supervisor)
-        learner, beta = self.request.learner, self.request.behaviour.beta
+        learner, beta = self.request.learner, self.request.behavior.beta
         if learner is None:
             return labels, self._noisy(labels, draws), supervisor_acts
         raw = _ask(
@@ -819,7 +819,7 @@ def filmed_rollout(
     seeds = episode_seeds(seed, 0, Purpose.EVALUATE, 1)
     # (a regressor's actions just past a bound are clipped to it, as evaluate's are)
     request = RolloutRequest(
-        seeds, Behaviour(), steps, filmed.action_space, record=False, clip_supervisor=True
+        seeds, Behavior(), steps, filmed.action_space, record=False, clip_supervisor=True
     )
     batch = collect([filmed], actor, request)
     frames, seconds = kept_frames(

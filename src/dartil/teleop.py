@@ -42,7 +42,7 @@ import numpy as np
 
 from dartil.data import Dataset
 from dartil.learners import fit_learner
-from dartil.methods import Behaviour
+from dartil.methods import Behavior
 from dartil.noise import Noise
 from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
 
@@ -362,7 +362,7 @@ def teleop(
         if takeover:
             data, takeovers = _take_over(env, keyboard, bound, horizon, session, learner)
         else:
-            data = _demonstrate(env, keyboard, Behaviour(1.0, bound), horizon, session)
+            data = _demonstrate(env, keyboard, Behavior(1.0, bound), horizon, session)
         closed = keyboard.closed
         fitted = rollout_return = None
         if learner is not None and len(data):
@@ -396,8 +396,8 @@ def _take_over(env, keyboard, noise, horizon: int, session: _Session, learner):
     if not len(data):
         raise ValueError(f"{str(session.out)!r} holds no steps to fit the learner on")
     iteration = int(np.max(data.episode_iteration)) + 1
-    behaviour = Behaviour(0.0, noise, gate=PersonGate())
-    levels = {"beta": 0.0, **behaviour.levels}
+    behavior = Behavior(0.0, noise, gate=PersonGate())
+    levels = {"beta": 0.0, **behavior.levels}
     space, takeovers = env.action_space, 0
     with _ctrl_c_closes(keyboard):
         for k in range(session.episodes):
@@ -406,7 +406,7 @@ def _take_over(env, keyboard, noise, horizon: int, session: _Session, learner):
             fitted = fit_learner(learner, data.observations, data.labels, session.seed)
             seeds = episode_seeds(session.seed, iteration, Purpose.TRAIN, 1, start=k)
             request = RolloutRequest(
-                seeds, behaviour, horizon, space, learner=fitted, episode_ids=np.array([k])
+                seeds, behavior, horizon, space, learner=fitted, episode_ids=np.array([k])
             )
             batch = collect([env], keyboard, request)
             takeovers += int(batch.interventions.sum())
@@ -444,18 +444,18 @@ class _Session:
         return int(numbers.max()) + 1 if len(numbers) else 0
 
 
-def _demonstrate(env, keyboard, behaviour: Behaviour, horizon: int, session: _Session):
+def _demonstrate(env, keyboard, behavior: Behavior, horizon: int, session: _Session):
     """The demonstrations, one episode at a time, each saved to ``out`` (after the
     earlier ones) as it ends."""
     space = env.action_space
-    levels = {"beta": 1.0, **behaviour.levels}
+    levels = {"beta": 1.0, **behavior.levels}
     data = session.earlier
     with _ctrl_c_closes(keyboard):
         for k in range(session.first, session.first + session.episodes):
             if keyboard.closed:
                 break
             seeds = episode_seeds(session.seed, 0, Purpose.TRAIN, 1, start=k)
-            request = RolloutRequest(seeds, behaviour, horizon, space, episode_ids=np.array([k]))
+            request = RolloutRequest(seeds, behavior, horizon, space, episode_ids=np.array([k]))
             data.add(collect([env], keyboard, request), 0, levels, first_episode=k)
             data.save(session.out)  # after every episode: nothing demonstrated is lost
     return data
@@ -466,7 +466,7 @@ def _show_learner(env, keyboard, fitted, horizon, space, seed) -> float:
     keyboard.watching = True
     seeds = episode_seeds(seed, 0, Purpose.EVALUATE, 1)
     request = RolloutRequest(
-        seeds, Behaviour(beta=0.0), horizon, space, learner=fitted, record=False
+        seeds, Behavior(beta=0.0), horizon, space, learner=fitted, record=False
     )
     return float(collect([env], keyboard, request).returns[0])
 

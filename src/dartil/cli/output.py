@@ -68,7 +68,7 @@ def noise_column(frame, discrete: bool | None = None) -> str:
     return "epsilon" if discrete else "noise_trace"
 
 
-def normalised(run) -> str:
+def normalized(run) -> str:
     """What a run's normalised reward is, in words."""
     if run.normalization == "random":
         return (

@@ -26,7 +26,7 @@ from dartil.cli.options import (
     tracking_config,
     write_output,
 )
-from dartil.cli.output import noise_column, normalised, print_frame
+from dartil.cli.output import noise_column, normalized, print_frame
 
 #: What the command writes, by option: a "file" or a "directory" (checked before any work).
 OUTPUTS = {
@@ -271,7 +271,7 @@ def _print_history(args: argparse.Namespace, console: Console, task: Task, metho
         ),
     )
     console.print(
-        f"supervisor's expected return: {result.supervisor_return:.3f}; {normalised(result)}"
+        f"supervisor's expected return: {result.supervisor_return:.3f}; {normalized(result)}"
     )
 
 

@@ -268,7 +268,7 @@ def _mujoco_task(rows, panel: Panel) -> list[Claim]:
             _finals(rows, panel, "surrogate_loss_rate"),
         ),
         *_covariate_shift(rows, panel),
-        _behaviour_claim(rows, panel.name),
+        _behavior_claim(rows, panel.name),
         Claim(
             f"{panel.name}: wall time per trial",
             "DART up to 3x faster than DAgger (Humanoid)",
@@ -290,17 +290,17 @@ def _per_trial_seconds(rows) -> str:
     return text + (" (compute: less the evaluations)" if column != "seconds" else " (wall time)")
 
 
-def _behaviour_claim(rows, name: str) -> Claim:
+def _behavior_claim(rows, name: str) -> Claim:
     """What the behaviour policies earn against the noise-free expert: DART's noisy
     supervisor (after its first update) and the policies DAgger executes (from n = 1)."""
     return Claim(
         f"{name}: the behaviour policies' return against the expert's",
         "DART's noisy supervisor -5%; DAgger's executed policies -80%",
-        f"DART {_behaviour_share(rows, 'DART', 2)}; DAgger {_behaviour_share(rows, 'DAgger', 1)}",
+        f"DART {_behavior_share(rows, 'DART', 2)}; DAgger {_behavior_share(rows, 'DAgger', 1)}",
     )
 
 
-def _behaviour_share(rows, label: str, start: int) -> str:
+def _behavior_share(rows, label: str, start: int) -> str:
     """How much less than the noise-free expert line ``label``'s behaviour policy earned
     from iteration ``start`` on, in percent, mean +- s.e. over the trials."""
     chosen = rows[(rows["method"] == label) & (rows["iteration"] >= start)]
@@ -341,7 +341,7 @@ def _mujoco_random(frame, spec: FigureSpec) -> list[Claim]:
                 f"{panel.name}: the noisy expert's return against the noise-free one's "
                 "(from n = 2, after DART's first update)",
                 "(not stated)",
-                ", ".join(f"{m.label} {_behaviour_share(rows, m.label, 2)}" for m in panel.methods),
+                ", ".join(f"{m.label} {_behavior_share(rows, m.label, 2)}" for m in panel.methods),
             )
         )
     return found

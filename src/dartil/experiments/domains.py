@@ -81,7 +81,7 @@ class Domain:
     shares_setting: bool = False
     noise_column: str = "epsilon"
     supervisor_options: tuple[str, ...] = ()
-    behaviour_columns: bool = False
+    behavior_columns: bool = False
 
     def setting(
         self, environment: int, supervisor_options: dict | None = None, **env_options: Any
@@ -188,7 +188,7 @@ DOMAINS: dict[str, Domain] = {
         {"quick": Scale(environments=2, eval_rollouts=3), "paper": Scale(10, 3)},
         noise_column="noise_trace",
         supervisor_options=("expert",),
-        behaviour_columns=True,
+        behavior_columns=True,
     ),
 }
 

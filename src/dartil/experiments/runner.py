@@ -187,8 +187,8 @@ def _run_cell(spec, cell, settings, cell_dir: Path, digest: str, how: CellRun) -
             shutil.rmtree(frames, ignore_errors=True)  # kept with a checkpoint
         raise
     rows = _rows(spec, panel, line, environment, run)
-    if domain.behaviour_columns:
-        _add_behaviour_columns(rows, run, seconds)
+    if domain.behavior_columns:
+        _add_behavior_columns(rows, run, seconds)
     if how.keep_policies:  # (before the cell's file: a kept cell has its policy)
         run.save(cell_dir.parent / "policies" / name)
     write_cell(cell_dir / f"{name}.csv", pd.DataFrame(rows), digest)
@@ -254,7 +254,7 @@ def _rows(spec: FigureSpec, panel: Panel, line: MethodSpec, environment: int, ru
     return rows
 
 
-def _add_behaviour_columns(rows: list[dict], run: Run, seconds: list) -> None:
+def _add_behavior_columns(rows: list[dict], run: Run, seconds: list) -> None:
     """Per row (iteration): ``behaviour_return``, the mean return of that iteration's
     training rollouts (what the behaviour policy earned: the noisy supervisor's return
     under DART's noise, or the return of the policy DAgger executes), ``seconds``, the

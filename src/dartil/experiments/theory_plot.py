@@ -18,7 +18,7 @@ import numpy as np
 from dartil.experiments.domains import DOMAINS
 from dartil.experiments.plots import save_figure
 from dartil.learners import named_learner
-from dartil.methods import BehaviorCloning, Behaviour
+from dartil.methods import Behavior, BehaviorCloning
 from dartil.noise import EpsilonGreedy
 from dartil.rollout import Purpose, RolloutRequest, collect, episode_seeds
 from dartil.theory import best_epsilon, closed_form_epsilon, exact_quantities, noise_bound
@@ -80,20 +80,20 @@ def gridworld_theory(
     epsilons = np.round(np.linspace(0.0, (k - 1) / k, 41), 4) if epsilons is None else epsilons
     envs = [make_env() for _ in range(rollouts)]
 
-    def sampled_loss(behaviour: Behaviour, purpose: Purpose, count: int, iteration: int):
+    def sampled_loss(behavior: Behavior, purpose: Purpose, count: int, iteration: int):
         seeds = episode_seeds(seed, iteration, purpose, count)
-        request = RolloutRequest(seeds, behaviour, T, k, learner=run.learner, record=False)
+        request = RolloutRequest(seeds, behavior, T, k, learner=run.learner, record=False)
         return collect(envs[:count], supervisor, request).losses
 
-    learner_losses = sampled_loss(Behaviour(beta=0.0), Purpose.EVALUATE, rollouts, 0)
+    learner_losses = sampled_loss(Behavior(beta=0.0), Purpose.EVALUATE, rollouts, 0)
     rows = []
     for index, epsilon in enumerate(epsilons):
         exact = exact_quantities(model, policy, supervisor.policy, float(epsilon), T)
         noisy = sampled_loss(
-            Behaviour(1.0, EpsilonGreedy(float(epsilon))), Purpose.TRAIN, rollouts, 1 + index
+            Behavior(1.0, EpsilonGreedy(float(epsilon))), Purpose.TRAIN, rollouts, 1 + index
         )
         rows.append(_row(float(epsilon), exact, T, learner_losses, noisy))
-    estimate = sampled_loss(Behaviour(beta=0.0), Purpose.ESTIMATE, estimation_rollouts, 0)
+    estimate = sampled_loss(Behavior(beta=0.0), Purpose.ESTIMATE, estimation_rollouts, 0)
     choices = {
         "closed form E J / T (Eq. 4)": closed_form_epsilon(rows[0]["learner_loss"], T),
         f"Eq. 3 maximiser, C = {estimation_rollouts}": best_epsilon(estimate, T, k),
