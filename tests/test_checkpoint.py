@@ -775,3 +775,23 @@ def test_a_loop_state_pickled_flat_by_an_older_dartil_loads_into_its_carried_for
     )
     assert state.dataset == "the aggregate"
     assert pickle.loads(pickle.dumps(state)) == state  # (the new form round-trips)
+
+
+def test_a_checkpoint_of_an_older_dartil_finds_its_classes_where_they_moved(tmp_path):
+    """The frame files' class lived in ``dartil.frames`` before the dataset package: a
+    state that names it there unpickles, to the frames as they were."""
+    import io
+    import pickle
+
+    from dartil.checkpoint import _Unpickler
+    from dartil.data.frames import FrameFile
+
+    np.save(tmp_path / "a.npy", np.arange(12, dtype=np.uint8).reshape(3, 2, 2))
+    data = pickle.dumps({"frames": FrameFile(tmp_path / "a.npy")}, protocol=2)
+    older = data.replace(b"dartil.data.frames\n", b"dartil.frames\n")
+    assert older != data
+    with pytest.raises(ModuleNotFoundError, match=r"dartil\.frames"):
+        pickle.loads(older)
+    frames = _Unpickler(io.BytesIO(older)).load()["frames"]
+    assert isinstance(frames, FrameFile)
+    np.testing.assert_array_equal(np.asarray(frames), np.arange(12).reshape(3, 2, 2))

@@ -18,7 +18,7 @@ from sklearn.svm import LinearSVC
 
 import dartil
 from dartil.data import EPISODE_FIELDS, STEP_FIELDS, Dataset, FrameStore
-from dartil.dataset_file import DatasetFileError
+from dartil.data.file import DatasetFileError
 
 
 def _grid_run(make_grid, grid_supervisor, method=None, **kwargs):
@@ -136,7 +136,7 @@ def test_a_damaged_or_foreign_file_is_refused_by_name(tmp_path, grid_run):
 def test_a_failed_save_leaves_the_old_file(tmp_path, grid_run, monkeypatch):
     path = grid_run.data.save(tmp_path / "grid.data")
     before = path.read_bytes()
-    import dartil.dataset_file as dataset_file
+    import dartil.data.file as dataset_file
 
     def broken(handle, values):
         raise KeyboardInterrupt

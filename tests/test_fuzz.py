@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from sklearn.svm import LinearSVC
 
 import dartil
-from dartil.dataset_file import DatasetFileError
+from dartil.data.file import DatasetFileError
 from dartil.experiments.cells import CellError, read_cell, write_cell
 from dartil.experiments.specs import FigureSpec, figure_spec
 from dartil.train import history_frame

@@ -164,7 +164,7 @@ def test_bad_exports_and_imports_say_why_and_leave_nothing(kept_run, tmp_path, m
     (tmp_path / "taken").mkdir()
     with pytest.raises(FileExistsError, match="exists"):
         data.to_lerobot(tmp_path / "taken")
-    import dartil.lerobot as lerobot
+    import dartil.data.lerobot as lerobot
 
     def broken(*args, **kwargs):
         raise OSError("disk full")
@@ -283,7 +283,7 @@ def test_a_damaged_lerobot_dataset_is_a_one_line_error(kept_run, tmp_path):
 
 def test_a_video_that_lost_frames_is_named(tmp_path):
     pytest.importorskip("av")
-    from dartil.lerobot import _read_video
+    from dartil.data.lerobot import _read_video
     from dartil.video import write_video
 
     path = write_video(tmp_path / "v.mp4", np.zeros((4, 8, 8), np.uint8), fps=10)

@@ -9,7 +9,7 @@ import pytest
 from sklearn.svm import LinearSVC
 
 import dartil
-from dartil.policy_file import PolicyFileError
+from dartil.policy.file import PolicyFileError
 from dartil.tracking import RunStart, StopAtReward
 
 

@@ -348,7 +348,7 @@ def test_train_refuses_an_expert_of_another_env_before_any_work():
     from sklearn.linear_model import Ridge
 
     from dartil.experts import load_expert
-    from dartil.experts.policy import ExpertCardError
+    from dartil.policy.expert import ExpertCardError
 
     with pytest.raises(
         ExpertCardError, match=r"trained on Hopper-v5 .*this env has observations \(17,\)"

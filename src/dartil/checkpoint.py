@@ -114,6 +114,25 @@ class CheckpointInUse(RuntimeError):
     """Another run (another process) holds the checkpoint: it is saving into it."""
 
 
+#: The modules whose classes moved since a checkpoint of an older dartil pickled them.
+_MOVED = {
+    "dartil.frames": "dartil.data.frames",
+    "dartil.dataset_file": "dartil.data.file",
+    "dartil.interop": "dartil.data.interop",
+    "dartil.lerobot": "dartil.data.lerobot",
+    "dartil.envs.source": "dartil.data.source",
+    "dartil.policy_file": "dartil.policy.file",
+    "dartil.experts.policy": "dartil.policy.expert",
+}
+
+
+class _Unpickler(pickle.Unpickler):
+    """Unpickles a state, finding a class where it now lives (:data:`_MOVED`)."""
+
+    def find_class(self, module: str, name: str):
+        return super().find_class(_MOVED.get(module, module), name)
+
+
 def run_key(**parts: Any) -> str:
     """A key naming a run by its parts' reprs (sorted by name), object addresses left
     out (:func:`address_free_repr`)."""
@@ -312,7 +331,7 @@ class Checkpoint:
         relocation = moved(old, new) if old != new else contextlib.nullcontext()
         try:
             with relocation:
-                state = pickle.loads(data)
+                state = _Unpickler(io.BytesIO(data)).load()
         except Exception as error:  # e.g. a class that changed since it was written
             raise CheckpointError(
                 f"{state_path.name} cannot be read by this dartil ({type(error).__name__}: "

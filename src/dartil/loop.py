@@ -31,8 +31,8 @@ import numpy as np
 from dartil.backends import Backend
 from dartil.checkpoint import Checkpoint
 from dartil.data import Dataset
+from dartil.data.source import env_source
 from dartil.envs.probe import horizon_of, make_env_factory, success_rule
-from dartil.envs.source import env_source
 from dartil.estimates import Measured
 from dartil.learners import batch_free_predict, fit_learner
 from dartil.learners.tabulated import tabulate as tabulated

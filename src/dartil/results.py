@@ -158,7 +158,7 @@ class Run:
     about: dict = field(default_factory=dict)
 
     def save(self, directory: str | os.PathLike) -> Path:
-        """Write the final learner as a policy directory (:mod:`dartil.policy_file`:
+        """Write the final learner as a policy directory (:mod:`dartil.policy.file`:
         ``card.json`` and the learner, each checksummed, written atomically: joblib for a
         scikit-learn estimator, the state_dict and constructor parameters for a torch
         learner), which :func:`dartil.load_policy` reads anywhere."""

@@ -330,8 +330,8 @@ def teleop(
     noise during interventions), as the next iteration of ``out``; the learner is refit
     after every episode.
     """
+    from dartil.data.source import env_source
     from dartil.envs.probe import horizon_of
-    from dartil.envs.source import env_source
     from dartil.validation import positive_int
 
     positive_int("episodes", episodes)

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from dartil.experts.policy import ExpertCardError, ExpertPolicy, read_card
 from dartil.experts.recipes import RECIPES, Recipe, recipe
+from dartil.policy.expert import ExpertCardError, ExpertPolicy, read_card
 
 __all__ = [
     "RECIPES",

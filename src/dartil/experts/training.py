@@ -1,5 +1,5 @@
 """Training a MuJoCo expert with stable-baselines3 / sb3-contrib, checkpointed and
-resumable, then exporting it as an :class:`~dartil.experts.policy.ExpertPolicy`.
+resumable, then exporting it as an :class:`~dartil.policy.expert.ExpertPolicy`.
 
 ``train_expert("Hopper-v5", DIR)`` trains with the env's :class:`Recipe`, one thread,
 saving the model and its VecNormalize statistics to ``DIR/training/`` every
@@ -20,9 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from dartil.experts.policy import ExpertPolicy
 from dartil.experts.recipes import Recipe, recipe
 from dartil.files import atomic_write_text
+from dartil.policy.expert import ExpertPolicy
 
 __all__ = ["evaluate_policy", "export_policy", "train_expert"]
 

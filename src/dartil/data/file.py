@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from dartil.data.frames import EPISODE_FIELDS, STEP_FIELDS, FrameFile, FrameStore
 from dartil.files import atomic_writer
-from dartil.frames import EPISODE_FIELDS, STEP_FIELDS, FrameFile, FrameStore
 
 __all__ = ["FORMAT", "VERSION", "DatasetFileError", "read_dataset", "write_dataset"]
 

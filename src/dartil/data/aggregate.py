@@ -23,8 +23,8 @@ import gymnasium as gym
 import numpy as np
 
 from dartil.arrays import spaced_rows
+from dartil.data.frames import EPISODE_FIELDS, STEP_FIELDS, FrameFile, FrameStore
 from dartil.files import atomic_writer, moved, relocated
-from dartil.frames import EPISODE_FIELDS, STEP_FIELDS, FrameFile, FrameStore
 from dartil.rollout import Purpose, RolloutBatch
 
 __all__ = ["EPISODE_FIELDS", "STEP_FIELDS", "Dataset", "FrameFile", "FrameStore", "moved"]
@@ -57,7 +57,7 @@ class Dataset:
     """
 
     #: Where the data was collected: ``{"env": id, "env_kwargs": {...}}`` of the env's
-    #: Gymnasium spec (:func:`dartil.envs.source.env_source`), saved in its file; None where
+    #: Gymnasium spec (:func:`dartil.data.source.env_source`), saved in its file; None where
     #: unknown (an env made without a spec, or a file written before 2026-12-17).
     source: dict | None = None
 
@@ -125,7 +125,7 @@ class Dataset:
     ) -> None:
         """Append steps and the episodes they belong to, field by field (all fields needed).
 
-        The loaders (:meth:`load`, :func:`dartil.interop.from_minari`) build datasets
+        The loaders (:meth:`load`, :func:`dartil.data.interop.from_minari`) build datasets
         with it; :meth:`add` is the training loop's way in.
         """
         missing = [f for f in STEP_FIELDS if f not in steps] + [
@@ -389,7 +389,7 @@ class Dataset:
         dataset to export) is of the env with these spaces: its observations' shape (and
         range, for a Discrete space: frames are not read), its labels and its actions fit.
         Another env's data fails here, not in the fit; the ValueError's message starts
-        with ``whose``. Where both the data and ``source`` (:func:`dartil.envs.source.env_source`)
+        with ``whose``. Where both the data and ``source`` (:func:`dartil.data.source.env_source`)
         name the env, another env or other options are a RuntimeWarning naming the
         difference, not an error: data of another horizon, or of a release that added an
         option, is fine."""
@@ -412,12 +412,12 @@ class Dataset:
             _check_in_space(f"{whose} observations", self.observations, observation_space)
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Write every field to ``path``, atomically (:mod:`dartil.dataset_file`).
+        """Write every field to ``path``, atomically (:mod:`dartil.data.file`).
 
         The file is an uncompressed zip of ``.npy`` arrays with a version record; frames
         on disk are copied a block at a time, never loaded whole. Returns the path.
         """
-        from dartil.dataset_file import write_dataset
+        from dartil.data.file import write_dataset
 
         return write_dataset(self, path)
 
@@ -429,39 +429,40 @@ class Dataset:
         them row by row from the file when asked (as a :class:`FrameStore`), ``"auto"``
         (default) chooses the disk from 64 MiB of frames up.
         """
-        from dartil.dataset_file import read_dataset
+        from dartil.data.file import read_dataset
 
         return read_dataset(cls, path, observations)
 
     def to_minari(self, dataset_id: str, **kwargs):
-        """This dataset as a Minari dataset (:func:`dartil.interop.to_minari`)."""
-        from dartil.interop import to_minari
+        """This dataset as a Minari dataset (:func:`dartil.data.interop.to_minari`)."""
+        from dartil.data.interop import to_minari
 
         return to_minari(self, dataset_id, **kwargs)
 
     @classmethod
     def from_minari(cls, dataset_id: str, **kwargs) -> Dataset:
-        """A Minari dataset's episodes as a dartil dataset (:func:`dartil.interop.from_minari`)."""
-        from dartil.interop import from_minari
+        """A Minari dataset's episodes as a dartil dataset
+        (:func:`dartil.data.interop.from_minari`)."""
+        from dartil.data.interop import from_minari
 
         return from_minari(cls, dataset_id, **kwargs)
 
     def to_lerobot(self, root: str | os.PathLike, **kwargs) -> Path:
-        """This dataset as a LeRobotDataset v3.0 (:func:`dartil.lerobot.to_lerobot`)."""
-        from dartil.lerobot import to_lerobot
+        """This dataset as a LeRobotDataset v3.0 (:func:`dartil.data.lerobot.to_lerobot`)."""
+        from dartil.data.lerobot import to_lerobot
 
         return to_lerobot(self, root, **kwargs)
 
     @classmethod
     def from_lerobot(cls, root: str | os.PathLike, **kwargs) -> Dataset:
-        """A LeRobotDataset v3.0 as a dartil dataset (:func:`dartil.lerobot.from_lerobot`)."""
-        from dartil.lerobot import from_lerobot
+        """A LeRobotDataset v3.0 as a dartil dataset (:func:`dartil.data.lerobot.from_lerobot`)."""
+        from dartil.data.lerobot import from_lerobot
 
         return from_lerobot(cls, root, **kwargs)
 
     def to_imitation(self, path: str | os.PathLike, **kwargs) -> Path:
-        """This dataset in ``imitation``'s layout (:func:`dartil.interop.to_imitation`)."""
-        from dartil.interop import to_imitation
+        """This dataset in ``imitation``'s layout (:func:`dartil.data.interop.to_imitation`)."""
+        from dartil.data.interop import to_imitation
 
         return to_imitation(self, path, **kwargs)
 

@@ -35,9 +35,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from dartil.envs.source import spec_source
+from dartil.data.frames import EPISODE_FIELDS, STEP_FIELDS
+from dartil.data.source import spec_source
 from dartil.files import default_mode
-from dartil.frames import EPISODE_FIELDS, STEP_FIELDS
 from dartil.plugins import import_extra
 from dartil.rollout import Actor, Purpose
 
@@ -227,7 +227,7 @@ def from_minari(cls, dataset_id: str, directory: str | os.PathLike | None = None
     else's demonstrations: what the demonstrator did is what it meant). Episodes keep the
     iteration a dartil export recorded (else 0), purpose TRAIN; the noise levels are NaN
     where unknown. The dataset's ``source`` is the env Minari recorded (its spec), as
-    :func:`dartil.envs.source.env_source` writes it.
+    :func:`dartil.data.source.env_source` writes it.
 
     A dartil export comes back as it was: its episodes' keys (iteration, index) and
     lengths, its steps' t, and its rows in the exported dataset's order (its infos

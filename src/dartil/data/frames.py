@@ -1,6 +1,6 @@
 """What a :class:`dartil.data.Dataset` is made of: its fields, and frames that stay in
 files (read row by row on demand), shared by the dataset, its file format
-(:mod:`dartil.dataset_file`) and its converters (:mod:`dartil.interop`), which all sit
+(:mod:`dartil.data.file`) and its converters (:mod:`dartil.data.interop`), which all sit
 above this module and none of which the others need to import.
 """
 

@@ -1,6 +1,6 @@
 """A policy trained by dartil, loaded anywhere: ``dartil.load_policy(DIR)``.
 
-:meth:`dartil.train.Run.save` writes the directory (:mod:`dartil.policy_file`: a card and
+:meth:`dartil.train.Run.save` writes the directory (:mod:`dartil.policy.file`: a card and
 the learner, each checksummed); :func:`load_policy` reads it back as a :class:`Policy`,
 whose ``act(observations)`` is the learner's actions, so it can be evaluated, handed on,
 or used where a supervisor is expected.
@@ -15,7 +15,7 @@ import numpy as np
 
 from dartil._version import __version__
 from dartil.learners import as_features, batch_free_predict
-from dartil.policy_file import PolicyFileError, read_policy, write_policy
+from dartil.policy.file import PolicyFileError, read_policy, write_policy
 
 __all__ = ["Policy", "PolicyFileError", "load_policy", "save_policy"]
 
@@ -63,7 +63,7 @@ class Policy:
 
 
 def save_policy(directory: str | Path, card: dict[str, Any], learner: Any) -> Path:
-    """Write ``learner`` and ``card`` as a policy directory (:mod:`dartil.policy_file`)."""
+    """Write ``learner`` and ``card`` as a policy directory (:mod:`dartil.policy.file`)."""
     return write_policy(directory, {**card, "dartil": __version__}, _files(learner))
 
 
@@ -137,7 +137,7 @@ def _torch_learner(data: bytes) -> Any:
 def load_policy(directory: str | Path, env: Any = None) -> Policy:
     """The policy saved in ``directory`` (by :meth:`dartil.train.Run.save` or
     ``dartil train --save-learner``), checked; with ``env``, checked against its spaces
-    too. One-line :class:`dartil.policy_file.PolicyFileError` s name the file and what
+    too. One-line :class:`dartil.policy.file.PolicyFileError` s name the file and what
     differs."""
     card, files = read_policy(directory, __version__)
     policy = Policy(_learner(files, Path(directory)), card)
