@@ -35,10 +35,10 @@ from functools import partial
 
 import gymnasium as gym
 
-from dartil.allocator import keep_freed_memory
 from dartil.backends import BackendConfig, make_backend
 from dartil.backends.base import Worker
 from dartil.envs.driving import PlannerSupervisor
+from dartil.freed_memory import keep_freed_memory
 from dartil.interrupts import forkserver
 from dartil.machine import summary
 from dartil.methods import Behavior

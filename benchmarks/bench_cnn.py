@@ -5,7 +5,7 @@
 Prints frames/s of one training epoch (batch 64, momentum SGD) for: the plain PyTorch
 network (nn.Conv2d 1 -> 5, 7 x 7, ReLU, nn.Linear 432,180 -> 60, ReLU, 60 -> 5, with a
 hand-written loop) under glibc's default malloc; then, after
-:func:`dartil.allocator.keep_freed_memory` (as dartil's learners call it), the same
+:func:`dartil.freed_memory.keep_freed_memory` (as dartil's learners call it), the same
 network, in channels-last memory format and in bf16 autocast; dartil's CNNClassifier in
 fp32 and in bf16 (``precision="bf16"``: bf16 products with fp32 accumulation, AMX tiles
 where the CPU has them); dartil's ``convolution="space-to-depth"`` (the same network on
@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from dartil.allocator import keep_freed_memory
+from dartil.freed_memory import keep_freed_memory
 from dartil.learners import CNNClassifier
 from dartil.learners.space_to_depth import SpaceToDepthCNN, _HiddenLayer
 from dartil.machine import has_bf16, summary
@@ -154,7 +154,7 @@ def main() -> None:
     base = plain(images, targets)
     _row("plain PyTorch, fp32, glibc's default malloc", base, base)
     kept = keep_freed_memory()
-    print("freed memory kept for reuse (dartil.allocator):", "yes" if kept else "no (not glibc)")
+    print("freed memory kept for reuse (dartil.freed_memory):", "yes" if kept else "no (not glibc)")
     bf16 = args.bf16 or has_bf16()
     if not bf16:
         print("bf16 rows skipped: this CPU has no bf16 instructions (--bf16 runs them, slowly)")

@@ -234,7 +234,7 @@ def test_of_two_runs_that_left_cells_to_each_other_the_last_makes_the_table(tmp_
         other.release()
 
     frame = run_figure(spec, out, warn=the_other_run_finishes_its_cell)
-    assert not other.held
+    assert not other.is_held
     pd.testing.assert_frame_equal(frame, reference)
     assert (out / "tiny" / "results.csv").exists()
 

@@ -16,7 +16,7 @@ was running when the run stopped is lost. Layout of ``DIR``::
                        of each finished iteration: shown by `dartil status`, not read back]}
     state-000n.pkl    the loop's state after iteration n (a pickle)
     lock              held (``flock``) by the process running with the checkpoint, naming
-                      it (:meth:`Checkpoint.held`): a second run on ``DIR`` is refused
+                      it (:meth:`Checkpoint.locked`): a second run on ``DIR`` is refused
     fit.json, fit.pt  while a torch learner's fit runs: its progress after its last saved
                       epoch (:class:`FitProgress`), so a resumed run goes on inside the fit
 
@@ -388,10 +388,10 @@ class Checkpoint:
             return []
 
     @contextlib.contextmanager
-    def held(self):
+    def locked(self):
         """Hold the checkpoint for one run (``lock`` in its directory); a
         :class:`CheckpointInUse` naming the holder if another process holds it. Inside
-        a ``held()`` block of the same object (the CLI's, around its trackers, and then
+        a ``locked()`` block of the same object (the CLI's, around its trackers, and then
         :func:`dartil.train`'s), a nested one holds nothing more."""
         if self._lock is not None:
             yield self

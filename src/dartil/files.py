@@ -146,7 +146,7 @@ class FileLock:
         self._owner = 0  # the pid that holds it
 
     @property
-    def held(self) -> bool:
+    def is_held(self) -> bool:
         return self._fd is not None
 
     def acquire(self) -> bool:

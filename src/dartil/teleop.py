@@ -165,7 +165,7 @@ class KeyboardSupervisor:
         self.script = None if script is None else [list(step) for step in script]
         if self.script is not None:
             _check_key_names(self.script)
-        self.held: set[str] = set()
+        self.keys_down: set[str] = set()
         self.closed = False
         self.watching = False  # showing the learner: no commands asked
         self.episode = -1
@@ -187,7 +187,7 @@ class KeyboardSupervisor:
             self._show(observations[0], envs[0])
             quit = self._read_keys()
         # On the step the window closes, the keys still held are the human's last command.
-        command = np.asarray([self.key_map.command(frozenset(self.held))])
+        command = np.asarray([self.key_map.command(frozenset(self.keys_down))])
         if quit:
             self.close()
         return command
@@ -195,7 +195,7 @@ class KeyboardSupervisor:
     def takes_over(self, observations, envs: Sequence[gym.Env]) -> np.ndarray:
         """Whether the person holds the take-over key at this step (read by :meth:`act`,
         which the rollout asks first): :class:`dartil.gates.PersonGate`'s hook."""
-        return np.asarray([self.takeover_key in self.held and not self.closed])
+        return np.asarray([self.takeover_key in self.keys_down and not self.closed])
 
     # -- the window -------------------------------------------------------------------
     def _pygame(self):
@@ -242,9 +242,9 @@ class KeyboardSupervisor:
             if event.type in (pygame.KEYDOWN, pygame.KEYUP):
                 name = pygame.key.name(event.key)
                 if event.type == pygame.KEYDOWN:
-                    self.held.add(name)
+                    self.keys_down.add(name)
                 else:
-                    self.held.discard(name)
+                    self.keys_down.discard(name)
         return False
 
     def _post_script_step(self, pygame) -> None:
@@ -253,9 +253,9 @@ class KeyboardSupervisor:
             pygame.event.post(pygame.event.Event(pygame.QUIT))
             return
         wanted = set(self.script.pop(0))
-        for name in sorted(self.held - wanted):
+        for name in sorted(self.keys_down - wanted):
             pygame.event.post(pygame.event.Event(pygame.KEYUP, key=pygame.key.key_code(name)))
-        for name in sorted(wanted - self.held):
+        for name in sorted(wanted - self.keys_down):
             pygame.event.post(pygame.event.Event(pygame.KEYDOWN, key=pygame.key.key_code(name)))
 
     def close(self) -> None:
@@ -266,7 +266,7 @@ class KeyboardSupervisor:
             pygame.display.quit()
         self.closed = True
         self._screen = None
-        self.held.clear()
+        self.keys_down.clear()
 
 
 class _EndOnClose(gym.Wrapper):

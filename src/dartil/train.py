@@ -328,7 +328,7 @@ def _run_on(loop: Loop, backend, save_data) -> list[IterationRecord]:
     early, the data collected so far goes to ``save_data`` first."""
     checkpoint = loop.checkpoint
     # Saving into it is this run's alone: a second run on it is refused, not interleaved.
-    held = checkpoint.held() if checkpoint is not None else contextlib.nullcontext()
+    held = checkpoint.locked() if checkpoint is not None else contextlib.nullcontext()
     with held:
         # A backend passed in ready-made is the caller's to reuse and to close.
         owned = not isinstance(backend, Backend)

@@ -16,10 +16,10 @@ from pathlib import Path
 import cloudpickle
 import numpy as np
 
-from dartil.allocator import keep_freed_memory
 from dartil.backends.base import Backend, CollectionError, Worker
 from dartil.backends.shared import Delivery, Transport, send
 from dartil.files import FileLock, lock_is_free, locks_work
+from dartil.freed_memory import keep_freed_memory
 from dartil.interrupts import (
     Terminated,
     terminate_pool,
@@ -89,7 +89,7 @@ def _process_init(payload: bytes, driver: int | None = None) -> None:
     worker_signals(driver)
     try:
         # Each call's frames (62 MB for 20 driving episodes) in reused memory, not
-        # faulted in afresh: 11,000 page faults and 8% of a call's time (dartil.allocator).
+        # faulted in afresh: 11,000 page faults and 8% of a call's time (dartil.freed_memory).
         keep_freed_memory()
         # Unpickled here, not by the pool, so that a failure is reported, not fatal.
         _PROCESS_WORKER = Worker(*pickle.loads(payload))

@@ -11,8 +11,8 @@ from collections import Counter, deque
 from pathlib import Path
 from typing import Any
 
-from dartil.allocator import keep_freed_memory
 from dartil.backends.base import Backend, CollectionError, Worker
+from dartil.freed_memory import keep_freed_memory
 
 __all__ = ["RayBackend"]
 

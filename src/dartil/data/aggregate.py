@@ -22,10 +22,10 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from dartil.arrays import spaced_rows
 from dartil.data.frames import EPISODE_FIELDS, STEP_FIELDS, FrameFile, FrameStore
 from dartil.files import atomic_writer, moved, relocated
 from dartil.rollout import Purpose, RolloutBatch
+from dartil.row_sample import spaced_rows
 
 __all__ = ["EPISODE_FIELDS", "STEP_FIELDS", "Dataset", "FrameFile", "FrameStore", "moved"]
 

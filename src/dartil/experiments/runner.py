@@ -124,7 +124,7 @@ def _run_environment(
     environment: int,
     cells: list[tuple[int, int]],
     cell_dir: Path,
-    how: CellRun,
+    cell_run: CellRun,
     threads: int | None = None,
 ) -> _TaskOutcome:
     """Run the given cells of one environment (its supervisor built once), writing each.
@@ -149,12 +149,12 @@ def _run_environment(
             cell = (panel_index, method_index, environment)
             # (finished by another run since this one planned its tasks: read, not redone)
             if _finished(spec, cell_dir, cell, digest) is None:
-                _run_cell(spec, cell, settings, cell_dir, digest, how)
+                _run_cell(spec, cell, settings, cell_dir, digest, cell_run)
         outcome.done.append((panel_index, method_index))
     return outcome
 
 
-def _run_cell(spec, cell, settings, cell_dir: Path, digest: str, how: CellRun) -> None:
+def _run_cell(spec, cell, settings, cell_dir: Path, digest: str, cell_run: CellRun) -> None:
     """Compute one cell and write its file (``settings``: the environment's, by options)."""
     import pandas as pd
 
@@ -178,9 +178,11 @@ def _run_cell(spec, cell, settings, cell_dir: Path, digest: str, how: CellRun) -
     watched = {"panel": panel.name, "method": line.label, "environment": environment}
     seconds: list = []  # (each iteration's IterationTimes, for the behaviour columns)
     try:
-        with tracked(how.tracking, f"{spec.run_name}/{name}", watched) as callbacks:
+        with tracked(cell_run.tracking, f"{spec.run_name}/{name}", watched) as callbacks:
             callbacks = [*callbacks, lambda record, times: seconds.append(times)]
-            config = _cell_config(spec, cell, setting, how, frames=frames, checkpoint=checkpoint)
+            config = _cell_config(
+                spec, cell, setting, cell_run, frames=frames, checkpoint=checkpoint
+            )
             run = train(config, callbacks=callbacks)
     except BaseException:
         if checkpoint is None and frames is not None:
@@ -189,7 +191,7 @@ def _run_cell(spec, cell, settings, cell_dir: Path, digest: str, how: CellRun) -
     rows = _rows(spec, panel, line, environment, run)
     if domain.behavior_columns:
         _add_behavior_columns(rows, run, seconds)
-    if how.keep_policies:  # (before the cell's file: a kept cell has its policy)
+    if cell_run.keep_policies:  # (before the cell's file: a kept cell has its policy)
         run.save(cell_dir.parent / "policies" / name)
     write_cell(cell_dir / f"{name}.csv", pd.DataFrame(rows), digest)
     if checkpoint is not None:
@@ -198,7 +200,7 @@ def _run_cell(spec, cell, settings, cell_dir: Path, digest: str, how: CellRun) -
         shutil.rmtree(frames, ignore_errors=True)
 
 
-def _cell_config(spec, cell, setting, how: CellRun, *, frames, checkpoint) -> RunConfig:
+def _cell_config(spec, cell, setting, cell_run: CellRun, *, frames, checkpoint) -> RunConfig:
     """The run of one cell: its panel's line on its trial (``frames``: where its frames
     go, or None; ``checkpoint``: its checkpoint, or None)."""
     panel_index, method_index, environment = cell
@@ -218,7 +220,7 @@ def _cell_config(spec, cell, setting, how: CellRun, *, frames, checkpoint) -> Ru
             supervisor_rollouts=spec.supervisor_rollouts,
         ),
         DataOptions(data_dir=frames, subsample=panel.subsample, raw_actions=panel.raw_actions),
-        how.backend,
+        cell_run.backend,
         Persistence(checkpoint=checkpoint),
         seed=spec.seed + environment,
     )
@@ -314,7 +316,7 @@ def _rows_of(spec: FigureSpec, panel: int, method: int) -> int:
     return spec.panels[panel].iterations_of(spec.panels[panel].methods[method]) + 1
 
 
-def _sound(spec: FigureSpec, cell_dir: Path, cell: tuple[int, int, int], digest: str, warn):
+def _trusted_rows(spec: FigureSpec, cell_dir: Path, cell: tuple[int, int, int], digest: str, warn):
     """A finished cell's rows if its file can be trusted, else None (a bad file is named
     in a warning and removed, with the run's ``results.csv``, which it no longer makes)."""
     path = cell_dir / f"{cell_name(*cell)}.csv"
@@ -345,7 +347,7 @@ def _tasks(spec: FigureSpec, cell_dir: Path, all_cells, digest: str, warn, chose
     """(the unfinished cells as tasks, {cell: rows} of the sound finished ones).
 
     A task is {key: (environment, [(panel, method), ...])}. A cell counts as finished
-    only if its file is sound (:func:`_sound`); a cell outside the ``chosen`` ones (the
+    only if its file is sound (:func:`_trusted_rows`); a cell outside the ``chosen`` ones (the
     ``cells`` patterns) is read if sound but never removed (it is another run's). Cells
     of one environment share a task where the domain builds its setting once for them
     (the Grid World's value iteration); elsewhere every cell is a task.
@@ -354,7 +356,7 @@ def _tasks(spec: FigureSpec, cell_dir: Path, all_cells, digest: str, warn, chose
     kept = {}
     for p, m, e in all_cells:
         if chosen is None or (p, m, e) in chosen:
-            rows = _sound(spec, cell_dir, (p, m, e), digest, warn)
+            rows = _trusted_rows(spec, cell_dir, (p, m, e), digest, warn)
         else:
             rows = _finished(spec, cell_dir, (p, m, e), digest)
         if rows is not None:
@@ -419,7 +421,7 @@ class _Progress:
             self.on_progress(self.done, self.total)
 
 
-def _execute(spec, todo, cell_dir, how: CellRun, jobs: int, progress: _Progress, read, warn):
+def _execute(spec, todo, cell_dir, cell_run: CellRun, jobs: int, progress: _Progress, read, warn):
     """Run the tasks in this process (``jobs == 1``) or a forkserver pool of ``jobs``.
 
     A task that fits a torch learner uses :func:`torch_threads` threads. ``read(environment,
@@ -439,7 +441,7 @@ def _execute(spec, todo, cell_dir, how: CellRun, jobs: int, progress: _Progress,
 
     if jobs == 1:
         for environment, cells in todo.values():
-            outcome = _run_environment(spec, environment, cells, cell_dir, how, threads)
+            outcome = _run_environment(spec, environment, cells, cell_dir, cell_run, threads)
             finished(environment, outcome)
         return
     if not todo:
@@ -448,7 +450,7 @@ def _execute(spec, todo, cell_dir, how: CellRun, jobs: int, progress: _Progress,
     pool = worker_pool(jobs, worker_signals, (os.getpid(),))
     try:
         futures = {
-            pool.submit(_run_environment, spec, environment, cells, cell_dir, how, threads): (
+            pool.submit(_run_environment, spec, environment, cells, cell_dir, cell_run, threads): (
                 environment,
                 cells,
             )
@@ -532,8 +534,8 @@ def run_figure(
             path = cell_dir / f"{cell_name(p, m, environment)}.csv"
             kept[p, m, environment] = read_cell(path, digest, _rows_of(spec, p, m))
 
-    how = CellRun(backend, tracking, keep_policies)
-    _execute(spec, todo, cell_dir, how, jobs, progress, read, warn)
+    cell_run = CellRun(backend, tracking, keep_policies)
+    _execute(spec, todo, cell_dir, cell_run, jobs, progress, read, warn)
     # Cells left to other runs (or to come, with `cells`) that are finished by now: of
     # two runs that skipped each other's cells, the one that ends last makes the table.
     for cell in set(all_cells) - set(kept):

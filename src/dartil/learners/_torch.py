@@ -15,9 +15,9 @@ import numpy as np
 from sklearn.base import BaseEstimator
 from sklearn.utils import check_random_state
 
-from dartil.allocator import keep_freed_memory
-from dartil.arrays import spaced_rows
+from dartil.freed_memory import keep_freed_memory
 from dartil.learners.progress import current_fit_progress
+from dartil.row_sample import spaced_rows
 from dartil.validation import positive_int
 
 __all__ = ["PRECISIONS", "TorchEstimator", "torch_module"]

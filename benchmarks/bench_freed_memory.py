@@ -1,13 +1,13 @@
-"""The page faults that :func:`dartil.allocator.keep_freed_memory` saves a CNN fit.
+"""The page faults that :func:`dartil.freed_memory.keep_freed_memory` saves a CNN fit.
 
-    python benchmarks/bench_allocator.py            # both settings, the faults and ratio
-    python benchmarks/bench_allocator.py --one 1    # one process's JSON (DARTIL_MALLOPT=1)
+    python benchmarks/bench_freed_memory.py            # both settings, the faults and ratio
+    python benchmarks/bench_freed_memory.py --one 1    # one process's JSON (DARTIL_MALLOPT=1)
 
 Three fits of the paper's CNN at 300 x 300 in a fresh process (128 frames, one epoch
 each: its 110 MB activations are what glibc would mmap afresh at every step), under
 glibc's default (``DARTIL_MALLOPT=0``) and with freed memory kept (``1``): the minor page
 faults of the third fit, and a digest of its weights and predictions, which must be the
-same under both (tests/test_allocator.py checks that; the faults, which the machine's
+same under both (tests/test_freed_memory.py checks that; the faults, which the machine's
 load changes, are this benchmark's to print).
 """
 
@@ -27,7 +27,7 @@ def _three_fits() -> dict:
     import numpy as np
     import torch
 
-    from dartil.allocator import keep_freed_memory
+    from dartil.freed_memory import keep_freed_memory
     from dartil.learners import CNNClassifier
 
     torch.set_num_threads(1)

@@ -1,4 +1,4 @@
-"""dartil.allocator: freed memory kept for reuse, the same fits, far fewer page faults."""
+"""dartil.freed_memory: freed memory kept for reuse, the same fits, far fewer page faults."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ pytest.importorskip("torch")
 
 # Three fits of the paper's CNN at 300 x 300, each in a fresh process, by the benchmark
 # that prints their page faults (a figure the machine's load changes: not asserted here).
-_BENCHMARK = Path(__file__).resolve().parent.parent / "benchmarks" / "bench_allocator.py"
+_BENCHMARK = Path(__file__).resolve().parent.parent / "benchmarks" / "bench_freed_memory.py"
 
 
 def _fit(mallopt: str) -> dict:
@@ -37,7 +37,7 @@ def _fit(mallopt: str) -> dict:
 def test_kept_memory_gives_the_same_fit():
     """Kept freed memory changes where tensors live, never what they hold: the weights
     and predictions are bit-identical. (The page faults it saves are measured by
-    benchmarks/bench_allocator.py and docs/performance.md: a machine under load faults
+    benchmarks/bench_freed_memory.py and docs/performance.md: a machine under load faults
     differently, so no test asserts them.)"""
     default, kept = _fit("0"), _fit("1")
     assert (default["kept"], kept["kept"]) == (False, True)
