@@ -247,3 +247,21 @@ def test_replace_keeps_a_named_configs_form_where_it_can(tmp_path):
     assert five.key() != config.key()  # (a file may set what the CLI fixes)
     with pytest.raises(ValueError, match=r"run config: budget: .*unexpected keyword"):
         RunConfig.from_dict({**config.to_dict(), "budget": {"iterations": 1, "size": 2}})
+
+
+def test_a_comparisons_options_are_a_run_template_with_flat_keywords_into_its_parts():
+    """CompareOptions holds the run's Budget and DataOptions; its flat keywords (any
+    field of either, by name) land in them, so a new Budget or DataOptions field needs
+    no change here."""
+    from dartil.experiments.compare import CompareOptions
+    from dartil.run_config import Budget, DataOptions
+
+    options = CompareOptions.of(iterations=4, batch_size=5, raw_actions=True, seed=3)
+    assert options.budget == Budget(4, 5, 20)
+    assert options.data == DataOptions(raw_actions=True)
+    assert options.seed == 3
+    assert CompareOptions.of().budget == Budget(6, 20, 20)
+    with pytest.raises(TypeError, match="unexpected comparison option.*: iteratons"):
+        CompareOptions.of(iteratons=4)
+    with pytest.raises(ValueError, match="initial_data and data_dir do not apply"):
+        CompareOptions.of(data_dir="frames")

@@ -133,24 +133,26 @@ def _compare(args: argparse.Namespace, console: Console, methods: list, which, u
 def _options(args: argparse.Namespace, methods: list, which, on_cell, on_rows):
     """The comparison's options, as the command line gives them."""
     from dartil.experiments.compare import CompareOptions
+    from dartil.run_config import Budget, DataOptions
 
     return CompareOptions(
         learner=args.learner,
         learner_options=tuple(args.learner_arg),
-        iterations=args.iterations,
-        batch_size=args.batch_size,
-        eval_rollouts=args.eval_rollouts,
+        budget=Budget(
+            args.iterations,
+            args.batch_size,
+            args.eval_rollouts,
+            supervisor_rollouts=args.supervisor_rollouts,
+        ),
+        data=DataOptions(clip_supervisor=args.clip_supervisor, raw_actions=args.raw_actions),
+        backend=backend_config(args),
+        checkpoint=args.checkpoint,
+        normalization=args.normalization,
         seed=args.seed,
         on_cell=on_cell,
         on_rows=on_rows,
-        backend=backend_config(args),
         tracking=tracking_config(args),
         tracking_name=f"compare/{_key(args, methods, which)[:8]}",
-        checkpoint=args.checkpoint,
-        supervisor_rollouts=args.supervisor_rollouts,
-        normalization=args.normalization,
-        clip_supervisor=args.clip_supervisor,
-        raw_actions=args.raw_actions,
     )
 
 

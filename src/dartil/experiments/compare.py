@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -46,35 +46,66 @@ DEFAULT_METHODS: tuple[Method, ...] = (
 
 @dataclass(frozen=True)
 class CompareOptions:
-    """What every run of a comparison shares: the learner, the budget, where it runs.
+    """What every run of a comparison shares (the run's template: a
+    :class:`~dartil.run_config.RunConfig` less its env, supervisor and method, which
+    each trial gives), and what the comparison does with its runs.
 
     ``learner`` is a name in :data:`dartil.learners.LEARNERS`, an import string or an
-    estimator (a fresh one per run, with ``learner_options``); ``on_cell`` is called
-    after each run, and ``on_rows`` with its rows (the table's, as dicts: a caller keeps
-    the finished runs of a comparison that stops). With ``tracking``, each run's trackers
-    are named ``<tracking_name>/<layout or trial>/<method>``. With ``checkpoint`` (a
-    directory), each run keeps its state in ``checkpoint/<layout or trial>/<method>``
+    estimator (a fresh one per run, with ``learner_options``); ``budget`` and ``data``
+    are every run's (``Budget(6, 20, 20)`` and no data options by default); ``seed`` is
+    the first trial's root seed. ``on_cell`` is called after each run, and ``on_rows``
+    with its rows (the table's, as dicts: a caller keeps the finished runs of a
+    comparison that stops). With ``tracking``, each run's trackers are named
+    ``<tracking_name>/<layout or trial>/<method>``. With ``checkpoint`` (a directory),
+    each run keeps its state in ``checkpoint/<layout or trial>/<method>``
     (``train(checkpoint=)``): the same comparison again reads its finished runs back and
     goes on inside the one that stopped; a run of other options is refused there.
+
+    :meth:`of` takes the fields of ``Budget`` and ``DataOptions`` as flat keywords too
+    (``iterations=4, raw_actions=True``), as :func:`comparison` does.
     """
 
     learner: Any = "linear-svc"
     learner_options: tuple[tuple[str, Any], ...] = ()
-    iterations: int = 6
-    batch_size: int = 20
-    eval_rollouts: int = 20
+    budget: Budget = field(default_factory=lambda: Budget(6, 20, 20))
+    data: DataOptions = field(default_factory=DataOptions)
+    backend: BackendConfig | None = None
+    checkpoint: str | None = None
+    normalization: str = "auto"
     seed: int = 0
     on_cell: Callable[[], None] | None = None
     on_rows: Callable[[list[dict]], None] | None = None
-    backend: BackendConfig | None = None
     tracking: TrackingConfig | None = None
     tracking_name: str = "compare"
-    checkpoint: str | None = None
-    normalization: str = "auto"
-    #: Held-out supervisor rollouts per run (``Budget.supervisor_rollouts``; 0: none).
-    supervisor_rollouts: int = 0
-    clip_supervisor: bool = False
-    raw_actions: bool = False
+
+    def __post_init__(self) -> None:
+        if self.data.initial_data is not None or self.data.data_dir is not None:
+            raise ValueError(
+                "a comparison's runs each collect their own data: initial_data and "
+                "data_dir do not apply (run train() for one run on given data)"
+            )
+
+    @classmethod
+    def of(cls, **values: Any) -> CompareOptions:
+        """Options from keywords: this class's fields, and those of ``Budget`` and
+        ``DataOptions`` by name (each into its part; an unknown one is an error)."""
+        parts = {"budget": _field_names(Budget), "data": _field_names(DataOptions)}
+        unknown = set(values) - _field_names(cls) - set().union(*parts.values())
+        if unknown:
+            raise TypeError(f"unexpected comparison option(s): {', '.join(sorted(unknown))}")
+        own = {k: v for k, v in values.items() if k in _field_names(cls)}
+        base = cls(**own)
+        budget = {k: v for k, v in values.items() if k in parts["budget"]}
+        data = {k: v for k, v in values.items() if k in parts["data"]}
+        return replace(
+            base,
+            budget=replace(base.budget, **budget) if budget else base.budget,
+            data=replace(base.data, **data) if data else base.data,
+        )
+
+
+def _field_names(cls) -> set[str]:
+    return {f.name for f in fields(cls) if f.init}
 
 
 def gridworld_comparison(
@@ -87,7 +118,8 @@ def gridworld_comparison(
 ):
     """Every method on every layout; a pandas DataFrame, one row per iteration.
 
-    Options as :class:`CompareOptions` (or its fields as keywords); runs are tracked as
+    Options as :class:`CompareOptions` (or as keywords, :meth:`CompareOptions.of`); runs
+    are tracked as
     ``compare/layout-<seed>/<method>`` (``compare``: ``options.tracking_name``).
     ``supervisor_options`` go to each layout's supervisor (``value_iteration="authors"``).
     """
@@ -122,7 +154,7 @@ def comparison(
 def _options(options: CompareOptions | None, values: dict) -> CompareOptions:
     if options is not None and values:
         raise TypeError(f"give options= or its fields as keywords, not both: {sorted(values)}")
-    return options or CompareOptions(**values)
+    return options or CompareOptions.of(**values)
 
 
 def _check_methods(methods: Sequence[Method], setting: Setting) -> None:
@@ -184,13 +216,8 @@ def _trial_config(options: CompareOptions, setting, method: Method, seed: int, w
         setting.supervisor,
         make_learner(options.learner, **dict(options.learner_options)),
         method,
-        Budget(
-            options.iterations,
-            options.batch_size,
-            options.eval_rollouts,
-            supervisor_rollouts=options.supervisor_rollouts,
-        ),
-        DataOptions(clip_supervisor=options.clip_supervisor, raw_actions=options.raw_actions),
+        options.budget,
+        options.data,
         options.backend or BackendConfig(),
         Persistence(checkpoint=_run_checkpoint(options, where, method)),
         options.normalization,
