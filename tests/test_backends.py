@@ -836,3 +836,55 @@ def test_a_gated_method_gives_one_history_on_every_backend(
     ]
     for other in runs[1:]:
         _same(runs[0], other)
+
+
+@pytest.fixture
+def pool_starts(monkeypatch):
+    """Each ProcessBackend's start-ups and closes, counted."""
+    counts = {"started": 0, "closed": 0}
+    start, close = ProcessBackend._start, ProcessBackend.close
+
+    def counted_start(self, factory, supervisor):
+        counts["started"] += 1
+        return start(self, factory, supervisor)
+
+    def counted_close(self):
+        counts["closed"] += self._pool is not None
+        return close(self)
+
+    monkeypatch.setattr(ProcessBackend, "_start", counted_start)
+    monkeypatch.setattr(ProcessBackend, "close", counted_close)
+    return counts
+
+
+def test_a_comparisons_runs_on_one_setting_share_one_pool(pool_starts):
+    """Every run of ``comparison`` (2 trials x 2 methods) uses one pool, started once and
+    closed at the end; a Grid World comparison starts one per layout, one at a time; the
+    rows are the serial ones."""
+    from dartil.experiments.compare import comparison, gridworld_comparison
+    from dartil.experiments.domains import DOMAINS
+
+    methods = [dartil.BehaviorCloning(), dartil.DART(epsilon0=0.3)]
+    small = dict(learner="linear-svc", iterations=1, batch_size=2, eval_rollouts=2)
+    setting = DOMAINS["gridworld"].setting(0)
+    pooled = comparison(setting, 2, methods, backend=BackendConfig("processes", 2), **small)
+    assert pool_starts == {"started": 1, "closed": 1}
+    serial = comparison(setting, 2, methods, **small)
+    pd_testing = pytest.importorskip("pandas").testing
+    pd_testing.assert_frame_equal(pooled, serial)
+    gridworld_comparison([0, 1], methods, backend=BackendConfig("processes", 2), **small)
+    assert pool_starts == {"started": 3, "closed": 3}
+
+
+def test_a_figures_cells_of_one_environment_share_one_pool(tmp_path, pool_starts):
+    """run_figure on the processes backend: one pool per environment (2 here), for all
+    its cells, and the table the serial backend gives."""
+    from tests.test_experiments import tiny_spec
+
+    from dartil.experiments.runner import run_figure
+
+    spec = tiny_spec(environments=2)
+    pooled = run_figure(spec, tmp_path / "pooled", backend=BackendConfig("processes", 2))
+    assert pool_starts == {"started": spec.environments, "closed": spec.environments}
+    serial = run_figure(spec, tmp_path / "serial")
+    pytest.importorskip("pandas").testing.assert_frame_equal(pooled, serial)

@@ -261,7 +261,7 @@ def test_a_comparisons_options_are_a_run_template_with_flat_keywords_into_its_pa
     assert options.data == DataOptions(raw_actions=True)
     assert options.seed == 3
     assert CompareOptions.of().budget == Budget(6, 20, 20)
-    with pytest.raises(TypeError, match="unexpected comparison option.*: iteratons"):
+    with pytest.raises(TypeError, match=r"unexpected comparison option.*: iteratons"):
         CompareOptions.of(iteratons=4)
     with pytest.raises(ValueError, match="initial_data and data_dir do not apply"):
         CompareOptions.of(data_dir="frames")

@@ -26,6 +26,11 @@ Where collection runs is one settings object, :class:`BackendConfig` (backend na
 workers, address, chunks per worker), passed whole from the command line to
 :func:`make_backend`.
 
+A backend outlives one :func:`dartil.train` call where it is passed in started (it
+serves every run with the same env factory and supervisor): :class:`BackendReuse` keeps
+one so, while a figure's cells of one environment or a comparison's runs on one setting
+go, so that they pay a pool's start-up once.
+
 What scales is collection: rollouts are independent. Fitting the learner stays in the
 driver process, once per iteration.
 """
@@ -43,6 +48,7 @@ __all__ = [
     "BACKENDS",
     "Backend",
     "BackendConfig",
+    "BackendReuse",
     "CollectionError",
     "Pace",
     "ProcessBackend",
@@ -120,3 +126,39 @@ def make_backend(
     if isinstance(backend, BackendConfig):
         return backend.make()
     return BackendConfig(backend, workers, address).make()
+
+
+class BackendReuse:
+    """One backend kept across :func:`dartil.train` calls on one setting, inside a
+    ``with`` block: :meth:`backend` gives the runs of a setting (a key: the object that
+    holds its env factory and supervisor, by identity) the same backend, which the first run
+    starts and the later ones reuse. A new setting closes the last one's first (one
+    pool at a time, however many settings), and the block's end closes the last (or,
+    on an error or an interrupt, aborts it). A serial backend has nothing to keep:
+    each run gets the settings and builds its own."""
+
+    def __init__(self, config: BackendConfig | None = None) -> None:
+        self.config = config or BackendConfig()
+        self._key: object = None
+        self._backend: Backend | None = None
+
+    def backend(self, key: object) -> Backend | BackendConfig:
+        """What the runs of setting ``key`` run on (:class:`dartil.run_config.RunConfig`'s
+        ``backend``)."""
+        if self.config.backend == "serial":
+            return self.config
+        if self._backend is None or key is not self._key:
+            self._release(error=False)
+            self._backend, self._key = self.config.make(), key
+        return self._backend
+
+    def _release(self, error: bool) -> None:
+        backend, self._backend, self._key = self._backend, None, None
+        if backend is not None:
+            backend.abort() if error else backend.close()
+
+    def __enter__(self) -> BackendReuse:
+        return self
+
+    def __exit__(self, kind, value, traceback) -> None:
+        self._release(error=kind is not None)

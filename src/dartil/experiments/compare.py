@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from dartil.backends import BackendConfig
+from dartil.backends import BackendConfig, BackendReuse
 from dartil.experiments.domains import DOMAINS, Setting
 from dartil.learners import make_learner
 from dartil.methods import DART, BehaviorCloning, DAgger, FixedNoise, Method, Mixture
@@ -182,23 +182,31 @@ def _run(cells: Iterable[tuple[dict, Setting, int]], methods, options: CompareOp
     import pandas as pd
 
     rows = []
-    for index, (columns, setting, seed) in enumerate(cells):
-        if index == 0:
-            _check_methods(methods, setting)
-        for method in methods:
-            name = f"{options.tracking_name}/{where(columns)}/{method.name}"
-            config = _trial_config(options, setting, method, seed, where(columns))
-            tracked_config = {**columns, **config.tracked_config(), **_learner_named(options)}
-            with tracked(options.tracking, name, tracked_config) as callbacks:
-                run = train(config, callbacks=callbacks)
-            rule = {"normalization": run.normalization}
-            done = [{**columns, "method": method.name, **rule, **asdict(r)} for r in run.history]
-            rows += done
-            if options.on_rows is not None:
-                options.on_rows(done)
-            if options.on_cell is not None:
-                options.on_cell()
+    with BackendReuse(options.backend) as reuse:  # (one pool per setting, not per run)
+        for index, (columns, setting, seed) in enumerate(cells):
+            if index == 0:
+                _check_methods(methods, setting)
+            backend = reuse.backend(setting)
+            for method in methods:
+                config = _trial_config(options, setting, method, seed, where(columns))
+                rows += _tracked_run(options, replace(config, backend=backend), columns, where)
     return pd.DataFrame(rows)
+
+
+def _tracked_run(options: CompareOptions, config: RunConfig, columns: dict, where) -> list:
+    """One run of a comparison, tracked; its rows (also handed to ``on_rows``)."""
+    method = config.method
+    name = f"{options.tracking_name}/{where(columns)}/{method.name}"
+    tracked_config = {**columns, **config.tracked_config(), **_learner_named(options)}
+    with tracked(options.tracking, name, tracked_config) as callbacks:
+        run = train(config, callbacks=callbacks)
+    rule = {"normalization": run.normalization}
+    done = [{**columns, "method": method.name, **rule, **asdict(r)} for r in run.history]
+    if options.on_rows is not None:
+        options.on_rows(done)
+    if options.on_cell is not None:
+        options.on_cell()
+    return done
 
 
 def _run_checkpoint(options: CompareOptions, where: str, method: Method):

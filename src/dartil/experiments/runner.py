@@ -50,11 +50,11 @@ import shutil
 import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import as_completed
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from dartil.backends import BackendConfig
+from dartil.backends import BackendConfig, BackendReuse
 from dartil.checkpoint import Checkpoint, fit_saved
 from dartil.experiments.cells import CellError, read_cell, spec_digest, write_cell
 from dartil.experiments.domains import DOMAINS, Setting
@@ -137,36 +137,54 @@ def _run_environment(
 
         torch.set_num_threads(threads)
     digest = spec_digest(spec)
-    settings: dict[str, Setting] = {}  # one per distinct panel options (the ablation's)
     outcome = _TaskOutcome()
-    for panel_index, method_index in cells:
-        name = cell_name(panel_index, method_index, environment)
-        lock = cell_lock(cell_dir.parent, name)
-        if not lock.acquire():
-            outcome.busy[name] = lock_holder(lock.path) or {}
-            continue
-        with lock:
-            cell = (panel_index, method_index, environment)
-            # (finished by another run since this one planned its tasks: read, not redone)
-            if _finished(spec, cell_dir, cell, digest) is None:
-                _run_cell(spec, cell, settings, cell_dir, digest, cell_run)
-        outcome.done.append((panel_index, method_index))
+    with BackendReuse(cell_run.backend) as reuse:
+        settings = _Settings(spec, environment, reuse)
+        for panel_index, method_index in cells:
+            name = cell_name(panel_index, method_index, environment)
+            lock = cell_lock(cell_dir.parent, name)
+            if not lock.acquire():
+                outcome.busy[name] = lock_holder(lock.path) or {}
+                continue
+            with lock:
+                cell = (panel_index, method_index, environment)
+                # (finished by another run since this one planned its tasks: not redone)
+                if _finished(spec, cell_dir, cell, digest) is None:
+                    _run_cell(spec, cell, settings, cell_dir, digest, cell_run)
+            outcome.done.append((panel_index, method_index))
     return outcome
 
 
+class _Settings:
+    """One environment's settings, one per distinct panel options (the ablation's), each
+    built once, and the backend its cells share (:class:`BackendReuse`: a pool's
+    start-up paid once per setting, not per cell)."""
+
+    def __init__(self, spec: FigureSpec, environment: int, reuse: BackendReuse) -> None:
+        self.spec, self.environment, self.reuse = spec, environment, reuse
+        self.made: dict[str, Setting] = {}
+
+    def of(self, panel: Panel) -> tuple[Setting, Any]:
+        """(the panel's setting, the backend its runs go to)."""
+        env_options, supervisor_options = self.spec.options_of(panel)
+        key = json.dumps([env_options, supervisor_options], sort_keys=True)
+        if key not in self.made:
+            domain = DOMAINS[self.spec.domain]
+            self.made[key] = domain.setting(self.environment, supervisor_options, **env_options)
+        setting = self.made[key]
+        return setting, self.reuse.backend(setting)
+
+
 def _run_cell(spec, cell, settings, cell_dir: Path, digest: str, cell_run: CellRun) -> None:
-    """Compute one cell and write its file (``settings``: the environment's, by options)."""
+    """Compute one cell and write its file (``settings``: the environment's
+    :class:`_Settings`)."""
     import pandas as pd
 
     panel_index, method_index, environment = cell
     domain = DOMAINS[spec.domain]
     panel = spec.panels[panel_index]
     line = panel.methods[method_index]
-    env_options, supervisor_options = spec.options_of(panel)
-    key = json.dumps([env_options, supervisor_options], sort_keys=True)
-    if key not in settings:
-        settings[key] = domain.setting(environment, supervisor_options, **env_options)
-    setting = settings[key]
+    setting, backend = settings.of(panel)
     name = cell_name(*cell)
     # Frames on disk (driving): one directory per cell, gone once the cell is done.
     frames = cell_dir.parent / "frames" / name if domain.frames_on_disk else None
@@ -183,7 +201,7 @@ def _run_cell(spec, cell, settings, cell_dir: Path, digest: str, cell_run: CellR
             config = _cell_config(
                 spec, cell, setting, cell_run, frames=frames, checkpoint=checkpoint
             )
-            run = train(config, callbacks=callbacks)
+            run = train(replace(config, backend=backend), callbacks=callbacks)
     except BaseException:
         if checkpoint is None and frames is not None:
             shutil.rmtree(frames, ignore_errors=True)  # kept with a checkpoint
