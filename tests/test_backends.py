@@ -888,3 +888,14 @@ def test_a_figures_cells_of_one_environment_share_one_pool(tmp_path, pool_starts
     assert pool_starts == {"started": spec.environments, "closed": spec.environments}
     serial = run_figure(spec, tmp_path / "serial")
     pytest.importorskip("pandas").testing.assert_frame_equal(pooled, serial)
+
+
+def test_a_ray_backend_is_made_per_run_and_a_serial_one_is_not_kept():
+    """(Ray actors whose node died between runs would wait for ever for a restart.)"""
+    from dartil.backends import BackendReuse
+
+    setting = object()
+    for name in ("serial", "ray"):
+        config = BackendConfig(name, 1 if name == "serial" else 2)
+        with BackendReuse(config) as reuse:
+            assert reuse.backend(setting) is config

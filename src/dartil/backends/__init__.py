@@ -29,7 +29,7 @@ workers, address, chunks per worker), passed whole from the command line to
 A backend outlives one :func:`dartil.train` call where it is passed in started (it
 serves every run with the same env factory and supervisor): :class:`BackendReuse` keeps
 one so, while a figure's cells of one environment or a comparison's runs on one setting
-go, so that they pay a pool's start-up once.
+go, so that they pay a process pool's start-up once (a Ray backend is made per run).
 
 What scales is collection: rollouts are independent. Fitting the learner stays in the
 driver process, once per iteration.
@@ -134,8 +134,9 @@ class BackendReuse:
     holds its env factory and supervisor, by identity) the same backend, which the first run
     starts and the later ones reuse. A new setting closes the last one's first (one
     pool at a time, however many settings), and the block's end closes the last (or,
-    on an error or an interrupt, aborts it). A serial backend has nothing to keep:
-    each run gets the settings and builds its own."""
+    on an error or an interrupt, aborts it). A serial backend has nothing to keep, and
+    a Ray one is not kept (:attr:`RayBackend.outlives_runs`): each run gets the
+    settings and builds its own."""
 
     def __init__(self, config: BackendConfig | None = None) -> None:
         self.config = config or BackendConfig()
@@ -145,7 +146,7 @@ class BackendReuse:
     def backend(self, key: object) -> Backend | BackendConfig:
         """What the runs of setting ``key`` run on (:class:`dartil.run_config.RunConfig`'s
         ``backend``)."""
-        if self.config.backend == "serial":
+        if self.config.backend == "serial" or not BACKENDS[self.config.backend].outlives_runs:
             return self.config
         if self._backend is None or key is not self._key:
             self._release(error=False)

@@ -105,6 +105,8 @@ class Backend(ABC):
     """Runs batches of episodes; start it with the env factory and supervisor first."""
 
     name = "backend"
+    #: Whether a started backend may serve later runs (:class:`dartil.backends.BackendReuse`).
+    outlives_runs = True
 
     def __init__(self, workers: int | None = None) -> None:
         self.workers = optional_count("workers", workers) or 1

@@ -124,6 +124,11 @@ class RayBackend(Backend):
     """
 
     name = "ray"
+    #: Not kept across runs: an actor whose node died while no run was using it is
+    #: pending a restart that a cluster without free CPUs never gives, and a task sent
+    #: to it waits for ever; a fresh backend per run reads the cluster anew and says
+    #: at once that it has no CPU (a lost node's test in tests/test_ray_cluster.py).
+    outlives_runs = False
 
     def __init__(
         self, workers: int | None = None, address: str | None = None, max_restarts: int = 3
