@@ -736,10 +736,7 @@ def test_a_loop_state_pickled_flat_by_an_older_dartil_loads_into_its_carried_for
 
     from dartil.loop_state import Carried, LoopState
 
-    flat = object.__new__(LoopState)
-    flat.__dict__.update(
-        iteration=3,
-        history=["r0"],
+    carried = dict(
         dataset="the aggregate",
         fitted="theta",
         estimate=0.25,
@@ -748,6 +745,12 @@ def test_a_loop_state_pickled_flat_by_an_older_dartil_loads_into_its_carried_for
         supervisor_return=10.0,
         random_return=1.0,
         normalization="supervisor",
+    )
+    flat = object.__new__(LoopState)
+    flat.__dict__.update(
+        iteration=3,
+        history=["r0"],
+        **carried,
         data_dir="frames",
         times=("t0",),
         held_out=(("x", "y"),),
@@ -762,17 +765,7 @@ def test_a_loop_state_pickled_flat_by_an_older_dartil_loads_into_its_carried_for
         "frames",
         ("t0",),
     )
-    assert state.carried == Carried(
-        dataset="the aggregate",
-        fitted="theta",
-        estimate=0.25,
-        demonstrations=7,
-        extra_rollouts=2,
-        supervisor_return=10.0,
-        random_return=1.0,
-        normalization="supervisor",
-        held_out=[("x", "y")],
-    )
+    assert state.carried == Carried(**carried, held_out=[("x", "y")])
     assert state.dataset == "the aggregate"
     assert pickle.loads(pickle.dumps(state)) == state  # (the new form round-trips)
 

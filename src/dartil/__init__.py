@@ -81,14 +81,9 @@ __all__ = [
 
 
 def __getattr__(name: str):
-    """``Behaviour``, :class:`Behavior`'s old name, with a deprecation warning."""
+    """``Behaviour``, :class:`Behavior`'s old name, as :mod:`dartil.methods` gives it."""
     if name == "Behaviour":
-        import warnings
+        from dartil import methods
 
-        warnings.warn(
-            "dartil's Behaviour is now Behavior (names are American English)",
-            DeprecationWarning,
-            stacklevel=2,
-        )
-        return Behavior
+        return methods.__getattr__(name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
