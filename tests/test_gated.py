@@ -487,3 +487,30 @@ def test_thrifty_dagger_learns_where_to_ask_on_lunarlander():
     last = run.history[-1]
     assert last.interventions > 0 and last.robot_steps > 0
     assert last.samples == len(run.data)
+
+
+def test_thriftys_figure_is_the_gated_figures_panels_and_trials_with_its_line(tmp_path):
+    """ThriftyDAgger's figures keep the gated figures' panels, trials and settings (their
+    committed cells keep their spec), and a cell is the one it would be inside that
+    figure: trimmed to one panel and 2 layouts, run, its claims printed."""
+    import dataclasses
+
+    from dartil.experiments.claims import claims
+    from dartil.experiments.runner import run_figure
+    from dartil.experiments.specs import figure_spec
+
+    for name in ("interactive-gridworld", "interactive-lunar"):
+        gated, thrifty = figure_spec(name, "paper"), figure_spec(f"{name}-thrifty", "paper")
+        assert thrifty.environments == gated.environments and thrifty.seed == gated.seed
+        assert [p.name for p in thrifty.panels] == [p.name for p in gated.panels]
+        assert all([m.method for m in p.methods] == ["thrifty-dagger"] for p in thrifty.panels)
+        line = thrifty.panels[0].methods
+        assert thrifty.panels == tuple(dataclasses.replace(p, methods=line) for p in gated.panels)
+    spec = figure_spec("interactive-gridworld-thrifty", "quick")
+    panel = dataclasses.replace(spec.panels[0], iterations=3, batch_size=3)
+    spec = dataclasses.replace(spec, panels=(panel,), environments=2, eval_rollouts=3)
+    table = run_figure(spec, tmp_path / "out")
+    assert set(table["method"]) == {"ThriftyDAgger"}
+    assert (table.groupby("environment")["interventions"].max() > 0).any()
+    (found,) = claims(table, spec)
+    assert "ThriftyDAgger's final normalized_reward" in found.claim and "Hoque" in found.paper

@@ -409,6 +409,26 @@ def _interactive(frame, spec: FigureSpec) -> list[Claim]:
     return found
 
 
+def _thrifty(frame, spec: FigureSpec) -> list[Claim]:
+    """ThriftyDAgger's figure of its own, per panel: its final ``spec.metric``, labelled
+    steps and takeovers (the gated figure's lines, same panels and trials, are in that
+    figure's table)."""
+    found = []
+    for panel in spec.panels:
+        rows = frame[frame["panel"] == panel.name]
+        last = rows[rows["iteration"] == rows["iteration"].max()]
+        found.append(
+            Claim(
+                f"{panel.name}: ThriftyDAgger's final {spec.metric} (labelled steps, takeovers)",
+                "fewer interventions than the gated methods before it, at a similar "
+                "success rate (Hoque et al. 2021)",
+                f"{_mean_se(last[spec.metric])} ({last['samples'].mean():.0f}, "
+                f"{last['interventions'].mean():.0f})",
+            )
+        )
+    return found
+
+
 def _covariate_shift(rows, panel: Panel) -> list[Claim]:
     """The learner's final loss on its own rollouts and on the supervisor's held-out
     ones, per line (where the figure measured the second: ``supervisor_rollouts``)."""
@@ -463,6 +483,8 @@ _CLAIMS = {
     "interactive-gridworld": _interactive,
     "interactive-lunar": _interactive,
     "interactive-hopper": _interactive,
+    "interactive-gridworld-thrifty": _thrifty,
+    "interactive-lunar-thrifty": _thrifty,
 }
 
 

@@ -812,9 +812,48 @@ def _interactive_hopper(scale: str) -> FigureSpec:
     )
 
 
+def _thrifty(spec: FigureSpec, name: str, params: dict) -> FigureSpec:
+    """ThriftyDAgger alone on ``spec``'s panels and trials: a figure of its own, so that
+    the committed cells of the gated figure keep their spec. Each cell depends only on
+    its panel, line and trial, so its numbers are the ones it would have inside that
+    figure, and the two are read side by side."""
+    line = MethodSpec("ThriftyDAgger", "thrifty-dagger", params)
+    panels = tuple(dataclasses.replace(panel, methods=(line,)) for panel in spec.panels)
+    return dataclasses.replace(
+        spec,
+        name=name,
+        title=spec.title.replace("The gated interactive family", "ThriftyDAgger"),
+        panels=panels,
+        notes=spec.notes + " ThriftyDAgger (Hoque et al. 2021): EnsembleDAgger's novelty "
+        "beside a learned risk 1 - Q of failing the task, thresholds at a target rate of "
+        "0.1; success as the env defines it, or the line's success_return.",
+    )
+
+
+def _interactive_gridworld_thrifty(scale: str) -> FigureSpec:
+    """ThriftyDAgger on the gated Grid World figure's panels (success: a return of at
+    least 0, the goal reached in time)."""
+    return _thrifty(
+        _interactive_gridworld(scale),
+        "interactive-gridworld-thrifty",
+        {"tau": 0.5, "success_return": 0.0},
+    )
+
+
+def _interactive_lunar_thrifty(scale: str) -> FigureSpec:
+    """ThriftyDAgger on the gated LunarLander figure's panel (success: the env's 200)."""
+    return _thrifty(_interactive_lunar(scale), "interactive-lunar-thrifty", {"tau": 0.5})
+
+
 #: Figures run together under one name (``dartil reproduce interactive``).
 FIGURE_GROUPS = {
-    "interactive": ("interactive-gridworld", "interactive-lunar", "interactive-hopper"),
+    "interactive": (
+        "interactive-gridworld",
+        "interactive-lunar",
+        "interactive-hopper",
+        "interactive-gridworld-thrifty",
+        "interactive-lunar-thrifty",
+    ),
 }
 
 
@@ -1121,6 +1160,8 @@ FIGURES = {
     "interactive-gridworld": _interactive_gridworld,
     "interactive-lunar": _interactive_lunar,
     "interactive-hopper": _interactive_hopper,
+    "interactive-gridworld-thrifty": _interactive_gridworld_thrifty,
+    "interactive-lunar-thrifty": _interactive_lunar_thrifty,
 }
 
 
