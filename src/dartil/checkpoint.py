@@ -168,7 +168,7 @@ class Checkpoint:
 
     Args:
         directory: where the checkpoint lives (created when a run takes its lock,
-            :meth:`held`; removed again if the run ends before its first save).
+            :meth:`locked`; removed again if the run ends before its first save).
         key: which run it belongs to; a checkpoint with another key is refused.
         fit_every: seconds between two saves of a running torch fit's progress (after
             an epoch, at most this often; :class:`FitProgress`).
@@ -184,7 +184,7 @@ class Checkpoint:
     _stale: list = field(default_factory=list, repr=False)
     #: Seconds between two saves of a running fit's progress (:class:`FitProgress`).
     fit_every: float = 60.0
-    #: The lock while a :meth:`held` block of this object runs (None otherwise).
+    #: The lock while a :meth:`locked` block of this object runs (None otherwise).
     _lock: Any = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:

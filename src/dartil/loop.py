@@ -490,7 +490,7 @@ class Loop:
     def hold_out(self, n: int, batch: RolloutBatch) -> RolloutBatch:
         """The steps of a training batch the aggregate keeps (all of them, or every
         ``subsample``-th of each episode from a random offset); the others are held out,
-        per episode, in ``held_out``."""
+        per episode, in ``carried.held_out``."""
         if self.data.subsample is None:
             return batch
         rng = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(n, 11)))

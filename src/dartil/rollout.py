@@ -241,7 +241,7 @@ class RolloutRequest:
 
     Attributes:
         seeds: one SeedSequence per episode (:func:`episode_seeds`).
-        behaviour: who acts, and the noise on the supervisor's actions.
+        behavior: who acts, and the noise on the supervisor's actions.
         horizon: T, the step cap.
         action_space: the env's action space: ``Discrete(K)`` (or just K) or a 1-d
             ``Box``, whose bounds clip noisy and learner actions before they execute.
