@@ -16,6 +16,7 @@ RESULTS = Path(__file__).resolve().parent.parent / "docs" / "results"
 #: The committed figures dartil builds itself: directory -> (figure, scale, protocol).
 BUILT = {
     "interactive-gridworld": ("interactive-gridworld", "paper", "paper"),
+    "interactive-gridworld-thrifty": ("interactive-gridworld-thrifty", "paper", "paper"),
     "interactive-hopper": ("interactive-hopper", "paper", "authors"),
     "interactive-lunar": ("interactive-lunar", "paper", "paper"),
     "mujoco": ("mujoco", "paper", "paper"),
