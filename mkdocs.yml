@@ -22,6 +22,7 @@ nav:
       - "The authors' Grid-World runs": gridworld-authors.md
       - "The authors' driving simulator": driving-authors.md
       - "Fig. 4 at 300 x 300: the cells": results/fig4-300/README.md
+      - "Fig. 4 at 300 x 300, the authors' protocol: the cells so far": results/fig4-300-authors/README.md
       - "MuJoCo at paper scale: the cells": results/mujoco/README.md
       - "MuJoCo under the authors' convention: the cells": results/mujoco-authors/README.md
       - "MuJoCo's appendix: the cells": results/mujoco-random/README.md
@@ -30,6 +31,8 @@ nav:
       - "The gated family on the Grid World: the cells": results/interactive-gridworld/README.md
       - "The gated family on LunarLander: the cells": results/interactive-lunar/README.md
       - "The gated family on Hopper: the cells so far": results/interactive-hopper/README.md
+      - "ThriftyDAgger on the Grid World: the cells": results/interactive-gridworld-thrifty/README.md
+      - "ThriftyDAgger on LunarLander: the cells": results/interactive-lunar-thrifty/README.md
   - Your own task: your-task.md
   - "Your own continuous task, end to end": your-continuous-task.md
   - "The gated interactive family": interactive.md

@@ -19,6 +19,7 @@ BUILT = {
     "interactive-gridworld-thrifty": ("interactive-gridworld-thrifty", "paper", "paper"),
     "interactive-hopper": ("interactive-hopper", "paper", "authors"),
     "interactive-lunar": ("interactive-lunar", "paper", "paper"),
+    "interactive-lunar-thrifty": ("interactive-lunar-thrifty", "paper", "paper"),
     "mujoco": ("mujoco", "paper", "paper"),
     "mujoco-authors": ("mujoco", "paper", "authors"),
     "mujoco-caps": ("mujoco-caps", "paper", "authors"),
