@@ -257,13 +257,17 @@ def _progress(epochs: int, network, optimizer, order, stopper) -> dict:
     return state
 
 
+def load_momentum(optimizer, saved: dict) -> None:
+    """Put a saved optimizer state's momentum buffers into ``optimizer``; the
+    hyperparameters (and device flags such as fused) stay this fit's own, as built now."""
+    groups = optimizer.state_dict()["param_groups"]
+    optimizer.load_state_dict({"state": saved["state"], "param_groups": groups})
+
+
 def _restore(state: dict, network, optimizer, order, stopper) -> int:
     """Set a fit's objects to the saved ``state``; the epochs it had done."""
     network.load_state_dict(state["network"])
-    # The momentum buffers; the hyperparameters (and device flags such as fused) are this
-    # fit's own, as built now.
-    groups = optimizer.state_dict()["param_groups"]
-    optimizer.load_state_dict({"state": state["optimizer"]["state"], "param_groups": groups})
+    load_momentum(optimizer, state["optimizer"])
     order.bit_generator.state = state["order"]
     if stopper is not None:
         saved = state["stopper"]

@@ -23,7 +23,7 @@ import hashlib
 
 import numpy as np
 
-from dartil.learners._torch import torch_module
+from dartil.learners._torch import load_momentum, torch_module
 
 __all__ = ["fit_by_steps", "trajectory_sampler"]
 
@@ -103,11 +103,10 @@ def fit_by_steps(estimator, images, targets: np.ndarray, groups, warm: bool) -> 
         optimizer.step()
         fit.stopped = fit.train_accuracy > stop_train or fit.held_accuracy > stop_held
         saved.keep(fit, last=fit.stopped or fit.step == estimator.max_steps)
-    step, train_accuracy, held_accuracy = fit.step, fit.train_accuracy, fit.held_accuracy
     network.eval()
     estimator.network_ = network
-    estimator.n_steps_ = step
-    estimator.train_accuracy_, estimator.held_out_accuracy_ = train_accuracy, held_accuracy
+    estimator.n_steps_ = fit.step
+    estimator.train_accuracy_, estimator.held_out_accuracy_ = fit.train_accuracy, fit.held_accuracy
 
 
 class _Steps:
@@ -130,10 +129,7 @@ class _Steps:
 
     def restore(self, state: dict) -> None:
         self.network.load_state_dict(state["network"])
-        groups = self.optimizer.state_dict()["param_groups"]  # (this fit's own settings)
-        self.optimizer.load_state_dict(
-            {"state": state["optimizer"]["state"], "param_groups": groups}
-        )
+        load_momentum(self.optimizer, state["optimizer"])
         self.rng.bit_generator.state = state["draws"]
         self.step, self.stopped = int(state["steps"]), bool(state["stopped"])
         self.train_accuracy, self.held_accuracy = map(float, state["accuracies"])
