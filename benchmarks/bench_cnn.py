@@ -1,27 +1,32 @@
-"""Training throughput of the paper's CNN at 300 x 300: dartil's paths beside plain PyTorch.
+"""Training throughput of Fig. 4's CNNs at 300 x 300 against the CPU's own limit.
 
-    python benchmarks/bench_cnn.py [--frames 512] [--threads 2] [--bf16]
+    python benchmarks/bench_cnn.py [--network paper|authors|both] [--frames N]
+                                   [--threads 2] [--bf16] [--no-breakdown]
 
-Prints frames/s of one training epoch (batch 64, momentum SGD) for: the plain PyTorch
-network (nn.Conv2d 1 -> 5, 7 x 7, ReLU, nn.Linear 432,180 -> 60, ReLU, 60 -> 5, with a
-hand-written loop) under glibc's default malloc; then, after
-:func:`dartil.freed_memory.keep_freed_memory` (as dartil's learners call it), the same
-network, in channels-last memory format and in bf16 autocast; dartil's CNNClassifier in
-fp32 and in bf16 (``precision="bf16"``: bf16 products with fp32 accumulation, AMX tiles
-where the CPU has them); dartil's ``convolution="space-to-depth"`` (the same network on
-3 x 3 blocks, :mod:`dartil.learners.space_to_depth`) in fp32 and bf16; and where one
-step's time goes (the convolution forward and weight gradient, the fully connected
-layer as nn.Linear and as dartil's fused ReLU + FC layer, the SGD update, plain and
-fused). Each row is printed as it is measured, after the machine's line. The bf16 rows
-run only where the CPU has bf16 instructions (``avx512_bf16`` or ``amx_bf16``), or with
-``--bf16``: elsewhere bf16 is emulated, many times slower than fp32.
+Two networks: the paper's (Sec. 6.2: conv 1 -> 5, 7 x 7, "valid", ReLU, FC to 60, ReLU,
+FC to 5; batch 64) and the authors' (``tensornet.py``: the same convolution with "same"
+padding, FC to 120, normal initial weights; batch 200, as ``docs/results/
+fig4-300-authors-spec.json`` trains it). For each it prints, per training path, frames/s,
+the GFLOP/s those frames are (the products a training step needs: the convolution's
+forward pass and weight gradient, and the three products of each fully connected layer,
+counted from the shapes), and that rate against **the roofline**: the same run's large
+fp32 matmul (4096 x 4096, the same threads), the most this CPU multiplies. Paths: plain
+PyTorch (``nn.Sequential``, a hand-written loop) under glibc's default malloc, then
+with :func:`dartil.freed_memory.keep_freed_memory` (as dartil's learners call it), in
+channels-last and in bf16 autocast; dartil's ``CNNClassifier`` with the direct
+convolution (the default), space-to-depth on blocks of 3 and of 2, ``"auto"`` (the block
+side :func:`dartil.machine.cnn_block_side` picks for this CPU), and the bf16 forms.
+Then where a step's time goes, per layer and per pass. The bf16 rows run only where the
+CPU has bf16 instructions (``avx512_bf16`` or ``amx_bf16``), or with ``--bf16``:
+elsewhere bf16 is emulated, many times slower than fp32.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -30,12 +35,68 @@ from torch import nn
 from dartil.freed_memory import keep_freed_memory
 from dartil.learners import CNNClassifier
 from dartil.learners.space_to_depth import SpaceToDepthCNN, _HiddenLayer
-from dartil.machine import has_bf16, summary
+from dartil.machine import cnn_block_side, has_bf16, summary
 
-SIDE, FEATURES = 300, 5 * 294 * 294
+SIDE, KERNEL, FILTERS, CLASSES = 300, 7, 5, 5
 
 
-def _best(function, repeats: int = 3) -> float:
+@dataclass(frozen=True)
+class Network:
+    """One of Fig. 4's CNNs, as the benchmark builds and counts it."""
+
+    name: str
+    padding: str
+    hidden: int
+    batch: int
+    options: dict = field(default_factory=dict)  # CNNClassifier's, beside the shared ones
+
+    @property
+    def out_side(self) -> int:
+        return SIDE if self.padding == "same" else SIDE - KERNEL + 1
+
+    @property
+    def features(self) -> int:
+        return FILTERS * self.out_side**2
+
+    def flops_per_frame(self) -> float:
+        """The products one training frame needs: the convolution's forward and weight
+        gradient (its input needs none), and forward, weight and input gradient of each
+        fully connected layer; 2 flops a multiply-add."""
+        convolution = 2 * FILTERS * KERNEL**2 * self.out_side**2
+        dense = 2 * (self.features * self.hidden + self.hidden * CLASSES)
+        return 2 * convolution + 3 * dense
+
+    def build(self) -> nn.Sequential:
+        torch.manual_seed(0)
+        return nn.Sequential(
+            nn.Conv2d(1, FILTERS, KERNEL, padding=self.padding),
+            nn.ReLU(),
+            nn.Flatten(),
+            nn.Linear(self.features, self.hidden),
+            nn.ReLU(),
+            nn.Linear(self.hidden, CLASSES),
+        )
+
+    def classifier(self, **options) -> CNNClassifier:
+        return CNNClassifier(
+            epochs=1,
+            random_state=0,
+            device="cpu",
+            batch_size=self.batch,
+            padding=self.padding,
+            hidden_units=self.hidden,
+            **self.options,
+            **options,
+        )
+
+
+NETWORKS = {
+    "paper": Network("the paper's", "valid", 60, 64),
+    "authors": Network("the authors'", "same", 120, 200, {"init_std": 0.005}),
+}
+
+
+def _best(function: Callable[[], object], repeats: int = 2) -> float:
     function()  # warm-up: allocations, oneDNN kernels chosen
     times = []
     for _ in range(repeats):
@@ -45,22 +106,14 @@ def _best(function, repeats: int = 3) -> float:
     return min(times)
 
 
-def _network():
-    torch.manual_seed(0)
-    return nn.Sequential(
-        nn.Conv2d(1, 5, 7),
-        nn.ReLU(),
-        nn.Flatten(),
-        nn.Linear(FEATURES, 60),
-        nn.ReLU(),
-        nn.Linear(60, 5),
-    )
+def matmul_rate(side: int = 4096) -> float:
+    """GFLOP/s of a large fp32 matmul: the roofline."""
+    a, b = torch.rand(side, side), torch.rand(side, side)
+    return 2 * side**3 / _best(lambda: a @ b) / 1e9
 
 
-def plain(
-    images: torch.Tensor, labels: torch.Tensor, channels_last: bool = False, bf16: bool = False
-) -> float:
-    network = _network()
+def plain(net: Network, images, labels, channels_last: bool = False, bf16: bool = False) -> float:
+    network = net.build()
     if channels_last:
         network = network.to(memory_format=torch.channels_last)
         images = images.contiguous(memory_format=torch.channels_last)
@@ -68,123 +121,133 @@ def plain(
     loss = nn.CrossEntropyLoss()
 
     def epoch():
-        for start in range(0, len(images), 64):
+        for start in range(0, len(images), net.batch):
             optimizer.zero_grad()
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                value = loss(network(images[start : start + 64]), labels[start : start + 64])
+                batch = slice(start, start + net.batch)
+                value = loss(network(images[batch]), labels[batch])
             value.backward()
             optimizer.step()
 
     return len(images) / _best(epoch)
 
 
-def dartil_cnn(
-    frames: np.ndarray, labels: np.ndarray, precision: str, convolution: str = "direct"
-) -> float:
-    model = CNNClassifier(
-        epochs=1, random_state=0, device="cpu", precision=precision, convolution=convolution
-    )
+def dartil_cnn(net: Network, frames, labels, **options) -> float:
+    model = net.classifier(**options)
     return len(frames) / _best(lambda: model.fit(frames, labels))
 
 
-def breakdown(bf16: bool = True) -> Iterator[tuple[str, float]]:
-    """(part, frames/s) of each part of one step on a batch of 64, as each is measured."""
-    x = torch.rand(64, 1, SIDE, SIDE)
-    conv = nn.Conv2d(1, 5, 7)
-    with torch.no_grad():  # (measured inside, yielded outside: grad mode is per thread)
-        rate = 64 / _best(lambda: conv(x))
-    yield "conv forward", rate
-    yield "conv forward + weight gradient", 64 / _best(lambda: conv(x).sum().backward())
-    blocks = SpaceToDepthCNN(_network(), SIDE, SIDE, 3)
-    functional = torch.nn.functional
-
-    def block_conv():
-        pieces = functional.pixel_unshuffle(x, 3).contiguous(memory_format=torch.channels_last)
-        return functional.conv2d(pieces, blocks.block_kernel(), blocks.bias.repeat_interleave(9))
-
-    with torch.no_grad():
-        rate = 64 / _best(block_conv)
-    yield "space-to-depth conv forward", rate
-    yield (
-        "space-to-depth conv forward + weight gradient",
-        64 / _best(lambda: block_conv().sum().backward()),
+def paths(net: Network, frames, labels, images, targets, bf16: bool):
+    """(name, needs bf16, measure) for each training path."""
+    auto = cnn_block_side()
+    cnn = lambda **options: lambda: dartil_cnn(net, frames, labels, **options)  # noqa: E731
+    blocks = {"convolution": "space-to-depth"}
+    return (
+        ("plain PyTorch, fp32", False, lambda: plain(net, images, targets)),
+        ("plain PyTorch, channels-last", False, lambda: plain(net, images, targets, True)),
+        ("plain PyTorch, bf16 autocast", True, lambda: plain(net, images, targets, bf16=True)),
+        ("dartil CNNClassifier, fp32 (the default)", False, cnn()),
+        ('dartil, precision="bf16"', True, cnn(precision="bf16")),
+        ("dartil, space-to-depth, blocks of 3, fp32", False, cnn(**blocks, block_side=3)),
+        ("dartil, space-to-depth, blocks of 2, fp32", False, cnn(**blocks, block_side=2)),
+        (f'dartil, convolution="auto" (blocks of {auto}), fp32', False, cnn(convolution="auto")),
+        ("dartil, space-to-depth, blocks of 3, bf16", True, cnn(**blocks, precision="bf16")),
     )
-    hidden = torch.rand(64, FEATURES, requires_grad=True)
-    linear = nn.Linear(FEATURES, 60)
-    yield "FC 432,180 -> 60 forward + backward", 64 / _best(lambda: linear(hidden).sum().backward())
-    weight = torch.rand(FEATURES, 60, requires_grad=True)  # input-major, as dartil keeps it
-    bias = torch.rand(60, requires_grad=True)
-    for dtype, name in ((torch.float32, "fp32"), (torch.bfloat16, "bf16"))[: 1 + bf16]:
-        maps = torch.rand(64, FEATURES).to(dtype).requires_grad_()
-        rate = 64 / _best(
-            lambda maps=maps: _HiddenLayer.apply(maps.clone(), weight, bias).sum().backward()
+
+
+def breakdown(net: Network, bf16: bool) -> Iterator[tuple[str, float]]:
+    """(part, ms per batch) of each part of one training step, as each is measured."""
+    x = torch.rand(net.batch, 1, SIDE, SIDE)
+    conv = nn.Conv2d(1, FILTERS, KERNEL, padding=net.padding)
+    with torch.no_grad():  # (measured inside, yielded outside: grad mode is per thread)
+        forward = _best(lambda: conv(x))
+    yield "direct conv: forward", forward
+    yield "direct conv: weight gradient", _best(lambda: conv(x).sum().backward()) - forward
+    for side in (3, 2):
+        blocks = SpaceToDepthCNN(net.build(), SIDE, SIDE, side)
+        with torch.no_grad():
+            forward = _best(lambda blocks=blocks: blocks.features(x))
+        yield f"space-to-depth conv, {side} x {side} blocks: forward", forward
+        yield (
+            f"space-to-depth conv, {side} x {side} blocks: weight gradient",
+            _best(lambda blocks=blocks: blocks.features(x).sum().backward()) - forward,
         )
-        yield f"dartil's ReLU + FC layer, forward + backward, {name}", rate
-    network = _network()
+    maps = torch.rand(net.batch, net.features)
+    weight, bias = torch.rand(net.features, net.hidden), torch.rand(net.hidden)
+    grad = torch.rand(net.batch, net.hidden)
+    yield "FC forward (input-major weight)", _best(lambda: torch.addmm(bias, maps, weight))
+    yield "FC weight gradient", _best(lambda: maps.t() @ grad)
+    yield "FC input gradient", _best(lambda: grad @ weight.t())
+    yield "ReLU backward", _best(lambda: torch.ops.aten.threshold_backward(maps, maps, 0))
+    for dtype, name in ((torch.float32, "fp32"), (torch.bfloat16, "bf16"))[: 1 + bf16]:
+        weight.requires_grad_()
+        inputs = torch.rand(net.batch, net.features).to(dtype).requires_grad_()
+        yield (
+            f"dartil's ReLU + FC layer, forward + backward, {name}",
+            _best(lambda i=inputs: _HiddenLayer.apply(i.clone(), weight, bias).sum().backward()),
+        )
+    network = net.build()
     for parameter in network.parameters():
         parameter.grad = torch.zeros_like(parameter)
-    optimizer = torch.optim.SGD(network.parameters(), lr=0.003, momentum=0.9)
-    yield "SGD update (momentum)", 64 / _best(optimizer.step)
     fused = torch.optim.SGD(network.parameters(), lr=0.003, momentum=0.9, fused=True)
-    yield "SGD update (momentum), fused (as dartil's)", 64 / _best(fused.step)
+    yield "SGD update (momentum, fused as dartil's)", _best(fused.step)
 
 
-def _row(name: str, rate: float, base: float) -> None:
-    print(f"{name:48s} {rate:7.0f} frames/s  ({rate / base:.2f}x)", flush=True)
+def measure(net: Network, count: int, roofline: float, bf16: bool, parts: bool) -> None:
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (count, SIDE, SIDE), dtype=np.uint8)
+    labels = rng.integers(0, CLASSES, count)
+    images = torch.from_numpy(frames[:, None]).float() / 255
+    targets = torch.from_numpy(labels)
+    flops = net.flops_per_frame()
+    print(
+        f"\n{net.name} network: {count} frames of {SIDE} x {SIDE}, batch {net.batch}, "
+        f"{net.padding} padding, {net.hidden} hidden units: {flops / 1e6:.0f} MFLOP a "
+        f"training frame; the roofline {roofline:.1f} GFLOP/s is {roofline * 1e9 / flops:.0f} "
+        "frames/s"
+    )
+    for name, is_bf16, rate in paths(net, frames, labels, images, targets, bf16):
+        if bf16 or not is_bf16:
+            _row(name, rate(), flops, roofline)
+    if parts:
+        print(f"where a step of {net.batch} frames goes, each part alone:")
+        for name, seconds in breakdown(net, bf16):
+            print(f"  {name:62s} {seconds * 1e3:7.1f} ms", flush=True)
+
+
+def _row(name: str, rate: float, flops: float, roofline: float) -> None:
+    gflops = rate * flops / 1e9
+    print(
+        f"{name:52s} {rate:6.0f} frames/s  {gflops:5.1f} GFLOP/s  {gflops / roofline:.2f} "
+        "of the roofline",
+        flush=True,
+    )
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=512)
+    parser.add_argument("--network", choices=(*NETWORKS, "both"), default="both")
+    parser.add_argument("--frames", type=int, default=0, help="default: 4 batches")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument(
         "--bf16", action="store_true", help="run the bf16 rows on a CPU without bf16 as well"
     )
+    parser.add_argument("--no-breakdown", action="store_true", help="the paths only")
     args = parser.parse_args()
-    print(f"machine: {summary()}")  # where these numbers were measured
     torch.set_num_threads(args.threads)
-    rng = np.random.default_rng(0)
-    frames = rng.integers(0, 256, (args.frames, SIDE, SIDE), dtype=np.uint8)
-    labels = rng.integers(0, 5, args.frames)
-    images = torch.from_numpy(frames[:, None]).float() / 255
-    targets = torch.from_numpy(labels)
-    print(f"{args.frames} frames of {SIDE} x {SIDE}, batch 64, {args.threads} threads")
+    print(f"machine: {summary()}")  # where these numbers were measured
     device = torch.cuda.get_device_name() if torch.cuda.is_available() else "no GPU"
     print(f"PyTorch {torch.__version__}, {device} (every path here runs on the CPU)")
-    base = plain(images, targets)
-    _row("plain PyTorch, fp32, glibc's default malloc", base, base)
     kept = keep_freed_memory()
     print("freed memory kept for reuse (dartil.freed_memory):", "yes" if kept else "no (not glibc)")
     bf16 = args.bf16 or has_bf16()
     if not bf16:
         print("bf16 rows skipped: this CPU has no bf16 instructions (--bf16 runs them, slowly)")
-    rows = (
-        ("plain PyTorch, fp32", False, lambda: plain(images, targets)),
-        ("plain PyTorch, channels-last", False, lambda: plain(images, targets, True)),
-        ("plain PyTorch, bf16 autocast", True, lambda: plain(images, targets, bf16=True)),
-        ("dartil CNNClassifier, fp32", False, lambda: dartil_cnn(frames, labels, "fp32")),
-        (
-            'dartil CNNClassifier, precision="bf16"',
-            True,
-            lambda: dartil_cnn(frames, labels, "bf16"),
-        ),
-        (
-            'dartil, convolution="space-to-depth", fp32',
-            False,
-            lambda: dartil_cnn(frames, labels, "fp32", "space-to-depth"),
-        ),
-        (
-            'dartil, convolution="space-to-depth", bf16',
-            True,
-            lambda: dartil_cnn(frames, labels, "bf16", "space-to-depth"),
-        ),
-    )
-    for name, is_bf16, measure in rows:
-        if bf16 or not is_bf16:
-            _row(name, measure(), base)
-    print("where a step's time goes (frames/s of each part alone):")
-    for name, rate in breakdown(bf16):
-        print(f"  {name:52s} {rate:7.0f} frames/s", flush=True)
+    roofline = matmul_rate()
+    print(f"the roofline: a 4096 x 4096 fp32 matmul, {roofline:.1f} GFLOP/s")
+    chosen = NETWORKS.values() if args.network == "both" else (NETWORKS[args.network],)
+    for net in chosen:
+        measure(net, args.frames or 4 * net.batch, roofline, bf16, not args.no_breakdown)
 
 
 if __name__ == "__main__":

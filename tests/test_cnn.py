@@ -161,14 +161,22 @@ def test_early_stopping_stops_and_keeps_the_best_epoch():
 
 # -- the space-to-depth convolution ------------------------------------------------------------
 @pytest.mark.parametrize(
-    ("height", "width", "channels", "factor"), [(30, 24, 1, 3), (20, 26, 3, 2), (300, 300, 1, 3)]
+    ("height", "width", "channels", "factor", "padding"),
+    [
+        (30, 24, 1, 3, "valid"),
+        (20, 26, 3, 2, "valid"),
+        (300, 300, 1, 3, "valid"),
+        (30, 24, 1, 3, "same"),
+        (20, 26, 3, 2, "same"),
+        (30, 24, 1, 2, "same"),
+    ],
 )
-def test_space_to_depth_computes_the_reference_network(height, width, channels, factor):
+def test_space_to_depth_computes_the_reference_network(height, width, channels, factor, padding):
     from dartil.learners.space_to_depth import SpaceToDepthCNN, space_to_depth_factor
 
-    assert space_to_depth_factor(height, width, 7) == factor
+    assert space_to_depth_factor(height, width, 7, (factor, 5 - factor)) == factor
     torch.manual_seed(0)
-    reference = CNNClassifier()._network(height, width, channels, 4)
+    reference = CNNClassifier(padding=padding)._network(height, width, channels, 4)
     fast = SpaceToDepthCNN(reference, height, width, factor)
     x = torch.rand(3, channels, height, width)
     labels = torch.tensor([0, 3, 1])
@@ -181,6 +189,8 @@ def test_space_to_depth_computes_the_reference_network(height, width, channels, 
     torch.testing.assert_close(fast.weight.grad, reference[0].weight.grad, rtol=1e-4, atol=1e-6)
     torch.testing.assert_close(fast.bias.grad, reference[0].bias.grad, rtol=1e-4, atol=1e-6)
     back = fast.reference()
+    assert back[0].padding == reference[0].padding
+    torch.testing.assert_close(back(x), expected, rtol=1e-5, atol=1e-5)
     for mine, theirs in zip(back.parameters(), reference.parameters(), strict=True):
         torch.testing.assert_close(mine, theirs, rtol=0, atol=0)
     order = torch.argsort(_order(fast))
@@ -228,6 +238,28 @@ def test_space_to_depth_falls_back_where_no_block_fits_and_refuses_a_bad_name():
     assert isinstance(model.network_, torch.nn.Sequential)  # 4 - 1 = 3 does not divide 20
     with pytest.raises(ValueError, match="convolution must be one of"):
         CNNClassifier(convolution="fft").fit(X, y)
+
+
+def test_the_block_side_is_asked_for_or_picked_by_the_cpu(monkeypatch):
+    import dartil.machine as machine
+
+    X, y = _tiny(n=12, size=24)  # 24 x 24: blocks of 2 and of 3 both fit
+    options = {"epochs": 1, "random_state": 0, "device": "cpu", "padding": "same"}
+    sides = {
+        side: CNNClassifier(convolution="space-to-depth", block_side=side, **options)
+        .fit(X, y)
+        .network_.factor
+        for side in (None, 2, 3)
+    }
+    assert sides == {None: 3, 2: 2, 3: 3}  # None: 3 first, as every published number
+    assert machine.cnn_block_side({"vector": ["avx2"]}) == 2
+    assert machine.cnn_block_side({"vector": ["avx2", "avx512f"]}) == 3
+    for side in (2, 3):
+        monkeypatch.setattr(machine, "cnn_block_side", lambda side=side: side)
+        auto = CNNClassifier(convolution="auto", **options).fit(X, y)
+        assert auto.network_.factor == side
+    with pytest.raises(ValueError, match="block_side must be one of .* got 4"):
+        CNNClassifier(convolution="space-to-depth", block_side=4).fit(X, y)
 
 
 def test_warm_start_keeps_to_its_convolution():

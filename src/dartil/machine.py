@@ -14,7 +14,7 @@ import platform
 import sys
 from functools import lru_cache
 
-__all__ = ["describe", "has_bf16", "summary"]
+__all__ = ["cnn_block_side", "describe", "has_bf16", "summary"]
 
 #: The vector instruction sets that change a fit's arithmetic or speed, as Linux names them.
 VECTOR_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
@@ -69,3 +69,15 @@ def has_bf16(described: dict | None = None) -> bool:
     bf16 in hardware."""
     described = describe() if described is None else described
     return any(flag in BF16_FLAGS for flag in described.get("vector") or [])
+
+
+def cnn_block_side(described: dict | None = None) -> int:
+    """The block side the space-to-depth CNN runs faster with on the CPU of a
+    :func:`describe` dict (this machine's by default): ``CNNClassifier(convolution=
+    "auto")``'s. Measured by ``benchmarks/bench_cnn.py`` (docs/performance.md): on AVX2
+    alone (AMD Zen 1) oneDNN's weight gradient of the 4 -> 20 channel, 4 x 4 block
+    convolution runs at 3x the 9 -> 45, 3 x 3 one's, so 2 x 2 blocks win there (a training
+    step of the authors' network 1.3x faster); with AVX-512 the 3 x 3 blocks were the faster.
+    """
+    described = describe() if described is None else described
+    return 3 if "avx512f" in (described.get("vector") or []) else 2

@@ -28,8 +28,11 @@ from dartil.validation import positive_int
 __all__ = ["CONVOLUTIONS", "CNNClassifier"]
 
 #: How the convolution is computed: PyTorch's ``Conv2d`` as it is, or the same function
-#: on r x r blocks of the image (:mod:`dartil.learners.space_to_depth`; faster on a CPU).
-CONVOLUTIONS = ("direct", "space-to-depth")
+#: on r x r blocks of the image (:mod:`dartil.learners.space_to_depth`; faster on a CPU),
+#: or "auto": space-to-depth on the block side this kind of CPU runs fastest.
+CONVOLUTIONS = ("direct", "space-to-depth", "auto")
+#: The block sides of ``convolution="space-to-depth"``: None picks by the CPU.
+BLOCK_SIDES = (None, 2, 3)
 #: The convolution's padding: PyTorch's names (``"same"`` keeps the image's size).
 PADDINGS = ("valid", "same")
 
@@ -90,9 +93,17 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
         convolution: ``"direct"`` (``nn.Conv2d``, the default: the numbers published
             with dartil) or ``"space-to-depth"``: the same network computed on 3 x 3 (or
             2 x 2) blocks of the image, from the same initial weights, equal to float
-            rounding; about 1.9x the training throughput at 300 x 300 on these CPUs
-            (:mod:`dartil.learners.space_to_depth`). Where no block side fits the image
-            and kernel sizes, it is the direct network.
+            rounding; 1.9x to 2.4x the training throughput at 300 x 300 on these CPUs
+            (:mod:`dartil.learners.space_to_depth`), under either padding. Where no block
+            side fits the image and kernel sizes, it is the direct network.
+            ``"auto"``: space-to-depth on the block side measured faster on this kind of
+            CPU (:func:`dartil.machine.cnn_block_side`), so its numbers differ between
+            CPUs at rounding; fp32 always (bf16 changes the numbers, so it is asked for
+            by name).
+        block_side: space-to-depth's block side, 2 or 3 (it must divide the image's
+            sides and ``kernel_size - 1``), or None: 3 where it fits, else 2 (every
+            published dartil number; under ``"auto"``, the CPU's choice first). The side
+            changes the sums' order, so the numbers at rounding.
     """
 
     def __init__(
@@ -118,7 +129,9 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
         max_steps: int | None = None,
         stop_accuracy: tuple[float, float] | None = None,
         held_out_batch: int = 50,
+        block_side: int | None = None,
     ) -> None:
+        self.block_side = block_side
         self.padding = padding
         self.init_std = init_std
         self.max_steps = max_steps
@@ -163,13 +176,25 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
                 if hasattr(layer, "weight"):
                     _torch().nn.init.normal_(layer.weight, std=float(self.init_std))
                     _torch().nn.init.normal_(layer.bias, std=0.01)
-        if self.convolution == "space-to-depth" and not same:
+        if self.convolution in ("space-to-depth", "auto"):
             from dartil.learners.space_to_depth import SpaceToDepthCNN, space_to_depth_factor
 
-            factor = space_to_depth_factor(height, width, self.kernel_size)
+            factor = space_to_depth_factor(height, width, self.kernel_size, self._block_sides())
             if factor > 1:  # the same initial weights, computed on blocks
                 return SpaceToDepthCNN(network, height, width, factor)
         return network
+
+    def _block_sides(self) -> tuple[int, ...]:
+        """The block sides to try, in order: ``block_side`` alone; under "auto" the one
+        this CPU runs faster first (:func:`dartil.machine.cnn_block_side`); else 3, 2."""
+        if self.block_side is not None:
+            return (self.block_side,)
+        if self.convolution == "auto":
+            from dartil.machine import cnn_block_side
+
+            first = cnn_block_side()
+            return (first, 5 - first)
+        return (3, 2)
 
     def _batch(self, images: np.ndarray, index):
         """One minibatch on the device, NCHW float in [0, 1]: converted here, not before."""
@@ -190,10 +215,13 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
         None,
         50,
     )
+    block_side = None
 
     def _check_authors_options(self) -> None:
         if self.convolution not in CONVOLUTIONS:
             raise ValueError(f"convolution must be one of {CONVOLUTIONS}, got {self.convolution!r}")
+        if self.block_side not in BLOCK_SIDES:
+            raise ValueError(f"block_side must be one of {BLOCK_SIDES}, got {self.block_side!r}")
         if self.padding not in PADDINGS:
             raise ValueError(f"padding must be one of {PADDINGS}, got {self.padding!r}")
         if self.init_std is not None and not (

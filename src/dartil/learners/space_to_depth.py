@@ -36,15 +36,17 @@ from dartil.learners._torch import torch_module
 __all__ = ["SpaceToDepthCNN", "space_to_depth_factor"]
 
 
-def space_to_depth_factor(height: int, width: int, kernel_size: int) -> int:
-    """The block side r (3 or 2) for which the reformulation is exact, or 1 (none).
+def space_to_depth_factor(
+    height: int, width: int, kernel_size: int, sides: tuple[int, ...] = (3, 2)
+) -> int:
+    """The first block side r of ``sides`` for which the reformulation is exact, or 1.
 
     r must divide the image's sides and ``kernel_size - 1``, so that the output's sides
-    (H - k + 1) are whole numbers of blocks too. 3 is preferred: measured faster at
-    300 x 300 (a 45-channel output, 3 x 3 kernels).
+    (H - k + 1, or H under "same" padding, the input padded by k - 1) are whole numbers of
+    blocks too. Which side is faster depends on the CPU (:func:`dartil.machine.cnn_block_side`).
     """
-    for r in (3, 2):
-        if height % r == 0 and width % r == 0 and (kernel_size - 1) % r == 0:
+    for r in sides:
+        if r > 1 and height % r == 0 and width % r == 0 and (kernel_size - 1) % r == 0:
             return r
     return 1
 
@@ -104,6 +106,17 @@ class _HiddenLayer(torch_module().autograd.Function):
         return maps_grad, weight_grad, grad.sum(0).float()
 
 
+def _padding(conv) -> tuple[int, int]:
+    """The zeros a convolution pads each side with, (before, after): PyTorch's "same"
+    pads k - 1 in all, the odd one after; "valid" none."""
+    k = conv.kernel_size[0]
+    if conv.padding == "same":
+        return ((k - 1) // 2, k - 1 - (k - 1) // 2)
+    if conv.padding in ("valid", (0, 0)):
+        return (0, 0)
+    raise ValueError(f"space-to-depth computes 'valid' or 'same' padding, not {conv.padding!r}")
+
+
 # This module needs PyTorch to import (torch_module says how to install it when missing);
 # CNNClassifier imports it only for convolution="space-to-depth".
 _Module = torch_module().nn.Module
@@ -129,7 +142,9 @@ class SpaceToDepthCNN(_Module):
                 f"factor {factor} does not fit {height} x {width} images and {k} x {k} kernels"
             )
         self.factor, self.filters, self.channels, self.kernel_size = r, filters, channels, k
-        self.out_size = (height - k + 1, width - k + 1)
+        self.padding = _padding(conv)
+        before, after = self.padding
+        self.out_size = (height + before + after - k + 1, width + before + after - k + 1)
         self.weight = torch.nn.Parameter(conv.weight.detach().clone())
         self.bias = torch.nn.Parameter(conv.bias.detach().clone())
         self.register_buffer("taps", _taps(filters, channels, k, r), persistent=False)
@@ -140,6 +155,9 @@ class SpaceToDepthCNN(_Module):
             )
             self.hidden_bias = torch.nn.Parameter(hidden.bias.detach().clone())
         self.out = copy.deepcopy(out)
+
+    #: For networks pickled before "same" padding was computed on blocks: none.
+    padding = (0, 0)
 
     def __setstate__(self, state) -> None:
         # Networks pickled before the hidden weight was stored input-major (dartil 0.1
@@ -176,15 +194,22 @@ class SpaceToDepthCNN(_Module):
         flat = torch.cat([self.weight.reshape(-1), self.weight.new_zeros(1)])
         return flat[self.taps].contiguous(memory_format=torch.channels_last)
 
-    def forward(self, x):
+    def features(self, x):
+        """The convolution's output for images ``x``, flattened in block order: a
+        ``(n, features)`` view of its channels-last maps."""
         torch, r = torch_module(), self.factor
         functional = torch.nn.functional
+        if any(self.padding):  # "same": the zeros the reference pads with, then blocks
+            before, after = self.padding
+            x = functional.pad(x, (before, after, before, after))
         blocks = functional.pixel_unshuffle(x, r).contiguous(memory_format=torch.channels_last)
         maps = functional.conv2d(blocks, self.block_kernel(), self.bias.repeat_interleave(r * r))
-        features = maps.permute(0, 2, 3, 1).reshape(len(x), -1)  # a view in channels-last
+        return maps.permute(0, 2, 3, 1).reshape(len(x), -1)
+
+    def forward(self, x):
         # The ReLU in place: the convolution's backward needs its input, not its output.
-        hidden = _HiddenLayer.apply(features, self.hidden_weight, self.hidden_bias)
-        return self.out(functional.relu(hidden))
+        hidden = _HiddenLayer.apply(self.features(x), self.hidden_weight, self.hidden_bias)
+        return self.out(torch_module().nn.functional.relu(hidden))
 
     def reference(self):
         """The reference ``nn.Sequential`` computing this network's function."""
@@ -199,6 +224,7 @@ class SpaceToDepthCNN(_Module):
             features,
             self.out.in_features,
             self.out.out_features,
+            "same" if any(self.padding) else "valid",
         ).to(self.weight.device)
         with torch.no_grad():
             network[0].weight.copy_(self.weight)
