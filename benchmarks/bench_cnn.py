@@ -34,7 +34,7 @@ from torch import nn
 
 from dartil.freed_memory import keep_freed_memory
 from dartil.learners import CNNClassifier
-from dartil.learners.space_to_depth import SpaceToDepthCNN, _HiddenLayer
+from dartil.learners.space_to_depth import SpaceToDepthCNN
 from dartil.machine import cnn_block_side, has_bf16, summary
 
 SIDE, KERNEL, FILTERS, CLASSES = 300, 7, 5, 5
@@ -155,14 +155,20 @@ def paths(net: Network, frames, labels, images, targets, bf16: bool):
     )
 
 
-def breakdown(net: Network, bf16: bool) -> Iterator[tuple[str, float]]:
+def _backward(output) -> None:
+    """Backpropagate a dense gradient of ones, as a training step's is (``sum()``'s
+    would be a stride-0 view, which some kernels run far slower)."""
+    output.backward(torch.ones_like(output))
+
+
+def breakdown(net: Network) -> Iterator[tuple[str, float]]:
     """(part, ms per batch) of each part of one training step, as each is measured."""
     x = torch.rand(net.batch, 1, SIDE, SIDE)
     conv = nn.Conv2d(1, FILTERS, KERNEL, padding=net.padding)
     with torch.no_grad():  # (measured inside, yielded outside: grad mode is per thread)
         forward = _best(lambda: conv(x))
     yield "direct conv: forward", forward
-    yield "direct conv: weight gradient", _best(lambda: conv(x).sum().backward()) - forward
+    yield "direct conv: weight gradient", _best(lambda: _backward(conv(x))) - forward
     for side in (3, 2):
         blocks = SpaceToDepthCNN(net.build(), SIDE, SIDE, side)
         with torch.no_grad():
@@ -170,7 +176,7 @@ def breakdown(net: Network, bf16: bool) -> Iterator[tuple[str, float]]:
         yield f"space-to-depth conv, {side} x {side} blocks: forward", forward
         yield (
             f"space-to-depth conv, {side} x {side} blocks: weight gradient",
-            _best(lambda blocks=blocks: blocks.features(x).sum().backward()) - forward,
+            _best(lambda blocks=blocks: _backward(blocks.features(x))) - forward,
         )
     maps = torch.rand(net.batch, net.features)
     weight, bias = torch.rand(net.features, net.hidden), torch.rand(net.hidden)
@@ -179,13 +185,6 @@ def breakdown(net: Network, bf16: bool) -> Iterator[tuple[str, float]]:
     yield "FC weight gradient", _best(lambda: maps.t() @ grad)
     yield "FC input gradient", _best(lambda: grad @ weight.t())
     yield "ReLU backward", _best(lambda: torch.ops.aten.threshold_backward(maps, maps, 0))
-    for dtype, name in ((torch.float32, "fp32"), (torch.bfloat16, "bf16"))[: 1 + bf16]:
-        weight.requires_grad_()
-        inputs = torch.rand(net.batch, net.features).to(dtype).requires_grad_()
-        yield (
-            f"dartil's ReLU + FC layer, forward + backward, {name}",
-            _best(lambda i=inputs: _HiddenLayer.apply(i.clone(), weight, bias).sum().backward()),
-        )
     network = net.build()
     for parameter in network.parameters():
         parameter.grad = torch.zeros_like(parameter)
@@ -211,7 +210,7 @@ def measure(net: Network, count: int, roofline: float, bf16: bool, parts: bool) 
             _row(name, rate(), flops, roofline)
     if parts:
         print(f"where a step of {net.batch} frames goes, each part alone:")
-        for name, seconds in breakdown(net, bf16):
+        for name, seconds in breakdown(net):
             print(f"  {name:62s} {seconds * 1e3:7.1f} ms", flush=True)
 
 

@@ -258,7 +258,7 @@ def test_the_block_side_is_asked_for_or_picked_by_the_cpu(monkeypatch):
         monkeypatch.setattr(machine, "cnn_block_side", lambda side=side: side)
         auto = CNNClassifier(convolution="auto", **options).fit(X, y)
         assert auto.network_.factor == side
-    with pytest.raises(ValueError, match="block_side must be one of .* got 4"):
+    with pytest.raises(ValueError, match=r"block_side must be one of .* got 4"):
         CNNClassifier(convolution="space-to-depth", block_side=4).fit(X, y)
 
 

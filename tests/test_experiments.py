@@ -155,7 +155,11 @@ def test_figure_specs_follow_the_paper():
         *("fig1", "fig2", "fig4", "fig5", "lunar", "ablation", "fig4-ablation", "mujoco"),
         *("mujoco-random", "mujoco-caps", "mujoco-caps-walker2d"),
         *("interactive-gridworld", "interactive-lunar", "interactive-hopper"),
-        *("interactive-gridworld-thrifty", "interactive-lunar-thrifty"),
+        *(
+            "interactive-gridworld-thrifty",
+            "interactive-lunar-thrifty",
+            "interactive-hopper-thrifty",
+        ),
     }
 
 

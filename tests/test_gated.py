@@ -472,6 +472,39 @@ def test_thriftys_risk_learns_success_and_its_thresholds_follow_the_target_rate(
     np.testing.assert_array_equal(clamped.risk(x[:3], far), clamped.risk(x[:3], high))
 
 
+def test_thriftys_survival_rule_discounts_the_failure_not_the_end():
+    """success="survival": Q's target is 1 - gamma^(steps to the failure) on an episode
+    the env terminated, 1 on one a time limit cut (by hand, gamma = 0.5); the kept steps
+    say which episodes the env terminated."""
+    from types import SimpleNamespace
+
+    from dartil.methods import Transitions
+
+    batch = SimpleNamespace(  # episode 0 falls after 3 steps; episode 1 runs to T = 2
+        episodes=np.array([0, 1, 0, 1, 0]), steps=np.array([0, 0, 1, 1, 2]),
+        lengths=np.array([3, 2]), returns=np.array([3.0, 2.0]), n_episodes=2,
+        terminated=np.array([False, False, False, False, True]),
+        observations=np.zeros((5, 1)), actions=np.zeros((5, 1)),
+    )  # fmt: skip
+    kept = Transitions()
+    kept.add(batch, np.ones(5, dtype=bool))
+    steps = kept.arrays()
+    assert steps["terminated"].tolist() == [1.0, 0.0, 1.0, 0.0, 1.0]
+    target = ThriftyDAgger(gamma=0.5, success="survival")._q_target(steps, None)
+    assert target.tolist() == [0.75, 1.0, 0.5, 1.0, 0.0]
+    goal = ThriftyDAgger(gamma=0.5, success_return=2.5)._q_target(steps, None)
+    assert goal.tolist() == [0.25, 0.0, 0.5, 0.0, 1.0]  # (the goal's form: gamma^to_end)
+    import pickle
+
+    old = pickle.loads(pickle.dumps(kept))
+    del old.__dict__["terminated"]  # a buffer kept before dartil recorded termination
+    old = pickle.loads(pickle.dumps(old))
+    with pytest.raises(ValueError, match=r"survival.*start the run afresh"):
+        ThriftyDAgger(success="survival")._q_target(old.arrays(), None)
+    with pytest.raises(ValueError, match=r"success must be one of .* got 'goal'"):
+        ThriftyDAgger(success="goal")
+
+
 def test_thrifty_dagger_learns_where_to_ask_on_lunarlander():
     """LunarLander defines success (a return of 200), so ThriftyDAgger needs nothing more;
     its learner's takeovers start once its gate is fitted."""
@@ -499,7 +532,7 @@ def test_thriftys_figure_is_the_gated_figures_panels_and_trials_with_its_line(tm
     from dartil.experiments.runner import run_figure
     from dartil.experiments.specs import figure_spec
 
-    for name in ("interactive-gridworld", "interactive-lunar"):
+    for name in ("interactive-gridworld", "interactive-lunar", "interactive-hopper"):
         gated, thrifty = figure_spec(name, "paper"), figure_spec(f"{name}-thrifty", "paper")
         assert thrifty.environments == gated.environments and thrifty.seed == gated.seed
         assert [p.name for p in thrifty.panels] == [p.name for p in gated.panels]

@@ -772,13 +772,24 @@ class DART(_NoisyMethod):
 class Transitions:
     """Every training step so far, the learner's included (ThriftyDAgger's buffer, for
     its risk model): the observation, the executed action, whether the learner acted
-    (``driven``), the steps left to the episode's end and the episode's return."""
+    (``driven``), the steps left to the episode's end, the episode's return and whether
+    the env ended the episode (``terminated``: a fall, a crash, the goal; not a time
+    limit or dartil's horizon)."""
 
     observations: list = field(default_factory=list)
     actions: list = field(default_factory=list)
     driven: list = field(default_factory=list)
     to_end: list = field(default_factory=list)
     returns: list = field(default_factory=list)
+    terminated: list = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if len(self.__dict__.get("terminated", ())) != len(self.driven):  # (unknown: NaN)
+            self.terminated = [np.full(len(driven), np.nan) for driven in self.driven]
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.__post_init__()  # (kept before ``terminated`` was)
 
     def add(self, batch, driven: np.ndarray) -> None:
         """Keep a training batch's steps (:class:`dartil.rollout.RolloutBatch`), and per
@@ -789,10 +800,14 @@ class Transitions:
         self.driven.append(np.asarray(driven, dtype=bool))
         self.to_end.append(batch.lengths[episodes] - 1 - batch.steps)
         self.returns.append(batch.returns[episodes])
+        ended = np.zeros(batch.n_episodes, dtype=bool)
+        if batch.terminated is not None:
+            ended[episodes[np.asarray(batch.terminated, dtype=bool)]] = True
+        self.terminated.append(ended[episodes].astype(float))
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The steps kept, joined: one array per field (empty before any step)."""
-        names = ("observations", "actions", "driven", "to_end", "returns")
+        names = ("observations", "actions", "driven", "to_end", "returns", "terminated")
         if not self.driven:
             return {name: np.zeros(0, dtype=bool if name == "driven" else float) for name in names}
         return {name: np.concatenate(getattr(self, name)) for name in names}
@@ -1080,6 +1095,10 @@ def _bootstrap_members(fit: GateFit, count: int) -> tuple:
     return tuple(members)
 
 
+#: What ThriftyDAgger's Q counts as the task's success (see its docs).
+SUCCESS_RULES = ("return", "survival")
+
+
 @dataclass(frozen=True)
 class ThriftyDAgger(_Gated):
     """ThriftyDAgger (Hoque et al. 2021, Alg. 1): EnsembleDAgger's novelty beside a risk,
@@ -1089,8 +1108,17 @@ class ThriftyDAgger(_Gated):
     Q is fitted after each fit by regression (scikit-learn's histogram gradient boosting)
     of the Monte Carlo target ``1[success] gamma^(steps to the episode's end)`` on
     ``[x, a]``, a: the executed action. Success is the env's (``success_return``: a return
-    that reaches it, dartil's LunarLander 200) or this method's ``success_return``. The
-    thresholds follow ``target_rate`` alpha_h as the paper sets them: each of delta_h and
+    that reaches it, dartil's LunarLander 200) or this method's ``success_return``.
+
+    ``success="survival"`` is for a task whose failure is an event and whose success is
+    its absence (a MuJoCo walker's fall: the env terminates the episode): Q is then the
+    discounted chance of not failing, the target ``1 - gamma^(steps to the failure)`` on
+    an episode the env terminated and 1 on one that ran to its time limit, as the safety
+    critic of Recovery RL (Thananjeyan, Balakrishna, ..., Hoque, ..., Goldberg 2021, the
+    same group) learns it. The goal's form would make every early state of a long
+    episode look risky (gamma^(steps to the end) is small there), whatever comes next.
+
+    The thresholds follow ``target_rate`` alpha_h as the paper sets them: each of delta_h and
     beta_h is its signal's (1 - alpha_h) quantile over the states the learner visited in
     the training rollouts so far (all of them before it has driven), at the fitted
     learner's actions. The supervisor hands back where the learner's action is within
@@ -1102,10 +1130,13 @@ class ThriftyDAgger(_Gated):
     tau: float = 0.5
     gamma: float = 0.99
     success_return: float | None = None
+    success: str = "return"
     keeps_transitions: ClassVar[bool] = True
 
     def __post_init__(self) -> None:
         positive_int("members", self.members)
+        if self.success not in SUCCESS_RULES:
+            raise ValueError(f"success must be one of {SUCCESS_RULES}, got {self.success!r}")
         probability("target_rate", self.target_rate)
         probability("gamma", self.gamma)
         if self.success_return is not None and not np.isfinite(self.success_return):
@@ -1130,8 +1161,7 @@ class ThriftyDAgger(_Gated):
         steps = fit.transitions.arrays()
         if not len(steps["driven"]):  # (no training step yet: given data only)
             return gate
-        succeeded = self._succeeded(steps["returns"], fit.success)
-        target = succeeded * self.gamma ** steps["to_end"]
+        target = self._q_target(steps, fit.success)
         features = state_actions(steps["observations"], steps["actions"])
         risk_model = HistGradientBoostingRegressor(random_state=fit.seed % 2**32)
         gate = replace(gate, risk_model=risk_model.fit(features, target))
@@ -1144,6 +1174,19 @@ class ThriftyDAgger(_Gated):
             novelty_threshold=float(np.quantile(gate.novelty(states), quantile)),
             risk_threshold=float(np.quantile(gate.risk(states, actions), quantile)),
         )
+
+    def _q_target(self, steps: dict[str, np.ndarray], success) -> np.ndarray:
+        """Per kept step, the Monte Carlo target of Q (see the class docs)."""
+        discount = self.gamma ** steps["to_end"]
+        if self.success == "survival":
+            ended = steps["terminated"]
+            if np.isnan(ended).any():
+                raise ValueError(
+                    'success="survival" needs whether each episode was terminated: these '
+                    "steps were kept before dartil recorded it; start the run afresh"
+                )
+            return np.where(ended > 0, 1.0 - discount, 1.0)
+        return self._succeeded(steps["returns"], success) * discount
 
     def _succeeded(self, returns: np.ndarray, success) -> np.ndarray:
         """Per step, whether its episode succeeded (a ValueError where nothing says)."""
@@ -1160,8 +1203,10 @@ class ThriftyDAgger(_Gated):
 
     @property
     def name(self) -> str:
+        survival = ", survival" if self.success == "survival" else ""
         return (
-            f"ThriftyDAgger({self.members} members, alpha_h={self.target_rate:g}, tau={self.tau:g})"
+            f"ThriftyDAgger({self.members} members, alpha_h={self.target_rate:g}, "
+            f"tau={self.tau:g}{survival})"
         )
 
 

@@ -46,7 +46,8 @@ def add(commands) -> None:
         help="fig1, fig2, fig4, fig5, lunar, ablation, fig4-ablation, mujoco, mujoco-random, "
         "mujoco-caps, mujoco-caps-walker2d, interactive (interactive-gridworld, "
         "interactive-lunar, interactive-hopper and ThriftyDAgger's "
-        "interactive-gridworld-thrifty and interactive-lunar-thrifty), all, or a spec file "
+        "interactive-gridworld-thrifty, interactive-lunar-thrifty and "
+        "interactive-hopper-thrifty), all, or a spec file "
         "(JSON)",
     )
     parser.add_argument(

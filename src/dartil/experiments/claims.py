@@ -485,6 +485,7 @@ _CLAIMS = {
     "interactive-hopper": _interactive,
     "interactive-gridworld-thrifty": _thrifty,
     "interactive-lunar-thrifty": _thrifty,
+    "interactive-hopper-thrifty": _thrifty,
 }
 
 

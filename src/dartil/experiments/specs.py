@@ -845,6 +845,25 @@ def _interactive_lunar_thrifty(scale: str) -> FigureSpec:
     return _thrifty(_interactive_lunar(scale), "interactive-lunar-thrifty", {"tau": 0.5})
 
 
+def _interactive_hopper_thrifty(scale: str) -> FigureSpec:
+    """ThriftyDAgger on the gated Hopper figure's panel: the same tau = 1 as its other
+    gates, and success as not falling (``success="survival"``: Hopper defines no success;
+    its failure is the fall that terminates the episode)."""
+    spec = _thrifty(
+        _interactive_hopper(scale),
+        "interactive-hopper-thrifty",
+        {"tau": 1.0, "success": "survival"},
+    )
+    return dataclasses.replace(
+        spec,
+        notes=spec.notes.replace(
+            "success as the env defines it, or the line's success_return.",
+            "success as not falling (Hopper terminates the episode at a fall): Q is the "
+            "discounted chance of not falling, 1 - gamma^(steps to the fall).",
+        ),
+    )
+
+
 #: Figures run together under one name (``dartil reproduce interactive``).
 FIGURE_GROUPS = {
     "interactive": (
@@ -853,6 +872,7 @@ FIGURE_GROUPS = {
         "interactive-hopper",
         "interactive-gridworld-thrifty",
         "interactive-lunar-thrifty",
+        "interactive-hopper-thrifty",
     ),
 }
 
@@ -1162,6 +1182,7 @@ FIGURES = {
     "interactive-hopper": _interactive_hopper,
     "interactive-gridworld-thrifty": _interactive_gridworld_thrifty,
     "interactive-lunar-thrifty": _interactive_lunar_thrifty,
+    "interactive-hopper-thrifty": _interactive_hopper_thrifty,
 }
 
 
