@@ -2,7 +2,8 @@
 where it needs a learner (``evaluate_at``: the last iteration only).
 
     python benchmarks/bench_scaling.py [--task Hopper-v5] [--trials 3]
-        [--schedule published|humanoid] [--backend serial|processes] [--workers 2]
+        [--schedule published|humanoid] [--backend serial|processes|ray] [--workers 2]
+        [--address auto] [--scaling]
 
 The published schedule: 20 demonstrations, one an iteration, every 10th step kept, DART's
 Sigma set before iterations 1 and 7 (``test.sh`` at 0e527fa); the Humanoid one: 200
@@ -12,8 +13,14 @@ collection (the expert's labels included) and the fits its method needs (DART: 3
 published schedule; DAgger: one per iteration, since its learner acts in the next; BC:
 1), and DART's estimates. Prints, after the machine's line, each method's mean compute
 per trial, with s.e., and where it went (collection, of it the labelling calls, fitting,
-estimation), then DAgger's over DART's. Timings compare only within one run on one
-machine.
+estimation), then DAgger's over DART's. The trials of a backend share one pool
+(:class:`dartil.backends.BackendReuse`: its start-up is paid once; Ray's actors are made
+per run). ``--address`` joins a running Ray cluster (``--backend ray``).
+
+``--scaling`` measures DART alone, serially and on ``--backend`` with 1 and with
+``--workers`` workers (2 by default), in turns, and prints each one's compute and
+collection against the ideal: the serial time over the workers (1.00 is the ideal).
+Timings compare only within one run on one machine.
 """
 
 from __future__ import annotations
@@ -32,13 +39,24 @@ SCHEDULES = {
 }
 
 
-def _trial(task: str, label: str, seed: int, schedule: str, backend):
+class _Setting:
+    """A task's env factory and expert, built once: the key its runs share a pool by."""
+
+    def __init__(self, task: str) -> None:
+        from dartil.envs.mujoco import make_mujoco
+        from dartil.experts import load_expert
+
+        self.task, self.make_env = task, partial(make_mujoco, task)
+        self.supervisor = load_expert(task)
+
+
+def _trial(setting: _Setting, label: str, seed: int, schedule: str, backend):
     """One trial's :class:`dartil.tracking.IterationTimes` (its one record's: every
     iteration's seconds add up in it)."""
     import dartil
-    from dartil.envs.mujoco import make_mujoco
-    from dartil.experts import load_expert
     from dartil.methods import make_method
+
+    task = setting.task
 
     iterations, updates = SCHEDULES[schedule]
     spec = figure_spec("mujoco", "paper", "authors", tasks=(task,))
@@ -51,8 +69,8 @@ def _trial(task: str, label: str, seed: int, schedule: str, backend):
         params["actor_updates"] = updates
     seen = []
     dartil.train(
-        partial(make_mujoco, task),
-        load_expert(task),
+        setting.make_env,
+        setting.supervisor,
         named_learner(panel.learner, **panel.learner_options),
         make_method(line.method, **params),
         iterations=iterations,
@@ -69,6 +87,76 @@ def _trial(task: str, label: str, seed: int, schedule: str, backend):
     return times
 
 
+def _compare(setting: _Setting, args, reuse) -> None:
+    """DAgger's compute over DART's (and BC's beside them), ``args.trials`` trials each."""
+    seconds = {}
+    for label in ("BC", "DAgger", "DART"):
+        trials = [
+            _trial(setting, label, seed, args.schedule, reuse.backend(setting))
+            for seed in range(args.trials)
+        ]
+        times = [t.compute for t in trials]
+        seconds[label] = times
+        parts = {
+            name: statistics.mean(getattr(t, name) for t in trials)
+            for name in ("collect", "label", "fit", "estimate", "evaluate")
+        }
+        print(
+            f"{label}: compute {_mean_se(times)} s a trial "
+            f"(collect {parts['collect']:.2f}, of it labels {parts['label']:.2f}; fit "
+            f"{parts['fit']:.2f}; estimate {parts['estimate']:.2f}; evaluation "
+            f"{parts['evaluate']:.2f} apart)",
+            flush=True,
+        )
+    ratios = [a / b for a, b in zip(seconds["DAgger"], seconds["DART"], strict=True)]
+    print(f"DAgger's compute over DART's: {_mean_se(ratios)}")
+
+
+def _scaling(setting: _Setting, args) -> None:
+    """DART's compute and collection serially and on ``args.backend`` with 1 and
+    ``args.workers`` workers, trial by trial in turns, against the ideal."""
+    from dartil.backends import BackendConfig, BackendReuse
+
+    workers = args.workers or 2
+    ways = {
+        "serial": BackendConfig(),
+        f"{args.backend}, 1 worker": BackendConfig(args.backend, 1, args.address),
+        f"{args.backend}, {workers} workers": BackendConfig(args.backend, workers, args.address),
+    }
+    counts = {"serial": 1, f"{args.backend}, 1 worker": 1}
+    reuses = {name: BackendReuse(config) for name, config in ways.items()}
+    found = {name: [] for name in ways}
+    try:
+        for reuse in reuses.values():  # warm-up: each pool started, its imports done
+            _trial(setting, "DART", 0, "published", reuse.backend(setting))
+        for seed in range(args.trials):
+            for name, reuse in reuses.items():
+                found[name].append(
+                    _trial(setting, "DART", seed, args.schedule, reuse.backend(setting))
+                )
+    finally:
+        for reuse in reuses.values():
+            reuse.__exit__(None, None, None)
+    serial = found["serial"]
+    for name, trials in found.items():
+        n = counts.get(name, workers)
+        compute = [t.compute for t in trials]
+        collect = [t.collect for t in trials]
+        ideal = [s.compute / n / c for s, c in zip(serial, compute, strict=True)]
+        ideal_collect = [s.collect / n / c for s, c in zip(serial, collect, strict=True)]
+        print(
+            f"DART, {name}: compute {_mean_se(compute)} s a trial, of the ideal "
+            f"{_mean_se(ideal)}; collection {_mean_se(collect)} s, of the ideal "
+            f"{_mean_se(ideal_collect)}",
+            flush=True,
+        )
+
+
+def _mean_se(values) -> str:
+    sem = statistics.stdev(values) / len(values) ** 0.5 if len(values) > 1 else 0.0
+    return f"{statistics.mean(values):.2f} +- {sem:.2f}"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="Hopper-v5")
@@ -76,35 +164,22 @@ def main() -> None:
     parser.add_argument("--schedule", choices=sorted(SCHEDULES), default="published")
     parser.add_argument("--backend", default="serial")
     parser.add_argument("--workers", type=int, default=None)
+    parser.add_argument("--address", default=None, help="a Ray cluster (--backend ray)")
+    parser.add_argument("--scaling", action="store_true", help="DART on 1 and 2 workers")
     args = parser.parse_args()
-    from dartil.backends import BackendConfig
+    from dartil.backends import BackendConfig, BackendReuse
 
-    backend = BackendConfig(args.backend, args.workers)
     print(f"machine: {summary()}")
     print(f"{args.task}, the {args.schedule} schedule, {args.trials} trials, {args.backend}")
-    _trial(args.task, "BC", 0, "published", backend)  # warm-up: imports, the first fit
-    seconds = {}
-    for label in ("BC", "DAgger", "DART"):
-        trials = [
-            _trial(args.task, label, seed, args.schedule, backend) for seed in range(args.trials)
-        ]
-        times = [t.compute for t in trials]
-        seconds[label] = times
-        sem = statistics.stdev(times) / len(times) ** 0.5 if len(times) > 1 else 0.0
-        parts = {
-            name: statistics.mean(getattr(t, name) for t in trials)
-            for name in ("collect", "label", "fit", "estimate", "evaluate")
-        }
-        print(
-            f"{label}: compute {statistics.mean(times):.2f} +- {sem:.2f} s a trial "
-            f"(collect {parts['collect']:.2f}, of it labels {parts['label']:.2f}; fit "
-            f"{parts['fit']:.2f}; estimate {parts['estimate']:.2f}; evaluation "
-            f"{parts['evaluate']:.2f} apart)",
-            flush=True,
-        )
-    ratios = [a / b for a, b in zip(seconds["DAgger"], seconds["DART"], strict=True)]
-    sem = statistics.stdev(ratios) / len(ratios) ** 0.5 if len(ratios) > 1 else 0.0
-    print(f"DAgger's compute over DART's: {statistics.mean(ratios):.2f} +- {sem:.2f}")
+    setting = _Setting(args.task)
+    if args.scaling:
+        _scaling(setting, args)
+        return
+    with BackendReuse(BackendConfig(args.backend, args.workers, args.address)) as reuse:
+        _trial(
+            setting, "BC", 0, "published", reuse.backend(setting)
+        )  # warm-up: imports, the first fit
+        _compare(setting, args, reuse)
 
 
 if __name__ == "__main__":
