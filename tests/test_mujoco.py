@@ -333,6 +333,11 @@ def test_an_expert_for_any_env_at_an_algorithms_defaults(tmp_path):
     assert "rl-baselines3-zoo's tuned settings for SAC on Pendulum-v1" in zoo.settings_from
     assert recipe("Swimmer-v5", "sac").hyperparameters["gamma"] == 0.9999
     assert recipe("Hopper-v5", "sac").settings_from.endswith("Hopper-v3 (hyperparams/sac.yml)")
+    from dartil.experts.training import _settings_from
+
+    # The card names rl-baselines3-zoo's file once (Humanoid's SAC card said it twice):
+    assert _settings_from(recipe("Humanoid-v5")).count("hyperparams/sac.yml") == 1
+    assert _settings_from(recipe("Hopper-v5")).endswith("MuJoCo settings (hyperparams/trpo.yml)")
     out = tmp_path / "pendulum"
     trained = run_cli(
         [DARTIL, "expert", "train", "Pendulum-v1", "--algorithm", "ppo", "--steps", "256",

@@ -275,9 +275,14 @@ def _card(spec: Recipe, model, seed: int, seconds: float) -> dict[str, Any]:
         "training_seconds": round(seconds, 1),
         "machine": summary(),
         "versions": versions,
-        "settings_from": spec.settings_from
-        + (f" (hyperparams/{spec.algorithm.lower()}.yml)" if "zoo" in spec.settings_from else ""),
+        "settings_from": _settings_from(spec),
     }
+
+
+def _settings_from(spec: Recipe) -> str:
+    """Where the card's settings come from, with rl-baselines3-zoo's file named once."""
+    named = "zoo" not in spec.settings_from or "hyperparams/" in spec.settings_from
+    return spec.settings_from + ("" if named else f" (hyperparams/{spec.algorithm.lower()}.yml)")
 
 
 def export_policy(model, venv) -> ExpertPolicy:
