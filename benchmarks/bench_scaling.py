@@ -5,6 +5,10 @@ where it needs a learner (``evaluate_at``: the last iteration only).
         [--schedule published|humanoid] [--backend serial|processes|ray] [--workers 2]
         [--address auto] [--scaling]
 
+``--task driving``: the driving sim at the paper's M = 100 and N = 4, the planner
+labelling (Fig. 4's quick spec otherwise: the CNN on 64 x 64 images; DART's eps
+estimated after every iteration from C = 10 extra rollouts), BC as "Supervised".
+
 The published schedule: 20 demonstrations, one an iteration, every 10th step kept, DART's
 Sigma set before iterations 1 and 7 (``test.sh`` at 0e527fa); the Humanoid one: 200
 demonstrations, DART's updates at 60, 75, ..., 195. Each run is evaluated once, at its
@@ -39,46 +43,71 @@ SCHEDULES = {
 }
 
 
+#: The driving sim at the paper's M = 100 and N = 4 (Fig. 4's quick spec otherwise: the
+#: CNN of 5 epochs on 64 x 64 images of the 30 m view, DART's C = 10 and eps0 = 0.5).
+DRIVING = "driving"
+
+
 class _Setting:
-    """A task's env factory and expert, built once: the key its runs share a pool by."""
+    """A task's env factory and supervisor (the shipped expert, or the driving sim's
+    planner), built once: the key its runs share a pool by; and its figure's panel."""
 
     def __init__(self, task: str) -> None:
+        import dataclasses
+
+        from dartil.experiments.domains import DOMAINS
+
+        self.task = task
+        if task == DRIVING:
+            self.spec = figure_spec("fig4", "quick")
+            (panel,) = self.spec.panels
+            self.panel = dataclasses.replace(panel, batch_size=100, iterations=4)
+            built = DOMAINS["driving"].setting(0, **self.spec.env_options)
+            self.make_env, self.supervisor = built.make_env, built.supervisor
+            return
         from dartil.envs.mujoco import make_mujoco
         from dartil.experts import load_expert
 
-        self.task, self.make_env = task, partial(make_mujoco, task)
-        self.supervisor = load_expert(task)
+        self.spec = figure_spec("mujoco", "paper", "authors", tasks=(task,))
+        (self.panel,) = self.spec.panels
+        self.make_env, self.supervisor = partial(make_mujoco, task), load_expert(task)
+
+
+def _method(setting: _Setting, label: str, schedule: str):
+    """The panel's line ``label`` as a method, at ``schedule`` (MuJoCo's) and its N."""
+    from dartil.methods import make_method
+
+    line = next(m for m in setting.panel.methods if m.label == label)
+    if setting.task == DRIVING:
+        return make_method(line.method, **line.params), setting.panel.iterations
+    iterations, updates = SCHEDULES[schedule]
+    params = dict(line.params)
+    if "updates" in params:
+        params["updates"] = updates
+    if "actor_updates" in params:
+        params["actor_updates"] = updates
+    return make_method(line.method, **params), iterations
 
 
 def _trial(setting: _Setting, label: str, seed: int, schedule: str, backend):
     """One trial's :class:`dartil.tracking.IterationTimes` (its one record's: every
     iteration's seconds add up in it)."""
     import dartil
-    from dartil.methods import make_method
 
-    task = setting.task
-
-    iterations, updates = SCHEDULES[schedule]
-    spec = figure_spec("mujoco", "paper", "authors", tasks=(task,))
-    (panel,) = spec.panels
-    line = next(m for m in panel.methods if m.label == label)
-    params = dict(line.params)
-    if "updates" in params:
-        params["updates"] = updates
-    if "actor_updates" in params:
-        params["actor_updates"] = updates
+    panel, driving = setting.panel, setting.task == DRIVING
+    method, iterations = _method(setting, label, schedule)
     seen = []
     dartil.train(
         setting.make_env,
         setting.supervisor,
         named_learner(panel.learner, **panel.learner_options),
-        make_method(line.method, **params),
+        method,
         iterations=iterations,
-        batch_size=1,
-        eval_rollouts=spec.eval_rollouts,
+        batch_size=panel.batch_size,
+        eval_rollouts=setting.spec.eval_rollouts,
         seed=seed,
         subsample=panel.subsample,
-        raw_actions=True,
+        raw_actions=not driving,
         evaluate_at=[iterations],
         backend=backend,
         callbacks=[lambda record, times: seen.append(times)],
@@ -90,7 +119,7 @@ def _trial(setting: _Setting, label: str, seed: int, schedule: str, backend):
 def _compare(setting: _Setting, args, reuse) -> None:
     """DAgger's compute over DART's (and BC's beside them), ``args.trials`` trials each."""
     seconds = {}
-    for label in ("BC", "DAgger", "DART"):
+    for label in (setting.panel.methods[0].label, "DAgger", "DART"):
         trials = [
             _trial(setting, label, seed, args.schedule, reuse.backend(setting))
             for seed in range(args.trials)
@@ -159,7 +188,7 @@ def _mean_se(values) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--task", default="Hopper-v5")
+    parser.add_argument("--task", default="Hopper-v5", help="a MuJoCo task, or driving")
     parser.add_argument("--trials", type=int, default=3)
     parser.add_argument("--schedule", choices=sorted(SCHEDULES), default="published")
     parser.add_argument("--backend", default="serial")
@@ -176,9 +205,8 @@ def main() -> None:
         _scaling(setting, args)
         return
     with BackendReuse(BackendConfig(args.backend, args.workers, args.address)) as reuse:
-        _trial(
-            setting, "BC", 0, "published", reuse.backend(setting)
-        )  # warm-up: imports, the first fit
+        first = setting.panel.methods[0].label  # (BC's line: Supervised on the driving sim)
+        _trial(setting, first, 0, "published", reuse.backend(setting))  # warm-up: imports, a fit
         _compare(setting, args, reuse)
 
 
