@@ -22,7 +22,7 @@ nav:
       - "The authors' Grid-World runs": gridworld-authors.md
       - "The authors' driving simulator": driving-authors.md
       - "Fig. 4 at 300 x 300: the cells": results/fig4-300/README.md
-      - "Fig. 4 at 300 x 300, the authors' protocol: the cells so far": results/fig4-300-authors/README.md
+      - "Fig. 4 at 300 x 300, the authors' protocol, direct convolution: its cell": results/fig4-300-authors-direct/README.md
       - "MuJoCo at paper scale: the cells": results/mujoco/README.md
       - "MuJoCo under the authors' convention: the cells": results/mujoco-authors/README.md
       - "MuJoCo's appendix: the cells": results/mujoco-random/README.md
@@ -33,6 +33,7 @@ nav:
       - "The gated family on Hopper: the cells so far": results/interactive-hopper/README.md
       - "ThriftyDAgger on the Grid World: the cells": results/interactive-gridworld-thrifty/README.md
       - "ThriftyDAgger on LunarLander: the cells": results/interactive-lunar-thrifty/README.md
+      - "ThriftyDAgger on Hopper: the cells so far": results/interactive-hopper-thrifty/README.md
   - Your own task: your-task.md
   - "Your own continuous task, end to end": your-continuous-task.md
   - "The gated interactive family": interactive.md

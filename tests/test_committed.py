@@ -18,6 +18,7 @@ BUILT = {
     "interactive-gridworld": ("interactive-gridworld", "paper", "paper"),
     "interactive-gridworld-thrifty": ("interactive-gridworld-thrifty", "paper", "paper"),
     "interactive-hopper": ("interactive-hopper", "paper", "authors"),
+    "interactive-hopper-thrifty": ("interactive-hopper-thrifty", "paper", "authors"),
     "interactive-lunar": ("interactive-lunar", "paper", "paper"),
     "interactive-lunar-thrifty": ("interactive-lunar-thrifty", "paper", "paper"),
     "mujoco": ("mujoco", "paper", "paper"),
