@@ -75,9 +75,11 @@ def cnn_block_side(described: dict | None = None) -> int:
     """The block side the space-to-depth CNN runs faster with on the CPU of a
     :func:`describe` dict (this machine's by default): ``CNNClassifier(convolution=
     "auto")``'s. Measured by ``benchmarks/bench_cnn.py`` (docs/performance.md): on AVX2
-    alone (AMD Zen 1) oneDNN's weight gradient of the 4 -> 20 channel, 4 x 4 block
-    convolution runs at 3x the 9 -> 45, 3 x 3 one's, so 2 x 2 blocks win there (a training
-    step of the authors' network 1.3x faster); with AVX-512 the 3 x 3 blocks were the faster.
+    alone (the AMD EPYC, 2026-12-25) oneDNN's weight gradient of the 4 -> 20 channel,
+    4 x 4 block convolution beats the 9 -> 45, 3 x 3 one's (372 against 448 ms a batch of
+    the authors' network), and that network trains 1.0-1.1x faster on 2 x 2 blocks, the
+    paper's alike within the runs' noise; on the AVX-512 machine the 3 x 3 blocks were
+    the faster. A small margin: a figure that wants its numbers fixed names its side.
     """
     described = describe() if described is None else described
     return 3 if "avx512f" in (described.get("vector") or []) else 2

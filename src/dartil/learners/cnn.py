@@ -93,7 +93,7 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
         convolution: ``"direct"`` (``nn.Conv2d``, the default: the numbers published
             with dartil) or ``"space-to-depth"``: the same network computed on 3 x 3 (or
             2 x 2) blocks of the image, from the same initial weights, equal to float
-            rounding; 1.9x to 2.4x the training throughput at 300 x 300 on these CPUs
+            rounding; 1.5x to 2.6x the training throughput at 300 x 300 on these CPUs
             (:mod:`dartil.learners.space_to_depth`), under either padding. Where no block
             side fits the image and kernel sizes, it is the direct network.
             ``"auto"``: space-to-depth on the block side measured faster on this kind of
