@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import statistics
+from contextlib import ExitStack
 from functools import partial
 
 from dartil.experiments.specs import figure_spec
@@ -94,7 +95,7 @@ def _trial(setting: _Setting, label: str, seed: int, schedule: str, backend):
     iteration's seconds add up in it)."""
     import dartil
 
-    panel, driving = setting.panel, setting.task == DRIVING
+    panel = setting.panel
     method, iterations = _method(setting, label, schedule)
     seen = []
     dartil.train(
@@ -107,7 +108,7 @@ def _trial(setting: _Setting, label: str, seed: int, schedule: str, backend):
         eval_rollouts=setting.spec.eval_rollouts,
         seed=seed,
         subsample=panel.subsample,
-        raw_actions=not driving,
+        raw_actions=panel.raw_actions,
         evaluate_at=[iterations],
         backend=backend,
         callbacks=[lambda record, times: seen.append(times)],
@@ -152,10 +153,9 @@ def _scaling(setting: _Setting, args) -> None:
         f"{args.backend}, 1 worker": BackendConfig(args.backend, 1, args.address),
         f"{args.backend}, {workers} workers": BackendConfig(args.backend, workers, args.address),
     }
-    counts = {"serial": 1, f"{args.backend}, 1 worker": 1}
-    reuses = {name: BackendReuse(config) for name, config in ways.items()}
     found = {name: [] for name in ways}
-    try:
+    with ExitStack() as pools:  # (closed at the end, or aborted on an error)
+        reuses = {name: pools.enter_context(BackendReuse(way)) for name, way in ways.items()}
         for reuse in reuses.values():  # warm-up: each pool started, its imports done
             _trial(setting, "DART", 0, "published", reuse.backend(setting))
         for seed in range(args.trials):
@@ -163,12 +163,9 @@ def _scaling(setting: _Setting, args) -> None:
                 found[name].append(
                     _trial(setting, "DART", seed, args.schedule, reuse.backend(setting))
                 )
-    finally:
-        for reuse in reuses.values():
-            reuse.__exit__(None, None, None)
     serial = found["serial"]
     for name, trials in found.items():
-        n = counts.get(name, workers)
+        n = ways[name].workers or 1
         compute = [t.compute for t in trials]
         collect = [t.collect for t in trials]
         ideal = [s.compute / n / c for s, c in zip(serial, compute, strict=True)]

@@ -812,11 +812,17 @@ def _interactive_hopper(scale: str) -> FigureSpec:
     )
 
 
-def _thrifty(spec: FigureSpec, name: str, params: dict) -> FigureSpec:
+def _thrifty(
+    spec: FigureSpec,
+    name: str,
+    params: dict,
+    success: str = "as the env defines it, or the line's success_return",
+) -> FigureSpec:
     """ThriftyDAgger alone on ``spec``'s panels and trials: a figure of its own, so that
     the committed cells of the gated figure keep their spec. Each cell depends only on
     its panel, line and trial, so its numbers are the ones it would have inside that
-    figure, and the two are read side by side."""
+    figure, and the two are read side by side. ``success`` says, in the notes, what the
+    line counts as the task's success."""
     line = MethodSpec("ThriftyDAgger", "thrifty-dagger", params)
     panels = tuple(dataclasses.replace(panel, methods=(line,)) for panel in spec.panels)
     return dataclasses.replace(
@@ -826,7 +832,7 @@ def _thrifty(spec: FigureSpec, name: str, params: dict) -> FigureSpec:
         panels=panels,
         notes=spec.notes + " ThriftyDAgger (Hoque et al. 2021): EnsembleDAgger's novelty "
         "beside a learned risk 1 - Q of failing the task, thresholds at a target rate of "
-        "0.1; success as the env defines it, or the line's success_return.",
+        f"0.1; success {success}.",
     )
 
 
@@ -849,18 +855,12 @@ def _interactive_hopper_thrifty(scale: str) -> FigureSpec:
     """ThriftyDAgger on the gated Hopper figure's panel: the same tau = 1 as its other
     gates, and success as not falling (``success="survival"``: Hopper defines no success;
     its failure is the fall that terminates the episode)."""
-    spec = _thrifty(
+    return _thrifty(
         _interactive_hopper(scale),
         "interactive-hopper-thrifty",
         {"tau": 1.0, "success": "survival"},
-    )
-    return dataclasses.replace(
-        spec,
-        notes=spec.notes.replace(
-            "success as the env defines it, or the line's success_return.",
-            "success as not falling (Hopper terminates the episode at a fall): Q is the "
-            "discounted chance of not falling, 1 - gamma^(steps to the fall).",
-        ),
+        "as not falling (Hopper terminates the episode at a fall): Q is the discounted "
+        "chance of not falling, 1 - gamma^(steps to the fall)",
     )
 
 

@@ -193,7 +193,7 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
             from dartil.machine import cnn_block_side
 
             first = cnn_block_side()
-            return (first, 5 - first)
+            return (first, *(side for side in (3, 2) if side != first))
         return (3, 2)
 
     def _batch(self, images: np.ndarray, index):
