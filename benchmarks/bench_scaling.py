@@ -2,12 +2,15 @@
 where it needs a learner (``evaluate_at``: the last iteration only).
 
     python benchmarks/bench_scaling.py [--task Hopper-v5] [--trials 3]
-        [--schedule published|humanoid] [--backend serial|processes|ray] [--workers 2]
-        [--address auto] [--scaling]
+        [--schedule published|humanoid|once] [--methods DAgger,DART]
+        [--backend serial|processes|ray] [--workers 2] [--address auto] [--scaling]
 
 ``--task driving``: the driving sim at the paper's M = 100 and N = 4, the planner
 labelling (Fig. 4's quick spec otherwise: the CNN on 64 x 64 images; DART's eps
 estimated after every iteration from C = 10 extra rollouts), BC as "Supervised".
+``--schedule once`` sets DART's noise once, before iteration 1, from the learner fitted
+after iteration 0, and keeps it (the published MuJoCo schedule's shape, with one update):
+DART then fits twice, after iteration 0 and at the end, wherever it runs.
 
 The published schedule: 20 demonstrations, one an iteration, every 10th step kept, DART's
 Sigma set before iterations 1 and 7 (``test.sh`` at 0e527fa); the Humanoid one: 200
@@ -23,14 +26,21 @@ per run). ``--address`` joins a running Ray cluster (``--backend ray``).
 
 ``--scaling`` measures DART alone, serially and on ``--backend`` with 1 and with
 ``--workers`` workers (2 by default), in turns, and prints each one's compute and
-collection against the ideal: the serial time over the workers (1.00 is the ideal).
-Timings compare only within one run on one machine.
+collection against the ideal: the serial time over the workers (1.00 is the ideal). In
+the same turns it measures the machine's ceiling for two workers on this task (as
+``bench_backends.py`` does on the driving sim): the expert's ``--ceiling-episodes``
+rollouts collected by one plain process alone, then in two halves by two at once, nothing
+sent back; the first's seconds over the busier half's are what two processes can give
+here before any transfer. Timings compare only within one run on one machine.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
+import time
+from concurrent.futures import ProcessPoolExecutor
 from contextlib import ExitStack
 from functools import partial
 
@@ -38,9 +48,12 @@ from dartil.experiments.specs import figure_spec
 from dartil.learners import named_learner
 from dartil.machine import summary
 
+#: A schedule's (the last iteration, DART's noise updates); None: the panel's own. On the
+#: driving sim "published" is Fig. 4's own protocol (eps after every iteration).
 SCHEDULES = {
     "published": (19, [1, 7]),
     "humanoid": (199, list(range(60, 200, 15))),
+    "once": (None, [1]),
 }
 
 
@@ -75,24 +88,28 @@ class _Setting:
 
 
 def _method(setting: _Setting, label: str, schedule: str):
-    """The panel's line ``label`` as a method, at ``schedule`` (MuJoCo's) and its N."""
+    """The panel's line ``label`` as a method, at ``schedule`` and its N."""
     from dartil.methods import make_method
 
     line = next(m for m in setting.panel.methods if m.label == label)
-    if setting.task == DRIVING:
-        return make_method(line.method, **line.params), setting.panel.iterations
     iterations, updates = SCHEDULES[schedule]
     params = dict(line.params)
+    if setting.task == DRIVING:  # Fig. 4's own protocol, or DART's noise set "once"
+        if schedule == "humanoid":
+            raise SystemExit("--schedule: the driving sim has no 'humanoid' schedule")
+        if schedule == "once" and line.method == "dart":
+            params["updates"] = updates
+        return make_method(line.method, **params), setting.panel.iterations
     if "updates" in params:
         params["updates"] = updates
     if "actor_updates" in params:
         params["actor_updates"] = updates
-    return make_method(line.method, **params), iterations
+    return make_method(line.method, **params), iterations or setting.panel.iterations
 
 
 def _trial(setting: _Setting, label: str, seed: int, schedule: str, backend):
     """One trial's :class:`dartil.tracking.IterationTimes` (its one record's: every
-    iteration's seconds add up in it)."""
+    iteration's seconds add up in it) and its record (what the compute bought)."""
     import dartil
 
     panel = setting.panel
@@ -111,20 +128,22 @@ def _trial(setting: _Setting, label: str, seed: int, schedule: str, backend):
         raw_actions=panel.raw_actions,
         evaluate_at=[iterations],
         backend=backend,
-        callbacks=[lambda record, times: seen.append(times)],
+        callbacks=[lambda record, times: seen.append((times, record))],
     )
-    (times,) = seen
-    return times
+    (found,) = seen
+    return found
 
 
 def _compare(setting: _Setting, args, reuse) -> None:
-    """DAgger's compute over DART's (and BC's beside them), ``args.trials`` trials each."""
+    """DAgger's compute over DART's (and BC's beside them unless ``args.methods`` leaves
+    it out), ``args.trials`` trials each."""
     seconds = {}
-    for label in (setting.panel.methods[0].label, "DAgger", "DART"):
-        trials = [
+    for label in args.methods:
+        found = [
             _trial(setting, label, seed, args.schedule, reuse.backend(setting))
             for seed in range(args.trials)
         ]
+        trials, records = [t for t, _ in found], [r for _, r in found]
         times = [t.compute for t in trials]
         seconds[label] = times
         parts = {
@@ -135,11 +154,55 @@ def _compare(setting: _Setting, args, reuse) -> None:
             f"{label}: compute {_mean_se(times)} s a trial "
             f"(collect {parts['collect']:.2f}, of it labels {parts['label']:.2f}; fit "
             f"{parts['fit']:.2f}; estimate {parts['estimate']:.2f}; evaluation "
-            f"{parts['evaluate']:.2f} apart)",
+            f"{parts['evaluate']:.2f} apart); at its end "
+            f"{_mean_se([r.normalized_reward for r in records])} of the supervisor's reward, "
+            f"{statistics.mean(r.samples for r in records):,.0f} labelled steps",
             flush=True,
         )
+    if not {"DAgger", "DART"} <= seconds.keys():
+        return
     ratios = [a / b for a, b in zip(seconds["DAgger"], seconds["DART"], strict=True)]
     print(f"DAgger's compute over DART's: {_mean_se(ratios)}")
+
+
+_WORKER = None  # in each process of the ceiling's pool
+
+
+def _start_worker(make_env, supervisor) -> None:
+    from dartil.backends.base import Worker
+    from dartil.freed_memory import keep_freed_memory
+
+    global _WORKER
+    keep_freed_memory()  # (as dartil's own workers do: the ceiling is theirs, less sending)
+    _WORKER = Worker(make_env, supervisor)
+
+
+def _busy_seconds(request) -> tuple[int, float]:
+    """Collect ``request`` here: (this pid, the seconds it took)."""
+    start = time.perf_counter()
+    _WORKER.collect(request)
+    return os.getpid(), time.perf_counter() - start
+
+
+def _ceiling(setting: _Setting, pool: ProcessPoolExecutor, seed: int, episodes: int) -> float:
+    """One plain process's seconds for the expert's ``episodes`` rollouts over the busier
+    process's when two collect half each at once (nothing sent back)."""
+    from dartil.envs.probe import horizon_of
+    from dartil.methods import Behavior
+    from dartil.rollout import Purpose, RolloutRequest, episode_seeds
+
+    env = setting.make_env()
+    space, horizon = env.action_space, horizon_of(env)
+    env.close()
+    seeds = episode_seeds(seed, 0, Purpose.TRAIN, episodes)
+    request = RolloutRequest(
+        seeds, Behavior(), horizon, space, raw_actions=setting.panel.raw_actions
+    )
+    ((_, alone),) = pool.map(_busy_seconds, [request])
+    busy: dict[int, float] = {}
+    for pid, seconds in pool.map(_busy_seconds, request.split(2)):
+        busy[pid] = busy.get(pid, 0.0) + seconds
+    return alone / max(busy.values())
 
 
 def _scaling(setting: _Setting, args) -> None:
@@ -154,15 +217,18 @@ def _scaling(setting: _Setting, args) -> None:
         f"{args.backend}, {workers} workers": BackendConfig(args.backend, workers, args.address),
     }
     found = {name: [] for name in ways}
+    ceilings = []
     with ExitStack() as pools:  # (closed at the end, or aborted on an error)
         reuses = {name: pools.enter_context(BackendReuse(way)) for name, way in ways.items()}
+        plain = pools.enter_context(_plain_pool(setting))
         for reuse in reuses.values():  # warm-up: each pool started, its imports done
             _trial(setting, "DART", 0, "published", reuse.backend(setting))
+        _ceiling(setting, plain, 0, 2)
         for seed in range(args.trials):
             for name, reuse in reuses.items():
-                found[name].append(
-                    _trial(setting, "DART", seed, args.schedule, reuse.backend(setting))
-                )
+                times, _ = _trial(setting, "DART", seed, args.schedule, reuse.backend(setting))
+                found[name].append(times)
+            ceilings.append(_ceiling(setting, plain, 1 + seed, args.ceiling_episodes))
     serial = found["serial"]
     for name, trials in found.items():
         n = ways[name].workers or 1
@@ -176,6 +242,35 @@ def _scaling(setting: _Setting, args) -> None:
             f"{_mean_se(ideal_collect)}",
             flush=True,
         )
+    print(
+        f"the ceiling, 2 plain processes, {args.ceiling_episodes} of the expert's rollouts "
+        f"in halves, nothing sent: {_mean_se(ceilings)}x one process alone"
+    )
+
+
+def _plain_pool(setting: _Setting) -> ProcessPoolExecutor:
+    """Two plain worker processes, each with its envs and the supervisor (the ceiling's)."""
+    from dartil.interrupts import forkserver
+
+    return ProcessPoolExecutor(
+        2,
+        mp_context=forkserver(),
+        initializer=_start_worker,
+        initargs=(setting.make_env, setting.supervisor),
+    )
+
+
+def _labels(setting: _Setting, methods: str | None) -> list[str]:
+    """``--methods``' labels, checked against the panel; by default BC's line (Supervised
+    on the driving sim), DAgger and DART."""
+    known = [m.label for m in setting.panel.methods]
+    if methods is None:
+        return [known[0], "DAgger", "DART"]
+    labels = [label.strip() for label in methods.split(",")]
+    unknown = [label for label in labels if label not in known]
+    if unknown:
+        raise SystemExit(f"--methods: {', '.join(unknown)} not among {', '.join(known)}")
+    return labels
 
 
 def _mean_se(values) -> str:
@@ -191,19 +286,21 @@ def main() -> None:
     parser.add_argument("--backend", default="serial")
     parser.add_argument("--workers", type=int, default=None)
     parser.add_argument("--address", default=None, help="a Ray cluster (--backend ray)")
+    parser.add_argument("--methods", default=None, help="labels, comma-separated")
     parser.add_argument("--scaling", action="store_true", help="DART on 1 and 2 workers")
+    parser.add_argument("--ceiling-episodes", type=int, default=100, help="(--scaling)")
     args = parser.parse_args()
     from dartil.backends import BackendConfig, BackendReuse
 
     print(f"machine: {summary()}")
     print(f"{args.task}, the {args.schedule} schedule, {args.trials} trials, {args.backend}")
     setting = _Setting(args.task)
+    args.methods = _labels(setting, args.methods)
     if args.scaling:
         _scaling(setting, args)
         return
     with BackendReuse(BackendConfig(args.backend, args.workers, args.address)) as reuse:
-        first = setting.panel.methods[0].label  # (BC's line: Supervised on the driving sim)
-        _trial(setting, first, 0, "published", reuse.backend(setting))  # warm-up: imports, a fit
+        _trial(setting, args.methods[0], 0, "published", reuse.backend(setting))  # warm-up
         _compare(setting, args, reuse)
 
 

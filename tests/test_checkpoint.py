@@ -501,9 +501,11 @@ def _same_weights(a, b) -> None:
         assert x.equal(y), name
 
 
-def _fit_stopped_after(checkpoint: Checkpoint, epochs_saved: int, learner, X, y, iteration=1):
+def _fit_stopped_after(
+    checkpoint: Checkpoint, epochs_saved: int, learner, X, y, iteration=1, groups=None
+):
     """Fit ``learner`` inside ``checkpoint``'s iteration, interrupted right after it saved
-    the progress of ``epochs_saved`` epochs."""
+    the progress of ``epochs_saved`` epochs (or steps)."""
     from dartil.checkpoint import FitProgress
 
     save = FitProgress.save
@@ -516,7 +518,7 @@ def _fit_stopped_after(checkpoint: Checkpoint, epochs_saved: int, learner, X, y,
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(FitProgress, "save", save_then_stop)
         with pytest.raises(KeyboardInterrupt), checkpoint.fitting(iteration):
-            learner.fit(X, y)
+            learner.fit(X, y) if groups is None else learner.fit(X, y, groups)
 
 
 @pytest.mark.parametrize(
@@ -565,7 +567,7 @@ def test_an_interrupted_step_counted_fit_goes_on_from_its_last_saved_step(tmp_pa
     """The authors' step-counted fit (max_steps, batches drawn by trajectory, the
     accuracy stop), killed after step 13 of 40 was saved, runs only steps 14-40 when
     resumed and ends with the uninterrupted fit's weights and accuracies, bit for bit."""
-    from dartil.checkpoint import FitProgress, fit_saved
+    from dartil.checkpoint import fit_saved
 
     X, y = _images(200)
     groups = np.repeat(np.arange(20), 10)
@@ -583,17 +585,7 @@ def test_an_interrupted_step_counted_fit_goes_on_from_its_last_saved_step(tmp_pa
     whole = learner().fit(X, y, groups)
     assert whole.n_steps_ == 40
     checkpoint = Checkpoint(tmp_path, "run", fit_every=0.0)
-    save = FitProgress.save
-
-    def save_then_stop(self, fingerprint, epoch, state, **unit):
-        save(self, fingerprint, epoch, state, **unit)
-        if epoch == 13:
-            raise KeyboardInterrupt
-
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(FitProgress, "save", save_then_stop)
-        with pytest.raises(KeyboardInterrupt), checkpoint.fitting(1):
-            learner().fit(X, y, groups)
+    _fit_stopped_after(checkpoint, 13, learner(), X, y, groups=groups)
     assert fit_saved(tmp_path) == (13, "steps")
     resumed, batches = learner(), []
     batch = resumed._batch
@@ -612,6 +604,34 @@ def test_an_interrupted_step_counted_fit_goes_on_from_its_last_saved_step(tmp_pa
     other = _cnn(**{**options, "learning_rate": 0.5})  # another fit: not its progress
     with pytest.warns(RuntimeWarning, match="belongs to another fit"), checkpoint.fitting(1):
         other.fit(X, y, groups)
+
+
+def test_a_step_counted_fit_whose_progress_cannot_be_restored_starts_over(tmp_path):
+    """Saved steps whose state fails part-way through its restore (the network and the
+    momentum put back, then the batch draws refused, as a state from another numpy would
+    be): a warning, and the fit from its first step, to the uninterrupted weights."""
+    from dartil.checkpoint import FitProgress
+
+    X, y = _images(120)
+    groups = np.repeat(np.arange(12), 10)
+    whole = _cnn(**_STEPS).fit(X, y, groups)
+    checkpoint = Checkpoint(tmp_path, "run", fit_every=0.0)
+    _fit_stopped_after(checkpoint, 2, _cnn(**_STEPS), X, y, groups=groups)
+    load = FitProgress.load
+
+    def foreign_draws(self, fingerprint):
+        found = load(self, fingerprint)
+        assert found is not None and found[0] == 2  # (its own progress, found)
+        return found[0], {**found[1], "draws": {"bit_generator": "no such generator"}}
+
+    fresh = _cnn(**_STEPS)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(FitProgress, "load", foreign_draws)
+        warned = pytest.warns(RuntimeWarning, match="starts from its first step")
+        with warned, checkpoint.fitting(1):
+            fresh.fit(X, y, groups)
+    _same_weights(fresh, whole)
+    assert fresh.n_steps_ == whole.n_steps_ == 3
 
 
 def test_a_fit_never_trusts_progress_that_is_not_its_own(tmp_path):

@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import copy
 import hashlib
-import warnings
 
 import numpy as np
 from sklearn.base import BaseEstimator
 from sklearn.utils import check_random_state
 
 from dartil.freed_memory import keep_freed_memory
-from dartil.learners.progress import current_fit_progress
+from dartil.learners.progress import current_fit_progress, warn_unrestorable
 from dartil.row_sample import spaced_rows
 from dartil.validation import positive_int
 
@@ -154,12 +153,7 @@ class TorchEstimator(BaseEstimator):
         try:
             return (0 if saved is None else _restore(saved[1], *objects)), objects
         except Exception as error:
-            warnings.warn(
-                f"the fit's progress could not be restored ({type(error).__name__}: "
-                f"{error}): the fit starts from its first epoch",
-                RuntimeWarning,
-                stacklevel=4,
-            )
+            warn_unrestorable(error, "epoch", stacklevel=4)
             if first is not None:
                 self.network_.load_state_dict(first)
             return 0, begin()

@@ -14,10 +14,11 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import warnings
 from collections.abc import Iterator
 from typing import Any
 
-__all__ = ["current_fit_progress", "fit_progress"]
+__all__ = ["current_fit_progress", "fit_progress", "warn_unrestorable"]
 
 _FIT: contextvars.ContextVar[Any] = contextvars.ContextVar("dartil_fit_progress", default=None)
 
@@ -35,3 +36,14 @@ def fit_progress(progress: Any) -> Iterator[Any]:
         yield progress
     finally:
         _FIT.reset(token)
+
+
+def warn_unrestorable(error: Exception, start: str, stacklevel: int) -> None:
+    """Say that saved progress could not be restored (saved by another torch, say), and
+    that the fit starts from its first ``start`` ("epoch", "step") instead."""
+    warnings.warn(
+        f"the fit's progress could not be restored ({type(error).__name__}: {error}): "
+        f"the fit starts from its first {start}",
+        RuntimeWarning,
+        stacklevel=stacklevel + 1,
+    )

@@ -146,9 +146,7 @@ class _Saved:
     def of(cls, estimator, images, labels, groups, seed: int, fit: _Steps, warm: bool):
         """Where ``fit`` keeps its progress; restores what was saved for this same fit
         (on a state that cannot be restored, a warning, and the fit from its start)."""
-        import warnings
-
-        from dartil.learners.progress import current_fit_progress
+        from dartil.learners.progress import current_fit_progress, warn_unrestorable
 
         progress = current_fit_progress()
         if progress is None:
@@ -165,12 +163,7 @@ class _Saved:
             try:
                 fit.restore(found[1])
             except Exception as error:
-                warnings.warn(
-                    f"the fit's progress could not be restored ({type(error).__name__}: "
-                    f"{error}): the fit starts from its first step",
-                    RuntimeWarning,
-                    stacklevel=3,
-                )
+                warn_unrestorable(error, "step", stacklevel=3)
                 fit.restore(first)
         return saved
 
