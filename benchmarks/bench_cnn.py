@@ -1,7 +1,7 @@
 """Training throughput of Fig. 4's CNNs at 300 x 300 against the CPU's own limit.
 
     python benchmarks/bench_cnn.py [--network paper|authors|both] [--frames N]
-                                   [--threads 2] [--bf16] [--no-breakdown]
+                                   [--threads 2] [--bf16] [--compile] [--no-breakdown]
 
 Two networks: the paper's (Sec. 6.2: conv 1 -> 5, 7 x 7, "valid", ReLU, FC to 60, ReLU,
 FC to 5; batch 64) and the authors' (``tensornet.py``: the same convolution with "same"
@@ -18,7 +18,9 @@ convolution (the default), space-to-depth on blocks of 3 and of 2, ``"auto"`` (t
 side :func:`dartil.machine.cnn_block_side` picks for this CPU), and the bf16 forms.
 Then where a step's time goes, per layer and per pass. The bf16 rows run only where the
 CPU has bf16 instructions (``avx512_bf16`` or ``amx_bf16``), or with ``--bf16``:
-elsewhere bf16 is emulated, many times slower than fp32.
+elsewhere bf16 is emulated, many times slower than fp32. ``--compile`` adds plain
+PyTorch's channels-last step (forward, loss and backward) under ``torch.compile``
+(inductor, which needs a C++ compiler; its compile takes minutes, not timed).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import argparse
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 import torch
@@ -112,7 +115,9 @@ def matmul_rate(side: int = 4096) -> float:
     return 2 * side**3 / _best(lambda: a @ b) / 1e9
 
 
-def plain(net: Network, images, labels, channels_last: bool = False, bf16: bool = False) -> float:
+def plain(
+    net: Network, images, labels, channels_last: bool = False, bf16: bool = False, compiled=False
+) -> float:
     network = net.build()
     if channels_last:
         network = network.to(memory_format=torch.channels_last)
@@ -120,13 +125,18 @@ def plain(net: Network, images, labels, channels_last: bool = False, bf16: bool 
     optimizer = torch.optim.SGD(network.parameters(), lr=0.003, momentum=0.9)
     loss = nn.CrossEntropyLoss()
 
+    def backward(batch):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            value = loss(network(images[batch]), labels[batch])
+        value.backward()
+
+    if compiled:
+        backward = torch.compile(backward)
+
     def epoch():
         for start in range(0, len(images), net.batch):
             optimizer.zero_grad()
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                batch = slice(start, start + net.batch)
-                value = loss(network(images[batch]), labels[batch])
-            value.backward()
+            backward(slice(start, start + net.batch))
             optimizer.step()
 
     return len(images) / _best(epoch)
@@ -137,14 +147,23 @@ def dartil_cnn(net: Network, frames, labels, **options) -> float:
     return len(frames) / _best(lambda: model.fit(frames, labels))
 
 
-def paths(net: Network, frames, labels, images, targets, bf16: bool):
-    """(name, needs bf16, measure) for each training path."""
+def paths(net: Network, frames, labels, images, targets, bf16: bool, compiled: bool = False):
+    """(name, needs bf16, measure) for each training path (``compiled``: with
+    ``torch.compile``'s)."""
     auto = cnn_block_side()
     cnn = lambda **options: lambda: dartil_cnn(net, frames, labels, **options)  # noqa: E731
     blocks = {"convolution": "space-to-depth"}
+    compile_row = (
+        (
+            "plain PyTorch, channels-last, torch.compile",
+            False,
+            partial(plain, net, images, targets, True, compiled=True),
+        ),
+    )
     return (
         ("plain PyTorch, fp32", False, lambda: plain(net, images, targets)),
         ("plain PyTorch, channels-last", False, lambda: plain(net, images, targets, True)),
+        *(compile_row if compiled else ()),
         ("plain PyTorch, bf16 autocast", True, lambda: plain(net, images, targets, bf16=True)),
         ("dartil CNNClassifier, fp32 (the default)", False, cnn()),
         ('dartil, precision="bf16"', True, cnn(precision="bf16")),
@@ -192,7 +211,7 @@ def breakdown(net: Network) -> Iterator[tuple[str, float]]:
     yield "SGD update (momentum, fused as dartil's)", _best(fused.step)
 
 
-def measure(net: Network, count: int, roofline: float, bf16: bool, parts: bool) -> None:
+def measure(net: Network, count: int, roofline: float, args, bf16: bool) -> None:
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (count, SIDE, SIDE), dtype=np.uint8)
     labels = rng.integers(0, CLASSES, count)
@@ -205,10 +224,10 @@ def measure(net: Network, count: int, roofline: float, bf16: bool, parts: bool) 
         f"training frame; the roofline {roofline:.1f} GFLOP/s is {roofline * 1e9 / flops:.0f} "
         "frames/s"
     )
-    for name, is_bf16, rate in paths(net, frames, labels, images, targets, bf16):
+    for name, is_bf16, rate in paths(net, frames, labels, images, targets, bf16, args.compile):
         if bf16 or not is_bf16:
             _row(name, rate(), flops, roofline)
-    if parts:
+    if not args.no_breakdown:
         print(f"where a step of {net.batch} frames goes, each part alone:")
         for name, seconds in breakdown(net):
             print(f"  {name:62s} {seconds * 1e3:7.1f} ms", flush=True)
@@ -231,6 +250,7 @@ def main() -> None:
     parser.add_argument(
         "--bf16", action="store_true", help="run the bf16 rows on a CPU without bf16 as well"
     )
+    parser.add_argument("--compile", action="store_true", help="a torch.compile row too")
     parser.add_argument("--no-breakdown", action="store_true", help="the paths only")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -246,7 +266,7 @@ def main() -> None:
     print(f"the roofline: a 4096 x 4096 fp32 matmul, {roofline:.1f} GFLOP/s")
     chosen = NETWORKS.values() if args.network == "both" else (NETWORKS[args.network],)
     for net in chosen:
-        measure(net, args.frames or 4 * net.batch, roofline, bf16, not args.no_breakdown)
+        measure(net, args.frames or 4 * net.batch, roofline, args, bf16)
 
 
 if __name__ == "__main__":

@@ -24,9 +24,9 @@ estimation), then DAgger's over DART's. The trials of a backend share one pool
 (:class:`dartil.backends.BackendReuse`: its start-up is paid once; Ray's actors are made
 per run). ``--address`` joins a running Ray cluster (``--backend ray``).
 
-``--scaling`` measures DART alone, serially and on ``--backend`` with 1 and with
-``--workers`` workers (2 by default), in turns, and prints each one's compute and
-collection against the ideal: the serial time over the workers (1.00 is the ideal). In
+``--scaling`` measures DART alone (or ``--methods``), serially and on ``--backend`` with
+1 and with ``--workers`` workers (2 by default), in turns, and prints each one's compute
+and collection against the ideal: the serial time over the workers (1.00 is the ideal). In
 the same turns it measures the machine's ceiling for two workers on this task (as
 ``bench_backends.py`` does on the driving sim): the expert's ``--ceiling-episodes``
 rollouts collected by one plain process alone, then in two halves by two at once, nothing
@@ -206,8 +206,9 @@ def _ceiling(setting: _Setting, pool: ProcessPoolExecutor, seed: int, episodes: 
 
 
 def _scaling(setting: _Setting, args) -> None:
-    """DART's compute and collection serially and on ``args.backend`` with 1 and
-    ``args.workers`` workers, trial by trial in turns, against the ideal."""
+    """Each of ``args.methods``' compute and collection serially and on ``args.backend``
+    with 1 and ``args.workers`` workers, trial by trial in turns, against the ideal; and
+    the machine's ceiling in the same turns."""
     from dartil.backends import BackendConfig, BackendReuse
 
     workers = args.workers or 2
@@ -216,28 +217,28 @@ def _scaling(setting: _Setting, args) -> None:
         f"{args.backend}, 1 worker": BackendConfig(args.backend, 1, args.address),
         f"{args.backend}, {workers} workers": BackendConfig(args.backend, workers, args.address),
     }
-    found = {name: [] for name in ways}
+    found = {(label, name): [] for label in args.methods for name in ways}
     ceilings = []
     with ExitStack() as pools:  # (closed at the end, or aborted on an error)
         reuses = {name: pools.enter_context(BackendReuse(way)) for name, way in ways.items()}
         plain = pools.enter_context(_plain_pool(setting))
         for reuse in reuses.values():  # warm-up: each pool started, its imports done
-            _trial(setting, "DART", 0, "published", reuse.backend(setting))
+            _trial(setting, args.methods[0], 0, "published", reuse.backend(setting))
         _ceiling(setting, plain, 0, 2)
         for seed in range(args.trials):
-            for name, reuse in reuses.items():
-                times, _ = _trial(setting, "DART", seed, args.schedule, reuse.backend(setting))
-                found[name].append(times)
+            for (label, name), trials in found.items():
+                backend = reuses[name].backend(setting)
+                trials.append(_trial(setting, label, seed, args.schedule, backend)[0])
             ceilings.append(_ceiling(setting, plain, 1 + seed, args.ceiling_episodes))
-    serial = found["serial"]
-    for name, trials in found.items():
+    for (label, name), trials in found.items():
+        serial = found[label, "serial"]
         n = ways[name].workers or 1
         compute = [t.compute for t in trials]
         collect = [t.collect for t in trials]
         ideal = [s.compute / n / c for s, c in zip(serial, compute, strict=True)]
         ideal_collect = [s.collect / n / c for s, c in zip(serial, collect, strict=True)]
         print(
-            f"DART, {name}: compute {_mean_se(compute)} s a trial, of the ideal "
+            f"{label}, {name}: compute {_mean_se(compute)} s a trial, of the ideal "
             f"{_mean_se(ideal)}; collection {_mean_se(collect)} s, of the ideal "
             f"{_mean_se(ideal_collect)}",
             flush=True,
@@ -260,12 +261,12 @@ def _plain_pool(setting: _Setting) -> ProcessPoolExecutor:
     )
 
 
-def _labels(setting: _Setting, methods: str | None) -> list[str]:
-    """``--methods``' labels, checked against the panel; by default BC's line (Supervised
-    on the driving sim), DAgger and DART."""
+def _labels(setting: _Setting, methods: str | None, default=None) -> list[str]:
+    """``--methods``' labels, checked against the panel; by default ``default``, or BC's
+    line (Supervised on the driving sim), DAgger and DART."""
     known = [m.label for m in setting.panel.methods]
     if methods is None:
-        return [known[0], "DAgger", "DART"]
+        return default or [known[0], "DAgger", "DART"]
     labels = [label.strip() for label in methods.split(",")]
     unknown = [label for label in labels if label not in known]
     if unknown:
@@ -287,7 +288,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=None)
     parser.add_argument("--address", default=None, help="a Ray cluster (--backend ray)")
     parser.add_argument("--methods", default=None, help="labels, comma-separated")
-    parser.add_argument("--scaling", action="store_true", help="DART on 1 and 2 workers")
+    parser.add_argument("--scaling", action="store_true", help="1 and 2 workers against serial")
     parser.add_argument("--ceiling-episodes", type=int, default=100, help="(--scaling)")
     args = parser.parse_args()
     from dartil.backends import BackendConfig, BackendReuse
@@ -295,7 +296,7 @@ def main() -> None:
     print(f"machine: {summary()}")
     print(f"{args.task}, the {args.schedule} schedule, {args.trials} trials, {args.backend}")
     setting = _Setting(args.task)
-    args.methods = _labels(setting, args.methods)
+    args.methods = _labels(setting, args.methods, ["DART"] if args.scaling else None)
     if args.scaling:
         _scaling(setting, args)
         return
