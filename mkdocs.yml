@@ -33,7 +33,7 @@ nav:
       - "The gated family on Hopper: the cells so far": results/interactive-hopper/README.md
       - "ThriftyDAgger on the Grid World: the cells": results/interactive-gridworld-thrifty/README.md
       - "ThriftyDAgger on LunarLander: the cells": results/interactive-lunar-thrifty/README.md
-      - "ThriftyDAgger on Hopper: the cells so far": results/interactive-hopper-thrifty/README.md
+      - "ThriftyDAgger on Hopper: the cells": results/interactive-hopper-thrifty/README.md
   - Your own task: your-task.md
   - "Your own continuous task, end to end": your-continuous-task.md
   - "The gated interactive family": interactive.md
