@@ -19,8 +19,9 @@ side :func:`dartil.machine.cnn_block_side` picks for this CPU), and the bf16 for
 Then where a step's time goes, per layer and per pass. The bf16 rows run only where the
 CPU has bf16 instructions (``avx512_bf16`` or ``amx_bf16``), or with ``--bf16``:
 elsewhere bf16 is emulated, many times slower than fp32. ``--compile`` adds plain
-PyTorch's channels-last step (forward, loss and backward) under ``torch.compile``
-(inductor, which needs a C++ compiler; its compile takes minutes, not timed).
+PyTorch's channels-last network under ``torch.compile`` (inductor, which needs a C++
+compiler: its forward and backward compiled at the first batch, a minute or two, not
+timed; every batch has one shape).
 """
 
 from __future__ import annotations
@@ -125,18 +126,15 @@ def plain(
     optimizer = torch.optim.SGD(network.parameters(), lr=0.003, momentum=0.9)
     loss = nn.CrossEntropyLoss()
 
-    def backward(batch):
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            value = loss(network(images[batch]), labels[batch])
-        value.backward()
-
-    if compiled:
-        backward = torch.compile(backward)
+    step = torch.compile(network) if compiled else network  # (compiled: on the first batch)
 
     def epoch():
         for start in range(0, len(images), net.batch):
             optimizer.zero_grad()
-            backward(slice(start, start + net.batch))
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                batch = slice(start, start + net.batch)
+                value = loss(step(images[batch]), labels[batch])
+            value.backward()
             optimizer.step()
 
     return len(images) / _best(epoch)

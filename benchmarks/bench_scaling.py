@@ -27,16 +27,19 @@ per run). ``--address`` joins a running Ray cluster (``--backend ray``).
 ``--scaling`` measures DART alone (or ``--methods``), serially and on ``--backend`` with
 1 and with ``--workers`` workers (2 by default), in turns, and prints each one's compute
 and collection against the ideal: the serial time over the workers (1.00 is the ideal). In
-the same turns it measures the machine's ceiling for two workers on this task (as
+the same turns it measures the machine's ceiling for that many workers on this task (as
 ``bench_backends.py`` does on the driving sim): the expert's ``--ceiling-episodes``
-rollouts collected by one plain process alone, then in two halves by two at once, nothing
-sent back; the first's seconds over the busier half's are what two processes can give
-here before any transfer. Timings compare only within one run on one machine.
+rollouts collected by one plain process alone, then dealt to the workers' number of
+plain processes at once, nothing sent back; the first's seconds over the busiest one's
+are what that many processes give here before any transfer (a measurement, not a bound:
+it has come out above the worker count). Timings compare only within one run on one
+machine.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import statistics
 import time
@@ -95,8 +98,6 @@ def _method(setting: _Setting, label: str, schedule: str):
     iterations, updates = SCHEDULES[schedule]
     params = dict(line.params)
     if setting.task == DRIVING:  # Fig. 4's own protocol, or DART's noise set "once"
-        if schedule == "humanoid":
-            raise SystemExit("--schedule: the driving sim has no 'humanoid' schedule")
         if schedule == "once" and line.method == "dart":
             params["updates"] = updates
         return make_method(line.method, **params), setting.panel.iterations
@@ -156,7 +157,9 @@ def _compare(setting: _Setting, args, reuse) -> None:
             f"{parts['fit']:.2f}; estimate {parts['estimate']:.2f}; evaluation "
             f"{parts['evaluate']:.2f} apart); at its end "
             f"{_mean_se([r.normalized_reward for r in records])} of the supervisor's reward, "
-            f"{statistics.mean(r.samples for r in records):,.0f} labelled steps",
+            f"{statistics.mean(r.samples for r in records):,.0f} labelled steps; its last "
+            f"iteration's noise: eps {statistics.mean(r.epsilon for r in records):.3f}, "
+            f"tr Sigma {statistics.mean(r.noise_trace for r in records):.3g}",
             flush=True,
         )
     if not {"DAgger", "DART"} <= seconds.keys():
@@ -168,13 +171,16 @@ def _compare(setting: _Setting, args, reuse) -> None:
 _WORKER = None  # in each process of the ceiling's pool
 
 
-def _start_worker(make_env, supervisor) -> None:
+def _start_worker(make_env, supervisor, episodes: int) -> None:
+    """A ceiling's process: its worker, with the envs of ``episodes`` rollouts built
+    before anything is timed."""
     from dartil.backends.base import Worker
     from dartil.freed_memory import keep_freed_memory
 
     global _WORKER
     keep_freed_memory()  # (as dartil's own workers do: the ceiling is theirs, less sending)
     _WORKER = Worker(make_env, supervisor)
+    _WORKER.envs = [make_env() for _ in range(episodes)]
 
 
 def _busy_seconds(request) -> tuple[int, float]:
@@ -184,25 +190,46 @@ def _busy_seconds(request) -> tuple[int, float]:
     return os.getpid(), time.perf_counter() - start
 
 
-def _ceiling(setting: _Setting, pool: ProcessPoolExecutor, seed: int, episodes: int) -> float:
-    """One plain process's seconds for the expert's ``episodes`` rollouts over the busier
-    process's when two collect half each at once (nothing sent back)."""
-    from dartil.envs.probe import horizon_of
-    from dartil.methods import Behavior
-    from dartil.rollout import Purpose, RolloutRequest, episode_seeds
+class _Ceiling:
+    """What ``workers`` plain processes give on this task: the expert's ``episodes``
+    rollouts collected by one of them alone, then dealt to all at once (nothing sent
+    back); the first's seconds over the busiest process's."""
 
-    env = setting.make_env()
-    space, horizon = env.action_space, horizon_of(env)
-    env.close()
-    seeds = episode_seeds(seed, 0, Purpose.TRAIN, episodes)
-    request = RolloutRequest(
-        seeds, Behavior(), horizon, space, raw_actions=setting.panel.raw_actions
-    )
-    ((_, alone),) = pool.map(_busy_seconds, [request])
-    busy: dict[int, float] = {}
-    for pid, seconds in pool.map(_busy_seconds, request.split(2)):
-        busy[pid] = busy.get(pid, 0.0) + seconds
-    return alone / max(busy.values())
+    def __init__(self, setting: _Setting, workers: int, episodes: int) -> None:
+        from dartil.interrupts import forkserver
+
+        self.setting, self.workers, self.episodes = setting, workers, episodes
+        self.pool = ProcessPoolExecutor(
+            workers,
+            mp_context=forkserver(),
+            initializer=_start_worker,
+            initargs=(setting.make_env, setting.supervisor, episodes),
+        )
+
+    def __enter__(self) -> _Ceiling:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.pool.shutdown(cancel_futures=True)
+
+    def measure(self, seed: int) -> float:
+        from dartil.envs.probe import horizon_of
+        from dartil.methods import Behavior
+        from dartil.rollout import Purpose, RolloutRequest, episode_seeds
+
+        env = self.setting.make_env()
+        space, horizon = env.action_space, horizon_of(env)
+        env.close()
+        seeds = episode_seeds(seed, 0, Purpose.TRAIN, self.episodes)
+        raw = self.setting.panel.raw_actions
+        request = RolloutRequest(seeds, Behavior(), horizon, space, raw_actions=raw)
+        ((_, alone),) = self.pool.map(_busy_seconds, [request])
+        busy: dict[int, float] = {}
+        for pid, seconds in self.pool.map(_busy_seconds, request.split(self.workers)):
+            busy[pid] = busy.get(pid, 0.0) + seconds
+        if len(busy) < self.workers:  # (one process took two shares: not a ceiling)
+            return math.nan
+        return alone / max(busy.values())
 
 
 def _scaling(setting: _Setting, args) -> None:
@@ -221,15 +248,15 @@ def _scaling(setting: _Setting, args) -> None:
     ceilings = []
     with ExitStack() as pools:  # (closed at the end, or aborted on an error)
         reuses = {name: pools.enter_context(BackendReuse(way)) for name, way in ways.items()}
-        plain = pools.enter_context(_plain_pool(setting))
+        ceiling = pools.enter_context(_Ceiling(setting, workers, args.ceiling_episodes))
         for reuse in reuses.values():  # warm-up: each pool started, its imports done
             _trial(setting, args.methods[0], 0, "published", reuse.backend(setting))
-        _ceiling(setting, plain, 0, 2)
+        ceiling.measure(0)  # (its processes started, their first calls made)
         for seed in range(args.trials):
             for (label, name), trials in found.items():
                 backend = reuses[name].backend(setting)
                 trials.append(_trial(setting, label, seed, args.schedule, backend)[0])
-            ceilings.append(_ceiling(setting, plain, 1 + seed, args.ceiling_episodes))
+            ceilings.append(ceiling.measure(1 + seed))
     for (label, name), trials in found.items():
         serial = found[label, "serial"]
         n = ways[name].workers or 1
@@ -243,21 +270,11 @@ def _scaling(setting: _Setting, args) -> None:
             f"{_mean_se(ideal_collect)}",
             flush=True,
         )
+    dealt = [c for c in ceilings if not math.isnan(c)]  # (NaN: a process took two shares)
     print(
-        f"the ceiling, 2 plain processes, {args.ceiling_episodes} of the expert's rollouts "
-        f"in halves, nothing sent: {_mean_se(ceilings)}x one process alone"
-    )
-
-
-def _plain_pool(setting: _Setting) -> ProcessPoolExecutor:
-    """Two plain worker processes, each with its envs and the supervisor (the ceiling's)."""
-    from dartil.interrupts import forkserver
-
-    return ProcessPoolExecutor(
-        2,
-        mp_context=forkserver(),
-        initializer=_start_worker,
-        initargs=(setting.make_env, setting.supervisor),
+        f"the ceiling, {workers} plain processes, {args.ceiling_episodes} of the expert's "
+        f"rollouts dealt to them, nothing sent: {_mean_se(dealt) if dealt else 'n/a'}x one "
+        f"process alone ({len(dealt)} of {len(ceilings)} turns dealt a share to each)"
     )
 
 
@@ -272,6 +289,19 @@ def _labels(setting: _Setting, methods: str | None, default=None) -> list[str]:
     if unknown:
         raise SystemExit(f"--methods: {', '.join(unknown)} not among {', '.join(known)}")
     return labels
+
+
+def _check(parser: argparse.ArgumentParser, args) -> None:
+    """The arguments' errors, before any pool starts."""
+    if args.task == DRIVING and args.schedule == "humanoid":
+        parser.error("--schedule: the driving sim has no 'humanoid' schedule")
+    if args.ceiling_episodes < (args.workers or 2):
+        parser.error(
+            f"--ceiling-episodes: {args.ceiling_episodes}; needs at least one a worker "
+            f"({args.workers or 2})"
+        )
+    if args.trials < 1:
+        parser.error(f"--trials: {args.trials}; needs at least 1")
 
 
 def _mean_se(values) -> str:
@@ -291,6 +321,7 @@ def main() -> None:
     parser.add_argument("--scaling", action="store_true", help="1 and 2 workers against serial")
     parser.add_argument("--ceiling-episodes", type=int, default=100, help="(--scaling)")
     args = parser.parse_args()
+    _check(parser, args)
     from dartil.backends import BackendConfig, BackendReuse
 
     print(f"machine: {summary()}")
