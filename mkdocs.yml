@@ -30,7 +30,7 @@ nav:
       - "What caps the MuJoCo learners: the cells": results/mujoco-caps/README.md
       - "The gated family on the Grid World: the cells": results/interactive-gridworld/README.md
       - "The gated family on LunarLander: the cells": results/interactive-lunar/README.md
-      - "The gated family on Hopper: the cells so far": results/interactive-hopper/README.md
+      - "The gated family on Hopper: the cells": results/interactive-hopper/README.md
       - "ThriftyDAgger on the Grid World: the cells": results/interactive-gridworld-thrifty/README.md
       - "ThriftyDAgger on LunarLander: the cells": results/interactive-lunar-thrifty/README.md
       - "ThriftyDAgger on Hopper: the cells": results/interactive-hopper-thrifty/README.md
