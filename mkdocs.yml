@@ -22,6 +22,7 @@ nav:
       - "The authors' Grid-World runs": gridworld-authors.md
       - "The authors' driving simulator": driving-authors.md
       - "Fig. 4 at 300 x 300: the cells": results/fig4-300/README.md
+      - "Fig. 4 at 300 x 300, the authors' protocol: the cells so far": results/fig4-300-authors/README.md
       - "Fig. 4 at 300 x 300, the authors' protocol, direct convolution: its cell": results/fig4-300-authors-direct/README.md
       - "MuJoCo at paper scale: the cells": results/mujoco/README.md
       - "MuJoCo under the authors' convention: the cells": results/mujoco-authors/README.md

@@ -31,6 +31,7 @@ BUILT = {
 #: Those run from a spec file of their own (``dartil reproduce FILE``).
 FROM_FILE = {
     "fig4-300": "fig4-300-spec.json",
+    "fig4-300-authors": "fig4-300-authors-spec.json",
     "fig4-300-authors-direct": "fig4-300-authors-direct-spec.json",
 }
 
