@@ -30,7 +30,6 @@ import argparse
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from functools import partial
 
 import numpy as np
 import torch
@@ -151,13 +150,8 @@ def paths(net: Network, frames, labels, images, targets, bf16: bool, compiled: b
     auto = cnn_block_side()
     cnn = lambda **options: lambda: dartil_cnn(net, frames, labels, **options)  # noqa: E731
     blocks = {"convolution": "space-to-depth"}
-    compile_row = (
-        (
-            "plain PyTorch, channels-last, torch.compile",
-            False,
-            partial(plain, net, images, targets, True, compiled=True),
-        ),
-    )
+    compiled_plain = lambda: plain(net, images, targets, True, compiled=True)  # noqa: E731
+    compile_row = (("plain PyTorch, channels-last, torch.compile", False, compiled_plain),)
     return (
         ("plain PyTorch, fp32", False, lambda: plain(net, images, targets)),
         ("plain PyTorch, channels-last", False, lambda: plain(net, images, targets, True)),

@@ -196,9 +196,14 @@ class _Ceiling:
     back); the first's seconds over the busiest process's."""
 
     def __init__(self, setting: _Setting, workers: int, episodes: int) -> None:
+        from dartil.envs.probe import horizon_of
         from dartil.interrupts import forkserver
 
-        self.setting, self.workers, self.episodes = setting, workers, episodes
+        self.workers, self.episodes = workers, episodes
+        env = setting.make_env()  # (the rollouts' action space and horizon, read once)
+        self.space, self.horizon = env.action_space, horizon_of(env)
+        env.close()
+        self.raw_actions = setting.panel.raw_actions
         self.pool = ProcessPoolExecutor(
             workers,
             mp_context=forkserver(),
@@ -213,16 +218,13 @@ class _Ceiling:
         self.pool.shutdown(cancel_futures=True)
 
     def measure(self, seed: int) -> float:
-        from dartil.envs.probe import horizon_of
         from dartil.methods import Behavior
         from dartil.rollout import Purpose, RolloutRequest, episode_seeds
 
-        env = self.setting.make_env()
-        space, horizon = env.action_space, horizon_of(env)
-        env.close()
         seeds = episode_seeds(seed, 0, Purpose.TRAIN, self.episodes)
-        raw = self.setting.panel.raw_actions
-        request = RolloutRequest(seeds, Behavior(), horizon, space, raw_actions=raw)
+        request = RolloutRequest(
+            seeds, Behavior(), self.horizon, self.space, raw_actions=self.raw_actions
+        )
         ((_, alone),) = self.pool.map(_busy_seconds, [request])
         busy: dict[int, float] = {}
         for pid, seconds in self.pool.map(_busy_seconds, request.split(self.workers)):
@@ -295,7 +297,7 @@ def _check(parser: argparse.ArgumentParser, args) -> None:
     """The arguments' errors, before any pool starts."""
     if args.task == DRIVING and args.schedule == "humanoid":
         parser.error("--schedule: the driving sim has no 'humanoid' schedule")
-    if args.ceiling_episodes < (args.workers or 2):
+    if args.scaling and args.ceiling_episodes < (args.workers or 2):
         parser.error(
             f"--ceiling-episodes: {args.ceiling_episodes}; needs at least one a worker "
             f"({args.workers or 2})"
