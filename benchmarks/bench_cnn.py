@@ -37,7 +37,7 @@ from torch import nn
 
 from dartil.freed_memory import keep_freed_memory
 from dartil.learners import CNNClassifier
-from dartil.learners.space_to_depth import SpaceToDepthCNN
+from dartil.learners.space_to_depth import SpaceToDepthCNN, _weight_gradient
 from dartil.machine import cnn_block_side, has_bf16, summary
 
 SIDE, KERNEL, FILTERS, CLASSES = 300, 7, 5, 5
@@ -140,7 +140,12 @@ def plain(
 
 
 def dartil_cnn(net: Network, frames, labels, **options) -> float:
-    model = net.classifier(**options)
+    """Frames/s of a fit's steps: warm-started fits of the network built and trained
+    once untimed, so that its building (a few hundred ms, seconds for the authors'
+    54-million-weight layer) is left out, as plain PyTorch's is and as it is from a
+    cell's fit of hundreds of steps."""
+    model = net.classifier(warm_start=True, **options)
+    model.fit(frames, labels)
     return len(frames) / _best(lambda: model.fit(frames, labels))
 
 
@@ -193,9 +198,13 @@ def breakdown(net: Network) -> Iterator[tuple[str, float]]:
     weight, bias = torch.rand(net.features, net.hidden), torch.rand(net.hidden)
     grad = torch.rand(net.batch, net.hidden)
     yield "FC forward (input-major weight)", _best(lambda: torch.addmm(bias, maps, weight))
-    yield "FC weight gradient", _best(lambda: maps.t() @ grad)
+    yield "FC weight gradient, the whole product", _best(lambda: maps.t() @ grad)
+    yield "FC weight gradient by blocks of rows (dartil's)", _best(
+        lambda: _weight_gradient(maps, grad)
+    )
     yield "FC input gradient", _best(lambda: grad @ weight.t())
-    yield "ReLU backward", _best(lambda: torch.ops.aten.threshold_backward(maps, maps, 0))
+    relu = torch.ops.aten.threshold_backward.grad_input
+    yield "ReLU backward, in place", _best(lambda: relu(maps, maps, 0, grad_input=maps))
     network = net.build()
     for parameter in network.parameters():
         parameter.grad = torch.zeros_like(parameter)

@@ -312,6 +312,44 @@ def test_the_hidden_layer_in_bf16_is_autocasts_relu_and_linear():
         torch.testing.assert_close(a, b, rtol=2e-2, atol=2e-2)
 
 
+@pytest.mark.parametrize("features", [2048 * 3 + 37, 2048 * 2, 100])
+def test_the_hidden_layers_gradients_by_blocks_are_the_whole_products(features):
+    # The weight gradient by blocks of rows and the ReLU's backward done in place give
+    # the whole products' gradients: bit for bit where MKL multiplies (each output the
+    # same sum over the batch in the same order), to rounding elsewhere.
+    from dartil.learners.space_to_depth import _HiddenLayer
+
+    torch.manual_seed(0)
+    maps = torch.randn(16, features)
+    weight = torch.randn(features, 7, requires_grad=True)
+    bias = torch.randn(7, requires_grad=True)
+    grad = torch.randn(16, 7)
+    mine = torch.autograd.grad(
+        _HiddenLayer.apply(maps.clone().requires_grad_(), weight, bias), (weight, bias), grad
+    )
+    x = maps.clone().requires_grad_()
+    out = torch.relu(x) @ weight + bias
+    theirs = torch.autograd.grad(out, (x, weight, bias), grad)
+    active = torch.relu(maps)
+    whole = (
+        torch.ops.aten.threshold_backward(grad @ weight.detach().t(), active, 0),
+        active.t() @ grad,
+    )
+    blocks = _HiddenLayer.backward(_Saved(active, weight.detach()), grad)
+    compare = torch.equal if torch.backends.mkl.is_available() else torch.allclose
+    assert compare(blocks[0], whole[0]) and compare(blocks[1], whole[1])
+    torch.testing.assert_close(mine[0], theirs[1])
+    torch.testing.assert_close(mine[1], theirs[2])
+    torch.testing.assert_close(blocks[0], theirs[0])
+
+
+class _Saved:
+    """What ``_HiddenLayer.backward`` reads of its autograd context."""
+
+    def __init__(self, *tensors) -> None:
+        self.saved_tensors = tensors
+
+
 def test_a_space_to_depth_network_of_the_old_layout_loads_turned():
     import pickle
 

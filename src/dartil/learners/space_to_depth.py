@@ -101,9 +101,39 @@ class _HiddenLayer(torch_module().autograd.Function):
         torch = torch_module()
         active, weight = ctx.saved_tensors
         grad = grad.to(active.dtype)
-        maps_grad = torch.ops.aten.threshold_backward(grad @ weight.t(), active, 0)
-        weight_grad = (active.t() @ grad).float()
-        return maps_grad, weight_grad, grad.sum(0).float()
+        maps_grad = grad @ weight.t()  # then the ReLU's backward, in place
+        torch.ops.aten.threshold_backward.grad_input(maps_grad, active, 0, grad_input=maps_grad)
+        return maps_grad, _weight_gradient(active, grad), grad.sum(0).float()
+
+
+#: Features a block of the hidden layer's weight gradient (:func:`_weight_gradient`).
+_GRADIENT_ROWS = 2048
+
+
+def _weight_gradient(active, grad):
+    """``active.t() @ grad`` in fp32, ``(features, units)``: in fp32 by blocks of
+    :data:`_GRADIENT_ROWS` features, one batched product, the rest after.
+
+    MKL runs the whole product, hundreds of thousands of rows with an inner dimension of
+    only the batch, far below its rate: the paper's (432,180 x 64 by 64 x 60) in 114 ms,
+    0.46 of a large matmul's rate on the AVX2 EPYC, and by blocks in 80 ms (0.66); the
+    authors' (batch 200, 120 units) 350 and 334 ms. Each block's products are the whole
+    product's, each output a sum over the same batch in the same order: bit-identical
+    on MKL (tested). In bf16 the whole product, as before (not measured on a CPU with
+    bf16).
+    """
+    torch = torch_module()
+    if active.dtype != torch.float32:
+        return (active.t() @ grad).float()
+    (n, features), units = active.shape, grad.shape[1]
+    blocks, rows = features // _GRADIENT_ROWS, _GRADIENT_ROWS
+    out = torch.empty(features, units, dtype=active.dtype, device=active.device)
+    if blocks:  # block b is active[:, b*rows:(b+1)*rows].t(): (rows, n), strides (1, features)
+        blocked = active.as_strided((blocks, rows, n), (rows, 1, features), active.storage_offset())
+        torch.bmm(blocked, grad.expand(blocks, n, units), out=out[: blocks * rows].view(blocks, rows, units))
+    if blocks * rows < features:
+        torch.mm(active[:, blocks * rows :].t(), grad, out=out[blocks * rows :])
+    return out
 
 
 def _padding(conv) -> tuple[int, int]:
