@@ -284,15 +284,19 @@ def _glance_rows() -> list[tuple[str, str]]:
 
 
 def test_the_figures_at_a_glance_name_figures_and_results_that_exist():
-    """Each row of the at-a-glance table runs a figure dartil has; a figure whose results
-    are committed (docs/results/<name>/results.csv) is not "not measured yet"; and every
-    committed figure has its row."""
+    """Each row of the at-a-glance table runs a figure dartil has, or a committed spec
+    file (``docs/results/<name>-spec.json``); a figure whose results are committed
+    (docs/results/<name>/results.csv) is not "not measured yet"; and every committed
+    figure has its row."""
     from dartil.experiments.specs import FIGURES
 
     rows = _glance_rows()
     assert len(rows) >= 8
     for figure, row in rows:
-        assert figure in FIGURES, f"the at-a-glance row {row[:60]!r} names no figure"
+        spec_file = figure.startswith("docs/results/") and figure.endswith("-spec.json")
+        assert figure in FIGURES or (spec_file and (ROOT / figure).is_file()), (
+            f"the at-a-glance row {row[:60]!r} names no figure"
+        )
         if (DOCS / "results" / figure / "results.csv").exists():
             assert "not measured" not in row, f"{figure}'s results are committed: {row[:80]}"
     committed = {p.parent.name for p in (DOCS / "results").glob("*/results.csv")}
