@@ -11,11 +11,14 @@ the GFLOP/s those frames are (the products a training step needs: the convolutio
 forward pass and weight gradient, and the three products of each fully connected layer,
 counted from the shapes), and that rate against **the roofline**: the same run's large
 fp32 matmul (4096 x 4096, the same threads), the most this CPU multiplies. Paths: plain
-PyTorch (``nn.Sequential``, a hand-written loop) under glibc's default malloc, then
-with :func:`dartil.freed_memory.keep_freed_memory` (as dartil's learners call it), in
-channels-last and in bf16 autocast; dartil's ``CNNClassifier`` with the direct
+PyTorch (``nn.Sequential``, a hand-written loop over frames already in float), in
+channels-last and in bf16 autocast; dartil's ``CNNClassifier``, timed over warm-started
+fits of a network built before (each fit gathers and converts its uint8 batches, as a
+cell's does, and makes its optimizer afresh), with the direct
 convolution (the default), space-to-depth on blocks of 3 and of 2, ``"auto"`` (the block
-side :func:`dartil.machine.cnn_block_side` picks for this CPU), and the bf16 forms.
+side :func:`dartil.machine.cnn_block_side` picks for this CPU), and the bf16 forms; every
+path with :func:`dartil.freed_memory.keep_freed_memory` in force (as dartil's learners
+call it).
 Then where a step's time goes, per layer and per pass. The bf16 rows run only where the
 CPU has bf16 instructions (``avx512_bf16`` or ``amx_bf16``), or with ``--bf16``:
 elsewhere bf16 is emulated, many times slower than fp32. ``--compile`` adds plain
@@ -199,12 +202,13 @@ def breakdown(net: Network) -> Iterator[tuple[str, float]]:
     grad = torch.rand(net.batch, net.hidden)
     yield "FC forward (input-major weight)", _best(lambda: torch.addmm(bias, maps, weight))
     yield "FC weight gradient, the whole product", _best(lambda: maps.t() @ grad)
-    yield "FC weight gradient by blocks of rows (dartil's)", _best(
-        lambda: _weight_gradient(maps, grad)
+    yield (
+        "FC weight gradient by blocks of rows (dartil's)",
+        _best(lambda: _weight_gradient(maps, grad)),
     )
     yield "FC input gradient", _best(lambda: grad @ weight.t())
-    relu = torch.ops.aten.threshold_backward.grad_input
-    yield "ReLU backward, in place", _best(lambda: relu(maps, maps, 0, grad_input=maps))
+    relu, maps_grad = torch.ops.aten.threshold_backward.grad_input, torch.rand_like(maps)
+    yield "ReLU backward, in place", _best(lambda: relu(maps_grad, maps, 0, grad_input=maps_grad))
     network = net.build()
     for parameter in network.parameters():
         parameter.grad = torch.zeros_like(parameter)

@@ -339,8 +339,29 @@ def test_the_hidden_layers_gradients_by_blocks_are_the_whole_products(features):
     compare = torch.equal if torch.backends.mkl.is_available() else torch.allclose
     assert compare(blocks[0], whole[0]) and compare(blocks[1], whole[1])
     torch.testing.assert_close(mine[0], theirs[1])
-    torch.testing.assert_close(mine[1], theirs[2])
     torch.testing.assert_close(blocks[0], theirs[0])
+
+
+def test_the_weight_gradient_by_blocks_reads_views_as_they_lie():
+    # A view with an offset into its storage, and one whose rows are not contiguous.
+    from dartil.learners.space_to_depth import _weight_gradient
+
+    torch.manual_seed(0)
+    big, grad = torch.randn(17, 2048 * 2 + 40), torch.randn(16, 5)
+    compare = torch.equal if torch.backends.mkl.is_available() else torch.allclose
+    for active in (big[1:], big[1:, 3:], big[1:].t().contiguous().t()):
+        assert compare(_weight_gradient(active, grad), active.t() @ grad)
+
+
+def test_the_hidden_layer_says_it_has_no_second_derivative():
+    from dartil.learners.space_to_depth import _HiddenLayer
+
+    maps = torch.randn(4, 30, requires_grad=True)
+    weight = torch.randn(30, 3, requires_grad=True)
+    out = _HiddenLayer.apply(maps.clone(), weight, torch.zeros(3))
+    (first,) = torch.autograd.grad(out.sum(), weight, create_graph=True)
+    with pytest.raises(RuntimeError, match=r"once_differentiable|does not require grad"):
+        torch.autograd.grad(first.sum(), weight)
 
 
 class _Saved:

@@ -297,7 +297,8 @@ def test_the_figures_at_a_glance_name_figures_and_results_that_exist():
         assert figure in FIGURES or (spec_file and (ROOT / figure).is_file()), (
             f"the at-a-glance row {row[:60]!r} names no figure"
         )
-        if (DOCS / "results" / figure / "results.csv").exists():
+        name = Path(figure).name.removesuffix("-spec.json") if spec_file else figure
+        if (DOCS / "results" / name / "results.csv").exists():
             assert "not measured" not in row, f"{figure}'s results are committed: {row[:80]}"
     committed = {p.parent.name for p in (DOCS / "results").glob("*/results.csv")}
     named = {figure for figure, _ in rows}

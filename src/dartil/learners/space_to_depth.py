@@ -97,6 +97,7 @@ class _HiddenLayer(torch_module().autograd.Function):
         return torch.addmm(bias.to(maps.dtype), maps, cast)
 
     @staticmethod
+    @torch_module().autograd.function.once_differentiable  # (its products write in place)
     def backward(ctx, grad):
         torch = torch_module()
         active, weight = ctx.saved_tensors
@@ -115,22 +116,28 @@ def _weight_gradient(active, grad):
     :data:`_GRADIENT_ROWS` features, one batched product, the rest after.
 
     MKL runs the whole product, hundreds of thousands of rows with an inner dimension of
-    only the batch, far below its rate: the paper's (432,180 x 64 by 64 x 60) in 114 ms,
-    0.46 of a large matmul's rate on the AVX2 EPYC, and by blocks in 80 ms (0.66); the
-    authors' (batch 200, 120 units) 350 and 334 ms. Each block's products are the whole
+    only the batch, far below its rate: the paper's (432,180 x 64 by 64 x 60) in 107 ms,
+    0.39 of a large matmul's rate on the AVX2 EPYC at one thread (80.5 GFLOP/s), and by
+    blocks in 74 ms (0.56); the authors' (batch 200, 120 units) in 365 and 336 ms (0.74
+    and 0.80; ``benchmarks/bench_cnn.py``). Each block's products are the whole
     product's, each output a sum over the same batch in the same order: bit-identical
     on MKL (tested). In bf16 the whole product, as before (not measured on a CPU with
-    bf16).
+    bf16). ``active`` is made contiguous first (the forward's already is).
     """
     torch = torch_module()
     if active.dtype != torch.float32:
         return (active.t() @ grad).float()
+    active = active.contiguous()
     (n, features), units = active.shape, grad.shape[1]
     blocks, rows = features // _GRADIENT_ROWS, _GRADIENT_ROWS
     out = torch.empty(features, units, dtype=active.dtype, device=active.device)
     if blocks:  # block b is active[:, b*rows:(b+1)*rows].t(): (rows, n), strides (1, features)
         blocked = active.as_strided((blocks, rows, n), (rows, 1, features), active.storage_offset())
-        torch.bmm(blocked, grad.expand(blocks, n, units), out=out[: blocks * rows].view(blocks, rows, units))
+        torch.bmm(
+            blocked,
+            grad.expand(blocks, n, units),
+            out=out[: blocks * rows].view(blocks, rows, units),
+        )
     if blocks * rows < features:
         torch.mm(active[:, blocks * rows :].t(), grad, out=out[blocks * rows :])
     return out
