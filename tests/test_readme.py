@@ -78,8 +78,11 @@ def test_the_reproduction_table_has_a_row_per_figure():
     from dartil.experiments.specs import FIGURES
 
     rows = [line for line in README.read_text().splitlines() if line.startswith("| ")]
-    commands = re.findall(r"`dartil reproduce ([\w-]+)", "\n".join(rows))
-    assert set(commands) == set(FIGURES), set(FIGURES) ^ set(commands)
+    commands = re.findall(r"`dartil reproduce ([^\s`]+)", "\n".join(rows))
+    named = {command for command in commands if not command.endswith("-spec.json")}
+    assert named == set(FIGURES), set(FIGURES) ^ named
+    for spec in set(commands) - named:  # a row may run a committed spec file
+        assert (README.parent / spec).is_file(), spec
 
 
 # (Each `dartil ...` line of the README is parsed by tests/test_docs.py, with every page.)
