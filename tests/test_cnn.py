@@ -389,3 +389,36 @@ def test_a_space_to_depth_network_of_the_old_layout_loads_turned():
     again = SpaceToDepthCNN(reference, 24, 24, 3)
     again.load_state_dict({**fast.state_dict(), "hidden_weight": fast.hidden_weight.detach().t()})
     torch.testing.assert_close(again(x.clone()), expected, rtol=0, atol=0)
+
+
+def test_balanced_class_weights_are_sklearns_rule():
+    clf = CNNClassifier(class_weight="balanced", device="cpu")
+    clf.classes_, clf.device_ = np.array([0, 1]), torch.device("cpu")
+    weight = clf._loss(np.array([0, 0, 0, 1])).weight  # n / (k n_c): 4 / 6 and 4 / 2
+    torch.testing.assert_close(weight, torch.tensor([2 / 3, 2.0]))
+    assert CNNClassifier(device="cpu")._loss(np.array([0, 1])).weight is None
+
+
+@pytest.mark.parametrize("fit", [{"epochs": 30}, {"max_steps": 100, "batch_size": 20}])
+def test_balanced_class_weights_fit_a_rare_class_the_plain_loss_leaves(fit):
+    # 3 of 60 images a little brighter, their own class: the plain loss's fit predicts
+    # the majority everywhere, the balanced one finds the rare class (both fits).
+    rng = np.random.default_rng(0)
+    X = rng.integers(0, 40, (60, 9, 9), dtype=np.uint8)
+    X[:3] += 60
+    y = np.zeros(60, dtype=int)
+    y[:3] = 1
+    options = dict(kernel_size=3, filters=2, hidden_units=8, learning_rate=0.03, **fit)
+    found = {
+        weight: CNNClassifier(random_state=0, device="cpu", class_weight=weight, **options)
+        .fit(X, y, groups=np.arange(60))
+        .predict(X)
+        for weight in (None, "balanced")
+    }
+    assert not found[None].any()
+    assert found["balanced"][:3].all() and not found["balanced"][3:].any()
+
+
+def test_class_weight_names_the_bad_value():
+    with pytest.raises(ValueError, match=r"class_weight must be one of .* got 'even'"):
+        CNNClassifier(class_weight="even", device="cpu").fit(np.zeros((4, 9, 9)), [0, 1, 0, 1])

@@ -35,6 +35,8 @@ CONVOLUTIONS = ("direct", "space-to-depth", "auto")
 BLOCK_SIDES = (None, 2, 3)
 #: The convolution's padding: PyTorch's names (``"same"`` keeps the image's size).
 PADDINGS = ("valid", "same")
+#: How the loss weighs the classes: equally per row, or scikit-learn's "balanced".
+CLASS_WEIGHTS = (None, "balanced")
 
 
 def _as_images(X):
@@ -104,6 +106,13 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
             sides and ``kernel_size - 1``), or None: 3 where it fits, else 2 (every
             published dartil number; under ``"auto"``, the CPU's choice first). The side
             changes the sums' order, so the numbers at rounding.
+        class_weight: None (every row weighs the same, as in the paper's and the
+            authors' fits; every published dartil number) or ``"balanced"``: the
+            cross-entropy weighs class c by n / (k n_c) over the fit's n labels of k
+            classes (scikit-learn's rule), so a rare class counts as much as the
+            majority. Fig. 4's first learner without noise predicts "straight", 89-94%
+            of its labels, everywhere (docs/fig4.md); this asks whether a learner that
+            fits the rest changes that first point.
     """
 
     def __init__(
@@ -130,7 +139,9 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
         stop_accuracy: tuple[float, float] | None = None,
         held_out_batch: int = 50,
         block_side: int | None = None,
+        class_weight: str | None = None,
     ) -> None:
+        self.class_weight = class_weight
         self.block_side = block_side
         self.padding = padding
         self.init_std = init_std
@@ -216,8 +227,13 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
         50,
     )
     block_side = None
+    class_weight = None
 
     def _check_authors_options(self) -> None:
+        if self.class_weight not in CLASS_WEIGHTS:
+            raise ValueError(
+                f"class_weight must be one of {CLASS_WEIGHTS}, got {self.class_weight!r}"
+            )
         if self.convolution not in CONVOLUTIONS:
             raise ValueError(f"convolution must be one of {CONVOLUTIONS}, got {self.convolution!r}")
         if self.block_side not in BLOCK_SIDES:
@@ -271,12 +287,24 @@ class CNNClassifier(ClassifierMixin, TorchEstimator):
             images,
             torch.from_numpy(targets.astype(np.int64)).to(self.device_),
             lambda: self._network(*_image_shape(images), len(self.classes_)),
-            torch.nn.CrossEntropyLoss(),
+            self._loss(targets),
             lambda parameters: _sgd(parameters, self.learning_rate, self.momentum),
             warm,
         )
         self.convolution_ = self.convolution  # what network_ was built for
         return self
+
+    def _loss(self, targets: np.ndarray):
+        """The fit's cross-entropy; under ``class_weight="balanced"`` class c weighs
+        n / (k n_c) over ``targets`` (the fit's class indices)."""
+        torch = _torch()
+        if self.class_weight is None:
+            return torch.nn.CrossEntropyLoss()
+        counts = np.bincount(targets, minlength=len(self.classes_))
+        weight = len(targets) / (len(self.classes_) * counts)
+        return torch.nn.CrossEntropyLoss(
+            weight=torch.as_tensor(weight, dtype=torch.float32, device=self.device_)
+        )
 
     def _network_args(self) -> tuple:
         """What :meth:`_network` builds the fitted network from (a saved policy's)."""

@@ -80,7 +80,7 @@ def fit_by_steps(estimator, images, targets: np.ndarray, groups, warm: bool) -> 
             network = estimator._network(*_image_shape(images), len(estimator.classes_))
         network = network.to(estimator.device_)
     optimizer = _sgd(network.parameters(), estimator.learning_rate, estimator.momentum)
-    loss_function = torch.nn.CrossEntropyLoss()
+    loss_function = estimator._loss(targets)
     labels = torch.from_numpy(targets.astype(np.int64)).to(estimator.device_)
     draw = trajectory_sampler(groups, rows, rng)
     held_draw = trajectory_sampler(groups, held_out, rng) if held_out is not None else None
