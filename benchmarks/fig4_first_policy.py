@@ -41,6 +41,7 @@ COMMITTED = (
     ("fig4-300-authors-direct-spec.json", "fig4-300-authors-direct/cells"),
     ("fig4-convolution-spec.json", "fig4-convolution/cells"),
     ("fig4-ablation-spec.json", "fig4-ablation-results.csv"),
+    ("fig4-first-learner-spec.json", "fig4-first-learner/cells"),
 )
 
 

@@ -34,6 +34,7 @@ FROM_FILE = {
     "fig4-300-authors": "fig4-300-authors-spec.json",
     "fig4-300-authors-direct": "fig4-300-authors-direct-spec.json",
     "fig4-convolution": "fig4-convolution-spec.json",
+    "fig4-first-learner": "fig4-first-learner-spec.json",
 }
 
 
