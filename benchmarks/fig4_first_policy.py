@@ -26,13 +26,10 @@ import numpy as np
 import pandas as pd
 
 import dartil  # noqa: F401  (registers the driving env)
-from dartil.backends import make_backend
-from dartil.envs.probe import horizon_of
+from dartil.evaluation import evaluate_policy
 from dartil.experiments.domains import DOMAINS
 from dartil.experiments.specs import FigureSpec
 from dartil.machine import summary
-from dartil.methods import Behavior
-from dartil.rollout import Purpose, RolloutRequest, action_space_of, episode_seeds
 
 RESULTS = Path(__file__).resolve().parent.parent / "docs" / "results"
 COMMITTED = (
@@ -46,13 +43,13 @@ COMMITTED = (
 
 
 class Constant:
-    """A learner that plays ``action`` everywhere."""
+    """A policy that plays ``action`` everywhere."""
 
     def __init__(self, action: int) -> None:
         self.action = action
 
-    def predict(self, X) -> np.ndarray:
-        return np.full(len(X), self.action, dtype=np.int64)
+    def act(self, observations, envs) -> np.ndarray:
+        return np.full(len(observations), self.action, dtype=np.int64)
 
 
 def table(path: Path) -> pd.DataFrame:
@@ -63,27 +60,20 @@ def table(path: Path) -> pd.DataFrame:
 
 def constant_returns(spec: FigureSpec, panel, trial: int) -> list[tuple[float, float]]:
     """(mean, population s.d.) of each action held, on iteration 0's evaluation episodes
-    of ``trial`` in ``panel``'s setting."""
+    of ``trial`` in ``panel``'s setting (:func:`dartil.evaluate_policy`'s episodes from
+    the cell's root seed are the runner's)."""
     env_options, supervisor_options = spec.options_of(panel)
     setting = DOMAINS[spec.domain].setting(trial, supervisor_options, **env_options)
     probe = setting.make_env()
-    space, horizon = action_space_of(probe.action_space), horizon_of(probe)
+    actions = probe.action_space.n
     probe.close()
-    seeds = episode_seeds(spec.seed + trial, 0, Purpose.EVALUATE, spec.eval_rollouts)
-    backend = make_backend("serial")
-    backend.start(setting.make_env, setting.supervisor)
-    try:
-        found = []
-        for action in range(space.n):
-            request = RolloutRequest(
-                seeds, Behavior(beta=0.0), horizon, space, learner=Constant(action),
-                record=False, clip_supervisor=False, raw_actions=False,
-            )  # fmt: skip
-            returns = backend.rollouts(request).returns
-            found.append((float(returns.mean()), float(returns.std())))
-        return found
-    finally:
-        backend.close()
+    found = []
+    for action in range(actions):
+        held = evaluate_policy(
+            Constant(action), setting.make_env, spec.eval_rollouts, spec.seed + trial
+        )
+        found.append((held.mean, float(held.returns.std())))
+    return found
 
 
 def report(spec_path: Path, table_path: Path) -> None:
