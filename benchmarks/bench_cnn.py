@@ -143,12 +143,11 @@ def plain(
 
 
 def dartil_cnn(net: Network, frames, labels, **options) -> float:
-    """Frames/s of a fit's steps: warm-started fits of the network built and trained
-    once untimed, so that its building (a few hundred ms, seconds for the authors'
-    54-million-weight layer) is left out, as plain PyTorch's is and as it is from a
-    cell's fit of hundreds of steps."""
+    """Frames/s of a fit's steps: warm-started fits, the network built by
+    :func:`_best`'s untimed first call, so that its building (a few hundred ms, seconds
+    for the authors' 54-million-weight layer) is left out, as plain PyTorch's is and as
+    it is from a cell's fit of hundreds of steps."""
     model = net.classifier(warm_start=True, **options)
-    model.fit(frames, labels)
     return len(frames) / _best(lambda: model.fit(frames, labels))
 
 
