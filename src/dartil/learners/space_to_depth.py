@@ -131,8 +131,8 @@ def _weight_gradient(active, grad):
     (n, features), units = active.shape, grad.shape[1]
     blocks, rows = features // _GRADIENT_ROWS, _GRADIENT_ROWS
     out = torch.empty(features, units, dtype=active.dtype, device=active.device)
-    if blocks:  # block b is active[:, b*rows:(b+1)*rows].t(): (rows, n), strides (1, features)
-        blocked = active.as_strided((blocks, rows, n), (rows, 1, features), active.storage_offset())
+    if blocks:  # block b is active[:, b*rows:(b+1)*rows].t(), a (rows, n) view
+        blocked = active[:, : blocks * rows].unflatten(1, (blocks, rows)).permute(1, 2, 0)
         torch.bmm(
             blocked,
             grad.expand(blocks, n, units),
